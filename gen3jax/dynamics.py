@@ -1,0 +1,145 @@
+r"""Lagrangian dynamics of the Gen3 by JAX autodiff: M, C qd, C, G, forward and inverse dynamics.
+
+The Lagrangian is written out once,
+
+.. math::
+
+   K(q, \dot q) = \sum_i \tfrac12 m_i \lVert \dot c_i \rVert^2 + \tfrac12 \omega_i^\top I_i \omega_i,
+   \qquad U(q) = -\sum_i m_i\, g^\top c_i, \qquad L = K - U,
+
+with :math:`c_i` the world CoM of link i, :math:`\omega_i = \mathrm{vee}(R_i^\top \dot R_i)` its
+body angular velocity and :math:`\dot c_i, \dot R_i` obtained by ``jax.jvp`` of the forward
+kinematics along :math:`\dot q`. Everything else is a derivative of K and U:
+
+.. math::
+
+   M = \frac{\partial^2 K}{\partial \dot q^2}, \qquad
+   C(q,\dot q)\,\dot q = \frac{\partial^2 K}{\partial \dot q\, \partial q}\,\dot q
+       - \frac{\partial K}{\partial q}, \qquad
+   G = \frac{\partial U}{\partial q},
+
+   M \ddot q + C \dot q + G = \tau .
+
+(The Euler-Lagrange form with L: :math:`\partial^2 L/\partial\dot q\partial q = \partial^2 K/\partial\dot q\partial q`
+and :math:`-\partial L/\partial q = -\partial K/\partial q + G`.) The C matrix is the Christoffel
+form :math:`C_{kj} = \sum_i \Gamma_{kji} \dot q_i`,
+:math:`\Gamma_{kji} = \tfrac12(\partial_i M_{kj} + \partial_j M_{ki} - \partial_k M_{ij})`, for which
+:math:`\dot M - 2C` is skew-symmetric.
+
+Inputs are arrays of shape (7,) (numpy or jax; vmap for batches); dtype follows the model.
+A payload in the model is merged into the last link's inertial (parallel-axis theorem).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+
+from gen3jax import kinematics as kin
+from gen3jax.model.types import Model
+
+
+def link_inertials(model: Model):
+    """Link inertials with the payload merged into the last link.
+
+    Returns:
+      mass: (7,) [kg]; L_c: (7, 3) CoMs in link frames [m]; L_I: (7, 3, 3) inertias about the CoMs.
+    """
+    m7, c7, I7 = model.mass[-1], model.L_c[-1], model.L_I[-1]
+    mp = model.payload_mass
+    cp = model.B_p_T + kin._matvec3(model.B_R_T, model.T_c_payload)
+    Ip = kin._matmul33(kin._matmul33(model.B_R_T, model.T_I_payload), model.B_R_T.T)
+    m = m7 + mp
+    c = (m7 * c7 + mp * cp) / m
+    eye = jnp.eye(3, dtype=model.mass.dtype)
+
+    def shift(mass, d):  # parallel-axis term of a point mass at offset d
+        return mass * (jnp.dot(d, d) * eye - d[:, None] * d[None, :])
+
+    I = I7 + shift(m7, c7 - c) + Ip + shift(mp, cp - c)
+    return (
+        model.mass.at[-1].set(m),
+        model.L_c.at[-1].set(c),
+        model.L_I.at[-1].set(I),
+    )
+
+
+def _com_poses(model: Model, L_c, q):
+    W_R_L, W_p_L = kin.link_poses(model, q)
+    return W_R_L, W_p_L + kin._matvec3(W_R_L, L_c)
+
+
+def kinetic_energy(model: Model, q, qd):
+    """K(q, qd) [J]: translational plus rotational energy of all links, shape ()."""
+    q, qd = jnp.asarray(q), jnp.asarray(qd)
+    mass, L_c, L_I = link_inertials(model)
+    (W_R_L, _), (dR, W_v_C) = jax.jvp(lambda x: _com_poses(model, L_c, x), (q,), (qd,))
+    L_w = kin._vee(kin._matmul33(jnp.swapaxes(W_R_L, -1, -2), dR))  # body angular velocities (7, 3)
+    k_lin = 0.5 * jnp.sum(mass * jnp.sum(W_v_C * W_v_C, axis=-1))
+    k_rot = 0.5 * jnp.sum(L_w * kin._matvec3(L_I, L_w))
+    return k_lin + k_rot
+
+
+def potential_energy(model: Model, q):
+    """U(q) = -sum_i m_i g . c_i [J], shape ()."""
+    mass, L_c, _ = link_inertials(model)
+    _, W_p_C = _com_poses(model, L_c, jnp.asarray(q))
+    return -jnp.sum(mass * (W_p_C @ model.W_g))
+
+
+def total_energy(model: Model, q, qd):
+    """K + U [J], shape ()."""
+    return kinetic_energy(model, q, qd) + potential_energy(model, q)
+
+
+def mass_matrix(model: Model, q):
+    """M(q) = d^2 K / d qd^2, shape (7, 7) [kg m^2]; K is quadratic in qd, so qd = 0 is exact."""
+    q = jnp.asarray(q)
+    qd0 = jnp.zeros_like(q)
+    return jax.hessian(kinetic_energy, argnums=2)(model, q, qd0)
+
+
+def coriolis(model: Model, q, qd):
+    """C(q, qd) qd = (d^2 K / d qd d q) qd - dK/dq, shape (7,) [N m]."""
+    q, qd = jnp.asarray(q), jnp.asarray(qd)
+    momentum = lambda x: jax.grad(kinetic_energy, argnums=2)(model, x, qd)  # noqa: E731
+    _, dmomentum = jax.jvp(momentum, (q,), (qd,))
+    return dmomentum - jax.grad(kinetic_energy, argnums=1)(model, q, qd)
+
+
+def gravity(model: Model, q):
+    """G(q) = dU/dq, the holding torque, shape (7,) [N m]."""
+    return jax.grad(potential_energy, argnums=1)(model, jnp.asarray(q))
+
+
+def mass_matrix_derivative(model: Model, q):
+    """dM/dq with ``out[k, j, i] = d M_kj / d q_i``, shape (7, 7, 7)."""
+    return jax.jacfwd(mass_matrix, argnums=1)(model, jnp.asarray(q))
+
+
+def coriolis_matrix(model: Model, q, qd):
+    """Christoffel-form C(q, qd), shape (7, 7); C(q, qd) @ qd equals :func:`coriolis`."""
+    qd = jnp.asarray(qd)
+    dM = mass_matrix_derivative(model, q)  # dM[k, j, i] = d_i M_kj
+    t1 = dM @ qd  # sum_i d_i M_kj qd_i
+    t2 = jnp.einsum("kij,i->kj", dM, qd)  # sum_i d_j M_ki qd_i
+    t3 = jnp.einsum("ijk,i->kj", dM, qd)  # sum_i d_k M_ij qd_i
+    return 0.5 * (t1 + t2 - t3)
+
+
+def bias(model: Model, q, qd):
+    """C(q, qd) qd + G(q), shape (7,) [N m]: the torque that holds qdd = 0."""
+    return coriolis(model, q, qd) + gravity(model, q)
+
+
+def forward_dynamics(model: Model, q, qd, tau):
+    """qdd = M^-1 (tau - C qd - G) by a Cholesky solve, shape (7,) [rad/s^2]."""
+    M = mass_matrix(model, q)
+    rhs = jnp.asarray(tau, dtype=M.dtype) - bias(model, q, qd)
+    return jsl.cho_solve(jsl.cho_factor(M, lower=True), rhs)
+
+
+def inverse_dynamics(model: Model, q, qd, qdd):
+    """tau = M qdd + C qd + G, shape (7,) [N m]."""
+    return mass_matrix(model, q) @ jnp.asarray(qdd) + bias(model, q, qd)
