@@ -1,0 +1,26 @@
+"""Test-wide setup. Float64 is switched on here, deliberately, for the whole suite: reference
+comparisons are made at float64 tolerances; float32 tests build their models with
+``dtype=jnp.float32`` explicitly."""
+
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import pathlib  # noqa: E402
+
+import pytest  # noqa: E402
+
+REFERENCE_DIR = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "reference"
+
+
+@pytest.fixture(scope="session")
+def reference_dir():
+    """``../shared/reference`` beside the project root; tests using it skip where it is absent."""
+    if not REFERENCE_DIR.is_dir():
+        pytest.skip("../shared/reference not present (it exists in CI and for developers)")
+    return REFERENCE_DIR
