@@ -3,9 +3,10 @@
 All functions are pure, jit- and vmap-able, and take joint angles ``q`` of shape (7,) [rad].
 World frame W is the base frame. Link frame i is joint i's frame (z along the joint axis).
 
-Formulation: every 3x3 product is written as three broadcast multiply-adds instead of a
-``dot``, so XLA fuses the whole chain into a handful of loop fusions (on XLA CPU each top-level
-op costs about 1-2 us; a ``dot`` per link would cost more than the arithmetic).
+Formulation: on XLA CPU each top-level op of a compiled program costs about 1-2 us, far more
+than the arithmetic of a 7-link chain, so the chain is a 3-level scan (see :func:`link_poses`)
+and every 3x3 product a broadcast multiply and sum that XLA fuses (a ``dot`` would be an op of
+its own).
 """
 
 from __future__ import annotations
@@ -17,13 +18,13 @@ from gen3jax.model.types import Model
 
 
 def _matmul33(A, B):
-    """A @ B for (..., 3, 3) arrays as elementwise multiply-adds (fuses, unlike ``dot``)."""
-    return A[..., :, 0:1] * B[..., 0:1, :] + A[..., :, 1:2] * B[..., 1:2, :] + A[..., :, 2:3] * B[..., 2:3, :]
+    """A @ B for (..., 3, 3) arrays as a broadcast product and a sum (a fusible reduce, no ``dot``)."""
+    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
 
 
 def _matvec3(A, x):
-    """A @ x for (..., 3, 3) and (..., 3) as elementwise multiply-adds."""
-    return A[..., :, 0] * x[..., 0:1] + A[..., :, 1] * x[..., 1:2] + A[..., :, 2] * x[..., 2:3]
+    """A @ x for (..., 3, 3) and (..., 3) as a broadcast product and a sum."""
+    return jnp.sum(A * x[..., None, :], axis=-1)
 
 
 def local_rotations(model: Model, q):
@@ -35,23 +36,29 @@ def local_rotations(model: Model, q):
 
 
 def link_poses(model: Model, q):
-    """World poses of the 7 link frames.
+    """World poses of the 7 link frames: W_T_i = A_1 A_2 ... A_i with A_i = (P_R_J_i Rz(q_i), P_p_J_i).
+
+    The prefix products are a Hillis-Steele scan: at level s = 1, 2, 4 every element i >= s is
+    composed with element i - s, so 7 links take 3 batched levels instead of 6 sequential steps
+    (fewer XLA ops, and far faster to compile under nested forward-mode autodiff).
 
     Returns:
       W_R_L: rotations, shape (7, 3, 3).
       W_p_L: origins [m], shape (7, 3).
     """
     q = jnp.asarray(q)
-    P_R_L = local_rotations(model, q)
-    R = P_R_L[0]
-    p = model.P_p_J[0]
-    Rs, ps = [R], [p]
-    for i in range(1, P_R_L.shape[0]):
-        p = p + _matvec3(R, model.P_p_J[i])
-        R = _matmul33(R, P_R_L[i])
-        Rs.append(R)
-        ps.append(p)
-    return jnp.stack(Rs), jnp.stack(ps)
+    R = local_rotations(model, q)
+    p = model.P_p_J.astype(R.dtype)
+    n = R.shape[0]
+    eye = jnp.eye(3, dtype=R.dtype)
+    s = 1
+    while s < n:
+        R_prev = jnp.concatenate([jnp.broadcast_to(eye, (s, 3, 3)), R[:-s]], axis=0)
+        p_prev = jnp.concatenate([jnp.zeros((s, 3), R.dtype), p[:-s]], axis=0)
+        p = p_prev + _matvec3(R_prev, p)
+        R = _matmul33(R_prev, R)
+        s *= 2
+    return R, p
 
 
 def com_positions(model: Model, q):

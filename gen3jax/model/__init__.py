@@ -4,3 +4,11 @@ from gen3jax.model.build import MOUNTS, Payload, from_arrays, gen3, gravity_vect
 from gen3jax.model.types import Model, check_inertia, validate
 
 __all__ = ["MOUNTS", "Model", "Payload", "check_inertia", "from_arrays", "gen3", "gravity_vector", "pose", "validate"]
+
+from gen3jax.model.mjcf import to_mjcf, to_mjmodel  # noqa: E402  (appended export block)
+
+__all__ += ["to_mjcf", "to_mjmodel"]
+from gen3jax.model.dh import dh_tool_pose, dh_transforms  # noqa: E402  (appended export block)
+from gen3jax.model.urdf import from_urdf, to_urdf  # noqa: E402  (appended export block)
+
+__all__ += ["dh_tool_pose", "dh_transforms", "from_urdf", "to_urdf"]
