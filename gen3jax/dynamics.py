@@ -94,7 +94,8 @@ def total_energy(model: Model, q, qd):
 
 
 # All derivatives below are forward mode (jacfwd / jvp). Reverse mode through the chain doubles
-# the number of XLA ops (measured: 332 against 95 for forward_dynamics) and the compile time.
+# the number of XLA ops (measured with the 3-level scan FK: 332 against 74 for forward_dynamics)
+# and the compile time.
 
 
 def mass_matrix(model: Model, q):
@@ -104,12 +105,26 @@ def mass_matrix(model: Model, q):
     return jax.jacfwd(jax.jacfwd(kinetic_energy, argnums=2), argnums=2)(model, q, qd0)
 
 
+def _euler_lagrange_terms(energy, q, qd):
+    """For a Lagrangian-like ``energy(q, qd)``: the Hessian in qd and (d^2 E/dqd dq) qd - dE/dq.
+
+    One forward-mode pass over q carries both the momentum p = dE/dqd and E itself, so the
+    q-derivatives of both come from the same 7 tangents (half the XLA ops of two passes).
+    Returns (d^2 E / d qd^2 (7, 7), (dp/dq) qd - dE/dq (7,)).
+    """
+
+    def momentum_and_energy(x):
+        p = lambda v: jax.jacfwd(energy, argnums=1)(x, v)  # noqa: E731  p(v) = dE/dqd
+        return (p(qd), energy(x, qd)), jax.jacfwd(p)(qd)
+
+    (dp_dq, dE_dq), hessian_qd = jax.jacfwd(momentum_and_energy, has_aux=True)(q)
+    return hessian_qd, dp_dq @ qd - dE_dq
+
+
 def coriolis(model: Model, q, qd):
     """C(q, qd) qd = (d^2 K / d qd d q) qd - dK/dq, shape (7,) [N m]."""
     q, qd = jnp.asarray(q), jnp.asarray(qd)
-    momentum = lambda x: jax.jacfwd(kinetic_energy, argnums=2)(model, x, qd)  # noqa: E731  dK/dqd = M qd
-    _, dmomentum = jax.jvp(momentum, (q,), (qd,))
-    return dmomentum - jax.jacfwd(kinetic_energy, argnums=1)(model, q, qd)
+    return _euler_lagrange_terms(lambda x, v: kinetic_energy(model, x, v), q, qd)[1]
 
 
 def gravity(model: Model, q):
@@ -132,25 +147,32 @@ def coriolis_matrix(model: Model, q, qd):
     return 0.5 * (t1 + t2 - t3)
 
 
-def bias(model: Model, q, qd):
-    """C(q, qd) qd + G(q) = (d^2 L / d qd d q) qd - dL/dq, shape (7,) [N m]: holds qdd = 0."""
+def mass_matrix_and_bias(model: Model, q, qd):
+    """M(q) and C(q, qd) qd + G(q) from one autodiff pass over L = K - U.
+
+    M = d^2 L / d qd^2 and bias = (d^2 L / d qd d q) qd - dL/dq, shapes (7, 7) and (7,).
+    """
     q, qd = jnp.asarray(q), jnp.asarray(qd)
 
     def lagrangian(x, v):
         return kinetic_energy(model, x, v) - potential_energy(model, x)
 
-    momentum = lambda x: jax.jacfwd(lagrangian, argnums=1)(x, qd)  # noqa: E731
-    _, dmomentum = jax.jvp(momentum, (q,), (qd,))
-    return dmomentum - jax.jacfwd(lagrangian, argnums=0)(q, qd)
+    return _euler_lagrange_terms(lagrangian, q, qd)
+
+
+def bias(model: Model, q, qd):
+    """C(q, qd) qd + G(q) = (d^2 L / d qd d q) qd - dL/dq, shape (7,) [N m]: holds qdd = 0."""
+    return mass_matrix_and_bias(model, q, qd)[1]
 
 
 def forward_dynamics(model: Model, q, qd, tau):
     """qdd = M^-1 (tau - C qd - G) by a Cholesky solve, shape (7,) [rad/s^2]."""
-    M = mass_matrix(model, q)
-    rhs = jnp.asarray(tau, dtype=M.dtype) - bias(model, q, qd)
+    M, b = mass_matrix_and_bias(model, q, qd)
+    rhs = jnp.asarray(tau, dtype=M.dtype) - b
     return jsl.cho_solve(jsl.cho_factor(M, lower=True), rhs)
 
 
 def inverse_dynamics(model: Model, q, qd, qdd):
     """tau = M qdd + C qd + G, shape (7,) [N m]."""
-    return mass_matrix(model, q) @ jnp.asarray(qdd) + bias(model, q, qd)
+    M, b = mass_matrix_and_bias(model, q, qd)
+    return M @ jnp.asarray(qdd, dtype=M.dtype) + b

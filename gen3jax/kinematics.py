@@ -38,9 +38,11 @@ def local_rotations(model: Model, q):
 def link_poses(model: Model, q):
     """World poses of the 7 link frames: W_T_i = A_1 A_2 ... A_i with A_i = (P_R_J_i Rz(q_i), P_p_J_i).
 
-    The prefix products are a Hillis-Steele scan: at level s = 1, 2, 4 every element i >= s is
-    composed with element i - s, so 7 links take 3 batched levels instead of 6 sequential steps
-    (fewer XLA ops, and far faster to compile under nested forward-mode autodiff).
+    Each transform is kept as one affine (3, 4) block [R | p], and the prefix products are a
+    Hillis-Steele scan: at level s = 1, 2, 4 every element i >= s is composed with element i - s,
+    so 7 links take 3 batched levels (one fused reduce each) instead of 6 sequential steps of
+    separate rotation and translation products. Under nested forward-mode autodiff this keeps
+    the XLA program small (fewer ops, faster compile).
 
     Returns:
       W_R_L: rotations, shape (7, 3, 3).
@@ -48,17 +50,18 @@ def link_poses(model: Model, q):
     """
     q = jnp.asarray(q)
     R = local_rotations(model, q)
-    p = model.P_p_J.astype(R.dtype)
-    n = R.shape[0]
-    eye = jnp.eye(3, dtype=R.dtype)
+    dtype = R.dtype
+    X = jnp.concatenate([R, model.P_p_J.astype(dtype)[:, :, None]], axis=-1)  # (7, 3, 4)
+    n = X.shape[0]
+    identity = jnp.eye(3, 4, dtype=dtype)
+    bottom_row = jnp.broadcast_to(jnp.eye(4, dtype=dtype)[3], (n, 1, 4))
     s = 1
     while s < n:
-        R_prev = jnp.concatenate([jnp.broadcast_to(eye, (s, 3, 3)), R[:-s]], axis=0)
-        p_prev = jnp.concatenate([jnp.zeros((s, 3), R.dtype), p[:-s]], axis=0)
-        p = p_prev + _matvec3(R_prev, p)
-        R = _matmul33(R_prev, R)
+        X_prev = jnp.concatenate([jnp.broadcast_to(identity, (s, 3, 4)), X[:-s]], axis=0)
+        X_h = jnp.concatenate([X, bottom_row], axis=1)  # homogeneous (7, 4, 4)
+        X = jnp.sum(X_prev[..., :, :, None] * X_h[..., None, :, :], axis=-2)
         s *= 2
-    return R, p
+    return X[..., :3], X[..., 3]
 
 
 def com_positions(model: Model, q):
