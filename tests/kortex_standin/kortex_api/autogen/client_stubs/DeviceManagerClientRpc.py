@@ -1,0 +1,8 @@
+"""Stand-in for kortex_api.autogen.client_stubs.DeviceManagerClientRpc."""
+
+from kortex_api.autogen.client_stubs._stub import _Client
+
+
+class DeviceManagerClient(_Client):
+    def ReadAllDevices(self, deviceId=0, options=None):
+        return self.device.device_handles()

@@ -1,0 +1,1 @@
+"""Stand-in package (see tests/kortex_standin/kortex_api/__init__.py)."""
