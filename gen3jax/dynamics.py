@@ -41,28 +41,32 @@ from gen3jax.model.types import Model
 
 
 def link_inertials(model: Model):
-    """Link inertials with the payload merged into the last link.
+    """Link inertials with the payload merged into the last link (parallel-axis theorem).
+
+    Written with a one-hot mask instead of indexed updates, so XLA fuses it into its consumers.
 
     Returns:
       mass: (7,) [kg]; L_c: (7, 3) CoMs in link frames [m]; L_I: (7, 3, 3) inertias about the CoMs.
     """
-    m7, c7, I7 = model.mass[-1], model.L_c[-1], model.L_I[-1]
+    dtype = model.mass.dtype
+    last = jnp.zeros(model.mass.shape, dtype).at[-1].set(1.0)  # constant one-hot of the last link
     mp = model.payload_mass
-    cp = model.B_p_T + kin._matvec3(model.B_R_T, model.T_c_payload)
-    Ip = kin._matmul33(kin._matmul33(model.B_R_T, model.T_I_payload), model.B_R_T.T)
-    m = m7 + mp
-    c = (m7 * c7 + mp * cp) / m
-    eye = jnp.eye(3, dtype=model.mass.dtype)
+    B_c_p = model.B_p_T + kin._matvec3(model.B_R_T, model.T_c_payload)  # payload CoM, bracelet frame
+    B_I_p = kin._matmul33(kin._matmul33(model.B_R_T, model.T_I_payload), model.B_R_T.T)
+    mass = model.mass + mp * last
+    # New CoM of every link: unchanged except the last, (m7 c7 + mp cp) / (m7 + mp).
+    L_c = (model.mass[:, None] * model.L_c + (mp * last)[:, None] * B_c_p) / mass[:, None]
+    eye = jnp.eye(3, dtype=dtype)
 
-    def shift(mass, d):  # parallel-axis term of a point mass at offset d
-        return mass * (jnp.dot(d, d) * eye - d[:, None] * d[None, :])
+    def point_inertia(m, d):  # (..., ) masses at offsets d (..., 3): m (|d|^2 E - d d^T)
+        return m[..., None, None] * (jnp.sum(d * d, -1)[..., None, None] * eye - d[..., :, None] * d[..., None, :])
 
-    I = I7 + shift(m7, c7 - c) + Ip + shift(mp, cp - c)
-    return (
-        model.mass.at[-1].set(m),
-        model.L_c.at[-1].set(c),
-        model.L_I.at[-1].set(I),
+    d_link = model.L_c - L_c  # zero for all but the last link
+    d_payload = B_c_p - L_c[-1]
+    L_I = model.L_I + point_inertia(model.mass, d_link) + last[:, None, None] * (
+        B_I_p + point_inertia(mp, d_payload)
     )
+    return mass, L_c, L_I
 
 
 def _com_poses(model: Model, L_c, q):

@@ -35,14 +35,20 @@ def local_rotations(model: Model, q):
     return jnp.stack([c * x + s * y, c * y - s * x, z], axis=-1)
 
 
+def _compose(X_a, X_b):
+    """[R_a | p_a] [R_b | p_b] = [R_a R_b | R_a p_b + p_a] for (..., 3, 4) affine blocks."""
+    e_p = jnp.eye(4, dtype=X_a.dtype)[3]  # selects the translation column
+    return jnp.sum(X_a[..., :, :3, None] * X_b[..., None, :, :], axis=-2) + X_a[..., :, 3:4] * e_p
+
+
 def link_poses(model: Model, q):
     """World poses of the 7 link frames: W_T_i = A_1 A_2 ... A_i with A_i = (P_R_J_i Rz(q_i), P_p_J_i).
 
-    Each transform is kept as one affine (3, 4) block [R | p], and the prefix products are a
-    Hillis-Steele scan: at level s = 1, 2, 4 every element i >= s is composed with element i - s,
-    so 7 links take 3 batched levels (one fused reduce each) instead of 6 sequential steps of
-    separate rotation and translation products. Under nested forward-mode autodiff this keeps
-    the XLA program small (fewer ops, faster compile).
+    Each transform is one affine (3, 4) block [R | p]. The prefix products are a shrinking
+    Hillis-Steele scan over Y = [I, ..., I, A_1, ..., A_7] (7 leading identities): each level
+    s = 1, 2, 4 replaces Y by Y[:-s] Y[s:], a product of two static slices, and after the three
+    levels Y holds W_T_1 ... W_T_7. Every level is a single fused reduce (no concatenation), so
+    under nested forward-mode autodiff the XLA program stays small.
 
     Returns:
       W_R_L: rotations, shape (7, 3, 3).
@@ -51,16 +57,14 @@ def link_poses(model: Model, q):
     q = jnp.asarray(q)
     R = local_rotations(model, q)
     dtype = R.dtype
-    X = jnp.concatenate([R, model.P_p_J.astype(dtype)[:, :, None]], axis=-1)  # (7, 3, 4)
-    n = X.shape[0]
-    identity = jnp.eye(3, 4, dtype=dtype)
-    bottom_row = jnp.broadcast_to(jnp.eye(4, dtype=dtype)[3], (n, 1, 4))
+    n = R.shape[0]
+    A = jnp.concatenate([R, model.P_p_J.astype(dtype)[:, :, None]], axis=-1)  # (7, 3, 4)
+    Y = jnp.concatenate([jnp.broadcast_to(jnp.eye(3, 4, dtype=dtype), (n, 3, 4)), A], axis=0)
     s = 1
     while s < n:
-        X_prev = jnp.concatenate([jnp.broadcast_to(identity, (s, 3, 4)), X[:-s]], axis=0)
-        X_h = jnp.concatenate([X, bottom_row], axis=1)  # homogeneous (7, 4, 4)
-        X = jnp.sum(X_prev[..., :, :, None] * X_h[..., None, :, :], axis=-2)
+        Y = _compose(Y[:-s], Y[s:])
         s *= 2
+    X = Y[-n:]
     return X[..., :3], X[..., 3]
 
 
