@@ -4,11 +4,13 @@ The Lagrangian is written out once,
 
 .. math::
 
-   K(q, \dot q) = \sum_i \tfrac12 m_i \lVert \dot c_i \rVert^2 + \tfrac12 \omega_i^\top I_i \omega_i,
+   K(q, \dot q) = \sum_i \tfrac12 m_i \lVert \dot c_i \rVert^2 + \tfrac12 \omega_i^\top I_i \omega_i
+       = \sum_i \tfrac12 \mathrm{tr}(\dot X_i \Phi_i \dot X_i^\top),
    \qquad U(q) = -\sum_i m_i\, g^\top c_i, \qquad L = K - U,
 
-with :math:`c_i` the world CoM of link i, :math:`\omega_i = \mathrm{vee}(R_i^\top \dot R_i)` its
-body angular velocity and :math:`\dot c_i, \dot R_i` obtained by ``jax.jvp`` of the forward
+with :math:`c_i` the world CoM of link i, :math:`\omega_i` its angular velocity,
+:math:`X_i = [R_i \mid p_i]` its world pose, :math:`\Phi_i` its pseudo-inertia
+(:func:`pseudo_inertias`) and :math:`\dot X_i` obtained by ``jax.jvp`` of the forward
 kinematics along :math:`\dot q`. Everything else is a derivative of K and U:
 
 .. math::
@@ -27,7 +29,7 @@ form :math:`C_{kj} = \sum_i \Gamma_{kji} \dot q_i`,
 :math:`\dot M - 2C` is skew-symmetric.
 
 Inputs are arrays of shape (7,) (numpy or jax; vmap for batches); dtype follows the model.
-A payload in the model is merged into the last link's inertial (parallel-axis theorem).
+A payload in the model adds its pseudo-inertia to the last link's.
 """
 
 from __future__ import annotations
@@ -40,56 +42,60 @@ from gen3jax import kinematics as kin
 from gen3jax.model.types import Model
 
 
-def link_inertials(model: Model):
-    """Link inertials with the payload merged into the last link (parallel-axis theorem).
+def pseudo_inertias(model: Model):
+    r"""Pseudo-inertia matrices of the links about their frame origins, payload included, (7, 4, 4).
 
-    Written with a one-hot mask instead of indexed updates, so XLA fuses it into its consumers.
+    For a body of mass m, CoM c and inertia I_c about the CoM (link frame L),
 
-    Returns:
-      mass: (7,) [kg]; L_c: (7, 3) CoMs in link frames [m]; L_I: (7, 3, 3) inertias about the CoMs.
+    .. math::
+
+       \Phi = \begin{bmatrix} \Sigma_c + m c c^\top & m c \\ m c^\top & m \end{bmatrix},
+       \qquad \Sigma_c = \tfrac12 \mathrm{tr}(I_c) E - I_c,
+
+    the second moments of the mass distribution in homogeneous coordinates. Pseudo-inertias of
+    rigidly joined bodies add after moving them into one frame, Phi_L = T Phi_T T^T with T the
+    (4, 4) transform of the payload's tool frame in the bracelet frame.
     """
     dtype = model.mass.dtype
-    last = jnp.zeros(model.mass.shape, dtype).at[-1].set(1.0)  # constant one-hot of the last link
-    mp = model.payload_mass
-    B_c_p = model.B_p_T + kin._matvec3(model.B_R_T, model.T_c_payload)  # payload CoM, bracelet frame
-    B_I_p = kin._matmul33(kin._matmul33(model.B_R_T, model.T_I_payload), model.B_R_T.T)
-    mass = model.mass + mp * last
-    # New CoM of every link: unchanged except the last, (m7 c7 + mp cp) / (m7 + mp).
-    L_c = (model.mass[:, None] * model.L_c + (mp * last)[:, None] * B_c_p) / mass[:, None]
     eye = jnp.eye(3, dtype=dtype)
 
-    def point_inertia(m, d):  # (..., ) masses at offsets d (..., 3): m (|d|^2 E - d d^T)
-        return m[..., None, None] * (jnp.sum(d * d, -1)[..., None, None] * eye - d[..., :, None] * d[..., None, :])
+    def phi(m, c, I):
+        sigma = 0.5 * jnp.trace(I, axis1=-2, axis2=-1)[..., None, None] * eye - I
+        sigma = sigma + m[..., None, None] * c[..., :, None] * c[..., None, :]
+        mc = m[..., None] * c
+        top = jnp.concatenate([sigma, mc[..., :, None]], axis=-1)
+        bottom = jnp.concatenate([mc, m[..., None]], axis=-1)[..., None, :]
+        return jnp.concatenate([top, bottom], axis=-2)
 
-    d_link = model.L_c - L_c  # zero for all but the last link
-    d_payload = B_c_p - L_c[-1]
-    L_I = model.L_I + point_inertia(model.mass, d_link) + last[:, None, None] * (
-        B_I_p + point_inertia(mp, d_payload)
+    phi_links = phi(model.mass, model.L_c, model.L_I)
+    phi_payload = phi(model.payload_mass, model.T_c_payload, model.T_I_payload)
+    B_T_T = jnp.concatenate(
+        [jnp.concatenate([model.B_R_T, model.B_p_T[:, None]], axis=-1), jnp.eye(4, dtype=dtype)[3:]], axis=0
     )
-    return mass, L_c, L_I
-
-
-def _com_poses(model: Model, L_c, q):
-    W_R_L, W_p_L = kin.link_poses(model, q)
-    return W_R_L, W_p_L + kin._matvec3(W_R_L, L_c)
+    phi_payload_B = B_T_T @ phi_payload @ B_T_T.T
+    last = jnp.zeros(model.mass.shape, dtype).at[-1].set(1.0)  # one-hot of the last link
+    return phi_links + last[:, None, None] * phi_payload_B
 
 
 def kinetic_energy(model: Model, q, qd):
-    """K(q, qd) [J]: translational plus rotational energy of all links, shape ()."""
+    """K(q, qd) = 1/2 sum_i tr(dX_i Phi_i dX_i^T) [J], shape ().
+
+    X_i = [R_i | p_i] is link i's world pose (3, 4), dX_i its time derivative (a jvp of the
+    kinematics along qd) and Phi_i its pseudo-inertia: this is the sum of 1/2 m |v_c|^2 and
+    1/2 w^T I w over the links, written without CoM velocities or angular-velocity vectors.
+    """
     q, qd = jnp.asarray(q), jnp.asarray(qd)
-    mass, L_c, L_I = link_inertials(model)
-    (W_R_L, _), (dR, W_v_C) = jax.jvp(lambda x: _com_poses(model, L_c, x), (q,), (qd,))
-    L_w = kin._vee(kin._matmul33(jnp.swapaxes(W_R_L, -1, -2), dR))  # body angular velocities (7, 3)
-    k_lin = 0.5 * jnp.sum(mass * jnp.sum(W_v_C * W_v_C, axis=-1))
-    k_rot = 0.5 * jnp.sum(L_w * kin._matvec3(L_I, L_w))
-    return k_lin + k_rot
+    phi = pseudo_inertias(model)
+    _, dX = jax.jvp(lambda x: kin.link_frames(model, x), (q,), (qd,))
+    return 0.5 * jnp.sum(dX[..., :, :, None] * phi[:, None, :, :] * dX[..., :, None, :])
 
 
 def potential_energy(model: Model, q):
-    """U(q) = -sum_i m_i g . c_i [J], shape ()."""
-    mass, L_c, _ = link_inertials(model)
-    _, W_p_C = _com_poses(model, L_c, jnp.asarray(q))
-    return -jnp.sum(mass * (W_p_C @ model.W_g))
+    """U(q) = -sum_i m_i g . c_i = -sum_i g . (X_i Phi_i[:, 3]) [J], shape ()."""
+    X = kin.link_frames(model, jnp.asarray(q))
+    phi = pseudo_inertias(model)
+    W_mc = jnp.sum(X * phi[:, None, :, 3], axis=-1)  # m_i times the world CoM, (7, 3)
+    return -jnp.sum(W_mc * model.W_g)
 
 
 def total_energy(model: Model, q, qd):

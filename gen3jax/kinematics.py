@@ -41,8 +41,10 @@ def _compose(X_a, X_b):
     return jnp.sum(X_a[..., :, :3, None] * X_b[..., None, :, :], axis=-2) + X_a[..., :, 3:4] * e_p
 
 
-def link_poses(model: Model, q):
-    """World poses of the 7 link frames: W_T_i = A_1 A_2 ... A_i with A_i = (P_R_J_i Rz(q_i), P_p_J_i).
+def link_frames(model: Model, q):
+    """World poses of the 7 link frames as affine blocks W_X_L = [W_R_L | W_p_L], shape (7, 3, 4).
+
+    W_T_i = A_1 A_2 ... A_i with A_i = (P_R_J_i Rz(q_i), P_p_J_i).
 
     Each transform is one affine (3, 4) block [R | p]. The prefix products are a shrinking
     Hillis-Steele scan over Y = [I, ..., I, A_1, ..., A_7] (7 leading identities): each level
@@ -50,9 +52,6 @@ def link_poses(model: Model, q):
     levels Y holds W_T_1 ... W_T_7. Every level is a single fused reduce (no concatenation), so
     under nested forward-mode autodiff the XLA program stays small.
 
-    Returns:
-      W_R_L: rotations, shape (7, 3, 3).
-      W_p_L: origins [m], shape (7, 3).
     """
     q = jnp.asarray(q)
     R = local_rotations(model, q)
@@ -64,7 +63,17 @@ def link_poses(model: Model, q):
     while s < n:
         Y = _compose(Y[:-s], Y[s:])
         s *= 2
-    X = Y[-n:]
+    return Y[-n:]
+
+
+def link_poses(model: Model, q):
+    """World poses of the 7 link frames (see :func:`link_frames`).
+
+    Returns:
+      W_R_L: rotations, shape (7, 3, 3).
+      W_p_L: origins [m], shape (7, 3).
+    """
+    X = link_frames(model, q)
     return X[..., :3], X[..., 3]
 
 

@@ -195,7 +195,8 @@ def validate(model: Model) -> None:
         check_inertia(values["L_I"][i], name, "inertia")
         R = values["P_R_J"][i]
         if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
-            raise ValueError(f"{model.joint_names[i] if model.joint_names else name}: origin rotation is not a rotation")
+            joint = model.joint_names[i] if model.joint_names else name
+            raise ValueError(f"{joint}: origin rotation is not a rotation")
         if values["q_lower"][i] >= values["q_upper"][i]:
             raise ValueError(f"{name}: q_lower must be below q_upper")
         for field in ("qd_max", "tau_max"):
