@@ -1,0 +1,87 @@
+"""``gen3jax bench throughput``: batched dynamics throughput (states/s) on the default device.
+
+Inputs live on the device and results stay there (``block_until_ready``, no host copy): this is
+the rate a batched rollout or tuning loop sees, on the CPU or a GPU. For the latency a control
+loop sees (NumPy in, NumPy out), use ``gen3jax bench dynamics``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gen3jax import dynamics, model
+
+FUNCTIONS = {
+    "forward_dynamics": lambda m, q, qd, tau: dynamics.forward_dynamics(m, q, qd, tau),
+    "mass_matrix": lambda m, q, qd, tau: dynamics.mass_matrix(m, q),
+    "bias": lambda m, q, qd, tau: dynamics.bias(m, q, qd),
+}
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--batch", type=int, nargs="+", default=[1024, 65536], help="vmap batch sizes")
+    parser.add_argument("--dtype", nargs="+", choices=["float32", "float64"], default=["float32"])
+    parser.add_argument("--functions", nargs="+", choices=sorted(FUNCTIONS), default=["forward_dynamics"])
+    parser.add_argument("--repeats", type=int, default=10, help="timed calls per point (median)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def measure(fn_name: str, batch: int, dtype: str, repeats: int, seed: int = 0) -> dict:
+    """Median states/s of ``vmap(fn)`` at one batch size and dtype, compile time apart."""
+    m = model.gen3(dtype=jnp.dtype(dtype))
+    rng = np.random.default_rng(seed)
+    lo = np.where(np.isfinite(m.q_lower), np.asarray(m.q_lower), -np.pi)
+    hi = np.where(np.isfinite(m.q_upper), np.asarray(m.q_upper), np.pi)
+    q = jnp.asarray(rng.uniform(lo, hi, (batch, 7)), dtype)
+    qd = jnp.asarray(rng.uniform(-1, 1, (batch, 7)), dtype)
+    tau = jnp.asarray(rng.uniform(-5, 5, (batch, 7)), dtype)
+    f = FUNCTIONS[fn_name]
+    batched = jax.jit(jax.vmap(lambda q, qd, tau: f(m, q, qd, tau)))
+    t0 = time.perf_counter()
+    compiled = batched.lower(q, qd, tau).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(q, qd, tau))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(q, qd, tau))
+        times.append(time.perf_counter() - t)
+    sec = float(np.median(times))
+    return {
+        "function": fn_name,
+        "batch": batch,
+        "dtype": dtype,
+        "states_per_s": batch / sec,
+        "seconds_per_call": sec,
+        "compile_s": compile_s,
+    }
+
+
+def run(args) -> int:
+    if "float64" in args.dtype:
+        from gen3jax import enable_float64
+
+        enable_float64()  # float64 on for this command only
+    device = jax.devices()[0]
+    rows = []
+    for fn_name in args.functions:
+        for dtype in args.dtype:
+            for batch in args.batch:
+                rows.append(measure(fn_name, batch, dtype, args.repeats))
+    result = {"device": f"{device.platform}:{device.device_kind}", "jax": jax.__version__, "rows": rows}
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"device {result['device']}, jax {result['jax']} (median of {args.repeats} calls, on-device data)")
+    print(f"{'function':<18} {'dtype':<8} {'batch':>9} {'states/s':>12} {'ms/call':>9} {'compile s':>10}")
+    for r in rows:
+        print(
+            f"{r['function']:<18} {r['dtype']:<8} {r['batch']:>9d} {r['states_per_s']:>12.3e} "
+            f"{r['seconds_per_call'] * 1e3:>9.3f} {r['compile_s']:>10.2f}"
+        )
+    return 0
