@@ -1,0 +1,267 @@
+r"""A simulated human hand: a spring-damper between the tool flange and a scripted hand path, in JAX.
+
+While the hand grips the tool it pulls the flange origin T towards the hand point H:
+
+.. math::
+
+   {}^W F = g(t)\,\big[K\,({}^W p_H(t) - {}^W p_T) + D\,({}^W v_H(t) - {}^W v_T)\big], \qquad
+   \tau_{hand} = J_T^\top\, {}^W F,
+
+with :math:`g(t) \in \{0, 1\}` the grip flag (released: the force is exactly zero),
+:math:`{}^W v_H = \mathrm d\,{}^W p_H / \mathrm dt` (the path's derivative, written out),
+:math:`{}^W v_T = J_T \dot q` and :math:`J_T` the linear rows of the tool Jacobian. The force acts at the
+tool site as a pure force (no moment); MuJoCo receives :math:`\tau_{hand}` through ``qfrc_applied``,
+an MJX rollout adds the same :math:`\tau_{hand}`.
+
+A path is a table of knots (time, position, grip) joined by minimum-jerk segments (zero speed and
+acceleration at every knot, so gripping never starts with a jump in force), plus an optional circle.
+Named paths are built by :func:`hand_params` relative to the tool position at t = 0, p0, with
+d = amplitude * direction:
+
+- ``"none"``: nobody touches the arm.
+- ``"push"``: grip at p0, after 0.5 s press to p0 + d over 1 s, hold.
+- ``"pull"``: the same towards p0 - d.
+- ``"push_pull_hold_release"`` (demo default): approach from p0 - d (not gripping) to p0 in 0.5 s,
+  grip and wait 0.5 s, push to p0 + d (1 s), wait 0.5 s, pull back to p0 - d (1 s), hold still
+  1.5 s, let go at t = 5 s and withdraw to p0 - 2d.
+- ``"circle"``: grip at p0, after 0.5 s trace a circle of radius amplitude / 2 through p0 in the
+  plane of ``direction`` and the horizontal normal to it, period 4 s; the radius grows from 0
+  over the first period.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gen3jax import kinematics
+from gen3jax.model.types import Model
+
+PATHS = ("push", "pull", "push_pull_hold_release", "circle", "none")
+STIFFNESS_RANGE = (200.0, 3000.0)  # N/m: a relaxed to a braced human arm
+DAMPING_RANGE = (0.0, 200.0)  # N s/m
+N_KNOTS = 8  # every path is padded to this many knots, so paths batch under vmap
+
+
+class HandParams(NamedTuple):
+    """A hand: spring-damper and scripted path (every field may be traced or batched)."""
+
+    stiffness: Any
+    """Spring stiffness K [N/m], shape ()."""
+    damping: Any
+    """Damper D [N s/m], shape ()."""
+    t_knots: Any
+    """Knot times [s], shape (N_KNOTS,), non-decreasing."""
+    W_p_knots: Any
+    """Hand positions at the knots, world frame [m], shape (N_KNOTS, 3)."""
+    grip_knots: Any
+    """Grip flag (1 attached, 0 released) from each knot to the next, shape (N_KNOTS,)."""
+    circle_radius: Any
+    """Circle radius [m], shape () (0: no circle)."""
+    circle_period: Any
+    """Circle period [s], shape ()."""
+    circle_t0: Any
+    """Circle start time [s], shape ()."""
+    W_u_circle: Any
+    """Circle plane, first axis (world, unit), shape (3,)."""
+    W_v_circle: Any
+    """Circle plane, second axis (world, unit), shape (3,)."""
+
+
+def _min_jerk(s):
+    """Minimum-jerk blend 10 s^3 - 15 s^4 + 6 s^5 of s in [0, 1]."""
+    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+
+
+def _min_jerk_rate(s):
+    """d/ds of :func:`_min_jerk`: 30 s^2 (1 - s)^2 (zero at both ends, so clipping s is harmless)."""
+    return 30.0 * s * s * (1.0 - s) * (1.0 - s)
+
+
+def _segment(t_knots, t):
+    """Index of the knot that starts the segment holding t: the last i with t_knots[i] <= t (0 before)."""
+    return jnp.maximum(jnp.sum(t_knots <= t) - 1, 0)  # compare-all: fuses, unlike a binary search
+
+
+def _pick(table, i):
+    """table[i] along the first axis, written as a masked sum (fuses on XLA CPU, unlike a gather)."""
+    onehot = jnp.arange(table.shape[0]) == i
+    onehot = onehot.reshape(onehot.shape + (1,) * (table.ndim - 1))
+    return jnp.sum(jnp.where(onehot, table, 0), axis=0)
+
+
+def hand_target(params: HandParams, t):
+    """The scripted hand at time t [s], shape ().
+
+    Returns:
+      W_p_H: hand point, world frame [m], shape (3,).
+      W_v_H: its velocity d W_p_H / dt [m/s], shape (3,) (written out; it equals the forward-mode
+        derivative of :func:`hand_position`).
+      grip: whether the hand holds the tool, bool, shape ().
+    """
+    tk, W_p = params.t_knots, params.W_p_knots
+    t = jnp.asarray(t, dtype=W_p.dtype)
+    n = tk.shape[-1]
+    i = jnp.minimum(_segment(tk, t), n - 2)
+    # one row per segment: t_i, t_i+1, p_i (3), p_i+1 (3), grip_i; picked with a single reduction
+    table = jnp.concatenate([tk[:-1, None], tk[1:, None], W_p[:-1], W_p[1:], params.grip_knots[:-1, None]], axis=1)
+    row = _pick(table, i)
+    t0, t1, p0, p1 = row[0], row[1], row[2:5], row[5:8]
+    grip = jnp.where(t >= tk[-1], params.grip_knots[-1], row[8]) > 0.5
+    span = jnp.maximum(t1 - t0, 1e-9)  # padded knots have zero-length segments
+    u = jnp.clip((t - t0) / span, 0.0, 1.0)
+    W_p_H = p0 + _min_jerk(u) * (p1 - p0)
+    W_v_H = (_min_jerk_rate(u) / span) * (p1 - p0)
+
+    period = jnp.maximum(params.circle_period, 1e-9)
+    tc = t - params.circle_t0
+    uc = jnp.clip(tc / period, 0.0, 1.0)
+    r = params.circle_radius * _min_jerk(uc)  # the radius grows over the first period
+    dr = params.circle_radius * _min_jerk_rate(uc) / period
+    phi = 2.0 * jnp.pi * jnp.maximum(tc, 0.0) / period
+    dphi = jnp.where(tc > 0, 2.0 * jnp.pi / period, 0.0)
+    c, s = jnp.cos(phi), jnp.sin(phi)
+    offset = (c - 1.0) * params.W_u_circle + s * params.W_v_circle
+    d_offset = dphi * (-s * params.W_u_circle + c * params.W_v_circle)
+    return W_p_H + r * offset, W_v_H + dr * offset + r * d_offset, grip
+
+
+def hand_position(params: HandParams, t):
+    """The hand point W_p_H(t) [m], shape (3,), at time t [s], shape ()."""
+    return hand_target(params, t)[0]
+
+
+def hand_grip(params: HandParams, t):
+    """Whether the hand holds the tool at time t [s]: boolean, shape ()."""
+    return hand_target(params, t)[2]
+
+
+def hand_wrench(params: HandParams, t, W_p_T, W_v_T):
+    """The hand's force on the tool flange, world frame [N], shape (3,).
+
+    Args:
+      params: :class:`HandParams`.
+      t: time [s], shape ().
+      W_p_T: tool-flange position, world frame [m], shape (3,).
+      W_v_T: tool-flange linear velocity, world frame [m/s], shape (3,).
+
+    Returns exactly zero while the hand is released.
+    """
+    W_p_H, W_v_H, grip = hand_target(params, t)
+    F = params.stiffness * (W_p_H - W_p_T) + params.damping * (W_v_H - W_v_T)
+    return jnp.where(grip, F, jnp.zeros_like(F))
+
+
+def hand_joint_torque(params: HandParams, model: Model, t, q, qd):
+    """The hand at the tool of the arm in state (q, qd).
+
+    Args:
+      params: :class:`HandParams`; model: the arm.
+      t: time [s], shape (); q: joint positions [rad], qd: joint speeds [rad/s], shape (7,).
+
+    Returns:
+      tau_hand: J_T^T F, joint torques [N m], shape (7,).
+      W_F: the force, world frame [N], shape (3,).
+      W_p_T: the tool-flange position, world frame [m], shape (3,).
+
+    J_T, the linear rows of the tool Jacobian (shape (3, 7)), is the forward-mode Jacobian of
+    ``kinematics.tool_pose``'s position; W_v_T = J_T qd.
+    """
+    q, qd = jnp.asarray(q), jnp.asarray(qd)
+
+    def W_p_T_of(x):
+        return kinematics.tool_pose(model, x)[1]
+
+    W_p_T = W_p_T_of(q)
+    J_T = jax.jacfwd(W_p_T_of)(q)
+    W_F = hand_wrench(params, t, W_p_T, J_T @ qd)
+    return J_T.T @ W_F, W_F, W_p_T
+
+
+def _circle_axes(direction) -> tuple[np.ndarray, np.ndarray]:
+    u = direction / np.linalg.norm(direction)
+    v = np.cross((0.0, 0.0, 1.0), u)
+    if np.linalg.norm(v) < 1e-6:  # vertical direction: use the world y axis
+        v = np.cross(u, (1.0, 0.0, 0.0))
+    return u, v / np.linalg.norm(v)
+
+
+def _knots(path: str, p0: np.ndarray, d: np.ndarray):
+    """(times, positions, grips) of a named path."""
+    if path == "none":
+        return [0.0], [p0], [0.0]
+    if path in ("push", "pull", "circle"):
+        sign = {"push": 1.0, "pull": -1.0, "circle": 0.0}[path]
+        return [0.0, 0.5, 1.5], [p0, p0, p0 + sign * d], [1.0, 1.0, 1.0]
+    # push_pull_hold_release
+    times = [0.0, 0.5, 1.0, 2.0, 2.5, 3.5, 5.0, 5.5]
+    pos = [p0 - d, p0, p0, p0 + d, p0 + d, p0 - d, p0 - d, p0 - 2 * d]
+    grips = [0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0]
+    return times, pos, grips
+
+
+def hand_params(
+    path: str = "push_pull_hold_release",
+    W_p_T0=(0.0, 0.0, 0.0),
+    *,
+    stiffness: float = 1000.0,
+    damping: float = 30.0,
+    amplitude: float = 0.1,
+    direction=(1.0, 0.0, 0.0),
+    dtype=None,
+) -> HandParams:
+    """Validated :class:`HandParams` for a named path.
+
+    Args:
+      path: one of :data:`PATHS`.
+      W_p_T0: tool-flange position at t = 0, world frame [m], shape (3,): the path starts there.
+      stiffness: K [N/m], within :data:`STIFFNESS_RANGE` (200-3000).
+      damping: D [N s/m], within :data:`DAMPING_RANGE`.
+      amplitude: push/pull distance [m] (circle diameter), in [0, 0.5].
+      direction: push direction, world frame, shape (3,), non-zero.
+      dtype: array dtype (default float64 when x64 is on).
+
+    Raises:
+      ValueError: naming the argument that is out of range or unknown.
+    """
+    if path not in PATHS:
+        raise ValueError(f"path: unknown hand path {path!r}; choose one of {PATHS}")
+    lo, hi = STIFFNESS_RANGE
+    if not (np.isfinite(stiffness) and lo <= stiffness <= hi):
+        raise ValueError(f"stiffness: must be in [{lo:g}, {hi:g}] N/m (a human hand), got {stiffness!r}")
+    lo, hi = DAMPING_RANGE
+    if not (np.isfinite(damping) and lo <= damping <= hi):
+        raise ValueError(f"damping: must be in [{lo:g}, {hi:g}] N s/m, got {damping!r}")
+    if not (np.isfinite(amplitude) and 0.0 <= amplitude <= 0.5):
+        raise ValueError(f"amplitude: must be in [0, 0.5] m, got {amplitude!r}")
+    direction = np.asarray(direction, dtype=float)
+    if direction.shape != (3,) or not np.all(np.isfinite(direction)) or np.linalg.norm(direction) < 1e-9:
+        raise ValueError(f"direction: must be a finite non-zero 3-vector, got {direction!r}")
+    p0 = np.asarray(W_p_T0, dtype=float)
+    if p0.shape != (3,) or not np.all(np.isfinite(p0)):
+        raise ValueError(f"W_p_T0: must be a finite 3-vector [m], got {W_p_T0!r}")
+    u, v = _circle_axes(direction)
+    times, pos, grips = _knots(path, p0, amplitude * u)
+    pad = N_KNOTS - len(times)
+    times, pos, grips = times + times[-1:] * pad, pos + pos[-1:] * pad, grips + grips[-1:] * pad
+    if dtype is None:
+        dtype = jnp.zeros(()).dtype
+
+    def arr(x):
+        return jnp.asarray(np.asarray(x, dtype=float), dtype=dtype)
+
+    return HandParams(
+        stiffness=arr(stiffness),
+        damping=arr(damping),
+        t_knots=arr(times),
+        W_p_knots=arr(pos),
+        grip_knots=arr(grips),
+        circle_radius=arr(amplitude / 2 if path == "circle" else 0.0),
+        circle_period=arr(4.0),
+        circle_t0=arr(0.5),
+        W_u_circle=arr(u),
+        W_v_circle=arr(v),
+    )

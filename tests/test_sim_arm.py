@@ -1,0 +1,286 @@
+"""The simulated arm (gen3jax.robot.sim.SimArm): servo behaviour in MuJoCo, sensors at the Kortex
+boundary, safety, faults, and the jitted cycle."""
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gen3jax.model import gen3, pose
+from gen3jax.robot import base, units
+from gen3jax.robot import sim as simarm
+from gen3jax.robot.sim import SimArm
+from gen3jax.sim import faults as flt
+from gen3jax.sim import sensors as sns
+from gen3jax.sim import servo as srv
+
+QUIET = sns.SensorParams(noise_std=0.0, offset_std=0.0)
+# One fault shape (depth 1, active) for every fault test below: one compilation.
+NAN_FAULTS = flt.FaultConfig(nan_prob=0.3)
+DROP_FAULTS = flt.FaultConfig(drop_prob=1.0, stale_after=3)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return gen3()
+
+
+@pytest.fixture(scope="module")
+def gravity(model):
+    """G(q) from MuJoCo (qfrc_bias at rest on the exported link model): an independent reference."""
+    import mujoco
+
+    m = simarm.to_mjmodel(model, actuators=None)
+    d = mujoco.MjData(m)
+
+    def G(q):
+        d.qpos[:] = q
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        return d.qfrc_bias.copy()
+
+    return G
+
+
+def _run(arm, n):
+    for _ in range(n):
+        arm.step()
+
+
+def test_holds_still_with_nobody_touching(model):
+    """Zero command, hand "none": the gravity-compensated servo holds the tool. Bound 1e-6 m over 2 s:
+    the feed-forward G(q) equals MuJoCo's gravity to ~1e-12 N m and the PI integral removes any
+    rest, so only rounding is left (measured ~1e-18 m); 1e-6 m would catch a sign or joint error."""
+    arm = SimArm(model, hand="none")
+    p0 = arm.tool_position()
+    arm.command_velocity(np.zeros(7))
+    _run(arm, 2000)
+    assert arm.sim_time == pytest.approx(2.0)
+    assert np.linalg.norm(arm.tool_position() - p0) < 1e-6
+    assert np.max(np.abs(arm.read().qd)) < 1e-9
+    np.testing.assert_array_equal(arm.hand_force, np.zeros(3))
+
+
+def test_torque_sensor_reads_gravity_with_kortex_sign(model, gravity):
+    """At rest the sensors read G(q): reversed in Kortex units, in the model's sign after read()."""
+    G = gravity(pose("home"))
+    quiet = SimArm(model, hand="none", sensor=QUIET)
+    _run(quiet, 5)
+    # noise off: the servo holds with exactly G (PI error ~0), the rotor sees qacc ~ 1e-14, and
+    # gen3jax's G and MuJoCo's agree to ~1e-12
+    np.testing.assert_allclose(quiet.read().tau, G, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(quiet.read_kortex().tau_kortex, -G, rtol=0, atol=1e-9)
+
+    arm = SimArm(model, hand="none", seed=3)  # default noise 0.2 N m, drift 0.1 N m (60 s)
+    n = 400
+    tau, tau_k = np.zeros((n, 7)), np.zeros((n, 7))
+    for i in range(n):
+        arm.step()
+        tau[i], tau_k[i] = arm.read().tau, arm.read_kortex().tau_kortex
+    np.testing.assert_array_equal(tau, units.kortex_torque_to_joint(tau_k))
+    # Tolerance from the noise model: the mean of 400 samples has std 0.2 / 20 = 0.01 N m and the
+    # offset drifts from 0 by at most ~0.1 * sqrt(2 * 0.4 / 60) = 0.012 N m (1 sigma); 0.08 N m is
+    # ~5 sigma of both together.
+    np.testing.assert_allclose(tau.mean(0), G, rtol=0, atol=0.08)
+    np.testing.assert_allclose(tau_k.mean(0), -G, rtol=0, atol=0.08)
+    assert 0.15 < tau.std(0).mean() < 0.25  # the noise is there, at its configured level
+
+
+def test_speed_step_follows_the_servo_lag(model):
+    """A speed step on all joints: qd(t) ~ u (1 - exp(-(t - 1 ms) / T)), 1 ms being the command's
+    transport delay. Tolerance 5 % of the step: one period of the reference's initial slope
+    (alpha = 1 - exp(-1/25) = 3.9 %) plus the PI loop's residual (measured 2-4 % over 3 poses)."""
+    arm = SimArm(model, hand="none", sensor=QUIET)
+    u = np.array([0.05, -0.05, 0.05, 0.05, -0.05, 0.05, 0.05])
+    arm.command_velocity(u)
+    n = 250
+    qd = np.zeros((n, 7))
+    for i in range(n):
+        arm.step()
+        qd[i] = arm.read().qd
+    t = 1e-3 * np.arange(1, n + 1)[:, None]
+    expected = u * (1.0 - np.exp(-np.maximum(t - 1e-3, 0.0) / srv.TAU_LAG))
+    assert np.max(np.abs(qd - expected)) < 0.05 * 0.05
+    np.testing.assert_allclose(qd[-1], u, rtol=2e-3)
+
+
+def test_never_exceeds_limits_in_simulation(model):
+    """Commands far beyond qd_max: speeds stay near qd_max (2 % overshoot allowed: the servo tracks
+    a rate-limited reference with a 1 ms delay; measured 0.2 % here at "home", 1.6 % at worst at
+    the candle pose), accelerations of the reference within qdd_max, torques within tau_max."""
+    arm = SimArm(model, hand="none", sensor=QUIET)
+    arm.command_velocity(np.full(7, 10.0))
+    qd, ref, tau = [], [], []
+    for _ in range(400):
+        arm.step()
+        qd.append(arm.read().qd)
+        ref.append(arm.servo_reference())
+        tau.append(arm._out[simarm._O_TAU].copy())
+    qd_max, tau_max = np.asarray(model.qd_max), np.asarray(model.tau_max)
+    assert np.all(np.abs(ref) <= qd_max * (1 + 1e-12))
+    assert np.all(np.abs(np.diff(ref, axis=0)) <= srv.QDD_MAX * 1e-3 * (1 + 1e-9))
+    assert np.all(np.abs(qd) <= qd_max * 1.02)
+    assert np.all(np.abs(tau) <= tau_max)
+
+
+def test_nan_command_raises_and_leaves_the_arm_stopped(model):
+    arm = SimArm(model, hand="none", sensor=QUIET)
+    arm.command_velocity(np.full(7, 0.3))
+    _run(arm, 200)
+    assert np.min(np.abs(arm.read().qd)) > 0.1
+    bad = np.full(7, 0.3)
+    bad[2] = np.nan
+    with pytest.raises(base.SafetyError):
+        arm.command_velocity(bad)
+    np.testing.assert_array_equal(arm._cmd, np.zeros(7))
+    assert not arm.torque_mode
+    _run(arm, 500)  # 0.3 rad/s at 5 rad/s^2: stopped after 60 ms of rate-limited braking
+    assert np.max(np.abs(arm.read().qd)) < 1e-3
+    arm.command_torque(np.zeros(7))
+    with pytest.raises(base.SafetyError):
+        arm.command_torque(np.array([0.0, np.inf, 0, 0, 0, 0, 0]))
+    assert not arm.torque_mode and not np.any(arm._cmd)
+    with pytest.raises(base.SafetyError):
+        arm.command_velocity(np.zeros(6))  # wrong shape
+
+
+def test_torque_mode_applies_the_command(model, gravity):
+    """Torque mode without gravity compensation: commanding G(q) holds, zero torque lets it fall."""
+    arm = SimArm(model, hand="none", sensor=QUIET)
+    q0 = arm.true_state()[0]
+    for _ in range(300):
+        arm.command_torque(gravity(arm.true_state()[0]))
+        arm.step()
+    assert np.max(np.abs(arm.true_state()[0] - q0)) < 1e-6
+    arm.command_torque(np.zeros(7))
+    _run(arm, 100)
+    assert np.max(np.abs(arm.true_state()[0] - q0)) > 1e-3
+    arm.stop()
+    assert not arm.torque_mode
+
+
+def test_hand_force_in_the_loop(model):
+    """The "push" hand: zero force at first contact, then the spring-damper force along +x (checked
+    against MuJoCo's tool site and Jacobian) that bends the arm that way."""
+    import mujoco
+
+    arm = SimArm(model, hand="push", hand_stiffness=500.0, hand_damping=30.0, sensor=QUIET)
+    p0 = arm.tool_position()
+    np.testing.assert_allclose(arm.hand_force, np.zeros(3), atol=1e-9)
+    assert arm.hand_attached
+    _run(arm, 1600)  # the hand holds still at p0 + 10 cm x from t = 1.5 s
+    F, p = arm.hand_force, arm.tool_position()
+    np.testing.assert_allclose(arm.hand_target(), p0 + np.array([0.1, 0.0, 0.0]), atol=1e-12)
+    d = mujoco.MjData(arm.mj_model)
+    d.qpos[:], d.qvel[:] = arm.true_state()
+    mujoco.mj_forward(arm.mj_model, d)
+    site = mujoco.mj_name2id(arm.mj_model, mujoco.mjtObj.mjOBJ_SITE, "tool")
+    J = np.zeros((3, 7))
+    mujoco.mj_jacSite(arm.mj_model, d, J, None, site)
+    np.testing.assert_allclose(p, d.site_xpos[site], rtol=0, atol=1e-12)
+    F_ref = 500.0 * (arm.hand_target() - d.site_xpos[site]) + 30.0 * (0.0 - J @ d.qvel)
+    np.testing.assert_allclose(F, F_ref, rtol=0, atol=1e-9)
+    assert F[0] > 20.0 and abs(F[1]) < 0.2 * F[0] and abs(F[2]) < 0.2 * F[0]
+    assert p[0] > p0[0]  # the stiff servo yields a little to a 500 N/m spring stretched ~10 cm
+    with pytest.raises(ValueError, match="stiffness"):
+        SimArm(model, hand="push", hand_stiffness=5000.0)
+
+
+def test_positions_round_trip_through_kortex_degrees(model):
+    q0 = np.array([-0.5, 0.3, -3.0, -1.2, 2.5, -0.7, 3.1])
+    arm = SimArm(model, q0=q0, hand="none", sensor=QUIET)
+    arm.command_velocity(np.array([-0.4, 0.0, -0.4, 0.0, 0.4, 0.0, 0.4]))  # j3 and j7 cross +-pi
+    _run(arm, 600)
+    k = arm.read_kortex()
+    assert np.all((k.q_deg >= 0.0) & (k.q_deg < 360.0))
+    q_true, qd_true = arm.true_state()
+    assert q_true[2] < -np.pi and q_true[6] > np.pi  # unwrapped in MuJoCo
+    fb = arm.read()
+    wrapped = np.pi - np.mod(np.pi - q_true, 2 * np.pi)
+    np.testing.assert_allclose(fb.q, wrapped, rtol=0, atol=1e-12)  # deg -> rad rounding ~1e-15
+    assert np.all((fb.q > -np.pi) & (fb.q <= np.pi))
+    np.testing.assert_allclose(k.q_deg, units.rad_to_kortex_deg(q_true), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(fb.qd, qd_true, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(k.qd_deg_s, np.rad2deg(qd_true), rtol=1e-12)
+    assert fb.fault == base.FAULT_NONE
+
+
+def test_arm_side_kortex_encoding_matches_units():
+    """The cycle's JAX encoding equals gen3jax.robot.units (which read() decodes with), edge cases included."""
+    rng = np.random.default_rng(4)
+    q = np.concatenate([rng.uniform(-10, 10, 7 * 40), [0.0, -0.0, np.pi, -np.pi, 2 * np.pi, -1e-17, 1e-17]])
+    q = q[: 7 * (q.size // 7)].reshape(-1, 7)
+    enc = np.asarray(jax.jit(jax.vmap(simarm.kortex_encode))(q, 2 * q, 3 * q))
+    np.testing.assert_array_equal(enc[:, :7], units.rad_to_kortex_deg(q))
+    np.testing.assert_array_equal(enc[:, 7:14], units.rad_to_kortex_speed(2 * q))
+    np.testing.assert_array_equal(enc[:, 14:], units.joint_torque_to_kortex(3 * q))
+    assert np.all((enc[:, :7] >= 0.0) & (enc[:, :7] < 360.0))
+    np.testing.assert_allclose(units.kortex_deg_to_rad(enc[:, :7]), np.pi - np.mod(np.pi - q, 2 * np.pi), atol=1e-13)
+
+
+def test_nan_readings_are_flagged(model):
+    arm = SimArm(model, hand="none", faults=NAN_FAULTS, seed=1)
+    flags = []
+    for _ in range(60):
+        arm.step()
+        fb = arm.read()
+        flags.append(fb.fault)
+        if fb.fault & base.FAULT_NAN:
+            assert not (np.all(np.isfinite(fb.q)) and np.all(np.isfinite(fb.tau)))
+        else:
+            assert np.all(np.isfinite(fb.q)) and np.all(np.isfinite(fb.tau))
+    n_nan = sum(bool(f & base.FAULT_NAN) for f in flags)
+    assert 5 <= n_nan <= 40  # 0.3 x 60 = 18 expected (seeded)
+
+
+def test_dropped_packets_repeat_and_turn_stale(model):
+    arm = SimArm(model, hand="none", faults=DROP_FAULTS, seed=2)
+    first = arm.read()
+    seen = []
+    for _ in range(5):
+        arm.step()
+        seen.append(arm.read())
+    for i, fb in enumerate(seen, start=1):
+        assert fb.t == first.t  # nothing new arrives: the last sample, with its old time stamp
+        np.testing.assert_array_equal(fb.q, first.q)
+        assert bool(fb.fault & base.FAULT_STALE) == (i >= 3)
+    assert not first.fault & base.FAULT_STALE
+
+
+def test_latency_delivers_old_samples():
+    """The pure fault step with a 3-period latency and no other fault: sample k arrives at k + 3."""
+    cfg = flt.FaultConfig(latency=3)
+    fa = flt.fault_arrays(cfg)
+
+    def sample(k):
+        return base.Feedback(t=jnp.asarray(k * 1e-3), q=jnp.full(7, float(k)), qd=jnp.zeros(7),
+                             tau=jnp.zeros(7), fault=jnp.asarray(0, jnp.int32))
+
+    state = flt.fault_init(cfg, fa, sample(0), None)
+    u = jnp.full(flt.N_UNIFORMS, 0.5)  # given draws, as the simulated arm passes them: no RNG compile
+    step = jax.jit(lambda s, x: flt.fault_step(cfg.shape, fa, s, x, u))
+    for k in range(1, 12):
+        state, fb = step(state, sample(k))
+        assert float(fb.q[0]) == max(k - 3, 0) and int(fb.fault) == 0
+
+
+def test_context_manager_stops_and_realtime_stamps(model):
+    before = time.monotonic()
+    with SimArm(model, hand="none", realtime=True) as arm:
+        arm.command_velocity(np.full(7, 0.1))
+        _run(arm, 10)
+        fb = arm.read()
+    assert not np.any(arm._cmd)  # left the block: zero speed
+    assert before <= fb.t - 0.010 <= time.monotonic()  # monotonic clock at start + sim time
+
+
+def test_cycle_compiles_once_for_equal_models(model):
+    """Arms with equal models and fault shapes share one jitted cycle; its executable is reused."""
+    a = SimArm(model, hand="push")
+    b = SimArm(gen3(), hand="circle", hand_stiffness=2500.0, seed=9)
+    assert a._cycle is b._cycle
+    _run(a, 3)
+    _run(b, 3)
+    assert a._cycle._cache_size() == 1
