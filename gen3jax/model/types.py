@@ -106,12 +106,10 @@ class Model:
 
 
 def _concrete(x) -> np.ndarray | None:
-    """The value of ``x`` as numpy, or None while ``x`` is traced."""
-    if isinstance(x, jax.core.Tracer):
-        return None
+    """The value of ``x`` as numpy, or None while ``x`` is traced (inside jit, grad, vmap)."""
     try:
         return np.asarray(x)
-    except Exception:  # abstract values under some transformations
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
         return None
 
 

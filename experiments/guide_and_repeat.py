@@ -1,0 +1,154 @@
+"""'Guide and Repeat' on the simulated arm: a hand guides the arm through a 3-D loop, the arm repeats it.
+
+1. Teach: the admittance controller follows a scripted hand (grip at rest, a loop through three points
+   with pauses, back, hold, let go) for 7 s; the run is processed (trim, zero-phase smoothing,
+   resampling, time scaling) and saved to ``experiments/out/guide.npz``.
+2. Load (validated) and replay from Retract (an approach move first) at 1x, 0.5x and 2x the recorded
+   pace; a replay is compared with the recording (joint RMS, tool-path RMS).
+3. Replay at 1x again, pushed mid-way (15 N): it yields, holds, returns to where it paused and finishes.
+
+Prints the metrics, writes ``guide_and_repeat.json``, PNG figures (and a GIF where MuJoCo's offscreen
+renderer works) to ``experiments/out/``.
+
+    python experiments/guide_and_repeat.py
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import sys
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering for the GIF, where available
+
+import gen3jax  # noqa: E402
+
+gen3jax.enable_float64()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from gen3jax import kinematics  # noqa: E402
+from gen3jax.control import interrupt as it  # noqa: E402
+from gen3jax.control import teach as te  # noqa: E402
+from gen3jax.control import trajectory as tr  # noqa: E402
+from gen3jax.control.cli import Push, plot_track, render_gif, simulate_replay  # noqa: E402
+from gen3jax.model import gen3, pose  # noqa: E402
+from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402
+from gen3jax.runtime.cli import simulate_drag  # noqa: E402
+from gen3jax.runtime.log import json_safe  # noqa: E402
+from gen3jax.sim import hand as hd  # noqa: E402
+
+OUT = pathlib.Path(__file__).resolve().parent / "out"
+LOOP = ((0.10, 0.0, 0.0), (0.10, 0.12, 0.05), (0.0, 0.12, -0.05), (0.0, 0.0, 0.0))  # m, from the start point
+SPEEDS = (1.0, 0.5, 2.0)
+
+
+def guide_hand(model):
+    """Knots: approach (released) until 0.5 s, grip, the loop (1 s per leg, pausing at each point), hold, let go."""
+    p0 = np.asarray(kinematics.tool_pose(model, jnp.asarray(pose("home")))[1])
+    times = [0.0, 0.5, 1.5, 2.5, 3.5, 4.5, 5.5, 6.0]
+    pos = [p0, p0] + [p0 + np.asarray(d) for d in LOOP] + [p0, p0 + np.array([0.0, 0.0, 0.05])]
+    grip = [0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0]
+    base = hd.hand_params("none", p0, dtype=model.dtype)
+    return base._replace(t_knots=jnp.asarray(times), W_p_knots=jnp.asarray(np.stack(pos)),
+                         grip_knots=jnp.asarray(grip, model.dtype))
+
+
+def tool_path_rms_m(model, log, arrays, meta, speed_used):
+    """RMS distance [m] of the tool from the recorded tool path at the same point of the motion."""
+    a = log.arrays
+    s = a["traj_s"]
+    on = (a["mode"] == it.TRACK) & np.isfinite(s) & (s <= float(arrays["t"][-1]) / speed_used)
+    t_rec = s[on] * speed_used / float(meta["time_scale"])
+    rec_q = te.unwrap_continuous(model, arrays["rec_q"])
+    q = np.stack([np.interp(t_rec, arrays["rec_t"], rec_q[:, j]) for j in range(7)], axis=1)
+    p_rec = np.asarray(jax.jit(jax.vmap(lambda x: kinematics.tool_pose(model, x)[1]))(q))
+    return float(np.sqrt(np.mean(np.sum((a["tool_position"][on] - p_rec) ** 2, axis=1))))
+
+
+def plot_repeat(model, arrays, meta, runs, path):
+    """Tool paths (x-y and x-z) of the recording and of each replay, and joint 1-3 against recording time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fk = jax.jit(jax.vmap(lambda x: kinematics.tool_pose(model, x)[1]))
+    rec = np.asarray(fk(arrays["rec_q"]))
+    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4.5), constrained_layout=True)
+    ax1.plot(rec[:, 0] * 100, rec[:, 1] * 100, "k", lw=3, alpha=0.4, label="recording")
+    ax2.plot(rec[:, 0] * 100, rec[:, 2] * 100, "k", lw=3, alpha=0.4, label="recording")
+    for k in range(3):
+        ax3.plot(arrays["rec_t"], arrays["rec_q"][:, k], "k", lw=3, alpha=0.4)
+    for label, (log, used) in runs.items():
+        a = log.arrays
+        on = (a["mode"] == it.TRACK) & (a["traj_s"] <= float(arrays["t"][-1]) / used)
+        p = a["tool_position"][on]
+        ax1.plot(p[:, 0] * 100, p[:, 1] * 100, lw=1, label=label)
+        ax2.plot(p[:, 0] * 100, p[:, 2] * 100, lw=1, label=label)
+        t_rec = a["traj_s"][on] * used / float(meta["time_scale"])
+        for k in range(3):
+            ax3.plot(t_rec, a["q"][on, k], lw=1, label=label if k == 0 else None)
+    ax1.set(xlabel="x [cm]", ylabel="y [cm]", title="tool path, top view")
+    ax2.set(xlabel="x [cm]", ylabel="z [cm]", title="tool path, side view")
+    ax3.set(xlabel="recording time [s]", ylabel="q1..q3 [rad]", title="joints 1-3 against the recording (grey)")
+    for ax in (ax1, ax2):
+        ax.axis("equal")
+        ax.legend(fontsize=7)
+    ax3.legend(fontsize=7)
+    fig.savefig(path, dpi=110)
+
+
+def main() -> int:
+    enable_compilation_cache()
+    OUT.mkdir(parents=True, exist_ok=True)
+    model = gen3()
+    report = {}
+
+    # 1. Teach.
+    result, summary = simulate_drag("admittance", guide_hand(model), 7.0, 1000.0, model=model)
+    config = te.ProcessConfig()
+    _, arrays, info = te.process(model, te.recording_from_log(result.log), tr.limits(model), config)
+    path = te.save_teach(OUT / "guide.npz", model, arrays, info, config, {"source": {"robot": "SimArm"}})
+    report["teach"] = {"recorded_s": 7.0, "samples": len(arrays["t"]), **info,
+                       "drag_tracking_rms_m": summary["tracking_rms_m"], "file": path.name}
+    print(f"teach: {json.dumps(json_safe(report['teach']))}", flush=True)
+    _, arrays, meta = te.load_teach(path, model)
+
+    # 2. Replay at several speeds, from Retract.
+    runs = {}
+    for speed in SPEEDS:
+        res, rep, params = simulate_replay(model, path, speed, q0="retract")
+        rep["tool_path_rms_m"] = tool_path_rms_m(model, res.log, arrays, meta, rep["speed_used"])
+        report[f"replay_{speed:g}x"] = rep
+        runs[f"replay {rep['speed_used']:.3g}x"] = (res.log, rep["speed_used"])
+        print(f"replay {speed:g}x: {json.dumps(json_safe(rep))}", flush=True)
+        if speed == 1.0:
+            plot_track(res.log, model, params, OUT / "guide_and_repeat_replay.png",
+                       title="Guide and Repeat: approach from Retract, then the replay at 1x")
+            print(render_gif(res.log, model, OUT / "guide_and_repeat.gif"))
+            replay_1x = res.log
+    plot_repeat(model, arrays, meta, runs, OUT / "guide_and_repeat_paths.png")
+
+    # 3. An interrupted replay: the tool position where the undisturbed replay is 1.2 s into the motion.
+    a = replay_1x.arrays
+    first = np.flatnonzero(a["mode"] == it.TRACK)[0]
+    t_push = float(a["t"][first] - a["t"][0]) + 1.2
+    grip = a["tool_position"][int(np.searchsorted(a["t"] - a["t"][0], t_push))]
+    res, rep, params = simulate_replay(model, path, 1.0, q0="retract", pushes=[Push(t_push, 15.0)], grips=[grip],
+                                       tail_s=2.0)
+    rep["tool_path_rms_m"] = tool_path_rms_m(model, res.log, arrays, meta, rep["speed_used"])
+    report["replay_pushed"] = rep
+    plot_track(res.log, model, params, OUT / "guide_and_repeat_pushed.png",
+               title="Guide and Repeat, pushed mid-replay (15 N): yield, hold, return, resume")
+    print(f"replay pushed: {json.dumps(json_safe(rep))}", flush=True)
+    (OUT / "guide_and_repeat.json").write_text(json.dumps(json_safe(report), indent=1) + "\n")
+    print(f"wrote {OUT / 'guide_and_repeat.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

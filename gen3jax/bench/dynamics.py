@@ -1,0 +1,356 @@
+"""``gen3jax bench dynamics``: latency, throughput, compile and start-up time of the dynamics on the CPU.
+
+In one run, on one seeded state of the V12 arm: the median and p99 latency per call (NumPy in,
+NumPy out, after warm-up; see :mod:`gen3jax.bench.timing`) of the jitted gen3jax functions, side
+by side with the report's finite-difference cycle, pyKinovaGen3, Pinocchio (called from Python)
+and MuJoCo ``mj_forward`` on the same parameters; ratios to Pinocchio ``aba``; jit(vmap)
+throughput of forward_dynamics; the cold compile time of forward_dynamics in a fresh process and
+the start-up time of a second process with the persistent compilation cache; and the number of
+top-level XLA ops per function (:mod:`gen3jax.bench.hlo`). Targets are printed beside the
+figures; it is a benchmark, so the exit status is 0 unless ``--strict`` and a target is missed.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+TARGETS = {
+    "forward_dynamics_ops": 40,
+    "forward_dynamics_median_us": 100.0,
+    "forward_dynamics_over_aba": 8.0,
+    "cold_compile_s": 5.0,
+    "second_process_ready_s": 1.0,
+}
+
+# A fresh interpreter: import, build the model, first forward_dynamics result. argv[1] is the
+# cache directory ("" for none). It prints one JSON line with wall-clock timestamps.
+_STARTUP_SCRIPT = r"""
+import json, sys, time
+t_start = time.time()
+import jax
+cache = sys.argv[1]
+if cache:
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+else:
+    jax.config.update("jax_enable_compilation_cache", False)
+import numpy as np
+import gen3jax
+gen3jax.enable_float64()
+from gen3jax import dynamics
+from gen3jax.model import gen3
+model = gen3()
+q, qd, tau = np.full(7, 0.3), np.full(7, 0.2), np.zeros(7)
+t_import = time.time()
+lowered = jax.jit(dynamics.forward_dynamics).lower(model, q, qd, tau)  # trace + lower to StableHLO
+t_lower = time.time()
+compiled = lowered.compile()  # XLA compile, or a persistent-cache hit
+t_compile = time.time()
+out = np.asarray(compiled(model, q, qd, tau))
+t_ready = time.time()
+ok = bool(np.isfinite(out).all())
+times = {"t_start": t_start, "t_import": t_import, "t_lower": t_lower, "t_compile": t_compile, "t_ready": t_ready}
+print(json.dumps({**times, "finite": ok}))
+"""
+
+
+def _startup_run(cache_dir: str) -> dict:
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    t_spawn = time.time()
+    proc = subprocess.run(
+        [sys.executable, "-c", _STARTUP_SCRIPT, cache_dir], env=env, capture_output=True, text=True, check=True
+    )
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    if not r["finite"]:
+        raise RuntimeError("start-up run: forward_dynamics returned non-finite values")
+    return {
+        "spawn_to_ready_s": r["t_ready"] - t_spawn,
+        "import_s": r["t_import"] - r["t_start"],
+        "first_result_s": r["t_ready"] - r["t_import"],
+        "trace_lower_s": r["t_lower"] - r["t_import"],
+        "compile_s": r["t_compile"] - r["t_lower"],
+        "first_run_s": r["t_ready"] - r["t_compile"],
+    }
+
+
+def startup_times() -> dict:
+    """Cold compile (fresh process, no persistent cache) and a second process with the cache on.
+
+    ``cold``: ``first_result_s`` is trace + compile + first run of forward_dynamics after the
+    imports. ``cached``: a first process fills a fresh cache directory, a second one is timed from
+    its spawn to its first result (``spawn_to_ready_s``, interpreter start and imports included).
+    """
+    cold = _startup_run("")
+    with tempfile.TemporaryDirectory(prefix="gen3jax-cache-") as cache:
+        _startup_run(cache)
+        cached = _startup_run(cache)
+    return {"cold": cold, "cached": cached}
+
+
+def _latencies(model, q, qd, tau, n_calls: int, budget_s: float) -> tuple[dict, dict]:
+    """Latency of every implementation available, and the top-level ops (by opcode) of the gen3jax ones."""
+    import jax
+
+    from gen3jax import dynamics as dyn
+    from gen3jax.bench import hlo
+    from gen3jax.bench.timing import latency
+    from gen3jax.verify import reference as ref
+
+    lat, ops = {}, {}
+    jax_fns = {
+        "mass_matrix": (dyn.mass_matrix, (q,)),
+        "coriolis": (dyn.coriolis, (q, qd)),
+        "gravity": (dyn.gravity, (q,)),
+        "forward_dynamics": (dyn.forward_dynamics, (q, qd, tau)),
+        "inverse_dynamics": (dyn.inverse_dynamics, (q, qd, tau)),
+    }
+    for name, (fn, args) in jax_fns.items():
+        jitted = jax.jit(fn)
+        ops[name] = dict(hlo.op_breakdown(fn, model, *args).most_common())
+        lat[f"gen3jax {name}"] = latency(jitted, model, *args, n_calls=n_calls, budget_s=budget_s)
+
+    body = ref.bodies(model)
+    lat["FD reference cycle (report's method)"] = latency(
+        lambda: ref.fd_control_cycle(model, q, qd, tau, body=body).qdd, n_calls=n_calls, budget_s=budget_s, warmup=3
+    )
+
+    if importlib.util.find_spec("kinova_gen3") is not None:
+        from kinova_gen3.dynamics import coriolis, gravity, mass_matrix
+
+        def pyk_cycle():
+            rhs = tau - coriolis.coriolis(q, qd) - gravity.gravity(q)
+            return np.linalg.solve(mass_matrix.mass_matrix(q), rhs)
+
+        for name, fn in (
+            ("mass_matrix", lambda: mass_matrix.mass_matrix(q)),
+            ("coriolis", lambda: coriolis.coriolis(q, qd)),
+            ("gravity", lambda: gravity.gravity(q)),
+            ("cycle (M, C qd, G, solve)", pyk_cycle),
+        ):
+            lat[f"pyKinovaGen3 {name}"] = latency(fn, n_calls=n_calls, budget_s=budget_s, warmup=3)
+
+    if importlib.util.find_spec("pinocchio") is not None:
+        import pinocchio as pin
+
+        from gen3jax.verify.compare import pinocchio_model
+
+        pm = pinocchio_model(model)
+        data = pm.createData()
+        for name, fn in (
+            ("aba", lambda: pin.aba(pm, data, q, qd, tau)),
+            ("crba", lambda: pin.crba(pm, data, q)),
+            ("nonLinearEffects", lambda: pin.nonLinearEffects(pm, data, q, qd)),
+            ("rnea", lambda: pin.rnea(pm, data, q, qd, tau)),
+        ):
+            lat[f"Pinocchio {name}"] = latency(lambda f=fn: f().copy(), n_calls=n_calls, budget_s=budget_s)
+
+    if importlib.util.find_spec("mujoco") is not None:
+        import mujoco
+
+        from gen3jax.model.mjcf import to_mjmodel
+
+        m = to_mjmodel(model, actuators=None)
+        d = mujoco.MjData(m)
+
+        def mj():
+            d.qpos[:], d.qvel[:], d.qfrc_applied[:] = q, qd, tau
+            mujoco.mj_forward(m, d)
+            return d.qacc.copy()
+
+        lat["MuJoCo mj_forward"] = latency(mj, n_calls=n_calls, budget_s=budget_s)
+    return lat, ops
+
+
+def _available_bytes() -> float:
+    """MemAvailable from /proc/meminfo [bytes]; inf where it cannot be read."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    return float("inf")
+
+
+def _throughput(batches, seed: int = 0, budget_s: float = 10.0) -> list[dict]:
+    """jit(vmap(forward_dynamics)) states/s per dtype and batch (compiled ahead, compile time apart).
+
+    A batch whose temporaries (XLA's memory analysis) would exceed half the available memory
+    runs as consecutive chunks of the largest power-of-two size that fits; the row says so.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from gen3jax import dynamics as dyn
+    from gen3jax.bench.timing import throughput
+    from gen3jax.model import gen3
+    from gen3jax.verify.compare import random_states
+
+    fd = jax.jit(jax.vmap(dyn.forward_dynamics, in_axes=(None, 0, 0, 0)))
+    rows = []
+    for dtype in (jnp.float32, jnp.float64):
+        model = gen3(dtype=dtype)
+        for b in batches:
+            args = [np.asarray(x, dtype) for x in random_states(model, b, seed)]
+            t = time.perf_counter()
+            compiled = fd.lower(model, *args).compile()
+            analysis = compiled.memory_analysis()
+            temp = float(analysis.temp_size_in_bytes) if analysis is not None else 0.0
+            chunk = b
+            while chunk > 1 and temp * chunk / b > 0.5 * _available_bytes():
+                chunk //= 2
+            if chunk < b:
+                compiled = fd.lower(model, *(a[:chunk] for a in args)).compile()
+            compile_s = time.perf_counter() - t
+
+            def run_batch(*a, c=compiled, m=model, k=chunk):
+                return [np.asarray(c(m, *(x[i : i + k] for x in a))) for i in range(0, len(a[0]), k)]
+
+            r = throughput(run_batch, *args, repeats=3, warmup=0, budget_s=budget_s)
+            rows.append(
+                {
+                    "dtype": np.dtype(dtype).name,
+                    "batch": b,
+                    "chunk": chunk,
+                    "temp_bytes_full_batch": temp,
+                    "states_per_s": r.states_per_s,
+                    "seconds_per_call": r.seconds_per_call,
+                    "compile_s": compile_s,
+                }
+            )
+    return rows
+
+
+def collect(
+    n_calls: int = 2000, batches=(1024, 65536), dtype: str = "float64", startup: bool = True, budget_s: float = 3.0
+) -> dict:
+    """Run the whole benchmark on the CPU; returns a JSON-ready dict (see :func:`format_report`)."""
+    import jax
+    import jax.numpy as jnp
+
+    import gen3jax
+
+    gen3jax.enable_float64()  # float64 must be available; the float32 model is built explicitly
+    from gen3jax.model import gen3
+    from gen3jax.verify.compare import random_states
+
+    with jax.default_device(jax.devices("cpu")[0]):
+        model = gen3(dtype=jnp.dtype(dtype))
+        s = random_states(model, 1, seed=0)
+        q, qd, tau = (np.asarray(x[0], dtype) for x in s)
+        lat, ops = _latencies(model, q, qd, tau, n_calls, budget_s)
+        thr = _throughput(batches)
+    aba = lat.get("Pinocchio aba")
+    report = {
+        "device": f"CPU ({os.cpu_count()} cores), jax {jax.__version__}",
+        "dtype": dtype,
+        "latency_us": {
+            k: {**v._asdict(), "over_aba": v.median_us / aba.median_us if aba else None} for k, v in lat.items()
+        },
+        "ops": {k: sum(v.values()) for k, v in ops.items()},
+        "ops_breakdown": ops,
+        "throughput": thr,
+        "startup": startup_times() if startup else None,
+    }
+    report["targets"] = _targets(report)
+    return report
+
+
+def _targets(report: dict) -> list[dict]:
+    fd = report["latency_us"]["gen3jax forward_dynamics"]
+    rows = [
+        ("forward_dynamics top-level ops", report["ops"]["forward_dynamics"], TARGETS["forward_dynamics_ops"], ""),
+        ("forward_dynamics median [us]", fd["median_us"], TARGETS["forward_dynamics_median_us"], ""),
+        ("forward_dynamics / Pinocchio aba", fd["over_aba"], TARGETS["forward_dynamics_over_aba"], "x"),
+    ]
+    if report["startup"]:
+        rows += [
+            (
+                "cold compile of forward_dynamics [s]",
+                report["startup"]["cold"]["first_result_s"],
+                TARGETS["cold_compile_s"],
+                "",
+            ),
+            (
+                "second process ready (cache on) [s]",
+                report["startup"]["cached"]["spawn_to_ready_s"],
+                TARGETS["second_process_ready_s"],
+                "",
+            ),
+        ]
+    return [{"name": n, "value": v, "target": t, "passed": None if v is None else bool(v <= t)} for n, v, t, _ in rows]
+
+
+def format_report(r: dict) -> str:
+    """The report as plain-text tables."""
+    out = [
+        f"gen3jax bench dynamics: {r['device']}, {r['dtype']}, NumPy in / NumPy out, one state of the V12 arm",
+        "",
+        f"  {'latency per call':<42} {'median us':>10} {'p99 us':>10} {'x aba':>7} {'calls':>6} {'ops':>5}",
+    ]
+    for name, v in r["latency_us"].items():
+        ratio = "-" if v["over_aba"] is None else f"{v['over_aba']:.2f}"
+        n_ops = r["ops"].get(name.removeprefix("gen3jax "), "") if name.startswith("gen3jax ") else ""
+        out.append(f"  {name:<42} {v['median_us']:10.1f} {v['p99_us']:10.1f} {ratio:>7} {v['n_calls']:6d} {n_ops!s:>5}")
+    fd_ops = r["ops_breakdown"]["forward_dynamics"]
+    out.append("  forward_dynamics top-level ops: " + ", ".join(f"{k} {v}" for k, v in fd_ops.items()))
+    out += [
+        "",
+        f"  {'jit(vmap(forward_dynamics)) throughput':<42} {'batch':>7} {'states/s':>12} {'ms/call':>9}"
+        f" {'compile s':>9}",
+    ]
+    for t in r["throughput"]:
+        note = ""
+        if t["chunk"] < t["batch"]:
+            note = f"  in chunks of {t['chunk']} (one call would need {t['temp_bytes_full_batch'] / 1e9:.1f} GB)"
+        out.append(
+            f"  {t['dtype']:<42} {t['batch']:7d} {t['states_per_s']:12.3g} {t['seconds_per_call'] * 1e3:9.1f}"
+            f" {t['compile_s']:9.1f}{note}"
+        )
+    if r["startup"]:
+        c, w = r["startup"]["cold"], r["startup"]["cached"]
+        out += [
+            "",
+            "  start-up (fresh processes, forward_dynamics, float64)",
+            f"  {'':<42} {'total s':>8} {'imports':>8} {'trace':>8} {'compile':>8} {'run':>8}",
+        ]
+        for label, v in (("cold: no persistent cache", c), ("second process, persistent cache", w)):
+            out.append(
+                f"  {label:<42} {v['spawn_to_ready_s']:8.2f} {v['import_s']:8.2f} {v['trace_lower_s']:8.2f}"
+                f" {v['compile_s']:8.2f} {v['first_run_s']:8.3f}"
+            )
+    out += ["", f"  {'target':<42} {'value':>10} {'target':>10}  result"]
+    for t in r["targets"]:
+        verdict = {True: "pass", False: "FAIL", None: "n/a"}[t["passed"]]
+        value = "-" if t["value"] is None else f"{t['value']:.3g}"
+        out.append(f"  {t['name']:<42} {value:>10} {'<= ' + format(t['target'], 'g'):>10}  {verdict}")
+    return "\n".join(out)
+
+
+def add_arguments(parser) -> None:
+    """The options of ``gen3jax bench dynamics``."""
+    parser.add_argument("--n-calls", type=int, default=2000, help="timed calls per function (default 2000)")
+    parser.add_argument("--batch", type=int, nargs="+", default=[1024, 65536], help="vmap batch sizes")
+    parser.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="dtype of the latencies")
+    parser.add_argument("--no-startup", action="store_true", help="skip the fresh-process compile/start-up timing")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
+    parser.add_argument("--strict", action="store_true", help="exit 1 when a target is missed")
+
+
+def run(args) -> int:
+    """Run ``gen3jax bench dynamics``; 0 unless ``--strict`` and a target is missed."""
+    report = collect(args.n_calls, tuple(args.batch), args.dtype, startup=not args.no_startup)
+    print(json.dumps(report) if args.json else format_report(report))
+    missed = any(t["passed"] is False for t in report["targets"])
+    return 1 if (args.strict and missed) else 0

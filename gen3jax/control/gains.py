@@ -1,0 +1,239 @@
+"""Gains of the drag controllers as pytrees, their hand-set defaults, validation and gains files.
+
+Every field is an array in SI units, so a gains value can be traced by ``jit``, batched by
+``vmap`` (one row per scenario) and differentiated by ``jax.grad`` (tuning). Per-joint fields have
+shape (7,); the limit-repulsion fields have shape (3,), one entry per joint with position limits
+(joints 2, 4 and 6, 0-based indices :data:`LIMITED_JOINTS`).
+
+A gains file is JSON::
+
+    {"format": "gen3jax.gains", "version": 1, "kind": "admittance",
+     "gains": {"damping": [...], ...}, "meta": {...}}
+
+written by :func:`save_gains` (a tuning run) and read by :func:`load_gains` (``gen3jax drag
+--gains FILE``); both validate.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gen3jax.model.types import N_JOINTS, Model
+
+LIMITED_JOINTS = (1, 3, 5)
+"""0-based indices of the Gen3 joints with position limits (joints 2, 4, 6); the others are continuous."""
+
+GAINS_FORMAT = "gen3jax.gains"
+GAINS_VERSION = 1
+
+
+class AdmittanceGains(NamedTuple):
+    """Gains of :func:`gen3jax.control.admittance.controller_step` in mode ``"admittance"``."""
+
+    inertia_scale: Any
+    """Virtual inertia as a scale of the arm's own, shape (7,) [1]: M_v = S M(q) S, S = diag(sqrt(scale))
+    (inertia ``"scaled_m"``)."""
+    inertia: Any
+    """Diagonal virtual inertia [kg m^2], shape (7,) (inertia ``"diagonal"``)."""
+    damping: Any
+    """Virtual damping D_v [N m s/rad], shape (7,)."""
+    stiffness: Any
+    """Virtual stiffness K_v toward the anchor pose [N m/rad], shape (7,) (0: off)."""
+    deadband: Any
+    """Half-width of the torque deadband [N m], shape (7,)."""
+    deadband_width: Any
+    """Half-width of the smooth transition around the deadband edge [N m], shape (7,)."""
+    cutoff_hz: Any
+    """Cut-off frequency of the first-order low-pass on the external torque [Hz], shape (7,)."""
+    speed_fraction: Any
+    """Speed limit as a fraction of the model's ``qd_max``, shape (7,), in (0, 1]."""
+    accel_max: Any
+    """Acceleration limit of the commanded motion [rad/s^2], shape (7,)."""
+    repulsion_gain: Any
+    """Stiffness of the limit-repulsion potential [N m/rad], shape (3,) (joints 2, 4, 6; 0: off)."""
+    repulsion_zone: Any
+    """Width of the zone inside each position limit where repulsion acts [rad], shape (3,)."""
+    observer_gain: Any
+    """Momentum-observer gain K_O [1/s], shape (7,) (observer ``"momentum"``)."""
+
+
+class PaperGains(NamedTuple):
+    """Gains of the report's Algorithm 1 (mode ``"paper"``)."""
+
+    k: Any
+    """Position gain of the speed command qd_u = -k (q - q_d) [1/s], shape ()."""
+    threshold: Any
+    """Torque threshold: measured torques with |tau| below it are zeroed [N m], shape (7,)."""
+
+
+_SHAPES = {
+    "admittance": {name: ((3,) if name.startswith("repulsion") else (N_JOINTS,)) for name in AdmittanceGains._fields},
+    "paper": {"k": (), "threshold": (N_JOINTS,)},
+}
+# Sign requirements per field: "pos" (> 0), "nonneg" (>= 0), "fraction" (in (0, 1]).
+_SIGNS = {
+    "inertia_scale": "pos",
+    "inertia": "pos",
+    "damping": "pos",
+    "stiffness": "nonneg",
+    "deadband": "nonneg",
+    "deadband_width": "pos",
+    "cutoff_hz": "pos",
+    "speed_fraction": "fraction",
+    "accel_max": "pos",
+    "repulsion_gain": "nonneg",
+    "repulsion_zone": "pos",
+    "observer_gain": "pos",
+    "k": "pos",
+    "threshold": "nonneg",
+}
+_KINDS = {"admittance": AdmittanceGains, "paper": PaperGains}
+
+
+def _kind(gains) -> str:
+    for kind, cls in _KINDS.items():
+        if isinstance(gains, cls):
+            return kind
+    raise TypeError(f"gains: expected AdmittanceGains or PaperGains, got {type(gains).__name__}")
+
+
+def _arrays(values: dict, cls, dtype):
+    return cls(**{k: jnp.asarray(np.asarray(v, dtype=float), dtype=dtype) for k, v in values.items()})
+
+
+def default_gains(model: Model) -> AdmittanceGains:
+    """Hand-set admittance gains that feel light and stay stable at 1 kHz (dtype of the model).
+
+    Chosen so that a push of about 5 N m on a shoulder/elbow joint (10 N at half a metre) or 1 N m
+    on a wrist joint gives 0.4-0.5 rad/s ((|tau| - deadband) / damping), with virtual time constants
+    m/D of 30-50 ms, a deadband above the torque noise and model error of the sensors, and a 5 Hz
+    torque filter.
+    """
+
+    def per_joint(big, wrist):  # joints 1-4 (shoulder, elbow), joints 5-7 (wrist)
+        return [big] * 4 + [wrist] * 3
+
+    values = dict(
+        inertia_scale=[1.0] * N_JOINTS,
+        inertia=[0.5, 0.5, 0.3, 0.3, 0.05, 0.05, 0.05],
+        damping=per_joint(10.0, 1.5),
+        stiffness=[0.0] * N_JOINTS,
+        deadband=per_joint(1.0, 0.3),
+        deadband_width=per_joint(0.5, 0.15),
+        cutoff_hz=[5.0] * N_JOINTS,
+        speed_fraction=[0.5] * N_JOINTS,
+        accel_max=per_joint(3.0, 6.0),
+        repulsion_gain=[20.0, 20.0, 3.0],
+        repulsion_zone=[0.2, 0.2, 0.2],
+        observer_gain=[50.0] * N_JOINTS,
+    )
+    return _arrays(values, AdmittanceGains, model.dtype)
+
+
+def default_paper_gains(model: Model) -> PaperGains:
+    """Gains for Algorithm 1 that stay stable at 1 kHz (k dT = 0.01); not the report's own numbers."""
+    return _arrays({"k": 10.0, "threshold": [1.0] * N_JOINTS}, PaperGains, model.dtype)
+
+
+def validate_gains(gains) -> None:
+    """Raise ValueError naming the field (and joint) that has a wrong shape, NaN/inf or a bad sign.
+
+    Skipped for traced values (inside jit/grad), where the checks cannot run.
+    """
+    kind = _kind(gains)
+    for field, shape in _SHAPES[kind].items():
+        value = getattr(gains, field)
+        if isinstance(value, jax.core.Tracer):
+            return
+        v = np.asarray(value, dtype=float)
+        if v.shape != shape:
+            raise ValueError(f"gains: {field} must have shape {shape}, got {v.shape}")
+        sign = _SIGNS[field]
+        bad = ~np.isfinite(v)
+        what = "is not finite"
+        if not bad.any():
+            if sign == "pos":
+                bad, what = v <= 0.0, "must be > 0"
+            elif sign == "nonneg":
+                bad, what = v < 0.0, "must be >= 0"
+            else:
+                bad, what = (v <= 0.0) | (v > 1.0), "must be in (0, 1]"
+        if bad.any():
+            idx = tuple(np.argwhere(np.atleast_1d(bad))[0])
+            where = f"[{idx[0]}]" if v.ndim else ""
+            raise ValueError(f"gains: {field}{where} {what}, got {np.atleast_1d(v)[idx]}")
+
+
+def save_gains(path, gains, meta: dict | None = None) -> None:
+    """Write gains (validated first) and free-form JSON metadata to ``path``.
+
+    Raises:
+      ValueError: invalid gains, or ``meta`` that JSON cannot hold.
+    """
+    validate_gains(gains)
+    doc = {
+        "format": GAINS_FORMAT,
+        "version": GAINS_VERSION,
+        "kind": _kind(gains),
+        "gains": {k: np.asarray(v, dtype=float).tolist() for k, v in gains._asdict().items()},
+        "meta": dict(meta or {}),
+    }
+    try:
+        text = json.dumps(doc, indent=1, allow_nan=False)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"gains file {path}: meta is not JSON-serialisable ({err})") from err
+    pathlib.Path(path).write_text(text + "\n")
+
+
+def load_gains(path, dtype=None) -> tuple[AdmittanceGains | PaperGains, dict]:
+    """Read a gains file written by :func:`save_gains`.
+
+    Args:
+      path: the JSON file.
+      dtype: array dtype; default the JAX default float (float64 with ``jax_enable_x64``).
+
+    Returns:
+      (gains, meta): validated :class:`AdmittanceGains` or :class:`PaperGains`, and the metadata dict.
+
+    Raises:
+      FileNotFoundError: no such file.
+      ValueError: not JSON, not a gains file, an unknown version or kind, missing or unknown
+        fields, or invalid values (the message names the file and the field).
+    """
+    text = pathlib.Path(path).read_text()
+    try:
+        doc = json.loads(text, parse_constant=lambda c: math.nan)  # NaN/Infinity read, then rejected
+    except json.JSONDecodeError as err:
+        raise ValueError(f"gains file {path}: not JSON ({err})") from err
+    if not isinstance(doc, dict) or doc.get("format") != GAINS_FORMAT:
+        raise ValueError(f"gains file {path}: not a gains file (format must be {GAINS_FORMAT!r})")
+    version = doc.get("version")
+    if not isinstance(version, int) or not 1 <= version <= GAINS_VERSION:
+        raise ValueError(f"gains file {path}: unsupported version {version!r} (this gen3jax reads 1-{GAINS_VERSION})")
+    kind = doc.get("kind")
+    if kind not in _KINDS:
+        raise ValueError(f"gains file {path}: unknown kind {kind!r}; expected one of {sorted(_KINDS)}")
+    values, meta = doc.get("gains"), doc.get("meta", {})
+    if not isinstance(values, dict) or not isinstance(meta, dict):
+        raise ValueError(f"gains file {path}: 'gains' and 'meta' must be objects")
+    fields = set(_KINDS[kind]._fields)
+    if missing := sorted(fields - set(values)):
+        raise ValueError(f"gains file {path}: missing field(s) {missing}")
+    if unknown := sorted(set(values) - fields):
+        raise ValueError(f"gains file {path}: unknown field(s) {unknown}")
+    try:
+        gains = _arrays(values, _KINDS[kind], dtype)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"gains file {path}: gains must be numbers or lists of numbers ({err})") from err
+    try:
+        validate_gains(gains)
+    except ValueError as err:
+        raise ValueError(f"gains file {path}: {err}") from err
+    return gains, meta

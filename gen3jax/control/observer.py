@@ -1,0 +1,152 @@
+r"""External joint torque estimates: the direct (quasi-static) one and a generalized momentum observer.
+
+Sign convention (that of :class:`gen3jax.robot.base.Feedback`): the measured torque
+:math:`\tau` acts along the joint axes and a positive torque accelerates a joint positively, so the
+arm obeys
+
+.. math::
+
+   M(q)\,\ddot q + C(q,\dot q)\,\dot q + G(q) = \tau + \tau_{ext},
+
+and :math:`\tau_{ext}` is the torque the hand applies (positive: it pushes the joint in its
+positive direction). At rest under the speed servo the servo holds :math:`\tau = G - \tau_{ext}`.
+
+Direct estimate (neglects :math:`M \ddot q`; exact only at constant speed):
+
+.. math::
+
+   \hat\tau_{ext} = G(q) + C(q,\dot q)\,\dot q - \tau .
+
+Momentum observer (De Luca's residual), with :math:`p = M \dot q` and
+:math:`\dot M = C + C^\top`, so that :math:`\dot p = \tau + C^\top\dot q - G + \tau_{ext}`:
+
+.. math::
+
+   r = K_O \Big(p - p_0 - \int_0^t (\tau + C^\top \dot q - G + r)\,ds\Big),
+   \qquad \dot r = K_O(\tau_{ext} - r).
+
+No :math:`C^\top` matrix is formed: from :math:`C\dot q = \dot M \dot q - \partial K/\partial q`
+and :math:`\dot M = C + C^\top` follows :math:`C^\top \dot q = \partial K / \partial q`, hence
+:math:`\tau + C^\top\dot q - G = \tau + \partial L/\partial q` with :math:`L = K - U`; one
+reverse-mode gradient of :math:`L` gives both :math:`p = \partial L/\partial \dot q` and
+:math:`\partial L/\partial q`. Over one period :math:`\Delta t` with :math:`\dot p - u`,
+:math:`u = \tau + \partial L/\partial q`, taken constant (:math:`u` by the trapezoid rule), the
+residual ODE is integrated exactly:
+
+.. math::
+
+   a &= e^{-K_O \Delta t} \\
+   r_k &= a\, r_{k-1} + (1 - a)\Big(\frac{p_k - p_{k-1}}{\Delta t} - \tfrac12 (u_k + u_{k-1})\Big)
+
+which is stable for any :math:`K_O \Delta t` (forward Euler of the integral form needs
+:math:`K_O \Delta t < 2`).
+
+All quantities a control step needs come from :func:`dynamics_terms`, one forward-over-reverse
+pass through the Lagrangian that shares the forward kinematics. Measured in the whole jitted step
+(interleaved runs on the 2-core development machine), it is faster than composing the same terms
+from :func:`gen3jax.dynamics.mass_matrix_and_bias` and a forward-mode gradient: 0.89x the time
+with neither M nor C qd needed, 0.87x with M and C qd, 0.65x for the torque output.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from gen3jax import dynamics as dyn
+from gen3jax.model.types import Model
+
+
+class DynamicsTerms(NamedTuple):
+    """Rigid-body terms at (q, qd), shapes (7,) or (7, 7); None where not requested."""
+
+    dL_dq: Any
+    """dL/dq = C(q, qd)^T qd - G(q) [N m], shape (7,)."""
+    p: Any
+    """Generalized momentum M(q) qd = dL/dqd [kg m^2/s], shape (7,)."""
+    bias: Any
+    """C(q, qd) qd + G(q) [N m], shape (7,) (``need_bias``)."""
+    M: Any
+    """Mass matrix M(q) [kg m^2], shape (7, 7) (``need_mass``)."""
+
+
+def _lagrangian(model: Model, q, qd):
+    return dyn.kinetic_energy(model, q, qd) - dyn.potential_energy(model, q)
+
+
+def dynamics_terms(model: Model, q, qd, need_bias: bool = True, need_mass: bool = True) -> DynamicsTerms:
+    r"""dL/dq, p, and optionally C qd + G and M, from one pass through L = K - U.
+
+    The gradient :math:`g(q,\dot q) = (\partial L/\partial q, \partial L/\partial \dot q)` is pushed
+    forward along the tangents :math:`(\dot q, 0)` and :math:`(0, e_j)`:
+
+    .. math::
+
+       \partial_{\dot q}\,p\;[e_j] = M e_j, \qquad
+       \partial_q\, p\;[\dot q] = \dot M \dot q, \qquad
+       C\dot q + G = \dot M \dot q - \partial L/\partial q .
+
+    ``need_bias`` and ``need_mass`` are static (Python bools); without either the pass is a plain
+    reverse-mode gradient.
+    """
+    grad_L = jax.grad(lambda x, v: _lagrangian(model, x, v), argnums=(0, 1))
+    if not (need_bias or need_mass):
+        dL_dq, p = grad_L(q, qd)
+        return DynamicsTerms(dL_dq, p, None, None)
+    n = q.shape[-1]
+    tq, tv = [], []
+    if need_bias:
+        tq.append(qd[None])
+        tv.append(jnp.zeros((1, n), qd.dtype))
+    if need_mass:
+        tq.append(jnp.zeros((n, n), q.dtype))
+        tv.append(jnp.eye(n, dtype=qd.dtype))
+    (dL_dq, p), (_, dp) = jax.vmap(lambda a, b: jax.jvp(grad_L, (q, qd), (a, b)))(
+        jnp.concatenate(tq), jnp.concatenate(tv)
+    )
+    dL_dq, p = dL_dq[0], p[0]
+    bias = dp[0] - dL_dq if need_bias else None
+    M = dp[int(need_bias) :] if need_mass else None  # column j of M is row j (M is symmetric)
+    return DynamicsTerms(dL_dq, p, bias, M)
+
+
+def direct_estimate(terms: DynamicsTerms, tau):
+    """tau_ext = C qd + G - tau [N m], shape (7,) (quasi-static: the arm's M qdd is neglected)."""
+    return terms.bias - tau
+
+
+class ObserverState(NamedTuple):
+    """State of the momentum observer (shapes (7,), dtype of the model)."""
+
+    p: Any
+    """Momentum M(q) qd at the previous sample [kg m^2/s]."""
+    u: Any
+    """tau + C^T qd - G at the previous sample [N m]."""
+    r: Any
+    """Residual: the external-torque estimate [N m]."""
+
+
+def observer_init(terms: DynamicsTerms, tau) -> ObserverState:
+    """Observer state at the first sample, its residual started at the direct estimate.
+
+    ``terms`` must hold ``bias`` (``need_bias=True``).
+    """
+    return ObserverState(p=terms.p, u=tau + terms.dL_dq, r=direct_estimate(terms, tau))
+
+
+def momentum_observer_step(terms: DynamicsTerms, state: ObserverState, tau, gain, dt) -> ObserverState:
+    """One sample of the momentum observer (module docstring); returns the new state, ``.r`` the estimate.
+
+    Args:
+      terms: :func:`dynamics_terms` at the new sample (``dL_dq`` and ``p`` are used).
+      state: the previous :class:`ObserverState`.
+      tau: measured joint torques [N m], shape (7,).
+      gain: K_O [1/s], shape (7,) or ().
+      dt: sample period [s].
+    """
+    u = tau + terms.dL_dq
+    a = jnp.exp(-gain * dt)
+    r = a * state.r + (1.0 - a) * ((terms.p - state.p) / dt - 0.5 * (u + state.u))
+    return ObserverState(p=terms.p, u=u, r=r)

@@ -1,0 +1,215 @@
+"""Disturbance-recovery studies: seeded pushes on the hand-held arm, per-scenario metrics, a summary, plots.
+
+A study draws ``n`` scenarios from :data:`RECOVERY_DIST` (the hand grips the tool and holds it
+still; one push of 5-40 N for 20-200 ms on one of links 3-7 at 0.2-0.5 s; feedback delay 0-3 ms;
+torque noise and drift), runs them in batched MJX rollouts (or one by one on the CPU SimArm,
+``backend="cpu"``) with the chosen controller and scores each with
+:func:`gen3jax.tuning.metrics.metrics`: largest deviation of the tool from the hand, time to come
+back within ``eps`` of it after the push, overshoot, peak joint speed, joint-limit violations and
+success. The same ``(dist, n, seed)`` always gives the same scenarios, hence the same study.
+
+Example::
+
+    result = run_study(gen3(), n=64, seed=0)
+    result.summary["success_rate"]
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gen3jax.control.admittance import ControllerConfig
+from gen3jax.control.gains import AdmittanceGains, default_gains, default_paper_gains
+from gen3jax.model.types import Model
+from gen3jax.sim import mjx_rollout as mr
+from gen3jax.sim import scenarios as sc
+from gen3jax.sim import sharding as sh
+from gen3jax.tuning import metrics as mt
+
+RECOVERY_DIST = sc.ScenarioDist(
+    horizon_s=1.5, q0_spread=0.15, hand_stiffness=(500.0, 2000.0), hand_damping=(10.0, 40.0),
+    hand_amplitude=(0.0, 0.0), hand_start_s=0.0, hand_move_s=0.01, push_force=(5.0, 40.0),
+    push_duration=(0.02, 0.2), push_onset=(0.2, 0.5), push_links=(2, 3, 4, 5, 6), divisors=(1,),
+    delay=(0, 3), noise_std=(0.0, 0.2), offset_std=(0.0, 0.1),
+)
+"""The default recovery distribution (module docstring)."""
+
+
+class StudyResult(NamedTuple):
+    scenarios: sc.Scenarios
+    metrics: dict
+    """Per-scenario metrics: name -> numpy array (n,)."""
+    summary: dict
+
+
+def controller_for(model: Model, mode: str, gains=None, inertia: str = "diagonal"):
+    """``(gains, config_factory)`` of a controller: mode ``"admittance"`` (default or given gains) or
+    ``"paper"`` (the report's P-law with :func:`default_paper_gains`, or given PaperGains)."""
+    if mode not in ("admittance", "paper"):
+        raise ValueError(f"mode: must be 'admittance' or 'paper', got {mode!r}")
+    if gains is None:
+        gains = default_gains(model) if mode == "admittance" else default_paper_gains(model)
+    if isinstance(gains, AdmittanceGains) != (mode == "admittance"):
+        raise ValueError(f"mode {mode!r} does not match gains of kind {type(gains).__name__}")
+
+    def config(divisor: int) -> ControllerConfig:
+        return ControllerConfig(mode=mode, inertia=inertia, dt=divisor * mr.simarm.DT)
+
+    return gains, config
+
+
+def rollout_records(model: Model, dist: sc.ScenarioDist, scn: sc.Scenarios, gains, config_for, *,
+                    backend: str = "mjx", noise: bool = True, plant: mr.Plant | None = None):
+    """Records of every scenario (numpy, leading axes scenario and time), grouped by rate divisor.
+
+    ``backend="mjx"``: one sharded, batched rollout per divisor over every visible device;
+    ``"cpu"``: the SimArm, scenario by scenario (:func:`gen3jax.tuning.simarm.cpu_rollout`).
+    """
+    n_steps = round(dist.horizon_s / mr.simarm.DT)
+    out = [None] * scn.n
+    for divisor, idx in sc.by_divisor(scn).items():
+        cfg = mr.RolloutConfig(n_steps=n_steps, divisor=divisor, controller=config_for(divisor),
+                               max_delay=int(dist.delay[1]), noise=noise)
+        part = sc.take(scn, idx)
+        if backend == "cpu":
+            from gen3jax.control.admittance import make_step
+            from gen3jax.tuning.simarm import cpu_rollout
+
+            step = make_step(model, cfg.controller)
+            recs = [cpu_rollout(model, cfg, gains, part, i, step=step) for i in range(part.n)]
+        elif backend == "mjx":
+            plant = mr.make_plant(model) if plant is None else plant
+            mesh = sh.batch_mesh()
+            padded, n = sh.pad(part, mesh.size)
+            _, rec = mr.simulate(sh.replicate(plant, mesh), cfg, sh.replicate(gains, mesh), sh.shard(padded, mesh))
+            rec = jax.tree.map(lambda x: np.asarray(x)[:n], rec)
+            recs = [jax.tree.map(lambda x, i=i: x[i], rec) for i in range(n)]
+        else:
+            raise ValueError(f"backend: must be 'mjx' or 'cpu', got {backend!r}")
+        for j, i in enumerate(idx):
+            out[i] = recs[j]
+    return jax.tree.map(lambda *xs: np.stack(xs), *out)
+
+
+def score(model: Model, scn: sc.Scenarios, rec, eps: float = mt.EPS_M) -> dict:
+    """Per-scenario :class:`gen3jax.tuning.metrics.Metrics` as numpy arrays (n,)."""
+    dt = mr.simarm.DT
+    rec = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
+    m = jax.vmap(lambda r, s: mt.metrics(model, r, s.hand.W_p_knots[0], s.push, dt, eps))(rec, scn)
+    return {k: np.asarray(v, dtype=float) for k, v in m._asdict().items()}
+
+
+def _pct(x, q):
+    v = float(np.percentile(x, q))
+    return v if math.isfinite(v) else None
+
+
+def summarize(m: dict) -> dict:
+    """The study's summary (JSON-ready; a percentile that falls on an unrecovered scenario is None)."""
+    n = len(m["success"])
+    rec = m["recovery_time_s"]
+    return dict(
+        n=n,
+        success_rate=float(np.mean(m["success"])),
+        recovered=int(np.sum(np.isfinite(rec))),
+        recovery_time_s_p50=_pct(rec, 50),
+        recovery_time_s_p95=_pct(rec, 95),
+        max_deviation_m_p50=_pct(m["max_deviation_m"], 50),
+        max_deviation_m_p95=_pct(m["max_deviation_m"], 95),
+        overshoot_m_p95=_pct(m["overshoot_m"], 95),
+        peak_speed_rad_s_max=float(np.max(m["peak_speed_rad_s"])),
+        limit_violations=int(np.sum(m["limit_violations"] > 0)),
+        limit_violation_periods=int(np.sum(m["limit_violations"])),
+        oscillation_m_s_p95=_pct(m["oscillation_m_s"], 95),
+    )
+
+
+def run_study(model: Model, *, n: int = 64, seed: int = 0, dist: sc.ScenarioDist = RECOVERY_DIST, mode: str = "admittance",
+              gains=None, backend: str = "mjx", eps: float = mt.EPS_M, noise: bool = True) -> StudyResult:
+    """Draw, simulate and score a study (module docstring)."""
+    if not (math.isfinite(eps) and eps > 0):
+        raise ValueError(f"eps: must be a positive distance [m], got {eps!r}")
+    scn = sc.sample(dist, n, seed, model)
+    gains, config_for = controller_for(model, mode, gains)
+    rec = rollout_records(model, dist, scn, gains, config_for, backend=backend, noise=noise)
+    m = score(model, scn, rec, eps)
+    m["push_force_n"] = np.asarray(scn.push.force_n, float)
+    m["push_link"] = np.asarray(scn.push.link)
+    summary = summarize(m)
+    summary.update(seed=seed, mode=mode, backend=backend, eps_m=eps, horizon_s=dist.horizon_s)
+    return StudyResult(scn, m, summary)
+
+
+def table(result: StudyResult, rows: int = 10) -> str:
+    """A text table: the summary and the first ``rows`` scenarios."""
+    m, s = result.metrics, result.summary
+    lines = [f"{s['n']} scenarios, seed {s['seed']}, mode {s['mode']} ({s['backend']}): success {s['success_rate']:.0%}, "
+             f"recovered {s['recovered']}/{s['n']}, limit violations {s['limit_violations']}"]
+
+    def f(v, unit=""):
+        return "  --" if v is None else f"{v:.3g}{unit}"
+
+    lines.append(f"recovery time p50 {f(s['recovery_time_s_p50'], ' s')}, p95 {f(s['recovery_time_s_p95'], ' s')}; "
+                 f"max deviation p50 {f(s['max_deviation_m_p50'], ' m')}, p95 {f(s['max_deviation_m_p95'], ' m')}; "
+                 f"peak joint speed {s['peak_speed_rad_s_max']:.3g} rad/s")
+    lines.append(f"{'#':>3} {'push N':>7} {'link':>4} {'dev mm':>7} {'rec s':>6} {'over mm':>7} {'qd max':>6} {'ok':>3}")
+    for i in range(min(rows, s["n"])):
+        rt = m["recovery_time_s"][i]
+        lines.append(f"{i:>3} {m['push_force_n'][i]:>7.1f} {int(m['push_link'][i]) + 1:>4} "
+                     f"{1e3 * m['max_deviation_m'][i]:>7.1f} {rt if np.isfinite(rt) else float('nan'):>6.3f} "
+                     f"{1e3 * m['overshoot_m'][i]:>7.1f} {m['peak_speed_rad_s'][i]:>6.2f} "
+                     f"{'yes' if m['success'][i] else 'no':>3}")
+    return "\n".join(lines)
+
+
+def plots(result: StudyResult, directory) -> list[pathlib.Path]:
+    """Recovery time against push magnitude, and histograms of recovery time and deviation (PNG files)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = pathlib.Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    m = result.metrics
+    rt = m["recovery_time_s"]
+    ok = np.isfinite(rt)
+    top = (np.max(rt[ok]) if ok.any() else 0.0) * 1.1 + 0.05
+    fig, ax = plt.subplots(figsize=(6, 4))
+    sc_ = ax.scatter(m["push_force_n"][ok], rt[ok], c=m["push_link"][ok] + 1, cmap="viridis", vmin=1, vmax=7, s=18)
+    ax.scatter(m["push_force_n"][~ok], np.full((~ok).sum(), top), marker="x", color="red", label="not recovered")
+    ax.set(xlabel="push magnitude [N]", ylabel="recovery time [s]", title="Recovery time vs push")
+    fig.colorbar(sc_, label="pushed link")
+    if (~ok).any():
+        ax.legend()
+    paths = [d / "recovery_vs_push.png"]
+    fig.tight_layout()
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    axes[0].hist(rt[ok], bins=20)
+    axes[0].set(xlabel="recovery time [s]", ylabel="scenarios", title=f"recovered {ok.sum()}/{len(rt)}")
+    axes[1].hist(1e3 * m["max_deviation_m"], bins=20)
+    axes[1].set(xlabel="max deviation [mm]", title="largest deviation from the hand")
+    paths.append(d / "histograms.png")
+    fig.tight_layout()
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+def dist_from_file(path) -> sc.ScenarioDist:
+    """A :class:`ScenarioDist` from a JSON file whose ``"scenarios"`` object overrides :data:`RECOVERY_DIST`."""
+    import json
+
+    doc = json.loads(pathlib.Path(path).read_text())
+    base = RECOVERY_DIST.to_dict()
+    base.update(doc.get("scenarios", {}))
+    return sc.ScenarioDist.from_dict(base)
+

@@ -1,0 +1,331 @@
+r"""The closed loop in MJX: batched, jit-compiled, differentiable rollouts of the simulated arm.
+
+One physics period (1 ms) is exactly a period of the CPU :class:`gen3jax.robot.sim.SimArm`, with
+MuJoCo's C step replaced by ``mjx.step``:
+
+1. the push torque :math:`\tau_{push} = J_c(q)^\top F(t)` (force at the pushed link's CoM) joins
+   the torque :func:`gen3jax.robot.sim.sim_cycle` computed at the end of the previous period
+   (Kortex-like speed servo + hand), through ``qfrc_applied``; ``mjx.step`` advances the arm;
+2. :func:`~gen3jax.robot.sim.sim_cycle` at the new time: torque sensors (noise, drifting offset),
+   the feedback delay (the ring buffer of :mod:`gen3jax.sim.faults`, ``latency`` = the scenario's
+   delay), the hand force and the servo torque of the next period.
+
+Every ``divisor`` periods the controller runs, before the physics: the delivered sample goes
+through the Kortex boundary as ``SimArm.read()`` does (continuous joints wrapped to (-pi, pi],
+NaN/limit flags), :func:`gen3jax.control.admittance.controller_step` (the function of the
+real-time loop) computes the command, which is clipped as ``SimArm.command_velocity`` does and
+held until the next control period. So a rollout is the runtime loop on the simulated arm,
+scenario for scenario.
+
+The plant (:func:`make_plant`) is ``to_mjcf(model, actuators=None, limits=False)`` with the
+SimArm's rotor inertia, the Euler integrator and MuJoCo's sensors disabled. Why: reverse mode
+through ``mjx.step`` fails in the constraint solver's ``while_loop`` and gives NaN with joint-limit
+constraints, and MJX position/velocity actuators under implicitfast give zero gradients; without
+constraints and actuators the solver is skipped and gradients match finite differences. The
+controller's limit repulsion keeps the joints inside their limits; rollouts report violations
+(:func:`gen3jax.tuning.metrics.limit_violation`). With no joint damping and no actuators, Euler and implicitfast are the
+same update (the SimArm uses implicitfast, with limits).
+
+Time structure: a scan over chunks (``chunk`` physics steps; truncated back-propagation stops the
+gradient at each chunk start, ``remat`` recomputes a chunk in the backward pass) of a scan over
+control periods of a scan over the ``divisor`` physics steps of a period. Record ``k`` holds the
+state at time ``(k + 1) dt``.
+
+Example::
+
+    plant = make_plant(model)
+    cfg = RolloutConfig(n_steps=1500)
+    traj = simulate(plant, cfg, default_gains(model), scenarios)   # leading axis: scenarios
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from gen3jax import kinematics
+from gen3jax.control.admittance import ControllerConfig, ControllerState, controller_step, init_state
+from gen3jax.model.mjcf import to_mjcf
+from gen3jax.model.types import N_JOINTS, Model
+from gen3jax.robot import base
+from gen3jax.robot import sim as simarm
+
+# The packed layout of sim_cycle's input and output, from its module (one source of truth).
+from gen3jax.robot.sim import _O_F, _O_GRIP, _O_P_H, _O_P_T, _O_Q, _O_QD, _O_T, _O_TAU, _O_TAU_MEAS, X_SIZE
+from gen3jax.sim import faults as flt
+from gen3jax.sim import sensors as sns
+from gen3jax.sim import servo as srv
+from gen3jax.sim.scenarios import Push, Scenarios
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["model", "mjx_model", "data0", "servo", "armature"],
+    meta_fields=["dt"],
+)
+@dataclasses.dataclass(frozen=True)
+class Plant:
+    """The arm as MJX simulates it (a pytree: pass it to jitted functions as an argument)."""
+
+    model: Model
+    mjx_model: Any
+    """``mjx.Model`` of ``to_mjcf(model, actuators=None, limits=False)``."""
+    data0: Any
+    """``mjx.Data`` template; each period sets its qpos, qvel and qfrc_applied."""
+    servo: srv.ServoParams
+    """The joint servo (``model`` None: the cycle passes the gravity torque)."""
+    armature: Any
+    """Rotor inertia [kg m^2], shape (7,)."""
+    dt: float = simarm.DT
+    """Physics period [s]."""
+
+
+def make_plant(model: Model, *, armature=simarm.ARMATURE, servo: srv.ServoParams | None = None,
+               integrator: str = "Euler") -> Plant:
+    """The differentiable MJX plant of ``model`` (module docstring), in the model's dtype."""
+    mj = mujoco.MjModel.from_xml_string(
+        to_mjcf(model, actuators=None, limits=False, armature=armature, timestep=simarm.DT, integrator=integrator)
+    )
+    mj.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)  # not read; ~30 % of a step
+    dtype = model.dtype
+
+    def cast(x):  # a float32 model gets a float32 MJX model
+        return x.astype(dtype) if isinstance(x, jax.Array) and x.dtype == jnp.float64 else x
+
+    m = jax.tree.map(cast, mjx.put_model(mj))
+    servo = srv.servo_params(model) if servo is None else servo
+    return Plant(
+        model=model,
+        mjx_model=m,
+        data0=jax.tree.map(cast, mjx.make_data(m)),
+        servo=jax.tree.map(lambda a: jnp.asarray(a, dtype), servo._replace(model=None)),
+        armature=jnp.asarray(mj.dof_armature, dtype),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """The static shape of a rollout (hashable: one compilation per distinct config)."""
+
+    n_steps: int
+    """Physics periods (1 ms each)."""
+    divisor: int = 1
+    """Physics periods per control period."""
+    controller: ControllerConfig | None = None
+    """The controller; None: ``ControllerConfig(dt=divisor * 1 ms)``. Its dt must be divisor * dt."""
+    max_delay: int = 0
+    """Largest feedback delay of the scenarios [periods] (the ring-buffer length - 1)."""
+    chunk: int | None = None
+    """Physics periods per chunk (truncation, remat); None: the whole horizon. A multiple of divisor."""
+    truncate: bool = False
+    """Stop the gradient through the state at every chunk start (truncated BPTT)."""
+    remat: bool = False
+    """Recompute each chunk in the backward pass (memory of one chunk instead of the horizon)."""
+    noise: bool = True
+    """Draw torque-sensor noise (False: zero noise whatever the scenarios say; cheaper)."""
+    record: bool = True
+    """Return the per-period :class:`Record`; False: the final state only."""
+
+    def __post_init__(self):
+        if self.controller is None:
+            object.__setattr__(self, "controller", ControllerConfig(dt=self.divisor * simarm.DT))
+        for name in ("n_steps", "divisor"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"RolloutConfig: {name} must be a positive integer, got {v!r}")
+        if not isinstance(self.max_delay, int) or self.max_delay < 0:
+            raise ValueError(f"RolloutConfig: max_delay must be an integer >= 0, got {self.max_delay!r}")
+        chunk = self.n_steps if self.chunk is None else self.chunk
+        if not isinstance(chunk, int) or chunk < 1 or chunk % self.divisor or self.n_steps % chunk:
+            raise ValueError(f"RolloutConfig: chunk ({chunk!r}) must be a multiple of divisor ({self.divisor}) "
+                             f"that divides n_steps ({self.n_steps})")
+        if abs(self.controller.dt - self.divisor * simarm.DT) > 1e-12:
+            raise ValueError(f"RolloutConfig: controller dt {self.controller.dt:g} s must be divisor x "
+                             f"{simarm.DT:g} s = {self.divisor * simarm.DT:g} s")
+
+    @property
+    def fault_shape(self) -> flt.FaultShape:
+        return flt.FaultShape(depth=self.max_delay + 1, active=self.max_delay > 0)
+
+
+class Carry(NamedTuple):
+    """The loop state between physics periods."""
+
+    qpos: Any
+    """Joint positions [rad], shape (7,) (MuJoCo's, unwrapped)."""
+    qvel: Any
+    """Joint speeds [rad/s], shape (7,)."""
+    sim: simarm.SimState
+    """Servo, sensor and feedback-path state."""
+    out: Any
+    """sim_cycle's packed output of the last period, shape (47,): torque to apply, delivered sample, ..."""
+    ctrl: ControllerState
+    cmd: Any
+    """Held command [rad/s or N m], shape (7,)."""
+
+
+class Record(NamedTuple):
+    """What a rollout records per physics period (leading axes: batch, time)."""
+
+    q: Any
+    """Joint positions [rad], (..., 7)."""
+    qd: Any
+    """Joint speeds [rad/s], (..., 7)."""
+    W_p_T: Any
+    """Tool-flange position, world [m], (..., 3)."""
+    W_p_H: Any
+    """Hand point, world [m], (..., 3)."""
+    W_F: Any
+    """Hand force on the tool, world [N], (..., 3)."""
+    grip: Any
+    """Hand attached (1) or not (0), (...)."""
+    cmd: Any
+    """Command held over the period [rad/s or N m], (..., 7)."""
+
+
+def push_torque(model: Model, push: Push, t, q):
+    """J_c(q)^T F of the push at time t [s] on one scenario's arm [N m], shape (7,) (zero outside it)."""
+    on = (t >= push.onset_s) & (t < push.onset_s + push.duration_s)
+    W_F = jnp.where(on, push.force_n, 0.0) * push.W_u
+    onehot = (jnp.arange(N_JOINTS) == push.link)[:, None]
+
+    def W_p_C(x):
+        return jnp.sum(jnp.where(onehot, kinematics.com_positions(model, x), 0.0), axis=0)
+
+    _, pullback = jax.vjp(W_p_C, q)
+    return pullback(W_F.astype(q.dtype))[0]
+
+
+def sim_params(plant: Plant, scn: Scenarios) -> simarm.SimParams:
+    """The SimArm parameters of one scenario (no batch axis)."""
+    dtype = plant.model.dtype
+    sensor = sns.SensorParams(noise_std=scn.noise_std, offset_std=scn.offset_std,
+                              offset_tau=jnp.asarray(sns.OFFSET_TAU, dtype), offset0=jnp.zeros((), dtype))
+    faults = flt.fault_arrays(flt.FaultConfig(), dtype)._replace(latency=jnp.asarray(scn.delay, jnp.int32))
+    return simarm.SimParams(servo=plant.servo, sensor=sensor, hand=scn.hand, faults=faults, armature=plant.armature)
+
+
+def _noise(cfg: RolloutConfig, scn: Scenarios, k, dtype):
+    if not cfg.noise:
+        return jnp.zeros(2 * N_JOINTS, dtype)
+    return sns.sensor_noise(jax.random.fold_in(jax.random.key(scn.seed), k), dtype=dtype).reshape(-1)
+
+
+def _cycle(plant: Plant, cfg: RolloutConfig, sp, state, t, first, q, qd, qacc, passive, cmd, noise):
+    torque_mode = 1.0 if cfg.controller.output == "torque" else 0.0
+    dtype = plant.model.dtype
+    head = jnp.asarray([t, first, torque_mode], dtype)
+    x = jnp.concatenate([head, q, qd, qacc, passive, cmd, noise, jnp.zeros(X_SIZE - 38 - noise.size, dtype)])
+    return simarm.sim_cycle(plant.model, cfg.fault_shape, plant.dt, sp, state, x)
+
+
+def delivered(model: Model, out) -> base.Feedback:
+    """The sample ``SimArm.read()`` returns, from sim_cycle's packed output: wrapped, flagged."""
+    q = out[_O_Q]
+    q = jnp.pi - jnp.mod(jnp.pi - q, 2.0 * jnp.pi)  # the Kortex round trip: continuous joints to (-pi, pi]
+    qd, tau = out[_O_QD], out[_O_TAU_MEAS]
+    flags = out[simarm._O_FAULT].astype(jnp.int32)
+    finite = jnp.all(jnp.isfinite(q) & jnp.isfinite(qd) & jnp.isfinite(tau)) & jnp.isfinite(out[_O_T])
+    outside = jnp.any((q < model.q_lower) | (q > model.q_upper))
+    flags = flags | jnp.where(finite, 0, base.FAULT_NAN) | jnp.where(outside & finite, base.FAULT_LIMIT, 0)
+    return base.Feedback(t=out[_O_T], q=q, qd=qd, tau=tau, fault=flags)
+
+
+def safe_command(cfg: RolloutConfig, model: Model, cmd, q):
+    """The command as SimArm accepts it: speeds clipped to qd_max and stopped outward at a limit, or
+    torques clipped to tau_max; NaN becomes 0 (SimArm raises and stops)."""
+    cmd = jnp.where(jnp.isfinite(cmd), cmd, 0.0)
+    if cfg.controller.output == "torque":
+        return jnp.clip(cmd, -model.tau_max, model.tau_max)
+    v = jnp.clip(cmd, -model.qd_max, model.qd_max)
+    return jnp.where(((q <= model.q_lower) & (v < 0)) | ((q >= model.q_upper) & (v > 0)), 0.0, v)
+
+
+def init_carry(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios) -> Carry:
+    """The state at t = 0 of one scenario: at rest at ``scn.q0``, held by the servo (as a new SimArm)."""
+    dtype = plant.model.dtype
+    sp = sim_params(plant, scn)
+    zero = jnp.zeros(N_JOINTS, dtype)
+    q0 = jnp.asarray(scn.q0, dtype)
+    fault_state = None
+    if cfg.fault_shape.active:
+        placeholder = base.Feedback(t=jnp.zeros((), dtype), q=zero, qd=zero, tau=zero, fault=jnp.asarray(0, jnp.int32))
+        fault_state = flt.fault_init(cfg.fault_shape, sp.faults, placeholder, None)
+    state = simarm.SimState(servo=srv.servo_init(sp.servo, zero), sensor=sns.sensor_init(sp.sensor, None, dtype),
+                            faults=fault_state, tau_act=zero)
+    state, out = _cycle(plant, cfg, sp, state, 0.0, 1.0, q0, zero, zero, zero, zero, _noise(cfg, scn, 0, dtype))
+    ctrl = init_state(cfg.controller, gains, plant.model, delivered(plant.model, out))
+    return Carry(qpos=q0, qvel=zero, sim=state, out=out, ctrl=ctrl, cmd=zero)
+
+
+def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry, k):
+    """One physics period from time k dt (k: int, the period index): ``(carry, record)``."""
+    t = k * plant.dt
+    tau = carry.out[_O_TAU] + push_torque(plant.model, scn.push, t, carry.qpos)
+    d = mjx.step(plant.mjx_model, plant.data0.replace(qpos=carry.qpos, qvel=carry.qvel, qfrc_applied=tau))
+    dtype = plant.model.dtype
+    sim, out = _cycle(plant, cfg, sim_params(plant, scn), carry.sim, t + plant.dt, 0.0, d.qpos, d.qvel, d.qacc,
+                      d.qfrc_passive, carry.cmd, _noise(cfg, scn, k + 1, dtype))
+    carry = carry._replace(qpos=d.qpos, qvel=d.qvel, sim=sim, out=out)
+    rec = Record(q=d.qpos, qd=d.qvel, W_p_T=out[_O_P_T], W_p_H=out[_O_P_H], W_F=out[_O_F], grip=out[_O_GRIP],
+                 cmd=carry.cmd) if cfg.record else None
+    return carry, rec
+
+
+def control_period(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carry: Carry, ks):
+    """The controller on the delivered sample, then ``divisor`` physics periods (``ks``: their indices)."""
+    ctrl, cmd = controller_step(plant.model, cfg.controller, gains, carry.ctrl, delivered(plant.model, carry.out))
+    carry = carry._replace(ctrl=ctrl, cmd=safe_command(cfg, plant.model, cmd, carry.qpos))
+    return jax.lax.scan(lambda c, k: physics_step(plant, cfg, scn, c, k), carry, ks)
+
+
+def rollout(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios):
+    """One scenario (no batch axis): ``(final Carry, Record with leading axis n_steps or None)``."""
+    chunk = cfg.n_steps if cfg.chunk is None else cfg.chunk
+    ks = jnp.arange(cfg.n_steps, dtype=jnp.int32).reshape(cfg.n_steps // chunk, chunk // cfg.divisor, cfg.divisor)
+
+    def run_chunk(carry, ks_chunk):
+        if cfg.truncate:
+            carry = jax.lax.stop_gradient(carry)
+        return jax.lax.scan(lambda c, k: control_period(plant, cfg, gains, scn, c, k), carry, ks_chunk)
+
+    if cfg.remat:
+        run_chunk = jax.checkpoint(run_chunk)
+    carry, rec = jax.lax.scan(run_chunk, init_carry(plant, cfg, gains, scn), ks)
+    if rec is not None:
+        rec = jax.tree.map(lambda r: r.reshape((cfg.n_steps,) + r.shape[3:]), rec)
+    return carry, rec
+
+
+def rollout_batch(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, gains_batched: bool = False):
+    """:func:`rollout` vmapped over the scenarios' leading axis (and the gains' if ``gains_batched``)."""
+    return jax.vmap(rollout, in_axes=(None, None, 0 if gains_batched else None, 0))(plant, cfg, gains, scn)
+
+
+_rollout_batch_jit = jax.jit(rollout_batch, static_argnums=(1, 4))
+
+
+def check_batch(cfg: RolloutConfig, scn: Scenarios) -> None:
+    """ValueError unless the (concrete) scenarios fit ``cfg``: one divisor equal to cfg's, delays within it."""
+    div, delay = np.asarray(scn.divisor), np.asarray(scn.delay)
+    if div.size == 0:
+        raise ValueError("scenarios: empty batch (n = 0)")
+    if np.any(div != cfg.divisor):
+        raise ValueError(f"scenarios: rate divisors {sorted(set(div.tolist()))} do not all equal the rollout's "
+                         f"{cfg.divisor}; split them with scenarios.by_divisor")
+    if delay.max() > cfg.max_delay:
+        raise ValueError(f"scenarios: delay {int(delay.max())} exceeds the rollout's max_delay {cfg.max_delay}")
+
+
+def simulate(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, gains_batched: bool = False):
+    """Jitted :func:`rollout_batch` after :func:`check_batch`: ``(final Carry, Record)`` with a batch axis."""
+    check_batch(cfg, scn)
+    return _rollout_batch_jit(plant, cfg, gains, scn, gains_batched)
+

@@ -1,0 +1,307 @@
+"""Seeded scenario distributions for recovery studies and tuning: a batch of scenarios as one pytree.
+
+A scenario is what the world does to the arm during one rollout: where the arm starts, what the
+hand does (a spring-damper gripping the tool and moving it along a minimum-jerk path), a push on
+one link (magnitude, direction, onset, duration), the controller's rate divisor and feedback delay,
+and the torque-sensor noise. :func:`sample` draws ``n`` of them from a :class:`ScenarioDist`
+with numpy's seeded generator, so a study is reproducible from ``(dist, n, seed)``; the result is
+a :class:`Scenarios` of arrays with a leading batch axis, ready for ``vmap`` (and for sharding
+along that axis, :mod:`gen3jax.sim.sharding`).
+
+The hand path of every scenario is: grip the tool at its start position p0, hold still until
+``hand_start_s``, move by ``d = amplitude * direction`` over ``hand_move_s`` (minimum jerk), hold
+still to the end. Amplitude 0 is a hand that just holds the tool (the recovery study); a
+scenario without grip (``p_free``) is an arm nobody touches.
+
+Example::
+
+    dist = ScenarioDist()
+    scn = sample(dist, n=64, seed=0, model=gen3())
+    scn.push.force_n.shape   # (64,)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gen3jax import kinematics
+from gen3jax.model import pose
+from gen3jax.model.types import N_JOINTS, Model
+from gen3jax.sim import hand as hd
+
+
+QUIET_S = 0.3
+"""The final window of every scenario free of hand motion and pushes [s] (where settling is judged)."""
+
+
+class Push(NamedTuple):
+    """A push on one link: a constant force at the link's CoM over [onset, onset + duration)."""
+
+    force_n: Any
+    """Magnitude [N], shape (B,) (0: no push)."""
+    W_u: Any
+    """Direction, world frame, unit, shape (B, 3)."""
+    onset_s: Any
+    """Start time [s], shape (B,)."""
+    duration_s: Any
+    """Duration [s], shape (B,)."""
+    link: Any
+    """0-based index of the pushed link (0 = shoulder link, 6 = bracelet), int32, shape (B,)."""
+
+
+class Scenarios(NamedTuple):
+    """A batch of B scenarios (every leaf has the leading axis B)."""
+
+    q0: Any
+    """Initial joint positions [rad], shape (B, 7) (the arm starts at rest)."""
+    hand: hd.HandParams
+    """The simulated hand, every field with a leading axis B."""
+    push: Push
+    """The push disturbance."""
+    divisor: Any
+    """Physics periods per control period, int32, shape (B,) (1: 1 kHz, 25: 40 Hz)."""
+    delay: Any
+    """Feedback delay [physics periods], int32, shape (B,)."""
+    noise_std: Any
+    """Torque-sensor white noise [N m], shape (B,)."""
+    offset_std: Any
+    """Torque-sensor drifting offset, stationary standard deviation [N m], shape (B,)."""
+    seed: Any
+    """Per-scenario seed of the sensor noise, uint32, shape (B,)."""
+
+    @property
+    def n(self) -> int:
+        """Batch size B."""
+        return int(np.shape(self.push.force_n)[0])
+
+
+def _pair(name, value, *, lo=0.0, hi=np.inf, integer=False):
+    v = tuple(value)
+    if len(v) != 2 or not all(np.isfinite(x) for x in v) or not lo <= v[0] <= v[1] <= hi:
+        raise ValueError(f"ScenarioDist: {name} must be a (low, high) pair with {lo:g} <= low <= high <= {hi:g}, "
+                         f"got {value!r}")
+    if integer and not all(float(x).is_integer() for x in v):
+        raise ValueError(f"ScenarioDist: {name} must be whole numbers of physics periods, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioDist:
+    """A distribution of scenarios; every range is (low, high), drawn uniformly (stiffness log-uniformly)."""
+
+    horizon_s: float = 1.5
+    """Rollout length the scenarios are made for [s] (pushes end before it)."""
+    q0: str = "home"
+    """Named start pose (:func:`gen3jax.model.pose`)."""
+    q0_spread: float = 0.15
+    """Half-width of the uniform perturbation of every joint of the start pose [rad]."""
+    hand_stiffness: tuple = (400.0, 2000.0)
+    """Hand spring [N/m], within :data:`gen3jax.sim.hand.STIFFNESS_RANGE`."""
+    hand_damping: tuple = (10.0, 40.0)
+    """Hand damper [N s/m]."""
+    hand_amplitude: tuple = (0.0, 0.08)
+    """Distance the hand moves the tool [m] (0: it holds the tool still)."""
+    hand_start_s: float = 0.1
+    hand_move_s: float = 0.5
+    p_free: float = 0.0
+    """Probability that nobody grips the tool."""
+    push_force: tuple = (5.0, 30.0)
+    """Push magnitude [N]."""
+    push_duration: tuple = (0.02, 0.15)
+    """Push duration [s]."""
+    push_onset: tuple = (0.7, 0.9)
+    """Push start [s]."""
+    push_links: tuple = (2, 3, 4, 5, 6)
+    """Links that may be pushed (0-based)."""
+    divisors: tuple = (1,)
+    """Rate divisors to choose from (each its own compiled rollout)."""
+    delay: tuple = (0, 3)
+    """Feedback delay [physics periods]."""
+    noise_std: tuple = (0.0, 0.2)
+    """Torque-sensor white noise [N m]."""
+    offset_std: tuple = (0.0, 0.1)
+    """Torque-sensor offset drift [N m]."""
+
+    def __post_init__(self):
+        if not (np.isfinite(self.horizon_s) and self.horizon_s > 0):
+            raise ValueError(f"ScenarioDist: horizon_s must be positive, got {self.horizon_s!r}")
+        if not (np.isfinite(self.q0_spread) and 0 <= self.q0_spread <= 1.0):
+            raise ValueError(f"ScenarioDist: q0_spread must be in [0, 1] rad, got {self.q0_spread!r}")
+        pose(self.q0)  # ValueError for an unknown pose name
+        _pair("hand_stiffness", self.hand_stiffness, lo=hd.STIFFNESS_RANGE[0], hi=hd.STIFFNESS_RANGE[1])
+        _pair("hand_damping", self.hand_damping, lo=hd.DAMPING_RANGE[0], hi=hd.DAMPING_RANGE[1])
+        _pair("hand_amplitude", self.hand_amplitude, hi=0.5)
+        for name in ("hand_start_s", "hand_move_s"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= (0 if name == "hand_start_s" else 1e-3)):
+                raise ValueError(f"ScenarioDist: {name} must be a non-negative time [s], got {v!r}")
+        if not 0.0 <= self.p_free <= 1.0:
+            raise ValueError(f"ScenarioDist: p_free must be a probability, got {self.p_free!r}")
+        _pair("push_force", self.push_force)
+        _pair("push_duration", self.push_duration)
+        _pair("push_onset", self.push_onset)
+        for what, end in (("a push", self.push_onset[1] + self.push_duration[1]),
+                          ("the hand motion", self.hand_start_s + self.hand_move_s)):
+            if end + QUIET_S > self.horizon_s + 1e-12:
+                raise ValueError(f"ScenarioDist: {what} must end {QUIET_S:g} s before the horizon "
+                                 f"({end:g} s + {QUIET_S:g} s > {self.horizon_s:g} s)")
+        if not self.push_links or any(int(k) != k or not 0 <= k < N_JOINTS for k in self.push_links):
+            raise ValueError(f"ScenarioDist: push_links must be link indices 0-6, got {self.push_links!r}")
+        if not self.divisors or any(int(k) != k or k < 1 for k in self.divisors):
+            raise ValueError(f"ScenarioDist: divisors must be positive integers, got {self.divisors!r}")
+        _pair("delay", self.delay, integer=True)
+        _pair("noise_std", self.noise_std)
+        _pair("offset_std", self.offset_std)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ScenarioDist:
+        """From a JSON object (lists for the pairs); unknown keys raise ValueError."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        if unknown := sorted(set(d) - names):
+            raise ValueError(f"ScenarioDist: unknown field(s) {unknown}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+def _unit(rng, n):
+    v = rng.normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def hand_knots(p0, d, grip: bool, t_start: float, t_move: float):
+    """Knot table (times (K,), positions (K, 3), grips (K,)) of the path: hold, move by d, hold."""
+    times = [0.0, t_start, t_start + t_move] + [t_start + t_move] * (hd.N_KNOTS - 3)
+    pos = [p0, p0, p0 + d] + [p0 + d] * (hd.N_KNOTS - 3)
+    return np.array(times), np.array(pos), np.full(hd.N_KNOTS, 1.0 if grip else 0.0)
+
+
+def sample(dist: ScenarioDist, n: int, seed: int, model: Model) -> Scenarios:
+    """``n`` scenarios from ``dist``, reproducible from ``seed`` (numpy PCG64), in the model's dtype.
+
+    Raises:
+      ValueError: ``n < 1``.
+    """
+    if int(n) != n or n < 1:
+        raise ValueError(f"scenarios: the batch must hold at least one scenario, got n = {n!r}")
+    n = int(n)
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(model.q_lower, float), np.asarray(model.q_upper, float)
+    q0 = pose(dist.q0) + rng.uniform(-dist.q0_spread, dist.q0_spread, size=(n, N_JOINTS))
+    q0 = np.clip(q0, lo + 0.3, hi - 0.3)  # start clear of the repulsion zones
+    W_p_T0 = np.asarray(jax.vmap(lambda q: kinematics.tool_pose(model, q)[1])(jnp.asarray(q0, model.dtype)))
+    log_k = rng.uniform(*np.log(dist.hand_stiffness), size=n)
+    hand_d = rng.uniform(*dist.hand_damping, size=n)
+    amp = rng.uniform(*dist.hand_amplitude, size=n)
+    hand_u = _unit(rng, n)
+    grip = rng.uniform(size=n) >= dist.p_free
+    knots = [hand_knots(W_p_T0[i], amp[i] * hand_u[i], grip[i], dist.hand_start_s, dist.hand_move_s) for i in range(n)]
+    push = Push(
+        force_n=rng.uniform(*dist.push_force, size=n),
+        W_u=_unit(rng, n),
+        onset_s=rng.uniform(*dist.push_onset, size=n),
+        duration_s=rng.uniform(*dist.push_duration, size=n),
+        link=rng.choice(np.asarray(dist.push_links), size=n).astype(np.int32),
+    )
+    circle_u = np.tile([1.0, 0.0, 0.0], (n, 1))
+    hand = hd.HandParams(
+        stiffness=np.exp(log_k),
+        damping=hand_d,
+        t_knots=np.stack([k[0] for k in knots]),
+        W_p_knots=np.stack([k[1] for k in knots]),
+        grip_knots=np.stack([k[2] for k in knots]),
+        circle_radius=np.zeros(n),
+        circle_period=np.full(n, 4.0),
+        circle_t0=np.zeros(n),
+        W_u_circle=circle_u,
+        W_v_circle=np.tile([0.0, 1.0, 0.0], (n, 1)),
+    )
+    scn = Scenarios(
+        q0=q0,
+        hand=hand,
+        push=push,
+        divisor=rng.choice(np.asarray(dist.divisors), size=n).astype(np.int32),
+        delay=rng.integers(int(dist.delay[0]), int(dist.delay[1]) + 1, size=n).astype(np.int32),
+        noise_std=rng.uniform(*dist.noise_std, size=n),
+        offset_std=rng.uniform(*dist.offset_std, size=n),
+        seed=rng.integers(0, 2**32, size=n, dtype=np.uint32),
+    )
+    return as_arrays(validate(scn), model.dtype)
+
+
+def as_arrays(scn: Scenarios, dtype) -> Scenarios:
+    """The scenarios as jax arrays: floating leaves in ``dtype``, integer leaves kept."""
+    def cast(x):
+        x = np.asarray(x)
+        return jnp.asarray(x, dtype) if np.issubdtype(x.dtype, np.floating) else jnp.asarray(x)
+
+    return jax.tree.map(cast, scn)
+
+
+_NONNEG = ("push.force_n", "push.onset_s", "push.duration_s", "noise_std", "offset_std", "hand.damping", "delay")
+
+
+def _leaves(scn: Scenarios) -> dict:
+    out = {}
+    for name, value in scn._asdict().items():
+        if isinstance(value, tuple):
+            out.update({f"{name}.{k}": v for k, v in value._asdict().items()})
+        else:
+            out[name] = value
+    return out
+
+
+def validate(scn: Scenarios) -> Scenarios:
+    """Return ``scn`` if it is a valid, non-empty batch; ValueError naming the field and scenario otherwise.
+
+    Checks: at least one scenario, one batch size for every leaf, no NaN/inf, non-negative
+    magnitudes, times, delays and noise, positive divisors, pushed links 0-6, unit push
+    directions, hand stiffness within :data:`gen3jax.sim.hand.STIFFNESS_RANGE`.
+    """
+    leaves = {k: np.asarray(v) for k, v in _leaves(scn).items()}
+    sizes = {k: (v.shape[0] if v.ndim else None) for k, v in leaves.items()}
+    n = sizes["push.force_n"]
+    if not n:
+        raise ValueError("scenarios: empty batch (n = 0); sample at least one scenario")
+    for name, size in sizes.items():
+        if size != n:
+            raise ValueError(f"scenarios: {name} has batch size {size}, expected {n}")
+    for name, v in leaves.items():
+        if np.issubdtype(v.dtype, np.floating) and not np.all(np.isfinite(v)):
+            i = int(np.argwhere(~np.isfinite(v.reshape(n, -1)))[0, 0])
+            raise ValueError(f"scenarios: {name} of scenario {i} is NaN or inf")
+    for name in _NONNEG:
+        if (bad := np.flatnonzero(np.reshape(leaves[name] < 0, (n, -1)).any(axis=1))).size:
+            raise ValueError(f"scenarios: {name} of scenario {int(bad[0])} is negative ({leaves[name][bad[0]]})")
+    checks = (
+        ("divisor", leaves["divisor"] < 1, "must be >= 1"),
+        ("push.link", (leaves["push.link"] < 0) | (leaves["push.link"] >= N_JOINTS), "must be a link index 0-6"),
+        ("push.W_u", np.abs(np.linalg.norm(leaves["push.W_u"], axis=1) - 1.0) > 1e-6, "must be a unit vector"),
+        ("hand.stiffness", (leaves["hand.stiffness"] < hd.STIFFNESS_RANGE[0])
+         | (leaves["hand.stiffness"] > hd.STIFFNESS_RANGE[1]), f"must be within {hd.STIFFNESS_RANGE} N/m"),
+    )
+    for name, bad, what in checks:
+        if (idx := np.flatnonzero(bad)).size:
+            raise ValueError(f"scenarios: {name} of scenario {int(idx[0])} {what}, got {leaves[name][idx[0]]}")
+    return scn
+
+
+def take(scn: Scenarios, idx) -> Scenarios:
+    """The scenarios at ``idx`` (an int array or slice) along the batch axis."""
+    return jax.tree.map(lambda x: x[idx], scn)
+
+
+def concat(parts) -> Scenarios:
+    """Batches joined along the batch axis."""
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *parts)
+
+
+def by_divisor(scn: Scenarios) -> dict[int, np.ndarray]:
+    """Indices of the scenarios of each rate divisor: ``{divisor: indices}`` (a rollout compiles per divisor)."""
+    div = np.asarray(scn.divisor)
+    return {int(k): np.flatnonzero(div == k) for k in np.unique(div)}

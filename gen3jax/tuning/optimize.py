@@ -1,0 +1,218 @@
+"""Gradient tuning with optax (Adam, global-norm clipping, truncated BPTT) and a derivative-free baseline.
+
+Both optimisers work on theta (:mod:`gen3jax.tuning.params`) against the same batch loss
+(:func:`gen3jax.tuning.loss.batch_loss`) and count their simulation budget in env-steps (one
+env-step: one scenario advanced one physics period): a gradient iteration costs
+``batch x n_steps`` env-steps (its backward pass is extra compute, reported as wall time, not as
+env-steps), and so does one candidate evaluation of the random search.
+
+The random search is a (1+1) evolution strategy in log space with the 1/5th success rule: a
+candidate ``theta + sigma * N(0, I)`` replaces theta when its loss is lower, and sigma grows by
+``1.5`` on success and shrinks by ``1.5 ** -0.25`` on failure (stationary at a success rate of 1/5).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from gen3jax.sim import mjx_rollout as mr
+from gen3jax.sim.scenarios import Scenarios, take
+from gen3jax.tuning import loss as ls
+from gen3jax.tuning import metrics as mt
+from gen3jax.tuning import params as tp
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """What is tuned against what (static: hashable, part of the jit cache key)."""
+
+    cfg: mr.RolloutConfig
+    spec: tp.TuneSpec = tp.TuneSpec()
+    weights: ls.Weights = ls.Weights()
+    scales: mt.Scales = mt.Scales()
+
+    def __post_init__(self):
+        if not self.cfg.record:
+            raise ValueError("Problem: the rollout config must record (record=True) for the loss")
+        self.spec.check(self.cfg.controller)
+
+
+def _loss(problem: Problem, plant: mr.Plant, base, theta, scn: Scenarios):
+    return ls.batch_loss(plant, problem.cfg, problem.spec.gains(base, theta), scn, problem.weights, problem.scales)
+
+
+_value_and_grad = jax.jit(jax.value_and_grad(_loss, argnums=3, has_aux=True), static_argnums=0)
+_value = jax.jit(_loss, static_argnums=0)
+
+
+def value_and_grad(problem: Problem, plant: mr.Plant, base, theta, scn: Scenarios):
+    """``((loss, LossAux), grad)`` at theta, jitted (one compilation per problem and batch shape)."""
+    mr.check_batch(problem.cfg, scn)
+    return _value_and_grad(problem, plant, base, theta, scn)
+
+
+def value(problem: Problem, plant: mr.Plant, base, theta, scn: Scenarios):
+    """``(loss, LossAux)`` at theta, forward only."""
+    mr.check_batch(problem.cfg, scn)
+    return _value(problem, plant, base, theta, scn)
+
+
+class History(NamedTuple):
+    """What an optimiser run returns."""
+
+    theta: dict
+    """Best theta seen (lowest training loss)."""
+    loss: list
+    """Training loss per iteration (at the theta of that iteration, before its update)."""
+    best_loss: float
+    env_steps: int
+    wall_s: float
+
+
+def _progress(total: int, desc: str):
+    try:
+        from tqdm.auto import tqdm
+
+        return tqdm(total=total, desc=desc, leave=False)
+    except ImportError:  # pragma: no cover - tqdm is optional
+        class _Print:
+            def __init__(self):
+                self.n = 0
+
+            def update(self, k=1):
+                self.n += k
+
+            def set_postfix_str(self, s):
+                print(f"{desc} {self.n}/{total} {s}", flush=True)
+
+            def close(self):
+                pass
+
+        return _Print()
+
+
+def _batches(scn: Scenarios, batch: int, seed: int):
+    """An endless stream of batches of size ``batch`` drawn from the pool without replacement per epoch."""
+    rng = np.random.default_rng(seed)
+    n = scn.n
+    while True:
+        order = rng.permutation(n)
+        for i in range(0, n - batch + 1, batch):
+            yield take(scn, np.sort(order[i:i + batch]))
+
+
+def save_checkpoint(path, theta, opt_state, it: int, best_theta, best_loss: float, losses: list, env_steps: int):
+    """Write the optimiser state to ``path`` (JSON: theta, Adam moments as flat lists, history)."""
+    leaves = [np.asarray(x).tolist() for x in jax.tree.leaves(opt_state)]
+    doc = dict(iteration=it, theta=tp.theta_to_json(theta), best_theta=tp.theta_to_json(best_theta),
+               best_loss=best_loss, losses=losses, env_steps=env_steps, opt_state=leaves)
+    tmp = pathlib.Path(str(path) + ".tmp")
+    tmp.write_text(json.dumps(doc))
+    tmp.replace(path)
+
+
+def load_checkpoint(path, spec: tp.TuneSpec, opt_state_like, dtype):
+    """``(theta, opt_state, iteration, best_theta, best_loss, losses, env_steps)`` from :func:`save_checkpoint`."""
+    doc = json.loads(pathlib.Path(path).read_text())
+    treedef = jax.tree.structure(opt_state_like)
+    like = jax.tree.leaves(opt_state_like)
+    if len(like) != len(doc["opt_state"]):
+        raise ValueError(f"checkpoint {path}: optimiser state does not match this configuration")
+    leaves = [jnp.asarray(np.asarray(v), jnp.asarray(x).dtype).reshape(jnp.shape(x)) for v, x in zip(doc["opt_state"], like)]
+    return (tp.theta_from_json(spec, doc["theta"], dtype), jax.tree.unflatten(treedef, leaves), int(doc["iteration"]),
+            tp.theta_from_json(spec, doc["best_theta"], dtype), float(doc["best_loss"]), list(doc["losses"]),
+            int(doc["env_steps"]))
+
+
+def adam(problem: Problem, plant: mr.Plant, base, scn: Scenarios, *, iterations: int, lr: float = 0.05,
+         clip: float = 1.0, batch: int | None = None, seed: int = 0, checkpoint=None, checkpoint_every: int = 5,
+         resume: bool = False, progress: bool = True, on_iteration=None) -> History:
+    """Adam on theta from 0 (the defaults), ``iterations`` steps over batches of the scenario pool.
+
+    Args:
+      batch: scenarios per iteration (default: the whole pool, the same every iteration).
+      checkpoint: a JSON path written every ``checkpoint_every`` iterations and at the end;
+        ``resume`` continues from it when it exists.
+      on_iteration: optional ``f(it, loss, aux)`` called after each iteration.
+    """
+    if iterations < 0 or not (lr > 0) or not (clip > 0):
+        raise ValueError(f"adam: iterations >= 0, lr > 0 and clip > 0 required, got {iterations}, {lr}, {clip}")
+    batch = scn.n if batch is None else int(batch)
+    if not 1 <= batch <= scn.n:
+        raise ValueError(f"adam: batch must be in 1..{scn.n} (the pool), got {batch}")
+    opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
+    dtype = plant.model.dtype
+    theta = problem.spec.init(dtype)
+    state = opt.init(theta)
+    start, best_theta, best_loss, losses, env_steps = 0, theta, math.inf, [], 0
+    if resume and checkpoint is not None and pathlib.Path(checkpoint).exists():
+        theta, state, start, best_theta, best_loss, losses, env_steps = load_checkpoint(
+            checkpoint, problem.spec, state, dtype)
+    stream = _batches(scn, batch, seed)
+    for _ in range(start):  # the same batch sequence as an uninterrupted run
+        next(stream)
+    bar = _progress(iterations, "tune") if progress else None
+    if bar is not None:
+        bar.update(start)
+    t0 = time.perf_counter()
+    for it in range(start, iterations):
+        b = next(stream)
+        (loss, aux), grad = value_and_grad(problem, plant, base, theta, b)
+        loss = float(loss)
+        if not math.isfinite(loss):
+            raise FloatingPointError(f"adam: loss is {loss} at iteration {it}")
+        if loss < best_loss:
+            best_loss, best_theta = loss, theta
+        losses.append(loss)
+        env_steps += b.n * problem.cfg.n_steps
+        updates, state = opt.update(grad, state, theta)
+        theta = problem.spec.clip(optax.apply_updates(theta, updates))
+        if on_iteration is not None:
+            on_iteration(it, loss, aux)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"loss {loss:.4g} best {best_loss:.4g}")
+        if checkpoint is not None and ((it + 1) % checkpoint_every == 0 or it + 1 == iterations):
+            save_checkpoint(checkpoint, theta, state, it + 1, best_theta, best_loss, losses, env_steps)
+    if bar is not None:
+        bar.close()
+    return History(best_theta, losses, best_loss, env_steps, time.perf_counter() - t0)
+
+
+def random_search(problem: Problem, plant: mr.Plant, base, scn: Scenarios, *, env_steps: int, sigma: float = 0.3,
+                  seed: int = 0, progress: bool = True) -> History:
+    """(1+1)-ES in log space (module docstring) on the whole pool, within ``env_steps`` env-steps, from theta = 0."""
+    per_eval = scn.n * problem.cfg.n_steps
+    n_evals = env_steps // per_eval
+    if n_evals < 1:
+        raise ValueError(f"random_search: a budget of {env_steps} env-steps is less than one evaluation ({per_eval})")
+    rng = np.random.default_rng(seed)
+    theta = problem.spec.init(plant.model.dtype)
+    best = float(value(problem, plant, base, theta, scn)[0])
+    losses = [best]
+    bar = _progress(n_evals, "random search") if progress else None
+    t0 = time.perf_counter()
+    for _ in range(n_evals - 1):
+        cand = problem.spec.clip({k: v + sigma * jnp.asarray(rng.normal(size=v.shape), v.dtype) for k, v in theta.items()})
+        loss = float(value(problem, plant, base, cand, scn)[0])
+        if loss < best:
+            theta, best, sigma = cand, loss, sigma * 1.5
+        else:
+            sigma *= 1.5**-0.25
+        losses.append(loss)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"best {best:.4g} sigma {sigma:.3g}")
+    if bar is not None:
+        bar.close()
+    return History(theta, losses, best, n_evals * per_eval, time.perf_counter() - t0)

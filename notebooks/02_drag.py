@@ -1,0 +1,88 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Drag to move: the admittance controller on the simulated arm
+#
+# A simulated hand grips the tool flange through a spring (1000 N/m) and a damper, and follows the
+# scripted path `push_pull_hold_release`: grip, push 10 cm forward, pull back to 10 cm behind the
+# start, hold, let go at 5 s. The arm feels the hand only through its joint torque sensors (noise
+# and a drifting offset included) and is moved by joint-speed commands through a Kortex-like servo,
+# as the real arm is. The controller is the one pure step `make_step(model, config)` that also runs
+# on the real arm; the runner (`gen3jax.runtime.loop.run_loop`) calls it once per 1 ms cycle.
+#
+# The same run is `gen3jax demo` on the command line. Set `GEN3JAX_SMALL=1` to shorten it (the
+# test suite does).
+
+# %%
+import os
+
+import gen3jax
+
+gen3jax.enable_float64()  # before any array is made
+
+import io
+
+import numpy as np
+from IPython.display import Image, display
+
+from gen3jax.model import gen3
+from gen3jax.runtime.cache import enable_compilation_cache
+from gen3jax.runtime.cli import simulate_drag
+from gen3jax.runtime.plots import plot_run
+
+enable_compilation_cache()  # compiling the controller takes tens of seconds once, then it is cached
+SMALL = os.environ.get("GEN3JAX_SMALL", "") == "1"
+DURATION = 2.5 if SMALL else 7.0  # s of simulated time (the small run stops after the push)
+model = gen3()
+
+# %% [markdown]
+# ## One drag run
+#
+# Not paced: simulated time advances 1 ms per cycle as fast as the machine allows, and the
+# controller's compute is still timed per cycle.
+
+# %%
+result, summary = simulate_drag("admittance", "push_pull_hold_release", DURATION, model=model, seed=0)
+fig = plot_run(result.log, model, summary=summary)  # a matplotlib figure (Agg backend: no window)
+png = io.BytesIO()
+fig.savefig(png, format="png", dpi=90)
+display(Image(data=png.getvalue()))
+
+# %% [markdown]
+# The figures of merit (`gen3jax.runtime.metrics`): effort is the impulse the hand spends
+# (the integral of |F| dt), tracking the RMS distance between tool and hand while gripping, drift
+# the tool motion while nobody touches it (after a 0.5 s settle following a release), the
+# oscillation index the share of the hand force's power in 2-10 Hz.
+
+# %%
+for key in ("effort_Ns", "peak_force_N", "tracking_rms_m", "drift_m", "stop_time_s", "oscillation_index",
+            "limit_violations", "cycle_median_us", "cycle_p99_us"):
+    print(f"{key:18s} {summary[key]:10.4g}")
+
+# %% [markdown]
+# ## Where the force goes
+#
+# The peak force comes on the fast pull (20 cm in 1 s, up to 0.37 m/s): the controller limits joint
+# speeds to half of the arm's limits, so the hand's spring stretches until the arm catches up. The
+# elbow (joint 4) starts 0.3 rad from its lower limit at "home", and the pull bends it into the
+# 0.2 rad zone where the limit repulsion pushes back: after the release that repulsion moves the
+# arm out of the zone over about a second, which is the drift the metrics report.
+
+# %%
+a = result.log.arrays
+q4 = a["q"][:, 3]
+margin = q4 - float(np.asarray(model.q_lower)[3])
+speed_share = np.abs(a["qd"]) / np.asarray(model.qd_max)
+print(f"joint 4 distance to its lower limit: {margin.min():.3f} rad at the closest (repulsion zone 0.2 rad)")
+print(f"largest joint speed: {speed_share.max():.2f} of the limit (controller cap 0.5)")

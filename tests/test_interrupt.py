@@ -1,0 +1,170 @@
+"""The interrupt machine: mode sequence and bumpless switching on synthetic feedback with a known push, return
+targets, and one push on the simulated arm during fast motion (detected, yielded, returned within the limits)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gen3jax import dynamics
+from gen3jax.control import detect as det
+from gen3jax.control import interrupt as it
+from gen3jax.control import trajectory as tr
+from gen3jax.control.admittance import ControllerConfig
+from gen3jax.control.cli import DEFAULT_TASK, Push, simulate_track
+from gen3jax.model import gen3
+from gen3jax.robot.base import Feedback
+
+MODEL = gen3()  # one model object for the module: the jitted steps are cached per model and config
+CONFIG = it.InterruptConfig(ControllerConfig(dt=1e-3))
+TRAJ = tr.from_waypoints(MODEL, np.asarray(DEFAULT_TASK[:2]), tr.limits(MODEL))  # one 2.5 s segment
+PARAMS = it.interrupt_params(MODEL, CONFIG, TRAJ)
+HOLD = 100  # samples; the synthetic runs hold 0.1 s (the default is 0.3 s) to stay short
+
+
+def synthetic_run(tau_ext, q):
+    """The machine on feedback of an arm held still at q (speed servo at rest: tau = G(q) - tau_ext).
+
+    Runs the packed step the runner uses (compiled once for this module, shared with the simulated run).
+    """
+    params = PARAMS._replace(detect=det.detector_params(MODEL, hold_s=HOLD * 1e-3))
+    G = np.asarray(dynamics.gravity(MODEL, jnp.asarray(q)))
+    fb = Feedback(0.0, q, np.zeros(7), G, 0)
+    flat = it.make_flat_step(MODEL, CONFIG, params, it.make_init(MODEL, CONFIG)(params, fb, approach=False))
+    x, modes, cmds, xs = flat.x, [], [], []
+    for k, te in enumerate(tau_ext):
+        x, cmd, trace = flat.step(flat.p, x, fb._replace(t=k * 1e-3, tau=G - te))
+        modes.append(int(trace[0]))
+        cmds.append(np.asarray(cmd))
+        xs.append(x)
+    return np.array(modes), np.array(cmds), [flat.unravel_state(x) for x in xs]
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    """A push of 6 N m on joint 2 from 100 to 300 ms, a second one during the return (500-650 ms)."""
+    tau = np.zeros((1600, 7))
+    tau[100:300, 1] = 6.0
+    tau[500:650, 1] = -6.0
+    q = np.array(tr.evaluate(TRAJ, 0.2)[0])
+    q[0] += 0.3  # held 0.3 rad off the task: the return move takes ~0.7 s (from ~0.43 s on)
+    return synthetic_run(tau, q)
+
+
+def switches(modes):
+    k = np.flatnonzero(np.diff(modes)) + 1
+    return [(int(i), int(modes[i])) for i in k]
+
+
+def test_mode_sequence_with_a_push_during_the_return(synthetic):
+    modes, _, states = synthetic
+    seq = [m for _, m in switches(modes)]
+    Y, H, R, T = it.YIELD, it.HOLD, it.RETURN, it.TRACK
+    assert seq == [Y, H, R, Y, H, R, T]
+    (k_yield, _), (k_hold, _), (k_ret, _), (k_y2, _), _, (k_ret2, _), _ = switches(modes)
+    # Residual 6 (1 - exp(-50 t)) N m passes the 2.5 N m level after 10.8 ms, then 5 samples in a row.
+    assert 100 + 10 <= k_yield <= 100 + 10 + 6
+    # Released on the HOLD-th sample in a row below the exit level: HOLD mode lasts HOLD - 1 samples.
+    assert k_ret - k_hold == HOLD - 1
+    assert 300 + 20 <= k_hold <= 300 + 40  # 6 exp(-50 t) N m falls below 1.25 N m 31 ms after the push ends
+    assert 500 < k_y2 < 520  # the second push interrupts the return
+    s_pause = float(states[k_yield].s)
+    for k in (k_ret, k_ret2):  # both returns go to where the task paused, at rest
+        assert float(states[k].s_target) == pytest.approx(s_pause)
+        np.testing.assert_allclose(states[k].move.q[1], tr.evaluate(TRAJ, s_pause)[0], atol=1e-12)
+
+
+def test_switches_are_bumpless(synthetic):
+    modes, cmds, _ = synthetic
+    dv = np.abs(np.diff(cmds, axis=0))
+    accel = np.asarray(PARAMS.gains.accel_max)
+    for k, m in switches(modes):
+        step = dv[k - 1]  # command at the switch sample against the one before
+        if m in (it.YIELD, it.HOLD):  # admittance from the last command: bounded by its acceleration limit
+            assert np.all(step <= accel * 1e-3 * 1.001), (k, m, step)
+        else:  # return and restart begin at the last command / at rest: a P-term change of one sample
+            assert np.all(step <= 1e-3), (k, m, step)
+
+
+def test_without_the_widened_speed_limit_the_switch_would_jump():
+    """The negative control: the default admittance speed limit (0.5 qd_max) clips a fast command at once."""
+    from gen3jax.control.admittance import controller_step, init_state
+    from gen3jax.control.gains import default_gains
+
+    step = jax.jit(controller_step, static_argnums=1)
+
+    q = np.asarray(TRAJ.q[0])
+    fb = Feedback(0.0, q, np.zeros(7), np.asarray(dynamics.gravity(MODEL, jnp.asarray(q))), 0)
+    fast = jnp.asarray(0.95 * np.asarray(PARAMS.limits.qd_max))  # within the motion limits
+    for gains, jumps in ((default_gains(MODEL), True), (PARAMS.gains, False)):
+        state = init_state(CONFIG.controller, gains, MODEL, fb)._replace(qd_cmd=fast)
+        _, v = step(MODEL, CONFIG.controller, gains, state, fb)
+        change = np.abs(np.asarray(v) - np.asarray(fast))
+        assert np.any(change > 0.05) == jumps, change  # 0.05 rad/s: 8x the largest admittance step per sample
+
+
+def test_return_targets():
+    q = jnp.asarray(tr.evaluate(TRAJ, 1.7)[0])  # on the task at 1.7 s, paused at 0.4 s
+    s_pause = jnp.asarray(0.4)
+    for target, expect in (("resume", 0.4), ("initial", 0.0), ("nearest", 1.7)):
+        cfg = it.InterruptConfig(ControllerConfig(dt=1e-3), target=target)
+        s = float(it._return_target(MODEL, cfg, PARAMS, s_pause, q))
+        grid = float(TRAJ.t[-1]) / (it.N_NEAREST - 1)  # the nearest point is searched on a grid
+        assert s == pytest.approx(expect, abs=grid)
+
+
+def test_trajectory_without_headroom_is_refused():
+    lim = tr.limits(MODEL, speed=0.6, accel=0.8)
+    home = np.asarray(DEFAULT_TASK[0])
+    tight = tr.from_waypoints(MODEL, np.array([home, home + 0.05]), lim)  # a short move: acceleration-bound
+    with pytest.raises(ValueError, match="no headroom"):
+        it.interrupt_params(MODEL, CONFIG, tight)
+
+
+@pytest.fixture(scope="module")
+def pushed():
+    """The default task on the simulated arm, grabbed at 1.2 s (fast motion) and pushed with 15 N for 0.5 s."""
+    result, metrics, params = simulate_track(MODEL, TRAJ, [Push(1.2, 15.0)], config=CONFIG,
+                                             duration_s=float(TRAJ.t[-1]) + 2.5)
+    return result.log, metrics, params
+
+
+def test_push_on_the_simulated_arm_is_detected_and_the_task_finishes(pushed):
+    _, m, _ = pushed
+    assert m["detections"] == 1 and m["false_positives"] == 0
+    assert m["detect_latency_ms"] < 60.0  # measured ~27 ms: the grab builds force at K v_tool
+    assert m["limit_violations"] == 0
+    assert m["finished"]
+    assert m["return_time_s"] < 2.0
+    assert m["track_rms_rad"] < 5e-3
+
+
+def test_return_on_the_simulated_arm_is_within_the_limits(pushed):
+    log, _, params = pushed
+    mode, qd, cmd = log.arrays["mode"], log.arrays["qd"], log.arrays["command"]
+    ret = mode == it.RETURN
+    assert ret.sum() > 100
+    v, a = np.asarray(params.limits.qd_max), np.asarray(params.limits.qdd_max)
+    both = ret[1:] & ret[:-1]
+    # The arm's motion: planned within the limits, measured ~3.996 of 4 rad/s^2 on joint 5 (5 % margin
+    # for servo transients). The command itself adds the lag-inversion term T jerk (measured +3.5 %).
+    assert np.all(np.abs(qd[ret]) <= v * 1.05)
+    assert np.all(np.abs(np.diff(qd, axis=0))[both] / 1e-3 <= a * 1.05)
+    assert np.all(np.abs(np.diff(cmd, axis=0))[both] / 1e-3 <= a * 1.1)
+    # Commanded speed continuous over the whole run: never more than the admittance step (6 rad/s^2 * dt)
+    # or the trajectory's own change per sample (its acceleration plus P) at any sample.
+    assert np.abs(np.diff(cmd, axis=0)).max() <= 6e-3 * 1.001
+    assert np.abs(qd).max() <= np.asarray(MODEL.qd_max).min()
+
+
+def test_step_vmaps_over_a_batch_of_arms():
+    """Batched rollouts: the step traces under vmap (no Python branch on a traced value); shapes only."""
+    init = it.make_init(MODEL, CONFIG)
+    q = np.asarray(TRAJ.q[0])
+    fb = Feedback(0.0, q, np.zeros(7), np.asarray(dynamics.gravity(MODEL, jnp.asarray(q))), 0)
+    state = init(PARAMS, fb)
+    assert int(state.mode) == it.RETURN  # the approach move first
+    batch = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), state)
+    fbs = jax.tree_util.tree_map(lambda x: jnp.stack([jnp.asarray(x)] * 3), fb)
+    out, cmd = jax.eval_shape(jax.vmap(lambda s, f: it.interrupt_step(MODEL, CONFIG, PARAMS, s, f)), batch, fbs)
+    assert cmd.shape == (3, 7) and out.mode.shape == (3,) and out.move.q.shape == (3, 2, 7)

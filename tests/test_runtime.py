@@ -1,0 +1,440 @@
+"""The runtime without the simulated arm: runner mechanics and watchdog on a test double, logs,
+metrics on signals with known answers, the compilation cache.
+
+The double (:class:`FakeArm`) integrates the commanded joint speed exactly and records every call,
+so the order of read / command / stop / step in a faulty cycle can be checked; the test controller is
+a plain Python proportional law (no compilation), so these tests take a few seconds.
+"""
+
+import argparse
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from gen3jax import cli as gen3jax_cli
+from gen3jax.control.admittance import ControllerConfig
+from gen3jax.model import gen3, pose
+from gen3jax.robot.base import FAULT_ARM, FAULT_LIMIT, FAULT_STALE, Feedback, Robot, SafetyError, safe_velocity
+from gen3jax.runtime import cache, metrics
+from gen3jax.runtime import cli as runtime_cli
+from gen3jax.runtime.log import FIELDS, RunLog, load_log, save_log
+from gen3jax.runtime.loop import Controller, LoopConfig, physics_steps, run_loop
+from gen3jax.verify import reference
+
+MODEL = gen3()
+Q0 = pose("home")
+Q_TARGET = Q0 + 0.05
+
+
+class FakeArm(Robot):
+    """Joints follow the commanded speed exactly; faults are injected at given cycles (read counts)."""
+
+    def __init__(self, *, nan_at=None, flag_at=None, flag=FAULT_ARM, freeze_t_at=None, refuse_at=None, step=True):
+        self.model = MODEL
+        self.dt = 1e-3
+        self.q = Q0.copy()
+        self.cmd = np.zeros(7)
+        self.k = 0  # physics steps
+        self.reads = 0  # reads so far
+        self.calls = []
+        self.step_cmds = []
+        self.nan_at, self.flag_at, self.flag = nan_at, flag_at, flag
+        self.freeze_t_at, self.refuse_at = freeze_t_at, refuse_at
+        self._t_frozen = None
+        if not step:
+            self.step = None  # a backend without a simulated clock
+
+    def cycle(self):
+        return self.reads - 2  # the runner's cycle index of the latest read (the init read is -1)
+
+    def open(self):
+        self.calls.append("open")
+        return self
+
+    def close(self):
+        self.calls.append("close")
+        self.stop()
+
+    def read(self):
+        self.calls.append("read")
+        self.reads += 1
+        t = self.k * self.dt
+        q = self.q.copy()
+        fault = 0
+        c = self.cycle()
+        if self.freeze_t_at is not None and c >= self.freeze_t_at:
+            self._t_frozen = t if self._t_frozen is None else self._t_frozen
+            t = self._t_frozen
+        if c == self.nan_at:
+            q[2] = np.nan
+        if c == self.flag_at:
+            fault = self.flag
+        return Feedback(t=t, q=q, qd=self.cmd.copy(), tau=np.zeros(7), fault=fault)
+
+    def command_velocity(self, qd):
+        self.calls.append("command")
+        if self.cycle() == self.refuse_at:
+            self.stop()
+            raise SafetyError("refused by the double")
+        self.cmd = safe_velocity(qd, self.q, MODEL.q_lower, MODEL.q_upper, MODEL.qd_max)
+
+    def command_torque(self, tau):
+        raise AssertionError("the test controller commands speeds")
+
+    def stop(self):
+        self.calls.append("stop")
+        self.cmd = np.zeros(7)
+
+    def step(self):  # noqa: F811 (replaced by None for a backend without a simulated clock)
+        self.calls.append("step")
+        self.step_cmds.append(self.cmd.copy())
+        self.q = self.q + self.cmd * self.dt
+        self.k += 1
+
+
+def p_controller(dt=1e-3, *, slow_at=None, slow_s=0.0, nan_at=None, raise_at=None):
+    """qd = 2 (q_target - q); the state counts steps; misbehaves at a given step count."""
+
+    def step(gains, state, fb):
+        if state == slow_at:
+            time.sleep(slow_s)
+        if state == raise_at:
+            raise KeyboardInterrupt
+        cmd = 2.0 * (Q_TARGET - np.asarray(fb.q))
+        if state == nan_at:
+            cmd[0] = np.nan
+        return state + 1, cmd
+
+    return Controller(config=ControllerConfig(dt=dt), step=step, init=lambda gains, fb: 0)
+
+
+def after_last_read(arm):
+    i = len(arm.calls) - 1 - arm.calls[::-1].index("read")
+    return arm.calls[i + 1 :]
+
+
+# --- runner ------------------------------------------------------------------------------------
+
+
+def test_runner_converges_and_logs_every_cycle():
+    arm = FakeArm()
+    res = run_loop(arm, p_controller(), None, LoopConfig(duration_s=2.0))
+    assert res.stop_reason is None and res.stop_cycle is None
+    assert len(res.log) == 2000 and arm.k == 2000
+    assert arm.calls[0] == "open" and arm.calls[-2:] == ["close", "stop"]
+    # exact integration of qd = 2 (q* - q): the error decays as (1 - 2 dt)^k; 2 s -> e^-4 of 0.05 rad
+    err = np.abs(arm.q - Q_TARGET).max()
+    assert err == pytest.approx(0.05 * (1 - 2e-3) ** 2000, rel=1e-6)
+    np.testing.assert_allclose(np.diff(res.log["t"]), 1e-3, atol=1e-12)
+    assert np.all(res.log["cycle_us"] > 0) and np.all(res.log["busy_us"] >= res.log["cycle_us"])
+    assert res.log.meta["rate_hz"] == pytest.approx(1000.0) and res.log.meta["realtime"] is False
+
+
+def test_slow_controller_holds_the_command_between_physics_steps():
+    arm = FakeArm()
+    res = run_loop(arm, p_controller(dt=0.025), None, LoopConfig(rate_hz=40.0, duration_s=1.0))
+    assert len(res.log) == 40 and arm.k == 1000
+    np.testing.assert_allclose(np.diff(res.log["t"]), 0.025, atol=1e-12)
+    cmds = np.array(arm.step_cmds).reshape(40, 25, 7)
+    np.testing.assert_array_equal(cmds, np.broadcast_to(cmds[:, :1], cmds.shape))  # held for 25 steps
+    np.testing.assert_allclose(cmds[:, 0], res.log["command"])
+
+
+def test_rates_and_periods_are_checked():
+    with pytest.raises(ValueError, match="does not match"):
+        run_loop(FakeArm(), p_controller(dt=1e-3), None, LoopConfig(rate_hz=40.0, duration_s=0.1))
+    with pytest.raises(ValueError, match="divided by an integer"):
+        physics_steps(FakeArm(), LoopConfig(rate_hz=300.0))
+    with pytest.raises(ValueError, match="realtime"):
+        run_loop(FakeArm(step=False), p_controller(), None, LoopConfig(duration_s=0.1))
+    with pytest.raises(ValueError, match="rate_hz"):
+        LoopConfig(rate_hz=0.0)
+
+
+@pytest.mark.parametrize(
+    "arm_kwargs, reason",
+    [
+        (dict(nan_at=7), "NaN"),
+        (dict(flag_at=7, flag=FAULT_ARM), "arm reports a fault"),
+        (dict(flag_at=7, flag=FAULT_STALE), "stale"),
+        (dict(refuse_at=7), "robot refused"),
+    ],
+)
+def test_bad_feedback_stops_within_the_same_cycle(arm_kwargs, reason):
+    arm = FakeArm(**arm_kwargs)
+    res = run_loop(arm, p_controller(), None, LoopConfig(duration_s=1.0))
+    assert res.stop_cycle == 7 and reason in res.stop_reason
+    assert len(res.log) == 8 and arm.k == 7  # no physics step after the bad cycle
+    rest = after_last_read(arm)
+    if "refused" in reason:  # the refused command is the one call before the stop
+        assert rest[0] == "command" and "command" not in rest[1:]
+    else:
+        assert "command" not in rest
+    assert "step" not in rest and rest[0 if "refused" not in reason else 1] == "stop"
+    np.testing.assert_array_equal(res.log["command"][7], 0.0)
+    assert np.all(arm.cmd == 0.0)
+
+
+def test_frozen_time_stamp_is_stale_after_stale_cycles():
+    arm = FakeArm(freeze_t_at=5)
+    res = run_loop(arm, p_controller(), None, LoopConfig(duration_s=1.0, stale_cycles=3))
+    # the stamp stays at cycle 5's: cycle 6 repeats it (1), 7 (2), 8 (3): stopped in cycle 8
+    assert res.stop_cycle == 8 and "not advanced" in res.stop_reason
+    assert "command" not in after_last_read(arm)
+
+
+def test_joint_limit_flag_alone_does_not_stop():
+    arm = FakeArm(flag_at=3, flag=FAULT_LIMIT)
+    res = run_loop(arm, p_controller(), None, LoopConfig(duration_s=0.05))
+    assert res.stop_reason is None and len(res.log) == 50
+
+
+def test_joint_limit_flag_stops_when_asked_to():
+    arm = FakeArm(flag_at=3, flag=FAULT_LIMIT)
+    res = run_loop(arm, p_controller(), None, LoopConfig(duration_s=0.05, stop_faults=FAULT_LIMIT | FAULT_ARM))
+    assert res.stop_cycle == 3 and "0x8" in res.stop_reason and "command" not in after_last_read(arm)
+
+
+def test_malformed_feedback_stops():
+    class ShortArm(FakeArm):
+        def read(self):
+            fb = super().read()
+            return fb._replace(tau=fb.tau[:6]) if self.cycle() == 2 else fb
+
+    arm = ShortArm()
+    res = run_loop(arm, p_controller(), None, LoopConfig(duration_s=0.05))
+    assert res.stop_cycle == 2 and "shape" in res.stop_reason
+    assert np.all(np.isnan(res.log["tau"][2])) and np.all(np.isfinite(res.log["tau"][:2]))
+
+
+def test_non_finite_command_is_never_sent():
+    arm = FakeArm()
+    res = run_loop(arm, p_controller(nan_at=4), None, LoopConfig(duration_s=1.0))
+    assert res.stop_cycle == 4 and "not finite" in res.stop_reason
+    assert after_last_read(arm)[0] == "stop" and "command" not in after_last_read(arm)
+
+
+def test_ctrl_c_stops_and_returns_the_log():
+    arm = FakeArm()
+    res = run_loop(arm, p_controller(raise_at=10), None, LoopConfig(duration_s=1.0))
+    assert res.stop_cycle == 10 and "interrupted" in res.stop_reason and len(res.log) == 11
+    assert arm.calls[-2:] == ["close", "stop"]
+
+
+def test_an_exception_leaves_the_arm_stopped():
+    def boom(gains, state, fb):
+        if state == 3:
+            raise RuntimeError("controller bug")
+        return state + 1, np.zeros(7)
+
+    arm = FakeArm()
+    with pytest.raises(RuntimeError, match="controller bug"):
+        run_loop(arm, Controller(ControllerConfig(), boom, lambda g, fb: 0), None, LoopConfig(duration_s=1.0))
+    assert arm.calls[-2:] == ["close", "stop"]
+
+
+def test_paced_loop_keeps_to_the_wall_clock():
+    arm = FakeArm()
+    t0 = time.perf_counter()
+    res = run_loop(arm, p_controller(dt=2e-3), None,
+                   LoopConfig(rate_hz=500.0, duration_s=0.3, realtime=True, max_cycle_periods=1000))
+    wall = time.perf_counter() - t0
+    assert res.stop_reason is None and len(res.log) == 150
+    # cycle i starts no earlier than i periods after the first: 149 periods at least; an unpaced
+    # loop would take a few ms. Upper bound only against hanging (the machine is shared).
+    assert 149 * 2e-3 <= wall < 10.0
+    assert np.all(res.log["late_us"] >= 0.0)
+
+
+@pytest.mark.parametrize("thread", [True, False])
+def test_a_cycle_longer_than_n_periods_stops_the_arm(thread):
+    arm = FakeArm()
+    # limit 75 periods = 150 ms, well above the hiccups of a loaded shared machine; the slow cycle takes 1 s
+    ctrl = p_controller(dt=2e-3, slow_at=5, slow_s=1.0)
+    cfg = LoopConfig(rate_hz=500.0, duration_s=1.0, realtime=True, max_cycle_periods=75, watchdog_thread=thread)
+    res = run_loop(arm, ctrl, None, cfg)
+    assert res.stop_cycle == 5 and "watchdog" in res.stop_reason
+    rest = after_last_read(arm)
+    if thread:  # stopped while the cycle still ran: its late command is never sent
+        assert rest[0] == "stop" and "command" not in rest
+    else:  # detected at the end of the cycle (its 2 physics steps done), before the next one
+        assert rest[:4] == ["command", "step", "step", "stop"] and "command" not in rest[1:]
+
+
+def test_tool_positions_come_from_kinematics_without_a_simulated_hand():
+    res = run_loop(FakeArm(), p_controller(), None, LoopConfig(duration_s=0.02))
+    i = 13
+    W_R_L, W_p_L = reference.link_frames(MODEL, res.log["q"][i])  # the NumPy FK, independent of JAX
+    expected = W_p_L[-1] + W_R_L[-1] @ np.asarray(MODEL.B_p_T)
+    np.testing.assert_allclose(res.log["tool_position"][i], expected, atol=1e-12)
+    assert np.all(np.isnan(res.log["hand_force"]))  # unknown on this backend, not zero
+
+
+# --- logs --------------------------------------------------------------------------------------
+
+
+def test_log_round_trip_is_exact_and_atomic(tmp_path):
+    res = run_loop(FakeArm(), p_controller(), None, LoopConfig(duration_s=0.05), meta={"note": "x", "bad": np.nan})
+    path = save_log(tmp_path / "runs" / "a.npz", res.log)
+    back = load_log(path)
+    assert set(back.arrays) == set(FIELDS)
+    for name in FIELDS:
+        np.testing.assert_array_equal(back[name], res.log[name])
+    assert back.meta["note"] == "x" and back.meta["bad"] is None  # NaN stored as null
+    assert back.meta["stats"]["n_cycles"] == 50
+    assert os.listdir(path.parent) == ["a.npz"]  # no temporary left behind
+    before = path.read_bytes()
+    with pytest.raises(ValueError, match="JSON"):
+        save_log(path, RunLog(res.log.arrays, {"obj": object()}))
+    assert path.read_bytes() == before and os.listdir(path.parent) == ["a.npz"]
+
+
+def test_load_log_rejects_foreign_files(tmp_path):
+    np.savez(tmp_path / "x.npz", t=np.zeros(3))
+    with pytest.raises(ValueError, match="not a gen3jax run log"):
+        load_log(tmp_path / "x.npz")
+    np.savez(tmp_path / "y.npz", t=np.zeros(3), meta_json=np.array(json.dumps({"format": "gen3jax.runlog",
+                                                                                "version": 99})))
+    with pytest.raises(ValueError, match="unsupported version"):
+        load_log(tmp_path / "y.npz")
+
+
+# --- metrics on signals with known answers -----------------------------------------------------
+
+FS = 1000.0
+T = np.arange(0, 4.0, 1 / FS)
+
+
+def test_effort_peak_and_tracking():
+    F = np.tile([3.0, 4.0, 0.0], (len(T), 1))  # |F| = 5 N for 3.999 s
+    assert metrics.effort_Ns(T, F) == pytest.approx(5.0 * T[-1], rel=1e-12)
+    F2 = F.copy()
+    F2[100] = [0.0, 0.0, 12.0]
+    assert metrics.peak_force_N(F2) == 12.0
+    p_H = np.zeros((len(T), 3))
+    p_T = p_H + [0.0, 0.003, 0.004]  # 5 mm away while gripping
+    grip = (T > 1.0) & (T < 2.0)
+    p_T[~grip] += 1.0  # far away while released: must not count
+    assert metrics.tracking_rms_m(p_T, p_H, grip) == pytest.approx(0.005, rel=1e-12)
+    assert np.isnan(metrics.tracking_rms_m(p_T, p_H, np.zeros(len(T))))
+
+
+def test_drift_and_stop_time():
+    grip = T < 1.0
+    p = np.zeros((len(T), 3))
+    # after release at t = 1: coasts 2 cm over 0.2 s (left out by the 0.5 s settle), then creeps 1 mm/s
+    coast = np.clip((T - 1.0) / 0.2, 0, 1) * 0.02
+    creep = np.clip(T - 1.5, 0, None) * 1e-3
+    p[:, 0] = np.where(grip, 0.0, coast + creep)
+    assert metrics.drift_m(T, p, grip) == pytest.approx(1e-3 * (T[-1] - 1.5), abs=2e-6)
+    # untouched from the start: measured from t = 0, no settle
+    assert metrics.drift_m(T, p, np.zeros(len(T))) == pytest.approx(p[-1, 0], rel=1e-12)
+    # stop time: the coast moves at 0.1 m/s until t = 1.2, then 1 mm/s < 5 mm/s
+    assert metrics.stop_time_s(T, p, grip) == pytest.approx(0.2, abs=2e-3)
+    assert np.isnan(metrics.stop_time_s(T, p, np.ones(len(T))))  # never released
+
+
+def test_oscillation_index_known_signals():
+    sine5 = np.sin(2 * np.pi * 5.0 * T)
+    assert metrics.oscillation_index(sine5, FS) > 0.99
+    assert metrics.oscillation_index(3.0 * T + 1.0, FS) == 0.0  # a ramp: nothing left after the detrend
+    slow = 0.05 * T + np.sin(2 * np.pi * 0.5 * T)  # a push-like motion
+    assert metrics.oscillation_index(slow, FS) < 0.02
+    assert metrics.oscillation_index(np.sin(2 * np.pi * 40.0 * T), FS) < 0.01  # above the band
+    # equal power in and out of the band; the Hann window's leakage and the detrend move a few % (0.484)
+    half = np.sin(2 * np.pi * 1.0 * T) + np.sin(2 * np.pi * 6.0 * T)
+    assert metrics.oscillation_index(half, FS) == pytest.approx(0.5, abs=0.03)
+    # channels add: a still channel does not dilute an oscillating one
+    both = np.stack([sine5, np.zeros_like(T)], axis=1)
+    assert metrics.oscillation_index(both, FS) > 0.99
+    rng = np.random.default_rng(0)  # white noise: the band's share of 0-500 Hz is (10 - 2) / 500
+    assert metrics.oscillation_index(rng.normal(size=len(T)), FS) == pytest.approx(8 / 500, abs=0.01)
+
+
+def test_limit_violations_count_samples():
+    n = 10
+    q = np.tile(Q0, (n, 1))
+    qd = np.zeros((n, 7))
+    tau = np.zeros((n, 7))
+    qd[2, 0] = float(MODEL.qd_max[0]) * 1.01
+    q[4, 1] = float(MODEL.q_upper[1]) + 1e-3
+    tau[6, 6] = -float(MODEL.tau_max[6]) * 1.5
+    tau[4, 0] = float(MODEL.tau_max[0]) * 2  # same sample as the position: counted once
+    qd[8, 3] = float(MODEL.qd_max[3])  # at the limit is not beyond it
+    lim = (MODEL.q_lower, MODEL.q_upper, MODEL.qd_max, MODEL.tau_max)
+    assert metrics.limit_violations(q, qd, tau, *lim) == 3
+    assert metrics.limit_counts(q, qd, tau, *lim) == {"speed": 1, "position": 1, "torque": 2, "any": 3}
+
+
+def test_overruns_and_cycle_statistics():
+    cycle = np.array([100.0, 200.0, 1500.0, 300.0])
+    busy = cycle + 500.0
+    late = np.array([0.0, 0.0, 0.0, 600.0])
+    assert metrics.overruns(cycle, busy, late, 1000.0, realtime=False) == 1  # compute alone > 1 ms
+    assert metrics.overruns(cycle, busy, late, 1000.0, realtime=True) == 2  # 2000 us and 1400 us
+    assert metrics.cycle_median_us(cycle) == 250.0
+    assert metrics.cycle_p99_us(np.arange(101.0)) == pytest.approx(99.0)
+
+
+# --- compilation cache -------------------------------------------------------------------------
+
+
+def test_cache_dir_resolution(monkeypatch, tmp_path):
+    monkeypatch.setenv(cache.ENV_VAR, str(tmp_path / "c"))
+    assert cache.cache_dir() == (tmp_path / "c").resolve()
+    assert cache.cache_dir(tmp_path / "d") == (tmp_path / "d").resolve()
+    monkeypatch.delenv(cache.ENV_VAR)
+    assert cache.cache_dir() == pathlib.Path("~/.cache/gen3jax/jax").expanduser().resolve()
+
+
+def test_compilation_cache_writes_entries(tmp_path):
+    # In a child process: the cache is process-wide state that this test session must not change.
+    code = textwrap.dedent(
+        """
+        import sys, jax
+        from gen3jax.runtime.cache import enable_compilation_cache
+        d = enable_compilation_cache()
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0
+        print(d)
+        jax.jit(lambda x: x * 2.0 + 1.0)(1.0).block_until_ready()
+        """
+    )
+    env = dict(os.environ, GEN3JAX_CACHE_DIR=str(tmp_path / "jaxcache"), JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert pathlib.Path(out.stdout.strip()) == (tmp_path / "jaxcache").resolve()
+    assert len(list((tmp_path / "jaxcache").iterdir())) >= 1  # a tiny, fast compile is cached too
+
+
+# --- command line ------------------------------------------------------------------------------
+
+
+def test_commands_are_registered():
+    parser = gen3jax_cli.build_parser()
+    args = parser.parse_args(["demo", "--json"])
+    assert args.func is runtime_cli.run_demo and args.out == "runs/demo.png" and args.duration == 7.0
+    args = parser.parse_args(["drag", "--robot", "192.168.1.10", "--kortex-mode", "low_level_torque", "--rate", "500",
+                              "--mode", "admittance", "--gains", "g.json", "--hand-path", "circle", "--realtime"])
+    assert args.func is runtime_cli.run_drag and args.robot == "192.168.1.10" and args.rate == 500.0
+    with pytest.raises(SystemExit):
+        parser.parse_args(["drag", "--mode", "pid"])
+
+
+def test_json_output_is_one_object_with_the_required_keys(tmp_path, capsys):
+    res = run_loop(FakeArm(), p_controller(), None, LoopConfig(duration_s=0.3))
+    summary = metrics.summarize(res.log, MODEL)
+    args = argparse.Namespace(command="drag", json=True, log=str(tmp_path / "r.npz"), out=str(tmp_path / "r.png"))
+    assert runtime_cli._finish(args, res, summary, MODEL) == 0
+    report = json.loads(capsys.readouterr().out)  # exactly one JSON document on stdout
+    assert set(runtime_cli.REQUIRED_KEYS) <= set(report)
+    assert report["tracking_rms_m"] is None  # no hand on this backend: NaN is written as null
+    assert report["limit_violations"] == 0 and isinstance(report["overruns"], int)
+    assert (tmp_path / "r.png").stat().st_size > 20_000
+    assert load_log(tmp_path / "r.npz").meta["summary"]["n_cycles"] == 300
