@@ -13,10 +13,13 @@ as its controller.
   its first point, replay at ``--speed`` (capped to the planning limits), interruptible.
 
 ``--json`` prints one JSON object (NaN as null). ``track``: ``detect_latency_ms`` (worst push, from the
-first sample with a hand force of at least :data:`F_ONSET_N` to contact), ``false_positives`` (contacts
-declared with less hand force than that), ``max_deviation_m`` (tool from the reference point of the
+first sample with a hand force of at least :data:`F_ONSET_N` to the first contact declared while it
+lasts; ``missed_pushes`` counts those without one), ``false_positives`` (contacts declared with less
+hand force than that), ``max_deviation_m`` (tool from the reference point of the
 task, the paused point during a yield), ``return_time_s`` (worst push, from the start of the hold to
-tracking again), ``limit_violations``. ``replay``: ``replay_rms_rad``, the RMS over joints and samples of
+tracking again), ``limit_violations``, and ``signal_peak`` (largest detection signal per joint while
+tracking untouched: the entry levels must stay above it on the arm at hand). ``replay``:
+``replay_rms_rad``, the RMS over joints and samples of
 the measured position against the recording at the same point of the motion.
 """
 
@@ -25,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import pathlib
 import sys
 from typing import NamedTuple
 
@@ -144,13 +148,18 @@ def track_metrics(model, params, log) -> dict:
     F = np.linalg.norm(a["hand_force"], axis=1)
     started = np.flatnonzero(mode == it.TRACK)
     first = int(started[0]) if len(started) else len(t)
-    latencies, returns, false_pos = [], [], 0
-    for start, end in _runs(contact):
-        if not F[start] >= F_ONSET_N:  # NaN (real arm) counts as not known: no false positive either
-            false_pos += int(F[start] < F_ONSET_N)
-        before = np.flatnonzero(~(F[:start + 1] >= F_ONSET_N))
-        if F[start] >= F_ONSET_N:
-            latencies.append(1e3 * (t[start] - t[before[-1] + 1 if len(before) else 0]))
+    contacts = _runs(contact)
+    rises = np.array([start for start, _ in contacts], dtype=int)
+    false_pos = int(np.sum(F[rises] < F_ONSET_N)) if len(rises) else 0  # NaN force (real arm): not counted
+    latencies, missed = [], 0
+    for f0, f1 in _runs(F >= F_ONSET_N):  # each push: its first contact while the hand presses
+        hit = rises[(rises >= f0) & (rises < f1)]
+        if len(hit):
+            latencies.append(1e3 * (t[hit[0]] - t[f0]))
+        else:
+            missed += 1
+    returns = []
+    for start, end in contacts:
         hold = np.flatnonzero(mode[start:end] != it.HOLD)
         hold_start = start + (int(hold[-1]) + 1 if len(hold) else 0)
         back = np.flatnonzero(mode[end:] == it.TRACK)
@@ -164,6 +173,10 @@ def track_metrics(model, params, log) -> dict:
     err = np.asarray(tr.joint_offset(model, q_ref, a["q"]))
     free = (mode == it.TRACK) & valid
     free[:first] = False
+    # Tracking untouched, after the observer's first 50 ms: where the detection signal is noise and model
+    # error alone, what the entry levels must stay above on this arm.
+    quiet = free & ~(F >= F_ONSET_N)
+    quiet[:50] = False
     lims = [np.asarray(x, float) for x in (model.q_lower, model.q_upper, model.qd_max, model.tau_max)]
     return {
         "detect_latency_ms": max(latencies) if latencies else math.nan,
@@ -171,11 +184,13 @@ def track_metrics(model, params, log) -> dict:
         "max_deviation_m": float(np.nanmax(dev)) if len(dev) else math.nan,
         "return_time_s": max(returns) if returns else math.nan,
         "limit_violations": metrics.limit_violations(a["q"], a["qd"], a["tau"], *lims),
-        "detections": len(latencies) + false_pos,
+        "detections": len(contacts),
+        "missed_pushes": missed,
         "detect_latencies_ms": latencies,
         "return_times_s": returns,
         "track_rms_rad": float(np.sqrt(np.mean(err[free] ** 2))) if free.any() else math.nan,
         "peak_force_N": metrics.peak_force_N(a["hand_force"]),
+        "signal_peak": np.nanmax(np.abs(a["signal"][quiet]), axis=0).tolist() if quiet.any() else None,
         "finished": bool(mode[-1] == it.TRACK and a["traj_s"][-1] >= float(params.traj.t[-1])),
     }
 
@@ -383,14 +398,16 @@ def run_track(args) -> int:
     from gen3jax.model import gen3
 
     model = gen3()
-    waypoints = np.asarray(json.loads(open(args.waypoints).read()) if args.waypoints else DEFAULT_TASK, float)
+    waypoints = np.asarray(json.loads(pathlib.Path(args.waypoints).read_text()) if args.waypoints else DEFAULT_TASK,
+                           float)
     try:
         traj = tr.from_waypoints(model, waypoints, tr.limits(model, args.speed_fraction, args.accel_fraction))
     except ValueError as err:
         raise SystemExit(f"gen3jax track: {err}") from err
-    duration = float(traj.t[-1]) + 1.5 if args.duration is None else args.duration
+    pushed = args.robot is None and args.push_force > 0
+    duration = float(traj.t[-1]) + (4.0 if pushed else 1.0) if args.duration is None else args.duration
     if args.robot is None:
-        pushes = [Push(args.push_at, args.push_force, tuple(args.push_direction))] if args.push_force > 0 else []
+        pushes = [Push(args.push_at, args.push_force, tuple(args.push_direction))] if pushed else []
         result, report, params = simulate_track(model, traj, pushes, config=_config(args, 1e-3),
                                                 duration_s=duration, seed=args.seed)
     else:
@@ -556,7 +573,7 @@ def register(subparsers) -> None:
     track.add_argument("--waypoints", metavar="JSON", help="task waypoints, a JSON list of 7-vectors [rad]")
     track.add_argument("--speed-fraction", type=float, default=0.5, help="planning speed, fraction of the limit")
     track.add_argument("--accel-fraction", type=float, default=0.5, help="planning acceleration, fraction of 5 rad/s^2")
-    track.add_argument("--duration", type=float, help="run length [s] (default: the task plus 1.5 s)")
+    track.add_argument("--duration", type=float, help="run length [s] (default: task + 4 s if pushed, else + 1 s)")
     track.add_argument("--push-force", type=float, default=15.0, help="simulated push, nominal force [N] (0: none)")
     track.add_argument("--push-at", type=float, default=1.2, help="simulated push, grip time [s] (default 1.2)")
     track.add_argument("--push-direction", type=float, nargs=3, default=(0.0, 1.0, 0.0), metavar=("X", "Y", "Z"),

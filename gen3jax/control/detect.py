@@ -2,9 +2,19 @@ r"""Interaction detection: a per-joint threshold test with N consecutive samples
 
 The detector watches a signal :math:`x \in \mathbb R^7` per sample: the momentum-observer residual
 :math:`r` [N m] (:mod:`gen3jax.control.observer`, the default) or the report's trigger, the estimated
-joint acceleration :math:`\hat{\ddot q}_k = (\dot q_k - \dot q_{k-1})/\Delta t` [rad/s^2]
-(:func:`acceleration_signal`). With an entry level :math:`\theta` and a lower exit level
-:math:`\theta_{off}` per joint,
+joint acceleration [rad/s^2] (:func:`acceleration_signal`),
+
+.. math::
+
+   x_k = \frac{\dot q_k - \dot q_{k-1}}{\Delta t} - \frac{\hat v_k - \hat v_{k-1}}{\Delta t}, \qquad
+   \hat v_k = \hat v_{k-1} + (1 - e^{-\Delta t / T})\,(u_{k-1} - \hat v_{k-1}),
+
+the measured acceleration less the one the arm was asked for: :math:`\hat v` is the speed command
+:math:`u` through the speed servo's first-order lag :math:`T` (:func:`expected_speed`). Without that
+term the arm's own motion trips the trigger: on the simulated arm, after a 20 N push at rest, the return
+moves (up to 4.5 rad/s^2) re-triggered it 4 times in the next 2.5 s and no return was completed.
+
+With an entry level :math:`\theta` and a lower exit level :math:`\theta_{off}` per joint,
 
 .. math::
 
@@ -37,8 +47,8 @@ SIGNALS = ("momentum", "acceleration")
 # Default entry levels. Residual: above the observer's noise and model error (sensor noise 0.2 N m
 # white, offset drift 0.1 N m, measured on the simulated arm at rest and in fast motion by
 # tests/test_detect.py and experiments/interrupting.py) with margin, and about 5 N at the tool for a
-# shoulder joint half a metre away. Acceleration: above the planned accelerations (<= 2.5 rad/s^2
-# by default) and the servo's tracking transients.
+# shoulder joint half a metre away. Acceleration: above the unexpected accelerations of the arm's own
+# motion (the servo's lag and rate limit against its model) with margin.
 RESIDUAL_ENTER = (2.5, 2.5, 2.0, 2.0, 0.8, 0.8, 0.6)  # N m
 ACCEL_ENTER = (4.0,) * N_JOINTS  # rad/s^2
 
@@ -130,9 +140,18 @@ def detector_step(params: DetectorParams, state: DetectorState, x) -> DetectorSt
     return DetectorState(n_over=n_over.astype(jnp.int32), n_under=n_under.astype(jnp.int32), active=active)
 
 
-def acceleration_signal(qd, qd_prev, dt):
-    """The report's trigger signal: joint acceleration by a backward difference [rad/s^2], shape (7,)."""
-    return (qd - qd_prev) / dt
+def expected_speed(v_hat, command, lag, dt):
+    """The speed the servo should reach after one period under ``command`` [rad/s]: a first-order lag ``lag`` [s]."""
+    return v_hat + (-jnp.expm1(-dt / jnp.maximum(lag, 1e-9))) * (command - v_hat)
+
+
+def acceleration_signal(qd, qd_prev, dt, v_hat=0.0, v_hat_prev=0.0):
+    """The report's trigger: measured joint acceleration less the expected one [rad/s^2], shape (7,).
+
+    Backward differences of the measured speeds ``qd``, ``qd_prev`` and of the expected speeds
+    ``v_hat``, ``v_hat_prev`` (:func:`expected_speed`; 0: the plain measured acceleration).
+    """
+    return (qd - qd_prev) / dt - (v_hat - v_hat_prev) / dt
 
 
 def score(params: DetectorParams, x):

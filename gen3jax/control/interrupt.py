@@ -131,6 +131,8 @@ class InterruptState(NamedTuple):
     """Last joint-speed command [rad/s], shape (7,) (0 in torque output)."""
     qd_prev: Any
     """Previous measured speed [rad/s], shape (7,) (acceleration signal)."""
+    v_hat: Any
+    """Expected measured speed: the speed commands through the servo lag [rad/s], shape (7,)."""
     signal: Any
     """Last detection signal (N m or rad/s^2), shape (7,)."""
 
@@ -199,7 +201,8 @@ def interrupt_init(model: Model, config: InterruptConfig, params: InterruptParam
         mode=jnp.asarray(RETURN if approach else TRACK, jnp.int32),
         s=s0, ramp=jnp.ones((), q.dtype) if not approach else s0, s_target=s0,
         move=move, move_t=s0, detector=det.detector_init(), controller=ctrl,
-        qd_cmd=zero, qd_prev=jnp.asarray(feedback.qd, q.dtype), signal=zero,
+        qd_cmd=zero, qd_prev=jnp.asarray(feedback.qd, q.dtype), v_hat=jnp.asarray(feedback.qd, q.dtype),
+        signal=zero,
     )
 
 
@@ -230,7 +233,12 @@ def interrupt_step(model: Model, config: InterruptConfig, params: InterruptParam
     # The admittance step on every sample, its integrator starting from the current command.
     ctrl, adm_cmd = adm.controller_step(model, config.controller, params.gains,
                                         state.controller._replace(qd_cmd=state.qd_cmd), feedback)
-    signal = ctrl.tau_ext if config.signal == "momentum" else det.acceleration_signal(qd, state.qd_prev, dt)
+    # The servo lag of the speed path is the lead the tracking inverts; torque output expects nothing.
+    v_hat = det.expected_speed(state.v_hat, state.qd_cmd, params.track.lead, dt) if velocity else state.v_hat
+    if config.signal == "momentum":
+        signal = ctrl.tau_ext
+    else:
+        signal = det.acceleration_signal(qd, state.qd_prev, dt, v_hat, state.v_hat)
     detector = det.detector_step(params.detect, state.detector, signal)
 
     was = state.mode
@@ -276,6 +284,7 @@ def interrupt_step(model: Model, config: InterruptConfig, params: InterruptParam
         controller=ctrl,
         qd_cmd=command if velocity else jnp.zeros_like(command),
         qd_prev=qd,
+        v_hat=v_hat,
         signal=signal,
     )
     held = state._replace(qd_cmd=jnp.zeros_like(state.qd_cmd))

@@ -41,14 +41,16 @@ rate :math:`\sigma \in [0, 1]` (time scaling, used for a smooth restart):
 
    \dot q_{cmd} &= \sigma\,\dot q_r + T_{lead}\,\sigma^2 \ddot q_r + K_p\,(q_r \ominus q)
        && \text{speed path: feed-forward and P on position} \\
-   \tau_{cmd} &= C\dot q + G + M(q)\big(\sigma^2 \ddot q_r + K_d(\sigma \dot q_r - \dot q)
+   \tau_{cmd} &= C\dot q + G + (M(q) + B)\big(\sigma^2 \ddot q_r + K_d(\sigma \dot q_r - \dot q)
        + K_p K_d (q_r \ominus q)\big)
        && \text{torque path: computed torque}
 
 (:math:`\ominus` wraps the difference to :math:`(-\pi, \pi]` on continuous joints; the reference is taken
 at :math:`s`. The lead term inverts a first-order lag :math:`T_{lead}` of the arm's speed servo,
 :math:`u = v + T\dot v`; it vanishes where the reference starts or ends with zero acceleration, so it
-never makes a command jump there.) Every function here is pure ``jnp`` and
+never makes a command jump there. :math:`B` is the diagonal reflected rotor inertia: the motor
+torque accelerates the rotor too, and on the simulated arm leaving it out multiplies the wrist joints'
+tracking error by ~1000.) Every function here is pure ``jnp`` and
 jit-/vmap-able; trajectories are pytrees with concrete knot counts.
 """
 
@@ -110,6 +112,9 @@ class TrackGains(NamedTuple):
     """Speed-error gain of the torque path [1/s], shape (7,)."""
     lead: Any
     """Time constant of the speed servo's lag that the feed-forward inverts [s], shape () (0: none)."""
+    rotor_inertia: Any
+    """Reflected rotor inertia the torque path accelerates besides the links [kg m^2], shape (7,)
+    (the simulated arm's is ``gen3jax.robot.sim.ARMATURE``; 0: none)."""
 
 
 def limits(model: Model, speed: float = 0.5, accel: float = 0.5, qdd_max=QDD_MAX) -> Limits:
@@ -126,12 +131,22 @@ def limits(model: Model, speed: float = 0.5, accel: float = 0.5, qdd_max=QDD_MAX
     return Limits(qd_max=speed * jnp.asarray(model.qd_max, dtype), qdd_max=accel * qdd)
 
 
-def track_gains(model: Model, kp: float = 10.0, kd: float = 40.0, lead: float = 0.025) -> TrackGains:
-    """Tracking gains in the model's dtype. ``lead`` defaults to the simulated servo's 25 ms lag."""
+def track_gains(model: Model, kp: float = 10.0, kd: float = 40.0, lead: float = 0.025,
+                rotor_inertia=0.0) -> TrackGains:
+    """Tracking gains in the model's dtype. ``lead`` defaults to the simulated servo's 25 ms lag.
+
+    Raises:
+      ValueError: kp or kd not positive, a negative lead, or a rotor inertia that is not a non-negative
+        scalar or (7,) array.
+    """
     if not (kp > 0 and kd > 0 and lead >= 0):
         raise ValueError(f"track_gains: need kp > 0, kd > 0, lead >= 0; got kp={kp}, kd={kd}, lead={lead}")
+    B = np.broadcast_to(np.asarray(rotor_inertia, dtype=float), (N_JOINTS,))
+    if not (np.all(np.isfinite(B)) and np.all(B >= 0)):
+        raise ValueError(f"track_gains: rotor_inertia must be >= 0 [kg m^2], got {rotor_inertia!r}")
     dtype = model.dtype
-    return TrackGains(jnp.full(N_JOINTS, kp, dtype), jnp.full(N_JOINTS, kd, dtype), jnp.asarray(lead, dtype))
+    return TrackGains(jnp.full(N_JOINTS, kp, dtype), jnp.full(N_JOINTS, kd, dtype), jnp.asarray(lead, dtype),
+                      jnp.asarray(B, dtype))
 
 
 def _coefficients(traj: Trajectory, i, h):
@@ -286,10 +301,11 @@ def track_velocity(model: Model, traj: Trajectory, gains: TrackGains, s, sigma, 
 def track_torque(model: Model, traj: Trajectory, gains: TrackGains, s, sigma, q, qd, terms):
     """Joint-torque command [N m], shape (7,): computed torque on the time-scaled reference.
 
-    ``terms`` are :func:`gen3jax.control.observer.dynamics_terms` at (q, qd) with ``bias`` and ``M``.
-    ``sigma`` is taken constant (its derivative term is left out: it only acts during a restart ramp).
+    ``terms`` are :func:`gen3jax.control.observer.dynamics_terms` at (q, qd) with ``bias`` and ``M``;
+    the rotor inertia ``gains.rotor_inertia`` is added to M's diagonal. ``sigma`` is taken constant (its
+    derivative term is left out: it only acts during a restart ramp).
     """
     q_r, qd_r, qdd_r = evaluate(traj, s)
     e = joint_offset(model, q_r, q)
     a = sigma * sigma * qdd_r + gains.kd * (sigma * qd_r - qd) + gains.kp * gains.kd * e
-    return terms.bias + terms.M @ a
+    return terms.bias + terms.M @ a + gains.rotor_inertia * a
