@@ -106,6 +106,21 @@ def main() -> int:
                       f" deviation {100 * m['max_deviation_m']:5.2f} cm, return {m['return_time_s']:.2f} s,"
                       f" violations {m['limit_violations']}, finished {m['finished']}", flush=True)
 
+    # 2b. Sensitivity: the entry levels halved (the exit levels with them) on this simulated arm.
+    from gen3jax.control import detect as det
+
+    half = det.detector_params(model, enter=0.5 * np.asarray(det.RESIDUAL_ENTER))
+    for name, traj, pushes, dur in (("rest", T["rest"], [], REST_S),
+                                    ("fast", T["fast"], [], float(T["fast"].t[-1]) + 0.5),
+                                    ("rest", T["rest"], [Push(0.5, 3.0)], 3.0),
+                                    ("rest", T["rest"], [Push(0.5, 5.0)], 3.0)):
+        _, m, _ = simulate_track(model, traj, pushes, config=config("momentum"), duration_s=dur,
+                                 params_kwargs={"limits": tr.limits(model, **MOTION), "detect": half})
+        row = {"levels": "half", "motion": name, "force_N": pushes[0].force if pushes else 0.0,
+               **{k: m[k] for k in ("detect_latency_ms", "false_positives", "detections", "peak_force_N")}}
+        report.setdefault("half_levels", []).append(row)
+        print(f"half levels {name:4s} {row['force_N']:3.0f} N: {json.dumps(json_safe(row))}", flush=True)
+
     # 3. The demonstration: a push in motion, another during the return; both return targets.
     traj = T["fast"]
     first = Push(1.2, 15.0)

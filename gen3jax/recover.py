@@ -130,8 +130,9 @@ def summarize(m: dict) -> dict:
     )
 
 
-def run_study(model: Model, *, n: int = 64, seed: int = 0, dist: sc.ScenarioDist = RECOVERY_DIST, mode: str = "admittance",
-              gains=None, backend: str = "mjx", eps: float = mt.EPS_M, noise: bool = True) -> StudyResult:
+def run_study(model: Model, *, n: int = 64, seed: int = 0, dist: sc.ScenarioDist = RECOVERY_DIST,
+              mode: str = "admittance", gains=None, backend: str = "mjx", eps: float = mt.EPS_M,
+              noise: bool = True) -> StudyResult:
     """Draw, simulate and score a study (module docstring)."""
     if not (math.isfinite(eps) and eps > 0):
         raise ValueError(f"eps: must be a positive distance [m], got {eps!r}")
@@ -149,8 +150,9 @@ def run_study(model: Model, *, n: int = 64, seed: int = 0, dist: sc.ScenarioDist
 def table(result: StudyResult, rows: int = 10) -> str:
     """A text table: the summary and the first ``rows`` scenarios."""
     m, s = result.metrics, result.summary
-    lines = [f"{s['n']} scenarios, seed {s['seed']}, mode {s['mode']} ({s['backend']}): success {s['success_rate']:.0%}, "
-             f"recovered {s['recovered']}/{s['n']}, limit violations {s['limit_violations']}"]
+    lines = [f"{s['n']} scenarios, seed {s['seed']}, mode {s['mode']} ({s['backend']}): "
+             f"success {s['success_rate']:.0%}, recovered {s['recovered']}/{s['n']}, "
+             f"limit violations {s['limit_violations']}"]
 
     def f(v, unit=""):
         return "  --" if v is None else f"{v:.3g}{unit}"
@@ -158,7 +160,8 @@ def table(result: StudyResult, rows: int = 10) -> str:
     lines.append(f"recovery time p50 {f(s['recovery_time_s_p50'], ' s')}, p95 {f(s['recovery_time_s_p95'], ' s')}; "
                  f"max deviation p50 {f(s['max_deviation_m_p50'], ' m')}, p95 {f(s['max_deviation_m_p95'], ' m')}; "
                  f"peak joint speed {s['peak_speed_rad_s_max']:.3g} rad/s")
-    lines.append(f"{'#':>3} {'push N':>7} {'link':>4} {'dev mm':>7} {'rec s':>6} {'over mm':>7} {'qd max':>6} {'ok':>3}")
+    lines.append(f"{'#':>3} {'push N':>7} {'link':>4} {'dev mm':>7} {'rec s':>6} {'over mm':>7} {'qd max':>6} "
+                 f"{'ok':>3}")
     for i in range(min(rows, s["n"])):
         rt = m["recovery_time_s"][i]
         lines.append(f"{i:>3} {m['push_force_n'][i]:>7.1f} {int(m['push_link'][i]) + 1:>4} "

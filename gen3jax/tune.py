@@ -84,7 +84,7 @@ class TuneConfig:
         controller = ControllerConfig(inertia=self.inertia, dt=divisor * mr.simarm.DT)
         chunk = min(self.chunk, self.n_steps)
         cfg = mr.RolloutConfig(n_steps=self.n_steps, divisor=divisor, controller=controller,
-                               max_delay=int(self.scenarios.delay[1]), chunk=chunk, truncate=True, remat=True)
+                               max_delay=int(self.scenarios.delay[1]), chunk=chunk, remat=True)
         return opt.Problem(cfg=cfg, spec=self.spec, weights=self.weights, scales=self.scales)
 
     @classmethod

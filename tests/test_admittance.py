@@ -317,7 +317,7 @@ def test_gradient_of_rollout_matches_finite_differences(model, gains, config):
         def one(fb_seq):
             first = jax.tree_util.tree_map(lambda a: a[0], fb_seq)
             state = init_state(config, g, model, first)
-            state = state._replace(qd_cmd=state.qd_cmd.at[0].set(0.5))  # start near the speed knee
+            state = state._replace(qd_cmd=state.qd_cmd.at[0].set(0.5))  # start near the speed limit (0.70 rad/s)
 
             def body(s, fb):
                 s, cmd = controller_step(model, config, g, s, fb)

@@ -135,3 +135,17 @@ def test_acceleration_signal_is_the_backward_difference():
 def test_bad_levels_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
         det.detector_params(MODEL, **kwargs)
+
+
+def test_expected_speed_is_the_servo_lag_and_cancels_commanded_acceleration():
+    lag, u = 0.025, jnp.full(7, 0.5)
+    v, vs = jnp.zeros(7), []
+    for _ in range(100):
+        v = det.expected_speed(v, u, lag, DT)
+        vs.append(v)
+    # Exact zero-order-hold discretisation: v_n = u (1 - exp(-n dt / T)).
+    np.testing.assert_allclose(vs[-1], 0.5 * (1 - np.exp(-100 * DT / lag)), rtol=1e-12)
+    # An arm that follows the model exactly gives no acceleration signal, however hard it accelerates.
+    x = det.acceleration_signal(vs[-1], vs[-2], DT, vs[-1], vs[-2])
+    np.testing.assert_allclose(x, 0.0, atol=1e-12)
+    assert float(jnp.max(jnp.abs(det.acceleration_signal(vs[1], vs[0], DT)))) > 10.0  # the plain one: 19 rad/s^2

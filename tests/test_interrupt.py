@@ -168,3 +168,16 @@ def test_step_vmaps_over_a_batch_of_arms():
     fbs = jax.tree_util.tree_map(lambda x: jnp.stack([jnp.asarray(x)] * 3), fb)
     out, cmd = jax.eval_shape(jax.vmap(lambda s, f: it.interrupt_step(MODEL, CONFIG, PARAMS, s, f)), batch, fbs)
     assert cmd.shape == (3, 7) and out.mode.shape == (3,) and out.move.q.shape == (3, 2, 7)
+
+
+def test_the_machine_at_the_kortex_high_level_rate():
+    """40 Hz (Kortex high-level joint speeds) on the 1 kHz simulated arm: same behaviour, coarser steps."""
+    config = it.InterruptConfig(ControllerConfig(dt=0.025))
+    result, m, _ = simulate_track(MODEL, TRAJ, [Push(1.2, 15.0)], config=config, duration_s=float(TRAJ.t[-1]) + 2.5)
+    assert result.log.meta["rate_hz"] == 40.0 and result.stop_reason is None
+    assert m["detections"] == 1 and m["false_positives"] == 0 and m["detect_latency_ms"] <= 50.0  # 2 periods
+    assert m["finished"] and m["limit_violations"] == 0
+    # A command held for 25 ms on top of the servo's lag: measured 6.4 mrad RMS (1 kHz: 0.6 mrad).
+    assert m["track_rms_rad"] < 0.02
+    accel = float(np.max(np.asarray(it.interrupt_params(MODEL, config, TRAJ).gains.accel_max)))
+    assert np.abs(np.diff(result.log.arrays["command"], axis=0)).max() <= accel * 0.025 * 1.001

@@ -188,3 +188,30 @@ def test_tracking_on_the_simulated_arm():
     # Without lead the P loop leaves lag * speed / (1 + ...) ~ 0.025 s * 0.3 rad/s; with it, measured ~1e-4.
     assert errors[0.025] < 1e-3
     assert errors[0.025] < 0.25 * errors[0.0]
+
+
+def test_torque_path_tracking_on_the_simulated_arm():
+    """Computed torque with the rotor inertia (the motor accelerates the rotor as well as the links)."""
+    from gen3jax.control import observer as obs
+    from gen3jax.robot.sim import ARMATURE, SimArm
+
+    w = np.array([HOME, HOME + np.array([0.3, 0.2, 0.3, 0.3, 0.3, -0.3, 0.4])])
+    traj = tr.from_waypoints(MODEL, w, tr.limits(MODEL))
+    gains = tr.track_gains(MODEL, rotor_inertia=ARMATURE)
+
+    @jax.jit
+    def cmd(s, q, qd):
+        return tr.track_torque(MODEL, traj, gains, s, 1.0, q, qd, obs.dynamics_terms(MODEL, q, qd))
+
+    arm = SimArm(MODEL, q0=w[0], hand="none")
+    n = int(float(traj.t[-1]) * 1000) + 200
+    qs = np.empty((n, 7))
+    for k in range(n):
+        fb = arm.read()
+        qs[k] = fb.q
+        arm.command_torque(np.asarray(cmd(k * 1e-3, fb.q, fb.qd)))
+        arm.step()
+    q_ref = jax.vmap(lambda x: tr.evaluate(traj, x)[0])(jnp.arange(n) * 1e-3)
+    # Model and plant agree (the MJCF comes from the same Model): measured 8e-5 rad; without the rotor
+    # inertia the wrist lags by ~0.1 rad.
+    assert float(np.abs(tr.joint_offset(MODEL, q_ref, jnp.asarray(qs))).max()) < 1e-3

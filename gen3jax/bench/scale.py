@@ -169,7 +169,7 @@ def _tune_iteration(args, model, plant, dist, n_dev):
     batch = args.tune_batch or min(args.batch)
     chunk = 100 if args.steps % 100 == 0 and 100 % args.divisor == 0 else args.steps
     cfg = mr.RolloutConfig(n_steps=args.steps, divisor=args.divisor, max_delay=int(dist.delay[1]), chunk=chunk,
-                           truncate=True, remat=True)
+                           remat=True)
     spec = tp.TuneSpec()
     base = default_gains(model)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(0.05))
@@ -182,7 +182,8 @@ def _tune_iteration(args, model, plant, dist, n_dev):
     @jax.jit
     def iteration(theta, state, scn):
         (loss, _), grad = jax.value_and_grad(
-            lambda th: ls.batch_loss(plant, cfg, spec.gains(base, th), scn, ls.Weights()), has_aux=True)(theta)
+            lambda th: ls.batch_loss(plant, cfg, spec.gains(base, th), scn, ls.Weights(), carry_grad=0.0),
+            has_aux=True)(theta)
         updates, state = opt.update(grad, state, theta)
         return spec.clip(optax.apply_updates(theta, updates)), state, loss
 

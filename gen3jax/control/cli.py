@@ -60,7 +60,7 @@ class Push(NamedTuple):
     """Time held at full depth before letting go [s]."""
 
 
-def push_hand(W_p_grips, pushes, *, stiffness: float = 1000.0, damping: float = 0.0, dtype=None):
+def push_hand(W_p_grips, pushes, *, stiffness: float = 1000.0, damping: float = 30.0, dtype=None):
     """:class:`gen3jax.sim.hand.HandParams` of up to two pushes; ``W_p_grips`` the tool position at each grip [m].
 
     Each push is three knots (grip at the tool, pressed, let go), after a first knot not gripping.
@@ -354,6 +354,9 @@ def render_gif(log, model, path, fps: float = 20.0, size=(320, 240)) -> str:
         from gen3jax.model.mjcf import to_mjmodel
 
         mj = to_mjmodel(model, actuators=None)
+        mj.vis.headlight.ambient[:] = 0.35
+        mj.vis.headlight.diffuse[:] = 0.75
+        mj.geom_rgba[:] = (0.85, 0.55, 0.2, 1.0)
         renderer = mujoco.Renderer(mj, size[1], size[0])
     except Exception as err:  # noqa: BLE001 (any missing GL/Pillow piece means: no video, say why)
         return f"video skipped: MuJoCo's offscreen renderer is not available here ({type(err).__name__}: {err})"
@@ -369,11 +372,16 @@ def render_gif(log, model, path, fps: float = 20.0, size=(320, 240)) -> str:
         mujoco.mj_kinematics(mj, data)
         renderer.update_scene(data, camera)
         scene = renderer.scene
-        if np.all(np.isfinite(a["hand_position"][k])) and scene.ngeom < scene.maxgeom:
-            rgba = np.array([0.9, 0.1, 0.1, 1.0] if a["hand_attached"][k] > 0.5 else [0.5, 0.5, 0.5, 0.6], np.float32)
-            mujoco.mjv_initGeom(scene.geoms[scene.ngeom], int(mujoco.mjtGeom.mjGEOM_SPHERE), np.array([0.025, 0, 0]),
-                                np.asarray(a["hand_position"][k], float), np.eye(3).ravel(), rgba)
-            scene.ngeom += 1
+        extra = [(mujoco.mjtGeom.mjGEOM_PLANE, (0.8, 0.8, 0.01), (0.3, 0.0, 0.0), (0.45, 0.5, 0.55, 1.0))]
+        if np.all(np.isfinite(a["hand_position"][k])):
+            grip = a["hand_attached"][k] > 0.5
+            extra.append((mujoco.mjtGeom.mjGEOM_SPHERE, (0.025, 0, 0), a["hand_position"][k],
+                          (0.9, 0.1, 0.1, 1.0) if grip else (0.6, 0.6, 0.6, 0.6)))
+        for kind, gsize, pos, rgba in extra:
+            if scene.ngeom < scene.maxgeom:
+                mujoco.mjv_initGeom(scene.geoms[scene.ngeom], int(kind), np.asarray(gsize, float),
+                                    np.asarray(pos, float), np.eye(3).ravel(), np.asarray(rgba, np.float32))
+                scene.ngeom += 1
         frames.append(Image.fromarray(renderer.render()))
     renderer.close()
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=round(1000 / fps), loop=0)

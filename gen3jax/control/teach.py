@@ -3,10 +3,10 @@ r"""Guide and repeat: record while dragging, trim, smooth without phase lag, res
 Processing a :class:`Recording` (time stamps, q, qd, tau of every control cycle), :func:`process`:
 
 1. continuous joints are unwrapped (feedback reports them in (-pi, pi]);
-2. the samples are resampled onto a uniform grid of ``rate_hz`` by linear interpolation (the loop's
-   stamps jitter);
-3. the positions are smoothed by a second-order Butterworth low-pass run forwards and then backwards
-   (zero phase: the squared magnitude response, no delay, start and end padded by odd reflection);
+2. the positions are smoothed by a second-order Butterworth low-pass run forwards and then backwards
+   (zero phase: the squared magnitude response, no delay, start and end padded by odd reflection),
+   on a uniform grid at the recording's own rate (linear interpolation: the loop's stamps jitter);
+3. everything is resampled onto a uniform grid of ``rate_hz`` (after the low-pass: no aliasing);
 4. speeds and accelerations are central differences of the smoothed positions;
 5. idle start and end are trimmed: the motion spans the first to the last grid point with some
    joint faster than ``idle_speed`` (smoothed speed, so sensor noise does not count as motion),
@@ -71,8 +71,10 @@ class ProcessConfig:
 
     rate_hz: float = 100.0
     """Rate of the resampled grid [Hz] (the knots of the trajectory)."""
-    cutoff_hz: float = 2.0
-    """Cut-off of the zero-phase low-pass [Hz] (deliberate hand motion is below ~1 Hz)."""
+    cutoff_hz: float = 4.0
+    """Cut-off of the zero-phase low-pass [Hz]: above deliberate hand motion (< 2 Hz), below tremor
+    (8-12 Hz). On ``experiments/guide_and_repeat.py``'s motion 2 Hz took 0.9 mrad RMS off the path,
+    4 Hz 0.16 mrad (measured on the saved recording)."""
     idle_speed: float = 0.02
     """Joint speed below which the arm counts as idle [rad/s]."""
     pad_s: float = 0.2
@@ -160,13 +162,17 @@ def _biquad(b, a, x):
 def zero_phase_lowpass(x, cutoff_hz: float, fs: float) -> np.ndarray:
     """Forward-backward Butterworth low-pass of ``x`` (n, m) along axis 0: zero phase, magnitude squared.
 
-    Both ends are padded by odd reflection (``2 x_0 - x_{p..1}``), about three time constants long,
-    so the start and end transients fall in the padding.
+    Both ends are padded by odd reflection (``2 c - x_{p..1}``), three time constants long, so the start
+    and end transients fall in the padding. The centre ``c`` is the mean of the first (last) quarter
+    period of the cut-off, not the end sample itself, whose noise the reflection would double into a
+    step (on the recordings of ``tests/test_teach.py`` that step alone read as motion).
     """
     x = np.asarray(x, dtype=float)
     n = x.shape[0]
     pad = min(n - 1, int(math.ceil(3.0 * fs / cutoff_hz)))
-    ext = np.concatenate([2.0 * x[:1] - x[pad:0:-1], x, 2.0 * x[-1:] - x[-2 : -pad - 2 : -1]], axis=0)
+    m = max(1, min(n, int(round(0.25 * fs / cutoff_hz))))
+    c0, c1 = x[:m].mean(axis=0, keepdims=True), x[-m:].mean(axis=0, keepdims=True)
+    ext = np.concatenate([2.0 * c0 - x[pad:0:-1], x, 2.0 * c1 - x[-2 : -pad - 2 : -1]], axis=0)
     b, a = butterworth2(cutoff_hz, fs)
     y = _biquad(b, a, ext)
     y = _biquad(b, a, y[::-1])[::-1]
@@ -200,9 +206,15 @@ def process(model: Model, rec: Recording, lim: tr.Limits, config: ProcessConfig 
         raise ValueError("recording: contains NaN or inf")
     if np.any(np.diff(t) <= 0):
         raise ValueError("recording: time stamps must increase")
-    t_u, raw = resample(t, np.concatenate([unwrap_continuous(model, rec.q), rec.qd, rec.tau], axis=1), config.rate_hz)
+    # Smoothed at the recording's own rate (so nothing above rate_hz / 2 aliases), then resampled.
+    fs_in = 1.0 / float(np.median(np.diff(t)))
+    if not 2.0 * config.cutoff_hz < fs_in:
+        raise ValueError(f"recording: its rate {fs_in:.4g} Hz is too low for a {config.cutoff_hz} Hz cut-off")
+    t_f, raw_f = resample(t, np.concatenate([unwrap_continuous(model, rec.q), rec.qd, rec.tau], axis=1), fs_in)
+    q_f = zero_phase_lowpass(raw_f[:, :N_JOINTS], config.cutoff_hz, fs_in)
+    t_u, both = resample(t_f, np.concatenate([q_f, raw_f], axis=1), config.rate_hz)
+    q_s, raw = both[:, :N_JOINTS], both[:, N_JOINTS:]
     q_raw = raw[:, :N_JOINTS]
-    q_s = zero_phase_lowpass(q_raw, config.cutoff_hz, config.rate_hz)
     dt = 1.0 / config.rate_hz
     qd_s = np.gradient(q_s, dt, axis=0)
     keep = trim_idle(Recording(t_u, q_s, qd_s, qd_s), config.idle_speed, config.pad_s)

@@ -26,10 +26,11 @@ controller's limit repulsion keeps the joints inside their limits; rollouts repo
 (:func:`gen3jax.tuning.metrics.limit_violation`). With no joint damping and no actuators, Euler and implicitfast are the
 same update (the SimArm uses implicitfast, with limits).
 
-Time structure: a scan over chunks (``chunk`` physics steps; truncated back-propagation stops the
-gradient at each chunk start, ``remat`` recomputes a chunk in the backward pass) of a scan over
-control periods of a scan over the ``divisor`` physics steps of a period. Record ``k`` holds the
-state at time ``(k + 1) dt``.
+Time structure: a scan over chunks (``chunk`` physics steps: truncated back-propagation scales
+the gradient through the state at each chunk start by ``carry_grad``, ``remat`` recomputes a
+chunk in the backward pass) of a scan over control periods of a scan over the ``divisor`` physics
+steps of a period (loops of one iteration are left out). Record ``k`` holds the state at time
+``(k + 1) dt``.
 
 Example::
 
@@ -124,8 +125,6 @@ class RolloutConfig:
     """Largest feedback delay of the scenarios [periods] (the ring-buffer length - 1)."""
     chunk: int | None = None
     """Physics periods per chunk (truncation, remat); None: the whole horizon. A multiple of divisor."""
-    truncate: bool = False
-    """Stop the gradient through the state at every chunk start (truncated BPTT)."""
     remat: bool = False
     """Recompute each chunk in the backward pass (memory of one chunk instead of the horizon)."""
     noise: bool = True
@@ -283,30 +282,55 @@ def control_period(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carr
     """The controller on the delivered sample, then ``divisor`` physics periods (``ks``: their indices)."""
     ctrl, cmd = controller_step(plant.model, cfg.controller, gains, carry.ctrl, delivered(plant.model, carry.out))
     carry = carry._replace(ctrl=ctrl, cmd=safe_command(cfg, plant.model, cmd, carry.qpos))
+    if cfg.divisor == 1:  # no loop of one iteration (fewer nested loops: faster to compile)
+        carry, rec = physics_step(plant, cfg, scn, carry, ks[0])
+        return carry, jax.tree.map(lambda r: r[None], rec)
     return jax.lax.scan(lambda c, k: physics_step(plant, cfg, scn, c, k), carry, ks)
 
 
-def rollout(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios):
-    """One scenario (no batch axis): ``(final Carry, Record with leading axis n_steps or None)``."""
+def _scale_gradient(tree, c):
+    """``tree`` unchanged in value, its gradient multiplied by c (0: stopped) on the float leaves."""
+    def one(x):
+        if not jnp.issubdtype(jnp.result_type(x), jnp.inexact):
+            return x
+        x0 = jax.lax.stop_gradient(x)
+        return x0 + jnp.asarray(c, x.dtype) * (x - x0)
+
+    return jax.tree.map(one, tree)
+
+
+def rollout(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carry_grad=1.0):
+    """One scenario (no batch axis): ``(final Carry, Record with leading axis n_steps or None)``.
+
+    ``carry_grad`` (traced, shape ()) scales the gradient that flows back through the state at every
+    chunk start: 1 is full back-propagation through time, 0 truncated BPTT with ``cfg.chunk``
+    periods per truncation (values are the same; one compilation serves both).
+    """
     chunk = cfg.n_steps if cfg.chunk is None else cfg.chunk
     ks = jnp.arange(cfg.n_steps, dtype=jnp.int32).reshape(cfg.n_steps // chunk, chunk // cfg.divisor, cfg.divisor)
 
     def run_chunk(carry, ks_chunk):
-        if cfg.truncate:
-            carry = jax.lax.stop_gradient(carry)
+        carry = _scale_gradient(carry, carry_grad)
         return jax.lax.scan(lambda c, k: control_period(plant, cfg, gains, scn, c, k), carry, ks_chunk)
 
     if cfg.remat:
         run_chunk = jax.checkpoint(run_chunk)
-    carry, rec = jax.lax.scan(run_chunk, init_carry(plant, cfg, gains, scn), ks)
+    carry = init_carry(plant, cfg, gains, scn)
+    if ks.shape[0] == 1:  # one chunk: no outer loop
+        carry, rec = run_chunk(carry, ks[0])
+        rec = None if rec is None else jax.tree.map(lambda r: r[None], rec)
+    else:
+        carry, rec = jax.lax.scan(run_chunk, carry, ks)
     if rec is not None:
         rec = jax.tree.map(lambda r: r.reshape((cfg.n_steps,) + r.shape[3:]), rec)
     return carry, rec
 
 
-def rollout_batch(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, gains_batched: bool = False):
+def rollout_batch(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, gains_batched: bool = False,
+                  carry_grad=1.0):
     """:func:`rollout` vmapped over the scenarios' leading axis (and the gains' if ``gains_batched``)."""
-    return jax.vmap(rollout, in_axes=(None, None, 0 if gains_batched else None, 0))(plant, cfg, gains, scn)
+    fn = functools.partial(rollout, carry_grad=carry_grad)
+    return jax.vmap(fn, in_axes=(None, None, 0 if gains_batched else None, 0))(plant, cfg, gains, scn)
 
 
 _rollout_batch_jit = jax.jit(rollout_batch, static_argnums=(1, 4))

@@ -34,7 +34,6 @@ from gen3jax.model import pose
 from gen3jax.model.types import N_JOINTS, Model
 from gen3jax.sim import hand as hd
 
-
 QUIET_S = 0.3
 """The final window of every scenario free of hand motion and pushes [s] (where settling is judged)."""
 

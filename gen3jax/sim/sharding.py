@@ -52,6 +52,8 @@ def shard(tree, mesh: Mesh):
       ValueError: a leaf whose leading axis is not a multiple of the device count (use :func:`pad`).
     """
     n_dev = mesh.size
+    if n_dev == 1:  # plain single-device arrays: the same compiled code as without a mesh
+        return jax.device_put(tree, mesh.devices.flat[0])
     for leaf in jax.tree.leaves(tree):
         if np.ndim(leaf) == 0 or np.shape(leaf)[0] % n_dev:
             raise ValueError(f"shard: batch axis of length {np.shape(leaf)[:1]} is not a multiple of the "
@@ -61,6 +63,8 @@ def shard(tree, mesh: Mesh):
 
 def replicate(tree, mesh: Mesh):
     """Every leaf copied to every device of the mesh."""
+    if mesh.size == 1:
+        return jax.device_put(tree, mesh.devices.flat[0])
     return jax.device_put(tree, replicated(mesh))
 
 

@@ -80,9 +80,13 @@ def margins(plant: mr.Plant, cfg: mr.RolloutConfig, gains, scn: Scenarios):
 
 
 def batch_loss(plant: mr.Plant, cfg: mr.RolloutConfig, gains, scn: Scenarios, w: Weights,
-               scales: mt.Scales = mt.Scales()):  # noqa: B008 (frozen)
-    """``(loss, LossAux)`` of one batch (module docstring); differentiable w.r.t. ``gains``."""
-    _, rec = mr.rollout_batch(plant, cfg, gains, scn)
+               scales: mt.Scales = mt.Scales(), carry_grad=1.0):  # noqa: B008 (frozen)
+    """``(loss, LossAux)`` of one batch (module docstring); differentiable w.r.t. ``gains``.
+
+    ``carry_grad``: 1 full back-propagation through time, 0 truncated at every ``cfg.chunk``
+    (:func:`gen3jax.sim.mjx_rollout.rollout`).
+    """
+    _, rec = mr.rollout_batch(plant, cfg, gains, scn, carry_grad=carry_grad)
     terms = scenario_terms(plant, rec, scn, scales)
     traj = trajectory_loss(terms, w)
     pm = margins(plant, cfg, gains, scn)

@@ -47,18 +47,23 @@ class Problem:
         self.spec.check(self.cfg.controller)
 
 
-def _loss(problem: Problem, plant: mr.Plant, base, theta, scn: Scenarios):
-    return ls.batch_loss(plant, problem.cfg, problem.spec.gains(base, theta), scn, problem.weights, problem.scales)
+def _loss(problem: Problem, plant: mr.Plant, base, theta, scn: Scenarios, carry_grad=1.0):
+    return ls.batch_loss(plant, problem.cfg, problem.spec.gains(base, theta), scn, problem.weights, problem.scales,
+                         carry_grad)
 
 
 _value_and_grad = jax.jit(jax.value_and_grad(_loss, argnums=3, has_aux=True), static_argnums=0)
 _value = jax.jit(_loss, static_argnums=0)
 
 
-def value_and_grad(problem: Problem, plant: mr.Plant, base, theta, scn: Scenarios):
-    """``((loss, LossAux), grad)`` at theta, jitted (one compilation per problem and batch shape)."""
+def value_and_grad(problem: Problem, plant: mr.Plant, base, theta, scn: Scenarios, truncate: bool = True):
+    """``((loss, LossAux), grad)`` at theta, jitted (one compilation per problem and batch shape).
+
+    ``truncate``: truncated BPTT every ``problem.cfg.chunk`` periods (False: the full gradient; the
+    same compiled function, see :func:`gen3jax.sim.mjx_rollout.rollout`).
+    """
     mr.check_batch(problem.cfg, scn)
-    return _value_and_grad(problem, plant, base, theta, scn)
+    return _value_and_grad(problem, plant, base, theta, scn, 0.0 if truncate else 1.0)
 
 
 def value(problem: Problem, plant: mr.Plant, base, theta, scn: Scenarios):
@@ -128,7 +133,8 @@ def load_checkpoint(path, spec: tp.TuneSpec, opt_state_like, dtype):
     like = jax.tree.leaves(opt_state_like)
     if len(like) != len(doc["opt_state"]):
         raise ValueError(f"checkpoint {path}: optimiser state does not match this configuration")
-    leaves = [jnp.asarray(np.asarray(v), jnp.asarray(x).dtype).reshape(jnp.shape(x)) for v, x in zip(doc["opt_state"], like)]
+    leaves = [jnp.asarray(np.asarray(v), jnp.asarray(x).dtype).reshape(jnp.shape(x))
+              for v, x in zip(doc["opt_state"], like, strict=True)]
     return (tp.theta_from_json(spec, doc["theta"], dtype), jax.tree.unflatten(treedef, leaves), int(doc["iteration"]),
             tp.theta_from_json(spec, doc["best_theta"], dtype), float(doc["best_loss"]), list(doc["losses"]),
             int(doc["env_steps"]))
@@ -136,13 +142,14 @@ def load_checkpoint(path, spec: tp.TuneSpec, opt_state_like, dtype):
 
 def adam(problem: Problem, plant: mr.Plant, base, scn: Scenarios, *, iterations: int, lr: float = 0.05,
          clip: float = 1.0, batch: int | None = None, seed: int = 0, checkpoint=None, checkpoint_every: int = 5,
-         resume: bool = False, progress: bool = True, on_iteration=None) -> History:
+         resume: bool = False, truncate: bool = True, progress: bool = True, on_iteration=None) -> History:
     """Adam on theta from 0 (the defaults), ``iterations`` steps over batches of the scenario pool.
 
     Args:
       batch: scenarios per iteration (default: the whole pool, the same every iteration).
       checkpoint: a JSON path written every ``checkpoint_every`` iterations and at the end;
         ``resume`` continues from it when it exists.
+      truncate: truncated BPTT (gradient stopped every ``problem.cfg.chunk`` periods).
       on_iteration: optional ``f(it, loss, aux)`` called after each iteration.
     """
     if iterations < 0 or not (lr > 0) or not (clip > 0):
@@ -167,7 +174,7 @@ def adam(problem: Problem, plant: mr.Plant, base, scn: Scenarios, *, iterations:
     t0 = time.perf_counter()
     for it in range(start, iterations):
         b = next(stream)
-        (loss, aux), grad = value_and_grad(problem, plant, base, theta, b)
+        (loss, aux), grad = value_and_grad(problem, plant, base, theta, b, truncate)
         loss = float(loss)
         if not math.isfinite(loss):
             raise FloatingPointError(f"adam: loss is {loss} at iteration {it}")
@@ -203,7 +210,8 @@ def random_search(problem: Problem, plant: mr.Plant, base, scn: Scenarios, *, en
     bar = _progress(n_evals, "random search") if progress else None
     t0 = time.perf_counter()
     for _ in range(n_evals - 1):
-        cand = problem.spec.clip({k: v + sigma * jnp.asarray(rng.normal(size=v.shape), v.dtype) for k, v in theta.items()})
+        step = {k: sigma * jnp.asarray(rng.normal(size=v.shape), v.dtype) for k, v in theta.items()}
+        cand = problem.spec.clip({k: theta[k] + step[k] for k in theta})
         loss = float(value(problem, plant, base, cand, scn)[0])
         if loss < best:
             theta, best, sigma = cand, loss, sigma * 1.5
