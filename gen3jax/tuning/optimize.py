@@ -84,6 +84,13 @@ class History(NamedTuple):
     wall_s: float
 
 
+def _placed(tree, like):
+    """``tree`` on the devices, with the sharding, of ``like``'s first leaf (replicated gains give a
+    replicated theta): every iteration then calls the compiled step with the same input shardings."""
+    sharding = getattr(jax.tree.leaves(like)[0], "sharding", None)
+    return tree if sharding is None else jax.device_put(tree, sharding)
+
+
 def _progress(total: int, desc: str):
     try:
         from tqdm.auto import tqdm
@@ -159,12 +166,13 @@ def adam(problem: Problem, plant: mr.Plant, base, scn: Scenarios, *, iterations:
         raise ValueError(f"adam: batch must be in 1..{scn.n} (the pool), got {batch}")
     opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
     dtype = plant.model.dtype
-    theta = problem.spec.init(dtype)
+    theta = _placed(problem.spec.init(dtype), base)
     state = opt.init(theta)
     start, best_theta, best_loss, losses, env_steps = 0, theta, math.inf, [], 0
     if resume and checkpoint is not None and pathlib.Path(checkpoint).exists():
         theta, state, start, best_theta, best_loss, losses, env_steps = load_checkpoint(
             checkpoint, problem.spec, state, dtype)
+        theta, state = _placed(theta, base), _placed(state, base)
     stream = _batches(scn, batch, seed)
     for _ in range(start):  # the same batch sequence as an uninterrupted run
         next(stream)
@@ -204,7 +212,7 @@ def random_search(problem: Problem, plant: mr.Plant, base, scn: Scenarios, *, en
     if n_evals < 1:
         raise ValueError(f"random_search: a budget of {env_steps} env-steps is less than one evaluation ({per_eval})")
     rng = np.random.default_rng(seed)
-    theta = problem.spec.init(plant.model.dtype)
+    theta = _placed(problem.spec.init(plant.model.dtype), base)
     best = float(value(problem, plant, base, theta, scn)[0])
     losses = [best]
     bar = _progress(n_evals, "random search") if progress else None
