@@ -90,8 +90,10 @@ def plot_repeat(model, arrays, meta, runs, path):
         ax1.plot(p[:, 0] * 100, p[:, 1] * 100, lw=1, label=label)
         ax2.plot(p[:, 0] * 100, p[:, 2] * 100, lw=1, label=label)
         t_rec = a["traj_s"][on] * used / float(meta["time_scale"])
+        q_rec = np.stack([np.interp(t_rec, arrays["rec_t"], arrays["rec_q"][:, j]) for j in range(7)], axis=1)
+        q = q_rec - np.asarray(tr.joint_offset(model, q_rec, a["q"][on]))  # measured, unwrapped like the recording
         for k in range(3):
-            ax3.plot(t_rec, a["q"][on, k], lw=1, label=label if k == 0 else None)
+            ax3.plot(t_rec, q[:, k], lw=1, label=label if k == 0 else None)
     ax1.set(xlabel="x [cm]", ylabel="y [cm]", title="tool path, top view")
     ax2.set(xlabel="x [cm]", ylabel="z [cm]", title="tool path, side view")
     ax3.set(xlabel="recording time [s]", ylabel="q1..q3 [rad]", title="joints 1-3 against the recording (grey)")

@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from gen3jax.control import interrupt as it  # noqa: E402
 from gen3jax.control import trajectory as tr  # noqa: E402
 from gen3jax.control.admittance import ControllerConfig  # noqa: E402
-from gen3jax.control.cli import DEFAULT_TASK, Push, plot_track, simulate_track  # noqa: E402
+from gen3jax.control.cli import Push, default_task, plot_track, simulate_track  # noqa: E402
 from gen3jax.model import gen3  # noqa: E402
 from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402
 from gen3jax.runtime.log import json_safe  # noqa: E402
@@ -52,8 +52,8 @@ def config(signal: str, target: str = "resume") -> it.InterruptConfig:
 
 
 def tasks(model):
-    fast = tr.from_waypoints(model, np.asarray(DEFAULT_TASK), tr.limits(model, **FAST))
-    rest = tr.from_waypoints(model, np.asarray(DEFAULT_TASK[:1] * 2), tr.limits(model))
+    fast = tr.from_waypoints(model, default_task(), tr.limits(model, **FAST))
+    rest = tr.from_waypoints(model, default_task()[[0, 0]], tr.limits(model))
     return {"fast": fast, "rest": rest}
 
 

@@ -30,6 +30,19 @@ form :math:`C_{kj} = \sum_i \Gamma_{kji} \dot q_i`,
 
 Inputs are arrays of shape (7,) (numpy or jax; vmap for batches); dtype follows the model.
 A payload in the model adds its pseudo-inertia to the last link's.
+
+Two formulations of the same derivatives (``form``; equal to rounding, tested):
+
+- ``"ops"`` (default): forward mode throughout, the fewest top-level XLA operations; for single
+  calls on the CPU, where each operation costs microseconds whatever its size (a control loop).
+- ``"flops"``: the fewest floating-point operations, for batches (vmap) and GPUs, where
+  arithmetic decides. G is a reverse-mode gradient of U; the bias is one forward-over-reverse
+  pass, :math:`\tfrac{d}{d\epsilon}\,\partial L/\partial\dot q\,(q + \epsilon\dot q, \dot q)
+  - \partial L/\partial q`; M is :math:`M_{jk} = \sum_i \mathrm{tr}(D_{ij} \Phi_i D_{ik}^\top)`
+  with :math:`D_{ij} = \partial X_i / \partial q_j` the forward-mode Jacobian of the kinematics
+  (the Hessian of K in closed form: K is quadratic in :math:`\dot q`). Measured with XLA's cost
+  analysis (float32): forward_dynamics 333k against 133k flops per state, 52 against 27 kB of
+  temporaries.
 """
 
 from __future__ import annotations
@@ -40,6 +53,11 @@ import jax.scipy.linalg as jsl
 
 from gen3jax import kinematics as kin
 from gen3jax.model.types import Model
+
+
+def _cast(model: Model, x):
+    """x as an array of the model's dtype (numpy float64 in, float32 model: float32 out)."""
+    return jnp.asarray(x, model.mass.dtype)
 
 
 def pseudo_inertias(model: Model):
@@ -84,7 +102,7 @@ def kinetic_energy(model: Model, q, qd):
     kinematics along qd) and Phi_i its pseudo-inertia: this is the sum of 1/2 m |v_c|^2 and
     1/2 w^T I w over the links, written without CoM velocities or angular-velocity vectors.
     """
-    q, qd = jnp.asarray(q), jnp.asarray(qd)
+    q, qd = _cast(model, q), _cast(model, qd)
     phi = pseudo_inertias(model)
     _, dX = jax.jvp(lambda x: kin.link_frames(model, x), (q,), (qd,))
     return 0.5 * jnp.sum(dX[..., :, :, None] * phi[:, None, :, :] * dX[..., :, None, :])
@@ -92,7 +110,7 @@ def kinetic_energy(model: Model, q, qd):
 
 def potential_energy(model: Model, q):
     """U(q) = -sum_i m_i g . c_i = -sum_i g . (X_i Phi_i[:, 3]) [J], shape ()."""
-    X = kin.link_frames(model, jnp.asarray(q))
+    X = kin.link_frames(model, _cast(model, q))
     phi = pseudo_inertias(model)
     W_mc = jnp.sum(X * phi[:, None, :, 3], axis=-1)  # m_i times the world CoM, (7, 3)
     return -jnp.sum(W_mc * model.W_g)
@@ -103,14 +121,37 @@ def total_energy(model: Model, q, qd):
     return kinetic_energy(model, q, qd) + potential_energy(model, q)
 
 
-# All derivatives below are forward mode (jacfwd / jvp). Reverse mode through the chain doubles
-# the number of XLA ops (measured with the 3-level scan FK: 332 against 74 for forward_dynamics)
-# and the compile time.
+# Form "ops" is forward mode (jacfwd / jvp): reverse mode through the chain doubles the number of
+# XLA ops (measured with the 3-level scan FK: 332 against 74 for forward_dynamics) and the compile
+# time. Form "flops" trades ops for arithmetic (module docstring).
+FORMS = ("ops", "flops")
 
 
-def mass_matrix(model: Model, q):
+def _check_form(form: str) -> None:
+    if form not in FORMS:
+        raise ValueError(f"form must be one of {FORMS}, got {form!r}")
+
+
+def _mass_matrix_flops(model: Model, q):
+    """M_jk = sum_i tr(D_ij Phi_i D_ik^T), D_ij = dX_i/dq_j by forward mode, (7, 7)."""
+    phi = pseudo_inertias(model)
+    D = jax.jacfwd(lambda x: kin.link_frames(model, x))(q)  # (link i, 3, 4, joint j)
+    return jnp.einsum("iabj,ibc,iack->jk", D, phi, D)
+
+
+def _bias_flops(model: Model, q, qd):
+    """(d/de) dL/dqd (q + e qd, qd) - dL/dq: one forward-over-reverse pass, (7,)."""
+    grad_L = jax.grad(lambda x, v: kinetic_energy(model, x, v) - potential_energy(model, x), argnums=(0, 1))
+    (dL_dq, _), (_, dp) = jax.jvp(lambda x: grad_L(x, qd), (q,), (qd,))
+    return dp - dL_dq
+
+
+def mass_matrix(model: Model, q, *, form: str = "ops"):
     """M(q) = d^2 K / d qd^2, shape (7, 7) [kg m^2]; K is quadratic in qd, so qd = 0 is exact."""
-    q = jnp.asarray(q)
+    _check_form(form)
+    q = _cast(model, q)
+    if form == "flops":
+        return _mass_matrix_flops(model, q)
     qd0 = jnp.zeros_like(q)
     return jax.jacfwd(jax.jacfwd(kinetic_energy, argnums=2), argnums=2)(model, q, qd0)
 
@@ -132,23 +173,25 @@ def _euler_lagrange_terms(energy, q, qd):
 
 def coriolis(model: Model, q, qd):
     """C(q, qd) qd = (d^2 K / d qd d q) qd - dK/dq, shape (7,) [N m]."""
-    q, qd = jnp.asarray(q), jnp.asarray(qd)
+    q, qd = _cast(model, q), _cast(model, qd)
     return _euler_lagrange_terms(lambda x, v: kinetic_energy(model, x, v), q, qd)[1]
 
 
-def gravity(model: Model, q):
+def gravity(model: Model, q, *, form: str = "ops"):
     """G(q) = dU/dq, the holding torque, shape (7,) [N m]."""
-    return jax.jacfwd(potential_energy, argnums=1)(model, jnp.asarray(q))
+    _check_form(form)
+    derivative = jax.grad if form == "flops" else jax.jacfwd
+    return derivative(potential_energy, argnums=1)(model, _cast(model, q))
 
 
 def mass_matrix_derivative(model: Model, q):
     """dM/dq with ``out[k, j, i] = d M_kj / d q_i``, shape (7, 7, 7)."""
-    return jax.jacfwd(mass_matrix, argnums=1)(model, jnp.asarray(q))
+    return jax.jacfwd(mass_matrix, argnums=1)(model, _cast(model, q))
 
 
 def coriolis_matrix(model: Model, q, qd):
     """Christoffel-form C(q, qd), shape (7, 7); C(q, qd) @ qd equals :func:`coriolis`."""
-    qd = jnp.asarray(qd)
+    qd = _cast(model, qd)
     dM = mass_matrix_derivative(model, q)  # dM[k, j, i] = d_i M_kj
     t1 = dM @ qd  # sum_i d_i M_kj qd_i
     t2 = jnp.einsum("kij,i->kj", dM, qd)  # sum_i d_j M_ki qd_i
@@ -156,12 +199,15 @@ def coriolis_matrix(model: Model, q, qd):
     return 0.5 * (t1 + t2 - t3)
 
 
-def mass_matrix_and_bias(model: Model, q, qd):
+def mass_matrix_and_bias(model: Model, q, qd, *, form: str = "ops"):
     """M(q) and C(q, qd) qd + G(q) from one autodiff pass over L = K - U.
 
     M = d^2 L / d qd^2 and bias = (d^2 L / d qd d q) qd - dL/dq, shapes (7, 7) and (7,).
     """
-    q, qd = jnp.asarray(q), jnp.asarray(qd)
+    _check_form(form)
+    q, qd = _cast(model, q), _cast(model, qd)
+    if form == "flops":
+        return _mass_matrix_flops(model, q), _bias_flops(model, q, qd)
 
     def lagrangian(x, v):
         return kinetic_energy(model, x, v) - potential_energy(model, x)
@@ -169,19 +215,22 @@ def mass_matrix_and_bias(model: Model, q, qd):
     return _euler_lagrange_terms(lagrangian, q, qd)
 
 
-def bias(model: Model, q, qd):
+def bias(model: Model, q, qd, *, form: str = "ops"):
     """C(q, qd) qd + G(q) = (d^2 L / d qd d q) qd - dL/dq, shape (7,) [N m]: holds qdd = 0."""
+    _check_form(form)
+    if form == "flops":
+        return _bias_flops(model, _cast(model, q), _cast(model, qd))
     return mass_matrix_and_bias(model, q, qd)[1]
 
 
-def forward_dynamics(model: Model, q, qd, tau):
+def forward_dynamics(model: Model, q, qd, tau, *, form: str = "ops"):
     """qdd = M^-1 (tau - C qd - G) by a Cholesky solve, shape (7,) [rad/s^2]."""
-    M, b = mass_matrix_and_bias(model, q, qd)
+    M, b = mass_matrix_and_bias(model, q, qd, form=form)
     rhs = jnp.asarray(tau, dtype=M.dtype) - b
     return jsl.cho_solve(jsl.cho_factor(M, lower=True), rhs)
 
 
-def inverse_dynamics(model: Model, q, qd, qdd):
+def inverse_dynamics(model: Model, q, qd, qdd, *, form: str = "ops"):
     """tau = M qdd + C qd + G, shape (7,) [N m]."""
-    M, b = mass_matrix_and_bias(model, q, qd)
+    M, b = mass_matrix_and_bias(model, q, qd, form=form)
     return M @ jnp.asarray(qdd, dtype=M.dtype) + b

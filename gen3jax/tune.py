@@ -51,9 +51,9 @@ class TuneConfig:
 
     scenarios: sc.ScenarioDist = sc.ScenarioDist()
     n_train: int = 8
-    n_val: int = 8
+    n_val: int = 16
     seed: int = 0
-    iterations: int = 20
+    iterations: int = 30
     lr: float = 0.05
     clip: float = 1.0
     batch: int | None = None
@@ -172,7 +172,9 @@ def compare(val: dict, name: str, reference: str = "defaults", tolerance: float 
 def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = True, log=print) -> dict:
     """A tuning run (module docstring); returns the results dict also written to ``results.json``."""
     out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    writer = jax.process_index() == 0  # several hosts: one writes
+    if writer:
+        out.mkdir(parents=True, exist_ok=True)
     model = gen3()
     plant = mr.make_plant(model)
     base = default_gains(model)
@@ -185,14 +187,16 @@ def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = T
         f"{mesh.size} device(s), {config.iterations} iterations")
     t0 = time.perf_counter()
     hist = opt.adam(problem, plant_r, base_r, pool_s, iterations=config.iterations, lr=config.lr, clip=config.clip,
-                    batch=batch, seed=config.seed, checkpoint=out / "checkpoint.json",
+                    batch=batch, seed=config.seed, checkpoint=out / "checkpoint.json" if writer else None,
                     checkpoint_every=config.checkpoint_every, resume=resume, progress=progress)
     tuned = tp.checked_gains(config.spec, base, hist.theta)
     results = dict(config=config.to_dict(), devices=mesh.size, device=str(jax.devices()[0].device_kind),
                    adam=dict(losses=hist.loss, best_loss=hist.best_loss, env_steps=hist.env_steps,
                              wall_s=time.perf_counter() - t0, theta=tp.theta_to_json(hist.theta)))
-    save_gains(out / "gains_tuned.json", tuned, meta=dict(source="gen3jax tune (Adam)", best_train_loss=hist.best_loss,
-                                                          env_steps=hist.env_steps, theta=tp.theta_to_json(hist.theta)))
+    if writer:
+        save_gains(out / "gains_tuned.json", tuned, meta=dict(source="gen3jax tune (Adam)",
+                                                              best_train_loss=hist.best_loss, env_steps=hist.env_steps,
+                                                              theta=tp.theta_to_json(hist.theta)))
     controllers = {"defaults": ("admittance", base), "paper": ("paper", default_paper_gains(model)),
                    "tuned": ("admittance", tuned)}
     if config.random_search and hist.env_steps > 0:
@@ -202,15 +206,18 @@ def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = T
         rs_gains = tp.checked_gains(config.spec, base, rs.theta)
         results["random_search"] = dict(losses=rs.loss, best_loss=rs.best_loss, env_steps=rs.env_steps,
                                         wall_s=time.perf_counter() - t0, theta=tp.theta_to_json(rs.theta))
-        save_gains(out / "gains_random.json", rs_gains, meta=dict(source="gen3jax tune (random search)",
-                                                                  best_train_loss=rs.best_loss, env_steps=rs.env_steps))
+        if writer:
+            save_gains(out / "gains_random.json", rs_gains, meta=dict(source="gen3jax tune (random search)",
+                                                                      best_train_loss=rs.best_loss,
+                                                                      env_steps=rs.env_steps))
         controllers["random_search"] = ("admittance", rs_gains)
     if config.validate:
         log("validating on the CPU SimArm ...")
         val = validation(config, model, controllers)
         results["validation"] = val
         results["comparison"] = {k: compare(val, k) for k in val if k != "defaults"}
-    (out / "results.json").write_text(json.dumps(results, indent=1, default=float) + "\n")
+    if writer:
+        (out / "results.json").write_text(json.dumps(results, indent=1, default=float) + "\n")
     return results
 
 

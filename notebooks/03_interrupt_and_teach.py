@@ -42,7 +42,7 @@ from IPython.display import Image, display
 from gen3jax.control import detect as det
 from gen3jax.control import teach as te
 from gen3jax.control import trajectory as tr
-from gen3jax.control.cli import DEFAULT_TASK, Push, plot_track, simulate_replay, simulate_track
+from gen3jax.control.cli import Push, default_task, plot_track, simulate_replay, simulate_track
 from gen3jax.model import gen3, pose
 
 SMALL = os.environ.get("GEN3JAX_SMALL", "") == "1"
@@ -63,7 +63,7 @@ def show(fig):
 # slowest joint; the profile is a pure `jnp` function of time, so it runs inside the jitted step.
 
 # %%
-waypoints = np.asarray(DEFAULT_TASK[:2] if SMALL else DEFAULT_TASK)
+waypoints = np.asarray(default_task()[:2] if SMALL else default_task())
 lim = tr.limits(model)  # half the arm's speed and half of 5 rad/s^2
 traj = tr.from_waypoints(model, waypoints, lim)
 t = jnp.linspace(0.0, float(traj.t[-1]), 1000)

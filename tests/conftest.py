@@ -28,3 +28,9 @@ def reference_dir():
     if not REFERENCE_DIR.is_dir():
         pytest.skip("../shared/reference not present (it exists in CI and for developers)")
     return REFERENCE_DIR
+
+
+def pytest_collection_modifyitems(config, items):
+    """The notebooks run last: their kernels then load the programs the unit tests compiled (same
+    shapes, same persistent cache, see test_notebooks.py) instead of compiling them again."""
+    items.sort(key=lambda item: item.path.name == "test_notebooks.py")

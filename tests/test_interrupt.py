@@ -11,13 +11,13 @@ from gen3jax.control import detect as det
 from gen3jax.control import interrupt as it
 from gen3jax.control import trajectory as tr
 from gen3jax.control.admittance import ControllerConfig
-from gen3jax.control.cli import DEFAULT_TASK, Push, simulate_track
+from gen3jax.control.cli import Push, default_task, simulate_track
 from gen3jax.model import gen3
 from gen3jax.robot.base import Feedback
 
 MODEL = gen3()  # one model object for the module: the jitted steps are cached per model and config
 CONFIG = it.InterruptConfig(ControllerConfig(dt=1e-3))
-TRAJ = tr.from_waypoints(MODEL, np.asarray(DEFAULT_TASK[:2]), tr.limits(MODEL))  # one 2.5 s segment
+TRAJ = tr.from_waypoints(MODEL, default_task()[:2], tr.limits(MODEL))  # one 2.5 s segment
 PARAMS = it.interrupt_params(MODEL, CONFIG, TRAJ)
 HOLD = 100  # samples; the synthetic runs hold 0.1 s (the default is 0.3 s) to stay short
 
@@ -115,7 +115,7 @@ def test_return_targets():
 
 def test_trajectory_without_headroom_is_refused():
     lim = tr.limits(MODEL, speed=0.6, accel=0.8)
-    home = np.asarray(DEFAULT_TASK[0])
+    home = default_task()[0]
     tight = tr.from_waypoints(MODEL, np.array([home, home + 0.05]), lim)  # a short move: acceleration-bound
     with pytest.raises(ValueError, match="no headroom"):
         it.interrupt_params(MODEL, CONFIG, tight)

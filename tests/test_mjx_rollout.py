@@ -1,7 +1,7 @@
 """MJX closed-loop rollouts: the same trajectories as the CPU SimArm, config and batch errors, no retrace.
 
-The scenario set here (``SMALL``, 3 scenarios, 0.6 s, noise-free) is shared with test_recover.py
-so that one compiled rollout serves both modules.
+The scenario set here (``gen3jax.sim.scenarios.QUICK``, 3 scenarios, 0.6 s, noise-free) is shared
+with test_recover.py, test_tune.py and notebook 04, so that compiled rollouts serve them all.
 """
 
 import jax
@@ -15,9 +15,7 @@ from gen3jax.sim import mjx_rollout as mr
 from gen3jax.sim import scenarios as sc
 from gen3jax.tuning.simarm import cpu_rollout
 
-SMALL = sc.ScenarioDist(horizon_s=0.6, hand_start_s=0.0, hand_move_s=0.2, hand_amplitude=(0.02, 0.05),
-                        push_force=(15.0, 30.0), push_duration=(0.02, 0.1), push_onset=(0.1, 0.2),
-                        delay=(0, 3), noise_std=(0.0, 0.0), offset_std=(0.0, 0.0))
+SMALL = sc.QUICK
 CFG = mr.RolloutConfig(n_steps=600, max_delay=3)
 
 
@@ -93,12 +91,13 @@ def test_push_torque_is_jacobian_transpose(setup):
     push = jax.tree.map(lambda x: x[0], scn.push)
     q = np.asarray(scn.q0[0])
     t = float(push.onset_s) + 1e-3
-    tau = np.asarray(mr.push_torque(model, push, t, q))
+    torque = jax.jit(mr.push_torque)
+    tau = np.asarray(torque(model, push, t, q))
     from gen3jax.kinematics import com_positions
 
     h = 1e-6
-    J = np.stack([(np.asarray(com_positions(model, q + h * e)) - np.asarray(com_positions(model, q - h * e)))
-                  [int(push.link)] / (2 * h) for e in np.eye(7)], axis=1)
+    coms = jax.jit(jax.vmap(com_positions, in_axes=(None, 0)))(model, q + h * np.concatenate([np.eye(7), -np.eye(7)]))
+    J = (np.asarray(coms[:7]) - np.asarray(coms[7:]))[:, int(push.link)].T / (2 * h)  # (3, 7)
     F = float(push.force_n) * np.asarray(push.W_u)
     np.testing.assert_allclose(tau, J.T @ F, atol=1e-7)  # central differences: O(h^2) ~ 1e-12, rounding ~1e-10/h
-    assert not np.any(np.asarray(mr.push_torque(model, push, float(push.onset_s) - 1e-3, q)))
+    assert not np.any(np.asarray(torque(model, push, float(push.onset_s) - 1e-3, q)))

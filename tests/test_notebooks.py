@@ -2,6 +2,7 @@
 
 import pathlib
 
+import jax
 import pytest
 
 NOTEBOOKS = sorted((pathlib.Path(__file__).resolve().parents[1] / "notebooks").glob("*.py"))
@@ -15,6 +16,9 @@ def test_notebook_runs(path, monkeypatch):
     nbclient = pytest.importorskip("nbclient", reason="nbclient is in the test extra: pip install gen3jax[test]")
     monkeypatch.setenv("GEN3JAX_SMALL", "1")  # the kernel inherits this process's environment
     monkeypatch.setenv("MPLBACKEND", "Agg")
+    # the kernels share the suite's persistent compilation cache (conftest.py): programs of the same
+    # shapes as the unit tests' (notebook 04's small mode) load instead of compiling
+    monkeypatch.setenv("GEN3JAX_CACHE_DIR", jax.config.jax_compilation_cache_dir)
     nb = jupytext.read(path)
     client = nbclient.NotebookClient(
         nb, timeout=TIMEOUT_S, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}

@@ -207,12 +207,13 @@ def test_speed_scaling_is_capped_by_the_limits(teach_file):
 
 
 def test_replay_on_the_simulated_arm(teach_file):
-    """Approach from Retract, replay at the recorded pace: the arm repeats the recording."""
+    """Approach from 0.2 rad away, replay at the recorded pace: the arm repeats the recording."""
     from gen3jax.control.cli import simulate_replay
 
     path, arrays = teach_file
-    result, report, _ = simulate_replay(MODEL, path, 1.0, q0="retract", tail_s=0.3)
-    assert report["approach_s"] > 1.0  # Retract to the first point is a real move
+    start = HOME + np.array([0.2, -0.2, 0.2, 0.2, -0.2, 0.2, -0.2])
+    result, report, _ = simulate_replay(MODEL, path, 1.0, q0=start, tail_s=0.3)
+    assert report["approach_s"] > 0.5  # a real move to the first point, then the replay
     assert report["finished"] and report["limit_violations"] == 0 and report["detections"] == 0
     # Against the raw recording (1 mrad noise, smoothing ~0.5 mrad) plus tracking (~0.2 mrad): ~1 mrad.
     assert report["replay_rms_rad"] < 3e-3

@@ -44,15 +44,31 @@ def add_arguments(parser) -> None:
 
 
 def _time(fn, *args, repeats: int):
+    """``(median seconds per call, compile seconds, temporary bytes)`` of a jitted ``fn`` compiled ahead
+    of time (the timed calls run that executable; temp: XLA's memory analysis, None where not given)."""
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
+    compiled = fn.lower(*args).compile()
+    jax.block_until_ready(compiled(*args))
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
+        jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
-    return float(np.median(times)), compile_s
+    return float(np.median(times)), compile_s, _temp_bytes(compiled)
+
+
+def _temp_bytes(compiled):
+    try:
+        return int(compiled.memory_analysis().temp_size_in_bytes)
+    except Exception:  # not every backend reports it
+        return None
+
+
+def _peak_bytes():
+    """Peak device memory of this process so far [bytes] (GPU; None where the backend does not say)."""
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
 
 
 def _bare_fns(steps: int):
@@ -123,16 +139,17 @@ def run(args) -> int:
                 batch = scn.n
                 scn = sh.shard(scn, mesh)
                 p, g = sh.replicate(plant, mesh), sh.replicate(gains, mesh)
-                t_closed, c_closed = _time(closed, p, g, scn, repeats=args.repeats)
+                t_closed, c_closed, m_closed = _time(closed, p, g, scn, repeats=args.repeats)
                 d = jax.vmap(lambda q: plant.data0.replace(qpos=q))(scn.q0)
-                t_bare, c_bare = _time(bare, p, d, repeats=args.repeats)
-                t_state, _ = _time(bare_state, p, scn.q0, jnp.zeros_like(scn.q0), repeats=args.repeats)
+                t_bare, c_bare, m_bare = _time(bare, p, d, repeats=args.repeats)
+                t_state, _, _ = _time(bare_state, p, scn.q0, jnp.zeros_like(scn.q0), repeats=args.repeats)
                 env = batch * args.steps
                 rows.append(dict(devices=n_dev, scaling=scaling, batch=batch, steps=args.steps,
                                  closed_env_steps_s=env / t_closed, bare_env_steps_s=env / t_bare,
                                  bare_state_env_steps_s=env / t_state, ratio_closed_bare=t_bare / t_closed,
                                  ratio_closed_bare_state=t_state / t_closed,
-                                 compile_closed_s=c_closed, compile_bare_s=c_bare))
+                                 compile_closed_s=c_closed, compile_bare_s=c_bare, temp_closed_bytes=m_closed,
+                                 temp_bare_bytes=m_bare, peak_device_bytes=_peak_bytes()))
     tune = _tune_iteration(args, model, plant, dist, counts[-1]) if (args.tune_batch or args.tune_batch is None) \
         else None
     doc = dict(device=str(jax.devices()[0].device_kind), platform=jax.default_backend(),
@@ -144,16 +161,20 @@ def run(args) -> int:
         return 0
     print(f"{doc['device']} ({doc['platform']}), {args.dtype}, {args.steps} steps, divisor {args.divisor}")
     print(f"{'dev':>3} {'scaling':>7} {'batch':>7} {'closed/s':>11} {'bare/s':>11} {'bare_state/s':>12} "
-          f"{'closed/bare':>11} {'compile s':>9}")
+          f"{'closed/bare':>11} {'compile s':>9} {'temp MB':>8}")
     for r in rows:
         print(f"{r['devices']:>3} {r['scaling']:>7} {r['batch']:>7} {r['closed_env_steps_s']:>11.4g} "
               f"{r['bare_env_steps_s']:>11.4g} {r['bare_state_env_steps_s']:>12.4g} {r['ratio_closed_bare']:>11.3f} "
-              f"{r['compile_closed_s']:>9.1f}")
+              f"{r['compile_closed_s']:>9.1f} {_mb(r['temp_closed_bytes']):>8}")
     if tune:
         print(f"tuning iteration: batch {tune['batch']}, {tune['steps']} steps on {tune['devices']} device(s): "
               f"{tune['seconds']:.3g} s ({tune['env_steps_s']:.4g} env-steps/s incl. gradient), "
-              f"compile {tune['compile_s']:.1f} s")
+              f"compile {tune['compile_s']:.1f} s, temp {_mb(tune['temp_bytes'])} MB")
     return 0
+
+
+def _mb(n):
+    return "-" if n is None else f"{n / 2**20:.0f}"
 
 
 def _tune_iteration(args, model, plant, dist, n_dev):
@@ -188,6 +209,6 @@ def _tune_iteration(args, model, plant, dist, n_dev):
         return spec.clip(optax.apply_updates(theta, updates)), state, loss
 
     state = opt.init(theta)
-    seconds, compile_s = _time(iteration, theta, state, scn, repeats=args.repeats)
+    seconds, compile_s, temp = _time(iteration, theta, state, scn, repeats=args.repeats)
     return dict(batch=scn.n, steps=args.steps, devices=n_dev, seconds=seconds, compile_s=compile_s,
-                env_steps_s=scn.n * args.steps / seconds)
+                env_steps_s=scn.n * args.steps / seconds, temp_bytes=temp, peak_device_bytes=_peak_bytes())

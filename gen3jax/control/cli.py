@@ -5,7 +5,7 @@ standard runner (:mod:`gen3jax.runtime.loop`) and the interrupt machine of :mod:
 as its controller.
 
 - ``track``: a waypoint task (``--waypoints FILE``, JSON list of 7-vectors [rad]; default
-  :data:`DEFAULT_TASK`), pushed once by the simulated hand (``--push-force``, ``--push-at``); it yields,
+  :func:`default_task`), pushed once by the simulated hand (``--push-force``, ``--push-at``); it yields,
   holds, returns (``--target``) and goes on.
 - ``teach``: drag along a scripted hand path (simulated) or by hand (real arm) for ``--duration``;
   the recording is processed (:func:`gen3jax.control.teach.process`) and saved to ``--out``.
@@ -18,7 +18,8 @@ lasts; ``missed_pushes`` counts those without one), ``false_positives`` (contact
 hand force than that), ``max_deviation_m`` (tool from the reference point of the
 task, the paused point during a yield), ``return_time_s`` (worst push, from the start of the hold to
 tracking again), ``limit_violations``, and ``signal_peak`` (largest detection signal per joint while
-tracking untouched: the entry levels must stay above it on the arm at hand). ``replay``:
+tracking untouched: the entry levels must stay above it on the arm at hand; the real arm's hand force
+is unknown, so run it there untouched, ``--push-force 0``). ``replay``:
 ``replay_rms_rad``, the RMS over joints and samples of
 the measured position against the recording at the same point of the motion.
 """
@@ -36,13 +37,16 @@ import numpy as np
 
 F_ONSET_N = 1.0
 """Hand force that marks the start of a push [N] (well below any entry level: 2.5 N m at 0.5 m is 5 N)."""
-DEFAULT_TASK = (
-    (0.0, 0.26179939, 3.14159265, -2.26892803, 0.0, 0.95993109, 1.57079633),  # home
-    (0.7, 0.55, 3.5, -1.8, 0.4, 0.6, 2.2),
-    (-0.5, 0.1, 2.8, -2.0, -0.4, 1.2, 1.0),
-    (0.0, 0.26179939, 3.14159265, -2.26892803, 0.0, 0.95993109, 1.57079633),
-)
-"""Waypoints of the default task [rad] (from and back to Kortex Home), rest to rest."""
+TASK_POSES = ((0.7, 0.55, 3.5, -1.8, 0.4, 0.6, 2.2), (-0.5, 0.1, 2.8, -2.0, -0.4, 1.2, 1.0))
+"""The two poses [rad] the default task visits between its start and end at Kortex Home."""
+
+
+def default_task() -> np.ndarray:
+    """Waypoints of the default task [rad], shape (4, 7): Home, :data:`TASK_POSES`, Home (rest to rest)."""
+    from gen3jax.model import pose
+
+    home = pose("home")
+    return np.array([home, *TASK_POSES, home])
 
 
 class Push(NamedTuple):
@@ -406,7 +410,7 @@ def run_track(args) -> int:
     from gen3jax.model import gen3
 
     model = gen3()
-    waypoints = np.asarray(json.loads(pathlib.Path(args.waypoints).read_text()) if args.waypoints else DEFAULT_TASK,
+    waypoints = np.asarray(json.loads(pathlib.Path(args.waypoints).read_text()) if args.waypoints else default_task(),
                            float)
     try:
         traj = tr.from_waypoints(model, waypoints, tr.limits(model, args.speed_fraction, args.accel_fraction))

@@ -26,11 +26,12 @@ controller's limit repulsion keeps the joints inside their limits; rollouts repo
 (:func:`gen3jax.tuning.metrics.limit_violation`). With no joint damping and no actuators, Euler and implicitfast are the
 same update (the SimArm uses implicitfast, with limits).
 
-Time structure: a scan over chunks (``chunk`` physics steps: truncated back-propagation scales
-the gradient through the state at each chunk start by ``carry_grad``, ``remat`` recomputes a
-chunk in the backward pass) of a scan over control periods of a scan over the ``divisor`` physics
-steps of a period (loops of one iteration are left out). Record ``k`` holds the state at time
-``(k + 1) dt``.
+Time structure: one scan over control periods, each a scan over its ``divisor`` physics periods
+(left out for divisor 1). Truncated back-propagation scales the gradient through the state by
+``carry_grad`` at the start of every ``chunk`` of periods, inside the same scan (a nested scan over
+chunks doubles the XLA compile time: measured 250 against 130 CPU seconds); ``remat``
+checkpoints each control period, so the backward pass stores one state per period and recomputes
+the rest. Record ``k`` holds the state at time ``(k + 1) dt``.
 
 Example::
 
@@ -41,15 +42,19 @@ Example::
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import sys
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+with contextlib.redirect_stdout(sys.stderr):  # mjx prints "Failed to import warp" to stdout (breaks --json)
+    from mujoco import mjx
 
 from gen3jax import kinematics
 from gen3jax.control.admittance import ControllerConfig, ControllerState, controller_step, init_state
@@ -124,9 +129,9 @@ class RolloutConfig:
     max_delay: int = 0
     """Largest feedback delay of the scenarios [periods] (the ring-buffer length - 1)."""
     chunk: int | None = None
-    """Physics periods per chunk (truncation, remat); None: the whole horizon. A multiple of divisor."""
+    """Physics periods per chunk of truncated BPTT; None: the whole horizon. A multiple of divisor."""
     remat: bool = False
-    """Recompute each chunk in the backward pass (memory of one chunk instead of the horizon)."""
+    """Checkpoint every control period: the backward pass keeps the state, not the step's internals."""
     noise: bool = True
     """Draw torque-sensor noise (False: zero noise whatever the scenarios say; cheaper)."""
     record: bool = True
@@ -302,27 +307,24 @@ def _scale_gradient(tree, c):
 def rollout(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carry_grad=1.0):
     """One scenario (no batch axis): ``(final Carry, Record with leading axis n_steps or None)``.
 
-    ``carry_grad`` (traced, shape ()) scales the gradient that flows back through the state at every
-    chunk start: 1 is full back-propagation through time, 0 truncated BPTT with ``cfg.chunk``
-    periods per truncation (values are the same; one compilation serves both).
+    ``carry_grad`` (traced, shape ()) scales the gradient that flows back through the state at the
+    start of every chunk of ``cfg.chunk`` periods: 1 is full back-propagation through time, 0
+    truncated BPTT (the values are the same, and one compilation serves both).
     """
     chunk = cfg.n_steps if cfg.chunk is None else cfg.chunk
-    ks = jnp.arange(cfg.n_steps, dtype=jnp.int32).reshape(cfg.n_steps // chunk, chunk // cfg.divisor, cfg.divisor)
+    n_periods, per_chunk = cfg.n_steps // cfg.divisor, chunk // cfg.divisor
+    ks = jnp.arange(cfg.n_steps, dtype=jnp.int32).reshape(n_periods, cfg.divisor)
 
-    def run_chunk(carry, ks_chunk):
-        carry = _scale_gradient(carry, carry_grad)
-        return jax.lax.scan(lambda c, k: control_period(plant, cfg, gains, scn, c, k), carry, ks_chunk)
+    def body(carry, xs):
+        i, ks_period = xs  # i: the control period, the same for every scenario (not batched)
+        carry = _scale_gradient(carry, jnp.where(i % per_chunk == 0, carry_grad, 1.0))
+        return control_period(plant, cfg, gains, scn, carry, ks_period)
 
     if cfg.remat:
-        run_chunk = jax.checkpoint(run_chunk)
-    carry = init_carry(plant, cfg, gains, scn)
-    if ks.shape[0] == 1:  # one chunk: no outer loop
-        carry, rec = run_chunk(carry, ks[0])
-        rec = None if rec is None else jax.tree.map(lambda r: r[None], rec)
-    else:
-        carry, rec = jax.lax.scan(run_chunk, carry, ks)
+        body = jax.checkpoint(body)
+    carry, rec = jax.lax.scan(body, init_carry(plant, cfg, gains, scn), (jnp.arange(n_periods), ks))
     if rec is not None:
-        rec = jax.tree.map(lambda r: r.reshape((cfg.n_steps,) + r.shape[3:]), rec)
+        rec = jax.tree.map(lambda r: r.reshape((cfg.n_steps,) + r.shape[2:]), rec)
     return carry, rec
 
 

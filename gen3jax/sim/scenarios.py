@@ -98,11 +98,11 @@ class ScenarioDist:
     """Named start pose (:func:`gen3jax.model.pose`)."""
     q0_spread: float = 0.15
     """Half-width of the uniform perturbation of every joint of the start pose [rad]."""
-    hand_stiffness: tuple = (400.0, 2000.0)
+    hand_stiffness: tuple = (400.0, 3000.0)
     """Hand spring [N/m], within :data:`gen3jax.sim.hand.STIFFNESS_RANGE`."""
     hand_damping: tuple = (10.0, 40.0)
     """Hand damper [N s/m]."""
-    hand_amplitude: tuple = (0.0, 0.08)
+    hand_amplitude: tuple = (0.02, 0.08)
     """Distance the hand moves the tool [m] (0: it holds the tool still)."""
     hand_start_s: float = 0.1
     hand_move_s: float = 0.5
@@ -168,6 +168,20 @@ class ScenarioDist:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
 
+QUICK = ScenarioDist(horizon_s=0.6, hand_start_s=0.0, hand_move_s=0.2, hand_amplitude=(0.02, 0.05),
+                     push_force=(15.0, 30.0), push_duration=(0.02, 0.1), push_onset=(0.1, 0.2), delay=(0, 3),
+                     noise_std=(0.0, 0.0), offset_std=(0.0, 0.0))
+"""A 0.6 s, noise-free distribution for quick checks: the hand moves the tool 2-5 cm in 0.2 s, a
+15-30 N push at 0.1-0.2 s. The tests and the notebooks' small mode use it (600 periods, delays up
+to 3), so that they share compiled rollouts through the persistent compilation cache."""
+
+
+@jax.jit
+def _tool_positions(model: Model, q):
+    """Tool-flange positions [m], (n, 3), of joint positions q (n, 7)."""
+    return jax.vmap(lambda x: kinematics.tool_pose(model, x)[1])(q)
+
+
 def _unit(rng, n):
     v = rng.normal(size=(n, 3))
     return v / np.linalg.norm(v, axis=1, keepdims=True)
@@ -193,7 +207,7 @@ def sample(dist: ScenarioDist, n: int, seed: int, model: Model) -> Scenarios:
     lo, hi = np.asarray(model.q_lower, float), np.asarray(model.q_upper, float)
     q0 = pose(dist.q0) + rng.uniform(-dist.q0_spread, dist.q0_spread, size=(n, N_JOINTS))
     q0 = np.clip(q0, lo + 0.3, hi - 0.3)  # start clear of the repulsion zones
-    W_p_T0 = np.asarray(jax.vmap(lambda q: kinematics.tool_pose(model, q)[1])(jnp.asarray(q0, model.dtype)))
+    W_p_T0 = np.asarray(_tool_positions(model, jnp.asarray(q0, model.dtype)))
     log_k = rng.uniform(*np.log(dist.hand_stiffness), size=n)
     hand_d = rng.uniform(*dist.hand_damping, size=n)
     amp = rng.uniform(*dist.hand_amplitude, size=n)

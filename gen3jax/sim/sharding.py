@@ -52,20 +52,33 @@ def shard(tree, mesh: Mesh):
       ValueError: a leaf whose leading axis is not a multiple of the device count (use :func:`pad`).
     """
     n_dev = mesh.size
-    if n_dev == 1:  # plain single-device arrays: the same compiled code as without a mesh
-        return jax.device_put(tree, mesh.devices.flat[0])
+    if n_dev == 1:  # left as they are: the same compiled code (and jit cache entry) as without a mesh
+        return tree
     for leaf in jax.tree.leaves(tree):
         if np.ndim(leaf) == 0 or np.shape(leaf)[0] % n_dev:
             raise ValueError(f"shard: batch axis of length {np.shape(leaf)[:1]} is not a multiple of the "
                              f"{n_dev} devices; pad the batch first (sharding.pad)")
-    return jax.device_put(tree, batch_sharding(mesh))
+    return _put(tree, batch_sharding(mesh))
+
+
+def _put(tree, sharding):
+    """device_put, or, across several processes (hosts), a global array assembled from each process's
+    copy of the same full batch (every process samples the same scenarios from the same seed)."""
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def one(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+    return jax.tree.map(one, tree)
 
 
 def replicate(tree, mesh: Mesh):
     """Every leaf copied to every device of the mesh."""
     if mesh.size == 1:
-        return jax.device_put(tree, mesh.devices.flat[0])
-    return jax.device_put(tree, replicated(mesh))
+        return tree
+    return _put(tree, replicated(mesh))
 
 
 def pad(tree, multiple: int):

@@ -63,13 +63,24 @@ def value_and_grad(problem: Problem, plant: mr.Plant, base, theta, scn: Scenario
     same compiled function, see :func:`gen3jax.sim.mjx_rollout.rollout`).
     """
     mr.check_batch(problem.cfg, scn)
-    return _value_and_grad(problem, plant, base, theta, scn, 0.0 if truncate else 1.0)
+    return _value_and_grad(problem, plant, base, _committed(theta), scn, 0.0 if truncate else 1.0)
 
 
 def value(problem: Problem, plant: mr.Plant, base, theta, scn: Scenarios):
     """``(loss, LossAux)`` at theta, forward only."""
     mr.check_batch(problem.cfg, scn)
-    return _value(problem, plant, base, theta, scn)
+    return _value(problem, plant, base, _committed(theta), scn)
+
+
+def _committed(theta):
+    """theta with every leaf committed to a device. Fresh arrays (``spec.init``) are uncommitted,
+    optax's outputs committed, and jit keys its cache on that: without this, the first update
+    retraces and recompiles the whole differentiated rollout (measured: +30 s tracing on the CPU)."""
+    def one(x):
+        x = jnp.asarray(x)
+        return x if getattr(x, "committed", True) else jax.device_put(x, jax.devices()[0])
+
+    return jax.tree.map(one, theta)
 
 
 class History(NamedTuple):
@@ -88,7 +99,9 @@ def _placed(tree, like):
     """``tree`` on the devices, with the sharding, of ``like``'s first leaf (replicated gains give a
     replicated theta): every iteration then calls the compiled step with the same input shardings."""
     sharding = getattr(jax.tree.leaves(like)[0], "sharding", None)
-    return tree if sharding is None else jax.device_put(tree, sharding)
+    if sharding is None or len(sharding.device_set) == 1:  # one device: leave it (same jit cache entry)
+        return tree
+    return jax.device_put(tree, sharding)
 
 
 def _progress(total: int, desc: str):

@@ -41,7 +41,8 @@ FLOORS = {"stiffness": 0.5}
 class TuneSpec:
     """Which gains are tuned and how they are grouped."""
 
-    fields: tuple = (("inertia", "group"), ("damping", "joint"), ("deadband", "group"), ("cutoff_hz", "all"))
+    fields: tuple = (("inertia", "group"), ("damping", "joint"), ("stiffness", "all"), ("deadband", "group"),
+                     ("cutoff_hz", "all"))
     """(field, grouping) pairs; fields of :data:`TUNABLE`, groupings of :data:`GROUPS`."""
     theta_max: float = math.log(10.0)
     """Bound on |theta| (a factor of 10 either way by default)."""
