@@ -1,7 +1,8 @@
 """The ``gen3jax`` command: one sub-command per job, each registered by the module that owns it.
 
 A module listed in ``_COMMAND_MODULES`` exposes ``register(subparsers)``, which adds its
-sub-parsers and sets ``func(args) -> int`` (the exit status) on each.
+sub-parsers and sets ``func(args) -> int`` (the exit status) on each. CPU computations are
+dispatched synchronously (:mod:`gen3jax.runtime.dispatch`).
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from gen3jax.runtime.dispatch import synchronous_cpu_dispatch
+
+    synchronous_cpu_dispatch()  # single small calls return sooner (gen3jax.runtime.dispatch)
     args = build_parser().parse_args(argv)
     return int(args.func(args) or 0)
 

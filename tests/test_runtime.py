@@ -438,3 +438,15 @@ def test_json_output_is_one_object_with_the_required_keys(tmp_path, capsys):
     assert report["limit_violations"] == 0 and isinstance(report["overruns"], int)
     assert (tmp_path / "r.png").stat().st_size > 20_000
     assert load_log(tmp_path / "r.npz").meta["summary"]["n_cycles"] == 300
+
+
+def test_synchronous_cpu_dispatch_in_a_fresh_process():
+    """The switch exists in the pinned JAX and a process that sets it first computes as usual."""
+    import subprocess
+    import sys
+
+    code = ("from gen3jax.runtime.dispatch import synchronous_cpu_dispatch as s; ok = s(); import jax; "
+            "import jax.numpy as jnp; "
+            "print(ok, jax.config.values['jax_cpu_enable_async_dispatch'], float(jnp.arange(4.0).sum()))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.split() == ["True", "False", "6.0"]
