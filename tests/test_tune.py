@@ -85,13 +85,18 @@ def test_adam_lowers_the_loss_and_resumes(setup, tmp_path):
     save_gains(tmp_path / "g.json", tuned)  # a valid gains file
 
 
-def test_random_search_budget(setup):
+def test_random_search_budget(setup, monkeypatch):
     model, plant, base, scn = setup
     hist = opt.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1, progress=False)
     assert hist.env_steps == 3 * 2 * 600 and len(hist.loss) == 3
     assert hist.best_loss == min(hist.loss)
     with pytest.raises(ValueError, match="budget"):
         opt.random_search(PROBLEM, plant, base, scn, env_steps=10, progress=False)
+    # theta's dict order (spec order on one device, key order after device_put on several) does not
+    # change the draws
+    monkeypatch.setattr(opt, "_placed", lambda tree, like: dict(reversed(list(tree.items()))))
+    again = opt.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1, progress=False)
+    assert again.loss == hist.loss
 
 
 def test_log_space_gains(setup):

@@ -231,7 +231,8 @@ def random_search(problem: Problem, plant: mr.Plant, base, scn: Scenarios, *, en
     bar = _progress(n_evals, "random search") if progress else None
     t0 = time.perf_counter()
     for _ in range(n_evals - 1):
-        step = {k: sigma * jnp.asarray(rng.normal(size=v.shape), v.dtype) for k, v in theta.items()}
+        # sorted: device_put returns dicts in key order, so theta's order differs between 1 and N devices
+        step = {k: sigma * jnp.asarray(rng.normal(size=theta[k].shape), theta[k].dtype) for k in sorted(theta)}
         cand = problem.spec.clip({k: theta[k] + step[k] for k in theta})
         loss = float(value(problem, plant, base, cand, scn)[0])
         if loss < best:
