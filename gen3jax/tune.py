@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gen3jax.control.admittance import ControllerConfig
-from gen3jax.control.gains import default_gains, default_paper_gains, save_gains
+from gen3jax.control.gains import default_gains, default_paper_gains, load_gains, save_gains
 from gen3jax.model import gen3
 from gen3jax.sim import mjx_rollout as mr
 from gen3jax.sim import scenarios as sc
@@ -211,21 +211,62 @@ def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = T
                                                                       best_train_loss=rs.best_loss,
                                                                       env_steps=rs.env_steps))
         controllers["random_search"] = ("admittance", rs_gains)
+    if writer:  # before the validation, so that a run stopped there keeps its tuning results
+        _write_results(out, results)
     if config.validate:
-        log("validating on the CPU SimArm ...")
-        val = validation(config, model, controllers)
-        results["validation"] = val
-        results["comparison"] = {k: compare(val, k) for k in val if k != "defaults"}
-    if writer:
-        (out / "results.json").write_text(json.dumps(results, indent=1, default=float) + "\n")
+        _validate(config, model, controllers, results, log)
+        if writer:
+            _write_results(out, results)
+    return results
+
+
+def _write_results(out: pathlib.Path, results: dict) -> None:
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=float) + "\n")
+
+
+def _validate(config: TuneConfig, model, controllers: dict, results: dict, log) -> None:
+    log(f"validating on the CPU SimArm ({config.n_val} held-out scenarios x {len(controllers)} controllers) ...")
+    t0 = time.perf_counter()
+    val = validation(config, model, controllers)
+    results["validation"] = val
+    results["comparison"] = {k: compare(val, k) for k in val if k != "defaults"}
+    results["validation_wall_s"] = time.perf_counter() - t0
+
+
+def validate_run(config: TuneConfig, out_dir, log=print) -> dict:
+    """Validate the gains files a run left in ``out_dir`` (``gains_tuned.json``, and
+    ``gains_random.json`` where present) as :func:`run` does, and add the result to its
+    ``results.json``: for a run stopped during its validation, or tuned on one machine and
+    validated on another. Raises FileNotFoundError when the run's files are missing."""
+    out = pathlib.Path(out_dir)
+    tuned = out / "gains_tuned.json"
+    if not tuned.exists():
+        raise FileNotFoundError(f"{tuned} not found: run gen3jax tune with --out {out} first")
+    if (out / "results.json").exists():
+        results = json.loads((out / "results.json").read_text())
+    else:  # stopped before results.json existed: what the checkpoint has
+        doc = json.loads((out / "checkpoint.json").read_text()) if (out / "checkpoint.json").exists() else {}
+        results = dict(config=config.to_dict(), adam=dict(losses=doc.get("losses", []), best_loss=doc.get("best_loss"),
+                                                          env_steps=doc.get("env_steps"), wall_s=None))
+    model = gen3()
+    controllers = {"defaults": ("admittance", default_gains(model)), "paper": ("paper", default_paper_gains(model)),
+                   "tuned": ("admittance", load_gains(tuned)[0])}
+    if (out / "gains_random.json").exists():
+        controllers["random_search"] = ("admittance", load_gains(out / "gains_random.json")[0])
+    _validate(config, model, controllers, results, log)
+    if jax.process_index() == 0:
+        _write_results(out, results)
     return results
 
 
 def report(results: dict) -> str:
     """A text summary of :func:`run`'s results."""
     a = results["adam"]
-    lines = [f"Adam: train loss {a['losses'][0]:.4g} -> best {a['best_loss']:.4g} ({a['env_steps']} env-steps, "
-             f"{a['wall_s']:.0f} s)"]
+    wall = "" if a.get("wall_s") is None else f", {a['wall_s']:.0f} s"
+    lines = []
+    if a.get("losses"):
+        lines.append(f"Adam: train loss {a['losses'][0]:.4g} -> best {a['best_loss']:.4g} ({a['env_steps']} env-steps"
+                     f"{wall})")
     if "random_search" in results:
         r = results["random_search"]
         lines.append(f"random search: train loss {r['losses'][0]:.4g} -> best {r['best_loss']:.4g} "

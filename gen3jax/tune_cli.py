@@ -26,6 +26,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-random-search", action="store_true", help="skip the derivative-free baseline")
     p.add_argument("--no-validate", action="store_true", help="skip the CPU SimArm validation")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
+    p.add_argument("--validate-only", action="store_true",
+                   help="only validate the gains files already in OUT (a run stopped during its validation, or "
+                   "tuned elsewhere) and add the result to OUT/results.json")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=_tune)
 
@@ -74,7 +77,13 @@ def _tune(args: argparse.Namespace) -> int:
         changes["validate"] = False
     config = dataclasses.replace(config, **changes)
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if args.json else print
-    results = tune.run(config, args.out, resume=args.resume, progress=not args.json, log=log)
+    if args.validate_only:
+        try:
+            results = tune.validate_run(config, args.out, log=log)
+        except FileNotFoundError as err:
+            raise SystemExit(f"gen3jax tune --validate-only: {err}") from None
+    else:
+        results = tune.run(config, args.out, resume=args.resume, progress=not args.json, log=log)
     if args.json:
         json.dump(results, sys.stdout, indent=1, default=float)
         print()

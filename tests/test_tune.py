@@ -147,3 +147,26 @@ def test_tune_config_from_file(tmp_path):
         tune.TuneConfig.from_file(path)
     with pytest.raises(ValueError, match="one rate divisor"):
         tune.TuneConfig(scenarios=sc.ScenarioDist(divisors=(1, 2)))
+
+
+def test_validate_only_a_stopped_run(setup, tmp_path):
+    """A run stopped during its validation leaves gains files and a checkpoint; validate_run finishes it.
+
+    One 0.6 s held-out scenario of QUICK on the CPU SimArm, three controllers (no random search).
+    """
+    from gen3jax import tune
+
+    model, plant, base, scn = setup
+    config = tune.TuneConfig(scenarios=DIST, n_train=2, n_val=1, iterations=1)
+    with pytest.raises(FileNotFoundError, match="gains_tuned.json"):
+        tune.validate_run(config, tmp_path, log=lambda *a: None)
+    save_gains(tmp_path / "gains_tuned.json", base._replace(damping=1.5 * base.damping))
+    opt.save_checkpoint(tmp_path / "checkpoint.json", SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200)
+    results = tune.validate_run(config, tmp_path, log=lambda *a: None)
+    assert sorted(results["validation"]) == ["defaults", "paper", "tuned"]
+    assert results["adam"]["losses"] == [2.0]
+    change = results["comparison"]["tuned"]["change"]["trajectory_loss"]
+    assert np.isfinite(change) and change != 0.0  # 1.5x the damping changes the validation loss
+    assert json.loads((tmp_path / "results.json").read_text())["validation"] == json.loads(
+        json.dumps(results["validation"], default=float))
+    assert "validation on the CPU SimArm" in tune.report(results)
