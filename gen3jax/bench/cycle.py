@@ -336,6 +336,8 @@ def _targets(r: dict) -> list[dict]:
 
 def format_report(r: dict) -> str:
     """The report as plain text."""
+    from gen3jax.bench.timing import target_table
+
     out = [
         f"gen3jax bench cycle: {r['cycles']} cycles, NumPy feedback in, NumPy command out, "
         f"{r['cpu_count']} CPU cores (interleaved blocks)",
@@ -364,11 +366,7 @@ def format_report(r: dict) -> str:
             f"with the physics step median {rt['busy_median_us']:.0f} us, p99 {rt['busy_p99_us']:.0f} us; "
             f"wake-up late p99 {rt['late_p99_us']:.0f} us",
         ]
-    out += ["", f"  {'target':<32} {'value':>10} {'target':>10}  result"]
-    for t in r["targets"]:
-        verdict = {True: "pass", False: "MISS", None: "n/a"}[t["passed"]]
-        value = "-" if t["value"] is None else f"{t['value']:.3g}"
-        out.append(f"  {t['name']:<32} {value:>10} {t['op'] + ' ' + format(t['target'], 'g'):>10}  {verdict}")
+    out += ["", *target_table(r["targets"], 32)]
     return "\n".join(out)
 
 

@@ -294,6 +294,8 @@ def _targets(report: dict) -> list[dict]:
 
 def format_report(r: dict) -> str:
     """The report as plain-text tables."""
+    from gen3jax.bench.timing import target_table
+
     out = [
         f"gen3jax bench dynamics: {r['device']}, {r['dtype']}, NumPy in / NumPy out, one state of the V12 arm",
         "",
@@ -330,11 +332,7 @@ def format_report(r: dict) -> str:
                 f"  {label:<42} {v['spawn_to_ready_s']:8.2f} {v['import_s']:8.2f} {v['trace_lower_s']:8.2f}"
                 f" {v['compile_s']:8.2f} {v['first_run_s']:8.3f}"
             )
-    out += ["", f"  {'target':<42} {'value':>10} {'target':>10}  result"]
-    for t in r["targets"]:
-        verdict = {True: "pass", False: "FAIL", None: "n/a"}[t["passed"]]
-        value = "-" if t["value"] is None else f"{t['value']:.3g}"
-        out.append(f"  {t['name']:<42} {value:>10} {'<= ' + format(t['target'], 'g'):>10}  {verdict}")
+    out += ["", *target_table(r["targets"], 42)]
     return "\n".join(out)
 
 

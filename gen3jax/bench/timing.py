@@ -82,3 +82,15 @@ def throughput(fn, *batched_args, repeats: int = 5, warmup: int = 1, budget_s: f
             break
     sec = float(np.median(times))
     return Throughput(batch / sec, sec, batch)
+
+
+def target_table(targets, name_width: int) -> list[str]:
+    """Text rows of a benchmark's target checks: dicts with ``name``, ``value``, ``target``,
+    ``passed`` (True, False or None for not measured) and optionally ``op`` (default ``"<="``)."""
+    rows = [f"  {'target':<{name_width}} {'value':>10} {'target':>10}  result"]
+    for t in targets:
+        verdict = {True: "pass", False: "FAIL", None: "n/a"}[t["passed"]]
+        value = "-" if t["value"] is None else f"{t['value']:.3g}"
+        bound = t.get("op", "<=") + " " + format(t["target"], "g")
+        rows.append(f"  {t['name']:<{name_width}} {value:>10} {bound:>10}  {verdict}")
+    return rows
