@@ -40,9 +40,9 @@ Two formulations of the same derivatives (``form``; equal to rounding, tested):
   pass, :math:`\tfrac{d}{d\epsilon}\,\partial L/\partial\dot q\,(q + \epsilon\dot q, \dot q)
   - \partial L/\partial q`; M is :math:`M_{jk} = \sum_i \mathrm{tr}(D_{ij} \Phi_i D_{ik}^\top)`
   with :math:`D_{ij} = \partial X_i / \partial q_j` the forward-mode Jacobian of the kinematics
-  (the Hessian of K in closed form: K is quadratic in :math:`\dot q`). Measured with XLA's cost
-  analysis (float32): forward_dynamics 333k against 133k flops per state, 52 against 27 kB of
-  temporaries.
+  (the Hessian of K in closed form: K is quadratic in :math:`\dot q`). ``gen3jax bench throughput``
+  prints XLA's cost and memory analysis; float32 on the CPU: forward_dynamics 333k against 127k
+  flops and 52 against 25 kB of temporaries per state.
 """
 
 from __future__ import annotations

@@ -450,3 +450,16 @@ def test_synchronous_cpu_dispatch_in_a_fresh_process():
             "print(ok, jax.config.values['jax_cpu_enable_async_dispatch'], float(jnp.arange(4.0).sum()))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.split() == ["True", "False", "6.0"]
+
+
+def test_bench_dispatch_runs_both_modes(capsys):
+    """Two short fresh processes, one per mode; figures are positive and the ratio is theirs."""
+    import json
+
+    from gen3jax.cli import main
+
+    assert main(["bench", "dispatch", "--rounds", "1", "--calls", "5", "--warmup", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["mode"] for r in out["rows"]] == ["async", "sync"]
+    a, s = (r["median_us"] for r in out["rows"])
+    assert a > 0 and s > 0 and out["async_over_sync_median"] == [a / s]

@@ -21,6 +21,7 @@ SUBCOMMANDS = {
     "cycle": "gen3jax.bench.cycle",  # the admittance control cycle (bench/cycle.py)
     "scale": "gen3jax.bench.scale",  # batched rollouts at scale (bench/scale.py)
     "throughput": "gen3jax.bench.throughput",  # batched dynamics states/s on the default device
+    "dispatch": "gen3jax.bench.dispatch",  # asynchronous against synchronous CPU dispatch
 }
 
 

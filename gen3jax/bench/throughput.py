@@ -59,6 +59,12 @@ def measure(fn_name: str, batch: int, dtype: str, repeats: int, seed: int = 0, f
         temp = int(compiled.memory_analysis().temp_size_in_bytes)
     except Exception:  # not every backend reports it
         temp = None
+    try:
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, list) else cost
+        flops = float(cost["flops"]) / batch
+    except Exception:  # not every backend reports it
+        flops = None
     return {
         "function": fn_name,
         "form": form,
@@ -68,6 +74,7 @@ def measure(fn_name: str, batch: int, dtype: str, repeats: int, seed: int = 0, f
         "seconds_per_call": sec,
         "compile_s": compile_s,
         "temp_bytes": temp,
+        "flops_per_state": flops,
     }
 
 
@@ -100,14 +107,15 @@ def run(args) -> int:
         return 0
     print(f"device {result['device']}, jax {result['jax']} (median of {args.repeats} calls, on-device data)")
     print(f"{'function':<18} {'form':<5} {'dtype':<8} {'batch':>9} {'states/s':>12} {'ms/call':>9} {'compile s':>10} "
-          f"{'temp kB/state':>13}")
+          f"{'temp kB/state':>13} {'flops/state':>11}")
     for r in rows:
         if "error" in r:
             print(f"{r['function']:<18} {r['form']:<5} {r['dtype']:<8} {r['batch']:>9d} {r['error']}")
             continue
         per_state = "-" if r["temp_bytes"] is None else f"{r['temp_bytes'] / r['batch'] / 1e3:.1f}"
+        flops = "-" if r["flops_per_state"] is None else f"{r['flops_per_state']:.3g}"
         print(
             f"{r['function']:<18} {r['form']:<5} {r['dtype']:<8} {r['batch']:>9d} {r['states_per_s']:>12.3e} "
-            f"{r['seconds_per_call'] * 1e3:>9.3f} {r['compile_s']:>10.2f} {per_state:>13}"
+            f"{r['seconds_per_call'] * 1e3:>9.3f} {r['compile_s']:>10.2f} {per_state:>13} {flops:>11}"
         )
     return 0

@@ -2,9 +2,9 @@
 
 By default JAX dispatches a CPU computation asynchronously: the call returns a future and a worker
 thread runs it. For one small computation whose result is needed at once (a controller step, a
-forward-dynamics call with NumPy in and out) the hand-over costs more than it saves. Measured on
-the 2-core development machine, ``forward_dynamics`` jitted, NumPy in and out, median of 5000
-calls in alternating processes: 360 us asynchronous against 208-224 us synchronous.
+forward-dynamics call with NumPy in and out) the hand-over costs more than it saves.
+``gen3jax bench dispatch`` measures it (fresh processes, alternating); on the 2-core development
+machine: median 574 and 638 us asynchronous against 177 and 177 us synchronous (3.4x).
 
 The ``gen3jax`` command switches it on before anything touches JAX (:func:`gen3jax.cli.main`);
 library users call :func:`synchronous_cpu_dispatch` first thing. Batched work is unaffected: a
