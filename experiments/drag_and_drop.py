@@ -6,7 +6,7 @@ Both controllers run: the admittance law (default) and the report's Algorithm 1 
 
 Prints, per controller, the runner's metrics (:func:`gen3jax.runtime.metrics.summarize`) and
 ``placement_error_m`` (tool against the drop point 2.5 s after the drop) and ``moved_after_drop_m``
-(tool motion from 0.5 s after the drop to the end); writes ``experiments/out/drag_and_drop_<mode>.png``
+(tool motion from 0.5 s after the drop to the end); writes ``runs/experiments/drag_and_drop_<mode>.png``
 and ``drag_and_drop.json`` (and a GIF where MuJoCo's offscreen renderer works).
 
     python experiments/drag_and_drop.py
@@ -29,15 +29,15 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gen3jax import kinematics  # noqa: E402
-from gen3jax.control.cli import render_gif  # noqa: E402
+from gen3jax.files import json_safe  # noqa: E402
 from gen3jax.model import gen3, pose  # noqa: E402
 from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402
-from gen3jax.runtime.cli import simulate_drag  # noqa: E402
-from gen3jax.runtime.log import json_safe  # noqa: E402
 from gen3jax.runtime.plots import plot_run  # noqa: E402
-from gen3jax.sim import hand as hd  # noqa: E402
+from gen3jax.sessions.drag import simulate_drag  # noqa: E402
+from gen3jax.sessions.track import render_gif  # noqa: E402
+from gen3jax.sim import hand as hand_model  # noqa: E402
 
-OUT = pathlib.Path(__file__).resolve().parent / "out"
+OUT = pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments"
 DRAG = np.array([0.12, 0.14, -0.06])  # m
 T_GRIP, T_DRAG, T_HOLD, T_END = 0.5, 2.0, 0.5, 2.5  # s
 T_DROP = T_GRIP + T_DRAG + T_HOLD
@@ -50,8 +50,8 @@ def drag_hand(model, stiffness=1000.0, damping=30.0):
     times = [0.0, T_GRIP, T_GRIP + T_DRAG, T_DROP, T_DROP + 0.5]
     pos = [p0, p0, p1, p1, p1 + np.array([0.0, 0.0, 0.05])]
     grip = [0.0, 1.0, 1.0, 0.0, 0.0]
-    pad = hd.N_KNOTS - len(times)
-    base = hd.hand_params("none", p0, stiffness=stiffness, damping=damping, dtype=model.dtype)
+    pad = hand_model.N_KNOTS - len(times)
+    base = hand_model.hand_params("none", p0, stiffness=stiffness, damping=damping, dtype=model.dtype)
     return base._replace(t_knots=jnp.asarray(times + times[-1:] * pad),
                          W_p_knots=jnp.asarray(np.stack(pos + pos[-1:] * pad)),
                          grip_knots=jnp.asarray(grip + grip[-1:] * pad, model.dtype)), p1

@@ -2,13 +2,13 @@
 
 1. Teach: the admittance controller follows a scripted hand (grip at rest, a loop through three points
    with pauses, back, hold, let go) for 7 s; the run is processed (trim, zero-phase smoothing,
-   resampling, time scaling) and saved to ``experiments/out/guide.npz``.
+   resampling, time scaling) and saved to ``runs/experiments/guide.npz``.
 2. Load (validated) and replay from Retract (an approach move first) at 1x, 0.5x and 2x the recorded
    pace; a replay is compared with the recording (joint RMS, tool-path RMS).
 3. Replay at 1x again, pushed mid-way (15 N): it yields, holds, returns to where it paused and finishes.
 
 Prints the metrics, writes ``guide_and_repeat.json``, PNG figures (and a GIF where MuJoCo's offscreen
-renderer works) to ``experiments/out/``.
+renderer works) to ``runs/experiments/``.
 
     python experiments/guide_and_repeat.py
 """
@@ -31,17 +31,19 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gen3jax import kinematics  # noqa: E402
-from gen3jax.control import interrupt as it  # noqa: E402
-from gen3jax.control import teach as te  # noqa: E402
-from gen3jax.control import trajectory as tr  # noqa: E402
-from gen3jax.control.cli import Push, plot_track, render_gif, simulate_replay  # noqa: E402
+from gen3jax.control import (
+    interrupt,  # noqa: E402
+    teach,  # noqa: E402
+    trajectory,  # noqa: E402
+)
+from gen3jax.files import json_safe  # noqa: E402
 from gen3jax.model import gen3, pose  # noqa: E402
 from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402
-from gen3jax.runtime.cli import simulate_drag  # noqa: E402
-from gen3jax.runtime.log import json_safe  # noqa: E402
-from gen3jax.sim import hand as hd  # noqa: E402
+from gen3jax.sessions.drag import simulate_drag  # noqa: E402
+from gen3jax.sessions.track import Push, plot_track, render_gif, simulate_replay  # noqa: E402
+from gen3jax.sim import hand  # noqa: E402
 
-OUT = pathlib.Path(__file__).resolve().parent / "out"
+OUT = pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments"
 LOOP = ((0.10, 0.0, 0.0), (0.10, 0.12, 0.05), (0.0, 0.12, -0.05), (0.0, 0.0, 0.0))  # m, from the start point
 SPEEDS = (1.0, 0.5, 2.0)
 
@@ -52,7 +54,7 @@ def guide_hand(model):
     times = [0.0, 0.5, 1.5, 2.5, 3.5, 4.5, 5.5, 6.0]
     pos = [p0, p0] + [p0 + np.asarray(d) for d in LOOP] + [p0, p0 + np.array([0.0, 0.0, 0.05])]
     grip = [0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0]
-    base = hd.hand_params("none", p0, dtype=model.dtype)
+    base = hand.hand_params("none", p0, dtype=model.dtype)
     return base._replace(t_knots=jnp.asarray(times), W_p_knots=jnp.asarray(np.stack(pos)),
                          grip_knots=jnp.asarray(grip, model.dtype))
 
@@ -61,9 +63,9 @@ def tool_path_rms_m(model, log, arrays, meta, speed_used):
     """RMS distance [m] of the tool from the recorded tool path at the same point of the motion."""
     a = log.arrays
     s = a["traj_s"]
-    on = (a["mode"] == it.TRACK) & np.isfinite(s) & (s <= float(arrays["t"][-1]) / speed_used)
+    on = (a["mode"] == interrupt.TRACK) & np.isfinite(s) & (s <= float(arrays["t"][-1]) / speed_used)
     t_rec = s[on] * speed_used / float(meta["time_scale"])
-    rec_q = te.unwrap_continuous(model, arrays["rec_q"])
+    rec_q = teach.unwrap_continuous(model, arrays["rec_q"])
     q = np.stack([np.interp(t_rec, arrays["rec_t"], rec_q[:, j]) for j in range(7)], axis=1)
     p_rec = np.asarray(jax.jit(jax.vmap(lambda x: kinematics.tool_pose(model, x)[1]))(q))
     return float(np.sqrt(np.mean(np.sum((a["tool_position"][on] - p_rec) ** 2, axis=1))))
@@ -85,13 +87,13 @@ def plot_repeat(model, arrays, meta, runs, path):
         ax3.plot(arrays["rec_t"], arrays["rec_q"][:, k], "k", lw=3, alpha=0.4)
     for label, (log, used) in runs.items():
         a = log.arrays
-        on = (a["mode"] == it.TRACK) & (a["traj_s"] <= float(arrays["t"][-1]) / used)
+        on = (a["mode"] == interrupt.TRACK) & (a["traj_s"] <= float(arrays["t"][-1]) / used)
         p = a["tool_position"][on]
         ax1.plot(p[:, 0] * 100, p[:, 1] * 100, lw=1, label=label)
         ax2.plot(p[:, 0] * 100, p[:, 2] * 100, lw=1, label=label)
         t_rec = a["traj_s"][on] * used / float(meta["time_scale"])
         q_rec = np.stack([np.interp(t_rec, arrays["rec_t"], arrays["rec_q"][:, j]) for j in range(7)], axis=1)
-        q = q_rec - np.asarray(tr.joint_offset(model, q_rec, a["q"][on]))  # measured, unwrapped like the recording
+        q = q_rec - np.asarray(trajectory.joint_offset(model, q_rec, a["q"][on]))  # measured, unwrapped like the recording
         for k in range(3):
             ax3.plot(t_rec, q[:, k], lw=1, label=label if k == 0 else None)
     ax1.set(xlabel="x [cm]", ylabel="y [cm]", title="tool path, top view")
@@ -112,13 +114,13 @@ def main() -> int:
 
     # 1. Teach.
     result, summary = simulate_drag("admittance", guide_hand(model), 7.0, 1000.0, model=model)
-    config = te.ProcessConfig()
-    _, arrays, info = te.process(model, te.recording_from_log(result.log), tr.limits(model), config)
-    path = te.save_teach(OUT / "guide.npz", model, arrays, info, config, {"source": {"robot": "SimArm"}})
+    config = teach.ProcessConfig()
+    _, arrays, info = teach.process(model, teach.recording_from_log(result.log), trajectory.limits(model), config)
+    path = teach.save_teach(OUT / "guide.npz", model, arrays, info, config, {"source": {"robot": "SimArm"}})
     report["teach"] = {"recorded_s": 7.0, "samples": len(arrays["t"]), **info,
                        "drag_tracking_rms_m": summary["tracking_rms_m"], "file": path.name}
     print(f"teach: {json.dumps(json_safe(report['teach']))}", flush=True)
-    _, arrays, meta = te.load_teach(path, model)
+    _, arrays, meta = teach.load_teach(path, model)
 
     # 2. Replay at several speeds, from Retract.
     runs = {}
@@ -137,7 +139,7 @@ def main() -> int:
 
     # 3. An interrupted replay: the tool position where the undisturbed replay is 1.2 s into the motion.
     a = replay_1x.arrays
-    first = np.flatnonzero(a["mode"] == it.TRACK)[0]
+    first = np.flatnonzero(a["mode"] == interrupt.TRACK)[0]
     t_push = float(a["t"][first] - a["t"][0]) + 1.2
     grip = a["tool_position"][int(np.searchsorted(a["t"] - a["t"][0], t_push))]
     res, rep, params = simulate_replay(model, path, 1.0, q0="retract", pushes=[Push(t_push, 15.0)], grips=[grip],

@@ -10,7 +10,7 @@ Measures, for the momentum-observer residual (default) and the report's accelera
 3. the demonstration: the default task pushed during motion and pushed again during the return, with
    target ``resume`` and with ``initial`` (the report's autonomous return), plotted.
 
-Prints a table, writes ``experiments/out/interrupting.json`` and PNG figures. ``GEN3JAX_SMALL=1`` runs a
+Prints a table, writes ``runs/experiments/interrupting.json`` and PNG figures. ``GEN3JAX_SMALL=1`` runs a
 reduced set (two strengths, shorter rest).
 
     python experiments/interrupting.py
@@ -30,15 +30,17 @@ gen3jax.enable_float64()
 
 import numpy as np  # noqa: E402
 
-from gen3jax.control import interrupt as it  # noqa: E402
-from gen3jax.control import trajectory as tr  # noqa: E402
+from gen3jax.control import (
+    interrupt,  # noqa: E402
+    trajectory,  # noqa: E402
+)
 from gen3jax.control.admittance import ControllerConfig  # noqa: E402
-from gen3jax.control.cli import Push, default_task, plot_track, simulate_track  # noqa: E402
+from gen3jax.files import json_safe  # noqa: E402
 from gen3jax.model import gen3  # noqa: E402
 from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402
-from gen3jax.runtime.log import json_safe  # noqa: E402
+from gen3jax.sessions.track import Push, default_task, plot_track, simulate_track  # noqa: E402
 
-OUT = pathlib.Path(__file__).resolve().parent / "out"
+OUT = pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments"
 SMALL = os.environ.get("GEN3JAX_SMALL") == "1"
 FORCES = (5.0, 20.0) if SMALL else (3.0, 5.0, 10.0, 20.0, 40.0)
 REST_S = 3.0 if SMALL else 10.0
@@ -47,18 +49,18 @@ FAST = dict(speed=0.6, accel=0.6)  # planning limits of the fast task
 MOTION = dict(speed=0.8, accel=0.9)  # limits of returns and restarts (headroom above the task's)
 
 
-def config(signal: str, target: str = "resume") -> it.InterruptConfig:
-    return it.InterruptConfig(ControllerConfig(dt=1e-3), signal=signal, target=target)
+def config(signal: str, target: str = "resume") -> interrupt.InterruptConfig:
+    return interrupt.InterruptConfig(ControllerConfig(dt=1e-3), signal=signal, target=target)
 
 
 def tasks(model):
-    fast = tr.from_waypoints(model, default_task(), tr.limits(model, **FAST))
-    rest = tr.from_waypoints(model, default_task()[[0, 0]], tr.limits(model))
+    fast = trajectory.from_waypoints(model, default_task(), trajectory.limits(model, **FAST))
+    rest = trajectory.from_waypoints(model, default_task()[[0, 0]], trajectory.limits(model))
     return {"fast": fast, "rest": rest}
 
 
 def run(model, traj, signal, pushes=(), duration=None, target="resume", grips=None):
-    kwargs = {"limits": tr.limits(model, **MOTION)}
+    kwargs = {"limits": trajectory.limits(model, **MOTION)}
     t0 = time.perf_counter()
     result, m, params = simulate_track(model, traj, pushes, config=config(signal, target), duration_s=duration,
                                        params_kwargs=kwargs, grips=grips)
@@ -107,15 +109,15 @@ def main() -> int:
                       f" violations {m['limit_violations']}, finished {m['finished']}", flush=True)
 
     # 2b. Sensitivity: the entry levels halved (the exit levels with them) on this simulated arm.
-    from gen3jax.control import detect as det
+    from gen3jax.control import detect
 
-    half = det.detector_params(model, enter=0.5 * np.asarray(det.RESIDUAL_ENTER))
+    half = detect.detector_params(model, enter=0.5 * np.asarray(detect.RESIDUAL_ENTER))
     for name, traj, pushes, dur in (("rest", T["rest"], [], REST_S),
                                     ("fast", T["fast"], [], float(T["fast"].t[-1]) + 0.5),
                                     ("rest", T["rest"], [Push(0.5, 3.0)], 3.0),
                                     ("rest", T["rest"], [Push(0.5, 5.0)], 3.0)):
         _, m, _ = simulate_track(model, traj, pushes, config=config("momentum"), duration_s=dur,
-                                 params_kwargs={"limits": tr.limits(model, **MOTION), "detect": half})
+                                 params_kwargs={"limits": trajectory.limits(model, **MOTION), "detect": half})
         row = {"levels": "half", "motion": name, "force_N": pushes[0].force if pushes else 0.0,
                **{k: m[k] for k in ("detect_latency_ms", "false_positives", "detections", "peak_force_N")}}
         report.setdefault("half_levels", []).append(row)
@@ -127,7 +129,7 @@ def main() -> int:
     for target in ("resume", "initial"):
         probe, _, _ = run(model, traj, "momentum", [first], duration=4.0, target=target)
         a = probe.log.arrays
-        ret = np.flatnonzero(a["mode"] == it.RETURN)
+        ret = np.flatnonzero(a["mode"] == interrupt.RETURN)
         t2 = float(a["t"][ret[0]] - a["t"][0]) + 0.2  # 0.2 s into the first return
         grip2 = a["tool_position"][int(np.searchsorted(a["t"] - a["t"][0], t2))]
         second = Push(t2, 15.0, (0.0, 0.0, 1.0))

@@ -1,12 +1,12 @@
 """Disturbance-recovery study: the hand-set admittance gains, the report's P-law and (optionally) tuned gains.
 
-Each controller meets the same seeded pushes on the hand-held arm (``gen3jax.recover``): batched
+Each controller meets the same seeded pushes on the hand-held arm (``gen3jax.tuning.recovery``): batched
 MJX rollouts, per-scenario metrics, a summary table, plots (recovery time vs push magnitude,
 histograms) per controller and one comparison JSON. Run::
 
-    python experiments/recovery_study.py --n 64 --seed 0 [--gains tuning/runs/default/gains_tuned.json]
+    python experiments/recovery_study.py --n 64 --seed 0 [--gains results/tuning/default/gains_tuned.json]
 
-Plots and ``summary.json`` go to ``experiments/out/recovery/`` (``--out`` to change).
+Plots and ``summary.json`` go to ``runs/experiments/recovery/`` (``--out`` to change).
 ``GEN3JAX_SMALL=1`` runs 4 scenarios.
 """
 
@@ -21,10 +21,10 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from gen3jax import recover  # noqa: E402  (after float64 is switched on)
 from gen3jax.control.gains import load_gains  # noqa: E402
 from gen3jax.model import gen3  # noqa: E402
 from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402
+from gen3jax.tuning import recovery as recover  # noqa: E402  (after float64 is switched on)
 
 
 def main(argv=None) -> int:
@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gains", type=pathlib.Path, default=None, help="tuned gains file to add to the comparison")
     p.add_argument("--backend", choices=("mjx", "cpu"), default="mjx")
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path(__file__).parent / "out" / "recovery")
+    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments" / "recovery")
     args = p.parse_args(argv)
     enable_compilation_cache()
     model = gen3()

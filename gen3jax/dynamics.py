@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
-from gen3jax import kinematics as kin
+from gen3jax import kinematics
 from gen3jax.model.types import Model
 
 
@@ -104,13 +104,13 @@ def kinetic_energy(model: Model, q, qd):
     """
     q, qd = _cast(model, q), _cast(model, qd)
     phi = pseudo_inertias(model)
-    _, dX = jax.jvp(lambda x: kin.link_frames(model, x), (q,), (qd,))
+    _, dX = jax.jvp(lambda x: kinematics.link_frames(model, x), (q,), (qd,))
     return 0.5 * jnp.sum(dX[..., :, :, None] * phi[:, None, :, :] * dX[..., :, None, :])
 
 
 def potential_energy(model: Model, q):
     """U(q) = -sum_i m_i g . c_i = -sum_i g . (X_i Phi_i[:, 3]) [J], shape ()."""
-    X = kin.link_frames(model, _cast(model, q))
+    X = kinematics.link_frames(model, _cast(model, q))
     phi = pseudo_inertias(model)
     W_mc = jnp.sum(X * phi[:, None, :, 3], axis=-1)  # m_i times the world CoM, (7, 3)
     return -jnp.sum(W_mc * model.W_g)
@@ -135,7 +135,7 @@ def _check_form(form: str) -> None:
 def _mass_matrix_flops(model: Model, q):
     """M_jk = sum_i tr(D_ij Phi_i D_ik^T), D_ij = dX_i/dq_j by forward mode, (7, 7)."""
     phi = pseudo_inertias(model)
-    D = jax.jacfwd(lambda x: kin.link_frames(model, x))(q)  # (link i, 3, 4, joint j)
+    D = jax.jacfwd(lambda x: kinematics.link_frames(model, x))(q)  # (link i, 3, 4, joint j)
     return jnp.einsum("iabj,ibc,iack->jk", D, phi, D)
 
 

@@ -41,7 +41,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from IPython.display import Image, display
 
-from gen3jax import dynamics as dyn
+from gen3jax import dynamics
 from gen3jax.model import gen3, pose
 from gen3jax.verify import compare, reference
 
@@ -55,9 +55,9 @@ model = gen3("v12")  # Kinova's V12 parameters, table mount, g = 9.81 m/s^2
 # The functions take `(model, q, ...)`; `jax.jit` compiles them once for the shapes.
 
 # %%
-mass_matrix = jax.jit(dyn.mass_matrix)
-coriolis = jax.jit(dyn.coriolis)
-gravity = jax.jit(dyn.gravity)
+mass_matrix = jax.jit(dynamics.mass_matrix)
+coriolis = jax.jit(dynamics.coriolis)
+gravity = jax.jit(dynamics.gravity)
 
 q = pose("home")
 qd = np.array([0.5, -0.3, 0.2, 0.4, -0.6, 0.3, 0.1])  # rad/s

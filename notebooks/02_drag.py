@@ -38,8 +38,8 @@ from IPython.display import Image, display
 
 from gen3jax.model import gen3
 from gen3jax.runtime.cache import enable_compilation_cache
-from gen3jax.runtime.cli import simulate_drag
 from gen3jax.runtime.plots import plot_run
+from gen3jax.sessions.drag import simulate_drag
 
 enable_compilation_cache()  # compiling the controller takes tens of seconds once, then it is cached
 SMALL = os.environ.get("GEN3JAX_SMALL", "") == "1"

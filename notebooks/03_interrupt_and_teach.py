@@ -39,11 +39,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 from IPython.display import Image, display
 
-from gen3jax.control import detect as det
-from gen3jax.control import teach as te
-from gen3jax.control import trajectory as tr
-from gen3jax.control.cli import Push, default_task, plot_track, simulate_replay, simulate_track
+from gen3jax.control import detect, teach, trajectory
 from gen3jax.model import gen3, pose
+from gen3jax.runtime.plots import plot_track
+from gen3jax.sessions.teach import simulate_replay
+from gen3jax.sessions.track import Push, default_task, simulate_track
 
 SMALL = os.environ.get("GEN3JAX_SMALL", "") == "1"
 model = gen3()
@@ -64,11 +64,11 @@ def show(fig):
 
 # %%
 waypoints = np.asarray(default_task()[:2] if SMALL else default_task())
-lim = tr.limits(model)  # half the arm's speed and half of 5 rad/s^2
-traj = tr.from_waypoints(model, waypoints, lim)
+lim = trajectory.limits(model)  # half the arm's speed and half of 5 rad/s^2
+traj = trajectory.from_waypoints(model, waypoints, lim)
 t = jnp.linspace(0.0, float(traj.t[-1]), 1000)
-q, qd, qdd = jax.vmap(lambda x: tr.evaluate(traj, x))(t)
-V, A = tr.peaks(traj)
+q, qd, qdd = jax.vmap(lambda x: trajectory.evaluate(traj, x))(t)
+V, A = trajectory.peaks(traj)
 print("segment ends [s]:", np.round(np.asarray(traj.t), 3))
 print("peak speed / limit:", np.round(np.asarray(V / lim.qd_max), 3))
 print("peak accel / limit:", np.round(np.asarray(A / lim.qdd_max), 3))
@@ -85,12 +85,12 @@ show(fig)
 # joint below the (lower) exit level.
 
 # %%
-p = det.detector_params(model, enter=2.0, exit_ratio=0.5, detect_s=0.005, hold_s=0.1)
+p = detect.detector_params(model, enter=2.0, exit_ratio=0.5, detect_s=0.005, hold_s=0.1)
 x = np.zeros((600, 7))
 x[100:300, 1] = 3.0 * np.sin(np.linspace(0, np.pi, 200))  # a push on joint 2
 x[150:153, 4] = 5.0  # a spike on joint 5: too short to count
-state, active = det.detector_init(), []
-step = jax.jit(det.detector_step)
+state, active = detect.detector_init(), []
+step = jax.jit(detect.detector_step)
 for xk in x:
     state = step(p, state, xk)
     active.append(bool(state.active))
@@ -130,10 +130,10 @@ u = np.clip((tt - 0.5) / (T - 1.0), 0, 1)
 amp = np.array([0.3, 0.2, 0.3, -0.25, 0.3, 0.3, 0.5])
 q_rec = pose("home") + (0.5 - 0.5 * np.cos(np.pi * u))[:, None] * amp + 1e-3 * rng.standard_normal((len(tt), 7))
 qd_rec = np.gradient(q_rec, tt, axis=0)
-rec = te.Recording(tt, q_rec, qd_rec, np.zeros_like(q_rec))
-traj_t, arrays, info = te.process(model, rec, lim)
+rec = teach.Recording(tt, q_rec, qd_rec, np.zeros_like(q_rec))
+traj_t, arrays, info = teach.process(model, rec, lim)
 path = os.path.join(tempfile.mkdtemp(), "motion.npz")
-te.save_teach(path, model, arrays, info, te.ProcessConfig())
+teach.save_teach(path, model, arrays, info, teach.ProcessConfig())
 print(info)
 result, report, params = simulate_replay(model, path, 1.0, q0="retract", tail_s=0.3)
 print({k: report[k] for k in ("replay_rms_rad", "approach_s", "replay_s", "limit_violations", "finished")})
@@ -149,6 +149,6 @@ bad = path.replace(".npz", "_truncated.npz")
 with open(bad, "wb") as f:
     f.write(data[: len(data) // 2])
 try:
-    te.load_teach(bad, model)
-except te.TeachFileError as err:
+    teach.load_teach(bad, model)
+except teach.TeachFileError as err:
     print(err)

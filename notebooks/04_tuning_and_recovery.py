@@ -32,19 +32,17 @@ import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
-from gen3jax import recover
 from gen3jax.control.gains import default_gains
 from gen3jax.model import gen3
 from gen3jax.runtime.cache import enable_compilation_cache
-from gen3jax.sim import mjx_rollout as mr
-from gen3jax.sim import scenarios as sc
-from gen3jax.tuning import optimize as opt
-from gen3jax.tuning import params as tp
+from gen3jax.sim import mjx_rollout, scenarios
+from gen3jax.tuning import optimize, params
+from gen3jax.tuning import recovery as recover
 
 enable_compilation_cache()
 SMALL = os.environ.get("GEN3JAX_SMALL") == "1"
 model = gen3()
-plant = mr.make_plant(model)
+plant = mjx_rollout.make_plant(model)
 gains = default_gains(model)
 
 # %% [markdown]
@@ -53,8 +51,8 @@ gains = default_gains(model)
 # a link; delays, noise and hand stiffness vary. The same seed gives the same batch.
 
 # %%
-dist = sc.QUICK if SMALL else sc.ScenarioDist()
-scn = sc.sample(dist, 3 if SMALL else 8, seed=0, model=model)
+dist = scenarios.QUICK if SMALL else scenarios.ScenarioDist()
+scn = scenarios.sample(dist, 3 if SMALL else 8, seed=0, model=model)
 print("push [N]", np.round(np.asarray(scn.push.force_n), 1), "links", np.asarray(scn.push.link) + 1,
       "hand stiffness [N/m]", np.round(np.asarray(scn.hand.stiffness)))
 
@@ -63,8 +61,8 @@ print("push [N]", np.round(np.asarray(scn.push.force_n), 1), "links", np.asarray
 # `simulate` vmaps the closed loop over the scenarios; every record has axes (scenario, time).
 
 # %%
-cfg = mr.RolloutConfig(n_steps=round(dist.horizon_s / 1e-3), max_delay=int(dist.delay[1]))  # 1 ms periods
-_, rec = mr.simulate(plant, cfg, gains, scn)
+cfg = mjx_rollout.RolloutConfig(n_steps=round(dist.horizon_s / 1e-3), max_delay=int(dist.delay[1]))  # 1 ms periods
+_, rec = mjx_rollout.simulate(plant, cfg, gains, scn)
 t = (np.arange(cfg.n_steps) + 1) * 1e-3
 err = np.linalg.norm(np.asarray(rec.W_p_T) - np.asarray(rec.W_p_H), axis=-1)
 fig, ax = plt.subplots(figsize=(7, 3))
@@ -81,7 +79,7 @@ plt.show()
 # limit violations and success, then a summary.
 
 # %%
-study_dist = dataclasses.replace(sc.QUICK, hand_amplitude=(0.0, 0.0)) if SMALL else recover.RECOVERY_DIST
+study_dist = dataclasses.replace(scenarios.QUICK, hand_amplitude=(0.0, 0.0)) if SMALL else recover.RECOVERY_DIST
 study = recover.run_study(model, n=3 if SMALL else 32, seed=0, dist=study_dist)
 print(recover.table(study, rows=5))
 
@@ -92,15 +90,15 @@ print(recover.table(study, rows=5))
 # in log space, with truncated back-propagation every `chunk` periods.
 
 # %%
-spec = tp.TuneSpec()  # inertia (group), damping (joint), stiffness, deadband (group), cut-off: 13 parameters
+spec = params.TuneSpec()  # inertia (group), damping (joint), stiffness, deadband (group), cut-off: 13 parameters
 chunk = cfg.n_steps // 2 if SMALL else 100
-problem = opt.Problem(cfg=mr.RolloutConfig(n_steps=cfg.n_steps, max_delay=cfg.max_delay, chunk=chunk, remat=True),
+problem = optimize.Problem(cfg=mjx_rollout.RolloutConfig(n_steps=cfg.n_steps, max_delay=cfg.max_delay, chunk=chunk, remat=True),
                       spec=spec)
-train = sc.take(scn, slice(0, 2)) if SMALL else scn
-(loss0, aux0), grad = opt.value_and_grad(problem, plant, gains, spec.init(jnp.float64), train)
+train = scenarios.take(scn, slice(0, 2)) if SMALL else scn
+(loss0, aux0), grad = optimize.value_and_grad(problem, plant, gains, spec.init(jnp.float64), train)
 print(f"loss at the defaults {float(loss0):.4g}; d loss / d theta:",
       {k: np.round(np.asarray(v), 3).tolist() for k, v in grad.items()})
-hist = opt.adam(problem, plant, gains, train, iterations=2 if SMALL else 15, lr=0.05, progress=False)
+hist = optimize.adam(problem, plant, gains, train, iterations=2 if SMALL else 15, lr=0.05, progress=False)
 print("training loss per iteration:", np.round(hist.loss, 4))
-tuned = tp.checked_gains(spec, gains, hist.theta)
+tuned = params.checked_gains(spec, gains, hist.theta)
 print("damping [N m s/rad]:", np.round(np.asarray(gains.damping), 2), "->", np.round(np.asarray(tuned.damping), 2))

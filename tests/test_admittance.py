@@ -10,12 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gen3jax import dynamics as dyn
-from gen3jax.control import admittance as adm
+from gen3jax import dynamics
+from gen3jax.control import admittance
 from gen3jax.control.admittance import ControllerConfig, controller_step, init_state, make_step
 from gen3jax.control.gains import default_gains
 from gen3jax.model import gen3, pose
-from gen3jax.robot.base import FAULT_LIMIT, FAULT_STALE, Feedback
+from gen3jax.types import FAULT_LIMIT, FAULT_STALE, Feedback
 
 DEFAULT = ControllerConfig()  # diagonal inertia, momentum observer, velocity output
 COUPLED = ControllerConfig(inertia="scaled_m", observer="direct")
@@ -25,7 +25,7 @@ TORQUE = ControllerConfig(output="torque")
 @jax.jit
 def _mass_and_gravity(model, q):
     """Reference M(q), G(q) from gen3jax.dynamics (jitted: eager autodiff is slow)."""
-    return dyn.mass_matrix(model, q), dyn.gravity(model, q)
+    return dynamics.mass_matrix(model, q), dynamics.gravity(model, q)
 
 
 def _gravity(model, q):
@@ -77,30 +77,30 @@ def test_smooth_deadband():
     d, w = 1.0, 0.4
     x = np.linspace(0.0, 3.0, 3001)
     x = np.concatenate([-x[::-1], x[1:]])
-    y = np.asarray(adm.smooth_deadband(x, d, w))
+    y = np.asarray(admittance.smooth_deadband(x, d, w))
     inner, outer = np.abs(x) <= d - w, np.abs(x) >= d + w
     assert np.all(y[inner] == 0.0)  # exactly zero, not merely small
     np.testing.assert_allclose(y[outer], x[outer] - np.sign(x[outer]) * d, rtol=0, atol=1e-15)
     np.testing.assert_array_equal(y, -y[::-1])  # odd, exactly (x is symmetric by construction)
     assert np.all(np.diff(y) >= 0.0)  # monotone
-    slope = jax.vmap(jax.grad(adm.smooth_deadband), in_axes=(0, None, None))
+    slope = jax.vmap(jax.grad(admittance.smooth_deadband), in_axes=(0, None, None))
     for edge in (d - w, d + w):  # C1: the slope is continuous across both joints of the parabola
         left, right = np.asarray(slope(jnp.array([edge - 1e-9, edge + 1e-9]), d, w))
         assert abs(left - right) < 1e-8
     # A width wider than the band leaves a leak of slope 1 - d/w around 0, still odd and continuous.
-    np.testing.assert_allclose(adm.smooth_deadband(0.01, 0.2, 0.5), 0.01 * (1 - 0.2 / 0.5), rtol=1e-12)
+    np.testing.assert_allclose(admittance.smooth_deadband(0.01, 0.2, 0.5), 0.01 * (1 - 0.2 / 0.5), rtol=1e-12)
 
 
 def test_soft_clip():
     limit = 2.0
     x = np.linspace(-50.0, 50.0, 20001)
-    y = np.asarray(adm.soft_clip(x, limit))
-    knee = np.abs(x) <= adm.SOFT_KNEE * limit
+    y = np.asarray(admittance.soft_clip(x, limit))
+    knee = np.abs(x) <= admittance.SOFT_KNEE * limit
     np.testing.assert_array_equal(y[knee], x[knee])  # the identity below the knee, exactly
     assert np.all(np.abs(y) <= limit) and np.abs(y).max() > 0.999 * limit
     assert np.all(np.diff(y) >= 0.0)
-    slope = jax.grad(adm.soft_clip)
-    b = adm.SOFT_KNEE * limit
+    slope = jax.grad(admittance.soft_clip)
+    b = admittance.SOFT_KNEE * limit
     assert abs(slope(b - 1e-9, limit) - slope(b + 1e-9, limit)) < 1e-8
     assert slope(0.0, limit) == 1.0
 
@@ -108,7 +108,7 @@ def test_soft_clip():
 def test_low_pass_alpha():
     # y_n = 1 - (1 - alpha)^n must equal the continuous step response 1 - exp(-2 pi fc t) at t = n dt.
     fc, dt = 3.0, 1e-3
-    alpha = float(adm.low_pass_alpha(fc, dt))
+    alpha = float(admittance.low_pass_alpha(fc, dt))
     n = np.arange(200)
     np.testing.assert_allclose(1 - (1 - alpha) ** n, 1 - np.exp(-2 * np.pi * fc * n * dt), rtol=1e-12, atol=1e-15)
 
@@ -228,7 +228,7 @@ def test_torque_output_is_inertia_shaping_law(model, gains, steps, home):
     dt, m_v, D = TORQUE.dt, float(gains.inertia[1]), float(gains.damping[1])
     tau_f = 2.0 - float(gains.deadband[1])
     qdd = tau_f / (m_v + dt * D)
-    assert qdd < adm.SOFT_KNEE * float(gains.accel_max[1])
+    assert qdd < admittance.SOFT_KNEE * float(gains.accel_max[1])
     expected = G + np.asarray(_mass_and_gravity(model, q)[0])[:, 1] * qdd - np.eye(7)[1] * tau_f
     np.testing.assert_allclose(tau, expected, rtol=0, atol=1e-9)
 
@@ -261,13 +261,13 @@ def test_no_retrace_across_calls(model, gains, home, monkeypatch):
     # first trace, for numpy and jax arrays alike (the real-time loop sends numpy arrays, a
     # Python float t and a Python int fault).
     traces = []
-    original = adm.controller_step
+    original = admittance.controller_step
 
     def counting(*args):
         traces.append(1)
         return original(*args)
 
-    monkeypatch.setattr(adm, "controller_step", counting)
+    monkeypatch.setattr(admittance, "controller_step", counting)
     q, G = home
     step = make_step(model, DEFAULT)
     rng = np.random.default_rng(5)
@@ -295,7 +295,7 @@ def _synthetic_feedback(model, n, dt):
     qd = amp * omega * jnp.cos(omega * t)[:, None]
     qd = qd.at[:, 1].set(0.02 * omega * jnp.cos(omega * t))
     push = jnp.array([4.0, 3.0, -2.0, 1.5, 0.6, -0.5, 0.4]) * jnp.clip(t / (n * dt) * 2, 0, 1)[:, None]
-    G = jax.vmap(lambda x: dyn.gravity(model, x))(q)
+    G = jax.vmap(lambda x: dynamics.gravity(model, x))(q)
     tau = G - push
     fb = Feedback(t, q, qd, tau, jnp.zeros(n, jnp.int32))
     batch = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), fb)

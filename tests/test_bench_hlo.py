@@ -91,13 +91,16 @@ def test_throughput_counts_states():
     assert r.states_per_s < 500 / 0.01
 
 
-def test_bench_cli_registers_present_modules_only(monkeypatch):
-    from gen3jax.bench import cli as bench_cli
+def test_bench_cli_registers_every_module(monkeypatch):
     from gen3jax.bench import dynamics
+    from gen3jax.cli import bench as bench_cli
     from gen3jax.cli import build_parser
 
+    assert set(bench_cli.available()) == set(bench_cli.SUBCOMMANDS)
     monkeypatch.setitem(bench_cli.SUBCOMMANDS, "not_written_yet", "gen3jax.bench.not_written_yet")
-    assert "dynamics" in bench_cli.available() and "not_written_yet" not in bench_cli.available()
+    with pytest.raises(ModuleNotFoundError):  # a missing module is an error, never silently left out
+        bench_cli.available()
+    monkeypatch.delitem(bench_cli.SUBCOMMANDS, "not_written_yet")
     args = build_parser().parse_args(["bench", "dynamics", "--n-calls", "5", "--batch", "8", "--no-startup"])
     assert args.func is dynamics.run and args.batch == [8] and args.n_calls == 5 and not args.strict
 

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gen3jax.control import detect as det
+from gen3jax.control import detect
 from gen3jax.model import gen3
 
 MODEL = gen3()
@@ -14,7 +14,7 @@ DT = 1e-3
 
 
 def params(n_detect=5, n_release=50, enter=2.0, exit_ratio=0.5):
-    return det.detector_params(MODEL, "momentum", DT, enter=enter, exit_ratio=exit_ratio,
+    return detect.detector_params(MODEL, "momentum", DT, enter=enter, exit_ratio=exit_ratio,
                                detect_s=n_detect * DT, hold_s=n_release * DT)
 
 
@@ -23,10 +23,10 @@ def run(p, xs):
     """Active flag after every sample of xs, shape (n,) (lax.scan of detector_step)."""
 
     def body(state, x):
-        state = det.detector_step(p, state, x)
+        state = detect.detector_step(p, state, x)
         return state, state.active
 
-    return jax.lax.scan(body, det.detector_init(), xs)[1]
+    return jax.lax.scan(body, detect.detector_init(), xs)[1]
 
 
 def on_joint(values, joint=1):
@@ -87,7 +87,7 @@ def test_release_then_new_contact_needs_n_samples_again():
 
 def test_per_joint_levels_and_any_joint_triggers():
     enter = np.array([2.5, 2.5, 2.0, 2.0, 0.8, 0.8, 0.6])
-    p = det.detector_params(MODEL, enter=enter, detect_s=3 * DT, hold_s=10 * DT)
+    p = detect.detector_params(MODEL, enter=enter, detect_s=3 * DT, hold_s=10 * DT)
     x = np.zeros((100, 7))
     x[10:, 0] = 2.4  # below joint 1's level: nothing
     assert not np.any(np.asarray(run(p, jnp.asarray(x))))
@@ -104,9 +104,9 @@ def test_scan_equals_the_python_loop_and_vmaps():
     xs = rng.normal(scale=1.2, size=(3, 500, 7))  # noisy signals with many crossings
     p = params(n_detect=4, n_release=20, enter=2.0)
     batched = np.asarray(jax.vmap(lambda x: run(p, x))(jnp.asarray(xs)))
-    step = jax.jit(det.detector_step)
+    step = jax.jit(detect.detector_step)
     for b in range(3):
-        state, loop = det.detector_init(), []
+        state, loop = detect.detector_init(), []
         for x in xs[b]:
             state = step(p, state, x)
             loop.append(bool(state.active))
@@ -116,10 +116,10 @@ def test_scan_equals_the_python_loop_and_vmaps():
 
 def test_acceleration_signal_is_the_backward_difference():
     qd0, qd1 = jnp.arange(7.0), jnp.arange(7.0) + 0.004
-    np.testing.assert_allclose(det.acceleration_signal(qd1, qd0, DT), 4.0, rtol=1e-9)
-    p = det.detector_params(MODEL, "acceleration", DT)
-    np.testing.assert_allclose(p.enter, det.ACCEL_ENTER)
-    assert float(det.score(p, jnp.full(7, 2.0))) == pytest.approx(0.5)
+    np.testing.assert_allclose(detect.acceleration_signal(qd1, qd0, DT), 4.0, rtol=1e-9)
+    p = detect.detector_params(MODEL, "acceleration", DT)
+    np.testing.assert_allclose(p.enter, detect.ACCEL_ENTER)
+    assert float(detect.score(p, jnp.full(7, 2.0))) == pytest.approx(0.5)
 
 
 @pytest.mark.parametrize(
@@ -134,18 +134,18 @@ def test_acceleration_signal_is_the_backward_difference():
 )
 def test_bad_levels_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        det.detector_params(MODEL, **kwargs)
+        detect.detector_params(MODEL, **kwargs)
 
 
 def test_expected_speed_is_the_servo_lag_and_cancels_commanded_acceleration():
     lag, u = 0.025, jnp.full(7, 0.5)
     v, vs = jnp.zeros(7), []
     for _ in range(100):
-        v = det.expected_speed(v, u, lag, DT)
+        v = detect.expected_speed(v, u, lag, DT)
         vs.append(v)
     # Exact zero-order-hold discretisation: v_n = u (1 - exp(-n dt / T)).
     np.testing.assert_allclose(vs[-1], 0.5 * (1 - np.exp(-100 * DT / lag)), rtol=1e-12)
     # An arm that follows the model exactly gives no acceleration signal, however hard it accelerates.
-    x = det.acceleration_signal(vs[-1], vs[-2], DT, vs[-1], vs[-2])
+    x = detect.acceleration_signal(vs[-1], vs[-2], DT, vs[-1], vs[-2])
     np.testing.assert_allclose(x, 0.0, atol=1e-12)
-    assert float(jnp.max(jnp.abs(det.acceleration_signal(vs[1], vs[0], DT)))) > 10.0  # the plain one: 19 rad/s^2
+    assert float(jnp.max(jnp.abs(detect.acceleration_signal(vs[1], vs[0], DT)))) > 10.0  # the plain one: 19 rad/s^2

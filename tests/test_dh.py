@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gen3jax import kinematics as kin
+from gen3jax import kinematics
 from gen3jax.model import dh_tool_pose, dh_transforms, from_urdf, gen3, to_urdf
 
 N = 100
@@ -22,7 +22,7 @@ def test_dh_tool_pose_matches_urdf_chain():
     model = _urdf_model()
     q = _configs()
     R_dh, p_dh = jax.jit(jax.vmap(dh_tool_pose))(q)
-    R_ur, p_ur = jax.jit(jax.vmap(lambda x: kin.tool_pose(model, x)))(q)
+    R_ur, p_ur = jax.jit(jax.vmap(lambda x: kinematics.tool_pose(model, x)))(q)
     # Position: the DH lengths are the URDF lengths summed in pairs and rounded to 0.1 mm
     # (|rounding| summed over the chain: 0.27 mm), and the table drops the two 0.17505 mm lateral
     # offsets of joints 6 and 7 (0.35 mm at most, when aligned). The worst case over 2,000
@@ -42,7 +42,7 @@ def test_intermediate_frames_are_fixed_to_the_links():
     expected = [Rx if i % 2 == 0 else Rz_pi @ Rx for i in range(6)] + [np.asarray(model.B_R_T)]
     for q in _configs(5, seed=1):
         W_R_D, W_p_D = dh_transforms(q)
-        W_R_L, W_p_L = kin.link_poses(model, q)
+        W_R_L, W_p_L = kinematics.link_poses(model, q)
         for i in range(7):
             L_R_D = np.asarray(W_R_L[i]).T @ np.asarray(W_R_D[i + 1])
             np.testing.assert_allclose(L_R_D, expected[i], atol=1e-12)  # float64 round-off

@@ -16,13 +16,13 @@ from gen3jax.bench.cycle import PinocchioCycle, feedback_samples
 from gen3jax.control.admittance import ControllerConfig
 from gen3jax.control.gains import default_gains, default_paper_gains
 from gen3jax.model import gen3
-from gen3jax.robot.base import FAULT_NAN, FAULT_STALE
 from gen3jax.robot.kortex import KortexArm
-from gen3jax.robot.sim import SimArm
+from gen3jax.robot.sim_arm import SimArm
 from gen3jax.runtime import metrics
 from gen3jax.runtime.loop import Controller, LoopConfig, make_controller, normalize_feedback, run_loop
 from gen3jax.sim.faults import FaultConfig
 from gen3jax.sim.sensors import SensorParams
+from gen3jax.types import FAULT_NAN, FAULT_STALE
 
 MODEL = gen3()
 PAPER_K_LARGE = 1000.0  # 1/s: k dT = 1 at 1 kHz, the algorithm's speed feedback qd_u ~ qd has no damping left

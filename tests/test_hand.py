@@ -6,22 +6,22 @@ import numpy as np
 import pytest
 
 from gen3jax.model import gen3, pose
-from gen3jax.sim import hand as hd
+from gen3jax.sim import hand
 
 P0 = np.array([0.45, 0.0, 0.43])  # m, about the tool position at "home"
 
 
 @pytest.fixture(scope="module")
 def target():
-    return jax.jit(hd.hand_target)
+    return jax.jit(hand.hand_target)
 
 
 @pytest.fixture(scope="module")
 def wrench():
-    return jax.jit(hd.hand_wrench)
+    return jax.jit(hand.hand_wrench)
 
 
-_position = jax.jit(hd.hand_position)
+_position = jax.jit(hand.hand_position)
 
 
 def _fd_velocity(params, t, h=1e-6):
@@ -34,7 +34,7 @@ def test_force_is_the_spring_damper_formula(target, wrench):
     """F = K (p_H - p_T) + D (v_H - v_T), with v_H by finite differences (independent of the code)."""
     rng = np.random.default_rng(1)
     for path in ("push", "pull", "push_pull_hold_release", "circle"):
-        p = hd.hand_params(path, P0, stiffness=1500.0, damping=40.0)
+        p = hand.hand_params(path, P0, stiffness=1500.0, damping=40.0)
         for t in (0.7, 1.0, 1.23, 2.6, 3.1, 4.2):
             W_p_T = P0 + rng.normal(scale=0.02, size=3)
             W_v_T = rng.normal(scale=0.1, size=3)
@@ -49,26 +49,26 @@ def test_force_is_the_spring_damper_formula(target, wrench):
 @jax.jit
 def _velocities(p, ts):
     """(written-out, forward-mode) hand velocities at the times ts, shape (n, 3) each."""
-    written = jax.vmap(lambda t: hd.hand_target(p, t)[1])(ts)
-    autodiff = jax.vmap(lambda t: jax.jvp(lambda x: hd.hand_position(p, x), (t,), (jnp.ones_like(t),))[1])(ts)
+    written = jax.vmap(lambda t: hand.hand_target(p, t)[1])(ts)
+    autodiff = jax.vmap(lambda t: jax.jvp(lambda x: hand.hand_position(p, x), (t,), (jnp.ones_like(t),))[1])(ts)
     return written, autodiff
 
 
 def test_written_out_velocity_equals_autodiff():
     ts = jnp.linspace(-0.5, 9.0, 381)
-    for path in hd.PATHS:
-        written, autodiff = _velocities(hd.hand_params(path, P0), ts)
+    for path in hand.PATHS:
+        written, autodiff = _velocities(hand.hand_params(path, P0), ts)
         np.testing.assert_allclose(written, autodiff, rtol=0, atol=1e-12)
 
 
 def test_released_hand_applies_exactly_zero(target, wrench):
-    p = hd.hand_params("push_pull_hold_release", P0, stiffness=3000.0)
+    p = hand.hand_params("push_pull_hold_release", P0, stiffness=3000.0)
     far = P0 + np.array([0.3, -0.2, 0.1])  # a stretched spring would pull hard
     for t in (0.0, 0.2, 0.49, 5.0, 5.2, 8.0):
         assert not bool(target(p, t)[2])
         np.testing.assert_array_equal(wrench(p, t, far, np.ones(3)), np.zeros(3))
     assert bool(target(p, 0.5)[2]) and bool(target(p, 4.99)[2])
-    none = hd.hand_params("none", P0)
+    none = hand.hand_params("none", P0)
     for t in (0.0, 1.0, 3.0):
         np.testing.assert_array_equal(wrench(none, t, far, np.ones(3)), np.zeros(3))
 
@@ -83,26 +83,26 @@ def test_paths_reach_their_waypoints(target):
         "circle": [(0.0, P0), (0.5, P0)],
     }
     for path, points in cases.items():
-        p = hd.hand_params(path, P0)
+        p = hand.hand_params(path, P0)
         for t, expected in points:
             np.testing.assert_allclose(target(p, t)[0], expected, rtol=0, atol=1e-12)
             np.testing.assert_allclose(target(p, t)[1], np.zeros(3), rtol=0, atol=1e-12)  # at rest at knots
     # the circle, once grown: radius 5 cm about the centre P0 - 5 cm x, in the horizontal plane
-    p = hd.hand_params("circle", P0)
+    p = hand.hand_params("circle", P0)
     centre = P0 - 0.05 * x
     for t in np.linspace(4.5, 8.5, 9):
         W_p_H = np.asarray(target(p, t)[0])
         assert abs(np.linalg.norm(W_p_H - centre) - 0.05) < 1e-12 and abs(W_p_H[2] - P0[2]) < 1e-12
 
 
-_positions = jax.jit(jax.vmap(hd.hand_position, in_axes=(None, 0)))
+_positions = jax.jit(jax.vmap(hand.hand_position, in_axes=(None, 0)))
 
 
 def test_paths_are_smooth_at_1khz():
     """No jumps: at 1 ms sampling the hand moves at most v_max * 1 ms (min-jerk peak 1.875 d / T)."""
     ts = np.arange(0.0, 7.0, 1e-3)
-    for path in hd.PATHS:
-        p = hd.hand_params(path, P0)
+    for path in hand.PATHS:
+        p = hand.hand_params(path, P0)
         W_p = np.asarray(_positions(p, ts))
         assert np.max(np.linalg.norm(np.diff(W_p, axis=0), axis=1)) < 1.875 * 0.2 / 1.0 * 1e-3 * 1.01
 
@@ -110,15 +110,15 @@ def test_paths_are_smooth_at_1khz():
 def test_stiffness_and_damping_are_validated():
     for k in (199.9, 3000.1, 0.0, -500.0, np.nan, np.inf):
         with pytest.raises(ValueError, match="stiffness"):
-            hd.hand_params("push", P0, stiffness=k)
-    hd.hand_params("push", P0, stiffness=200.0)
-    hd.hand_params("push", P0, stiffness=3000.0)
+            hand.hand_params("push", P0, stiffness=k)
+    hand.hand_params("push", P0, stiffness=200.0)
+    hand.hand_params("push", P0, stiffness=3000.0)
     with pytest.raises(ValueError, match="damping"):
-        hd.hand_params("push", P0, damping=-1.0)
+        hand.hand_params("push", P0, damping=-1.0)
     with pytest.raises(ValueError, match="path"):
-        hd.hand_params("wave", P0)
+        hand.hand_params("wave", P0)
     with pytest.raises(ValueError, match="direction"):
-        hd.hand_params("push", P0, direction=(0.0, 0.0, 0.0))
+        hand.hand_params("push", P0, direction=(0.0, 0.0, 0.0))
 
 
 def test_joint_torque_is_jacobian_transpose_force():
@@ -131,8 +131,8 @@ def test_joint_torque_is_jacobian_transpose_force():
     model = gen3()
     q = pose("home") + np.array([0.1, -0.2, 0.3, 0.2, -0.1, 0.2, 0.1])
     qd = np.array([0.1, -0.2, 0.05, 0.3, -0.1, 0.2, 0.4])
-    p = hd.hand_params("push", np.zeros(3), stiffness=800.0, damping=25.0)
-    tau, W_F, W_p_T = jax.jit(lambda t, q, qd: hd.hand_joint_torque(p, model, t, q, qd))(1.2, q, qd)
+    p = hand.hand_params("push", np.zeros(3), stiffness=800.0, damping=25.0)
+    tau, W_F, W_p_T = jax.jit(lambda t, q, qd: hand.hand_joint_torque(p, model, t, q, qd))(1.2, q, qd)
     m = to_mjmodel(model, actuators=None)
     d = mujoco.MjData(m)
     d.qpos[:] = q
@@ -142,7 +142,7 @@ def test_joint_torque_is_jacobian_transpose_force():
     mujoco.mj_jacSite(m, d, J, None, site)
     W_p_T_ref = d.site_xpos[site]
     np.testing.assert_allclose(W_p_T, W_p_T_ref, rtol=0, atol=1e-12)
-    W_F_ref = jax.jit(hd.hand_wrench)(p, 1.2, W_p_T_ref, J @ qd)
+    W_F_ref = jax.jit(hand.hand_wrench)(p, 1.2, W_p_T_ref, J @ qd)
     np.testing.assert_allclose(W_F, W_F_ref, rtol=0, atol=1e-10)
     np.testing.assert_allclose(tau, J.T @ np.asarray(W_F), rtol=0, atol=1e-10)
     assert np.linalg.norm(W_F) > 100.0  # the test point is far from the path: a real force
@@ -150,10 +150,10 @@ def test_joint_torque_is_jacobian_transpose_force():
 
 def test_batched_scenarios_under_vmap(wrench):
     """Hands of different paths and stiffnesses batch into one call (equal knot counts by padding)."""
-    ps = [hd.hand_params(path, P0, stiffness=k) for path, k in (("push", 500.0), ("circle", 2000.0), ("none", 300.0))]
+    ps = [hand.hand_params(path, P0, stiffness=k) for path, k in (("push", 500.0), ("circle", 2000.0), ("none", 300.0))]
     batch = jax.tree.map(lambda *a: np.stack(a), *ps)
     W_p_T, W_v_T = P0 + 0.01, np.zeros(3)
-    F = jax.jit(jax.vmap(hd.hand_wrench, in_axes=(0, None, None, None)))(batch, 2.0, W_p_T, W_v_T)
+    F = jax.jit(jax.vmap(hand.hand_wrench, in_axes=(0, None, None, None)))(batch, 2.0, W_p_T, W_v_T)
     for i, p in enumerate(ps):
         np.testing.assert_allclose(F[i], wrench(p, 2.0, W_p_T, W_v_T), rtol=0, atol=1e-12)
     assert np.linalg.norm(F[0]) > 1.0 and np.linalg.norm(F[1]) > 1.0 and not np.any(F[2])

@@ -7,18 +7,16 @@ import numpy as np
 import pytest
 
 from gen3jax import dynamics
-from gen3jax.control import detect as det
-from gen3jax.control import interrupt as it
-from gen3jax.control import trajectory as tr
+from gen3jax.control import detect, interrupt, trajectory
 from gen3jax.control.admittance import ControllerConfig
-from gen3jax.control.cli import Push, default_task, simulate_track
 from gen3jax.model import gen3
-from gen3jax.robot.base import Feedback
+from gen3jax.sessions.track import Push, default_task, simulate_track
+from gen3jax.types import Feedback
 
 MODEL = gen3()  # one model object for the module: the jitted steps are cached per model and config
-CONFIG = it.InterruptConfig(ControllerConfig(dt=1e-3))
-TRAJ = tr.from_waypoints(MODEL, default_task()[:2], tr.limits(MODEL))  # one 2.5 s segment
-PARAMS = it.interrupt_params(MODEL, CONFIG, TRAJ)
+CONFIG = interrupt.InterruptConfig(ControllerConfig(dt=1e-3))
+TRAJ = trajectory.from_waypoints(MODEL, default_task()[:2], trajectory.limits(MODEL))  # one 2.5 s segment
+PARAMS = interrupt.interrupt_params(MODEL, CONFIG, TRAJ)
 HOLD = 100  # samples; the synthetic runs hold 0.1 s (the default is 0.3 s) to stay short
 
 
@@ -27,10 +25,10 @@ def synthetic_run(tau_ext, q):
 
     Runs the packed step the runner uses (compiled once for this module, shared with the simulated run).
     """
-    params = PARAMS._replace(detect=det.detector_params(MODEL, hold_s=HOLD * 1e-3))
+    params = PARAMS._replace(detect=detect.detector_params(MODEL, hold_s=HOLD * 1e-3))
     G = np.asarray(dynamics.gravity(MODEL, jnp.asarray(q)))
     fb = Feedback(0.0, q, np.zeros(7), G, 0)
-    flat = it.make_flat_step(MODEL, CONFIG, params, it.make_init(MODEL, CONFIG)(params, fb, approach=False))
+    flat = interrupt.make_flat_step(MODEL, CONFIG, params, interrupt.make_init(MODEL, CONFIG)(params, fb, approach=False))
     x, modes, cmds, xs = flat.x, [], [], []
     for k, te in enumerate(tau_ext):
         x, cmd, trace = flat.step(flat.p, x, fb._replace(t=k * 1e-3, tau=G - te))
@@ -46,7 +44,7 @@ def synthetic():
     tau = np.zeros((1600, 7))
     tau[100:300, 1] = 6.0
     tau[500:650, 1] = -6.0
-    q = np.array(tr.evaluate(TRAJ, 0.2)[0])
+    q = np.array(trajectory.evaluate(TRAJ, 0.2)[0])
     q[0] += 0.3  # held 0.3 rad off the task: the return move takes ~0.7 s (from ~0.43 s on)
     return synthetic_run(tau, q)
 
@@ -59,7 +57,7 @@ def switches(modes):
 def test_mode_sequence_with_a_push_during_the_return(synthetic):
     modes, _, states = synthetic
     seq = [m for _, m in switches(modes)]
-    Y, H, R, T = it.YIELD, it.HOLD, it.RETURN, it.TRACK
+    Y, H, R, T = interrupt.YIELD, interrupt.HOLD, interrupt.RETURN, interrupt.TRACK
     assert seq == [Y, H, R, Y, H, R, T]
     (k_yield, _), (k_hold, _), (k_ret, _), (k_y2, _), _, (k_ret2, _), _ = switches(modes)
     # Residual 6 (1 - exp(-50 t)) N m passes the 2.5 N m level after 10.8 ms, then 5 samples in a row.
@@ -71,7 +69,7 @@ def test_mode_sequence_with_a_push_during_the_return(synthetic):
     s_pause = float(states[k_yield].s)
     for k in (k_ret, k_ret2):  # both returns go to where the task paused, at rest
         assert float(states[k].s_target) == pytest.approx(s_pause)
-        np.testing.assert_allclose(states[k].move.q[1], tr.evaluate(TRAJ, s_pause)[0], atol=1e-12)
+        np.testing.assert_allclose(states[k].move.q[1], trajectory.evaluate(TRAJ, s_pause)[0], atol=1e-12)
 
 
 def test_switches_are_bumpless(synthetic):
@@ -80,7 +78,7 @@ def test_switches_are_bumpless(synthetic):
     accel = np.asarray(PARAMS.gains.accel_max)
     for k, m in switches(modes):
         step = dv[k - 1]  # command at the switch sample against the one before
-        if m in (it.YIELD, it.HOLD):  # admittance from the last command: bounded by its acceleration limit
+        if m in (interrupt.YIELD, interrupt.HOLD):  # admittance from the last command: bounded by its acceleration limit
             assert np.all(step <= accel * 1e-3 * 1.001), (k, m, step)
         else:  # return and restart begin at the last command / at rest: a P-term change of one sample
             assert np.all(step <= 1e-3), (k, m, step)
@@ -104,21 +102,21 @@ def test_without_the_widened_speed_limit_the_switch_would_jump():
 
 
 def test_return_targets():
-    q = jnp.asarray(tr.evaluate(TRAJ, 1.7)[0])  # on the task at 1.7 s, paused at 0.4 s
+    q = jnp.asarray(trajectory.evaluate(TRAJ, 1.7)[0])  # on the task at 1.7 s, paused at 0.4 s
     s_pause = jnp.asarray(0.4)
     for target, expect in (("resume", 0.4), ("initial", 0.0), ("nearest", 1.7)):
-        cfg = it.InterruptConfig(ControllerConfig(dt=1e-3), target=target)
-        s = float(it._return_target(MODEL, cfg, PARAMS, s_pause, q))
-        grid = float(TRAJ.t[-1]) / (it.N_NEAREST - 1)  # the nearest point is searched on a grid
+        cfg = interrupt.InterruptConfig(ControllerConfig(dt=1e-3), target=target)
+        s = float(interrupt._return_target(MODEL, cfg, PARAMS, s_pause, q))
+        grid = float(TRAJ.t[-1]) / (interrupt.N_NEAREST - 1)  # the nearest point is searched on a grid
         assert s == pytest.approx(expect, abs=grid)
 
 
 def test_trajectory_without_headroom_is_refused():
-    lim = tr.limits(MODEL, speed=0.6, accel=0.8)
+    lim = trajectory.limits(MODEL, speed=0.6, accel=0.8)
     home = default_task()[0]
-    tight = tr.from_waypoints(MODEL, np.array([home, home + 0.05]), lim)  # a short move: acceleration-bound
+    tight = trajectory.from_waypoints(MODEL, np.array([home, home + 0.05]), lim)  # a short move: acceleration-bound
     with pytest.raises(ValueError, match="no headroom"):
-        it.interrupt_params(MODEL, CONFIG, tight)
+        interrupt.interrupt_params(MODEL, CONFIG, tight)
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +140,7 @@ def test_push_on_the_simulated_arm_is_detected_and_the_task_finishes(pushed):
 def test_return_on_the_simulated_arm_is_within_the_limits(pushed):
     log, _, params = pushed
     mode, qd, cmd = log.arrays["mode"], log.arrays["qd"], log.arrays["command"]
-    ret = mode == it.RETURN
+    ret = mode == interrupt.RETURN
     assert ret.sum() > 100
     v, a = np.asarray(params.limits.qd_max), np.asarray(params.limits.qdd_max)
     both = ret[1:] & ret[:-1]
@@ -159,25 +157,25 @@ def test_return_on_the_simulated_arm_is_within_the_limits(pushed):
 
 def test_step_vmaps_over_a_batch_of_arms():
     """Batched rollouts: the step traces under vmap (no Python branch on a traced value); shapes only."""
-    init = it.make_init(MODEL, CONFIG)
+    init = interrupt.make_init(MODEL, CONFIG)
     q = np.asarray(TRAJ.q[0])
     fb = Feedback(0.0, q, np.zeros(7), np.asarray(dynamics.gravity(MODEL, jnp.asarray(q))), 0)
     state = init(PARAMS, fb)
-    assert int(state.mode) == it.RETURN  # the approach move first
+    assert int(state.mode) == interrupt.RETURN  # the approach move first
     batch = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), state)
     fbs = jax.tree_util.tree_map(lambda x: jnp.stack([jnp.asarray(x)] * 3), fb)
-    out, cmd = jax.eval_shape(jax.vmap(lambda s, f: it.interrupt_step(MODEL, CONFIG, PARAMS, s, f)), batch, fbs)
+    out, cmd = jax.eval_shape(jax.vmap(lambda s, f: interrupt.interrupt_step(MODEL, CONFIG, PARAMS, s, f)), batch, fbs)
     assert cmd.shape == (3, 7) and out.mode.shape == (3,) and out.move.q.shape == (3, 2, 7)
 
 
 def test_the_machine_at_the_kortex_high_level_rate():
     """40 Hz (Kortex high-level joint speeds) on the 1 kHz simulated arm: same behaviour, coarser steps."""
-    config = it.InterruptConfig(ControllerConfig(dt=0.025))
+    config = interrupt.InterruptConfig(ControllerConfig(dt=0.025))
     result, m, _ = simulate_track(MODEL, TRAJ, [Push(1.2, 15.0)], config=config, duration_s=float(TRAJ.t[-1]) + 2.5)
     assert result.log.meta["rate_hz"] == 40.0 and result.stop_reason is None
     assert m["detections"] == 1 and m["false_positives"] == 0 and m["detect_latency_ms"] <= 50.0  # 2 periods
     assert m["finished"] and m["limit_violations"] == 0
     # A command held for 25 ms on top of the servo's lag: measured 6.4 mrad RMS (1 kHz: 0.6 mrad).
     assert m["track_rms_rad"] < 0.02
-    accel = float(np.max(np.asarray(it.interrupt_params(MODEL, config, TRAJ).gains.accel_max)))
+    accel = float(np.max(np.asarray(interrupt.interrupt_params(MODEL, config, TRAJ).gains.accel_max)))
     assert np.abs(np.diff(result.log.arrays["command"], axis=0)).max() <= accel * 0.025 * 1.001

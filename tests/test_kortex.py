@@ -17,11 +17,12 @@ import numpy as np
 import pytest
 
 from gen3jax.model import gen3
-from gen3jax.robot.base import FAULT_ARM, FAULT_NAN, FAULT_STALE, SafetyError
 from gen3jax.robot.kortex import KortexArm, TorqueOffsetError
 from gen3jax.robot.kortex_session import KortexNotInstalledError
-from gen3jax.robot.sim import SimArm
-from gen3jax.robot.units import (
+from gen3jax.robot.sim_arm import SimArm
+from gen3jax.sim.sensors import SensorParams
+from gen3jax.types import FAULT_ARM, FAULT_NAN, FAULT_STALE, SafetyError
+from gen3jax.units import (
     joint_torque_to_kortex,
     kortex_deg_to_rad,
     kortex_speed_to_rad,
@@ -29,7 +30,6 @@ from gen3jax.robot.units import (
     rad_to_kortex_deg,
     rad_to_kortex_speed,
 )
-from gen3jax.sim.sensors import SensorParams
 
 STANDIN = pathlib.Path(__file__).resolve().parent / "kortex_standin"
 F32_DEG = 360.0 * 2.0**-23  # float32 resolution of a Kortex position near 360 deg
@@ -129,7 +129,7 @@ def test_feedback_matches_the_simulated_arm_through_kortex_units(standin, model)
         pos = np.array([a.position for a in raw.actuators])
         assert np.all((pos >= 0.0) & (pos < 360.0))  # the wire carries Kortex degrees
         np.testing.assert_allclose(pos, device.sim.read_kortex().q_deg, atol=F32_DEG)
-        # Against MuJoCo's own state (not through gen3jax.robot.units): positions modulo 2 pi, speeds.
+        # Against MuJoCo's own state (not through gen3jax.units): positions modulo 2 pi, speeds.
         q_true, qd_true = device.sim.true_state()
         np.testing.assert_allclose(np.angle(np.exp(1j * (fb.q - q_true))), 0.0, atol=np.deg2rad(F32_DEG))
         assert np.all((fb.q > -np.pi) & (fb.q <= np.pi))

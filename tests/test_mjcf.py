@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from gen3jax import dynamics as dyn
-from gen3jax import kinematics as kin
+from gen3jax import dynamics, kinematics
 from gen3jax.model import Payload, gen3, params, to_mjcf, to_mjmodel
 
 N_CONFIGS = 20
@@ -44,7 +43,7 @@ def mujoco_dynamics(m, q, qd):
 
 @jax.jit
 def _ours(model, q, qd):
-    f = lambda a, b: (dyn.mass_matrix(model, a), dyn.coriolis(model, a, b), dyn.gravity(model, a))  # noqa: E731
+    f = lambda a, b: (dynamics.mass_matrix(model, a), dynamics.coriolis(model, a, b), dynamics.gravity(model, a))  # noqa: E731
     return jax.vmap(f)(q, qd)
 
 
@@ -91,7 +90,7 @@ def test_tool_site_and_sensors(name):
     for qk, qdk in zip(q, qd, strict=True):
         d.qpos[:], d.qvel[:] = qk, qdk
         mujoco.mj_forward(m, d)
-        W_R_T, W_p_T = (np.asarray(x) for x in kin.tool_pose(model, qk))
+        W_R_T, W_p_T = (np.asarray(x) for x in kinematics.tool_pose(model, qk))
         sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool")
         # Float64 chains of 8 rotations: errors are ~1e-16 per product; 1e-12 is generous.
         np.testing.assert_allclose(d.site_xpos[sid], W_p_T, atol=1e-12)

@@ -11,18 +11,17 @@ import pytest
 from gen3jax.control.admittance import ControllerConfig, make_step
 from gen3jax.control.gains import default_gains
 from gen3jax.model import gen3
-from gen3jax.sim import mjx_rollout as mr
-from gen3jax.sim import scenarios as sc
-from gen3jax.tuning.simarm import cpu_rollout
+from gen3jax.sim import mjx_rollout, scenarios
+from gen3jax.tuning.evaluate import cpu_rollout
 
-SMALL = sc.QUICK
-CFG = mr.RolloutConfig(n_steps=600, max_delay=3)
+SMALL = scenarios.QUICK
+CFG = mjx_rollout.RolloutConfig(n_steps=600, max_delay=3)
 
 
 @pytest.fixture(scope="module")
 def setup():
     model = gen3()
-    return model, mr.make_plant(model), default_gains(model)
+    return model, mjx_rollout.make_plant(model), default_gains(model)
 
 
 def test_mjx_matches_cpu_simarm(setup):
@@ -35,9 +34,9 @@ def test_mjx_matches_cpu_simarm(setup):
     loop over 600 steps: measured 3e-15 rad, 1e-12 N. 1e-9 leaves room for other BLAS builds.
     """
     model, plant, gains = setup
-    scn = sc.sample(SMALL, 3, 7, model)
+    scn = scenarios.sample(SMALL, 3, 7, model)
     assert np.asarray(scn.delay).max() > 0 and np.asarray(scn.push.force_n).min() > 0
-    _, rec = mr.simulate(plant, CFG, gains, scn)
+    _, rec = mjx_rollout.simulate(plant, CFG, gains, scn)
     step = make_step(model, CFG.controller)
     moved = False
     for i in range(scn.n):
@@ -52,46 +51,46 @@ def test_mjx_matches_cpu_simarm(setup):
 def test_no_retrace_on_new_values(setup):
     """New scenario values and gains of the same shapes reuse the compiled rollout."""
     model, plant, gains = setup
-    scn = sc.sample(SMALL, 3, 8, model)
-    mr.simulate(plant, CFG, gains, scn)
-    before = mr._rollout_batch_jit._cache_size()
-    mr.simulate(plant, CFG, gains._replace(damping=gains.damping * 2), sc.sample(SMALL, 3, 9, model))
-    assert mr._rollout_batch_jit._cache_size() == before
+    scn = scenarios.sample(SMALL, 3, 8, model)
+    mjx_rollout.simulate(plant, CFG, gains, scn)
+    before = mjx_rollout._rollout_batch_jit._cache_size()
+    mjx_rollout.simulate(plant, CFG, gains._replace(damping=gains.damping * 2), scenarios.sample(SMALL, 3, 9, model))
+    assert mjx_rollout._rollout_batch_jit._cache_size() == before
 
 
 def test_rollout_config_errors():
     with pytest.raises(ValueError, match="n_steps"):
-        mr.RolloutConfig(n_steps=0)
+        mjx_rollout.RolloutConfig(n_steps=0)
     with pytest.raises(ValueError, match="chunk"):
-        mr.RolloutConfig(n_steps=100, chunk=30)
+        mjx_rollout.RolloutConfig(n_steps=100, chunk=30)
     with pytest.raises(ValueError, match="chunk"):
-        mr.RolloutConfig(n_steps=100, divisor=4, chunk=50)
+        mjx_rollout.RolloutConfig(n_steps=100, divisor=4, chunk=50)
     with pytest.raises(ValueError, match="controller dt"):
-        mr.RolloutConfig(n_steps=100, divisor=2, controller=ControllerConfig(dt=1e-3))
+        mjx_rollout.RolloutConfig(n_steps=100, divisor=2, controller=ControllerConfig(dt=1e-3))
     with pytest.raises(ValueError, match="max_delay"):
-        mr.RolloutConfig(n_steps=100, max_delay=-1)
-    assert mr.RolloutConfig(n_steps=100, divisor=25).controller.dt == pytest.approx(0.025)
+        mjx_rollout.RolloutConfig(n_steps=100, max_delay=-1)
+    assert mjx_rollout.RolloutConfig(n_steps=100, divisor=25).controller.dt == pytest.approx(0.025)
 
 
 def test_batch_checks(setup):
     model, plant, gains = setup
-    scn = sc.sample(SMALL, 2, 0, model)
+    scn = scenarios.sample(SMALL, 2, 0, model)
     with pytest.raises(ValueError, match="max_delay"):
-        mr.check_batch(mr.RolloutConfig(n_steps=600, max_delay=0), scn._replace(delay=scn.delay + 1))
+        mjx_rollout.check_batch(mjx_rollout.RolloutConfig(n_steps=600, max_delay=0), scn._replace(delay=scn.delay + 1))
     with pytest.raises(ValueError, match="divisor"):
-        mr.check_batch(mr.RolloutConfig(n_steps=600, divisor=2, max_delay=3), scn)
+        mjx_rollout.check_batch(mjx_rollout.RolloutConfig(n_steps=600, divisor=2, max_delay=3), scn)
     with pytest.raises(ValueError, match="empty"):
-        mr.check_batch(CFG, sc.take(scn, slice(0, 0)))
+        mjx_rollout.check_batch(CFG, scenarios.take(scn, slice(0, 0)))
 
 
 def test_push_torque_is_jacobian_transpose(setup):
     """J^T F at the pushed link's CoM equals the numerical Jacobian (central differences) times F."""
     model, _, _ = setup
-    scn = sc.sample(SMALL, 1, 3, model)
+    scn = scenarios.sample(SMALL, 1, 3, model)
     push = jax.tree.map(lambda x: x[0], scn.push)
     q = np.asarray(scn.q0[0])
     t = float(push.onset_s) + 1e-3
-    torque = jax.jit(mr.push_torque)
+    torque = jax.jit(mjx_rollout.push_torque)
     tau = np.asarray(torque(model, push, t, q))
     from gen3jax.kinematics import com_positions
 

@@ -5,8 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gen3jax import dynamics as dyn
-from gen3jax import kinematics as kin
+from gen3jax import dynamics, kinematics
 from gen3jax.model import Payload, gen3
 
 
@@ -79,14 +78,14 @@ def test_payload_changes_G_by_its_weight():
     m_p, T_c = 1.2, np.array([0.01, -0.02, 0.08])
     bare, loaded = gen3(), gen3(payload=Payload(m_p, T_c))
     rotor = gen3(payload=Payload(m_p, T_c, np.diag([3e-3, 3e-3, 2e-3])))
-    G = jax.jit(dyn.gravity)  # equal metadata: one compilation for all three models
+    G = jax.jit(dynamics.gravity)  # equal metadata: one compilation for all three models
     q = np.random.default_rng(4).uniform(-2.0, 2.0, 7)
 
     def payload_pose(x):
-        W_R_T, W_p_T = kin.tool_pose(bare, x)
+        W_R_T, W_p_T = kinematics.tool_pose(bare, x)
         return W_R_T, W_p_T + W_R_T @ T_c
 
-    J_v = np.asarray(kin.frame_jacobian(payload_pose, jnp.asarray(q)))[:3]
+    J_v = np.asarray(kinematics.frame_jacobian(payload_pose, jnp.asarray(q)))[:3]
     expected = -J_v.T @ (m_p * np.asarray(bare.W_g))
     dG = np.asarray(G(loaded, q) - G(bare, q))
     assert np.abs(dG).max() > 1.0  # a 1.2 kg payload is a real load (N m)
@@ -102,7 +101,7 @@ def test_equal_metadata_does_not_recompile():
     @jax.jit
     def energy(model, q):
         traces.append(1)  # runs once per trace, not per call
-        return dyn.potential_energy(model, q)
+        return dynamics.potential_energy(model, q)
 
     q = jnp.zeros(7)
     a = gen3()

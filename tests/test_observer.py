@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gen3jax import dynamics as dyn
-from gen3jax.control import observer as obs
+from gen3jax import dynamics
+from gen3jax.control import observer
 from gen3jax.model import gen3, pose
 
 TAU_EXT = np.array([0.0, 1.5, 0.0, -0.8, 0.0, 0.05, 0.0])  # constant hand torque [N m]
@@ -19,10 +19,10 @@ TAU_EXT = np.array([0.0, 1.5, 0.0, -0.8, 0.0, 0.05, 0.0])  # constant hand torqu
 def _reference(model, q, qd):
     """M, C qd + G, C^T qd (Christoffel C) and G from gen3jax.dynamics."""
     return (
-        dyn.mass_matrix(model, q),
-        dyn.bias(model, q, qd),
-        dyn.coriolis_matrix(model, q, qd).T @ qd,
-        dyn.gravity(model, q),
+        dynamics.mass_matrix(model, q),
+        dynamics.bias(model, q, qd),
+        dynamics.coriolis_matrix(model, q, qd).T @ qd,
+        dynamics.gravity(model, q),
     )
 
 
@@ -36,7 +36,7 @@ def test_terms_match_dynamics_module(model):
     # gen3jax.dynamics): agreement to float64 rounding. Values are O(1-10) N m / kg m^2 and pass
     # through ~100 operations, so 1e-10 absolute leaves 4 orders of margin over the ~1e-14 seen.
     rng = np.random.default_rng(7)
-    terms = jax.jit(functools.partial(obs.dynamics_terms, model))
+    terms = jax.jit(functools.partial(observer.dynamics_terms, model))
     for _ in range(3):
         q, qd = rng.uniform(-2.0, 2.0, 7), rng.uniform(-1.5, 1.5, 7)
         t = terms(q, qd)
@@ -47,7 +47,7 @@ def test_terms_match_dynamics_module(model):
         np.testing.assert_allclose(t.dL_dq, ct_qd_minus_g, rtol=0, atol=1e-10)  # C^T qd - G = dL/dq
         np.testing.assert_allclose(t.p, M @ qd, rtol=0, atol=1e-10)
     q, qd = rng.uniform(-2.0, 2.0, 7), rng.uniform(-1.5, 1.5, 7)
-    lean = obs.dynamics_terms(model, q, qd, need_bias=False, need_mass=False)
+    lean = observer.dynamics_terms(model, q, qd, need_bias=False, need_mass=False)
     assert lean.bias is None and lean.M is None
     np.testing.assert_allclose(lean.p, terms(q, qd).p, rtol=0, atol=1e-12)
 
@@ -55,9 +55,9 @@ def test_terms_match_dynamics_module(model):
 def test_direct_estimate_at_rest(model):
     # The servo holds the arm still: tau = G - tau_ext, so the estimate is tau_ext up to rounding.
     q = pose("home")
-    terms = jax.jit(obs.dynamics_terms, static_argnums=(3, 4))(model, q, np.zeros(7), True, False)
+    terms = jax.jit(observer.dynamics_terms, static_argnums=(3, 4))(model, q, np.zeros(7), True, False)
     tau = np.asarray(_reference(model, q, np.zeros(7))[3]) - TAU_EXT
-    np.testing.assert_allclose(obs.direct_estimate(terms, tau), TAU_EXT, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(observer.direct_estimate(terms, tau), TAU_EXT, rtol=0, atol=1e-12)
 
 
 def _simulate(model, gain, n_steps=500, dt=1e-3):
@@ -72,11 +72,11 @@ def _simulate(model, gain, n_steps=500, dt=1e-3):
     tau_ext = jnp.asarray(TAU_EXT)
 
     def tau_meas(t, q, qd):
-        return dyn.gravity(model, q) - D * qd + A * jnp.sin(2.0 * jnp.pi * t)
+        return dynamics.gravity(model, q) - D * qd + A * jnp.sin(2.0 * jnp.pi * t)
 
     def deriv(t, y):
         q, qd = y
-        return qd, dyn.forward_dynamics(model, q, qd, tau_meas(t, q, qd) + tau_ext)
+        return qd, dynamics.forward_dynamics(model, q, qd, tau_meas(t, q, qd) + tau_ext)
 
     def rk4(t, y):  # stages as a scan, so forward dynamics is compiled once
         def stage(carry, coef):
@@ -97,14 +97,14 @@ def _simulate(model, gain, n_steps=500, dt=1e-3):
         y = rk4(t - dt, y)
         q, qd = y
         tau = tau_meas(t, q, qd)
-        terms = obs.dynamics_terms(model, q, qd, need_bias=True, need_mass=False)
-        state = obs.momentum_observer_step(terms, state, tau, gain, dt)
-        return (y, state), (state.r, obs.direct_estimate(terms, tau))
+        terms = observer.dynamics_terms(model, q, qd, need_bias=True, need_mass=False)
+        state = observer.momentum_observer_step(terms, state, tau, gain, dt)
+        return (y, state), (state.r, observer.direct_estimate(terms, tau))
 
     q0 = jnp.asarray(pose("home"))
     qd0 = jnp.zeros(7)
-    terms0 = obs.dynamics_terms(model, q0, qd0, need_mass=False)
-    state0 = obs.observer_init(terms0, tau_meas(0.0, q0, qd0))
+    terms0 = observer.dynamics_terms(model, q0, qd0, need_mass=False)
+    state0 = observer.observer_init(terms0, tau_meas(0.0, q0, qd0))
     _, (r, direct) = jax.lax.scan(sample, ((q0, qd0), state0), jnp.arange(1, n_steps + 1))
     return r, direct
 

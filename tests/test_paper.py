@@ -4,12 +4,12 @@ import jax
 import numpy as np
 import pytest
 
-from gen3jax import dynamics as dyn
+from gen3jax import dynamics
 from gen3jax.control import paper
 from gen3jax.control.admittance import ControllerConfig, init_state, make_step
 from gen3jax.control.gains import PaperGains, default_paper_gains
 from gen3jax.model import gen3, pose
-from gen3jax.robot.base import Feedback
+from gen3jax.types import Feedback
 
 PAPER = ControllerConfig(mode="paper", dt=0.025)  # the arm's 40 Hz high-level rate
 
@@ -17,7 +17,7 @@ PAPER = ControllerConfig(mode="paper", dt=0.025)  # the arm's 40 Hz high-level r
 @jax.jit
 def _mgc(model, q, qd):
     """Reference M(q), G(q), C(q, qd) qd from gen3jax.dynamics (jitted: eager autodiff is slow)."""
-    return dyn.mass_matrix(model, q), dyn.gravity(model, q), dyn.coriolis(model, q, qd)
+    return dynamics.mass_matrix(model, q), dynamics.gravity(model, q), dynamics.coriolis(model, q, qd)
 
 
 @pytest.fixture(scope="module")

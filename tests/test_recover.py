@@ -13,14 +13,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gen3jax import recover
 from gen3jax.cli import main
 from gen3jax.model import gen3
-from gen3jax.sim import scenarios as sc
+from gen3jax.sim import scenarios
 from gen3jax.sim.mjx_rollout import Record
-from gen3jax.tuning import metrics as mt
+from gen3jax.tuning import metrics as rollout_metrics
+from gen3jax.tuning import recovery as recover
 
-SMALL = dataclasses.replace(sc.QUICK, hand_amplitude=(0.0, 0.0))  # the hand holds the tool still
+SMALL = dataclasses.replace(scenarios.QUICK, hand_amplitude=(0.0, 0.0))  # the hand holds the tool still
 
 
 @pytest.fixture(scope="module")
@@ -42,11 +42,11 @@ def test_metrics_of_a_known_trajectory(model):
     """Out to 30 mm, back through the hand to -4 mm, settling inside eps = 10 mm at a known time."""
     dt, n = 1e-3, 600
     t = (np.arange(n) + 1) * dt
-    push = sc.Push(force_n=jnp.array(10.0), W_u=jnp.array([1.0, 0, 0]), onset_s=jnp.array(0.1),
+    push = scenarios.Push(force_n=jnp.array(10.0), W_u=jnp.array([1.0, 0, 0]), onset_s=jnp.array(0.1),
                    duration_s=jnp.array(0.05), link=jnp.array(3))
     x = np.where(t < 0.1, 0.0, 0.03 * np.sin(np.pi * (t - 0.1) / 0.2))  # peak 30 mm at t = 0.2
     x = np.where(t > 0.3, -0.004 * np.exp(-(t - 0.3) / 0.05), x)  # then -4 mm decaying
-    metrics = jax.jit(lambda rec: mt.metrics(model, rec, jnp.zeros(3), push, dt))
+    metrics = jax.jit(lambda rec: rollout_metrics.metrics(model, rec, jnp.zeros(3), push, dt))
     m = metrics(_record(model, x))
     # last time outside eps: 0.1 + 0.2 * (1 - asin(1/3) / pi) on the way down, after the push end 0.15
     t_out = 0.1 + 0.2 * (1 - np.arcsin(1 / 3) / np.pi)
@@ -92,39 +92,39 @@ def test_recover_cli_json_and_plots(tmp_path, capsys, monkeypatch):
 
 
 def test_scenario_validation(model):
-    scn = sc.sample(SMALL, 2, 0, model)
+    scn = scenarios.sample(SMALL, 2, 0, model)
     with pytest.raises(ValueError, match="at least one"):
-        sc.sample(SMALL, 0, 0, model)
+        scenarios.sample(SMALL, 0, 0, model)
     with pytest.raises(ValueError, match="empty"):
-        sc.validate(sc.take(scn, slice(0, 0)))
+        scenarios.validate(scenarios.take(scn, slice(0, 0)))
     with pytest.raises(ValueError, match="push.force_n of scenario 1 is NaN"):
-        sc.validate(scn._replace(push=scn.push._replace(force_n=jnp.array([1.0, np.nan]))))
+        scenarios.validate(scn._replace(push=scn.push._replace(force_n=jnp.array([1.0, np.nan]))))
     with pytest.raises(ValueError, match="push.duration_s of scenario 0 is negative"):
-        sc.validate(scn._replace(push=scn.push._replace(duration_s=jnp.array([-0.1, 0.1]))))
+        scenarios.validate(scn._replace(push=scn.push._replace(duration_s=jnp.array([-0.1, 0.1]))))
     with pytest.raises(ValueError, match="delay of scenario 1 is negative"):
-        sc.validate(scn._replace(delay=jnp.array([0, -1])))
+        scenarios.validate(scn._replace(delay=jnp.array([0, -1])))
     with pytest.raises(ValueError, match="hand.stiffness"):
-        sc.validate(scn._replace(hand=scn.hand._replace(stiffness=jnp.array([100.0, 500.0]))))
+        scenarios.validate(scn._replace(hand=scn.hand._replace(stiffness=jnp.array([100.0, 500.0]))))
     with pytest.raises(ValueError, match="unit vector"):
-        sc.validate(scn._replace(push=scn.push._replace(W_u=2 * scn.push.W_u)))
+        scenarios.validate(scn._replace(push=scn.push._replace(W_u=2 * scn.push.W_u)))
     with pytest.raises(ValueError, match="batch size"):
-        sc.validate(scn._replace(delay=jnp.array([0, 0, 0])))
+        scenarios.validate(scn._replace(delay=jnp.array([0, 0, 0])))
     with pytest.raises(ValueError, match="push_force"):
-        sc.ScenarioDist(push_force=(10.0, 5.0))
+        scenarios.ScenarioDist(push_force=(10.0, 5.0))
     with pytest.raises(ValueError, match="push_force"):
-        sc.ScenarioDist(push_force=(-1.0, 5.0))
+        scenarios.ScenarioDist(push_force=(-1.0, 5.0))
     with pytest.raises(ValueError, match="before the horizon"):
-        sc.ScenarioDist(horizon_s=0.5)
+        scenarios.ScenarioDist(horizon_s=0.5)
     with pytest.raises(ValueError, match="unknown"):
-        sc.ScenarioDist.from_dict({"push_strength": [1, 2]})
+        scenarios.ScenarioDist.from_dict({"push_strength": [1, 2]})
     with pytest.raises(ValueError, match="eps"):
         recover.run_study(model, n=1, dist=SMALL, eps=-1.0)
 
 
 def test_sampling_is_seeded(model):
-    a, b = sc.sample(SMALL, 4, 3, model), sc.sample(SMALL, 4, 3, model)
+    a, b = scenarios.sample(SMALL, 4, 3, model), scenarios.sample(SMALL, 4, 3, model)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    groups = sc.by_divisor(sc.sample(sc.ScenarioDist(divisors=(1, 25)), 20, 0, model))
+    groups = scenarios.by_divisor(scenarios.sample(scenarios.ScenarioDist(divisors=(1, 25)), 20, 0, model))
     assert sorted(groups) == [1, 25]
     assert sorted(np.concatenate(list(groups.values())).tolist()) == list(range(20))

@@ -19,13 +19,15 @@ import numpy as np
 import pytest
 
 from gen3jax import cli as gen3jax_cli
+from gen3jax.cli import drag as drag_cli
 from gen3jax.control.admittance import ControllerConfig
 from gen3jax.model import gen3, pose
-from gen3jax.robot.base import FAULT_ARM, FAULT_LIMIT, FAULT_STALE, Feedback, Robot, SafetyError, safe_velocity
+from gen3jax.robot.base import Robot
 from gen3jax.runtime import cache, metrics
-from gen3jax.runtime import cli as runtime_cli
 from gen3jax.runtime.log import FIELDS, RunLog, load_log, save_log
 from gen3jax.runtime.loop import Controller, LoopConfig, physics_steps, run_loop
+from gen3jax.sessions.drag import REQUIRED_KEYS
+from gen3jax.types import FAULT_ARM, FAULT_LIMIT, FAULT_STALE, Feedback, SafetyError, safe_velocity
 from gen3jax.verify import reference
 
 MODEL = gen3()
@@ -419,10 +421,10 @@ def test_compilation_cache_writes_entries(tmp_path):
 def test_commands_are_registered():
     parser = gen3jax_cli.build_parser()
     args = parser.parse_args(["demo", "--json"])
-    assert args.func is runtime_cli.run_demo and args.out == "runs/demo.png" and args.duration == 7.0
+    assert args.func is drag_cli.run_demo and args.out == "runs/demo.png" and args.duration == 7.0
     args = parser.parse_args(["drag", "--robot", "192.168.1.10", "--kortex-mode", "low_level_torque", "--rate", "500",
                               "--mode", "admittance", "--gains", "g.json", "--hand-path", "circle", "--realtime"])
-    assert args.func is runtime_cli.run_drag and args.robot == "192.168.1.10" and args.rate == 500.0
+    assert args.func is drag_cli.run_drag and args.robot == "192.168.1.10" and args.rate == 500.0
     with pytest.raises(SystemExit):
         parser.parse_args(["drag", "--mode", "pid"])
 
@@ -431,9 +433,9 @@ def test_json_output_is_one_object_with_the_required_keys(tmp_path, capsys):
     res = run_loop(FakeArm(), p_controller(), None, LoopConfig(duration_s=0.3))
     summary = metrics.summarize(res.log, MODEL)
     args = argparse.Namespace(command="drag", json=True, log=str(tmp_path / "r.npz"), out=str(tmp_path / "r.png"))
-    assert runtime_cli._finish(args, res, summary, MODEL) == 0
+    assert drag_cli._finish(args, res, summary, MODEL) == 0
     report = json.loads(capsys.readouterr().out)  # exactly one JSON document on stdout
-    assert set(runtime_cli.REQUIRED_KEYS) <= set(report)
+    assert set(REQUIRED_KEYS) <= set(report)
     assert report["tracking_rms_m"] is None  # no hand on this backend: NaN is written as null
     assert report["limit_violations"] == 0 and isinstance(report["overruns"], int)
     assert (tmp_path / "r.png").stat().st_size > 20_000

@@ -7,7 +7,7 @@ import pytest
 from jax.test_util import check_grads
 
 from gen3jax.model import gen3, pose
-from gen3jax.sim import servo as srv
+from gen3jax.sim import servo
 
 DT = 1e-3
 
@@ -19,13 +19,13 @@ def model():
 
 @pytest.fixture(scope="module")
 def params(model):
-    return srv.servo_params(model)
+    return servo.servo_params(model)
 
 
 def _law(params, state, cmd, qd, G):
     """servo_law on a shaped command with gravity G given and no link-inertia term."""
-    qd_ref = srv.shape_reference(params, state.qd_ref, cmd, DT)
-    return srv.servo_law(params, state, qd_ref, qd, G, jnp.zeros_like(qd_ref), DT)
+    qd_ref = servo.shape_reference(params, state.qd_ref, cmd, DT)
+    return servo.servo_law(params, state, qd_ref, qd, G, jnp.zeros_like(qd_ref), DT)
 
 
 def _reference_run(params, cmds):
@@ -35,14 +35,14 @@ def _reference_run(params, cmds):
         state, _ = _law(params, state, cmd, state.qd_ref, jnp.zeros(7))
         return state, state.qd_ref
 
-    state0 = srv.servo_init(params, jnp.zeros(7))
+    state0 = servo.servo_init(params, jnp.zeros(7))
     return jax.lax.scan(body, state0, cmds)[1]
 
 
 @pytest.mark.parametrize("tau_lag", [0.02, 0.03])
 def test_small_step_follows_the_first_order_lag(model, tau_lag):
     """A step small enough never to hit the rate limit gives u (1 - exp(-t / T)) at the samples."""
-    p = srv.servo_params(model, tau_lag=tau_lag)
+    p = servo.servo_params(model, tau_lag=tau_lag)
     u = np.array([0.05, -0.05, 0.03, 0.0, 0.02, -0.04, 0.05])  # rad/s; u / T < qdd_max = 5 rad/s^2
     n = 200
     ref = np.asarray(jax.jit(_reference_run)(p, jnp.tile(u, (n, 1))))
@@ -75,7 +75,7 @@ def test_never_exceeds_speed_acceleration_or_torque_limits(params):
         new, tau = _law(params, state, cmd, qd, G)
         return new, (new.qd_ref, (new.qd_ref - state.qd_ref) / DT, tau)
 
-    state0 = srv.servo_init(params, jnp.zeros(7))
+    state0 = servo.servo_init(params, jnp.zeros(7))
     ref, qdd, tau = (np.asarray(a) for a in jax.jit(lambda s, x: jax.lax.scan(body, s, x)[1])(state0, (cmds, qds, Gs)))
     qd_max, qdd_max, tau_max = (np.asarray(a) for a in (params.qd_max, params.qdd_max, params.tau_max))
     assert np.all(np.abs(ref) <= qd_max * (1 + 1e-12))
@@ -87,11 +87,11 @@ def test_never_exceeds_speed_acceleration_or_torque_limits(params):
 def test_holding_torque_is_gravity(model, params):
     """At rest with zero command the servo applies exactly G(q) (gravity feed-forward)."""
     q = pose("home")
-    state = srv.servo_init(params, np.zeros(7))
-    step = jax.jit(srv.servo_step)
+    state = servo.servo_init(params, np.zeros(7))
+    step = jax.jit(servo.servo_step)
     _, tau = step(params, state, np.zeros(7), q, np.zeros(7), DT)
     np.testing.assert_allclose(tau, _mujoco_terms(model, q)[1], rtol=0, atol=1e-10)  # ~1e-12 apart
-    p0 = srv.servo_params(model, gravity_ff=False)  # a traced weight: same compiled function
+    p0 = servo.servo_params(model, gravity_ff=False)  # a traced weight: same compiled function
     _, tau0 = step(p0, state, np.zeros(7), q, np.zeros(7), DT)
     np.testing.assert_array_equal(tau0, np.zeros(7))
     assert step._cache_size() == 1
@@ -118,9 +118,9 @@ def test_feedforward_matches_mujoco(model, params):
     q = pose("home") + np.array([0.3, -0.2, 0.1, 0.4, -0.3, 0.2, 0.1])
     M, G = _mujoco_terms(model, q)
     cmd = np.array([0.05, -0.05, 0.03, 0.0, 0.02, -0.04, 0.05])
-    state = srv.servo_init(params, np.zeros(7))
-    new, tau = jax.jit(srv.servo_step)(params, state, cmd, q, np.zeros(7), DT)
-    qd_ref = cmd * (1 - np.exp(-DT / srv.TAU_LAG))
+    state = servo.servo_init(params, np.zeros(7))
+    new, tau = jax.jit(servo.servo_step)(params, state, cmd, q, np.zeros(7), DT)
+    qd_ref = cmd * (1 - np.exp(-DT / servo.TAU_LAG))
     a = qd_ref / DT
     Kv, Ki, J_ff = (np.asarray(x) for x in (params.Kv, params.Ki, params.J_ff))
     expected = Kv * qd_ref + Ki * qd_ref * DT + M @ a + J_ff * a + G
@@ -130,32 +130,32 @@ def test_feedforward_matches_mujoco(model, params):
 
 def test_torque_mode_passes_through_clipped_and_is_bumpless(params):
     params = params._replace(model=None)  # no gravity term: the torque path does not use it
-    state = srv.ServoState(qd_ref=jnp.full(7, 0.3), e_int=jnp.full(7, 0.01))
+    state = servo.ServoState(qd_ref=jnp.full(7, 0.3), e_int=jnp.full(7, 0.01))
     cmd = np.array([10.0, -50.0, 0.0, 45.0, -3.0, 20.0, 1.0])
     qd = np.full(7, 0.1)
-    step = jax.jit(srv.actuate)
+    step = jax.jit(servo.actuate)
     new, tau = step(params, state, True, cmd, np.zeros(7), qd, DT)
     np.testing.assert_array_equal(tau, np.clip(cmd, -params.tau_max, params.tau_max))
     np.testing.assert_array_equal(new.qd_ref, qd)  # speed loop follows the motion
     np.testing.assert_array_equal(new.e_int, np.zeros(7))
     # the same compiled function in speed mode: a flag, not a Python branch
     _, tau_v = step(params, state, False, np.zeros(7), np.zeros(7), qd, DT)
-    _, tau_ref = srv.servo_step(params, state, np.zeros(7), np.zeros(7), qd, DT)
+    _, tau_ref = servo.servo_step(params, state, np.zeros(7), np.zeros(7), qd, DT)
     np.testing.assert_allclose(tau_v, tau_ref, rtol=0, atol=1e-12)
     assert step._cache_size() == 1
 
 
 def test_params_validation(model):
     with pytest.raises(ValueError, match="tau_lag"):
-        srv.servo_params(model, tau_lag=0.0)
+        servo.servo_params(model, tau_lag=0.0)
     with pytest.raises(ValueError, match="Kv"):
-        srv.servo_params(model, Kv=-1.0)
+        servo.servo_params(model, Kv=-1.0)
     with pytest.raises(ValueError, match="qdd_max"):
-        srv.servo_params(model, qdd_max=np.ones(6))
+        servo.servo_params(model, qdd_max=np.ones(6))
     with pytest.raises(ValueError, match="gravity_ff"):
-        srv.servo_params(model, gravity_ff=1.5)
+        servo.servo_params(model, gravity_ff=1.5)
     with pytest.raises(ValueError, match="Ki"):
-        srv.servo_params(model, Ki=np.nan)
+        servo.servo_params(model, Ki=np.nan)
 
 
 def test_gradients_through_a_closed_loop_wrt_gains(params):
@@ -173,7 +173,7 @@ def test_gradients_through_a_closed_loop_wrt_gains(params):
             qd = qd + DT * tau / inertia
             return (state, qd), jnp.sum((qd - u) ** 2)
 
-        _, err = jax.lax.scan(body, (srv.servo_init(p, jnp.zeros(7)), jnp.zeros(7)), None, length=100)
+        _, err = jax.lax.scan(body, (servo.servo_init(p, jnp.zeros(7)), jnp.zeros(7)), None, length=100)
         return jnp.sum(err)
 
     args = (params.Kv, params.Ki, params.tau_lag)
@@ -186,19 +186,19 @@ def test_gradients_through_a_closed_loop_wrt_gains(params):
 
 def test_float32_survives_jit():
     """A float32 servo stays float32 under jit (the model terms are given: their dtype is dynamics')."""
-    p = srv.servo_params(gen3(dtype=jnp.float32))
-    state = srv.servo_init(p, np.zeros(7, np.float32))
+    p = servo.servo_params(gen3(dtype=jnp.float32))
+    state = servo.servo_init(p, np.zeros(7, np.float32))
     z = jnp.zeros(7, jnp.float32)
     new, tau = jax.jit(_law)(p._replace(model=None), state, jnp.ones(7, jnp.float32), z, z)
     assert tau.dtype == jnp.float32 and new.qd_ref.dtype == jnp.float32 and new.e_int.dtype == jnp.float32
     # the reference obeys the rate limit in float32 too (relative rounding ~1e-7)
-    np.testing.assert_allclose(new.qd_ref, np.full(7, srv.QDD_MAX * DT), rtol=1e-6)
+    np.testing.assert_allclose(new.qd_ref, np.full(7, servo.QDD_MAX * DT), rtol=1e-6)
 
 
 def test_vmap_over_gains(params):
     """A batch of servos with different gains (scenarios) in one call equals the single calls."""
     Kvs = jnp.stack([params.Kv, 2 * params.Kv, 0.5 * params.Kv])
-    state = srv.servo_init(params, jnp.zeros(7))
+    state = servo.servo_init(params, jnp.zeros(7))
     qd = jnp.full(7, 0.01)
 
     def one(Kv):

@@ -14,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from gen3jax.sim import sharding as sh
+from gen3jax.sim import sharding
 
 SCRIPT = textwrap.dedent(
     """
@@ -26,23 +26,23 @@ SCRIPT = textwrap.dedent(
     jax.config.update("jax_compilation_cache_dir", os.environ["GEN3JAX_TEST_CACHE"])  # the suite's cache
     from gen3jax.control.gains import default_gains
     from gen3jax.model import gen3
-    from gen3jax.sim import mjx_rollout as mr, scenarios as sc, sharding as sh
+    from gen3jax.sim import mjx_rollout, scenarios, sharding
 
     model = gen3()
-    plant, gains = mr.make_plant(model), default_gains(model)
-    dist = sc.ScenarioDist(horizon_s=0.5, hand_start_s=0.0, hand_move_s=0.1, push_onset=(0.02, 0.05),
+    plant, gains = mjx_rollout.make_plant(model), default_gains(model)
+    dist = scenarios.ScenarioDist(horizon_s=0.5, hand_start_s=0.0, hand_move_s=0.1, push_onset=(0.02, 0.05),
                            push_duration=(0.02, 0.1), delay=(0, 3))
-    scn = sc.sample(dist, 3, 0, model)            # 3 scenarios: padded to 4 for 4 devices
-    cfg = mr.RolloutConfig(n_steps=200, max_delay=3)
-    _, one = mr.simulate(plant, cfg, gains, scn)  # one device, no mesh
-    mesh = sh.batch_mesh()
+    scn = scenarios.sample(dist, 3, 0, model)            # 3 scenarios: padded to 4 for 4 devices
+    cfg = mjx_rollout.RolloutConfig(n_steps=200, max_delay=3)
+    _, one = mjx_rollout.simulate(plant, cfg, gains, scn)  # one device, no mesh
+    mesh = sharding.batch_mesh()
     try:
-        sh.shard(scn, mesh)
+        sharding.shard(scn, mesh)
         refused = False
     except ValueError:
         refused = True
-    padded, n = sh.pad(scn, mesh.size)
-    _, four = mr.simulate(sh.replicate(plant, mesh), cfg, sh.replicate(gains, mesh), sh.shard(padded, mesh))
+    padded, n = sharding.pad(scn, mesh.size)
+    _, four = mjx_rollout.simulate(sharding.replicate(plant, mesh), cfg, sharding.replicate(gains, mesh), sharding.shard(padded, mesh))
     diff = max(float(np.abs(np.asarray(a)[:n] - np.asarray(b)).max()) for a, b in
                zip(jax.tree.leaves(four), jax.tree.leaves(one)))
     print(json.dumps(dict(devices=jax.device_count(), mesh=mesh.size, n=n, padded=padded.n, diff=diff, refused=refused,
@@ -70,13 +70,13 @@ def test_pad_and_shard_errors():
     import jax.numpy as jnp
 
     tree = {"a": jnp.arange(6.0).reshape(3, 2), "b": jnp.arange(3)}
-    padded, n = sh.pad(tree, 4)
+    padded, n = sharding.pad(tree, 4)
     assert n == 3 and padded["a"].shape == (4, 2)
     np.testing.assert_array_equal(np.asarray(padded["b"]), [0, 1, 2, 2])
-    assert sh.pad(tree, 3)[0] is tree
+    assert sharding.pad(tree, 3)[0] is tree
     with pytest.raises(ValueError, match="empty"):
-        sh.pad({"a": jnp.zeros((0, 2))}, 2)
-    mesh = sh.batch_mesh()
-    assert sh.shard(tree, mesh)["a"].shape == (3, 2)  # one device: no constraint
+        sharding.pad({"a": jnp.zeros((0, 2))}, 2)
+    mesh = sharding.batch_mesh()
+    assert sharding.shard(tree, mesh)["a"].shape == (3, 2)  # one device: no constraint
     with pytest.raises(ValueError, match="no devices"):
-        sh.batch_mesh([])
+        sharding.batch_mesh([])

@@ -1,4 +1,4 @@
-"""The simulated arm (gen3jax.robot.sim.SimArm): servo behaviour in MuJoCo, sensors at the Kortex
+"""The simulated arm (gen3jax.robot.sim_arm.SimArm): servo behaviour in MuJoCo, sensors at the Kortex
 boundary, safety, faults, and the jitted cycle."""
 
 import time
@@ -8,18 +8,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from gen3jax import types, units
 from gen3jax.model import gen3, pose
-from gen3jax.robot import base, units
-from gen3jax.robot import sim as simarm
-from gen3jax.robot.sim import SimArm
-from gen3jax.sim import faults as flt
-from gen3jax.sim import sensors as sns
-from gen3jax.sim import servo as srv
+from gen3jax.model.mjcf import to_mjmodel
+from gen3jax.robot.sim_arm import SimArm
+from gen3jax.sim import faults, plant, sensors, servo
 
-QUIET = sns.SensorParams(noise_std=0.0, offset_std=0.0)
+QUIET = sensors.SensorParams(noise_std=0.0, offset_std=0.0)
 # One fault shape (depth 1, active) for every fault test below: one compilation.
-NAN_FAULTS = flt.FaultConfig(nan_prob=0.3)
-DROP_FAULTS = flt.FaultConfig(drop_prob=1.0, stale_after=3)
+NAN_FAULTS = faults.FaultConfig(nan_prob=0.3)
+DROP_FAULTS = faults.FaultConfig(drop_prob=1.0, stale_after=3)
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +30,7 @@ def gravity(model):
     """G(q) from MuJoCo (qfrc_bias at rest on the exported link model): an independent reference."""
     import mujoco
 
-    m = simarm.to_mjmodel(model, actuators=None)
+    m = to_mjmodel(model, actuators=None)
     d = mujoco.MjData(m)
 
     def G(q):
@@ -101,7 +99,7 @@ def test_speed_step_follows_the_servo_lag(model):
         arm.step()
         qd[i] = arm.read().qd
     t = 1e-3 * np.arange(1, n + 1)[:, None]
-    expected = u * (1.0 - np.exp(-np.maximum(t - 1e-3, 0.0) / srv.TAU_LAG))
+    expected = u * (1.0 - np.exp(-np.maximum(t - 1e-3, 0.0) / servo.TAU_LAG))
     assert np.max(np.abs(qd - expected)) < 0.05 * 0.05
     np.testing.assert_allclose(qd[-1], u, rtol=2e-3)
 
@@ -117,10 +115,10 @@ def test_never_exceeds_limits_in_simulation(model):
         arm.step()
         qd.append(arm.read().qd)
         ref.append(arm.servo_reference())
-        tau.append(arm._out[simarm._O_TAU].copy())
+        tau.append(arm._out[plant.O_TAU].copy())
     qd_max, tau_max = np.asarray(model.qd_max), np.asarray(model.tau_max)
     assert np.all(np.abs(ref) <= qd_max * (1 + 1e-12))
-    assert np.all(np.abs(np.diff(ref, axis=0)) <= srv.QDD_MAX * 1e-3 * (1 + 1e-9))
+    assert np.all(np.abs(np.diff(ref, axis=0)) <= servo.QDD_MAX * 1e-3 * (1 + 1e-9))
     assert np.all(np.abs(qd) <= qd_max * 1.02)
     assert np.all(np.abs(tau) <= tau_max)
 
@@ -132,17 +130,17 @@ def test_nan_command_raises_and_leaves_the_arm_stopped(model):
     assert np.min(np.abs(arm.read().qd)) > 0.1
     bad = np.full(7, 0.3)
     bad[2] = np.nan
-    with pytest.raises(base.SafetyError):
+    with pytest.raises(types.SafetyError):
         arm.command_velocity(bad)
     np.testing.assert_array_equal(arm._cmd, np.zeros(7))
     assert not arm.torque_mode
     _run(arm, 500)  # 0.3 rad/s at 5 rad/s^2: stopped after 60 ms of rate-limited braking
     assert np.max(np.abs(arm.read().qd)) < 1e-3
     arm.command_torque(np.zeros(7))
-    with pytest.raises(base.SafetyError):
+    with pytest.raises(types.SafetyError):
         arm.command_torque(np.array([0.0, np.inf, 0, 0, 0, 0, 0]))
     assert not arm.torque_mode and not np.any(arm._cmd)
-    with pytest.raises(base.SafetyError):
+    with pytest.raises(types.SafetyError):
         arm.command_velocity(np.zeros(6))  # wrong shape
 
 
@@ -204,15 +202,15 @@ def test_positions_round_trip_through_kortex_degrees(model):
     np.testing.assert_allclose(k.q_deg, units.rad_to_kortex_deg(q_true), rtol=0, atol=1e-10)
     np.testing.assert_allclose(fb.qd, qd_true, rtol=0, atol=1e-12)
     np.testing.assert_allclose(k.qd_deg_s, np.rad2deg(qd_true), rtol=1e-12)
-    assert fb.fault == base.FAULT_NONE
+    assert fb.fault == types.FAULT_NONE
 
 
 def test_arm_side_kortex_encoding_matches_units():
-    """The cycle's JAX encoding equals gen3jax.robot.units (which read() decodes with), edge cases included."""
+    """The cycle's JAX encoding equals gen3jax.units (which read() decodes with), edge cases included."""
     rng = np.random.default_rng(4)
     q = np.concatenate([rng.uniform(-10, 10, 7 * 40), [0.0, -0.0, np.pi, -np.pi, 2 * np.pi, -1e-17, 1e-17]])
     q = q[: 7 * (q.size // 7)].reshape(-1, 7)
-    enc = np.asarray(jax.jit(jax.vmap(simarm.kortex_encode))(q, 2 * q, 3 * q))
+    enc = np.asarray(jax.jit(jax.vmap(plant.kortex_encode))(q, 2 * q, 3 * q))
     np.testing.assert_array_equal(enc[:, :7], units.rad_to_kortex_deg(q))
     np.testing.assert_array_equal(enc[:, 7:14], units.rad_to_kortex_speed(2 * q))
     np.testing.assert_array_equal(enc[:, 14:], units.joint_torque_to_kortex(3 * q))
@@ -227,11 +225,11 @@ def test_nan_readings_are_flagged(model):
         arm.step()
         fb = arm.read()
         flags.append(fb.fault)
-        if fb.fault & base.FAULT_NAN:
+        if fb.fault & types.FAULT_NAN:
             assert not (np.all(np.isfinite(fb.q)) and np.all(np.isfinite(fb.tau)))
         else:
             assert np.all(np.isfinite(fb.q)) and np.all(np.isfinite(fb.tau))
-    n_nan = sum(bool(f & base.FAULT_NAN) for f in flags)
+    n_nan = sum(bool(f & types.FAULT_NAN) for f in flags)
     assert 5 <= n_nan <= 40  # 0.3 x 60 = 18 expected (seeded)
 
 
@@ -245,22 +243,22 @@ def test_dropped_packets_repeat_and_turn_stale(model):
     for i, fb in enumerate(seen, start=1):
         assert fb.t == first.t  # nothing new arrives: the last sample, with its old time stamp
         np.testing.assert_array_equal(fb.q, first.q)
-        assert bool(fb.fault & base.FAULT_STALE) == (i >= 3)
-    assert not first.fault & base.FAULT_STALE
+        assert bool(fb.fault & types.FAULT_STALE) == (i >= 3)
+    assert not first.fault & types.FAULT_STALE
 
 
 def test_latency_delivers_old_samples():
     """The pure fault step with a 3-period latency and no other fault: sample k arrives at k + 3."""
-    cfg = flt.FaultConfig(latency=3)
-    fa = flt.fault_arrays(cfg)
+    cfg = faults.FaultConfig(latency=3)
+    fa = faults.fault_arrays(cfg)
 
     def sample(k):
-        return base.Feedback(t=jnp.asarray(k * 1e-3), q=jnp.full(7, float(k)), qd=jnp.zeros(7),
+        return types.Feedback(t=jnp.asarray(k * 1e-3), q=jnp.full(7, float(k)), qd=jnp.zeros(7),
                              tau=jnp.zeros(7), fault=jnp.asarray(0, jnp.int32))
 
-    state = flt.fault_init(cfg, fa, sample(0), None)
-    u = jnp.full(flt.N_UNIFORMS, 0.5)  # given draws, as the simulated arm passes them: no RNG compile
-    step = jax.jit(lambda s, x: flt.fault_step(cfg.shape, fa, s, x, u))
+    state = faults.fault_init(cfg, fa, sample(0), None)
+    u = jnp.full(faults.N_UNIFORMS, 0.5)  # given draws, as the simulated arm passes them: no RNG compile
+    step = jax.jit(lambda s, x: faults.fault_step(cfg.shape, fa, s, x, u))
     for k in range(1, 12):
         state, fb = step(state, sample(k))
         assert float(fb.q[0]) == max(k - 3, 0) and int(fb.fault) == 0

@@ -7,8 +7,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from gen3jax.control import teach as te
-from gen3jax.control import trajectory as tr
+from gen3jax.control import teach, trajectory
 from gen3jax.model import gen3, pose
 
 MODEL = gen3()
@@ -29,13 +28,13 @@ def recording(seed=0, T=4.0, move=(0.8, 2.8), amp=AMP, noise=1e-3):
     qd_true = rate[:, None] * amp
     q = q_true + noise * rng.standard_normal(q_true.shape)
     q = np.pi - np.mod(np.pi - q, 2 * np.pi)
-    rec = te.Recording(t, q, qd_true + 0.005 * rng.standard_normal(q.shape), rng.normal(size=q.shape))
+    rec = teach.Recording(t, q, qd_true + 0.005 * rng.standard_normal(q.shape), rng.normal(size=q.shape))
     return rec, q_true
 
 
 def test_butterworth_matches_scipy_and_is_zero_phase():
     signal = pytest.importorskip("scipy.signal", reason="scipy gives the independent reference coefficients")
-    b, a = te.butterworth2(2.0, 100.0)
+    b, a = teach.butterworth2(2.0, 100.0)
     b_ref, a_ref = signal.butter(2, 2.0, fs=100.0)
     np.testing.assert_allclose(b, b_ref, rtol=1e-12)
     np.testing.assert_allclose(a, a_ref, rtol=1e-12)
@@ -43,7 +42,7 @@ def test_butterworth_matches_scipy_and_is_zero_phase():
     fs, f = 100.0, 0.5
     t = np.arange(2000) / fs
     x = np.sin(2 * np.pi * f * t)[:, None]
-    y = te.zero_phase_lowpass(x, 2.0, fs)
+    y = teach.zero_phase_lowpass(x, 2.0, fs)
     w = np.exp(-2j * np.pi * f / fs * np.arange(3))
     gain = abs((b @ w) / (a @ w)) ** 2
     mid = slice(500, 1500)  # away from the padded ends
@@ -54,7 +53,7 @@ def test_butterworth_matches_scipy_and_is_zero_phase():
 
 def test_processing_trims_smooths_and_keeps_the_path():
     rec, q_true = recording()
-    traj, arrays, info = te.process(MODEL, rec, tr.limits(MODEL))
+    traj, arrays, info = teach.process(MODEL, rec, trajectory.limits(MODEL))
     start, end = info["trimmed_s"]
     # Motion from 0.8 to 2.8 s; kept from ~0.2 s before the smoothed speed exceeds 0.02 rad/s.
     assert 0.45 < start < 0.8 and 0.45 < end < 1.2
@@ -69,10 +68,10 @@ def test_processing_trims_smooths_and_keeps_the_path():
 
 def test_too_fast_recordings_are_slowed_down_to_the_limits():
     rec, _ = recording(move=(0.5, 1.0), amp=AMP * 2)  # 4x faster and 2x larger
-    lim = tr.limits(MODEL)
-    traj, arrays, info = te.process(MODEL, rec, lim)
+    lim = trajectory.limits(MODEL)
+    traj, arrays, info = teach.process(MODEL, rec, lim)
     assert info["time_scale"] > 1.5
-    V, A = tr.peaks(traj, n_per_segment=4)
+    V, A = trajectory.peaks(traj, n_per_segment=4)
     assert np.all(np.asarray(V) <= np.asarray(lim.qd_max) * 1.01)  # knot values scaled exactly; 1 % between
     assert np.all(np.asarray(A) <= np.asarray(lim.qdd_max) * 1.05)  # knots (quintic blend of differences)
 
@@ -80,28 +79,28 @@ def test_too_fast_recordings_are_slowed_down_to_the_limits():
 def test_recording_without_motion_is_refused():
     rec, _ = recording(amp=np.zeros(7), noise=1e-4)
     with pytest.raises(ValueError, match="never moved"):
-        te.process(MODEL, rec, tr.limits(MODEL))
+        teach.process(MODEL, rec, trajectory.limits(MODEL))
 
 
 @pytest.fixture(scope="module")
 def teach_file(tmp_path_factory):
     rec, _ = recording()
-    config = te.ProcessConfig()
-    _, arrays, info = te.process(MODEL, rec, tr.limits(MODEL), config)
+    config = teach.ProcessConfig()
+    _, arrays, info = teach.process(MODEL, rec, trajectory.limits(MODEL), config)
     path = tmp_path_factory.mktemp("teach") / "motion.npz"
-    te.save_teach(path, MODEL, arrays, info, config, {"source": {"robot": "synthetic"}})
+    teach.save_teach(path, MODEL, arrays, info, config, {"source": {"robot": "synthetic"}})
     return path, arrays
 
 
 def test_round_trip(teach_file):
     path, arrays = teach_file
-    traj, loaded, meta = te.load_teach(path, MODEL)
-    for name in te.TRAJ_ARRAYS + te.REC_ARRAYS:
+    traj, loaded, meta = teach.load_teach(path, MODEL)
+    for name in teach.TRAJ_ARRAYS + teach.REC_ARRAYS:
         np.testing.assert_array_equal(loaded[name], arrays[name])
-    assert meta["format"] == te.TEACH_FORMAT and meta["version"] == te.TEACH_VERSION
+    assert meta["format"] == teach.TEACH_FORMAT and meta["version"] == teach.TEACH_VERSION
     assert meta["model_variant"] == "v12" and meta["rate_hz"] == 100.0 and meta["units"]["q"] == "rad"
     assert meta["created_at"].endswith("+00:00") and meta["source"] == {"robot": "synthetic"}
-    np.testing.assert_allclose(tr.evaluate(traj, traj.t[5])[0], arrays["q"][5], atol=1e-12)
+    np.testing.assert_allclose(trajectory.evaluate(traj, traj.t[5])[0], arrays["q"][5], atol=1e-12)
 
 
 def test_save_is_atomic(teach_file, tmp_path, monkeypatch):
@@ -115,7 +114,7 @@ def test_save_is_atomic(teach_file, tmp_path, monkeypatch):
 
     monkeypatch.setattr(np, "savez", crash)
     with pytest.raises(KeyboardInterrupt):
-        te.save_teach(target, MODEL, arrays, {"time_scale": 1.0}, te.ProcessConfig())
+        teach.save_teach(target, MODEL, arrays, {"time_scale": 1.0}, teach.ProcessConfig())
     assert target.read_bytes() == before  # the old file, whole
     assert sorted(p.name for p in tmp_path.iterdir()) == ["motion.npz"]  # no temporary left behind
 
@@ -169,23 +168,23 @@ def test_bad_files_give_a_clear_error(teach_file, tmp_path, case):
         with pytest.raises((zipfile.BadZipFile, ValueError, OSError)):
             with np.load(path) as data:
                 [data[k] for k in data.files]
-    with pytest.raises(te.TeachFileError, match=match):
-        te.load_teach(path, MODEL)
+    with pytest.raises(teach.TeachFileError, match=match):
+        teach.load_teach(path, MODEL)
 
 
 def test_missing_file():
     with pytest.raises(FileNotFoundError):
-        te.load_teach("/nonexistent/motion.npz", MODEL)
+        teach.load_teach("/nonexistent/motion.npz", MODEL)
 
 
 def test_replay_of_a_bad_file_never_moves_the_arm(teach_file, tmp_path, monkeypatch, capsys):
     from gen3jax import cli
-    from gen3jax.robot import sim
+    from gen3jax.robot import sim_arm
 
     def no_arm(*args, **kwargs):
         raise AssertionError("a robot was created for a bad file")
 
-    monkeypatch.setattr(sim, "SimArm", no_arm)
+    monkeypatch.setattr(sim_arm, "SimArm", no_arm)
     for case in ("truncated", "nan", "version"):
         path, _ = bad_files(teach_file[0], tmp_path)[case]
         assert cli.main(["replay", str(path)]) == 2
@@ -193,22 +192,22 @@ def test_replay_of_a_bad_file_never_moves_the_arm(teach_file, tmp_path, monkeypa
 
 
 def test_speed_scaling_is_capped_by_the_limits(teach_file):
-    traj, _, _ = te.load_teach(teach_file[0], MODEL)
-    lim = tr.limits(MODEL)
-    slow, used = te.replay_trajectory(traj, 0.5, lim)
+    traj, _, _ = teach.load_teach(teach_file[0], MODEL)
+    lim = trajectory.limits(MODEL)
+    slow, used = teach.replay_trajectory(traj, 0.5, lim)
     assert used == 0.5 and float(slow.t[-1]) == pytest.approx(2 * float(traj.t[-1]))
-    fast, used = te.replay_trajectory(traj, 100.0, lim)
+    fast, used = teach.replay_trajectory(traj, 100.0, lim)
     assert 1.0 < used < 100.0
-    V, A = (np.asarray(x) for x in tr.peaks(fast, n_per_segment=2))
+    V, A = (np.asarray(x) for x in trajectory.peaks(fast, n_per_segment=2))
     assert np.max(V / np.asarray(lim.qd_max)) == pytest.approx(1.0, abs=1e-9) or np.max(
         A / np.asarray(lim.qdd_max)) == pytest.approx(1.0, abs=1e-9)  # one limit is reached, exactly
     with pytest.raises(ValueError, match="speed"):
-        te.replay_trajectory(traj, -1.0, lim)
+        teach.replay_trajectory(traj, -1.0, lim)
 
 
 def test_replay_on_the_simulated_arm(teach_file):
     """Approach from 0.2 rad away, replay at the recorded pace: the arm repeats the recording."""
-    from gen3jax.control.cli import simulate_replay
+    from gen3jax.sessions.teach import simulate_replay
 
     path, arrays = teach_file
     start = HOME + np.array([0.2, -0.2, 0.2, 0.2, -0.2, 0.2, -0.2])

@@ -17,22 +17,20 @@ import pytest
 
 from gen3jax.control.gains import default_gains, save_gains
 from gen3jax.model import gen3
-from gen3jax.sim import mjx_rollout as mr
-from gen3jax.sim import scenarios as sc
-from gen3jax.tuning import loss as ls
-from gen3jax.tuning import optimize as opt
-from gen3jax.tuning import params as tp
+from gen3jax.sim import mjx_rollout, scenarios
+from gen3jax.tuning import loss as tuning_loss
+from gen3jax.tuning import optimize, params
 
-DIST = sc.QUICK
-SPEC = tp.TuneSpec(fields=(("inertia", "group"), ("damping", "joint"), ("stiffness", "all"), ("deadband", "group"),
+DIST = scenarios.QUICK
+SPEC = params.TuneSpec(fields=(("inertia", "group"), ("damping", "joint"), ("stiffness", "all"), ("deadband", "group"),
                            ("cutoff_hz", "all")))
-PROBLEM = opt.Problem(cfg=mr.RolloutConfig(n_steps=600, max_delay=3, chunk=300, remat=True), spec=SPEC)
+PROBLEM = optimize.Problem(cfg=mjx_rollout.RolloutConfig(n_steps=600, max_delay=3, chunk=300, remat=True), spec=SPEC)
 
 
 @pytest.fixture(scope="module")
 def setup():
     model = gen3()
-    return model, mr.make_plant(model), default_gains(model), sc.sample(DIST, 2, 11, model)
+    return model, mjx_rollout.make_plant(model), default_gains(model), scenarios.sample(DIST, 2, 11, model)
 
 
 def test_gradient_matches_central_differences(setup):
@@ -46,7 +44,7 @@ def test_gradient_matches_central_differences(setup):
     """
     model, plant, base, scn = setup
     theta = SPEC.init(jnp.float64)
-    (loss, aux), grad = opt.value_and_grad(PROBLEM, plant, base, theta, scn, truncate=False)
+    (loss, aux), grad = optimize.value_and_grad(PROBLEM, plant, base, theta, scn, truncate=False)
     flat = np.concatenate([np.asarray(g) for g in jax.tree.leaves(grad)])
     assert np.all(np.isfinite(flat)) and np.abs(flat).max() > 0
     rng = np.random.default_rng(0)
@@ -55,13 +53,13 @@ def test_gradient_matches_central_differences(setup):
 
     def at(s):  # the value half of the same compiled function (no second compilation)
         th = {k: theta[k] + s * h * v[k] for k in theta}
-        return float(opt.value_and_grad(PROBLEM, plant, base, th, scn, truncate=False)[0][0])
+        return float(optimize.value_and_grad(PROBLEM, plant, base, th, scn, truncate=False)[0][0])
 
     fd = (at(1.0) - at(-1.0)) / (2 * h)
     ad = float(sum(jnp.vdot(grad[k], v[k]) for k in theta))
     assert ad == pytest.approx(fd, rel=1e-4)
     # truncation changes the gradient, not the value
-    (loss_t, _), grad_t = opt.value_and_grad(PROBLEM, plant, base, theta, scn, truncate=True)
+    (loss_t, _), grad_t = optimize.value_and_grad(PROBLEM, plant, base, theta, scn, truncate=True)
     assert float(loss_t) == float(loss)
     flat_t = np.concatenate([np.asarray(g) for g in jax.tree.leaves(grad_t)])
     assert np.all(np.isfinite(flat_t)) and not np.allclose(flat_t, flat)
@@ -70,43 +68,43 @@ def test_gradient_matches_central_differences(setup):
 def test_adam_lowers_the_loss_and_resumes(setup, tmp_path):
     model, plant, base, scn = setup
     ck = tmp_path / "checkpoint.json"
-    hist = opt.adam(PROBLEM, plant, base, scn, iterations=4, lr=0.1, checkpoint=ck, checkpoint_every=2,
+    hist = optimize.adam(PROBLEM, plant, base, scn, iterations=4, lr=0.1, checkpoint=ck, checkpoint_every=2,
                     progress=False)
     assert len(hist.loss) == 4 and hist.env_steps == 4 * 2 * 600
     assert hist.best_loss < hist.loss[0]
     doc = json.loads(ck.read_text())
     assert doc["iteration"] == 4 and doc["losses"] == hist.loss
     # resuming a finished run replays nothing and returns the same best theta
-    again = opt.adam(PROBLEM, plant, base, scn, iterations=4, lr=0.1, checkpoint=ck, resume=True, progress=False)
+    again = optimize.adam(PROBLEM, plant, base, scn, iterations=4, lr=0.1, checkpoint=ck, resume=True, progress=False)
     assert again.loss == hist.loss
     for k in hist.theta:
         np.testing.assert_array_equal(np.asarray(again.theta[k]), np.asarray(hist.theta[k]))
-    tuned = tp.checked_gains(SPEC, base, hist.theta)
+    tuned = params.checked_gains(SPEC, base, hist.theta)
     save_gains(tmp_path / "g.json", tuned)  # a valid gains file
 
 
 def test_random_search_budget(setup, monkeypatch):
     model, plant, base, scn = setup
-    hist = opt.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1, progress=False)
+    hist = optimize.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1, progress=False)
     assert hist.env_steps == 3 * 2 * 600 and len(hist.loss) == 3
     assert hist.best_loss == min(hist.loss)
     with pytest.raises(ValueError, match="budget"):
-        opt.random_search(PROBLEM, plant, base, scn, env_steps=10, progress=False)
+        optimize.random_search(PROBLEM, plant, base, scn, env_steps=10, progress=False)
     # theta's dict order (spec order on one device, key order after device_put on several) does not
     # change the draws
-    monkeypatch.setattr(opt, "_placed", lambda tree, like: dict(reversed(list(tree.items()))))
-    again = opt.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1, progress=False)
+    monkeypatch.setattr(optimize, "_placed", lambda tree, like: dict(reversed(list(tree.items()))))
+    again = optimize.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1, progress=False)
     assert again.loss == hist.loss
 
 
 def test_log_space_gains(setup):
     model, _, base, _ = setup
-    spec = tp.TuneSpec(fields=(("damping", "group"), ("stiffness", "all")), theta_max=1.0)
+    spec = params.TuneSpec(fields=(("damping", "group"), ("stiffness", "all")), theta_max=1.0)
     theta = {"damping": jnp.array([np.log(2.0), 0.0]), "stiffness": jnp.array([0.0])}
     g = spec.gains(base, theta)
     np.testing.assert_allclose(np.asarray(g.damping)[:4], 2 * np.asarray(base.damping)[:4])
     np.testing.assert_allclose(np.asarray(g.damping)[4:], np.asarray(base.damping)[4:])
-    np.testing.assert_allclose(np.asarray(g.stiffness), tp.FLOORS["stiffness"])  # a zero default starts at its floor
+    np.testing.assert_allclose(np.asarray(g.stiffness), params.FLOORS["stiffness"])  # a zero default starts at its floor
     clipped = spec.clip({"damping": jnp.array([5.0, -5.0]), "stiffness": jnp.array([0.5])})
     np.testing.assert_allclose(np.asarray(clipped["damping"]), [1.0, -1.0])
 
@@ -114,27 +112,27 @@ def test_log_space_gains(setup):
 def test_bad_configurations(setup):
     model, plant, base, scn = setup
     with pytest.raises(ValueError, match="field"):
-        tp.TuneSpec(fields=(("mass", "joint"),))
+        params.TuneSpec(fields=(("mass", "joint"),))
     with pytest.raises(ValueError, match="twice"):
-        tp.TuneSpec(fields=(("damping", "joint"), ("damping", "all")))
+        params.TuneSpec(fields=(("damping", "joint"), ("damping", "all")))
     with pytest.raises(ValueError, match="no effect"):
-        dataclasses.replace(PROBLEM, spec=tp.TuneSpec(fields=(("inertia_scale", "all"),)))
+        dataclasses.replace(PROBLEM, spec=params.TuneSpec(fields=(("inertia_scale", "all"),)))
     with pytest.raises(ValueError, match="must be > 0"):
-        tp.checked_gains(SPEC, base._replace(damping=-base.damping), SPEC.init())
+        params.checked_gains(SPEC, base._replace(damping=-base.damping), SPEC.init())
     with pytest.raises(ValueError, match="finite"):
-        tp.theta_from_json(SPEC, {**tp.theta_to_json(SPEC.init()), "cutoff_hz": [float("nan")]})
+        params.theta_from_json(SPEC, {**params.theta_to_json(SPEC.init()), "cutoff_hz": [float("nan")]})
     with pytest.raises(ValueError, match="Weights"):
-        ls.Weights(tracking=-1.0)
+        tuning_loss.Weights(tracking=-1.0)
     with pytest.raises(ValueError, match="record"):
-        opt.Problem(cfg=mr.RolloutConfig(n_steps=500, record=False))
+        optimize.Problem(cfg=mjx_rollout.RolloutConfig(n_steps=500, record=False))
     with pytest.raises(ValueError, match="lr"):
-        opt.adam(PROBLEM, plant, base, scn, iterations=1, lr=0.0, progress=False)
+        optimize.adam(PROBLEM, plant, base, scn, iterations=1, lr=0.0, progress=False)
     with pytest.raises(ValueError, match="empty"):
-        opt.value_and_grad(PROBLEM, plant, base, SPEC.init(), sc.take(scn, slice(0, 0)))
+        optimize.value_and_grad(PROBLEM, plant, base, SPEC.init(), scenarios.take(scn, slice(0, 0)))
 
 
 def test_tune_config_from_file(tmp_path):
-    from gen3jax import tune
+    from gen3jax.tuning import run as tune
 
     path = tmp_path / "c.json"
     doc = {"n_train": 4, "scenarios": {"horizon_s": 2.0}, "spec": {"fields": [["damping", "all"]]}}
@@ -146,7 +144,7 @@ def test_tune_config_from_file(tmp_path):
     with pytest.raises(ValueError, match="unknown"):
         tune.TuneConfig.from_file(path)
     with pytest.raises(ValueError, match="one rate divisor"):
-        tune.TuneConfig(scenarios=sc.ScenarioDist(divisors=(1, 2)))
+        tune.TuneConfig(scenarios=scenarios.ScenarioDist(divisors=(1, 2)))
 
 
 def test_validate_only_a_stopped_run(setup, tmp_path):
@@ -154,14 +152,14 @@ def test_validate_only_a_stopped_run(setup, tmp_path):
 
     One 0.6 s held-out scenario of QUICK on the CPU SimArm, three controllers (no random search).
     """
-    from gen3jax import tune
+    from gen3jax.tuning import run as tune
 
     model, plant, base, scn = setup
     config = tune.TuneConfig(scenarios=DIST, n_train=2, n_val=1, iterations=1)
     with pytest.raises(FileNotFoundError, match="gains_tuned.json"):
         tune.validate_run(config, tmp_path, log=lambda *a: None)
     save_gains(tmp_path / "gains_tuned.json", base._replace(damping=1.5 * base.damping))
-    opt.save_checkpoint(tmp_path / "checkpoint.json", SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200)
+    optimize.save_checkpoint(tmp_path / "checkpoint.json", SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200)
     results = tune.validate_run(config, tmp_path, log=lambda *a: None)
     assert sorted(results["validation"]) == ["defaults", "paper", "tuned"]
     assert results["adam"]["losses"] == [2.0]

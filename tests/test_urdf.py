@@ -145,7 +145,7 @@ def test_pinocchio_on_urdf_matches_mujoco_on_mjcf():
     # numbers, so they agree to ~1e-15 relative; 1e-10 as in test_mjcf.
     pin = pytest.importorskip("pinocchio")
     mujoco = pytest.importorskip("mujoco")
-    from gen3jax import kinematics as kin
+    from gen3jax import kinematics
     from gen3jax.model.mjcf import to_mjmodel
 
     m = gen3(payload=Payload(0.5, (0.0, 0.01, 0.04)), gravity="wall")
@@ -172,6 +172,6 @@ def test_pinocchio_on_urdf_matches_mujoco_on_mjcf():
         assert np.abs(b_pin - md.qfrc_bias).max() <= 1e-10 * np.abs(md.qfrc_bias).max()
         pin.framesForwardKinematics(pm, pdata, q_pin)
         oMf = pdata.oMf[pm.getFrameId("end_effector_link")]
-        W_R_T, W_p_T = kin.tool_pose(m, q)
+        W_R_T, W_p_T = kinematics.tool_pose(m, q)
         np.testing.assert_allclose(oMf.translation, W_p_T, atol=1e-12)  # float64 chain of 8 products
         np.testing.assert_allclose(oMf.rotation, W_R_T, atol=1e-12)

@@ -13,15 +13,14 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from gen3jax import dynamics as dyn
+from gen3jax import dynamics
 from gen3jax.model import Payload, gen3
-from gen3jax.verify import compare as cmp
-from gen3jax.verify import reference as ref
+from gen3jax.verify import compare, reference
 
 N = 4  # states per batched check; the same everywhere so compiled functions are reused
-FD = jax.jit(dyn.forward_dynamics)
+FD = jax.jit(dynamics.forward_dynamics)
 MCG32 = jax.jit(
-    jax.vmap(lambda m, q, qd: (dyn.mass_matrix(m, q), dyn.coriolis(m, q, qd), dyn.gravity(m, q)), in_axes=(None, 0, 0))
+    jax.vmap(lambda m, q, qd: (dynamics.mass_matrix(m, q), dynamics.coriolis(m, q, qd), dynamics.gravity(m, q)), in_axes=(None, 0, 0))
 )
 
 
@@ -32,20 +31,20 @@ def model():
 
 @pytest.fixture(scope="module")
 def states(model):
-    return cmp.random_states(model, N, seed=7)
+    return compare.random_states(model, N, seed=7)
 
 
 @pytest.fixture(scope="module")
 def ad(model, states):
-    return cmp.autodiff(model, states)
+    return compare.autodiff(model, states)
 
 
 def _rel(a, b):
-    return cmp.errors(a, b)[1]
+    return compare.errors(a, b)[1]
 
 
 def test_random_states_are_seeded_and_within_limits(model):
-    a, b = cmp.random_states(model, 50, seed=3), cmp.random_states(model, 50, seed=3)
+    a, b = compare.random_states(model, 50, seed=3), compare.random_states(model, 50, seed=3)
     assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     lo, hi = np.asarray(model.q_lower), np.asarray(model.q_upper)
     assert np.all(a.q >= np.where(np.isfinite(lo), lo, -np.pi)) and np.all(a.q <= np.where(np.isfinite(hi), hi, np.pi))
@@ -54,35 +53,35 @@ def test_random_states_are_seeded_and_within_limits(model):
 
 def test_fd_reference_agrees_with_autodiff(model, states, ad):
     # M comes from Jacobians (no step): equal to round-off, 1e-12 leaves ~1e4 ulps.
-    assert _rel(ref.mass_matrix(model, states.q), ad["M"]) < 1e-12
-    assert _rel(ref.gravity_jacobian(model, states.q), ad["G"]) < 1e-12
+    assert _rel(reference.mass_matrix(model, states.q), ad["M"]) < 1e-12
+    assert _rel(reference.gravity_jacobian(model, states.q), ad["G"]) < 1e-12
     # Central differences at delta = 1e-5: truncation ~ delta^2 |f'''| ~ 1e-10 relative plus
     # round-off ~ eps / delta ~ 1e-11 (seen ~1e-10); 1e-8 is a factor 100 above that, while a
     # wrong term (e.g. a missing 1/2 in C qd) gives errors of order 1.
-    cyc = ref.fd_control_cycle(model, states.q, states.qd, states.tau, delta=1e-5)
+    cyc = reference.fd_control_cycle(model, states.q, states.qd, states.tau, delta=1e-5)
     assert _rel(cyc.Cqd, ad["Cqd"]) < 1e-8
     assert _rel(cyc.G, ad["G"]) < 1e-8
     # qdd = M^-1(...) amplifies by cond(M) <= ~1e4 at worst.
     assert _rel(cyc.qdd, ad["qdd"]) < 1e-6
     # The error is V-shaped in delta: both a large and a tiny step are worse than 1e-5.
     for bad in (1e-2, 1e-10):
-        assert _rel(ref.coriolis_fd(model, states.q, states.qd, bad), ad["Cqd"]) > 10 * _rel(cyc.Cqd, ad["Cqd"])
+        assert _rel(reference.coriolis_fd(model, states.q, states.qd, bad), ad["Cqd"]) > 10 * _rel(cyc.Cqd, ad["Cqd"])
 
 
 def test_payload_against_reference_mujoco_and_pinocchio(states):
     # The reference keeps the payload as its own body; dynamics merges it into the bracelet.
     heavy = gen3("v12", payload=Payload(1.2, (0.01, -0.02, 0.06), np.diag([2e-3, 3e-3, 1e-3])))
-    out = cmp.autodiff(heavy, states)  # same shapes and metadata: no recompile
-    assert _rel(ref.mass_matrix(heavy, states.q), out["M"]) < 1e-12
-    assert _rel(ref.gravity_fd(heavy, states.q), out["G"]) < 1e-8
+    out = compare.autodiff(heavy, states)  # same shapes and metadata: no recompile
+    assert _rel(reference.mass_matrix(heavy, states.q), out["M"]) < 1e-12
+    assert _rel(reference.gravity_fd(heavy, states.q), out["G"]) < 1e-8
     # MuJoCo (payload as a welded body) and Pinocchio (payload appended to the last joint) too.
     pytest.importorskip("pinocchio")
-    rows = cmp.compare_mujoco(heavy, states, out) + cmp.compare_pinocchio(heavy, states, out)
+    rows = compare.compare_mujoco(heavy, states, out) + compare.compare_pinocchio(heavy, states, out)
     assert all(r.passed for r in rows), rows
 
 
 def test_structure_holds(model, states, ad):
-    rows = cmp.structure(model, states, ad)
+    rows = compare.structure(model, states, ad)
     by_name = {r.name: r for r in rows}
     assert by_name["M positive definite"].abs_err > 0  # smallest eigenvalue
     assert by_name["qd^T (Mdot - 2C) qd"].rel_err < 1e-12
@@ -91,13 +90,13 @@ def test_structure_holds(model, states, ad):
 
 def test_pinocchio(model, states, ad):
     pytest.importorskip("pinocchio")
-    rows = cmp.compare_pinocchio(model, states, ad)
+    rows = compare.compare_pinocchio(model, states, ad)
     assert len(rows) == 5 and all(r.passed for r in rows), rows
 
 
 def test_pykinovagen3(states):
     pytest.importorskip("kinova_gen3")
-    rows = cmp.compare_pykinova(states, "v12")
+    rows = compare.compare_pykinova(states, "v12")
     assert len(rows) == 3 and all(r.passed for r in rows), rows
 
 
@@ -110,7 +109,7 @@ def test_verify_command_json(capsys):
     assert status == 0 and report["passed"] is True
     assert {"n", "seed", "variant", "dtype", "checks", "fd_sweep", "skipped", "passed"} <= set(report)
     assert report["dtype"] == "float64" and report["n"] == N
-    assert [r["delta"] for r in report["fd_sweep"]] == list(cmp.FD_DELTAS)
+    assert [r["delta"] for r in report["fd_sweep"]] == list(compare.FD_DELTAS)
     sections = {r["section"] for r in report["checks"]}
     assert {"finite differences", "structure"} <= sections
     for name in ("MuJoCo", "Pinocchio", "pyKinovaGen3"):
@@ -129,7 +128,7 @@ def test_check_grads_kinetic_energy_and_forward_dynamics(model, states):
     # K is smooth (products of sines and cosines): orders 1 and 2 in forward mode, order 1 in
     # reverse mode, at check_grads' float64 defaults (numerical step 1e-4 [rad], tolerances set
     # for it). Jitted, since eager evaluation of the scanned kinematics dominates otherwise.
-    kinetic = jax.jit(lambda x: dyn.kinetic_energy(model, x, qd))
+    kinetic = jax.jit(lambda x: dynamics.kinetic_energy(model, x, qd))
     check_grads(kinetic, (q,), order=2, modes=("fwd",))
     check_grads(kinetic, (q,), order=1, modes=("rev",))
     # forward_dynamics w.r.t. q and the link masses together, order 1 in both modes (order 2
@@ -167,7 +166,7 @@ def test_no_retrace_for_new_inputs_of_the_same_shape(model, states, caplog):
 
     def counted(m, q):
         traces.append(1)  # runs once per trace, not per call
-        return dyn.mass_matrix(m, q)
+        return dynamics.mass_matrix(m, q)
 
     mass_matrix = jax.jit(counted)
     other = gen3("v12", payload=Payload(0.5))  # new array values, same metadata and shapes

@@ -182,7 +182,7 @@ def feedback_samples(model, n: int, seed: int = 0, dt: float = 1e-3):
 
     from gen3jax import dynamics
     from gen3jax.model import pose
-    from gen3jax.robot.base import Feedback
+    from gen3jax.types import Feedback
 
     rng = np.random.default_rng(seed)
     t = np.arange(n) * dt
@@ -291,7 +291,7 @@ def collect(
 def realtime_run(model, gains, seconds: float) -> dict:
     """A paced 1 kHz drag on the simulated arm; overruns and cycle statistics."""
     from gen3jax.control.admittance import ControllerConfig
-    from gen3jax.robot.sim import SimArm
+    from gen3jax.robot.sim_arm import SimArm
     from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
 
     arm = SimArm(model, hand="push_pull_hold_release", realtime=True)
@@ -391,8 +391,8 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     """Run ``gen3jax bench cycle``; 0 unless ``--strict`` and a target is missed."""
     import gen3jax
+    from gen3jax.files import json_safe
     from gen3jax.runtime.cache import enable_compilation_cache
-    from gen3jax.runtime.log import json_safe
 
     enable_compilation_cache()
     gen3jax.enable_float64()

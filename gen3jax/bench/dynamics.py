@@ -101,27 +101,27 @@ def _latencies(model, q, qd, tau, n_calls: int, budget_s: float) -> tuple[dict, 
     """Latency of every implementation available, and the top-level ops (by opcode) of the gen3jax ones."""
     import jax
 
-    from gen3jax import dynamics as dyn
+    from gen3jax import dynamics
     from gen3jax.bench import hlo
     from gen3jax.bench.timing import latency
-    from gen3jax.verify import reference as ref
+    from gen3jax.verify import reference
 
     lat, ops = {}, {}
     jax_fns = {
-        "mass_matrix": (dyn.mass_matrix, (q,)),
-        "coriolis": (dyn.coriolis, (q, qd)),
-        "gravity": (dyn.gravity, (q,)),
-        "forward_dynamics": (dyn.forward_dynamics, (q, qd, tau)),
-        "inverse_dynamics": (dyn.inverse_dynamics, (q, qd, tau)),
+        "mass_matrix": (dynamics.mass_matrix, (q,)),
+        "coriolis": (dynamics.coriolis, (q, qd)),
+        "gravity": (dynamics.gravity, (q,)),
+        "forward_dynamics": (dynamics.forward_dynamics, (q, qd, tau)),
+        "inverse_dynamics": (dynamics.inverse_dynamics, (q, qd, tau)),
     }
     for name, (fn, args) in jax_fns.items():
         jitted = jax.jit(fn)
         ops[name] = dict(hlo.op_breakdown(fn, model, *args).most_common())
         lat[f"gen3jax {name}"] = latency(jitted, model, *args, n_calls=n_calls, budget_s=budget_s)
 
-    body = ref.bodies(model)
+    body = reference.bodies(model)
     lat["FD reference cycle (report's method)"] = latency(
-        lambda: ref.fd_control_cycle(model, q, qd, tau, body=body).qdd, n_calls=n_calls, budget_s=budget_s, warmup=3
+        lambda: reference.fd_control_cycle(model, q, qd, tau, body=body).qdd, n_calls=n_calls, budget_s=budget_s, warmup=3
     )
 
     if importlib.util.find_spec("kinova_gen3") is not None:
@@ -192,12 +192,12 @@ def _throughput(batches, seed: int = 0, budget_s: float = 10.0) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
-    from gen3jax import dynamics as dyn
+    from gen3jax import dynamics
     from gen3jax.bench.timing import throughput
     from gen3jax.model import gen3
     from gen3jax.verify.compare import random_states
 
-    fd = jax.jit(jax.vmap(dyn.forward_dynamics, in_axes=(None, 0, 0, 0)))
+    fd = jax.jit(jax.vmap(dynamics.forward_dynamics, in_axes=(None, 0, 0, 0)))
     rows = []
     for dtype in (jnp.float32, jnp.float64):
         model = gen3(dtype=dtype)

@@ -113,32 +113,30 @@ def run(args) -> int:
     from gen3jax.control.gains import default_gains
     from gen3jax.model import gen3
     from gen3jax.runtime.cache import enable_compilation_cache
-    from gen3jax.sim import mjx_rollout as mr
-    from gen3jax.sim import scenarios as sc
-    from gen3jax.sim import sharding as sh
+    from gen3jax.sim import mjx_rollout, scenarios, sharding
 
     enable_compilation_cache()
     dtype = jnp.float32 if args.dtype == "float32" else jnp.float64
     model = gen3(dtype=dtype)
-    plant = mr.make_plant(model)
-    dist = sc.ScenarioDist()
-    cfg = mr.RolloutConfig(n_steps=args.steps, divisor=args.divisor, max_delay=int(dist.delay[1]), record=False)
+    plant = mjx_rollout.make_plant(model)
+    dist = scenarios.ScenarioDist()
+    cfg = mjx_rollout.RolloutConfig(n_steps=args.steps, divisor=args.divisor, max_delay=int(dist.delay[1]), record=False)
     gains = default_gains(model)
     bare, bare_state = _bare_fns(args.steps)
-    closed = jax.jit(lambda p, g, s: mr.rollout_batch(p, cfg, g, s)[0].qpos)
+    closed = jax.jit(lambda p, g, s: mjx_rollout.rollout_batch(p, cfg, g, s)[0].qpos)
     counts = _device_counts(args.devices)
     rows = []
     for n_dev in counts:
-        mesh = sh.batch_mesh(jax.devices()[:n_dev])
+        mesh = sharding.batch_mesh(jax.devices()[:n_dev])
         kinds = (("strong", 1), ("weak", n_dev)) if len(counts) > 1 and n_dev > 1 else (("strong", 1),)
         for scaling, factor in kinds:
             for b in args.batch:
                 batch = b * factor
-                scn = sc.sample(dist, batch, 0, model)._replace(divisor=jnp.full(batch, args.divisor, jnp.int32))
-                scn, _ = sh.pad(scn, n_dev)
+                scn = scenarios.sample(dist, batch, 0, model)._replace(divisor=jnp.full(batch, args.divisor, jnp.int32))
+                scn, _ = sharding.pad(scn, n_dev)
                 batch = scn.n
-                scn = sh.shard(scn, mesh)
-                p, g = sh.replicate(plant, mesh), sh.replicate(gains, mesh)
+                scn = sharding.shard(scn, mesh)
+                p, g = sharding.replicate(plant, mesh), sharding.replicate(gains, mesh)
                 t_closed, c_closed, m_closed = _time(closed, p, g, scn, repeats=args.repeats)
                 d = jax.vmap(lambda q: plant.data0.replace(qpos=q))(scn.q0)
                 t_bare, c_bare, m_bare = _time(bare, p, d, repeats=args.repeats)
@@ -181,29 +179,27 @@ def _tune_iteration(args, model, plant, dist, n_dev):
     import optax
 
     from gen3jax.control.gains import default_gains
-    from gen3jax.sim import mjx_rollout as mr
-    from gen3jax.sim import scenarios as sc
-    from gen3jax.sim import sharding as sh
-    from gen3jax.tuning import loss as ls
-    from gen3jax.tuning import params as tp
+    from gen3jax.sim import mjx_rollout, scenarios, sharding
+    from gen3jax.tuning import loss as tuning_loss
+    from gen3jax.tuning import params
 
     batch = args.tune_batch or min(args.batch)
     chunk = 100 if args.steps % 100 == 0 and 100 % args.divisor == 0 else args.steps
-    cfg = mr.RolloutConfig(n_steps=args.steps, divisor=args.divisor, max_delay=int(dist.delay[1]), chunk=chunk,
+    cfg = mjx_rollout.RolloutConfig(n_steps=args.steps, divisor=args.divisor, max_delay=int(dist.delay[1]), chunk=chunk,
                            remat=True)
-    spec = tp.TuneSpec()
+    spec = params.TuneSpec()
     base = default_gains(model)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(0.05))
-    mesh = sh.batch_mesh(jax.devices()[:n_dev])
-    scn = sc.sample(dist, batch, 1, model)._replace(divisor=jnp.full(batch, args.divisor, jnp.int32))
-    scn, _ = sh.pad(scn, n_dev)
-    scn = sh.shard(scn, mesh)
-    theta = sh.replicate(spec.init(model.dtype), mesh)
+    mesh = sharding.batch_mesh(jax.devices()[:n_dev])
+    scn = scenarios.sample(dist, batch, 1, model)._replace(divisor=jnp.full(batch, args.divisor, jnp.int32))
+    scn, _ = sharding.pad(scn, n_dev)
+    scn = sharding.shard(scn, mesh)
+    theta = sharding.replicate(spec.init(model.dtype), mesh)
 
     @jax.jit
     def iteration(theta, state, scn):
         (loss, _), grad = jax.value_and_grad(
-            lambda th: ls.batch_loss(plant, cfg, spec.gains(base, th), scn, ls.Weights(), carry_grad=0.0),
+            lambda th: tuning_loss.batch_loss(plant, cfg, spec.gains(base, th), scn, tuning_loss.Weights(), carry_grad=0.0),
             has_aux=True)(theta)
         updates, state = opt.update(grad, state, theta)
         return spec.clip(optax.apply_updates(theta, updates)), state, loss

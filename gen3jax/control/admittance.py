@@ -87,11 +87,11 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
-from gen3jax.control import observer as obs
+from gen3jax.control import observer as torque_observer
 from gen3jax.control import paper
 from gen3jax.control.gains import LIMITED_JOINTS, AdmittanceGains, PaperGains
 from gen3jax.model.types import Model
-from gen3jax.robot.base import FAULT_LIMIT, Feedback
+from gen3jax.types import FAULT_LIMIT, Feedback
 
 MODES = ("admittance", "paper")
 INERTIAS = ("scaled_m", "diagonal")
@@ -147,7 +147,7 @@ class ControllerState(NamedTuple):
     """Commanded joint speed of the last sample [rad/s] (the virtual velocity; 0 in torque output)."""
     q_anchor: Any
     """Anchor pose of the virtual spring [rad]."""
-    observer: obs.ObserverState
+    observer: torque_observer.ObserverState
     """Momentum-observer state (carried unchanged with the direct estimate and in mode ``"paper"``)."""
 
 
@@ -269,25 +269,25 @@ def init_state(config: ControllerConfig, gains, model: Model, feedback: Feedback
 
 @jax.jit
 def _init_state(model: Model, q, qd, tau) -> ControllerState:
-    terms = obs.dynamics_terms(model, q, qd, need_bias=True, need_mass=False)
+    terms = torque_observer.dynamics_terms(model, q, qd, need_bias=True, need_mass=False)
     zero = jnp.zeros_like(q)
     return ControllerState(
-        tau_ext=obs.direct_estimate(terms, tau),
+        tau_ext=torque_observer.direct_estimate(terms, tau),
         tau_f=zero,
         qd_cmd=zero,
         q_anchor=q,
-        observer=obs.observer_init(terms, tau),
+        observer=torque_observer.observer_init(terms, tau),
     )
 
 
 def _admittance(model: Model, config: ControllerConfig, g: AdmittanceGains, state, q, qd, tau, terms):
     dt = config.dt
     if config.observer == "momentum":
-        observer_state = obs.momentum_observer_step(terms, state.observer, tau, g.observer_gain, dt)
+        observer_state = torque_observer.momentum_observer_step(terms, state.observer, tau, g.observer_gain, dt)
         tau_ext = observer_state.r
     else:
         observer_state = state.observer
-        tau_ext = obs.direct_estimate(terms, tau)
+        tau_ext = torque_observer.direct_estimate(terms, tau)
     x = smooth_deadband(tau_ext, g.deadband, g.deadband_width)
     tau_f = state.tau_f + low_pass_alpha(g.cutoff_hz, dt) * (x - state.tau_f)
 
@@ -322,7 +322,7 @@ def controller_step(model: Model, config: ControllerConfig, gains, state: Contro
       config: static :class:`ControllerConfig`.
       gains: :class:`AdmittanceGains` (mode ``"admittance"``) or :class:`PaperGains` (mode ``"paper"``).
       state: :class:`ControllerState` from :func:`init_state` or the previous step.
-      feedback: :class:`gen3jax.robot.base.Feedback` (numpy or jax arrays; cast to the model dtype).
+      feedback: :class:`gen3jax.types.Feedback` (numpy or jax arrays; cast to the model dtype).
 
     Returns:
       (state, command): command is joint speeds [rad/s] or joint torques [N m], shape (7,).
@@ -338,7 +338,7 @@ def controller_step(model: Model, config: ControllerConfig, gains, state: Contro
     q = jnp.where(ok, q, state.q_anchor)
     qd = jnp.where(ok, qd, 0.0)
     tau = jnp.where(ok, tau, 0.0)
-    terms = obs.dynamics_terms(model, q, qd, need_bias=config.needs_bias, need_mass=config.needs_mass)
+    terms = torque_observer.dynamics_terms(model, q, qd, need_bias=config.needs_bias, need_mass=config.needs_mass)
     if config.mode == "paper":
         command = paper.paper_command(gains, q, qd, tau, terms, config.dt)
         new = state._replace(tau_ext=paper.torque_estimate(gains, tau, terms), qd_cmd=command)

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gen3jax.files import write_text_atomic
 from gen3jax.model.types import N_JOINTS, Model
 
 LIMITED_JOINTS = (1, 3, 5)
@@ -189,7 +190,7 @@ def save_gains(path, gains, meta: dict | None = None) -> None:
         text = json.dumps(doc, indent=1, allow_nan=False)
     except (TypeError, ValueError) as err:
         raise ValueError(f"gains file {path}: meta is not JSON-serialisable ({err})") from err
-    pathlib.Path(path).write_text(text + "\n")
+    write_text_atomic(path, text + "\n")
 
 
 def load_gains(path, dtype=None) -> tuple[AdmittanceGains | PaperGains, dict]:

@@ -52,13 +52,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from gen3jax.control import admittance as adm
-from gen3jax.control import detect as det
-from gen3jax.control import observer as obs
-from gen3jax.control import trajectory as tr
+from gen3jax.control import admittance, observer, trajectory
+from gen3jax.control import detect as detection
 from gen3jax.control.gains import AdmittanceGains, default_gains
 from gen3jax.model.types import Model
-from gen3jax.robot.base import FAULT_LIMIT, Feedback
+from gen3jax.types import FAULT_LIMIT, Feedback
 
 TRACK, YIELD, HOLD, RETURN = 0, 1, 2, 3
 MODE_NAMES = ("track", "yield", "hold", "return")
@@ -70,7 +68,7 @@ N_NEAREST = 512  # trajectory samples searched for the nearest point
 class InterruptConfig:
     """Static choices (hashable: a ``jit`` static argument)."""
 
-    controller: adm.ControllerConfig = adm.ControllerConfig()
+    controller: admittance.ControllerConfig = admittance.ControllerConfig()
     """The admittance step used while yielding: period ``dt``, output path, observer."""
     signal: str = "momentum"
     """Detection signal: ``"momentum"`` (observer residual) or ``"acceleration"`` (the report's trigger)."""
@@ -79,10 +77,10 @@ class InterruptConfig:
 
     def __post_init__(self):
         c = self.controller
-        if not isinstance(c, adm.ControllerConfig) or c.mode != "admittance":
+        if not isinstance(c, admittance.ControllerConfig) or c.mode != "admittance":
             raise ValueError("InterruptConfig: controller must be a ControllerConfig in mode 'admittance'")
-        if self.signal not in det.SIGNALS:
-            raise ValueError(f"InterruptConfig: signal must be one of {det.SIGNALS}, got {self.signal!r}")
+        if self.signal not in detection.SIGNALS:
+            raise ValueError(f"InterruptConfig: signal must be one of {detection.SIGNALS}, got {self.signal!r}")
         if self.signal == "momentum" and c.observer != "momentum":
             raise ValueError("InterruptConfig: signal 'momentum' needs the controller's momentum observer")
         if self.target not in TARGETS:
@@ -92,14 +90,14 @@ class InterruptConfig:
 class InterruptParams(NamedTuple):
     """Everything traced the step needs (a pytree)."""
 
-    traj: tr.Trajectory
+    traj: trajectory.Trajectory
     """The task."""
-    track: tr.TrackGains
-    detect: det.DetectorParams
+    track: trajectory.TrackGains
+    detect: detection.DetectorParams
     gains: AdmittanceGains
     """Admittance gains while yielding (speed limit at least the motion limit, so that the switch never
     clips, see :func:`interrupt_params`)."""
-    limits: tr.Limits
+    limits: trajectory.Limits
     """Speed and acceleration limits of returns and restarts."""
     ramp_s: Any
     """Duration T_r of the restart ramp of sigma [s], shape ()."""
@@ -120,12 +118,12 @@ class InterruptState(NamedTuple):
     """Restart ramp progress u in [0, 1], shape () (sigma = 3u^2 - 2u^3)."""
     s_target: Any
     """Trajectory time at which TRACK resumes after the return [s], shape ()."""
-    move: tr.Trajectory
+    move: trajectory.Trajectory
     """The current return move (2 knots)."""
     move_t: Any
     """Time along the return move [s], shape ()."""
-    detector: det.DetectorState
-    controller: adm.ControllerState
+    detector: detection.DetectorState
+    controller: admittance.ControllerState
     """Admittance state (its observer runs on every sample)."""
     qd_cmd: Any
     """Last joint-speed command [rad/s], shape (7,) (0 in torque output)."""
@@ -140,12 +138,12 @@ class InterruptState(NamedTuple):
 def interrupt_params(
     model: Model,
     config: InterruptConfig,
-    traj: tr.Trajectory,
+    traj: trajectory.Trajectory,
     *,
     gains: AdmittanceGains | None = None,
-    track: tr.TrackGains | None = None,
-    detect: det.DetectorParams | None = None,
-    limits: tr.Limits | None = None,
+    track: trajectory.TrackGains | None = None,
+    detect: detection.DetectorParams | None = None,
+    limits: trajectory.Limits | None = None,
 ) -> InterruptParams:
     """Validated :class:`InterruptParams` (host-side, concrete arrays).
 
@@ -163,10 +161,10 @@ def interrupt_params(
     """
     dt = config.controller.dt
     gains = default_gains(model) if gains is None else gains
-    track = tr.track_gains(model) if track is None else track
-    detect = det.detector_params(model, config.signal, dt) if detect is None else detect
-    limits = tr.limits(model, speed=0.6, accel=0.8) if limits is None else limits
-    V, A = (np.asarray(x) for x in tr.peaks(traj))
+    track = trajectory.track_gains(model) if track is None else track
+    detect = detection.detector_params(model, config.signal, dt) if detect is None else detect
+    limits = trajectory.limits(model, speed=0.6, accel=0.8) if limits is None else limits
+    V, A = (np.asarray(x) for x in trajectory.peaks(traj))
     v_lim, a_lim = np.asarray(limits.qd_max), np.asarray(limits.qdd_max)
     if np.any(V > v_lim * (1 + 1e-9)):
         j = int(np.argmax(V / v_lim))
@@ -181,7 +179,7 @@ def interrupt_params(
     needed = np.minimum(v_lim / qd_max, 1.0)
     gains = gains._replace(speed_fraction=jnp.maximum(gains.speed_fraction, jnp.asarray(needed, model.dtype)))
     grid = jnp.linspace(traj.t[0], traj.t[-1], N_NEAREST)
-    nearest_q = jax.vmap(lambda s: tr.evaluate(traj, s)[0])(grid)
+    nearest_q = jax.vmap(lambda s: trajectory.evaluate(traj, s)[0])(grid)
     return InterruptParams(traj, track, detect, gains, limits, jnp.asarray(ramp_s, model.dtype), grid, nearest_q)
 
 
@@ -192,15 +190,15 @@ def _pick(c, a, b):
 def interrupt_init(model: Model, config: InterruptConfig, params: InterruptParams, feedback: Feedback,
                    approach: bool = True) -> InterruptState:
     """The state at the first sample: RETURN towards the trajectory's start (``approach``), else TRACK at s = 0."""
-    ctrl = adm.init_state(config.controller, params.gains, model, feedback)
+    ctrl = admittance.init_state(config.controller, params.gains, model, feedback)
     q = ctrl.q_anchor
     zero = jnp.zeros_like(q)
-    move = tr.plan_move(model, q, zero, params.traj.q[0], params.limits)
+    move = trajectory.plan_move(model, q, zero, params.traj.q[0], params.limits)
     s0 = jnp.zeros((), q.dtype)
     return InterruptState(
         mode=jnp.asarray(RETURN if approach else TRACK, jnp.int32),
         s=s0, ramp=jnp.ones((), q.dtype) if not approach else s0, s_target=s0,
-        move=move, move_t=s0, detector=det.detector_init(), controller=ctrl,
+        move=move, move_t=s0, detector=detection.detector_init(), controller=ctrl,
         qd_cmd=zero, qd_prev=jnp.asarray(feedback.qd, q.dtype), v_hat=jnp.asarray(feedback.qd, q.dtype),
         signal=zero,
     )
@@ -211,7 +209,7 @@ def _return_target(model: Model, config: InterruptConfig, params: InterruptParam
         return s
     if config.target == "initial":
         return jnp.zeros_like(s)
-    d = tr.joint_offset(model, params.nearest_q, q[None, :])
+    d = trajectory.joint_offset(model, params.nearest_q, q[None, :])
     return params.nearest_s[jnp.argmin(jnp.sum(d * d, axis=-1))]
 
 
@@ -231,27 +229,27 @@ def interrupt_step(model: Model, config: InterruptConfig, params: InterruptParam
     velocity = config.controller.output == "velocity"
 
     # The admittance step on every sample, its integrator starting from the current command.
-    ctrl, adm_cmd = adm.controller_step(model, config.controller, params.gains,
+    ctrl, adm_cmd = admittance.controller_step(model, config.controller, params.gains,
                                         state.controller._replace(qd_cmd=state.qd_cmd), feedback)
     # The servo lag of the speed path is the lead the tracking inverts; torque output expects nothing.
-    v_hat = det.expected_speed(state.v_hat, state.qd_cmd, params.track.lead, dt) if velocity else state.v_hat
+    v_hat = detection.expected_speed(state.v_hat, state.qd_cmd, params.track.lead, dt) if velocity else state.v_hat
     if config.signal == "momentum":
         signal = ctrl.tau_ext
     else:
-        signal = det.acceleration_signal(qd, state.qd_prev, dt, v_hat, state.v_hat)
-    detector = det.detector_step(params.detect, state.detector, signal)
+        signal = detection.acceleration_signal(qd, state.qd_prev, dt, v_hat, state.v_hat)
+    detector = detection.detector_step(params.detect, state.detector, signal)
 
     was = state.mode
     contact = detector.active
     released = ~contact & ((was == YIELD) | (was == HOLD))
-    arrived = ~contact & (was == RETURN) & (state.move_t >= tr.duration(state.move))
+    arrived = ~contact & (was == RETURN) & (state.move_t >= trajectory.duration(state.move))
     mode = jnp.where(contact, jnp.where(detector.n_under > 0, HOLD, YIELD),
                      jnp.where(released, RETURN, jnp.where(arrived, TRACK, was))).astype(jnp.int32)
 
     # A new return on release: from the pose and command now to the target.
     v_now = state.qd_cmd if velocity else qd
     s_goal = _return_target(model, config, params, state.s, q)
-    new_move = tr.plan_move(model, q, v_now, tr.evaluate(params.traj, s_goal)[0], params.limits)
+    new_move = trajectory.plan_move(model, q, v_now, trajectory.evaluate(params.traj, s_goal)[0], params.limits)
     move = _pick(released, new_move, state.move)
     s_target = jnp.where(released, s_goal, state.s_target)
     move_t = jnp.where(released, 0.0, state.move_t)
@@ -264,13 +262,13 @@ def interrupt_step(model: Model, config: InterruptConfig, params: InterruptParam
     if velocity:
         # Within the motion limits, shrunk near a position limit as the admittance's are (so that these
         # commands always lie inside its bounds), whatever the position error.
-        bounds = adm.speed_bounds(model, q, params.limits.qd_max, params.gains.repulsion_zone)
-        cmd_track = jnp.clip(tr.track_velocity(model, params.traj, params.track, s, sigma, q), *bounds)
-        cmd_move = jnp.clip(tr.track_velocity(model, move, params.track, move_t, 1.0, q), *bounds)
+        bounds = admittance.speed_bounds(model, q, params.limits.qd_max, params.gains.repulsion_zone)
+        cmd_track = jnp.clip(trajectory.track_velocity(model, params.traj, params.track, s, sigma, q), *bounds)
+        cmd_move = jnp.clip(trajectory.track_velocity(model, move, params.track, move_t, 1.0, q), *bounds)
     else:
-        terms = obs.dynamics_terms(model, q, qd, need_bias=True, need_mass=True)
-        cmd_track = tr.track_torque(model, params.traj, params.track, s, sigma, q, qd, terms)
-        cmd_move = tr.track_torque(model, move, params.track, move_t, 1.0, q, qd, terms)
+        terms = observer.dynamics_terms(model, q, qd, need_bias=True, need_mass=True)
+        cmd_track = trajectory.track_torque(model, params.traj, params.track, s, sigma, q, qd, terms)
+        cmd_move = trajectory.track_torque(model, move, params.track, move_t, 1.0, q, qd, terms)
     command = jnp.where(tracking, cmd_track, jnp.where(returning, cmd_move, adm_cmd))
 
     new = InterruptState(

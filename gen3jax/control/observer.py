@@ -1,6 +1,6 @@
 r"""External joint torque estimates: the direct (quasi-static) one and a generalized momentum observer.
 
-Sign convention (that of :class:`gen3jax.robot.base.Feedback`): the measured torque
+Sign convention (that of :class:`gen3jax.types.Feedback`): the measured torque
 :math:`\tau` acts along the joint axes and a positive torque accelerates a joint positively, so the
 arm obeys
 
@@ -55,7 +55,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from gen3jax import dynamics as dyn
+from gen3jax import dynamics
 from gen3jax.model.types import Model
 
 
@@ -73,7 +73,7 @@ class DynamicsTerms(NamedTuple):
 
 
 def _lagrangian(model: Model, q, qd):
-    return dyn.kinetic_energy(model, q, qd) - dyn.potential_energy(model, q)
+    return dynamics.kinetic_energy(model, q, qd) - dynamics.potential_energy(model, q)
 
 
 def dynamics_terms(model: Model, q, qd, need_bias: bool = True, need_mass: bool = True) -> DynamicsTerms:

@@ -14,7 +14,7 @@ Per sample, with the loop period :math:`\Delta T`:
 
 The report writes the second line as :math:`M^{-1}(\tau - G - C\dot q)` with every torque in the
 sign of the Kortex measured torque, which is minus the joint-axis torque that gen3jax uses
-(:mod:`gen3jax.robot.units`); flipping all three torques gives the line above, the estimate of the
+(:mod:`gen3jax.units`); flipping all three torques gives the line above, the estimate of the
 hand's torque (:func:`gen3jax.control.observer.direct_estimate` of the thresholded torque).
 
 Kept as in the report, on purpose:

@@ -16,7 +16,7 @@ Processing a :class:`Recording` (time stamps, q, qd, tau of every control cycle)
    was within the limits and slower where it was not.
 
 The result is a :class:`gen3jax.control.trajectory.Trajectory` through the grid points. The file
-(:func:`save_teach`, an ``.npz`` written atomically by :func:`gen3jax.runtime.log.save_log`) holds the
+(:func:`save_teach`, an ``.npz`` written atomically by :func:`gen3jax.files.write_atomic`) holds the
 trajectory (``t, q, qd, qdd``), the unprocessed recording resampled onto the same grid
 (``rec_t, rec_q, rec_qd, rec_tau``) and JSON metadata (format, version, model variant, rate, units,
 creation time, processing settings, time scale). :func:`load_teach` validates everything before any
@@ -38,7 +38,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from gen3jax.control import trajectory as tr
+from gen3jax.control import trajectory
+from gen3jax.files import json_safe, write_atomic
 from gen3jax.model.types import N_JOINTS, Model
 
 TEACH_FORMAT = "gen3jax.teach"
@@ -179,14 +180,14 @@ def zero_phase_lowpass(x, cutoff_hz: float, fs: float) -> np.ndarray:
     return y[pad : pad + n]
 
 
-def time_scale_factor(qd, qdd, lim: tr.Limits) -> float:
+def time_scale_factor(qd, qdd, lim: trajectory.Limits) -> float:
     """The uniform slow-down k >= 1 that brings speeds [rad/s] and accelerations [rad/s^2] (n, 7) within ``lim``."""
     v = np.max(np.abs(qd), axis=0) / np.asarray(lim.qd_max)
     a = np.max(np.abs(qdd), axis=0) / np.asarray(lim.qdd_max)
     return float(max(1.0, v.max(), math.sqrt(a.max())))
 
 
-def process(model: Model, rec: Recording, lim: tr.Limits, config: ProcessConfig = ProcessConfig()):  # noqa: B008
+def process(model: Model, rec: Recording, lim: trajectory.Limits, config: ProcessConfig = ProcessConfig()):  # noqa: B008
     """A recording to a replayable trajectory (module docstring).
 
     Returns:
@@ -230,7 +231,7 @@ def process(model: Model, rec: Recording, lim: tr.Limits, config: ProcessConfig 
         "t": rel * k, "q": q_s, "qd": qd_s / k, "qdd": qdd_s / (k * k),
         "rec_t": rel, "rec_q": q_raw, "rec_qd": raw[:, N_JOINTS : 2 * N_JOINTS], "rec_tau": raw[:, 2 * N_JOINTS :],
     }
-    traj = tr.from_samples(arrays["t"], arrays["q"], arrays["qd"], arrays["qdd"], dtype=model.dtype)
+    traj = trajectory.from_samples(arrays["t"], arrays["q"], arrays["qd"], arrays["qdd"], dtype=model.dtype)
     info = {"time_scale": k, "trimmed_s": [float(t_u[0] - t[0]), float(t[-1] - t_u[-1])],
             "duration_s": float(arrays["t"][-1])}
     return traj, arrays, info
@@ -241,8 +242,6 @@ def save_teach(path, model: Model, arrays: dict, info: dict, config: ProcessConf
 
     ``arrays`` and ``info`` are those of :func:`process`; ``extra`` more JSON metadata (the source).
     """
-    from gen3jax.runtime.log import RunLog, save_log
-
     meta = {
         **(extra or {}),
         "format": TEACH_FORMAT,
@@ -254,7 +253,9 @@ def save_teach(path, model: Model, arrays: dict, info: dict, config: ProcessConf
         "processing": dataclasses.asdict(config),
         **info,
     }
-    return save_log(path, RunLog({k: np.asarray(arrays[k], dtype=float) for k in TRAJ_ARRAYS + REC_ARRAYS}, meta))
+    data = {k: np.asarray(arrays[k], dtype=float) for k in TRAJ_ARRAYS + REC_ARRAYS}
+    meta_text = json.dumps(json_safe(meta), allow_nan=False)
+    return write_atomic(path, lambda f: np.savez(f, meta_json=np.array(meta_text), **data), suffix=".npz.tmp")
 
 
 def _fail(path, what: str):
@@ -294,7 +295,7 @@ def _check_finite_limits(path, model: Model, arrays: dict) -> None:
     checks = (
         ("q", lambda x: (x < lo) | (x > hi), "outside the position limits"),
         ("qd", lambda x: np.abs(x) > np.asarray(model.qd_max, float) * (1 + 1e-9), "beyond the speed limit"),
-        ("qdd", lambda x: np.abs(x) > tr.QDD_MAX * (1 + 1e-9), f"beyond the acceleration limit {tr.QDD_MAX} rad/s^2"),
+        ("qdd", lambda x: np.abs(x) > trajectory.QDD_MAX * (1 + 1e-9), f"beyond the acceleration limit {trajectory.QDD_MAX} rad/s^2"),
     )
     for name, out_of_limit, what in checks:
         bad = out_of_limit(arrays[name])
@@ -337,11 +338,11 @@ def load_teach(path, model: Model):
         if arrays[name].shape != want or arrays[name].dtype.kind != "f":
             _fail(path, f"array {name!r} must be float of shape {want}, got {arrays[name].dtype} {arrays[name].shape}")
     _check_finite_limits(path, model, arrays)
-    traj = tr.from_samples(*(arrays[k] for k in TRAJ_ARRAYS), dtype=model.dtype)
+    traj = trajectory.from_samples(*(arrays[k] for k in TRAJ_ARRAYS), dtype=model.dtype)
     return traj, arrays, meta
 
 
-def replay_trajectory(traj: tr.Trajectory, speed: float, lim: tr.Limits):
+def replay_trajectory(traj: trajectory.Trajectory, speed: float, lim: trajectory.Limits):
     """``traj`` at ``speed`` times its recorded pace, capped so that its peaks stay within ``lim``.
 
     Returns:
@@ -352,8 +353,8 @@ def replay_trajectory(traj: tr.Trajectory, speed: float, lim: tr.Limits):
     """
     if not (isinstance(speed, int | float) and math.isfinite(speed) and speed > 0):
         raise ValueError(f"speed: must be a positive factor, got {speed!r}")
-    V, A = (np.asarray(x) for x in tr.peaks(traj, n_per_segment=2))
+    V, A = (np.asarray(x) for x in trajectory.peaks(traj, n_per_segment=2))
     with np.errstate(divide="ignore"):
         cap = min(np.min(np.asarray(lim.qd_max) / V), math.sqrt(np.min(np.asarray(lim.qdd_max) / A)))
     used = float(min(speed, cap))
-    return tr.time_scale(traj, 1.0 / used), used
+    return trajectory.time_scale(traj, 1.0 / used), used

@@ -114,7 +114,7 @@ class TrackGains(NamedTuple):
     """Time constant of the speed servo's lag that the feed-forward inverts [s], shape () (0: none)."""
     rotor_inertia: Any
     """Reflected rotor inertia the torque path accelerates besides the links [kg m^2], shape (7,)
-    (the simulated arm's is ``gen3jax.robot.sim.ARMATURE``; 0: none)."""
+    (the simulated arm's is ``gen3jax.robot.sim_arm.ARMATURE``; 0: none)."""
 
 
 def limits(model: Model, speed: float = 0.5, accel: float = 0.5, qdd_max=QDD_MAX) -> Limits:

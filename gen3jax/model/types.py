@@ -15,7 +15,7 @@ from typing import Any
 import jax
 import numpy as np
 
-N_JOINTS = 7
+from gen3jax.types import N_JOINTS
 
 _DATA_FIELDS = (
     "P_R_J",

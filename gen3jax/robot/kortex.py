@@ -25,20 +25,20 @@ from collections.abc import Callable
 
 import numpy as np
 
-from gen3jax.robot.base import (
+from gen3jax.robot.base import Robot
+from gen3jax.robot.kortex_cyclic import CyclicFrame, arm_fault_text, feedback_from_kortex, measured_joint_torque
+from gen3jax.robot.kortex_session import KortexConnection, import_kortex_api, send_options
+from gen3jax.types import (
     FAULT_ARM,
     FAULT_NAN,
     FAULT_STALE,
     Feedback,
-    Robot,
     SafetyError,
     feedback_fault,
     safe_torque,
     safe_velocity,
 )
-from gen3jax.robot.kortex_cyclic import CyclicFrame, arm_fault_text, feedback_from_kortex, measured_joint_torque
-from gen3jax.robot.kortex_session import KortexConnection, import_kortex_api, send_options
-from gen3jax.robot.units import rad_to_kortex_speed
+from gen3jax.units import rad_to_kortex_speed
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """Kortex messages <-> gen3jax: BaseCyclic feedback to :class:`Feedback`, the 1 kHz command frame.
 
-Units change here and only here (through :mod:`gen3jax.robot.units`): Kortex positions are degrees
+Units change here and only here (through :mod:`gen3jax.units`): Kortex positions are degrees
 in [0, 360), speeds deg/s, and a measured torque has the opposite sign of the actuator direction.
 A commanded ``torque_joint`` is along the actuator direction, which is the model's joint axis
 (Kortex positions grow along the same axis as the model's q), so it is sent without a sign change.
@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from gen3jax.robot.base import FAULT_ARM, FAULT_NONE, N_JOINTS, Feedback
-from gen3jax.robot.units import kortex_deg_to_rad, kortex_speed_to_rad, kortex_torque_to_joint
+from gen3jax.types import FAULT_ARM, FAULT_NONE, N_JOINTS, Feedback
+from gen3jax.units import kortex_deg_to_rad, kortex_speed_to_rad, kortex_torque_to_joint
 
 SERVOING_FLAG = 1  # ActuatorCommand.flags: the actuator follows the cyclic command
 FRAME_ID_MODULO = 65536  # frame_id and command_id wrap from 65535 back to 0

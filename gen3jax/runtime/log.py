@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import os
 import pathlib
-import tempfile
 
 import numpy as np
+
+from gen3jax.files import json_safe, write_atomic
 
 LOG_FORMAT = "gen3jax.runlog"
 LOG_VERSION = 1
@@ -29,7 +28,7 @@ FIELDS = {
     "qd": ((7,), "rad/s", "measured joint speeds"),
     "tau": ((7,), "N m", "measured joint torques (joint-axis sign)"),
     "command": ((7,), "rad/s or N m", "command sent (meta['output'] says which); 0 once stopped"),
-    "fault": ((), "1", "fault flags of the feedback (gen3jax.robot.base.FAULT_*)"),
+    "fault": ((), "1", "fault flags of the feedback (gen3jax.types.FAULT_*)"),
     "hand_force": ((3,), "N", "hand force on the tool, world frame (NaN where unknown: real arm)"),
     "hand_position": ((3,), "m", "scripted hand point, world frame (NaN where unknown)"),
     "hand_attached": ((), "1", "1 while the hand grips the tool, 0 released (NaN where unknown)"),
@@ -67,19 +66,6 @@ class RunLog:
         return RunLog({k: v[:n].copy() for k, v in self.arrays.items()}, dict(self.meta))
 
 
-def json_safe(value):
-    """``value`` with NaN/inf floats replaced by None (JSON has no NaN), NumPy scalars made Python."""
-    if isinstance(value, dict):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def save_log(path, log: RunLog) -> pathlib.Path:
     """Write ``log`` to ``path`` (an ``.npz`` archive) atomically; returns the path.
 
@@ -96,18 +82,9 @@ def save_log(path, log: RunLog) -> pathlib.Path:
         meta_text = json.dumps(json_safe({"format": LOG_FORMAT, "version": LOG_VERSION, **log.meta}), allow_nan=False)
     except (TypeError, ValueError) as err:
         raise ValueError(f"run log {path}: metadata is not JSON-serialisable ({err})") from err
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.stem + "-", suffix=".npz.tmp", dir=path.parent)  # *.npz.tmp: ignored
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, meta_json=np.array(meta_text), **{k: np.asarray(v) for k, v in log.arrays.items()})
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    arrays = {k: np.asarray(v) for k, v in log.arrays.items()}
+    # *.npz.tmp: git ignores the temporary file
+    return write_atomic(path, lambda f: np.savez(f, meta_json=np.array(meta_text), **arrays), suffix=".npz.tmp")
 
 
 def load_log(path) -> RunLog:

@@ -50,9 +50,9 @@ import numpy as np
 from gen3jax import kinematics
 from gen3jax.control.admittance import ControllerConfig, init_state, make_step
 from gen3jax.model.types import N_JOINTS, Model
-from gen3jax.robot.base import FAULT_ARM, FAULT_LIMIT, FAULT_NAN, FAULT_STALE, Feedback, SafetyError, feedback_fault
 from gen3jax.runtime import metrics
 from gen3jax.runtime.log import RunLog
+from gen3jax.types import FAULT_ARM, FAULT_LIMIT, FAULT_NAN, FAULT_STALE, Feedback, SafetyError, feedback_fault
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,26 +1,102 @@
-r"""Figures of merit of a drag run, each a plain function of logged arrays (NumPy, no JAX).
+r"""Every figure a command prints, one name per figure: of run logs (NumPy) and of rollout records (jnp).
 
-============================  =========================================================================
-``effort_Ns``                 :math:`\int \lVert F_{hand} \rVert\, dt` (trapezoid) [N s]: how hard the person works
-``peak_force_N``              :math:`\max_t \lVert F_{hand} \rVert` [N]
-``tracking_rms_m``            RMS of :math:`\lVert p_T - p_H \rVert` over the samples where the hand grips [m]
-``drift_m``                   largest tool motion while nobody touches it [m] (see :func:`drift_m`)
-``stop_time_s``               time from the last release until the tool stays below 5 mm/s [s]
-``oscillation_index``         share of the signal's power in 2-10 Hz (see :func:`oscillation_index`) [1]
-``limit_violations``          samples with a speed, position or torque beyond the model's limits [count]
-``cycle_median_us``, ``_p99``  median and 99th percentile of the control compute per cycle [us]
-``overruns``                  cycles that missed their deadline [count] (see :func:`overruns`)
-============================  =========================================================================
+**Run logs** (:class:`gen3jax.runtime.log.RunLog`, one row per control cycle; NumPy, no JAX):
+``gen3jax demo`` and ``drag`` print :func:`summarize`, ``track`` :func:`track_metrics`, ``replay``
+:func:`replay_metrics` and a part of :func:`track_metrics`. Shapes: ``t`` (n,) [s]; positions and
+forces (n, 3); joint arrays (n, 7). NaN marks values a backend cannot know (the hand force on a real
+arm): the hand figures are then NaN as well (``null`` in JSON).
 
-Shapes: ``t`` (n,) [s]; positions and forces (n, 3); joint arrays (n, 7). NaN marks values a
-backend cannot know (the hand force on a real arm): the hand metrics are then NaN as well.
+=================================  =================================================================  ===============
+name (function or key)             what [unit]                                                        printed by
+=================================  =================================================================  ===============
+:func:`effort_Ns`                  :math:`\int \lVert F_{hand} \rVert\, dt` (trapezoid) [N s]          demo, drag
+:func:`peak_force_N`               :math:`\max_t \lVert F_{hand} \rVert` [N]                           demo, drag, track
+:func:`tracking_rms_m`             RMS tool-hand distance over the samples where the hand grips [m]   demo, drag
+:func:`drift_m`                    largest tool motion while nobody touches it [m]                    demo, drag
+:func:`stop_time_s`                last release until the tool stays below 5 mm/s [s]                 demo, drag
+:func:`oscillation_index`          share of the power in 2-10 Hz [1] (``oscillation_index``,          demo, drag
+                                   ``oscillation_index_qd``; ``oscillation_signal`` says which)
+:func:`limit_violations`           samples beyond a speed, position or torque limit [count]           demo, drag, track,
+                                   (:func:`limit_counts`: ``speed_``, ``position_``,                  replay
+                                   ``torque_violations``)
+:func:`cycle_median_us`,           median and 99th percentile of the control compute per cycle [us]   demo, drag, track
+:func:`cycle_p99_us`               (``cycle_max_us``: the largest)
+:func:`overruns`                   cycles that missed their deadline [count] (``overrun_pct`` [%])    demo, drag, track
+``n_cycles``                       rows of the log [count] (:func:`summarize`)                        demo, drag
+``detect_latency_ms``              push onset to the first contact detection, worst push [ms]         track, replay
+``false_positives``                contacts detected while the hand force is below 1 N [count]        track
+``max_deviation_m``                largest tool distance from the planned path [m]                    track
+``return_time_s``                  end of the hold to tracking again, worst contact [s]               track, replay
+``track_rms_rad``                  RMS joint offset from the trajectory while tracking [rad]          track, replay
+``detections``, ``missed_pushes``  contacts detected, pushes with none [count]                        track, replay
+``finished``                       the trajectory ran to its end [bool]                               track, replay
+:func:`replay_rms_rad`             RMS joint offset from the recording during the replay [rad]        replay
+``approach_s``, ``replay_s``       approach move, replay of the recording [s] (:func:`replay_metrics`) replay
+=================================  =================================================================  ===============
+
+(``detect_latency_ms`` to ``finished``: keys of :func:`track_metrics`.)
+
+**Rollout records** (:class:`gen3jax.sim.mjx_rollout.Record` of one scenario, leading axis time,
+record k at :math:`t_k = (k+1)\Delta t`; jnp, vmapped over a batch), so that MJX and CPU SimArm
+rollouts are scored by the same code: the per-scenario :class:`RolloutMetrics`
+(:func:`rollout_metrics`) that ``gen3jax recover`` summarises (:func:`recovery_summary`: ``_p50``,
+``_p95`` percentiles, ``_max``, ``_total``) and the validation of ``gen3jax tune`` averages over its
+held-out scenarios (:func:`validation_summary`), and the smooth loss terms tuning differentiates
+(:func:`rollout_loss_terms`). The reference the tool should be at is the hand point while the hand
+grips and the start position :math:`p_0` otherwise:
+
+.. math::
+
+   e_k = \lVert p_{T,k} - r_k \rVert, \qquad r_k = \begin{cases} p_{H,k} & \text{grip} \\ p_0 & \text{else} \end{cases}
+
+====================================  ==============================================================  ===============
+name (field or key)                   what [unit]                                                     printed by
+====================================  ==============================================================  ===============
+``push_deviation_m``                  :math:`\max_{t_k \ge t_{on}} e_k`, from the push onset on [m]    recover, tune
+``recovery_time_s``                   :math:`t_{last} - t_e` (below) [s]; ``inf``: not recovered       recover
+``recovery_time_capped_s``            the same, capped at the horizon [s]                              tune
+``overshoot_m``                       past the reference after the largest deviation (below) [m]      recover, tune
+``peak_speed_rad_s``                  :math:`\max_{k,j} |\dot q_{j,k}|` [rad/s]                        recover, tune
+``position_limit_periods``            periods with a joint beyond its position limits [count]          recover
+                                      (:func:`position_limit_excess_rad`)
+``scenarios_beyond_position_limits``  scenarios with such a period [count]                             recover, tune
+``success``                           recovered, no limit period, finite [bool] (``success_rate``)     recover, tune
+``recovered``                         scenarios with a finite recovery time [count]                    recover
+``rollout_tracking_rms_m``            RMS of e while gripped [m] (0 without grip; the rollout         tune
+                                      counterpart of :func:`tracking_rms_m`)
+``effort_rms_n``                      RMS hand force while gripped [N]                                tune
+``oscillation_m_s``                   RMS tool speed relative to the reference, last                  recover, tune
+                                      :data:`OSCILLATION_WINDOW_S` [m/s]
+====================================  ==============================================================  ===============
+
+Recovery, after a push that ends at :math:`t_e`: :math:`t_{last}` is the last time with
+:math:`e_k > \varepsilon` (:data:`RECOVERY_EPS_M`), the recovery time 0 if the tool never leaves
+the ball after :math:`t_e`; the overshoot is :math:`\max(0, \max_{k > k^*} -(p_{T,k} - r_k)\cdot
+u)`, :math:`u` the direction of the largest deviation (at :math:`k^*`). The oscillation speed is
+taken over the final window, when nothing drives the arm any more (the scenario distributions end
+hand motion and pushes before it): zero for a loop that settles, about the amplitude times the
+frequency of a limit cycle (the coupled hand-arm instability) otherwise.
+
+Smooth surrogates for gradients (:class:`LossTerms`, normalised by :class:`LossScales`): the
+recovery time becomes the time spent outside the :math:`\varepsilon` ball after the push,
+:math:`\sum_{t_k \ge t_e} \sigma((e_k - \varepsilon)/w)\,\Delta t` (equal to the recovery time when
+the tool leaves the ball once), and the limit penalty the mean of :math:`(\max(0, |q - q_{mid}| -
+(h - m)) / m)^2` with a margin :math:`m` inside each limit. ``trajectory_loss`` (tune) is their
+weighted sum, :func:`gen3jax.tuning.loss.trajectory_loss` (the weights are tuning's); the training
+losses of ``tune`` come from :mod:`gen3jax.tuning.optimize`.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from gen3jax.model.types import Model
+from gen3jax.sim.scenarios import QUIET_S
 
 OSCILLATION_BAND_HZ = (2.0, 10.0)
 """Band of :func:`oscillation_index`: above the 0.2-1 Hz of deliberate hand motion, below the servo."""
@@ -28,8 +104,19 @@ STOP_SPEED_M_S = 0.005
 """Tool speed under which the arm counts as stopped [m/s] (:func:`stop_time_s`)."""
 SETTLE_S = 0.5
 """Time after a release that :func:`drift_m` leaves out (the arm coasting to rest) [s]."""
+F_ONSET_N = 1.0
+"""Hand force from which a push counts as started (:func:`track_metrics`) [N]."""
+RECOVERY_EPS_M = 0.01
+"""Recovery ball radius [m] (:func:`rollout_metrics`)."""
+RECOVERY_SIGMOID_WIDTH_M = 0.002
+"""Width of the smooth step of the recovery-time surrogate [m] (:func:`rollout_loss_terms`)."""
+OSCILLATION_WINDOW_S = QUIET_S
+"""Final window of ``oscillation_m_s`` [s] (:data:`gen3jax.sim.scenarios.QUIET_S`)."""
+LIMIT_PENALTY_MARGIN_RAD = 0.1
+"""Distance inside the position limits where the limit penalty starts [rad] (:func:`rollout_loss_terms`)."""
 
 
+# ------------------------------------------------------------------------------------------ run logs
 def _norm_rows(x) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     return np.abs(x) if x.ndim == 1 else np.linalg.norm(x, axis=-1)
@@ -62,10 +149,10 @@ def tracking_rms_m(W_p_T, W_p_H, attached) -> float:
     return float(np.sqrt(np.mean(d * d)))
 
 
-def _untouched_segments(attached) -> list[tuple[int, int]]:
-    free = ~(np.asarray(attached, dtype=float) > 0.5)
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], free.astype(int), [0]])))
-    return list(zip(edges[::2], edges[1::2], strict=True))  # [start, end) of each untouched run
+def runs_of(flag) -> list[tuple[int, int]]:
+    """[start, end) index pairs of the runs where ``flag`` (n,) is true."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], np.asarray(flag, int), [0]])))
+    return list(zip(edges[::2], edges[1::2], strict=True))
 
 
 def drift_m(t, W_p_T, attached, settle_s: float = SETTLE_S) -> float:
@@ -79,7 +166,7 @@ def drift_m(t, W_p_T, attached, settle_s: float = SETTLE_S) -> float:
     t = np.asarray(t, dtype=float)
     p = np.asarray(W_p_T, dtype=float)
     worst = 0.0
-    for start, end in _untouched_segments(attached):
+    for start, end in runs_of(~(np.asarray(attached, dtype=float) > 0.5)):
         ref = start if start == 0 else int(np.searchsorted(t, t[start] + settle_s))
         if ref >= end:
             continue
@@ -157,7 +244,7 @@ def oscillation_index(x, fs: float, band=OSCILLATION_BAND_HZ, segment_s: float =
 
 
 def limit_counts(q, qd, tau, q_lower, q_upper, qd_max, tau_max) -> dict:
-    """Samples (rows) beyond each kind of limit: ``{"speed": .., "position": .., "torque": ..}``.
+    """Samples (rows) beyond each kind of limit: ``{"speed": .., "position": .., "torque": .., "any": ..}``.
 
     Strict comparisons against the model's limits, no tolerance: the servo clips torque and speed
     to the limits, so only a sample that is really beyond one (or noise on a saturated torque)
@@ -173,26 +260,30 @@ def limit_counts(q, qd, tau, q_lower, q_upper, qd_max, tau_max) -> dict:
 
 
 def limit_violations(q, qd, tau, q_lower, q_upper, qd_max, tau_max) -> int:
-    """Samples with |qd| > qd_max, q outside [q_lower, q_upper] or |tau| > tau_max on any joint."""
+    """Samples with |qd| > qd_max, q outside [q_lower, q_upper] or |tau| > tau_max on any joint [count]."""
     return limit_counts(q, qd, tau, q_lower, q_upper, qd_max, tau_max)["any"]
 
 
+def _model_limits(model: Model) -> list[np.ndarray]:
+    return [np.asarray(x, dtype=float) for x in (model.q_lower, model.q_upper, model.qd_max, model.tau_max)]
+
+
 def cycle_median_us(cycle_us) -> float:
-    """Median control compute per cycle [us]."""
+    """Median control compute per cycle [us] (NaN without a finite sample)."""
     c = np.asarray(cycle_us, dtype=float)
     c = c[np.isfinite(c)]
     return float(np.median(c)) if len(c) else math.nan
 
 
 def cycle_p99_us(cycle_us) -> float:
-    """99th percentile of the control compute per cycle [us]."""
+    """99th percentile of the control compute per cycle [us] (NaN without a finite sample)."""
     c = np.asarray(cycle_us, dtype=float)
     c = c[np.isfinite(c)]
     return float(np.percentile(c, 99)) if len(c) else math.nan
 
 
 def overruns(cycle_us, busy_us, late_us, period_us: float, realtime: bool) -> int:
-    """Cycles that missed their deadline.
+    """Cycles that missed their deadline [count].
 
     Paced (``realtime``): the cycle's work ended after the next cycle's start,
     ``late_us + busy_us > period_us``. Not paced (simulated time, as fast as possible): the control
@@ -205,26 +296,36 @@ def overruns(cycle_us, busy_us, late_us, period_us: float, realtime: bool) -> in
     return int(np.sum(spent > period_us))
 
 
-def summarize(log, model) -> dict:
-    """Every metric of the module docstring for a :class:`gen3jax.runtime.log.RunLog`, as a dict.
+def sample_rate_hz(t, period_s: float) -> float:
+    """Sample rate of a log [Hz]: 1 / the median step of its time stamps ``t`` (n,) [s].
 
-    Also ``stop_time_s``, ``cycle_max_us``, ``overrun_pct``, ``n_cycles``, per-kind limit counts
-    (``speed_violations``, ``position_violations``, ``torque_violations``), ``oscillation_signal``
-    (``"hand_force"`` when the hand ever pushed, else ``"qd"``) and ``oscillation_index_qd``.
-    NaN values (unknowable on this backend) are returned as NaN; JSON writers turn them into null.
+    ``1 / period_s`` where the stamps give none: fewer than two rows, or stamps that did not advance
+    (a run stopped at its first cycles).
+    """
+    step = float(np.median(np.diff(np.asarray(t, dtype=float)))) if len(t) > 1 else math.nan
+    return 1.0 / step if step > 0 else 1.0 / period_s
+
+
+def summarize(log, model: Model) -> dict:
+    """The figures of a drag run (the first table of the module docstring) for a :class:`RunLog`, as a dict.
+
+    Keys: those of the table's demo/drag rows; ``oscillation_signal`` is ``"hand_force"`` when the
+    hand ever pushed (``oscillation_index`` of the hand force), else ``"qd"`` (of the joint speeds,
+    always ``oscillation_index_qd``). NaN values (unknowable on this backend) are returned as NaN;
+    JSON writers turn them into null. A log of 0 or 1 rows, or of stamps that never advanced, gives
+    figures too (NaN where there is nothing to measure).
     """
     a = log.arrays
     t = a["t"]
     n = len(t)
-    fs = 1.0 / float(np.median(np.diff(t))) if n > 1 else 1.0
+    period_s = float(log.meta.get("period_s", 1e-3))
+    fs = sample_rate_hz(t, period_s)
     force = a["hand_force"]
     attached = np.nan_to_num(a["hand_attached"], nan=0.0)
     pushed = np.isfinite(force).all() and np.any(np.abs(force) > 0.0)
-    limits = [np.asarray(x, dtype=float) for x in (model.q_lower, model.q_upper, model.qd_max, model.tau_max)]
-    counts = limit_counts(a["q"], a["qd"], a["tau"], *limits)
-    period_us = float(log.meta.get("period_s", 1e-3)) * 1e6
+    counts = limit_counts(a["q"], a["qd"], a["tau"], *_model_limits(model))
     realtime = bool(log.meta.get("realtime", False))
-    n_over = overruns(a["cycle_us"], a["busy_us"], a["late_us"], period_us, realtime)
+    n_over = overruns(a["cycle_us"], a["busy_us"], a["late_us"], period_s * 1e6, realtime)
     osc_qd = oscillation_index(a["qd"], fs)
     finite_cycles = a["cycle_us"][np.isfinite(a["cycle_us"])]
     return {
@@ -247,3 +348,261 @@ def summarize(log, model) -> dict:
         "overrun_pct": 100.0 * n_over / n if n else 0.0,
         "n_cycles": n,
     }
+
+
+def track_metrics(model: Model, params, log) -> dict:
+    """The ``track`` figures (module docstring) of a run log with its trace (mode, traj_s, signal).
+
+    Also ``detect_latencies_ms`` and ``return_times_s`` (per push and per contact), ``peak_force_N``
+    and ``signal_peak`` (the largest detection signal per joint while tracking untouched; None if never).
+    """
+    from gen3jax import kinematics
+    from gen3jax.control import interrupt, trajectory
+
+    a = log.arrays
+    t, mode = a["t"] - a["t"][0], a["mode"]
+    contact = (mode == interrupt.YIELD) | (mode == interrupt.HOLD)
+    F = np.linalg.norm(a["hand_force"], axis=1)
+    started = np.flatnonzero(mode == interrupt.TRACK)
+    first = int(started[0]) if len(started) else len(t)
+    contacts = runs_of(contact)
+    rises = np.array([start for start, _ in contacts], dtype=int)
+    false_pos = int(np.sum(F[rises] < F_ONSET_N)) if len(rises) else 0  # NaN force (real arm): not counted
+    latencies, missed = [], 0
+    for f0, f1 in runs_of(F >= F_ONSET_N):  # each push: its first contact while the hand presses
+        hit = rises[(rises >= f0) & (rises < f1)]
+        if len(hit):
+            latencies.append(1e3 * (t[hit[0]] - t[f0]))
+        else:
+            missed += 1
+    returns = []
+    for start, end in contacts:
+        hold = np.flatnonzero(mode[start:end] != interrupt.HOLD)
+        hold_start = start + (int(hold[-1]) + 1 if len(hold) else 0)
+        back = np.flatnonzero(mode[end:] == interrupt.TRACK)
+        returns.append(float(t[end + back[0]] - t[hold_start]) if len(back) else math.nan)
+    fk = jax.jit(jax.vmap(lambda s: kinematics.tool_pose(model, trajectory.evaluate(params.traj, s)[0])[1]))
+    valid = np.isfinite(a["traj_s"])
+    ref = np.full((len(t), 3), np.nan)
+    ref[valid] = np.asarray(fk(a["traj_s"][valid]))
+    dev = np.linalg.norm(a["tool_position"] - ref, axis=1)[first:]
+    q_ref = np.asarray(jax.vmap(lambda s: trajectory.evaluate(params.traj, s)[0])(np.nan_to_num(a["traj_s"])))
+    err = np.asarray(trajectory.joint_offset(model, q_ref, a["q"]))
+    free = (mode == interrupt.TRACK) & valid
+    free[:first] = False
+    # Tracking untouched, after the observer's first 50 ms: where the detection signal is noise and model
+    # error alone, what the entry levels must stay above on this arm.
+    quiet = free & ~(F >= F_ONSET_N)
+    quiet[:50] = False
+    return {
+        "detect_latency_ms": max(latencies) if latencies else math.nan,
+        "false_positives": false_pos,
+        "max_deviation_m": float(np.nanmax(dev)) if len(dev) else math.nan,
+        "return_time_s": max(returns) if returns else math.nan,
+        "limit_violations": limit_violations(a["q"], a["qd"], a["tau"], *_model_limits(model)),
+        "detections": len(contacts),
+        "missed_pushes": missed,
+        "detect_latencies_ms": latencies,
+        "return_times_s": returns,
+        "track_rms_rad": float(np.sqrt(np.mean(err[free] ** 2))) if free.any() else math.nan,
+        "peak_force_N": peak_force_N(a["hand_force"]),
+        "signal_peak": np.nanmax(np.abs(a["signal"][quiet]), axis=0).tolist() if quiet.any() else None,
+        "finished": bool(mode[-1] == interrupt.TRACK and a["traj_s"][-1] >= float(params.traj.t[-1])),
+    }
+
+
+def replay_rms_rad(model: Model, log, arrays, meta, speed_used: float) -> float:
+    """RMS [rad] of measured q against the recording, over the replay (TRACK samples within the motion).
+
+    ``arrays``, ``meta``: the teach file's (:func:`gen3jax.control.teach.load_teach`). Replay time s
+    maps to file time s * speed_used and to recording time s * speed_used / time_scale.
+    """
+    from gen3jax.control import interrupt, trajectory
+    from gen3jax.control.teach import unwrap_continuous
+
+    a = log.arrays
+    s = a["traj_s"]
+    t_end = float(arrays["t"][-1]) / speed_used
+    on = (a["mode"] == interrupt.TRACK) & np.isfinite(s) & (s <= t_end)
+    t_rec = s[on] * speed_used / float(meta["time_scale"])
+    rec_q = unwrap_continuous(model, arrays["rec_q"])
+    q_rec = np.stack([np.interp(t_rec, arrays["rec_t"], rec_q[:, j]) for j in range(rec_q.shape[1])], axis=1)
+    err = np.asarray(trajectory.joint_offset(model, q_rec, a["q"][on]))
+    return float(np.sqrt(np.mean(err**2))) if err.size else math.nan
+
+
+def replay_metrics(model: Model, log, arrays, meta, speed_used: float) -> dict:
+    """The ``replay`` figures of its own: ``replay_rms_rad`` (:func:`replay_rms_rad`), ``approach_s``
+    (first sample to the first TRACK sample [s]; NaN if it never tracks) and ``replay_s`` (the
+    file's motion at ``speed_used`` [s]). The rest of what ``replay`` prints is :func:`track_metrics`'s.
+    """
+    from gen3jax.control import interrupt
+
+    a = log.arrays
+    tracking = np.flatnonzero(a["mode"] == interrupt.TRACK)
+    return {
+        "replay_rms_rad": replay_rms_rad(model, log, arrays, meta, speed_used),
+        "approach_s": float(a["t"][tracking[0]] - a["t"][0]) if len(tracking) else math.nan,
+        "replay_s": float(arrays["t"][-1]) / speed_used,
+    }
+
+
+# ----------------------------------------------------------------------------------- rollout records
+class RolloutMetrics(NamedTuple):
+    """Per-scenario figures of a rollout (second table of the module docstring); each shape () per
+    scenario (a batch axis under vmap)."""
+
+    push_deviation_m: jnp.ndarray
+    recovery_time_s: jnp.ndarray
+    overshoot_m: jnp.ndarray
+    peak_speed_rad_s: jnp.ndarray
+    position_limit_periods: jnp.ndarray
+    success: jnp.ndarray
+    rollout_tracking_rms_m: jnp.ndarray
+    effort_rms_n: jnp.ndarray
+    oscillation_m_s: jnp.ndarray
+
+
+class LossTerms(NamedTuple):
+    """Smooth loss terms of one scenario (module docstring), each shape () and normalised by :class:`LossScales`."""
+
+    tracking: jnp.ndarray
+    effort: jnp.ndarray
+    oscillation: jnp.ndarray
+    recovery: jnp.ndarray
+    limits: jnp.ndarray
+
+
+class LossScales(NamedTuple):
+    """Normalisers of the loss terms (a term equals 1 at these values)."""
+
+    tracking_m: float = 0.01
+    effort_n: float = 10.0
+    oscillation_m_s: float = 0.02
+    recovery_s: float = 0.2
+
+
+def position_limit_excess_rad(model: Model, q):
+    """How far each joint is beyond its position limits [rad], shape of q (0 inside; continuous joints: 0)."""
+    return jnp.maximum(model.q_lower - q, 0.0) + jnp.maximum(q - model.q_upper, 0.0)
+
+
+def _error(rec, p0):
+    grip = rec.grip[:, None] > 0.5
+    ref = jnp.where(grip, rec.W_p_H, p0)
+    return rec.W_p_T - ref
+
+
+def _guidance(rec, err, dt):
+    """Mean squares of the tracking error and hand force while gripped, and of the final-window speed."""
+    grip = (rec.grip > 0.5).astype(err.dtype)
+    n_grip = jnp.maximum(jnp.sum(grip), 1.0)
+    e2 = jnp.sum(err * err, axis=-1)
+    f2 = jnp.sum(rec.W_F * rec.W_F, axis=-1)
+    n_win = max(2, round(OSCILLATION_WINDOW_S / dt))
+    v = jnp.diff(err[-n_win:], axis=0) / dt
+    return jnp.sum(grip * e2) / n_grip, jnp.sum(grip * f2) / n_grip, jnp.mean(jnp.sum(v * v, axis=-1))
+
+
+def rollout_metrics(model: Model, rec, p0, push, dt: float, eps: float = RECOVERY_EPS_M) -> RolloutMetrics:
+    """The :class:`RolloutMetrics` of one scenario (module docstring).
+
+    Args:
+      rec: its :class:`gen3jax.sim.mjx_rollout.Record` (leading axis: physics periods).
+      p0: the tool's start position [m], (3,); push: its :class:`gen3jax.sim.scenarios.Push` (fields shape ()).
+      dt: physics period [s]; eps: recovery ball radius [m].
+    """
+    err = _error(rec, p0)
+    e = jnp.linalg.norm(err, axis=-1)
+    n = e.shape[0]
+    t = (jnp.arange(n) + 1) * dt
+    t_end = push.onset_s + push.duration_s
+    after_on = t >= push.onset_s
+    e_on = jnp.where(after_on, e, 0.0)
+    k_star = jnp.argmax(e_on)
+    u = err[k_star] / jnp.maximum(e_on[k_star], 1e-12)
+    past = jnp.where(jnp.arange(n) > k_star, -(err @ u), 0.0)
+    out = (e > eps) & (t >= t_end)
+    t_last = jnp.max(jnp.where(out, t, t_end))
+    recovered = ~out[-1]
+    rec_time = jnp.where(recovered, t_last - t_end, jnp.inf)
+    periods = jnp.sum(jnp.any(position_limit_excess_rad(model, rec.q) > 0, axis=-1))
+    e2, f2, v2 = _guidance(rec, err, dt)
+    finite = jnp.all(jnp.isfinite(rec.q)) & jnp.all(jnp.isfinite(rec.W_p_T))
+    return RolloutMetrics(
+        push_deviation_m=jnp.max(e_on),
+        recovery_time_s=rec_time,
+        overshoot_m=jnp.maximum(jnp.max(past), 0.0),
+        peak_speed_rad_s=jnp.max(jnp.abs(rec.qd)),
+        position_limit_periods=periods,
+        success=recovered & (periods == 0) & finite,
+        rollout_tracking_rms_m=jnp.sqrt(e2),
+        effort_rms_n=jnp.sqrt(f2),
+        oscillation_m_s=jnp.sqrt(v2),
+    )
+
+
+def rollout_loss_terms(model: Model, rec, p0, push, dt: float, scales: LossScales = LossScales(),  # noqa: B008
+                       eps: float = RECOVERY_EPS_M) -> LossTerms:
+    """Smooth, normalised loss terms of one scenario (module docstring); arguments as :func:`rollout_metrics`."""
+    err = _error(rec, p0)
+    e = jnp.sqrt(jnp.sum(err * err, axis=-1) + 1e-12)
+    n = e.shape[0]
+    t = (jnp.arange(n) + 1) * dt
+    after = (t >= push.onset_s + push.duration_s).astype(e.dtype)
+    outside = jax.nn.sigmoid((e - eps) / RECOVERY_SIGMOID_WIDTH_M)
+    e2, f2, v2 = _guidance(rec, err, dt)
+    mid = jnp.where(jnp.isfinite(model.q_upper), 0.5 * (model.q_upper + model.q_lower), 0.0)
+    half = jnp.where(jnp.isfinite(model.q_upper), 0.5 * (model.q_upper - model.q_lower), jnp.inf)
+    over = jnp.maximum(jnp.abs(rec.q - mid) - (half - LIMIT_PENALTY_MARGIN_RAD), 0.0) / LIMIT_PENALTY_MARGIN_RAD
+    return LossTerms(
+        tracking=e2 / scales.tracking_m**2,
+        effort=f2 / scales.effort_n**2,
+        oscillation=v2 / scales.oscillation_m_s**2,
+        recovery=jnp.sum(after * outside) * dt / scales.recovery_s,
+        limits=jnp.mean(jnp.sum(over * over, axis=-1)),
+    )
+
+
+def _percentile(x, q):
+    v = float(np.percentile(x, q))
+    return v if math.isfinite(v) else None
+
+
+def recovery_summary(m: dict) -> dict:
+    """What ``gen3jax recover`` prints of a study: ``m`` holds the :class:`RolloutMetrics` fields as
+    arrays (n,). JSON-ready; a percentile that falls on an unrecovered scenario is None."""
+    rec = m["recovery_time_s"]
+    return dict(
+        n=len(m["success"]),
+        success_rate=float(np.mean(m["success"])),
+        recovered=int(np.sum(np.isfinite(rec))),
+        recovery_time_s_p50=_percentile(rec, 50),
+        recovery_time_s_p95=_percentile(rec, 95),
+        push_deviation_m_p50=_percentile(m["push_deviation_m"], 50),
+        push_deviation_m_p95=_percentile(m["push_deviation_m"], 95),
+        overshoot_m_p95=_percentile(m["overshoot_m"], 95),
+        peak_speed_rad_s_max=float(np.max(m["peak_speed_rad_s"])),
+        scenarios_beyond_position_limits=int(np.sum(m["position_limit_periods"] > 0)),
+        position_limit_periods_total=int(np.sum(m["position_limit_periods"])),
+        oscillation_m_s_p95=_percentile(m["oscillation_m_s"], 95),
+    )
+
+
+def validation_summary(m: dict, recovery_cap_s) -> dict:
+    """What the validation of ``gen3jax tune`` prints per controller (but ``trajectory_loss``): means
+    over the scenarios of the :class:`RolloutMetrics` fields in ``m`` (arrays (n,)), the recovery
+    time capped at ``recovery_cap_s`` [s] (scalar or (n,): the time left after each push), the
+    scenarios beyond a position limit [count] and the success rate [1]."""
+    capped = np.minimum(m["recovery_time_s"], recovery_cap_s)
+    return dict(
+        rollout_tracking_rms_m=float(np.mean(m["rollout_tracking_rms_m"])),
+        effort_rms_n=float(np.mean(m["effort_rms_n"])),
+        oscillation_m_s=float(np.mean(m["oscillation_m_s"])),
+        recovery_time_capped_s=float(np.mean(capped)),
+        push_deviation_m=float(np.mean(m["push_deviation_m"])),
+        overshoot_m=float(np.mean(m["overshoot_m"])),
+        peak_speed_rad_s=float(np.mean(m["peak_speed_rad_s"])),
+        scenarios_beyond_position_limits=int(np.sum(m["position_limit_periods"] > 0)),
+        success_rate=float(np.mean(m["success"])),
+    )

@@ -1,6 +1,6 @@
 """Faults on the feedback path, as pure JAX: latency, jitter, dropped packets, torque spikes, NaN readings.
 
-A sample is a :class:`gen3jax.robot.base.Feedback` of arrays (t, q, qd, tau, fault). Each period
+A sample is a :class:`gen3jax.types.Feedback` of arrays (t, q, qd, tau, fault). Each period
 :func:`fault_step` takes the sample the arm measured and returns the sample the controller gets:
 
 1. Corruption at the source: with probability ``spike_prob`` one joint's torque gets a spike of
@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from gen3jax.robot.base import FAULT_NONE, FAULT_STALE, Feedback
+from gen3jax.types import FAULT_NONE, FAULT_STALE, Feedback
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,12 +1,12 @@
 r"""The closed loop in MJX: batched, jit-compiled, differentiable rollouts of the simulated arm.
 
-One physics period (1 ms) is exactly a period of the CPU :class:`gen3jax.robot.sim.SimArm`, with
+One physics period (1 ms) is exactly a period of the CPU :class:`gen3jax.robot.sim_arm.SimArm`, with
 MuJoCo's C step replaced by ``mjx.step``:
 
 1. the push torque :math:`\tau_{push} = J_c(q)^\top F(t)` (force at the pushed link's CoM) joins
-   the torque :func:`gen3jax.robot.sim.sim_cycle` computed at the end of the previous period
+   the torque :func:`gen3jax.robot.sim_arm.sim_cycle` computed at the end of the previous period
    (Kortex-like speed servo + hand), through ``qfrc_applied``; ``mjx.step`` advances the arm;
-2. :func:`~gen3jax.robot.sim.sim_cycle` at the new time: torque sensors (noise, drifting offset),
+2. :func:`~gen3jax.robot.sim_arm.sim_cycle` at the new time: torque sensors (noise, drifting offset),
    the feedback delay (the ring buffer of :mod:`gen3jax.sim.faults`, ``latency`` = the scenario's
    delay), the hand force and the servo torque of the next period.
 
@@ -56,19 +56,33 @@ import numpy as np
 with contextlib.redirect_stdout(sys.stderr):  # mjx prints "Failed to import warp" to stdout (breaks --json)
     from mujoco import mjx
 
-from gen3jax import kinematics
+from gen3jax import kinematics, types
 from gen3jax.control.admittance import ControllerConfig, ControllerState, controller_step, init_state
 from gen3jax.model.mjcf import to_mjcf
-from gen3jax.model.types import N_JOINTS, Model
-from gen3jax.robot import base
-from gen3jax.robot import sim as simarm
-
-# The packed layout of sim_cycle's input and output, from its module (one source of truth).
-from gen3jax.robot.sim import _O_F, _O_GRIP, _O_P_H, _O_P_T, _O_Q, _O_QD, _O_T, _O_TAU, _O_TAU_MEAS, X_SIZE
-from gen3jax.sim import faults as flt
-from gen3jax.sim import sensors as sns
-from gen3jax.sim import servo as srv
+from gen3jax.model.types import Model
+from gen3jax.sim import faults as fault_model
+from gen3jax.sim import sensors as sensor_model
+from gen3jax.sim import servo as servo_model
+from gen3jax.sim.plant import (
+    ARMATURE,
+    DT,
+    O_F,
+    O_FAULT,
+    O_GRIP,
+    O_P_H,
+    O_P_T,
+    O_Q,
+    O_QD,
+    O_T,
+    O_TAU,
+    O_TAU_MEAS,
+    X_SIZE,
+    SimParams,
+    SimState,
+    sim_cycle,
+)
 from gen3jax.sim.scenarios import Push, Scenarios
+from gen3jax.types import N_JOINTS
 
 
 @functools.partial(
@@ -85,19 +99,19 @@ class Plant:
     """``mjx.Model`` of ``to_mjcf(model, actuators=None, limits=False)``."""
     data0: Any
     """``mjx.Data`` template; each period sets its qpos, qvel and qfrc_applied."""
-    servo: srv.ServoParams
+    servo: servo_model.ServoParams
     """The joint servo (``model`` None: the cycle passes the gravity torque)."""
     armature: Any
     """Rotor inertia [kg m^2], shape (7,)."""
-    dt: float = simarm.DT
+    dt: float = DT
     """Physics period [s]."""
 
 
-def make_plant(model: Model, *, armature=simarm.ARMATURE, servo: srv.ServoParams | None = None,
+def make_plant(model: Model, *, armature=ARMATURE, servo: servo_model.ServoParams | None = None,
                integrator: str = "Euler") -> Plant:
     """The differentiable MJX plant of ``model`` (module docstring), in the model's dtype."""
     mj = mujoco.MjModel.from_xml_string(
-        to_mjcf(model, actuators=None, limits=False, armature=armature, timestep=simarm.DT, integrator=integrator)
+        to_mjcf(model, actuators=None, limits=False, armature=armature, timestep=DT, integrator=integrator)
     )
     mj.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)  # not read; ~30 % of a step
     dtype = model.dtype
@@ -106,7 +120,7 @@ def make_plant(model: Model, *, armature=simarm.ARMATURE, servo: srv.ServoParams
         return x.astype(dtype) if isinstance(x, jax.Array) and x.dtype == jnp.float64 else x
 
     m = jax.tree.map(cast, mjx.put_model(mj))
-    servo = srv.servo_params(model) if servo is None else servo
+    servo = servo_model.servo_params(model) if servo is None else servo
     return Plant(
         model=model,
         mjx_model=m,
@@ -139,7 +153,7 @@ class RolloutConfig:
 
     def __post_init__(self):
         if self.controller is None:
-            object.__setattr__(self, "controller", ControllerConfig(dt=self.divisor * simarm.DT))
+            object.__setattr__(self, "controller", ControllerConfig(dt=self.divisor * DT))
         for name in ("n_steps", "divisor"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -150,13 +164,13 @@ class RolloutConfig:
         if not isinstance(chunk, int) or chunk < 1 or chunk % self.divisor or self.n_steps % chunk:
             raise ValueError(f"RolloutConfig: chunk ({chunk!r}) must be a multiple of divisor ({self.divisor}) "
                              f"that divides n_steps ({self.n_steps})")
-        if abs(self.controller.dt - self.divisor * simarm.DT) > 1e-12:
+        if abs(self.controller.dt - self.divisor * DT) > 1e-12:
             raise ValueError(f"RolloutConfig: controller dt {self.controller.dt:g} s must be divisor x "
-                             f"{simarm.DT:g} s = {self.divisor * simarm.DT:g} s")
+                             f"{DT:g} s = {self.divisor * DT:g} s")
 
     @property
-    def fault_shape(self) -> flt.FaultShape:
-        return flt.FaultShape(depth=self.max_delay + 1, active=self.max_delay > 0)
+    def fault_shape(self) -> fault_model.FaultShape:
+        return fault_model.FaultShape(depth=self.max_delay + 1, active=self.max_delay > 0)
 
 
 class Carry(NamedTuple):
@@ -166,7 +180,7 @@ class Carry(NamedTuple):
     """Joint positions [rad], shape (7,) (MuJoCo's, unwrapped)."""
     qvel: Any
     """Joint speeds [rad/s], shape (7,)."""
-    sim: simarm.SimState
+    sim: SimState
     """Servo, sensor and feedback-path state."""
     out: Any
     """sim_cycle's packed output of the last period, shape (47,): torque to apply, delivered sample, ..."""
@@ -207,19 +221,19 @@ def push_torque(model: Model, push: Push, t, q):
     return pullback(W_F.astype(q.dtype))[0]
 
 
-def sim_params(plant: Plant, scn: Scenarios) -> simarm.SimParams:
+def sim_params(plant: Plant, scn: Scenarios) -> SimParams:
     """The SimArm parameters of one scenario (no batch axis)."""
     dtype = plant.model.dtype
-    sensor = sns.SensorParams(noise_std=scn.noise_std, offset_std=scn.offset_std,
-                              offset_tau=jnp.asarray(sns.OFFSET_TAU, dtype), offset0=jnp.zeros((), dtype))
-    faults = flt.fault_arrays(flt.FaultConfig(), dtype)._replace(latency=jnp.asarray(scn.delay, jnp.int32))
-    return simarm.SimParams(servo=plant.servo, sensor=sensor, hand=scn.hand, faults=faults, armature=plant.armature)
+    sensor = sensor_model.SensorParams(noise_std=scn.noise_std, offset_std=scn.offset_std,
+                              offset_tau=jnp.asarray(sensor_model.OFFSET_TAU, dtype), offset0=jnp.zeros((), dtype))
+    faults = fault_model.fault_arrays(fault_model.FaultConfig(), dtype)._replace(latency=jnp.asarray(scn.delay, jnp.int32))
+    return SimParams(servo=plant.servo, sensor=sensor, hand=scn.hand, faults=faults, armature=plant.armature)
 
 
 def _noise(cfg: RolloutConfig, scn: Scenarios, k, dtype):
     if not cfg.noise:
         return jnp.zeros(2 * N_JOINTS, dtype)
-    return sns.sensor_noise(jax.random.fold_in(jax.random.key(scn.seed), k), dtype=dtype).reshape(-1)
+    return sensor_model.sensor_noise(jax.random.fold_in(jax.random.key(scn.seed), k), dtype=dtype).reshape(-1)
 
 
 def _cycle(plant: Plant, cfg: RolloutConfig, sp, state, t, first, q, qd, qacc, passive, cmd, noise):
@@ -227,19 +241,19 @@ def _cycle(plant: Plant, cfg: RolloutConfig, sp, state, t, first, q, qd, qacc, p
     dtype = plant.model.dtype
     head = jnp.asarray([t, first, torque_mode], dtype)
     x = jnp.concatenate([head, q, qd, qacc, passive, cmd, noise, jnp.zeros(X_SIZE - 38 - noise.size, dtype)])
-    return simarm.sim_cycle(plant.model, cfg.fault_shape, plant.dt, sp, state, x)
+    return sim_cycle(plant.model, cfg.fault_shape, plant.dt, sp, state, x)
 
 
-def delivered(model: Model, out) -> base.Feedback:
+def delivered(model: Model, out) -> types.Feedback:
     """The sample ``SimArm.read()`` returns, from sim_cycle's packed output: wrapped, flagged."""
-    q = out[_O_Q]
+    q = out[O_Q]
     q = jnp.pi - jnp.mod(jnp.pi - q, 2.0 * jnp.pi)  # the Kortex round trip: continuous joints to (-pi, pi]
-    qd, tau = out[_O_QD], out[_O_TAU_MEAS]
-    flags = out[simarm._O_FAULT].astype(jnp.int32)
-    finite = jnp.all(jnp.isfinite(q) & jnp.isfinite(qd) & jnp.isfinite(tau)) & jnp.isfinite(out[_O_T])
+    qd, tau = out[O_QD], out[O_TAU_MEAS]
+    flags = out[O_FAULT].astype(jnp.int32)
+    finite = jnp.all(jnp.isfinite(q) & jnp.isfinite(qd) & jnp.isfinite(tau)) & jnp.isfinite(out[O_T])
     outside = jnp.any((q < model.q_lower) | (q > model.q_upper))
-    flags = flags | jnp.where(finite, 0, base.FAULT_NAN) | jnp.where(outside & finite, base.FAULT_LIMIT, 0)
-    return base.Feedback(t=out[_O_T], q=q, qd=qd, tau=tau, fault=flags)
+    flags = flags | jnp.where(finite, 0, types.FAULT_NAN) | jnp.where(outside & finite, types.FAULT_LIMIT, 0)
+    return types.Feedback(t=out[O_T], q=q, qd=qd, tau=tau, fault=flags)
 
 
 def safe_command(cfg: RolloutConfig, model: Model, cmd, q):
@@ -260,9 +274,9 @@ def init_carry(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios) -> Carry
     q0 = jnp.asarray(scn.q0, dtype)
     fault_state = None
     if cfg.fault_shape.active:
-        placeholder = base.Feedback(t=jnp.zeros((), dtype), q=zero, qd=zero, tau=zero, fault=jnp.asarray(0, jnp.int32))
-        fault_state = flt.fault_init(cfg.fault_shape, sp.faults, placeholder, None)
-    state = simarm.SimState(servo=srv.servo_init(sp.servo, zero), sensor=sns.sensor_init(sp.sensor, None, dtype),
+        placeholder = types.Feedback(t=jnp.zeros((), dtype), q=zero, qd=zero, tau=zero, fault=jnp.asarray(0, jnp.int32))
+        fault_state = fault_model.fault_init(cfg.fault_shape, sp.faults, placeholder, None)
+    state = SimState(servo=servo_model.servo_init(sp.servo, zero), sensor=sensor_model.sensor_init(sp.sensor, None, dtype),
                             faults=fault_state, tau_act=zero)
     state, out = _cycle(plant, cfg, sp, state, 0.0, 1.0, q0, zero, zero, zero, zero, _noise(cfg, scn, 0, dtype))
     ctrl = init_state(cfg.controller, gains, plant.model, delivered(plant.model, out))
@@ -272,13 +286,13 @@ def init_carry(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios) -> Carry
 def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry, k):
     """One physics period from time k dt (k: int, the period index): ``(carry, record)``."""
     t = k * plant.dt
-    tau = carry.out[_O_TAU] + push_torque(plant.model, scn.push, t, carry.qpos)
+    tau = carry.out[O_TAU] + push_torque(plant.model, scn.push, t, carry.qpos)
     d = mjx.step(plant.mjx_model, plant.data0.replace(qpos=carry.qpos, qvel=carry.qvel, qfrc_applied=tau))
     dtype = plant.model.dtype
     sim, out = _cycle(plant, cfg, sim_params(plant, scn), carry.sim, t + plant.dt, 0.0, d.qpos, d.qvel, d.qacc,
                       d.qfrc_passive, carry.cmd, _noise(cfg, scn, k + 1, dtype))
     carry = carry._replace(qpos=d.qpos, qvel=d.qvel, sim=sim, out=out)
-    rec = Record(q=d.qpos, qd=d.qvel, W_p_T=out[_O_P_T], W_p_H=out[_O_P_H], W_F=out[_O_F], grip=out[_O_GRIP],
+    rec = Record(q=d.qpos, qd=d.qvel, W_p_T=out[O_P_T], W_p_H=out[O_P_H], W_F=out[O_F], grip=out[O_GRIP],
                  cmd=carry.cmd) if cfg.record else None
     return carry, rec
 

@@ -32,7 +32,7 @@ import numpy as np
 from gen3jax import kinematics
 from gen3jax.model import pose
 from gen3jax.model.types import N_JOINTS, Model
-from gen3jax.sim import hand as hd
+from gen3jax.sim import hand as hand_model
 
 QUIET_S = 0.3
 """The final window of every scenario free of hand motion and pushes [s] (where settling is judged)."""
@@ -58,7 +58,7 @@ class Scenarios(NamedTuple):
 
     q0: Any
     """Initial joint positions [rad], shape (B, 7) (the arm starts at rest)."""
-    hand: hd.HandParams
+    hand: hand_model.HandParams
     """The simulated hand, every field with a leading axis B."""
     push: Push
     """The push disturbance."""
@@ -131,8 +131,8 @@ class ScenarioDist:
         if not (np.isfinite(self.q0_spread) and 0 <= self.q0_spread <= 1.0):
             raise ValueError(f"ScenarioDist: q0_spread must be in [0, 1] rad, got {self.q0_spread!r}")
         pose(self.q0)  # ValueError for an unknown pose name
-        _pair("hand_stiffness", self.hand_stiffness, lo=hd.STIFFNESS_RANGE[0], hi=hd.STIFFNESS_RANGE[1])
-        _pair("hand_damping", self.hand_damping, lo=hd.DAMPING_RANGE[0], hi=hd.DAMPING_RANGE[1])
+        _pair("hand_stiffness", self.hand_stiffness, lo=hand_model.STIFFNESS_RANGE[0], hi=hand_model.STIFFNESS_RANGE[1])
+        _pair("hand_damping", self.hand_damping, lo=hand_model.DAMPING_RANGE[0], hi=hand_model.DAMPING_RANGE[1])
         _pair("hand_amplitude", self.hand_amplitude, hi=0.5)
         for name in ("hand_start_s", "hand_move_s"):
             v = getattr(self, name)
@@ -189,9 +189,9 @@ def _unit(rng, n):
 
 def hand_knots(p0, d, grip: bool, t_start: float, t_move: float):
     """Knot table (times (K,), positions (K, 3), grips (K,)) of the path: hold, move by d, hold."""
-    times = [0.0, t_start, t_start + t_move] + [t_start + t_move] * (hd.N_KNOTS - 3)
-    pos = [p0, p0, p0 + d] + [p0 + d] * (hd.N_KNOTS - 3)
-    return np.array(times), np.array(pos), np.full(hd.N_KNOTS, 1.0 if grip else 0.0)
+    times = [0.0, t_start, t_start + t_move] + [t_start + t_move] * (hand_model.N_KNOTS - 3)
+    pos = [p0, p0, p0 + d] + [p0 + d] * (hand_model.N_KNOTS - 3)
+    return np.array(times), np.array(pos), np.full(hand_model.N_KNOTS, 1.0 if grip else 0.0)
 
 
 def sample(dist: ScenarioDist, n: int, seed: int, model: Model) -> Scenarios:
@@ -222,7 +222,7 @@ def sample(dist: ScenarioDist, n: int, seed: int, model: Model) -> Scenarios:
         link=rng.choice(np.asarray(dist.push_links), size=n).astype(np.int32),
     )
     circle_u = np.tile([1.0, 0.0, 0.0], (n, 1))
-    hand = hd.HandParams(
+    hand = hand_model.HandParams(
         stiffness=np.exp(log_k),
         damping=hand_d,
         t_knots=np.stack([k[0] for k in knots]),
@@ -295,8 +295,8 @@ def validate(scn: Scenarios) -> Scenarios:
         ("divisor", leaves["divisor"] < 1, "must be >= 1"),
         ("push.link", (leaves["push.link"] < 0) | (leaves["push.link"] >= N_JOINTS), "must be a link index 0-6"),
         ("push.W_u", np.abs(np.linalg.norm(leaves["push.W_u"], axis=1) - 1.0) > 1e-6, "must be a unit vector"),
-        ("hand.stiffness", (leaves["hand.stiffness"] < hd.STIFFNESS_RANGE[0])
-         | (leaves["hand.stiffness"] > hd.STIFFNESS_RANGE[1]), f"must be within {hd.STIFFNESS_RANGE} N/m"),
+        ("hand.stiffness", (leaves["hand.stiffness"] < hand_model.STIFFNESS_RANGE[0])
+         | (leaves["hand.stiffness"] > hand_model.STIFFNESS_RANGE[1]), f"must be within {hand_model.STIFFNESS_RANGE} N/m"),
     )
     for name, bad, what in checks:
         if (idx := np.flatnonzero(bad)).size:

@@ -18,7 +18,7 @@ drifts as an Ornstein-Uhlenbeck process (bounded, correlation time :math:`T_b`),
    \tau_{meas,k} = \tau_{joint,k} + b_k + \sigma_n\, m_k, \quad n_k, m_k \sim \mathcal N(0, 1).
 
 Signs here follow the model's joint axes; the Kortex sign (reversed) is applied at the robot
-boundary (``gen3jax.robot.units.joint_torque_to_kortex``). Randomness comes from the jax.random
+boundary (``gen3jax.units.joint_torque_to_kortex``). Randomness comes from the jax.random
 key carried in the state (seeded, reproducible, vmap-able over keys).
 """
 

@@ -50,7 +50,7 @@ from gen3jax import dynamics
 from gen3jax.model.types import N_JOINTS, Model
 
 # Defaults. The lag and the acceleration limit are those of a Kortex arm in joint-speed mode as we
-# model it (configurable). The gains assume the plant of gen3jax.robot.sim, whose rotor inertia is
+# model it (configurable). The gains assume the plant of gen3jax.robot.sim_arm, whose rotor inertia is
 # ROTOR_INERTIA: joint inertias then span 0.10-1.6 kg m^2 (large joints) and 0.03-0.05 (small)
 # over the workspace, so Kv / inertia runs from ~40 to ~600 rad/s, and the largest eigenvalue of
 # dt (M + B)^-1 Kv stays below 0.6 (sampled over 500 random poses): the explicit 1 kHz loop is

@@ -25,21 +25,22 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from gen3jax.sim import mjx_rollout as mr
+from gen3jax.files import write_text_atomic
+from gen3jax.runtime import metrics
+from gen3jax.sim import mjx_rollout
 from gen3jax.sim.scenarios import Scenarios, take
-from gen3jax.tuning import loss as ls
-from gen3jax.tuning import metrics as mt
-from gen3jax.tuning import params as tp
+from gen3jax.tuning import loss as tuning_loss
+from gen3jax.tuning import params
 
 
 @dataclasses.dataclass(frozen=True)
 class Problem:
     """What is tuned against what (static: hashable, part of the jit cache key)."""
 
-    cfg: mr.RolloutConfig
-    spec: tp.TuneSpec = tp.TuneSpec()
-    weights: ls.Weights = ls.Weights()
-    scales: mt.Scales = mt.Scales()
+    cfg: mjx_rollout.RolloutConfig
+    spec: params.TuneSpec = params.TuneSpec()
+    weights: tuning_loss.Weights = tuning_loss.Weights()
+    scales: metrics.LossScales = metrics.LossScales()
 
     def __post_init__(self):
         if not self.cfg.record:
@@ -47,8 +48,8 @@ class Problem:
         self.spec.check(self.cfg.controller)
 
 
-def _loss(problem: Problem, plant: mr.Plant, base, theta, scn: Scenarios, carry_grad=1.0):
-    return ls.batch_loss(plant, problem.cfg, problem.spec.gains(base, theta), scn, problem.weights, problem.scales,
+def _loss(problem: Problem, plant: mjx_rollout.Plant, base, theta, scn: Scenarios, carry_grad=1.0):
+    return tuning_loss.batch_loss(plant, problem.cfg, problem.spec.gains(base, theta), scn, problem.weights, problem.scales,
                          carry_grad)
 
 
@@ -56,19 +57,19 @@ _value_and_grad = jax.jit(jax.value_and_grad(_loss, argnums=3, has_aux=True), st
 _value = jax.jit(_loss, static_argnums=0)
 
 
-def value_and_grad(problem: Problem, plant: mr.Plant, base, theta, scn: Scenarios, truncate: bool = True):
+def value_and_grad(problem: Problem, plant: mjx_rollout.Plant, base, theta, scn: Scenarios, truncate: bool = True):
     """``((loss, LossAux), grad)`` at theta, jitted (one compilation per problem and batch shape).
 
     ``truncate``: truncated BPTT every ``problem.cfg.chunk`` periods (False: the full gradient; the
     same compiled function, see :func:`gen3jax.sim.mjx_rollout.rollout`).
     """
-    mr.check_batch(problem.cfg, scn)
+    mjx_rollout.check_batch(problem.cfg, scn)
     return _value_and_grad(problem, plant, base, _committed(theta), scn, 0.0 if truncate else 1.0)
 
 
-def value(problem: Problem, plant: mr.Plant, base, theta, scn: Scenarios):
+def value(problem: Problem, plant: mjx_rollout.Plant, base, theta, scn: Scenarios):
     """``(loss, LossAux)`` at theta, forward only."""
-    mr.check_batch(problem.cfg, scn)
+    mjx_rollout.check_batch(problem.cfg, scn)
     return _value(problem, plant, base, _committed(theta), scn)
 
 
@@ -139,14 +140,14 @@ def _batches(scn: Scenarios, batch: int, seed: int):
 def save_checkpoint(path, theta, opt_state, it: int, best_theta, best_loss: float, losses: list, env_steps: int):
     """Write the optimiser state to ``path`` (JSON: theta, Adam moments as flat lists, history)."""
     leaves = [np.asarray(x).tolist() for x in jax.tree.leaves(opt_state)]
-    doc = dict(iteration=it, theta=tp.theta_to_json(theta), best_theta=tp.theta_to_json(best_theta),
+    doc = dict(iteration=it, theta=params.theta_to_json(theta), best_theta=params.theta_to_json(best_theta),
                best_loss=best_loss, losses=losses, env_steps=env_steps, opt_state=leaves)
     tmp = pathlib.Path(str(path) + ".tmp")
     tmp.write_text(json.dumps(doc))
     tmp.replace(path)
 
 
-def load_checkpoint(path, spec: tp.TuneSpec, opt_state_like, dtype):
+def load_checkpoint(path, spec: params.TuneSpec, opt_state_like, dtype):
     """``(theta, opt_state, iteration, best_theta, best_loss, losses, env_steps)`` from :func:`save_checkpoint`."""
     doc = json.loads(pathlib.Path(path).read_text())
     treedef = jax.tree.structure(opt_state_like)
@@ -155,12 +156,12 @@ def load_checkpoint(path, spec: tp.TuneSpec, opt_state_like, dtype):
         raise ValueError(f"checkpoint {path}: optimiser state does not match this configuration")
     leaves = [jnp.asarray(np.asarray(v), jnp.asarray(x).dtype).reshape(jnp.shape(x))
               for v, x in zip(doc["opt_state"], like, strict=True)]
-    return (tp.theta_from_json(spec, doc["theta"], dtype), jax.tree.unflatten(treedef, leaves), int(doc["iteration"]),
-            tp.theta_from_json(spec, doc["best_theta"], dtype), float(doc["best_loss"]), list(doc["losses"]),
+    return (params.theta_from_json(spec, doc["theta"], dtype), jax.tree.unflatten(treedef, leaves), int(doc["iteration"]),
+            params.theta_from_json(spec, doc["best_theta"], dtype), float(doc["best_loss"]), list(doc["losses"]),
             int(doc["env_steps"]))
 
 
-def adam(problem: Problem, plant: mr.Plant, base, scn: Scenarios, *, iterations: int, lr: float = 0.05,
+def adam(problem: Problem, plant: mjx_rollout.Plant, base, scn: Scenarios, *, iterations: int, lr: float = 0.05,
          clip: float = 1.0, batch: int | None = None, seed: int = 0, checkpoint=None, checkpoint_every: int = 5,
          resume: bool = False, truncate: bool = True, progress: bool = True, on_iteration=None) -> History:
     """Adam on theta from 0 (the defaults), ``iterations`` steps over batches of the scenario pool.
@@ -217,7 +218,7 @@ def adam(problem: Problem, plant: mr.Plant, base, scn: Scenarios, *, iterations:
     return History(best_theta, losses, best_loss, env_steps, time.perf_counter() - t0)
 
 
-def random_search(problem: Problem, plant: mr.Plant, base, scn: Scenarios, *, env_steps: int, sigma: float = 0.3,
+def random_search(problem: Problem, plant: mjx_rollout.Plant, base, scn: Scenarios, *, env_steps: int, sigma: float = 0.3,
                   seed: int = 0, progress: bool = True) -> History:
     """(1+1)-ES in log space (module docstring) on the whole pool, within ``env_steps`` env-steps, from theta = 0."""
     per_eval = scn.n * problem.cfg.n_steps

@@ -26,8 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gen3jax import dynamics as dyn
-from gen3jax.verify import reference as ref
+from gen3jax import dynamics
+from gen3jax.verify import reference
 
 FD_DELTAS = tuple(10.0**-k for k in range(2, 11))
 """Finite-difference steps of the sweep, 1e-2 ... 1e-10."""
@@ -103,17 +103,17 @@ def random_states(model, n: int, seed: int) -> States:
 
 def _quantities(model, q, qd, tau):
     """Every autodiff quantity the checks need, at one state."""
-    M = dyn.mass_matrix(model, q)
-    Mdot = jax.jvp(lambda x: dyn.mass_matrix(model, x), (q,), (qd,))[1]
-    qdd = dyn.forward_dynamics(model, q, qd, tau)
+    M = dynamics.mass_matrix(model, q)
+    Mdot = jax.jvp(lambda x: dynamics.mass_matrix(model, x), (q,), (qd,))[1]
+    qdd = dynamics.forward_dynamics(model, q, qd, tau)
     return {
         "M": M,
         "Mdot": Mdot,
-        "C": dyn.coriolis_matrix(model, q, qd),
-        "Cqd": dyn.coriolis(model, q, qd),
-        "G": dyn.gravity(model, q),
+        "C": dynamics.coriolis_matrix(model, q, qd),
+        "Cqd": dynamics.coriolis(model, q, qd),
+        "G": dynamics.gravity(model, q),
         "qdd": qdd,
-        "tau_id": dyn.inverse_dynamics(model, q, qd, qdd),
+        "tau_id": dynamics.inverse_dynamics(model, q, qd, qdd),
     }
 
 
@@ -130,12 +130,12 @@ def compare_fd(model, states: States, ad, deltas=FD_DELTAS) -> tuple[list[Check]
     """Autodiff against the NumPy reference: exact M and Jacobian G, and the FD sweep over ``deltas``."""
     s = "finite differences"
     rows = [
-        check(s, "M (Jacobians, no step)", ad["M"], ref.mass_matrix(model, states.q), TOL["fd_exact"]),
-        check(s, "G (J_v^T m g, no step)", ad["G"], ref.gravity_jacobian(model, states.q), TOL["fd_exact"]),
+        check(s, "M (Jacobians, no step)", ad["M"], reference.mass_matrix(model, states.q), TOL["fd_exact"]),
+        check(s, "G (J_v^T m g, no step)", ad["G"], reference.gravity_jacobian(model, states.q), TOL["fd_exact"]),
     ]
     sweep = []
     for d in deltas:
-        cyc = ref.fd_control_cycle(model, states.q, states.qd, states.tau, d)
+        cyc = reference.fd_control_cycle(model, states.q, states.qd, states.tau, d)
         c_abs, c_rel = errors(cyc.Cqd, ad["Cqd"])
         g_abs, g_rel = errors(cyc.G, ad["G"])
         a_abs, a_rel = errors(cyc.qdd, ad["qdd"])
@@ -298,8 +298,8 @@ def _passive_rk4(model, q, qd, dt, steps):
     The four stages run in a ``fori_loop`` so forward_dynamics is compiled once, not four times.
     Returns (K_max, |E - E0|_max, E0), each shape (N,).
     """
-    fd = jax.vmap(dyn.forward_dynamics, in_axes=(None, 0, 0, 0))
-    energy = jax.vmap(lambda x, v: jnp.stack([dyn.kinetic_energy(model, x, v), dyn.total_energy(model, x, v)]))
+    fd = jax.vmap(dynamics.forward_dynamics, in_axes=(None, 0, 0, 0))
+    energy = jax.vmap(lambda x, v: jnp.stack([dynamics.kinetic_energy(model, x, v), dynamics.total_energy(model, x, v)]))
     c = jnp.array([0.0, 0.5, 0.5, 1.0], q.dtype)  # stage offsets
     w = jnp.array([1.0, 2.0, 2.0, 1.0], q.dtype) / 6.0  # stage weights
     zero = jnp.zeros_like(q)

@@ -49,7 +49,7 @@ class Gen3Device:
     """A Gen3 base answering the stand-in clients, moving a SimArm.
 
     Args:
-      sim: a ``gen3jax.robot.sim.SimArm`` (advanced 1 ms per ``step()``, read through ``read_kortex()``).
+      sim: a ``gen3jax.robot.sim_arm.SimArm`` (advanced 1 ms per ``step()``, read through ``read_kortex()``).
       ip, username, password: where it listens and whom it accepts.
       clock: the :class:`FakeClock` advanced by every simulated millisecond and every timeout.
       feedback_period_ms: simulated time between two RefreshFeedback calls in high-level servoing.

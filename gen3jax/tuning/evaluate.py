@@ -1,4 +1,4 @@
-"""Scenarios on the CPU simulated arm (:class:`gen3jax.robot.sim.SimArm`): the reference for MJX rollouts.
+"""Scenarios on the CPU simulated arm (:class:`gen3jax.robot.sim_arm.SimArm`): the reference for MJX rollouts.
 
 :func:`cpu_rollout` runs one scenario the way ``gen3jax.runtime.loop.run_loop`` runs the arm
 (read, controller step, command, ``divisor`` physics steps), with the scenario's push applied as
@@ -15,10 +15,9 @@ import numpy as np
 
 from gen3jax.control.admittance import init_state, make_step
 from gen3jax.model.types import N_JOINTS, Model
-from gen3jax.robot.sim import SimArm
+from gen3jax.robot.sim_arm import SimArm
 from gen3jax.runtime.loop import normalize_feedback
-from gen3jax.sim import faults as flt
-from gen3jax.sim import sensors as sns
+from gen3jax.sim import faults, sensors
 from gen3jax.sim.mjx_rollout import Record, RolloutConfig
 from gen3jax.sim.scenarios import Scenarios, take
 
@@ -35,8 +34,8 @@ def cpu_rollout(model: Model, cfg: RolloutConfig, gains, scn: Scenarios, i: int,
     hand = jax.tree.map(lambda x: jax.numpy.asarray(x, model.dtype), take(scn, i).hand)
     noise = float(one.noise_std) if cfg.noise else 0.0
     offset = float(one.offset_std) if cfg.noise else 0.0
-    arm = SimArm(model, q0=one.q0, hand=hand, sensor=sns.SensorParams(noise_std=noise, offset_std=offset),
-                 faults=flt.FaultConfig(latency=int(one.delay)), seed=int(one.seed))
+    arm = SimArm(model, q0=one.q0, hand=hand, sensor=sensors.SensorParams(noise_std=noise, offset_std=offset),
+                 faults=faults.FaultConfig(latency=int(one.delay)), seed=int(one.seed))
     step = make_step(model, cfg.controller) if step is None else step
     push = one.push
     body = mujoco.mj_name2id(arm.mj_model, mujoco.mjtObj.mjOBJ_BODY, model.link_names[int(push.link)])

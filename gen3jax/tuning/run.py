@@ -33,13 +33,10 @@ import numpy as np
 from gen3jax.control.admittance import ControllerConfig
 from gen3jax.control.gains import default_gains, default_paper_gains, load_gains, save_gains
 from gen3jax.model import gen3
-from gen3jax.sim import mjx_rollout as mr
-from gen3jax.sim import scenarios as sc
-from gen3jax.sim import sharding as sh
-from gen3jax.tuning import loss as ls
-from gen3jax.tuning import metrics as mt
-from gen3jax.tuning import optimize as opt
-from gen3jax.tuning import params as tp
+from gen3jax.sim import mjx_rollout, sharding
+from gen3jax.sim import scenarios as sim_scenarios
+from gen3jax.sim.plant import DT
+from gen3jax.tuning import loss, metrics, optimize, params
 
 LOWER_IS_BETTER = ("trajectory_loss", "tracking_rms_m", "effort_rms_n", "oscillation_m_s", "recovery_time_capped_s",
                    "max_deviation_m", "overshoot_m", "peak_speed_rad_s", "limit_violations")
@@ -49,7 +46,7 @@ LOWER_IS_BETTER = ("trajectory_loss", "tracking_rms_m", "effort_rms_n", "oscilla
 class TuneConfig:
     """A tuning run (``tuning/*.json`` holds these as JSON objects)."""
 
-    scenarios: sc.ScenarioDist = sc.ScenarioDist()
+    scenarios: sim_scenarios.ScenarioDist = sim_scenarios.ScenarioDist()
     n_train: int = 8
     n_val: int = 16
     seed: int = 0
@@ -58,9 +55,9 @@ class TuneConfig:
     clip: float = 1.0
     batch: int | None = None
     chunk: int = 100
-    spec: tp.TuneSpec = tp.TuneSpec()
-    weights: ls.Weights = ls.Weights()
-    scales: mt.Scales = mt.Scales()
+    spec: params.TuneSpec = params.TuneSpec()
+    weights: loss.Weights = loss.Weights()
+    scales: metrics.Scales = metrics.Scales()
     inertia: str = "diagonal"
     random_search: bool = True
     rs_sigma: float = 0.3
@@ -77,15 +74,15 @@ class TuneConfig:
 
     @property
     def n_steps(self) -> int:
-        return round(self.scenarios.horizon_s / mr.simarm.DT)
+        return round(self.scenarios.horizon_s / DT)
 
-    def problem(self) -> opt.Problem:
+    def problem(self) -> optimize.Problem:
         divisor = int(self.scenarios.divisors[0])
-        controller = ControllerConfig(inertia=self.inertia, dt=divisor * mr.simarm.DT)
+        controller = ControllerConfig(inertia=self.inertia, dt=divisor * DT)
         chunk = min(self.chunk, self.n_steps)
-        cfg = mr.RolloutConfig(n_steps=self.n_steps, divisor=divisor, controller=controller,
+        cfg = mjx_rollout.RolloutConfig(n_steps=self.n_steps, divisor=divisor, controller=controller,
                                max_delay=int(self.scenarios.delay[1]), chunk=chunk, remat=True)
-        return opt.Problem(cfg=cfg, spec=self.spec, weights=self.weights, scales=self.scales)
+        return optimize.Problem(cfg=cfg, spec=self.spec, weights=self.weights, scales=self.scales)
 
     @classmethod
     def from_dict(cls, d: dict) -> TuneConfig:
@@ -95,13 +92,13 @@ class TuneConfig:
             raise ValueError(f"TuneConfig: unknown field(s) {unknown}")
         d.pop("comment", None)
         if "scenarios" in d:
-            d["scenarios"] = sc.ScenarioDist.from_dict(d["scenarios"])
+            d["scenarios"] = sim_scenarios.ScenarioDist.from_dict(d["scenarios"])
         if "spec" in d:
-            d["spec"] = tp.TuneSpec(**d["spec"])
+            d["spec"] = params.TuneSpec(**d["spec"])
         if "weights" in d:
-            d["weights"] = ls.Weights(**d["weights"])
+            d["weights"] = loss.Weights(**d["weights"])
         if "scales" in d:
-            d["scales"] = mt.Scales(**d["scales"])
+            d["scales"] = metrics.Scales(**d["scales"])
         return cls(**d)
 
     @classmethod
@@ -117,16 +114,16 @@ class TuneConfig:
         return d
 
 
-def _pool(config: TuneConfig, model, seed: int, n: int, n_dev: int) -> sc.Scenarios:
+def _pool(config: TuneConfig, model, seed: int, n: int, n_dev: int) -> sim_scenarios.Scenarios:
     """n scenarios, rounded up to a multiple of the device count (more scenarios, not repeats)."""
-    return sc.sample(config.scenarios, -(-n // n_dev) * n_dev, seed, model)
+    return sim_scenarios.sample(config.scenarios, -(-n // n_dev) * n_dev, seed, model)
 
 
 def validation(config: TuneConfig, model, controllers: dict) -> dict:
     """Held-out CPU SimArm rollouts of each ``{name: (mode, gains)}``: mean metrics and trajectory loss."""
-    from gen3jax.recover import controller_for, rollout_records, score
+    from gen3jax.tuning.recovery import controller_for, rollout_records, score
 
-    scn = sc.sample(config.scenarios, config.n_val, config.seed + 1, model)
+    scn = sim_scenarios.sample(config.scenarios, config.n_val, config.seed + 1, model)
     t_end = np.asarray(scn.push.onset_s + scn.push.duration_s, float)
     out = {}
     for name, (mode, gains) in controllers.items():
@@ -134,11 +131,11 @@ def validation(config: TuneConfig, model, controllers: dict) -> dict:
         rec = rollout_records(model, config.scenarios, scn, gains, config_for, backend="cpu")
         m = score(model, scn, rec)
         recj = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
-        terms = jax.vmap(lambda r, s: mt.terms(model, r, s.hand.W_p_knots[0], s.push, mr.simarm.DT, config.scales))(
+        terms = jax.vmap(lambda r, s: metrics.terms(model, r, s.hand.W_p_knots[0], s.push, DT, config.scales))(
             recj, scn)
         capped = np.minimum(m["recovery_time_s"], config.scenarios.horizon_s - t_end)
         out[name] = dict(
-            trajectory_loss=float(jnp.mean(ls.trajectory_loss(terms, config.weights))),
+            trajectory_loss=float(jnp.mean(loss.trajectory_loss(terms, config.weights))),
             tracking_rms_m=float(np.mean(m["tracking_rms_m"])),
             effort_rms_n=float(np.mean(m["effort_rms_n"])),
             oscillation_m_s=float(np.mean(m["oscillation_m_s"])),
@@ -176,36 +173,36 @@ def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = T
     if writer:
         out.mkdir(parents=True, exist_ok=True)
     model = gen3()
-    plant = mr.make_plant(model)
+    plant = mjx_rollout.make_plant(model)
     base = default_gains(model)
     problem = config.problem()
-    mesh = sh.batch_mesh()
+    mesh = sharding.batch_mesh()
     pool = _pool(config, model, config.seed, config.n_train, mesh.size)
-    pool_s, plant_r, base_r = sh.shard(pool, mesh), sh.replicate(plant, mesh), sh.replicate(base, mesh)
+    pool_s, plant_r, base_r = sharding.shard(pool, mesh), sharding.replicate(plant, mesh), sharding.replicate(base, mesh)
     batch = None if config.batch is None else -(-config.batch // mesh.size) * mesh.size
     log(f"tuning {[f for f, _ in config.spec.fields]} on {pool.n} scenarios x {config.n_steps} periods, "
         f"{mesh.size} device(s), {config.iterations} iterations")
     t0 = time.perf_counter()
-    hist = opt.adam(problem, plant_r, base_r, pool_s, iterations=config.iterations, lr=config.lr, clip=config.clip,
+    hist = optimize.adam(problem, plant_r, base_r, pool_s, iterations=config.iterations, lr=config.lr, clip=config.clip,
                     batch=batch, seed=config.seed, checkpoint=out / "checkpoint.json" if writer else None,
                     checkpoint_every=config.checkpoint_every, resume=resume, progress=progress)
-    tuned = tp.checked_gains(config.spec, base, hist.theta)
+    tuned = params.checked_gains(config.spec, base, hist.theta)
     results = dict(config=config.to_dict(), devices=mesh.size, device=str(jax.devices()[0].device_kind),
                    adam=dict(losses=hist.loss, best_loss=hist.best_loss, env_steps=hist.env_steps,
-                             wall_s=time.perf_counter() - t0, theta=tp.theta_to_json(hist.theta)))
+                             wall_s=time.perf_counter() - t0, theta=params.theta_to_json(hist.theta)))
     if writer:
         save_gains(out / "gains_tuned.json", tuned, meta=dict(source="gen3jax tune (Adam)",
                                                               best_train_loss=hist.best_loss, env_steps=hist.env_steps,
-                                                              theta=tp.theta_to_json(hist.theta)))
+                                                              theta=params.theta_to_json(hist.theta)))
     controllers = {"defaults": ("admittance", base), "paper": ("paper", default_paper_gains(model)),
                    "tuned": ("admittance", tuned)}
     if config.random_search and hist.env_steps > 0:
         t0 = time.perf_counter()
-        rs = opt.random_search(problem, plant_r, base_r, pool_s, env_steps=hist.env_steps, sigma=config.rs_sigma,
+        rs = optimize.random_search(problem, plant_r, base_r, pool_s, env_steps=hist.env_steps, sigma=config.rs_sigma,
                                seed=config.seed, progress=progress)
-        rs_gains = tp.checked_gains(config.spec, base, rs.theta)
+        rs_gains = params.checked_gains(config.spec, base, rs.theta)
         results["random_search"] = dict(losses=rs.loss, best_loss=rs.best_loss, env_steps=rs.env_steps,
-                                        wall_s=time.perf_counter() - t0, theta=tp.theta_to_json(rs.theta))
+                                        wall_s=time.perf_counter() - t0, theta=params.theta_to_json(rs.theta))
         if writer:
             save_gains(out / "gains_random.json", rs_gains, meta=dict(source="gen3jax tune (random search)",
                                                                       best_train_loss=rs.best_loss,

@@ -1,4 +1,4 @@
-"""``gen3jax verify``: the autodiff dynamics against finite differences, MuJoCo, Pinocchio, pyKinovaGen3.
+"""The whole verification (``gen3jax verify``): the autodiff dynamics against finite differences, MuJoCo, Pinocchio, pyKinovaGen3.
 
 Float64 is switched on (``gen3jax.enable_float64()``) at the start of :func:`run_verify`, before
 any model is built: the tolerances of :mod:`gen3jax.verify.compare` are float64 tolerances.
@@ -26,18 +26,18 @@ def collect(n: int = 20, seed: int = 0, variant: str = "v12", energy_seconds: fl
 
     gen3jax.enable_float64()
     from gen3jax.model import gen3
-    from gen3jax.verify import compare as cmp
+    from gen3jax.verify import compare
 
     t0 = time.perf_counter()
     model = gen3(variant)
-    states = cmp.random_states(model, n, seed)
-    ad = cmp.autodiff(model, states)
-    checks, sweep = cmp.compare_fd(model, states, ad)
+    states = compare.random_states(model, n, seed)
+    ad = compare.autodiff(model, states)
+    checks, sweep = compare.compare_fd(model, states, ad)
     skipped = {}
     optional = (
-        ("MuJoCo", ("mujoco",), lambda: cmp.compare_mujoco(model, states, ad)),
-        ("Pinocchio", ("pinocchio",), lambda: cmp.compare_pinocchio(model, states, ad)),
-        ("pyKinovaGen3", ("kinova_gen3",), lambda: cmp.compare_pykinova(states, variant)),
+        ("MuJoCo", ("mujoco",), lambda: compare.compare_mujoco(model, states, ad)),
+        ("Pinocchio", ("pinocchio",), lambda: compare.compare_pinocchio(model, states, ad)),
+        ("pyKinovaGen3", ("kinova_gen3",), lambda: compare.compare_pykinova(states, variant)),
     )
     for name, modules, run in optional:
         missing = [m for m in modules if importlib.util.find_spec(m) is None]
@@ -47,8 +47,8 @@ def collect(n: int = 20, seed: int = 0, variant: str = "v12", energy_seconds: fl
             skipped[name] = f"pyKinovaGen3 models the V12 parameter set only, not {variant!r}"
         else:
             checks += run()
-    checks += cmp.structure(model, states, ad)
-    checks += cmp.energy_drift(model, states, duration=energy_seconds)
+    checks += compare.structure(model, states, ad)
+    checks += compare.energy_drift(model, states, duration=energy_seconds)
     rows = [dataclasses.asdict(c) for c in checks]
     return {
         "n": n,
@@ -106,27 +106,3 @@ def run_verify(
     report = collect(n, seed, variant, energy_seconds)
     print(json.dumps(report) if as_json else format_report(report))
     return 0 if report["passed"] else 1
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise ValueError(text)
-    return value
-
-
-def register(subparsers) -> None:
-    """Add ``verify`` to the ``gen3jax`` command."""
-    from gen3jax.model import params
-
-    p = subparsers.add_parser(
-        "verify", help="check the autodiff dynamics against independent references", description=__doc__.splitlines()[0]
-    )
-    p.add_argument("--n", type=_positive_int, default=20, help="number of random states (default 20)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--variant", default="v12", choices=sorted(params.VARIANTS), help="parameter set (default v12)")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    p.add_argument(
-        "--energy-seconds", type=float, default=2.0, help="passive energy-drift simulation length [s] (default 2)"
-    )
-    p.set_defaults(func=lambda a: run_verify(a.n, a.seed, a.variant, a.json, a.energy_seconds))

@@ -7,6 +7,8 @@ import json
 import pathlib
 import sys
 
+from gen3jax.cli.common import CommandError, setup
+
 SMALL_ENV = "GEN3JAX_SMALL"
 
 
@@ -16,9 +18,9 @@ def register(subparsers) -> None:
                               description="Tune the admittance gains by gradient descent through batched MJX rollouts; "
                               "validate on the CPU SimArm.")
     p.add_argument("--config", type=pathlib.Path, default=None,
-                   help="a tuning config (JSON, see tuning/README.md); default: the built-in defaults")
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("tuning/runs/latest"),
-                   help="output directory (gains files, checkpoint, results.json)")
+                   help="a tuning config (JSON, see configs/ and results/tuning/README.md); default: the built-in defaults")
+    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/tune"),
+                   help="output directory (gains files, checkpoint, results.json; default runs/tune)")
     p.add_argument("--iterations", type=int, default=None, help="override the config's Adam iterations")
     p.add_argument("--n-train", type=int, default=None, help="override the training pool size")
     p.add_argument("--n-val", type=int, default=None, help="override the number of validation scenarios")
@@ -50,21 +52,14 @@ def register(subparsers) -> None:
     r.set_defaults(func=_recover)
 
 
-def _setup():
-    import jax
-
-    jax.config.update("jax_enable_x64", True)  # validated against the float64 CPU SimArm
-    from gen3jax.runtime.cache import enable_compilation_cache
-
-    enable_compilation_cache()
 
 
 def _tune(args: argparse.Namespace) -> int:
-    _setup()
+    setup()  # float64: validated against the float64 CPU SimArm
     import dataclasses
     import os
 
-    from gen3jax import tune
+    from gen3jax.tuning import run as tune
 
     config = tune.TuneConfig() if args.config is None else tune.TuneConfig.from_file(args.config)
     changes = {k: v for k, v in (("iterations", args.iterations), ("n_train", args.n_train), ("n_val", args.n_val),
@@ -81,7 +76,7 @@ def _tune(args: argparse.Namespace) -> int:
         try:
             results = tune.validate_run(config, args.out, log=log)
         except FileNotFoundError as err:
-            raise SystemExit(f"gen3jax tune --validate-only: {err}") from None
+            raise CommandError(f"--validate-only: {err}") from None
     else:
         results = tune.run(config, args.out, resume=args.resume, progress=not args.json, log=log)
     if args.json:
@@ -94,10 +89,10 @@ def _tune(args: argparse.Namespace) -> int:
 
 
 def _recover(args: argparse.Namespace) -> int:
-    _setup()
-    from gen3jax import recover
+    setup()  # float64: validated against the float64 CPU SimArm
     from gen3jax.control.gains import load_gains
     from gen3jax.model import gen3
+    from gen3jax.tuning import recovery as recover
     from gen3jax.tuning.metrics import EPS_M
 
     dist = recover.RECOVERY_DIST if args.config is None else recover.dist_from_file(args.config)
@@ -106,7 +101,7 @@ def _recover(args: argparse.Namespace) -> int:
         gains, _ = load_gains(args.gains)
         kind = "paper" if type(gains).__name__ == "PaperGains" else "admittance"
         if args.mode not in (None, kind):
-            raise SystemExit(f"gen3jax recover: --mode {args.mode} but {args.gains} holds {kind} gains")
+            raise CommandError(f"--mode {args.mode} but {args.gains} holds {kind} gains")
         mode = kind
     result = recover.run_study(gen3(), n=args.n, seed=args.seed, dist=dist, mode=mode, gains=gains,
                                backend=args.backend, eps=EPS_M if args.eps is None else args.eps)

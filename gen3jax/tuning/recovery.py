@@ -27,12 +27,12 @@ import numpy as np
 from gen3jax.control.admittance import ControllerConfig
 from gen3jax.control.gains import AdmittanceGains, default_gains, default_paper_gains
 from gen3jax.model.types import Model
-from gen3jax.sim import mjx_rollout as mr
-from gen3jax.sim import scenarios as sc
-from gen3jax.sim import sharding as sh
-from gen3jax.tuning import metrics as mt
+from gen3jax.sim import mjx_rollout, sharding
+from gen3jax.sim import scenarios as sim_scenarios
+from gen3jax.sim.plant import DT
+from gen3jax.tuning import metrics as rollout_metrics
 
-RECOVERY_DIST = sc.ScenarioDist(
+RECOVERY_DIST = sim_scenarios.ScenarioDist(
     horizon_s=1.5, q0_spread=0.15, hand_stiffness=(500.0, 2000.0), hand_damping=(10.0, 40.0),
     hand_amplitude=(0.0, 0.0), hand_start_s=0.0, hand_move_s=0.01, push_force=(5.0, 40.0),
     push_duration=(0.02, 0.2), push_onset=(0.2, 0.5), push_links=(2, 3, 4, 5, 6), divisors=(1,),
@@ -42,7 +42,7 @@ RECOVERY_DIST = sc.ScenarioDist(
 
 
 class StudyResult(NamedTuple):
-    scenarios: sc.Scenarios
+    scenarios: sim_scenarios.Scenarios
     metrics: dict
     """Per-scenario metrics: name -> numpy array (n,)."""
     summary: dict
@@ -59,35 +59,35 @@ def controller_for(model: Model, mode: str, gains=None, inertia: str = "diagonal
         raise ValueError(f"mode {mode!r} does not match gains of kind {type(gains).__name__}")
 
     def config(divisor: int) -> ControllerConfig:
-        return ControllerConfig(mode=mode, inertia=inertia, dt=divisor * mr.simarm.DT)
+        return ControllerConfig(mode=mode, inertia=inertia, dt=divisor * DT)
 
     return gains, config
 
 
-def rollout_records(model: Model, dist: sc.ScenarioDist, scn: sc.Scenarios, gains, config_for, *,
-                    backend: str = "mjx", noise: bool = True, plant: mr.Plant | None = None):
+def rollout_records(model: Model, dist: sim_scenarios.ScenarioDist, scn: sim_scenarios.Scenarios, gains, config_for, *,
+                    backend: str = "mjx", noise: bool = True, plant: mjx_rollout.Plant | None = None):
     """Records of every scenario (numpy, leading axes scenario and time), grouped by rate divisor.
 
     ``backend="mjx"``: one sharded, batched rollout per divisor over every visible device;
-    ``"cpu"``: the SimArm, scenario by scenario (:func:`gen3jax.tuning.simarm.cpu_rollout`).
+    ``"cpu"``: the SimArm, scenario by scenario (:func:`gen3jax.tuning.evaluate.cpu_rollout`).
     """
-    n_steps = round(dist.horizon_s / mr.simarm.DT)
+    n_steps = round(dist.horizon_s / DT)
     out = [None] * scn.n
-    for divisor, idx in sc.by_divisor(scn).items():
-        cfg = mr.RolloutConfig(n_steps=n_steps, divisor=divisor, controller=config_for(divisor),
+    for divisor, idx in sim_scenarios.by_divisor(scn).items():
+        cfg = mjx_rollout.RolloutConfig(n_steps=n_steps, divisor=divisor, controller=config_for(divisor),
                                max_delay=int(dist.delay[1]), noise=noise)
-        part = sc.take(scn, idx)
+        part = sim_scenarios.take(scn, idx)
         if backend == "cpu":
             from gen3jax.control.admittance import make_step
-            from gen3jax.tuning.simarm import cpu_rollout
+            from gen3jax.tuning.evaluate import cpu_rollout
 
             step = make_step(model, cfg.controller)
             recs = [cpu_rollout(model, cfg, gains, part, i, step=step) for i in range(part.n)]
         elif backend == "mjx":
-            plant = mr.make_plant(model) if plant is None else plant
-            mesh = sh.batch_mesh()
-            padded, n = sh.pad(part, mesh.size)
-            _, rec = mr.simulate(sh.replicate(plant, mesh), cfg, sh.replicate(gains, mesh), sh.shard(padded, mesh))
+            plant = mjx_rollout.make_plant(model) if plant is None else plant
+            mesh = sharding.batch_mesh()
+            padded, n = sharding.pad(part, mesh.size)
+            _, rec = mjx_rollout.simulate(sharding.replicate(plant, mesh), cfg, sharding.replicate(gains, mesh), sharding.shard(padded, mesh))
             rec = jax.tree.map(lambda x: np.asarray(x)[:n], rec)
             recs = [jax.tree.map(lambda x, i=i: x[i], rec) for i in range(n)]
         else:
@@ -97,11 +97,11 @@ def rollout_records(model: Model, dist: sc.ScenarioDist, scn: sc.Scenarios, gain
     return jax.tree.map(lambda *xs: np.stack(xs), *out)
 
 
-def score(model: Model, scn: sc.Scenarios, rec, eps: float = mt.EPS_M) -> dict:
+def score(model: Model, scn: sim_scenarios.Scenarios, rec, eps: float = rollout_metrics.EPS_M) -> dict:
     """Per-scenario :class:`gen3jax.tuning.metrics.Metrics` as numpy arrays (n,)."""
-    dt = mr.simarm.DT
+    dt = DT
     rec = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
-    m = jax.vmap(lambda r, s: mt.metrics(model, r, s.hand.W_p_knots[0], s.push, dt, eps))(rec, scn)
+    m = jax.vmap(lambda r, s: rollout_metrics.metrics(model, r, s.hand.W_p_knots[0], s.push, dt, eps))(rec, scn)
     return {k: np.asarray(v, dtype=float) for k, v in m._asdict().items()}
 
 
@@ -130,13 +130,13 @@ def summarize(m: dict) -> dict:
     )
 
 
-def run_study(model: Model, *, n: int = 64, seed: int = 0, dist: sc.ScenarioDist = RECOVERY_DIST,
-              mode: str = "admittance", gains=None, backend: str = "mjx", eps: float = mt.EPS_M,
+def run_study(model: Model, *, n: int = 64, seed: int = 0, dist: sim_scenarios.ScenarioDist = RECOVERY_DIST,
+              mode: str = "admittance", gains=None, backend: str = "mjx", eps: float = rollout_metrics.EPS_M,
               noise: bool = True) -> StudyResult:
     """Draw, simulate and score a study (module docstring)."""
     if not (math.isfinite(eps) and eps > 0):
         raise ValueError(f"eps: must be a positive distance [m], got {eps!r}")
-    scn = sc.sample(dist, n, seed, model)
+    scn = sim_scenarios.sample(dist, n, seed, model)
     gains, config_for = controller_for(model, mode, gains)
     rec = rollout_records(model, dist, scn, gains, config_for, backend=backend, noise=noise)
     m = score(model, scn, rec, eps)
@@ -207,12 +207,12 @@ def plots(result: StudyResult, directory) -> list[pathlib.Path]:
     return paths
 
 
-def dist_from_file(path) -> sc.ScenarioDist:
+def dist_from_file(path) -> sim_scenarios.ScenarioDist:
     """A :class:`ScenarioDist` from a JSON file whose ``"scenarios"`` object overrides :data:`RECOVERY_DIST`."""
     import json
 
     doc = json.loads(pathlib.Path(path).read_text())
     base = RECOVERY_DIST.to_dict()
     base.update(doc.get("scenarios", {}))
-    return sc.ScenarioDist.from_dict(base)
+    return sim_scenarios.ScenarioDist.from_dict(base)
 

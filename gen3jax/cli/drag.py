@@ -6,77 +6,20 @@
 ``drag`` is the general command: the real arm with ``--robot IP`` (through ``KortexArm``), any hand
 path, rate, gains file, duration, paced or not.
 
-Both switch the persistent compilation cache on first (:mod:`gen3jax.runtime.cache`) and run in
-float64 (``jax_enable_x64``, set by the command, not at import). With ``--json`` stdout holds one
-JSON object and nothing else (NaN written as null). Exit status: 0, or 1 when the watchdog stopped
-the run early.
+With ``--json`` stdout holds one JSON object and nothing else (NaN written as null). Exit status:
+0, or 1 when the watchdog stopped the run early.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
-HAND_PATHS = ("push", "pull", "push_pull_hold_release", "circle", "none")
-KORTEX_MODES = ("high_level", "low_level_velocity", "low_level_torque")
-REQUIRED_KEYS = ("effort_Ns", "peak_force_N", "tracking_rms_m", "drift_m", "oscillation_index",
-                 "limit_violations", "cycle_median_us", "cycle_p99_us", "overruns")
+from gen3jax.cli.common import CommandError, print_json, setup
+from gen3jax.sessions.drag import HAND_PATHS, KORTEX_MODES, drag_gains, simulate_drag
+
 _UNITS = {"effort_Ns": "N s", "peak_force_N": "N", "tracking_rms_m": "m", "drift_m": "m", "stop_time_s": "s",
           "cycle_median_us": "us", "cycle_p99_us": "us", "cycle_max_us": "us", "overrun_pct": "%"}
-
-
-def _setup():
-    import gen3jax
-    from gen3jax.runtime.cache import enable_compilation_cache
-
-    enable_compilation_cache()
-    gen3jax.enable_float64()
-
-
-def _gains(model, mode: str, path):
-    from gen3jax.control.gains import AdmittanceGains, default_gains, default_paper_gains, load_gains
-
-    if path is None:
-        return default_gains(model) if mode == "admittance" else default_paper_gains(model)
-    gains, _ = load_gains(path, dtype=model.dtype)
-    if isinstance(gains, AdmittanceGains) != (mode == "admittance"):
-        raise SystemExit(f"gen3jax: gains file {path} holds {type(gains).__name__}, not gains for --mode {mode}")
-    return gains
-
-
-def simulate_drag(mode: str = "admittance", hand: str = "push_pull_hold_release", duration_s: float = 7.0,
-                  rate_hz: float = 1000.0, gains=None, *, model=None, seed: int = 0, realtime: bool = False,
-                  sim_kwargs: dict | None = None, loop_kwargs: dict | None = None):
-    """Drag the simulated arm along a scripted hand path with the standard runner.
-
-    Args:
-      mode: ``"admittance"`` or ``"paper"``.
-      hand: a hand path of :data:`gen3jax.sim.hand.PATHS`.
-      duration_s: simulated seconds; rate_hz: controller rate (1000 divided by an integer).
-      gains: the mode's gains pytree (default: the hand-set defaults).
-      model: the arm (default ``gen3()``); seed: sensor-noise seed.
-      sim_kwargs: more :class:`gen3jax.robot.sim.SimArm` arguments (``faults``, ``sensor``, ...).
-      loop_kwargs: more :class:`gen3jax.runtime.loop.LoopConfig` fields.
-
-    Returns:
-      (result, summary): the :class:`gen3jax.runtime.loop.LoopResult` and the metrics dict of
-      :func:`gen3jax.runtime.metrics.summarize`.
-    """
-    from gen3jax.control.admittance import ControllerConfig
-    from gen3jax.model import gen3
-    from gen3jax.robot.sim import SimArm
-    from gen3jax.runtime import metrics
-    from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
-
-    model = gen3() if model is None else model
-    gains = _gains(model, mode, None) if gains is None else gains
-    robot = SimArm(model, hand=hand, seed=seed, realtime=realtime, **(sim_kwargs or {}))
-    config = LoopConfig(rate_hz=rate_hz, duration_s=duration_s, realtime=realtime, **(loop_kwargs or {}))
-    n_phys = max(1, round(1.0 / (rate_hz * robot.dt)))
-    controller = make_controller(model, ControllerConfig(mode=mode, dt=n_phys * robot.dt))
-    result = run_loop(robot, controller, gains, config, meta={"hand_path": hand, "seed": seed})
-    return result, metrics.summarize(result.log, model)
 
 
 def _print_summary(summary: dict, out=sys.stdout) -> None:
@@ -87,7 +30,7 @@ def _print_summary(summary: dict, out=sys.stdout) -> None:
 
 
 def _finish(args, result, summary, model) -> int:
-    from gen3jax.runtime.log import json_safe, save_log
+    from gen3jax.runtime.log import save_log
 
     report = {**summary, "stop_reason": result.stop_reason, "mode": result.log.meta.get("mode"),
               "robot": result.log.meta.get("robot"), "rate_hz": result.log.meta.get("rate_hz"),
@@ -103,7 +46,7 @@ def _finish(args, result, summary, model) -> int:
         plot_run(result.log, model, plot, summary)
         report["plot"] = str(plot)
     if args.json:
-        print(json.dumps(json_safe(report), allow_nan=False))
+        print_json(report)
     else:
         print(f"gen3jax {args.command}: {report['mode']} on {report['robot']} at {report['rate_hz']:g} Hz"
               f"{' (paced)' if report['realtime'] else ''}")
@@ -118,11 +61,11 @@ def _finish(args, result, summary, model) -> int:
 
 def run_demo(args) -> int:
     """``gen3jax demo``."""
-    _setup()
+    setup()
     from gen3jax.model import gen3
 
     model = gen3()
-    gains = _gains(model, args.mode, args.gains)
+    gains = drag_gains(model, args.mode, args.gains)
     if not args.json:
         print("gen3jax demo: compiling the controller and the simulated arm (cached after the first run)...",
               file=sys.stderr)
@@ -133,14 +76,14 @@ def run_demo(args) -> int:
 
 def run_drag(args) -> int:
     """``gen3jax drag``."""
-    _setup()
+    setup()
     from gen3jax.control.admittance import ControllerConfig
     from gen3jax.model import gen3
     from gen3jax.runtime import metrics
     from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
 
     model = gen3()
-    gains = _gains(model, args.mode, args.gains)
+    gains = drag_gains(model, args.mode, args.gains)
     if args.robot is None:
         rate = 1000.0 if args.rate is None else args.rate
         try:
@@ -148,7 +91,7 @@ def run_drag(args) -> int:
                                             seed=args.seed, realtime=args.realtime,
                                             loop_kwargs={"max_cycle_periods": args.watchdog_periods})
         except ValueError as err:
-            raise SystemExit(f"gen3jax drag: {err}") from err
+            raise CommandError(str(err)) from err
         return _finish(args, result, summary, model)
 
     from gen3jax.robot.kortex import KortexArm
@@ -156,7 +99,7 @@ def run_drag(args) -> int:
     rate = args.rate or (40.0 if args.kortex_mode == "high_level" else 1000.0)
     output = "torque" if args.kortex_mode == "low_level_torque" else "velocity"
     if output == "torque" and args.mode == "paper":
-        raise SystemExit("gen3jax drag: --mode paper commands joint speeds; it cannot run in low_level_torque")
+        raise CommandError("--mode paper commands joint speeds; it cannot run in low_level_torque")
     robot = KortexArm(model, ip=args.robot, mode=args.kortex_mode)
     controller = make_controller(model, ControllerConfig(mode=args.mode, output=output, dt=1.0 / rate))
     config = LoopConfig(rate_hz=rate, duration_s=args.duration, realtime=True,

@@ -1,0 +1,48 @@
+"""gen3jax: drag, track, teach, tune and check a Kinova Gen3 arm, simulated or real.
+
+Each module listed in :data:`COMMAND_MODULES` adds its sub-commands (``register(subparsers)``) and
+sets ``func(args) -> int`` on each; the work itself is done by library functions
+(:mod:`gen3jax.sessions`, :mod:`gen3jax.tuning`, :mod:`gen3jax.verify`, :mod:`gen3jax.bench`).
+Every error a user can cause ends as one line on stderr, ``gen3jax CMD: <what is wrong>``, with
+exit status 2 for a usage error and 1 for a failure at run time (:mod:`gen3jax.cli.common`).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMAND_MODULES = (
+    "gen3jax.cli.drag",  # demo, drag
+    "gen3jax.cli.track",  # track, teach, replay
+    "gen3jax.cli.tune",  # tune, recover
+    "gen3jax.cli.verify",  # verify
+    "gen3jax.cli.bench",  # bench dynamics | throughput | dispatch | cycle | scale
+)
+
+__all__ = ["COMMAND_MODULES", "build_parser", "main"]
+
+
+def build_parser():
+    """The argument parser of every sub-command (a missing module is an error, never skipped)."""
+    from gen3jax.cli.common import Parser
+
+    parser = Parser(prog="gen3jax", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Run ``gen3jax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    from gen3jax.cli.common import run_command
+    from gen3jax.runtime.dispatch import synchronous_cpu_dispatch
+
+    synchronous_cpu_dispatch()  # single small calls return sooner (gen3jax.runtime.dispatch)
+    args = build_parser().parse_args(argv)
+    return run_command(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""Interrupting a task: a waypoint task that yields to a push, holds, returns and goes on.
+
+The interrupt machine of :mod:`gen3jax.control.interrupt` runs as the controller of the standard
+runner (:func:`gen3jax.runtime.loop.run_loop`), on the simulated arm or the real one. The figures of
+a run are :func:`gen3jax.runtime.metrics.track_metrics`; ``gen3jax track`` (:mod:`gen3jax.cli.track`)
+prints them.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from gen3jax.runtime import metrics
+
+TASK_POSES = ((0.7, 0.55, 3.5, -1.8, 0.4, 0.6, 2.2), (-0.5, 0.1, 2.8, -2.0, -0.4, 1.2, 1.0))
+def default_task() -> np.ndarray:
+    """Waypoints of the default task [rad], shape (4, 7): Home, :data:`TASK_POSES`, Home (rest to rest)."""
+    from gen3jax.model import pose
+
+    home = pose("home")
+    return np.array([home, *TASK_POSES, home])
+
+
+class Push(NamedTuple):
+    """A push of the simulated hand: it grips the tool at ``t`` and presses ``force`` / K along ``direction``."""
+
+    t: float
+    """Grip time [s]."""
+    force: float
+    """Nominal force K |d| [N] (what the hand would exert on a rigid arm)."""
+    direction: tuple = (0.0, 1.0, 0.0)
+    """Push direction, world frame."""
+    rise_s: float = 0.1
+    """Time to press to full depth [s]."""
+    hold_s: float = 0.5
+    """Time held at full depth before letting go [s]."""
+
+
+def push_hand(W_p_grips, pushes, *, stiffness: float = 1000.0, damping: float = 30.0, dtype=None):
+    """:class:`gen3jax.sim.hand.HandParams` of up to two pushes; ``W_p_grips`` the tool position at each grip [m].
+
+    Each push is three knots (grip at the tool, pressed, let go), after a first knot not gripping.
+    """
+    import jax.numpy as jnp
+
+    from gen3jax.sim import hand as hand_model
+
+    if not 1 <= len(pushes) <= (hand_model.N_KNOTS - 1) // 3:
+        raise ValueError(f"push_hand: 1 or 2 pushes, got {len(pushes)}")
+    base = hand_model.hand_params("none", W_p_grips[0], stiffness=stiffness, damping=damping, dtype=dtype)
+    times, pos, grip = [0.0], [np.asarray(W_p_grips[0], float)], [0.0]
+    for p, push in zip(W_p_grips, pushes, strict=True):
+        u = np.asarray(push.direction, float) / np.linalg.norm(push.direction)
+        d = push.force / stiffness * u
+        times += [push.t, push.t + push.rise_s, push.t + push.rise_s + push.hold_s]
+        pos += [np.asarray(p, float), p + d, p + d]
+        grip += [1.0, 1.0, 0.0]
+    if np.any(np.diff(times) < 0):
+        raise ValueError("push_hand: pushes must not overlap")
+    pad = hand_model.N_KNOTS - len(times)
+    dt = base.t_knots.dtype
+    return base._replace(
+        t_knots=jnp.asarray(times + times[-1:] * pad, dt),
+        W_p_knots=jnp.asarray(np.stack(pos + pos[-1:] * pad), dt),
+        grip_knots=jnp.asarray(grip + grip[-1:] * pad, dt),
+    )
+
+
+def interrupt_controller(model, config, approach: bool = True):
+    """A runner :class:`~gen3jax.runtime.loop.Controller` of the interrupt machine, and its trace.
+
+    The controller runs :func:`gen3jax.control.interrupt.make_flat_step` (params and state packed into
+    one vector each; the runner's ``gains`` argument is the :class:`InterruptParams`, packed at ``init``).
+    The trace is a list with one ``(mode, s, signal...)`` vector per step, emptied at every ``init``;
+    :func:`attach_trace` adds it to the run log.
+    """
+    from gen3jax.control import interrupt
+    from gen3jax.runtime.loop import Controller
+
+    init_j = interrupt.make_init(model, config)
+    trace: list = []
+    flat: list = []
+
+    def init(params, fb):
+        trace.clear()
+        flat[:] = [interrupt.make_flat_step(model, config, params, init_j(params, fb, approach))]
+        return flat[0].x
+
+    def step(params, x, fb):
+        x, cmd, aux = flat[0].step(flat[0].p, x, fb)
+        trace.append(aux)
+        return x, cmd
+
+    return Controller(config=config.controller, step=step, init=init), trace
+
+
+def attach_trace(log, trace) -> None:
+    """Add the trace as log arrays ``mode`` (n,), ``traj_s`` (n,) [s] and ``signal`` (n, 7), NaN-padded."""
+    n = len(log)
+    rows = np.full((n, 9), np.nan)
+    if trace:
+        rows[: min(n, len(trace))] = np.asarray(trace[:n])
+    log.arrays.update(mode=rows[:, 0], traj_s=rows[:, 1], signal=rows[:, 2:])
+
+
+def run_interrupt(robot, model, config, params, duration_s: float, *, approach: bool = True, realtime=False,
+                  meta: dict | None = None):
+    """Run the interrupt machine on ``robot`` with the standard runner; returns the LoopResult (trace in the log)."""
+    from gen3jax.runtime.loop import LoopConfig, run_loop
+
+    controller, trace = interrupt_controller(model, config, approach)
+    n_phys = round(config.controller.dt / robot.dt) if callable(getattr(robot, "step", None)) else None
+    loop = LoopConfig(rate_hz=1.0 / config.controller.dt, duration_s=duration_s, realtime=realtime,
+                      physics_per_cycle=n_phys)
+    result = run_loop(robot, controller, params, loop, meta={"target": config.target, "signal": config.signal,
+                                                             **(meta or {})})
+    attach_trace(result.log, trace)
+    return result
+
+
+def simulate_track(model, traj, pushes=(), *, config=None, duration_s=None, seed: int = 0, stiffness=1000.0,
+                   params_kwargs=None, grips=None, q0=None):
+    """The task ``traj`` on the simulated arm, starting on it, pushed by ``pushes``; ``(result, metrics, params)``.
+
+    Grip positions default to the reference tool position at each grip time (``grips`` overrides them).
+    """
+    from gen3jax import kinematics
+    from gen3jax.control import interrupt, trajectory
+    from gen3jax.robot.sim_arm import SimArm
+
+    config = interrupt.InterruptConfig() if config is None else config
+    params = interrupt.interrupt_params(model, config, traj, **(params_kwargs or {}))
+    q0 = np.asarray(traj.q[0]) if q0 is None else q0
+    if pushes:
+        if grips is None:
+            grips = [np.asarray(kinematics.tool_pose(model, trajectory.evaluate(traj, p.t)[0])[1]) for p in pushes]
+        hand = push_hand(grips, pushes, stiffness=stiffness, dtype=model.dtype)
+    else:
+        hand = "none"
+    robot = SimArm(model, q0=q0, hand=hand, seed=seed)
+    duration_s = float(traj.t[-1]) + 1.0 if duration_s is None else duration_s
+    result = run_interrupt(robot, model, config, params, duration_s, approach=False, meta={"seed": seed})
+    return result, metrics.track_metrics(model, params, result.log), params
+
+
