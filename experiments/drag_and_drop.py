@@ -32,9 +32,8 @@ from gen3jax import kinematics  # noqa: E402
 from gen3jax.files import json_safe  # noqa: E402
 from gen3jax.model import gen3, pose  # noqa: E402
 from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402
-from gen3jax.runtime.plots import plot_run  # noqa: E402
+from gen3jax.runtime.plots import plot_run, render_gif  # noqa: E402
 from gen3jax.sessions.drag import simulate_drag  # noqa: E402
-from gen3jax.sessions.track import render_gif  # noqa: E402
 from gen3jax.sim import hand as hand_model  # noqa: E402
 
 OUT = pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments"
@@ -50,11 +49,9 @@ def drag_hand(model, stiffness=1000.0, damping=30.0):
     times = [0.0, T_GRIP, T_GRIP + T_DRAG, T_DROP, T_DROP + 0.5]
     pos = [p0, p0, p1, p1, p1 + np.array([0.0, 0.0, 0.05])]
     grip = [0.0, 1.0, 1.0, 0.0, 0.0]
-    pad = hand_model.N_KNOTS - len(times)
-    base = hand_model.hand_params("none", p0, stiffness=stiffness, damping=damping, dtype=model.dtype)
-    return base._replace(t_knots=jnp.asarray(times + times[-1:] * pad),
-                         W_p_knots=jnp.asarray(np.stack(pos + pos[-1:] * pad)),
-                         grip_knots=jnp.asarray(grip + grip[-1:] * pad, model.dtype)), p1
+    hand = hand_model.hand_from_knots(times, np.stack(pos), grip, stiffness=stiffness, damping=damping,
+                                      dtype=model.dtype)
+    return hand, p1
 
 
 def main() -> int:

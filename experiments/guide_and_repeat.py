@@ -31,16 +31,14 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gen3jax import kinematics  # noqa: E402
-from gen3jax.control import (
-    interrupt,  # noqa: E402
-    teach,  # noqa: E402
-    trajectory,  # noqa: E402
-)
+from gen3jax.control import interrupt, teach, trajectory  # noqa: E402
 from gen3jax.files import json_safe  # noqa: E402
 from gen3jax.model import gen3, pose  # noqa: E402
 from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402
+from gen3jax.runtime.plots import plot_track, render_gif  # noqa: E402
 from gen3jax.sessions.drag import simulate_drag  # noqa: E402
-from gen3jax.sessions.track import Push, plot_track, render_gif, simulate_replay  # noqa: E402
+from gen3jax.sessions.teach import simulate_replay  # noqa: E402
+from gen3jax.sessions.track import HandPush  # noqa: E402
 from gen3jax.sim import hand  # noqa: E402
 
 OUT = pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments"
@@ -54,9 +52,7 @@ def guide_hand(model):
     times = [0.0, 0.5, 1.5, 2.5, 3.5, 4.5, 5.5, 6.0]
     pos = [p0, p0] + [p0 + np.asarray(d) for d in LOOP] + [p0, p0 + np.array([0.0, 0.0, 0.05])]
     grip = [0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0]
-    base = hand.hand_params("none", p0, dtype=model.dtype)
-    return base._replace(t_knots=jnp.asarray(times), W_p_knots=jnp.asarray(np.stack(pos)),
-                         grip_knots=jnp.asarray(grip, model.dtype))
+    return hand.hand_from_knots(times, np.stack(pos), grip, dtype=model.dtype)
 
 
 def tool_path_rms_m(model, log, arrays, meta, speed_used):
@@ -93,7 +89,8 @@ def plot_repeat(model, arrays, meta, runs, path):
         ax2.plot(p[:, 0] * 100, p[:, 2] * 100, lw=1, label=label)
         t_rec = a["traj_s"][on] * used / float(meta["time_scale"])
         q_rec = np.stack([np.interp(t_rec, arrays["rec_t"], arrays["rec_q"][:, j]) for j in range(7)], axis=1)
-        q = q_rec - np.asarray(trajectory.joint_offset(model, q_rec, a["q"][on]))  # measured, unwrapped like the recording
+        # measured, unwrapped like the recording
+        q = q_rec - np.asarray(trajectory.joint_offset(model, q_rec, a["q"][on]))
         for k in range(3):
             ax3.plot(t_rec, q[:, k], lw=1, label=label if k == 0 else None)
     ax1.set(xlabel="x [cm]", ylabel="y [cm]", title="tool path, top view")
@@ -142,7 +139,7 @@ def main() -> int:
     first = np.flatnonzero(a["mode"] == interrupt.TRACK)[0]
     t_push = float(a["t"][first] - a["t"][0]) + 1.2
     grip = a["tool_position"][int(np.searchsorted(a["t"] - a["t"][0], t_push))]
-    res, rep, params = simulate_replay(model, path, 1.0, q0="retract", pushes=[Push(t_push, 15.0)], grips=[grip],
+    res, rep, params = simulate_replay(model, path, 1.0, q0="retract", pushes=[HandPush(t_push, 15.0)], grips=[grip],
                                        tail_s=2.0)
     rep["tool_path_rms_m"] = tool_path_rms_m(model, res.log, arrays, meta, rep["speed_used"])
     report["replay_pushed"] = rep

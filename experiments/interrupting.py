@@ -30,15 +30,13 @@ gen3jax.enable_float64()
 
 import numpy as np  # noqa: E402
 
-from gen3jax.control import (
-    interrupt,  # noqa: E402
-    trajectory,  # noqa: E402
-)
+from gen3jax.control import interrupt, trajectory  # noqa: E402
 from gen3jax.control.admittance import ControllerConfig  # noqa: E402
 from gen3jax.files import json_safe  # noqa: E402
 from gen3jax.model import gen3  # noqa: E402
 from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402
-from gen3jax.sessions.track import Push, default_task, plot_track, simulate_track  # noqa: E402
+from gen3jax.runtime.plots import plot_track  # noqa: E402
+from gen3jax.sessions.track import HandPush, default_task, simulate_track  # noqa: E402
 
 OUT = pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments"
 SMALL = os.environ.get("GEN3JAX_SMALL") == "1"
@@ -98,7 +96,7 @@ def main() -> int:
             traj = T[name]
             for force in FORCES:
                 dur = (3.0 if name == "rest" else float(traj.t[-1]) + 3.0)
-                _, m, _ = run(model, traj, signal, [Push(t_push, force)], duration=dur)
+                _, m, _ = run(model, traj, signal, [HandPush(t_push, force)], duration=dur)
                 row = {"signal": signal, "motion": name, "force_N": force,
                        **{k: m[k] for k in ("detect_latency_ms", "false_positives", "detections", "peak_force_N",
                                             "max_deviation_m", "return_time_s", "limit_violations", "finished")}}
@@ -114,8 +112,8 @@ def main() -> int:
     half = detect.detector_params(model, enter=0.5 * np.asarray(detect.RESIDUAL_ENTER))
     for name, traj, pushes, dur in (("rest", T["rest"], [], REST_S),
                                     ("fast", T["fast"], [], float(T["fast"].t[-1]) + 0.5),
-                                    ("rest", T["rest"], [Push(0.5, 3.0)], 3.0),
-                                    ("rest", T["rest"], [Push(0.5, 5.0)], 3.0)):
+                                    ("rest", T["rest"], [HandPush(0.5, 3.0)], 3.0),
+                                    ("rest", T["rest"], [HandPush(0.5, 5.0)], 3.0)):
         _, m, _ = simulate_track(model, traj, pushes, config=config("momentum"), duration_s=dur,
                                  params_kwargs={"limits": trajectory.limits(model, **MOTION), "detect": half})
         row = {"levels": "half", "motion": name, "force_N": pushes[0].force if pushes else 0.0,
@@ -125,14 +123,14 @@ def main() -> int:
 
     # 3. The demonstration: a push in motion, another during the return; both return targets.
     traj = T["fast"]
-    first = Push(1.2, 15.0)
+    first = HandPush(1.2, 15.0)
     for target in ("resume", "initial"):
         probe, _, _ = run(model, traj, "momentum", [first], duration=4.0, target=target)
         a = probe.log.arrays
         ret = np.flatnonzero(a["mode"] == interrupt.RETURN)
         t2 = float(a["t"][ret[0]] - a["t"][0]) + 0.2  # 0.2 s into the first return
         grip2 = a["tool_position"][int(np.searchsorted(a["t"] - a["t"][0], t2))]
-        second = Push(t2, 15.0, (0.0, 0.0, 1.0))
+        second = HandPush(t2, 15.0, (0.0, 0.0, 1.0))
         grips = [a["tool_position"][int(np.searchsorted(a["t"] - a["t"][0], first.t))], grip2]
         result, m, params = run(model, traj, "momentum", [first, second], duration=float(traj.t[-1]) + 6.0,
                                 target=target, grips=grips)

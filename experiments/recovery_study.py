@@ -33,7 +33,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gains", type=pathlib.Path, default=None, help="tuned gains file to add to the comparison")
     p.add_argument("--backend", choices=("mjx", "cpu"), default="mjx")
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments" / "recovery")
+    p.add_argument("--out", type=pathlib.Path,
+                   default=pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments" / "recovery")
     args = p.parse_args(argv)
     enable_compilation_cache()
     model = gen3()

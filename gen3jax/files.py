@@ -3,7 +3,7 @@
 Every file gen3jax writes (run logs, teach files, gains, tuning results and checkpoints) goes
 through :func:`write_atomic`: a temporary file in the target's directory (``.NAME-*.tmp``, which
 git ignores), flushed to disk, then renamed onto the target with ``os.replace``. A crash mid-write
-leaves at most the temporary file.
+leaves at most the temporary file. :func:`read_text` reads an input file with errors that name it.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["json_safe", "write_atomic", "write_text_atomic"]
+__all__ = ["json_safe", "read_text", "write_atomic", "write_text_atomic"]
 
 
 def write_atomic(path, write: Callable, suffix: str = ".tmp") -> pathlib.Path:
@@ -43,6 +43,26 @@ def write_atomic(path, write: Callable, suffix: str = ".tmp") -> pathlib.Path:
 def write_text_atomic(path, text: str) -> pathlib.Path:
     """Write ``text`` (UTF-8) to ``path`` atomically; returns the path."""
     return write_atomic(path, lambda f: f.write(text.encode("utf-8")))
+
+
+def read_text(path, what: str = "file") -> str:
+    """The UTF-8 text of the input file ``path``; ``what`` names it in errors (``"gains file"``).
+
+    Raises:
+      FileNotFoundError: no such file; OSError: a folder or an unreadable file; ValueError: not UTF-8 text.
+      Each message is one line, ``WHAT PATH: problem``.
+    """
+    p = pathlib.Path(path)
+    try:
+        return p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{what} {path}: no such file") from None
+    except IsADirectoryError:
+        raise IsADirectoryError(f"{what} {path}: is a folder, not a file") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{what} {path}: not a text file (not UTF-8)") from None
+    except OSError as err:
+        raise OSError(f"{what} {path}: cannot be read ({err.strerror or err})") from None
 
 
 def json_safe(value):

@@ -68,7 +68,7 @@ def kortex_feedback(t, q_deg, qd_deg_s, tau_kortex, fault, q_lower, q_upper, xp=
       q_deg: joint positions [deg] in [0, 360), shape (7,).
       qd_deg_s: joint speeds [deg/s], shape (7,).
       tau_kortex: measured joint torques in Kortex's reversed sign [N m], shape (7,).
-      fault: FAULT_* flags set on the way (stale, arm fault), int.
+      fault: FAULT_* flags set on the way (stale, arm fault), an integer (or a float holding one).
       q_lower, q_upper: position limits [rad], shape (7,) (+-inf for continuous joints).
       xp: ``numpy`` or ``jax.numpy``.
 
@@ -91,7 +91,7 @@ def fault_flags(fb: Feedback, q_lower, q_upper, xp=np):
     """``fb.fault`` OR-ed with FAULT_NAN (NaN/inf anywhere, or a wrong shape) or else FAULT_LIMIT (a
     joint outside [q_lower, q_upper] [rad], shape (7,)): an int array of ``xp``, shape ()."""
     arrays = (xp.asarray(fb.q), xp.asarray(fb.qd), xp.asarray(fb.tau))
-    flags = xp.asarray(fb.fault)
+    flags = xp.asarray(fb.fault).astype(xp.int32)
     if any(a.shape != (N_JOINTS,) for a in arrays):  # static under jit
         return flags | FAULT_NAN
     finite = xp.all(xp.isfinite(arrays[0]) & xp.isfinite(arrays[1]) & xp.isfinite(arrays[2])) & xp.isfinite(fb.t)
@@ -125,7 +125,7 @@ def limit_velocity(qd_cmd, q, q_lower, q_upper, qd_max, margin=0.0, xp=np):
       refused: bool, shape (): ``qd_cmd`` has a wrong shape or a NaN/inf.
     """
     qd_cmd, refused = _screen(qd_cmd, xp)
-    qd_max = xp.asarray(qd_max)
+    q, qd_max = xp.asarray(q), xp.asarray(qd_max)
     out = xp.clip(qd_cmd, -qd_max, qd_max)
     at_low = (q <= xp.asarray(q_lower) + margin) & (out < 0)
     at_high = (q >= xp.asarray(q_upper) - margin) & (out > 0)
@@ -150,7 +150,7 @@ def refusal(kind: str, cmd) -> str:
 
 def feedback_fault(fb: Feedback, q_lower, q_upper) -> int:
     """Fault flags of a feedback sample (NumPy): NaN/inf anywhere, or a joint outside its limits."""
-    return int(fault_flags(fb._replace(t=float(fb.t), fault=int(fb.fault)), q_lower, q_upper))
+    return int(fault_flags(fb, q_lower, q_upper))
 
 
 def safe_velocity(qd_cmd, q, q_lower, q_upper, qd_max, margin: float = 0.0) -> np.ndarray:

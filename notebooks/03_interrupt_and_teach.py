@@ -43,7 +43,7 @@ from gen3jax.control import detect, teach, trajectory
 from gen3jax.model import gen3, pose
 from gen3jax.runtime.plots import plot_track
 from gen3jax.sessions.teach import simulate_replay
-from gen3jax.sessions.track import Push, default_task, simulate_track
+from gen3jax.sessions.track import HandPush, default_task, simulate_track
 
 SMALL = os.environ.get("GEN3JAX_SMALL", "") == "1"
 model = gen3()
@@ -109,7 +109,7 @@ show(fig)
 # The simulated hand grabs the moving tool at 1.2 s and presses 15 N (nominal) for half a second.
 
 # %%
-result, metrics, params = simulate_track(model, traj, [Push(1.2, 15.0)], duration_s=float(traj.t[-1]) + 2.5)
+result, metrics, params = simulate_track(model, traj, [HandPush(1.2, 15.0)], duration_s=float(traj.t[-1]) + 2.5)
 for key in ("detect_latency_ms", "false_positives", "max_deviation_m", "return_time_s", "limit_violations",
             "track_rms_rad", "peak_force_N", "finished"):
     print(f"{key:20s} {metrics[key]}")

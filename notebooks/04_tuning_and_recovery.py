@@ -92,8 +92,8 @@ print(recover.table(study, rows=5))
 # %%
 spec = params.TuneSpec()  # inertia (group), damping (joint), stiffness, deadband (group), cut-off: 13 parameters
 chunk = cfg.n_steps // 2 if SMALL else 100
-problem = optimize.Problem(cfg=mjx_rollout.RolloutConfig(n_steps=cfg.n_steps, max_delay=cfg.max_delay, chunk=chunk, remat=True),
-                      spec=spec)
+problem = optimize.Problem(
+    cfg=mjx_rollout.RolloutConfig(n_steps=cfg.n_steps, max_delay=cfg.max_delay, chunk=chunk, remat=True), spec=spec)
 train = scenarios.take(scn, slice(0, 2)) if SMALL else scn
 (loss0, aux0), grad = optimize.value_and_grad(problem, plant, gains, spec.init(jnp.float64), train)
 print(f"loss at the defaults {float(loss0):.4g}; d loss / d theta:",

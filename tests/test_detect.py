@@ -119,7 +119,7 @@ def test_acceleration_signal_is_the_backward_difference():
     np.testing.assert_allclose(detect.acceleration_signal(qd1, qd0, DT), 4.0, rtol=1e-9)
     p = detect.detector_params(MODEL, "acceleration", DT)
     np.testing.assert_allclose(p.enter, detect.ACCEL_ENTER)
-    assert float(detect.score(p, jnp.full(7, 2.0))) == pytest.approx(0.5)
+    assert float(detect.detection_score(p, jnp.full(7, 2.0))) == pytest.approx(0.5)
 
 
 @pytest.mark.parametrize(

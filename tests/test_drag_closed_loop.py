@@ -167,7 +167,7 @@ def test_faulty_feedback_stops_the_arm_within_one_cycle(admittance, faults, flag
     ok = slice(0, res.stop_cycle)  # the faulty sample itself holds NaN: limits are checked before it
     assert metrics.limit_violations(a["q"][ok], a["qd"][ok], a["tau"][ok], MODEL.q_lower, MODEL.q_upper,
                                     MODEL.qd_max, MODEL.tau_max) == 0
-    np.testing.assert_array_equal(arm._cmd, 0.0)
+    np.testing.assert_array_equal(arm.held_command, 0.0)
     # the servo takes the zero command: its shaped speed reference decays (25 ms lag, 5 rad/s^2
     # rate limit) to nothing within 0.3 s; the arm itself still yields a little to the hand, which
     # keeps pushing against the PI speed loop

@@ -1,6 +1,7 @@
-"""Gains pytrees: defaults, validation naming the field, gains-file round trip and bad files."""
+"""Gains pytrees: defaults, validation naming the field, plausible bounds, gains-file round trip and bad files."""
 
 import json
+import pathlib
 import re
 
 import jax
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from gen3jax.control.gains import (
+    BOUNDS,
     GAINS_VERSION,
     AdmittanceGains,
     PaperGains,
@@ -54,6 +56,50 @@ def test_validation_names_field_and_joint(model, field, index, value, message):
     bad = g._replace(**{field: getattr(g, field).at[index].set(value)})
     with pytest.raises(ValueError, match=re.escape(message)):
         validate_gains(bad)
+
+
+@pytest.mark.parametrize(
+    "field, index, value, message",
+    [
+        ("observer_gain", 2, 1e9, "observer_gain[2] = 1e+09 is implausible: allowed [1, 1000) 1/s"),
+        ("observer_gain", 0, 1000.0, "observer_gain[0] = 1000 is implausible"),  # K_O dT = 1 at 1 kHz
+        ("damping", 0, 1e-12, "damping[0] = 1e-12 is implausible: allowed [0.1, 1000] N m s/rad"),
+        ("inertia", 5, 1e-6, "inertia[5] = 1e-06 is implausible: allowed [0.001, 50] kg m^2"),
+        ("cutoff_hz", 1, 1e6, "cutoff_hz[1] = 1e+06 is implausible: allowed [0.1, 500) Hz"),
+        ("cutoff_hz", 3, 500.0, "cutoff_hz[3] = 500 is implausible"),  # Nyquist of the 1 kHz loop
+        ("deadband", 4, 1e3, "deadband[4] = 1000 is implausible: allowed [0, 50] N m"),
+        ("repulsion_zone", 1, 2.0, "repulsion_zone[1] = 2 is implausible: allowed [0, 1] rad"),
+        ("accel_max", 6, 1e4, "accel_max[6] = 10000 is implausible"),
+    ],
+)
+def test_implausible_values_name_the_field_and_the_range(model, field, index, value, message):
+    g = default_gains(model)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        validate_gains(g._replace(**{field: getattr(g, field).at[index].set(value)}))
+
+
+def test_bounds_hold_the_defaults_and_the_tuning_range(model):
+    """Tuning moves each tunable field by up to a factor exp(theta_max) = 10 either way of its default (or
+    floor): every such corner, and the paper law's k dT < 1 at 1 kHz, stays within the bounds."""
+    from gen3jax.tuning import params
+
+    spec = params.TuneSpec(fields=tuple((field, "all") for field in params.TUNABLE))
+    base = default_gains(model)
+    for sign in (-1.0, 1.0):
+        theta = {k: v + sign * spec.theta_max for k, v in spec.init(model.dtype).items()}
+        validate_gains(spec.gains(base, theta))
+    validate_gains(default_paper_gains(model)._replace(k=jnp.asarray(999.0)))
+    with pytest.raises(ValueError, match=re.escape("k = 1000 is implausible: allowed [0.1, 1000) 1/s")):
+        validate_gains(default_paper_gains(model)._replace(k=jnp.asarray(1000.0)))
+    assert set(BOUNDS) == set(AdmittanceGains._fields) | set(PaperGains._fields)
+
+
+def test_committed_gains_files_load():
+    files = sorted((pathlib.Path(__file__).resolve().parents[1] / "results" / "tuning").glob("*/gains_*.json"))
+    assert files, "results/tuning/*/gains_*.json"
+    for path in files:
+        gains, meta = load_gains(path)
+        assert isinstance(gains, AdmittanceGains) and "source" in meta
 
 
 def test_validation_shapes_and_paper_fields(model):
@@ -118,6 +164,12 @@ def test_bad_files(tmp_path, model):
         (edited(gains={**good["gains"], "damping": [1.0] * 6}), None, r"damping must have shape \(7,\)"),
         (edited(gains={**good["gains"], "damping": ["a"] * 7}), None, "numbers"),
         (edited(gains={**good["gains"], "damping": [-1.0] * 7}), None, r"damping\[0\] must be > 0"),
+        (edited(gains={**good["gains"], "damping": [True] * 7}), None, r"damping must be a number .*not true/false"),
+        (edited(gains={**good["gains"], "observer_gain": True}), None, "observer_gain must be a number"),
+        (edited(gains={**good["gains"], "damping": [None] * 7}), None, "damping must be a number"),
+        (edited(version=True), None, "unsupported version True"),
+        (edited(kind=["admittance"]), None, "unknown kind"),
+        (edited(gains={**good["gains"], "cutoff_hz": [1e6] * 7}), None, r"cutoff_hz\[0\] = 1e\+06 is implausible"),
     ]
     for doc, raw, message in cases:
         with pytest.raises(ValueError, match=message):
@@ -125,8 +177,12 @@ def test_bad_files(tmp_path, model):
     nan_doc = edited(gains={**good["gains"], "damping": [float("nan")] + good["gains"]["damping"][1:]})
     with pytest.raises(ValueError, match=r"damping\[0\] is not finite"):
         load_gains(_write(tmp_path, None, json.dumps(nan_doc)))  # json writes NaN; load must reject it
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(ValueError, match="not JSON, truncated"):
+        load_gains(_write(tmp_path, None, good_path.read_text()[: len(good_path.read_text()) // 2]))
+    with pytest.raises(FileNotFoundError, match="missing.json: no such file"):
         load_gains(tmp_path / "missing.json")
+    with pytest.raises(IsADirectoryError, match="is a folder"):
+        load_gains(tmp_path)
 
 
 def test_save_refuses_invalid_gains_and_meta(tmp_path, model):

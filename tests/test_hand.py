@@ -121,6 +121,63 @@ def test_stiffness_and_damping_are_validated():
         hand.hand_params("push", P0, direction=(0.0, 0.0, 0.0))
 
 
+def test_knot_table_is_padded_and_reaches_its_knots(target):
+    """A table of 3 knots: padded to N_KNOTS by repeating the last one; the hand passes through every knot
+    and, past the last, stays there with the last knot's grip."""
+    times, pos, grips = [0.0, 0.5, 1.5], P0 + np.array([[0.0, 0, 0], [0.0, 0, 0], [0.0, 0.1, 0]]), [0.0, 1.0, 1.0]
+    p = hand.hand_from_knots(times, pos, grips, stiffness=800.0, damping=20.0)
+    assert p.t_knots.shape == (hand.N_KNOTS,) and p.W_p_knots.shape == (hand.N_KNOTS, 3)
+    np.testing.assert_array_equal(np.asarray(p.t_knots[3:]), 1.5)
+    np.testing.assert_array_equal(np.asarray(p.grip_knots[3:]), 1.0)
+    assert float(p.circle_radius) == 0.0 and float(p.stiffness) == 800.0
+    for t, want, grip in ((0.0, pos[0], False), (0.5, pos[1], True), (1.5, pos[2], True), (9.0, pos[2], True)):
+        W_p, W_v, g = target(p, t)
+        np.testing.assert_allclose(np.asarray(W_p), want, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(W_v), 0.0, atol=1e-12)  # minimum jerk: at rest at every knot
+        assert bool(g) == grip
+    # the named paths are knot tables too: "push" is this table with d along +x
+    push = hand.hand_params("push", P0, amplitude=0.1, direction=(1.0, 0.0, 0.0))
+    same = hand.hand_from_knots([0.0, 0.5, 1.5], [P0, P0, P0 + [0.1, 0.0, 0.0]], [1.0, 1.0, 1.0])
+    for a, b in zip(push, same, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize(
+    "times, pos, grips, message",
+    [
+        ([], np.zeros((0, 3)), [], "times: need 1 to 8"),
+        (list(range(9)), np.zeros((9, 3)), [0.0] * 9, "times: need 1 to 8"),
+        ([0.0, 1.0], np.zeros((2, 2)), [0.0, 1.0], "need shapes"),
+        ([0.0, np.nan], np.zeros((2, 3)), [0.0, 1.0], "must be finite"),
+        ([0.0, 1.0], [[0, 0, 0], [np.inf, 0, 0]], [0.0, 1.0], "must be finite"),
+        ([1.0, 0.5], np.zeros((2, 3)), [0.0, 1.0], "must not go back in time"),
+        ([0.0, 1.0], np.zeros((2, 3)), [0.0, 0.5], "grips: each must be 0"),
+    ],
+)
+def test_knot_table_is_validated(times, pos, grips, message):
+    with pytest.raises(ValueError, match=message):
+        hand.hand_from_knots(times, pos, grips)
+    with pytest.raises(ValueError, match="stiffness"):
+        hand.hand_from_knots([0.0], [P0], [0.0], stiffness=5.0)
+
+
+def test_push_hand_is_a_checked_knot_table():
+    """gen3jax.sessions.track.push_hand: a first knot not gripping, then grip, pressed, let go per push."""
+    from gen3jax.sessions.track import HandPush, push_hand
+
+    p = push_hand([P0], [HandPush(1.0, 15.0, (0.0, 2.0, 0.0))], stiffness=1000.0)
+    np.testing.assert_allclose(np.asarray(p.t_knots[:4]), [0.0, 1.0, 1.1, 1.6])
+    np.testing.assert_allclose(np.asarray(p.W_p_knots[2]), P0 + [0.0, 0.015, 0.0])  # 15 N / 1000 N/m along +y
+    np.testing.assert_array_equal(np.asarray(p.grip_knots[:4]), [0.0, 1.0, 1.0, 0.0])
+    for bad, message in ((HandPush(1.0, 15.0, (0.0, 0.0, 0.0)), "direction"),
+                         (HandPush(1.0, float("nan")), "force"), (HandPush(-1.0, 15.0), " t must"),
+                         (HandPush(1.0, 15.0, rise_s=0.0), "rise_s")):
+        with pytest.raises(ValueError, match=message):
+            push_hand([P0], [bad])
+    with pytest.raises(ValueError, match="overlap"):
+        push_hand([P0, P0], [HandPush(1.0, 15.0), HandPush(1.2, 15.0)])
+
+
 def test_joint_torque_is_jacobian_transpose_force():
     """tau = J_T^T F and v_T = J_T qd, against MuJoCo's site Jacobian of the tool (mj_jacSite on the
     exported model; positions agree to ~1e-15 m, Jacobians to ~1e-15)."""

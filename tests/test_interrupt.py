@@ -10,7 +10,7 @@ from gen3jax import dynamics
 from gen3jax.control import detect, interrupt, trajectory
 from gen3jax.control.admittance import ControllerConfig
 from gen3jax.model import gen3
-from gen3jax.sessions.track import Push, default_task, simulate_track
+from gen3jax.sessions.track import HandPush, default_task, simulate_track
 from gen3jax.types import Feedback
 
 MODEL = gen3()  # one model object for the module: the jitted steps are cached per model and config
@@ -122,7 +122,7 @@ def test_trajectory_without_headroom_is_refused():
 @pytest.fixture(scope="module")
 def pushed():
     """The default task on the simulated arm, grabbed at 1.2 s (fast motion) and pushed with 15 N for 0.5 s."""
-    result, metrics, params = simulate_track(MODEL, TRAJ, [Push(1.2, 15.0)], config=CONFIG,
+    result, metrics, params = simulate_track(MODEL, TRAJ, [HandPush(1.2, 15.0)], config=CONFIG,
                                              duration_s=float(TRAJ.t[-1]) + 2.5)
     return result.log, metrics, params
 
@@ -171,7 +171,7 @@ def test_step_vmaps_over_a_batch_of_arms():
 def test_the_machine_at_the_kortex_high_level_rate():
     """40 Hz (Kortex high-level joint speeds) on the 1 kHz simulated arm: same behaviour, coarser steps."""
     config = interrupt.InterruptConfig(ControllerConfig(dt=0.025))
-    result, m, _ = simulate_track(MODEL, TRAJ, [Push(1.2, 15.0)], config=config, duration_s=float(TRAJ.t[-1]) + 2.5)
+    result, m, _ = simulate_track(MODEL, TRAJ, [HandPush(1.2, 15.0)], config=config, duration_s=float(TRAJ.t[-1]) + 2.5)
     assert result.log.meta["rate_hz"] == 40.0 and result.stop_reason is None
     assert m["detections"] == 1 and m["false_positives"] == 0 and m["detect_latency_ms"] <= 50.0  # 2 periods
     assert m["finished"] and m["limit_violations"] == 0

@@ -1,17 +1,22 @@
-"""MJX closed-loop rollouts: the same trajectories as the CPU SimArm, config and batch errors, no retrace.
+"""MJX closed-loop rollouts: the same trajectories as ``run_loop`` on the CPU SimArm, the same boundary,
+config and batch errors, no retrace.
 
 The scenario set here (``gen3jax.sim.scenarios.QUICK``, 3 scenarios, 0.6 s, noise-free) is shared
 with test_recover.py, test_tune.py and notebook 04, so that compiled rollouts serve them all.
 """
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from gen3jax import types
 from gen3jax.control.admittance import ControllerConfig, make_step
 from gen3jax.control.gains import default_gains
 from gen3jax.model import gen3
-from gen3jax.sim import mjx_rollout, scenarios
+from gen3jax.robot.sim_arm import SimArm
+from gen3jax.runtime.loop import Controller, LoopConfig, run_loop
+from gen3jax.sim import mjx_rollout, scenarios, sensors
 from gen3jax.tuning.evaluate import cpu_rollout
 
 SMALL = scenarios.QUICK
@@ -24,14 +29,17 @@ def setup():
     return model, mjx_rollout.make_plant(model), default_gains(model)
 
 
-def test_mjx_matches_cpu_simarm(setup):
-    """Same scenarios (hand, push, delays 0-3 ms), MJX vs the CPU SimArm (MuJoCo C, joint limits as
-    constraints, implicitfast, push as xfrc_applied): equal to 1e-9 over 0.6 s.
+def test_mjx_matches_run_loop_on_the_simarm(setup):
+    """Same scenarios (hand, push, delays 0-3 ms), MJX vs ``run_loop`` (what ``gen3jax drag`` runs) on
+    the CPU SimArm (MuJoCo C, joint limits as constraints, implicitfast, push as xfrc_applied), through
+    ``cpu_rollout``, at 1 kHz: equal to 1e-9 over 0.6 s.
 
     With no joint damping Euler and implicitfast are the same update and the arm stays clear of its
-    limits, so both integrate the same equations; the differences are float64 rounding in two
-    implementations of the dynamics (J^T F here vs xfrc_applied there), amplified by the closed
-    loop over 600 steps: measured 3e-15 rad, 1e-12 N. 1e-9 leaves room for other BLAS builds.
+    limits, so both integrate the same equations behind the same boundary functions; the differences
+    are float64 rounding in two implementations of the dynamics (J^T F here vs xfrc_applied there),
+    amplified by the closed loop over 600 steps: measured 1e-16 rad, 2e-13 N. 1e-9 leaves room for
+    other BLAS builds. (A divisor > 1 is not compared here: its MJX rollout, a nested scan, is one more
+    compilation of 70-90 s on a 2-core CPU; the loop's side of it is checked by the test below.)
     """
     model, plant, gains = setup
     scn = scenarios.sample(SMALL, 3, 7, model)
@@ -100,3 +108,65 @@ def test_push_torque_is_jacobian_transpose(setup):
     F = float(push.force_n) * np.asarray(push.W_u)
     np.testing.assert_allclose(tau, J.T @ F, atol=1e-7)  # central differences: O(h^2) ~ 1e-12, rounding ~1e-10/h
     assert not np.any(np.asarray(torque(model, push, float(push.onset_s) - 1e-3, q)))
+
+
+def test_held_command_is_the_simarm_boundary(setup):
+    """The command an MJX rollout holds is what a SimArm holds after the same command: the speed
+    limits and the stop at a position limit (gen3jax.types.limit_velocity), the torque limits, and
+    zero speed in speed mode after a refused (non-finite) command of either kind."""
+    model, _, _ = setup
+    arm = SimArm(model, hand="none", sensor=sensors.SensorParams(noise_std=0.0, offset_std=0.0))
+    q = arm.true_state()[0]
+    q_at = np.where(np.arange(7) == 1, np.asarray(model.q_lower)[1], q)  # joint 1 at its lower limit
+    fast = np.array([2.0, -0.5, 0.1, -3.0, 0.0, 0.2, -0.2])
+    vel, torque = mjx_rollout.RolloutConfig(n_steps=1), mjx_rollout.RolloutConfig(
+        n_steps=1, controller=ControllerConfig(output="torque"))
+    for cmd, q_now in ((fast, q), (fast, q_at)):
+        held, mode = mjx_rollout.held_command(vel, model, jnp.asarray(cmd), jnp.asarray(q_now))
+        expected = np.clip(cmd, -np.asarray(model.qd_max), np.asarray(model.qd_max))
+        expected[1] = 0.0 if q_now is q_at else expected[1]
+        np.testing.assert_array_equal(np.asarray(held), expected)
+        assert not bool(mode)
+    arm.command_velocity(fast)
+    np.testing.assert_array_equal(np.asarray(mjx_rollout.held_command(vel, model, jnp.asarray(fast), q)[0]),
+                                  arm.held_command)
+    big = 2.0 * np.asarray(model.tau_max) * np.array([1, -1, 1, -1, 1, -1, 0.1])
+    held, mode = mjx_rollout.held_command(torque, model, jnp.asarray(big), q)
+    arm.command_torque(big)
+    np.testing.assert_array_equal(np.asarray(held), arm.held_command)
+    assert bool(mode) and arm.torque_mode
+    bad = np.where(np.arange(7) == 3, np.nan, big)
+    for cfg in (vel, torque):
+        held, mode = mjx_rollout.held_command(cfg, model, jnp.asarray(bad), q)
+        assert not np.any(np.asarray(held)) and not bool(mode)
+    with pytest.raises(types.SafetyError):
+        arm.command_torque(bad)
+    assert not np.any(arm.held_command) and not arm.torque_mode
+
+
+def test_simarm_trace_lines_up_with_the_run_log(setup):
+    """``run_loop`` with 5 physics periods per cycle on a SimArm(trace=True): the trace has one row per
+    physics period, its ``cmd`` is the logged command after the arm's limits, held for the cycle's 5
+    periods, and the log's tool position of cycle c is the trace's row 5 c - 1 (the converter that
+    gen3jax.tuning.evaluate documents). The controller is a plain function (no compilation)."""
+    model, _, _ = setup
+    n_div, n_cycles = 5, 12
+    qd_max = np.asarray(model.qd_max)
+
+    def step(gains, state, fb):  # beyond qd_max on joint 0 for the first half, then back slowly
+        k = state + 1
+        return k, np.where(np.arange(7) == 0, 2.0 * qd_max[0] if k <= n_cycles // 2 else -0.1, 0.05)
+
+    controller = Controller(ControllerConfig(dt=n_div * 1e-3), step, lambda gains, fb: 0)
+    arm = SimArm(model, hand="none", sensor=sensors.SensorParams(noise_std=0.0, offset_std=0.0), trace=True)
+    res = run_loop(arm, controller, None, LoopConfig(rate_hz=200.0, duration_s=n_cycles * n_div * 1e-3))
+    assert res.stop_reason is None
+    log, rec = res.log, arm.trace()
+    assert rec.q.shape == (n_cycles * n_div, 7) and len(log) == n_cycles
+    clipped = np.clip(log["command"], -qd_max, qd_max)
+    assert np.any(clipped != log["command"])  # the limits acted
+    np.testing.assert_array_equal(rec.cmd, np.repeat(clipped, n_div, axis=0))
+    np.testing.assert_array_equal(log["tool_position"][1:], rec.W_p_T[n_div - 1:-1:n_div])
+    # delivered (decoded from Kortex degrees, wrapped) vs MuJoCo's: the degree round trip, ~1e-15 rad
+    q_true = rec.q[n_div - 1:-1:n_div]
+    np.testing.assert_allclose(log["q"][1:], np.pi - np.mod(np.pi - q_true, 2 * np.pi), rtol=0, atol=1e-12)

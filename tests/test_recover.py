@@ -15,9 +15,9 @@ import pytest
 
 from gen3jax.cli import main
 from gen3jax.model import gen3
+from gen3jax.runtime import metrics
 from gen3jax.sim import scenarios
-from gen3jax.sim.mjx_rollout import Record
-from gen3jax.tuning import metrics as rollout_metrics
+from gen3jax.sim.plant import Record
 from gen3jax.tuning import recovery as recover
 
 SMALL = dataclasses.replace(scenarios.QUICK, hand_amplitude=(0.0, 0.0))  # the hand holds the tool still
@@ -46,24 +46,24 @@ def test_metrics_of_a_known_trajectory(model):
                    duration_s=jnp.array(0.05), link=jnp.array(3))
     x = np.where(t < 0.1, 0.0, 0.03 * np.sin(np.pi * (t - 0.1) / 0.2))  # peak 30 mm at t = 0.2
     x = np.where(t > 0.3, -0.004 * np.exp(-(t - 0.3) / 0.05), x)  # then -4 mm decaying
-    metrics = jax.jit(lambda rec: rollout_metrics.metrics(model, rec, jnp.zeros(3), push, dt))
-    m = metrics(_record(model, x))
+    figures = jax.jit(lambda rec: metrics.rollout_metrics(model, rec, jnp.zeros(3), push, dt))
+    m = figures(_record(model, x))
     # last time outside eps: 0.1 + 0.2 * (1 - asin(1/3) / pi) on the way down, after the push end 0.15
     t_out = 0.1 + 0.2 * (1 - np.arcsin(1 / 3) / np.pi)
     assert float(m.recovery_time_s) == pytest.approx(t_out - 0.15, abs=dt)
-    assert float(m.max_deviation_m) == pytest.approx(0.03, abs=1e-6)
+    assert float(m.push_deviation_m) == pytest.approx(0.03, abs=1e-6)
     assert float(m.overshoot_m) == pytest.approx(0.004, abs=1e-4)
-    assert bool(m.success) and int(m.limit_violations) == 0
-    assert float(m.tracking_rms_m) == pytest.approx(np.sqrt(np.mean(x**2)), rel=1e-9)
+    assert bool(m.success) and int(m.position_limit_periods) == 0
+    assert float(m.rollout_tracking_rms_m) == pytest.approx(np.sqrt(np.mean(x**2)), rel=1e-9)
     # still outside at the end: not recovered, no success
-    stuck = metrics(_record(model, np.where(t < 0.1, 0.0, 0.02)))
+    stuck = figures(_record(model, np.where(t < 0.1, 0.0, 0.02)))
     assert np.isinf(float(stuck.recovery_time_s)) and not bool(stuck.success)
     # a joint beyond its limit: counted per period
     rec = _record(model, x)
     q = np.asarray(rec.q).copy()
     q[100:110, 1] = float(model.q_upper[1]) + 0.01
-    viol = metrics(rec._replace(q=jnp.asarray(q)))
-    assert int(viol.limit_violations) == 10 and not bool(viol.success)
+    viol = figures(rec._replace(q=jnp.asarray(q)))
+    assert int(viol.position_limit_periods) == 10 and not bool(viol.success)
 
 
 def test_study_is_reproducible_from_its_seed(model):
@@ -73,9 +73,9 @@ def test_study_is_reproducible_from_its_seed(model):
     for k in a.metrics:
         np.testing.assert_array_equal(a.metrics[k], b.metrics[k])
     assert a.summary == b.summary
-    assert not np.array_equal(a.metrics["max_deviation_m"], c.metrics["max_deviation_m"])
+    assert not np.array_equal(a.metrics["push_deviation_m"], c.metrics["push_deviation_m"])
     assert 0.0 <= a.summary["success_rate"] <= 1.0 and a.summary["n"] == 3
-    assert np.all(a.metrics["max_deviation_m"] > 0)  # every scenario was pushed off the hand
+    assert np.all(a.metrics["push_deviation_m"] > 0)  # every scenario was pushed off the hand
 
 
 def test_recover_cli_json_and_plots(tmp_path, capsys, monkeypatch):
@@ -84,8 +84,8 @@ def test_recover_cli_json_and_plots(tmp_path, capsys, monkeypatch):
     cfg.write_text(json.dumps({"scenarios": SMALL.to_dict()}))
     assert main(["recover", "--n", "3", "--seed", "5", "--json", "--config", str(cfg), "--plots", str(tmp_path)]) == 0
     summary = json.loads(capsys.readouterr().out)
-    for key in ("n", "success_rate", "recovery_time_s_p50", "recovery_time_s_p95", "max_deviation_m_p95",
-                "limit_violations"):
+    for key in ("n", "success_rate", "recovery_time_s_p50", "recovery_time_s_p95", "push_deviation_m_p95",
+                "scenarios_beyond_position_limits", "position_limit_periods_total"):
         assert key in summary
     assert summary["n"] == 3
     assert (tmp_path / "recovery_vs_push.png").stat().st_size > 0 and (tmp_path / "histograms.png").exists()
@@ -128,3 +128,19 @@ def test_sampling_is_seeded(model):
     groups = scenarios.by_divisor(scenarios.sample(scenarios.ScenarioDist(divisors=(1, 25)), 20, 0, model))
     assert sorted(groups) == [1, 25]
     assert sorted(np.concatenate(list(groups.values())).tolist()) == list(range(20))
+
+
+def test_recovery_config_file_is_checked(tmp_path):
+    path = tmp_path / "dist.json"
+    path.write_text(json.dumps({"scenarios": {"push_force": [5.0, 40.0], "horizon_s": 2.0}}))
+    assert recover.dist_from_file(path) == dataclasses.replace(recover.RECOVERY_DIST, horizon_s=2.0)
+    for doc, message in (({"scenarios": {"horizon_s": True}}, "scenarios: horizon_s must be a number, got True"),
+                         ({"scenarios": {"push_force": [40.0, 5.0]}}, r"scenarios: push_force must be a \(low, high\)"),
+                         ({"scenarios": {"push_strength": 1}}, r"scenarios: unknown field\(s\) \['push_strength'\]"),
+                         ([1, 2], "must hold a JSON object")):
+        path.write_text(json.dumps(doc))
+        with pytest.raises(ValueError, match=message):
+            recover.dist_from_file(path)
+    path.write_text("{")
+    with pytest.raises(ValueError, match="is not valid JSON"):
+        recover.dist_from_file(path)

@@ -1,5 +1,6 @@
 """The simulated arm (gen3jax.robot.sim_arm.SimArm): servo behaviour in MuJoCo, sensors at the Kortex
-boundary, safety, faults, and the jitted cycle."""
+boundary, safety, faults, pushes, the ground-truth trace, and the jitted cycle; the boundary functions
+it shares with the MJX rollout (gen3jax.types) agree in NumPy and jnp."""
 
 import time
 
@@ -12,7 +13,7 @@ from gen3jax import types, units
 from gen3jax.model import gen3, pose
 from gen3jax.model.mjcf import to_mjmodel
 from gen3jax.robot.sim_arm import SimArm
-from gen3jax.sim import faults, plant, sensors, servo
+from gen3jax.sim import faults, plant, scenarios, sensors, servo
 
 QUIET = sensors.SensorParams(noise_std=0.0, offset_std=0.0)
 # One fault shape (depth 1, active) for every fault test below: one compilation.
@@ -132,14 +133,14 @@ def test_nan_command_raises_and_leaves_the_arm_stopped(model):
     bad[2] = np.nan
     with pytest.raises(types.SafetyError):
         arm.command_velocity(bad)
-    np.testing.assert_array_equal(arm._cmd, np.zeros(7))
+    np.testing.assert_array_equal(arm.held_command, np.zeros(7))
     assert not arm.torque_mode
     _run(arm, 500)  # 0.3 rad/s at 5 rad/s^2: stopped after 60 ms of rate-limited braking
     assert np.max(np.abs(arm.read().qd)) < 1e-3
     arm.command_torque(np.zeros(7))
     with pytest.raises(types.SafetyError):
         arm.command_torque(np.array([0.0, np.inf, 0, 0, 0, 0, 0]))
-    assert not arm.torque_mode and not np.any(arm._cmd)
+    assert not arm.torque_mode and not np.any(arm.held_command)  # stopped: zero speed in speed mode
     with pytest.raises(types.SafetyError):
         arm.command_velocity(np.zeros(6))  # wrong shape
 
@@ -270,7 +271,7 @@ def test_context_manager_stops_and_realtime_stamps(model):
         arm.command_velocity(np.full(7, 0.1))
         _run(arm, 10)
         fb = arm.read()
-    assert not np.any(arm._cmd)  # left the block: zero speed
+    assert not np.any(arm.held_command)  # left the block: zero speed
     assert before <= fb.t - 0.010 <= time.monotonic()  # monotonic clock at start + sim time
 
 
@@ -282,3 +283,104 @@ def test_cycle_compiles_once_for_equal_models(model):
     _run(a, 3)
     _run(b, 3)
     assert a._cycle._cache_size() == 1
+
+
+def test_boundary_is_the_same_in_numpy_and_jnp(model):
+    """The delivery and safety functions SimArm runs in NumPy and the MJX rollout traces in jnp give
+    the same result on random commands and samples, edge cases included (at a limit, beyond qd_max,
+    NaN, inf, outside the limits, wrong shape). Equal to 1e-15: XLA's and NumPy's mod may round the
+    wrapped angle differently in the last bit (pi ~ 3.1, one ulp 4e-16); flags and refusals exactly."""
+    lo, hi, qd_max, tau_max = (np.asarray(a, float) for a in (model.q_lower, model.q_upper, model.qd_max,
+                                                              model.tau_max))
+    rng = np.random.default_rng(5)
+    finite_lo, finite_hi = np.where(np.isfinite(lo), lo, -np.pi), np.where(np.isfinite(hi), hi, np.pi)
+    n = 64
+    q = rng.uniform(finite_lo - 0.2, finite_hi + 0.2, (n, 7))
+    q[:8] = np.where(np.isfinite(lo), lo, q[:8])  # exactly at the lower limits
+    cmd = rng.uniform(-2.0, 2.0, (n, 7)) * qd_max
+    cmd[8, 3], cmd[9, 0], tau_cmd = np.nan, np.inf, 2.0 * rng.uniform(-1, 1, (n, 7)) * tau_max
+    tau_cmd[10, 6] = -np.inf
+
+    @jax.jit
+    def jnp_side(cmd, q, tau_cmd, q_deg, qd_deg):
+        v, v_refused = types.limit_velocity(cmd, q, lo, hi, qd_max, xp=jnp)
+        t, t_refused = types.limit_torque(tau_cmd, tau_max, jnp)
+        fb = types.kortex_feedback(0.5, q_deg, qd_deg, -tau_cmd, 1, lo, hi, jnp)
+        return v, v_refused, t, t_refused, fb
+
+    refusals = 0
+    for i in range(n):
+        v, v_refused = types.limit_velocity(cmd[i], q[i], lo, hi, qd_max)
+        t, t_refused = types.limit_torque(tau_cmd[i], tau_max)
+        q_deg, qd_deg = units.rad_to_kortex_deg(q[i]), units.rad_to_kortex_speed(cmd[i])
+        fb = types.kortex_feedback(0.5, q_deg, qd_deg, -tau_cmd[i], 1, lo, hi)
+        jv, jv_refused, jt, jt_refused, jfb = jnp_side(cmd[i], q[i], tau_cmd[i], q_deg, qd_deg)
+        np.testing.assert_array_equal(np.asarray(jv), v)
+        np.testing.assert_array_equal(np.asarray(jt), t)
+        assert bool(jv_refused) == bool(v_refused) and bool(jt_refused) == bool(t_refused)
+        np.testing.assert_allclose(np.asarray(jfb.q), fb.q, rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(np.asarray(jfb.qd), fb.qd)
+        np.testing.assert_array_equal(np.asarray(jfb.tau), tau_cmd[i])
+        assert int(jfb.fault) == int(fb.fault)
+        refusals += bool(v_refused) + bool(t_refused)
+        if v_refused:
+            assert not np.any(v)
+        else:
+            assert np.all(np.abs(v) <= qd_max) and not np.any((q[i] <= lo) & (v < 0))
+    assert refusals == 3
+    flags = [types.feedback_fault(types.Feedback(0.0, q[i], cmd[i], tau_cmd[i], 0), lo, hi) for i in range(n)]
+    assert {types.FAULT_NONE, types.FAULT_LIMIT, types.FAULT_NAN} <= set(flags)
+    for xp in (np, jnp):  # a wrong shape is refused in both, and the command becomes zero
+        v, refused = types.limit_velocity(np.zeros(6), q[0], lo, hi, qd_max, xp=xp)
+        assert bool(refused) and np.asarray(v).shape == (7,) and not np.any(np.asarray(v))
+    with pytest.raises(types.SafetyError, match="shape"):
+        types.safe_torque(np.zeros(6), tau_max)
+
+
+def test_pushes_act_in_their_window(model):
+    """A push is MuJoCo's xfrc_applied on the link body over [onset, onset + duration) and nothing
+    outside it: the pushed arm moves exactly as an unpushed one before the onset, differently after."""
+    import mujoco
+
+    push = scenarios.Push(force_n=np.array([20.0, 5.0]), W_u=np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]),
+                          onset_s=np.array([0.010, 0.015]), duration_s=np.array([0.02, 0.01]), link=np.array([4, 4]))
+    arm = SimArm(model, hand="none", sensor=QUIET, pushes=push)
+    calm = SimArm(model, hand="none", sensor=QUIET)
+    body = mujoco.mj_name2id(arm.mj_model, mujoco.mjtObj.mjOBJ_BODY, model.link_names[4])
+    for k in range(40):
+        t = arm.sim_time
+        arm.step()
+        calm.step()
+        expected = (20.0 * np.array([0.0, 1.0, 0.0]) * (0.010 <= t < 0.030)
+                    + 5.0 * np.array([0.0, 0.0, 1.0]) * (0.015 <= t < 0.025))
+        np.testing.assert_array_equal(arm.mj_data.xfrc_applied[body, :3], expected, err_msg=f"period {k}")
+        assert np.count_nonzero(arm.mj_data.xfrc_applied) == np.count_nonzero(expected)
+        if k < 10:
+            np.testing.assert_array_equal(arm.true_state()[0], calm.true_state()[0])
+    assert np.abs(arm.true_state()[0] - calm.true_state()[0]).max() > 1e-6
+    one = scenarios.Push(force_n=10.0, W_u=np.array([1.0, 0.0, 0.0]), onset_s=0.0, duration_s=0.1, link=2)
+    SimArm(model, hand="none", pushes=one)  # a push of scalars is one push
+    for bad in (one._replace(link=7), one._replace(force_n=-1.0), one._replace(W_u=np.array([np.nan, 0, 0])),
+                one._replace(duration_s=np.array([0.1, 0.2]))):
+        with pytest.raises(ValueError, match="pushes"):
+            SimArm(model, hand="none", pushes=bad)
+
+
+def test_trace_is_the_ground_truth_of_every_period(model):
+    """trace=True: one row per step with MuJoCo's state after it, the tool/hand figures of that period
+    and the command held over it (after the limits); off by default."""
+    arm = SimArm(model, hand="push", sensor=QUIET, trace=True)
+    rows = []
+    for k in range(30):
+        arm.command_velocity(np.full(7, 5.0 if k < 15 else -0.1))  # beyond qd_max first: clipped
+        held = arm.held_command
+        arm.step()
+        rows.append((*arm.true_state(), arm.tool_position(), arm.hand_target(), arm.hand_force,
+                     float(arm.hand_attached), held))
+    rec = arm.trace()
+    assert isinstance(rec, plant.Record) and rec.q.shape == (30, 7) and rec.grip.shape == (30,)
+    for field, column in zip(plant.Record._fields, zip(*rows, strict=True), strict=True):
+        np.testing.assert_array_equal(getattr(rec, field), np.asarray(column), err_msg=field)
+    np.testing.assert_array_equal(rec.cmd[0], np.asarray(model.qd_max))
+    with pytest.raises(types.Gen3jaxError, match="trace=True"):
+        SimArm(model, hand="none").trace()

@@ -134,8 +134,10 @@ def rewrite(src, dst, *, meta=None, arrays=None):
 def bad_files(path, tmp):
     raw = path.read_bytes()
     with np.load(path) as data:
-        q, qd = data["q"].copy(), data["qd"].copy()
-    q_nan, q_out, qd_out = q.copy(), q.copy(), qd.copy()
+        q, qd, qdd = data["q"].copy(), data["qd"].copy(), data["qdd"].copy()
+    q_nan, q_out, qd_out, q_jump, qdd_odd = q.copy(), q.copy(), qd.copy(), q.copy(), qdd.copy()
+    q_jump[len(q) // 2 :, 0] += 0.5  # joint 1 (continuous) jumps 0.5 rad between two samples 10 ms apart
+    qdd_odd[5, 2] += 3.0  # within the 5 rad/s^2 limit, but not the speeds' derivative
     q_nan[7, 3] = np.nan
     q_out[9, 1] = 2.5  # joint 2 is limited to +-2.24 rad
     qd_out[4, 0] = 3.0  # joint 1's speed limit is 1.3963 rad/s
@@ -155,10 +157,18 @@ def bad_files(path, tmp):
         "position": (rewrite(path, tmp / "pos.npz", arrays={"q": q_out}), r"out of limits: q\[9, joint 2\]"),
         "speed": (rewrite(path, tmp / "spd.npz", arrays={"qd": qd_out}), r"out of limits: qd\[4, joint 1\]"),
         "missing": (rewrite(path, tmp / "miss.npz", arrays={"qdd": np.zeros(3)}), "'qdd' must be float of shape"),
+        # the recorded peak speed is ~0.4 rad/s: halved, it is off by ~0.2 rad/s (tolerance 0.05)
+        "slow_speeds": (rewrite(path, tmp / "slow.npz", arrays={"qd": qd * 0.5}),
+                        r"qd\[\d+, joint \d\] = .* contradicts the positions q"),
+        "jump": (rewrite(path, tmp / "jump.npz", arrays={"q": q_jump}),
+                 r"jump between samples \d+ and \d+: joint 1 moves 0.5\d* rad in 0.01 s"),
+        "accelerations": (rewrite(path, tmp / "acc.npz", arrays={"qdd": qdd_odd}),
+                          r"qdd\[5, joint 3\] = .* contradicts the speeds qd"),
     }
 
 
-CASES = ("truncated", "corrupt", "garbage", "version", "format", "variant", "nan", "position", "speed", "missing")
+CASES = ("truncated", "corrupt", "garbage", "version", "format", "variant", "nan", "position", "speed", "missing",
+         "slow_speeds", "jump", "accelerations")
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -172,9 +182,11 @@ def test_bad_files_give_a_clear_error(teach_file, tmp_path, case):
         teach.load_teach(path, MODEL)
 
 
-def test_missing_file():
-    with pytest.raises(FileNotFoundError):
+def test_missing_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="teach file /nonexistent/motion.npz: no such file"):
         teach.load_teach("/nonexistent/motion.npz", MODEL)
+    with pytest.raises(teach.TeachFileError, match="is a folder"):
+        teach.load_teach(tmp_path, MODEL)
 
 
 def test_replay_of_a_bad_file_never_moves_the_arm(teach_file, tmp_path, monkeypatch, capsys):
@@ -185,7 +197,7 @@ def test_replay_of_a_bad_file_never_moves_the_arm(teach_file, tmp_path, monkeypa
         raise AssertionError("a robot was created for a bad file")
 
     monkeypatch.setattr(sim_arm, "SimArm", no_arm)
-    for case in ("truncated", "nan", "version"):
+    for case in ("truncated", "nan", "version", "slow_speeds", "jump"):
         path, _ = bad_files(teach_file[0], tmp_path)[case]
         assert cli.main(["replay", str(path)]) == 2
         assert f"teach file {path}" in capsys.readouterr().err

@@ -1,5 +1,6 @@
 """Gradient tuning: gradients through the closed loop against finite differences, a few Adam steps lower
-the loss, checkpoints resume, the random search stays within its budget, bad inputs give clear errors.
+the loss, checkpoints resume (and refuse another config's), the random search stays within its budget,
+bad inputs and bad tuning configs give clear errors.
 
 One problem (2 scenarios of :data:`gen3jax.sim.scenarios.QUICK`, 0.6 s, chunks of 300 periods,
 remat) is compiled once and serves every test: the full gradient (``truncate=False``) for the
@@ -9,6 +10,7 @@ problem (its kernel loads the compiled program from the suite's persistent cache
 
 import dataclasses
 import json
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -74,6 +76,7 @@ def test_adam_lowers_the_loss_and_resumes(setup, tmp_path):
     assert hist.best_loss < hist.loss[0]
     doc = json.loads(ck.read_text())
     assert doc["iteration"] == 4 and doc["losses"] == hist.loss
+    assert [f.name for f in tmp_path.iterdir()] == ["checkpoint.json"]  # written atomically: no temporary left
     # resuming a finished run replays nothing and returns the same best theta
     again = optimize.adam(PROBLEM, plant, base, scn, iterations=4, lr=0.1, checkpoint=ck, resume=True, progress=False)
     assert again.loss == hist.loss
@@ -85,7 +88,8 @@ def test_adam_lowers_the_loss_and_resumes(setup, tmp_path):
 
 def test_random_search_budget(setup, monkeypatch):
     model, plant, base, scn = setup
-    hist = optimize.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1, progress=False)
+    hist = optimize.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1,
+                                  progress=False)
     assert hist.env_steps == 3 * 2 * 600 and len(hist.loss) == 3
     assert hist.best_loss == min(hist.loss)
     with pytest.raises(ValueError, match="budget"):
@@ -93,7 +97,8 @@ def test_random_search_budget(setup, monkeypatch):
     # theta's dict order (spec order on one device, key order after device_put on several) does not
     # change the draws
     monkeypatch.setattr(optimize, "_placed", lambda tree, like: dict(reversed(list(tree.items()))))
-    again = optimize.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1, progress=False)
+    again = optimize.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1,
+                                   progress=False)
     assert again.loss == hist.loss
 
 
@@ -104,7 +109,8 @@ def test_log_space_gains(setup):
     g = spec.gains(base, theta)
     np.testing.assert_allclose(np.asarray(g.damping)[:4], 2 * np.asarray(base.damping)[:4])
     np.testing.assert_allclose(np.asarray(g.damping)[4:], np.asarray(base.damping)[4:])
-    np.testing.assert_allclose(np.asarray(g.stiffness), params.FLOORS["stiffness"])  # a zero default starts at its floor
+    # a zero default starts at its floor
+    np.testing.assert_allclose(np.asarray(g.stiffness), params.FLOORS["stiffness"])
     clipped = spec.clip({"damping": jnp.array([5.0, -5.0]), "stiffness": jnp.array([0.5])})
     np.testing.assert_allclose(np.asarray(clipped["damping"]), [1.0, -1.0])
 
@@ -145,6 +151,102 @@ def test_tune_config_from_file(tmp_path):
         tune.TuneConfig.from_file(path)
     with pytest.raises(ValueError, match="one rate divisor"):
         tune.TuneConfig(scenarios=scenarios.ScenarioDist(divisors=(1, 2)))
+
+
+BAD_CONFIGS = [  # (config object, a phrase of the message: the field, and what it allows)
+    ({"n_trian": 4}, r"unknown field\(s\) \['n_trian'\]; allowed: \[.*'n_train'"),
+    ({"lr": float("nan")}, "lr must be a finite number > 0"),
+    ({"lr": -0.1}, "lr must be a finite number > 0"),
+    ({"lr": True}, "lr must be a finite number > 0, got True"),
+    ({"clip": 0}, "clip must be"),
+    ({"rs_sigma": "0.3"}, "rs_sigma must be"),
+    ({"batch": 0}, "batch must be an integer >= 1"),
+    ({"batch": 9}, r"batch must be at most n_train \(8\)"),
+    ({"iterations": 0}, "iterations must be an integer >= 1"),
+    ({"iterations": -1}, "iterations must be an integer >= 1"),
+    ({"iterations": 2.5}, "iterations must be an integer"),
+    ({"n_train": 0}, "n_train must be an integer >= 1"),
+    ({"n_train": True}, "n_train must be an integer >= 1, got True"),
+    ({"n_val": 0}, "n_val must be an integer >= 1"),
+    ({"seed": -1}, "seed must be an integer >= 0"),
+    ({"checkpoint_every": 0}, "checkpoint_every must be"),
+    ({"chunk": 7}, r"chunk \(7\) must be a multiple of divisor \(1\) that divides n_steps \(1500\)"),
+    ({"inertia": "full"}, r"inertia must be one of \('diagonal', 'scaled_m'\)"),
+    ({"validate": 1}, "validate must be true or false"),
+    ({"random_search": "yes"}, "random_search must be true or false"),
+    ({"scenarios": [1.5]}, "scenarios must be a JSON object"),
+    ({"scenarios": {"horizon_s": True}}, "scenarios: horizon_s must be a number, got True"),
+    ({"scenarios": {"horizon_s": -1.0}}, "scenarios: horizon_s must be positive"),
+    ({"scenarios": {"push_force": "big"}}, "scenarios: push_force must be a list of numbers"),
+    ({"scenarios": {"push_force": [10.0, 5.0]}}, r"scenarios: push_force must be a \(low, high\) pair"),
+    ({"scenarios": {"push_force": [1.0, 2.0, 3.0]}}, r"scenarios: push_force must be a \(low, high\) pair"),
+    ({"scenarios": {"delay": [0, 1.5]}}, "scenarios: delay must be whole numbers"),
+    ({"scenarios": {"q0": 3}}, "scenarios: q0 must be a string"),
+    ({"scenarios": {"push_strength": [1, 2]}}, r"scenarios: unknown field\(s\) \['push_strength'\]"),
+    ({"scenarios": {"divisors": [1, 2]}}, r"one rate divisor, got scenarios.divisors \[1, 2\]"),
+    ({"spec": {"fields": [["mass", "joint"]]}}, r"spec: each entry must be \(field in \("),
+    ({"spec": {"fields": [["inertia_scale", "all"]]}}, "no effect"),
+    ({"spec": {"fields": "damping"}}, "spec.fields must be a list of"),
+    ({"spec": {"theta_max": True}}, "spec.theta_max must be a number"),
+    ({"spec": {"field": []}}, "spec must be a JSON object with 'fields'"),
+    ({"weights": {"tracking": True}}, "weights.tracking must be a number, got True"),
+    ({"weights": {"tracking": -1.0}}, "weights: tracking must be a finite number >= 0"),
+    ({"weights": {"trackin": 1.0}}, r"weights: unknown field\(s\) \['trackin'\]; allowed: \['tracking'"),
+    ({"scales": {"tracking_m": 0.0}}, "scales.tracking_m must be a finite number > 0"),
+    ({"scales": {"effort_n": True}}, "scales.effort_n must be a number"),
+    ([{"lr": 0.05}], "a config is a JSON object"),
+]
+
+
+@pytest.mark.parametrize("doc, message", BAD_CONFIGS, ids=[str(d) for d, _ in BAD_CONFIGS])
+def test_tune_config_refuses_a_bad_field(doc, message):
+    """Checked when loaded (no rollout, nothing written): ValueError naming the field and what it allows."""
+    from gen3jax.tuning import run as tune
+
+    with pytest.raises(ValueError, match=r"^TuneConfig: .*" + message):
+        tune.TuneConfig.from_dict(doc)
+
+
+def test_committed_configs_load_and_bad_json_is_refused(tmp_path):
+    from gen3jax.tuning import run as tune
+
+    configs = pathlib.Path(__file__).resolve().parents[1] / "configs"
+    assert tune.TuneConfig.from_file(configs / "tune_default.json") == tune.TuneConfig()  # the default run
+    assert tune.TuneConfig.from_file(configs / "tune_gpu.json").n_train > 8
+    path = tmp_path / "c.json"
+    path.write_text('{"lr": 0.05,')
+    with pytest.raises(ValueError, match="is not valid JSON"):
+        tune.TuneConfig.from_file(path)
+
+
+def test_resume_refuses_a_checkpoint_of_another_config(setup, tmp_path):
+    """A checkpoint records the config that shapes the Adam run (a hash and the fields); resuming with
+    another one is refused before any iteration (optimize.adam) and before run() computes or writes."""
+    from gen3jax.tuning import run as tune
+
+    model, plant, base, scn = setup
+    config = tune.TuneConfig(scenarios=DIST, n_train=2, n_val=1, iterations=2, spec=SPEC)
+    other = dataclasses.replace(config, lr=0.1, seed=3)
+    ck = tmp_path / "checkpoint.json"
+    ours = config.checkpoint_config(2, 2)
+    optimize.save_checkpoint(ck, SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200, config=ours)
+    optimize.check_checkpoint_config(ck, ours)  # the same config: accepted
+    # what does not shape the Adam run may change on a resume (more iterations, another validation)
+    optimize.check_checkpoint_config(ck, dataclasses.replace(config, iterations=60, n_val=4).checkpoint_config(2, 2))
+    with pytest.raises(ValueError, match=r"another tuning config \(different lr, seed\)"):
+        optimize.check_checkpoint_config(ck, other.checkpoint_config(2, 2))
+    with pytest.raises(ValueError, match=r"different batch_size, pool_size"):
+        optimize.check_checkpoint_config(ck, config.checkpoint_config(4, 4))  # another device count
+    with pytest.raises(ValueError, match="another tuning config"):
+        optimize.adam(PROBLEM, plant, base, scn, iterations=2, checkpoint=ck, resume=True, progress=False,
+                      checkpoint_config=other.checkpoint_config(2, 2))
+    before = {f.name: f.read_bytes() for f in tmp_path.iterdir()}
+    with pytest.raises(ValueError, match="another tuning config"):
+        tune.run(other, tmp_path, resume=True, progress=False, log=lambda *a: None)
+    assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before  # nothing written
+    optimize.save_checkpoint(ck, SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200)  # an older gen3jax's
+    with pytest.raises(ValueError, match="records no tuning config"):
+        tune.run(config, tmp_path, resume=True, progress=False, log=lambda *a: None)
 
 
 def test_validate_only_a_stopped_run(setup, tmp_path):

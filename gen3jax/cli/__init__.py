@@ -18,16 +18,21 @@ COMMAND_MODULES = (
     "gen3jax.cli.tune",  # tune, recover
     "gen3jax.cli.verify",  # verify
     "gen3jax.cli.bench",  # bench dynamics | throughput | dispatch | cycle | scale
+    "gen3jax.cli.check",  # check (bring-up of a real arm)
 )
 
-__all__ = ["COMMAND_MODULES", "build_parser", "main"]
+DESCRIPTION = ("Drag, track, teach, tune and check a Kinova Gen3 arm, simulated or real. "
+               "Run 'gen3jax COMMAND --help' for the flags of a command.")
+"""What ``gen3jax --help`` says (plain text)."""
+
+__all__ = ["COMMAND_MODULES", "DESCRIPTION", "build_parser", "main"]
 
 
 def build_parser():
     """The argument parser of every sub-command (a missing module is an error, never skipped)."""
     from gen3jax.cli.common import Parser
 
-    parser = Parser(prog="gen3jax", description=__doc__.splitlines()[0])
+    parser = Parser(prog="gen3jax", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
@@ -35,12 +40,19 @@ def build_parser():
 
 
 def main(argv=None) -> int:
-    """Run ``gen3jax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    """Run ``gen3jax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status.
+
+    A usage error found while parsing (printed in one line by :class:`gen3jax.cli.common.Parser`)
+    returns 2, ``--help`` 0: ``main`` returns instead of exiting, so it can be called in-process.
+    """
     from gen3jax.cli.common import run_command
     from gen3jax.runtime.dispatch import synchronous_cpu_dispatch
 
     synchronous_cpu_dispatch()  # single small calls return sooner (gen3jax.runtime.dispatch)
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as done:
+        return done.code if isinstance(done.code, int) else (0 if done.code is None else 2)
     return run_command(args)
 
 

@@ -1,21 +1,42 @@
-"""What every command shares: the parser that reports in one line, the setup, errors and output.
+"""What every command shares: the parser that reports in one line, flag and path checks, setup, errors, output.
 
-A usage error (a bad flag, a bad value, an unreadable input file) is reported before anything runs
-as ``gen3jax CMD: <what is wrong and what is allowed>`` with exit status 2; a failure while running
-(the arm refused, a file could not be written) as the same one line with exit status 1. No command
-prints a traceback for an error a user can cause.
+A usage error (a bad flag, a bad value, an unreadable or invalid input file, an output path that
+cannot be written) is reported before anything runs as ``gen3jax CMD: <what is wrong and what is
+allowed>`` with exit status 2; a failure while running (the arm refused, the run stopped) as the same
+one line with exit status 1. No command prints a traceback for an error a user can cause.
+
+Flag values are checked by the argparse ``type`` functions below (:func:`integer`, :func:`real`,
+:func:`finite`), output paths by :func:`output_file` and :func:`output_folder` before a run starts:
+an output file's folder must exist, except folders under ``runs/`` (the default output root), which
+are created.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import pathlib
 import sys
+import tempfile
 
 from gen3jax.types import Gen3jaxError
 
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
+EXIT_INTERRUPTED = 130  # the shell's status for Ctrl-C
+OUTPUT_ROOT = "runs"
+"""Default output folder (git-ignored), relative to the working directory; missing folders under it are created."""
+
+MAX_DURATION_S = 600.0
+"""Longest run a command accepts [s]: ten minutes (a 1 kHz log of 600 s is about 0.3 GB)."""
+SIM_RATE_DIVISORS = 100
+"""The simulated arm runs at 1000/n Hz, n = 1..100 (1000 Hz down to 10 Hz)."""
+HIGH_LEVEL_RATES_HZ = (10.0, 100.0)
+"""Real arm, Kortex high level: joint-speed commands at 10-100 Hz (about 40 Hz is what it sustains)."""
+LOW_LEVEL_RATE_HZ = 1000.0
+"""Real arm, Kortex low level: the cyclic 1 kHz loop, nothing else."""
+SEED_MAX = 2**32 - 1
 
 
 class CommandError(Gen3jaxError):
@@ -26,12 +47,177 @@ class CommandError(Gen3jaxError):
         self.status = status
 
 
+def one_line(text) -> str:
+    """``text`` as one line (newlines and runs of spaces collapsed)."""
+    return " ".join(str(text).split())
+
+
 class Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one line: ``gen3jax CMD: message`` (exit status 2)."""
 
     def error(self, message: str):
-        print(f"{self.prog}: {message}", file=sys.stderr)
+        print(f"{self.prog}: {one_line(message)}", file=sys.stderr)
         raise SystemExit(EXIT_USAGE)
+
+
+# --- argparse types: each returns the parsed value or raises ArgumentTypeError with the allowed range ----------
+
+
+def _interval(lo, hi, lo_open: bool, hi_open: bool, unit: str) -> str:
+    text = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+    return f"{text} {unit}" if unit else text
+
+
+def integer(lo: int, hi: int):
+    """An argparse ``type``: an integer in [lo, hi]."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{lo}, {hi}], got {text!r}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def real(lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False, unit: str = ""):
+    """An argparse ``type``: a finite number in the interval lo..hi (ends open or closed), ``unit`` for the message."""
+    allowed = _interval(lo, hi, lo_open, hi_open, unit)
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        inside = math.isfinite(value) and (lo < value if lo_open else lo <= value) and (
+            value < hi if hi_open else value <= hi)
+        if not inside:
+            raise argparse.ArgumentTypeError(f"must be a number in {allowed}, got {text!r}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+def finite(text: str) -> float:
+    """An argparse ``type``: any finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+DURATION = real(0.0, MAX_DURATION_S, lo_open=True, unit="s")
+SEED = integer(0, SEED_MAX)
+FRACTION = real(0.0, 1.0, lo_open=True)
+RATE = real(HIGH_LEVEL_RATES_HZ[0], LOW_LEVEL_RATE_HZ, unit="Hz")
+WATCHDOG_PERIODS = real(1.0, 50.0)
+
+
+def control_rate(rate, robot, kortex_mode: str) -> float:
+    """The control rate [Hz] of a run: ``rate`` (None: the default) checked against the arm that runs it.
+
+    Simulated arm (``robot`` None): 1000/n Hz, n = 1..:data:`SIM_RATE_DIVISORS` (default 1000).
+    Real arm: high level in :data:`HIGH_LEVEL_RATES_HZ` (default 40), low level exactly 1000 Hz.
+
+    Raises:
+      CommandError: a rate the arm cannot run at (status 2).
+    """
+    if robot is None:
+        if rate is None:
+            return LOW_LEVEL_RATE_HZ
+        n = LOW_LEVEL_RATE_HZ / rate
+        if abs(n - round(n)) > 1e-9 * n or not 1 <= round(n) <= SIM_RATE_DIVISORS:
+            raise CommandError(f"--rate {rate:g}: the simulated arm runs at 1000/n Hz, n = 1..{SIM_RATE_DIVISORS} "
+                               f"(1000, 500, 333.33.., 250, 200, ... 10)")
+        return rate
+    if kortex_mode == "high_level":
+        lo, hi = HIGH_LEVEL_RATES_HZ
+        if rate is None:
+            return 40.0
+        if not lo <= rate <= hi:
+            raise CommandError(f"--rate {rate:g}: the real arm's high-level path runs at {lo:g}-{hi:g} Hz")
+        return rate
+    if rate is not None and rate != LOW_LEVEL_RATE_HZ:
+        raise CommandError(f"--rate {rate:g}: the real arm's {kortex_mode} path runs at {LOW_LEVEL_RATE_HZ:g} Hz only")
+    return LOW_LEVEL_RATE_HZ
+
+
+# --- paths: checked before a run, so a recording is never lost to a bad name ----------------------------------
+
+
+def _under_output_root(folder: pathlib.Path) -> bool:
+    root = (pathlib.Path.cwd() / OUTPUT_ROOT).resolve()
+    try:
+        folder.absolute().resolve().relative_to(root)
+    except ValueError:
+        return folder.absolute().resolve() == root
+    return True
+
+
+def _check_folder(folder: pathlib.Path, flag: str, path) -> None:
+    """``folder`` exists (or may be created under ``runs/``) and a file can be created in it."""
+    existing = folder
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise CommandError(f"{flag} {path}: {existing} is a file, not a folder")
+    if existing != folder and not _under_output_root(folder):
+        raise CommandError(f"{flag} {path}: folder {folder} does not exist (create it first)")
+    try:  # a real probe: permissions, read-only file systems and root alike
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as err:
+        raise CommandError(f"{flag} {path}: folder {existing} is not writable ({err.strerror or err})") from None
+
+
+def output_file(path, flag: str, suffix: str) -> pathlib.Path:
+    """Check that ``path`` can be written as a ``suffix`` file (e.g. ``".png"``); returns it as a Path.
+
+    Raises:
+      CommandError: a folder, another suffix, a missing or unwritable folder (status 2).
+    """
+    p = pathlib.Path(path)
+    if p.is_dir():
+        raise CommandError(f"{flag} {path}: is a folder; give a file name ending in {suffix}")
+    if p.suffix.lower() != suffix:
+        raise CommandError(f"{flag} {path}: must be a {suffix} file name")
+    if p.exists() and not p.is_file():
+        raise CommandError(f"{flag} {path}: exists and is not a regular file")
+    _check_folder(p.parent, flag, path)
+    return p
+
+
+def output_folder(path, flag: str) -> pathlib.Path:
+    """Check that ``path`` is a folder that exists or can be created and written; returns it as a Path.
+
+    Raises:
+      CommandError: a file, a missing or unwritable parent (status 2).
+    """
+    p = pathlib.Path(path)
+    if p.exists() and not p.is_dir():
+        raise CommandError(f"{flag} {path}: is a file, not a folder")
+    if p.is_dir():
+        _check_folder(p, flag, path)
+    else:
+        _check_folder(p.parent, flag, path)
+    return p
+
+
+def partial_name(path) -> pathlib.Path:
+    """``NAME.partial.SUFFIX`` beside ``path``: where a run that stopped early writes its result."""
+    p = pathlib.Path(path)
+    return p.with_name(f"{p.stem}.partial{p.suffix}")
+
+
+# --- running a command -------------------------------------------------------------------------------------------
 
 
 def command_name(args) -> str:
@@ -47,20 +233,26 @@ def run_command(args) -> int:
     try:
         return int(args.func(args) or 0)
     except CommandError as err:
-        print(f"{command_name(args)}: {err}", file=sys.stderr)
+        print(f"{command_name(args)}: {one_line(err)}", file=sys.stderr)
         return err.status
     except (Gen3jaxError, ValueError, OSError) as err:
-        print(f"{command_name(args)}: {err}", file=sys.stderr)
+        print(f"{command_name(args)}: {one_line(err)}", file=sys.stderr)
         return EXIT_FAILURE
+    except KeyboardInterrupt:
+        print(f"{command_name(args)}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
-def setup() -> None:
-    """Float64 on and the persistent compilation cache (optional: a warning if it cannot be used)."""
+def setup(command: str = "gen3jax") -> None:
+    """Float64 on and the persistent compilation cache, which is optional: one warning line if it cannot be used."""
     import gen3jax
     from gen3jax.runtime.cache import enable_compilation_cache
 
-    enable_compilation_cache()
     gen3jax.enable_float64()
+    try:
+        enable_compilation_cache()
+    except OSError as err:
+        print(f"{command}: warning: compile cache off ({one_line(err)}); compiling from scratch", file=sys.stderr)
 
 
 def print_json(report: dict) -> None:

@@ -7,7 +7,8 @@
 path, rate, gains file, duration, paced or not.
 
 With ``--json`` stdout holds one JSON object and nothing else (NaN written as null). Exit status:
-0, or 1 when the watchdog stopped the run early.
+0, 1 when the watchdog stopped the run early, 2 for a bad flag, gains file or output path (checked
+before anything runs).
 """
 
 from __future__ import annotations
@@ -15,7 +16,19 @@ from __future__ import annotations
 import argparse
 import sys
 
-from gen3jax.cli.common import CommandError, print_json, setup
+from gen3jax.cli.common import (
+    DURATION,
+    MAX_DURATION_S,
+    RATE,
+    SEED,
+    WATCHDOG_PERIODS,
+    CommandError,
+    command_name,
+    control_rate,
+    output_file,
+    print_json,
+    setup,
+)
 from gen3jax.sessions.drag import HAND_PATHS, KORTEX_MODES, drag_gains, simulate_drag
 
 _UNITS = {"effort_Ns": "N s", "peak_force_N": "N", "tracking_rms_m": "m", "drift_m": "m", "stop_time_s": "s",
@@ -59,13 +72,30 @@ def _finish(args, result, summary, model) -> int:
     return 1 if result.stop_reason else 0
 
 
+def _check_outputs(args) -> None:
+    """Output paths, before anything runs (a bad name never costs a run)."""
+    if args.log:
+        output_file(args.log, "--log", ".npz")
+    if args.out:
+        output_file(args.out, "--out", ".png")
+
+
+def _gains(args, model):
+    """The gains of ``--mode`` (``--gains FILE`` or the defaults); CommandError (status 2) for a bad file."""
+    try:
+        return drag_gains(model, args.mode, args.gains)
+    except (OSError, ValueError) as err:
+        raise CommandError(f"--gains: {err}") from None
+
+
 def run_demo(args) -> int:
     """``gen3jax demo``."""
-    setup()
+    _check_outputs(args)
+    setup(command_name(args))
     from gen3jax.model import gen3
 
     model = gen3()
-    gains = drag_gains(model, args.mode, args.gains)
+    gains = _gains(args, model)
     if not args.json:
         print("gen3jax demo: compiling the controller and the simulated arm (cached after the first run)...",
               file=sys.stderr)
@@ -76,30 +106,27 @@ def run_demo(args) -> int:
 
 def run_drag(args) -> int:
     """``gen3jax drag``."""
-    setup()
+    rate = control_rate(args.rate, args.robot, args.kortex_mode)
+    output = "torque" if args.robot is not None and args.kortex_mode == "low_level_torque" else "velocity"
+    if output == "torque" and args.mode == "paper":
+        raise CommandError("--mode paper commands joint speeds; it cannot run in --kortex-mode low_level_torque")
+    _check_outputs(args)
+    setup(command_name(args))
     from gen3jax.control.admittance import ControllerConfig
     from gen3jax.model import gen3
     from gen3jax.runtime import metrics
     from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
 
     model = gen3()
-    gains = drag_gains(model, args.mode, args.gains)
+    gains = _gains(args, model)
     if args.robot is None:
-        rate = 1000.0 if args.rate is None else args.rate
-        try:
-            result, summary = simulate_drag(args.mode, args.hand_path, args.duration, rate, gains, model=model,
-                                            seed=args.seed, realtime=args.realtime,
-                                            loop_kwargs={"max_cycle_periods": args.watchdog_periods})
-        except ValueError as err:
-            raise CommandError(str(err)) from err
+        result, summary = simulate_drag(args.mode, args.hand_path, args.duration, rate, gains, model=model,
+                                        seed=args.seed, realtime=args.realtime,
+                                        loop_kwargs={"max_cycle_periods": args.watchdog_periods})
         return _finish(args, result, summary, model)
 
     from gen3jax.robot.kortex import KortexArm
 
-    rate = args.rate or (40.0 if args.kortex_mode == "high_level" else 1000.0)
-    output = "torque" if args.kortex_mode == "low_level_torque" else "velocity"
-    if output == "torque" and args.mode == "paper":
-        raise CommandError("--mode paper commands joint speeds; it cannot run in low_level_torque")
     robot = KortexArm(model, ip=args.robot, mode=args.kortex_mode)
     controller = make_controller(model, ControllerConfig(mode=args.mode, output=output, dt=1.0 / rate))
     config = LoopConfig(rate_hz=rate, duration_s=args.duration, realtime=True,
@@ -111,33 +138,41 @@ def run_drag(args) -> int:
 def _common(p: argparse.ArgumentParser, duration: float) -> None:
     p.add_argument("--mode", choices=("admittance", "paper"), default="admittance",
                    help="controller: the admittance law or the report's Algorithm 1 (default admittance)")
-    p.add_argument("--gains", metavar="FILE", help="gains file (gen3jax.gains JSON) of the chosen mode")
-    p.add_argument("--duration", type=float, default=duration, help=f"run length [s] (default {duration:g})")
-    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the simulated arm (default 0)")
+    p.add_argument("--gains", metavar="FILE", help="gains file (JSON, as gen3jax tune writes) of the chosen mode")
+    p.add_argument("--duration", type=DURATION, default=duration, metavar="S",
+                   help=f"run length [s], in (0, {MAX_DURATION_S:g}] (default {duration:g})")
+    p.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed of the simulated arm, >= 0 (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object of the metrics, nothing else")
-    p.add_argument("--log", metavar="FILE", help="write the run log (.npz with JSON metadata)")
+    p.add_argument("--log", metavar="FILE.npz", help="write the run log (.npz with JSON metadata)")
 
 
 def register(subparsers) -> None:
     """Add ``demo`` and ``drag`` to the ``gen3jax`` command."""
-    demo = subparsers.add_parser("demo", help="drag the simulated arm along a scripted hand path; metrics + plot",
-                                 description=__doc__.splitlines()[0])
+    demo = subparsers.add_parser(
+        "demo", help="drag the simulated arm along a scripted hand path; metrics + plot",
+        description="Drag the simulated arm along a scripted hand path (grip, push 10 cm, pull back, hold, "
+                    "let go at 5 s), print the metrics and write a figure.")
     _common(demo, 7.0)
-    demo.add_argument("--out", default="runs/demo.png", help="PNG figure to write (default runs/demo.png)")
+    demo.add_argument("--out", default="runs/demo.png", metavar="FILE.png",
+                      help="PNG figure to write (default runs/demo.png)")
     demo.set_defaults(func=run_demo)
 
-    drag = subparsers.add_parser("drag", help="hand guiding: the simulated arm, or the real one with --robot IP",
-                                 description=__doc__.splitlines()[0])
+    drag = subparsers.add_parser(
+        "drag", help="hand guiding: the simulated arm, or the real one with --robot IP",
+        description="Hand guiding: the arm follows the hand that pushes it. The simulated arm follows a "
+                    "scripted hand path; the real Kinova Gen3 (--robot IP) follows yours.")
     _common(drag, 10.0)
     drag.add_argument("--robot", metavar="IP", help="the real arm's address (default: the simulated arm)")
     drag.add_argument("--kortex-mode", choices=KORTEX_MODES, default="high_level",
                       help="real arm: Kortex control path (default high_level, ~40 Hz joint speeds)")
-    drag.add_argument("--rate", type=float, help="control rate [Hz] (default 1000; 40 on the high-level path)")
+    drag.add_argument("--rate", type=RATE, metavar="HZ",
+                      help="control rate [Hz]: simulated arm 1000/n for n = 1..100 (default 1000); real arm "
+                           "10-100 on the high-level path (default 40), 1000 on the low-level paths")
     drag.add_argument("--hand-path", choices=HAND_PATHS, default="push_pull_hold_release",
                       help="simulated arm: scripted hand path (default push_pull_hold_release)")
     drag.add_argument("--realtime", action="store_true",
                       help="simulated arm: pace the loop on the wall clock (the real arm always is)")
-    drag.add_argument("--watchdog-periods", type=float, default=10.0,
-                      help="paced runs: stop when a cycle takes longer than this many periods (default 10)")
-    drag.add_argument("--out", metavar="PNG", help="also write the figure of the run")
+    drag.add_argument("--watchdog-periods", type=WATCHDOG_PERIODS, default=10.0, metavar="N",
+                      help="paced runs: stop when a cycle takes longer than N periods, N in [1, 50] (default 10)")
+    drag.add_argument("--out", metavar="FILE.png", help="also write the figure of the run (PNG)")
     drag.set_defaults(func=run_drag)

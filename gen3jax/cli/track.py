@@ -14,20 +14,45 @@ as its controller; the sessions are :mod:`gen3jax.sessions.track` and :mod:`gen3
 
 ``--json`` prints one JSON object (NaN as null); the figures are those of
 :func:`gen3jax.runtime.metrics.track_metrics` and :func:`gen3jax.runtime.metrics.replay_rms_rad`.
+Flags, input files and output paths are checked before anything runs (exit status 2); a ``teach`` run
+that stopped early is saved as ``NAME.partial.npz`` beside ``--out``, which it never replaces.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import sys
 
 import numpy as np
 
-from gen3jax.cli.common import CommandError, print_json, setup
+from gen3jax.cli.common import (
+    DURATION,
+    EXIT_FAILURE,
+    FRACTION,
+    LOW_LEVEL_RATE_HZ,
+    MAX_DURATION_S,
+    RATE,
+    SEED,
+    CommandError,
+    command_name,
+    control_rate,
+    finite,
+    output_file,
+    partial_name,
+    print_json,
+    real,
+    setup,
+)
+from gen3jax.files import read_text
 from gen3jax.sessions import teach as teach_session
 from gen3jax.sessions import track as track_session
+
+SPEED = real(0.0, 4.0, lo_open=True)
+PUSH_FORCE = real(0.0, 100.0, unit="N")
+DURATION_FROM_0 = real(0.0, MAX_DURATION_S, unit="s")
 
 
 def _config(args, dt: float, output: str = "velocity"):
@@ -37,10 +62,24 @@ def _config(args, dt: float, output: str = "velocity"):
     return InterruptConfig(ControllerConfig(dt=dt, output=output), signal=args.signal, target=args.target)
 
 
+def _check(args, out_suffix: str = ".png") -> None:
+    """What can be checked before anything runs: the rate and the output paths (status 2)."""
+    if args.robot is None:
+        if args.rate is not None and args.rate != LOW_LEVEL_RATE_HZ:
+            raise CommandError(f"--rate {args.rate:g}: the simulated arm runs {args.command} at 1000 Hz; "
+                               "--rate is for the real arm (--robot IP)")
+    else:
+        control_rate(args.rate, args.robot, args.kortex_mode)
+    if args.log:
+        output_file(args.log, "--log", ".npz")
+    if args.out:
+        output_file(args.out, "--out", out_suffix)
+
+
 def _real_arm(args, model):
     from gen3jax.robot.kortex import KortexArm
 
-    rate = args.rate or (40.0 if args.kortex_mode == "high_level" else 1000.0)
+    rate = control_rate(args.rate, args.robot, args.kortex_mode)
     output = "torque" if args.kortex_mode == "low_level_torque" else "velocity"
     return KortexArm(model, ip=args.robot, mode=args.kortex_mode), 1.0 / rate, output
 
@@ -68,25 +107,65 @@ def _save_outputs(args, result, report: dict, model, params) -> None:
         report["plot"] = str(args.out)
 
 
+def _only_numbers(value) -> bool:
+    """JSON numbers only (``true``/``false`` are not numbers), in nested lists."""
+    if isinstance(value, list):
+        return all(_only_numbers(v) for v in value)
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def load_waypoints(path) -> np.ndarray:
+    """The waypoints of a ``--waypoints`` file: a JSON list of 7-vectors [rad], shape (K, 7).
+
+    Raises:
+      CommandError: a missing or unreadable file, not JSON, not a list of lists of numbers (status 2);
+        shape, NaN and limits are checked by :func:`gen3jax.control.trajectory.from_waypoints`.
+    """
+    try:
+        text = read_text(path, "waypoints file")
+    except (OSError, ValueError) as err:
+        raise CommandError(f"--waypoints: {err}") from None
+    try:
+        data = json.loads(text, parse_constant=lambda c: math.nan)  # NaN read, then refused with its place
+    except json.JSONDecodeError as err:
+        raise CommandError(f"--waypoints: waypoints file {path}: not JSON ({err})") from None
+    if not isinstance(data, list) or not _only_numbers(data):
+        raise CommandError(f"--waypoints: waypoints file {path}: must be a JSON list of 7-vectors of numbers [rad]")
+    try:
+        return np.asarray(data, float)
+    except ValueError:  # ragged
+        raise CommandError(f"--waypoints: waypoints file {path}: every waypoint must have 7 numbers [rad]") from None
+
+
 def run_track(args) -> int:
     """``gen3jax track``."""
-    setup()
+    _check(args)
+    simulated_push = args.robot is None and args.push_force > 0
+    if simulated_push and float(np.linalg.norm(args.push_direction)) < 1e-9:
+        raise CommandError(f"--push-direction {' '.join(f'{x:g}' for x in args.push_direction)}: must be a non-zero "
+                           "vector (world frame)")
+    waypoints = track_session.default_task() if args.waypoints is None else load_waypoints(args.waypoints)
+    setup(command_name(args))
     from gen3jax.control import trajectory
     from gen3jax.model import gen3
 
     model = gen3()
-    waypoints = np.asarray(json.loads(pathlib.Path(args.waypoints).read_text()) if args.waypoints else track_session.default_task(),
-                           float)
     try:
-        traj = trajectory.from_waypoints(model, waypoints, trajectory.limits(model, args.speed_fraction, args.accel_fraction))
+        traj = trajectory.from_waypoints(model, waypoints, trajectory.limits(model, args.speed_fraction,
+                                                                             args.accel_fraction))
     except ValueError as err:
-        raise CommandError(str(err)) from err
-    pushed = args.robot is None and args.push_force > 0
-    duration = float(traj.t[-1]) + (4.0 if pushed else 1.0) if args.duration is None else args.duration
+        raise CommandError(f"--waypoints: {err}" if args.waypoints else str(err)) from None
+    duration = float(traj.t[-1]) + (4.0 if simulated_push else 1.0) if args.duration is None else args.duration
+    if duration > MAX_DURATION_S:
+        raise CommandError(f"the task takes {float(traj.t[-1]):.4g} s, longer than the {MAX_DURATION_S:g} s a run "
+                           "may take: fewer waypoints or higher --speed-fraction")
+    if simulated_push and args.push_at >= duration:
+        raise CommandError(f"--push-at {args.push_at:g}: the run ends at {duration:.4g} s; push before that")
     if args.robot is None:
-        pushes = [track_session.Push(args.push_at, args.push_force, tuple(args.push_direction))] if pushed else []
+        pushes = [track_session.HandPush(args.push_at, args.push_force, tuple(args.push_direction))] if simulated_push \
+            else []
         result, report, params = track_session.simulate_track(model, traj, pushes, config=_config(args, 1e-3),
-                                                duration_s=duration, seed=args.seed)
+                                                              duration_s=duration, seed=args.seed)
     else:
         from gen3jax.control import interrupt
 
@@ -94,7 +173,7 @@ def run_track(args) -> int:
         config = _config(args, dt, output)
         params = interrupt.interrupt_params(model, config, traj)
         result = track_session.run_interrupt(robot, model, config, params, duration + 10.0, realtime=True,
-                               meta={"ip": args.robot})
+                                             meta={"ip": args.robot})
         from gen3jax.runtime.metrics import track_metrics
 
         report = track_metrics(model, params, result.log)
@@ -107,8 +186,9 @@ def run_track(args) -> int:
 
 
 def run_teach(args) -> int:
-    """``gen3jax teach --out FILE``."""
-    setup()
+    """``gen3jax teach --out FILE``: a run that stopped early is saved as NAME.partial.npz, never over FILE."""
+    _check(args, ".npz")
+    setup(command_name(args))
     from gen3jax.model import gen3
 
     model = gen3()
@@ -129,30 +209,37 @@ def run_teach(args) -> int:
         result = run_loop(robot, controller, default_gains(model),
                           LoopConfig(rate_hz=1.0 / dt, duration_s=args.duration, realtime=True))
         source = {"robot": "KortexArm", "ip": args.robot}
+    out = pathlib.Path(args.out)
+    stopped = result.stop_reason
+    target = partial_name(out) if stopped else out
     try:
-        report = teach_session.save_recording(model, result.log, args.out, source)
+        report = teach_session.save_recording(model, result.log, target, source)
     except ValueError as err:
-        raise CommandError(str(err)) from err
-    report["stop_reason"] = result.stop_reason
+        early = f" (the run stopped early: {stopped})" if stopped else ""
+        raise CommandError(f"nothing written{early}: {err}", EXIT_FAILURE) from None
+    if stopped:
+        kept = f"{out} left as it was" if out.exists() else f"{out} not written"
+        print(f"gen3jax teach: the run stopped early ({stopped}): wrote {target}, {kept}", file=sys.stderr)
+    report["stop_reason"] = stopped
     _emit(args, report, ("file", "samples", "recorded_s", "duration_s", "time_scale", "trimmed_s", "stop_reason"))
-    return 1 if result.stop_reason else 0
+    return 1 if stopped else 0
 
 
 def run_replay(args) -> int:
     """``gen3jax replay FILE [--speed S]``."""
-    setup()
+    _check(args)
+    setup(command_name(args))
     from gen3jax.control import teach
     from gen3jax.model import gen3
 
     model = gen3()
     try:  # validated before any robot exists: a bad file never moves the arm
         traj, arrays, meta = teach.load_teach(args.file, model)
-    except (FileNotFoundError, teach.TeachFileError) as err:
-        print(f"gen3jax replay: {err}", file=sys.stderr)
-        return 2
+    except (OSError, teach.TeachFileError) as err:
+        raise CommandError(str(err)) from None
     if args.robot is None:
-        result, report, params = teach_session.simulate_replay(model, args.file, args.speed, config=_config(args, 1e-3),
-                                                 seed=args.seed)
+        result, report, params = teach_session.simulate_replay(model, args.file, args.speed,
+                                                               config=_config(args, 1e-3), seed=args.seed)
     else:
         from gen3jax.control import interrupt, trajectory
 
@@ -161,7 +248,7 @@ def run_replay(args) -> int:
         config = _config(args, dt, output)
         params = interrupt.interrupt_params(model, config, traj)
         result = track_session.run_interrupt(robot, model, config, params, float(traj.t[-1]) + 15.0, realtime=True,
-                               meta={"ip": args.robot, "file": str(args.file)})
+                                             meta={"ip": args.robot, "file": str(args.file)})
         report = teach_session.replay_report(model, params, result, arrays, meta, args.speed, used)
     if report["speed_used"] < report["speed_requested"] and not args.json:
         print(f"gen3jax replay: speed capped at {report['speed_used']:.3g} (the planning limits)", file=sys.stderr)
@@ -175,10 +262,12 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", metavar="IP", help="the real arm's address (default: the simulated arm)")
     p.add_argument("--kortex-mode", choices=("high_level", "low_level_velocity", "low_level_torque"),
                    default="high_level", help="real arm: Kortex control path (default high_level, ~40 Hz)")
-    p.add_argument("--rate", type=float, help="real arm: control rate [Hz] (default 40 high level, else 1000)")
-    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the simulated arm (default 0)")
+    p.add_argument("--rate", type=RATE, metavar="HZ",
+                   help="real arm: control rate [Hz], 10-100 on the high-level path (default 40), 1000 on the "
+                        "low-level paths (the simulated arm runs at 1000)")
+    p.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed of the simulated arm, >= 0 (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object of the metrics, nothing else")
-    p.add_argument("--log", metavar="FILE", help="write the run log (.npz) with the mode trace")
+    p.add_argument("--log", metavar="FILE.npz", help="write the run log (.npz) with the mode trace")
 
 
 def _interrupting(p: argparse.ArgumentParser) -> None:
@@ -186,39 +275,56 @@ def _interrupting(p: argparse.ArgumentParser) -> None:
                    help="detection: momentum-observer residual (default) or the report's acceleration trigger")
     p.add_argument("--target", choices=("resume", "nearest", "initial"), default="resume",
                    help="after a push return to where the task paused (default), the nearest point, or the start")
-    p.add_argument("--out", metavar="PNG", help="write the figure of the run")
+    p.add_argument("--out", metavar="FILE.png", help="write the figure of the run (PNG)")
 
 
 def register(subparsers) -> None:
     """Add ``track``, ``teach`` and ``replay`` to the ``gen3jax`` command."""
-    track = subparsers.add_parser("track", help="follow a waypoint task, yield to a push and return",
-                                  description=__doc__.splitlines()[0])
+    track = subparsers.add_parser(
+        "track", help="follow a waypoint task, yield to a push and return",
+        description="Follow a waypoint task; when pushed (by the simulated hand, or by you on the real arm), "
+                    "yield, hold, return and go on.")
     _common(track)
     _interrupting(track)
-    track.add_argument("--waypoints", metavar="JSON", help="task waypoints, a JSON list of 7-vectors [rad]")
-    track.add_argument("--speed-fraction", type=float, default=0.5, help="planning speed, fraction of the limit")
-    track.add_argument("--accel-fraction", type=float, default=0.5, help="planning acceleration, fraction of 5 rad/s^2")
-    track.add_argument("--duration", type=float, help="run length [s] (default: task + 4 s if pushed, else + 1 s)")
-    track.add_argument("--push-force", type=float, default=15.0, help="simulated push, nominal force [N] (0: none)")
-    track.add_argument("--push-at", type=float, default=1.2, help="simulated push, grip time [s] (default 1.2)")
-    track.add_argument("--push-direction", type=float, nargs=3, default=(0.0, 1.0, 0.0), metavar=("X", "Y", "Z"),
-                       help="simulated push direction, world frame (default 0 1 0)")
+    track.add_argument("--waypoints", metavar="FILE.json",
+                       help="task waypoints: a JSON list of at least two 7-vectors [rad] within the joint limits "
+                            "(default: a built-in task)")
+    track.add_argument("--speed-fraction", type=FRACTION, default=0.5, metavar="F",
+                       help="planning speed, fraction of the joint speed limits, in (0, 1] (default 0.5)")
+    track.add_argument("--accel-fraction", type=FRACTION, default=0.5, metavar="F",
+                       help="planning acceleration, fraction of 5 rad/s^2, in (0, 1] (default 0.5)")
+    track.add_argument("--duration", type=DURATION, metavar="S",
+                       help=f"run length [s], in (0, {MAX_DURATION_S:g}] (default: the task + 4 s if pushed, "
+                            "else + 1 s)")
+    track.add_argument("--push-force", type=PUSH_FORCE, default=15.0, metavar="N",
+                       help="simulated push, nominal force [N], in [0, 100] (0: no push; default 15)")
+    track.add_argument("--push-at", type=DURATION_FROM_0, default=1.2, metavar="S",
+                       help="simulated push, grip time [s], before the run ends (default 1.2)")
+    track.add_argument("--push-direction", type=finite, nargs=3, default=(0.0, 1.0, 0.0), metavar=("X", "Y", "Z"),
+                       help="simulated push direction, world frame, non-zero (default 0 1 0)")
     track.set_defaults(func=run_track)
 
-    teach_parser = subparsers.add_parser("teach", help="record a guided motion and save it for replay",
-                                  description=__doc__.splitlines()[0])
+    teach_parser = subparsers.add_parser(
+        "teach", help="record a guided motion and save it for replay",
+        description="Record a guided motion (the scripted hand on the simulated arm, your hand on the real one) "
+                    "and save it as a teach file for gen3jax replay. A run that stops early is saved as "
+                    "NAME.partial.npz and never replaces FILE.")
     _common(teach_parser)
-    teach_parser.add_argument("--out", required=True, metavar="FILE", help="teach file to write (.npz)")
-    teach_parser.add_argument("--duration", type=float, default=7.0, help="recording length [s] (default 7)")
+    teach_parser.add_argument("--out", required=True, metavar="FILE.npz", help="teach file to write (.npz)")
+    teach_parser.add_argument("--duration", type=DURATION, default=7.0, metavar="S",
+                              help=f"recording length [s], in (0, {MAX_DURATION_S:g}] (default 7)")
     teach_parser.add_argument("--hand-path", default="push_pull_hold_release",
-                       choices=("push", "pull", "push_pull_hold_release", "circle"),
-                       help="simulated arm: the scripted hand that guides it (default push_pull_hold_release)")
+                              choices=("push", "pull", "push_pull_hold_release", "circle"),
+                              help="simulated arm: the scripted hand that guides it (default push_pull_hold_release)")
     teach_parser.set_defaults(func=run_teach)
 
-    replay = subparsers.add_parser("replay", help="replay a teach file (approach move first), interruptible",
-                                   description=__doc__.splitlines()[0])
+    replay = subparsers.add_parser(
+        "replay", help="replay a teach file (approach move first), interruptible",
+        description="Replay a teach file written by gen3jax teach: check it, move to its first point, replay it "
+                    "at --speed times the recorded pace (capped to the planning limits), yielding to pushes.")
     _common(replay)
     _interrupting(replay)
     replay.add_argument("file", metavar="FILE", help="teach file written by gen3jax teach")
-    replay.add_argument("--speed", type=float, default=1.0, help="speed factor on the recorded pace (default 1)")
+    replay.add_argument("--speed", type=SPEED, default=1.0, metavar="S",
+                        help="speed factor on the recorded pace, in (0, 4] (default 1)")
     replay.set_defaults(func=run_replay)

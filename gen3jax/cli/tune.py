@@ -1,33 +1,55 @@
-"""``gen3jax tune`` and ``gen3jax recover``: gain tuning through MJX rollouts and disturbance-recovery studies."""
+"""``gen3jax tune`` and ``gen3jax recover``: gain tuning through MJX rollouts and disturbance-recovery studies.
+
+Flags, the config and gains files and the output folders are checked before anything is computed or
+created (exit status 2): a bad config never leaves an empty output folder behind.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import pathlib
 import sys
 
-from gen3jax.cli.common import CommandError, setup
+from gen3jax.cli.common import SEED, CommandError, command_name, integer, output_folder, real, setup
+from gen3jax.files import read_text
+from gen3jax.types import Gen3jaxError
 
 SMALL_ENV = "GEN3JAX_SMALL"
+MAX_ITERATIONS = 100_000
+MAX_TRAIN = 65_536
+"""Largest training pool (the GPU runs of results/tuning use 1024)."""
+MAX_VAL = 4096
+"""Largest validation set (CPU SimArm rollouts, one at a time)."""
+MAX_SCENARIOS = 65_536
+"""Largest recovery study (results/gpu has one of 4096 on an H200)."""
+_CONFIG_ERRORS = (Gen3jaxError, ValueError, TypeError, KeyError, OSError)
+"""What reading a config file raises for a bad file (a wrong field type reaches a constructor as TypeError)."""
 
 
 def register(subparsers) -> None:
     """Add ``tune`` and ``recover`` to the ``gen3jax`` command."""
     p = subparsers.add_parser("tune", help="tune the admittance gains through batched MJX rollouts",
-                              description="Tune the admittance gains by gradient descent through batched MJX rollouts; "
-                              "validate on the CPU SimArm.")
-    p.add_argument("--config", type=pathlib.Path, default=None,
-                   help="a tuning config (JSON, see configs/ and results/tuning/README.md); default: the built-in defaults")
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/tune"),
-                   help="output directory (gains files, checkpoint, results.json; default runs/tune)")
-    p.add_argument("--iterations", type=int, default=None, help="override the config's Adam iterations")
-    p.add_argument("--n-train", type=int, default=None, help="override the training pool size")
-    p.add_argument("--n-val", type=int, default=None, help="override the number of validation scenarios")
-    p.add_argument("--seed", type=int, default=None, help="override the seed (validation uses seed + 1)")
+                              description="Tune the admittance gains by gradient descent through batched MJX "
+                                          "rollouts; validate them on the CPU simulated arm.")
+    p.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE.json",
+                   help="a tuning config (JSON, see configs/ and results/tuning/README.md); default: the built-in "
+                        "defaults")
+    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/tune"), metavar="FOLDER",
+                   help="output folder (gains files, checkpoint, results.json; default runs/tune)")
+    p.add_argument("--iterations", type=integer(1, MAX_ITERATIONS), default=None, metavar="N",
+                   help=f"override the config's Adam iterations, 1-{MAX_ITERATIONS}")
+    p.add_argument("--n-train", type=integer(1, MAX_TRAIN), default=None, metavar="N",
+                   help=f"override the training pool size, 1-{MAX_TRAIN}")
+    p.add_argument("--n-val", type=integer(1, MAX_VAL), default=None, metavar="N",
+                   help=f"override the number of validation scenarios, 1-{MAX_VAL}")
+    p.add_argument("--seed", type=SEED, default=None, help="override the seed, >= 0 (validation uses seed + 1)")
     p.add_argument("--no-random-search", action="store_true", help="skip the derivative-free baseline")
     p.add_argument("--no-validate", action="store_true", help="skip the CPU SimArm validation")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/checkpoint.json (written by the same config)")
     p.add_argument("--validate-only", action="store_true",
                    help="only validate the gains files already in OUT (a run stopped during its validation, or "
                    "tuned elsewhere) and add the result to OUT/results.json")
@@ -35,33 +57,48 @@ def register(subparsers) -> None:
     p.set_defaults(func=_tune)
 
     r = subparsers.add_parser("recover", help="disturbance-recovery study (pushes on the hand-held arm)",
-                              description="Disturbance-recovery study: seeded pushes, metrics, summary, plots.")
-    r.add_argument("--n", type=int, default=64, help="number of scenarios (default 64)")
-    r.add_argument("--seed", type=int, default=0, help="seed of the scenario distribution (default 0)")
+                              description="Disturbance-recovery study: seeded pushes on the hand-held simulated arm; "
+                                          "metrics, summary, plots.")
+    r.add_argument("--n", type=integer(1, MAX_SCENARIOS), default=64,
+                   help=f"number of scenarios, 1-{MAX_SCENARIOS} (default 64)")
+    r.add_argument("--seed", type=SEED, default=0, help="seed of the scenario distribution, >= 0 (default 0)")
     r.add_argument("--mode", choices=("admittance", "paper"), default=None,
                    help="controller: the admittance law (default) or the report's P-law (default gains of each; "
                    "with --gains, the file's kind)")
-    r.add_argument("--gains", type=pathlib.Path, default=None, help="a gains file (default: hand-set defaults)")
+    r.add_argument("--gains", type=pathlib.Path, default=None, metavar="FILE.json",
+                   help="a gains file (default: hand-set defaults)")
     r.add_argument("--backend", choices=("mjx", "cpu"), default="mjx",
                    help="batched MJX rollouts (default) or the CPU SimArm, one scenario at a time")
-    r.add_argument("--config", type=pathlib.Path, default=None,
+    r.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE.json",
                    help="JSON file whose 'scenarios' object overrides the recovery distribution")
-    r.add_argument("--eps", type=float, default=None, help="recovery ball radius [m] (default 0.01)")
+    r.add_argument("--eps", type=real(0.0, 1.0, lo_open=True, unit="m"), default=None, metavar="M",
+                   help="recovery ball radius [m], in (0, 1] (default 0.01)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
-    r.add_argument("--plots", type=pathlib.Path, default=None, help="write PNG plots to this directory")
+    r.add_argument("--plots", type=pathlib.Path, default=None, metavar="FOLDER",
+                   help="write PNG plots to this folder")
     r.set_defaults(func=_recover)
 
 
+def _check_readable(path) -> None:
+    """A missing, unreadable or binary ``--config`` file, in its own words (status 2)."""
+    try:
+        read_text(path, "config file")
+    except (OSError, ValueError) as err:
+        raise CommandError(f"--config: {err}") from None
 
 
-def _tune(args: argparse.Namespace) -> int:
-    setup()  # float64: validated against the float64 CPU SimArm
-    import dataclasses
-    import os
+def _config(args: argparse.Namespace):
+    """The TuneConfig of ``--config`` and the overriding flags; CommandError (status 2) for a bad one."""
+    from gen3jax.tuning.run import TuneConfig
 
-    from gen3jax.tuning import run as tune
-
-    config = tune.TuneConfig() if args.config is None else tune.TuneConfig.from_file(args.config)
+    if args.config is None:
+        config = TuneConfig()
+    else:
+        _check_readable(args.config)
+        try:
+            config = TuneConfig.from_file(args.config)
+        except _CONFIG_ERRORS as err:
+            raise CommandError(f"--config {args.config}: {err}") from None
     changes = {k: v for k, v in (("iterations", args.iterations), ("n_train", args.n_train), ("n_val", args.n_val),
                                  ("seed", args.seed)) if v is not None}
     if os.environ.get(SMALL_ENV) == "1":
@@ -70,47 +107,80 @@ def _tune(args: argparse.Namespace) -> int:
         changes["random_search"] = False
     if args.no_validate:
         changes["validate"] = False
-    config = dataclasses.replace(config, **changes)
+    try:
+        return dataclasses.replace(config, **changes)
+    except _CONFIG_ERRORS as err:
+        raise CommandError(str(err)) from None
+
+
+def _tune(args: argparse.Namespace) -> int:
+    from gen3jax.tuning.run import report, run, validate_run
+
+    if args.resume and args.validate_only:
+        raise CommandError("--resume and --validate-only exclude each other")
+    out = output_folder(args.out, "--out")
+    if args.validate_only and not (out / "gains_tuned.json").is_file():
+        raise CommandError(f"--validate-only: {out / 'gains_tuned.json'} not found: run gen3jax tune --out {out} first")
+    if args.resume and not (out / "checkpoint.json").is_file():
+        raise CommandError(f"--resume: {out / 'checkpoint.json'} not found, nothing to continue (drop --resume to "
+                           "start a run)")
+    setup(command_name(args))  # float64: validated against the float64 CPU SimArm
+    config = _config(args)
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if args.json else print
     if args.validate_only:
-        try:
-            results = tune.validate_run(config, args.out, log=log)
-        except FileNotFoundError as err:
-            raise CommandError(f"--validate-only: {err}") from None
+        results = validate_run(config, out, log=log)
     else:
-        results = tune.run(config, args.out, resume=args.resume, progress=not args.json, log=log)
+        from gen3jax.tuning.optimize import CheckpointMismatchError
+
+        try:
+            results = run(config, out, resume=args.resume, progress=not args.json, log=log)
+        except CheckpointMismatchError as err:  # refused before anything is computed or written
+            raise CommandError(str(err)) from None
     if args.json:
         json.dump(results, sys.stdout, indent=1, default=float)
         print()
     else:
-        print(tune.report(results))
-        print(f"gains: {args.out / 'gains_tuned.json'} (gen3jax drag --gains ...)")
+        print(report(results))
+        print(f"gains: {out / 'gains_tuned.json'} (gen3jax drag --gains ...)")
     return 0
 
 
 def _recover(args: argparse.Namespace) -> int:
-    setup()  # float64: validated against the float64 CPU SimArm
-    from gen3jax.control.gains import load_gains
+    if args.plots is not None:
+        output_folder(args.plots, "--plots")
+    setup(command_name(args))  # float64: validated against the float64 CPU SimArm
+    from gen3jax.control.gains import PaperGains, load_gains
     from gen3jax.model import gen3
-    from gen3jax.tuning import recovery as recover
-    from gen3jax.tuning.metrics import EPS_M
+    from gen3jax.tuning import recovery
 
-    dist = recover.RECOVERY_DIST if args.config is None else recover.dist_from_file(args.config)
+    dist = recovery.RECOVERY_DIST
+    if args.config is not None:
+        _check_readable(args.config)
+        try:
+            dist = recovery.dist_from_file(args.config)
+        except json.JSONDecodeError as err:
+            raise CommandError(f"--config {args.config}: not JSON ({err})") from None
+        except _CONFIG_ERRORS as err:
+            raise CommandError(f"--config {args.config}: {err}") from None
     gains, mode = None, args.mode or "admittance"
     if args.gains is not None:
-        gains, _ = load_gains(args.gains)
-        kind = "paper" if type(gains).__name__ == "PaperGains" else "admittance"
+        try:
+            gains, _ = load_gains(args.gains)
+        except (OSError, ValueError) as err:
+            raise CommandError(f"--gains: {err}") from None
+        kind = "paper" if isinstance(gains, PaperGains) else "admittance"
         if args.mode not in (None, kind):
             raise CommandError(f"--mode {args.mode} but {args.gains} holds {kind} gains")
         mode = kind
-    result = recover.run_study(gen3(), n=args.n, seed=args.seed, dist=dist, mode=mode, gains=gains,
-                               backend=args.backend, eps=EPS_M if args.eps is None else args.eps)
+    eps = {} if args.eps is None else {"eps": args.eps}
+    result = recovery.run_study(gen3(), n=args.n, seed=args.seed, dist=dist, mode=mode, gains=gains,
+                                backend=args.backend, **eps)
     if args.plots is not None:
-        for path in recover.plots(result, args.plots):
+        for path in recovery.plots(result, args.plots):
             print(f"wrote {path}", file=sys.stderr if args.json else sys.stdout)
     if args.json:
         json.dump(result.summary, sys.stdout, indent=1)
         print()
     else:
-        print(recover.table(result))
+        print(recovery.table(result))
     return 0

@@ -154,7 +154,7 @@ def acceleration_signal(qd, qd_prev, dt, v_hat=0.0, v_hat_prev=0.0):
     return (qd - qd_prev) / dt - (v_hat - v_hat_prev) / dt
 
 
-def score(params: DetectorParams, x):
+def detection_score(params: DetectorParams, x):
     """max_j |x_j| / theta_j, shape (): above 1 on a sample that counts towards detection."""
     return jnp.max(jnp.abs(x) / params.enter)
 

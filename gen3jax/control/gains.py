@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import json
 import math
-import pathlib
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gen3jax.files import write_text_atomic
+from gen3jax.files import read_text, write_text_atomic
 from gen3jax.model.types import N_JOINTS, Model
 
 LIMITED_JOINTS = (1, 3, 5)
@@ -95,6 +94,38 @@ _SIGNS = {
     "k": "pos",
     "threshold": "nonneg",
 }
+FASTEST_RATE_HZ = 1000.0
+"""The fastest control loop gains are used at (the simulated arm, Kortex low level) [Hz]."""
+
+
+class Bound(NamedTuple):
+    """The physically plausible range of a gains field, [lo, hi] (hi excluded where ``hi_open``)."""
+
+    lo: float
+    hi: float
+    unit: str
+    why: str
+    hi_open: bool = False
+
+
+BOUNDS = {
+    "inertia_scale": Bound(1e-2, 100.0, "", "a scale of the arm's own inertia"),
+    "inertia": Bound(1e-3, 50.0, "kg m^2", "lighter feels weightless and rings, heavier cannot be moved"),
+    "damping": Bound(0.1, 1000.0, "N m s/rad", "a floor: below it a push gives runaway speeds"),
+    "stiffness": Bound(0.0, 500.0, "N m/rad", "a spring the hand can still move"),
+    "deadband": Bound(0.0, 50.0, "N m", "above the joints' torques nothing would move"),
+    "deadband_width": Bound(0.0, 50.0, "N m", "above the joints' torques"),
+    "cutoff_hz": Bound(0.1, FASTEST_RATE_HZ / 2, "Hz", "below the Nyquist frequency of the 1 kHz loop", True),
+    "speed_fraction": Bound(0.0, 1.0, "", "a fraction of the speed limit"),
+    "accel_max": Bound(1e-2, 100.0, "rad/s^2", "a plausible joint acceleration limit"),
+    "repulsion_gain": Bound(0.0, 1000.0, "N m/rad", "a spring the hand can still move"),
+    "repulsion_zone": Bound(0.0, 1.0, "rad", "a zone inside the position limits"),
+    "observer_gain": Bound(1.0, FASTEST_RATE_HZ, "1/s", "below the 1 kHz control rate", True),
+    "k": Bound(0.1, FASTEST_RATE_HZ, "1/s", "k dT < 1 at the 1 kHz control rate", True),
+    "threshold": Bound(0.0, 50.0, "N m", "above the joints' torques nothing would move"),
+}
+"""Plausible range per field, checked after the sign (:func:`validate_gains`). The hand-set defaults and
+tuning's range (a factor of 10 either way of them, :mod:`gen3jax.tuning.params`) lie well inside."""
 _KINDS = {"admittance": AdmittanceGains, "paper": PaperGains}
 
 
@@ -143,10 +174,18 @@ def default_paper_gains(model: Model) -> PaperGains:
     return _arrays({"k": 10.0, "threshold": [1.0] * N_JOINTS}, PaperGains, model.dtype)
 
 
-def validate_gains(gains) -> None:
-    """Raise ValueError naming the field (and joint) that has a wrong shape, NaN/inf or a bad sign.
+def _first_bad(bad, v):
+    """(``[i]`` or ``""``, value) of the first True entry of ``bad``."""
+    idx = tuple(np.argwhere(np.atleast_1d(bad))[0])
+    return (f"[{idx[0]}]" if v.ndim else ""), np.atleast_1d(v)[idx]
 
-    Skipped for traced values (inside jit/grad), where the checks cannot run.
+
+def validate_gains(gains) -> None:
+    """Raise ValueError naming the field (and joint) with a wrong shape, NaN/inf, a bad sign or an implausible value.
+
+    The plausible ranges are :data:`BOUNDS` (e.g. the observer gain below the 1 kHz control rate, the
+    torque cut-off below its Nyquist frequency, floors on damping and inertia). Skipped for traced
+    values (inside jit/grad), where the checks cannot run.
     """
     kind = _kind(gains)
     for field, shape in _SHAPES[kind].items():
@@ -167,9 +206,14 @@ def validate_gains(gains) -> None:
             else:
                 bad, what = (v <= 0.0) | (v > 1.0), "must be in (0, 1]"
         if bad.any():
-            idx = tuple(np.argwhere(np.atleast_1d(bad))[0])
-            where = f"[{idx[0]}]" if v.ndim else ""
-            raise ValueError(f"gains: {field}{where} {what}, got {np.atleast_1d(v)[idx]}")
+            where, got = _first_bad(bad, v)
+            raise ValueError(f"gains: {field}{where} {what}, got {got}")
+        b = BOUNDS[field]
+        bad = (v < b.lo) | ((v >= b.hi) if b.hi_open else (v > b.hi))
+        if bad.any():
+            where, got = _first_bad(bad, v)
+            allowed = f"[{b.lo:g}, {b.hi:g}{')' if b.hi_open else ']'}" + (f" {b.unit}" if b.unit else "")
+            raise ValueError(f"gains: {field}{where} = {got:g} is implausible: allowed {allowed} ({b.why})")
 
 
 def save_gains(path, gains, meta: dict | None = None) -> None:
@@ -204,22 +248,23 @@ def load_gains(path, dtype=None) -> tuple[AdmittanceGains | PaperGains, dict]:
       (gains, meta): validated :class:`AdmittanceGains` or :class:`PaperGains`, and the metadata dict.
 
     Raises:
-      FileNotFoundError: no such file.
-      ValueError: not JSON, not a gains file, an unknown version or kind, missing or unknown
-        fields, or invalid values (the message names the file and the field).
+      FileNotFoundError: no such file; OSError: a folder or an unreadable file.
+      ValueError: not JSON (truncated), not a gains file, an unknown version or kind, missing or
+        unknown fields, values that are not numbers (``true`` included), or invalid or implausible
+        values (:func:`validate_gains`); the message names the file and the field.
     """
-    text = pathlib.Path(path).read_text()
+    text = read_text(path, "gains file")
     try:
         doc = json.loads(text, parse_constant=lambda c: math.nan)  # NaN/Infinity read, then rejected
     except json.JSONDecodeError as err:
-        raise ValueError(f"gains file {path}: not JSON ({err})") from err
+        raise ValueError(f"gains file {path}: not JSON, truncated or malformed ({err})") from err
     if not isinstance(doc, dict) or doc.get("format") != GAINS_FORMAT:
         raise ValueError(f"gains file {path}: not a gains file (format must be {GAINS_FORMAT!r})")
     version = doc.get("version")
-    if not isinstance(version, int) or not 1 <= version <= GAINS_VERSION:
+    if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= GAINS_VERSION:
         raise ValueError(f"gains file {path}: unsupported version {version!r} (this gen3jax reads 1-{GAINS_VERSION})")
     kind = doc.get("kind")
-    if kind not in _KINDS:
+    if not isinstance(kind, str) or kind not in _KINDS:
         raise ValueError(f"gains file {path}: unknown kind {kind!r}; expected one of {sorted(_KINDS)}")
     values, meta = doc.get("gains"), doc.get("meta", {})
     if not isinstance(values, dict) or not isinstance(meta, dict):
@@ -229,10 +274,13 @@ def load_gains(path, dtype=None) -> tuple[AdmittanceGains | PaperGains, dict]:
         raise ValueError(f"gains file {path}: missing field(s) {missing}")
     if unknown := sorted(set(values) - fields):
         raise ValueError(f"gains file {path}: unknown field(s) {unknown}")
-    try:
-        gains = _arrays(values, _KINDS[kind], dtype)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"gains file {path}: gains must be numbers or lists of numbers ({err})") from err
+    for field in _KINDS[kind]._fields:
+        value = values[field]
+        items = value if isinstance(value, list) else [value]
+        if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in items):
+            raise ValueError(f"gains file {path}: {field} must be a number or a list of numbers "
+                             f"(not true/false, null or text), got {json.dumps(value)[:60]}")
+    gains = _arrays(values, _KINDS[kind], dtype)
     try:
         validate_gains(gains)
     except ValueError as err:

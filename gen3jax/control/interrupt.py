@@ -36,7 +36,7 @@ Example::
 
     config = InterruptConfig(ControllerConfig(dt=1e-3))
     params = interrupt_params(model, config, from_waypoints(model, waypoints, limits(model)))
-    step = make_step(model, config)
+    step = make_interrupt_step(model, config)
     state = interrupt_init(model, config, params, robot.read())
     state, qd_cmd = step(params, state, robot.read())
 """
@@ -304,7 +304,7 @@ def _cached(kind, model: Model, config: InterruptConfig, build):
     return hit[1]
 
 
-def make_step(model: Model, config: InterruptConfig):
+def make_interrupt_step(model: Model, config: InterruptConfig):
     """A jit-compiled ``step(params, state, feedback) -> (state, command)`` for one arm and config.
 
     The model is closed over (compile-time constants); params, state and feedback are traced, so a new

@@ -45,6 +45,15 @@ from gen3jax.model.types import N_JOINTS, Model
 TEACH_FORMAT = "gen3jax.teach"
 TEACH_VERSION = 1
 UNITS = {"t": "s", "q": "rad", "qd": "rad/s", "qdd": "rad/s^2", "tau": "N m", "rate_hz": "Hz"}
+QD_TOLERANCE = 0.05
+"""Largest difference [rad/s] :func:`load_teach` allows between a stored speed and the central difference
+of the stored positions. :func:`process` writes speeds that are that difference, taken before trimming
+(they agree to ~1e-12, and to ~1e-3 rad/s at the two end samples, one-sided here); a file from another
+tool using one-sided differences of a motion within the acceleration limit (5 rad/s^2) at 100 Hz
+differs by at most 0.025 rad/s."""
+QDD_TOLERANCE = 1.0
+"""The same for a stored acceleration against the central difference of the stored speeds [rad/s^2]
+(one-sided differences within a jerk of 100 rad/s^3 at 100 Hz: 0.5 rad/s^2)."""
 TRAJ_ARRAYS = ("t", "q", "qd", "qdd")
 REC_ARRAYS = ("rec_t", "rec_q", "rec_qd", "rec_tau")
 
@@ -267,7 +276,9 @@ def _read_npz(path) -> tuple[dict, dict]:
         with np.load(pathlib.Path(path), allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
     except FileNotFoundError:
-        raise
+        raise FileNotFoundError(f"teach file {path}: no such file") from None
+    except IsADirectoryError:
+        _fail(path, "is a folder, not a file")
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as err:
         _fail(path, f"not a readable .npz archive (truncated or corrupt: {err})")
     text = arrays.pop("meta_json", None)
@@ -295,13 +306,36 @@ def _check_finite_limits(path, model: Model, arrays: dict) -> None:
     checks = (
         ("q", lambda x: (x < lo) | (x > hi), "outside the position limits"),
         ("qd", lambda x: np.abs(x) > np.asarray(model.qd_max, float) * (1 + 1e-9), "beyond the speed limit"),
-        ("qdd", lambda x: np.abs(x) > trajectory.QDD_MAX * (1 + 1e-9), f"beyond the acceleration limit {trajectory.QDD_MAX} rad/s^2"),
+        ("qdd", lambda x: np.abs(x) > trajectory.QDD_MAX * (1 + 1e-9),
+         f"beyond the acceleration limit {trajectory.QDD_MAX} rad/s^2"),
     )
     for name, out_of_limit, what in checks:
         bad = out_of_limit(arrays[name])
         if bad.any():
             k, j = np.argwhere(bad)[0]
             _fail(path, f"out of limits: {name}[{k}, joint {j + 1}] = {arrays[name][k, j]:.4g} is {what}")
+
+
+def _check_consistent(path, model: Model, arrays: dict) -> None:
+    """Positions, speeds and accelerations of the trajectory belong together (no jumps, no contradicting speeds)."""
+    t, q, qd, qdd = (arrays[k] for k in TRAJ_ARRAYS)
+    dt = np.diff(t)
+    speed = np.abs(np.diff(q, axis=0)) / dt[:, None]
+    qd_max = np.asarray(model.qd_max, float)
+    bad = speed > qd_max * (1 + 1e-9)
+    if bad.any():
+        k, j = np.argwhere(bad)[0]
+        _fail(path, f"jump between samples {k} and {k + 1}: joint {j + 1} moves {abs(q[k + 1, j] - q[k, j]):.4g} rad "
+                    f"in {dt[k]:.4g} s, beyond its speed limit {qd_max[j]:.4g} rad/s")
+    for name, value, of, tolerance, unit in (("qd", qd, q, QD_TOLERANCE, "rad/s"),
+                                              ("qdd", qdd, qd, QDD_TOLERANCE, "rad/s^2")):
+        quotient = np.gradient(of, t, axis=0)  # central differences (one-sided at the ends)
+        error = np.abs(value - quotient)
+        if error.max() > tolerance:
+            k, j = np.unravel_index(np.argmax(error), error.shape)
+            source = "positions q" if name == "qd" else "speeds qd"
+            _fail(path, f"{name}[{k}, joint {j + 1}] = {value[k, j]:.4g} {unit} contradicts the {source}, whose "
+                        f"difference quotient there is {quotient[k, j]:.4g} (allowed error {tolerance:g} {unit})")
 
 
 def load_teach(path, model: Model):
@@ -315,7 +349,9 @@ def load_teach(path, model: Model):
       FileNotFoundError: no such file.
       TeachFileError: truncated or corrupt archive, missing or non-JSON metadata, another format,
         an unsupported version, another model variant, missing arrays, wrong shapes, NaN/inf,
-        times that do not increase, positions, speeds or accelerations beyond the arm's limits.
+        times that do not increase, positions, speeds or accelerations beyond the arm's limits,
+        jumps between samples faster than the speed limit, speeds that contradict the positions
+        (beyond :data:`QD_TOLERANCE`) or accelerations that contradict the speeds (:data:`QDD_TOLERANCE`).
     """
     arrays, meta = _read_npz(path)
     if meta.get("format") != TEACH_FORMAT:
@@ -338,6 +374,7 @@ def load_teach(path, model: Model):
         if arrays[name].shape != want or arrays[name].dtype.kind != "f":
             _fail(path, f"array {name!r} must be float of shape {want}, got {arrays[name].dtype} {arrays[name].shape}")
     _check_finite_limits(path, model, arrays)
+    _check_consistent(path, model, arrays)
     traj = trajectory.from_samples(*(arrays[k] for k in TRAJ_ARRAYS), dtype=model.dtype)
     return traj, arrays, meta
 

@@ -7,12 +7,18 @@ one jitted dispatch per period, whose torque MuJoCo receives through ``qfrc_appl
 
 One period, ``step()``:
 
-1. MuJoCo advances 1 ms under the torque computed at the previous period (servo + hand).
-2. :func:`gen3jax.sim.plant.sim_cycle` at the new time.
+1. MuJoCo advances 1 ms under the torque computed at the previous period (servo + hand), and the
+   force of each push that is on (``pushes=``: :class:`gen3jax.sim.scenarios.Push`, through
+   ``xfrc_applied`` at the pushed link's CoM);
+2. :func:`gen3jax.sim.plant.sim_cycle` at the new time;
+3. with ``trace=True``, one row of ground truth (:meth:`SimArm.trace`, a :class:`gen3jax.sim.plant.Record`).
 
 So ``read()`` after ``step()`` is the state at ``sim_time``, and a command reaches the joints one
-period after it is given (a 1 ms transport delay, as over the Kortex link). ``read()`` decodes the
-sample from the Kortex units the cycle encodes it in (:mod:`gen3jax.units`).
+period after it is given (a 1 ms transport delay, as over the Kortex link). The boundary is the one
+the MJX rollout traces, run here in NumPy: ``read()`` is :func:`gen3jax.types.kortex_feedback` of the
+sample in Kortex units, ``command_velocity`` / ``command_torque`` are
+:func:`gen3jax.types.limit_velocity` / :func:`gen3jax.types.limit_torque` (a refused command stops
+the arm, then raises ``SafetyError``).
 """
 
 from __future__ import annotations
@@ -25,13 +31,14 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from gen3jax import types, units
+from gen3jax import types
 from gen3jax.model import gen3, pose
 from gen3jax.model.mjcf import to_mjmodel
 from gen3jax.model.types import Model
 from gen3jax.robot import base
 from gen3jax.sim import faults as fault_model
 from gen3jax.sim import hand as hand_model
+from gen3jax.sim import scenarios
 from gen3jax.sim import sensors as sensor_model
 from gen3jax.sim import servo as servo_model
 from gen3jax.sim.plant import (
@@ -60,9 +67,11 @@ from gen3jax.sim.plant import (
     X_SIZE,
     X_T,
     X_TORQUE_MODE,
+    Record,
     SimParams,
     SimState,
     compiled_cycle,
+    initial_state,
 )
 from gen3jax.types import N_JOINTS
 
@@ -99,6 +108,10 @@ class SimArm(base.Robot):
         clock (``time.monotonic()`` at construction + sim time). SimArm itself never sleeps.
       armature: rotor inertia [kg m^2], scalar or (7,); damping: motor-side viscous loss
         [N m s/rad], scalar or (7,).
+      pushes: a :class:`gen3jax.sim.scenarios.Push` of scalars (one push) or with a leading axis
+        (several): each a constant force ``force_n * W_u`` [N] (world frame) on link ``link``'s
+        CoM while ``onset_s <= sim_time < onset_s + duration_s`` (the time at the start of a period).
+      trace: record the ground truth of every physics period (:meth:`trace`).
     """
 
     def __init__(
@@ -116,6 +129,8 @@ class SimArm(base.Robot):
         realtime: bool = False,
         armature=ARMATURE,
         damping=0.0,
+        pushes: scenarios.Push | None = None,
+        trace: bool = False,
     ):
         self.model = gen3() if model is None else model
         self.dt = DT
@@ -138,6 +153,8 @@ class SimArm(base.Robot):
         self.mj_data.qpos[:] = q0
         mujoco.mj_forward(self.mj_model, self.mj_data)
         self._tool_site = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, "tool")
+        self._pushes = None if pushes is None else self._push_table(pushes)
+        self._rows = [] if trace else None
         W_p_T0 = self.mj_data.site_xpos[self._tool_site].copy()
 
         servo = servo_model.servo_params(self.model) if servo is None else servo
@@ -164,19 +181,7 @@ class SimArm(base.Robot):
         if faults.seed is not None:
             seq_fault = np.random.SeedSequence(faults.seed)
         self._rng_sensor, self._rng_fault = np.random.default_rng(seq_sensor), np.random.default_rng(seq_fault)
-        fault_state = None
-        if faults.active:  # the buffer is refilled with the first sample inside the first cycle
-            placeholder = types.Feedback(
-                t=jnp.zeros((), dtype), q=jnp.zeros(N_JOINTS, dtype), qd=jnp.zeros(N_JOINTS, dtype),
-                tau=jnp.zeros(N_JOINTS, dtype), fault=jnp.asarray(0, jnp.int32),
-            )
-            fault_state = fault_model.fault_init(faults.shape, params.faults, placeholder, None)
-        state = SimState(
-            servo=servo_model.servo_init(params.servo, np.zeros(N_JOINTS)),
-            sensor=sensor_model.sensor_init(sensor, None, dtype),  # no key: the draws are inputs
-            faults=fault_state,
-            tau_act=jnp.zeros(N_JOINTS, dtype),
-        )
+        state = initial_state(params, faults.shape, dtype)
         self._cycle, self._p, s_flat, self._unravel_state = compiled_cycle(self.model, faults.shape, DT, params, state)
         self.params = params
         self._xs = np.zeros(X_SIZE + s_flat.size, dtype=np.dtype(dtype))
@@ -188,6 +193,25 @@ class SimArm(base.Robot):
         self._k = 0
         self._t0 = time.monotonic() if self.realtime else 0.0
         self._run_cycle(first=True, qacc=np.zeros(N_JOINTS))  # at rest, held by the servo
+
+    def _push_table(self, pushes: scenarios.Push):
+        """(bodies, forces [N] (P, 3), onsets [s], ends [s]) of the pushes; ValueError on bad ones."""
+        force = np.atleast_1d(np.asarray(pushes.force_n, dtype=float))
+        W_u = np.asarray(pushes.W_u, dtype=float).reshape(-1, 3)
+        onset = np.atleast_1d(np.asarray(pushes.onset_s, dtype=float))
+        duration = np.atleast_1d(np.asarray(pushes.duration_s, dtype=float))
+        link = np.atleast_1d(np.asarray(pushes.link))
+        n = force.shape[0]
+        if force.ndim != 1 or any(a.shape[0] != n for a in (W_u, onset, duration, link)):
+            raise ValueError("pushes: force_n, W_u, onset_s, duration_s and link must hold the same number of pushes")
+        if not (np.all(np.isfinite(force) & (force >= 0)) and np.all(np.isfinite(W_u)) and np.all(np.isfinite(onset))
+                and np.all(np.isfinite(duration) & (duration >= 0))):
+            raise ValueError("pushes: forces and durations must be finite and >= 0, directions and onsets finite")
+        if not (np.all(link == np.round(link)) and np.all((link >= 0) & (link < N_JOINTS))):
+            raise ValueError(f"pushes: link must be an integer in 0..{N_JOINTS - 1}, got {link}")
+        names = [self.model.link_names[int(k)] for k in link]
+        bodies = np.array([mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, b) for b in names], dtype=int)
+        return bodies, force[:, None] * W_u, onset, onset + duration
 
     # --- the period -------------------------------------------------------------------------
     def _run_cycle(self, first: bool = False, qacc=None) -> None:
@@ -220,11 +244,36 @@ class SimArm(base.Robot):
         return self._unravel_state(jnp.asarray(self._xs[X_SIZE:]))
 
     def step(self) -> None:
-        """Advance the physics by one period (1 ms) and take the next sample."""
-        self.mj_data.qfrc_applied[:] = self._out[O_TAU]
-        mujoco.mj_step(self.mj_model, self.mj_data)
+        """Advance the physics by one period (1 ms) under the held command and take the next sample."""
+        d = self.mj_data
+        d.qfrc_applied[:] = self._out[O_TAU]
+        if self._pushes is not None:
+            bodies, forces, onsets, ends = self._pushes
+            t = self._k * DT
+            on = (onsets <= t) & (t < ends)
+            d.xfrc_applied[:] = 0.0
+            np.add.at(d.xfrc_applied[:, :3], bodies[on], forces[on])
+        mujoco.mj_step(self.mj_model, d)
         self._k += 1
+        cmd = self._cmd
         self._run_cycle()
+        if self._rows is not None:
+            o = self._out
+            self._rows.append(np.concatenate([d.qpos, d.qvel, o[O_P_T], o[O_P_H], o[O_F], o[O_GRIP, None], cmd]))
+
+    def trace(self) -> Record:
+        """The ground truth of every physics period so far (``trace=True``), numpy, leading axis n_steps:
+        row k is the state at time (k + 1) dt (MuJoCo's q, qd; tool, hand point, hand force, grip) and
+        the command held over period k. The same record as an MJX rollout's (:mod:`gen3jax.sim.mjx_rollout`).
+
+        Raises:
+          Gen3jaxError: the arm was made without ``trace=True``.
+        """
+        if self._rows is None:
+            raise types.Gen3jaxError("SimArm.trace(): this arm was made without trace=True")
+        rows = np.stack(self._rows) if self._rows else np.zeros((0, 31))
+        q, qd, W_p_T, W_p_H, W_F, grip, cmd = np.split(rows, np.cumsum([7, 7, 3, 3, 3, 1]), axis=1)
+        return Record(q=q, qd=qd, W_p_T=W_p_T, W_p_H=W_p_H, W_F=W_F, grip=grip[:, 0], cmd=cmd)
 
     # --- the Robot protocol -----------------------------------------------------------------
     def read_kortex(self) -> KortexSample:
@@ -239,28 +288,25 @@ class SimArm(base.Robot):
         )
 
     def read(self) -> types.Feedback:
-        """The latest sample, converted from Kortex units; fault flags include NaN and limit checks."""
-        k = self.read_kortex()
-        fb = types.Feedback(
-            t=self._t0 + k.t,
-            q=units.kortex_deg_to_rad(k.q_deg),
-            qd=units.kortex_speed_to_rad(k.qd_deg_s),
-            tau=units.kortex_torque_to_joint(k.tau_kortex),
-            fault=k.fault,
-        )
-        return fb._replace(fault=types.feedback_fault(fb, self._q_lower, self._q_upper))
+        """The latest sample, decoded from Kortex units (:func:`gen3jax.types.kortex_feedback`): continuous
+        joints in (-pi, pi], fault flags with the NaN and limit checks."""
+        out = self._out
+        fb = types.kortex_feedback(self._t0 + float(out[O_T]), out[O_Q_DEG], out[O_QD_DEG], out[O_TAU_KORTEX],
+                                   int(out[O_FAULT]), self._q_lower, self._q_upper)
+        return fb._replace(fault=int(fb.fault))
 
     def command_velocity(self, qd) -> None:
-        """Joint-speed command [rad/s], shape (7,): clipped to qd_max, outward motion at a limit refused.
+        """Joint-speed command [rad/s], shape (7,): clipped to qd_max, outward motion at a limit refused
+        (:func:`gen3jax.types.limit_velocity` at MuJoCo's positions).
 
         Raises:
           SafetyError: on NaN/inf or a wrong shape; the arm has been stopped (zero speed).
         """
-        try:
-            cmd = types.safe_velocity(qd, self.mj_data.qpos, self._q_lower, self._q_upper, self._qd_max)
-        except types.SafetyError:
+        qd = np.asarray(qd, dtype=float)
+        cmd, refused = types.limit_velocity(qd, self.mj_data.qpos, self._q_lower, self._q_upper, self._qd_max)
+        if refused:
             self.stop()
-            raise
+            raise types.SafetyError(types.refusal("joint-speed", qd))
         self._cmd = cmd
         self._torque_mode = False
 
@@ -270,11 +316,11 @@ class SimArm(base.Robot):
         Raises:
           SafetyError: on NaN/inf or a wrong shape; the arm has been stopped (speed mode, zero speed).
         """
-        try:
-            cmd = types.safe_torque(tau, self._tau_max)
-        except types.SafetyError:
+        tau = np.asarray(tau, dtype=float)
+        cmd, refused = types.limit_torque(tau, self._tau_max)
+        if refused:
             self.stop()
-            raise
+            raise types.SafetyError(types.refusal("joint-torque", tau))
         self._cmd = cmd
         self._torque_mode = True
 
@@ -298,6 +344,11 @@ class SimArm(base.Robot):
     def hand_attached(self) -> bool:
         """Whether the simulated hand grips the tool now."""
         return bool(self._out[O_GRIP] > 0.5)
+
+    @property
+    def held_command(self) -> np.ndarray:
+        """The command the arm holds now, after the limits [rad/s or N m], shape (7,) (a copy)."""
+        return self._cmd.copy()
 
     @property
     def torque_mode(self) -> bool:

@@ -7,12 +7,16 @@ cached, however quick its compilation and however small it is (``min_compile_tim
 at every start of a run.
 
 Directory: the ``path`` argument, else ``$GEN3JAX_CACHE_DIR``, else ``~/.cache/gen3jax/jax``.
+The cache is an optimisation only: a directory that cannot be created or written (read-only home,
+a file in its place) raises OSError before anything is switched on, and the commands then run
+without it after one warning line (:func:`gen3jax.cli.common.setup`).
 """
 
 from __future__ import annotations
 
 import os
 import pathlib
+import tempfile
 
 import jax
 
@@ -34,10 +38,18 @@ def enable_compilation_cache(path=None) -> pathlib.Path:
     directory moves the cache there (JAX opens its cache once per process, so it is reset).
 
     Raises:
-      OSError: the directory cannot be created.
+      OSError: the directory cannot be created or written (the JAX configuration is then unchanged).
     """
-    directory = cache_dir(path)
-    directory.mkdir(parents=True, exist_ok=True)
+    try:
+        directory = cache_dir(path)
+    except RuntimeError as err:  # "~" with no home directory
+        raise OSError(f"cache directory: {err}") from err
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=directory):  # writable? (a read-only cache would warn at every compile)
+            pass
+    except OSError as err:
+        raise OSError(f"cache directory {directory}: {err.strerror or err}") from err
     previous = jax.config.jax_compilation_cache_dir
     jax.config.update("jax_enable_compilation_cache", True)
     jax.config.update("jax_compilation_cache_dir", str(directory))

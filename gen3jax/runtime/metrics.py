@@ -1,42 +1,48 @@
 r"""Every figure a command prints, one name per figure: of run logs (NumPy) and of rollout records (jnp).
 
-**Run logs** (:class:`gen3jax.runtime.log.RunLog`, one row per control cycle; NumPy, no JAX):
+**Run logs** (:class:`gen3jax.runtime.log.RunLog`, one row per control cycle; NumPy, JAX only for
+the planned path of :func:`track_metrics`):
 ``gen3jax demo`` and ``drag`` print :func:`summarize`, ``track`` :func:`track_metrics`, ``replay``
 :func:`replay_metrics` and a part of :func:`track_metrics`. Shapes: ``t`` (n,) [s]; positions and
 forces (n, 3); joint arrays (n, 7). NaN marks values a backend cannot know (the hand force on a real
 arm): the hand figures are then NaN as well (``null`` in JSON).
 
-=================================  =================================================================  ===============
-name (function or key)             what [unit]                                                        printed by
-=================================  =================================================================  ===============
-:func:`effort_Ns`                  :math:`\int \lVert F_{hand} \rVert\, dt` (trapezoid) [N s]          demo, drag
-:func:`peak_force_N`               :math:`\max_t \lVert F_{hand} \rVert` [N]                           demo, drag, track
-:func:`tracking_rms_m`             RMS tool-hand distance over the samples where the hand grips [m]   demo, drag
-:func:`drift_m`                    largest tool motion while nobody touches it [m]                    demo, drag
-:func:`stop_time_s`                last release until the tool stays below 5 mm/s [s]                 demo, drag
-:func:`oscillation_index`          share of the power in 2-10 Hz [1] (``oscillation_index``,          demo, drag
-                                   ``oscillation_index_qd``; ``oscillation_signal`` says which)
-:func:`limit_violations`           samples beyond a speed, position or torque limit [count]           demo, drag, track,
-                                   (:func:`limit_counts`: ``speed_``, ``position_``,                  replay
-                                   ``torque_violations``)
-:func:`cycle_median_us`,           median and 99th percentile of the control compute per cycle [us]   demo, drag, track
-:func:`cycle_p99_us`               (``cycle_max_us``: the largest)
-:func:`overruns`                   cycles that missed their deadline [count] (``overrun_pct`` [%])    demo, drag, track
-``n_cycles``                       rows of the log [count] (:func:`summarize`)                        demo, drag
-``detect_latency_ms``              push onset to the first contact detection, worst push [ms]         track, replay
-``false_positives``                contacts detected while the hand force is below 1 N [count]        track
-``max_deviation_m``                largest tool distance from the planned path [m]                    track
-``return_time_s``                  end of the hold to tracking again, worst contact [s]               track, replay
-``track_rms_rad``                  RMS joint offset from the trajectory while tracking [rad]          track, replay
-``detections``, ``missed_pushes``  contacts detected, pushes with none [count]                        track, replay
-``finished``                       the trajectory ran to its end [bool]                               track, replay
-:func:`replay_rms_rad`             RMS joint offset from the recording during the replay [rad]        replay
-``approach_s``, ``replay_s``       approach move, replay of the recording [s] (:func:`replay_metrics`) replay
-=================================  =================================================================  ===============
+==========================  ========================================================================  =================
+name (function or key)      what [unit]                                                               printed by
+==========================  ========================================================================  =================
+:func:`effort_Ns`           :math:`\int \lVert F_{hand} \rVert\, dt` (trapezoid) [N s]                demo, drag
+:func:`peak_force_N`        :math:`\max_t \lVert F_{hand} \rVert` [N]                                 demo, drag, track
+:func:`tracking_rms_m`      RMS tool-hand distance over the samples where the hand grips [m]          demo, drag
+:func:`drift_m`             largest tool motion while nobody touches it [m]                           demo, drag
+:func:`stop_time_s`         last release until the tool stays below 5 mm/s [s]                        demo, drag
+:func:`oscillation_index`   share of the power in 2-10 Hz [1] (``oscillation_index``,                 demo, drag
+                            ``oscillation_index_qd``; ``oscillation_signal`` says of what)
+:func:`limit_violations`    samples beyond a speed, position or torque limit [count]                  demo, drag,
+                            (:func:`limit_counts`: ``speed_``, ``position_``, ``torque_violations``)  track, replay
+:func:`cycle_median_us`,    median and 99th percentile of the control compute per cycle [us]          demo, drag, track
+:func:`cycle_p99_us`        (``cycle_max_us``: the largest)
+:func:`overruns`            cycles that missed their deadline [count] (``overrun_pct`` [%])           demo, drag, track
+``n_cycles``                rows of the log [count] (:func:`summarize`)                               demo, drag
+``detect_latency_ms``       push onset to its first contact detection, worst push [ms]                track, replay
+                            (``detect_latencies_ms``: every push's)
+``false_positives``         contacts detected while the hand force is below 1 N [count]               track
+``max_deviation_m``         largest tool distance from the planned path [m]                           track
+``return_time_s``           end of the hold to tracking again, worst contact [s]                      track, replay
+                            (``return_times_s``: every contact's)
+``track_rms_rad``           RMS joint offset from the trajectory while tracking [rad]                 track, replay
+``detections``              contacts detected [count]                                                 track, replay
+``missed_pushes``           pushes with no detection [count]                                          track
+``signal_peak``             largest detection signal per joint while tracking untouched, (7,)         track
+                            (the signal's unit; None if never)
+``finished``                the trajectory ran to its end [bool]                                      track, replay
+:func:`replay_rms_rad`      RMS joint offset from the recording during the replay [rad]               replay
+``approach_s``,             the approach move; the recording at the replay speed [s]                  replay
+``replay_s``                (:func:`replay_metrics`)
+==========================  ========================================================================  =================
 
-(``detect_latency_ms`` to ``finished``: keys of :func:`track_metrics`.)
+(``detect_latency_ms`` to ``finished``: keys of :func:`track_metrics`; ``replay`` prints a part of them.)
 
-**Rollout records** (:class:`gen3jax.sim.mjx_rollout.Record` of one scenario, leading axis time,
+**Rollout records** (:class:`gen3jax.sim.plant.Record` of one scenario, leading axis time,
 record k at :math:`t_k = (k+1)\Delta t`; jnp, vmapped over a batch), so that MJX and CPU SimArm
 rollouts are scored by the same code: the per-scenario :class:`RolloutMetrics`
 (:func:`rollout_metrics`) that ``gen3jax recover`` summarises (:func:`recovery_summary`: ``_p50``,
@@ -49,25 +55,25 @@ grips and the start position :math:`p_0` otherwise:
 
    e_k = \lVert p_{T,k} - r_k \rVert, \qquad r_k = \begin{cases} p_{H,k} & \text{grip} \\ p_0 & \text{else} \end{cases}
 
-====================================  ==============================================================  ===============
-name (field or key)                   what [unit]                                                     printed by
-====================================  ==============================================================  ===============
-``push_deviation_m``                  :math:`\max_{t_k \ge t_{on}} e_k`, from the push onset on [m]    recover, tune
-``recovery_time_s``                   :math:`t_{last} - t_e` (below) [s]; ``inf``: not recovered       recover
-``recovery_time_capped_s``            the same, capped at the horizon [s]                              tune
-``overshoot_m``                       past the reference after the largest deviation (below) [m]      recover, tune
-``peak_speed_rad_s``                  :math:`\max_{k,j} |\dot q_{j,k}|` [rad/s]                        recover, tune
-``position_limit_periods``            periods with a joint beyond its position limits [count]          recover
+====================================  ================================================================  =============
+name (field or key)                   what [unit]                                                       printed by
+====================================  ================================================================  =============
+``push_deviation_m``                  :math:`\max_{t_k \ge t_{on}} e_k`, from the push onset on [m]     recover, tune
+``recovery_time_s``                   :math:`t_{last} - t_e` (below) [s]; ``inf``: not recovered        recover
+``recovery_time_capped_s``            the same, capped at the time left after the push [s]              tune
+``overshoot_m``                       past the reference after the largest deviation (below) [m]        recover, tune
+``peak_speed_rad_s``                  :math:`\max_{k,j} |\dot q_{j,k}|` [rad/s]                         recover, tune
+``position_limit_periods``            periods with a joint beyond its position limits [count]           recover
                                       (:func:`position_limit_excess_rad`)
-``scenarios_beyond_position_limits``  scenarios with such a period [count]                             recover, tune
-``success``                           recovered, no limit period, finite [bool] (``success_rate``)     recover, tune
-``recovered``                         scenarios with a finite recovery time [count]                    recover
-``rollout_tracking_rms_m``            RMS of e while gripped [m] (0 without grip; the rollout         tune
-                                      counterpart of :func:`tracking_rms_m`)
-``effort_rms_n``                      RMS hand force while gripped [N]                                tune
-``oscillation_m_s``                   RMS tool speed relative to the reference, last                  recover, tune
+``scenarios_beyond_position_limits``  scenarios with such a period [count]                              recover, tune
+``success``                           recovered, no limit period, finite [bool] (``success_rate`` [1])  recover, tune
+``recovered``                         scenarios with a finite recovery time [count]                     recover
+``rollout_tracking_rms_m``            RMS of e while gripped [m] (0 without grip): the rollout          tune
+                                      counterpart of :func:`tracking_rms_m`
+``effort_rms_n``                      RMS hand force while gripped [N]                                  tune
+``oscillation_m_s``                   RMS tool speed relative to the reference over the last            recover, tune
                                       :data:`OSCILLATION_WINDOW_S` [m/s]
-====================================  ==============================================================  ===============
+====================================  ================================================================  =============
 
 Recovery, after a push that ends at :math:`t_e`: :math:`t_{last}` is the last time with
 :math:`e_k > \varepsilon` (:data:`RECOVERY_EPS_M`), the recovery time 0 if the tool never leaves
@@ -82,8 +88,10 @@ recovery time becomes the time spent outside the :math:`\varepsilon` ball after 
 :math:`\sum_{t_k \ge t_e} \sigma((e_k - \varepsilon)/w)\,\Delta t` (equal to the recovery time when
 the tool leaves the ball once), and the limit penalty the mean of :math:`(\max(0, |q - q_{mid}| -
 (h - m)) / m)^2` with a margin :math:`m` inside each limit. ``trajectory_loss`` (tune) is their
-weighted sum, :func:`gen3jax.tuning.loss.trajectory_loss` (the weights are tuning's); the training
-losses of ``tune`` come from :mod:`gen3jax.tuning.optimize`.
+weighted sum, :func:`gen3jax.tuning.loss.trajectory_loss` (the weights are tuning's); ``tune``'s
+``comparison`` (changes against the defaults) is :func:`gen3jax.tuning.run.compare`, its training
+losses come from :mod:`gen3jax.tuning.optimize`. ``recover`` and ``tune`` print nothing else that
+is measured (the rest is their inputs: seed, mode, config).
 """
 
 from __future__ import annotations
@@ -508,7 +516,7 @@ def rollout_metrics(model: Model, rec, p0, push, dt: float, eps: float = RECOVER
     """The :class:`RolloutMetrics` of one scenario (module docstring).
 
     Args:
-      rec: its :class:`gen3jax.sim.mjx_rollout.Record` (leading axis: physics periods).
+      rec: its :class:`gen3jax.sim.plant.Record` (leading axis: physics periods).
       p0: the tool's start position [m], (3,); push: its :class:`gen3jax.sim.scenarios.Push` (fields shape ()).
       dt: physics period [s]; eps: recovery ball radius [m].
     """
@@ -565,7 +573,8 @@ def rollout_loss_terms(model: Model, rec, p0, push, dt: float, scales: LossScale
 
 
 def _percentile(x, q):
-    v = float(np.percentile(x, q))
+    with np.errstate(invalid="ignore"):  # inf - inf where the percentile falls between unrecovered scenarios
+        v = float(np.percentile(x, q))
     return v if math.isfinite(v) else None
 
 

@@ -9,10 +9,10 @@ The command line (:mod:`gen3jax.cli`), the notebooks and the experiments call th
 
 from gen3jax.sessions.drag import drag_gains, simulate_drag
 from gen3jax.sessions.teach import replay_report, save_recording, simulate_replay
-from gen3jax.sessions.track import Push, default_task, push_hand, run_interrupt, simulate_track
+from gen3jax.sessions.track import HandPush, default_task, push_hand, run_interrupt, simulate_track
 
 __all__ = [
-    "Push",
+    "HandPush",
     "default_task",
     "drag_gains",
     "push_hand",

@@ -11,7 +11,15 @@ HAND_PATHS = ("push", "pull", "push_pull_hold_release", "circle", "none")
 KORTEX_MODES = ("high_level", "low_level_velocity", "low_level_torque")
 REQUIRED_KEYS = ("effort_Ns", "peak_force_N", "tracking_rms_m", "drift_m", "oscillation_index",
                  "limit_violations", "cycle_median_us", "cycle_p99_us", "overruns")
+
+
 def drag_gains(model, mode: str, path):
+    """The gains of ``mode`` (``"admittance"`` or ``"paper"``): the file at ``path``, or the defaults when None.
+
+    Raises:
+      FileNotFoundError, OSError, ValueError: from :func:`gen3jax.control.gains.load_gains` (the message
+        names the file and the field), or a file holding the other mode's gains.
+    """
     from gen3jax.control.gains import AdmittanceGains, default_gains, default_paper_gains, load_gains
 
     if path is None:
@@ -54,5 +62,3 @@ def simulate_drag(mode: str = "admittance", hand: str = "push_pull_hold_release"
     controller = make_controller(model, ControllerConfig(mode=mode, dt=n_phys * robot.dt))
     result = run_loop(robot, controller, gains, config, meta={"hand_path": hand, "seed": seed})
     return result, metrics.summarize(result.log, model)
-
-

@@ -8,8 +8,6 @@ Recording is a drag session (:mod:`gen3jax.sessions.drag`) whose log is processe
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from gen3jax.runtime import metrics
@@ -17,7 +15,8 @@ from gen3jax.sessions.track import push_hand, run_interrupt
 
 
 def save_recording(model, log, path, source: dict) -> dict:
-    """Process a guided run's log into a teach file at ``path``; returns the report (file, samples, timing).
+    """Process a guided run's log into a teach file at ``path`` (written atomically); returns the report
+    (file, samples, timing). Nothing is written when the processing fails.
 
     Raises:
       ValueError: a recording that cannot be processed (too short, no motion).
@@ -50,7 +49,8 @@ def simulate_replay(model, path, speed: float = 1.0, *, config=None, seed: int =
     config = interrupt.InterruptConfig() if config is None else config
     params = interrupt.interrupt_params(model, config, traj)
     q_start = pose(q0) if isinstance(q0, str) else np.asarray(q0, float)
-    approach = float(trajectory.move_duration(trajectory.joint_offset(model, traj.q[0], q_start), np.zeros(7), params.limits))
+    offset = trajectory.joint_offset(model, traj.q[0], q_start)
+    approach = float(trajectory.move_duration(offset, np.zeros(7), params.limits))
     hand = push_hand(grips, pushes, dtype=model.dtype) if pushes else "none"
     robot = SimArm(model, q0=q_start, hand=hand, seed=seed)
     result = run_interrupt(robot, model, config, params, approach + float(traj.t[-1]) + tail_s,
@@ -60,19 +60,13 @@ def simulate_replay(model, path, speed: float = 1.0, *, config=None, seed: int =
 
 
 def replay_report(model, params, result, arrays, meta, speed, used) -> dict:
-    from gen3jax.control import interrupt
-
+    """The figures of a replay (:func:`gen3jax.runtime.metrics.replay_metrics` and the tracking and
+    detection figures of :func:`gen3jax.runtime.metrics.track_metrics`), the speeds and the stop reason."""
     m = metrics.track_metrics(model, params, result.log)
-    log = result.log.arrays
-    tracking = np.flatnonzero(log["mode"] == interrupt.TRACK)
     return {
-        "replay_rms_rad": metrics.replay_rms_rad(model, result.log, arrays, meta, used),
+        **metrics.replay_metrics(model, result.log, arrays, meta, used),
         "speed_requested": speed, "speed_used": used,
-        "approach_s": float(log["t"][tracking[0]] - log["t"][0]) if len(tracking) else math.nan,
-        "replay_s": float(arrays["t"][-1]) / used,
         **{k: m[k] for k in ("track_rms_rad", "limit_violations", "detections", "detect_latency_ms",
                              "return_time_s", "finished")},
         "stop_reason": result.stop_reason,
     }
-
-

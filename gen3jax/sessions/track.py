@@ -15,6 +15,8 @@ import numpy as np
 from gen3jax.runtime import metrics
 
 TASK_POSES = ((0.7, 0.55, 3.5, -1.8, 0.4, 0.6, 2.2), (-0.5, 0.1, 2.8, -2.0, -0.4, 1.2, 1.0))
+
+
 def default_task() -> np.ndarray:
     """Waypoints of the default task [rad], shape (4, 7): Home, :data:`TASK_POSES`, Home (rest to rest)."""
     from gen3jax.model import pose
@@ -23,8 +25,11 @@ def default_task() -> np.ndarray:
     return np.array([home, *TASK_POSES, home])
 
 
-class Push(NamedTuple):
-    """A push of the simulated hand: it grips the tool at ``t`` and presses ``force`` / K along ``direction``."""
+class HandPush(NamedTuple):
+    """A push of the simulated hand: it grips the tool at ``t`` and presses ``force`` / K along ``direction``.
+
+    (Not :class:`gen3jax.sim.scenarios.Push`, a force on a link of the arm.)
+    """
 
     t: float
     """Grip time [s]."""
@@ -38,34 +43,45 @@ class Push(NamedTuple):
     """Time held at full depth before letting go [s]."""
 
 
+def _check_push(i: int, push: HandPush) -> np.ndarray:
+    """The unit direction of a valid push; ValueError naming push ``i`` and its bad field."""
+    u = np.asarray(push.direction, float)
+    norm = float(np.linalg.norm(u)) if u.shape == (3,) and np.all(np.isfinite(u)) else 0.0
+    if norm < 1e-9:
+        raise ValueError(f"push_hand: push {i} direction must be a finite non-zero 3-vector, got {push.direction!r}")
+    for name, ok in (("t", push.t >= 0), ("force", push.force >= 0), ("rise_s", push.rise_s > 0),
+                     ("hold_s", push.hold_s >= 0)):
+        value = getattr(push, name)
+        if not (np.isfinite(value) and ok):
+            raise ValueError(f"push_hand: push {i} {name} must be finite and {'> 0' if name == 'rise_s' else '>= 0'}, "
+                             f"got {value!r}")
+    return u / norm
+
+
 def push_hand(W_p_grips, pushes, *, stiffness: float = 1000.0, damping: float = 30.0, dtype=None):
-    """:class:`gen3jax.sim.hand.HandParams` of up to two pushes; ``W_p_grips`` the tool position at each grip [m].
+    """:class:`gen3jax.sim.hand.HandParams` of up to two :class:`HandPush`; ``W_p_grips`` the tool position at each
+    grip, world frame [m], shape (len(pushes), 3).
 
-    Each push is three knots (grip at the tool, pressed, let go), after a first knot not gripping.
+    Each push is three knots (grip at the tool, pressed, let go), after a first knot not gripping;
+    the table is built by :func:`gen3jax.sim.hand.hand_from_knots`.
+
+    Raises:
+      ValueError: no push or more than two, overlapping pushes, or a push with a bad field.
     """
-    import jax.numpy as jnp
-
     from gen3jax.sim import hand as hand_model
 
     if not 1 <= len(pushes) <= (hand_model.N_KNOTS - 1) // 3:
         raise ValueError(f"push_hand: 1 or 2 pushes, got {len(pushes)}")
-    base = hand_model.hand_params("none", W_p_grips[0], stiffness=stiffness, damping=damping, dtype=dtype)
     times, pos, grip = [0.0], [np.asarray(W_p_grips[0], float)], [0.0]
-    for p, push in zip(W_p_grips, pushes, strict=True):
-        u = np.asarray(push.direction, float) / np.linalg.norm(push.direction)
-        d = push.force / stiffness * u
+    for i, (p, push) in enumerate(zip(W_p_grips, pushes, strict=True)):
+        d = push.force / stiffness * _check_push(i, push)
+        p = np.asarray(p, float)
         times += [push.t, push.t + push.rise_s, push.t + push.rise_s + push.hold_s]
-        pos += [np.asarray(p, float), p + d, p + d]
+        pos += [p, p + d, p + d]
         grip += [1.0, 1.0, 0.0]
     if np.any(np.diff(times) < 0):
         raise ValueError("push_hand: pushes must not overlap")
-    pad = hand_model.N_KNOTS - len(times)
-    dt = base.t_knots.dtype
-    return base._replace(
-        t_knots=jnp.asarray(times + times[-1:] * pad, dt),
-        W_p_knots=jnp.asarray(np.stack(pos + pos[-1:] * pad), dt),
-        grip_knots=jnp.asarray(grip + grip[-1:] * pad, dt),
-    )
+    return hand_model.hand_from_knots(times, np.stack(pos), grip, stiffness=stiffness, damping=damping, dtype=dtype)
 
 
 def interrupt_controller(model, config, approach: bool = True):
@@ -122,7 +138,8 @@ def run_interrupt(robot, model, config, params, duration_s: float, *, approach: 
 
 def simulate_track(model, traj, pushes=(), *, config=None, duration_s=None, seed: int = 0, stiffness=1000.0,
                    params_kwargs=None, grips=None, q0=None):
-    """The task ``traj`` on the simulated arm, starting on it, pushed by ``pushes``; ``(result, metrics, params)``.
+    """The task ``traj`` on the simulated arm, starting on it, pushed by ``pushes`` (:class:`HandPush`);
+    ``(result, metrics, params)``.
 
     Grip positions default to the reference tool position at each grip time (``grips`` overrides them).
     """
@@ -143,5 +160,3 @@ def simulate_track(model, traj, pushes=(), *, config=None, duration_s=None, seed
     duration_s = float(traj.t[-1]) + 1.0 if duration_s is None else duration_s
     result = run_interrupt(robot, model, config, params, duration_s, approach=False, meta={"seed": seed})
     return result, metrics.track_metrics(model, params, result.log), params
-
-

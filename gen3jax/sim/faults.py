@@ -11,7 +11,7 @@ A sample is a :class:`gen3jax.types.Feedback` of arrays (t, q, qd, tau, fault). 
 3. Loss: with probability ``drop_prob`` nothing arrives this period.
 4. When nothing new arrives the last sample is repeated (its time stamp shows its age) and after
    ``stale_after`` consecutive periods without a new sample the flag ``FAULT_STALE`` is raised.
-   NaN readings are flagged ``FAULT_NAN`` by the robot's ``read()`` (``base.feedback_fault``).
+   NaN readings are flagged ``FAULT_NAN`` at delivery (:func:`gen3jax.types.kortex_feedback`).
 
 :class:`FaultConfig` is a frozen dataclass of plain numbers, all off by default. Only the buffer
 length (``latency + jitter``) and whether any fault is on are static for ``jit``; the probabilities

@@ -15,8 +15,8 @@ an MJX rollout adds the same :math:`\tau_{hand}`.
 
 A path is a table of knots (time, position, grip) joined by minimum-jerk segments (zero speed and
 acceleration at every knot, so gripping never starts with a jump in force), plus an optional circle.
-Named paths are built by :func:`hand_params` relative to the tool position at t = 0, p0, with
-d = amplitude * direction:
+Every table is built by :func:`hand_from_knots` (validated, padded to :data:`N_KNOTS`); the named
+paths by :func:`hand_params`, relative to the tool position at t = 0, p0, with d = amplitude * direction:
 
 - ``"none"``: nobody touches the arm.
 - ``"push"``: grip at p0, after 0.5 s press to p0 + d over 1 s, hold.
@@ -203,6 +203,71 @@ def _knots(path: str, p0: np.ndarray, d: np.ndarray):
     return times, pos, grips
 
 
+def _check_spring(stiffness, damping) -> None:
+    lo, hi = STIFFNESS_RANGE
+    if not (np.isfinite(stiffness) and lo <= stiffness <= hi):
+        raise ValueError(f"stiffness: must be in [{lo:g}, {hi:g}] N/m (a human hand), got {stiffness!r}")
+    lo, hi = DAMPING_RANGE
+    if not (np.isfinite(damping) and lo <= damping <= hi):
+        raise ValueError(f"damping: must be in [{lo:g}, {hi:g}] N s/m, got {damping!r}")
+
+
+def hand_from_knots(times, W_p_knots, grips, *, stiffness: float = 1000.0, damping: float = 30.0,
+                    dtype=None) -> HandParams:
+    """Validated :class:`HandParams` of a knot table (no circle), padded to :data:`N_KNOTS`.
+
+    Every scripted hand is built here: the named paths of :func:`hand_params`, the pushes of
+    :func:`gen3jax.sessions.track.push_hand` and the experiments' own paths.
+
+    Args:
+      times: knot times [s], shape (n,), 1 <= n <= N_KNOTS, finite and non-decreasing.
+      W_p_knots: hand positions at the knots, world frame [m], shape (n, 3), finite.
+      grips: grip flag from each knot to the next (1 attached, 0 released), shape (n,).
+      stiffness: K [N/m], within :data:`STIFFNESS_RANGE`; damping: D [N s/m], within :data:`DAMPING_RANGE`.
+      dtype: array dtype (default float64 when x64 is on).
+
+    The padding repeats the last knot (zero-length segments: the hand stays there, gripping or not
+    as at the last knot).
+
+    Raises:
+      ValueError: naming the argument that is out of range or malformed.
+    """
+    _check_spring(stiffness, damping)
+    t = np.asarray(times, dtype=float)
+    p = np.asarray(W_p_knots, dtype=float)
+    g = np.asarray(grips, dtype=float)
+    n = t.shape[0] if t.ndim == 1 else 0
+    if not 1 <= n <= N_KNOTS:
+        raise ValueError(f"times: need 1 to {N_KNOTS} knot times, shape (n,), got shape {t.shape}")
+    if p.shape != (n, 3) or g.shape != (n,):
+        raise ValueError(f"W_p_knots, grips: need shapes ({n}, 3) and ({n},), got {p.shape} and {g.shape}")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
+        raise ValueError("times, W_p_knots: must be finite")
+    if np.any(np.diff(t) < 0):
+        raise ValueError(f"times: knots must not go back in time, got {t.tolist()}")
+    if not np.all((g == 0.0) | (g == 1.0)):
+        raise ValueError(f"grips: each must be 0 (released) or 1 (gripping), got {g.tolist()}")
+    pad = N_KNOTS - n
+    if dtype is None:
+        dtype = jnp.zeros(()).dtype
+
+    def arr(x):
+        return jnp.asarray(np.asarray(x, dtype=float), dtype=dtype)
+
+    return HandParams(
+        stiffness=arr(stiffness),
+        damping=arr(damping),
+        t_knots=arr(np.concatenate([t, np.repeat(t[-1:], pad)])),
+        W_p_knots=arr(np.concatenate([p, np.repeat(p[-1:], pad, axis=0)])),
+        grip_knots=arr(np.concatenate([g, np.repeat(g[-1:], pad)])),
+        circle_radius=arr(0.0),
+        circle_period=arr(4.0),
+        circle_t0=arr(0.5),
+        W_u_circle=arr((1.0, 0.0, 0.0)),
+        W_v_circle=arr((0.0, 1.0, 0.0)),
+    )
+
+
 def hand_params(
     path: str = "push_pull_hold_release",
     W_p_T0=(0.0, 0.0, 0.0),
@@ -213,7 +278,7 @@ def hand_params(
     direction=(1.0, 0.0, 0.0),
     dtype=None,
 ) -> HandParams:
-    """Validated :class:`HandParams` for a named path.
+    """Validated :class:`HandParams` for a named path (its knots through :func:`hand_from_knots`).
 
     Args:
       path: one of :data:`PATHS`.
@@ -229,12 +294,7 @@ def hand_params(
     """
     if path not in PATHS:
         raise ValueError(f"path: unknown hand path {path!r}; choose one of {PATHS}")
-    lo, hi = STIFFNESS_RANGE
-    if not (np.isfinite(stiffness) and lo <= stiffness <= hi):
-        raise ValueError(f"stiffness: must be in [{lo:g}, {hi:g}] N/m (a human hand), got {stiffness!r}")
-    lo, hi = DAMPING_RANGE
-    if not (np.isfinite(damping) and lo <= damping <= hi):
-        raise ValueError(f"damping: must be in [{lo:g}, {hi:g}] N s/m, got {damping!r}")
+    _check_spring(stiffness, damping)
     if not (np.isfinite(amplitude) and 0.0 <= amplitude <= 0.5):
         raise ValueError(f"amplitude: must be in [0, 0.5] m, got {amplitude!r}")
     direction = np.asarray(direction, dtype=float)
@@ -245,23 +305,10 @@ def hand_params(
         raise ValueError(f"W_p_T0: must be a finite 3-vector [m], got {W_p_T0!r}")
     u, v = _circle_axes(direction)
     times, pos, grips = _knots(path, p0, amplitude * u)
-    pad = N_KNOTS - len(times)
-    times, pos, grips = times + times[-1:] * pad, pos + pos[-1:] * pad, grips + grips[-1:] * pad
-    if dtype is None:
-        dtype = jnp.zeros(()).dtype
-
-    def arr(x):
-        return jnp.asarray(np.asarray(x, dtype=float), dtype=dtype)
-
-    return HandParams(
-        stiffness=arr(stiffness),
-        damping=arr(damping),
-        t_knots=arr(times),
-        W_p_knots=arr(pos),
-        grip_knots=arr(grips),
-        circle_radius=arr(amplitude / 2 if path == "circle" else 0.0),
-        circle_period=arr(4.0),
-        circle_t0=arr(0.5),
-        W_u_circle=arr(u),
-        W_v_circle=arr(v),
+    hand = hand_from_knots(times, np.stack(pos), grips, stiffness=stiffness, damping=damping, dtype=dtype)
+    dtype = hand.t_knots.dtype
+    return hand._replace(
+        circle_radius=jnp.asarray(amplitude / 2 if path == "circle" else 0.0, dtype),
+        W_u_circle=jnp.asarray(u, dtype),
+        W_v_circle=jnp.asarray(v, dtype),
     )

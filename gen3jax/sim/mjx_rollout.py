@@ -4,18 +4,22 @@ One physics period (1 ms) is exactly a period of the CPU :class:`gen3jax.robot.s
 MuJoCo's C step replaced by ``mjx.step``:
 
 1. the push torque :math:`\tau_{push} = J_c(q)^\top F(t)` (force at the pushed link's CoM) joins
-   the torque :func:`gen3jax.robot.sim_arm.sim_cycle` computed at the end of the previous period
+   the torque :func:`gen3jax.sim.plant.sim_cycle` computed at the end of the previous period
    (Kortex-like speed servo + hand), through ``qfrc_applied``; ``mjx.step`` advances the arm;
-2. :func:`~gen3jax.robot.sim_arm.sim_cycle` at the new time: torque sensors (noise, drifting offset),
+2. :func:`~gen3jax.sim.plant.sim_cycle` at the new time: torque sensors (noise, drifting offset),
    the feedback delay (the ring buffer of :mod:`gen3jax.sim.faults`, ``latency`` = the scenario's
    delay), the hand force and the servo torque of the next period.
 
-Every ``divisor`` periods the controller runs, before the physics: the delivered sample goes
-through the Kortex boundary as ``SimArm.read()`` does (continuous joints wrapped to (-pi, pi],
-NaN/limit flags), :func:`gen3jax.control.admittance.controller_step` (the function of the
-real-time loop) computes the command, which is clipped as ``SimArm.command_velocity`` does and
-held until the next control period. So a rollout is the runtime loop on the simulated arm,
-scenario for scenario.
+Every ``divisor`` periods the controller runs, before the physics, behind the boundary the SimArm
+has, traced here in jnp (the same functions the SimArm runs in NumPy): the sample, in the Kortex
+units sim_cycle encodes it in, is delivered by :func:`gen3jax.types.kortex_feedback` (continuous
+joints wrapped to (-pi, pi], NaN/limit flags); :func:`gen3jax.control.admittance.controller_step`
+(the function of the real-time loop) computes the command; :func:`gen3jax.types.limit_velocity`
+(or :func:`~gen3jax.types.limit_torque`) clips it to the limits and the arm holds it until the next
+control period. A refused command (NaN/inf) is held as zero speed in speed mode, as a SimArm that
+stops; unlike ``run_loop``, which then ends the run, the rollout goes on with the next control
+period. So a rollout is ``gen3jax.runtime.loop.run_loop`` on the SimArm, scenario for scenario
+(``tests/test_mjx_rollout.py`` compares the two, through :func:`gen3jax.tuning.evaluate.cpu_rollout`).
 
 The plant (:func:`make_plant`) is ``to_mjcf(model, actuators=None, limits=False)`` with the
 SimArm's rotor inertia, the Euler integrator and MuJoCo's sensors disabled. Why: reverse mode
@@ -23,15 +27,15 @@ through ``mjx.step`` fails in the constraint solver's ``while_loop`` and gives N
 constraints, and MJX position/velocity actuators under implicitfast give zero gradients; without
 constraints and actuators the solver is skipped and gradients match finite differences. The
 controller's limit repulsion keeps the joints inside their limits; rollouts report violations
-(:func:`gen3jax.tuning.metrics.limit_violation`). With no joint damping and no actuators, Euler and implicitfast are the
-same update (the SimArm uses implicitfast, with limits).
+(:func:`gen3jax.runtime.metrics.position_limit_excess_rad`). With no joint damping and no actuators,
+Euler and implicitfast are the same update (the SimArm uses implicitfast, with limits).
 
 Time structure: one scan over control periods, each a scan over its ``divisor`` physics periods
 (left out for divisor 1). Truncated back-propagation scales the gradient through the state by
 ``carry_grad`` at the start of every ``chunk`` of periods, inside the same scan (a nested scan over
 chunks doubles the XLA compile time: measured 250 against 130 CPU seconds); ``remat``
 checkpoints each control period, so the backward pass stores one state per period and recomputes
-the rest. Record ``k`` holds the state at time ``(k + 1) dt``.
+the rest. Record ``k`` (:class:`gen3jax.sim.plant.Record`) holds the state at time ``(k + 1) dt``.
 
 Example::
 
@@ -45,7 +49,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-import sys
+import io
 from typing import Any, NamedTuple
 
 import jax
@@ -53,7 +57,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-with contextlib.redirect_stdout(sys.stderr):  # mjx prints "Failed to import warp" to stdout (breaks --json)
+with contextlib.redirect_stdout(io.StringIO()):  # mjx prints "Failed to import warp" (not used here): dropped
     from mujoco import mjx
 
 from gen3jax import kinematics, types
@@ -71,14 +75,16 @@ from gen3jax.sim.plant import (
     O_GRIP,
     O_P_H,
     O_P_T,
-    O_Q,
-    O_QD,
+    O_Q_DEG,
+    O_QD_DEG,
     O_T,
     O_TAU,
-    O_TAU_MEAS,
+    O_TAU_KORTEX,
     X_SIZE,
+    Record,
     SimParams,
     SimState,
+    initial_state,
     sim_cycle,
 )
 from gen3jax.sim.scenarios import Push, Scenarios
@@ -183,29 +189,12 @@ class Carry(NamedTuple):
     sim: SimState
     """Servo, sensor and feedback-path state."""
     out: Any
-    """sim_cycle's packed output of the last period, shape (47,): torque to apply, delivered sample, ..."""
+    """sim_cycle's packed output of the last period, shape (68,): torque to apply, delivered sample, ..."""
     ctrl: ControllerState
     cmd: Any
     """Held command [rad/s or N m], shape (7,)."""
-
-
-class Record(NamedTuple):
-    """What a rollout records per physics period (leading axes: batch, time)."""
-
-    q: Any
-    """Joint positions [rad], (..., 7)."""
-    qd: Any
-    """Joint speeds [rad/s], (..., 7)."""
-    W_p_T: Any
-    """Tool-flange position, world [m], (..., 3)."""
-    W_p_H: Any
-    """Hand point, world [m], (..., 3)."""
-    W_F: Any
-    """Hand force on the tool, world [N], (..., 3)."""
-    grip: Any
-    """Hand attached (1) or not (0), (...)."""
-    cmd: Any
-    """Command held over the period [rad/s or N m], (..., 7)."""
+    torque_mode: Any
+    """Whether the held command is a torque (bool, shape ()); False after a refused one."""
 
 
 def push_torque(model: Model, push: Push, t, q):
@@ -225,8 +214,10 @@ def sim_params(plant: Plant, scn: Scenarios) -> SimParams:
     """The SimArm parameters of one scenario (no batch axis)."""
     dtype = plant.model.dtype
     sensor = sensor_model.SensorParams(noise_std=scn.noise_std, offset_std=scn.offset_std,
-                              offset_tau=jnp.asarray(sensor_model.OFFSET_TAU, dtype), offset0=jnp.zeros((), dtype))
-    faults = fault_model.fault_arrays(fault_model.FaultConfig(), dtype)._replace(latency=jnp.asarray(scn.delay, jnp.int32))
+                                       offset_tau=jnp.asarray(sensor_model.OFFSET_TAU, dtype),
+                                       offset0=jnp.zeros((), dtype))
+    faults = fault_model.fault_arrays(fault_model.FaultConfig(), dtype)
+    faults = faults._replace(latency=jnp.asarray(scn.delay, jnp.int32))
     return SimParams(servo=plant.servo, sensor=sensor, hand=scn.hand, faults=faults, armature=plant.armature)
 
 
@@ -236,8 +227,7 @@ def _noise(cfg: RolloutConfig, scn: Scenarios, k, dtype):
     return sensor_model.sensor_noise(jax.random.fold_in(jax.random.key(scn.seed), k), dtype=dtype).reshape(-1)
 
 
-def _cycle(plant: Plant, cfg: RolloutConfig, sp, state, t, first, q, qd, qacc, passive, cmd, noise):
-    torque_mode = 1.0 if cfg.controller.output == "torque" else 0.0
+def _cycle(plant: Plant, cfg: RolloutConfig, sp, state, t, first, q, qd, qacc, passive, cmd, torque_mode, noise):
     dtype = plant.model.dtype
     head = jnp.asarray([t, first, torque_mode], dtype)
     x = jnp.concatenate([head, q, qd, qacc, passive, cmd, noise, jnp.zeros(X_SIZE - 38 - noise.size, dtype)])
@@ -245,25 +235,21 @@ def _cycle(plant: Plant, cfg: RolloutConfig, sp, state, t, first, q, qd, qacc, p
 
 
 def delivered(model: Model, out) -> types.Feedback:
-    """The sample ``SimArm.read()`` returns, from sim_cycle's packed output: wrapped, flagged."""
-    q = out[O_Q]
-    q = jnp.pi - jnp.mod(jnp.pi - q, 2.0 * jnp.pi)  # the Kortex round trip: continuous joints to (-pi, pi]
-    qd, tau = out[O_QD], out[O_TAU_MEAS]
-    flags = out[O_FAULT].astype(jnp.int32)
-    finite = jnp.all(jnp.isfinite(q) & jnp.isfinite(qd) & jnp.isfinite(tau)) & jnp.isfinite(out[O_T])
-    outside = jnp.any((q < model.q_lower) | (q > model.q_upper))
-    flags = flags | jnp.where(finite, 0, types.FAULT_NAN) | jnp.where(outside & finite, types.FAULT_LIMIT, 0)
-    return types.Feedback(t=out[O_T], q=q, qd=qd, tau=tau, fault=flags)
+    """The sample ``SimArm.read()`` returns, from sim_cycle's packed output ``out`` (68,): its Kortex-unit
+    sample through :func:`gen3jax.types.kortex_feedback`."""
+    return types.kortex_feedback(out[O_T], out[O_Q_DEG], out[O_QD_DEG], out[O_TAU_KORTEX], out[O_FAULT],
+                                 model.q_lower, model.q_upper, jnp)
 
 
-def safe_command(cfg: RolloutConfig, model: Model, cmd, q):
-    """The command as SimArm accepts it: speeds clipped to qd_max and stopped outward at a limit, or
-    torques clipped to tau_max; NaN becomes 0 (SimArm raises and stops)."""
-    cmd = jnp.where(jnp.isfinite(cmd), cmd, 0.0)
+def held_command(cfg: RolloutConfig, model: Model, cmd, q):
+    """``(command, torque_mode)`` the arm holds after the controller's ``cmd`` at MuJoCo's positions
+    ``q`` [rad]: :func:`gen3jax.types.limit_velocity` / :func:`~gen3jax.types.limit_torque`, as
+    ``SimArm.command_velocity`` / ``command_torque``; a refused command is zero speed in speed mode."""
     if cfg.controller.output == "torque":
-        return jnp.clip(cmd, -model.tau_max, model.tau_max)
-    v = jnp.clip(cmd, -model.qd_max, model.qd_max)
-    return jnp.where(((q <= model.q_lower) & (v < 0)) | ((q >= model.q_upper) & (v > 0)), 0.0, v)
+        tau, refused = types.limit_torque(cmd, model.tau_max, jnp)
+        return tau, ~refused
+    qd, _ = types.limit_velocity(cmd, q, model.q_lower, model.q_upper, model.qd_max, xp=jnp)
+    return qd, jnp.asarray(False)
 
 
 def init_carry(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios) -> Carry:
@@ -272,15 +258,11 @@ def init_carry(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios) -> Carry
     sp = sim_params(plant, scn)
     zero = jnp.zeros(N_JOINTS, dtype)
     q0 = jnp.asarray(scn.q0, dtype)
-    fault_state = None
-    if cfg.fault_shape.active:
-        placeholder = types.Feedback(t=jnp.zeros((), dtype), q=zero, qd=zero, tau=zero, fault=jnp.asarray(0, jnp.int32))
-        fault_state = fault_model.fault_init(cfg.fault_shape, sp.faults, placeholder, None)
-    state = SimState(servo=servo_model.servo_init(sp.servo, zero), sensor=sensor_model.sensor_init(sp.sensor, None, dtype),
-                            faults=fault_state, tau_act=zero)
-    state, out = _cycle(plant, cfg, sp, state, 0.0, 1.0, q0, zero, zero, zero, zero, _noise(cfg, scn, 0, dtype))
+    speed = jnp.asarray(False)
+    state, out = _cycle(plant, cfg, sp, initial_state(sp, cfg.fault_shape, dtype), 0.0, 1.0, q0, zero, zero, zero,
+                        zero, speed, _noise(cfg, scn, 0, dtype))
     ctrl = init_state(cfg.controller, gains, plant.model, delivered(plant.model, out))
-    return Carry(qpos=q0, qvel=zero, sim=state, out=out, ctrl=ctrl, cmd=zero)
+    return Carry(qpos=q0, qvel=zero, sim=state, out=out, ctrl=ctrl, cmd=zero, torque_mode=speed)
 
 
 def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry, k):
@@ -290,7 +272,7 @@ def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry,
     d = mjx.step(plant.mjx_model, plant.data0.replace(qpos=carry.qpos, qvel=carry.qvel, qfrc_applied=tau))
     dtype = plant.model.dtype
     sim, out = _cycle(plant, cfg, sim_params(plant, scn), carry.sim, t + plant.dt, 0.0, d.qpos, d.qvel, d.qacc,
-                      d.qfrc_passive, carry.cmd, _noise(cfg, scn, k + 1, dtype))
+                      d.qfrc_passive, carry.cmd, carry.torque_mode, _noise(cfg, scn, k + 1, dtype))
     carry = carry._replace(qpos=d.qpos, qvel=d.qvel, sim=sim, out=out)
     rec = Record(q=d.qpos, qd=d.qvel, W_p_T=out[O_P_T], W_p_H=out[O_P_H], W_F=out[O_F], grip=out[O_GRIP],
                  cmd=carry.cmd) if cfg.record else None
@@ -300,7 +282,8 @@ def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry,
 def control_period(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carry: Carry, ks):
     """The controller on the delivered sample, then ``divisor`` physics periods (``ks``: their indices)."""
     ctrl, cmd = controller_step(plant.model, cfg.controller, gains, carry.ctrl, delivered(plant.model, carry.out))
-    carry = carry._replace(ctrl=ctrl, cmd=safe_command(cfg, plant.model, cmd, carry.qpos))
+    held, torque_mode = held_command(cfg, plant.model, cmd, carry.qpos)
+    carry = carry._replace(ctrl=ctrl, cmd=held, torque_mode=torque_mode)
     if cfg.divisor == 1:  # no loop of one iteration (fewer nested loops: faster to compile)
         carry, rec = physics_step(plant, cfg, scn, carry, ks[0])
         return carry, jax.tree.map(lambda r: r[None], rec)

@@ -13,7 +13,11 @@
 Inputs and outputs are packed vectors (one transfer each way per period on the CPU); the ``X_*``
 and ``O_*`` slices below give their layout. The sample leaves the cycle also in Kortex units, as
 the base-cyclic feedback carries it (positions in degrees 0-360, speeds in deg/s, torques with
-Kortex's reversed sign); clients decode it with :mod:`gen3jax.units`.
+Kortex's reversed sign); both arms deliver it to the controller through the one boundary
+function :func:`gen3jax.types.kortex_feedback` (NumPy on the CPU, jnp in MJX).
+
+:func:`initial_state` is the state both arms start from, and :class:`Record` the ground truth of
+one physics period that both can record (the MJX rollout's output, ``SimArm(trace=True).trace()``).
 """
 
 from __future__ import annotations
@@ -79,6 +83,46 @@ class SimState(NamedTuple):
     faults: fault_model.FaultState
     tau_act: Any
     """Actuator torque applied over the period that ends now [N m], shape (7,)."""
+
+
+class Record(NamedTuple):
+    """The ground truth of a run, one row per physics period (leading axes: batch, time).
+
+    Row ``k`` holds the state at time ``(k + 1) dt``, after the physics step of period ``k``.
+    """
+
+    q: Any
+    """Joint positions [rad], (..., 7) (MuJoCo's, unwrapped)."""
+    qd: Any
+    """Joint speeds [rad/s], (..., 7)."""
+    W_p_T: Any
+    """Tool-flange position, world [m], (..., 3)."""
+    W_p_H: Any
+    """Hand point, world [m], (..., 3)."""
+    W_F: Any
+    """Hand force on the tool, world [N], (..., 3)."""
+    grip: Any
+    """Hand attached (1) or not (0), (...)."""
+    cmd: Any
+    """Command held over the period, after the boundary's limits [rad/s or N m], (..., 7)."""
+
+
+def initial_state(params: SimParams, shape: fault_model.FaultShape, dtype) -> SimState:
+    """The state of a new arm before its first :func:`sim_cycle` (servo at rest, sensor offset
+    ``offset0``, and, when faults are on, a delay line of zeros that the first cycle refills with
+    the first sample). No random keys: both arms pass the draws as inputs."""
+    zero = jnp.zeros(N_JOINTS, dtype)
+    fault_state = None
+    if shape.active:
+        placeholder = types.Feedback(t=jnp.zeros((), dtype), q=zero, qd=zero, tau=zero,
+                                     fault=jnp.asarray(types.FAULT_NONE, jnp.int32))
+        fault_state = fault_model.fault_init(shape, params.faults, placeholder, None)
+    return SimState(
+        servo=servo_model.servo_init(params.servo, zero),
+        sensor=sensor_model.sensor_init(params.sensor, None, dtype),
+        faults=fault_state,
+        tau_act=zero,
+    )
 
 
 def kortex_encode(q, qd, tau):
@@ -179,7 +223,7 @@ def compiled_cycle(model: Model, shape: fault_model.FaultShape, dt: float, param
 
     Each period then costs one dispatch with two array arguments and one result: ``fn(p, xs) ->
     ys`` with ``p`` = the raveled params (on the device, made once), ``xs`` = [x (60) | raveled
-    state] and ``ys`` = [out (47) | raveled new state], both host vectors (the state makes a round
+    state] and ``ys`` = [out (68) | raveled new state], both host vectors (the state makes a round
     trip through the host, a few hundred bytes, cheaper than one more pytree leaf per dispatch).
     The model's arrays are compile-time constants; arms with equal models, fault shapes and
     parameter/state structures share one compilation.

@@ -17,8 +17,9 @@ drifts as an Ornstein-Uhlenbeck process (bounded, correlation time :math:`T_b`),
    b_k = a\, b_{k-1} + \sigma_b \sqrt{1 - a^2}\; n_k, \quad a = e^{-\Delta t / T_b}, \qquad
    \tau_{meas,k} = \tau_{joint,k} + b_k + \sigma_n\, m_k, \quad n_k, m_k \sim \mathcal N(0, 1).
 
-Signs here follow the model's joint axes; the Kortex sign (reversed) is applied at the robot
-boundary (``gen3jax.units.joint_torque_to_kortex``). Randomness comes from the jax.random
+Signs here follow the model's joint axes; the Kortex sign (reversed) is applied where the plant
+sends the sample (:func:`gen3jax.sim.plant.kortex_encode`) and undone at delivery
+(:func:`gen3jax.types.kortex_feedback`). Randomness comes from the jax.random
 key carried in the state (seeded, reproducible, vmap-able over keys).
 """
 

@@ -5,7 +5,7 @@ Scenarios (and anything else with a leading batch axis) are placed with
 P())``. The rollout and the loss are the same jitted functions as on one device: XLA's SPMD
 partitioner runs each device's slice of the ``vmap`` and inserts the all-reduce that the batch
 mean of the loss (and so its gradient w.r.t. the replicated gains) needs. Nothing changes between
-1 and N devices, or N hosts after ``jax.distributed.initialize()`` (``tuning/README.md``).
+1 and N devices, or N hosts after ``jax.distributed.initialize()`` (``results/tuning/README.md``).
 
 The batch size must be a multiple of the device count: :func:`pad` repeats the last scenario to
 get there (drop the padded results with ``[:n]``).

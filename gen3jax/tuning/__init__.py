@@ -1,13 +1,15 @@
 """Tuning the admittance gains through batched, differentiable MJX rollouts, and recovery studies.
 
-- :mod:`~gen3jax.tuning.run`: ``gen3jax tune``: :class:`~gen3jax.tuning.run.TuneConfig`, :func:`~gen3jax.tuning.run.run`.
+- :mod:`~gen3jax.tuning.run`: ``gen3jax tune``: :class:`~gen3jax.tuning.run.TuneConfig` (checked when
+  loaded), :func:`~gen3jax.tuning.run.run`, :func:`~gen3jax.tuning.run.validate_on_simarm`.
 - :mod:`~gen3jax.tuning.params`: the tuned parameters (log space, bounds); :mod:`~gen3jax.tuning.loss`,
   :mod:`~gen3jax.tuning.margin` (the linearised stability margin), :mod:`~gen3jax.tuning.optimize`
-  (Adam, random search), :mod:`~gen3jax.tuning.metrics` (per-scenario figures of a rollout).
+  (Adam, random search, checkpoints). The per-scenario figures of a rollout and the loss terms are
+  in :mod:`gen3jax.runtime.metrics`, with every other figure a command prints.
 - :mod:`~gen3jax.tuning.evaluate`: the CPU SimArm reference of a rollout.
 - :mod:`~gen3jax.tuning.recovery`: ``gen3jax recover``, disturbance-recovery studies.
 
 Nothing is imported here: each module imports JAX and MJX.
 """
 
-__all__ = ["evaluate", "loss", "margin", "metrics", "optimize", "params", "recovery", "run"]
+__all__ = ["evaluate", "loss", "margin", "optimize", "params", "recovery", "run"]

@@ -1,32 +1,65 @@
-"""Scenarios on the CPU simulated arm (:class:`gen3jax.robot.sim_arm.SimArm`): the reference for MJX rollouts.
+"""Scenarios on the CPU simulated arm through ``gen3jax.runtime.loop.run_loop``: the reference for MJX rollouts.
 
-:func:`cpu_rollout` runs one scenario the way ``gen3jax.runtime.loop.run_loop`` runs the arm
-(read, controller step, command, ``divisor`` physics steps), with the scenario's push applied as
-MuJoCo's ``xfrc_applied`` at the pushed link's CoM (the MJX rollout applies the same force as
-J^T F through ``qfrc_applied``, so comparing the two also checks that). The plant is the SimArm's:
-joint limits as constraints, implicitfast. It returns the same :class:`Record` as an MJX rollout.
+:func:`cpu_rollout` runs one scenario exactly as ``gen3jax drag`` runs the arm: ``run_loop`` (read,
+watchdog checks, controller step, command, ``divisor`` physics steps per cycle) on a
+:class:`gen3jax.robot.sim_arm.SimArm` built from the scenario, with its push given to the arm
+(``pushes=``: MuJoCo's ``xfrc_applied`` at the pushed link's CoM; the MJX rollout applies the same
+force as J^T F through ``qfrc_applied``, so comparing the two also checks that). The plant is the
+SimArm's: joint limits as constraints, implicitfast.
+
+The record: ``run_loop``'s :class:`gen3jax.runtime.log.RunLog` holds one row per control cycle of
+what the controller saw (the delivered feedback) and sent; the per-physics-period ground truth that
+tuning scores (:class:`gen3jax.sim.plant.Record`, the MJX rollout's output type) is the arm's own
+trace, ``SimArm(trace=True).trace()``. That trace is the one converter: no other copy is kept. They
+line up as follows, for control cycle ``c`` and ``divisor`` ``D``: Record rows ``c D .. c D + D - 1``
+are the physics periods that follow log row ``c``; ``Record.cmd`` there is the log's ``command[c]``
+after the arm's limits; the log's ``tool_position[c]`` is ``Record.W_p_T[c D - 1]`` (``c`` >= 1).
 """
 
 from __future__ import annotations
 
 import jax
-import mujoco
 import numpy as np
 
-from gen3jax.control.admittance import init_state, make_step
-from gen3jax.model.types import N_JOINTS, Model
+from gen3jax import types
+from gen3jax.control.admittance import ControllerConfig, init_state, make_step
+from gen3jax.model.types import Model
 from gen3jax.robot.sim_arm import SimArm
-from gen3jax.runtime.loop import normalize_feedback
+from gen3jax.runtime.loop import Controller, LoopConfig, run_loop
 from gen3jax.sim import faults, sensors
-from gen3jax.sim.mjx_rollout import Record, RolloutConfig
+from gen3jax.sim.mjx_rollout import RolloutConfig
+from gen3jax.sim.plant import DT, Record
 from gen3jax.sim.scenarios import Scenarios, take
+
+# one compilation per controller config (and model structure), shared by every call
+_init = jax.jit(init_state, static_argnums=(0,))
+
+
+def controller_of(model: Model, config: ControllerConfig, step=None) -> Controller:
+    """The ``run_loop`` controller of ``config``; ``step``: a jitted ``make_step(model, config)`` to reuse."""
+    step = make_step(model, config) if step is None else step
+    return Controller(config=config, step=step, init=lambda gains, fb: _init(config, gains, model, fb))
+
+
+def loop_config(cfg: RolloutConfig, delay: int) -> LoopConfig:
+    """The ``run_loop`` settings of an MJX rollout config: unpaced, ``cfg.divisor`` physics steps per cycle.
+
+    ``delay`` [physics periods]: the simulated delay line starts filled with the first sample, so the
+    first ``delay`` periods deliver its time stamp again; the time-stamp watchdog allows for that.
+    """
+    return LoopConfig(rate_hz=1.0 / (cfg.divisor * DT), duration_s=cfg.n_steps * DT, physics_per_cycle=cfg.divisor,
+                      stale_cycles=3 + -(-delay // cfg.divisor))
 
 
 def cpu_rollout(model: Model, cfg: RolloutConfig, gains, scn: Scenarios, i: int, step=None) -> Record:
-    """Scenario ``i`` of the batch ``scn`` on a fresh SimArm: a :class:`Record` with leading axis n_steps.
+    """Scenario ``i`` of the batch ``scn`` on ``run_loop`` and a fresh SimArm: a :class:`Record`, leading axis n_steps.
 
     ``step``: a jitted controller step (``make_step(model, cfg.controller)``) to reuse across calls.
     Sensor noise follows ``cfg.noise`` (the draws differ from MJX's: only noise-free runs match).
+
+    Raises:
+      ValueError: the scenario's divisor is not the config's.
+      SafetyError: the loop stopped the arm before the end (its reason in the message).
     """
     one = jax.tree.map(lambda x: np.asarray(x[i]), scn)
     if int(one.divisor) != cfg.divisor:
@@ -35,33 +68,12 @@ def cpu_rollout(model: Model, cfg: RolloutConfig, gains, scn: Scenarios, i: int,
     noise = float(one.noise_std) if cfg.noise else 0.0
     offset = float(one.offset_std) if cfg.noise else 0.0
     arm = SimArm(model, q0=one.q0, hand=hand, sensor=sensors.SensorParams(noise_std=noise, offset_std=offset),
-                 faults=faults.FaultConfig(latency=int(one.delay)), seed=int(one.seed))
-    step = make_step(model, cfg.controller) if step is None else step
-    push = one.push
-    body = mujoco.mj_name2id(arm.mj_model, mujoco.mjtObj.mjOBJ_BODY, model.link_names[int(push.link)])
-    torque = cfg.controller.output == "torque"
-    rec = {name: [] for name in Record._fields}
-    with arm:
-        state = init_state(cfg.controller, gains, model, normalize_feedback(arm.read()))
-        for _ in range(cfg.n_steps // cfg.divisor):
-            state, cmd = step(gains, state, normalize_feedback(arm.read()))
-            (arm.command_torque if torque else arm.command_velocity)(np.asarray(cmd, float))
-            held = arm._cmd.copy()
-            for _ in range(cfg.divisor):
-                t = arm.sim_time
-                on = push.onset_s <= t < push.onset_s + push.duration_s
-                arm.mj_data.xfrc_applied[:] = 0.0
-                arm.mj_data.xfrc_applied[body, :3] = float(push.force_n) * push.W_u if on else 0.0
-                arm.step()
-                q, qd = arm.true_state()
-                rec["q"].append(q)
-                rec["qd"].append(qd)
-                rec["W_p_T"].append(arm.tool_position())
-                rec["W_p_H"].append(arm.hand_target())
-                rec["W_F"].append(arm.hand_force)
-                rec["grip"].append(float(arm.hand_attached))
-                rec["cmd"].append(held)
-    return Record(**{k: np.asarray(v) for k, v in rec.items()})
+                 faults=faults.FaultConfig(latency=int(one.delay)), seed=int(one.seed), pushes=one.push, trace=True)
+    result = run_loop(arm, controller_of(model, cfg.controller, step), gains, loop_config(cfg, int(one.delay)))
+    if result.stop_reason is not None:
+        raise types.SafetyError(f"cpu_rollout: scenario {i}: the loop stopped the arm in cycle {result.stop_cycle}: "
+                                f"{result.stop_reason}")
+    return arm.trace()
 
 
-__all__ = ["N_JOINTS", "cpu_rollout"]
+__all__ = ["controller_of", "cpu_rollout", "loop_config"]

@@ -14,6 +14,7 @@ candidate ``theta + sigma * N(0, I)`` replaces theta when its loss is lower, and
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import pathlib
@@ -31,6 +32,11 @@ from gen3jax.sim import mjx_rollout
 from gen3jax.sim.scenarios import Scenarios, take
 from gen3jax.tuning import loss as tuning_loss
 from gen3jax.tuning import params
+from gen3jax.types import Gen3jaxError
+
+
+class CheckpointMismatchError(Gen3jaxError, ValueError):
+    """A checkpoint that another tuning config wrote (or one with no config record): not resumable."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,8 +55,8 @@ class Problem:
 
 
 def _loss(problem: Problem, plant: mjx_rollout.Plant, base, theta, scn: Scenarios, carry_grad=1.0):
-    return tuning_loss.batch_loss(plant, problem.cfg, problem.spec.gains(base, theta), scn, problem.weights, problem.scales,
-                         carry_grad)
+    return tuning_loss.batch_loss(plant, problem.cfg, problem.spec.gains(base, theta), scn, problem.weights,
+                                  problem.scales, carry_grad)
 
 
 _value_and_grad = jax.jit(jax.value_and_grad(_loss, argnums=3, has_aux=True), static_argnums=0)
@@ -137,39 +143,93 @@ def _batches(scn: Scenarios, batch: int, seed: int):
             yield take(scn, np.sort(order[i:i + batch]))
 
 
-def save_checkpoint(path, theta, opt_state, it: int, best_theta, best_loss: float, losses: list, env_steps: int):
-    """Write the optimiser state to ``path`` (JSON: theta, Adam moments as flat lists, history)."""
+def config_hash(config: dict) -> str:
+    """SHA-256 (hex) of a JSON object, keys sorted: how a checkpoint names the run config that wrote it."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode("utf-8")).hexdigest()
+
+
+def save_checkpoint(path, theta, opt_state, it: int, best_theta, best_loss: float, losses: list, env_steps: int,
+                    config: dict | None = None):
+    """Write the optimiser state to ``path`` atomically (JSON: theta, Adam moments as flat lists, history).
+
+    ``config``: a JSON object of what shapes the run (:meth:`gen3jax.tuning.run.TuneConfig.checkpoint_config`),
+    stored with its :func:`config_hash` so that a resume with another config is refused.
+    """
     leaves = [np.asarray(x).tolist() for x in jax.tree.leaves(opt_state)]
     doc = dict(iteration=it, theta=params.theta_to_json(theta), best_theta=params.theta_to_json(best_theta),
                best_loss=best_loss, losses=losses, env_steps=env_steps, opt_state=leaves)
-    tmp = pathlib.Path(str(path) + ".tmp")
-    tmp.write_text(json.dumps(doc))
-    tmp.replace(path)
+    if config is not None:
+        doc.update(config=config, config_sha256=config_hash(config))
+    write_text_atomic(path, json.dumps(doc))
 
 
-def load_checkpoint(path, spec: params.TuneSpec, opt_state_like, dtype):
-    """``(theta, opt_state, iteration, best_theta, best_loss, losses, env_steps)`` from :func:`save_checkpoint`."""
-    doc = json.loads(pathlib.Path(path).read_text())
+def _read_checkpoint(path) -> dict:
+    try:
+        doc = json.loads(pathlib.Path(path).read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"checkpoint {path}: not valid JSON ({err})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"checkpoint {path}: not a tuning checkpoint (a JSON object)")
+    return doc
+
+
+def check_checkpoint_config(path, config: dict) -> None:
+    """Return if the checkpoint at ``path`` was written with ``config`` (:func:`save_checkpoint`).
+
+    Raises:
+      ValueError: it records another config (the message names the fields that differ), or none
+        (written by an older gen3jax: its config is unknown).
+    """
+    doc = _read_checkpoint(path)
+    config = json.loads(json.dumps(config))  # tuples as lists, as stored
+    if doc.get("config_sha256") == config_hash(config):
+        return
+    hint = "resume with the config that wrote it, or tune into another output folder"
+    if "config_sha256" not in doc:
+        raise CheckpointMismatchError(f"checkpoint {path} records no tuning config (written by an older gen3jax), so it cannot "
+                         f"be checked against this one; {hint}")
+    theirs = doc.get("config") if isinstance(doc.get("config"), dict) else {}
+    differ = sorted(k for k in set(config) | set(theirs) if config.get(k) != theirs.get(k)) or ["(unknown)"]
+    raise CheckpointMismatchError(f"checkpoint {path} was written by another tuning config (different {', '.join(differ)}); "
+                     f"{hint}")
+
+
+def load_checkpoint(path, spec: params.TuneSpec, opt_state_like, dtype, config: dict | None = None):
+    """``(theta, opt_state, iteration, best_theta, best_loss, losses, env_steps)`` from :func:`save_checkpoint`.
+
+    Raises:
+      ValueError: not a checkpoint of this optimiser state; with ``config``, one written by another
+        config (:func:`check_checkpoint_config`).
+    """
+    if config is not None:
+        check_checkpoint_config(path, config)
+    doc = _read_checkpoint(path)
     treedef = jax.tree.structure(opt_state_like)
     like = jax.tree.leaves(opt_state_like)
-    if len(like) != len(doc["opt_state"]):
-        raise ValueError(f"checkpoint {path}: optimiser state does not match this configuration")
-    leaves = [jnp.asarray(np.asarray(v), jnp.asarray(x).dtype).reshape(jnp.shape(x))
-              for v, x in zip(doc["opt_state"], like, strict=True)]
-    return (params.theta_from_json(spec, doc["theta"], dtype), jax.tree.unflatten(treedef, leaves), int(doc["iteration"]),
-            params.theta_from_json(spec, doc["best_theta"], dtype), float(doc["best_loss"]), list(doc["losses"]),
-            int(doc["env_steps"]))
+    try:
+        if len(like) != len(doc["opt_state"]):
+            raise ValueError(f"checkpoint {path}: optimiser state does not match this configuration")
+        leaves = [jnp.asarray(np.asarray(v), jnp.asarray(x).dtype).reshape(jnp.shape(x))
+                  for v, x in zip(doc["opt_state"], like, strict=True)]
+        return (params.theta_from_json(spec, doc["theta"], dtype), jax.tree.unflatten(treedef, leaves),
+                int(doc["iteration"]), params.theta_from_json(spec, doc["best_theta"], dtype), float(doc["best_loss"]),
+                list(doc["losses"]), int(doc["env_steps"]))
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"checkpoint {path}: not a tuning checkpoint ({type(err).__name__}: {err})") from None
 
 
 def adam(problem: Problem, plant: mjx_rollout.Plant, base, scn: Scenarios, *, iterations: int, lr: float = 0.05,
          clip: float = 1.0, batch: int | None = None, seed: int = 0, checkpoint=None, checkpoint_every: int = 5,
-         resume: bool = False, truncate: bool = True, progress: bool = True, on_iteration=None) -> History:
+         resume: bool = False, truncate: bool = True, progress: bool = True, on_iteration=None,
+         checkpoint_config: dict | None = None) -> History:
     """Adam on theta from 0 (the defaults), ``iterations`` steps over batches of the scenario pool.
 
     Args:
       batch: scenarios per iteration (default: the whole pool, the same every iteration).
       checkpoint: a JSON path written every ``checkpoint_every`` iterations and at the end;
         ``resume`` continues from it when it exists.
+      checkpoint_config: stored in the checkpoint (:func:`save_checkpoint`); a resume from a
+        checkpoint of another config raises ValueError before any iteration.
       truncate: truncated BPTT (gradient stopped every ``problem.cfg.chunk`` periods).
       on_iteration: optional ``f(it, loss, aux)`` called after each iteration.
     """
@@ -185,7 +245,7 @@ def adam(problem: Problem, plant: mjx_rollout.Plant, base, scn: Scenarios, *, it
     start, best_theta, best_loss, losses, env_steps = 0, theta, math.inf, [], 0
     if resume and checkpoint is not None and pathlib.Path(checkpoint).exists():
         theta, state, start, best_theta, best_loss, losses, env_steps = load_checkpoint(
-            checkpoint, problem.spec, state, dtype)
+            checkpoint, problem.spec, state, dtype, checkpoint_config)
         theta, state = _placed(theta, base), _placed(state, base)
     stream = _batches(scn, batch, seed)
     for _ in range(start):  # the same batch sequence as an uninterrupted run
@@ -212,14 +272,15 @@ def adam(problem: Problem, plant: mjx_rollout.Plant, base, scn: Scenarios, *, it
             bar.update(1)
             bar.set_postfix_str(f"loss {loss:.4g} best {best_loss:.4g}")
         if checkpoint is not None and ((it + 1) % checkpoint_every == 0 or it + 1 == iterations):
-            save_checkpoint(checkpoint, theta, state, it + 1, best_theta, best_loss, losses, env_steps)
+            save_checkpoint(checkpoint, theta, state, it + 1, best_theta, best_loss, losses, env_steps,
+                            checkpoint_config)
     if bar is not None:
         bar.close()
     return History(best_theta, losses, best_loss, env_steps, time.perf_counter() - t0)
 
 
-def random_search(problem: Problem, plant: mjx_rollout.Plant, base, scn: Scenarios, *, env_steps: int, sigma: float = 0.3,
-                  seed: int = 0, progress: bool = True) -> History:
+def random_search(problem: Problem, plant: mjx_rollout.Plant, base, scn: Scenarios, *, env_steps: int,
+                  sigma: float = 0.3, seed: int = 0, progress: bool = True) -> History:
     """(1+1)-ES in log space (module docstring) on the whole pool, within ``env_steps`` env-steps, from theta = 0."""
     per_eval = scn.n * problem.cfg.n_steps
     n_evals = env_steps // per_eval

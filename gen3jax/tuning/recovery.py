@@ -4,9 +4,10 @@ A study draws ``n`` scenarios from :data:`RECOVERY_DIST` (the hand grips the too
 still; one push of 5-40 N for 20-200 ms on one of links 3-7 at 0.2-0.5 s; feedback delay 0-3 ms;
 torque noise and drift), runs them in batched MJX rollouts (or one by one on the CPU SimArm,
 ``backend="cpu"``) with the chosen controller and scores each with
-:func:`gen3jax.tuning.metrics.metrics`: largest deviation of the tool from the hand, time to come
-back within ``eps`` of it after the push, overshoot, peak joint speed, joint-limit violations and
-success. The same ``(dist, n, seed)`` always gives the same scenarios, hence the same study.
+:func:`gen3jax.runtime.metrics.rollout_metrics`: largest deviation of the tool from the hand after
+the push onset, time to come back within ``eps`` of it after the push, overshoot, peak joint speed,
+periods beyond a position limit and success; :func:`gen3jax.runtime.metrics.recovery_summary` is
+what ``gen3jax recover`` prints. The same ``(dist, n, seed)`` always gives the same scenarios, hence the same study.
 
 Example::
 
@@ -16,6 +17,7 @@ Example::
 
 from __future__ import annotations
 
+import json
 import math
 import pathlib
 from typing import NamedTuple
@@ -24,13 +26,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gen3jax.control.admittance import ControllerConfig
+from gen3jax.control.admittance import ControllerConfig, make_step
 from gen3jax.control.gains import AdmittanceGains, default_gains, default_paper_gains
 from gen3jax.model.types import Model
+from gen3jax.runtime import metrics
 from gen3jax.sim import mjx_rollout, sharding
 from gen3jax.sim import scenarios as sim_scenarios
 from gen3jax.sim.plant import DT
-from gen3jax.tuning import metrics as rollout_metrics
+from gen3jax.tuning import evaluate
 
 RECOVERY_DIST = sim_scenarios.ScenarioDist(
     horizon_s=1.5, q0_spread=0.15, hand_stiffness=(500.0, 2000.0), hand_damping=(10.0, 40.0),
@@ -44,7 +47,8 @@ RECOVERY_DIST = sim_scenarios.ScenarioDist(
 class StudyResult(NamedTuple):
     scenarios: sim_scenarios.Scenarios
     metrics: dict
-    """Per-scenario metrics: name -> numpy array (n,)."""
+    """Per-scenario figures: :class:`gen3jax.runtime.metrics.RolloutMetrics` field, ``push_force_n``,
+    ``push_link`` -> numpy array (n,)."""
     summary: dict
 
 
@@ -64,8 +68,8 @@ def controller_for(model: Model, mode: str, gains=None, inertia: str = "diagonal
     return gains, config
 
 
-def rollout_records(model: Model, dist: sim_scenarios.ScenarioDist, scn: sim_scenarios.Scenarios, gains, config_for, *,
-                    backend: str = "mjx", noise: bool = True, plant: mjx_rollout.Plant | None = None):
+def rollout_records(model: Model, dist: sim_scenarios.ScenarioDist, scn: sim_scenarios.Scenarios, gains,
+                    config_for, *, backend: str = "mjx", noise: bool = True, plant: mjx_rollout.Plant | None = None):
     """Records of every scenario (numpy, leading axes scenario and time), grouped by rate divisor.
 
     ``backend="mjx"``: one sharded, batched rollout per divisor over every visible device;
@@ -75,19 +79,17 @@ def rollout_records(model: Model, dist: sim_scenarios.ScenarioDist, scn: sim_sce
     out = [None] * scn.n
     for divisor, idx in sim_scenarios.by_divisor(scn).items():
         cfg = mjx_rollout.RolloutConfig(n_steps=n_steps, divisor=divisor, controller=config_for(divisor),
-                               max_delay=int(dist.delay[1]), noise=noise)
+                                        max_delay=int(dist.delay[1]), noise=noise)
         part = sim_scenarios.take(scn, idx)
         if backend == "cpu":
-            from gen3jax.control.admittance import make_step
-            from gen3jax.tuning.evaluate import cpu_rollout
-
             step = make_step(model, cfg.controller)
-            recs = [cpu_rollout(model, cfg, gains, part, i, step=step) for i in range(part.n)]
+            recs = [evaluate.cpu_rollout(model, cfg, gains, part, i, step=step) for i in range(part.n)]
         elif backend == "mjx":
             plant = mjx_rollout.make_plant(model) if plant is None else plant
             mesh = sharding.batch_mesh()
             padded, n = sharding.pad(part, mesh.size)
-            _, rec = mjx_rollout.simulate(sharding.replicate(plant, mesh), cfg, sharding.replicate(gains, mesh), sharding.shard(padded, mesh))
+            _, rec = mjx_rollout.simulate(sharding.replicate(plant, mesh), cfg, sharding.replicate(gains, mesh),
+                                          sharding.shard(padded, mesh))
             rec = jax.tree.map(lambda x: np.asarray(x)[:n], rec)
             recs = [jax.tree.map(lambda x, i=i: x[i], rec) for i in range(n)]
         else:
@@ -97,41 +99,16 @@ def rollout_records(model: Model, dist: sim_scenarios.ScenarioDist, scn: sim_sce
     return jax.tree.map(lambda *xs: np.stack(xs), *out)
 
 
-def score(model: Model, scn: sim_scenarios.Scenarios, rec, eps: float = rollout_metrics.EPS_M) -> dict:
-    """Per-scenario :class:`gen3jax.tuning.metrics.Metrics` as numpy arrays (n,)."""
-    dt = DT
+def score_rollouts(model: Model, scn: sim_scenarios.Scenarios, rec, eps: float = metrics.RECOVERY_EPS_M) -> dict:
+    """Per-scenario :class:`gen3jax.runtime.metrics.RolloutMetrics` of the records ``rec`` (leading axes
+    scenario and time) of the scenarios ``scn``: ``{field: numpy array (n,)}``."""
     rec = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
-    m = jax.vmap(lambda r, s: rollout_metrics.metrics(model, r, s.hand.W_p_knots[0], s.push, dt, eps))(rec, scn)
+    m = jax.vmap(lambda r, s: metrics.rollout_metrics(model, r, s.hand.W_p_knots[0], s.push, DT, eps))(rec, scn)
     return {k: np.asarray(v, dtype=float) for k, v in m._asdict().items()}
 
 
-def _pct(x, q):
-    v = float(np.percentile(x, q))
-    return v if math.isfinite(v) else None
-
-
-def summarize(m: dict) -> dict:
-    """The study's summary (JSON-ready; a percentile that falls on an unrecovered scenario is None)."""
-    n = len(m["success"])
-    rec = m["recovery_time_s"]
-    return dict(
-        n=n,
-        success_rate=float(np.mean(m["success"])),
-        recovered=int(np.sum(np.isfinite(rec))),
-        recovery_time_s_p50=_pct(rec, 50),
-        recovery_time_s_p95=_pct(rec, 95),
-        max_deviation_m_p50=_pct(m["max_deviation_m"], 50),
-        max_deviation_m_p95=_pct(m["max_deviation_m"], 95),
-        overshoot_m_p95=_pct(m["overshoot_m"], 95),
-        peak_speed_rad_s_max=float(np.max(m["peak_speed_rad_s"])),
-        limit_violations=int(np.sum(m["limit_violations"] > 0)),
-        limit_violation_periods=int(np.sum(m["limit_violations"])),
-        oscillation_m_s_p95=_pct(m["oscillation_m_s"], 95),
-    )
-
-
 def run_study(model: Model, *, n: int = 64, seed: int = 0, dist: sim_scenarios.ScenarioDist = RECOVERY_DIST,
-              mode: str = "admittance", gains=None, backend: str = "mjx", eps: float = rollout_metrics.EPS_M,
+              mode: str = "admittance", gains=None, backend: str = "mjx", eps: float = metrics.RECOVERY_EPS_M,
               noise: bool = True) -> StudyResult:
     """Draw, simulate and score a study (module docstring)."""
     if not (math.isfinite(eps) and eps > 0):
@@ -139,10 +116,10 @@ def run_study(model: Model, *, n: int = 64, seed: int = 0, dist: sim_scenarios.S
     scn = sim_scenarios.sample(dist, n, seed, model)
     gains, config_for = controller_for(model, mode, gains)
     rec = rollout_records(model, dist, scn, gains, config_for, backend=backend, noise=noise)
-    m = score(model, scn, rec, eps)
+    m = score_rollouts(model, scn, rec, eps)
     m["push_force_n"] = np.asarray(scn.push.force_n, float)
     m["push_link"] = np.asarray(scn.push.link)
-    summary = summarize(m)
+    summary = metrics.recovery_summary(m)
     summary.update(seed=seed, mode=mode, backend=backend, eps_m=eps, horizon_s=dist.horizon_s)
     return StudyResult(scn, m, summary)
 
@@ -152,20 +129,20 @@ def table(result: StudyResult, rows: int = 10) -> str:
     m, s = result.metrics, result.summary
     lines = [f"{s['n']} scenarios, seed {s['seed']}, mode {s['mode']} ({s['backend']}): "
              f"success {s['success_rate']:.0%}, recovered {s['recovered']}/{s['n']}, "
-             f"limit violations {s['limit_violations']}"]
+             f"scenarios beyond a position limit {s['scenarios_beyond_position_limits']}"]
 
     def f(v, unit=""):
         return "  --" if v is None else f"{v:.3g}{unit}"
 
     lines.append(f"recovery time p50 {f(s['recovery_time_s_p50'], ' s')}, p95 {f(s['recovery_time_s_p95'], ' s')}; "
-                 f"max deviation p50 {f(s['max_deviation_m_p50'], ' m')}, p95 {f(s['max_deviation_m_p95'], ' m')}; "
+                 f"push deviation p50 {f(s['push_deviation_m_p50'], ' m')}, p95 {f(s['push_deviation_m_p95'], ' m')}; "
                  f"peak joint speed {s['peak_speed_rad_s_max']:.3g} rad/s")
     lines.append(f"{'#':>3} {'push N':>7} {'link':>4} {'dev mm':>7} {'rec s':>6} {'over mm':>7} {'qd max':>6} "
                  f"{'ok':>3}")
     for i in range(min(rows, s["n"])):
         rt = m["recovery_time_s"][i]
         lines.append(f"{i:>3} {m['push_force_n'][i]:>7.1f} {int(m['push_link'][i]) + 1:>4} "
-                     f"{1e3 * m['max_deviation_m'][i]:>7.1f} {rt if np.isfinite(rt) else float('nan'):>6.3f} "
+                     f"{1e3 * m['push_deviation_m'][i]:>7.1f} {rt if np.isfinite(rt) else float('nan'):>6.3f} "
                      f"{1e3 * m['overshoot_m'][i]:>7.1f} {m['peak_speed_rad_s'][i]:>6.2f} "
                      f"{'yes' if m['success'][i] else 'no':>3}")
     return "\n".join(lines)
@@ -198,8 +175,8 @@ def plots(result: StudyResult, directory) -> list[pathlib.Path]:
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
     axes[0].hist(rt[ok], bins=20)
     axes[0].set(xlabel="recovery time [s]", ylabel="scenarios", title=f"recovered {ok.sum()}/{len(rt)}")
-    axes[1].hist(1e3 * m["max_deviation_m"], bins=20)
-    axes[1].set(xlabel="max deviation [mm]", title="largest deviation from the hand")
+    axes[1].hist(1e3 * m["push_deviation_m"], bins=20)
+    axes[1].set(xlabel="push deviation [mm]", title="largest deviation from the hand")
     paths.append(d / "histograms.png")
     fig.tight_layout()
     fig.savefig(paths[-1], dpi=120)
@@ -207,12 +184,48 @@ def plots(result: StudyResult, directory) -> list[pathlib.Path]:
     return paths
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def checked_scenario_dist(d, where: str, base: dict | None = None) -> sim_scenarios.ScenarioDist:
+    """A :class:`ScenarioDist` from a JSON object ``d`` (over ``base``, a ``to_dict()``; default: the
+    class defaults), its values type-checked against the fields' defaults (``true`` is no number).
+
+    Raises:
+      ValueError: ``"{where}: <field> must be ..."`` for a wrong type, an unknown field or a bad value.
+    """
+    if not isinstance(d, dict):
+        raise ValueError(f"{where} must be a JSON object, got {d!r}")
+    defaults = sim_scenarios.ScenarioDist()
+    for k, v in d.items():
+        default = getattr(defaults, k, None)
+        if isinstance(default, tuple):
+            ok, what = isinstance(v, list | tuple) and all(_is_number(x) for x in v), "a list of numbers"
+        elif isinstance(default, str):
+            ok, what = isinstance(v, str), "a string"
+        elif default is not None:
+            ok, what = _is_number(v), "a number"
+        else:
+            continue  # unknown: ScenarioDist.from_dict names it
+        if not ok:
+            raise ValueError(f"{where}: {k} must be {what}, got {v!r}")
+    try:
+        return sim_scenarios.ScenarioDist.from_dict({**(base or {}), **d})
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"{where}: {str(err).removeprefix('ScenarioDist: ')}") from None
+
+
 def dist_from_file(path) -> sim_scenarios.ScenarioDist:
-    """A :class:`ScenarioDist` from a JSON file whose ``"scenarios"`` object overrides :data:`RECOVERY_DIST`."""
-    import json
+    """A :class:`ScenarioDist` from a JSON file whose ``"scenarios"`` object overrides :data:`RECOVERY_DIST`.
 
-    doc = json.loads(pathlib.Path(path).read_text())
-    base = RECOVERY_DIST.to_dict()
-    base.update(doc.get("scenarios", {}))
-    return sim_scenarios.ScenarioDist.from_dict(base)
-
+    Raises:
+      ValueError: not JSON, not an object, or a bad ``"scenarios"`` (:func:`checked_scenario_dist`).
+    """
+    try:
+        doc = json.loads(pathlib.Path(path).read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON ({err})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path} must hold a JSON object with a 'scenarios' object")
+    return checked_scenario_dist(doc.get("scenarios", {}), f"{path}: scenarios", RECOVERY_DIST.to_dict())

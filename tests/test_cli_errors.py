@@ -1,0 +1,450 @@
+"""Every bad input a one-line error: the table of what a new user may type, one row per case.
+
+Each row runs ``gen3jax.cli.main`` in-process and asserts the exit status (2: usage, 1: run time),
+that stderr is exactly one line ``gen3jax CMD: ...`` holding the row's key phrase, that stdout is empty
+(no traceback anywhere) and that no file changed: the test's folder, its parent (``demo --out DIR``
+must not write ``DIR.png``) and the input files are snapshot before and after. Whatever would start a
+run, open the arm, tune or benchmark raises AssertionError here (:func:`no_work`), so a check that comes
+too late fails loudly and cheaply. The last tests check that the compile cache is optional and that
+``teach`` never replaces a good file with a run that stopped early.
+"""
+
+import hashlib
+import json
+import pathlib
+import types
+
+import jax
+import numpy as np
+import pytest
+
+import gen3jax.tuning.run  # noqa: F401  (imported here: MuJoCo's mjx prints two lines at its first import)
+from gen3jax.cli import main
+from gen3jax.control import teach, trajectory
+from gen3jax.control.gains import default_gains, save_gains
+from gen3jax.model import gen3, pose
+
+MODEL = gen3()
+
+
+def synthetic_recording(amp=0.3, T=3.0):
+    """A 1 kHz recording: still, a raised-cosine move of every joint by ``amp`` [rad] over 1-2 s, still."""
+    t = np.arange(int(T * 1000)) * 1e-3
+    u = np.clip(t - 1.0, 0.0, 1.0)
+    q = pose("home") + (0.5 - 0.5 * np.cos(np.pi * u))[:, None] * amp
+    qd = (0.5 * np.pi * np.sin(np.pi * u))[:, None] * amp * np.ones(7)
+    return teach.Recording(t, q, qd, np.zeros_like(q))
+
+
+def write_teach(path, arrays, info, **changes):
+    config = teach.ProcessConfig()
+    return teach.save_teach(path, MODEL, {**arrays, **changes}, info, config, {"source": {"robot": "synthetic"}})
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    """The input files of the table, by name (good ones too, for the cases where another flag is wrong)."""
+    d = tmp_path_factory.mktemp("inputs")
+    files = {}
+
+    def text(name, content):
+        (d / name).write_text(content)
+        files[name] = str(d / name)
+
+    save_gains(d / "gains_good.json", default_gains(MODEL))
+    files["gains_good"] = str(d / "gains_good.json")
+    good = json.loads((d / "gains_good.json").read_text())
+
+    def gains(name, **fields):
+        text(name, json.dumps({**good, "gains": {**good["gains"], **fields}}))
+
+    text("gains_truncated", (d / "gains_good.json").read_text()[:150])
+    text("gains_kind", json.dumps({**good, "kind": "pid"}))
+    gains("gains_negative", damping=[-1.0] * 7)
+    gains("gains_bool", damping=[True] * 7)
+    gains("gains_nan", damping=[float("nan")] * 7)  # json writes NaN
+    gains("gains_observer", observer_gain=[1e9] * 7)
+    gains("gains_damping", damping=[1e-12] * 7)
+    gains("gains_cutoff", cutoff_hz=[1e6] * 7)
+    (d / "gains_binary").write_bytes(b"\xff\xfe\x00binary")
+    files["gains_binary"] = str(d / "gains_binary")
+
+    text("wp_badjson", "[[0, 1, 2")
+    text("wp_shape", json.dumps([[0, 1, 2], [3, 4, 5]]))
+    text("wp_nan", "[[0, 0, 0, 0, 0, 0, NaN], [0, 0, 0, 0, 0, 0, 0]]")
+    text("wp_limits", json.dumps([[0, 3.0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 0]]))
+    text("wp_text", json.dumps([["a"] * 7, [0] * 7]))
+    text("wp_one", json.dumps([[0] * 7]))
+
+    text("tc_badjson", '{"lr": ')
+    text("tc_lr_nan", '{"lr": NaN}')
+    text("tc_batch0", json.dumps({"batch": 0}))
+    text("tc_unknown", json.dumps({"n_trian": 4}))
+
+    _, arrays, info = teach.process(MODEL, synthetic_recording(), trajectory.limits(MODEL))
+    files["teach_good"] = str(write_teach(d / "good.npz", arrays, info))
+    raw = (d / "good.npz").read_bytes()
+    (d / "truncated.npz").write_bytes(raw[: len(raw) // 2])
+    files["teach_truncated"] = str(d / "truncated.npz")
+    files["teach_speeds"] = str(write_teach(d / "speeds.npz", arrays, info, qd=arrays["qd"] * 0.5))
+    jump = arrays["q"].copy()
+    jump[len(jump) // 2 :, 0] += 0.5  # joint 1 (continuous) jumps 0.5 rad in 10 ms
+    files["teach_jump"] = str(write_teach(d / "jump.npz", arrays, info, q=jump))
+
+    other = d / "other_run"
+    other.mkdir()
+    (other / "checkpoint.json").write_text(json.dumps({"config": {"n_train": 999}, "config_sha256": "0" * 64}))
+    files["ckpt_other"] = str(other)
+    (d / "folder").mkdir()
+    files["folder"] = str(d / "folder")
+    return files
+
+
+# (command line, exit status, key phrase of the message). {tmp}: the test's own folder; other names: `inputs`.
+ROWS = [
+    # demo
+    ("demo --duration nan", 2, "--duration: must be a number in (0, 600] s"),
+    ("demo --duration 1e9", 2, "(0, 600] s, got '1e9'"),
+    ("demo --duration -1", 2, "--duration"),
+    ("demo --duration soon", 2, "--duration"),
+    ("demo --seed -1", 2, "--seed: must be an integer in [0,"),
+    ("demo --out {tmp}", 2, "is a folder; give a file name ending in .png"),
+    ("demo --out {tmp}/figure.jpg", 2, "must be a .png file name"),
+    ("demo --out {tmp}/missing/figure.png", 2, "does not exist"),
+    ("demo --out {gains_good}/figure.png", 2, "is a file, not a folder"),
+    ("demo --log {tmp}", 2, "is a folder; give a file name ending in .npz"),
+    ("demo --log {tmp}/run.txt", 2, "must be a .npz file name"),
+    ("demo --gains {tmp}/nonexistent.json", 2, "no such file"),
+    ("demo --mode pid", 2, "invalid choice: 'pid'"),
+    # drag
+    ("drag --gains /nonexistent.json", 2, "gains file /nonexistent.json: no such file"),
+    ("drag --gains {gains_truncated}", 2, "not JSON, truncated"),
+    ("drag --gains {gains_kind}", 2, "unknown kind 'pid'"),
+    ("drag --gains {gains_negative}", 2, "damping[0] must be > 0"),
+    ("drag --gains {gains_bool}", 2, "not true/false"),
+    ("drag --gains {gains_nan}", 2, "damping[0] is not finite"),
+    ("drag --gains {gains_observer}", 2, "observer_gain[0] = 1e+09 is implausible: allowed [1, 1000) 1/s"),
+    ("drag --gains {gains_damping}", 2, "damping[0] = 1e-12 is implausible: allowed [0.1, 1000] N m s/rad"),
+    ("drag --gains {gains_cutoff}", 2, "cutoff_hz[0] = 1e+06 is implausible: allowed [0.1, 500) Hz"),
+    ("drag --gains {folder}", 2, "is a folder, not a file"),
+    ("drag --gains {gains_binary}", 2, "not a text file"),
+    ("drag --mode paper --gains {gains_good}", 2, "holds AdmittanceGains, not gains for --mode paper"),
+    ("drag --rate 1e-9", 2, "--rate: must be a number in [10, 1000] Hz"),
+    ("drag --rate nan", 2, "--rate"),
+    ("drag --rate 300", 2, "the simulated arm runs at 1000/n Hz"),
+    ("drag --robot 192.0.2.1 --rate 200", 2, "high-level path runs at 10-100 Hz"),
+    ("drag --robot 192.0.2.1 --kortex-mode low_level_velocity --rate 500", 2, "runs at 1000 Hz only"),
+    ("drag --robot 192.0.2.1 --kortex-mode low_level_torque --mode paper", 2, "cannot run in --kortex-mode"),
+    ("drag --robot 192.0.2.1 --log {tmp}/run.txt", 2, "must be a .npz file name"),
+    ("drag --watchdog-periods 0", 2, "--watchdog-periods: must be a number in [1, 50]"),
+    ("drag --watchdog-periods 51", 2, "[1, 50]"),
+    ("drag --log {tmp}", 2, "is a folder"),
+    ("drag --out {tmp}/missing/run.png", 2, "does not exist"),
+    ("drag --hand-path wave", 2, "invalid choice: 'wave'"),
+    # track
+    ("track --push-direction 0 0 0", 2, "--push-direction 0 0 0: must be a non-zero vector"),
+    ("track --push-direction nan 0 1", 2, "--push-direction: must be a finite number"),
+    ("track --push-force nan", 2, "--push-force: must be a number in [0, 100] N"),
+    ("track --push-force -5", 2, "--push-force"),
+    ("track --push-at 100", 2, "--push-at 100: the run ends at"),
+    ("track --waypoints {tmp}/missing.json", 2, "no such file"),
+    ("track --waypoints {wp_badjson}", 2, "not JSON"),
+    ("track --waypoints {wp_shape}", 2, "must have shape (N, 7)"),
+    ("track --waypoints {wp_nan}", 2, "joint 7 is not finite"),
+    ("track --waypoints {wp_limits}", 2, "joint 2 = 3.0000 rad is outside its limits"),
+    ("track --waypoints {wp_text}", 2, "list of 7-vectors of numbers"),
+    ("track --waypoints {wp_one}", 2, "at least 2 points"),
+    ("track --speed-fraction 0", 2, "--speed-fraction: must be a number in (0, 1]"),
+    ("track --accel-fraction 1.5", 2, "--accel-fraction"),
+    ("track --duration 1e9", 2, "--duration"),
+    ("track --rate 500", 2, "--rate is for the real arm"),
+    ("track --out {tmp}", 2, "is a folder"),
+    ("track --log {tmp}/run.png", 2, "must be a .npz file name"),
+    # teach
+    ("teach --out {tmp}", 2, "is a folder; give a file name ending in .npz"),
+    ("teach --out {tmp}/motion.txt", 2, "must be a .npz file name"),
+    ("teach --out {tmp}/missing/motion.npz", 2, "does not exist"),
+    ("teach --out {tmp}/motion.npz --duration 0", 2, "--duration"),
+    ("teach --out {tmp}/motion.npz --hand-path none", 2, "invalid choice: 'none'"),
+    ("teach", 2, "the following arguments are required: --out"),
+    # replay
+    ("replay {tmp}/missing.npz", 2, "no such file"),
+    ("replay {folder}", 2, "is a folder, not a file"),
+    ("replay {teach_truncated}", 2, "truncated or corrupt"),
+    ("replay {teach_speeds}", 2, "contradicts the positions q"),
+    ("replay {teach_jump}", 2, "jump between samples"),
+    ("replay {teach_good} --speed 0", 2, "--speed: must be a number in (0, 4]"),
+    ("replay {teach_good} --speed 10", 2, "--speed"),
+    ("replay {teach_good} --speed nan", 2, "--speed"),
+    ("replay {teach_good} --out {tmp}/replay.pdf", 2, "must be a .png file name"),
+    # tune
+    ("tune --iterations -1", 2, "--iterations: must be an integer in [1,"),
+    ("tune --n-train 0", 2, "--n-train"),
+    ("tune --n-val 0", 2, "--n-val"),
+    ("tune --seed -1", 2, "--seed"),
+    ("tune --config {tmp}/missing.json --out {tmp}/run", 2, "no such file"),
+    ("tune --config {tc_badjson} --out {tmp}/run", 2, "JSON"),
+    ("tune --config {tc_lr_nan} --out {tmp}/run", 2, "lr"),
+    ("tune --config {tc_batch0} --out {tmp}/run", 2, "batch"),
+    ("tune --config {tc_unknown} --out {tmp}/run", 2, "unknown field"),
+    ("tune --out {gains_good}", 2, "is a file, not a folder"),
+    ("tune --resume --out {tmp}/run", 2, "nothing to continue"),
+    ("tune --validate-only --out {tmp}/run", 2, "gains_tuned.json not found"),
+    ("tune --resume --validate-only --out {tmp}/run", 2, "exclude each other"),
+    # a usage error found by the tuning run before it computes or writes anything (gen3jax.tuning.run.run)
+    ("tune --resume --out {ckpt_other}", 2, "another tuning config"),
+    # recover
+    ("recover --n 0", 2, "--n: must be an integer in [1,"),
+    ("recover --n -3", 2, "--n"),
+    ("recover --eps nan", 2, "--eps: must be a number in (0, 1] m"),
+    ("recover --eps 0", 2, "--eps"),
+    ("recover --gains {gains_observer}", 2, "observer_gain[0]"),
+    ("recover --gains {tmp}/missing.json", 2, "no such file"),
+    ("recover --mode paper --gains {gains_good}", 2, "holds admittance gains"),
+    ("recover --config {tmp}/missing.json", 2, "no such file"),
+    ("recover --config {tc_badjson}", 2, "JSON"),
+    ("recover --plots {gains_good}", 2, "is a file, not a folder"),
+    ("recover --backend gpu", 2, "invalid choice: 'gpu'"),
+    # verify
+    ("verify --n 0", 2, "--n: must be an integer in [1,"),
+    ("verify --n many", 2, "--n"),
+    ("verify --energy-seconds inf", 2, "--energy-seconds: must be a number in (0, 60] s"),
+    ("verify --variant v99", 2, "invalid choice: 'v99'"),
+    # bench
+    ("bench throughput --batch 0", 2, "--batch: must be an integer in [1,"),
+    ("bench throughput --batch 1024 -5", 2, "--batch"),
+    ("bench throughput --repeats 0", 2, "--repeats"),
+    ("bench dynamics --n-calls -3", 2, "--n-calls"),
+    ("bench dynamics --batch 0", 2, "--batch"),
+    ("bench cycle --cycles 0", 2, "--cycles"),
+    ("bench cycle --realtime-s -1", 2, "--realtime-s: must be a number in [0, 600] s"),
+    ("bench scale --steps 0", 2, "--steps"),
+    ("bench scale --divisor 0", 2, "--divisor"),
+    ("bench scale --tune-batch -1", 2, "--tune-batch"),
+    ("bench dispatch --rounds 0", 2, "--rounds"),
+    ("bench dispatch --warmup -1", 2, "--warmup"),
+    ("bench nothing", 2, "invalid choice: 'nothing'"),
+    # no command
+    ("bogus", 2, "invalid choice: 'bogus'"),
+    ("", 2, "the following arguments are required: command"),
+]
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Starting a run, opening the arm, tuning, a study or a benchmark raises AssertionError."""
+    import gen3jax.bench.cycle
+    import gen3jax.bench.dispatch
+    import gen3jax.bench.dynamics
+    import gen3jax.bench.scale
+    import gen3jax.bench.throughput
+    import gen3jax.robot.kortex
+    import gen3jax.robot.sim_arm
+    import gen3jax.runtime.loop
+    import gen3jax.tuning.optimize
+    import gen3jax.tuning.recovery
+    import gen3jax.verify.run
+
+    def started(*args, **kwargs):
+        raise AssertionError("a bad input got past the checks: the work started")
+
+    for module, name in ((gen3jax.robot.sim_arm, "SimArm"), (gen3jax.robot.kortex, "KortexArm"),
+                         (gen3jax.runtime.loop, "run_loop"), (gen3jax.tuning.optimize, "adam"),
+                         (gen3jax.tuning.run, "validate_run"), (gen3jax.tuning.recovery, "run_study"),
+                         (gen3jax.verify.run, "run_verify"), (gen3jax.bench.cycle, "run"),
+                         (gen3jax.bench.dispatch, "run"), (gen3jax.bench.dynamics, "run"),
+                         (gen3jax.bench.scale, "run"), (gen3jax.bench.throughput, "run")):
+        monkeypatch.setattr(module, name, started)
+
+
+@pytest.fixture
+def jax_cache_kept(monkeypatch):
+    """The commands switch the compile cache on (process-wide): keep the test session's directory and settings."""
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+             "jax_persistent_cache_min_entry_size_bytes")
+    saved = {name: jax.config.values[name] for name in names}
+    if saved["jax_compilation_cache_dir"]:
+        monkeypatch.setenv("GEN3JAX_CACHE_DIR", saved["jax_compilation_cache_dir"])
+    yield
+    for name, value in saved.items():
+        jax.config.update(name, value)
+
+
+def snapshot(*folders) -> dict:
+    """Every file under ``folders`` with its size and SHA-1, and every name directly in their parents."""
+    state = {}
+    for folder in folders:
+        folder = pathlib.Path(folder)
+        state[f"{folder.parent}/*"] = sorted(p.name for p in folder.parent.iterdir())
+        for p in sorted(folder.rglob("*")):
+            state[str(p)] = hashlib.sha1(p.read_bytes()).hexdigest() if p.is_file() else "folder"
+    return state
+
+
+def expected_prefix(argv: list) -> str:
+    if not argv or argv[0] not in ("demo", "drag", "track", "teach", "replay", "tune", "recover", "verify", "bench"):
+        return "gen3jax: "
+    if argv[0] == "bench" and len(argv) > 1 and not argv[1].startswith("-") and argv[1] != "nothing":
+        return f"gen3jax bench {argv[1]}: "
+    return f"gen3jax {argv[0]}: "
+
+
+@pytest.mark.parametrize("line, status, phrase", ROWS, ids=[row[0] or "(nothing)" for row in ROWS])
+def test_bad_input_is_one_line_and_changes_nothing(line, status, phrase, inputs, tmp_path, monkeypatch, capsys,
+                                                   no_work, jax_cache_kept):
+    cwd = tmp_path / "cwd"  # default outputs (runs/...) would land here
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    argv = [word.format(tmp=tmp_path, **inputs) for word in line.split()]
+    folders = (tmp_path, pathlib.Path(inputs["gains_good"]).parent)
+    before = snapshot(*folders)
+    code = main(argv)
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert "Traceback" not in err
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith(expected_prefix(argv)), lines[0]
+    assert phrase in lines[0], lines[0]
+    assert code == status, lines[0]
+    assert snapshot(*folders) == before
+
+
+def test_the_table_covers_every_command():
+    commands = {row[0].split()[0] for row in ROWS if row[0]}
+    assert {"demo", "drag", "track", "teach", "replay", "tune", "recover", "verify", "bench"} <= commands
+    assert len(ROWS) >= 60
+
+
+def test_every_numeric_benchmark_flag_is_bounded():
+    from gen3jax.cli import bench as bench_cli
+    from gen3jax.cli.bench import BenchParser
+
+    for name, module in bench_cli.available().items():
+        parser = BenchParser(prog=f"gen3jax bench {name}")
+        module.add_arguments(parser)
+        assert parser.unbounded == [], f"bench {name}: add the flags to gen3jax.cli.bench.BOUNDS"
+
+
+def test_help_is_plain_text(capsys):
+    """``--help`` of every command reads as plain text: no RST roles or double back-quotes."""
+    commands = [[], ["demo"], ["drag"], ["track"], ["teach"], ["replay"], ["tune"], ["recover"], ["verify"],
+                ["bench"]] + [["bench", name] for name in ("dynamics", "cycle", "scale", "throughput", "dispatch")]
+    for argv in commands:
+        assert main([*argv, "--help"]) == 0
+        text = capsys.readouterr().out
+        assert text.startswith("usage: gen3jax")
+        for markup in ("``", ":func:", ":mod:", ":class:", ":data:", ".. math"):
+            assert markup not in text, (argv, markup)
+
+
+def test_an_unwritable_folder_is_refused_before_the_run(tmp_path, monkeypatch, capsys, no_work):
+    """A read-only folder (simulated: root may write anywhere, so the probe itself is made to fail)."""
+    import gen3jax.cli.common
+
+    def read_only(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(gen3jax.cli.common, "tempfile", types.SimpleNamespace(TemporaryFile=read_only))
+    for argv in (["drag", "--log", str(tmp_path / "run.npz")], ["teach", "--out", str(tmp_path / "m.npz")],
+                 ["tune", "--out", str(tmp_path / "run")], ["recover", "--plots", str(tmp_path)]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"folder {tmp_path} is not writable (Permission denied)" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_output_folders_under_runs_are_created_later(tmp_path, monkeypatch):
+    """The default outputs (runs/...) may name folders that do not exist yet; nothing is created by the check."""
+    from gen3jax.cli.common import CommandError, output_file, output_folder
+
+    monkeypatch.chdir(tmp_path)
+    assert output_file("runs/demo/figure.png", "--out", ".png") == pathlib.Path("runs/demo/figure.png")
+    assert output_folder("runs/tune", "--out") == pathlib.Path("runs/tune")
+    with pytest.raises(CommandError, match="does not exist"):
+        output_file("elsewhere/figure.png", "--out", ".png")
+    assert list(tmp_path.iterdir()) == []
+
+
+# --- the compile cache is optional ---------------------------------------------------------------------------
+
+
+class ReachedTheRun(Exception):
+    pass
+
+
+@pytest.mark.parametrize("case", ["home is a file", "cache path is a file"])
+def test_an_unusable_compile_cache_warns_once_and_the_run_goes_on(case, tmp_path, monkeypatch, capsys,
+                                                                   jax_cache_kept):
+    import gen3jax.cli.drag
+
+    blocker = tmp_path / "not_a_folder"
+    blocker.write_text("")
+    if case == "home is a file":  # as unusable as a read-only home (root ignores permissions)
+        monkeypatch.delenv("GEN3JAX_CACHE_DIR", raising=False)
+        monkeypatch.setenv("HOME", str(blocker))
+    else:
+        monkeypatch.setenv("GEN3JAX_CACHE_DIR", str(blocker))
+    cache_dir = jax.config.values["jax_compilation_cache_dir"]
+
+    def reached(*args, **kwargs):
+        raise ReachedTheRun
+
+    monkeypatch.setattr(gen3jax.cli.drag, "simulate_drag", reached)
+    with pytest.raises(ReachedTheRun):
+        main(["demo", "--json", "--out", str(tmp_path / "demo.png")])
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("gen3jax demo: warning: compile cache off")
+    assert str(blocker) in lines[0]
+    assert jax.config.values["jax_compilation_cache_dir"] == cache_dir  # left as it was
+
+
+# --- teach: a run that stopped early never replaces the last good file ------------------------------------------
+
+
+def fake_drag(stop_reason, recording):
+    """A stand-in for ``simulate_drag``: a run log of ``recording`` that stopped for ``stop_reason``."""
+
+    def simulate_drag(*args, **kwargs):
+        arrays = {"t": recording.t, "q": recording.q, "qd": recording.qd, "tau": recording.tau}
+        return types.SimpleNamespace(log=types.SimpleNamespace(arrays=arrays), stop_reason=stop_reason), {}
+
+    return simulate_drag
+
+
+@pytest.mark.parametrize("stop_reason", [None, "watchdog: cycle took 12 periods"])
+def test_teach_writes_atomically_and_keeps_the_last_good_file(stop_reason, tmp_path, monkeypatch, capsys,
+                                                              jax_cache_kept):
+    import gen3jax.sessions.drag
+
+    out = tmp_path / "motion.npz"
+    out.write_bytes(b"the last good recording")
+    monkeypatch.setattr(gen3jax.sessions.drag, "simulate_drag", fake_drag(stop_reason, synthetic_recording()))
+    code = main(["teach", "--out", str(out), "--json"])
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)
+    partial = tmp_path / "motion.partial.npz"
+    if stop_reason is None:
+        assert code == 0 and captured.err == "" and report["file"] == str(out)
+        teach.load_teach(out, MODEL)  # replaced, whole and valid
+        assert not partial.exists()
+    else:
+        assert code == 1 and report["file"] == str(partial) and report["stop_reason"] == stop_reason
+        assert out.read_bytes() == b"the last good recording"
+        teach.load_teach(partial, MODEL)
+        lines = captured.err.splitlines()
+        assert len(lines) == 1 and "stopped early" in lines[0] and "left as it was" in lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted({out.name, partial.name} if stop_reason
+                                                                else {out.name})  # no temporary file left
+
+
+def test_teach_of_a_recording_without_motion_writes_nothing(tmp_path, monkeypatch, capsys, jax_cache_kept):
+    import gen3jax.sessions.drag
+
+    still = synthetic_recording(amp=0.0)
+    monkeypatch.setattr(gen3jax.sessions.drag, "simulate_drag", fake_drag(None, still))
+    assert main(["teach", "--out", str(tmp_path / "motion.npz")]) == 1
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("gen3jax teach: nothing written") and "never moved" in lines[0]
+    assert captured.out == "" and list(tmp_path.iterdir()) == []
