@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from gen3jax.units import KORTEX_TORQUE_SIGN
+from gen3jax import units
 
 N_JOINTS = 7
 
@@ -76,12 +76,11 @@ def kortex_feedback(t, q_deg, qd_deg_s, tau_kortex, fault, q_lower, q_upper, xp=
       :class:`Feedback` in radians (continuous joints in (-pi, pi]), rad/s and joint-axis torques;
       ``fault`` = ``fault`` | :func:`fault_flags` (an int array of ``xp``).
     """
-    q = xp.deg2rad(xp.asarray(q_deg))
     fb = Feedback(
         t=t,
-        q=xp.pi - xp.mod(xp.pi - q, 2.0 * xp.pi),
-        qd=xp.deg2rad(xp.asarray(qd_deg_s)),
-        tau=KORTEX_TORQUE_SIGN * xp.asarray(tau_kortex),
+        q=units.kortex_deg_to_rad(q_deg, xp),
+        qd=units.kortex_speed_to_rad(qd_deg_s, xp),
+        tau=units.kortex_torque_to_joint(tau_kortex, xp),
         fault=fault,
     )
     return fb._replace(fault=fault_flags(fb, q_lower, q_upper, xp))

@@ -43,8 +43,10 @@ from IPython.display import Image, display
 
 from gen3jax import dynamics
 from gen3jax.model import gen3, pose
+from gen3jax.runtime.cache import enable_compilation_cache
 from gen3jax.verify import compare, reference
 
+enable_compilation_cache()  # compiled programs are loaded from disk on the next run
 SMALL = os.environ.get("GEN3JAX_SMALL", "") == "1"
 N_STATES = 3 if SMALL else 20
 model = gen3("v12")  # Kinova's V12 parameters, table mount, g = 9.81 m/s^2

@@ -41,10 +41,12 @@ from IPython.display import Image, display
 
 from gen3jax.control import detect, teach, trajectory
 from gen3jax.model import gen3, pose
+from gen3jax.runtime.cache import enable_compilation_cache
 from gen3jax.runtime.plots import plot_track
 from gen3jax.sessions.teach import simulate_replay
 from gen3jax.sessions.track import HandPush, default_task, simulate_track
 
+enable_compilation_cache()  # compiled programs are loaded from disk on the next run
 SMALL = os.environ.get("GEN3JAX_SMALL", "") == "1"
 model = gen3()
 

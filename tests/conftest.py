@@ -10,10 +10,13 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
-# Identical programs compiled by different test files (the same dynamics under new closures)
-# come from the persistent cache instead of a second XLA compile.
+# Identical programs compiled by different test files (the same dynamics under new closures) and by
+# the notebooks' kernels (which run last, on the same cache) come from the persistent cache instead
+# of a second XLA compile. Every program is stored, however quick to compile: the notebooks and the
+# sharding subprocess start cold otherwise.
 jax.config.update("jax_compilation_cache_dir", os.environ.get("GEN3JAX_TEST_CACHE", "/tmp/gen3jax-test-jax-cache"))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 import pathlib  # noqa: E402
 

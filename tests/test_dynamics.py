@@ -48,9 +48,9 @@ def test_flops_form_equals_ops_form(states, name):
 def test_flops_form_with_payload_and_wall_mount(states):
     _, q, qd, x = states
     m = model.gen3(payload=Payload(mass=0.9, T_c=(0.0, 0.01, 0.06), T_I=np.diag([4e-3, 4e-3, 2e-3])), gravity="wall")
-    for i in range(4):
-        assert _rel(dynamics.forward_dynamics(m, q[i], qd[i], x[i], form="flops"),
-                    dynamics.forward_dynamics(m, q[i], qd[i], x[i])) < RTOL
+    for i in range(4):  # one compilation per form (jit), not one per primitive (eager)
+        assert _rel(jax.jit(lambda *a: dynamics.forward_dynamics(m, *a, form="flops"))(q[i], qd[i], x[i]),
+                    jax.jit(lambda *a: dynamics.forward_dynamics(m, *a))(q[i], qd[i], x[i])) < RTOL
 
 
 def test_gradients_wrt_link_masses_agree(states):
@@ -61,8 +61,9 @@ def test_gradients_wrt_link_masses_agree(states):
         mm = dataclasses.replace(m, mass=mass)  # no validation: mass is a tracer here
         return jnp.sum(dynamics.forward_dynamics(mm, q[0], qd[0], x[0], form=form) ** 2)
 
-    g_ops = jax.grad(loss)(m.mass, "ops")
-    g_flops = jax.grad(loss)(m.mass, "flops")
+    grad = jax.jit(jax.grad(loss), static_argnums=1)
+    g_ops = grad(m.mass, "ops")
+    g_flops = grad(m.mass, "flops")
     assert np.all(np.isfinite(np.asarray(g_flops)))
     assert _rel(g_flops, g_ops) < 1e-10
 
@@ -73,9 +74,9 @@ def test_float32_flops_form():
     q = np.linspace(-1.0, 1.0, 7)
     qd = np.linspace(0.5, -0.5, 7)
     tau = np.linspace(-3.0, 3.0, 7)
-    a32 = dynamics.forward_dynamics(m32, q, qd, tau, form="flops")
+    a32 = jax.jit(lambda *a: dynamics.forward_dynamics(m32, *a, form="flops"))(q, qd, tau)
     assert a32.dtype == jnp.float32
-    assert _rel(a32, dynamics.forward_dynamics(m64, q, qd, tau)) < 1e-4
+    assert _rel(a32, jax.jit(lambda *a: dynamics.forward_dynamics(m64, *a))(q, qd, tau)) < 1e-4
 
 
 def test_unknown_form_is_refused(states):

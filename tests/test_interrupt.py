@@ -28,7 +28,8 @@ def synthetic_run(tau_ext, q):
     params = PARAMS._replace(detect=detect.detector_params(MODEL, hold_s=HOLD * 1e-3))
     G = np.asarray(dynamics.gravity(MODEL, jnp.asarray(q)))
     fb = Feedback(0.0, q, np.zeros(7), G, 0)
-    flat = interrupt.make_flat_step(MODEL, CONFIG, params, interrupt.make_init(MODEL, CONFIG)(params, fb, approach=False))
+    state0 = interrupt.make_init(MODEL, CONFIG)(params, fb, approach=False)
+    flat = interrupt.make_flat_step(MODEL, CONFIG, params, state0)
     x, modes, cmds, xs = flat.x, [], [], []
     for k, te in enumerate(tau_ext):
         x, cmd, trace = flat.step(flat.p, x, fb._replace(t=k * 1e-3, tau=G - te))
@@ -78,7 +79,7 @@ def test_switches_are_bumpless(synthetic):
     accel = np.asarray(PARAMS.gains.accel_max)
     for k, m in switches(modes):
         step = dv[k - 1]  # command at the switch sample against the one before
-        if m in (interrupt.YIELD, interrupt.HOLD):  # admittance from the last command: bounded by its acceleration limit
+        if m in (interrupt.YIELD, interrupt.HOLD):  # admittance from the last command: within its acceleration limit
             assert np.all(step <= accel * 1e-3 * 1.001), (k, m, step)
         else:  # return and restart begin at the last command / at rest: a P-term change of one sample
             assert np.all(step <= 1e-3), (k, m, step)

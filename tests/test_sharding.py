@@ -42,7 +42,8 @@ SCRIPT = textwrap.dedent(
     except ValueError:
         refused = True
     padded, n = sharding.pad(scn, mesh.size)
-    _, four = mjx_rollout.simulate(sharding.replicate(plant, mesh), cfg, sharding.replicate(gains, mesh), sharding.shard(padded, mesh))
+    _, four = mjx_rollout.simulate(sharding.replicate(plant, mesh), cfg, sharding.replicate(gains, mesh),
+                                   sharding.shard(padded, mesh))
     diff = max(float(np.abs(np.asarray(a)[:n] - np.asarray(b)).max()) for a, b in
                zip(jax.tree.leaves(four), jax.tree.leaves(one)))
     print(json.dumps(dict(devices=jax.device_count(), mesh=mesh.size, n=n, padded=padded.n, diff=diff, refused=refused,

@@ -20,7 +20,8 @@ from gen3jax.verify import compare, reference
 N = 4  # states per batched check; the same everywhere so compiled functions are reused
 FD = jax.jit(dynamics.forward_dynamics)
 MCG32 = jax.jit(
-    jax.vmap(lambda m, q, qd: (dynamics.mass_matrix(m, q), dynamics.coriolis(m, q, qd), dynamics.gravity(m, q)), in_axes=(None, 0, 0))
+    jax.vmap(lambda m, q, qd: (dynamics.mass_matrix(m, q), dynamics.coriolis(m, q, qd), dynamics.gravity(m, q)),
+             in_axes=(None, 0, 0))
 )
 
 

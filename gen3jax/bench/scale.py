@@ -120,7 +120,8 @@ def run(args) -> int:
     model = gen3(dtype=dtype)
     plant = mjx_rollout.make_plant(model)
     dist = scenarios.ScenarioDist()
-    cfg = mjx_rollout.RolloutConfig(n_steps=args.steps, divisor=args.divisor, max_delay=int(dist.delay[1]), record=False)
+    cfg = mjx_rollout.RolloutConfig(n_steps=args.steps, divisor=args.divisor, max_delay=int(dist.delay[1]),
+                                    record=False)
     gains = default_gains(model)
     bare, bare_state = _bare_fns(args.steps)
     closed = jax.jit(lambda p, g, s: mjx_rollout.rollout_batch(p, cfg, g, s)[0].qpos)
@@ -199,7 +200,8 @@ def _tune_iteration(args, model, plant, dist, n_dev):
     @jax.jit
     def iteration(theta, state, scn):
         (loss, _), grad = jax.value_and_grad(
-            lambda th: tuning_loss.batch_loss(plant, cfg, spec.gains(base, th), scn, tuning_loss.Weights(), carry_grad=0.0),
+            lambda th: tuning_loss.batch_loss(plant, cfg, spec.gains(base, th), scn, tuning_loss.Weights(),
+                                              carry_grad=0.0),
             has_aux=True)(theta)
         updates, state = opt.update(grad, state, theta)
         return spec.clip(optax.apply_updates(theta, updates)), state, loss

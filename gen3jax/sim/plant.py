@@ -127,12 +127,10 @@ def initial_state(params: SimParams, shape: fault_model.FaultShape, dtype) -> Si
 
 def kortex_encode(q, qd, tau):
     """A sample in Kortex units, as the arm's firmware produces it, shape (21,): positions [deg] in
-    [0, 360), speeds [deg/s], torques [N m] in Kortex's reversed sign. The same conversion as
-    ``units.rad_to_kortex_deg``, ``units.rad_to_kortex_speed`` and ``units.joint_torque_to_kortex``
-    (numpy, used by clients to decode), written in JAX so that it fuses into the cycle."""
-    deg = jnp.mod(jnp.rad2deg(q), 360.0)
-    deg = jnp.where(deg >= 360.0, 0.0, deg)
-    return jnp.concatenate([deg, jnp.rad2deg(qd), units.KORTEX_TORQUE_SIGN * tau])
+    [0, 360), speeds [deg/s], torques [N m] in Kortex's reversed sign (:mod:`gen3jax.units` in
+    jnp, so that it fuses into the cycle)."""
+    return jnp.concatenate([units.rad_to_kortex_deg(q, jnp), units.rad_to_kortex_speed(qd, jnp),
+                            units.joint_torque_to_kortex(tau, jnp)])
 
 
 def sim_cycle(model: Model, shape: fault_model.FaultShape, dt: float, params: SimParams, state: SimState, x):

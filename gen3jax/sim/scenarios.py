@@ -296,7 +296,8 @@ def validate(scn: Scenarios) -> Scenarios:
         ("push.link", (leaves["push.link"] < 0) | (leaves["push.link"] >= N_JOINTS), "must be a link index 0-6"),
         ("push.W_u", np.abs(np.linalg.norm(leaves["push.W_u"], axis=1) - 1.0) > 1e-6, "must be a unit vector"),
         ("hand.stiffness", (leaves["hand.stiffness"] < hand_model.STIFFNESS_RANGE[0])
-         | (leaves["hand.stiffness"] > hand_model.STIFFNESS_RANGE[1]), f"must be within {hand_model.STIFFNESS_RANGE} N/m"),
+         | (leaves["hand.stiffness"] > hand_model.STIFFNESS_RANGE[1]),
+         f"must be within {hand_model.STIFFNESS_RANGE} N/m"),
     )
     for name, bad, what in checks:
         if (idx := np.flatnonzero(bad)).size:

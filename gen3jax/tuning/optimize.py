@@ -177,7 +177,7 @@ def check_checkpoint_config(path, config: dict) -> None:
     """Return if the checkpoint at ``path`` was written with ``config`` (:func:`save_checkpoint`).
 
     Raises:
-      ValueError: it records another config (the message names the fields that differ), or none
+      CheckpointMismatchError: it records another config (the message names the fields that differ), or none
         (written by an older gen3jax: its config is unknown).
     """
     doc = _read_checkpoint(path)
@@ -186,12 +186,12 @@ def check_checkpoint_config(path, config: dict) -> None:
         return
     hint = "resume with the config that wrote it, or tune into another output folder"
     if "config_sha256" not in doc:
-        raise CheckpointMismatchError(f"checkpoint {path} records no tuning config (written by an older gen3jax), so it cannot "
-                         f"be checked against this one; {hint}")
+        raise CheckpointMismatchError(f"checkpoint {path} records no tuning config (written by an older gen3jax), "
+                                      f"so it cannot be checked against this one; {hint}")
     theirs = doc.get("config") if isinstance(doc.get("config"), dict) else {}
     differ = sorted(k for k in set(config) | set(theirs) if config.get(k) != theirs.get(k)) or ["(unknown)"]
-    raise CheckpointMismatchError(f"checkpoint {path} was written by another tuning config (different {', '.join(differ)}); "
-                     f"{hint}")
+    raise CheckpointMismatchError(f"checkpoint {path} was written by another tuning config "
+                                  f"(different {', '.join(differ)}); {hint}")
 
 
 def load_checkpoint(path, spec: params.TuneSpec, opt_state_like, dtype, config: dict | None = None):

@@ -275,7 +275,8 @@ def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = T
     """A tuning run (module docstring); returns the results dict also written to ``results.json``.
 
     Raises:
-      ValueError: ``resume`` with a checkpoint in ``out_dir`` written by another config
+      gen3jax.tuning.optimize.CheckpointMismatchError: ``resume`` with a checkpoint in ``out_dir``
+        written by another config
         (:func:`gen3jax.tuning.optimize.check_checkpoint_config`), before anything is computed or written.
     """
     out = pathlib.Path(out_dir)

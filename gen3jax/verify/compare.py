@@ -299,7 +299,8 @@ def _passive_rk4(model, q, qd, dt, steps):
     Returns (K_max, |E - E0|_max, E0), each shape (N,).
     """
     fd = jax.vmap(dynamics.forward_dynamics, in_axes=(None, 0, 0, 0))
-    energy = jax.vmap(lambda x, v: jnp.stack([dynamics.kinetic_energy(model, x, v), dynamics.total_energy(model, x, v)]))
+    energy = jax.vmap(lambda x, v: jnp.stack([dynamics.kinetic_energy(model, x, v),
+                                              dynamics.total_energy(model, x, v)]))
     c = jnp.array([0.0, 0.5, 0.5, 1.0], q.dtype)  # stage offsets
     w = jnp.array([1.0, 2.0, 2.0, 1.0], q.dtype) / 6.0  # stage weights
     zero = jnp.zeros_like(q)

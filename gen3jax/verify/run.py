@@ -1,4 +1,5 @@
-"""The whole verification (``gen3jax verify``): the autodiff dynamics against finite differences, MuJoCo, Pinocchio, pyKinovaGen3.
+"""The whole verification (``gen3jax verify``): the autodiff dynamics against finite differences,
+MuJoCo, Pinocchio and pyKinovaGen3.
 
 Float64 is switched on (``gen3jax.enable_float64()``) at the start of :func:`run_verify`, before
 any model is built: the tolerances of :mod:`gen3jax.verify.compare` are float64 tolerances.
