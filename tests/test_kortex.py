@@ -2,23 +2,34 @@
 
 The stand-in has the module paths, signatures and message fields of Kinova's kortex_api and logs
 every call in order (``device.events``); its arm is gen3jax's SimArm with Kortex units at the wire
-(degrees 0-360, deg/s, reversed measured-torque sign).
+(degrees 0-360, deg/s, reversed measured-torque sign). The issue-12 section checks each defect found
+through Kinova's real client (a test per item, each failing on the code before the fix). The last
+section runs Kinova's real kortex_api client against the same device served on loopback sockets
+(tests/kortex_standin/wire.py); it skips where that package is not installed, as in CI.
 """
 
 from __future__ import annotations
 
+import functools
+import importlib.util
+import json
 import math
+import os
 import pathlib
+import signal
 import subprocess
 import sys
+import threading
+import time
 
 import mujoco
 import numpy as np
 import pytest
 
-from gen3jax.model import gen3
-from gen3jax.robot.kortex import KortexArm, TorqueOffsetError
-from gen3jax.robot.kortex_session import KortexNotInstalledError
+from gen3jax.model import gen3, pose
+from gen3jax.robot import kortex, kortex_session
+from gen3jax.robot.kortex import KortexArm, TorqueOffsetError, model_gravity
+from gen3jax.robot.kortex_session import CLOSE_TIMEOUT_MS, KortexNotInstalledError
 from gen3jax.robot.sim_arm import SimArm
 from gen3jax.sim.sensors import SensorParams
 from gen3jax.types import FAULT_ARM, FAULT_NAN, FAULT_STALE, SafetyError
@@ -36,8 +47,8 @@ F32_DEG = 360.0 * 2.0**-23  # float32 resolution of a Kortex position near 360 d
 POSITION_MODES = [("SetControlMode", d, "POSITION") for d in range(1, 8)]
 CLOSE_TAIL = [
     ("SetServoingMode", "SINGLE_LEVEL_SERVOING"),
-    ("CloseSession", "tcp", 1000),
-    ("CloseSession", "udp", 1000),
+    ("CloseSession", "tcp", CLOSE_TIMEOUT_MS),
+    ("CloseSession", "udp", CLOSE_TIMEOUT_MS),
     ("TCPTransport.disconnect",),
     ("UDPTransport.disconnect",),
 ]
@@ -210,8 +221,9 @@ def test_open_retries_feedback_then_gives_up(device, model):
 def test_high_level_sends_joint_speeds_in_deg_s(device, model):
     qd = np.array([0.1, -0.2, 0.3, -0.4, 0.5, -0.6, 0.7])
     with make_arm(device, model) as arm:
-        assert device.events[4:7] == [("ReadAllDevices",), ("RefreshFeedback", 20),
-                                      ("SetServoingMode", "SINGLE_LEVEL_SERVOING")]
+        assert device.events[4:9] == [("ReadAllDevices",), ("GetKinematicHardLimits", None),
+                                      ("GetKinematicSoftLimits", 1),  # ANGULAR_JOYSTICK: joint speeds
+                                      ("RefreshFeedback", 20), ("SetServoingMode", "SINGLE_LEVEL_SERVOING")]
         arm.read()
         arm.command_velocity(qd)
         name, entries = device.events[-1]
@@ -222,8 +234,8 @@ def test_high_level_sends_joint_speeds_in_deg_s(device, model):
         q0 = arm.read().q
         q1 = arm.read().q
         assert np.all(np.sign(q1 - q0)[np.abs(qd) > 0.2] == np.sign(qd)[np.abs(qd) > 0.2])
-        arm.command_velocity(np.full(7, 10.0))  # clipped to the model's speed limits
-        np.testing.assert_allclose([e[1] for e in device.events[-1][1]], np.rad2deg(model.qd_max), rtol=1e-6)
+        arm.command_velocity(np.full(7, 10.0))  # clipped 1 % inside the arm's 80 / 70 deg/s
+        np.testing.assert_allclose([e[1] for e in device.events[-1][1]], [79.2] * 4 + [69.3] * 3, rtol=1e-6)
         start = len(device.events)
     assert_exit_sequence(device, start, low_level=False)
 
@@ -322,8 +334,10 @@ def test_low_level_start_mirrors_the_measurement(device, model, mode):
         first, measured = device.commands[0], device.answers[0]
         assert [a.position for a in first.actuators] == [a.position for a in measured.actuators]
         assert [a.velocity for a in first.actuators] == [0.0] * 7
-        expected = [-a.torque for a in measured.actuators] if mode == "low_level_torque" else [0.0] * 7
-        np.testing.assert_allclose([a.torque_joint for a in first.actuators], expected, atol=1e-6)
+        # torque mode holds the model's gravity at the measured pose, not the measured torque
+        q = kortex_deg_to_rad([a.position for a in measured.actuators])
+        expected = model_gravity(model, q) if mode == "low_level_torque" else np.zeros(7)
+        np.testing.assert_allclose([a.torque_joint for a in first.actuators], expected, atol=1e-5)
         assert [a.flags for a in first.actuators] == [1] * 7
 
 
@@ -363,7 +377,8 @@ def test_low_level_torque_is_sent_along_the_joint_axes(device, model):
         with pytest.raises(SafetyError, match="not available"):
             arm.command_velocity(np.zeros(7))
         assert device.events[-8:] == POSITION_MODES + [("SetServoingMode", "SINGLE_LEVEL_SERVOING")]
-        hold = [-a.torque for a in device.answers[-2].actuators]  # the zero-speed frame holds the load
+        # the zero-speed frame holds the model's gravity at the measured pose
+        hold = model_gravity(model, kortex_deg_to_rad([a.position for a in device.answers[-2].actuators]))
         np.testing.assert_allclose([a.torque_joint for a in device.commands[-1].actuators], hold, atol=1e-5)
 
 
@@ -520,3 +535,481 @@ def test_torque_offset_zeroing_in_the_candle_pose(standin, model):
     with make_arm(device, model, mode="low_level_torque") as arm:
         with pytest.raises(TorqueOffsetError, match="low-level"):
             arm.zero_torque_offsets()
+
+
+# ------------------------------------------------------------------- issue 12: ready for a real Gen3
+HIGH_PERIOD_S = 0.025
+
+
+def p_controller(dt, target=None, *, at=None, action=None):
+    """qd = 2 (target - q) (target: the first sample + 0.02 rad on joint 1); ``action(step)`` at step ``at``."""
+    goal = {}
+
+    def init(gains, fb):
+        goal["q"] = np.asarray(fb.q) + np.array([0.02, 0, 0, 0, 0, 0, 0]) if target is None else target
+        return 0
+
+    def step(gains, state, fb):
+        if at is not None and state == at:
+            action(state)
+        return state + 1, 2.0 * (goal.get("q", np.asarray(fb.q)) - np.asarray(fb.q))
+
+    from gen3jax.control.admittance import ControllerConfig
+    from gen3jax.runtime.loop import Controller
+
+    return Controller(ControllerConfig(dt=dt), step, init)
+
+
+def high_level_run(device, model, duration_s=0.25, controller=None, **loop):
+    """A paced 40 Hz run of ``controller`` through KortexArm on the stand-in."""
+    from gen3jax.runtime.loop import LoopConfig, run_loop
+
+    arm = make_arm(device, model)
+    config = LoopConfig(rate_hz=1.0 / HIGH_PERIOD_S, duration_s=duration_s, realtime=True, **loop)
+    return arm, run_loop(arm, controller or p_controller(HIGH_PERIOD_S), None, config)
+
+
+def after(events, name):
+    """The events after the last one named ``name``."""
+    i = max(k for k, e in enumerate(events) if e[0] == name)
+    return events[i + 1:]
+
+
+# item 1: the watchdog is joined before the arm closes; kortex_api's prints never reach stdout
+def test_the_watchdog_never_stops_a_closed_arm(device, model, capsys):
+    device.disconnect_s = 0.3  # as the real transports' 0.5 s select: closing takes 0.6 s here
+    # a 14-period (350 ms) watchdog fires during the second disconnect if it still runs then
+    _, res = high_level_run(device, model, max_cycle_periods=14)
+    time.sleep(0.2)  # a stray watchdog would act by now
+    assert res.stop_reason is None
+    assert device.events[-2:] == [("TCPTransport.disconnect",), ("UDPTransport.disconnect",)]
+    assert capsys.readouterr().out == ""
+
+
+def test_kortex_prints_go_to_the_log_not_stdout(device, model, capsys, caplog):
+    arm = make_arm(device, model).open()
+    base = arm._conn.base  # a client kept past the close, as a stray thread would
+    arm.close()
+    with pytest.raises(OSError, match="Bad file descriptor"):
+        base.Stop()  # the stand-in transport prints the socket error, like kortex_api's TCPTransport
+    assert capsys.readouterr().out == ""
+    assert "Bad file descriptor" in caplog.text
+
+
+# item 2: every call bounded, the stop sequence owned by one thread at a time
+def test_every_call_has_an_explicit_bounded_timeout(device, model):
+    with make_arm(device, model) as arm:
+        arm.command_velocity(np.full(7, 0.1))
+        arm.read()
+    with make_arm(device, model, mode="low_level_torque") as arm:
+        arm.command_torque(arm.read().tau)
+    timeouts = dict(device.call_timeouts)
+    assert all(t <= 1000 for _, t in device.call_timeouts), device.call_timeouts  # never the stubs' 10 s
+    in_loop = [t for name, t in device.call_timeouts if name in ("SendJointSpeedsCommand", "RefreshFeedback")]
+    assert max(in_loop) <= 3 * 25  # 3 periods of the 40 Hz loop
+    assert max(t for name, t in device.call_timeouts if name == "Refresh") <= 3  # 3 periods at 1 kHz
+    assert timeouts["Stop"] <= 50 and timeouts["CloseSession"] <= 200
+
+
+def test_a_hung_link_stops_within_the_budgets(device, model):
+    with make_arm(device, model) as arm:
+        arm.command_velocity(np.full(7, 0.1))
+        device.hang = {"SendJointSpeedsCommand", "Stop", "SetServoingMode"}  # every TCP call of the stop hangs
+        t0 = time.perf_counter()
+        arm.command_velocity(np.full(7, 0.1))  # unanswered for 50 ms (2 periods): tolerated once
+        assert arm.missed_commands == 1 and arm.stop_reason is None
+        arm.read()  # the loop reads between commands (5 ms of the stand-in's time)
+        with pytest.raises(SafetyError, match="SendJointSpeedsCommand failed: no answer for 1"):
+            arm.command_velocity(np.full(7, 0.1))  # 100 ms without an answer: the stale limit
+        elapsed = time.perf_counter() - t0
+        # two commands of 50 ms, then the stop: 3 calls of 50 ms within its 0.5 s budget
+        assert elapsed < 2 * 0.05 + 0.5 + 0.25  # + a loaded machine's slack
+        hung = [e for e in device.events if e[1:2] == ("hung",)]
+        assert [e[0] for e in hung] == ["SendJointSpeedsCommand"] * 3 + ["Stop", "SetServoingMode"]
+        device.hang = set()
+
+
+def test_a_stop_from_another_thread_waits_for_the_call_in_flight(device, model):
+    with make_arm(device, model) as arm:
+        arm.command_velocity(np.full(7, 0.1))
+        device.hang = {"SendJointSpeedsCommand"}  # every speed command hangs for its 50 ms
+        calls = []
+        device.before["SendJointSpeedsCommand"] = lambda e: calls.append((threading.current_thread().name,
+                                                                          time.perf_counter()))
+        main = threading.Thread(target=arm.command_velocity, args=(np.full(7, 0.1),), name="loop")
+        other = threading.Thread(target=arm.stop, name="watchdog")
+        main.start()
+        time.sleep(0.01)  # the loop's command is in flight
+        other.start()
+        main.join()
+        other.join()
+        device.hang = set()
+        device.before.clear()
+        (first, t_first), (second, t_second) = calls
+        # the watchdog's stop began once the loop's call had timed out, not in the middle of it
+        assert (first, second) == ("loop", "watchdog") and t_second - t_first >= 0.045
+        assert [e[0] for e in device.events[-3:]] == ["SendJointSpeedsCommand", "Stop", "SetServoingMode"]
+        assert arm.stop_reason == "stop() called"
+
+
+# item 3: a missed RefreshFeedback is marked, never taken for a new sample
+def test_a_missed_feedback_is_a_repeated_sample_not_a_new_one(device, model):
+    from gen3jax.runtime.log import fresh_rows
+
+    calls = {"n": 0}
+
+    def lose_the_tenth(event):
+        calls["n"] += 1
+        if calls["n"] == 10:
+            device.timeouts = 1  # this answer is lost
+
+    device.before["RefreshFeedback"] = lose_the_tenth
+    _, res = high_level_run(device, model, duration_s=0.4)
+    assert res.stop_reason is None, res.stop_reason
+    fresh = res.log["fresh"]
+    assert list(np.flatnonzero(fresh == 0)) == [calls_index(device) - 1]
+    rows = fresh_rows(res.log)
+    assert len(rows) == len(res.log) - 1 and np.all(np.diff(res.log["t"][rows]) > 0)
+    assert res.log.meta["repeated_samples"] == 1
+
+
+def calls_index(device):
+    """The loop cycle whose read was lost: RefreshFeedback calls before it (open: 1, init read: 1)."""
+    k = [i for i, e in enumerate(e for e in device.events if e[0] == "RefreshFeedback")]
+    timeouts = [i for i, e in enumerate([e for e in device.events if e[0] == "RefreshFeedback"]) if e[1] == "timeout"]
+    assert len(timeouts) == 1 and k
+    return timeouts[0] - 1  # the first two reads (open, init) come before cycle 0
+
+
+# item 4: torque mode starts held, switches only after an answered frame, never goes on after a stop
+def test_torque_mode_switches_only_after_the_first_answer(device, model):
+    device.late_first_refresh = 2  # the first two answers come too late
+    with make_arm(device, model, mode="low_level_torque"):
+        names = [e[:2] for e in device.events]
+        first_torque = names.index(("SetControlMode", 1))
+        before = [e for e in device.events[:first_torque] if e[0] == "Refresh"]
+        assert [e[1] for e in before] == ["late", "late", 2]  # retried, then answered: then switched
+        held = device.commands[0]  # the first frame that reached the arm holds the model's gravity
+        q = kortex_deg_to_rad([a.position for a in held.actuators])
+        np.testing.assert_allclose([a.torque_joint for a in held.actuators], model_gravity(model, q), atol=1e-4)
+
+
+def test_torque_mode_never_switches_without_an_answer(device, model, standin):
+    from kortex_api.autogen.messages import ActuatorConfig_pb2, Base_pb2
+
+    device.late_first_refresh = 3
+    with pytest.raises(SafetyError, match="no answer to the first cyclic frame"):
+        make_arm(device, model, mode="low_level_torque").open()
+    assert not [e for e in device.events if e[0] == "SetControlMode" and e[2] == "TORQUE"]
+    assert device.servoing_mode == Base_pb2.SINGLE_LEVEL_SERVOING
+    assert set(device.control_modes.values()) == {ActuatorConfig_pb2.POSITION}
+
+
+def test_the_stale_clock_starts_after_set_servoing_mode(device, model):
+    def slow_switch(event):  # 30 ms in SetServoingMode(LOW_LEVEL): more than the 20 ms stale limit
+        if event[1] == "LOW_LEVEL_SERVOING":
+            device.clock.advance(0.03)
+
+    device.before["SetServoingMode"] = slow_switch
+    device.late_first_refresh = 1
+    with make_arm(device, model, mode="low_level_torque") as arm:
+        assert arm.stop_reason is None
+
+
+@pytest.mark.parametrize("where", ["first answer", "control mode"])
+def test_resume_never_goes_on_after_its_own_stop(device, model, standin, where):
+    from kortex_api.autogen.messages import ActuatorConfig_pb2, Base_pb2
+    from kortex_api.Exceptions.KServerException import KServerException
+
+    with make_arm(device, model, mode="low_level_torque") as arm:
+        arm.stop()
+        if where == "first answer":  # the first cyclic answer reports a fault
+            device.before["Refresh"] = lambda e: device.inject_fault(actuator=2, bank_a=0x10)
+        else:  # the arm refuses the third actuator's switch
+
+            def refuse(event):
+                if event[1:] == (3, "TORQUE"):
+                    raise KServerException("SetControlMode: refused")
+
+            device.before["SetControlMode"] = refuse
+        n = len(device.events)
+        with pytest.raises(SafetyError, match="cannot start servoing"):
+            arm.resume()
+        device.before.clear()
+        torque = [e[1] for e in device.events[n:] if e[0] == "SetControlMode" and e[2] == "TORQUE"]
+        assert torque == ([] if where == "first answer" else [1, 2, 3])
+        assert device.events[-1] == ("SetServoingMode", "SINGLE_LEVEL_SERVOING")
+        assert device.servoing_mode == Base_pb2.SINGLE_LEVEL_SERVOING
+        assert set(device.control_modes.values()) == {ActuatorConfig_pb2.POSITION}
+
+
+# item 5: speeds just inside the arm's own limits, read from ControlConfig
+@pytest.mark.parametrize("mode", ["high_level", "low_level_velocity"])
+def test_full_speed_commands_are_accepted_by_an_arm_with_exact_limits(device, model, mode):
+    with make_arm(device, model, mode=mode) as arm:
+        for _ in range(3):
+            arm.command_velocity(np.full(7, 10.0))  # far beyond: clipped just inside 80 / 70 deg/s
+        assert arm.stop_reason is None and device.protocol_errors == []
+        np.testing.assert_allclose(np.rad2deg(arm.speed_bounds), [79.2] * 4 + [69.3] * 3)
+        assert arm.speed_limits_source.startswith("ControlConfig")
+
+
+def test_speed_bounds_follow_the_arms_soft_limits_or_fall_back(device, model):
+    device.soft_speed_limits_deg_s[:] = 40.0
+    with make_arm(device, model) as arm:
+        np.testing.assert_allclose(np.rad2deg(arm.speed_bounds), 39.6)
+        arm.command_velocity(np.full(7, 10.0))
+        assert arm.stop_reason is None
+    device.kinematic_limits_error = "not supported by this firmware"
+    with make_arm(device, model) as arm:
+        assert arm.speed_limits_source == "defaults"
+        np.testing.assert_allclose(np.rad2deg(arm.speed_bounds), [79.2] * 4 + [69.3] * 3)
+
+
+# item 6: the messages of every cycle are changed in place; the client-side costs are measured
+@pytest.mark.parametrize("mode", ["high_level", "low_level_velocity"])
+def test_command_messages_are_reused_in_place(device, model, mode):
+    with make_arm(device, model, mode=mode, profile=True) as arm:
+        n = len(device.received)
+        for _ in range(5):
+            arm.read()
+            arm.command_velocity(np.full(7, 0.05))
+        sent = device.received[n:]
+        assert len(sent) == 5 and all(m is sent[0] for m in sent)
+        costs = arm.cycle_costs.us
+        assert all(len(costs[p]) >= 5 for p in ("command", "build", "send_receive", "parse"))
+        assert all(v > 0 for p in costs for v in costs[p])
+
+
+# item 7: Ctrl-C while closing: every session and link is still closed
+def test_ctrl_c_during_disconnect_still_closes_everything(device, model):
+    arm = make_arm(device, model).open()
+    device.before["TCPTransport.disconnect"] = _raise_keyboard_interrupt
+    with pytest.raises(KeyboardInterrupt):
+        arm.close()
+    assert device.events[-1] == ("UDPTransport.disconnect",)
+    assert [e for e in device.events if e[0] == "CloseSession"] == CLOSE_TAIL[1:3]
+    arm.stop()  # closed: nothing happens
+    assert device.events[-1] == ("UDPTransport.disconnect",)
+
+
+# item 8: SIGTERM / SIGHUP stop the arm and close the sessions
+@pytest.fixture
+def signal_guard():
+    """SIGTERM and SIGHUP raise here instead of killing the test process (the old code had no handler)."""
+
+    class Killed(Exception):
+        pass
+
+    def guard(number, frame):
+        raise Killed(signal.Signals(number).name)
+
+    old = {n: signal.signal(n, guard) for n in (signal.SIGTERM, signal.SIGHUP)}
+    yield guard
+    for n, handler in old.items():
+        signal.signal(n, handler)
+
+
+@pytest.mark.parametrize("name", ["SIGTERM", "SIGHUP"])
+def test_a_signal_stops_the_arm_and_closes_the_sessions(device, model, signal_guard, name):
+    ctrl = p_controller(HIGH_PERIOD_S, at=4, action=lambda s: os.kill(os.getpid(), getattr(signal, name)))
+    _, res = high_level_run(device, model, duration_s=1.0, controller=ctrl)
+    assert res.stop_reason == f"stopped by {name}" and res.log.meta["stop_reason"] == res.stop_reason
+    assert res.stop_cycle == 4  # the command of the signalled cycle is never sent
+    speeds = [e[1] for e in device.events if e[0] == "SendJointSpeedsCommand"]
+    zero = tuple((i, 0.0, 0) for i in range(7))
+    assert [s != zero for s in speeds] == [True] * 4 + [False] * (len(speeds) - 4)  # zero from the stop on
+    assert device.events[-6:] == [("Stop",)] + CLOSE_TAIL
+    assert signal.getsignal(signal.SIGTERM) is signal_guard and signal.getsignal(signal.SIGHUP) is signal_guard
+
+
+def test_a_second_signal_asks_for_the_fastest_stop(device, model, signal_guard):
+    def twice(step):
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    _, res = high_level_run(device, model, duration_s=1.0, controller=p_controller(HIGH_PERIOD_S, at=3, action=twice))
+    assert "second signal" in res.stop_reason and res.stop_cycle == 3
+    assert ("ApplyEmergencyStop",) in device.events
+    assert device.events[-5:] == CLOSE_TAIL
+
+
+# item 10: old data under a new stamp is not fresh
+@pytest.mark.parametrize("mode", ["high_level", "low_level_velocity"])
+def test_an_answer_repeating_the_previous_frame_is_stale(device, model, mode):
+    with make_arm(device, model, mode=mode) as arm:
+        for _ in range(3):
+            arm.read()
+            arm.command_velocity(np.full(7, 0.05))
+        t_fresh = arm.read().t
+        device.repeat_answers = 10_000  # the arm (or a relay) sends its last answer again and again
+        with pytest.raises(SafetyError, match="stale"):
+            for _ in range(200):
+                fb = arm.read()
+                assert fb.t == t_fresh  # never a new stamp on old data
+                arm.command_velocity(np.full(7, 0.05))
+        assert device.clock() - t_fresh <= arm.stale_timeout_s + 0.03  # within a read of the limit
+        assert arm.missed_frames > 0
+
+
+# item 11: the real arm's rates are bounded
+@pytest.mark.parametrize("rate, ok", [(1.0, False), (40.0, True), (150.0, False)])
+def test_high_level_rates_outside_10_to_100_hz_are_refused(device, model, rate, ok):
+    from gen3jax.runtime.loop import LoopConfig, run_loop
+
+    arm = make_arm(device, model)
+    config = LoopConfig(rate_hz=rate, duration_s=2.0 / rate, realtime=True)
+    if ok:
+        assert run_loop(arm, p_controller(1.0 / rate), None, config).stop_reason is None
+    else:
+        with pytest.raises(ValueError, match=r"\[10, 100\] Hz"):
+            run_loop(arm, p_controller(1.0 / rate), None, config)
+        assert not device.events  # refused before anything connected
+
+
+# item 12: the torque stop holds gravity, not the push; outward speeds refused near the limits
+def test_the_torque_stop_holds_gravity_not_the_push(device, model):
+    with make_arm(device, model, mode="low_level_torque") as arm:
+        arm.command_torque(arm.read().tau)
+        device.sensor_bias[1] = -15.0  # a person pushes joint 2: 15 N m more in the measurement
+        arm.command_torque(arm.read().tau)
+        arm.stop()
+        zero = device.commands[-1]
+        q = kortex_deg_to_rad([a.position for a in zero.actuators])
+        np.testing.assert_allclose([a.torque_joint for a in zero.actuators], model_gravity(model, q), atol=1e-4)
+
+
+def test_outward_speeds_are_refused_2_deg_inside_the_limits(standin, model):
+    q0 = np.asarray(pose("home"), float).copy()
+    q0[1] = float(model.q_upper[1]) - np.deg2rad(1.0)  # joint 2 one degree from its upper limit
+    device = standin.Gen3Device(sim_arm(model, q0=q0), feedback_period_ms=5)
+    with make_arm(device, model) as arm:
+        arm.command_velocity(np.array([0.0, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0]))
+        assert device.events[-1][1][1] == (1, 0.0, 0)  # outward: refused inside the 2 deg margin
+        arm.command_velocity(np.array([0.0, -0.2, 0.0, 0.0, 0.0, 0.0, 0.0]))
+        assert device.events[-1][1][1][1] == pytest.approx(np.rad2deg(-0.2), rel=1e-6)  # inward: allowed
+
+
+def test_bench_cycle_measures_the_client_side_costs_on_an_arm(device, model, monkeypatch, capsys):
+    from gen3jax.cli import main
+
+    monkeypatch.setattr(kortex, "KortexArm", functools.partial(KortexArm, clock=device.clock))  # the stand-in's time
+    assert main(["bench", "cycle", "--robot", device.ip, "--cycles", "60", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["mode"] == "low_level_velocity" and r["cycles"] == 60 and r["missed_frames"] == 0
+    for phase in ("read", "controller", "command", "kortex_command", "kortex_build", "kortex_send_receive",
+                  "kortex_parse"):
+        assert r["phases_us"][phase]["n"] == 60 and r["phases_us"][phase]["median_us"] > 0, phase
+    assert r["timeouts_ms"]["cyclic"] == 3 and r["suggested_timeout_ms"] >= 1
+    # nothing moved: every cyclic command of the bench asked for zero speed
+    assert all(a.velocity == 0.0 for c in device.commands for a in c.actuators)
+
+
+# ----------------------------------------------- Kinova's real kortex_api client, on a loopback Gen3
+# These run where Kinova's kortex_api (with protobuf 3.20) is importable and skip elsewhere; the
+# emulator (tests/kortex_standin/wire.py) serves the stand-in's Gen3Device on real sockets.
+def _real_kortex_api_or_skip():
+    _drop_standin_modules()
+    spec = importlib.util.find_spec("kortex_api")
+    if spec is None or str(STANDIN) in str(spec.origin):
+        pytest.skip("Kinova's kortex_api is not installed (it is not on PyPI)")
+    try:
+        import kortex_api.RouterClient  # noqa: F401 (the import is the check)
+        import kortex_api.TCPTransport  # noqa: F401
+    except Exception as e:  # wrong protobuf, missing `deprecated`...
+        pytest.skip(f"kortex_api does not import here: {e!r}")
+
+
+@pytest.fixture
+def wire(model):
+    """(device, server): the stand-in's Gen3 on 127.0.0.1 behind real sockets, for the real client."""
+    _real_kortex_api_or_skip()
+    spec = importlib.util.spec_from_file_location("gen3_wire", STANDIN / "wire.py")
+    wire_module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(wire_module)
+    device_module = wire_module.load_device_module()
+    device = device_module.Gen3Device(sim_arm(model), ip="127.0.0.1", feedback_period_ms=5)
+    server = wire_module.WireGen3(device).start()
+    yield device, server
+    server.close()
+    device_module.DEVICES.clear()
+
+
+def wire_arm(wire, model, mode="high_level", **kw):
+    device, server = wire
+    kw.setdefault("clock", device.clock)
+    return KortexArm(model, ip="127.0.0.1", mode=mode, ports=server.ports, **kw)
+
+
+def test_real_client_high_level_run_and_close(wire, model, capfd):
+    from gen3jax.runtime.loop import LoopConfig, run_loop
+
+    device, _ = wire
+    arm = wire_arm(wire, model)
+    res = run_loop(arm, p_controller(HIGH_PERIOD_S), None,
+                   LoopConfig(rate_hz=40.0, duration_s=0.5, realtime=True))
+    assert res.stop_reason is None and len(res.log) == 20 and res.log.meta["repeated_samples"] == 0
+    events = [e for e in device.events if not e[0].endswith("disconnect")]  # logged when the socket closes
+    names = [e[0] for e in events]
+    assert names.count("SendJointSpeedsCommand") >= 20
+    assert names[-5:] == ["SendJointSpeedsCommand", "Stop", "SetServoingMode", "CloseSession", "CloseSession"]
+    assert events[-5][1] == tuple((i, 0.0, 0) for i in range(7))  # zero speed first
+    assert res.log["q"][-1, 0] - res.log["q"][0, 0] > 0.001  # joint 1 moved towards its target (+0.02 rad)
+    assert capfd.readouterr().out == ""  # nothing from kortex_api's threads on stdout
+
+
+@pytest.mark.parametrize("mode", ["low_level_velocity", "low_level_torque"])
+def test_real_client_low_level_cycles(wire, model, mode):
+    device, _ = wire
+    # the protocol through the real client, not its timing: a stale limit that rides over a loaded
+    # machine's late answers (`gen3jax bench cycle --robot` measures those)
+    with wire_arm(wire, model, mode=mode, stale_timeout_s=0.2) as arm:
+        for _ in range(300):
+            fb = arm.read()
+            if mode == "low_level_torque":
+                arm.command_torque(model_gravity(model, fb.q))
+            else:
+                arm.command_velocity(np.full(7, 0.05))
+        # Python on both ends of a loopback on a shared 2-core machine: a 3 ms answer is late now and
+        # then (measured 1-16 of 300; the issue's "1 kHz in Python is marginal")
+        assert arm.stop_reason is None and arm.missed_frames < 30
+        assert device.protocol_errors == []
+    names = [e[0] for e in device.events if not e[0].endswith("disconnect")]
+    assert names[-11:] == ["Refresh"] + ["SetControlMode"] * 7 + ["SetServoingMode", "CloseSession", "CloseSession"]
+
+
+def test_real_client_error_frames_timeouts_and_old_frames(wire, model):
+    device, server = wire
+    device.inject_fault(base_bank_a=0x2)  # SetServoingMode(LOW_LEVEL) answers an error frame
+    with pytest.raises(SafetyError, match="cannot start servoing"):
+        wire_arm(wire, model, mode="low_level_velocity").open()
+    from kortex_api.autogen.messages import Common_pb2  # the real module: the wire fixture loaded it
+
+    device.base_fault_a, device.arm_state = 0, Common_pb2.ARMSTATE_SERVOING_READY  # faults cleared
+    with wire_arm(wire, model, clock=time.monotonic) as arm:  # real time: the link's delays are real
+        arm.read()
+        device.timeouts = 1  # this RefreshFeedback is never answered: the real client gives up after 20 ms
+        t0 = time.perf_counter()
+        fb = arm.read()
+        assert time.perf_counter() - t0 < 0.075 and arm.missed_frames == 1 and fb.fault == 0
+        arm.command_velocity(np.full(7, 0.05))
+        server.reply_delay_s["SendJointSpeedsCommand"] = 0.2  # a hung link: each answer comes 200 ms late
+        t0 = time.perf_counter()
+        with pytest.raises(SafetyError, match="SendJointSpeedsCommand failed: no answer"):
+            for _ in range(3):  # 50 ms each: the second or third is past the 100 ms stale limit
+                arm.command_velocity(np.full(7, 0.05))
+        assert time.perf_counter() - t0 < 3 * 0.05 + 0.5 + 0.25  # the commands, then the stop within its budget
+        server.reply_delay_s.clear()
+
+
+def test_real_client_prints_stay_off_stdout(wire, model, capfd, caplog):
+    arm = wire_arm(wire, model).open()
+    base = arm._conn.base  # a client kept past the close, as a stray thread would
+    t0 = time.perf_counter()
+    arm.close()
+    close_s = time.perf_counter() - t0
+    with pytest.raises(OSError):
+        base.Stop(0, kortex_session.send_options(arm._api, 50))  # kortex_api prints the socket error
+    assert capfd.readouterr().out == ""
+    assert "Bad file descriptor" in caplog.text
+    assert close_s < 1.5  # two transport threads in a 0.5 s select each

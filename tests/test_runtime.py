@@ -7,13 +7,17 @@ a plain Python proportional law (no compilation), so these tests take a few seco
 """
 
 import argparse
+import gc
 import json
 import os
 import pathlib
+import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -24,8 +28,8 @@ from gen3jax.control.admittance import ControllerConfig
 from gen3jax.model import gen3, pose
 from gen3jax.robot.base import Robot
 from gen3jax.runtime import cache, metrics
-from gen3jax.runtime.log import FIELDS, RunLog, load_log, save_log
-from gen3jax.runtime.loop import Controller, LoopConfig, physics_steps, run_loop
+from gen3jax.runtime.log import FIELDS, RunLog, fresh_rows, load_log, save_log
+from gen3jax.runtime.loop import Controller, LoopConfig, RunInterrupted, physics_steps, run_loop
 from gen3jax.sessions.drag import REQUIRED_KEYS
 from gen3jax.types import FAULT_ARM, FAULT_LIMIT, FAULT_STALE, Feedback, SafetyError, safe_velocity
 from gen3jax.verify import reference
@@ -78,7 +82,9 @@ class FakeArm(Robot):
             q[2] = np.nan
         if c == self.flag_at:
             fault = self.flag
-        return Feedback(t=t, q=q, qd=self.cmd.copy(), tau=np.zeros(7), fault=fault)
+        # small torques that change every physics step, as a sensor's noise does (frozen ones stop the loop)
+        tau = 1e-3 * np.sin(0.1 * self.k + np.arange(7.0))
+        return Feedback(t=t, q=q, qd=self.cmd.copy(), tau=tau, fault=fault)
 
     def command_velocity(self, qd):
         self.calls.append("command")
@@ -277,6 +283,229 @@ def test_tool_positions_come_from_kinematics_without_a_simulated_hand():
     expected = W_p_L[-1] + W_R_L[-1] @ np.asarray(MODEL.B_p_T)
     np.testing.assert_allclose(res.log["tool_position"][i], expected, atol=1e-12)
     assert np.all(np.isnan(res.log["hand_force"]))  # unknown on this backend, not zero
+
+
+# --- safe on every exit, signal and sensor fault (issue 12) ------------------------------------
+
+
+class ThreadedArm(FakeArm):
+    """FakeArm recording which thread calls, with a slow close (a real arm's disconnect takes ~1 s)."""
+
+    def __init__(self, close_s=0.0, **kw):
+        super().__init__(**kw)
+        self.close_s = close_s
+        self.threads = []
+
+    def close(self):
+        self.calls.append("close")
+        self.threads.append(threading.current_thread().name)
+        self.stop()
+        time.sleep(self.close_s)
+        self.calls.append("closed")
+        self.threads.append(threading.current_thread().name)
+
+    def stop(self):
+        super().stop()
+        self.threads.append(threading.current_thread().name)
+
+    def fast_stop(self):
+        self.calls.append("fast_stop")
+        self.stop()
+
+
+def test_the_watchdog_is_joined_before_the_arm_closes():
+    arm = ThreadedArm(close_s=0.3)  # closing takes 6 watchdog limits
+    cfg = LoopConfig(rate_hz=500.0, duration_s=0.05, realtime=True, max_cycle_periods=25)  # 50 ms
+    res = run_loop(arm, p_controller(dt=2e-3), None, cfg)
+    time.sleep(0.1)
+    assert res.stop_reason is None
+    assert arm.calls[-3:] == ["close", "stop", "closed"]
+    assert set(arm.threads) == {threading.main_thread().name}  # the watchdog never acted
+
+
+@pytest.fixture
+def signal_guard():
+    """SIGTERM and SIGHUP raise here instead of ending the test process (without run_loop's handlers)."""
+
+    class Killed(Exception):
+        pass
+
+    def guard(number, frame):
+        raise Killed(signal.Signals(number).name)
+
+    old = {n: signal.signal(n, guard) for n in (signal.SIGTERM, signal.SIGHUP)}
+    old_int = signal.getsignal(signal.SIGINT)
+    yield guard
+    for n, handler in old.items():
+        signal.signal(n, handler)
+    assert signal.getsignal(signal.SIGINT) is old_int  # restored by run_loop
+
+
+def signal_at(step, *names):
+    def step_fn(gains, state, fb):
+        if state == step:
+            for name in names:
+                os.kill(os.getpid(), getattr(signal, name))
+        return state + 1, 2.0 * (Q_TARGET - np.asarray(fb.q))
+
+    return Controller(config=ControllerConfig(), step=step_fn, init=lambda gains, fb: 0)
+
+
+@pytest.mark.parametrize("name, reason", [("SIGTERM", "stopped by SIGTERM"), ("SIGHUP", "stopped by SIGHUP"),
+                                          ("SIGINT", "interrupted (Ctrl-C, SIGINT)")])
+def test_a_signal_stops_the_arm_in_the_same_cycle(signal_guard, name, reason):
+    arm = FakeArm()
+    res = run_loop(arm, signal_at(6, name), None, LoopConfig(duration_s=1.0))
+    assert res.stop_reason == reason and res.stop_cycle == 6 and res.log.meta["stop_reason"] == reason
+    assert "command" not in after_last_read(arm) and arm.calls[-2:] == ["close", "stop"]
+    assert signal.getsignal(signal.SIGTERM) is signal_guard
+
+
+def test_a_signal_during_the_wait_stops_the_arm_within_one_period(signal_guard):
+    class TimedArm(FakeArm):
+        def stop(self):
+            super().stop()
+            stopped.append(time.perf_counter())
+
+    period, sent, stopped, timers = 0.02, [], [], []
+
+    def send():
+        sent.append(time.perf_counter())
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    def step(gains, state, fb):
+        if state == 3:  # a signal from another thread 0.2 periods later: while the loop waits
+            timers.append(threading.Timer(0.2 * period, send))
+            timers[0].start()
+        return state + 1, np.zeros(7)
+
+    ctrl = Controller(config=ControllerConfig(dt=period), step=step, init=lambda gains, fb: 0)
+    res = run_loop(TimedArm(), ctrl, None, LoopConfig(rate_hz=1 / period, duration_s=2.0, realtime=True))
+    timers[0].join()
+    assert res.stop_reason == "stopped by SIGTERM" and res.stop_cycle in (4, 5)  # 5: the timer woke late
+    assert stopped[0] - sent[0] <= period + 0.01  # within one period (+ a loaded machine's wake-up)
+
+
+def test_a_second_signal_asks_for_the_fastest_stop(signal_guard):
+    arm = ThreadedArm()
+    res = run_loop(arm, signal_at(4, "SIGTERM", "SIGTERM"), None, LoopConfig(duration_s=1.0))
+    assert "second signal (SIGTERM)" in res.stop_reason and res.stop_cycle == 4
+    assert "fast_stop" in after_last_read(arm) and "command" not in after_last_read(arm)
+
+
+def test_ctrl_c_during_start_up_is_never_swallowed():
+    # JAX's gc callback swallowed a KeyboardInterrupt raised inside gc.collect(): the run went on
+    sent = []
+
+    def ctrl_c_in_gc(phase, info):
+        if phase == "start" and not sent:
+            sent.append(1)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    arm = FakeArm()
+    gc.callbacks.append(ctrl_c_in_gc)
+    try:
+        with pytest.raises(RunInterrupted, match="nothing moved"):
+            run_loop(arm, p_controller(), None, LoopConfig(duration_s=0.1))
+    finally:
+        gc.callbacks.remove(ctrl_c_in_gc)
+    assert sent and "open" not in arm.calls
+
+
+def test_ctrl_c_while_closing_still_returns_the_run():
+    class InterruptedClose(FakeArm):
+        def close(self):
+            super().close()
+            raise KeyboardInterrupt
+
+    arm = InterruptedClose()
+    res = run_loop(arm, p_controller(), None, LoopConfig(duration_s=0.05))
+    assert "while closing" in res.stop_reason and len(res.log) == 50 and arm.calls[-2:] == ["close", "stop"]
+
+
+class SensorArm(FakeArm):
+    """FakeArm whose sensors fail from cycle ``at``: torques (dead or stuck), speed spikes, frozen state."""
+
+    def __init__(self, at, fault, **kw):
+        super().__init__(**kw)
+        self.at, self.fault, self._held = at, fault, None
+
+    def read(self):
+        fb = super().read()
+        if self.cycle() < self.at:
+            return fb
+        if self.fault == "dead":
+            return fb._replace(tau=np.zeros(7))
+        if self.fault == "stuck":
+            self._held = fb.tau if self._held is None else self._held
+            return fb._replace(tau=self._held)
+        if self.fault == "overspeed":
+            return fb._replace(qd=3.0 * np.asarray(MODEL.qd_max))
+        self._held = fb if self._held is None else self._held  # "frozen": old data under new stamps
+        return self._held._replace(t=fb.t, tau=fb.tau)
+
+
+@pytest.mark.parametrize("fault, within, reason", [
+    ("dead", 20, "torques repeated bit for bit"),
+    ("stuck", 20, "torques repeated bit for bit"),
+    ("overspeed", 0, "beyond its limit"),
+    ("frozen", 20, "positions and speeds repeated bit for bit"),
+])
+def test_implausible_feedback_stops_the_arm_within_50_ms(fault, within, reason):
+    arm = SensorArm(100, fault)
+    res = run_loop(arm, p_controller(), None, LoopConfig(duration_s=1.0))  # 1 kHz: 20 ms = 20 cycles
+    assert reason in res.stop_reason and res.stop_cycle == 100 + within
+    assert (res.stop_cycle - 100) * 1e-3 <= 0.05 and "command" not in after_last_read(arm)
+
+
+def test_frozen_readings_of_an_arm_at_rest_do_not_stop():
+    arm = SensorArm(0, "frozen")
+    hold = Controller(config=ControllerConfig(), step=lambda g, s, fb: (s, np.zeros(7)), init=lambda g, fb: 0)
+    res = run_loop(arm, hold, None, LoopConfig(duration_s=0.2))
+    assert res.stop_reason is None
+
+
+class EstimateState(NamedTuple):
+    tau_ext: np.ndarray
+
+
+@pytest.mark.parametrize("limit, stops", [(None, True), (100.0, False)])
+def test_an_external_torque_estimate_no_hand_gives_stops_the_arm(limit, stops):
+    # from cycle 30 the controller estimates 60 N m on joint 2 (its actuator holds 39 N m)
+    def step(gains, state, fb):
+        k = state.tau_ext[0] + 1
+        tau_ext = np.array([k, 60.0 if k > 30 else 1.0, 0, 0, 0, 0, 0])
+        return EstimateState(tau_ext), np.zeros(7)
+
+    ctrl = Controller(config=ControllerConfig(), step=step, init=lambda g, fb: EstimateState(np.zeros(7)))
+    res = run_loop(FakeArm(), ctrl, None, LoopConfig(duration_s=0.1, max_external_torque=limit))
+    if stops:
+        assert "implausible external torque: joint 2" in res.stop_reason and res.stop_cycle == 30
+    else:
+        assert res.stop_reason is None
+
+
+def test_a_repeated_sample_is_logged_as_not_fresh():
+    class OneMiss(FakeArm):
+        def read(self):
+            fb = super().read()
+            if self.cycle() == 10:  # the sample of cycle 9 again (a missed frame)
+                return fb._replace(t=fb.t - self.dt)
+            return fb
+
+    res = run_loop(OneMiss(), p_controller(), None, LoopConfig(duration_s=0.05))
+    assert res.stop_reason is None and len(res.log) == 50
+    assert list(np.flatnonzero(res.log["fresh"] == 0)) == [10] and res.log.meta["repeated_samples"] == 1
+    rows = fresh_rows(res.log)
+    assert np.all(np.diff(res.log["t"][rows]) > 0)
+
+
+def test_paced_rates_outside_the_robots_range_are_refused():
+    arm = FakeArm(step=False)
+    arm.rate_range_hz = (10.0, 100.0)
+    with pytest.raises(ValueError, match=r"\[10, 100\] Hz"):
+        run_loop(arm, p_controller(dt=1.0), None, LoopConfig(rate_hz=1.0, duration_s=1.0, realtime=True))
+    assert "open" not in arm.calls
 
 
 # --- logs --------------------------------------------------------------------------------------

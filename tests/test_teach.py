@@ -229,3 +229,18 @@ def test_replay_on_the_simulated_arm(teach_file):
     # Against the raw recording (1 mrad noise, smoothing ~0.5 mrad) plus tracking (~0.2 mrad): ~1 mrad.
     assert report["replay_rms_rad"] < 3e-3
     assert report["track_rms_rad"] < 1e-3
+
+
+def test_a_repeated_sample_after_a_missed_frame_is_not_recorded():
+    """The loop marks a sample repeated after a missed frame (``fresh`` 0, same stamp): the recording
+    keeps one row per new sample, so its time stamps still increase."""
+    from gen3jax.runtime.log import RunLog
+
+    n = 5
+    t = np.array([0.0, 0.001, 0.001, 0.002, 0.003])  # row 2 repeats row 1
+    q = np.tile(np.linspace(0.0, 0.1, n)[:, None], (1, 7))
+    log = RunLog({"t": t, "q": q, "qd": np.zeros((n, 7)), "tau": np.zeros((n, 7)),
+                  "fresh": np.array([1.0, 1.0, 0.0, 1.0, 1.0])})
+    rec = teach.recording_from_log(log)
+    np.testing.assert_array_equal(rec.t, [0.0, 0.001, 0.002, 0.003])
+    assert np.all(np.diff(rec.t) > 0)

@@ -19,6 +19,13 @@ Then a paced 1 kHz loop on the simulated arm (``SimArm``, hand path ``push_pull_
 ``--realtime-s`` seconds: overruns are cycles whose work (control and the 1 ms physics step) ended
 after the next deadline. Targets are printed beside the figures; the exit status is 0 unless
 ``--strict`` and a target is missed.
+
+With ``--robot IP`` it measures instead the client-side cost of each part of a cycle on a real arm
+(:func:`robot_cycle_costs`): ``KortexArm(profile=True)`` times the command checks, the message
+changed in place, the RPC and the feedback decode; the controller step is timed on each sample
+(its output is not sent: the arm gets zero speed, or its model gravity in torque mode, so nothing
+moves). The report gives per-phase median / p99 / max, the cycle against its period, and the
+cyclic timeout and stale limit the measured round trips call for.
 """
 
 from __future__ import annotations
@@ -370,9 +377,104 @@ def format_report(r: dict) -> str:
     return "\n".join(out)
 
 
+def _phase_stats(us) -> dict:
+    us = np.asarray(us, float)
+    if not len(us):
+        return {"median_us": None, "p99_us": None, "max_us": None, "n": 0}
+    return {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max()),
+            "n": int(len(us))}
+
+
+def robot_cycle_costs(ip: str, mode: str = "low_level_velocity", n_cycles: int = 2000, *, model=None,
+                      arm_factory=None, pace: bool = True) -> dict:
+    """Per-phase client-side costs of ``n_cycles`` cycles on the arm at ``ip`` (module docstring).
+
+    ``arm_factory(model, ip=..., mode=..., profile=True)`` opens the arm (default KortexArm).
+    """
+    from gen3jax.control.admittance import ControllerConfig
+    from gen3jax.control.gains import default_gains
+    from gen3jax.model import gen3
+    from gen3jax.robot.kortex import KortexArm, model_gravity
+    from gen3jax.runtime.loop import make_controller, normalize_feedback, warm_up
+    from gen3jax.types import SafetyError
+
+    model = gen3() if model is None else model
+    factory = KortexArm if arm_factory is None else arm_factory
+    torque = mode == "low_level_torque"
+    period_s = 1e-3 if mode != "high_level" else 0.025
+    ctrl = make_controller(model, ControllerConfig(output="torque" if torque else "velocity", dt=period_s))
+    gains = default_gains(model)
+    warm_up(ctrl, gains, model)
+    times = {p: [] for p in ("read", "controller", "command", "cycle")}
+    with factory(model, ip=ip, mode=mode, profile=True) as arm:
+        arm.set_control_period(period_s)
+        start = arm.missed_frames
+        for name in arm.cycle_costs.us:
+            arm.cycle_costs.us[name].clear()  # the start-up calls are not cycles
+        state = ctrl.init(gains, normalize_feedback(arm.read()))
+        deadline, stop_reason = time.perf_counter_ns(), None
+        try:
+            for _ in range(n_cycles):
+                if pace:
+                    while time.perf_counter_ns() < deadline:
+                        pass
+                t0 = time.perf_counter_ns()
+                fb = normalize_feedback(arm.read())
+                t1 = time.perf_counter_ns()
+                state, cmd = ctrl.step(gains, state, fb)
+                np.asarray(cmd)
+                t2 = time.perf_counter_ns()
+                if torque:
+                    arm.command_torque(model_gravity(model, fb.q))
+                else:
+                    arm.command_velocity(np.zeros(7))
+                t3 = time.perf_counter_ns()
+                for name, a, b in (("read", t0, t1), ("controller", t1, t2), ("command", t2, t3), ("cycle", t0, t3)):
+                    times[name].append((b - a) * 1e-3)
+                deadline += round(period_s * 1e9)
+        except SafetyError as err:  # the arm stopped itself (stale feedback...): report what was measured
+            stop_reason = str(err)
+        missed = arm.missed_frames - start
+        costs = {name: list(us) for name, us in arm.cycle_costs.us.items()}  # not the stop's calls
+        timeouts, stale_s = arm.timeouts_ms, arm.stale_timeout_s
+    phases = {"read": _phase_stats(times["read"]), "controller": _phase_stats(times["controller"]),
+              "command": _phase_stats(times["command"])}
+    phases.update({f"kortex_{p}": _phase_stats(costs[p]) for p in ("command", "build", "send_receive", "parse")})
+    cycle = _phase_stats(times["cycle"])
+    rpc = np.asarray(costs["send_receive"], float)
+    worst_rpc_ms = float(rpc.max()) * 1e-3 if len(rpc) else math.nan
+    return {
+        "ip": ip, "mode": mode, "cycles": len(times["cycle"]), "cycles_asked": n_cycles, "stop_reason": stop_reason,
+        "period_us": period_s * 1e6, "phases_us": phases,
+        "cycle_us": cycle, "over_period": int(np.sum(np.asarray(times["cycle"]) > period_s * 1e6)),
+        "missed_frames": int(missed), "timeouts_ms": timeouts, "stale_timeout_ms": stale_s * 1e3,
+        # a timeout below the slowest round trip measured drops good answers; a stale limit should
+        # hold a few such timeouts in a row before it stops the arm
+        "suggested_timeout_ms": math.ceil(1.5 * worst_rpc_ms) if math.isfinite(worst_rpc_ms) else None,
+        "suggested_stale_ms": 3 * math.ceil(1.5 * worst_rpc_ms) if math.isfinite(worst_rpc_ms) else None,
+    }
+
+
+def format_robot_report(r: dict) -> str:
+    """The per-phase costs as plain text."""
+    out = [f"gen3jax bench cycle --robot {r['ip']}: {r['mode']}, {r['cycles']} cycles, period {r['period_us']:.0f} us",
+           "", f"  {'phase (client side)':<24} {'median us':>10} {'p99 us':>10} {'max us':>10} {'calls':>7}"]
+    for name, v in {**r["phases_us"], "whole cycle": r["cycle_us"]}.items():
+        if v["n"]:
+            out.append(f"  {name:<24} {v['median_us']:10.1f} {v['p99_us']:10.1f} {v['max_us']:10.1f} {v['n']:7d}")
+    if r["stop_reason"]:
+        out += ["", f"  the arm stopped after {r['cycles']} cycles: {r['stop_reason']}"]
+    out += ["", f"  cycles over the period: {r['over_period']}; missed frames: {r['missed_frames']}",
+            f"  timeouts now: {r['timeouts_ms']}; stale limit {r['stale_timeout_ms']:.0f} ms",
+            f"  from these round trips: timeout >= {r['suggested_timeout_ms']} ms, "
+            f"stale limit >= {r['suggested_stale_ms']} ms"]
+    return "\n".join(out)
+
+
 def add_arguments(parser) -> None:
     """The options of ``gen3jax bench cycle``."""
-    parser.add_argument("--cycles", type=int, default=5000, help="timed cycles per path (default 5000)")
+    parser.add_argument("--cycles", type=int, default=5000,
+                        help="timed cycles per path, or on the arm with --robot (default 5000)")
     parser.add_argument(
         "--fd-cycles", type=int, default=1000, help="timed cycles of the (slow) finite-difference path (default 1000)"
     )
@@ -386,6 +488,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the feedback samples")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
     parser.add_argument("--strict", action="store_true", help="exit 1 when a target is missed")
+    parser.add_argument("--robot", metavar="IP", help="measure the per-cycle client-side costs on this real arm "
+                        "(nothing moves: zero speed, or gravity hold in torque mode)")
+    parser.add_argument("--kortex-mode", choices=("high_level", "low_level_velocity", "low_level_torque"),
+                        default="low_level_velocity",
+                        help="with --robot: the control path (default low_level_velocity)")
 
 
 def run(args) -> int:
@@ -396,6 +503,10 @@ def run(args) -> int:
 
     enable_compilation_cache()
     gen3jax.enable_float64()
+    if getattr(args, "robot", None):
+        report = robot_cycle_costs(args.robot, args.kortex_mode, args.cycles)
+        print(json.dumps(json_safe(report), allow_nan=False) if args.json else format_robot_report(report))
+        return 1 if report["stop_reason"] else 0
     report = collect(args.cycles, args.fd_cycles, args.realtime_s, args.seed, paper=not args.no_paper)
     print(json.dumps(json_safe(report), allow_nan=False) if args.json else format_report(report))
     missed = any(t["passed"] is False for t in report["targets"])

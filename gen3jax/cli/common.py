@@ -260,3 +260,24 @@ def print_json(report: dict) -> None:
     from gen3jax.files import json_safe
 
     print(json.dumps(json_safe(report), allow_nan=False))
+
+
+SKIP_CHECK_HELP = ("real arm: start without a passed `gen3jax check` (risky: an unchecked torque sign or an "
+                   "undeclared tool makes the arm push against the hand or sag)")
+
+
+def add_skip_check(parser) -> None:
+    """The ``--skip-check`` flag of the commands that can drive a real arm."""
+    parser.add_argument("--skip-check", action="store_true", help=SKIP_CHECK_HELP)
+
+
+def require_bringup_check(args) -> None:
+    """Refuse a real-arm session (``--robot IP``) whose arm has no passed ``gen3jax check`` (status 2),
+    unless ``--skip-check``; nothing is opened or moved before."""
+    from gen3jax.sessions.check import CheckRequiredError, require_passed_check
+
+    try:
+        require_passed_check(args.robot, override=args.skip_check, mode=args.kortex_mode)
+    except CheckRequiredError as err:
+        raise CommandError(str(err)) from None
+

@@ -23,10 +23,12 @@ from gen3jax.cli.common import (
     SEED,
     WATCHDOG_PERIODS,
     CommandError,
+    add_skip_check,
     command_name,
     control_rate,
     output_file,
     print_json,
+    require_bringup_check,
     setup,
 )
 from gen3jax.sessions.drag import HAND_PATHS, KORTEX_MODES, drag_gains, simulate_drag
@@ -35,7 +37,8 @@ _UNITS = {"effort_Ns": "N s", "peak_force_N": "N", "tracking_rms_m": "m", "drift
           "cycle_median_us": "us", "cycle_p99_us": "us", "cycle_max_us": "us", "overrun_pct": "%"}
 
 
-def _print_summary(summary: dict, out=sys.stdout) -> None:
+def _print_summary(summary: dict, out=None) -> None:
+    out = sys.stdout if out is None else out
     for key, value in summary.items():
         unit = _UNITS.get(key, "")
         text = f"{value:.4g}" if isinstance(value, float) else str(value)
@@ -111,6 +114,8 @@ def run_drag(args) -> int:
     if output == "torque" and args.mode == "paper":
         raise CommandError("--mode paper commands joint speeds; it cannot run in --kortex-mode low_level_torque")
     _check_outputs(args)
+    if args.robot is not None:
+        require_bringup_check(args)
     setup(command_name(args))
     from gen3jax.control.admittance import ControllerConfig
     from gen3jax.model import gen3
@@ -163,6 +168,7 @@ def register(subparsers) -> None:
                     "scripted hand path; the real Kinova Gen3 (--robot IP) follows yours.")
     _common(drag, 10.0)
     drag.add_argument("--robot", metavar="IP", help="the real arm's address (default: the simulated arm)")
+    add_skip_check(drag)
     drag.add_argument("--kortex-mode", choices=KORTEX_MODES, default="high_level",
                       help="real arm: Kortex control path (default high_level, ~40 Hz joint speeds)")
     drag.add_argument("--rate", type=RATE, metavar="HZ",

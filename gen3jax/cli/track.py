@@ -37,6 +37,7 @@ from gen3jax.cli.common import (
     RATE,
     SEED,
     CommandError,
+    add_skip_check,
     command_name,
     control_rate,
     finite,
@@ -44,6 +45,7 @@ from gen3jax.cli.common import (
     partial_name,
     print_json,
     real,
+    require_bringup_check,
     setup,
 )
 from gen3jax.files import read_text
@@ -70,6 +72,7 @@ def _check(args, out_suffix: str = ".png") -> None:
                                "--rate is for the real arm (--robot IP)")
     else:
         control_rate(args.rate, args.robot, args.kortex_mode)
+        require_bringup_check(args)
     if args.log:
         output_file(args.log, "--log", ".npz")
     if args.out:
@@ -265,6 +268,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=RATE, metavar="HZ",
                    help="real arm: control rate [Hz], 10-100 on the high-level path (default 40), 1000 on the "
                         "low-level paths (the simulated arm runs at 1000)")
+    add_skip_check(p)
     p.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed of the simulated arm, >= 0 (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object of the metrics, nothing else")
     p.add_argument("--log", metavar="FILE.npz", help="write the run log (.npz) with the mode trace")

@@ -102,9 +102,12 @@ class ProcessConfig:
 
 
 def recording_from_log(log) -> Recording:
-    """The :class:`Recording` of a :class:`gen3jax.runtime.log.RunLog` (rows with finite samples)."""
+    """The :class:`Recording` of a :class:`gen3jax.runtime.log.RunLog`: the rows with finite samples
+    that were new (its ``fresh`` column: a sample repeated after a missed frame is not a new one)."""
     a = log.arrays
     good = np.isfinite(a["t"]) & np.all(np.isfinite(a["q"]) & np.isfinite(a["qd"]) & np.isfinite(a["tau"]), axis=1)
+    if "fresh" in a:
+        good &= np.asarray(a["fresh"]) > 0.5
     return Recording(*(np.asarray(a[k][good], dtype=float) for k in ("t", "q", "qd", "tau")))
 
 

@@ -21,10 +21,12 @@ class Robot(abc.ABC):
     Attributes:
       model: the :class:`gen3jax.model.Model` of this arm (limits are read from it).
       dt: the backend's native period [s] (1 ms for the simulated arm and Kortex low level).
+      rate_range_hz: (lowest, highest) control rate [Hz] the backend accepts in a paced run; None: any.
     """
 
     model = None
     dt: float = 1e-3
+    rate_range_hz: tuple[float, float] | None = None
 
     @abc.abstractmethod
     def read(self) -> Feedback:
@@ -40,7 +42,19 @@ class Robot(abc.ABC):
 
     @abc.abstractmethod
     def stop(self) -> None:
-        """Zero speed now and return to the safe servoing mode; must never raise."""
+        """Zero speed now and return to the safe servoing mode; must never raise.
+
+        The loop's watchdog may call it from its own thread while the loop runs (never after
+        :meth:`close`); a backend that talks to hardware serialises it with its other calls.
+        """
+
+    def fast_stop(self) -> None:
+        """The fastest safe stop (asked for by a second Ctrl-C or signal); by default :meth:`stop`."""
+        self.stop()
+
+    def set_control_period(self, period_s: float) -> None:
+        """The loop's control period [s], told before :meth:`open` (a backend may size its timeouts on it)."""
+        del period_s  # the default backend needs nothing
 
     def open(self) -> Robot:
         """Connect / start; returns self."""

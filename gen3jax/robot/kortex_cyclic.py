@@ -3,7 +3,12 @@
 Units change here and only here (through :mod:`gen3jax.units`): Kortex positions are degrees
 in [0, 360), speeds deg/s, and a measured torque has the opposite sign of the actuator direction.
 A commanded ``torque_joint`` is along the actuator direction, which is the model's joint axis
-(Kortex positions grow along the same axis as the model's q), so it is sent without a sign change.
+(Kortex positions grow along the same axis as the model's q), so it is sent without a sign change
+(``gen3jax check``, :mod:`gen3jax.sessions.check`, verifies the measured sign on the arm).
+
+The messages sent every cycle (:class:`CyclicFrame`, :class:`JointSpeedsCommand`) are built once and
+changed in place: pure-Python protobuf (what kortex_api allows) costs tens of microseconds per
+message built.
 """
 
 from __future__ import annotations
@@ -29,10 +34,8 @@ def feedback_from_kortex(raw, t: float, in_fault_state: int) -> Feedback:
     the arm state is ARMSTATE_IN_FAULT. A message without exactly 7 actuators gives arrays of the
     wrong shape, which :func:`gen3jax.robot.base.feedback_fault` flags as FAULT_NAN.
     """
-    acts = list(raw.actuators)
-    pos = np.array([a.position for a in acts], dtype=float)
-    vel = np.array([a.velocity for a in acts], dtype=float)
-    tau = np.array([a.torque for a in acts], dtype=float)
+    values = np.array([(a.position, a.velocity, a.torque) for a in raw.actuators], dtype=float).reshape(-1, 3)
+    pos, vel, tau = values[:, 0], values[:, 1], values[:, 2]
     fault = FAULT_NONE
     if arm_fault_text(raw, in_fault_state):
         fault |= FAULT_ARM
@@ -75,7 +78,8 @@ class CyclicFrame:
             raise ValueError(f"the arm reports {len(self.command.actuators)} actuators, expected {N_JOINTS}")
 
     def next(self, raw_feedback, velocity_deg_s=None, torque_joint=None):
-        """The next frame: positions from ``raw_feedback``, new ids, speeds [deg/s] or torques [N m]."""
+        """The next frame, changed in place: positions from ``raw_feedback``, new ids, speeds [deg/s]
+        and/or torques [N m] (shape (7,); None keeps the previous values)."""
         cmd = self.command
         cmd.frame_id = (cmd.frame_id + 1) % FRAME_ID_MODULO
         for i, (act, meas) in enumerate(zip(cmd.actuators, raw_feedback.actuators, strict=True)):
@@ -86,6 +90,25 @@ class CyclicFrame:
             if torque_joint is not None:
                 act.torque_joint = float(torque_joint[i])
         return cmd
+
+
+class JointSpeedsCommand:
+    """The ``Base_pb2.JointSpeeds`` message of ``SendJointSpeedsCommand``, built once, changed in place.
+
+    Joint identifiers 0..6, duration 0 (each speed holds until the next command).
+    """
+
+    def __init__(self, Base_pb2):
+        self.message = Base_pb2.JointSpeeds()
+        for i in range(N_JOINTS):
+            s = self.message.joint_speeds.add()
+            s.joint_identifier, s.value, s.duration = i, 0.0, 0
+
+    def set(self, deg_s):
+        """The message with speeds ``deg_s`` [deg/s], shape (7,)."""
+        for entry, value in zip(self.message.joint_speeds, deg_s, strict=True):
+            entry.value = float(value)
+        return self.message
 
 
 def measured_joint_torque(raw_feedback) -> np.ndarray:

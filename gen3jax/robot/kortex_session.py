@@ -4,16 +4,23 @@
 gen3jax never needs it. One :class:`KortexConnection` holds two links to the arm's base:
 
 * TCP, port 10000: ``BaseClient`` (servoing mode, joint speeds, e-stop, faults),
-  ``ActuatorConfigClient`` (per-actuator control mode, torque offset) and ``DeviceManagerClient``
-  (which device id is which actuator);
+  ``ActuatorConfigClient`` (per-actuator control mode, torque offset), ``DeviceManagerClient``
+  (which device id is which actuator), ``ControlConfigClient`` (the arm's kinematic limits) and
+  ``DeviceConfigClient`` (firmware version, serial number);
 * UDP, port 10001: ``BaseCyclicClient`` (1 kHz ``Refresh`` and ``RefreshFeedback``).
 
 Each link has its own ``RouterClient`` and its own session (``SessionManager.CreateSession``).
+
+Every call gets explicit ``RouterClientSendOptions`` (:func:`send_options`): the stubs' default waits
+10 s. kortex_api prints socket errors from its transport threads with ``print`` (some to stdout);
+:func:`import_kortex_api` sends every ``print`` of the ``kortex_api`` modules to this module's logger
+instead, so that a command's ``--json`` output stays one JSON document.
 """
 
 from __future__ import annotations
 
 import logging
+import sys
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,7 +28,8 @@ log = logging.getLogger(__name__)
 
 TCP_PORT = 10000
 UDP_PORT = 10001
-CLOSE_TIMEOUT_MS = 1000  # RouterClientSendOptions for CloseSession, as in Kinova's examples
+SETUP_TIMEOUT_MS = 1000  # calls made before servoing starts (sessions, device list, limits): nothing moves
+CLOSE_TIMEOUT_MS = 200  # CloseSession: the arm is stopped by then; a dead link must not hold the exit
 
 INSTALL_HELP = """\
 The Kortex backend needs Kinova's kortex_api Python package, which is not on PyPI. Install
@@ -55,11 +63,28 @@ class KortexApi:
     BaseCyclicClient: Any
     ActuatorConfigClient: Any
     DeviceManagerClient: Any
+    ControlConfigClient: Any
+    DeviceConfigClient: Any
     Session_pb2: Any
     Base_pb2: Any
     BaseCyclic_pb2: Any
     ActuatorConfig_pb2: Any
     Common_pb2: Any
+    ControlConfig_pb2: Any
+
+
+def _kortex_print(*values, sep=" ", end="\n", file=None, flush=False) -> None:
+    """``print`` as the kortex_api modules see it: one warning on this module's logger."""
+    text = (sep if sep is not None else " ").join(str(v) for v in values).strip()
+    if text and text != "None":  # TCPTransport.send prints print(ex)'s None after the error itself
+        log.warning("kortex_api: %s", text)
+
+
+def quiet_kortex_prints() -> None:
+    """Send the ``print`` calls of every loaded ``kortex_api`` module to the logger (module docstring)."""
+    for name, module in list(sys.modules.items()):
+        if module is not None and (name == "kortex_api" or name.startswith("kortex_api.")):
+            module.print = _kortex_print
 
 
 def import_kortex_api() -> KortexApi:
@@ -68,8 +93,17 @@ def import_kortex_api() -> KortexApi:
         from kortex_api.autogen.client_stubs.ActuatorConfigClientRpc import ActuatorConfigClient
         from kortex_api.autogen.client_stubs.BaseClientRpc import BaseClient
         from kortex_api.autogen.client_stubs.BaseCyclicClientRpc import BaseCyclicClient
+        from kortex_api.autogen.client_stubs.ControlConfigClientRpc import ControlConfigClient
+        from kortex_api.autogen.client_stubs.DeviceConfigClientRpc import DeviceConfigClient
         from kortex_api.autogen.client_stubs.DeviceManagerClientRpc import DeviceManagerClient
-        from kortex_api.autogen.messages import ActuatorConfig_pb2, Base_pb2, BaseCyclic_pb2, Common_pb2, Session_pb2
+        from kortex_api.autogen.messages import (
+            ActuatorConfig_pb2,
+            Base_pb2,
+            BaseCyclic_pb2,
+            Common_pb2,
+            ControlConfig_pb2,
+            Session_pb2,
+        )
         from kortex_api.RouterClient import RouterClient, RouterClientSendOptions
         from kortex_api.SessionManager import SessionManager
         from kortex_api.TCPTransport import TCPTransport
@@ -79,6 +113,7 @@ def import_kortex_api() -> KortexApi:
         # on Python >= 3.10 (collections.MutableMapping); TypeError: protobuf >= 4 ("Descriptors
         # cannot be created directly").
         raise KortexNotInstalledError(f"{INSTALL_HELP}\n\n(import failed: {e!r})") from e
+    quiet_kortex_prints()
     return KortexApi(
         TCPTransport=TCPTransport,
         UDPTransport=UDPTransport,
@@ -89,25 +124,28 @@ def import_kortex_api() -> KortexApi:
         BaseCyclicClient=BaseCyclicClient,
         ActuatorConfigClient=ActuatorConfigClient,
         DeviceManagerClient=DeviceManagerClient,
+        ControlConfigClient=ControlConfigClient,
+        DeviceConfigClient=DeviceConfigClient,
         Session_pb2=Session_pb2,
         Base_pb2=Base_pb2,
         BaseCyclic_pb2=BaseCyclic_pb2,
         ActuatorConfig_pb2=ActuatorConfig_pb2,
         Common_pb2=Common_pb2,
+        ControlConfig_pb2=ControlConfig_pb2,
     )
 
 
-def send_options(api: KortexApi, timeout_ms: int):
-    """A RouterClientSendOptions waiting at most ``timeout_ms`` for the answer."""
+def send_options(api: KortexApi, timeout_ms: float):
+    """A RouterClientSendOptions waiting at most ``timeout_ms`` [ms] (at least 1 ms) for the answer."""
     options = api.RouterClientSendOptions()
     options.andForget = False
     options.delay_ms = 0
-    options.timeout_ms = int(timeout_ms)
+    options.timeout_ms = max(1, int(timeout_ms))
     return options
 
 
 def _router_error(exception) -> None:
-    """RouterClient error callback: frames the router could not match or decode."""
+    """RouterClient error callback: frames the router could not match or decode (late answers too)."""
     log.warning("kortex router error: %s", exception)
 
 
@@ -120,6 +158,7 @@ class KortexConnection:
       username, password: the arm's credentials.
       session_inactivity_timeout_ms: the arm closes the session after this long without a call.
       connection_inactivity_timeout_ms: the arm drops a link after this long without traffic.
+      ports: (TCP, UDP) ports of the arm (10000, 10001 on a Gen3).
     """
 
     def __init__(
@@ -130,13 +169,17 @@ class KortexConnection:
         password: str,
         session_inactivity_timeout_ms: int = 10_000,
         connection_inactivity_timeout_ms: int = 2_000,
+        ports: tuple[int, int] = (TCP_PORT, UDP_PORT),
     ):
         self.api = api
         self.ip = ip
+        self.ports = (int(ports[0]), int(ports[1]))
         self._credentials = (username, password)
         self._timeouts = (int(session_inactivity_timeout_ms), int(connection_inactivity_timeout_ms))
         self._links: list[tuple[str, Any, Any]] = []  # (name, transport, session manager or None)
         self.base = self.base_cyclic = self.actuator_config = self.device_manager = None
+        self.control_config = self.device_config = None
+        self.setup_options = send_options(api, SETUP_TIMEOUT_MS)
 
     def _session_info(self):
         info = self.api.Session_pb2.CreateSessionInfo()
@@ -150,18 +193,20 @@ class KortexConnection:
         transport.connect(self.ip, port)
         self._links.append((name, transport, None))
         session = self.api.SessionManager(router)
-        session.CreateSession(self._session_info())
+        session.CreateSession(self._session_info(), self.setup_options)
         self._links[-1] = (name, transport, session)
         return router
 
     def open(self) -> KortexConnection:
         """Connect both links and create both sessions; on failure, undo what was opened and raise."""
         try:
-            tcp = self._open_link("tcp", self.api.TCPTransport, TCP_PORT)
-            udp = self._open_link("udp", self.api.UDPTransport, UDP_PORT)
+            tcp = self._open_link("tcp", self.api.TCPTransport, self.ports[0])
+            udp = self._open_link("udp", self.api.UDPTransport, self.ports[1])
             self.base = self.api.BaseClient(tcp)
             self.actuator_config = self.api.ActuatorConfigClient(tcp)
             self.device_manager = self.api.DeviceManagerClient(tcp)
+            self.control_config = self.api.ControlConfigClient(tcp)
+            self.device_config = self.api.DeviceConfigClient(tcp)
             self.base_cyclic = self.api.BaseCyclicClient(udp)
         except BaseException:
             self.close()
@@ -172,26 +217,35 @@ class KortexConnection:
         """Device ids of the arm's actuators, base to wrist (DeviceManager handles sorted by ``order``)."""
         common = self.api.Common_pb2
         kinds = (common.BIG_ACTUATOR, common.SMALL_ACTUATOR)
-        handles = [h for h in self.device_manager.ReadAllDevices().device_handle if h.device_type in kinds]
+        devices = self.device_manager.ReadAllDevices(0, self.setup_options)
+        handles = [h for h in devices.device_handle if h.device_type in kinds]
         return [int(h.device_identifier) for h in sorted(handles, key=lambda h: h.order)]
 
     def close(self) -> list[str]:
-        """Close every session, then disconnect every transport; never raises, returns the errors."""
-        errors = []
-        for name, _, session in self._links:
-            if session is None:
-                continue
-            try:
-                session.CloseSession(send_options(self.api, CLOSE_TIMEOUT_MS))
-            except Exception as e:  # a dead link must not stop the others from closing
-                errors.append(f"{name} CloseSession: {e!r}")
-        for name, transport, _ in self._links:
-            try:
-                transport.disconnect()
-            except Exception as e:
-                errors.append(f"{name} disconnect: {e!r}")
-        self._links = []
-        self.base = self.base_cyclic = self.actuator_config = self.device_manager = None
+        """Close every session, then disconnect every transport; returns the errors.
+
+        Every step runs: an exception is logged and the next step goes on; a KeyboardInterrupt is
+        re-raised once every step has run (so a Ctrl-C never leaves a link open).
+        """
+        errors, interrupted = [], None
+        steps = [(f"{name} CloseSession", lambda s=session: s.CloseSession(send_options(self.api, CLOSE_TIMEOUT_MS)))
+                 for name, _, session in self._links if session is not None]
+        steps += [(f"{name} disconnect", transport.disconnect) for name, transport, _ in self._links]
+        try:
+            for name, step in steps:
+                try:
+                    step()
+                except KeyboardInterrupt as e:
+                    interrupted = interrupted or e
+                    errors.append(f"{name}: interrupted (Ctrl-C)")
+                except Exception as e:  # a dead link must not stop the others from closing
+                    errors.append(f"{name}: {e!r}")
+        finally:
+            self._links = []
+            self.base = self.base_cyclic = self.actuator_config = self.device_manager = None
+            self.control_config = self.device_config = None
         for err in errors:
             log.warning("kortex close: %s", err)
+        if interrupted is not None:
+            raise interrupted
         return errors

@@ -1,8 +1,10 @@
 """Run logs: the arrays of one drag run in an ``.npz`` file with JSON metadata, saved atomically.
 
 A log holds one row per control cycle (:data:`FIELDS` gives the name, per-row shape, unit and
-meaning of each array) and a metadata dict (robot, controller, rates, gains, statistics): plain
-JSON, stored in the archive as the string array ``"meta_json"`` so that loading never needs pickle.
+meaning of each array) and a metadata dict (robot, controller, rates, gains, statistics, why the
+run stopped): plain JSON, stored in the archive as the string array ``"meta_json"`` so that loading
+never needs pickle. A cycle whose sample repeats the previous one (a missed frame: same time stamp)
+has ``fresh`` 0; :func:`fresh_rows` gives the rows of new samples, whose time stamps increase.
 
 Saving writes a temporary file in the target's directory, flushes it to disk and renames it onto
 the target with ``os.replace``: a reader sees either the old file or the complete new one, never a
@@ -29,6 +31,8 @@ FIELDS = {
     "tau": ((7,), "N m", "measured joint torques (joint-axis sign)"),
     "command": ((7,), "rad/s or N m", "command sent (meta['output'] says which); 0 once stopped"),
     "fault": ((), "1", "fault flags of the feedback (gen3jax.types.FAULT_*)"),
+    "fresh": ((), "1", "1 when the cycle's sample was new, 0 when the backend handed on its previous one "
+                       "(same time stamp: a missed frame); a recording keeps only fresh rows"),
     "hand_force": ((3,), "N", "hand force on the tool, world frame (NaN where unknown: real arm)"),
     "hand_position": ((3,), "m", "scripted hand point, world frame (NaN where unknown)"),
     "hand_attached": ((), "1", "1 while the hand grips the tool, 0 released (NaN where unknown)"),
@@ -64,6 +68,14 @@ class RunLog:
     def truncated(self, n: int) -> RunLog:
         """The first n rows (copies, so the preallocated buffers can be dropped)."""
         return RunLog({k: v[:n].copy() for k, v in self.arrays.items()}, dict(self.meta))
+
+
+def fresh_rows(log: RunLog) -> np.ndarray:
+    """Indices of the rows whose sample was new (``fresh`` 1; every row of a log written before it existed)."""
+    fresh = log.arrays.get("fresh")
+    if fresh is None:
+        return np.arange(len(log))
+    return np.flatnonzero(np.asarray(fresh) > 0.5)
 
 
 def save_log(path, log: RunLog) -> pathlib.Path:

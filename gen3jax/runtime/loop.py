@@ -4,14 +4,15 @@ Per cycle (period :math:`T = 1/\\text{rate}`):
 
 1. wait for the cycle's deadline (paced runs only): ``time.sleep`` until ``spin_s`` before it, then
    spin on ``time.perf_counter_ns``;
-2. ``robot.read()``; the watchdog checks the sample (below);
+2. ``robot.read()``; the checks below run on the sample;
 3. ``state, command = step(gains, state, feedback)``, the jitted step of
    :func:`gen3jax.control.admittance.make_step`, the same function the simulated arm and the MJX
-   rollouts run; the command comes back as NumPy;
+   rollouts run (on every sample, a repeated one included, as there); the command comes back as NumPy;
 4. ``robot.command_velocity`` (or ``command_torque`` for a torque-output controller);
 5. on the simulated arm, ``robot.step()`` as many times as physics periods fit one control period
    (a 40 Hz controller on the 1 kHz simulation: 25 physics steps, the command held in between);
-6. one log row (:mod:`gen3jax.runtime.log`).
+6. one log row (:mod:`gen3jax.runtime.log`); ``fresh`` is 0 when the sample repeats the previous
+   one's time stamp (a missed frame), so a recording never takes it for a new sample.
 
 Always inside ``with robot:``: leaving the runner, normally, on an exception or on Ctrl-C, stops the
 arm. A run ends early, with ``robot.stop()`` called in the same cycle and before any further
@@ -21,10 +22,23 @@ command, when
   position limit is left to the controller, which refuses motion outward there);
 - the feedback has NaN/inf, a wrong shape, or its time stamp has not advanced for
   ``stale_cycles`` cycles;
+- the feedback is implausible (``LoopConfig.plausibility``, every backend): a measured speed beyond
+  the limit (with ``speed_margin``); torques, or positions and speeds, repeated bit for bit for
+  ``frozen_s`` while the arm moves or is commanded to (a dead or stuck sensor, old data under new
+  stamps); the controller's estimate of the external torque (``state.tau_ext`` where the state has
+  it) beyond ``max_external_torque``, more than a hand gives;
 - the command is not finite, or the robot refuses it (``SafetyError``);
 - (paced runs) a cycle takes longer than ``max_cycle_periods`` periods: checked at the end of
   every cycle and, while a cycle is still running, by a watchdog thread that calls ``robot.stop()``
-  itself (commands are sent under a lock it takes, so none follows its stop).
+  itself (commands are sent under a lock it takes, so none follows its stop);
+- SIGINT, SIGTERM or SIGHUP arrives (handlers installed for the run from the main thread, the old
+  ones restored after): the arm stops within one period and the sessions close; a second signal
+  raises KeyboardInterrupt wherever the run is and asks the robot for its fastest safe stop
+  (``robot.fast_stop()``). The reason is in ``stop_reason`` (and the log's metadata).
+
+The stop is owned by the main thread: the watchdog is stopped and joined before the robot closes,
+and only stops the arm itself under the command lock, never after the close. A signal before the
+robot opens ends the run with :class:`RunInterrupted` (nothing moved).
 
 Not paced (``realtime=False``, the simulated arm only): simulated time advances one period per
 cycle whatever the wall clock does, as fast as the machine allows; the control compute is still
@@ -38,7 +52,9 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import logging
 import math
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -52,7 +68,27 @@ from gen3jax.control.admittance import ControllerConfig, init_state, make_step
 from gen3jax.model.types import N_JOINTS, Model
 from gen3jax.runtime import metrics
 from gen3jax.runtime.log import RunLog
-from gen3jax.types import FAULT_ARM, FAULT_LIMIT, FAULT_NAN, FAULT_STALE, Feedback, SafetyError, feedback_fault
+from gen3jax.types import (
+    FAULT_ARM,
+    FAULT_LIMIT,
+    FAULT_NAN,
+    FAULT_STALE,
+    Feedback,
+    Gen3jaxError,
+    SafetyError,
+    feedback_fault,
+)
+
+log = logging.getLogger(__name__)
+
+STOP_SIGNALS = ("SIGINT", "SIGTERM", "SIGHUP")
+MOVING_RAD_S = 0.01
+"""A joint faster than this moves; a speed command beyond it is a command to move [rad/s]."""
+WATCHDOG_JOIN_S = 2.0  # the longest the main thread waits for a watchdog that is stopping the arm
+
+
+class RunInterrupted(Gen3jaxError):
+    """A signal (Ctrl-C, SIGTERM, SIGHUP) came before the robot was opened: the run did not start."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,9 +113,19 @@ class LoopConfig:
     """Last part of each wait spent spinning instead of sleeping [s] (sleep overshoots by ~0.1 ms)."""
     watchdog_thread: bool = True
     """Paced runs: also watch running cycles from a thread (stops a cycle that hangs)."""
+    plausibility: bool = True
+    """Stop on implausible feedback (speed beyond the limit, frozen readings, a huge external torque)."""
+    max_external_torque: Any = None
+    """Largest plausible external-torque estimate [N m], scalar or shape (7,); None: the model's
+    ``tau_max`` (a torque the joint's actuator could not hold is no hand's push)."""
+    frozen_s: float = 0.02
+    """Readings repeated bit for bit for this long [s] (two samples at least) while the arm moves or is
+    commanded are a dead or stuck sensor (a real sensor's noise changes every sample)."""
+    speed_margin: float = 0.25
+    """A measured speed beyond ``(1 + speed_margin)`` times the model's limit stops the arm."""
 
     def __post_init__(self):
-        for name in ("rate_hz", "duration_s", "max_cycle_periods"):
+        for name in ("rate_hz", "duration_s", "max_cycle_periods", "frozen_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"LoopConfig: {name} must be a positive number, got {v!r}")
@@ -93,6 +139,13 @@ class LoopConfig:
             raise ValueError(f"LoopConfig: stale_cycles must be an integer >= 1, got {self.stale_cycles!r}")
         if not 0.0 <= self.spin_s < 1.0 / self.rate_hz:
             raise ValueError(f"LoopConfig: spin_s must be in [0, period), got {self.spin_s!r}")
+        if not (isinstance(self.speed_margin, int | float) and 0.0 <= self.speed_margin < 10.0):
+            raise ValueError(f"LoopConfig: speed_margin must be in [0, 10), got {self.speed_margin!r}")
+        if self.max_external_torque is not None:
+            limit = np.asarray(self.max_external_torque, dtype=float)
+            if limit.shape not in ((), (N_JOINTS,)) or not np.all(np.isfinite(limit) & (limit > 0)):
+                raise ValueError(f"LoopConfig: max_external_torque must be positive [N m], a number or 7 of them, "
+                                 f"got {self.max_external_torque!r}")
 
     @property
     def period_s(self) -> float:
@@ -136,7 +189,7 @@ class LoopResult(NamedTuple):
     """One row per cycle run (the stopping cycle included)."""
     stats: CycleStats
     stop_reason: str | None
-    """Why the watchdog stopped the run early; None when it ran its full duration."""
+    """Why the run stopped early (watchdog, checks, signal); None when it ran its full duration."""
     stop_cycle: int | None
     """Index of the cycle in which the arm was stopped (None: not stopped early)."""
     state: Any
@@ -176,32 +229,117 @@ def physics_steps(robot, config: LoopConfig) -> int:
     return n
 
 
+def check_rate(robot, rate_hz: float) -> None:
+    """ValueError when a paced run's rate [Hz] is outside the robot's ``rate_range_hz``."""
+    bounds = getattr(robot, "rate_range_hz", None)
+    if bounds is not None and not bounds[0] * (1 - 1e-9) <= rate_hz <= bounds[1] * (1 + 1e-9):
+        mode = getattr(robot, "mode", None)
+        name = f"{type(robot).__name__} ({mode})" if mode else type(robot).__name__
+        raise ValueError(f"rate {rate_hz:g} Hz is outside what {name} accepts: [{bounds[0]:g}, {bounds[1]:g}] Hz")
+
+
+class _Signals:
+    """SIGINT / SIGTERM / SIGHUP handlers for one run (main thread only; the old ones restored after).
+
+    The first signal only records a request (``reason``): the loop stops the arm at its next check,
+    within one period, and closes normally. A second one raises KeyboardInterrupt (``escalated``).
+    """
+
+    def __init__(self):
+        self.reason: str | None = None
+        self.escalated: str | None = None
+        self._old: dict = {}
+
+    def __enter__(self) -> _Signals:
+        if threading.current_thread() is threading.main_thread():
+            for name in STOP_SIGNALS:
+                number = getattr(signal, name, None)
+                if number is None:
+                    continue
+                try:
+                    old = signal.signal(number, self._handle)
+                except (ValueError, OSError):  # not settable here
+                    continue
+                self._old[number] = signal.SIG_DFL if old is None else old
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        for number, old in self._old.items():
+            signal.signal(number, old)
+        self._old = {}
+        return False
+
+    def _handle(self, number, frame) -> None:
+        name = signal.Signals(number).name
+        if self.reason is None:
+            self.reason = "interrupted (Ctrl-C, SIGINT)" if name == "SIGINT" else f"stopped by {name}"
+            return
+        self.escalated = f"second signal ({name}): fastest safe stop"
+        raise KeyboardInterrupt(self.escalated)
+
+
+class _StopControl:
+    """Commands and the watchdog's stop under one lock; once ``closed`` the watchdog does nothing."""
+
+    def __init__(self, robot, send, signals: _Signals):
+        self.robot, self._send, self.signals = robot, send, signals
+        self.lock = threading.Lock()
+        self.reason: str | None = None  # the watchdog's
+        self.closed = False
+
+    def send(self, command) -> str | None:
+        """Send ``command`` unless a stop was asked for (its reason is returned then)."""
+        with self.lock:
+            if self.reason is not None:
+                return self.reason
+            if self.signals.reason is not None:
+                return self.signals.reason
+            self._send(command)
+        return None
+
+    def watchdog_stop(self, reason: str, wait_s: float) -> None:
+        """The watchdog's stop: waits ``wait_s`` for a command in flight (then stops anyway), never after close."""
+        got = self.lock.acquire(timeout=wait_s)
+        try:
+            if self.closed:
+                return
+            self.reason = reason
+            self.robot.stop()
+        finally:
+            if got:
+                self.lock.release()
+
+    def close(self) -> None:
+        with self.lock:
+            self.closed = True
+
+
 class _Watchdog(threading.Thread):
     """Stops the robot when no cycle has started for ``limit_s`` (a cycle hangs)."""
 
-    def __init__(self, robot, lock: threading.Lock, limit_s: float):
+    def __init__(self, control: _StopControl, limit_s: float):
         super().__init__(name="gen3jax-watchdog", daemon=True)
-        self.robot, self.lock, self.limit_s = robot, lock, limit_s
+        self.control, self.limit_s = control, limit_s
         self.last = time.perf_counter()
-        self.reason: str | None = None
         self.done = threading.Event()
 
     def beat(self) -> None:
         self.last = time.perf_counter()
 
     def run(self) -> None:
-        check = max(self.limit_s / 4.0, 1e-3)
+        check = min(max(self.limit_s / 10.0, 5e-4), 0.05)
         while not self.done.wait(check):
             idle = time.perf_counter() - self.last
             if idle > self.limit_s:
-                got = self.lock.acquire(timeout=self.limit_s)
-                try:
-                    self.reason = f"watchdog: a cycle ran for more than {idle * 1e3:.1f} ms"
-                    self.robot.stop()
-                finally:
-                    if got:
-                        self.lock.release()
+                self.control.watchdog_stop(f"watchdog: a cycle ran for more than {idle * 1e3:.1f} ms",
+                                           0.5 * self.limit_s)
                 return
+
+    def finish(self) -> None:
+        """Stop watching and wait for a stop in progress (bounded: the robot's stop is)."""
+        self.done.set()
+        if self.is_alive():
+            self.join(WATCHDOG_JOIN_S)
 
 
 def _wait_until(deadline_ns: int, spin_ns: int) -> None:
@@ -232,6 +370,63 @@ def _feedback_problem(fb: Feedback, config: LoopConfig, q_lower, q_upper, same_t
     if same_t >= config.stale_cycles:
         return f"feedback time stamp has not advanced for {same_t} cycles"
     return None
+
+
+class _Plausibility:
+    """The plausibility checks of the module docstring, on new samples only (a few us a cycle)."""
+
+    def __init__(self, config: LoopConfig, model: Model, period_s: float, output: str):
+        self.enabled = bool(config.plausibility)
+        self.n_frozen = max(2, math.ceil(config.frozen_s / period_s - 1e-9))
+        self.frozen_ms = 1e3 * self.n_frozen * period_s
+        self.margin = float(config.speed_margin)
+        self.qd_limit = (1.0 + self.margin) * np.asarray(model.qd_max, dtype=float)
+        limit = model.tau_max if config.max_external_torque is None else config.max_external_torque
+        self.tau_ext_max = np.broadcast_to(np.asarray(limit, dtype=float), (N_JOINTS,))
+        self.velocity_output = output == "velocity"
+        self.previous = None  # (q, qd, tau) of the last new sample
+        self.frozen_tau = self.frozen_state = 0
+
+    def feedback(self, fb: Feedback, last_command) -> str | None:
+        """Speed beyond the limit, or readings frozen while the arm moves or is commanded to."""
+        ratio = np.abs(fb.qd) / self.qd_limit
+        j = int(np.argmax(ratio))
+        if ratio[j] > 1.0:
+            return (f"implausible feedback: joint {j + 1} measured at {fb.qd[j]:+.3f} rad/s, beyond its limit "
+                    f"{self.qd_limit[j] / (1.0 + self.margin):.3f} rad/s (+{100 * self.margin:.0f} %)")
+        moving = np.abs(fb.qd).max() > MOVING_RAD_S or (
+            self.velocity_output and np.abs(last_command).max() > MOVING_RAD_S)
+        previous = self.previous
+        if previous is not None and moving:
+            same_tau = np.array_equal(fb.tau, previous[2])
+            same_state = np.array_equal(fb.q, previous[0]) and np.array_equal(fb.qd, previous[1])
+            self.frozen_tau = self.frozen_tau + 1 if same_tau else 0
+            self.frozen_state = self.frozen_state + 1 if same_state else 0
+        else:
+            self.frozen_tau = self.frozen_state = 0
+        self.previous = (fb.q.copy(), fb.qd.copy(), fb.tau.copy())
+        if self.frozen_tau >= self.n_frozen:
+            return (f"implausible feedback: the torques repeated bit for bit for {self.frozen_ms:.0f} ms while the "
+                    f"arm moves or is commanded (a dead or stuck torque sensor)")
+        if self.frozen_state >= self.n_frozen:
+            return (f"implausible feedback: positions and speeds repeated bit for bit for {self.frozen_ms:.0f} ms "
+                    f"while the time stamps advance and the arm is commanded (old data under new stamps)")
+        return None
+
+    def estimate(self, state) -> str | None:
+        """The controller's external-torque estimate (``state.tau_ext``) beyond what a hand gives."""
+        tau_ext = getattr(state, "tau_ext", None)
+        if tau_ext is None:
+            return None
+        e = np.asarray(tau_ext, dtype=float)
+        if e.shape != (N_JOINTS,):
+            return None
+        ratio = np.abs(e) / self.tau_ext_max
+        j = int(np.argmax(ratio))
+        if ratio[j] > 1.0:
+            return (f"implausible external torque: joint {j + 1} estimated at {e[j]:+.1f} N m, beyond "
+                    f"{self.tau_ext_max[j]:.1f} N m (no hand pushes that hard: a sensor or model fault)")
+        return None
 
 
 def _stats(log: RunLog, period_us: float, realtime: bool) -> CycleStats:
@@ -270,49 +465,62 @@ def _fill_tool_positions(log: RunLog, model: Model) -> None:
 class _Cycle:
     """The body of one cycle, with what it needs from the run (kept out of ``run_loop`` for reading)."""
 
-    def __init__(self, robot, controller, gains, config, log, lock, n_phys):
+    def __init__(self, robot, controller, gains, config, log, signals, n_phys, period_s):
         self.robot, self.controller, self.gains, self.config = robot, controller, gains, config
-        self.A, self.lock, self.n_phys = log.arrays, lock, n_phys
-        self.send = robot.command_torque if controller.config.output == "torque" else robot.command_velocity
+        self.A, self.n_phys = log.arrays, n_phys
+        send = robot.command_torque if controller.config.output == "torque" else robot.command_velocity
+        self.signals = signals
+        self.control_lock = _StopControl(robot, send, signals)
         model = robot.model
         self.q_lower, self.q_upper = np.asarray(model.q_lower, float), np.asarray(model.q_upper, float)
+        self.checks = _Plausibility(config, model, period_s, controller.config.output)
         self.sim_extras = all(hasattr(robot, a) for a in ("hand_force", "hand_target", "hand_attached",
                                                           "tool_position"))
         self.watchdog = None
         self.state = None
         self.last_t = -math.inf
         self.same_t = 0
+        self.last_command = np.zeros(N_JOINTS)
 
-    def control(self) -> tuple[Feedback | None, np.ndarray, str | None]:
-        """Read, check, step, command: (feedback, command sent, reason to stop or None)."""
+    def control(self) -> tuple[Feedback | None, np.ndarray, str | None, bool]:
+        """Read, check, step, command: (feedback, command sent, reason to stop or None, sample is new)."""
         command = np.zeros(N_JOINTS)
-        fb = None
+        fb, new = None, True
         try:
             fb = normalize_feedback(self.robot.read())
+            new = not (math.isfinite(fb.t) and fb.t <= self.last_t)
             self.same_t = self.same_t + 1 if not fb.t > self.last_t else 0
             if math.isfinite(fb.t):
                 self.last_t = max(self.last_t, fb.t)
+            if self.signals.reason is not None:
+                return fb, command, self.signals.reason, new
             reason = _feedback_problem(fb, self.config, self.q_lower, self.q_upper, self.same_t)
+            if reason is None and new and self.checks.enabled:
+                reason = self.checks.feedback(fb, self.last_command)
             if reason is not None:
-                return fb, command, reason
+                return fb, command, reason, new
             state, cmd = self.controller.step(self.gains, self.state, fb)
             cmd = np.asarray(cmd, dtype=np.float64)
             if not np.all(np.isfinite(cmd)):
-                return fb, command, "controller command is not finite"
-            with self.lock:
-                if self.watchdog is not None and self.watchdog.reason is not None:
-                    return fb, command, self.watchdog.reason
-                self.send(cmd)
-            self.state = state
-            return fb, cmd, None
+                return fb, command, "controller command is not finite", new
+            if self.checks.enabled:
+                reason = self.checks.estimate(state)
+                if reason is not None:
+                    return fb, command, reason, new
+            reason = self.control_lock.send(cmd)
+            if reason is not None:
+                return fb, command, reason, new
+            self.state, self.last_command = state, cmd
+            return fb, cmd, None, new
         except SafetyError as err:
-            return fb, command, f"robot refused: {err}"
+            return fb, command, f"robot refused: {err}", new
         except KeyboardInterrupt:
-            return fb, command, "interrupted (Ctrl-C)"
+            return fb, command, self.signals.escalated or "interrupted (Ctrl-C)", new
 
-    def record(self, i: int, fb: Feedback | None, command) -> None:
+    def record(self, i: int, fb: Feedback | None, command, new: bool) -> None:
         A = self.A
         A["command"][i] = command
+        A["fresh"][i] = 1.0 if new else 0.0
         if fb is not None:
             A["t"][i], A["fault"][i] = fb.t, fb.fault
             for name in ("q", "qd", "tau"):
@@ -324,6 +532,11 @@ class _Cycle:
             A["hand_position"][i] = self.robot.hand_target()
             A["hand_attached"][i] = float(self.robot.hand_attached)
             A["tool_position"][i] = self.robot.tool_position()
+
+    def stop(self) -> None:
+        """Stop the robot now: its fastest safe stop after a second signal."""
+        fast = getattr(self.robot, "fast_stop", None) if self.signals.escalated is not None else None
+        (fast if callable(fast) else self.robot.stop)()
 
 
 def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConfig(), *,  # noqa: B008 (frozen)
@@ -338,11 +551,14 @@ def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConf
       meta: extra metadata for the log.
 
     Returns:
-      :class:`LoopResult`; a watchdog stop (or Ctrl-C) is reported in ``stop_reason``, not raised.
+      :class:`LoopResult`; a stop (watchdog, checks, signal, Ctrl-C) is reported in ``stop_reason``,
+      not raised.
 
     Raises:
-      ValueError: a period that does not match the controller's ``dt`` or the simulation's rate, or
-        an unpaced run on a robot without a simulated clock.
+      ValueError: a period that does not match the controller's ``dt`` or the simulation's rate, a
+        paced rate outside the robot's ``rate_range_hz``, or an unpaced run on a robot without a
+        simulated clock.
+      RunInterrupted: a signal came before the robot was opened (nothing moved).
     """
     model = robot.model
     n_phys = physics_steps(robot, config)
@@ -351,73 +567,106 @@ def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConf
     period_s = n_phys * robot.dt if n_phys else config.period_s
     if abs(controller.config.dt - period_s) > 1e-9 * period_s:
         raise ValueError(f"controller dt {controller.config.dt:g} s does not match the cycle period {period_s:g} s")
+    if config.realtime:
+        check_rate(robot, 1.0 / period_s)
     period_ns = round(period_s * 1e9)
     spin_ns = round(config.spin_s * 1e9)
     limit_s = config.max_cycle_periods * period_s
     n_cycles = max(1, round(config.duration_s / period_s))
-    log = RunLog.empty(n_cycles, {
+    log_ = RunLog.empty(n_cycles, {
         "robot": type(robot).__name__, "mode": controller.config.mode, "output": controller.config.output,
         "inertia": controller.config.inertia, "observer": controller.config.observer,
         "rate_hz": 1.0 / period_s, "period_s": period_s, "physics_per_cycle": n_phys,
         "realtime": bool(config.realtime), "duration_s": config.duration_s, **(meta or {}),
     })
-    A = log.arrays
-    warm_up(controller, gains, model)
-    lock = threading.Lock()
-    cyc = _Cycle(robot, controller, gains, config, log, lock, n_phys)
     stop_reason, stop_cycle, i = None, None, 0
-    gc.collect()
-    gc.freeze()  # objects alive now never need scanning again: shorter collections in the loop
-    try:
-        with robot:
-            fb = normalize_feedback(robot.read())
-            cyc.state = controller.init(gains, fb)
-            cyc.last_t = fb.t - period_s
-            if config.realtime and config.watchdog_thread:
-                cyc.watchdog = _Watchdog(robot, lock, limit_s)
-                cyc.watchdog.start()
-            deadline = time.perf_counter_ns()
-            try:
-                for i in range(n_cycles):  # noqa: B007 (i is read after the loop)
-                    if config.realtime:
-                        _wait_until(deadline, spin_ns)
-                    t0 = time.perf_counter_ns()
+    with _Signals() as signals:
+        cyc = _Cycle(robot, controller, gains, config, log_, signals, n_phys, period_s)
+        try:
+            warm_up(controller, gains, model)
+            set_period = getattr(robot, "set_control_period", None)
+            if callable(set_period):
+                set_period(period_s)
+            gc.collect()
+        except KeyboardInterrupt as err:
+            raise RunInterrupted(f"interrupted before the robot was opened ({signals.escalated or 'Ctrl-C'}): "
+                                 "nothing moved") from err
+        if signals.reason is not None:
+            raise RunInterrupted(f"{signals.reason} before the robot was opened: nothing moved")
+        gc.freeze()  # objects alive now never need scanning again: shorter collections in the loop
+        opened = False
+        try:
+            with robot:
+                opened = True
+                try:
+                    stop_reason, stop_cycle, i = _cycles(robot, controller, gains, config, cyc, n_cycles,
+                                                         period_s, period_ns, spin_ns, limit_s, n_phys)
+                finally:
                     if cyc.watchdog is not None:
-                        cyc.watchdog.beat()
-                    fb, command, reason = cyc.control()
-                    t1 = time.perf_counter_ns()
-                    if reason is not None:
-                        robot.stop()  # in the same cycle, before anything else
-                    cyc.record(i, fb, command)
-                    if reason is None:
-                        for _ in range(n_phys):
-                            robot.step()
-                    t2 = time.perf_counter_ns()
-                    A["cycle_us"][i], A["busy_us"][i] = (t1 - t0) * 1e-3, (t2 - t0) * 1e-3
-                    A["late_us"][i] = (t0 - deadline) * 1e-3 if config.realtime else 0.0
-                    if reason is None and config.realtime and (t2 - t0) * 1e-9 > limit_s:
-                        reason = (f"watchdog: cycle took {(t2 - t0) * 1e-6:.1f} ms "
-                                  f"(> {config.max_cycle_periods:g} periods)")
-                        robot.stop()
-                    if reason is None and cyc.watchdog is not None and cyc.watchdog.reason is not None:
-                        reason = cyc.watchdog.reason
-                    if reason is not None:
-                        stop_reason, stop_cycle = reason, i
-                        break
-                    deadline += period_ns
-                    now = time.perf_counter_ns()
-                    if config.realtime and now > deadline:  # missed slots are dropped, not caught up
-                        deadline += -(-(now - deadline) // period_ns) * period_ns
-            except KeyboardInterrupt:  # Ctrl-C while waiting or stepping the physics
-                robot.stop()
-                stop_reason, stop_cycle = "interrupted (Ctrl-C)", i
-    finally:
-        if cyc.watchdog is not None:
-            cyc.watchdog.done.set()
-        gc.unfreeze()
-    log = log.truncated(i + 1)
-    _fill_tool_positions(log, model)
-    log.meta.update(stop_reason=stop_reason, stop_cycle=stop_cycle)
-    stats = _stats(log, period_s * 1e6, config.realtime)
-    log.meta["stats"] = stats._asdict()
-    return LoopResult(log=log, stats=stats, stop_reason=stop_reason, stop_cycle=stop_cycle, state=cyc.state)
+                        cyc.watchdog.finish()  # joined before the robot closes
+                    cyc.control_lock.close()
+        except KeyboardInterrupt as err:  # a second signal or Ctrl-C while the robot opened or closed
+            if not opened:
+                raise RunInterrupted(f"interrupted while the robot opened ({err}): it was stopped and closed") from err
+            if stop_reason is None:
+                stop_reason, stop_cycle = f"interrupted while closing the robot ({err or 'Ctrl-C'})", i
+        finally:
+            gc.unfreeze()
+        if stop_reason is None and signals.reason is not None:  # came after the last cycle's checks
+            stop_reason, stop_cycle = signals.reason, i
+    if stop_reason is not None:
+        log.warning("run_loop: stopped in cycle %s: %s", stop_cycle, stop_reason)
+    log_ = log_.truncated(i + 1)
+    _fill_tool_positions(log_, model)
+    log_.meta.update(stop_reason=stop_reason, stop_cycle=stop_cycle,
+                     repeated_samples=int(np.sum(log_.arrays["fresh"] == 0.0)))
+    stats = _stats(log_, period_s * 1e6, config.realtime)
+    log_.meta["stats"] = stats._asdict()
+    return LoopResult(log=log_, stats=stats, stop_reason=stop_reason, stop_cycle=stop_cycle, state=cyc.state)
+
+
+def _cycles(robot, controller, gains, config, cyc: _Cycle, n_cycles, period_s, period_ns, spin_ns, limit_s, n_phys):
+    """The cycles of an open robot: (stop reason, stop cycle, index of the last cycle run)."""
+    A = cyc.A
+    fb = normalize_feedback(robot.read())
+    cyc.state = controller.init(gains, fb)
+    cyc.last_t = fb.t - period_s
+    if config.realtime and config.watchdog_thread:
+        cyc.watchdog = _Watchdog(cyc.control_lock, limit_s)
+        cyc.watchdog.start()
+    deadline = time.perf_counter_ns()
+    i = 0
+    try:
+        for i in range(n_cycles):  # noqa: B007 (i is read after the loop)
+            if config.realtime:
+                _wait_until(deadline, spin_ns)
+            t0 = time.perf_counter_ns()
+            if cyc.watchdog is not None:
+                cyc.watchdog.beat()
+            fb, command, reason, new = cyc.control()
+            t1 = time.perf_counter_ns()
+            if reason is not None:
+                cyc.stop()  # in the same cycle, before anything else
+            cyc.record(i, fb, command, new)
+            if reason is None:
+                for _ in range(n_phys):
+                    robot.step()
+            t2 = time.perf_counter_ns()
+            A["cycle_us"][i], A["busy_us"][i] = (t1 - t0) * 1e-3, (t2 - t0) * 1e-3
+            A["late_us"][i] = (t0 - deadline) * 1e-3 if config.realtime else 0.0
+            if reason is None and config.realtime and (t2 - t0) * 1e-9 > limit_s:
+                reason = (f"watchdog: cycle took {(t2 - t0) * 1e-6:.1f} ms "
+                          f"(> {config.max_cycle_periods:g} periods)")
+                cyc.stop()
+            if reason is None and cyc.control_lock.reason is not None:
+                reason = cyc.control_lock.reason
+            if reason is not None:
+                return reason, i, i
+            deadline += period_ns
+            now = time.perf_counter_ns()
+            if config.realtime and now > deadline:  # missed slots are dropped, not caught up
+                deadline += -(-(now - deadline) // period_ns) * period_ns
+    except KeyboardInterrupt:  # Ctrl-C (a second signal) while waiting or stepping the physics
+        cyc.stop()
+        return cyc.signals.escalated or "interrupted (Ctrl-C)", i, i
+    return None, None, i

@@ -19,7 +19,7 @@ class RouterClient:
     @property
     def device(self):
         if not self.transport.connected:
-            raise ConnectionError("RouterClient: the transport is not connected")
+            self.transport.send_on_closed_link()
         return self.transport.device
 
     @property

@@ -9,7 +9,9 @@ class SessionManager:
         self.router = router
 
     def CreateSession(self, createSessionInfo, options=None):
+        options = options if options is not None else RouterClientSendOptions()
         device, link = self.router.device, self.router.link
+        device.before_call("CreateSession", options)
         info = createSessionInfo.copy()
         device.log("CreateSession", link, info.username, info.session_inactivity_timeout,
                    info.connection_inactivity_timeout)
@@ -21,5 +23,6 @@ class SessionManager:
     def CloseSession(self, options=None):
         options = options if options is not None else RouterClientSendOptions()
         device, link = self.router.device, self.router.link
+        device.before_call("CloseSession", options)
         device.log("CloseSession", link, options.timeout_ms)
         device.links[link]["session"] = False

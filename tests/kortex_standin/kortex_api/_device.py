@@ -2,21 +2,40 @@
 
 Tests build a :class:`Gen3Device` around a ``SimArm``; it registers under its IP address, and the
 stand-in transports connect to it. It keeps what the real base keeps (sessions per link, servoing
-mode, control mode per actuator, fault banks, torque offsets), logs every call in order in
-``events``, keeps a copy of every cyclic command in ``commands``, and checks the cyclic protocol
-(frame ids, command ids, mirrored positions) into ``protocol_errors``. Fault injection:
-``timeouts`` (the next calls to Refresh/RefreshFeedback time out), ``inject_fault``, ``corrupt``
-(edit every answer), ``before`` (run a callable, e.g. one raising KeyboardInterrupt, when a call
-arrives).
+mode, control mode per actuator, fault banks, torque offsets, kinematic limits), logs every call in
+order in ``events`` and every call's timeout in ``call_timeouts``, keeps a copy of every cyclic
+command in ``commands``, and checks the cyclic protocol (frame ids, command ids, mirrored positions)
+into ``protocol_errors``. Like the real arm, it refuses a high-level joint speed above its limit
+(CONTROL_LARGE_SPEED) and faults an actuator commanded faster than its limit in low level.
+
+Fault injection: ``timeouts`` (the next calls to Refresh/RefreshFeedback time out), ``hang`` (calls by
+name that hang until their timeout, in real time), ``late_first_refresh`` (the first n Refresh
+answers after entering low-level servoing come too late), ``repeat_answers`` (the next n answers
+repeat the previous one: old data, old frame id), ``inject_fault``, ``corrupt`` (edit every answer),
+``before`` (run a callable, e.g. one raising KeyboardInterrupt, when a call arrives),
+``disconnect_s`` (a slow disconnect, as the real transports' 0.5 s select).
+
+Messages are copied with ``copy.deepcopy`` and built with keyword arguments only, so the same device
+also answers Kinova's real protobuf messages (``tests/kortex_standin/wire.py`` serves it on sockets
+to the real kortex_api client).
 """
 
 from __future__ import annotations
 
+import copy
+import time
 from concurrent.futures import TimeoutError as FutureTimeoutError
 
 import numpy as np
 
-from kortex_api.autogen.messages import ActuatorConfig_pb2, Base_pb2, BaseCyclic_pb2, Common_pb2
+from kortex_api.autogen.messages import (
+    ActuatorConfig_pb2,
+    Base_pb2,
+    BaseCyclic_pb2,
+    Common_pb2,
+    ControlConfig_pb2,
+    DeviceConfig_pb2,
+)
 from kortex_api.Exceptions.KServerException import KServerException
 from kortex_api.RouterClient import RouterClientSendOptions
 
@@ -25,7 +44,11 @@ ACTUATOR_IDS = (1, 2, 3, 4, 5, 6, 7)
 FOLLOWING_ERROR_DEG = 5.0  # an actuator faults when the commanded position is further than this
 FAULT_FOLLOWING_ERROR = 1 << 3  # actuator fault bank A bit the stand-in uses for a following error
 FAULT_ESTOP = 1 << 0  # base fault bank A bit the stand-in uses for an emergency stop
+FAULT_VELOCITY = 1 << 5  # actuator fault bank A bit the stand-in uses for a speed above the limit
 POSITION_GAIN = 20.0  # [1/s] the stand-in's POSITION-mode servo in low level
+SPEED_LIMITS_DEG_S = (80.0, 80.0, 80.0, 80.0, 70.0, 70.0, 70.0)  # a Gen3's joint speed limits, exact
+ACCEL_LIMITS_DEG_S2 = (297.9, 297.9, 297.9, 297.9, 572.9, 572.9, 572.9)
+FIRMWARE = (2 << 16) | (6 << 8) | 0  # 2.6.0
 
 
 class FakeClock:
@@ -62,6 +85,7 @@ class Gen3Device:
         self.feedback_period_ms = feedback_period_ms
         self.events: list[tuple] = []
         self.commands: list = []  # a copy of every Refresh command
+        self.received: list = []  # every command message object received (the object itself, not a copy)
         self.answers: list = []  # a copy of every feedback sent back (Refresh and RefreshFeedback)
         self.protocol_errors: list[str] = []
         self.links: dict[str, dict] = {}  # "tcp"/"udp" -> {"port", "session", "session_info"}
@@ -72,8 +96,21 @@ class Gen3Device:
         self.actuator_fault_a = dict.fromkeys(ACTUATOR_IDS, 0)
         self.torque_offsets = np.zeros(7)  # subtracted from the measured torque [N m, Kortex sign]
         self.sensor_bias = np.zeros(7)  # added to the measured torque [N m, Kortex sign]
+        self.measured_sign = 1.0  # -1: an arm whose torque sensors read with the other sign
+        self.command_sign = 1.0  # -1: an arm whose torque_joint acts against the joint axis
         self.speeds_deg_s = np.zeros(7)  # high-level joint-speed command
         self.timeouts = 0
+        self.call_timeouts: list[tuple[str, int]] = []  # (call name, options.timeout_ms) of every call
+        self.hang: set[str] = set()  # calls that hang until their timeout (real time)
+        self.late_first_refresh = 0  # Refresh answers late after each switch to LOW_LEVEL_SERVOING
+        self._late_left = 0
+        self.repeat_answers = 0  # the next answers repeat the previous one (old data, old frame id)
+        self.disconnect_s = 0.0  # real time each transport's disconnect() takes
+        self.speed_limits_deg_s = np.array(SPEED_LIMITS_DEG_S)  # hard limits (ControlConfig)
+        self.soft_speed_limits_deg_s = np.array(SPEED_LIMITS_DEG_S)  # soft limits, every control mode
+        self.kinematic_limits_error = None  # a message: GetKinematic*Limits refused (old firmware)
+        self.serial = "STANDIN-0001"
+        self.feedback_counter = 0  # the base's own frame counter in high-level servoing
         self.corrupt = None  # callable(feedback message) applied to every answer
         self.before: dict = {}  # call name -> callable(event), run when the call arrives (e.g. raise)
         self.frame_id = None
@@ -83,11 +120,11 @@ class Gen3Device:
     def kortex_state(self):
         """(positions [deg, 0-360), speeds [deg/s], measured torques [N m, Kortex sign]), each (7,).
 
-        The SimArm's own Kortex-unit sample (``read_kortex``), plus the stand-in's sensor bias and
-        minus the offsets set through SetTorqueOffset.
+        The SimArm's own Kortex-unit sample (``read_kortex``) times ``measured_sign``, plus the
+        stand-in's sensor bias and minus the offsets set through SetTorqueOffset.
         """
         k = self.sim.read_kortex()
-        torque = np.asarray(k.tau_kortex, dtype=float) + self.sensor_bias - self.torque_offsets
+        torque = self.measured_sign * np.asarray(k.tau_kortex, dtype=float) + self.sensor_bias - self.torque_offsets
         return np.asarray(k.q_deg, dtype=float), np.asarray(k.qd_deg_s, dtype=float), torque
 
     def step(self, n: int = 1) -> None:
@@ -96,9 +133,19 @@ class Gen3Device:
             self.clock.advance(1e-3)
 
     def feedback(self):
+        if self.repeat_answers > 0 and self.answers:
+            self.repeat_answers -= 1
+            self.log("repeated answer", self.answers[-1].frame_id)
+            msg = copy.deepcopy(self.answers[-1])
+            self.answers.append(copy.deepcopy(msg))
+            return msg
         pos, vel, torque = self.kortex_state()
         msg = BaseCyclic_pb2.Feedback()
-        msg.frame_id = self.frame_id or 0
+        if self.servoing_mode == Base_pb2.LOW_LEVEL_SERVOING:
+            msg.frame_id = self.frame_id or 0  # the frame id of the command it answers
+        else:
+            self.feedback_counter = (self.feedback_counter + 1) % 65536
+            msg.frame_id = self.feedback_counter
         msg.base.active_state = self.arm_state
         msg.base.fault_bank_a = self.base_fault_a
         for i, dev in enumerate(ACTUATOR_IDS):
@@ -108,7 +155,7 @@ class Gen3Device:
             a.fault_bank_a = self.actuator_fault_a[dev]
         if self.corrupt is not None:
             self.corrupt(msg)
-        self.answers.append(msg.copy())
+        self.answers.append(copy.deepcopy(msg))
         return msg
 
     @property
@@ -136,6 +183,15 @@ class Gen3Device:
         if state is None or not state["session"]:
             raise KServerException(f"{what}: no session on the {link} link")
 
+    def before_call(self, name: str, options) -> None:
+        """Every call arrives here first: record its timeout; a hung call waits it out, then times out."""
+        self.call_timeouts.append((name, options.timeout_ms))
+        if name in self.hang:
+            self.log(name, "hung", options.timeout_ms)
+            time.sleep(min(options.timeout_ms, 10_000) / 1000.0)
+            self.clock.advance(options.timeout_ms / 1000.0)
+            raise FutureTimeoutError()
+
     def maybe_timeout(self, name: str, options) -> None:
         if self.timeouts > 0:
             self.timeouts -= 1
@@ -147,7 +203,13 @@ class Gen3Device:
         options = options if options is not None else RouterClientSendOptions()
         self.require("udp", "Refresh")
         self.maybe_timeout("Refresh", options)
-        cmd = command.copy()
+        if self._late_left > 0:  # the answer comes after the client stopped waiting
+            self._late_left -= 1
+            self.log("Refresh", "late", command.frame_id)
+            self.clock.advance(options.timeout_ms / 1000.0)
+            raise FutureTimeoutError()
+        cmd = copy.deepcopy(command)
+        self.received.append(command)
         self.commands.append(cmd)
         self.log("Refresh", cmd.frame_id, options.timeout_ms)
         if self.servoing_mode != Base_pb2.LOW_LEVEL_SERVOING:
@@ -175,12 +237,18 @@ class Gen3Device:
                 self.protocol_errors.append(f"frame {cmd.frame_id}: actuator {dev} following error")
                 self.actuator_fault_a[dev] |= FAULT_FOLLOWING_ERROR
                 self.arm_state = Common_pb2.ARMSTATE_IN_FAULT
+            too_fast = abs(act.velocity) > self.speed_limits_deg_s[i]
+            if self.control_modes[dev] == ActuatorConfig_pb2.VELOCITY and too_fast:
+                self.protocol_errors.append(f"frame {cmd.frame_id}: actuator {dev} velocity {act.velocity} deg/s "
+                                            f"above its limit {self.speed_limits_deg_s[i]}")
+                self.actuator_fault_a[dev] |= FAULT_VELOCITY
+                self.arm_state = Common_pb2.ARMSTATE_IN_FAULT
 
     def apply_cyclic(self, cmd) -> None:
         modes = set(self.control_modes.values())
         pos, _, _ = self.kortex_state()
         if modes == {ActuatorConfig_pb2.TORQUE}:
-            self.sim.command_torque(np.array([a.torque_joint for a in cmd.actuators]))
+            self.sim.command_torque(self.command_sign * np.array([a.torque_joint for a in cmd.actuators]))
         elif modes <= {ActuatorConfig_pb2.VELOCITY, ActuatorConfig_pb2.POSITION}:
             qd = np.array([a.velocity for a in cmd.actuators])
             target = np.array([a.position for a in cmd.actuators])
@@ -205,12 +273,17 @@ class Gen3Device:
     def send_joint_speeds(self, speeds) -> None:
         self.require("tcp", "SendJointSpeedsCommand")
         entries = [(s.joint_identifier, s.value, s.duration) for s in speeds.joint_speeds]
+        self.received.append(speeds)
         self.log("SendJointSpeedsCommand", tuple(entries))
         if self.servoing_mode != Base_pb2.SINGLE_LEVEL_SERVOING:
             raise KServerException("SendJointSpeedsCommand: the base is not in SINGLE_LEVEL_SERVOING")
         ids = sorted(e[0] for e in entries)
         if ids != list(range(7)) or any(e[2] != 0 for e in entries):
             raise KServerException(f"SendJointSpeedsCommand: bad joint speeds {entries}")
+        for joint, value, _ in entries:
+            if abs(value) > self.soft_speed_limits_deg_s[joint]:
+                raise KServerException(f"CONTROL_LARGE_SPEED: joint {joint} speed {value} deg/s above its limit "
+                                       f"{self.soft_speed_limits_deg_s[joint]} deg/s")
         if not self.faulted:
             self.speeds_deg_s = np.array([v for _, v, _ in sorted(entries)])
 
@@ -227,6 +300,37 @@ class Gen3Device:
         self.servoing_mode = info.servoing_mode
         self.frame_id = None
         self.speeds_deg_s = np.zeros(7)
+        if info.servoing_mode == Base_pb2.LOW_LEVEL_SERVOING:
+            self._late_left = self.late_first_refresh
+
+    def get_servoing_mode(self):
+        self.require("tcp", "GetServoingMode")
+        self.log("GetServoingMode")
+        return Base_pb2.ServoingModeInformation(servoing_mode=self.servoing_mode)
+
+    def kinematic_limits(self, control_mode):
+        """Hard limits (``control_mode`` None) or the soft limits of a ControlConfig control mode."""
+        name = "GetKinematicHardLimits" if control_mode is None else "GetKinematicSoftLimits"
+        self.require("tcp", name)
+        self.log(name, control_mode)
+        if self.kinematic_limits_error:
+            raise KServerException(f"{name}: {self.kinematic_limits_error}")
+        limits = ControlConfig_pb2.KinematicLimits(control_mode=control_mode or 0, twist_linear=0.5,
+                                                   twist_angular=50.0)
+        speeds = self.speed_limits_deg_s if control_mode is None else self.soft_speed_limits_deg_s
+        limits.joint_speed_limits.extend(float(v) for v in speeds)
+        limits.joint_acceleration_limits.extend(ACCEL_LIMITS_DEG_S2)
+        return limits
+
+    def firmware_version(self, device_id: int):
+        self.require("tcp", "GetFirmwareVersion")
+        self.log("GetFirmwareVersion", device_id)
+        return DeviceConfig_pb2.FirmwareVersion(firmware_version=FIRMWARE)
+
+    def serial_number(self, device_id: int):
+        self.require("tcp", "GetSerialNumber")
+        self.log("GetSerialNumber", device_id)
+        return DeviceConfig_pb2.SerialNumber(serial_number=self.serial)
 
     def set_control_mode(self, info, device_id: int) -> None:
         self.require("tcp", "SetControlMode")

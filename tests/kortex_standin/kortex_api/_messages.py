@@ -81,11 +81,26 @@ class Repeated(list):
         return item
 
 
+class RepeatedScalar(list):
+    """A repeated scalar field: ``append``/``extend`` check each value as protobuf does."""
+
+    def __init__(self, kind):
+        super().__init__()
+        self._kind = kind
+
+    def append(self, value):
+        super().append(_check("repeated", "value", self._kind, value))
+
+    def extend(self, values):
+        for value in values:
+            self.append(value)
+
+
 class Message:
     """Base of the stand-in messages; subclasses list ``FIELDS = {name: kind}``.
 
-    A kind is a scalar kind name, an :class:`EnumType`, a Message subclass (sub-message) or
-    ``[Message subclass]`` (repeated composite).
+    A kind is a scalar kind name, an :class:`EnumType`, a Message subclass (sub-message),
+    ``[Message subclass]`` (repeated composite) or ``[scalar kind]`` (repeated scalar).
     """
 
     FIELDS: dict = {}
@@ -93,7 +108,7 @@ class Message:
     def __init__(self, **fields):
         for name, kind in self.FIELDS.items():
             if isinstance(kind, list):
-                value = Repeated(kind[0])
+                value = Repeated(kind[0]) if isinstance(kind[0], type) else RepeatedScalar(kind[0])
             elif isinstance(kind, type) and issubclass(kind, Message):
                 value = kind()
             else:
@@ -118,7 +133,7 @@ class Message:
             if isinstance(kind, list):
                 target = getattr(new, name)
                 for item in value:
-                    target.append(item.copy())
+                    target.append(item.copy() if isinstance(item, Message) else item)
             elif isinstance(kind, type) and issubclass(kind, Message):
                 object.__setattr__(new, name, value.copy())
             else:

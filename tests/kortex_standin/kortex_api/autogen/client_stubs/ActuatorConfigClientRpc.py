@@ -5,7 +5,7 @@ from kortex_api.autogen.client_stubs._stub import _Client
 
 class ActuatorConfigClient(_Client):
     def SetControlMode(self, controlmodeinformation, deviceId=0, options=None):
-        self.device.set_control_mode(controlmodeinformation, deviceId)
+        self.call("SetControlMode", options, lambda d: d.set_control_mode(controlmodeinformation, deviceId))
 
     def SetTorqueOffset(self, torqueoffset, deviceId=0, options=None):
-        self.device.set_torque_offset(torqueoffset, deviceId)
+        self.call("SetTorqueOffset", options, lambda d: d.set_torque_offset(torqueoffset, deviceId))

@@ -5,16 +5,19 @@ from kortex_api.autogen.client_stubs._stub import _Client
 
 class BaseClient(_Client):
     def SetServoingMode(self, servoingmodeinformation, deviceId=0, options=None):
-        self.device.set_servoing_mode(servoingmodeinformation)
+        self.call("SetServoingMode", options, lambda d: d.set_servoing_mode(servoingmodeinformation))
+
+    def GetServoingMode(self, deviceId=0, options=None):
+        return self.call("GetServoingMode", options, lambda d: d.get_servoing_mode())
 
     def SendJointSpeedsCommand(self, jointspeeds, deviceId=0, options=None):
-        self.device.send_joint_speeds(jointspeeds)
+        self.call("SendJointSpeedsCommand", options, lambda d: d.send_joint_speeds(jointspeeds))
 
     def Stop(self, deviceId=0, options=None):
-        self.device.stop()
+        self.call("Stop", options, lambda d: d.stop())
 
     def ApplyEmergencyStop(self, deviceId=0, options=None):
-        self.device.apply_emergency_stop()
+        self.call("ApplyEmergencyStop", options, lambda d: d.apply_emergency_stop())
 
     def ClearFaults(self, deviceId=0, options=None):
-        self.device.clear_faults()
+        self.call("ClearFaults", options, lambda d: d.clear_faults())

@@ -7,7 +7,7 @@ class BaseCyclicClient(_Client):
     LINK = "udp"
 
     def Refresh(self, command, deviceId=0, options=None):
-        return self.device.refresh(command, options)
+        return self.call("Refresh", options, lambda d: d.refresh(command, options))
 
     def RefreshFeedback(self, deviceId=0, options=None):
-        return self.device.refresh_feedback(options)
+        return self.call("RefreshFeedback", options, lambda d: d.refresh_feedback(options))

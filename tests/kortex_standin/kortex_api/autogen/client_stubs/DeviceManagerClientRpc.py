@@ -5,4 +5,4 @@ from kortex_api.autogen.client_stubs._stub import _Client
 
 class DeviceManagerClient(_Client):
     def ReadAllDevices(self, deviceId=0, options=None):
-        return self.device.device_handles()
+        return self.call("ReadAllDevices", options, lambda d: d.device_handles())
