@@ -195,16 +195,18 @@ def test_limit_repulsion_and_zero_speed_into_the_limit(model, gains, steps, home
         return _run(step, gains, state, fb, 2000)[1][:, 1]
 
     # Pushing into the limit while standing on it (10 N m, more than the repulsion k z = 4 N m):
-    # never a speed toward it; the joint first moves away (the repulsion acts before the filtered
-    # push has built up), then stands still, exactly.
+    # never a speed toward it, and none away from it either: the repulsion brakes motion into the
+    # limit and never pushes back (the arm stands still, exactly, at every sample).
     at_limit = run(upper, 10.0)
-    assert np.all(at_limit <= 0.0) and at_limit.min() < -1e-3
-    assert np.all(at_limit[-500:] == 0.0)
+    assert np.all(at_limit == 0.0)
     assert run(upper, -5.0)[-1] < -0.1  # pulling away is free
-    # Inside the zone with no push, the repulsion drives the joint away: steady state
-    # -k (z - delta) / D, and speed away from the limit is not scaled.
+    # Inside the zone with no push nothing moves: the repulsion is no spring (it used to drive the
+    # joint away at -k (z - delta) / D = -0.2 rad/s here and so moved an arm that was left alone).
     delta = 0.1
-    np.testing.assert_allclose(run(upper - delta, 0.0)[-1], -k * (z - delta) / D, rtol=1e-9)
+    assert np.all(run(upper - delta, 0.0) == 0.0)
+    # A push that is weaker than the repulsion there (2 N m < k (z - delta) + deadband) is braked to
+    # rest, not reversed.
+    assert np.all(run(upper - delta, 2.0) == 0.0)
     # Toward the limit inside the zone the speed is bounded by v_max s(delta/z), s(u) = 3u^2 - 2u^3:
     # at delta = 0.04 the bound (0.073 rad/s) is below the free steady state (5 - d - k (z - delta)) / D.
     for delta, bounded in ((0.04, True), (0.1, False)):
@@ -378,6 +380,20 @@ def test_float32(gains):
     assert step(g32, state, fb)[1].dtype == jnp.float32
     np.testing.assert_allclose(commands[-1, 1], 0.3, rtol=1e-5)
     assert np.abs(np.delete(commands[-1], 1)).max() == 0.0
+
+
+def test_joint_mode_zeroing_removes_an_offset_when_asked(model, gains, steps, home):
+    # Off by default in mode "admittance" (the demo's figures are unchanged); with zero_s the first
+    # 0.2 s command zero and the measured offset (3 N m on joint 2, far beyond the deadband) is removed.
+    q, G = home
+    config = ControllerConfig(zero_s=0.2)
+    assert DEFAULT.zero_samples == 0 and config.zero_samples == 200
+    fb = Feedback(0.0, q, np.zeros(7), G - np.eye(7)[1] * 3.0)
+    state = init_state(config, gains, model, fb)
+    state, commands = _run(steps(config), gains, state, fb, 600)
+    assert float(state.zero.guiding) == 1.0 and np.all(commands == 0.0)
+    _, moved = _run(steps(DEFAULT), gains, init_state(DEFAULT, gains, model, fb), fb, 600)
+    assert moved[-1, 1] > 0.1
 
 
 def test_config_is_static_and_validated():

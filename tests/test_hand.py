@@ -108,11 +108,11 @@ def test_paths_are_smooth_at_1khz():
 
 
 def test_stiffness_and_damping_are_validated():
-    for k in (199.9, 3000.1, 0.0, -500.0, np.nan, np.inf):
+    for k in (199.9, 5000.1, 0.0, -500.0, np.nan, np.inf):
         with pytest.raises(ValueError, match="stiffness"):
             hand.hand_params("push", P0, stiffness=k)
     hand.hand_params("push", P0, stiffness=200.0)
-    hand.hand_params("push", P0, stiffness=3000.0)
+    hand.hand_params("push", P0, stiffness=5000.0)
     with pytest.raises(ValueError, match="damping"):
         hand.hand_params("push", P0, damping=-1.0)
     with pytest.raises(ValueError, match="path"):

@@ -127,3 +127,41 @@ def test_momentum_observer_converges_to_constant_external_torque(model, gain):
     assert np.all(np.isfinite(r))
     assert err_observer < 1e-4, err_observer
     assert err_direct > 1e3 * err_observer, (err_direct, err_observer)
+
+
+def test_zeroing_measures_a_steady_offset_and_restarts_on_a_change():
+    # Steady estimate (noise 0.05 N m, within the tolerance): after n samples the offset is their mean
+    # and guiding is on; a jump beyond the tolerance restarts the window; once on, nothing changes.
+    rng = np.random.default_rng(2)
+    offset = np.array([0.0, 2.0, 0.0, -1.5, 0.3, 0.3, -0.2])
+    tol, speed, n = 0.5, 0.02, 50
+    state = observer.zeroing_init(jnp.asarray(offset), on=True)
+    samples = [offset]
+    for k in range(n - 1):
+        if k == 20:  # a hand touches: the window starts again from here
+            state = observer.zeroing_step(state, jnp.asarray(offset + 1.0), jnp.zeros(7), n, tol, speed)
+            assert float(state.count) == 1.0
+            samples = [offset + 1.0]
+            offset = offset + 1.0
+            continue
+        x = offset + 0.05 * rng.normal(size=7)
+        state = observer.zeroing_step(state, jnp.asarray(x), jnp.zeros(7), n, tol, speed)
+        samples.append(x)
+    assert float(state.guiding) == 0.0  # the restart cost 21 samples
+    while float(state.guiding) == 0.0:
+        x = offset + 0.05 * rng.normal(size=7)
+        state = observer.zeroing_step(state, jnp.asarray(x), jnp.zeros(7), n, tol, speed)
+        samples.append(x)
+    assert len(samples) == n
+    np.testing.assert_allclose(state.offset, np.mean(samples, axis=0), rtol=0, atol=1e-12)
+    moving = observer.zeroing_step(state, jnp.asarray(offset + 5.0), jnp.full(7, 1.0), n, tol, speed)
+    for a, b in zip(moving, state, strict=True):
+        np.testing.assert_array_equal(a, b)  # guiding on: zeroing no longer acts
+    again = observer.request_zeroing(state)
+    assert float(again.guiding) == 0.0
+    assert float(observer.zeroing_step(again, jnp.asarray(offset), jnp.full(7, 0.5), n, tol, speed).count) == 1.0
+
+
+def test_zeroing_off_guides_at_once():
+    state = observer.zeroing_init(jnp.ones(7), on=False)
+    assert float(state.guiding) == 1.0 and np.all(np.asarray(state.offset) == 0.0)

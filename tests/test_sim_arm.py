@@ -184,7 +184,7 @@ def test_hand_force_in_the_loop(model):
     assert F[0] > 20.0 and abs(F[1]) < 0.2 * F[0] and abs(F[2]) < 0.2 * F[0]
     assert p[0] > p0[0]  # the stiff servo yields a little to a 500 N/m spring stretched ~10 cm
     with pytest.raises(ValueError, match="stiffness"):
-        SimArm(model, hand="push", hand_stiffness=5000.0)
+        SimArm(model, hand="push", hand_stiffness=6000.0)
 
 
 def test_positions_round_trip_through_kortex_degrees(model):

@@ -17,8 +17,9 @@ COMMAND_MODULES = (
     "gen3jax.cli.track",  # track, teach, replay
     "gen3jax.cli.tune",  # tune, recover
     "gen3jax.cli.verify",  # verify
-    "gen3jax.cli.bench",  # bench dynamics | throughput | dispatch | cycle | scale
+    "gen3jax.cli.bench",  # bench dynamics | throughput | dispatch | cycle | scale | feel
     "gen3jax.cli.check",  # check (bring-up of a real arm)
+    "gen3jax.cli.identify",  # identify (tool mass and centre of mass)
 )
 
 DESCRIPTION = ("Drag, track, teach, tune and check a Kinova Gen3 arm, simulated or real. "

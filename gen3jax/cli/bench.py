@@ -19,6 +19,7 @@ SUBCOMMANDS = {
     "scale": "gen3jax.bench.scale",
     "throughput": "gen3jax.bench.throughput",
     "dispatch": "gen3jax.bench.dispatch",
+    "feel": "gen3jax.bench.feel",
 }
 """Sub-command name -> its module."""
 HELP = {
@@ -27,6 +28,7 @@ HELP = {
     "scale": "batched closed-loop MJX rollouts at scale, 1..N devices",
     "throughput": "batched dynamics states/s on the default device",
     "dispatch": "asynchronous against synchronous CPU dispatch",
+    "feel": "hand-guiding feel on the simulated arm: a scenario matrix, every target with PASS/FAIL",
 }
 """Sub-command name -> one line of plain help (the module docstrings are for developers)."""
 

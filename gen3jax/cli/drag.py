@@ -31,7 +31,7 @@ from gen3jax.cli.common import (
     require_bringup_check,
     setup,
 )
-from gen3jax.sessions.drag import HAND_PATHS, KORTEX_MODES, drag_gains, simulate_drag
+from gen3jax.sessions.drag import HAND_PATHS, KORTEX_MODES, MODES, drag_gains, simulate_drag
 
 _UNITS = {"effort_Ns": "N s", "peak_force_N": "N", "tracking_rms_m": "m", "drift_m": "m", "stop_time_s": "s",
           "cycle_median_us": "us", "cycle_p99_us": "us", "cycle_max_us": "us", "overrun_pct": "%"}
@@ -83,10 +83,10 @@ def _check_outputs(args) -> None:
         output_file(args.out, "--out", ".png")
 
 
-def _gains(args, model):
+def _gains(args, model, rate_hz: float = 1000.0):
     """The gains of ``--mode`` (``--gains FILE`` or the defaults); CommandError (status 2) for a bad file."""
     try:
-        return drag_gains(model, args.mode, args.gains)
+        return drag_gains(model, args.mode, args.gains, 1.0 / rate_hz)
     except (OSError, ValueError) as err:
         raise CommandError(f"--gains: {err}") from None
 
@@ -111,8 +111,8 @@ def run_drag(args) -> int:
     """``gen3jax drag``."""
     rate = control_rate(args.rate, args.robot, args.kortex_mode)
     output = "torque" if args.robot is not None and args.kortex_mode == "low_level_torque" else "velocity"
-    if output == "torque" and args.mode == "paper":
-        raise CommandError("--mode paper commands joint speeds; it cannot run in --kortex-mode low_level_torque")
+    if output == "torque" and args.mode != "admittance":
+        raise CommandError(f"--mode {args.mode} commands joint speeds; it cannot run in --kortex-mode low_level_torque")
     _check_outputs(args)
     if args.robot is not None:
         require_bringup_check(args)
@@ -123,7 +123,7 @@ def run_drag(args) -> int:
     from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
 
     model = gen3()
-    gains = _gains(args, model)
+    gains = _gains(args, model, rate)
     if args.robot is None:
         result, summary = simulate_drag(args.mode, args.hand_path, args.duration, rate, gains, model=model,
                                         seed=args.seed, realtime=args.realtime,
@@ -141,8 +141,9 @@ def run_drag(args) -> int:
 
 
 def _common(p: argparse.ArgumentParser, duration: float) -> None:
-    p.add_argument("--mode", choices=("admittance", "paper"), default="admittance",
-                   help="controller: the admittance law or the report's Algorithm 1 (default admittance)")
+    p.add_argument("--mode", choices=MODES, default="admittance",
+                   help="controller: joint-space admittance (default), Cartesian admittance at the tool, or the "
+                        "report's Algorithm 1 (paper)")
     p.add_argument("--gains", metavar="FILE", help="gains file (JSON, as gen3jax tune writes) of the chosen mode")
     p.add_argument("--duration", type=DURATION, default=duration, metavar="S",
                    help=f"run length [s], in (0, {MAX_DURATION_S:g}] (default {duration:g})")

@@ -12,9 +12,13 @@ Per sample (period :math:`\Delta t`; :math:`\hat\tau_{ext}` from :mod:`gen3jax.c
        && \text{smooth deadband} \\
    \tau_f &\leftarrow \tau_f + \alpha (x - \tau_f), \quad \alpha = 1 - e^{-2\pi f_c \Delta t}
        && \text{first-order low-pass, exact at the samples} \\
-   A\, v^{*} &= M_v v_0 + \Delta t\,\big(\tau_f + \tau_{rep}(q) - K_v\,(q \ominus q_a)\big),
+   A\, v_f &= M_v v_0 + \Delta t\,\big(\tau_f - K_v\,(q \ominus q_a)\big),
        \quad A = M_v + \Delta t D_v + \Delta t^2 K_v
-       && M_v \ddot q + D_v \dot q + K_v (q - q_a) = \tau_f + \tau_{rep} \\
+       && M_v \ddot q + D_v \dot q + K_v (q - q_a) = \tau_f \\
+   v^{*}_j &= \begin{cases} \mathrm{clip}\big(v_{b,j};\ \min(v_{f,j}, 0), \max(v_{f,j}, 0)\big) &
+       \tau_{rep,j}\, v_{f,j} < 0 \\ v_{b,j} & \text{else} \end{cases}, \quad
+       A\, v_b = A\, v_f + \Delta t\, \tau_{rep}(q)|_{\tau_{rep} v_f < 0}
+       && \text{limit brake} \\
    \underline v, \overline v &= -\phi \dot q_{max}\, s(\delta_{lo}/z),\ \phi \dot q_{max}\, s(\delta_{up}/z)
        && \text{speed bounds, 0 toward a limit at it} \\
    v &= \mathrm{clip}\big(v_0 + \Delta t\, \mathrm{sat}((v^{*} - v_0)/\Delta t;\, \ddot q_{max});\,
@@ -26,7 +30,14 @@ Per sample (period :math:`\Delta t`; :math:`\hat\tau_{ext}` from :mod:`gen3jax.c
 
 :math:`q \ominus q_a` is the difference wrapped to :math:`(-\pi, \pi]` on the continuous joints;
 :math:`\tau_{rep}` and the bounds are :func:`limit_repulsion` and :func:`speed_bounds`, sat is
-:func:`soft_clip`, :math:`\phi` the speed fraction.
+:func:`soft_clip`, :math:`\phi` the speed fraction. The limit repulsion is a brake, not a spring:
+it acts only on joints whose free motion :math:`v_f` points into a limit, and at most stops them,
+so an arm that nobody pushes never moves, even inside the zone (issue 11: it used to push a
+released arm away from the limit by tens of millimetres).
+
+Start-up zeroing (``ControllerConfig.zero_s``, off by default in this mode): the estimate's mean
+over a steady window at rest is removed from it (:func:`gen3jax.control.observer.zeroing_step`);
+until then the command is zero.
 
 Integration: semi-implicit (damping and spring taken at the end of the step,
 :math:`q_{k+1} \approx q_k + \Delta t\, v^*`). For one joint
@@ -80,6 +91,7 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -90,15 +102,20 @@ import jax.scipy.linalg as jsl
 from gen3jax.control import observer as torque_observer
 from gen3jax.control import paper
 from gen3jax.control.gains import LIMITED_JOINTS, AdmittanceGains, PaperGains
+from gen3jax.control.observer import ZeroState, zeroing_init, zeroing_step
 from gen3jax.model.types import Model
 from gen3jax.types import FAULT_LIMIT, Feedback
 
-MODES = ("admittance", "paper")
+MODES = ("admittance", "paper", "cartesian")
 INERTIAS = ("scaled_m", "diagonal")
 OBSERVERS = ("direct", "momentum")
 OUTPUTS = ("velocity", "torque")
 SOFT_KNEE = 0.8
 """Fraction of a limit up to which :func:`soft_clip` is the identity."""
+ZERO_TOL = (1.0, 1.0, 1.0, 1.0, 0.4, 0.4, 0.4)
+"""Joint mode's zeroing: largest departure of the estimate from its window mean [N m], per joint."""
+ZERO_SPEED = 0.02
+"""Zeroing: largest joint speed of an arm at rest [rad/s]."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,7 +123,8 @@ class ControllerConfig:
     """Static choices of the controller (hashable: a ``jit`` static argument, never traced)."""
 
     mode: str = "admittance"
-    """``"admittance"`` (this module) or ``"paper"`` (:mod:`gen3jax.control.paper`, velocity only)."""
+    """``"admittance"`` (joint space, this module), ``"cartesian"`` (at the tool, :mod:`gen3jax.control.cartesian`,
+    velocity only) or ``"paper"`` (:mod:`gen3jax.control.paper`, velocity only)."""
     inertia: str = "diagonal"
     """Virtual inertia ``"scaled_m"`` (S M(q) S) or ``"diagonal"`` (diag(gains.inertia))."""
     observer: str = "momentum"
@@ -115,8 +133,16 @@ class ControllerConfig:
     """Command joint speeds [rad/s] (``"velocity"``) or joint torques [N m] (``"torque"``)."""
     dt: float = 1e-3
     """Control period [s]."""
+    frame: str = "base"
+    """Mode ``"cartesian"``: the frame of the virtual mass, damping and stiffness, ``"base"`` or ``"tool"``."""
+    zero_s: float | None = None
+    """Start-up zeroing window [s] (:func:`gen3jax.control.observer.zeroing_step`): the command is zero until
+    the estimate has been steady this long, then its mean is removed. None: 0.4 s in mode ``"cartesian"``,
+    0 (off) in mode ``"admittance"``; mode ``"paper"`` has none."""
 
     def __post_init__(self):
+        from gen3jax.control import cartesian
+
         for field, allowed in (("mode", MODES), ("inertia", INERTIAS), ("observer", OBSERVERS), ("output", OUTPUTS)):
             if getattr(self, field) not in allowed:
                 raise ValueError(f"ControllerConfig: {field} must be one of {allowed}, got {getattr(self, field)!r}")
@@ -124,6 +150,23 @@ class ControllerConfig:
             raise ValueError(f"ControllerConfig: dt must be a positive number of seconds, got {self.dt!r}")
         if self.mode == "paper" and self.output != "velocity":
             raise ValueError("ControllerConfig: mode 'paper' commands joint speeds; output must be 'velocity'")
+        if self.mode == "cartesian" and self.output != "velocity":
+            raise ValueError("ControllerConfig: mode 'cartesian' commands joint speeds (its torque output is not "
+                             "written yet); output must be 'velocity'")
+        cartesian.check_frame(self.frame)
+        z = self.zero_s
+        if z is not None and not (isinstance(z, int | float) and math.isfinite(z) and 0 <= z <= 10.0):
+            raise ValueError(f"ControllerConfig: zero_s must be None or a window in [0, 10] s, got {z!r}")
+        if self.mode == "paper" and z:
+            raise ValueError("ControllerConfig: mode 'paper' is the report's algorithm as written: no zeroing")
+
+    @property
+    def zero_samples(self) -> int:
+        """Samples of the start-up zeroing window (0: none)."""
+        from gen3jax.control import cartesian
+
+        default = cartesian.ZERO_S if self.mode == "cartesian" else 0.0
+        return cartesian.zero_samples(default if self.zero_s is None else float(self.zero_s), self.dt)
 
     @property
     def needs_bias(self) -> bool:
@@ -133,7 +176,8 @@ class ControllerConfig:
     @property
     def needs_mass(self) -> bool:
         """Whether a step needs M(q)."""
-        return self.mode == "paper" or self.inertia == "scaled_m" or self.output == "torque"
+        return (self.mode == "paper" or (self.mode == "admittance" and self.inertia == "scaled_m")
+                or self.output == "torque")
 
 
 class ControllerState(NamedTuple):
@@ -149,6 +193,11 @@ class ControllerState(NamedTuple):
     """Anchor pose of the virtual spring [rad]."""
     observer: torque_observer.ObserverState
     """Momentum-observer state (carried unchanged with the direct estimate and in mode ``"paper"``)."""
+    zero: ZeroState
+    """Start-up zeroing: the offset removed from ``tau_ext`` and whether guiding is on (``zero.guiding``)."""
+    cart: Any = None
+    """Mode ``"cartesian"``: its :class:`gen3jax.control.cartesian.CartesianState`, None in the other modes (in
+    mode ``"cartesian"``, ``tau_f`` holds the low-passed elbow torque of the null space)."""
 
 
 def smooth_deadband(x, band, width):
@@ -259,59 +308,107 @@ def _inputs(model: Model, feedback: Feedback):
 def init_state(config: ControllerConfig, gains, model: Model, feedback: Feedback) -> ControllerState:
     """The state at the first sample: anchor at the measured pose, zero speed and filtered torque.
 
-    ``config`` and ``gains`` are accepted so that every mode shares one signature; no mode reads
-    them at init. The observer residual starts at the direct estimate, so an arm at rest starts
-    without a transient. Jit-compiled (once per model structure); also callable inside jit.
+    ``gains`` is accepted so that every mode shares one signature; no mode reads it at init. The
+    observer residual starts at the direct estimate, so an arm at rest starts without a transient;
+    with zeroing on (``config.zero_samples``) the window starts at it and guiding is off. Jit-compiled
+    (once per model structure and config); also callable inside jit.
     """
-    del config, gains
-    return _init_state(model, *_inputs(model, feedback))
+    del gains
+    return _init_state(config.mode == "cartesian", config.zero_samples > 0, model, *_inputs(model, feedback))
 
 
-@jax.jit
-def _init_state(model: Model, q, qd, tau) -> ControllerState:
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _init_state(cartesian_mode: bool, zeroing: bool, model: Model, q, qd, tau) -> ControllerState:
+    from gen3jax.control import cartesian
+
     terms = torque_observer.dynamics_terms(model, q, qd, need_bias=True, need_mass=False)
     zero = jnp.zeros_like(q)
+    tau_ext = torque_observer.direct_estimate(terms, tau)
     return ControllerState(
-        tau_ext=torque_observer.direct_estimate(terms, tau),
+        tau_ext=tau_ext,
         tau_f=zero,
         qd_cmd=zero,
         q_anchor=q,
         observer=torque_observer.observer_init(terms, tau),
+        zero=zeroing_init(tau_ext, zeroing),
+        cart=cartesian.cartesian_init(model, q) if cartesian_mode else None,
     )
 
 
-def _admittance(model: Model, config: ControllerConfig, g: AdmittanceGains, state, q, qd, tau, terms):
-    dt = config.dt
+def _estimate(config: ControllerConfig, observer_gain, zero_tol, zero_speed, state: ControllerState, qd, tau, terms):
+    """(observer state, raw estimate, zeroing state, zeroed estimate) of one sample."""
     if config.observer == "momentum":
-        observer_state = torque_observer.momentum_observer_step(terms, state.observer, tau, g.observer_gain, dt)
+        observer_state = torque_observer.momentum_observer_step(terms, state.observer, tau, observer_gain, config.dt)
         tau_ext = observer_state.r
     else:
         observer_state = state.observer
         tau_ext = torque_observer.direct_estimate(terms, tau)
-    x = smooth_deadband(tau_ext, g.deadband, g.deadband_width)
+    zero = state.zero
+    if config.zero_samples:
+        zero = zeroing_step(zero, tau_ext, qd, config.zero_samples, zero_tol, zero_speed)
+    return observer_state, tau_ext, zero, tau_ext - zero.offset
+
+
+def _admittance(model: Model, config: ControllerConfig, g: AdmittanceGains, state, q, qd, tau, terms):
+    dt = config.dt
+    observer_state, tau_ext, zero, tau_zeroed = _estimate(config, g.observer_gain, jnp.asarray(ZERO_TOL, q.dtype),
+                                                          ZERO_SPEED, state, qd, tau, terms)
+    guiding = zero.guiding > 0.5
+    x = smooth_deadband(tau_zeroed, g.deadband, g.deadband_width)
     tau_f = state.tau_f + low_pass_alpha(g.cutoff_hz, dt) * (x - state.tau_f)
 
     v0 = state.qd_cmd if config.output == "velocity" else qd
-    force = tau_f + limit_repulsion(model, q, g.repulsion_gain, g.repulsion_zone)
-    force = force - g.stiffness * _anchor_offset(model, q, state.q_anchor)
+    force = tau_f - g.stiffness * _anchor_offset(model, q, state.q_anchor)
+    repulsion = limit_repulsion(model, q, g.repulsion_gain, g.repulsion_zone)
     diag = dt * g.damping + dt * dt * g.stiffness
     if config.inertia == "diagonal":
-        v_star = (g.inertia * v0 + dt * force) / (g.inertia + diag)
+        def solve(rhs):
+            return rhs / (g.inertia + diag)
+
+        v_free = solve(g.inertia * v0 + dt * force)
     else:
         sqrt_s = jnp.sqrt(g.inertia_scale)
         M_v = sqrt_s[:, None] * terms.M * sqrt_s[None, :]
-        A = M_v + jnp.diag(diag)
-        v_star = jsl.cho_solve(jsl.cho_factor(A, lower=True), M_v @ v0 + dt * force)
+        factor = jsl.cho_factor(M_v + jnp.diag(diag), lower=True)
+
+        def solve(rhs):
+            return jsl.cho_solve(factor, rhs)
+
+        v_free = solve(M_v @ v0 + dt * force)
+    # The limit repulsion brakes motion into a limit, and only that: it acts where the free motion
+    # points into the limit and stops at zero speed, so it never pushes an arm that is left alone.
+    into = repulsion * v_free < 0.0
+    v_braked = v_free + solve(dt * jnp.where(into, repulsion, 0.0))
+    v_star = jnp.where(into, jnp.where(v_free < 0.0, jnp.minimum(v_braked, 0.0), jnp.maximum(v_braked, 0.0)),
+                       v_braked)
 
     bounds = speed_bounds(model, q, g.speed_fraction * model.qd_max, g.repulsion_zone)
     if config.output == "velocity":  # the bounds hold exactly, even where they shrink faster than a_max allows
         v = jnp.clip(v0 + dt * soft_clip((v_star - v0) / dt, g.accel_max), *bounds)
+        v = jnp.where(guiding, v, 0.0)
         command, qd_cmd = v, v
     else:  # the commanded acceleration, and so the torque, stays bounded: brake at most at a_max
         qdd = soft_clip((jnp.clip(v_star, *bounds) - v0) / dt, g.accel_max)
+        tau_f = jnp.where(guiding, tau_f, 0.0)
+        qdd = jnp.where(guiding, qdd, -jnp.clip(qd / dt, -g.accel_max, g.accel_max))  # zeroing: hold at rest
         command, qd_cmd = terms.bias + terms.M @ qdd - tau_f, jnp.zeros_like(v0)
-    new = ControllerState(tau_ext=tau_ext, tau_f=tau_f, qd_cmd=qd_cmd, q_anchor=state.q_anchor, observer=observer_state)
+    tau_f = jnp.where(guiding, tau_f, 0.0)
+    new = ControllerState(tau_ext=tau_ext, tau_f=tau_f, qd_cmd=qd_cmd, q_anchor=state.q_anchor, observer=observer_state,
+                          zero=zero, cart=None)
     return new, command
+
+
+def _cartesian(model: Model, config: ControllerConfig, g, state: ControllerState, q, qd, tau, terms):
+    from gen3jax.control import cartesian
+
+    observer_state, tau_ext, zero, tau_zeroed = _estimate(config, g.observer_gain, g.zero_tol, g.zero_speed, state,
+                                                          qd, tau, terms)
+    cart, tau_f, v, _ = cartesian.cartesian_command(model, config.frame, config.dt, g, state.cart, state.tau_f,
+                                                    state.qd_cmd, q, tau_zeroed, zero.guiding > 0.5,
+                                                    state.zero.guiding > 0.5)
+    new = ControllerState(tau_ext=tau_ext, tau_f=tau_f, qd_cmd=v, q_anchor=state.q_anchor, observer=observer_state,
+                          zero=zero, cart=cart)
+    return new, v
 
 
 def controller_step(model: Model, config: ControllerConfig, gains, state: ControllerState, feedback: Feedback):
@@ -320,14 +417,17 @@ def controller_step(model: Model, config: ControllerConfig, gains, state: Contro
     Args:
       model: the arm (traced or closed over).
       config: static :class:`ControllerConfig`.
-      gains: :class:`AdmittanceGains` (mode ``"admittance"``) or :class:`PaperGains` (mode ``"paper"``).
+      gains: :class:`AdmittanceGains` (mode ``"admittance"``), :class:`PaperGains` (mode ``"paper"``) or
+        :class:`gen3jax.control.cartesian.CartesianGains` (mode ``"cartesian"``).
       state: :class:`ControllerState` from :func:`init_state` or the previous step.
       feedback: :class:`gen3jax.types.Feedback` (numpy or jax arrays; cast to the model dtype).
 
     Returns:
       (state, command): command is joint speeds [rad/s] or joint torques [N m], shape (7,).
     """
-    expected = PaperGains if config.mode == "paper" else AdmittanceGains
+    from gen3jax.control.cartesian import CartesianGains
+
+    expected = {"paper": PaperGains, "cartesian": CartesianGains}.get(config.mode, AdmittanceGains)
     if not isinstance(gains, expected):
         raise TypeError(f"mode {config.mode!r} takes {expected.__name__}, got {type(gains).__name__}")
     q, qd, tau = _inputs(model, feedback)
@@ -342,6 +442,8 @@ def controller_step(model: Model, config: ControllerConfig, gains, state: Contro
     if config.mode == "paper":
         command = paper.paper_command(gains, q, qd, tau, terms, config.dt)
         new = state._replace(tau_ext=paper.torque_estimate(gains, tau, terms), qd_cmd=command)
+    elif config.mode == "cartesian":
+        new, command = _cartesian(model, config, gains, state, q, qd, tau, terms)
     else:
         new, command = _admittance(model, config, gains, state, q, qd, tau, terms)
     held = state._replace(qd_cmd=jnp.zeros_like(state.qd_cmd))

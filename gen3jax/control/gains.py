@@ -129,11 +129,23 @@ tuning's range (a factor of 10 either way of them, :mod:`gen3jax.tuning.params`)
 _KINDS = {"admittance": AdmittanceGains, "paper": PaperGains}
 
 
+def _cartesian():
+    """:mod:`gen3jax.control.cartesian` (imported when needed: it imports this module)."""
+    from gen3jax.control import cartesian
+
+    return cartesian
+
+
+def _classes() -> dict:
+    """Kind of a gains file -> its NamedTuple (``"cartesian"``: :class:`gen3jax.control.cartesian.CartesianGains`)."""
+    return {**_KINDS, "cartesian": _cartesian().CartesianGains}
+
+
 def _kind(gains) -> str:
-    for kind, cls in _KINDS.items():
+    for kind, cls in _classes().items():
         if isinstance(gains, cls):
             return kind
-    raise TypeError(f"gains: expected AdmittanceGains or PaperGains, got {type(gains).__name__}")
+    raise TypeError(f"gains: expected AdmittanceGains, PaperGains or CartesianGains, got {type(gains).__name__}")
 
 
 def _arrays(values: dict, cls, dtype):
@@ -188,6 +200,9 @@ def validate_gains(gains) -> None:
     values (inside jit/grad), where the checks cannot run.
     """
     kind = _kind(gains)
+    if kind == "cartesian":
+        _cartesian().validate_cartesian_gains(gains)
+        return
     for field, shape in _SHAPES[kind].items():
         value = getattr(gains, field)
         if isinstance(value, jax.core.Tracer):
@@ -237,7 +252,7 @@ def save_gains(path, gains, meta: dict | None = None) -> None:
     write_text_atomic(path, text + "\n")
 
 
-def load_gains(path, dtype=None) -> tuple[AdmittanceGains | PaperGains, dict]:
+def load_gains(path, dtype=None) -> tuple:
     """Read a gains file written by :func:`save_gains`.
 
     Args:
@@ -245,7 +260,8 @@ def load_gains(path, dtype=None) -> tuple[AdmittanceGains | PaperGains, dict]:
       dtype: array dtype; default the JAX default float (float64 with ``jax_enable_x64``).
 
     Returns:
-      (gains, meta): validated :class:`AdmittanceGains` or :class:`PaperGains`, and the metadata dict.
+      (gains, meta): validated :class:`AdmittanceGains`, :class:`PaperGains` or
+      :class:`gen3jax.control.cartesian.CartesianGains`, and the metadata dict.
 
     Raises:
       FileNotFoundError: no such file; OSError: a folder or an unreadable file.
@@ -264,23 +280,24 @@ def load_gains(path, dtype=None) -> tuple[AdmittanceGains | PaperGains, dict]:
     if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= GAINS_VERSION:
         raise ValueError(f"gains file {path}: unsupported version {version!r} (this gen3jax reads 1-{GAINS_VERSION})")
     kind = doc.get("kind")
-    if not isinstance(kind, str) or kind not in _KINDS:
-        raise ValueError(f"gains file {path}: unknown kind {kind!r}; expected one of {sorted(_KINDS)}")
+    classes = _classes()
+    if not isinstance(kind, str) or kind not in classes:
+        raise ValueError(f"gains file {path}: unknown kind {kind!r}; expected one of {sorted(classes)}")
     values, meta = doc.get("gains"), doc.get("meta", {})
     if not isinstance(values, dict) or not isinstance(meta, dict):
         raise ValueError(f"gains file {path}: 'gains' and 'meta' must be objects")
-    fields = set(_KINDS[kind]._fields)
+    fields = set(classes[kind]._fields)
     if missing := sorted(fields - set(values)):
         raise ValueError(f"gains file {path}: missing field(s) {missing}")
     if unknown := sorted(set(values) - fields):
         raise ValueError(f"gains file {path}: unknown field(s) {unknown}")
-    for field in _KINDS[kind]._fields:
+    for field in classes[kind]._fields:
         value = values[field]
         items = value if isinstance(value, list) else [value]
         if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in items):
             raise ValueError(f"gains file {path}: {field} must be a number or a list of numbers "
                              f"(not true/false, null or text), got {json.dumps(value)[:60]}")
-    gains = _arrays(values, _KINDS[kind], dtype)
+    gains = _arrays(values, classes[kind], dtype)
     try:
         validate_gains(gains)
     except ValueError as err:

@@ -41,6 +41,21 @@ residual ODE is integrated exactly:
 which is stable for any :math:`K_O \Delta t` (forward Euler of the integral form needs
 :math:`K_O \Delta t < 2`).
 
+Start-up zeroing (:func:`zeroing_step`): a constant error :math:`b` of the estimate (torque-sensor
+offsets, the weight of a tool the model does not know) is measured while the arm is at rest and
+untouched, and removed. With :math:`\bar r_n = \tfrac1n \sum_{i \le n} r_i` the mean of the current
+window,
+
+.. math::
+
+   \text{steady}_k &= \big(\max_j |\dot q_{j,k}| \le \dot q_{tol}\big) \wedge
+       \big(|r_k - \bar r_{n}| \le r_{tol} \text{ elementwise}\big) \\
+   (S, n) &\leftarrow \begin{cases} (S + r_k,\, n + 1) & \text{steady} \\ (r_k,\, 1) & \text{else} \end{cases}
+       \qquad b = S / n \text{ and guiding on once } n \ge N
+
+(:math:`N` samples: the window). Until then the controller commands zero; after it,
+:math:`r - b` is the estimate.
+
 All quantities a control step needs come from :func:`dynamics_terms`, one forward-over-reverse
 pass through the Lagrangian that shares the forward kinematics. Measured in the whole jitted step
 (interleaved runs on the 2-core development machine), it is faster than composing the same terms
@@ -150,3 +165,59 @@ def momentum_observer_step(terms: DynamicsTerms, state: ObserverState, tau, gain
     a = jnp.exp(-gain * dt)
     r = a * state.r + (1.0 - a) * ((terms.p - state.p) / dt - 0.5 * (u + state.u))
     return ObserverState(p=terms.p, u=u, r=r)
+
+
+class ZeroState(NamedTuple):
+    """Start-up zeroing of the estimate (shapes (7,) or (), dtype of the model)."""
+
+    offset: Any
+    """The constant error of the estimate, removed from it [N m], shape (7,) (0 until measured)."""
+    total: Any
+    """Sum of the estimates over the current steady window [N m], shape (7,)."""
+    count: Any
+    """Samples in the current steady window, shape () (a float)."""
+    guiding: Any
+    """1.0 once the offset is measured (guiding on), 0.0 while zeroing, shape ()."""
+
+
+def zeroing_init(tau_ext, on: bool) -> ZeroState:
+    """Zeroing state at the first sample: ``on`` (static) starts a window at ``tau_ext`` [N m], shape (7,),
+    with guiding off; otherwise guiding is on at once with a zero offset."""
+    tau_ext = jnp.asarray(tau_ext)
+    one = jnp.ones((), tau_ext.dtype)
+    zero = jnp.zeros_like(tau_ext)
+    if on:
+        return ZeroState(offset=zero, total=tau_ext, count=one, guiding=0.0 * one)
+    return ZeroState(offset=zero, total=zero, count=0.0 * one, guiding=one)
+
+
+def zeroing_step(state: ZeroState, tau_ext, qd, n_window: int, tol, speed_tol) -> ZeroState:
+    """One sample of the start-up zeroing (module docstring); a no-op once guiding is on.
+
+    Args:
+      state: the previous :class:`ZeroState`.
+      tau_ext: the raw estimate [N m], shape (7,).
+      qd: measured joint speeds [rad/s], shape (7,).
+      n_window: samples of steady estimate needed (static int, >= 1).
+      tol: largest departure of the estimate from the window's mean [N m], shape (7,) or ().
+      speed_tol: largest joint speed of an arm at rest [rad/s], shape ().
+    """
+    mean = state.total / jnp.maximum(state.count, 1.0)
+    steady = (state.count > 0) & jnp.all(jnp.abs(qd) <= speed_tol) & jnp.all(jnp.abs(tau_ext - mean) <= tol)
+    total = jnp.where(steady, state.total + tau_ext, tau_ext)
+    count = jnp.where(steady, state.count + 1.0, 1.0)
+    done = count >= n_window
+    zeroing = state.guiding < 0.5
+    new = ZeroState(
+        offset=jnp.where(done, total / count, state.offset),
+        total=total,
+        count=count,
+        guiding=jnp.where(done, 1.0, 0.0).astype(state.guiding.dtype),
+    )
+    return jax.tree.map(lambda a, b: jnp.where(zeroing, a, b), new, state)
+
+
+def request_zeroing(state: ZeroState) -> ZeroState:
+    """Zero again ("on request"): guiding off until a new steady window has been measured."""
+    zero = jnp.zeros_like(state.count)
+    return state._replace(total=jnp.zeros_like(state.total), count=zero, guiding=zero)

@@ -98,7 +98,7 @@ class SimArm(base.Robot):
       model: the arm (default ``gen3()``).
       q0: initial joint positions: a pose name ("home", "retract", "candle") or shape (7,) [rad].
       hand: a path name of :data:`gen3jax.sim.hand.PATHS` or a :class:`~gen3jax.sim.hand.HandParams`.
-      hand_stiffness: hand spring [N/m], 200-3000 (ValueError otherwise).
+      hand_stiffness: hand spring [N/m], 200-5000 (ValueError otherwise).
       hand_damping: hand damper [N s/m].
       servo: :class:`~gen3jax.sim.servo.ServoParams` (default ``servo_params(model)``).
       sensor: :class:`~gen3jax.sim.sensors.SensorParams` (default noise 0.2 N m, drift 0.1 N m).

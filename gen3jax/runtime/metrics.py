@@ -615,3 +615,100 @@ def validation_summary(m: dict, recovery_cap_s) -> dict:
         scenarios_beyond_position_limits=int(np.sum(m["position_limit_periods"] > 0)),
         success_rate=float(np.mean(m["success"])),
     )
+
+
+# ------------------------------------------------------------------------------ hand-guiding feel
+# The figures of ``gen3jax bench feel`` (:mod:`gen3jax.bench.feel`), of 1 kHz ground truth (a
+# SimArm trace) or of a run log; NumPy.
+#
+# ========================  ==========================================================================
+# name                      what [unit]
+# ========================  ==========================================================================
+# :func:`feel_band_hz`      the oscillation band of a control rate: 0.5 Hz to min(20 Hz, rate / 4) [Hz]
+# :func:`band_rms_N`        RMS of a force's part inside a band (detrended, FFT) [N]
+# :func:`oscillation_growth` band RMS of the second half of a window over the first's [1]
+# :func:`force_ripple_N`    largest departure of the force from its straight-line trend [N]
+# :func:`mean_force_N`      mean force magnitude [N]
+# :func:`release_motion_m`  largest tool distance from its position at the release instant [m]
+# :func:`time_to_stop_s`    release to the last sample faster than 5 mm/s [s]
+# :func:`anisotropy`        max / min peak force over directions [1]
+# ========================  ==========================================================================
+
+FEEL_BAND_MAX_HZ = 20.0
+"""Upper edge of :func:`feel_band_hz` at fast control rates [Hz]."""
+GROWTH_FLOOR_N = 0.25
+"""Band RMS under which the first half of a window counts as quiet in :func:`oscillation_growth` [N]
+(sensor noise alone gives ~0.1 N on the simulated arm)."""
+
+
+def feel_band_hz(rate_hz: float) -> tuple[float, float]:
+    """The oscillation band of a control rate [Hz]: 0.5 Hz (above deliberate motion's slowest) to
+    min(20 Hz, rate / 4) (a loop at rate f cannot ring faster than f / 2; a quarter leaves its margin)."""
+    return 0.5, min(FEEL_BAND_MAX_HZ, rate_hz / 4.0)
+
+
+def band_rms_N(x, fs: float, band) -> float:
+    """RMS of the part of ``x`` (n,) or (n, c) with frequencies in ``band`` [Hz], summed over the
+    channels: of the linearly detrended signal, by the FFT (Parseval). ``fs`` [Hz]; 0 for n < 4."""
+    x = np.asarray(x, dtype=float)
+    if x.ndim == 1:
+        x = x[:, None]
+    n = x.shape[0]
+    if n < 4:
+        return 0.0
+    tt = np.arange(n) - (n - 1) / 2
+    x = x - x.mean(axis=0)
+    x = x - np.outer(tt, (tt @ x) / (tt @ tt))
+    spec = np.fft.rfft(x, axis=0)
+    f = np.fft.rfftfreq(n, 1.0 / fs)
+    keep = (f >= band[0]) & (f <= band[1])
+    return float(np.sqrt(2.0 * np.sum(np.abs(spec[keep]) ** 2) / n**2))
+
+
+def oscillation_growth(force, fs: float, band, floor: float = GROWTH_FLOOR_N) -> float:
+    """Band RMS (:func:`band_rms_N`) of the second half of ``force`` (n, 3) over that of its first half,
+    the first floored at ``floor`` [N] [1]: above 1 an oscillation grows, about 1 or less it does not."""
+    f = np.asarray(force, dtype=float)
+    half = len(f) // 2
+    if half < 4:
+        return math.nan
+    return band_rms_N(f[half:], fs, band) / max(band_rms_N(f[:half], fs, band), floor)
+
+
+def force_ripple_N(force) -> float:
+    """Largest departure of the force (n, 3) [N] from its straight-line trend: the ripple amplitude [N]
+    (a trend, the slow creep of a hand that settles, is no ripple). NaN for n < 3."""
+    f = np.asarray(force, dtype=float)
+    n = len(f)
+    if n < 3:
+        return math.nan
+    A = np.stack([np.arange(n) - (n - 1) / 2, np.ones(n)], axis=1)
+    resid = f - A @ np.linalg.lstsq(A, f, rcond=None)[0]
+    return float(np.max(np.linalg.norm(resid, axis=-1)))
+
+
+def mean_force_N(force) -> float:
+    """Mean force magnitude [N] of ``force`` (n, 3) (NaN when empty)."""
+    f = _norm_rows(force)
+    return float(np.mean(f)) if len(f) else math.nan
+
+
+def release_motion_m(W_p_T, k_release: int, n: int) -> float:
+    """Largest distance of the tool (rows of ``W_p_T``, (N, 3) [m]) from its position at row
+    ``k_release`` (the release instant) over the n rows from there [m] (NaN when none)."""
+    p = np.asarray(W_p_T, dtype=float)[k_release:k_release + n]
+    return float(np.max(np.linalg.norm(p - p[0], axis=-1))) if len(p) else math.nan
+
+
+def time_to_stop_s(W_p_T, dt: float, k_release: int, speed: float = STOP_SPEED_M_S) -> float:
+    """From row ``k_release`` of ``W_p_T`` (N, 3) [m], rows ``dt`` [s] apart, to the end of the last
+    step faster than ``speed`` [m/s] [s] (0: never faster after the release)."""
+    v = np.linalg.norm(np.diff(np.asarray(W_p_T, float)[k_release:], axis=0), axis=-1) / dt
+    fast = np.flatnonzero(v >= speed)
+    return float((fast[-1] + 1) * dt) if len(fast) else 0.0
+
+
+def anisotropy(peaks) -> float:
+    """max / min of the peak forces of several directions [1] (NaN with fewer than two finite, or a 0)."""
+    p = np.asarray([v for v in peaks if v is not None and math.isfinite(v)], dtype=float)
+    return float(p.max() / p.min()) if len(p) >= 2 and p.min() > 0 else math.nan

@@ -13,19 +13,30 @@ REQUIRED_KEYS = ("effort_Ns", "peak_force_N", "tracking_rms_m", "drift_m", "osci
                  "limit_violations", "cycle_median_us", "cycle_p99_us", "overruns")
 
 
-def drag_gains(model, mode: str, path):
-    """The gains of ``mode`` (``"admittance"`` or ``"paper"``): the file at ``path``, or the defaults when None.
+MODES = ("admittance", "cartesian", "paper")
+"""Drag controllers: joint-space admittance, Cartesian admittance at the tool, the report's P-law."""
+GAINS_CLASS = {"admittance": "AdmittanceGains", "cartesian": "CartesianGains", "paper": "PaperGains"}
+
+
+def drag_gains(model, mode: str, path, dt: float = 1e-3):
+    """The gains of ``mode`` (one of :data:`MODES`): the file at ``path``, or the defaults when None
+    (the Cartesian defaults depend on the control period ``dt`` [s]).
 
     Raises:
       FileNotFoundError, OSError, ValueError: from :func:`gen3jax.control.gains.load_gains` (the message
         names the file and the field), or a file holding the other mode's gains.
     """
-    from gen3jax.control.gains import AdmittanceGains, default_gains, default_paper_gains, load_gains
+    from gen3jax.control.cartesian import default_cartesian_gains
+    from gen3jax.control.gains import default_gains, default_paper_gains, load_gains
 
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if path is None:
+        if mode == "cartesian":
+            return default_cartesian_gains(model, dt)
         return default_gains(model) if mode == "admittance" else default_paper_gains(model)
     gains, _ = load_gains(path, dtype=model.dtype)
-    if isinstance(gains, AdmittanceGains) != (mode == "admittance"):
+    if type(gains).__name__ != GAINS_CLASS[mode]:
         raise ValueError(f"gains file {path} holds {type(gains).__name__}, not gains for --mode {mode}")
     return gains
 
@@ -36,7 +47,7 @@ def simulate_drag(mode: str = "admittance", hand: str = "push_pull_hold_release"
     """Drag the simulated arm along a scripted hand path with the standard runner.
 
     Args:
-      mode: ``"admittance"`` or ``"paper"``.
+      mode: one of :data:`MODES`.
       hand: a hand path of :data:`gen3jax.sim.hand.PATHS`.
       duration_s: simulated seconds; rate_hz: controller rate (1000 divided by an integer).
       gains: the mode's gains pytree (default: the hand-set defaults).
@@ -55,10 +66,10 @@ def simulate_drag(mode: str = "admittance", hand: str = "push_pull_hold_release"
     from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
 
     model = gen3() if model is None else model
-    gains = drag_gains(model, mode, None) if gains is None else gains
     robot = SimArm(model, hand=hand, seed=seed, realtime=realtime, **(sim_kwargs or {}))
     config = LoopConfig(rate_hz=rate_hz, duration_s=duration_s, realtime=realtime, **(loop_kwargs or {}))
     n_phys = max(1, round(1.0 / (rate_hz * robot.dt)))
+    gains = drag_gains(model, mode, None, n_phys * robot.dt) if gains is None else gains
     controller = make_controller(model, ControllerConfig(mode=mode, dt=n_phys * robot.dt))
     result = run_loop(robot, controller, gains, config, meta={"hand_path": hand, "seed": seed})
     return result, metrics.summarize(result.log, model)

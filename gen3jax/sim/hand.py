@@ -41,7 +41,7 @@ from gen3jax import kinematics
 from gen3jax.model.types import Model
 
 PATHS = ("push", "pull", "push_pull_hold_release", "circle", "none")
-STIFFNESS_RANGE = (200.0, 3000.0)  # N/m: a relaxed to a braced human arm
+STIFFNESS_RANGE = (200.0, 5000.0)  # N/m: a relaxed to a firmly braced human arm
 DAMPING_RANGE = (0.0, 200.0)  # N s/m
 N_KNOTS = 8  # every path is padded to this many knots, so paths batch under vmap
 
@@ -283,7 +283,7 @@ def hand_params(
     Args:
       path: one of :data:`PATHS`.
       W_p_T0: tool-flange position at t = 0, world frame [m], shape (3,): the path starts there.
-      stiffness: K [N/m], within :data:`STIFFNESS_RANGE` (200-3000).
+      stiffness: K [N/m], within :data:`STIFFNESS_RANGE` (200-5000).
       damping: D [N s/m], within :data:`DAMPING_RANGE`.
       amplitude: push/pull distance [m] (circle diameter), in [0, 0.5].
       direction: push direction, world frame, shape (3,), non-zero.

@@ -1,0 +1,551 @@
+r"""Cartesian admittance at the tool: mode ``"cartesian"`` of :func:`gen3jax.control.admittance.controller_step`.
+
+The hand's wrench at the tool flange drives a virtual mass-damper (optional spring) for
+translation and rotation in a frame the user picks (``ControllerConfig(frame="base" | "tool")``),
+whose twist becomes joint speeds through limit-weighted, damped pseudo-inverses, translation first;
+the elbow (the seventh degree of freedom) moves in the null space only when pushed itself. Same
+inputs, outputs, fault handling and jit/vmap/grad behaviour as the joint-space law; output
+``"velocity"`` only.
+
+Per sample (period :math:`\Delta t`; :math:`r` the external-torque estimate of
+:mod:`gen3jax.control.observer`, :math:`b` its start-up offset, :func:`~gen3jax.control.observer.zeroing_step`;
+:math:`J` the 6x7 tool Jacobian in the base frame, rows :math:`J_t` linear and :math:`J_r` angular,
+:math:`W_R_T` the tool's orientation):
+
+.. math::
+
+   \tau &= r - b && \text{zeroed estimate [N m]} \\
+   \lambda^2 &= \lambda_{max}^2 \big(1 - \sigma_{min}^2(J) / \sigma_0^2\big)_+
+       && \text{grows near a singularity} \\
+   F &= (J J^\top + \lambda^2 I)^{-1} J \tau
+       && \text{wrench at the tool [N; N m], base frame} \\
+   F_f &\leftarrow F_f + \alpha (F - F_f)
+       && \text{low-pass, } \alpha = 1 - e^{-2\pi f_c \Delta t} \\
+   \tilde F &= \big(\mathrm{dz}(f_f;\, d_f, w_f),\ \mathrm{dz}(m_f;\, d_m, w_m)\big), \quad
+       \mathrm{dz}(x; d, w) = \mathrm{db}(\lVert x \rVert; d, w)\, x / \lVert x \rVert
+       && \text{radial dead zone, exactly 0 inside } d - w \\
+   D' &= D\, L\, \iota, \quad M' = M \sqrt{L}
+       && \text{guard } L \ge 1, \text{ intent } \iota \ (:mod:`gen3jax.control.guard`) \\
+   \nu^{*} &= \frac{M' \nu_0 + \Delta t\,(R^\top \tilde F - K\, R^\top e)}{M' + \Delta t D' + \Delta t^2 K}
+       && M \dot\nu + D \nu + K e = F, \text{ per axis, frame } R
+
+:math:`R` is the identity (frame ``"base"``) or :math:`W_R_T` (``"tool"``); :math:`\nu` the
+virtual twist [m/s; rad/s] in that frame, :math:`(v^*, \omega^*) = R \nu^*` in the base frame;
+:math:`e = (p - p_a,\ \log(R_T R_a^\top)^\vee)` the pose offset from the anchor (the start pose),
+used only with :math:`K > 0` (default 0: no spring). Joint speeds, with
+:math:`A^\#_W = W^{-1} A^\top (A W^{-1} A^\top + \lambda^2 I)^{-1}`:
+
+.. math::
+
+   \dot q_t &= J_t{}^\#_W\, v^*, \quad N_t = I - J_t{}^\#_W J_t
+       && \text{translation, first} \\
+   \dot q_r &= N_t\, (J_r N_t)^\#_W\, (\omega^* - J_r \dot q_t)
+       && \text{rotation, in what translation leaves free} \\
+   \dot q_n &= N\, \mathrm{dz}\big(\mathrm{lp}(\tau - J^\top F);\, d_n, w_n\big) / D_n
+       && \text{elbow: null-space admittance, } N \text{ the null space of both}
+
+A pure translation with the orientation held needs more joint speed than the arm has in places
+(20 cm in 1 s along y at Home: 1.2 times the wrist's limit), so the rotation is the part that
+yields. Then the joint limits, in this order, from the last command :math:`v_0`
+(:math:`\bar v = \phi\, \dot q_{max}`):
+
+.. math::
+
+   a &= (\dot q_t + \dot q_n) \min\big(1, \min_j \bar v_j / |\dot q_{t,j} + \dot q_{n,j}|\big)
+       && \text{speed, direction kept} \\
+   u &= a + s\, \dot q_r, \quad s = \mathrm{clip}\big(\min_j (\bar v_j - \mathrm{sign}(\dot q_{r,j})\, a_j)
+       / |\dot q_{r,j}|;\ 0, 1\big)
+       && \text{as much rotation as fits} \\
+   v &= \mathrm{clip}\Big(v_0 + (u - v_0) \min\big(1, \min_j \Delta t\, \ddot q_{max,j} / |u_j - v_{0,j}|\big);\,
+       \underline v, \overline v\Big)
+       && \text{acceleration, position limits} \\
+   \nu_0 &\leftarrow R^\top J v
+       && \text{the twist the arm is sent: no wind-up}
+
+with :math:`\underline v, \overline v` of :func:`braking_bounds`: those of
+:func:`gen3jax.control.admittance.speed_bounds` (zero toward a limit at it), tightened to
+:math:`\sqrt{2 a \delta + (a T)^2} - a T` so that a servo with lag :math:`T` braking at :math:`a`
+stops at the limit; a joint brakes to rest at its limit and no force ever pushes it away.
+
+Weights (Chan and Dubey's weighted least norm, made one-sided):
+:math:`W = \mathrm{diag}(w)`, :math:`w_j = 1 + c\,(z - \delta_j)_+ / \delta_j` on joints 2, 4, 6
+where the wanted motion (:math:`J^\top R \nu^*`) drives joint j toward its limit at distance
+:math:`\delta_j` (1 otherwise): a joint near its limit gives way to the others. Weights only
+redistribute a motion; with no wrench the twist, and so every joint speed, is exactly zero: no
+limit avoidance moves a released arm.
+
+Stability: the virtual dynamics are integrated semi-implicitly, :math:`\nu^* = a \nu_0 + \dots`
+with :math:`a = M'/(M' + \Delta t D' + \Delta t^2 K) \in [0, 1)` for any gains and rate (explicit
+Euler diverges once :math:`D \Delta t / M > 2`); every limit is a non-expansive map of the
+command. The coupled loop with the hand (a spring :math:`K_h` with damper :math:`D_h`) through
+the servo's lag :math:`T_s` is, for one axis and no other lag,
+:math:`M T_s s^3 + (M + D T_s) s^2 + (D + D_h) s + K_h`, stable (Routh) iff
+
+.. math::
+
+   (M + D T_s)(D + D_h) > M\, T_s\, K_h,
+
+so a light mass is the stable choice at 1 kHz; the filters, the observer and the feedback delay
+add lag on top (``gen3jax bench feel`` prints the phase margins), and the guard raises :math:`D`
+and :math:`M` when a grip is stiffer than the design allows.
+
+Start-up zeroing (``ControllerConfig.zero_s``): until the estimate has been steady over the window,
+the command is zero and nothing is integrated (``state.zero.guiding`` is 0).
+
+Example::
+
+    config = ControllerConfig(mode="cartesian", frame="base", dt=1e-3)
+    gains = default_cartesian_gains(model)
+    step = make_step(model, config)
+    state = init_state(config, gains, model, robot.read())
+    state, qd_cmd = step(gains, state, robot.read())
+
+References: ros2_controllers ``admittance_controller`` (Cartesian M, D, K); Chiaverini 1997 (damped
+least squares with a singular-value dependent damping); Chan and Dubey 1995 (weighted least-norm
+limit avoidance); Ficuciello et al. 2015 (the null space of a redundant arm in admittance control);
+Keemink et al. 2018 (admittance against delay and filtering); Lecours et al. 2012 (variable
+admittance from intent); Dimeas and Aspragathos 2016 (online instability detection).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+
+from gen3jax import kinematics
+from gen3jax.control import guard as osc_guard
+from gen3jax.control.admittance import low_pass_alpha, smooth_deadband, speed_bounds
+from gen3jax.control.gains import LIMITED_JOINTS
+from gen3jax.model.types import N_JOINTS, Model
+
+FRAMES = ("base", "tool")
+ZERO_S = 0.4
+"""Default start-up zeroing window of mode ``"cartesian"`` [s]."""
+BRAKE_FRACTION = 0.5
+"""Braking toward a position limit at this fraction of ``accel_max`` (:func:`braking_bounds`)."""
+BRAKE_LAG_S = 0.03
+"""Lag of the arm's speed servo that the braking allows for [s] (Kortex-like: 25 ms, :mod:`gen3jax.sim.servo`)."""
+
+
+class CartesianGains(NamedTuple):
+    """Gains of mode ``"cartesian"`` (a pytree: every field may be traced, batched or differentiated)."""
+
+    mass: Any
+    """Virtual mass [kg] (x, y, z) and rotational inertia [kg m^2] (about x, y, z), shape (6,)."""
+    damping: Any
+    """Virtual damping [N s/m] (x, y, z) and [N m s/rad] (about x, y, z), shape (6,)."""
+    stiffness: Any
+    """Virtual stiffness toward the anchor pose [N/m] and [N m/rad], shape (6,) (0: off, the default)."""
+    deadband: Any
+    """Radius of the dead zone of the force [N] and of the moment [N m], shape (2,)."""
+    deadband_width: Any
+    """Half-width of its smooth edge [N], [N m], shape (2,); <= deadband keeps a true dead zone."""
+    cutoff_hz: Any
+    """Cut-off of the first-order low-pass on the wrench [Hz], shape ()."""
+    singular_value: Any
+    """sigma_0: smallest singular value of J below which the least squares are damped [m/rad], shape ()."""
+    singular_damping: Any
+    """lambda_max: damping of the least squares at a singularity [m/rad], shape ()."""
+    null_damping: Any
+    """D_n: damping of the elbow's null-space motion [N m s/rad], shape ()."""
+    null_deadband: Any
+    """Radius of the dead zone of the residual (elbow) torque [N m], shape ()."""
+    null_deadband_width: Any
+    """Half-width of its smooth edge [N m], shape ()."""
+    limit_weight: Any
+    """c of the limit weights w = 1 + c (z - delta)_+ / delta [1], shape () (0: plain pseudo-inverse)."""
+    limit_zone: Any
+    """Zone inside each position limit where weights and speed bounds act [rad], shape (3,) (joints 2, 4, 6)."""
+    speed_fraction: Any
+    """Joint speed limit as a fraction of the model's ``qd_max``, shape (7,), in (0, 1]."""
+    accel_max: Any
+    """Joint acceleration limit of the command [rad/s^2], shape (7,)."""
+    observer_gain: Any
+    """Momentum-observer gain K_O [1/s], shape (7,) (observer ``"momentum"``)."""
+    zero_tol: Any
+    """Zeroing: largest departure of the estimate from its window mean [N m], shape (7,)."""
+    zero_speed: Any
+    """Zeroing: largest joint speed of an arm at rest [rad/s], shape ()."""
+    guard_band_hz: Any
+    """Oscillation band (f1, f2) [Hz], shape (2,); f2 is capped at a quarter of the control rate."""
+    guard_power_hz: Any
+    """Cut-off of the band power's low-pass [Hz], shape ()."""
+    guard_threshold: Any
+    """Band RMS above which the guard raises damping and mass [N], shape ()."""
+    guard_ratio: Any
+    """Threshold increase per newton of slow force [1], shape ()."""
+    guard_rate: Any
+    """Growth rate of log L while above the threshold [1/s], shape ()."""
+    guard_relax_s: Any
+    """Relaxation time of log L below half the threshold [s], shape ()."""
+    guard_max: Any
+    """Largest multiplier L_max [1], shape ()."""
+    moment_length: Any
+    """Length that turns moments into the guard's newtons [m], shape ()."""
+    intent: Any
+    """beta of the variable damping 1 - beta tanh(P_v / P_0) [1], shape () (0: constant damping)."""
+    intent_power: Any
+    """P_0 [W], shape ()."""
+    hold_gain: Any
+    """k_h of the hold where dropped: while no wrench is outside the dead zone the joints are held at the
+    pose where it fell inside, v = -k_h (q - q_hold) [1/s], shape () (0: off; the servo's own compliance
+    then springs the arm back by the residual force it held)."""
+
+
+class CartesianState(NamedTuple):
+    """State of mode ``"cartesian"`` (dtype of the model)."""
+
+    twist: Any
+    """Virtual twist [m/s; rad/s] in the controller's frame, shape (6,)."""
+    wrench_f: Any
+    """Low-passed wrench [N; N m] (before the dead zone), base frame, shape (6,)."""
+    guard: osc_guard.GuardState
+    """The oscillation guard."""
+    W_p_anchor: Any
+    """Tool position of the anchor pose, base frame [m], shape (3,)."""
+    W_R_anchor: Any
+    """Tool orientation of the anchor pose, shape (3, 3)."""
+    q_hold: Any
+    """Joint positions where the wrench last fell inside the dead zone [rad], shape (7,)."""
+
+
+class Bound(NamedTuple):
+    """Plausible range [lo, hi] of a gains field (lo excluded where ``lo_open``)."""
+
+    lo: float
+    hi: float
+    unit: str
+    why: str
+    lo_open: bool = False
+
+
+BOUNDS = {
+    "mass": Bound(0.0, 200.0, "kg | kg m^2", "positive; heavier than a person can move is implausible", True),
+    "damping": Bound(0.0, 5000.0, "N s/m | N m s/rad", "positive: without damping a push gives runaway speeds",
+                     True),
+    "stiffness": Bound(0.0, 5000.0, "N/m | N m/rad", "a spring the hand can still move"),
+    "deadband": Bound(0.0, 30.0, "N | N m", "above it nothing a hand does would move the arm"),
+    "deadband_width": Bound(0.0, 30.0, "N | N m", "the edge of the dead zone", True),
+    "cutoff_hz": Bound(0.1, 200.0, "Hz", "below a fifth of the 1 kHz rate"),
+    "singular_value": Bound(0.0, 0.5, "m/rad", "below the Jacobian's typical singular values", True),
+    "singular_damping": Bound(0.0, 0.5, "m/rad", "comparable to sigma_0", True),
+    "null_damping": Bound(0.0, 1000.0, "N m s/rad", "positive", True),
+    "null_deadband": Bound(0.0, 50.0, "N m", "above the joints' torques"),
+    "null_deadband_width": Bound(0.0, 50.0, "N m", "the edge of the dead zone", True),
+    "limit_weight": Bound(0.0, 1e3, "", "a weight, not an infinity"),
+    "limit_zone": Bound(0.0, 1.0, "rad", "a zone inside the position limits", True),
+    "speed_fraction": Bound(0.0, 1.0, "", "a fraction of the speed limit", True),
+    "accel_max": Bound(1e-2, 100.0, "rad/s^2", "a plausible joint acceleration limit"),
+    "observer_gain": Bound(1.0, 1000.0, "1/s", "below the 1 kHz control rate"),
+    "zero_tol": Bound(0.0, 10.0, "N m", "an estimate that varies more is not steady", True),
+    "zero_speed": Bound(0.0, 0.2, "rad/s", "an arm at rest", True),
+    "guard_band_hz": Bound(0.1, 200.0, "Hz", "above deliberate motion, below the servo"),
+    "guard_power_hz": Bound(0.1, 100.0, "Hz", "a power averaged over a few periods"),
+    "guard_threshold": Bound(0.0, 50.0, "N", "a ripple a hand feels", True),
+    "guard_ratio": Bound(0.0, 2.0, "", "a fraction of the force"),
+    "guard_rate": Bound(0.0, 200.0, "1/s", "a multiplier that grows within tens of milliseconds", True),
+    "guard_relax_s": Bound(0.0, 60.0, "s", "a relaxation time", True),
+    "guard_max": Bound(1.0, 1000.0, "", ">= 1"),
+    "moment_length": Bound(0.0, 2.0, "m", "a lever of the hand", True),
+    "intent": Bound(0.0, 0.9, "", "1 - beta keeps the damping positive"),
+    "intent_power": Bound(0.0, 1000.0, "W", "positive", True),
+    "hold_gain": Bound(0.0, 100.0, "1/s", "below the servo's bandwidth"),
+}
+"""Plausible range of every field (:func:`validate_cartesian_gains`)."""
+SHAPES = {
+    "mass": (6,), "damping": (6,), "stiffness": (6,), "deadband": (2,), "deadband_width": (2,),
+    "limit_zone": (3,), "speed_fraction": (N_JOINTS,), "accel_max": (N_JOINTS,), "observer_gain": (N_JOINTS,),
+    "zero_tol": (N_JOINTS,), "guard_band_hz": (2,),
+}
+"""Shape of every field that is not a scalar (the others have shape ())."""
+
+
+def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
+    """Hand-set Cartesian gains for a control period ``dt`` [s] (dtype of the model).
+
+    1 kHz: 25 N s/m and 0.2 kg, so a 20 cm pull in 1 s (0.375 m/s at its peak) takes about 10 N;
+    by the Routh bound of the module docstring (servo lag 25 ms) that keeps a hand up to 5800 N/m
+    with 10 N s/m of its own damping stable, before the filters, the observer and the delay take
+    their share (measured on the simulated arm: 3000 N/m holds still, 5000 N/m with 10 N s/m rings
+    without the guard). Dead zone 1.5 N and 0.3 N m, above the noise of the wrench estimate (20 Hz
+    filter, 200/s observer).
+
+    Slower rates (``dt`` > 5 ms, the 40 Hz high-level path: half a period of hold and a period of
+    transport add ~14 ms of delay to the servo's lag, and each sample carries the sensors' full
+    noise): 50 N s/m and 0.3 kg, the lightest feel whose linearised loop keeps a 1000 N/m hand
+    stable with a margin (``gen3jax bench feel`` prints the margins); dead zone 3 N and 0.5 N m
+    (narrower, the noise of single samples moves an untouched arm by millimetres); 6 Hz filter,
+    40/s observer. The guard covers stiffer grips at both rates.
+
+    Rotation: 1.5 (3 at 40 Hz) N m s/rad and 0.01 kg m^2: a 1 N m twist turns the tool ~0.5 rad/s.
+    """
+    slow = dt > 5e-3
+    values = dict(
+        mass=[0.3 if slow else 0.2] * 3 + [0.01] * 3,
+        damping=[50.0 if slow else 25.0] * 3 + [3.0 if slow else 1.5] * 3,
+        stiffness=[0.0] * 6,
+        deadband=[3.0, 0.5] if slow else [1.5, 0.3],
+        deadband_width=[1.0, 0.15] if slow else [0.5, 0.1],
+        cutoff_hz=6.0 if slow else 20.0,
+        singular_value=0.1,
+        singular_damping=0.05,
+        null_damping=5.0,
+        null_deadband=2.0,
+        null_deadband_width=0.5,
+        limit_weight=2.0,
+        limit_zone=[0.2, 0.2, 0.2],
+        speed_fraction=[0.9] * N_JOINTS,
+        accel_max=[5.0] * N_JOINTS,
+        observer_gain=[(40.0 if slow else 200.0)] * N_JOINTS,
+        zero_tol=[1.5] * 4 + [0.8] * 3 if slow else [0.5] * 4 + [0.25] * 3,
+        zero_speed=0.02,
+        guard_band_hz=[2.0, 20.0] if slow else [3.0, 20.0],
+        guard_power_hz=3.0,
+        guard_threshold=1.5,
+        guard_ratio=0.3,
+        guard_rate=8.0,
+        guard_relax_s=3.0,
+        guard_max=30.0,
+        moment_length=0.3,
+        intent=0.3,
+        intent_power=0.5,
+        hold_gain=10.0 if slow else 20.0,
+    )
+    return CartesianGains(**{k: jnp.asarray(np.asarray(v, dtype=float), dtype=model.dtype) for k, v in values.items()})
+
+
+def validate_cartesian_gains(gains: CartesianGains) -> None:
+    """Raise ValueError naming the field (and entry) with a wrong shape, NaN/inf or an implausible value.
+
+    Ranges: :data:`BOUNDS`; also a true dead zone (``deadband_width <= deadband``, both the wrench's
+    and the elbow's), ``f1 < f2`` and the passivity of the guard's mass growth
+    (``guard_rate <= 4 D / M``, :mod:`gen3jax.control.guard`). Skipped for traced values.
+    """
+    if not isinstance(gains, CartesianGains):
+        raise TypeError(f"gains: expected CartesianGains, got {type(gains).__name__}")
+    values = {}
+    for field in CartesianGains._fields:
+        value = getattr(gains, field)
+        if isinstance(value, jax.core.Tracer):
+            return
+        v = np.asarray(value, dtype=float)
+        shape = SHAPES.get(field, ())
+        if v.shape != shape:
+            raise ValueError(f"gains: {field} must have shape {shape}, got {v.shape}")
+        b = BOUNDS[field]
+        bad = ~np.isfinite(v) | (v > b.hi) | ((v <= b.lo) if b.lo_open else (v < b.lo))
+        if bad.any():
+            idx = tuple(np.argwhere(np.atleast_1d(bad))[0])
+            where = f"[{idx[0]}]" if v.ndim else ""
+            got = np.atleast_1d(v)[idx]
+            allowed = f"{'(' if b.lo_open else '['}{b.lo:g}, {b.hi:g}]" + (f" {b.unit}" if b.unit else "")
+            raise ValueError(f"gains: {field}{where} = {got:g} is implausible: allowed {allowed} ({b.why})")
+        values[field] = v
+    if np.any(values["deadband_width"] > values["deadband"]) or values["null_deadband_width"] > values["null_deadband"]:
+        raise ValueError("gains: deadband_width must be <= deadband (and null_deadband_width <= null_deadband): "
+                         "a wider edge leaks a slope through zero, no true dead zone")
+    if not values["guard_band_hz"][0] < values["guard_band_hz"][1]:
+        raise ValueError(f"gains: guard_band_hz must be (f1, f2) with f1 < f2, got {values['guard_band_hz']}")
+    limit = 4.0 * values["damping"] / values["mass"]
+    if np.any(values["guard_rate"] > limit):
+        raise ValueError(f"gains: guard_rate = {values['guard_rate']:g} 1/s exceeds 4 D / M = {limit.min():g} 1/s: "
+                         "the guard's mass growth would not be passive")
+
+
+# --- geometry ------------------------------------------------------------------------------------
+
+
+def rotation_error(W_R_T, W_R_A):
+    r"""Rotation vector of :math:`W_R_T\, W_R_A^\top` (from A to T, base frame) [rad], shape (3,).
+
+    :math:`\theta\, u` with :math:`\sin\theta\, u = \mathrm{vee}(E - E^\top)/2` and
+    :math:`\cos\theta = (\mathrm{tr} E - 1)/2`; finite with finite gradients at :math:`\theta = 0`.
+    """
+    E = W_R_T @ W_R_A.T
+    w = 0.5 * jnp.stack([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+    s = jnp.sqrt(jnp.sum(w * w) + 1e-30)
+    theta = jnp.arctan2(s, 0.5 * (jnp.trace(E) - 1.0))
+    return w * jnp.where(s > 1e-9, theta / s, 1.0)
+
+
+def radial_deadband(x, band, width):
+    """Dead zone on the norm of ``x`` (..., n): x db(|x|) / |x|, exactly 0 for |x| <= band - width (width <= band)."""
+    n = jnp.sqrt(jnp.sum(x * x, axis=-1, keepdims=True) + 1e-30)
+    return x * (smooth_deadband(n, band, width) / n)
+
+
+def singular_damping(J, sigma0, lambda_max):
+    """lambda^2 = lambda_max^2 (1 - sigma_min^2 / sigma_0^2)_+ [m^2/rad^2] of a (6, 7) Jacobian, shape ()."""
+    s2 = jnp.maximum(jnp.linalg.eigvalsh(J @ J.T)[0], 0.0)
+    return lambda_max**2 * jnp.maximum(1.0 - s2 / sigma0**2, 0.0)
+
+
+def tool_wrench(J, tau, lam2):
+    """Least-squares wrench F = (J J^T + lambda^2 I)^-1 J tau at the tool [N; N m], base frame, shape (6,)."""
+    A = J @ J.T + lam2 * jnp.eye(6, dtype=J.dtype)
+    return jsl.cho_solve(jsl.cho_factor(A, lower=True), J @ tau)
+
+
+def limit_weights(model: Model, q, direction, zone, c):
+    """Weights w (7,) of the limit-weighted pseudo-inverse (module docstring): > 1 only for joints 2, 4, 6
+    within ``zone`` (3,) [rad] of a limit that ``direction`` (7,) (the wanted motion, J^T of the twist)
+    points into."""
+    idx = jnp.array(LIMITED_JOINTS)
+    q_l, v_l = q[idx], direction[idx]
+    d_lo, d_up = q_l - model.q_lower[idx], model.q_upper[idx] - q_l
+    d = jnp.where(v_l < 0.0, d_lo, d_up)
+    extra = c * jnp.maximum(zone - d, 0.0) / jnp.maximum(d, 1e-3)
+    return jnp.ones_like(q).at[idx].add(jnp.where(v_l != 0.0, extra, 0.0))
+
+
+def braking_bounds(model: Model, q, v_max, zone, accel, lag_s):
+    r"""Speed bounds [rad/s] (7,) each: :func:`gen3jax.control.admittance.speed_bounds`, tightened on joints
+    2, 4, 6 so that a servo with a lag ``lag_s`` [s] braking at ``accel`` [rad/s^2] (7,) stops at the limit:
+    :math:`|v| \le \sqrt{2 a \delta + (a T)^2} - a T` toward a limit at distance :math:`\delta`."""
+    lo, hi = speed_bounds(model, q, v_max, zone)
+    idx = jnp.array(LIMITED_JOINTS)
+    a = accel[idx]
+    d_lo = jnp.maximum(q[idx] - model.q_lower[idx], 0.0)
+    d_up = jnp.maximum(model.q_upper[idx] - q[idx], 0.0)
+
+    def stop(d):
+        return jnp.sqrt(2.0 * a * d + (a * lag_s) ** 2) - a * lag_s
+
+    return lo.at[idx].set(jnp.maximum(lo[idx], -stop(d_lo))), hi.at[idx].set(jnp.minimum(hi[idx], stop(d_up)))
+
+
+def _dls(A, w, lam2):
+    """Rows A (m, 7) -> the map x -> W^-1 A^T (A W^-1 A^T + lambda^2 I)^-1 x, as a (7, m) matrix."""
+    Aw = A / w[None, :]
+    B = Aw @ A.T + lam2 * jnp.eye(A.shape[0], dtype=A.dtype)
+    return jsl.cho_solve(jsl.cho_factor(B, lower=True), Aw).T
+
+
+def prioritized_speeds(J, w, lam2, v, omega):
+    """Joint speeds [rad/s] (7,) of a tool velocity v [m/s] (3,) first and an angular velocity omega [rad/s] (3,)
+    in what it leaves free: (translation part, rotation part, null-space projector of both (7, 7)).
+
+    q_t = J_t^#_W v; q_r = N_t (J_r N_t)^#_W (omega - J_r q_t), N_t = I - J_t^#_W J_t (both damped by lambda^2).
+    """
+    eye = jnp.eye(J.shape[1], dtype=J.dtype)
+    P_t = _dls(J[:3], w, lam2)
+    N_t = eye - P_t @ J[:3]
+    J_rn = J[3:] @ N_t
+    P_r = N_t @ _dls(J_rn, w, lam2)
+    q_t = P_t @ v
+    return q_t, P_r @ (omega - J[3:] @ q_t), N_t - P_r @ J_rn
+
+
+def rotation_share(a, b, v_max):
+    """Largest s in [0, 1] with |a + s b| <= v_max for a feasible ``a`` (|a| <= v_max), all shape (7,)."""
+    room = (v_max - jnp.sign(b) * a) / jnp.maximum(jnp.abs(b), 1e-12)
+    return jnp.clip(jnp.min(room), 0.0, 1.0)
+
+
+def _frame_rotation(frame: str, W_R_T):
+    return W_R_T if frame == "tool" else jnp.eye(3, dtype=W_R_T.dtype)
+
+
+def _rotate(R, x6, inverse: bool):
+    Rm = R.T if inverse else R
+    return jnp.concatenate([Rm @ x6[:3], Rm @ x6[3:]])
+
+
+# --- the step ------------------------------------------------------------------------------------
+
+
+def cartesian_init(model: Model, q) -> CartesianState:
+    """The Cartesian state at the first sample: at rest, anchored at the tool pose of ``q`` [rad] (7,)."""
+    W_R_T, W_p_T = kinematics.tool_pose(model, q)
+    zero6 = jnp.zeros(6, q.dtype)
+    return CartesianState(twist=zero6, wrench_f=zero6, guard=osc_guard.guard_init(zero6), W_p_anchor=W_p_T,
+                          W_R_anchor=W_R_T, q_hold=q)
+
+
+def cartesian_command(model: Model, frame: str, dt: float, g: CartesianGains, cs: CartesianState, tau_f_null,
+                      v0, q, tau, guiding, was_guiding):
+    """The Cartesian law of one sample (module docstring), after the estimate and its zeroing.
+
+    Args:
+      model: the arm; frame: ``"base"`` or ``"tool"`` (static); dt: control period [s].
+      g: :class:`CartesianGains`; cs: the previous :class:`CartesianState`.
+      tau_f_null: the previous low-passed elbow (residual) torque [N m], shape (7,).
+      v0: the last command [rad/s], shape (7,); q: joint positions [rad], shape (7,).
+      tau: the zeroed external-torque estimate [N m], shape (7,).
+      guiding: bool, shape (): False while zeroing (command and state stay at zero).
+      was_guiding: bool, shape (): guiding at the previous sample (the guard starts afresh when it begins).
+
+    Returns:
+      (cs, tau_f_null, qd_cmd, diagnostics): new state, new elbow torque [N m] (7,), the joint-speed
+      command [rad/s] (7,), and a dict of the wrench F (6,) and the multiplier L ().
+    """
+    W_R_T, W_p_T = kinematics.tool_pose(model, q)
+    J = kinematics.tool_jacobian(model, q)
+    lam2 = singular_damping(J, g.singular_value, g.singular_damping)
+    F = tool_wrench(J, tau, lam2)
+    alpha = low_pass_alpha(g.cutoff_hz, dt)
+    wrench_f = cs.wrench_f + alpha * (F - cs.wrench_f)
+    F_db = jnp.concatenate([radial_deadband(wrench_f[:3], g.deadband[0], g.deadband_width[0]),
+                            radial_deadband(wrench_f[3:], g.deadband[1], g.deadband_width[1])])
+    signal = jnp.concatenate([F[:3], F[3:] / g.moment_length])
+    fresh = osc_guard.guard_init(signal)
+    previous = jax.tree.map(lambda a, b: jnp.where(was_guiding, a, b), cs.guard, fresh)
+    guard = osc_guard.guard_step(previous, signal, dt, g.guard_band_hz, g.guard_power_hz, g.guard_threshold,
+                                 g.guard_ratio, g.guard_rate, g.guard_relax_s, g.guard_max)
+
+    R = _frame_rotation(frame, W_R_T)
+    F_c = _rotate(R, F_db, inverse=True)
+    e = _rotate(R, jnp.concatenate([W_p_T - cs.W_p_anchor, rotation_error(W_R_T, cs.W_R_anchor)]), inverse=True)
+    nu0 = cs.twist
+    level = osc_guard.level(guard)
+    net = F_c - g.damping * nu0 - g.stiffness * e
+    iota = osc_guard.intent_scale(jnp.sum(nu0 * net), g.intent_power, g.intent)
+    D = g.damping * level * iota
+    M = g.mass * jnp.sqrt(level)
+    nu_star = (M * nu0 + dt * (F_c - g.stiffness * e)) / (M + dt * D + dt * dt * g.stiffness)
+
+    nu_W = _rotate(R, nu_star, inverse=False)
+    w = limit_weights(model, q, J.T @ nu_W, g.limit_zone, g.limit_weight)
+    q_t, q_r, N = prioritized_speeds(J, w, lam2, nu_W[:3], nu_W[3:])
+    tau_f_null = tau_f_null + alpha * (tau - J.T @ F - tau_f_null)
+    null_db = radial_deadband(tau_f_null, g.null_deadband, g.null_deadband_width)
+    qd_null = N @ (null_db / g.null_damping)
+    engaged = jnp.any(F_db != 0.0) | jnp.any(null_db != 0.0)
+    offset = q - cs.q_hold
+    offset = jnp.where(jnp.isinf(model.q_upper), jnp.arctan2(jnp.sin(offset), jnp.cos(offset)), offset)
+    hold = jnp.where(engaged, 0.0, -g.hold_gain * offset)
+
+    v_max = g.speed_fraction * model.qd_max
+    a = q_t + qd_null + hold
+    a = a * jnp.minimum(1.0, jnp.min(v_max / jnp.maximum(jnp.abs(a), 1e-12)))
+    u = a + rotation_share(a, q_r, v_max) * q_r
+    du = u - v0
+    step = jnp.minimum(1.0, jnp.min(dt * g.accel_max / jnp.maximum(jnp.abs(du), 1e-12)))
+    v = jnp.clip(v0 + step * du, *braking_bounds(model, q, v_max, g.limit_zone, BRAKE_FRACTION * g.accel_max,
+                                                 BRAKE_LAG_S))
+
+    v = jnp.where(guiding, v, 0.0)
+    twist = jnp.where(guiding & engaged, _rotate(R, J @ v, inverse=True), 0.0)  # the hold is no virtual motion
+    q_hold = jnp.where(guiding & ~engaged, cs.q_hold, q)
+    wrench_f = jnp.where(guiding, wrench_f, 0.0)
+    tau_f_null = jnp.where(guiding, tau_f_null, 0.0)
+    guard = jax.tree.map(lambda a, b: jnp.where(guiding, a, b), guard, fresh)
+    new = CartesianState(twist=twist, wrench_f=wrench_f, guard=guard, W_p_anchor=cs.W_p_anchor,
+                         W_R_anchor=cs.W_R_anchor, q_hold=q_hold)
+    return new, tau_f_null, v, {"wrench": F, "level": level}
+
+
+def check_frame(frame: str) -> None:
+    """ValueError unless ``frame`` is one of :data:`FRAMES`."""
+    if frame not in FRAMES:
+        raise ValueError(f"ControllerConfig: frame must be one of {FRAMES}, got {frame!r}")
+
+
+def zero_samples(zero_s: float, dt: float) -> int:
+    """Samples of the zeroing window: ceil(zero_s / dt) (0: no zeroing)."""
+    return 0 if zero_s <= 0 else max(1, math.ceil(zero_s / dt - 1e-9))

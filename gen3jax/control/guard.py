@@ -1,0 +1,137 @@
+r"""Coupled-stability guard and variable admittance for hand guiding: pure ``jnp`` pieces of the Cartesian step.
+
+**Oscillation guard.** The interaction force :math:`s` (the wrench estimate, moments divided by a
+length so that every entry is in newtons, shape (6,)) is band-passed between :math:`f_1` (above
+deliberate motion, 0.2-1.5 Hz) and :math:`f_2` (capped at a quarter of the control rate): a
+first-order low-pass at :math:`f_2`, then a second-order high-pass at :math:`f_1`,
+:math:`s^2/(s + \omega_1)^2 = 1 - 2\,\mathrm{lp} + \mathrm{lp}^2`, every stage exact at the samples
+(:math:`\alpha(f) = 1 - e^{-2\pi f \Delta t}`),
+
+.. math::
+
+   y &\leftarrow y + \alpha(f_2)(s - y), \quad z_1 \leftarrow z_1 + \alpha(f_1)(y - z_1), \quad
+   z_2 \leftarrow z_2 + \alpha(f_1)(z_1 - z_2), \qquad b = y - 2 z_1 + z_2 \\
+   P &\leftarrow P + \alpha(f_P)(\lVert b \rVert^2 - P), \qquad r = \sqrt{P}
+       && \text{band power, its RMS [N]}
+
+(a ramp of force gives :math:`b = 0`; slow motion reaches :math:`b` only through its second
+derivative, as :math:`\ddot s / \omega_1^2`).
+The multiplier :math:`\ell = \log L \ge 0` of the virtual damping (:math:`D L`) and mass
+(:math:`M L^{1/2}`) rises at a fixed rate while the band RMS is above its threshold, is held
+between the two thresholds and relaxes toward 0 below the lower one:
+
+.. math::
+
+   r_{on} = r_0 + \rho\,\lVert z_2 \rVert, \qquad
+   \ell \leftarrow \begin{cases} \min(\ell + \gamma \Delta t,\ \log L_{max}) & r > r_{on} \\
+       \ell & r_{on}/2 < r \le r_{on} \\ \ell\, e^{-\Delta t / T_r} & r \le r_{on}/2 \end{cases}
+
+The threshold grows with the slow force :math:`\lVert z_2 \rVert` (a firm push has more band
+content than a light one, without oscillating). The guard cannot let an oscillation grow for long:
+at :math:`L_{max}` the damping is far beyond what the stiffest hand destabilises (the loop gain
+:math:`K_h / (D L \omega)` falls below 1 before the lags add up to 180 degrees), so the band power
+stops growing, and it only relaxes once the power has fallen to a quarter of its threshold.
+
+**Passivity of the variation.** :math:`M(t) \dot v + D(t) v = F` with the storage
+:math:`S = \tfrac12 M v^2` gives :math:`F v = \dot S + (D - \tfrac12 \dot M) v^2`: it stays passive
+while :math:`\dot M \le 2 D`. The mass grows as :math:`\dot M = \tfrac12 \gamma M` at most, so the
+condition holds whenever :math:`\gamma \le 4 D / M` (checked by
+:func:`gen3jax.control.cartesian.validate_cartesian_gains`); the damping may vary freely while it stays
+positive.
+
+**Variable damping** (intent): the power of the net virtual force on the virtual mass,
+:math:`P_v = v \cdot (F - D v - K e)`, is positive while the person accelerates and negative while
+they brake; the damping is scaled by
+
+.. math::
+
+   \iota = 1 - \beta \tanh(P_v / P_0), \qquad \beta \in [0, 1),
+
+so it falls while the motion is sped up on purpose and rises when it is braked, between
+:math:`(1 - \beta) D` and :math:`(1 + \beta) D`, never below a positive floor.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+
+RELAX_FRACTION = 0.5
+"""The guard relaxes only below this fraction of its threshold (hysteresis)."""
+
+
+class GuardState(NamedTuple):
+    """State of the oscillation guard (shapes (6,) or ())."""
+
+    fast: Any
+    """Low-pass of the signal at the band's upper edge [N], shape (6,)."""
+    slow1: Any
+    """First stage of the low-pass at the band's lower edge [N], shape (6,)."""
+    slow2: Any
+    """Second stage of it [N], shape (6,)."""
+    power: Any
+    """Low-passed power of the band [N^2], shape ()."""
+    log_level: Any
+    """Logarithm of the damping multiplier, >= 0, shape ()."""
+
+
+def _alpha(f_hz, dt):
+    return 1.0 - jnp.exp(-2.0 * jnp.pi * f_hz * dt)
+
+
+def guard_init(signal) -> GuardState:
+    """The guard at the first sample: every filter at ``signal`` [N], shape (6,); no band power, multiplier 1."""
+    signal = jnp.asarray(signal)
+    zero = jnp.zeros((), signal.dtype)
+    return GuardState(fast=signal, slow1=signal, slow2=signal, power=zero, log_level=zero)
+
+
+def band_edges(band_hz, dt):
+    """(f1, f2) [Hz] of the band: ``band_hz`` (2,) with the upper edge capped at a quarter of 1/dt."""
+    return band_hz[0], jnp.minimum(band_hz[1], 0.25 / dt)
+
+
+def guard_step(state: GuardState, signal, dt, band_hz, power_hz, threshold, ratio, rate, relax_s,
+               level_max) -> GuardState:
+    """One sample of the guard (module docstring).
+
+    Args:
+      state: the previous :class:`GuardState`.
+      signal: the interaction force [N], shape (6,).
+      dt: control period [s] (static or traced).
+      band_hz: (f1, f2) [Hz], shape (2,); power_hz: cut-off of the power's low-pass f_P [Hz].
+      threshold: r_0 [N]; ratio: rho [1] of the slow force; rate: gamma [1/s]; relax_s: T_r [s];
+        level_max: L_max [1] (all shape ()).
+    """
+    f1, f2 = band_edges(band_hz, dt)
+    fast = state.fast + _alpha(f2, dt) * (signal - state.fast)
+    a1 = _alpha(f1, dt)
+    slow1 = state.slow1 + a1 * (fast - state.slow1)
+    slow2 = state.slow2 + a1 * (slow1 - state.slow2)
+    band = fast - 2.0 * slow1 + slow2
+    power = state.power + _alpha(power_hz, dt) * (jnp.sum(band * band) - state.power)
+    rms = jnp.sqrt(power)
+    r_on = threshold + ratio * jnp.sqrt(jnp.sum(slow2 * slow2) + 1e-12)
+    up = jnp.minimum(state.log_level + rate * dt, jnp.log(level_max))
+    relax = state.log_level * jnp.exp(-dt / relax_s)
+    log_level = jnp.where(rms > r_on, up, jnp.where(rms > RELAX_FRACTION * r_on, state.log_level, relax))
+    return GuardState(fast=fast, slow1=slow1, slow2=slow2, power=power, log_level=log_level)
+
+
+def band_rms(state: GuardState):
+    """RMS of the band-passed interaction force [N], shape ()."""
+    return jnp.sqrt(state.power)
+
+
+def level(state: GuardState):
+    """The damping multiplier L >= 1, shape ()."""
+    return jnp.exp(state.log_level)
+
+
+def intent_scale(power_w, reference_w, beta):
+    """Damping scale 1 - beta tanh(P_v / P_0) [1] (module docstring): < 1 while accelerating, > 1 while braking.
+
+    ``power_w`` P_v [W], ``reference_w`` P_0 [W] > 0, ``beta`` in [0, 1); shapes broadcast.
+    """
+    return 1.0 - beta * jnp.tanh(power_w / reference_w)

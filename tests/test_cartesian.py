@@ -1,0 +1,218 @@
+"""Mode "cartesian" of the controller step: isotropy, zeroing, stillness after release, the guard, jit and vmap.
+
+Open-loop tests feed synthetic feedback (the arm held still at a pose, the measured torque that of a
+known hand wrench, tau = G - J^T F), so every expected value is a closed form of the virtual
+dynamics; the closed-loop tests run the simulated arm through the standard runner. One compiled step
+per config is shared by the module (compiling is the slow part).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gen3jax import dynamics, kinematics
+from gen3jax.control import cartesian
+from gen3jax.control.admittance import ControllerConfig, controller_step, init_state, make_step
+from gen3jax.control.gains import default_gains
+from gen3jax.model import gen3, pose
+from gen3jax.robot.sim_arm import SimArm
+from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
+from gen3jax.sim import hand as hand_model
+from gen3jax.types import Feedback
+
+MODEL = gen3()
+NO_ZERO = ControllerConfig(mode="cartesian", zero_s=0.0)
+TOOL = ControllerConfig(mode="cartesian", frame="tool", zero_s=0.0)
+ZEROING = ControllerConfig(mode="cartesian")  # the default 0.4 s window
+
+
+@jax.jit
+def _gravity_and_jacobian(model, q):
+    return dynamics.gravity(model, q), kinematics.tool_jacobian(model, q)
+
+
+@pytest.fixture(scope="module")
+def gains():
+    return cartesian.default_cartesian_gains(MODEL)
+
+
+@pytest.fixture(scope="module")
+def steps():
+    cache = {}
+
+    def get(config):
+        if config not in cache:
+            cache[config] = make_step(MODEL, config)
+        return cache[config]
+
+    return get
+
+
+def _push(step, gains, config, q, wrench, n_ramp=500, n_hold=1000, offset=None):
+    """Held still at q, the hand's wrench ramps up smoothly (minimum jerk over n_ramp samples) and is held;
+    returns the state and the commands (n, 7)."""
+    G, J = (np.asarray(a) for a in _gravity_and_jacobian(MODEL, q))
+    offset = np.zeros(7) if offset is None else offset
+    state = init_state(config, gains, MODEL, Feedback(0.0, q, np.zeros(7), G + offset))
+    commands = []
+    for k in range(n_ramp + n_hold):
+        s = min(k / n_ramp, 1.0)
+        ramp = s**3 * (10 - 15 * s + 6 * s * s)
+        fb = Feedback(1e-3 * k, q, np.zeros(7), G + offset - J.T @ (ramp * np.asarray(wrench)))
+        state, command = step(gains, state, fb)
+        commands.append(np.asarray(command))
+    return state, np.array(commands)
+
+
+def test_the_same_push_gives_the_same_tool_motion_along_x_y_z(gains, steps):
+    # Steady state of M dv/dt + D v = dz(F): v = (|F| - d) / D along F, for every axis and either frame
+    # (isotropic gains). With the arm held still the wrench estimate is exact (J is full rank at Home,
+    # no singular damping), so only float64 rounding through ~1500 samples is left: 1e-9 relative.
+    q = pose("home")
+    J = np.asarray(_gravity_and_jacobian(MODEL, q)[1])
+    F = 3.0
+    expected = (F - float(gains.deadband[0])) / float(gains.damping[0])
+    speeds = []
+    for config in (NO_ZERO, TOOL):
+        for axis in np.eye(3):
+            state, commands = _push(steps(config), gains, config, q, np.concatenate([F * axis, np.zeros(3)]))
+            twist = J @ commands[-1]
+            np.testing.assert_allclose(twist[:3], expected * axis, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(twist[3:], 0.0, atol=1e-12)  # no moment: the orientation is held
+            assert float(jnp.exp(state.cart.guard.log_level)) == 1.0  # a deliberate push is no oscillation
+            speeds.append(np.linalg.norm(twist[:3]))
+    assert max(speeds) / min(speeds) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_inside_the_dead_zone_nothing_moves_exactly(gains, steps):
+    # A wrench below the dead zone (force and moment) and an arm near j4's limit: every command is 0.0,
+    # bit for bit (the limit weights redistribute motion, they never create it).
+    q = pose("home").copy()
+    q[3] = float(MODEL.q_lower[3]) + 0.05
+    inner = np.asarray(gains.deadband - gains.deadband_width)
+    wrench = np.array([0.6, -0.5, 0.4, 0.1, 0.05, -0.1]) * 0.9
+    assert np.linalg.norm(wrench[:3]) < inner[0] and np.linalg.norm(wrench[3:]) < inner[1]
+    _, commands = _push(steps(NO_ZERO), gains, NO_ZERO, q, wrench, n_ramp=100, n_hold=400)
+    assert np.all(commands == 0.0)
+
+
+def test_zeroing_removes_a_constant_offset(gains, steps):
+    # Sensor offsets of up to 2 N m (far above the dead zone: without zeroing they push the arm) are
+    # averaged while the arm is at rest and removed: zero command during the window, guiding on after
+    # it, and exactly zero commands for ever after (the offset is constant here).
+    q = pose("home")
+    offset = np.array([0.0, 2.0, 0.0, -1.5, 0.3, 0.3, -0.2])
+    state, commands = _push(steps(ZEROING), gains, ZEROING, q, np.zeros(6), n_ramp=1, n_hold=1000, offset=offset)
+    assert float(state.zero.guiding) == 1.0
+    np.testing.assert_allclose(state.zero.offset, -offset, atol=1e-9)  # tau_ext = G - tau: the offset reversed
+    assert np.all(commands == 0.0)
+    _, moved = _push(steps(NO_ZERO), gains, NO_ZERO, q, np.zeros(6), n_ramp=1, n_hold=300, offset=offset)
+    assert np.abs(moved[-1]).max() > 0.05  # the same offset without zeroing: the arm moves by itself
+
+
+def test_zeroing_waits_for_a_steady_estimate(gains, steps):
+    # A hand that keeps changing its push (a 1 Hz, 6 N wave) never lets the window fill: guiding stays off.
+    q = pose("home")
+    G, J = (np.asarray(a) for a in _gravity_and_jacobian(MODEL, q))
+    step = steps(ZEROING)
+    state = init_state(ZEROING, gains, MODEL, Feedback(0.0, q, np.zeros(7), G))
+    for k in range(1000):
+        F = 6.0 * np.sin(2 * np.pi * 1.0 * 1e-3 * k) * np.array([1.0, 0, 0, 0, 0, 0])
+        state, command = step(gains, state, Feedback(1e-3 * k, q, np.zeros(7), G - J.T @ F))
+        assert np.all(np.asarray(command) == 0.0)
+    assert float(state.zero.guiding) == 0.0
+
+
+def test_step_is_jittable_vmaps_and_differentiates(gains):
+    # A batch of two damping values through vmap equals two single calls; the gradient of a short
+    # rollout w.r.t. the damping is finite and non-zero (what an MJX tuning run needs).
+    q = pose("home")
+    G, J = (np.asarray(a) for a in _gravity_and_jacobian(MODEL, q))
+    fb = Feedback(0.0, jnp.asarray(q), jnp.zeros(7), jnp.asarray(G - J.T @ np.array([4.0, 0, 0, 0, 0, 0])), 0)
+    state = init_state(NO_ZERO, gains, MODEL, fb)
+
+    def rollout(g, n=20):
+        def body(s, _):
+            return controller_step(MODEL, NO_ZERO, g, s, fb)
+
+        s, cmds = jax.lax.scan(body, state, None, length=n)
+        return cmds
+
+    batch = jax.tree.map(lambda a: jnp.stack([a, a]), gains)
+    batch = batch._replace(damping=batch.damping.at[1].multiply(2.0))
+    both = jax.jit(jax.vmap(rollout))(batch)
+    one = jax.jit(rollout)(gains._replace(damping=gains.damping * 2.0))
+    np.testing.assert_allclose(both[1], one, rtol=1e-12, atol=1e-15)
+    assert both.shape == (2, 20, 7) and np.abs(both[0, -1] - both[1, -1]).max() > 1e-4
+    grad = jax.jit(jax.grad(lambda d: jnp.sum(rollout(gains._replace(damping=d))[-1] ** 2)))(gains.damping)
+    assert np.all(np.isfinite(grad)) and np.abs(grad[0]) > 0
+
+
+def test_config_and_gains_are_validated(gains):
+    with pytest.raises(ValueError, match="torque output"):
+        ControllerConfig(mode="cartesian", output="torque")
+    with pytest.raises(ValueError, match="frame"):
+        ControllerConfig(mode="cartesian", frame="world")
+    with pytest.raises(ValueError, match="paper"):
+        ControllerConfig(mode="paper", zero_s=0.4)
+    with pytest.raises(TypeError, match="CartesianGains"):
+        controller_step(MODEL, NO_ZERO, default_gains(MODEL), None, None)
+    cartesian.validate_cartesian_gains(gains)
+    cartesian.validate_cartesian_gains(cartesian.default_cartesian_gains(MODEL, dt=0.025))
+    for bad, match in ((gains._replace(mass=gains.mass.at[0].set(0.0)), "mass"),
+                       (gains._replace(deadband_width=gains.deadband * 2), "true dead zone"),
+                       (gains._replace(damping=jnp.full(6, jnp.nan)), "damping"),
+                       (gains._replace(guard_rate=jnp.asarray(150.0), mass=gains.mass * 100), "passive")):
+        with pytest.raises(ValueError, match=match):
+            cartesian.validate_cartesian_gains(bad)
+
+
+# --- closed loop on the simulated arm -------------------------------------------------------------
+
+
+def _stiff_hold(stiffness, damping, W_p_T0):
+    """Grip after 0.6 s (zeroing), pull 3 cm along y in 0.3 s, hold."""
+    p0 = np.asarray(W_p_T0)
+    p1 = p0 + np.array([0.0, 0.03, 0.0])
+    hand = hand_model.hand_from_knots([0.0, 0.6, 0.9], [p0, p0, p1], [0, 1, 1], stiffness=3000.0, damping=damping)
+    return hand._replace(stiffness=jnp.asarray(stiffness, hand.stiffness.dtype))  # beyond the validated range
+
+
+@pytest.fixture(scope="module")
+def cartesian_controller():
+    return make_controller(MODEL, ZEROING)
+
+
+def test_guard_stops_the_oscillation_of_a_stiff_grip(gains, cartesian_controller):
+    # A braced hand (5000 N/m, 10 N s/m: stiffer and less damped than the default design allows) drives
+    # the light default feel into a growing oscillation; the guard raises damping and mass until it
+    # stops. Ripple over the last 0.5 s of a 2 s hold: measured ~1 N with the guard, tens of N without.
+    W_p_T0 = np.asarray(jax.jit(kinematics.tool_pose)(MODEL, pose("home"))[1])
+    ripples = {}
+    for name, g in (("guard", gains), ("no guard", gains._replace(guard_max=jnp.asarray(1.0)))):
+        arm = SimArm(MODEL, hand=_stiff_hold(5000.0, 10.0, W_p_T0), seed=4, trace=True)
+        result = run_loop(arm, cartesian_controller, g, LoopConfig(duration_s=2.9))
+        assert result.stop_reason is None
+        F = np.asarray(arm.trace().W_F)[-500:]
+        ripples[name] = float(np.max(np.linalg.norm(F - F.mean(axis=0), axis=1)))
+    assert ripples["no guard"] > 10.0
+    assert ripples["guard"] < 3.0
+
+
+@pytest.mark.parametrize("mode", ["admittance", "cartesian"])
+def test_an_arm_left_near_the_j4_limit_stays_where_it_is(mode, cartesian_controller):
+    # Nobody touches an arm that starts 0.1 rad inside j4's limit zone: it must not move (the joint
+    # law's limit repulsion used to push it away, 26 mm in 10 s; now it only brakes motion into the
+    # limit). 5 s at 1 kHz; 1 mm is the issue's target for a released arm.
+    q0 = pose("home").copy()
+    q0[3] = float(MODEL.q_lower[3]) + 0.1
+    if mode == "admittance":
+        controller, g = make_controller(MODEL, ControllerConfig()), default_gains(MODEL)
+    else:
+        controller, g = cartesian_controller, cartesian.default_cartesian_gains(MODEL)
+    arm = SimArm(MODEL, q0=q0, hand="none", seed=2, trace=True)
+    result = run_loop(arm, controller, g, LoopConfig(duration_s=5.0))
+    assert result.stop_reason is None
+    p = np.asarray(arm.trace().W_p_T)
+    assert np.max(np.linalg.norm(p - p[0], axis=1)) <= 1e-3
