@@ -115,6 +115,8 @@ ROWS = [
     ("demo --log {tmp}", 2, "is a folder; give a file name ending in .npz"),
     ("demo --log {tmp}/run.txt", 2, "must be a .npz file name"),
     ("demo --gains {tmp}/nonexistent.json", 2, "no such file"),
+    ("demo --tool {tmp}/nonexistent.json", 2, "--tool: tool file"),
+    ("drag --tool {gains_truncated}", 2, "--tool: tool file"),
     ("demo --mode pid", 2, "invalid choice: 'pid'"),
     # drag
     ("drag --gains /nonexistent.json", 2, "gains file /nonexistent.json: no such file"),

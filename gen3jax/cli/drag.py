@@ -91,13 +91,26 @@ def _gains(args, model, rate_hz: float = 1000.0):
         raise CommandError(f"--gains: {err}") from None
 
 
+def _model(args):
+    """The arm, carrying the tool of ``--tool FILE`` (a file of ``gen3jax identify``) if given; CommandError
+    (status 2) for a bad file."""
+    from gen3jax.model import gen3
+
+    if args.tool is None:
+        return gen3()
+    from gen3jax.sessions.identify import load_tool
+
+    try:
+        return gen3(payload=load_tool(args.tool))
+    except (OSError, ValueError) as err:
+        raise CommandError(f"--tool: {err}") from None
+
+
 def run_demo(args) -> int:
     """``gen3jax demo``."""
     _check_outputs(args)
     setup(command_name(args))
-    from gen3jax.model import gen3
-
-    model = gen3()
+    model = _model(args)
     gains = _gains(args, model)
     if not args.json:
         print("gen3jax demo: compiling the controller and the simulated arm (cached after the first run)...",
@@ -118,11 +131,10 @@ def run_drag(args) -> int:
         require_bringup_check(args)
     setup(command_name(args))
     from gen3jax.control.admittance import ControllerConfig
-    from gen3jax.model import gen3
     from gen3jax.runtime import metrics
     from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
 
-    model = gen3()
+    model = _model(args)
     gains = _gains(args, model, rate)
     if args.robot is None:
         result, summary = simulate_drag(args.mode, args.hand_path, args.duration, rate, gains, model=model,
@@ -145,6 +157,9 @@ def _common(p: argparse.ArgumentParser, duration: float) -> None:
                    help="controller: joint-space admittance (default), Cartesian admittance at the tool, or the "
                         "report's Algorithm 1 (paper)")
     p.add_argument("--gains", metavar="FILE", help="gains file (JSON, as gen3jax tune writes) of the chosen mode")
+    p.add_argument("--tool", metavar="FILE.json",
+                   help="the tool on the flange, a file of gen3jax identify (default: none); the model and so the "
+                        "controller's gravity and torque estimate carry it")
     p.add_argument("--duration", type=DURATION, default=duration, metavar="S",
                    help=f"run length [s], in (0, {MAX_DURATION_S:g}] (default {duration:g})")
     p.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed of the simulated arm, >= 0 (default 0)")
