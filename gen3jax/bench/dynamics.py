@@ -121,7 +121,8 @@ def _latencies(model, q, qd, tau, n_calls: int, budget_s: float) -> tuple[dict, 
 
     body = reference.bodies(model)
     lat["FD reference cycle (report's method)"] = latency(
-        lambda: reference.fd_control_cycle(model, q, qd, tau, body=body).qdd, n_calls=n_calls, budget_s=budget_s, warmup=3
+        lambda: reference.fd_control_cycle(model, q, qd, tau, body=body).qdd, n_calls=n_calls, budget_s=budget_s,
+        warmup=3,
     )
 
     if importlib.util.find_spec("kinova_gen3") is not None:
