@@ -17,6 +17,7 @@ LAYERS = (
     ("gen3jax.model",),
     ("gen3jax.kinematics",),
     ("gen3jax.dynamics",),
+    ("gen3jax.native",),
     ("gen3jax.control",),
     ("gen3jax.sim",),
     ("gen3jax.robot",),

@@ -8,10 +8,16 @@ throughput of forward_dynamics; the cold compile time of forward_dynamics in a f
 the start-up time of a second process with the persistent compilation cache; and the number of
 top-level XLA ops per function (:mod:`gen3jax.bench.hlo`). Targets are printed beside the
 figures; it is a benchmark, so the exit status is 0 unless ``--strict`` and a target is missed.
+
+The native backend (:mod:`gen3jax.native`) runs in the same process: ``latency_us`` rows named
+``gen3jax native <function>`` beside the XLA ones (built from the user cache, or built there first),
+and two fresh processes time the first build of the real-time set (forward_dynamics, mass_matrix,
+bias, gravity and the default admittance step, from an empty cache) and its cached load.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import json
 import os
@@ -28,7 +34,36 @@ TARGETS = {
     "forward_dynamics_over_aba": 8.0,
     "cold_compile_s": 5.0,
     "second_process_ready_s": 1.0,
+    "native_forward_dynamics_over_aba": 2.0,
+    "native_first_build_s": 30.0,
+    "native_cached_load_s": 0.05,
 }
+
+# A fresh interpreter builds the native real-time set with the cache directory argv[1] and prints
+# one JSON line: the seconds of the build call and whether every function came back native.
+_NATIVE_BUILD_SCRIPT = r"""
+import functools, json, sys, time
+import numpy as np
+import gen3jax
+gen3jax.enable_float64()
+from gen3jax import native
+from gen3jax.control import admittance
+from gen3jax.control.gains import default_gains
+from gen3jax.model import gen3
+from gen3jax.types import Feedback
+model = gen3()
+config = admittance.ControllerConfig()
+gains = default_gains(model)
+fb = Feedback(0.0, np.full(7, 0.3), np.zeros(7), np.zeros(7), 0)
+state = admittance.init_state(config, gains, model, fb)
+controller = (functools.partial(admittance.controller_step, model, config), gains, state, fb)
+t = time.perf_counter()
+fns = native.realtime_set(model, controller, cache_path=sys.argv[1], opt_level=sys.argv[2])
+seconds = time.perf_counter() - t
+notes = [f.note for f in fns.values() if f.backend != "native"]
+print(json.dumps({"seconds": seconds, "native": not notes, "notes": notes,
+                  "nodes": {k: f.info.get("nodes") for k, f in fns.items()}}))
+"""
 
 # A fresh interpreter: import, build the model, first forward_dynamics result. argv[1] is the
 # cache directory ("" for none). It prints one JSON line with wall-clock timestamps.
@@ -97,7 +132,49 @@ def startup_times() -> dict:
     return {"cold": cold, "cached": cached}
 
 
-def _latencies(model, q, qd, tau, n_calls: int, budget_s: float) -> tuple[dict, dict]:
+def native_build_times(opt_level: str) -> dict:
+    """First build of the native real-time set in a fresh process and an empty cache, then its load in a
+    second fresh process from that cache (seconds of the build call each; imports apart)."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    runs = {}
+    with tempfile.TemporaryDirectory(prefix="gen3jax-native-") as cache:
+        for label in ("first_build", "cached_load"):
+            proc = subprocess.run([sys.executable, "-c", _NATIVE_BUILD_SCRIPT, cache, opt_level], env=env,
+                                  capture_output=True, text=True, check=True)
+            runs[label] = json.loads(proc.stdout.strip().splitlines()[-1])
+    return {"first_build_s": runs["first_build"]["seconds"], "cached_load_s": runs["cached_load"]["seconds"],
+            "native": runs["first_build"]["native"] and runs["cached_load"]["native"],
+            "notes": runs["first_build"]["notes"], "nodes": runs["first_build"]["nodes"], "opt_level": opt_level}
+
+
+def _coriolis(model, q, qd):
+    from gen3jax import dynamics
+
+    return dynamics.coriolis(model, q, qd)
+
+
+def _inverse_dynamics(model, q, qd, qdd):
+    from gen3jax import dynamics
+
+    return dynamics.inverse_dynamics(model, q, qd, qdd, form="flops")
+
+
+def _native_functions(model, opt_level: str) -> dict:
+    """Native builds (the user cache) of the functions timed against XLA, name -> callable.
+
+    forward_dynamics, mass_matrix, bias and gravity are :func:`gen3jax.native.realtime_set` (form
+    ``"flops"``: the fewest scalar operations; equal to the XLA rows' form ``"ops"`` to rounding).
+    """
+    from gen3jax import native
+
+    v = np.zeros(7, np.dtype(model.mass.dtype))
+    extra = native.build({"coriolis": (functools.partial(_coriolis, model), (v, v)),
+                          "inverse_dynamics": (functools.partial(_inverse_dynamics, model), (v, v, v))},
+                         opt_level=opt_level)
+    return {**native.realtime_set(model, opt_level=opt_level), **extra}
+
+
+def _latencies(model, q, qd, tau, n_calls: int, budget_s: float, native_opt: str | None = "fast") -> tuple[dict, dict]:
     """Latency of every implementation available, and the top-level ops (by opcode) of the gen3jax ones."""
     import jax
 
@@ -118,6 +195,15 @@ def _latencies(model, q, qd, tau, n_calls: int, budget_s: float) -> tuple[dict, 
         jitted = jax.jit(fn)
         ops[name] = dict(hlo.op_breakdown(fn, model, *args).most_common())
         lat[f"gen3jax {name}"] = latency(jitted, model, *args, n_calls=n_calls, budget_s=budget_s)
+
+    if native_opt is not None:
+        natives = _native_functions(model, native_opt)
+        native_args = {"forward_dynamics": (q, qd, tau), "mass_matrix": (q,), "bias": (q, qd), "gravity": (q,),
+                       "coriolis": (q, qd), "inverse_dynamics": (q, qd, tau)}
+        for name, args in native_args.items():
+            fn = natives[name]
+            if fn.backend == "native":
+                lat[f"gen3jax native {name}"] = latency(fn, *args, n_calls=n_calls, budget_s=budget_s)
 
     body = reference.bodies(model)
     lat["FD reference cycle (report's method)"] = latency(
@@ -234,9 +320,13 @@ def _throughput(batches, seed: int = 0, budget_s: float = 10.0) -> list[dict]:
 
 
 def collect(
-    n_calls: int = 2000, batches=(1024, 65536), dtype: str = "float64", startup: bool = True, budget_s: float = 3.0
+    n_calls: int = 2000, batches=(1024, 65536), dtype: str = "float64", startup: bool = True, budget_s: float = 3.0,
+    native_opt: str | None = "fast",
 ) -> dict:
-    """Run the whole benchmark on the CPU; returns a JSON-ready dict (see :func:`format_report`)."""
+    """Run the whole benchmark on the CPU; returns a JSON-ready dict (see :func:`format_report`).
+
+    ``native_opt``: the native backend's optimisation level (:data:`gen3jax.native.OPT_LEVELS`), None: no native rows.
+    """
     import jax
     import jax.numpy as jnp
 
@@ -250,7 +340,7 @@ def collect(
         model = gen3(dtype=jnp.dtype(dtype))
         s = random_states(model, 1, seed=0)
         q, qd, tau = (np.asarray(x[0], dtype) for x in s)
-        lat, ops = _latencies(model, q, qd, tau, n_calls, budget_s)
+        lat, ops = _latencies(model, q, qd, tau, n_calls, budget_s, native_opt)
         thr = _throughput(batches)
     aba = lat.get("Pinocchio aba")
     report = {
@@ -263,6 +353,7 @@ def collect(
         "ops_breakdown": ops,
         "throughput": thr,
         "startup": startup_times() if startup else None,
+        "native_build": native_build_times(native_opt) if (startup and native_opt is not None) else None,
     }
     report["targets"] = _targets(report)
     return report
@@ -289,6 +380,18 @@ def _targets(report: dict) -> list[dict]:
                 TARGETS["second_process_ready_s"],
                 "",
             ),
+        ]
+    native_fd = report["latency_us"].get("gen3jax native forward_dynamics")
+    if native_fd is not None:
+        rows.append(("native forward_dynamics / Pinocchio aba", native_fd["over_aba"],
+                     TARGETS["native_forward_dynamics_over_aba"], "x"))
+    build = report.get("native_build")
+    if build:
+        rows += [
+            ("native first build of the real-time set [s]", build["first_build_s"], TARGETS["native_first_build_s"],
+             ""),
+            ("native cached load of the real-time set [s]", build["cached_load_s"], TARGETS["native_cached_load_s"],
+             ""),
         ]
     return [{"name": n, "value": v, "target": t, "passed": None if v is None else bool(v <= t)} for n, v, t, _ in rows]
 
@@ -333,7 +436,13 @@ def format_report(r: dict) -> str:
                 f"  {label:<42} {v['spawn_to_ready_s']:8.2f} {v['import_s']:8.2f} {v['trace_lower_s']:8.2f}"
                 f" {v['compile_s']:8.2f} {v['first_run_s']:8.3f}"
             )
-    out += ["", *target_table(r["targets"], 42)]
+    build = r.get("native_build")
+    if build:
+        out += ["", f"  native real-time set ({build['opt_level']}): first build {build['first_build_s']:.1f} s, "
+                    f"cached load {build['cached_load_s'] * 1e3:.1f} ms (fresh processes; scalar operations: "
+                    + ", ".join(f"{k} {v}" for k, v in build["nodes"].items()) + ")"]
+        out += [f"  native fell back: {note}" for note in build["notes"]]
+    out += ["", *target_table(r["targets"], 44)]
     return "\n".join(out)
 
 
@@ -343,13 +452,23 @@ def add_arguments(parser) -> None:
     parser.add_argument("--batch", type=int, nargs="+", default=[1024, 65536], help="vmap batch sizes")
     parser.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="dtype of the latencies")
     parser.add_argument("--no-startup", action="store_true", help="skip the fresh-process compile/start-up timing")
+    parser.add_argument("--no-native", action="store_true", help="skip the native backend's rows")
+    parser.add_argument("--native-opt", default="fast",
+                        help="the native backend's optimisation level: fast (default), O0, O1, O2, Os, O2-native")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
     parser.add_argument("--strict", action="store_true", help="exit 1 when a target is missed")
 
 
 def run(args) -> int:
-    """Run ``gen3jax bench dynamics``; 0 unless ``--strict`` and a target is missed."""
-    report = collect(args.n_calls, tuple(args.batch), args.dtype, startup=not args.no_startup)
+    """Run ``gen3jax bench dynamics``; 0 unless ``--strict`` and a target is missed (2: a bad ``--native-opt``)."""
+    from gen3jax.native import OPT_LEVELS
+
+    if args.native_opt not in OPT_LEVELS:
+        print(f"gen3jax bench dynamics: --native-opt must be one of {', '.join(OPT_LEVELS)}, got {args.native_opt!r}",
+              file=sys.stderr)
+        return 2
+    report = collect(args.n_calls, tuple(args.batch), args.dtype, startup=not args.no_startup,
+                     native_opt=None if args.no_native else args.native_opt)
     print(json.dumps(report) if args.json else format_report(report))
     missed = any(t["passed"] is False for t in report["targets"])
     return 1 if (args.strict and missed) else 0

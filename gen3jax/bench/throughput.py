@@ -3,6 +3,11 @@
 Inputs live on the device and results stay there (``block_until_ready``, no host copy): this is
 the rate a batched rollout or tuning loop sees, on the CPU or a GPU. For the latency a control
 loop sees (NumPy in, NumPy out), use ``gen3jax bench dynamics``.
+
+Beside the XLA rows, on the CPU: the native backend (:mod:`gen3jax.native`, the C loop over a batch
+on one core, NumPy in and out, the packing of the inputs included) and, for forward_dynamics,
+Pinocchio's ``abaInParallel`` with one thread (float64) where Pinocchio is installed; each native
+forward_dynamics float64 row gives its rate over Pinocchio's at the same batch (``over_pinocchio``).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--form", nargs="+", choices=dynamics.FORMS, default=list(dynamics.FORMS),
                         help="formulations (gen3jax.dynamics: 'ops' for single calls, 'flops' for batches)")
     parser.add_argument("--repeats", type=int, default=10, help="timed calls per point (median)")
+    parser.add_argument("--no-native", action="store_true", help="skip the native backend and Pinocchio rows")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -78,6 +84,85 @@ def measure(fn_name: str, batch: int, dtype: str, repeats: int, seed: int = 0, f
     }
 
 
+def _states(m, batch: int, seed: int):
+    rng = np.random.default_rng(seed)
+    lo = np.where(np.isfinite(m.q_lower), np.asarray(m.q_lower), -np.pi)
+    hi = np.where(np.isfinite(m.q_upper), np.asarray(m.q_upper), np.pi)
+    dtype = np.dtype(m.mass.dtype)
+    return (rng.uniform(lo, hi, (batch, 7)).astype(dtype), rng.uniform(-1, 1, (batch, 7)).astype(dtype),
+            rng.uniform(-5, 5, (batch, 7)).astype(dtype))
+
+
+NATIVE_ARGS = {"forward_dynamics": 3, "mass_matrix": 1, "bias": 2, "gravity": 1}
+
+
+def measure_native(fn_name: str, batch: int, dtype: str, repeats: int, seed: int = 0, form: str = "flops") -> dict:
+    """Median states/s of the native function's C loop over a batch, on this thread (one core), build apart."""
+    from gen3jax import native
+
+    m = model.gen3(dtype=jnp.dtype(dtype))
+    t0 = time.perf_counter()
+    fn = getattr(native, fn_name)(m, form=form, backend="native")
+    build_s = time.perf_counter() - t0
+    args = _states(m, batch, seed)[: NATIVE_ARGS[fn_name]]
+    fn.batch(*args)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn.batch(*args)
+        times.append(time.perf_counter() - t)
+    sec = float(np.median(times))
+    return {"function": fn_name, "form": form, "batch": batch, "dtype": dtype, "backend": "native (1 core)",
+            "states_per_s": batch / sec, "seconds_per_call": sec, "compile_s": build_s,
+            "nodes": fn.info.get("nodes"), "temp_bytes": None, "flops_per_state": None}
+
+
+def measure_pinocchio(batch: int, repeats: int, seed: int = 0) -> dict | None:
+    """Median states/s of ``pin.abaInParallel`` with one thread (float64), None without Pinocchio."""
+    import importlib.util
+
+    if importlib.util.find_spec("pinocchio") is None:
+        return None
+    import pinocchio as pin
+
+    from gen3jax.verify.compare import pinocchio_model
+
+    m = model.gen3(dtype=jnp.float64)
+    pool = pin.ModelPool(pinocchio_model(m))
+    q, qd, tau = (np.asfortranarray(x.T) for x in _states(m, batch, seed))  # (7, batch), Eigen's layout
+    out = np.asfortranarray(np.zeros((7, batch)))
+    pin.abaInParallel(1, pool, q, qd, tau, out)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        pin.abaInParallel(1, pool, q, qd, tau, out)
+        times.append(time.perf_counter() - t)
+    sec = float(np.median(times))
+    return {"function": "forward_dynamics", "form": "aba", "batch": batch, "dtype": "float64",
+            "backend": "Pinocchio abaInParallel (1 thread)", "states_per_s": batch / sec, "seconds_per_call": sec,
+            "compile_s": 0.0, "temp_bytes": None, "flops_per_state": None}
+
+
+def cpu_rows(functions, forms, dtypes, batches, repeats: int) -> list:
+    """The native rows (per function, form, dtype, batch) and Pinocchio's (forward_dynamics), with ratios."""
+    rows, pin_rate = [], {}
+    if "forward_dynamics" in functions:
+        for batch in batches:
+            r = measure_pinocchio(batch, repeats)
+            if r is not None:
+                rows.append(r)
+                pin_rate[batch] = r["states_per_s"]
+    for fn_name in functions:
+        for form in forms:
+            for dtype in dtypes:
+                for batch in batches:
+                    r = measure_native(fn_name, batch, dtype, repeats, form=form)
+                    if fn_name == "forward_dynamics" and dtype == "float64" and batch in pin_rate:
+                        r["over_pinocchio"] = r["states_per_s"] / pin_rate[batch]
+                    rows.append(r)
+    return rows
+
+
 def _out_of_memory(err: Exception) -> bool:
     text = str(err)
     return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
@@ -101,21 +186,30 @@ def run(args) -> int:
                             raise
                         rows.append({"function": fn_name, "form": form, "batch": batch, "dtype": dtype,
                                      "error": "out of memory"})
+    if not args.no_native:
+        from gen3jax.native import NativeError
+
+        try:
+            rows += cpu_rows(args.functions, args.form, args.dtype, args.batch, args.repeats)
+        except NativeError as err:  # no compiler, or a build that failed: say so, keep the XLA rows
+            rows.append({"function": "native", "form": "-", "batch": 0, "dtype": "-", "error": str(err)})
     result = {"device": f"{device.platform}:{device.device_kind}", "jax": jax.__version__, "rows": rows}
     if args.json:
         print(json.dumps(result))
         return 0
     print(f"device {result['device']}, jax {result['jax']} (median of {args.repeats} calls, on-device data)")
     print(f"{'function':<18} {'form':<5} {'dtype':<8} {'batch':>9} {'states/s':>12} {'ms/call':>9} {'compile s':>10} "
-          f"{'temp kB/state':>13} {'flops/state':>11}")
+          f"{'temp kB/state':>13} {'flops/state':>11}  backend")
     for r in rows:
         if "error" in r:
             print(f"{r['function']:<18} {r['form']:<5} {r['dtype']:<8} {r['batch']:>9d} {r['error']}")
             continue
         per_state = "-" if r["temp_bytes"] is None else f"{r['temp_bytes'] / r['batch'] / 1e3:.1f}"
         flops = "-" if r["flops_per_state"] is None else f"{r['flops_per_state']:.3g}"
+        ratio = f", {r['over_pinocchio']:.2f}x Pinocchio" if "over_pinocchio" in r else ""
         print(
             f"{r['function']:<18} {r['form']:<5} {r['dtype']:<8} {r['batch']:>9d} {r['states_per_s']:>12.3e} "
-            f"{r['seconds_per_call'] * 1e3:>9.3f} {r['compile_s']:>10.2f} {per_state:>13} {flops:>11}"
+            f"{r['seconds_per_call'] * 1e3:>9.3f} {r['compile_s']:>10.2f} {per_state:>13} {flops:>11}  "
+            f"{r.get('backend', 'XLA ' + result['device'])}{ratio}"
         )
     return 0

@@ -1,0 +1,302 @@
+"""Build native callables: trace to C (:func:`lower`), compile or find in the cache, load (:func:`jit`, :func:`build`).
+
+``jit(fn, *example_args)`` returns a callable with ``fn``'s signature (pytrees in and out) that
+runs compiled C. ``fn`` closes over its static parts (the model: its numbers become constants of
+the C code); the example arguments give the shapes and dtypes of the traced ones (their values
+do not matter). ``backend``: ``"native"`` (raise :class:`gen3jax.native.errors.NativeError` when
+it cannot be built), ``"auto"`` (the XLA function instead, with the one-line reason in its
+``note``), ``"xla"`` (``jax.jit``).
+
+Cache (:mod:`gen3jax.native.compiler`): the library is stored by a hash of its source, the
+compiler and the flags. A second key finds it without tracing where the function can be
+described for certain (:mod:`gen3jax.native.keys`: gen3jax functions and partials of them over
+models, configs and arrays); that index maps it to the library, the buffer layout and the output
+structure, so a second process loads a library in milliseconds.
+"""
+
+from __future__ import annotations
+
+import atexit
+import concurrent.futures
+import dataclasses
+import hashlib
+import os
+import pathlib
+import pickle
+import shutil
+import sys
+import tempfile
+import threading
+import time
+import warnings
+
+import jax
+import numpy as np
+
+from gen3jax.native import arrays, compiler, emit, keys, split, trace, vector
+from gen3jax.native.errors import NativeError
+from gen3jax.native.function import NativeFunction, XlaFunction
+from gen3jax.native.graph import Graph
+
+SYMBOL = "gen3jax_native_fn"
+BACKENDS = ("auto", "native", "xla")
+INDEX_VERSION = 1
+
+
+class NativeFallback(UserWarning):
+    """Issued when ``backend="auto"`` falls back to XLA (the message is the one-line reason)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Lowered:
+    """A traced function as C: ``source`` defines ``SYMBOL`` with the buffers of ``layout``."""
+
+    source: str
+    layout: emit.Layout
+    in_tree: object
+    out_tree: object
+    nodes: int
+    """Live scalar operations (inputs excluded)."""
+    trace_s: float
+    batch_source: str | None = None
+    """The SIMD batched form (:mod:`gen3jax.native.vector`), where it applies."""
+    batch_lanes: int = 1
+    """States per vector of ``batch_source``."""
+
+
+def _cast(example_args, dtype):
+    if dtype is None:
+        return example_args
+    dtype = np.dtype(dtype)
+
+    def cast(x):
+        return np.asarray(x, dtype) if np.issubdtype(np.result_type(x), np.floating) else x
+
+    return jax.tree_util.tree_map(cast, example_args)
+
+
+def lower(fn, *example_args) -> Lowered:
+    """Trace ``fn`` on the example arguments to a jaxpr, evaluate it element by element, emit C."""
+    start = time.perf_counter()
+    closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(*example_args)
+    for aval in closed.in_avals:
+        if np.dtype(aval.dtype).char not in emit.C_TYPES:
+            raise NativeError(f"gen3jax.native: inputs of dtype {np.dtype(aval.dtype).name} are not supported")
+    _, in_tree = jax.tree_util.tree_flatten(example_args)
+    out_structs, out_tree = jax.tree_util.tree_flatten(out_shape)
+    g = Graph()
+    inputs = []
+    for k, aval in enumerate(closed.in_avals):
+        dtype = np.dtype(aval.dtype)
+        cells = np.empty(aval.shape, object)
+        cells.reshape(-1)[:] = [g.input(dtype, k, i) for i in range(cells.size)]
+        inputs.append(arrays.Arr(dtype, objs=cells))
+    with np.errstate(all="ignore"):
+        outs = trace.evaluate_closed(g, closed, inputs)
+        flat = [g.materialize(v) for out in outs for v in out.objects().reshape(-1)]
+    layout = emit.Layout.of([(a.shape, a.dtype) for a in closed.in_avals], [(s.shape, s.dtype) for s in out_structs])
+    live = emit.live_nodes(flat)
+    nodes = sum(1 for i in live if g.nodes[i].op != "in")
+    if nodes > split.SPLIT_ABOVE:  # several files, compiled side by side
+        source = split.split_source(g, flat, layout, SYMBOL, live)
+    else:
+        source = emit.source(g, flat, layout, SYMBOL, live)
+    batch, lanes = None, 1
+    if vector.vectorizable(g, live, layout):
+        lanes = vector.lanes_for(layout.in_groups[0], compiler.processor_identity())
+        batch = vector.batch_source(g, flat, layout, SYMBOL, live, lanes)
+    return Lowered(source, layout, in_tree, out_tree, nodes, time.perf_counter() - start, batch, lanes)
+
+
+_PRIVATE_DIR = None
+_PRIVATE_LOCK = threading.Lock()
+
+
+def _private_dir() -> pathlib.Path:
+    """A per-process directory for ``cache=False`` builds, removed at exit."""
+    global _PRIVATE_DIR
+    with _PRIVATE_LOCK:
+        if _PRIVATE_DIR is None:
+            _PRIVATE_DIR = pathlib.Path(tempfile.mkdtemp(prefix="gen3jax-native-"))
+            atexit.register(shutil.rmtree, _PRIVATE_DIR, True)
+        return _PRIVATE_DIR
+
+
+def _cache_directory(cache_path) -> pathlib.Path | None:
+    """The cache directory, created if needed; None (after a warning) where it cannot be written."""
+    try:
+        directory = compiler.cache_dir(cache_path)
+        directory.mkdir(parents=True, exist_ok=True, mode=0o700)
+        with tempfile.TemporaryFile(dir=directory):
+            pass
+    except (OSError, RuntimeError) as err:
+        warnings.warn(f"gen3jax.native: cache directory unusable ({err}); building without the cache",
+                      RuntimeWarning, stacklevel=_caller_level())
+        return None
+    return directory
+
+
+def _fast_key(fn, example_args, key, cc: str, flags: tuple) -> str | None:
+    leaves, tree = jax.tree_util.tree_flatten(example_args)
+    avals = [(type(x).__name__, np.shape(x), np.result_type(x).str) for x in leaves]
+    fingerprint = keys.function_fingerprint(fn, extra=(key, str(tree), avals))
+    if fingerprint is None:
+        return None
+    text = ";".join([fingerprint, keys.environment(), compiler.compiler_identity(cc), " ".join(flags),
+                     compiler.processor_identity(), str(INDEX_VERSION)])
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _write_atomic(path: pathlib.Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _load_index(directory: pathlib.Path, fast: str | None, in_tree):
+    if fast is None:
+        return None
+    index = directory / f"{fast}.idx"
+    try:
+        entry = pickle.loads(index.read_bytes())
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError):
+        return None
+    path = directory / f"{entry['library']}.so"
+    if entry.get("version") != INDEX_VERSION or not path.exists():
+        return None
+    start = time.perf_counter()
+    out_tree = jax.tree_util.tree_structure(entry["out_skeleton"])
+    info = {**entry["info"], "cached": True, "trace_s": 0.0, "compile_s": 0.0}
+    fn = NativeFunction(path, SYMBOL, entry["layout"], in_tree, out_tree, info)
+    fn.info["load_s"] = time.perf_counter() - start
+    return fn
+
+
+@dataclasses.dataclass
+class _Job:
+    name: str
+    fn: object
+    args: tuple
+    fast: str | None = None
+    lowered: Lowered | None = None
+    result: object = None
+    error: Exception | None = None
+
+
+def build(functions: dict, *, dtype=None, opt_level=compiler.DEFAULT_OPT, backend: str = "auto", cache: bool = True,
+          cache_path=None, key=None, jobs: int | None = None) -> dict:
+    """Native callables for ``{name: (fn, example_args)}``, compiled in parallel (``jobs`` compilers).
+
+    Tracing is serial (Python); the compilers run side by side (``jobs`` default: the CPU count).
+    Every entry gets a callable: native, or with ``backend="auto"`` the XLA fallback whose ``note``
+    says why (``backend="native"`` raises the first error instead). See :func:`jit` for the options.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    specs = {name: (fn, tuple(_cast(args, dtype))) for name, (fn, args) in functions.items()}
+    if backend == "xla":
+        return {name: XlaFunction(fn, None) for name, (fn, _) in specs.items()}
+    jobs_ = [_Job(name, fn, args) for name, (fn, args) in specs.items()]
+    try:
+        cc = compiler.find_compiler()
+        flags = compiler.flags_of(opt_level)
+        compiler.compiler_identity(cc)
+    except NativeError as err:
+        if backend == "native":
+            raise
+        return {j.name: _fallback(j.fn, err) for j in jobs_}
+    directory = _cache_directory(cache_path) if cache else None
+    if directory is None:  # no cache asked for, or none usable: a private directory
+        directory, cache = _private_dir(), False
+    todo = []
+    for j in jobs_:
+        try:
+            _, in_tree = jax.tree_util.tree_flatten(j.args)
+            j.fast = _fast_key(j.fn, j.args, key, cc, flags) if cache else None
+            j.result = _load_index(directory, j.fast, in_tree)
+            if j.result is None:
+                j.lowered = lower(j.fn, *j.args)
+                todo.append(j)
+        except NativeError as err:
+            j.error = err
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, jobs or os.cpu_count() or 1)) as pool:
+        for j, err in zip(todo, pool.map(lambda j: _compile(j, directory, cc, flags, cache), todo), strict=True):
+            j.error = err
+    out = {}
+    for j in jobs_:
+        if j.error is not None:
+            if backend == "native":
+                raise j.error
+            out[j.name] = _fallback(j.fn, j.error)
+        else:
+            out[j.name] = j.result
+    return out
+
+
+def _compile(j: _Job, directory: pathlib.Path, cc: str, flags: tuple, cache: bool):
+    """Compile (or find by its source hash) and load one lowered job; returns the error or None."""
+    low = j.lowered
+    try:
+        lib = compiler.library_key(low.source, cc, flags)
+        path = directory / f"{lib}.so"
+        cached = cache and path.exists()
+        compile_s = 0.0 if cached else compiler.compile_library(low.source, path, cc, flags)
+        info = {"cached": cached, "trace_s": low.trace_s, "compile_s": compile_s, "nodes": low.nodes,
+                "flags": " ".join(flags), "compiler": compiler.compiler_identity(cc)}
+        if low.batch_source is not None:  # compiled on the first batched call only
+            batch_c = directory / f"{lib}.batch.c"
+            if not batch_c.exists():
+                _write_atomic(batch_c, low.batch_source.encode())
+            info["batch_source"], info["batch_lanes"] = batch_c.name, low.batch_lanes
+        start = time.perf_counter()
+        j.result = NativeFunction(path, SYMBOL, low.layout, low.in_tree, low.out_tree, info)
+        j.result.info["load_s"] = time.perf_counter() - start
+        if cache and j.fast is not None:
+            skeleton = jax.tree_util.tree_unflatten(low.out_tree, [0] * low.out_tree.num_leaves)
+            kept = ("nodes", "flags", "compiler", "batch_source", "batch_lanes")
+            entry = {"version": INDEX_VERSION, "library": lib, "layout": low.layout, "out_skeleton": skeleton,
+                     "info": {k: v for k, v in info.items() if k in kept}}
+            _write_atomic(directory / f"{j.fast}.idx", pickle.dumps(entry))
+    except NativeError as err:
+        return err
+    except OSError as err:
+        return NativeError(f"gen3jax.native: cannot load or store the library: {err}")
+    return None
+
+
+def _fallback(fn, err: Exception) -> XlaFunction:
+    note = f"{err}; using XLA"
+    warnings.warn(note, NativeFallback, stacklevel=_caller_level())
+    return XlaFunction(fn, note)
+
+
+def _caller_level() -> int:
+    """The ``stacklevel`` of the first frame outside gen3jax.native (the warning names the caller's line)."""
+    here = pathlib.Path(__file__).resolve().parent
+    level, frame = 1, sys._getframe(1)
+    while frame is not None and pathlib.Path(frame.f_code.co_filename).resolve().parent == here:
+        frame, level = frame.f_back, level + 1
+    return level
+
+
+def jit(fn, *example_args, dtype=None, opt_level=compiler.DEFAULT_OPT, backend: str = "auto", cache: bool = True,
+        cache_path=None, key=None):
+    """A callable with ``fn``'s signature running native code (module docstring).
+
+    Args:
+      fn: a pure JAX function of fixed-shape pytrees; static parts closed over (or bound by
+        ``functools.partial``).
+      example_args: arguments of the shapes and dtypes it will be called with.
+      dtype: cast the floating example leaves to this dtype first (None: as given).
+      opt_level: a name of :data:`gen3jax.native.compiler.OPT_LEVELS` (default ``"fast"``) or a flag sequence.
+      backend: ``"auto"``, ``"native"`` or ``"xla"``.
+      cache: read and write the on-disk cache (False: a private directory removed at exit).
+      cache_path: the cache directory (default :func:`gen3jax.native.compiler.cache_dir`).
+      key: anything fingerprintable that, with ``fn``, determines the function (part of the fast key).
+
+    Returns:
+      :class:`gen3jax.native.function.NativeFunction`, or :class:`gen3jax.native.function.XlaFunction`
+      (``backend="xla"``, or ``"auto"`` when the native build fails: ``note`` holds the reason).
+    """
+    return build({"fn": (fn, example_args)}, dtype=dtype, opt_level=opt_level, backend=backend, cache=cache,
+                 cache_path=cache_path, key=key)["fn"]
