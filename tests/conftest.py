@@ -19,6 +19,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 import pathlib  # noqa: E402
+import sys  # noqa: E402
 
 import pytest  # noqa: E402
 
@@ -37,3 +38,34 @@ def pytest_collection_modifyitems(config, items):
     """The notebooks run last: their kernels then load the programs the unit tests compiled (same
     shapes, same persistent cache, see test_notebooks.py) instead of compiling them again."""
     items.sort(key=lambda item: item.path.name == "test_notebooks.py")
+
+
+@pytest.fixture(scope="session")
+def model():
+    """The default arm, ``gen3()`` (V12 parameters, float64), one object for the whole suite: jitted
+    steps closed over it are cached per model object, so the tests share their compilations."""
+    from gen3jax.model import gen3
+
+    return gen3()
+
+
+STANDIN = pathlib.Path(__file__).resolve().parent / "kortex_standin"
+"""The stand-in ``kortex_api`` (tests only): Kinova's client surface backed by the simulated arm."""
+
+
+def drop_standin_modules():
+    for name in [m for m in sys.modules if m == "kortex_api" or m.startswith("kortex_api.")]:
+        del sys.modules[name]
+
+
+@pytest.fixture
+def standin(monkeypatch):
+    """``import kortex_api`` resolves to the stand-in for this test; yields its ``_device`` module."""
+    drop_standin_modules()
+    monkeypatch.syspath_prepend(str(STANDIN))
+    import kortex_api._device as device_module
+
+    yield device_module
+    device_module.DEVICES.clear()
+    drop_standin_modules()
+

@@ -33,11 +33,6 @@ def _gravity(model, q):
 
 
 @pytest.fixture(scope="module")
-def model():
-    return gen3()
-
-
-@pytest.fixture(scope="module")
 def gains(model):
     return default_gains(model)
 

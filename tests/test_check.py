@@ -11,8 +11,6 @@ from __future__ import annotations
 import datetime
 import functools
 import json
-import pathlib
-import sys
 
 import numpy as np
 import pytest
@@ -24,29 +22,7 @@ from gen3jax.robot.sim_arm import SimArm
 from gen3jax.sessions import check
 from gen3jax.sim.sensors import SensorParams
 
-STANDIN = pathlib.Path(__file__).resolve().parent / "kortex_standin"
 IP = "192.168.1.10"
-
-
-def _drop_standin_modules():
-    for name in [m for m in sys.modules if m == "kortex_api" or m.startswith("kortex_api.")]:
-        del sys.modules[name]
-
-
-@pytest.fixture
-def standin(monkeypatch):
-    _drop_standin_modules()
-    monkeypatch.syspath_prepend(str(STANDIN))
-    import kortex_api._device as device_module
-
-    yield device_module
-    device_module.DEVICES.clear()
-    _drop_standin_modules()
-
-
-@pytest.fixture(scope="module")
-def model():
-    return gen3()
 
 
 NO_DRIFT = SensorParams(offset_std=0.0)  # white noise only: the offsets are the ones a test sets

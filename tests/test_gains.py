@@ -23,11 +23,6 @@ from gen3jax.control.gains import (
 from gen3jax.model import gen3
 
 
-@pytest.fixture(scope="module")
-def model():
-    return gen3()
-
-
 def test_defaults_are_valid_pytrees_in_model_dtype(model):
     for g in (default_gains(model), default_paper_gains(model)):
         validate_gains(g)

@@ -15,7 +15,6 @@ import importlib.util
 import json
 import math
 import os
-import pathlib
 import signal
 import subprocess
 import sys
@@ -25,8 +24,9 @@ import time
 import mujoco
 import numpy as np
 import pytest
+from conftest import STANDIN, drop_standin_modules  # the suite's stand-in kortex_api
 
-from gen3jax.model import gen3, pose
+from gen3jax.model import pose
 from gen3jax.robot import kortex, kortex_session
 from gen3jax.robot.kortex import KortexArm, TorqueOffsetError, model_gravity
 from gen3jax.robot.kortex_session import CLOSE_TIMEOUT_MS, KortexNotInstalledError
@@ -42,7 +42,6 @@ from gen3jax.units import (
     rad_to_kortex_speed,
 )
 
-STANDIN = pathlib.Path(__file__).resolve().parent / "kortex_standin"
 F32_DEG = 360.0 * 2.0**-23  # float32 resolution of a Kortex position near 360 deg
 POSITION_MODES = [("SetControlMode", d, "POSITION") for d in range(1, 8)]
 CLOSE_TAIL = [
@@ -52,28 +51,6 @@ CLOSE_TAIL = [
     ("TCPTransport.disconnect",),
     ("UDPTransport.disconnect",),
 ]
-
-
-def _drop_standin_modules():
-    for name in [m for m in sys.modules if m == "kortex_api" or m.startswith("kortex_api.")]:
-        del sys.modules[name]
-
-
-@pytest.fixture
-def standin(monkeypatch):
-    """``import kortex_api`` resolves to the stand-in for this test; yields its ``_device`` module."""
-    _drop_standin_modules()
-    monkeypatch.syspath_prepend(str(STANDIN))
-    import kortex_api._device as device_module
-
-    yield device_module
-    device_module.DEVICES.clear()
-    _drop_standin_modules()
-
-
-@pytest.fixture(scope="module")
-def model():
-    return gen3()
 
 
 NO_NOISE = SensorParams(noise_std=0.0, offset_std=0.0)
@@ -909,7 +886,7 @@ def test_bench_cycle_measures_the_client_side_costs_on_an_arm(device, model, mon
 # These run where Kinova's kortex_api (with protobuf 3.20) is importable and skip elsewhere; the
 # emulator (tests/kortex_standin/wire.py) serves the stand-in's Gen3Device on real sockets.
 def _real_kortex_api_or_skip():
-    _drop_standin_modules()
+    drop_standin_modules()
     spec = importlib.util.find_spec("kortex_api")
     if spec is None or str(STANDIN) in str(spec.origin):
         pytest.skip("Kinova's kortex_api is not installed (it is not on PyPI)")

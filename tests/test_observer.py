@@ -10,7 +10,7 @@ import pytest
 
 from gen3jax import dynamics
 from gen3jax.control import observer
-from gen3jax.model import gen3, pose
+from gen3jax.model import pose
 
 TAU_EXT = np.array([0.0, 1.5, 0.0, -0.8, 0.0, 0.05, 0.0])  # constant hand torque [N m]
 
@@ -24,11 +24,6 @@ def _reference(model, q, qd):
         dynamics.coriolis_matrix(model, q, qd).T @ qd,
         dynamics.gravity(model, q),
     )
-
-
-@pytest.fixture(scope="module")
-def model():
-    return gen3()
 
 
 def test_terms_match_dynamics_module(model):

@@ -8,7 +8,7 @@ from gen3jax import dynamics
 from gen3jax.control import paper
 from gen3jax.control.admittance import ControllerConfig, init_state, make_step
 from gen3jax.control.gains import PaperGains, default_paper_gains
-from gen3jax.model import gen3, pose
+from gen3jax.model import pose
 from gen3jax.types import Feedback
 
 PAPER = ControllerConfig(mode="paper", dt=0.025)  # the arm's 40 Hz high-level rate
@@ -18,11 +18,6 @@ PAPER = ControllerConfig(mode="paper", dt=0.025)  # the arm's 40 Hz high-level r
 def _mgc(model, q, qd):
     """Reference M(q), G(q), C(q, qd) qd from gen3jax.dynamics (jitted: eager autodiff is slow)."""
     return dynamics.mass_matrix(model, q), dynamics.gravity(model, q), dynamics.coriolis(model, q, qd)
-
-
-@pytest.fixture(scope="module")
-def model():
-    return gen3()
 
 
 @pytest.fixture(scope="module")

@@ -14,18 +14,12 @@ import numpy as np
 import pytest
 
 from gen3jax.cli import main
-from gen3jax.model import gen3
 from gen3jax.runtime import metrics
 from gen3jax.sim import scenarios
 from gen3jax.sim.plant import Record
 from gen3jax.tuning import recovery as recover
 
 SMALL = dataclasses.replace(scenarios.QUICK, hand_amplitude=(0.0, 0.0))  # the hand holds the tool still
-
-
-@pytest.fixture(scope="module")
-def model():
-    return gen3()
 
 
 def _record(model, x, n=600):

@@ -13,11 +13,6 @@ DT = 1e-3
 
 
 @pytest.fixture(scope="module")
-def model():
-    return gen3()
-
-
-@pytest.fixture(scope="module")
 def params(model):
     return servo.servo_params(model)
 

@@ -22,11 +22,6 @@ DROP_FAULTS = faults.FaultConfig(drop_prob=1.0, stale_after=3)
 
 
 @pytest.fixture(scope="module")
-def model():
-    return gen3()
-
-
-@pytest.fixture(scope="module")
 def gravity(model):
     """G(q) from MuJoCo (qfrc_bias at rest on the exported link model): an independent reference."""
     import mujoco

@@ -26,11 +26,6 @@ MCG32 = jax.jit(
 
 
 @pytest.fixture(scope="module")
-def model():
-    return gen3("v12")
-
-
-@pytest.fixture(scope="module")
 def states(model):
     return compare.random_states(model, N, seed=7)
 
