@@ -19,6 +19,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 import pathlib  # noqa: E402
+import signal  # noqa: E402
 import sys  # noqa: E402
 
 import pytest  # noqa: E402
@@ -69,3 +70,21 @@ def standin(monkeypatch):
     device_module.DEVICES.clear()
     drop_standin_modules()
 
+
+@pytest.fixture
+def signal_guard():
+    """SIGTERM and SIGHUP raise here instead of ending the test process (a run without gen3jax's handlers
+    would be killed); afterwards SIGINT must be as it was (run_loop restores what it installs)."""
+
+    class Killed(Exception):
+        pass
+
+    def guard(number, frame):
+        raise Killed(signal.Signals(number).name)
+
+    old = {n: signal.signal(n, guard) for n in (signal.SIGTERM, signal.SIGHUP)}
+    old_int = signal.getsignal(signal.SIGINT)
+    yield guard
+    for n, handler in old.items():
+        signal.signal(n, handler)
+    assert signal.getsignal(signal.SIGINT) is old_int  # restored by run_loop

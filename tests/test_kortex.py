@@ -771,22 +771,6 @@ def test_ctrl_c_during_disconnect_still_closes_everything(device, model):
 
 
 # item 8: SIGTERM / SIGHUP stop the arm and close the sessions
-@pytest.fixture
-def signal_guard():
-    """SIGTERM and SIGHUP raise here instead of killing the test process (the old code had no handler)."""
-
-    class Killed(Exception):
-        pass
-
-    def guard(number, frame):
-        raise Killed(signal.Signals(number).name)
-
-    old = {n: signal.signal(n, guard) for n in (signal.SIGTERM, signal.SIGHUP)}
-    yield guard
-    for n, handler in old.items():
-        signal.signal(n, handler)
-
-
 @pytest.mark.parametrize("name", ["SIGTERM", "SIGHUP"])
 def test_a_signal_stops_the_arm_and_closes_the_sessions(device, model, signal_guard, name):
     ctrl = p_controller(HIGH_PERIOD_S, at=4, action=lambda s: os.kill(os.getpid(), getattr(signal, name)))

@@ -323,24 +323,6 @@ def test_the_watchdog_is_joined_before_the_arm_closes():
     assert set(arm.threads) == {threading.main_thread().name}  # the watchdog never acted
 
 
-@pytest.fixture
-def signal_guard():
-    """SIGTERM and SIGHUP raise here instead of ending the test process (without run_loop's handlers)."""
-
-    class Killed(Exception):
-        pass
-
-    def guard(number, frame):
-        raise Killed(signal.Signals(number).name)
-
-    old = {n: signal.signal(n, guard) for n in (signal.SIGTERM, signal.SIGHUP)}
-    old_int = signal.getsignal(signal.SIGINT)
-    yield guard
-    for n, handler in old.items():
-        signal.signal(n, handler)
-    assert signal.getsignal(signal.SIGINT) is old_int  # restored by run_loop
-
-
 def signal_at(step, *names):
     def step_fn(gains, state, fb):
         if state == step:
