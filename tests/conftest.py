@@ -17,6 +17,9 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", os.environ.get("GEN3JAX_TEST_CACHE", "/tmp/gen3jax-test-jax-cache"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+# The native libraries (gen3jax.native) likewise go to a test cache, never the user's ~/.cache: set for
+# this process and the subprocesses it starts (the CLI, the notebooks' kernels).
+os.environ["GEN3JAX_NATIVE_CACHE_DIR"] = os.environ.get("GEN3JAX_TEST_NATIVE_CACHE", "/tmp/gen3jax-test-native-cache")
 
 import pathlib  # noqa: E402
 import signal  # noqa: E402

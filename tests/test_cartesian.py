@@ -66,13 +66,14 @@ def _push(step, gains, config, q, wrench, n_ramp=500, n_hold=1000, offset=None):
 
 
 def test_the_same_push_gives_the_same_tool_motion_along_x_y_z(gains, steps):
-    # Steady state of M dv/dt + D v = dz(F): v = (|F| - d) / D along F, for every axis and either frame
-    # (isotropic gains). With the arm held still the wrench estimate is exact (J is full rank at Home,
-    # no singular damping), so only float64 rounding through ~1500 samples is left: 1e-9 relative.
+    # Steady state of M dv/dt + D v = dz(F): v = (|F| - d') / D along F, for every axis and either frame
+    # (isotropic gains), d' = SLIDE_FRACTION d the dead zone of a moving arm (a sustained 3 N push). With the
+    # arm held still the wrench estimate is exact (J is full rank at Home, no singular damping, noise scale
+    # 1), so only float64 rounding through ~1500 samples is left: 1e-9 relative.
     q = pose("home")
     J = np.asarray(_gravity_and_jacobian(MODEL, q)[1])
     F = 3.0
-    expected = (F - float(gains.deadband[0])) / float(gains.damping[0])
+    expected = (F - cartesian.SLIDE_FRACTION * float(gains.deadband[0])) / float(gains.damping[0])
     speeds = []
     for config in (NO_ZERO, TOOL):
         for axis in np.eye(3):
@@ -216,3 +217,53 @@ def test_an_arm_left_near_the_j4_limit_stays_where_it_is(mode, cartesian_control
     assert result.stop_reason is None
     p = np.asarray(arm.trace().W_p_T)
     assert np.max(np.linalg.norm(p - p[0], axis=1)) <= 1e-3
+
+
+def test_the_dead_zone_widens_where_the_estimate_amplifies_noise():
+    # At Home the wrench map's noise gains are those the defaults are set for (scale exactly 1); at the
+    # wrist singularity's 3 degrees the estimate amplifies a torque error more (force 1.7x, moment 2.3x at
+    # 1 kHz's damping), so the dead zone grows with it.
+    from gen3jax.bench import feel
+
+    g = cartesian.default_cartesian_gains(MODEL)
+
+    @jax.jit
+    def scale(q):
+        J = kinematics.tool_jacobian(MODEL, q)
+        return cartesian.noise_scale(cartesian.wrench_map(J, cartesian.singular_damping(J, g.singular_value,
+                                                                                          g.singular_damping)))
+
+    np.testing.assert_array_equal(scale(jnp.asarray(pose("home"))), [1.0, 1.0])
+    wrist = next(s for s in feel.scenarios() if s.name == "wrist_singular_1000Hz").q0
+    assert np.all(np.asarray(scale(jnp.asarray(wrist))) > 1.5)
+
+
+def test_a_moving_arm_yields_down_to_the_narrower_dead_zone(gains, steps):
+    # A sustained 1.2 N (inside the smooth edge of the resting dead zone, 1.0-2.0 N, where the arm used to
+    # stall) moves the arm at the speed of the narrower zone of a moving arm, dz(F; s d, s w) / D with
+    # s = SLIDE_FRACTION, to float64 rounding (1e-9 relative); a force that flips between +-0.9 N every 50 ms
+    # (beyond the narrow zone's inner edge, inside the resting one's) never starts a motion: exactly zero.
+    from gen3jax.control.admittance import smooth_deadband
+
+    q = pose("home")
+    G, J = (np.asarray(a) for a in _gravity_and_jacobian(MODEL, q))
+    step = steps(NO_ZERO)
+    axis = np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+    d, w, D = float(gains.deadband[0]), float(gains.deadband_width[0]), float(gains.damping[0])
+    assert cartesian.SLIDE_FRACTION * (d - w) < 0.9 < d - w < 1.2 < d
+
+    def commands(profile):
+        state = init_state(NO_ZERO, gains, MODEL, Feedback(0.0, q, np.zeros(7), G))
+        out = []
+        for k, f in enumerate(profile):
+            state, command = step(gains, state, Feedback(1e-3 * k, q, np.zeros(7), G - J.T @ (f * axis)))
+            out.append(np.asarray(command))
+        return np.array(out)
+
+    s = np.linspace(0.0, 1.0, 300)
+    held = commands(np.concatenate([1.2 * s**3 * (10 - 15 * s + 6 * s * s), np.full(1700, 1.2)]))
+    k = cartesian.SLIDE_FRACTION
+    expected = float(smooth_deadband(jnp.asarray(1.2), k * d, k * w)) / D
+    np.testing.assert_allclose((J @ held[-1])[1], expected, rtol=1e-9)
+    flips = 0.9 * np.where((np.arange(2000) // 50) % 2 == 0, 1.0, -1.0)
+    assert np.all(commands(flips) == 0.0)

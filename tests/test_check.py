@@ -137,6 +137,31 @@ def test_a_passed_check_is_recorded_and_required(standin, model, tmp_path, caplo
         check.require_passed_check(IP, path=records)
 
 
+def test_a_session_must_declare_the_tool_the_check_passed_with(standin, model, tmp_path, monkeypatch, capsys):
+    """The check passed with the bare arm declared (its stand-in carries no tool): a session declaring 0.8 kg
+    is refused in one line before any arm is opened; within TOOL_TOL_KG (0.2 kg) it is not."""
+    from gen3jax.cli import main
+    from gen3jax.robot import kortex
+
+    records = tmp_path / "checks.json"
+    report = check.run_check(IP, model, arm_factory=factory(device_of(standin, model)), record_path=records,
+                             **NO_WAIT)
+    assert report["passed"] and report["payload"] == {"mass_kg": 0.0, "com_m": [0.0, 0.0, 0.0]}
+    assert check.require_passed_check(IP, path=records, payload_kg=0.1)["payload_kg"] == 0.0
+    with pytest.raises(check.CheckRequiredError, match="passed its check with a 0.00 kg tool declared, this session "
+                                                       "declares 0.80 kg"):
+        check.require_passed_check(IP, path=records, payload_kg=0.8)
+
+    def no_arm(*args, **kwargs):
+        raise AssertionError("an arm was opened")
+
+    monkeypatch.setenv(check.RECORD_ENV, str(records))
+    monkeypatch.setattr(kortex, "KortexArm", no_arm)
+    assert main(["drag", "--robot", IP, "--payload-kg", "0.8"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("gen3jax drag: the arm at") and "--payload-kg KG" in err[0]
+
+
 def test_a_failed_check_is_not_recorded(standin, model, tmp_path):
     records = tmp_path / "checks.json"
     device = device_of(standin, model)

@@ -118,6 +118,26 @@ ROWS = [
     ("demo --tool {tmp}/nonexistent.json", 2, "--tool: tool file"),
     ("drag --tool {gains_truncated}", 2, "--tool: tool file"),
     ("demo --mode pid", 2, "invalid choice: 'pid'"),
+    ("demo --payload-kg -1", 2, "--payload-kg: must be a number in [0, 20] kg"),
+    ("demo --payload-kg nan", 2, "--payload-kg: must be a number in [0, 20] kg"),
+    ("demo --payload-kg 1 --payload-com 0 0 inf", 2, "--payload-com: must be a finite number"),
+    ("demo --payload-kg 1 --payload-com 0 0", 2, "--payload-com: expected 3 arguments"),
+    ("demo --payload-com 0 0 0.1", 2, "--payload-com needs --payload-kg"),
+    ("demo --backend gpu", 2, "invalid choice: 'gpu'"),
+    ("drag --tool {gains_good} --payload-kg 1", 2, "--payload-kg: not allowed with argument --tool"),
+    ("drag --payload-kg 1 --payload-com 1.5 0 0", 2, "within 1 m of the flange"),
+    ("drag --robot 192.0.2.1 --kortex-mode low_level_torque", 2, "--mode cartesian commands joint speeds"),
+    ("track --payload-kg 25", 2, "--payload-kg: must be a number in [0, 20] kg"),
+    ("track --tool {tmp}/missing.json", 2, "--tool: tool file"),
+    ("track --backend cuda", 2, "invalid choice: 'cuda'"),
+    ("teach --out {tmp}/motion.npz --payload-com 0 0 1", 2, "--payload-com needs --payload-kg"),
+    ("teach --out {tmp}/motion.npz --mode pid", 2, "invalid choice: 'pid'"),
+    ("teach --out {tmp}/motion.npz --robot 192.0.2.1 --kortex-mode low_level_torque", 2,
+     "--mode cartesian commands joint speeds"),
+    ("replay {teach_good} --tool {gains_truncated}", 2, "--tool: tool file"),
+    ("replay {teach_good} --payload-kg 1 --payload-com 0 2 0", 2, "within 1 m of the flange"),
+    ("check --robot 192.0.2.1 --payload-kg 1 --tool {gains_good}", 2, "--tool: not allowed with argument --payload-kg"),
+    ("check --robot 192.0.2.1 --tool {tmp}/missing.json", 2, "--tool: tool file"),
     # drag
     ("drag --gains /nonexistent.json", 2, "gains file /nonexistent.json: no such file"),
     ("drag --gains {gains_truncated}", 2, "not JSON, truncated"),
@@ -284,7 +304,8 @@ def snapshot(*folders) -> dict:
 
 
 def expected_prefix(argv: list) -> str:
-    if not argv or argv[0] not in ("demo", "drag", "track", "teach", "replay", "tune", "recover", "verify", "bench"):
+    if not argv or argv[0] not in ("demo", "drag", "track", "teach", "replay", "check", "tune", "recover", "verify",
+                                   "bench"):
         return "gen3jax: "
     if argv[0] == "bench" and len(argv) > 1 and not argv[1].startswith("-") and argv[1] != "nothing":
         return f"gen3jax bench {argv[1]}: "
@@ -314,7 +335,7 @@ def test_bad_input_is_one_line_and_changes_nothing(line, status, phrase, inputs,
 
 def test_the_table_covers_every_command():
     commands = {row[0].split()[0] for row in ROWS if row[0]}
-    assert {"demo", "drag", "track", "teach", "replay", "tune", "recover", "verify", "bench"} <= commands
+    assert {"demo", "drag", "track", "teach", "replay", "check", "tune", "recover", "verify", "bench"} <= commands
     assert len(ROWS) >= 60
 
 

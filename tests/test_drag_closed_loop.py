@@ -30,12 +30,14 @@ PAPER_K_LARGE = 1000.0  # 1/s: k dT = 1 at 1 kHz, the algorithm's speed feedback
 
 @pytest.fixture(scope="module")
 def admittance():
-    return make_controller(MODEL, ControllerConfig(mode="admittance"))
+    # XLA: test_no_run_recompiled_the_controller counts its compilations (tests/test_runtime_backend.py
+    # runs the native step in the loop)
+    return make_controller(MODEL, ControllerConfig(mode="admittance"), "xla")
 
 
 @pytest.fixture(scope="module")
 def paper():
-    return make_controller(MODEL, ControllerConfig(mode="paper"))
+    return make_controller(MODEL, ControllerConfig(mode="paper"), "xla")
 
 
 def run(controller, gains, duration_s, **sim_kwargs):

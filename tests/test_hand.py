@@ -214,3 +214,89 @@ def test_batched_scenarios_under_vmap(wrench):
     for i, p in enumerate(ps):
         np.testing.assert_allclose(F[i], wrench(p, 2.0, W_p_T, W_v_T), rtol=0, atol=1e-12)
     assert np.linalg.norm(F[0]) > 1.0 and np.linalg.norm(F[1]) > 1.0 and not np.any(F[2])
+
+
+# --- the twisting hand ------------------------------------------------------------------------------
+
+
+def _axis_angle(u, angle):
+    """Rodrigues' formula in NumPy (the test's own rotation, independent of the module)."""
+    u = np.asarray(u, float) / np.linalg.norm(u)
+    K = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def _twisting(rot_stiffness=20.0, rot_damping=0.3, axis=(0.3, -0.2, 0.9), angle=0.4):
+    R0 = _axis_angle((1.0, 2.0, -0.5), 0.7)
+    r = np.asarray(axis) / np.linalg.norm(axis) * angle
+    return hand.hand_from_knots([0.0, 0.5, 1.5, 3.0], [P0] * 4, [0, 1, 1, 0], stiffness=800.0, damping=20.0,
+                                rot_stiffness=rot_stiffness, rot_damping=rot_damping,
+                                W_r_knots=[0 * r, 0 * r, r, r], W_R_ref=R0), R0, r
+
+
+def test_twisting_hand_turns_about_its_axis_with_the_written_angular_velocity():
+    """About a fixed axis the blended orientation is Rodrigues' rotation by s(t) * angle of R0 (s the
+    minimum-jerk blend); its angular velocity equals the central difference of the orientation,
+    vee(dR/dt R^T) (h = 1e-6 s: truncation ~1e-12, rounding ~1e-10 rad/s)."""
+    p, R0, r = _twisting()
+    orient = jax.jit(hand.hand_orientation)
+    angle = np.linalg.norm(r)
+    for t in (0.2, 0.7, 1.0, 1.4, 2.0):
+        u = np.clip((t - 0.5) / 1.0, 0.0, 1.0)
+        s = u**3 * (10 - 15 * u + 6 * u * u)
+        W_R_H, W_w_H = (np.asarray(a) for a in orient(p, t))
+        np.testing.assert_allclose(W_R_H, _axis_angle(r, s * angle) @ R0, rtol=0, atol=1e-12)
+        h = 1e-6
+        dR = (np.asarray(orient(p, t + h)[0]) - np.asarray(orient(p, t - h)[0])) / (2 * h)
+        S = dR @ W_R_H.T
+        np.testing.assert_allclose(W_w_H, [S[2, 1], S[0, 2], S[1, 0]], rtol=0, atol=1e-8)
+    assert np.linalg.norm(np.asarray(orient(p, 1.0)[1])) > 0.3  # mid-move: a real rotation rate
+
+
+def test_moment_is_the_rotational_spring_damper_and_enters_through_the_angular_jacobian():
+    """M = K_r log(R_H R_T^T) + D_r (w_H - w_T) while gripped, 0 released; tau = J_T^T F + J_R^T M with J_R
+    MuJoCo's rotational site Jacobian of the exported model (Jacobians agree to ~1e-15)."""
+    import mujoco
+
+    from gen3jax.model.mjcf import to_mjmodel
+
+    model = gen3()
+    p, R0, r = _twisting()
+    q = pose("home") + np.array([0.1, -0.2, 0.3, 0.2, -0.1, 0.2, 0.1])
+    qd = np.array([0.1, -0.2, 0.05, 0.3, -0.1, 0.2, 0.4])
+    m = to_mjmodel(model, actuators=None)
+    d = mujoco.MjData(m)
+    d.qpos[:] = q
+    mujoco.mj_forward(m, d)
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool")
+    Jp, Jr = np.zeros((3, 7)), np.zeros((3, 7))
+    mujoco.mj_jacSite(m, d, Jp, Jr, site)
+    W_R_T = d.site_xmat[site].reshape(3, 3)
+    wrench_of = jax.jit(lambda t, q, qd: hand.hand_joint_wrench(p, model, t, q, qd))
+    for t, gripped in ((1.2, True), (3.5, False)):
+        tau, W_F, W_M, _ = (np.asarray(a) for a in wrench_of(t, q, qd))
+        W_R_H, W_w_H = (np.asarray(a) for a in hand.hand_orientation(p, t))
+        E = W_R_H @ W_R_T.T
+        angle = np.arccos(np.clip((np.trace(E) - 1) / 2, -1, 1))
+        axis = np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]]) / (2 * np.sin(angle))
+        M_ref = (20.0 * angle * axis + 0.3 * (W_w_H - Jr @ qd)) if gripped else np.zeros(3)
+        np.testing.assert_allclose(W_M, M_ref, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(tau, Jp.T @ W_F + Jr.T @ W_M, rtol=0, atol=1e-9)
+        assert (np.linalg.norm(W_M) > 1.0) == gripped  # a real moment while gripped, none released
+    force_only = hand.hand_params("push", np.zeros(3))
+    assert force_only.rot_stiffness is None
+    tau, W_F, W_M, _ = jax.jit(lambda q, qd: hand.hand_joint_wrench(force_only, model, 1.2, q, qd))(q, qd)
+    assert not np.any(np.asarray(W_M))
+    np.testing.assert_allclose(tau, Jp.T @ np.asarray(W_F), rtol=0, atol=1e-10)
+
+
+def test_twisting_hand_is_validated():
+    _, R0, r = _twisting()
+    args = ([0.0, 1.0], [P0, P0], [1, 1])
+    for kwargs, match in (({"rot_stiffness": -1.0}, "rot_stiffness"), ({"rot_stiffness": 5.0, "rot_damping": 9.0},
+                                                                          "rot_damping"),
+                          ({"rot_stiffness": 5.0, "W_r_knots": [[0, 0, 4.0], [0, 0, 0]]}, "pi"),
+                          ({"rot_stiffness": 5.0, "W_r_knots": [[0, 0, 0]]}, "W_r_knots"),
+                          ({"rot_stiffness": 5.0, "W_R_ref": 2 * np.eye(3)}, "rotation matrix")):
+        with pytest.raises(ValueError, match=match):
+            hand.hand_from_knots(*args, **kwargs)

@@ -129,7 +129,8 @@ def pushed():
 
 
 def test_push_on_the_simulated_arm_is_detected_and_the_task_finishes(pushed):
-    _, m, _ = pushed
+    log, m, _ = pushed
+    assert log.meta["backend"] == "native" and log.meta["plant_backend"] == "native"  # "auto", a C compiler here
     assert m["detections"] == 1 and m["false_positives"] == 0
     assert m["detect_latency_ms"] < 60.0  # measured ~27 ms: the grab builds force at K v_tool
     assert m["limit_violations"] == 0
@@ -180,3 +181,49 @@ def test_the_machine_at_the_kortex_high_level_rate():
     assert m["track_rms_rad"] < 0.02
     accel = float(np.max(np.asarray(interrupt.interrupt_params(MODEL, config, TRAJ).gains.accel_max)))
     assert np.abs(np.diff(result.log.arrays["command"], axis=0)).max() <= accel * 0.025 * 1.001
+
+
+def _parts_rel(a, b) -> float:
+    """Max entry error over max |entry|, the worst of the parts (absolute for an all-zero part)."""
+    errs = []
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        assert np.array_equal(np.isnan(x), np.isnan(y))
+        x, y = np.nan_to_num(x), np.nan_to_num(y)
+        scale = np.abs(y).max() if y.size else 0.0
+        errs.append(float(np.abs(x - y).max() / scale) if scale > 0 else float(np.abs(x - y).max()))
+    return max(errs)
+
+
+def test_the_native_step_agrees_with_xla(synthetic):
+    """The packed step compiled to C (``gen3jax.native``, as ``track --backend native`` runs it) against XLA's, on
+    a state of each mode of the synthetic run and seeded feedback near it (a push on some), and on a NaN sample:
+    state, command and trace to 1e-12 relative per part (float64: the same operations, reassociated by the C
+    compiler at most; measured <= 2e-14)."""
+    from jax.flatten_util import ravel_pytree
+
+    from gen3jax import native
+
+    modes, _, states = synthetic
+    params = PARAMS._replace(detect=detect.detector_params(MODEL, hold_s=HOLD * 1e-3))
+    q = np.array(trajectory.evaluate(TRAJ, 0.2)[0])
+    q[0] += 0.3
+    G = np.asarray(dynamics.gravity(MODEL, jnp.asarray(q)))
+    flat = interrupt.make_flat_step(MODEL, CONFIG, params, states[0])
+    p = np.asarray(flat.p)
+    fb0 = Feedback(0.0, q, np.zeros(7), G, 0)
+    fn = native.jit(flat.step, p, np.asarray(flat.x), fb0, backend="native")
+    rng = np.random.default_rng(13)
+    picked = [int(np.flatnonzero(modes == m)[0]) for m in np.unique(modes)]
+    assert len(picked) == 4  # YIELD, HOLD, RETURN and TRACK
+    for k in picked:
+        x = np.asarray(ravel_pytree(states[k])[0])
+        for trial in range(3):
+            fb = Feedback((k + 1) * 1e-3, q + 0.01 * rng.normal(size=7), 0.05 * rng.normal(size=7),
+                          G + (4.0 * trial) * rng.normal(size=7), 0)
+            got, want = fn(p, x, fb), flat.step(p, x, fb)
+            assert _parts_rel(got[1:], want[1:]) < 1e-12
+            assert _parts_rel(flat.unravel_state(got[0]), flat.unravel_state(want[0])) < 1e-12
+    bad = fb._replace(tau=np.where(np.arange(7) == 3, np.nan, G))  # held, zero command
+    got, want = fn(p, x, bad), flat.step(p, x, bad)
+    assert _parts_rel(got, want) == 0.0 and not np.any(got[1])

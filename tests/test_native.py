@@ -418,9 +418,46 @@ def test_background_build(cache, model64):
 
 def test_background_build_in_a_child_process(tmp_path, model64):
     """The child traces and compiles; this process only loads the library (no tracing here)."""
+    from gen3jax.native import keys
+
+    # this process's view of the package source is taken now, as the child's is: in a tree being
+    # edited, a view from minutes ago would rightly miss the child's index entry and trace again
+    keys.package_source_hash.cache_clear()
     functions = {"gravity": native.dynamics_functions(model64)["gravity"]}
     future = native.start_build(functions, process=True, opt_level="O0", cache_path=tmp_path, backend="native")
     fn = future.result(timeout=300)["gravity"]
     assert fn.backend == "native" and fn.info["cached"] and fn.info["trace_s"] == 0.0
     q = np.linspace(-1.0, 1.0, 7)
     assert rel(fn(q), dynamics.gravity(model64, q)) < RTOL64
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_total_order_comparisons_are_xla_s(cache, dtype):
+    """``lt_to``, ``le_to``, ``eq_to`` (``jnp.searchsorted``'s comparisons): XLA's TOTALORDER, -NaN < -inf < -0 <
+    +0 < +inf < NaN, on every pair of special values: between inputs, an input and a constant, and two constants
+    (folded), each as XLA computes it between inputs. (XLA's own folding of two constants treats NaN as IEEE
+    comparisons do, unequal to itself; what it computes at run time is the total order.)"""
+    from jax._src.lax import lax as lax_internal  # the primitives have no public binding
+
+    special = np.array([-np.nan, -np.inf, -1.5, -0.0, 0.0, 1e-30, 1.5, np.inf, np.nan], dtype)
+    a, b = (np.ascontiguousarray(v) for v in np.meshgrid(special, special, indexing="ij"))
+    for prim in (lax_internal.lt_to_p, lax_internal.le_to_p, lax_internal.eq_to_p):
+        def f(x, y, prim=prim):
+            return prim.bind(x, y), prim.bind(x, jnp.asarray(b)), prim.bind(jnp.asarray(a), jnp.asarray(b))
+
+        fn = native.jit(f, a, b, opt_level="O0", cache_path=cache, backend="native")
+        want = np.asarray(jax.jit(f)(a, b)[0])
+        for got in fn(a, b):
+            np.testing.assert_array_equal(got, want)
+        if prim is lax_internal.lt_to_p:
+            assert want[3, 4] and not want[4, 3] and want[0, 1] and want[7, 8]  # -0 < +0, -NaN < -inf, inf < NaN
+
+
+def test_the_suite_builds_into_its_own_cache():
+    """tests/conftest.py points the native cache at a test directory (default under /tmp), not ~/.cache."""
+    import os
+    import pathlib
+
+    expected = pathlib.Path(os.environ.get("GEN3JAX_TEST_NATIVE_CACHE", "/tmp/gen3jax-test-native-cache")).resolve()
+    assert compiler.cache_dir() == expected
+    assert pathlib.Path.home() / ".cache" not in expected.parents

@@ -676,3 +676,98 @@ def test_bench_dispatch_runs_both_modes(capsys):
     assert [r["mode"] for r in out["rows"]] == ["async", "sync"]
     a, s = (r["median_us"] for r in out["rows"])
     assert a > 0 and s > 0 and out["async_over_sync_median"] == [a / s]
+
+
+@pytest.mark.parametrize("value", [0, 100, 10.0, True])
+def test_a_bad_realtime_priority_is_refused(value):
+    with pytest.raises(ValueError, match="LoopConfig: realtime_priority must be an integer in"):
+        LoopConfig(realtime_priority=value)
+
+
+class PolicySpy:
+    """os.sched_* of a pretend kernel: a (policy, priority) per thread id (0: the caller)."""
+
+    def __init__(self, monkeypatch, refuse=False):
+        self.main = threading.get_native_id()
+        self.policy, self.refuse = {}, refuse
+        normal = (os.SCHED_OTHER, 0)
+        monkeypatch.setattr(os, "sched_getscheduler", lambda tid: self.policy.get(self.tid(tid), normal)[0])
+        monkeypatch.setattr(os, "sched_getparam", lambda tid: os.sched_param(self.policy.get(self.tid(tid), normal)[1]))
+        monkeypatch.setattr(os, "sched_setscheduler", self.set_policy)
+
+    def tid(self, tid):
+        return threading.get_native_id() if tid == 0 else tid
+
+    def set_policy(self, tid, policy, param):
+        if self.refuse and policy == os.SCHED_FIFO and self.tid(tid) == self.main:
+            raise PermissionError(1, "Operation not permitted")
+        self.policy[self.tid(tid)] = (policy, param.sched_priority)
+
+
+def test_a_realtime_policy_holds_for_the_cycles_only(monkeypatch):
+    """Asked for, the loop thread runs its cycles under SCHED_FIFO, the watchdog one priority above (so a
+    loop that hangs at real-time priority cannot keep it off the CPU); both are restored after."""
+    spy = PolicySpy(monkeypatch)
+    seen = []
+
+    class PolicyArm(FakeArm):
+        def read(self):
+            watchdog = [t.native_id for t in threading.enumerate() if t.name == "gen3jax-watchdog"]
+            seen.append((spy.policy.get(spy.main), *(spy.policy.get(w) for w in watchdog)))
+            return super().read()
+
+    res = run_loop(PolicyArm(), p_controller(dt=2e-3), None, LoopConfig(
+        rate_hz=500.0, duration_s=0.02, realtime=True, realtime_priority=12))
+    assert res.stop_reason is None and res.log.meta["thread_policy"] == "SCHED_FIFO 12"
+    assert res.log.meta["thread_policy_note"] is None
+    assert seen[0] == (None,)  # the first read (before the cycles, no watchdog yet): as it was
+    assert len(seen) == 11 and set(seen[1:]) == {((os.SCHED_FIFO, 12), (os.SCHED_FIFO, 13))}
+    assert spy.policy[spy.main] == (os.SCHED_OTHER, 0)  # restored
+    unpaced = run_loop(FakeArm(), p_controller(), None, LoopConfig(duration_s=0.01, realtime_priority=12))
+    assert unpaced.log.meta["thread_policy"] is None  # paced runs only
+
+
+def test_a_realtime_policy_not_permitted_is_one_note(monkeypatch, caplog):
+    """The loop's own change refused (the watchdog's went through): one note, the watchdog put back, the run as
+    without it."""
+    spy = PolicySpy(monkeypatch, refuse=True)
+    res = run_loop(FakeArm(), p_controller(dt=2e-3), None, LoopConfig(
+        rate_hz=500.0, duration_s=0.02, realtime=True, realtime_priority=10))
+    note = res.log.meta["thread_policy_note"]
+    assert res.stop_reason is None and res.log.meta["thread_policy"] is None and len(res.log) == 10
+    assert "SCHED_FIFO 10 not permitted here (Operation not permitted)" in note and "\n" not in note
+    assert [r.getMessage() for r in caplog.records if "not permitted" in r.getMessage()] == [note]
+    assert spy.policy.get(spy.main) is None
+    assert {v for tid, v in spy.policy.items() if tid != spy.main} == {(os.SCHED_OTHER, 0)}  # the watchdog's undone
+
+
+def test_a_realtime_policy_for_real_where_permitted():
+    """The real system calls (skipped where SCHED_FIFO is not permitted): the loop thread's policy in its
+    cycles, the normal one after."""
+    def permitted():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            return True
+        except (OSError, AttributeError):
+            return False
+
+    box = []
+    probe = threading.Thread(target=lambda: box.append(permitted()))  # never the test's own thread
+    probe.start()
+    probe.join()
+    if not box[0]:
+        pytest.skip("SCHED_FIFO not permitted here")
+    policies = []
+
+    class PolicyArm(FakeArm):
+        def read(self):
+            policies.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+            return super().read()
+
+    before = os.sched_getscheduler(0)
+    res = run_loop(PolicyArm(), p_controller(dt=2e-3), None, LoopConfig(
+        rate_hz=500.0, duration_s=0.02, realtime=True, realtime_priority=10))
+    assert res.stop_reason is None and res.log.meta["thread_policy"] == "SCHED_FIFO 10"
+    assert policies[0] == (before, 0) and set(policies[1:]) == {(os.SCHED_FIFO, 10)}
+    assert os.sched_getscheduler(0) == before

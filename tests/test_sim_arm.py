@@ -272,8 +272,8 @@ def test_context_manager_stops_and_realtime_stamps(model):
 
 def test_cycle_compiles_once_for_equal_models(model):
     """Arms with equal models and fault shapes share one jitted cycle; its executable is reused."""
-    a = SimArm(model, hand="push")
-    b = SimArm(gen3(), hand="circle", hand_stiffness=2500.0, seed=9)
+    a = SimArm(model, hand="push", backend="xla")
+    b = SimArm(gen3(), hand="circle", hand_stiffness=2500.0, seed=9, backend="xla")
     assert a._cycle is b._cycle
     _run(a, 3)
     _run(b, 3)
@@ -379,3 +379,35 @@ def test_trace_is_the_ground_truth_of_every_period(model):
     np.testing.assert_array_equal(rec.cmd[0], np.asarray(model.qd_max))
     with pytest.raises(types.Gen3jaxError, match="trace=True"):
         SimArm(model, hand="none").trace()
+
+
+def test_native_and_xla_plant_cycles_deliver_the_same_samples(model):
+    """The plant cycle compiled to C (with the sample's decoding and the command limits) against the jitted
+    one: 300 periods with a delay and its jitter, NaN readings and torque spikes, a push, speed and torque
+    commands (a NaN one refused). Both evaluate the same operations in IEEE double; MuJoCo then integrates
+    what differs by summation order only (1e-16 relative per period), far below 1e-9."""
+    faults_on = faults.FaultConfig(latency=2, jitter=1, nan_prob=0.05, spike_prob=0.05, seed=3)
+    push = scenarios.Push(force_n=15.0, W_u=np.array([0.0, 1.0, 0.0]), onset_s=0.05, duration_s=0.1, link=4)
+    arms = {b: SimArm(model, hand="push", faults=faults_on, pushes=push, seed=4, backend=b) for b in ("native", "xla")}
+    assert {b: a.backend for b, a in arms.items()} == {"native": "native", "xla": "xla"}
+    rng = np.random.default_rng(0)
+    n_nan = 0
+    for k in range(300):
+        cmd = rng.uniform(-0.3, 0.3, 7)
+        for arm in arms.values():
+            if k == 120:
+                with pytest.raises(types.SafetyError):
+                    arm.command_velocity(np.full(7, np.nan))
+            elif 150 <= k < 200:
+                arm.command_torque(10.0 * cmd)
+            else:
+                arm.command_velocity(cmd)
+            arm.step()
+        a, b = arms["native"].read(), arms["xla"].read()
+        assert a.t == b.t and a.fault == b.fault, k
+        for x, y in ((a.q, b.q), (a.qd, b.qd), (a.tau, b.tau), (arms["native"]._out, arms["xla"]._out)):
+            np.testing.assert_array_equal(np.isnan(x), np.isnan(y))
+            np.testing.assert_allclose(np.nan_to_num(x), np.nan_to_num(y), rtol=1e-9, atol=1e-9, err_msg=str(k))
+        np.testing.assert_array_equal(arms["native"].held_command, arms["xla"].held_command)
+        n_nan += bool(a.fault & types.FAULT_NAN)
+    assert n_nan >= 3  # the faults acted (0.05 x 300 = 15 expected, seeded)

@@ -15,9 +15,18 @@ load on a shared machine hits every path alike), on the same sequence of samples
   (M from Jacobians, C qd and G by central differences), then Algorithm 1 in NumPy;
 - **gen3jax paper mode**: Algorithm 1 through the same jitted step (the FD path's algorithm in JAX).
 
-Then a paced 1 kHz loop on the simulated arm (``SimArm``, hand path ``push_pull_hold_release``) for
-``--realtime-s`` seconds: overruns are cycles whose work (control and the 1 ms physics step) ended
-after the next deadline. Targets are printed beside the figures; the exit status is 0 unless
+- **gen3jax native admittance** / **gen3jax native paper mode**: the same steps compiled to C by
+  :mod:`gen3jax.native` (``make_controller(..., backend="auto")``: built, or loaded from the cache),
+  where a C compiler builds them; their commands are checked against the XLA step's
+  (``native_max_abs_diff_rad_s``); ``native_note`` says why there are no native rows otherwise.
+
+The XLA paths run with ``backend="xla"``. Then a paced 1 kHz loop on the simulated arm (``SimArm``,
+hand path ``push_pull_hold_release``) for ``--realtime-s`` seconds, once on XLA (``realtime``: the
+jitted step and plant cycle) and once native (``realtime_native``: the native step and plant cycle):
+overruns are cycles whose work (control and the 1 ms physics step) ended after the next deadline.
+``--realtime-priority N`` runs those loops' thread under ``SCHED_FIFO``
+(:class:`gen3jax.runtime.loop.LoopConfig`; what applied is the rows' ``thread_policy``).
+Targets are printed beside the figures; the exit status is 0 unless
 ``--strict`` and a target is missed.
 
 With ``--robot IP`` it measures instead the client-side cost of each part of a cycle on a real arm
@@ -43,6 +52,8 @@ TARGETS = {
     "fd_over_jax": 200.0,
     "jax_over_pinocchio": 2.0,
     "overrun_pct": 0.1,
+    "native_median_us": 10.0,
+    "native_overrun_pct": 0.1,
 }
 CHECK_CYCLES = 400
 """Cycles of the JAX-against-Pinocchio command check (a push on joint 2 from 20 % to 60 % of them)."""
@@ -143,23 +154,29 @@ class PinocchioCycle:
         self.tau_f = self.tau_f + self.alpha * (_deadband(self.r, g["deadband"], g["deadband_width"]) - self.tau_f)
         ql = q[self.lim]
         d_lo, d_up = ql - self.q_lo, self.q_up - ql
-        force = self.tau_f.copy()
         zone = g["repulsion_zone"]
-        force[self.lim] += g["repulsion_gain"] * (np.maximum(zone - d_lo, 0.0) - np.maximum(zone - d_up, 0.0))
         dq = q - self.q_anchor
         dq = np.where(self.continuous, np.arctan2(np.sin(dq), np.cos(dq)), dq)
-        force -= g["stiffness"] * dq
+        force = self.tau_f - g["stiffness"] * dq
         v0 = self.v
-        v_star = (g["inertia"] * v0 + dt * force) / self.denominator
-        v = v0 + dt * _soft_clip((v_star - v0) / dt, g["accel_max"])
-        v = _soft_clip(v, self.v_max)
-        s_lo = np.clip(d_lo / zone, 0.0, 1.0)
-        s_up = np.clip(d_up / zone, 0.0, 1.0)
-        vl = v[self.lim]
-        scale = np.where(vl < 0.0, s_lo * s_lo * (3 - 2 * s_lo), s_up * s_up * (3 - 2 * s_up))
-        v[self.lim] = vl * scale
+        v_free = (g["inertia"] * v0 + dt * force) / self.denominator
+        # the limit repulsion only brakes motion into a limit, and at most to zero speed
+        repulsion = np.zeros(7)
+        repulsion[self.lim] = g["repulsion_gain"] * (np.maximum(zone - d_lo, 0.0) - np.maximum(zone - d_up, 0.0))
+        into = repulsion * v_free < 0.0
+        v_braked = v_free + dt * np.where(into, repulsion, 0.0) / self.denominator
+        v_star = np.where(into, np.where(v_free < 0.0, np.minimum(v_braked, 0.0), np.maximum(v_braked, 0.0)),
+                          v_braked)
+        s_lo, s_up = np.ones(7), np.ones(7)
+        s_lo[self.lim], s_up[self.lim] = _smoothstep(d_lo / zone), _smoothstep(d_up / zone)
+        v = np.clip(v0 + dt * _soft_clip((v_star - v0) / dt, g["accel_max"]), -self.v_max * s_lo, self.v_max * s_up)
         self.v = v
         return v
+
+
+def _smoothstep(u):
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
 
 
 class FDPaperCycle:
@@ -214,9 +231,11 @@ def _stats(us) -> dict:
 
 
 def collect(
-    n_cycles: int = 5000, fd_cycles: int = 1000, realtime_s: float = 5.0, seed: int = 0, paper: bool = True
+    n_cycles: int = 5000, fd_cycles: int = 1000, realtime_s: float = 5.0, seed: int = 0, paper: bool = True,
+    loop_kwargs: dict | None = None,
 ) -> dict:
-    """Time every path (module docstring); returns the report dict."""
+    """Time every path (module docstring); returns the report dict. ``loop_kwargs``: more
+    :class:`gen3jax.runtime.loop.LoopConfig` fields of the paced loops (``realtime_priority``)."""
     import jax
 
     from gen3jax.control.admittance import ControllerConfig
@@ -229,7 +248,7 @@ def collect(
     samples = feedback_samples(model, n_cycles, seed)
 
     paths = {}
-    ctrl = make_controller(model, ControllerConfig())
+    ctrl = make_controller(model, ControllerConfig(), "xla")
     jstate = [ctrl.init(gains, normalize_feedback(samples[0]))]
 
     def jax_cycle(fb):
@@ -237,6 +256,16 @@ def collect(
         return np.asarray(cmd)
 
     paths["gen3jax admittance"] = jax_cycle
+    # the native step (gen3jax.native, built or loaded from the cache), where a C compiler builds it
+    native_ctrl = make_controller(model, ControllerConfig(), "auto")
+    native_paths = {"gen3jax native admittance": (native_ctrl, gains)}
+    if paper:
+        native_paths["gen3jax native paper mode"] = (make_controller(model, ControllerConfig(mode="paper"), "auto"),
+                                                     pgains)
+    native_note = next((c.note for c, _ in native_paths.values() if c.backend != "native"), None)
+    for name, (c, g) in native_paths.items():
+        if c.backend == "native":
+            paths[name] = _cycle_of(c, g, samples[0])
     has_pin = True
     try:
         pin_cycle = PinocchioCycle(model, gains)
@@ -246,7 +275,7 @@ def collect(
         has_pin = False
     paths["finite differences + numpy"] = FDPaperCycle(model, pgains)
     if paper:
-        pctrl = make_controller(model, ControllerConfig(mode="paper"))
+        pctrl = make_controller(model, ControllerConfig(mode="paper"), "xla")
         pstate = [pctrl.init(pgains, normalize_feedback(samples[0]))]
 
         def paper_cycle(fb):
@@ -267,6 +296,11 @@ def collect(
         cmd_scale = max(float(np.abs(b).max()) for _, b in pairs)
         jstate[0] = ctrl.init(gains, normalize_feedback(samples[0]))
         pin_cycle.init(samples[0])
+    native_diff = None
+    if "gen3jax native admittance" in paths:  # the native step against the XLA one, same samples
+        check = feedback_samples(model, CHECK_CYCLES, seed + 2)
+        xla_check, native_check = _cycle_of(ctrl, gains, check[0]), _cycle_of(native_ctrl, gains, check[0])
+        native_diff = max(float(np.abs(xla_check(fb) - native_check(fb)).max()) for fb in check[1:])
     for fn in paths.values():
         fn(samples[1])
 
@@ -289,22 +323,48 @@ def collect(
         "pinocchio_command_scale_rad_s": cmd_scale if has_pin else None,
         "fd_over_jax": latency["finite differences + numpy"]["median_us"] / jax_med,
         "jax_over_pinocchio": jax_med / latency["pinocchio + numpy"]["median_us"] if has_pin else None,
-        "realtime": realtime_run(model, gains, realtime_s) if realtime_s > 0 else None,
+        "native_note": native_note,
+        "native_max_abs_diff_rad_s": native_diff,
+        "native_over_pinocchio": (latency["gen3jax native admittance"]["median_us"]
+                                  / latency["pinocchio + numpy"]["median_us"]
+                                  if has_pin and "gen3jax native admittance" in latency else None),
     }
+    # the native loop first: nothing of the XLA loop's run (its worker threads, its garbage) runs beside it
+    loop_kwargs = loop_kwargs or {}
+    report["realtime_native"] = realtime_run(model, gains, realtime_s, "auto", **loop_kwargs) if realtime_s > 0 \
+        else None
+    report["realtime"] = realtime_run(model, gains, realtime_s, "xla", **loop_kwargs) if realtime_s > 0 else None
     report["targets"] = _targets(report)
     return report
 
 
-def realtime_run(model, gains, seconds: float) -> dict:
-    """A paced 1 kHz drag on the simulated arm; overruns and cycle statistics."""
+def _cycle_of(controller, gains, first):
+    """``fb -> command`` (NumPy) of a controller from :func:`gen3jax.runtime.loop.make_controller`."""
+    from gen3jax.runtime.loop import normalize_feedback
+
+    state = [controller.init(gains, normalize_feedback(first))]
+    step = controller.step
+
+    def cycle(fb):
+        state[0], cmd = step(gains, state[0], normalize_feedback(fb))
+        return np.asarray(cmd)
+
+    return cycle
+
+
+def realtime_run(model, gains, seconds: float, backend: str = "auto", **loop_kwargs) -> dict:
+    """A paced 1 kHz drag on the simulated arm, controller and plant cycle on ``backend``; overruns and
+    cycle statistics (``backend``: what ran, ``"native"`` or ``"xla"``; ``thread_policy``: the loop
+    thread's, from ``loop_kwargs``, more :class:`gen3jax.runtime.loop.LoopConfig` fields)."""
     from gen3jax.control.admittance import ControllerConfig
     from gen3jax.robot.sim_arm import SimArm
     from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
 
-    arm = SimArm(model, hand="push_pull_hold_release", realtime=True)
-    ctrl = make_controller(model, ControllerConfig())
+    ctrl = make_controller(model, ControllerConfig(), backend)  # built while the arm is made
+    arm = SimArm(model, hand="push_pull_hold_release", realtime=True, backend=backend)
     res = run_loop(
-        arm, ctrl, gains, LoopConfig(rate_hz=1000.0, duration_s=seconds, realtime=True, max_cycle_periods=1e6)
+        arm, ctrl, gains, LoopConfig(rate_hz=1000.0, duration_s=seconds, realtime=True, max_cycle_periods=1e6,
+                                     **loop_kwargs)
     )  # measure, do not stop
     a = res.log.arrays
     return {
@@ -318,6 +378,10 @@ def realtime_run(model, gains, seconds: float) -> dict:
         "busy_p99_us": float(np.percentile(a["busy_us"], 99)),
         "late_p99_us": float(np.percentile(a["late_us"], 99)),
         "stop_reason": res.stop_reason,
+        "backend": ctrl.backend,
+        "plant_backend": arm.backend,
+        "thread_policy": res.log.meta.get("thread_policy"),
+        "thread_policy_note": res.log.meta.get("thread_policy_note"),
     }
 
 
@@ -329,6 +393,15 @@ def _targets(r: dict) -> list[dict]:
         ("finite differences / gen3jax", r["fd_over_jax"], ">=", TARGETS["fd_over_jax"]),
         ("gen3jax / Pinocchio (aim)", r["jax_over_pinocchio"], "<=", TARGETS["jax_over_pinocchio"]),
         ("overruns at 1 kHz [%]", r["realtime"]["overrun_pct"] if r["realtime"] else None, "<", TARGETS["overrun_pct"]),
+    ]
+    native = r["latency_us"].get("gen3jax native admittance")
+    rt = r.get("realtime_native")
+    rt_native = rt if rt and rt["backend"] == "native" and rt["plant_backend"] == "native" else None
+    rows += [
+        ("native step median [us]", native["median_us"] if native else None, "<=", TARGETS["native_median_us"]),
+        ("native / Pinocchio (aim)", r.get("native_over_pinocchio"), "<=", TARGETS["jax_over_pinocchio"]),
+        ("overruns at 1 kHz, native [%]", rt_native["overrun_pct"] if rt_native else None, "<",
+         TARGETS["native_overrun_pct"]),
     ]
     out = []
     for name, value, op, target in rows:
@@ -363,15 +436,24 @@ def format_report(r: dict) -> str:
             f"{r['pinocchio_max_abs_diff_rad_s']:.2e} rad/s over {CHECK_CYCLES - 1} cycles "
             f"(commands up to {r['pinocchio_command_scale_rad_s']:.2f} rad/s)"
         )
-    rt = r["realtime"]
-    if rt:
+    if r.get("native_max_abs_diff_rad_s") is not None:
+        out.append(f"  native check: |command(native) - command(XLA)| <= {r['native_max_abs_diff_rad_s']:.2e} rad/s "
+                   f"over {CHECK_CYCLES - 1} cycles")
+    if r.get("native_note"):
+        out.append(f"  no native rows: {r['native_note']}")
+    for key in ("realtime", "realtime_native"):
+        rt = r.get(key)
+        if not rt:
+            continue
         out += [
             "",
-            f"  paced 1 kHz drag on SimArm for {rt['seconds']:g} s: {rt['overruns']} overruns in "
-            f"{rt['cycles']} cycles ({rt['overrun_pct']:.2f} %)",
+            f"  paced 1 kHz drag on SimArm for {rt['seconds']:g} s (controller {rt['backend']}, plant "
+            f"{rt['plant_backend']}): {rt['overruns']} overruns in {rt['cycles']} cycles ({rt['overrun_pct']:.2f} %)",
             f"    control cycle median {rt['cycle_median_us']:.0f} us, p99 {rt['cycle_p99_us']:.0f} us; "
             f"with the physics step median {rt['busy_median_us']:.0f} us, p99 {rt['busy_p99_us']:.0f} us; "
-            f"wake-up late p99 {rt['late_p99_us']:.0f} us",
+            f"wake-up late p99 {rt['late_p99_us']:.0f} us"
+            + (f"; loop thread {rt['thread_policy']}" if rt.get("thread_policy") else "")
+            + (f" ({rt['thread_policy_note']})" if rt.get("thread_policy_note") else ""),
         ]
     out += ["", *target_table(r["targets"], 32)]
     return "\n".join(out)
@@ -471,6 +553,23 @@ def format_robot_report(r: dict) -> str:
     return "\n".join(out)
 
 
+def _int_in(lo: int, hi: int):
+    """An argparse ``type``: an integer in [lo, hi]."""
+    import argparse
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{lo}, {hi}], got {text!r}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
 def add_arguments(parser) -> None:
     """The options of ``gen3jax bench cycle``."""
     parser.add_argument("--cycles", type=int, default=5000,
@@ -484,6 +583,8 @@ def add_arguments(parser) -> None:
         default=5.0,
         help="seconds of the paced 1 kHz loop on the simulated arm (0: skip; default 5)",
     )
+    parser.add_argument("--realtime-priority", type=_int_in(1, 99), metavar="N",
+                        help="the paced loops' thread under SCHED_FIFO at priority N in [1, 99] (default: off)")
     parser.add_argument("--no-paper", action="store_true", help="skip the JAX paper-mode path")
     parser.add_argument("--seed", type=int, default=0, help="seed of the feedback samples")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
@@ -507,7 +608,8 @@ def run(args) -> int:
         report = robot_cycle_costs(args.robot, args.kortex_mode, args.cycles)
         print(json.dumps(json_safe(report), allow_nan=False) if args.json else format_robot_report(report))
         return 1 if report["stop_reason"] else 0
-    report = collect(args.cycles, args.fd_cycles, args.realtime_s, args.seed, paper=not args.no_paper)
+    report = collect(args.cycles, args.fd_cycles, args.realtime_s, args.seed, paper=not args.no_paper,
+                     loop_kwargs={"realtime_priority": args.realtime_priority})
     print(json.dumps(json_safe(report), allow_nan=False) if args.json else format_report(report))
     missed = any(t["passed"] is False for t in report["targets"])
     return 1 if (args.strict and missed) else 0

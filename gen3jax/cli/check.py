@@ -6,14 +6,24 @@ gravity, which settles the torque sign, estimates the offsets and flags an undec
 (:func:`gen3jax.sessions.check.bringup_report`). With ``--move`` the arm goes slowly to two more poses
 (tool mass and offsets told apart) and ``--mode`` adds a short low-gain test of a low-level mode. A
 passed check is recorded for the arm (``gen3jax.sessions.check.record_passed_check``); real-arm
-sessions ask for it. Exit status 0 when the check passed, 1 when it did not.
+sessions ask for it. The tool on the flange (``--tool FILE`` or ``--payload-kg KG --payload-com X Y Z``) is
+declared in the model the rest torques are compared with. Exit status 0 when the check passed, 1 when it
+did not.
 """
 
 from __future__ import annotations
 
 import sys
 
-from gen3jax.cli.common import EXIT_FAILURE, CommandError, print_json, setup
+from gen3jax.cli.common import (
+    EXIT_FAILURE,
+    CommandError,
+    add_payload_options,
+    payload,
+    payload_model,
+    print_json,
+    setup,
+)
 
 LOW_LEVEL_MODES = ("low_level_velocity", "low_level_torque")
 
@@ -41,6 +51,10 @@ def _print_report(r: dict, out=None) -> None:
     print(f"  torque sign                   {sign}; fit residual +1: {t['residual_nm']['+1']:.2f} N m, "
           f"-1: {t['residual_nm']['-1']:.2f} N m (joints {t['sign_joints']})", file=out)
     print(f"  offsets [N m]                 {_fmt(t['offsets_nm'], 2)}", file=out)
+    declared = r.get("payload") or {}
+    if declared.get("mass_kg"):
+        com = " ".join(f"{1e3 * x:+.0f}" for x in declared["com_m"])
+        print(f"  declared tool                 {declared['mass_kg']:.3f} kg, centre of mass ({com}) mm", file=out)
     if t["tool_kg"] is not None:
         print(f"  undeclared mass at the flange {t['tool_kg']:+.2f} kg", file=out)
     for mode, m in r.get("modes", {}).items():
@@ -56,13 +70,14 @@ def run(args) -> int:
     """``gen3jax check``."""
     if args.modes and not args.move:
         raise CommandError("--mode needs --move (a mode test lets the arm hang on the model)")
+    payload(args)
     setup()
     from gen3jax.robot.kortex_session import KortexNotInstalledError
     from gen3jax.sessions.check import run_check
 
     try:
-        report = run_check(args.robot, move=args.move, modes=tuple(dict.fromkeys(args.modes or ())),
-                           record=not args.no_record)
+        report = run_check(args.robot, payload_model(args), move=args.move,
+                           modes=tuple(dict.fromkeys(args.modes or ())), record=not args.no_record)
     except KortexNotInstalledError as err:
         raise CommandError("kortex_api is not installed (Kinova's wheel, not on PyPI): pip install "
                            "protobuf==3.20.3 deprecated, then pip install --no-deps "
@@ -86,5 +101,6 @@ def register(subparsers) -> None:
     p.add_argument("--mode", dest="modes", action="append", choices=LOW_LEVEL_MODES,
                    help="with --move: also a short low-gain test of this low-level mode (repeatable)")
     p.add_argument("--no-record", action="store_true", help="do not record a passed check")
+    add_payload_options(p)
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
     p.set_defaults(func=run)

@@ -272,12 +272,99 @@ def add_skip_check(parser) -> None:
 
 
 def require_bringup_check(args) -> None:
-    """Refuse a real-arm session (``--robot IP``) whose arm has no passed ``gen3jax check`` (status 2),
-    unless ``--skip-check``; nothing is opened or moved before."""
+    """Refuse a real-arm session (``--robot IP``) whose arm has no passed ``gen3jax check``, or one passed with
+    another tool declared than ``--tool`` / ``--payload-kg`` (status 2), unless ``--skip-check``; nothing is
+    opened or moved before."""
     from gen3jax.sessions.check import CheckRequiredError, require_passed_check
 
+    tool = payload(args)
     try:
-        require_passed_check(args.robot, override=args.skip_check, mode=args.kortex_mode)
+        require_passed_check(args.robot, override=args.skip_check, mode=args.kortex_mode,
+                             payload_kg=0.0 if tool is None else float(tool.mass))
     except CheckRequiredError as err:
         raise CommandError(str(err)) from None
 
+
+
+# --- the tool on the flange and the compute backend: the options of every command that moves the arm ------------
+
+PAYLOAD_MASS_MAX_KG = 20.0
+"""Heaviest tool ``--payload-kg`` accepts [kg] (the range of a tool file too)."""
+PAYLOAD_COM_MAX_M = 1.0
+"""Farthest tool centre of mass from the flange ``--payload-com`` accepts [m] (as a tool file)."""
+PAYLOAD_MASS = real(0.0, PAYLOAD_MASS_MAX_KG, unit="kg")
+BACKENDS = ("auto", "native", "xla")
+"""Compute backends of the controller step and the simulated arm: native C where it builds (``auto``), native
+only (an error if it cannot build), or XLA."""
+
+
+def add_payload_options(parser) -> None:
+    """``--tool FILE.json`` or ``--payload-kg KG [--payload-com X Y Z]``: the tool the model carries.
+
+    ``--tool`` and ``--payload-kg`` exclude each other (argparse's one-line error, status 2); read the model
+    with :func:`payload_model`.
+    """
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--tool", metavar="FILE.json",
+                       help="the tool on the flange, a file of gen3jax identify (default: none); the model, and so "
+                            "the controller's gravity and torque estimate, carry it")
+    group.add_argument("--payload-kg", type=PAYLOAD_MASS, metavar="KG",
+                       help=f"or: the tool's mass [kg], in [0, {PAYLOAD_MASS_MAX_KG:g}] (a point mass; default none)")
+    parser.add_argument("--payload-com", type=finite, nargs=3, metavar=("X", "Y", "Z"),
+                        help=f"with --payload-kg: the tool's centre of mass in the flange (tool) frame [m], within "
+                             f"{PAYLOAD_COM_MAX_M:g} m of the flange (default 0 0 0)")
+
+
+def payload(args):
+    """The :class:`gen3jax.model.Payload` of :func:`add_payload_options`' flags, or None for none.
+
+    Raises:
+      CommandError: ``--payload-com`` without ``--payload-kg`` or beside ``--tool``, a centre of mass beyond
+        :data:`PAYLOAD_COM_MAX_M`, an unreadable or invalid tool file (status 2).
+    """
+    from gen3jax.model import Payload
+
+    tool, mass, com = getattr(args, "tool", None), getattr(args, "payload_kg", None), getattr(args, "payload_com", None)
+    if com is not None and mass is None:
+        raise CommandError("--payload-com needs --payload-kg (a tool file holds its own centre of mass)"
+                           if tool is not None else "--payload-com needs --payload-kg")
+    if tool is not None:
+        from gen3jax.sessions.identify import load_tool
+
+        try:
+            return load_tool(tool)
+        except (OSError, ValueError) as err:
+            raise CommandError(f"--tool: {err}") from None
+    if mass is None:
+        return None
+    com = (0.0, 0.0, 0.0) if com is None else tuple(float(x) for x in com)
+    if math.hypot(*com) > PAYLOAD_COM_MAX_M:
+        raise CommandError(f"--payload-com {' '.join(f'{x:g}' for x in com)}: the centre of mass must lie within "
+                           f"{PAYLOAD_COM_MAX_M:g} m of the flange, got {math.hypot(*com):.3g} m")
+    return Payload(float(mass), com)
+
+
+def payload_model(args, **gen3_kwargs):
+    """The arm (:func:`gen3jax.model.gen3`, more arguments in ``gen3_kwargs``) carrying the tool of
+    ``--tool`` / ``--payload-kg`` / ``--payload-com`` (:func:`payload`); a bare arm without them.
+
+    Call it after :func:`setup` (float64 on: the model's dtype follows it); :func:`payload` checks the flags
+    without building anything, for a check before a run starts.
+
+    Raises:
+      CommandError: a bad flag combination, value or tool file (status 2), before anything is opened or moved.
+    """
+    from gen3jax.model import gen3
+
+    return gen3(payload=payload(args), **gen3_kwargs)
+
+
+BACKEND_HELP = ("compute backend of the controller step and the simulated arm: native C code when a C compiler "
+                "builds it, else XLA with a one-line note (auto, default), native only (an error if it cannot "
+                "build), or xla")
+
+
+def add_backend_option(parser, help: str = BACKEND_HELP) -> None:  # noqa: A002 (argparse's own name)
+    """``--backend {auto,native,xla}`` (default auto): what computes the controller step and the simulated arm
+    (``help``: the option's help text, for a command where it computes less)."""
+    parser.add_argument("--backend", choices=BACKENDS, default="auto", help=help)

@@ -4,7 +4,13 @@
 ``push_pull_hold_release`` (grip, push 10 cm, pull back, hold, let go at 5 s), the metrics of
 :mod:`gen3jax.runtime.metrics` are printed and a figure is written (default ``runs/demo.png``).
 ``drag`` is the general command: the real arm with ``--robot IP`` (through ``KortexArm``), any hand
-path, rate, gains file, duration, paced or not.
+path, rate, gains file, duration, paced or not. Both run the Cartesian admittance at the tool by default
+(``--mode admittance``: the joint-space law, ``--mode paper``: the report's P-law), with the tool of
+``--tool FILE`` or ``--payload-kg KG --payload-com X Y Z`` declared in the model, and the controller step
+(and the simulated arm) computed by ``--backend`` (:mod:`gen3jax.cli.common`).
+
+Paced runs (the real arm, ``--realtime``) may run the loop's thread under ``SCHED_FIFO``
+(``--realtime-priority N``, :class:`gen3jax.runtime.loop.LoopConfig`).
 
 With ``--json`` stdout holds one JSON object and nothing else (NaN written as null). Exit status:
 0, 1 when the watchdog stopped the run early, 2 for a bad flag, gains file or output path (checked
@@ -23,18 +29,34 @@ from gen3jax.cli.common import (
     SEED,
     WATCHDOG_PERIODS,
     CommandError,
+    add_backend_option,
+    add_payload_options,
     add_skip_check,
     command_name,
     control_rate,
+    integer,
     output_file,
+    payload,
+    payload_model,
     print_json,
     require_bringup_check,
     setup,
 )
-from gen3jax.sessions.drag import HAND_PATHS, KORTEX_MODES, MODES, drag_gains, simulate_drag
+from gen3jax.sessions.drag import (
+    DEFAULT_MODE,
+    HAND_PATHS,
+    KORTEX_MODES,
+    MODES,
+    controller_output,
+    drag_gains,
+    feel_figures,
+    guide,
+    simulate_drag,
+)
 
 _UNITS = {"effort_Ns": "N s", "peak_force_N": "N", "tracking_rms_m": "m", "drift_m": "m", "stop_time_s": "s",
-          "cycle_median_us": "us", "cycle_p99_us": "us", "cycle_max_us": "us", "overrun_pct": "%"}
+          "cycle_median_us": "us", "cycle_p99_us": "us", "cycle_max_us": "us", "overrun_pct": "%",
+          "mean_force_N": "N", "ripple_N": "N", "band_rms_N": "N", "release_motion_m": "m", "release_watch_s": "s"}
 
 
 def _print_summary(summary: dict, out=None) -> None:
@@ -48,9 +70,10 @@ def _print_summary(summary: dict, out=None) -> None:
 def _finish(args, result, summary, model) -> int:
     from gen3jax.runtime.log import save_log
 
-    report = {**summary, "stop_reason": result.stop_reason, "mode": result.log.meta.get("mode"),
-              "robot": result.log.meta.get("robot"), "rate_hz": result.log.meta.get("rate_hz"),
-              "realtime": result.log.meta.get("realtime")}
+    meta = result.log.meta
+    report = {**summary, "stop_reason": result.stop_reason,
+              **{key: meta.get(key) for key in ("mode", "robot", "rate_hz", "realtime", "backend", "plant_backend",
+                                                "backend_note")}}
     result.log.meta["summary"] = summary
     if getattr(args, "log", None):
         save_log(args.log, result.log)
@@ -64,8 +87,10 @@ def _finish(args, result, summary, model) -> int:
     if args.json:
         print_json(report)
     else:
+        backends = ", ".join(f"{what} {report[key]}" for what, key in (("controller", "backend"),
+                                                                       ("plant", "plant_backend")) if report[key])
         print(f"gen3jax {args.command}: {report['mode']} on {report['robot']} at {report['rate_hz']:g} Hz"
-              f"{' (paced)' if report['realtime'] else ''}")
+              f"{' (paced)' if report['realtime'] else ''}{f' ({backends})' if backends else ''}")
         _print_summary(summary)
         for key in ("log", "plot"):
             if key in report:
@@ -91,75 +116,60 @@ def _gains(args, model, rate_hz: float = 1000.0):
         raise CommandError(f"--gains: {err}") from None
 
 
-def _model(args):
-    """The arm, carrying the tool of ``--tool FILE`` (a file of ``gen3jax identify``) if given; CommandError
-    (status 2) for a bad file."""
-    from gen3jax.model import gen3
-
-    if args.tool is None:
-        return gen3()
-    from gen3jax.sessions.identify import load_tool
-
-    try:
-        return gen3(payload=load_tool(args.tool))
-    except (OSError, ValueError) as err:
-        raise CommandError(f"--tool: {err}") from None
-
-
 def run_demo(args) -> int:
     """``gen3jax demo``."""
     _check_outputs(args)
+    payload(args)  # a bad tool or payload: one line before anything runs
     setup(command_name(args))
-    model = _model(args)
+    model = payload_model(args)
     gains = _gains(args, model)
     if not args.json:
         print("gen3jax demo: compiling the controller and the simulated arm (cached after the first run)...",
               file=sys.stderr)
     result, summary = simulate_drag(args.mode, "push_pull_hold_release", args.duration, 1000.0, gains,
-                                    model=model, seed=args.seed)
+                                    model=model, seed=args.seed, backend=args.backend)
     return _finish(args, result, summary, model)
 
 
 def run_drag(args) -> int:
     """``gen3jax drag``."""
     rate = control_rate(args.rate, args.robot, args.kortex_mode)
-    output = "torque" if args.robot is not None and args.kortex_mode == "low_level_torque" else "velocity"
-    if output == "torque" and args.mode != "admittance":
-        raise CommandError(f"--mode {args.mode} commands joint speeds; it cannot run in --kortex-mode low_level_torque")
+    try:
+        output = controller_output(args.mode, None if args.robot is None else args.kortex_mode)
+    except ValueError as err:
+        raise CommandError(str(err)) from None
     _check_outputs(args)
+    payload(args)
     if args.robot is not None:
         require_bringup_check(args)
     setup(command_name(args))
-    from gen3jax.control.admittance import ControllerConfig
     from gen3jax.runtime import metrics
-    from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
 
-    model = _model(args)
+    model = payload_model(args)
     gains = _gains(args, model, rate)
+    loop_kwargs = {"max_cycle_periods": args.watchdog_periods, "realtime_priority": args.realtime_priority}
     if args.robot is None:
         result, summary = simulate_drag(args.mode, args.hand_path, args.duration, rate, gains, model=model,
-                                        seed=args.seed, realtime=args.realtime,
-                                        loop_kwargs={"max_cycle_periods": args.watchdog_periods})
+                                        seed=args.seed, realtime=args.realtime, backend=args.backend,
+                                        loop_kwargs=loop_kwargs)
         return _finish(args, result, summary, model)
 
     from gen3jax.robot.kortex import KortexArm
 
     robot = KortexArm(model, ip=args.robot, mode=args.kortex_mode)
-    controller = make_controller(model, ControllerConfig(mode=args.mode, output=output, dt=1.0 / rate))
-    config = LoopConfig(rate_hz=rate, duration_s=args.duration, realtime=True,
-                        max_cycle_periods=args.watchdog_periods)
-    result = run_loop(robot, controller, gains, config, meta={"ip": args.robot, "kortex_mode": args.kortex_mode})
-    return _finish(args, result, metrics.summarize(result.log, model), model)
+    result = guide(robot, model, args.mode, gains, rate_hz=rate, duration_s=args.duration, output=output,
+                   backend=args.backend, loop_kwargs=loop_kwargs,
+                   meta={"ip": args.robot, "kortex_mode": args.kortex_mode})
+    return _finish(args, result, {**metrics.summarize(result.log, model), **feel_figures(result.log)}, model)
 
 
 def _common(p: argparse.ArgumentParser, duration: float) -> None:
-    p.add_argument("--mode", choices=MODES, default="admittance",
-                   help="controller: joint-space admittance (default), Cartesian admittance at the tool, or the "
-                        "report's Algorithm 1 (paper)")
+    p.add_argument("--mode", choices=MODES, default=DEFAULT_MODE,
+                   help=f"controller (default {DEFAULT_MODE}): cartesian, the Cartesian admittance at the tool; "
+                        "admittance, the joint-space law; paper, the report's Algorithm 1")
     p.add_argument("--gains", metavar="FILE", help="gains file (JSON, as gen3jax tune writes) of the chosen mode")
-    p.add_argument("--tool", metavar="FILE.json",
-                   help="the tool on the flange, a file of gen3jax identify (default: none); the model and so the "
-                        "controller's gravity and torque estimate carry it")
+    add_payload_options(p)
+    add_backend_option(p)
     p.add_argument("--duration", type=DURATION, default=duration, metavar="S",
                    help=f"run length [s], in (0, {MAX_DURATION_S:g}] (default {duration:g})")
     p.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed of the simulated arm, >= 0 (default 0)")
@@ -186,7 +196,8 @@ def register(subparsers) -> None:
     drag.add_argument("--robot", metavar="IP", help="the real arm's address (default: the simulated arm)")
     add_skip_check(drag)
     drag.add_argument("--kortex-mode", choices=KORTEX_MODES, default="high_level",
-                      help="real arm: Kortex control path (default high_level, ~40 Hz joint speeds)")
+                      help="real arm: Kortex control path (default high_level, ~40 Hz joint speeds); "
+                           "low_level_torque runs --mode admittance only")
     drag.add_argument("--rate", type=RATE, metavar="HZ",
                       help="control rate [Hz]: simulated arm 1000/n for n = 1..100 (default 1000); real arm "
                            "10-100 on the high-level path (default 40), 1000 on the low-level paths")
@@ -196,5 +207,8 @@ def register(subparsers) -> None:
                       help="simulated arm: pace the loop on the wall clock (the real arm always is)")
     drag.add_argument("--watchdog-periods", type=WATCHDOG_PERIODS, default=10.0, metavar="N",
                       help="paced runs: stop when a cycle takes longer than N periods, N in [1, 50] (default 10)")
+    drag.add_argument("--realtime-priority", type=integer(1, 99), metavar="N",
+                      help="paced runs: the control loop's thread under SCHED_FIFO at priority N in [1, 99] (10-50 "
+                           "is modest); where not permitted the run goes on normally, with one note (default: off)")
     drag.add_argument("--out", metavar="FILE.png", help="also write the figure of the run (PNG)")
     drag.set_defaults(func=run_drag)

@@ -7,10 +7,15 @@ as its controller; the sessions are :mod:`gen3jax.sessions.track` and :mod:`gen3
 - ``track``: a waypoint task (``--waypoints FILE``, JSON list of 7-vectors [rad]; default
   :func:`gen3jax.sessions.track.default_task`), pushed once by the simulated hand (``--push-force``,
   ``--push-at``); it yields, holds, returns (``--target``) and goes on.
-- ``teach``: drag along a scripted hand path (simulated) or by hand (real arm) for ``--duration``;
-  the recording is processed (:func:`gen3jax.control.teach.process`) and saved to ``--out``.
+- ``teach``: drag along a scripted hand path (simulated) or by hand (real arm) for ``--duration``, in
+  ``--mode`` (default the Cartesian admittance, as ``gen3jax drag``); the recording is processed
+  (:func:`gen3jax.control.teach.process`) and saved to ``--out``.
 - ``replay``: load and validate the file (a bad file is an error before any robot is opened), approach
   its first point, replay at ``--speed`` (capped to the planning limits), interruptible.
+
+All three take the tool (``--tool FILE`` or ``--payload-kg KG --payload-com X Y Z``), declared in the model
+the controller and the simulated arm use, and ``--backend`` of :mod:`gen3jax.cli.common`: what computes the
+controller (the interrupt machine of track and replay, the drag controller of teach) and the simulated arm.
 
 ``--json`` prints one JSON object (NaN as null); the figures are those of
 :func:`gen3jax.runtime.metrics.track_metrics` and :func:`gen3jax.runtime.metrics.replay_rms_rad`.
@@ -37,12 +42,16 @@ from gen3jax.cli.common import (
     RATE,
     SEED,
     CommandError,
+    add_backend_option,
+    add_payload_options,
     add_skip_check,
     command_name,
     control_rate,
     finite,
     output_file,
     partial_name,
+    payload,
+    payload_model,
     print_json,
     real,
     require_bringup_check,
@@ -51,6 +60,7 @@ from gen3jax.cli.common import (
 from gen3jax.files import read_text
 from gen3jax.sessions import teach as teach_session
 from gen3jax.sessions import track as track_session
+from gen3jax.sessions.drag import DEFAULT_MODE, MODES, controller_output
 
 SPEED = real(0.0, 4.0, lo_open=True)
 PUSH_FORCE = real(0.0, 100.0, unit="N")
@@ -65,13 +75,15 @@ def _config(args, dt: float, output: str = "velocity"):
 
 
 def _check(args, out_suffix: str = ".png") -> None:
-    """What can be checked before anything runs: the rate and the output paths (status 2)."""
+    """What can be checked before anything runs: the rate, the tool and the output paths (status 2)."""
     if args.robot is None:
         if args.rate is not None and args.rate != LOW_LEVEL_RATE_HZ:
             raise CommandError(f"--rate {args.rate:g}: the simulated arm runs {args.command} at 1000 Hz; "
                                "--rate is for the real arm (--robot IP)")
     else:
         control_rate(args.rate, args.robot, args.kortex_mode)
+    payload(args)
+    if args.robot is not None:
         require_bringup_check(args)
     if args.log:
         output_file(args.log, "--log", ".npz")
@@ -99,6 +111,8 @@ def _emit(args, report: dict, lines) -> None:
 
 def _save_outputs(args, result, report: dict, model, params) -> None:
     from gen3jax.runtime.log import save_log
+
+    report.update({key: result.log.meta.get(key) for key in ("backend", "plant_backend", "backend_note")})
 
     if args.log:
         result.log.meta["summary"] = {k: v for k, v in report.items() if not isinstance(v, list)}
@@ -150,9 +164,8 @@ def run_track(args) -> int:
     waypoints = track_session.default_task() if args.waypoints is None else load_waypoints(args.waypoints)
     setup(command_name(args))
     from gen3jax.control import trajectory
-    from gen3jax.model import gen3
 
-    model = gen3()
+    model = payload_model(args)
     try:
         traj = trajectory.from_waypoints(model, waypoints, trajectory.limits(model, args.speed_fraction,
                                                                              args.accel_fraction))
@@ -168,7 +181,8 @@ def run_track(args) -> int:
         pushes = [track_session.HandPush(args.push_at, args.push_force, tuple(args.push_direction))] if simulated_push \
             else []
         result, report, params = track_session.simulate_track(model, traj, pushes, config=_config(args, 1e-3),
-                                                              duration_s=duration, seed=args.seed)
+                                                              duration_s=duration, seed=args.seed,
+                                                              backend=args.backend)
     else:
         from gen3jax.control import interrupt
 
@@ -176,7 +190,7 @@ def run_track(args) -> int:
         config = _config(args, dt, output)
         params = interrupt.interrupt_params(model, config, traj)
         result = track_session.run_interrupt(robot, model, config, params, duration + 10.0, realtime=True,
-                                             meta={"ip": args.robot})
+                                             meta={"ip": args.robot}, backend=args.backend)
         from gen3jax.runtime.metrics import track_metrics
 
         report = track_metrics(model, params, result.log)
@@ -190,28 +204,26 @@ def run_track(args) -> int:
 
 def run_teach(args) -> int:
     """``gen3jax teach --out FILE``: a run that stopped early is saved as NAME.partial.npz, never over FILE."""
+    try:
+        output = controller_output(args.mode, None if args.robot is None else args.kortex_mode)
+    except ValueError as err:
+        raise CommandError(str(err)) from None
     _check(args, ".npz")
     setup(command_name(args))
-    from gen3jax.model import gen3
+    from gen3jax.sessions.drag import guide, simulate_drag
 
-    model = gen3()
+    model = payload_model(args)
     if args.robot is None:
-        from gen3jax.sessions.drag import simulate_drag
-
-        result, _ = simulate_drag("admittance", args.hand_path, args.duration, 1000.0, model=model, seed=args.seed)
-        source = {"robot": "SimArm", "hand_path": args.hand_path, "seed": args.seed}
+        result, _ = simulate_drag(args.mode, args.hand_path, args.duration, 1000.0, model=model, seed=args.seed,
+                                  backend=args.backend)
+        source = {"robot": "SimArm", "hand_path": args.hand_path, "seed": args.seed, "mode": args.mode}
     else:
-        from gen3jax.control.admittance import ControllerConfig
-        from gen3jax.control.gains import default_gains
-        from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
-
-        robot, dt, output = _real_arm(args, model)
-        controller = make_controller(model, ControllerConfig(dt=dt, output=output))
+        robot, dt, _ = _real_arm(args, model)
         if not args.json:
             print(f"gen3jax teach: guide the arm for {args.duration:g} s", file=sys.stderr)
-        result = run_loop(robot, controller, default_gains(model),
-                          LoopConfig(rate_hz=1.0 / dt, duration_s=args.duration, realtime=True))
-        source = {"robot": "KortexArm", "ip": args.robot}
+        result = guide(robot, model, args.mode, rate_hz=1.0 / dt, duration_s=args.duration, output=output,
+                       backend=args.backend)
+        source = {"robot": "KortexArm", "ip": args.robot, "mode": args.mode}
     out = pathlib.Path(args.out)
     stopped = result.stop_reason
     target = partial_name(out) if stopped else out
@@ -233,16 +245,16 @@ def run_replay(args) -> int:
     _check(args)
     setup(command_name(args))
     from gen3jax.control import teach
-    from gen3jax.model import gen3
 
-    model = gen3()
+    model = payload_model(args)
     try:  # validated before any robot exists: a bad file never moves the arm
         traj, arrays, meta = teach.load_teach(args.file, model)
     except (OSError, teach.TeachFileError) as err:
         raise CommandError(str(err)) from None
     if args.robot is None:
         result, report, params = teach_session.simulate_replay(model, args.file, args.speed,
-                                                               config=_config(args, 1e-3), seed=args.seed)
+                                                               config=_config(args, 1e-3), seed=args.seed,
+                                                               backend=args.backend)
     else:
         from gen3jax.control import interrupt, trajectory
 
@@ -251,7 +263,7 @@ def run_replay(args) -> int:
         config = _config(args, dt, output)
         params = interrupt.interrupt_params(model, config, traj)
         result = track_session.run_interrupt(robot, model, config, params, float(traj.t[-1]) + 15.0, realtime=True,
-                                             meta={"ip": args.robot, "file": str(args.file)})
+                                             meta={"ip": args.robot, "file": str(args.file)}, backend=args.backend)
         report = teach_session.replay_report(model, params, result, arrays, meta, args.speed, used)
     if report["speed_used"] < report["speed_requested"] and not args.json:
         print(f"gen3jax replay: speed capped at {report['speed_used']:.3g} (the planning limits)", file=sys.stderr)
@@ -269,6 +281,10 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="real arm: control rate [Hz], 10-100 on the high-level path (default 40), 1000 on the "
                         "low-level paths (the simulated arm runs at 1000)")
     add_skip_check(p)
+    add_payload_options(p)
+    add_backend_option(p, "compute backend of the controller (the interrupt machine of track and replay, teach's "
+                          "drag controller) and of the simulated arm: native C code when a C compiler builds it, "
+                          "else XLA with a one-line note (auto, default), native only, or xla")
     p.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed of the simulated arm, >= 0 (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object of the metrics, nothing else")
     p.add_argument("--log", metavar="FILE.npz", help="write the run log (.npz) with the mode trace")
@@ -314,6 +330,8 @@ def register(subparsers) -> None:
                     "and save it as a teach file for gen3jax replay. A run that stops early is saved as "
                     "NAME.partial.npz and never replaces FILE.")
     _common(teach_parser)
+    teach_parser.add_argument("--mode", choices=MODES, default=DEFAULT_MODE,
+                              help=f"drag controller while recording, as gen3jax drag (default {DEFAULT_MODE})")
     teach_parser.add_argument("--out", required=True, metavar="FILE.npz", help="teach file to write (.npz)")
     teach_parser.add_argument("--duration", type=DURATION, default=7.0, metavar="S",
                               help=f"recording length [s], in (0, {MAX_DURATION_S:g}] (default 7)")

@@ -21,9 +21,11 @@ Per sample (period :math:`\Delta t`; :math:`r` the external-torque estimate of
        && \text{wrench at the tool [N; N m], base frame} \\
    F_f &\leftarrow F_f + \alpha (F - F_f)
        && \text{low-pass, } \alpha = 1 - e^{-2\pi f_c \Delta t} \\
-   \tilde F &= \big(\mathrm{dz}(f_f;\, d_f, w_f),\ \mathrm{dz}(m_f;\, d_m, w_m)\big), \quad
+   \tilde F &= \big(\mathrm{dz}(f_f;\, s_f d_f, s_f w_f),\ \mathrm{dz}(m_f;\, s_m d_m, s_m w_m)\big), \quad
        \mathrm{dz}(x; d, w) = \mathrm{db}(\lVert x \rVert; d, w)\, x / \lVert x \rVert
-       && \text{radial dead zone, exactly 0 inside } d - w \\
+       && \text{radial dead zone, exactly 0 inside } s (d - w) \\
+   s_f &= \max\big(1, \lVert A_f \rVert_2 / n_f\big), \quad s_m = \max\big(1, \lVert A_m \rVert_2 / n_m\big)
+       && A = (J J^\top + \lambda^2 I)^{-1} J, \text{ rows } A_f, A_m \text{ (:func:`noise_scale`)} \\
    D' &= D\, L\, \iota, \quad M' = M \sqrt{L}
        && \text{guard } L \ge 1, \text{ intent } \iota \ (:mod:`gen3jax.control.guard`) \\
    \nu^{*} &= \frac{M' \nu_0 + \Delta t\,(R^\top \tilde F - K\, R^\top e)}{M' + \Delta t D' + \Delta t^2 K}
@@ -31,6 +33,12 @@ Per sample (period :math:`\Delta t`; :math:`r` the external-torque estimate of
 
 :math:`R` is the identity (frame ``"base"``) or :math:`W_R_T` (``"tool"``); :math:`\nu` the
 virtual twist [m/s; rad/s] in that frame, :math:`(v^*, \omega^*) = R \nu^*` in the base frame;
+:math:`n_f, n_m` (:data:`NOISE_GAIN_HOME`) the noise gains of the estimate at Home, so that the dead
+zone grows where the estimate amplifies the torque sensors' noise more (near a singularity); while the
+arm moves under a sustained push (the guard's slow force, low-passed at :math:`f_1`, beyond
+:math:`s_f (d_f - w_f)`), :math:`s_f` is multiplied by :math:`\kappa` = :data:`SLIDE_FRACTION`: like sliding
+friction below static friction, a hand that brings the arm to rest leaves less force on it (which the
+servo's compliance gives back as a spring-back at the let-go), and noise alone still starts nothing;
 :math:`e = (p - p_a,\ \log(R_T R_a^\top)^\vee)` the pose offset from the anchor (the start pose),
 used only with :math:`K > 0` (default 0: no spring). Joint speeds, with
 :math:`A^\#_W = W^{-1} A^\top (A W^{-1} A^\top + \lambda^2 I)^{-1}`:
@@ -40,7 +48,7 @@ used only with :math:`K > 0` (default 0: no spring). Joint speeds, with
    \dot q_t &= J_t{}^\#_W\, v^*, \quad N_t = I - J_t{}^\#_W J_t
        && \text{translation, first} \\
    \dot q_r &= N_t\, (J_r N_t)^\#_W\, (\omega^* - J_r \dot q_t)
-       && \text{rotation, in what translation leaves free} \\
+       && \text{rotation, in what translation leaves free (damped also by its own } \sigma_{min}) \\
    \dot q_n &= N\, \mathrm{dz}\big(\mathrm{lp}(\tau - J^\top F);\, d_n, w_n\big) / D_n
        && \text{elbow: null-space admittance, } N \text{ the null space of both}
 
@@ -128,6 +136,20 @@ ZERO_S = 0.4
 """Default start-up zeroing window of mode ``"cartesian"`` [s]."""
 BRAKE_FRACTION = 0.5
 """Braking toward a position limit at this fraction of ``accel_max`` (:func:`braking_bounds`)."""
+NOISE_GAIN_HOME = (6.0, 2.4)
+"""Spectral norms of the force [1/m] and moment [1] rows of the wrench map at the Gen3's Home pose (5.9 and 2.3):
+the dead zone is the gains' one where the estimate amplifies the torque sensors' noise no more than there, and
+grows with that gain elsewhere (1.7x and 2.3x at the wrist singularity's 3 degrees, :func:`noise_scale`)."""
+SLIDE_FRACTION = 2.0 / 3.0
+"""The force's dead zone of an arm already moving, as a fraction of that of an arm at rest (like sliding friction below
+static friction): a hand that brings the arm to rest leaves less force on it (the servo gives it back as a
+spring-back at the let-go), while sensor noise alone still cannot start a motion."""
+ROTATION_SINGULAR_VALUE = 0.3
+"""sigma_0 of the rotation stage [1]: the smallest singular value of J_r N_t (the rotation left free by the
+translation) below which its least squares are damped; 0.43 at Home, 0.41 8 degrees from j4's limit, 0.16-0.2
+within 4 degrees of the wrist's singularity (j6 = 0)."""
+ROTATION_SINGULAR_DAMPING = 0.2
+"""lambda_max of the rotation stage [1]."""
 BRAKE_LAG_S = 0.03
 """Lag of the arm's speed servo that the braking allows for [s] (Kortex-like: 25 ms, :mod:`gen3jax.sim.servo`)."""
 
@@ -276,11 +298,20 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
     filter, 200/s observer).
 
     Slower rates (``dt`` > 5 ms, the 40 Hz high-level path: half a period of hold and a period of
-    transport add ~14 ms of delay to the servo's lag, and each sample carries the sensors' full
-    noise): 50 N s/m and 0.3 kg, the lightest feel whose linearised loop keeps a 1000 N/m hand
-    stable with a margin (``gen3jax bench feel`` prints the margins); dead zone 3 N and 0.5 N m
-    (narrower, the noise of single samples moves an untouched arm by millimetres); 6 Hz filter,
-    40/s observer. The guard covers stiffer grips at both rates.
+    transport add 13.5 ms of delay to the servo's 25 ms lag, and each sample carries the sensors' full
+    noise): 10 Hz filter and 80/s observer (each ~18 degrees of lag at the 2.7 Hz crossover of a
+    1000 N/m hand; 6 Hz and 40/s took 24 and 23), 50 N s/m and 0.3 kg, above the lightest feel whose
+    linearised loop keeps a 1000 N/m hand stable with 30 degrees of margin (36 N s/m; a 3000 N/m hand
+    needs 139, :func:`gen3jax.bench.feel.bounds`: the guard covers it). Dead zone 2.5 N and 0.6 N m,
+    inner edges 2 N and 0.4 N m: narrower, single samples of noise move an untouched arm; wider, the
+    force a hand leaves on a held arm grows, which the servo's compliance gives back as a spring-back
+    at the let-go (:data:`SLIDE_FRACTION`). Least squares damped to 0.2 below sigma 0.15 (Home's
+    sigma_min is 0.159: untouched), which halves the joint speeds that the noise of the estimate asks
+    for near the wrist's and shoulder's singularities; joint speeds at 0.8 of the limit (the servo
+    overshoots a 40 Hz command held 25 ms while a stiff hand pulls).
+
+    Hold where dropped: 20/s at both rates (faster holds against the servo's spring-back; the 40 Hz
+    loop's 40 ms of lag and delay leave it ~50 degrees of phase margin).
 
     Rotation: 1.5 (3 at 40 Hz) N m s/rad and 0.01 kg m^2: a 1 N m twist turns the tool ~0.5 rad/s.
     """
@@ -289,19 +320,19 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
         mass=[0.3 if slow else 0.2] * 3 + [0.01] * 3,
         damping=[50.0 if slow else 25.0] * 3 + [3.0 if slow else 1.5] * 3,
         stiffness=[0.0] * 6,
-        deadband=[3.0, 0.5] if slow else [1.5, 0.3],
-        deadband_width=[1.0, 0.15] if slow else [0.5, 0.1],
-        cutoff_hz=6.0 if slow else 20.0,
-        singular_value=0.1,
-        singular_damping=0.05,
+        deadband=[2.5, 0.6] if slow else [1.5, 0.3],
+        deadband_width=[0.5, 0.2] if slow else [0.5, 0.1],
+        cutoff_hz=10.0 if slow else 20.0,
+        singular_value=0.15 if slow else 0.1,
+        singular_damping=0.2 if slow else 0.05,
         null_damping=5.0,
         null_deadband=2.0,
         null_deadband_width=0.5,
         limit_weight=2.0,
         limit_zone=[0.2, 0.2, 0.2],
-        speed_fraction=[0.9] * N_JOINTS,
+        speed_fraction=[0.8 if slow else 0.9] * N_JOINTS,
         accel_max=[5.0] * N_JOINTS,
-        observer_gain=[(40.0 if slow else 200.0)] * N_JOINTS,
+        observer_gain=[(80.0 if slow else 200.0)] * N_JOINTS,
         zero_tol=[1.5] * 4 + [0.8] * 3 if slow else [0.5] * 4 + [0.25] * 3,
         zero_speed=0.02,
         guard_band_hz=[2.0, 20.0] if slow else [3.0, 20.0],
@@ -314,7 +345,7 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
         moment_length=0.3,
         intent=0.3,
         intent_power=0.5,
-        hold_gain=10.0 if slow else 20.0,
+        hold_gain=20.0,
     )
     return CartesianGains(**{k: jnp.asarray(np.asarray(v, dtype=float), dtype=model.dtype) for k, v in values.items()})
 
@@ -387,8 +418,22 @@ def singular_damping(J, sigma0, lambda_max):
 
 def tool_wrench(J, tau, lam2):
     """Least-squares wrench F = (J J^T + lambda^2 I)^-1 J tau at the tool [N; N m], base frame, shape (6,)."""
+    return wrench_map(J, lam2) @ tau
+
+
+def wrench_map(J, lam2):
+    """The (6, 7) map A = (J J^T + lambda^2 I)^-1 J from joint torques [N m] to the tool wrench [N; N m]."""
     A = J @ J.T + lam2 * jnp.eye(6, dtype=J.dtype)
-    return jsl.cho_solve(jsl.cho_factor(A, lower=True), J @ tau)
+    return jsl.cho_solve(jsl.cho_factor(A, lower=True), J)
+
+
+def noise_scale(A):
+    """(s_f, s_m) >= 1, shape (2,): how much more than at Home the estimate of the force and of the moment
+    amplifies an error of the joint torques: the spectral norms of the force and moment rows of A (6, 7),
+    over :data:`NOISE_GAIN_HOME`, floored at 1."""
+    gains = jnp.stack([jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(A[:3] @ A[:3].T)[-1], 0.0)),
+                       jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(A[3:] @ A[3:].T)[-1], 0.0))])
+    return jnp.maximum(gains / jnp.asarray(NOISE_GAIN_HOME, A.dtype), 1.0)
 
 
 def limit_weights(model: Model, q, direction, zone, c):
@@ -426,17 +471,22 @@ def _dls(A, w, lam2):
     return jsl.cho_solve(jsl.cho_factor(B, lower=True), Aw).T
 
 
-def prioritized_speeds(J, w, lam2, v, omega):
+def prioritized_speeds(J, w, lam2, v, omega, rot_sigma0=0.0, rot_lambda=0.0):
     """Joint speeds [rad/s] (7,) of a tool velocity v [m/s] (3,) first and an angular velocity omega [rad/s] (3,)
     in what it leaves free: (translation part, rotation part, null-space projector of both (7, 7)).
 
-    q_t = J_t^#_W v; q_r = N_t (J_r N_t)^#_W (omega - J_r q_t), N_t = I - J_t^#_W J_t (both damped by lambda^2).
+    q_t = J_t^#_W v; q_r = N_t (J_r N_t)^#_W (omega - J_r q_t), N_t = I - J_t^#_W J_t, both damped by lambda^2;
+    the rotation also by its own conditioning, lambda_r^2 = rot_lambda^2 (1 - sigma_min^2(J_r N_t) / rot_sigma0^2)_+
+    [1] (the wrist's singularity, which the whole Jacobian's sigma_min hardly tells from Home's: see
+    :data:`ROTATION_SINGULAR_VALUE`), the larger of the two.
     """
     eye = jnp.eye(J.shape[1], dtype=J.dtype)
     P_t = _dls(J[:3], w, lam2)
     N_t = eye - P_t @ J[:3]
     J_rn = J[3:] @ N_t
-    P_r = N_t @ _dls(J_rn, w, lam2)
+    s2 = jnp.maximum(jnp.linalg.eigvalsh(J_rn @ J_rn.T)[0], 0.0)
+    lam2_r = jnp.maximum(lam2, rot_lambda**2 * jnp.maximum(1.0 - s2 / jnp.maximum(rot_sigma0, 1e-12) ** 2, 0.0))
+    P_r = N_t @ _dls(J_rn, w, lam2_r)
     q_t = P_t @ v
     return q_t, P_r @ (omega - J[3:] @ q_t), N_t - P_r @ J_rn
 
@@ -487,16 +537,23 @@ def cartesian_command(model: Model, frame: str, dt: float, g: CartesianGains, cs
     W_R_T, W_p_T = kinematics.tool_pose(model, q)
     J = kinematics.tool_jacobian(model, q)
     lam2 = singular_damping(J, g.singular_value, g.singular_damping)
-    F = tool_wrench(J, tau, lam2)
+    A = wrench_map(J, lam2)
+    F = A @ tau
     alpha = low_pass_alpha(g.cutoff_hz, dt)
     wrench_f = cs.wrench_f + alpha * (F - cs.wrench_f)
-    F_db = jnp.concatenate([radial_deadband(wrench_f[:3], g.deadband[0], g.deadband_width[0]),
-                            radial_deadband(wrench_f[3:], g.deadband[1], g.deadband_width[1])])
     signal = jnp.concatenate([F[:3], F[3:] / g.moment_length])
     fresh = osc_guard.guard_init(signal)
     previous = jax.tree.map(lambda a, b: jnp.where(was_guiding, a, b), cs.guard, fresh)
     guard = osc_guard.guard_step(previous, signal, dt, g.guard_band_hz, g.guard_power_hz, g.guard_threshold,
                                  g.guard_ratio, g.guard_rate, g.guard_relax_s, g.guard_max)
+    # The force's dead zone narrows (SLIDE_FRACTION) while the arm moves under a sustained push: a slow force
+    # (the guard's low-pass at f1) beyond the inner edge of the zone at rest, which noise does not reach.
+    s_f, s_m = noise_scale(A)
+    slow_f = jnp.sqrt(jnp.sum(guard.slow2[:3] ** 2))
+    sliding = jnp.any(cs.twist != 0.0) & (slow_f > s_f * (g.deadband[0] - g.deadband_width[0]))
+    s_f = s_f * jnp.where(sliding, SLIDE_FRACTION, 1.0)
+    F_db = jnp.concatenate([radial_deadband(wrench_f[:3], s_f * g.deadband[0], s_f * g.deadband_width[0]),
+                            radial_deadband(wrench_f[3:], s_m * g.deadband[1], s_m * g.deadband_width[1])])
 
     R = _frame_rotation(frame, W_R_T)
     F_c = _rotate(R, F_db, inverse=True)
@@ -511,7 +568,8 @@ def cartesian_command(model: Model, frame: str, dt: float, g: CartesianGains, cs
 
     nu_W = _rotate(R, nu_star, inverse=False)
     w = limit_weights(model, q, J.T @ nu_W, g.limit_zone, g.limit_weight)
-    q_t, q_r, N = prioritized_speeds(J, w, lam2, nu_W[:3], nu_W[3:])
+    q_t, q_r, N = prioritized_speeds(J, w, lam2, nu_W[:3], nu_W[3:], ROTATION_SINGULAR_VALUE,
+                                     ROTATION_SINGULAR_DAMPING)
     tau_f_null = tau_f_null + alpha * (tau - J.T @ F - tau_f_null)
     null_db = radial_deadband(tau_f_null, g.null_deadband, g.null_deadband_width)
     qd_null = N @ (null_db / g.null_damping)

@@ -5,7 +5,8 @@ runs compiled C. ``fn`` closes over its static parts (the model: its numbers bec
 the C code); the example arguments give the shapes and dtypes of the traced ones (their values
 do not matter). ``backend``: ``"native"`` (raise :class:`gen3jax.native.errors.NativeError` when
 it cannot be built), ``"auto"`` (the XLA function instead, with the one-line reason in its
-``note``), ``"xla"`` (``jax.jit``).
+``note``, also issued as a :class:`NativeFallback` warning, once per reason in a process), ``"xla"``
+(``jax.jit``).
 
 Cache (:mod:`gen3jax.native.compiler`): the library is stored by a hash of its source, the
 compiler and the flags. A second key finds it without tracing where the function can be
@@ -34,13 +35,20 @@ import jax
 import numpy as np
 
 from gen3jax.native import arrays, compiler, emit, keys, split, trace, vector
-from gen3jax.native.errors import NativeError
+from gen3jax.native.errors import NativeError, UnknownBackend
 from gen3jax.native.function import NativeFunction, XlaFunction
 from gen3jax.native.graph import Graph
 
 SYMBOL = "gen3jax_native_fn"
 BACKENDS = ("auto", "native", "xla")
 INDEX_VERSION = 1
+
+
+def check_backend(backend) -> str:
+    """``backend`` if it is one of :data:`BACKENDS`, else :class:`gen3jax.native.errors.UnknownBackend` (one line)."""
+    if not (isinstance(backend, str) and backend in BACKENDS):
+        raise UnknownBackend(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    return backend
 
 
 class NativeFallback(UserWarning):
@@ -191,8 +199,7 @@ def build(functions: dict, *, dtype=None, opt_level=compiler.DEFAULT_OPT, backen
     Every entry gets a callable: native, or with ``backend="auto"`` the XLA fallback whose ``note``
     says why (``backend="native"`` raises the first error instead). See :func:`jit` for the options.
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    check_backend(backend)
     specs = {name: (fn, tuple(_cast(args, dtype))) for name, (fn, args) in functions.items()}
     if backend == "xla":
         return {name: XlaFunction(fn, None) for name, (fn, _) in specs.items()}
@@ -264,9 +271,16 @@ def _compile(j: _Job, directory: pathlib.Path, cc: str, flags: tuple, cache: boo
     return None
 
 
+_FALLBACK_REGISTRY: dict = {}
+"""One warnings registry for every fallback: under the default filter a reason is shown once per process."""
+
+
 def _fallback(fn, err: Exception) -> XlaFunction:
     note = f"{err}; using XLA"
-    warnings.warn(note, NativeFallback, stacklevel=_caller_level())
+    # one location for all callers (the controller's build, the simulated arm's, ...): the warnings
+    # machinery shows each reason once (a filter of "always", as pytest.warns sets, shows each one)
+    warnings.warn_explicit(note, NativeFallback, "gen3jax.native", 0, module="gen3jax.native",
+                           registry=_FALLBACK_REGISTRY)
     return XlaFunction(fn, note)
 
 

@@ -27,3 +27,7 @@ class CompilerNotFound(NativeError):
 
 class BuildError(NativeError):
     """The C compiler failed, or the shared library it wrote cannot be loaded."""
+
+
+class UnknownBackend(NativeError, ValueError):
+    """A backend name other than ``"auto"``, ``"native"`` or ``"xla"``."""

@@ -3,7 +3,8 @@
 A call flattens its arguments (their structure must be the example's), writes every leaf into
 its slot of a preallocated input buffer (one per dtype: the one copy the ABI needs, with NumPy's
 casting; Python scalars, NumPy and JAX arrays alike), calls the C function once through ctypes and
-returns read-only NumPy arrays (scalars for shape ()), views of one fresh copy of each output buffer.
+returns read-only NumPy arrays (scalars for shape ()), views of one fresh read-only copy of each output
+buffer.
 A top-level argument passed again as the same object is not written again when all its leaves are
 immutable (JAX arrays, scalars, read-only arrays): a controller's gains cost nothing to pass again.
 A part of the last result passed back (the state of ``(state, command)``) is copied buffer to buffer
@@ -23,6 +24,7 @@ from gen3jax.native.emit import Layout
 from gen3jax.native.errors import NativeError
 
 _SCALARS = (float, int, bool)
+_frombuffer = np.frombuffer  # of ``bytes``: a read-only array, made in one step
 
 
 def _immutable(x) -> bool:
@@ -61,6 +63,7 @@ class NativeFunction:
         self._batch = batch
         self._symbol, self._vector = symbol, None
         self._in, self._out = layout.buffers("in"), layout.buffers("out")
+        self._out_dtypes = [b.dtype for b in self._out]
         self._in_ptrs = (ctypes.c_void_p * max(len(self._in), 1))(*[b.ctypes.data for b in self._in])
         self._out_ptrs = (ctypes.c_void_p * max(len(self._out), 1))(*[b.ctypes.data for b in self._out])
         self._args = (ctypes.addressof(self._in_ptrs), ctypes.addressof(self._out_ptrs))
@@ -139,15 +142,12 @@ class NativeFunction:
                         raise NativeError(f"gen3jax.native: an argument has shape {_shape(x)}, built for {shape}")
                     v[...] = x
                 self._fn(*self._args)
-                out = self._out[0].copy()
-            out.flags.writeable = False
+                out = _frombuffer(self._out[0].tobytes(), self._out_dtypes[0])  # a read-only copy
             return out if len(self._out_shape) == 1 else out.reshape(self._out_shape)
         with self._lock:
             self._write(args)
             self._fn(*self._args)
-            flat = [b.copy() for b in self._out]
-            for b in flat:
-                b.flags.writeable = False
+            flat = [_frombuffer(b.tobytes(), t) for b, t in zip(self._out, self._out_dtypes)]  # noqa: B905 (read-only)
             if self._build is not None:
                 out = self._build(*flat)
             else:

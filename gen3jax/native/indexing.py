@@ -1,7 +1,8 @@
 """Rules of the indexing primitives: gather, scatter (set, add, mul, min, max), pad, dynamic (update) slice.
 
 Indices must be constants once the model is folded in (``x[-1]``, ``.at[idx].set`` with a fixed
-``idx``, ``jacfwd``'s bases); an index known only at run time is refused by name. Out-of-bounds
+``idx``, ``jacfwd``'s bases); an index known only at run time is refused by name, except for the
+starts of a dynamic slice (a delay line's ``buffer[delay]``), which select among every window. Out-of-bounds
 starts follow XLA: gather and dynamic slices clamp (``FILL_OR_DROP`` gathers the fill value
 instead), ``FILL_OR_DROP`` scatters drop the update.
 """
@@ -122,9 +123,39 @@ def _starts(args, shape, sizes, primitive):
 
 def _dynamic_slice(g, params, args, out_avals):
     operand, sizes = args[0], tuple(params["slice_sizes"])
-    starts = _starts(args[1:], operand.shape, sizes, "dynamic_slice")
-    region = tuple(slice(s, s + k) for s, k in zip(starts, sizes, strict=True))
-    return [arrays.structural(lambda d: d[region], operand.dtype, operand)]
+    if all(a.const is not None for a in args[1:]):
+        starts = _starts(args[1:], operand.shape, sizes, "dynamic_slice")
+        region = tuple(slice(s, s + k) for s, k in zip(starts, sizes, strict=True))
+        return [arrays.structural(lambda d: d[region], operand.dtype, operand)]
+    return [_run_time_slice(g, operand, args[1:], sizes)]
+
+
+def _run_time_slice(g, operand: Arr, start_args, sizes) -> Arr:
+    """A dynamic slice whose starts are known at run time only: every clamped start a window, one chosen
+    by selects on ``clamp(start, 0, n - k) == s`` (as XLA clamps); the window of start 0 where none holds."""
+    options = []  # per dimension: [(start, condition Arr or None)]
+    for a, n, k in zip(start_args, operand.shape, sizes, strict=True):
+        if a.const is not None:
+            options.append([(min(max(int(a.const), 0), n - k), None)])
+            continue
+        dtype = np.dtype(a.dtype)
+        clamped = arrays.elementwise(g, "min", dtype, arrays.elementwise(g, "max", dtype, a, arrays.full((), 0, dtype)),
+                                     arrays.full((), n - k, dtype))
+        options.append([(s, arrays.elementwise(g, "eq", np.bool_, clamped, arrays.full((), s, dtype)))
+                        for s in range(n - k + 1)])
+    out = None
+    for combination in itertools.product(*options):
+        region = tuple(slice(s, s + k) for (s, _), k in zip(combination, sizes, strict=True))
+        window = arrays.structural(lambda d, region=region: d[region], operand.dtype, operand)
+        if out is None:
+            out = window
+            continue
+        conditions = [c for _, c in combination if c is not None]
+        chosen = conditions[0]
+        for c in conditions[1:]:
+            chosen = arrays.elementwise(g, "and", np.bool_, chosen, c)
+        out = arrays.elementwise(g, "select", operand.dtype, chosen, out, window)
+    return out
 
 
 def _dynamic_update_slice(g, params, args, out_avals):

@@ -23,7 +23,7 @@ _SAME = {
     "log": "log", "log1p": "log1p", "expm1": "expm1", "sqrt": "sqrt", "rsqrt": "rsqrt", "cbrt": "cbrt",
     "tanh": "tanh", "abs": "abs", "sign": "sign", "floor": "floor", "ceil": "ceil", "eq": "eq", "ne": "ne",
     "lt": "lt", "le": "le", "gt": "gt", "ge": "ge", "and": "and", "or": "or", "xor": "xor", "not": "not",
-    "is_finite": "is_finite", "select_n": "select",
+    "is_finite": "is_finite", "select_n": "select", "eq_to": "eq_to", "lt_to": "lt_to", "le_to": "le_to",
 }
 
 
@@ -44,6 +44,7 @@ def _identity(g, params, args, out_avals):
 
 for _name in ("copy", "copy_p", "stop_gradient", "optimization_barrier", "reduce_precision"):
     RULES[_name] = _identity
+RULES["device_put"] = _identity  # jnp.asarray of a traced value: placement means nothing in one C function
 
 
 def _round(g, params, args, out_avals):

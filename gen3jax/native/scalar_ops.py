@@ -3,7 +3,9 @@
 Operation names (a node's ``op``): ``add sub mul div rem neg max min pow atan2`` and the unary
 ``sin cos tan asin acos atan sinh cosh exp exp2 log log1p expm1 sqrt rsqrt cbrt tanh abs sign floor
 ceil round`` (float; ``param`` of round: 0 half away from zero, 1 half to even); the comparisons
-``eq ne lt le gt ge`` (result bool); ``and or xor not`` (bool or integer); ``select`` (``args[0]``
+``eq ne lt le gt ge`` (result bool) and the total-order ones ``eq_to lt_to le_to`` (XLA's TOTALORDER:
+floats ordered by their bits, -NaN < -inf < ... < -0 < +0 < ... < +inf < +NaN, a NaN equal to itself;
+integers as ``eq lt le``); ``and or xor not`` (bool or integer); ``select`` (``args[0]``
 the case index, bool or integer, then the cases); ``is_finite``; ``cvt`` (to the node's dtype);
 ``in`` (an input element, ``param`` = (leaf, flat index)). Integer semantics are XLA's: C
 division truncates, ``x / 0 = -1`` and ``x % 0 = x``; float to integer rounds toward zero,
@@ -18,8 +20,9 @@ from gen3jax.native.values import Node
 
 UNARY_FLOAT = ("sin", "cos", "tan", "asin", "acos", "atan", "sinh", "cosh", "exp", "exp2", "log", "log1p", "expm1",
                "sqrt", "rsqrt", "cbrt", "tanh", "abs", "sign", "floor", "ceil", "round")
-COMPARISONS = ("eq", "ne", "lt", "le", "gt", "ge")
-COMMUTATIVE = frozenset({"add", "mul", "max", "min", "eq", "ne", "and", "or", "xor"})
+TOTAL_ORDER = ("eq_to", "lt_to", "le_to")
+COMPARISONS = ("eq", "ne", "lt", "le", "gt", "ge", *TOTAL_ORDER)
+COMMUTATIVE = frozenset({"add", "mul", "max", "min", "eq", "ne", "and", "or", "xor", "eq_to"})
 PROPAGATES_NAN = frozenset({"add", "sub", "mul", "div", "rem", "neg", "max", "min", "atan2", *UNARY_FLOAT})
 """Float operations whose result is NaN when an operand is (tainted operands keep their poison)."""
 
@@ -48,6 +51,20 @@ def _to_int(x, dtype):
     return np.clip(t, float(info.min), float(info.max)).astype(dtype)
 
 
+def total_order_key(x) -> np.ndarray:
+    """Integers ordered as XLA's TOTALORDER orders ``x`` (a float's bits, the negative ones mirrored);
+    an integer or bool array as it is."""
+    x = np.asarray(x)
+    if x.dtype.kind != "f":
+        return x
+    bits = x.view(np.dtype(f"i{x.dtype.itemsize}"))
+    return np.where(bits < 0, bits ^ np.iinfo(bits.dtype).max, bits)
+
+
+def _total(compare):
+    return lambda a, b: compare(total_order_key(a), total_order_key(b))
+
+
 FLOAT_FUNCS = {
     "add": np.add, "sub": np.subtract, "mul": np.multiply, "div": np.divide, "rem": np.fmod, "neg": np.negative,
     "max": np.maximum, "min": np.minimum, "pow": np.power, "atan2": np.arctan2, "sin": np.sin, "cos": np.cos,
@@ -64,7 +81,8 @@ INT_FUNCS = {
 BOOL_FUNCS = {"and": np.logical_and, "or": np.logical_or, "xor": np.logical_xor, "not": np.logical_not,
               "max": np.logical_or, "min": np.logical_and}
 COMPARE_FUNCS = {"eq": np.equal, "ne": np.not_equal, "lt": np.less, "le": np.less_equal, "gt": np.greater,
-                 "ge": np.greater_equal}
+                 "ge": np.greater_equal, "eq_to": _total(np.equal), "lt_to": _total(np.less),
+                 "le_to": _total(np.less_equal)}
 
 
 def fold_arrays(op: str, dtype, args, param=None) -> np.ndarray:
@@ -165,6 +183,8 @@ def simplify(graph, op: str, dtype, args: tuple, param):
                     return a, None
                 if (op == "eq" or op == "le" or op == "ge" or op == "ne") and a.dtype.kind != "f":
                     return op != "ne", None
+                if op in TOTAL_ORDER:  # reflexive for every value, NaN included
+                    return op != "lt_to", None
             elif dtype.kind == "f" and (a.op == "neg" or b.op == "neg"):  # IEEE: x - y is x + (-y)
                 if op == "add":
                     return simplify(graph, "sub", dtype, (a, b.args[0]) if b.op == "neg" else (b, a.args[0]), None)

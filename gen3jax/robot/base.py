@@ -22,11 +22,14 @@ class Robot(abc.ABC):
       model: the :class:`gen3jax.model.Model` of this arm (limits are read from it).
       dt: the backend's native period [s] (1 ms for the simulated arm and Kortex low level).
       rate_range_hz: (lowest, highest) control rate [Hz] the backend accepts in a paced run; None: any.
+      backend: what computes a simulated arm's plant, ``"native"`` or ``"xla"`` (the run log's
+        ``plant_backend``); None for an arm of hardware.
     """
 
     model = None
     dt: float = 1e-3
     rate_range_hz: tuple[float, float] | None = None
+    backend: str | None = None
 
     @abc.abstractmethod
     def read(self) -> Feedback:

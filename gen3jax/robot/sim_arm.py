@@ -3,7 +3,10 @@
 The physics is the MJCF exported from the same :class:`~gen3jax.model.Model` (no actuators, joint
 limits as constraints, rotor inertia as ``armature``). Everything the arm and the world add to it
 (the Kortex-like servo, torque sensors, hand, faults) is the plant cycle of :mod:`gen3jax.sim.plant`,
-one jitted dispatch per period, whose torque MuJoCo receives through ``qfrc_applied``.
+whose torque MuJoCo receives through ``qfrc_applied``: one call per period of the cycle compiled to C
+by :mod:`gen3jax.native` (with the decoding of the sample, :func:`plant_period`, and the command
+limits in C too), or one jitted XLA dispatch (``backend="xla"``, or ``"auto"`` without a compiler);
+both give the same samples.
 
 One period, ``step()``:
 
@@ -14,7 +17,11 @@ One period, ``step()``:
 3. with ``trace=True``, one row of ground truth (:meth:`SimArm.trace`, a :class:`gen3jax.sim.plant.Record`).
 
 So ``read()`` after ``step()`` is the state at ``sim_time``, and a command reaches the joints one
-period after it is given (a 1 ms transport delay, as over the Kortex link). The boundary is the one
+period after it is given (a 1 ms transport delay, as over the Kortex link). With a feedback delay
+(``faults``: latency, jitter) the delay line starts with a history of the arm at rest: before the
+first physics step the plant cycle runs at the times ``-(depth - 1) dt, ..., 0``, so the first
+samples delivered are the rest pose under distinct, earlier time stamps (``t < 0``), never one sample
+repeated (which a runner would take for stale feedback). The boundary is the one
 the MJX rollout traces, run here in NumPy: ``read()`` is :func:`gen3jax.types.kortex_feedback` of the
 sample in Kortex units, ``command_velocity`` / ``command_torque`` are
 :func:`gen3jax.types.limit_velocity` / :func:`gen3jax.types.limit_torque` (a refused command stops
@@ -23,6 +30,7 @@ the arm, then raises ``SafetyError``).
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import NamedTuple
 
@@ -31,7 +39,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from gen3jax import types
+from gen3jax import native, types
 from gen3jax.model import gen3, pose
 from gen3jax.model.mjcf import to_mjmodel
 from gen3jax.model.types import Model
@@ -45,7 +53,6 @@ from gen3jax.sim.plant import (
     ARMATURE,
     DT,
     N_DRAWS,
-    NOISE_BLOCK,
     O_F,
     O_FAULT,
     O_GRIP,
@@ -72,8 +79,39 @@ from gen3jax.sim.plant import (
     SimState,
     compiled_cycle,
     initial_state,
+    sim_cycle,
 )
 from gen3jax.types import N_JOINTS
+
+
+def plant_period(model: Model, shape: fault_model.FaultShape, dt: float, q_lower, q_upper, params: SimParams,
+                 state: SimState, x):
+    """One plant cycle and the sample it delivers, decoded: ``(state, out, feedback)`` (the native cycle).
+
+    :func:`gen3jax.sim.plant.sim_cycle` (arguments as there), then :func:`gen3jax.types.kortex_feedback`
+    (in jnp) of its Kortex-units sample with the limits ``q_lower``, ``q_upper`` [rad], shape (7,):
+    what ``read()`` returns, computed in the same call (``t`` without the realtime clock's offset).
+    """
+    state, out = sim_cycle(model, shape, dt, params, state, x)
+    fb = types.kortex_feedback(out[O_T], out[O_Q_DEG], out[O_QD_DEG], out[O_TAU_KORTEX], out[O_FAULT], q_lower,
+                               q_upper, jnp)
+    return state, out, fb
+
+
+def velocity_limits(q_lower, q_upper, qd_max, qd_cmd, q):
+    """:func:`gen3jax.types.limit_velocity` (jnp) with the arm's limits first (closed over in the native boundary)."""
+    return types.limit_velocity(qd_cmd, q, q_lower, q_upper, qd_max, xp=jnp)
+
+
+def torque_limits(tau_max, tau_cmd):
+    """:func:`gen3jax.types.limit_torque` (jnp) with the arm's limits first."""
+    return types.limit_torque(tau_cmd, tau_max, xp=jnp)
+
+
+DRAW_CHUNK = 50
+"""Periods of random draws made at once. The generators' streams do not depend on how they are cut, so
+the draws are those of blocks of :data:`gen3jax.sim.plant.NOISE_BLOCK` periods (the same numbers for a
+seed), made in smaller pieces: the largest costs ~10 us instead of ~0.3 ms in one period."""
 
 
 class KortexSample(NamedTuple):
@@ -102,7 +140,8 @@ class SimArm(base.Robot):
       hand_damping: hand damper [N s/m].
       servo: :class:`~gen3jax.sim.servo.ServoParams` (default ``servo_params(model)``).
       sensor: :class:`~gen3jax.sim.sensors.SensorParams` (default noise 0.2 N m, drift 0.1 N m).
-      faults: :class:`~gen3jax.sim.faults.FaultConfig` (default: none).
+      faults: :class:`~gen3jax.sim.faults.FaultConfig` (default: none); a delay starts with a history at
+        rest (module docstring).
       seed: seed of the sensor noise and the faults.
       realtime: the runner paces this arm with its clock; time stamps are then on the monotonic
         clock (``time.monotonic()`` at construction + sim time). SimArm itself never sleeps.
@@ -112,6 +151,13 @@ class SimArm(base.Robot):
         (several): each a constant force ``force_n * W_u`` [N] (world frame) on link ``link``'s
         CoM while ``onset_s <= sim_time < onset_s + duration_s`` (the time at the start of a period).
       trace: record the ground truth of every physics period (:meth:`trace`).
+      backend: the plant cycle's: ``"auto"`` (native C where a compiler builds it, else XLA, the
+        one-line reason in ``backend_note``), ``"native"`` (:class:`gen3jax.native.NativeError` when it
+        cannot be built) or ``"xla"`` (one jitted dispatch per period). Both give the same samples.
+
+    Attributes:
+      backend: ``"native"`` or ``"xla"``, the plant cycle that runs; backend_note: why ``"auto"``
+        runs XLA (one line), else None.
     """
 
     def __init__(
@@ -131,7 +177,9 @@ class SimArm(base.Robot):
         damping=0.0,
         pushes: scenarios.Push | None = None,
         trace: bool = False,
+        backend: str = "auto",
     ):
+        native.check_backend(backend)
         self.model = gen3() if model is None else model
         self.dt = DT
         self.realtime = bool(realtime)
@@ -175,24 +223,51 @@ class SimArm(base.Robot):
             faults=fault_model.fault_arrays(faults, dtype),
             armature=jnp.asarray(self.mj_model.dof_armature, dtype),
         )
-        # Random draws come in blocks of NOISE_BLOCK periods from numpy generators seeded by `seed`
+        # Random draws come in blocks of DRAW_CHUNK periods from numpy generators seeded by `seed`
         # (no jax.random dispatch or compilation per period); the pure functions also take keys.
         seq_sensor, seq_fault = np.random.SeedSequence(seed).spawn(2)
         if faults.seed is not None:
             seq_fault = np.random.SeedSequence(faults.seed)
         self._rng_sensor, self._rng_fault = np.random.default_rng(seq_sensor), np.random.default_rng(seq_fault)
         state = initial_state(params, faults.shape, dtype)
-        self._cycle, self._p, s_flat, self._unravel_state = compiled_cycle(self.model, faults.shape, DT, params, state)
         self.params = params
-        self._xs = np.zeros(X_SIZE + s_flat.size, dtype=np.dtype(dtype))
-        self._xs[X_SIZE:] = s_flat
+        self._native = self._limit_velocity = self._limit_torque = self.backend_note = None
+        if backend != "xla":
+            x, v = np.zeros(X_SIZE, dtype=np.dtype(dtype)), np.zeros(N_JOINTS)
+            built = native.build({
+                "plant": (functools.partial(plant_period, self.model, faults.shape, DT, self._q_lower, self._q_upper),
+                          (params, state, x)),
+                "velocity": (functools.partial(velocity_limits, self._q_lower, self._q_upper, self._qd_max), (v, v)),
+                "torque": (functools.partial(torque_limits, self._tau_max), (v,)),
+            }, backend=backend)
+            if all(fn.backend == "native" for fn in built.values()):
+                self._native, self._limit_velocity, self._limit_torque = (built[k] for k in ("plant", "velocity",
+                                                                                            "torque"))
+            else:
+                self.backend_note = next(fn.note for fn in built.values() if fn.note)
+        self.backend = "xla" if self._native is None else "native"
+        if self._native is None:
+            self._cycle, self._p, s_flat, self._unravel_state = compiled_cycle(self.model, faults.shape, DT, params,
+                                                                              state)
+            self._xs = np.zeros(X_SIZE + s_flat.size, dtype=np.dtype(dtype))
+            self._xs[X_SIZE:] = s_flat
+        else:
+            self._xs = np.zeros(X_SIZE, dtype=np.dtype(dtype))
+            self._plant_state = state
+        self._x = self._xs[:X_SIZE]
         self._draws = np.zeros((0, N_DRAWS))
         self._block = -1
         self._cmd = np.zeros(N_JOINTS)
         self._torque_mode = False
-        self._k = 0
+        self._k = 0  # physics periods run
+        self._n = 0  # plant cycles run (the index of the random draws)
         self._t0 = time.monotonic() if self.realtime else 0.0
-        self._run_cycle(first=True, qacc=np.zeros(N_JOINTS))  # at rest, held by the servo
+        # With a delay, the delay line starts with a history at rest (samples of distinct, earlier time
+        # stamps) rather than copies of one sample: the first deliveries are the arm at rest, delayed.
+        history = faults.depth - 1 if faults.active else 0
+        rest = np.zeros(N_JOINTS)
+        for j in range(history, -1, -1):  # at rest, held by the servo, the last one at t = 0
+            self._run_cycle(t=-j * DT, first=j == history, qacc=rest)
 
     def _push_table(self, pushes: scenarios.Push):
         """(bodies, forces [N] (P, 3), onsets [s], ends [s]) of the pushes; ValueError on bad ones."""
@@ -214,33 +289,42 @@ class SimArm(base.Robot):
         return bodies, force[:, None] * W_u, onset, onset + duration
 
     # --- the period -------------------------------------------------------------------------
-    def _run_cycle(self, first: bool = False, qacc=None) -> None:
-        d, xs = self.mj_data, self._xs
-        xs[X_T] = self._k * DT
-        xs[X_FIRST] = 1.0 if first else 0.0
-        xs[X_TORQUE_MODE] = 1.0 if self._torque_mode else 0.0
-        xs[X_Q] = d.qpos
-        xs[X_QD] = d.qvel
-        xs[X_QACC] = d.qacc if qacc is None else qacc
-        xs[X_PASSIVE] = d.qfrc_passive
-        xs[X_CMD] = self._cmd
-        block, i = divmod(self._k, NOISE_BLOCK)
-        if block != self._block:
+    def _run_cycle(self, t: float, first: bool = False, qacc=None) -> None:
+        """The plant cycle at time ``t`` [s] on MuJoCo's state now (``qacc``: MuJoCo's unless given)."""
+        d, x = self.mj_data, self._x
+        x[X_T] = t
+        x[X_FIRST] = 1.0 if first else 0.0
+        x[X_TORQUE_MODE] = 1.0 if self._torque_mode else 0.0
+        x[X_Q] = d.qpos
+        x[X_QD] = d.qvel
+        x[X_QACC] = d.qacc if qacc is None else qacc
+        x[X_PASSIVE] = d.qfrc_passive
+        x[X_CMD] = self._cmd
+        block, i = divmod(self._n, DRAW_CHUNK)
+        if block != self._block:  # a few rows at a time: no period pays for a whole block of draws
             self._draws = np.concatenate(
                 [
-                    self._rng_sensor.standard_normal((NOISE_BLOCK, 2 * N_JOINTS)),
-                    self._rng_fault.random((NOISE_BLOCK, fault_model.N_UNIFORMS)),
+                    self._rng_sensor.standard_normal((DRAW_CHUNK, 2 * N_JOINTS)),
+                    self._rng_fault.random((DRAW_CHUNK, fault_model.N_UNIFORMS)),
                 ],
                 axis=1,
-            ).astype(xs.dtype)
+            ).astype(x.dtype)
             self._block = block
-        xs[38:X_SIZE] = self._draws[i]
-        ys = np.asarray(self._cycle(self._p, xs))
-        xs[X_SIZE:] = ys[O_SIZE:]
-        self._out = ys[:O_SIZE].astype(float, copy=False)  # the sample is unpacked when read
+        x[38:X_SIZE] = self._draws[i]
+        self._n += 1
+        if self._native is not None:
+            self._plant_state, out, fb = self._native(self.params, self._plant_state, x)
+            self._fb = types.Feedback(self._t0 + float(fb.t), fb.q, fb.qd, fb.tau, int(fb.fault))
+        else:
+            ys = np.asarray(self._cycle(self._p, self._xs))
+            self._xs[X_SIZE:] = ys[O_SIZE:]
+            out = ys[:O_SIZE]
+        self._out = out.astype(float, copy=False)  # the sample is unpacked when read
 
     def state(self) -> SimState:
         """The JAX state of the servo, sensors and faults now (a copy, as a :class:`SimState`)."""
+        if self._native is not None:
+            return jax.tree.map(jnp.array, self._plant_state)
         return self._unravel_state(jnp.asarray(self._xs[X_SIZE:]))
 
     def step(self) -> None:
@@ -256,7 +340,7 @@ class SimArm(base.Robot):
         mujoco.mj_step(self.mj_model, d)
         self._k += 1
         cmd = self._cmd
-        self._run_cycle()
+        self._run_cycle(self._k * DT)
         if self._rows is not None:
             o = self._out
             self._rows.append(np.concatenate([d.qpos, d.qvel, o[O_P_T], o[O_P_H], o[O_F], o[O_GRIP, None], cmd]))
@@ -290,6 +374,8 @@ class SimArm(base.Robot):
     def read(self) -> types.Feedback:
         """The latest sample, decoded from Kortex units (:func:`gen3jax.types.kortex_feedback`): continuous
         joints in (-pi, pi], fault flags with the NaN and limit checks."""
+        if self._native is not None:  # decoded by the same function in the native cycle (read-only arrays)
+            return self._fb
         out = self._out
         fb = types.kortex_feedback(self._t0 + float(out[O_T]), out[O_Q_DEG], out[O_QD_DEG], out[O_TAU_KORTEX],
                                    int(out[O_FAULT]), self._q_lower, self._q_upper)
@@ -303,7 +389,10 @@ class SimArm(base.Robot):
           SafetyError: on NaN/inf or a wrong shape; the arm has been stopped (zero speed).
         """
         qd = np.asarray(qd, dtype=float)
-        cmd, refused = types.limit_velocity(qd, self.mj_data.qpos, self._q_lower, self._q_upper, self._qd_max)
+        if self._limit_velocity is not None and qd.shape == (N_JOINTS,):
+            cmd, refused = self._limit_velocity(qd, self.mj_data.qpos)
+        else:
+            cmd, refused = types.limit_velocity(qd, self.mj_data.qpos, self._q_lower, self._q_upper, self._qd_max)
         if refused:
             self.stop()
             raise types.SafetyError(types.refusal("joint-speed", qd))
@@ -317,7 +406,10 @@ class SimArm(base.Robot):
           SafetyError: on NaN/inf or a wrong shape; the arm has been stopped (speed mode, zero speed).
         """
         tau = np.asarray(tau, dtype=float)
-        cmd, refused = types.limit_torque(tau, self._tau_max)
+        if self._limit_torque is not None and tau.shape == (N_JOINTS,):
+            cmd, refused = self._limit_torque(tau)
+        else:
+            cmd, refused = types.limit_torque(tau, self._tau_max)
         if refused:
             self.stop()
             raise types.SafetyError(types.refusal("joint-torque", tau))
@@ -372,18 +464,24 @@ class SimArm(base.Robot):
         return self.mj_data.qpos.copy(), self.mj_data.qvel.copy()
 
 
-def benchmark(steps: int = 3000) -> dict:
+def benchmark(steps: int = 3000, backend: str = "auto") -> dict:
     """Cost of one SimArm period on this machine [us], from ``steps`` timed calls each.
 
     Returns ``{name: (min, median)}`` for ``step`` (the whole ``step()``: mj_step, the jitted cycle
     with its transfers, the bookkeeping), ``cycle`` (the jitted call and its transfers alone),
-    ``mj_step``, ``read`` and ``period`` (read + command_velocity + step, what the runner does).
+    ``mj_step``, ``read`` and ``period`` (read + command_velocity + step, what the runner does), on the
+    plant cycle of ``backend`` (:class:`SimArm`).
     The minimum is the cost on an idle core; the median includes what other processes take.
     """
-    arm = SimArm()
+    arm = SimArm(backend=backend)
     for _ in range(200):  # warm up (and compile)
         arm.step()
     xs = arm._xs.copy()
+
+    def cycle():
+        if arm._native is not None:
+            return arm._native(arm.params, arm._plant_state, xs)[1]
+        return np.asarray(arm._cycle(arm._p, xs))
 
     def period():
         arm.read()
@@ -400,7 +498,7 @@ def benchmark(steps: int = 3000) -> dict:
 
     return {
         "step": timed(arm.step),
-        "cycle": timed(lambda: np.asarray(arm._cycle(arm._p, xs))),
+        "cycle": timed(cycle),
         "mj_step": timed(lambda: mujoco.mj_step(arm.mj_model, arm.mj_data)),
         "read": timed(arm.read),
         "period": timed(period),
@@ -411,6 +509,7 @@ if __name__ == "__main__":  # python -m gen3jax.robot.sim_arm: the per-period co
     import os
 
     jax.config.update("jax_enable_x64", True)
-    print(f"SimArm period cost [us] (load average {os.getloadavg()[0]:.1f}):")
-    for name, (lo, med) in benchmark().items():
-        print(f"  {name:8s} min {lo:7.1f}   median {med:7.1f}")
+    for backend in ("native", "xla"):
+        print(f"SimArm period cost [us], plant cycle {backend} (load average {os.getloadavg()[0]:.1f}):")
+        for name, (lo, med) in benchmark(backend=backend).items():
+            print(f"  {name:8s} min {lo:7.1f}   median {med:7.1f}")

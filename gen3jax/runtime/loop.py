@@ -3,11 +3,16 @@
 Per cycle (period :math:`T = 1/\\text{rate}`):
 
 1. wait for the cycle's deadline (paced runs only): ``time.sleep`` until ``spin_s`` before it, then
-   spin on ``time.perf_counter_ns``;
+   spin on ``time.perf_counter_ns``; asked for (``LoopConfig.realtime_priority``), the loop thread
+   runs its cycles under ``SCHED_FIFO``, the watchdog thread one priority above it (threads started
+   before, a robot client's included, keep their policy; a spin at real-time priority holds only the
+   CPU it runs on, for ``spin_s`` of each period);
 2. ``robot.read()``; the checks below run on the sample;
-3. ``state, command = step(gains, state, feedback)``, the jitted step of
-   :func:`gen3jax.control.admittance.make_step`, the same function the simulated arm and the MJX
-   rollouts run (on every sample, a repeated one included, as there); the command comes back as NumPy;
+3. ``state, command = step(gains, state, feedback)``, the step of
+   :func:`gen3jax.control.admittance.controller_step`, the same function the simulated arm and the MJX
+   rollouts run (on every sample, a repeated one included, as there), compiled to C by
+   :mod:`gen3jax.native` or jitted by XLA (:func:`make_controller`'s ``backend``; the log's metadata
+   says which ran: ``backend``, ``backend_note``, ``plant_backend``); the command comes back as NumPy;
 4. ``robot.command_velocity`` (or ``command_torque`` for a torque-output controller);
 5. on the simulated arm, ``robot.step()`` as many times as physics periods fit one control period
    (a 40 Hz controller on the 1 kHz simulation: 25 physics steps, the command held in between);
@@ -45,7 +50,10 @@ cycle whatever the wall clock does, as fast as the machine allows; the control c
 timed, and a cycle counts as an overrun when that compute alone exceeds the period.
 
 The controller's compilation happens before ``with robot:`` (a warm-up call on a synthetic sample
-of the same shapes and dtypes), so no real arm waits in servoing mode for a compiler.
+of the same shapes and dtypes; a native build started by :func:`make_controller` is waited for
+there), so no real arm waits in servoing mode for a compiler. The garbage collector is off while
+the cycles run (objects alive before are frozen; what a cycle allocates is freed by reference counts),
+so no collection pauses a cycle.
 """
 
 from __future__ import annotations
@@ -54,6 +62,7 @@ import dataclasses
 import gc
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -63,9 +72,10 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from gen3jax import kinematics
+from gen3jax import kinematics, native
 from gen3jax.control.admittance import ControllerConfig, init_state, make_step
 from gen3jax.model.types import N_JOINTS, Model
+from gen3jax.runtime import backend as controller_backend
 from gen3jax.runtime import metrics
 from gen3jax.runtime.log import RunLog
 from gen3jax.types import (
@@ -123,6 +133,10 @@ class LoopConfig:
     commanded are a dead or stuck sensor (a real sensor's noise changes every sample)."""
     speed_margin: float = 0.25
     """A measured speed beyond ``(1 + speed_margin)`` times the model's limit stops the arm."""
+    realtime_priority: int | None = None
+    """Paced runs: the loop thread runs its cycles under ``SCHED_FIFO`` at this priority (1-99; a modest
+    one, 10-50, stays below the kernel's own real-time threads); None: the normal policy. Where it is
+    not permitted (no CAP_SYS_NICE, RLIMIT_RTPRIO 0) the run goes on normally, with one note."""
 
     def __post_init__(self):
         for name in ("rate_hz", "duration_s", "max_cycle_periods", "frozen_s"):
@@ -141,6 +155,10 @@ class LoopConfig:
             raise ValueError(f"LoopConfig: spin_s must be in [0, period), got {self.spin_s!r}")
         if not (isinstance(self.speed_margin, int | float) and 0.0 <= self.speed_margin < 10.0):
             raise ValueError(f"LoopConfig: speed_margin must be in [0, 10), got {self.speed_margin!r}")
+        if self.realtime_priority is not None and not (type(self.realtime_priority) is int
+                                                       and 1 <= self.realtime_priority <= 99):
+            raise ValueError(f"LoopConfig: realtime_priority must be an integer in [1, 99] or None, "
+                             f"got {self.realtime_priority!r}")
         if self.max_external_torque is not None:
             limit = np.asarray(self.max_external_torque, dtype=float)
             if limit.shape not in ((), (N_JOINTS,)) or not np.all(np.isfinite(limit) & (limit > 0)):
@@ -157,17 +175,54 @@ class Controller(NamedTuple):
 
     config: ControllerConfig
     step: Callable
-    """Jitted ``step(gains, state, feedback) -> (state, command)`` (:func:`make_step`)."""
+    """``step(gains, state, feedback) -> (state, command)`` (:func:`make_step`, or its native build)."""
     init: Callable
     """``init(gains, feedback) -> state``."""
+    build: Any = None
+    """The native build (:class:`gen3jax.runtime.backend.ControllerBuild`); None: XLA asked for."""
+
+    @property
+    def backend(self) -> str:
+        """``"native"`` or ``"xla"`` (what runs; waits for a build in progress)."""
+        return "xla" if self.build is None else self.build.backend
+
+    @property
+    def note(self) -> str | None:
+        """Why ``backend="auto"`` runs XLA (one line); None otherwise."""
+        return None if self.build is None else self.build.note
 
 
-def make_controller(model: Model, config: ControllerConfig) -> Controller:
-    """The :class:`Controller` of :func:`gen3jax.control.admittance.make_step` for this arm and config."""
-    step = make_step(model, config)
-    # jitted: one compilation (and one persistent-cache entry) instead of an op-by-op first call
-    init = jax.jit(lambda gains, fb: init_state(config, gains, model, fb))
-    return Controller(config=config, step=step, init=init)
+def make_controller(model: Model, config: ControllerConfig, backend: str = "auto", **options) -> Controller:
+    """The :class:`Controller` of :func:`gen3jax.control.admittance.controller_step` for this arm and config.
+
+    Args:
+      model: the arm (closed over: its numbers are constants of the compiled step).
+      config: :class:`ControllerConfig` (every mode and output).
+      backend: ``"auto"`` (native where a C compiler builds it, else XLA with a one-line note),
+        ``"native"`` (raise when it cannot be built) or ``"xla"`` (``jax.jit``).
+      options: for :func:`gen3jax.native.build` (``opt_level``, ``cache_path``, ``gains``: example gains
+        of another structure than the mode's defaults).
+
+    The native build starts here in a background thread (:mod:`gen3jax.runtime.backend`); the first
+    call of ``step`` or ``init`` (the runner's warm-up) waits for it.
+
+    Raises:
+      gen3jax.native.UnknownBackend: another backend name.
+      gen3jax.native.CompilerNotFound: ``backend="native"`` and no C compiler (a failed build raises
+        its :class:`gen3jax.native.NativeError` at the first call).
+    """
+    native.check_backend(backend)
+    if not isinstance(config, ControllerConfig):
+        raise TypeError(f"config must be a ControllerConfig, got {type(config).__name__}")
+    if backend == "xla":
+        step = make_step(model, config)
+        # jitted: one compilation (and one persistent-cache entry) instead of an op-by-op first call
+        init = jax.jit(lambda gains, fb: init_state(config, gains, model, fb))
+        return Controller(config=config, step=step, init=init)
+    gains = options.pop("gains", None)
+    build = controller_backend.ControllerBuild(model, config, backend, gains, **options)
+    return Controller(config=config, step=controller_backend.Deferred(build, "step"),
+                      init=controller_backend.Deferred(build, "init"), build=build)
 
 
 class CycleStats(NamedTuple):
@@ -196,8 +251,15 @@ class LoopResult(NamedTuple):
     """The controller state after the last cycle."""
 
 
+def _float64_array(x) -> bool:
+    return type(x) is np.ndarray and x.dtype == np.float64
+
+
 def normalize_feedback(fb: Feedback) -> Feedback:
     """The sample as the jitted step always sees it: float t, float64 arrays, int flags (no retrace)."""
+    if (type(fb) is Feedback and type(fb.t) is float and type(fb.fault) is int and _float64_array(fb.q)
+            and _float64_array(fb.qd) and _float64_array(fb.tau)):
+        return fb  # already so (the simulated arm's samples): no new object
     return Feedback(
         t=float(fb.t),
         q=np.asarray(fb.q, dtype=np.float64),
@@ -208,7 +270,8 @@ def normalize_feedback(fb: Feedback) -> Feedback:
 
 
 def warm_up(controller: Controller, gains, model: Model) -> None:
-    """Compile the step on a synthetic sample at rest (shapes and dtypes of a real one)."""
+    """Compile the step (or wait for its native build) and run it on a synthetic sample at rest (shapes and
+    dtypes of a real one)."""
     q = np.clip(np.zeros(N_JOINTS), np.asarray(model.q_lower, float), np.asarray(model.q_upper, float))
     fb = normalize_feedback(Feedback(0.0, q, np.zeros(N_JOINTS), np.zeros(N_JOINTS), 0))
     state = controller.init(gains, fb)
@@ -342,6 +405,50 @@ class _Watchdog(threading.Thread):
             self.join(WATCHDOG_JOIN_S)
 
 
+class _ThreadPolicy:
+    """The calling thread under ``SCHED_FIFO`` at ``priority`` (None: left as it is), restored on exit; not
+    permitted, the reason is ``note`` (logged once) and nothing changes.
+
+    ``guard``: the native id of the watchdog thread, raised to ``SCHED_FIFO`` ``priority + 1`` with the
+    loop (a real-time loop that hangs in a spin would otherwise keep a normal-policy watchdog off its CPU).
+    """
+
+    def __init__(self, priority: int | None, guard: int | None = None):
+        self.priority, self.guard = priority, guard
+        self.applied: str | None = None
+        self.note: str | None = None
+        self._restore: list = []  # (thread id, 0 for this one; old policy, old param)
+
+    def _set(self, tid: int, priority: int) -> None:
+        old = (os.sched_getscheduler(tid), os.sched_getparam(tid))
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))  # 0: this thread (Linux)
+        self._restore.append((tid, *old))
+
+    def __enter__(self) -> _ThreadPolicy:
+        if self.priority is None:
+            return self
+        try:
+            if self.guard is not None:
+                self._set(self.guard, min(self.priority + 1, 99))
+            self._set(0, self.priority)
+            self.applied = f"SCHED_FIFO {self.priority}"
+        except (OSError, AttributeError) as err:
+            self.__exit__()
+            self.note = (f"run_loop: SCHED_FIFO {self.priority} not permitted here "
+                         f"({getattr(err, 'strerror', None) or err}); running with the normal policy")
+            log.warning("%s", self.note)
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        for tid, policy, param in reversed(self._restore):
+            try:
+                os.sched_setscheduler(tid, policy, param)
+            except OSError as err:  # a thread that ended meanwhile
+                log.debug("run_loop: could not restore the policy of thread %s: %s", tid, err)
+        self._restore = []
+        return False
+
+
 def _wait_until(deadline_ns: int, spin_ns: int) -> None:
     remaining = deadline_ns - time.perf_counter_ns()
     if remaining > spin_ns:
@@ -389,22 +496,25 @@ class _Plausibility:
 
     def feedback(self, fb: Feedback, last_command) -> str | None:
         """Speed beyond the limit, or readings frozen while the arm moves or is commanded to."""
-        ratio = np.abs(fb.qd) / self.qd_limit
-        j = int(np.argmax(ratio))
-        if ratio[j] > 1.0:
+        speed = np.abs(fb.qd)
+        if (speed > self.qd_limit).any():
+            ratio = speed / self.qd_limit
+            j = int(np.argmax(ratio))
             return (f"implausible feedback: joint {j + 1} measured at {fb.qd[j]:+.3f} rad/s, beyond its limit "
                     f"{self.qd_limit[j] / (1.0 + self.margin):.3f} rad/s (+{100 * self.margin:.0f} %)")
-        moving = np.abs(fb.qd).max() > MOVING_RAD_S or (
+        moving = speed.max() > MOVING_RAD_S or (
             self.velocity_output and np.abs(last_command).max() > MOVING_RAD_S)
+        # bit for bit: the bytes of the readings (NaN never gets here: it stops the run first)
+        now = (fb.q.tobytes(), fb.qd.tobytes(), fb.tau.tobytes())
         previous = self.previous
         if previous is not None and moving:
-            same_tau = np.array_equal(fb.tau, previous[2])
-            same_state = np.array_equal(fb.q, previous[0]) and np.array_equal(fb.qd, previous[1])
+            same_tau = now[2] == previous[2]
+            same_state = now[0] == previous[0] and now[1] == previous[1]
             self.frozen_tau = self.frozen_tau + 1 if same_tau else 0
             self.frozen_state = self.frozen_state + 1 if same_state else 0
         else:
             self.frozen_tau = self.frozen_state = 0
-        self.previous = (fb.q.copy(), fb.qd.copy(), fb.tau.copy())
+        self.previous = now
         if self.frozen_tau >= self.n_frozen:
             return (f"implausible feedback: the torques repeated bit for bit for {self.frozen_ms:.0f} ms while the "
                     f"arm moves or is commanded (a dead or stuck torque sensor)")
@@ -418,15 +528,15 @@ class _Plausibility:
         tau_ext = getattr(state, "tau_ext", None)
         if tau_ext is None:
             return None
-        e = np.asarray(tau_ext, dtype=float)
+        e = tau_ext if type(tau_ext) is np.ndarray and tau_ext.dtype == np.float64 else np.asarray(tau_ext, float)
         if e.shape != (N_JOINTS,):
             return None
-        ratio = np.abs(e) / self.tau_ext_max
-        j = int(np.argmax(ratio))
-        if ratio[j] > 1.0:
-            return (f"implausible external torque: joint {j + 1} estimated at {e[j]:+.1f} N m, beyond "
-                    f"{self.tau_ext_max[j]:.1f} N m (no hand pushes that hard: a sensor or model fault)")
-        return None
+        size = np.abs(e)
+        if not (size > self.tau_ext_max).any():
+            return None
+        j = int(np.argmax(size / self.tau_ext_max))
+        return (f"implausible external torque: joint {j + 1} estimated at {e[j]:+.1f} N m, beyond "
+                f"{self.tau_ext_max[j]:.1f} N m (no hand pushes that hard: a sensor or model fault)")
 
 
 def _stats(log: RunLog, period_us: float, realtime: bool) -> CycleStats:
@@ -467,7 +577,7 @@ class _Cycle:
 
     def __init__(self, robot, controller, gains, config, log, signals, n_phys, period_s):
         self.robot, self.controller, self.gains, self.config = robot, controller, gains, config
-        self.A, self.n_phys = log.arrays, n_phys
+        self.A, self.A_meta, self.n_phys = log.arrays, log.meta, n_phys
         send = robot.command_torque if controller.config.output == "torque" else robot.command_velocity
         self.signals = signals
         self.control_lock = _StopControl(robot, send, signals)
@@ -477,6 +587,7 @@ class _Cycle:
         self.sim_extras = all(hasattr(robot, a) for a in ("hand_force", "hand_target", "hand_attached",
                                                           "tool_position"))
         self.watchdog = None
+        self.step = controller.step
         self.state = None
         self.last_t = -math.inf
         self.same_t = 0
@@ -499,7 +610,7 @@ class _Cycle:
                 reason = self.checks.feedback(fb, self.last_command)
             if reason is not None:
                 return fb, command, reason, new
-            state, cmd = self.controller.step(self.gains, self.state, fb)
+            state, cmd = self.step(self.gains, self.state, fb)
             cmd = np.asarray(cmd, dtype=np.float64)
             if not np.all(np.isfinite(cmd)):
                 return fb, command, "controller command is not finite", new
@@ -583,7 +694,9 @@ def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConf
     with _Signals() as signals:
         cyc = _Cycle(robot, controller, gains, config, log_, signals, n_phys, period_s)
         try:
-            warm_up(controller, gains, model)
+            warm_up(controller, gains, model)  # waits for a native build in progress
+            log_.meta.update(backend=controller.backend, backend_note=controller.note,
+                             plant_backend=getattr(robot, "backend", None))
             set_period = getattr(robot, "set_control_period", None)
             if callable(set_period):
                 set_period(period_s)
@@ -593,7 +706,9 @@ def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConf
                                  "nothing moved") from err
         if signals.reason is not None:
             raise RunInterrupted(f"{signals.reason} before the robot was opened: nothing moved")
-        gc.freeze()  # objects alive now never need scanning again: shorter collections in the loop
+        gc.freeze()  # objects alive now never need scanning again
+        collecting = gc.isenabled()
+        gc.disable()  # no collection pauses in the cycles (what a cycle allocates is freed by reference counts)
         opened = False
         try:
             with robot:
@@ -611,6 +726,8 @@ def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConf
             if stop_reason is None:
                 stop_reason, stop_cycle = f"interrupted while closing the robot ({err or 'Ctrl-C'})", i
         finally:
+            if collecting:
+                gc.enable()
             gc.unfreeze()
         if stop_reason is None and signals.reason is not None:  # came after the last cycle's checks
             stop_reason, stop_cycle = signals.reason, i
@@ -627,13 +744,22 @@ def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConf
 
 def _cycles(robot, controller, gains, config, cyc: _Cycle, n_cycles, period_s, period_ns, spin_ns, limit_s, n_phys):
     """The cycles of an open robot: (stop reason, stop cycle, index of the last cycle run)."""
-    A = cyc.A
+    cyc.step = controller_backend.resolved(controller.step)  # built by now (warm_up): no wrapper per call
     fb = normalize_feedback(robot.read())
     cyc.state = controller.init(gains, fb)
     cyc.last_t = fb.t - period_s
     if config.realtime and config.watchdog_thread:
         cyc.watchdog = _Watchdog(cyc.control_lock, limit_s)
-        cyc.watchdog.start()
+        cyc.watchdog.start()  # before the policy below: the watchdog keeps the normal one, on any CPU
+    guard = cyc.watchdog.native_id if cyc.watchdog is not None else None
+    with _ThreadPolicy(config.realtime_priority if config.realtime else None, guard) as policy:
+        cyc.A_meta.update(thread_policy=policy.applied, thread_policy_note=policy.note)
+        return _paced_cycles(robot, config, cyc, n_cycles, period_s, period_ns, spin_ns, limit_s, n_phys)
+
+
+def _paced_cycles(robot, config, cyc: _Cycle, n_cycles, period_s, period_ns, spin_ns, limit_s, n_phys):
+    """The cycle loop of :func:`_cycles` (module docstring)."""
+    A = cyc.A
     deadline = time.perf_counter_ns()
     i = 0
     try:

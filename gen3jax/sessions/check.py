@@ -239,7 +239,8 @@ def bringup_report(arm, model, *, move: bool = False, sleep=time.sleep) -> dict:
     if fit["tool_kg"] is not None:
         if abs(fit["tool_kg"]) > TOOL_TOL_KG:
             problems.append(f"about {fit['tool_kg']:.2f} kg at the flange is not in the model: declare the tool "
-                            "(gen3jax.model.gen3(payload=Payload(...)))")
+                            "(--tool FILE of gen3jax identify, or --payload-kg KG --payload-com X Y Z; in Python "
+                            "gen3jax.model.gen3(payload=Payload(...)))")
     elif loaded and np.abs(np.asarray(fit["unexplained_nm"])[loaded]).max() > TOOL_TOL_NM:
         problems.append(f"up to {np.abs(np.asarray(fit['unexplained_nm'])[loaded]).max():.1f} N m the model does "
                         "not explain: an undeclared tool or payload, or torque-sensor offsets (zero them in the "
@@ -291,6 +292,8 @@ def run_check(ip: str, model=None, *, move: bool = False, modes=(), record: bool
     """``gen3jax check``: the bring-up report of the arm at ``ip``, mode tests (``move`` only), the record.
 
     Mode tests need ``move`` (they let the arm hang on the model); a passed check is recorded.
+    ``model`` (default ``gen3()``) carries the declared tool; the report's ``payload`` holds its mass [kg]
+    and centre of mass in the tool frame [m].
     """
     from gen3jax.robot.kortex import KortexArm
 
@@ -303,6 +306,8 @@ def run_check(ip: str, model=None, *, move: bool = False, modes=(), record: bool
         raise CheckError("mode tests move the arm: they need --move")
     with factory(model, ip=ip, mode="high_level", **arm_kwargs) as arm:
         report = bringup_report(arm, model, move=move, sleep=sleep)
+    report["payload"] = {"mass_kg": float(model.payload_mass),
+                         "com_m": [float(x) for x in np.asarray(model.T_c_payload)]}
     report["modes"] = {}
     if report["passed"]:
         for mode in modes:
@@ -348,6 +353,7 @@ def record_passed_check(report: dict, path=None) -> pathlib.Path:
         "passed_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "serial": device.get("serial"), "firmware": device.get("firmware"), "moved": report.get("moved", False),
         "torque_sign": report["torque"]["sign"], "tool_kg": report["torque"]["tool_kg"],
+        "payload_kg": (report.get("payload") or {}).get("mass_kg"),
         "modes": {m: r["passed"] for m, r in report.get("modes", {}).items()},
     }
     return write_text_atomic(path, json.dumps(records, indent=1, sort_keys=True) + "\n")
@@ -358,11 +364,13 @@ OVERRIDE_RISK = ("an unchecked arm may have the other torque sign or an undeclar
 
 
 def require_passed_check(ip: str, override: bool = False, *, mode: str | None = None, path=None,
-                         max_age_days: float = MAX_AGE_DAYS) -> dict | None:
+                         max_age_days: float = MAX_AGE_DAYS, payload_kg: float | None = None) -> dict | None:
     """The record of the arm's last passed check; CheckRequiredError if there is none (or it is too old).
 
-    ``mode="low_level_torque"`` also needs a passed torque-mode test. With ``override`` nothing is
-    refused (a warning names the risk) and None is returned. Call before a real-arm session opens.
+    ``mode="low_level_torque"`` also needs a passed torque-mode test. ``payload_kg``, the mass of the tool
+    the session declares [kg] (None: not compared), must match the one the check passed with within
+    :data:`TOOL_TOL_KG` (a record without it is not compared). With ``override`` nothing is refused (a
+    warning names the risk) and None is returned. Call before a real-arm session opens.
     """
     if override:
         log.warning("bring-up check skipped for %s: %s", ip, OVERRIDE_RISK)
@@ -384,4 +392,9 @@ def require_passed_check(ip: str, override: bool = False, *, mode: str | None = 
         raise CheckRequiredError(f"the record of the arm at {ip} has no confirmed torque sign: {how}")
     if mode == "low_level_torque" and not record.get("modes", {}).get("low_level_torque"):
         raise CheckRequiredError(f"torque mode on the arm at {ip} needs a passed torque-mode test: {how}")
+    checked = record.get("payload_kg")
+    if payload_kg is not None and isinstance(checked, int | float) and abs(payload_kg - checked) > TOOL_TOL_KG:
+        raise CheckRequiredError(f"the arm at {ip} passed its check with a {checked:.2f} kg tool declared, this "
+                                 f"session declares {payload_kg:.2f} kg: declare the same tool (--tool FILE or "
+                                 f"--payload-kg KG), or run `gen3jax check --robot {ip}` with this one")
     return record

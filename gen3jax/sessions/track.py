@@ -8,6 +8,7 @@ prints them.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -84,32 +85,72 @@ def push_hand(W_p_grips, pushes, *, stiffness: float = 1000.0, damping: float = 
     return hand_model.hand_from_knots(times, np.stack(pos), grip, stiffness=stiffness, damping=damping, dtype=dtype)
 
 
-def interrupt_controller(model, config, approach: bool = True):
+def _interrupt_work(model, config, params, approach: bool, backend: str, options: dict) -> dict:
+    """``{"step": native flat step}`` for params of the shapes of ``params`` (:class:`NativeBuild` work)."""
+    import jax
+
+    from gen3jax import native
+    from gen3jax.control import interrupt
+    from gen3jax.runtime.backend import example_feedback
+
+    fb = example_feedback(model)
+    shapes = jax.eval_shape(lambda p, f: interrupt.interrupt_init(model, config, p, f, approach), params, fb)
+    state = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes)  # traced only: no compilation
+    flat = interrupt.make_flat_step(model, config, params, state)
+    return native.build({"step": (flat.step, (np.asarray(flat.p), np.asarray(flat.x), fb))}, backend=backend,
+                        **options)
+
+
+def interrupt_controller(model, config, approach: bool = True, *, params=None, backend: str = "xla", **options):
     """A runner :class:`~gen3jax.runtime.loop.Controller` of the interrupt machine, and its trace.
 
     The controller runs :func:`gen3jax.control.interrupt.make_flat_step` (params and state packed into
     one vector each; the runner's ``gains`` argument is the :class:`InterruptParams`, packed at ``init``).
     The trace is a list with one ``(mode, s, signal...)`` vector per step, emptied at every ``init``;
     :func:`attach_trace` adds it to the run log.
+
+    ``backend``: ``"xla"`` (the jitted flat step), ``"auto"`` or ``"native"`` (the flat step compiled to C
+    by :mod:`gen3jax.native` in a background thread from here on, for params of the structure and
+    shapes of ``params``, which these backends need; ``init`` waits for the build, and refuses params
+    of other shapes with ValueError). ``options``: for :func:`gen3jax.native.build` (``opt_level``, ...).
     """
+    from jax.flatten_util import ravel_pytree
+
+    from gen3jax import native
     from gen3jax.control import interrupt
+    from gen3jax.runtime.backend import NativeBuild
     from gen3jax.runtime.loop import Controller
 
+    native.check_backend(backend)
     init_j = interrupt.make_init(model, config)
     trace: list = []
     flat: list = []
+    build = None
+    if backend != "xla":
+        if params is None:
+            raise ValueError(f"interrupt_controller: backend {backend!r} needs the params (their shapes) to build")
+        build = NativeBuild(backend, functools.partial(_interrupt_work, model, config, params, approach),
+                            "gen3jax-interrupt-build", **options)
+        p_size = ravel_pytree(params)[0].shape
 
     def init(params, fb):
         trace.clear()
-        flat[:] = [interrupt.make_flat_step(model, config, params, init_j(params, fb, approach))]
-        return flat[0].x
+        state = init_j(params, fb, approach)
+        if build is None:
+            flat[:] = [interrupt.make_flat_step(model, config, params, state)]
+            return flat[0].x
+        p, x = np.asarray(ravel_pytree(params)[0]), np.asarray(ravel_pytree(state)[0])
+        if p.shape != p_size:
+            raise ValueError(f"interrupt_controller: params of {p.size} numbers, built for {p_size[0]}")
+        flat[:] = [interrupt.FlatStep(build.result()["step"], p, x, None)]
+        return x
 
     def step(params, x, fb):
         x, cmd, aux = flat[0].step(flat[0].p, x, fb)
         trace.append(aux)
         return x, cmd
 
-    return Controller(config=config.controller, step=step, init=init), trace
+    return Controller(config=config.controller, step=step, init=init, build=build), trace
 
 
 def attach_trace(log, trace) -> None:
@@ -122,11 +163,17 @@ def attach_trace(log, trace) -> None:
 
 
 def run_interrupt(robot, model, config, params, duration_s: float, *, approach: bool = True, realtime=False,
-                  meta: dict | None = None):
-    """Run the interrupt machine on ``robot`` with the standard runner; returns the LoopResult (trace in the log)."""
+                  meta: dict | None = None, backend: str = "auto", controller=None):
+    """Run the interrupt machine on ``robot`` with the standard runner; returns the LoopResult (trace in the log).
+
+    ``backend`` computes the machine's step (:func:`interrupt_controller`); ``controller``: the
+    ``(controller, trace)`` of :func:`interrupt_controller` made beforehand (its build then overlaps
+    what came between, the simulated arm's own), else one is made here.
+    """
     from gen3jax.runtime.loop import LoopConfig, run_loop
 
-    controller, trace = interrupt_controller(model, config, approach)
+    controller, trace = (interrupt_controller(model, config, approach, params=params, backend=backend)
+                         if controller is None else controller)
     n_phys = round(config.controller.dt / robot.dt) if callable(getattr(robot, "step", None)) else None
     loop = LoopConfig(rate_hz=1.0 / config.controller.dt, duration_s=duration_s, realtime=realtime,
                       physics_per_cycle=n_phys)
@@ -137,11 +184,14 @@ def run_interrupt(robot, model, config, params, duration_s: float, *, approach: 
 
 
 def simulate_track(model, traj, pushes=(), *, config=None, duration_s=None, seed: int = 0, stiffness=1000.0,
-                   params_kwargs=None, grips=None, q0=None):
+                   params_kwargs=None, grips=None, q0=None, arm_model=None, backend: str = "auto"):
     """The task ``traj`` on the simulated arm, starting on it, pushed by ``pushes`` (:class:`HandPush`);
     ``(result, metrics, params)``.
 
     Grip positions default to the reference tool position at each grip time (``grips`` overrides them).
+    ``model`` is the arm the controller knows (its payload included), ``arm_model`` the one simulated
+    (default ``model``); ``backend`` (``"auto"``, ``"native"``, ``"xla"``) computes the interrupt machine's
+    step (:func:`interrupt_controller`) and the simulated arm (:class:`gen3jax.robot.sim_arm.SimArm`).
     """
     from gen3jax import kinematics
     from gen3jax.control import interrupt, trajectory
@@ -156,7 +206,9 @@ def simulate_track(model, traj, pushes=(), *, config=None, duration_s=None, seed
         hand = push_hand(grips, pushes, stiffness=stiffness, dtype=model.dtype)
     else:
         hand = "none"
-    robot = SimArm(model, q0=q0, hand=hand, seed=seed)
+    controller = interrupt_controller(model, config, False, params=params, backend=backend)  # builds meanwhile
+    robot = SimArm(model if arm_model is None else arm_model, q0=q0, hand=hand, seed=seed, backend=backend)
     duration_s = float(traj.t[-1]) + 1.0 if duration_s is None else duration_s
-    result = run_interrupt(robot, model, config, params, duration_s, approach=False, meta={"seed": seed})
+    result = run_interrupt(robot, model, config, params, duration_s, approach=False, meta={"seed": seed},
+                           controller=controller)
     return result, metrics.track_metrics(model, params, result.log), params

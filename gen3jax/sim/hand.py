@@ -9,9 +9,21 @@ While the hand grips the tool it pulls the flange origin T towards the hand poin
 
 with :math:`g(t) \in \{0, 1\}` the grip flag (released: the force is exactly zero),
 :math:`{}^W v_H = \mathrm d\,{}^W p_H / \mathrm dt` (the path's derivative, written out),
-:math:`{}^W v_T = J_T \dot q` and :math:`J_T` the linear rows of the tool Jacobian. The force acts at the
-tool site as a pure force (no moment); MuJoCo receives :math:`\tau_{hand}` through ``qfrc_applied``,
-an MJX rollout adds the same :math:`\tau_{hand}`.
+:math:`{}^W v_T = J_T \dot q` and :math:`J_T` the linear rows of the tool Jacobian. MuJoCo receives
+:math:`\tau_{hand}` through ``qfrc_applied``, an MJX rollout adds the same :math:`\tau_{hand}`.
+
+A hand may also twist the tool (``rot_stiffness`` given): a rotational spring-damper about the grip
+between the tool's orientation :math:`{}^W R_T` and a scripted one, :math:`{}^W R_H(t) = \exp([r(t)]_\times)\,
+{}^W R_{ref}`, with :math:`r` interpolated between knot rotation vectors by the same minimum-jerk blend:
+
+.. math::
+
+   {}^W M = g(t)\,\big[K_r \log({}^W R_H\, {}^W R_T^\top)^\vee + D_r\,({}^W \omega_H - {}^W \omega_T)\big], \qquad
+   \tau_{hand} = J_T^\top\, {}^W F + J_R^\top\, {}^W M,
+
+:math:`{}^W \omega_H = J_l(r)\, \dot r` (:math:`J_l` the left Jacobian of SO(3)), :math:`{}^W \omega_T = J_R \dot q`
+and :math:`J_R` the angular rows of the tool Jacobian (a pure moment on the last link). Without
+``rot_stiffness`` (the default) those fields are None and the hand applies a pure force.
 
 A path is a table of knots (time, position, grip) joined by minimum-jerk segments (zero speed and
 acceleration at every knot, so gripping never starts with a jump in force), plus an optional circle.
@@ -43,6 +55,8 @@ from gen3jax.model.types import Model
 PATHS = ("push", "pull", "push_pull_hold_release", "circle", "none")
 STIFFNESS_RANGE = (200.0, 5000.0)  # N/m: a relaxed to a firmly braced human arm
 DAMPING_RANGE = (0.0, 200.0)  # N s/m
+ROT_STIFFNESS_RANGE = (0.0, 100.0)  # N m/rad: a wrist (about 5000 N/m on a 0.1 m lever is 50 N m/rad)
+ROT_DAMPING_RANGE = (0.0, 5.0)  # N m s/rad
 N_KNOTS = 8  # every path is padded to this many knots, so paths batch under vmap
 
 
@@ -69,6 +83,14 @@ class HandParams(NamedTuple):
     """Circle plane, first axis (world, unit), shape (3,)."""
     W_v_circle: Any
     """Circle plane, second axis (world, unit), shape (3,)."""
+    rot_stiffness: Any = None
+    """Rotational spring K_r [N m/rad], shape () (None: no moment, and the next three fields are None too)."""
+    rot_damping: Any = None
+    """Rotational damper D_r [N m s/rad], shape ()."""
+    W_r_knots: Any = None
+    """Hand orientation at the knots: rotation vectors r of W_R_H W_R_ref^T, world frame [rad], shape (N_KNOTS, 3)."""
+    W_R_ref: Any = None
+    """The orientation that r turns (world frame, a rotation matrix), shape (3, 3)."""
 
 
 def _min_jerk(s):
@@ -129,6 +151,70 @@ def hand_target(params: HandParams, t):
     return W_p_H + r * offset, W_v_H + dr * offset + r * d_offset, grip
 
 
+def _skew(w):
+    z = jnp.zeros_like(w[0])
+    return jnp.stack([jnp.stack([z, -w[2], w[1]]), jnp.stack([w[2], z, -w[0]]), jnp.stack([-w[1], w[0], z])])
+
+
+def _so3_coefficients(r):
+    """(sin t / t, (1 - cos t) / t^2, (t - sin t) / t^3) of t = |r|, finite (their series) near 0."""
+    t2 = jnp.sum(r * r)
+    small = t2 < 1e-8
+    t = jnp.sqrt(jnp.where(small, 1.0, t2))
+    a = jnp.where(small, 1.0 - t2 / 6.0, jnp.sin(t) / t)
+    b = jnp.where(small, 0.5 - t2 / 24.0, (1.0 - jnp.cos(t)) / (t * t))
+    c = jnp.where(small, 1.0 / 6.0 - t2 / 120.0, (t - jnp.sin(t)) / (t * t * t))
+    return a, b, c
+
+
+def rotation_vector(R):
+    """log(R)^vee [rad], shape (3,), of a rotation matrix R (3, 3) (angle in [0, pi)); finite at the identity."""
+    w = 0.5 * jnp.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = jnp.sqrt(jnp.sum(w * w) + 1e-30)
+    angle = jnp.arctan2(s, 0.5 * (jnp.trace(R) - 1.0))
+    return w * jnp.where(s > 1e-9, angle / s, 1.0)
+
+
+def hand_orientation(params: HandParams, t):
+    """The scripted hand orientation at time t [s], shape () (``rot_stiffness`` given).
+
+    Returns:
+      W_R_H: orientation, world frame, shape (3, 3): exp([r]x) W_R_ref, r blended between the knots.
+      W_w_H: its angular velocity, world frame [rad/s], shape (3,): J_l(r) dr/dt.
+    """
+    tk, W_r = params.t_knots, params.W_r_knots
+    t = jnp.asarray(t, dtype=W_r.dtype)
+    i = jnp.minimum(_segment(tk, t), tk.shape[-1] - 2)
+    row = _pick(jnp.concatenate([tk[:-1, None], tk[1:, None], W_r[:-1], W_r[1:]], axis=1), i)
+    t0, t1, r0, r1 = row[0], row[1], row[2:5], row[5:8]
+    span = jnp.maximum(t1 - t0, 1e-9)
+    u = jnp.clip((t - t0) / span, 0.0, 1.0)
+    r = r0 + _min_jerk(u) * (r1 - r0)
+    dr = (_min_jerk_rate(u) / span) * (r1 - r0)
+    a, b, c = _so3_coefficients(r)
+    K = _skew(r)
+    eye = jnp.eye(3, dtype=r.dtype)
+    W_R_H = (eye + a * K + b * (K @ K)) @ params.W_R_ref
+    return W_R_H, (eye + b * K + c * (K @ K)) @ dr
+
+
+def hand_moment(params: HandParams, t, W_R_T, W_w_T):
+    """The hand's moment on the tool, world frame [N m], shape (3,) (zero without ``rot_stiffness``).
+
+    Args:
+      params: :class:`HandParams`; t: time [s], shape ().
+      W_R_T: tool orientation, world frame, shape (3, 3).
+      W_w_T: tool angular velocity, world frame [rad/s], shape (3,).
+
+    Returns exactly zero while the hand is released.
+    """
+    if params.rot_stiffness is None:
+        return jnp.zeros_like(W_w_T)
+    W_R_H, W_w_H = hand_orientation(params, t)
+    M = params.rot_stiffness * rotation_vector(W_R_H @ W_R_T.T) + params.rot_damping * (W_w_H - W_w_T)
+    return jnp.where(hand_grip(params, t), M, jnp.zeros_like(M))
+
+
 def hand_position(params: HandParams, t):
     """The hand point W_p_H(t) [m], shape (3,), at time t [s], shape ()."""
     return hand_target(params, t)[0]
@@ -155,30 +241,44 @@ def hand_wrench(params: HandParams, t, W_p_T, W_v_T):
     return jnp.where(grip, F, jnp.zeros_like(F))
 
 
-def hand_joint_torque(params: HandParams, model: Model, t, q, qd):
-    """The hand at the tool of the arm in state (q, qd).
+def hand_joint_wrench(params: HandParams, model: Model, t, q, qd):
+    """The hand at the tool of the arm in state (q, qd), force and moment.
 
     Args:
       params: :class:`HandParams`; model: the arm.
       t: time [s], shape (); q: joint positions [rad], qd: joint speeds [rad/s], shape (7,).
 
     Returns:
-      tau_hand: J_T^T F, joint torques [N m], shape (7,).
+      tau_hand: J_T^T F + J_R^T M, joint torques [N m], shape (7,).
       W_F: the force, world frame [N], shape (3,).
+      W_M: the moment, world frame [N m], shape (3,) (zero without ``rot_stiffness``).
       W_p_T: the tool-flange position, world frame [m], shape (3,).
 
     J_T, the linear rows of the tool Jacobian (shape (3, 7)), is the forward-mode Jacobian of
-    ``kinematics.tool_pose``'s position; W_v_T = J_T qd.
+    ``kinematics.tool_pose``'s position (W_v_T = J_T qd); a twisting hand takes the whole geometric
+    Jacobian (:func:`gen3jax.kinematics.tool_jacobian`), J_R its angular rows (W_w_T = J_R qd).
     """
     q, qd = jnp.asarray(q), jnp.asarray(qd)
+    if params.rot_stiffness is None:  # static: a pure force, the position Jacobian only
 
-    def W_p_T_of(x):
-        return kinematics.tool_pose(model, x)[1]
+        def W_p_T_of(x):
+            return kinematics.tool_pose(model, x)[1]
 
-    W_p_T = W_p_T_of(q)
-    J_T = jax.jacfwd(W_p_T_of)(q)
-    W_F = hand_wrench(params, t, W_p_T, J_T @ qd)
-    return J_T.T @ W_F, W_F, W_p_T
+        W_p_T = W_p_T_of(q)
+        J_T = jax.jacfwd(W_p_T_of)(q)
+        W_F = hand_wrench(params, t, W_p_T, J_T @ qd)
+        return J_T.T @ W_F, W_F, jnp.zeros_like(W_F), W_p_T
+    W_R_T, W_p_T = kinematics.tool_pose(model, q)
+    J = kinematics.tool_jacobian(model, q)
+    W_F = hand_wrench(params, t, W_p_T, J[:3] @ qd)
+    W_M = hand_moment(params, t, W_R_T, J[3:] @ qd)
+    return J[:3].T @ W_F + J[3:].T @ W_M, W_F, W_M, W_p_T
+
+
+def hand_joint_torque(params: HandParams, model: Model, t, q, qd):
+    """(tau_hand [N m] (7,), W_F [N] (3,), W_p_T [m] (3,)) of :func:`hand_joint_wrench` (the plant's call)."""
+    tau, W_F, _, W_p_T = hand_joint_wrench(params, model, t, q, qd)
+    return tau, W_F, W_p_T
 
 
 def _circle_axes(direction) -> tuple[np.ndarray, np.ndarray]:
@@ -213,7 +313,8 @@ def _check_spring(stiffness, damping) -> None:
 
 
 def hand_from_knots(times, W_p_knots, grips, *, stiffness: float = 1000.0, damping: float = 30.0,
-                    dtype=None) -> HandParams:
+                    dtype=None, rot_stiffness: float | None = None, rot_damping: float = 0.0, W_r_knots=None,
+                    W_R_ref=None) -> HandParams:
     """Validated :class:`HandParams` of a knot table (no circle), padded to :data:`N_KNOTS`.
 
     Every scripted hand is built here: the named paths of :func:`hand_params`, the pushes of
@@ -225,6 +326,12 @@ def hand_from_knots(times, W_p_knots, grips, *, stiffness: float = 1000.0, dampi
       grips: grip flag from each knot to the next (1 attached, 0 released), shape (n,).
       stiffness: K [N/m], within :data:`STIFFNESS_RANGE`; damping: D [N s/m], within :data:`DAMPING_RANGE`.
       dtype: array dtype (default float64 when x64 is on).
+      rot_stiffness: K_r [N m/rad] within :data:`ROT_STIFFNESS_RANGE`, or None (default): the hand
+        applies no moment and the three arguments below are ignored.
+      rot_damping: D_r [N m s/rad] within :data:`ROT_DAMPING_RANGE`.
+      W_r_knots: hand orientation at the knots, rotation vectors [rad] (|r| < pi) relative to ``W_R_ref``,
+        world frame, shape (n, 3) (default zeros: the hand holds ``W_R_ref``).
+      W_R_ref: a rotation matrix, shape (3, 3) (default the identity), e.g. the tool's orientation at t = 0.
 
     The padding repeats the last knot (zero-length segments: the hand stays there, gripping or not
     as at the last knot).
@@ -254,6 +361,13 @@ def hand_from_knots(times, W_p_knots, grips, *, stiffness: float = 1000.0, dampi
     def arr(x):
         return jnp.asarray(np.asarray(x, dtype=float), dtype=dtype)
 
+    rot = {}
+    if rot_stiffness is not None:
+        r = np.zeros((n, 3)) if W_r_knots is None else np.asarray(W_r_knots, dtype=float)
+        R = np.eye(3) if W_R_ref is None else np.asarray(W_R_ref, dtype=float)
+        _check_rotation(rot_stiffness, rot_damping, r, R, n)
+        rot = dict(rot_stiffness=arr(rot_stiffness), rot_damping=arr(rot_damping),
+                   W_r_knots=arr(np.concatenate([r, np.repeat(r[-1:], pad, axis=0)])), W_R_ref=arr(R))
     return HandParams(
         stiffness=arr(stiffness),
         damping=arr(damping),
@@ -265,7 +379,22 @@ def hand_from_knots(times, W_p_knots, grips, *, stiffness: float = 1000.0, dampi
         circle_t0=arr(0.5),
         W_u_circle=arr((1.0, 0.0, 0.0)),
         W_v_circle=arr((0.0, 1.0, 0.0)),
+        **rot,
     )
+
+
+def _check_rotation(rot_stiffness, rot_damping, W_r_knots, W_R_ref, n: int) -> None:
+    for name, value, (lo, hi) in (("rot_stiffness", rot_stiffness, ROT_STIFFNESS_RANGE),
+                                  ("rot_damping", rot_damping, ROT_DAMPING_RANGE)):
+        if not (np.isfinite(value) and lo <= value <= hi):
+            raise ValueError(f"{name}: must be in [{lo:g}, {hi:g}], got {value!r}")
+    if W_r_knots.shape != (n, 3) or not np.all(np.isfinite(W_r_knots)):
+        raise ValueError(f"W_r_knots: need a finite shape ({n}, 3) array [rad], got shape {W_r_knots.shape}")
+    if np.any(np.linalg.norm(W_r_knots, axis=1) >= np.pi):
+        raise ValueError("W_r_knots: each rotation vector must turn less than pi rad")
+    if (W_R_ref.shape != (3, 3) or not np.all(np.isfinite(W_R_ref))
+            or not np.allclose(W_R_ref @ W_R_ref.T, np.eye(3), atol=1e-6) or np.linalg.det(W_R_ref) < 0):
+        raise ValueError("W_R_ref: must be a rotation matrix, shape (3, 3)")
 
 
 def hand_params(

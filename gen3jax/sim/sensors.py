@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gen3jax.model.types import N_JOINTS
 
@@ -60,15 +61,17 @@ class SensorState(NamedTuple):
 
 
 def validate_sensor(params: SensorParams) -> SensorParams:
-    """Return ``params`` if its concrete values are valid; ValueError naming the field otherwise."""
+    """Return ``params`` if its concrete values are valid; ValueError naming the field otherwise.
+
+    Checked in NumPy (no XLA dispatch at an arm's construction)."""
     for name in ("noise_std", "offset_std", "offset0"):
-        v = jnp.asarray(getattr(params, name))
-        if v.shape not in ((), (N_JOINTS,)) or not bool(jnp.all(jnp.isfinite(v))):
+        v = np.asarray(getattr(params, name), dtype=float)
+        if v.shape not in ((), (N_JOINTS,)) or not np.all(np.isfinite(v)):
             raise ValueError(f"{name}: must be a finite scalar or shape ({N_JOINTS},), got {v!r}")
-        if name != "offset0" and bool(jnp.any(v < 0)):
+        if name != "offset0" and np.any(v < 0):
             raise ValueError(f"{name}: must be non-negative, got {v!r}")
-    tau = jnp.asarray(params.offset_tau)
-    if tau.shape not in ((), (N_JOINTS,)) or not bool(jnp.all(tau > 0)):
+    tau = np.asarray(params.offset_tau, dtype=float)
+    if tau.shape not in ((), (N_JOINTS,)) or not np.all(tau > 0):
         raise ValueError(f"offset_tau: must be a positive time [s], got {tau!r}")
     return params
 
