@@ -69,3 +69,62 @@ def test_the_matrix_covers_the_issue():
             assert f"{special}_{rate}" in names
     assert {"identified_tool_still_1000Hz", "offsets_still_1000Hz"} <= names
     assert len(feel.scenarios(quick=True)) == 8
+
+
+def test_the_twist_scenario_uses_the_simulated_hand():
+    # The twist rows' hand is the library's (gen3jax.sim.hand): it holds the grip point and, at the end of
+    # the move with the tool still where it started, its moment is K_h r^2 times the twist about the axis.
+    import jax.numpy as jnp
+
+    sc = next(s for s in feel.scenarios() if s.name == "rot_1000_1000Hz")
+    R0, p0 = np.eye(3), np.array([0.4, 0.0, 0.4])
+    hand = feel._hand(sc, R0, p0, jnp.zeros(()).dtype)
+    from gen3jax.sim import hand as hand_model
+
+    t = feel.ZERO_S + sc.move_s + 0.5
+    M = np.asarray(hand_model.hand_moment(hand, t, jnp.asarray(R0), jnp.zeros(3)))
+    k_r = sc.hand_k * feel.TWIST_LEVER_M**2
+    np.testing.assert_allclose(M, k_r * feel.TWIST_RAD * np.asarray(sc.direction), rtol=1e-12)
+    assert not np.any(np.asarray(hand_model.hand_wrench(hand, t, jnp.asarray(p0), jnp.zeros(3))))
+
+
+def test_the_bound_of_the_lightest_stable_feel():
+    # The vectorised margins equal the scalar ones (same loop, same frequency grid), and the lightest damping
+    # that keeps 30 degrees of margin grows with the hand's stiffness and with the slower loop's lag.
+    m = np.array([0.2, 0.3, 1.0])
+    many = feel._phase_margins(m, 50.0, 40.0, 1000.0, 30.0, 10.0, 80.0, 0.025)
+    one = [feel.phase_margin_deg(x, 50.0, 40.0, 1000.0, 30.0, 10.0, 80.0, 0.025) for x in m]
+    np.testing.assert_allclose(many, one, rtol=0, atol=1e-9)
+    soft, stiff = (feel.lightest_stable(40.0, k, 30.0, 10.0, 80.0)[0] for k in (1000.0, 3000.0))
+    fast = feel.lightest_stable(1000.0, 3000.0, 30.0, 20.0, 200.0)[0]
+    assert soft < stiff and fast < stiff
+
+
+def test_a_gains_file_runs_at_the_rates_it_was_tuned_at(tmp_path):
+    # A file that records 1 kHz runs the 1 kHz scenarios, the 40 Hz ones get that rate's hand-set defaults
+    # (said in the note); a file tuned at a rate the matrix does not run is refused in one line; a file that
+    # records no rate runs at every rate; a malformed record is refused.
+    from gen3jax.control.cartesian import default_cartesian_gains
+    from gen3jax.control.gains import save_gains
+    from gen3jax.model import gen3
+
+    model = gen3()
+    tuned = default_cartesian_gains(model, 1e-3)._replace(hold_gain=np.asarray(33.0))
+    save_gains(tmp_path / "1k.json", tuned, meta={"control_rates_hz": [1000.0]})
+    gains_for, info = feel.gains_plan("cartesian", tmp_path / "1k.json", (1000.0, 40.0))
+    assert float(gains_for(model, 1e-3).hold_gain) == 33.0
+    slow, ref = gains_for(model, 0.025), default_cartesian_gains(model, 0.025)
+    for k in ref._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(slow, k)), np.asarray(getattr(ref, k)))
+    assert info["file_at_hz"] == [1000.0] and info["defaults_at_hz"] == [40.0]
+    assert "40 Hz scenarios run the hand-set defaults" in info["note"]
+    save_gains(tmp_path / "500.json", tuned, meta={"control_rates_hz": [500.0]})
+    with pytest.raises(feel.GainsRateError, match=r"tuned at 500 Hz; bench feel \(mode cartesian\) runs 1000, 40 Hz"):
+        feel.gains_plan("cartesian", tmp_path / "500.json", (1000.0, 40.0))
+    save_gains(tmp_path / "any.json", tuned)
+    gains_for, info = feel.gains_plan("cartesian", tmp_path / "any.json", (1000.0, 40.0))
+    assert float(gains_for(model, 0.025).hold_gain) == 33.0 and "no control rate recorded" in info["note"]
+    save_gains(tmp_path / "bad.json", tuned, meta={"control_rates_hz": [True]})
+    with pytest.raises(ValueError, match="control_rates_hz"):
+        feel.gains_plan("cartesian", tmp_path / "bad.json", (1000.0, 40.0))
+    assert feel.gains_plan("cartesian", None, (1000.0, 40.0))[1] is None

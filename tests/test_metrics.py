@@ -100,3 +100,75 @@ def test_validation_summary_caps_the_recovery_time():
     assert s["recovery_time_capped_s"] == pytest.approx((0.1 + 0.2 + 0.3 + 0.5) / 4)
     assert s["rollout_tracking_rms_m"] == pytest.approx(0.006) and s["effort_rms_n"] == pytest.approx(2.5)
     assert s["scenarios_beyond_position_limits"] == 1 and s["success_rate"] == 0.75
+
+
+def _record(n, W_p_T, grip):
+    """A hand-made :class:`gen3jax.sim.plant.Record` of ``n`` periods: the hand point at the origin."""
+    import jax.numpy as jnp
+
+    from gen3jax.sim.plant import Record
+
+    z = jnp.zeros((n, 7))
+    return Record(q=z, qd=z, W_p_T=jnp.asarray(W_p_T), W_p_H=jnp.zeros((n, 3)), W_F=jnp.zeros((n, 3)),
+                  grip=jnp.asarray(grip, float), cmd=z)
+
+
+def test_motion_after_the_release_and_drift_at_rest():
+    """Gripped for 10 periods, then released at x = 5 mm and creeping to 8 mm; a push later cuts the window.
+    An untouched arm that drifts 2 mm before a push. Expected values follow from the construction."""
+    import jax.numpy as jnp
+
+    from gen3jax.sim.scenarios import Push
+
+    n, dt = 40, 1e-3
+    x = np.where(np.arange(n) < 10, 0.005, 0.005 + 0.0001 * (np.arange(n) - 9))  # release row 9 at 5 mm
+    x[30:] += 0.05  # the push at t = 31 ms moves it far: not motion at rest
+    W_p_T = np.stack([x, np.zeros(n), np.zeros(n)], axis=1)
+    push = Push(force_n=jnp.asarray(10.0), W_u=jnp.asarray([1.0, 0, 0]), onset_s=jnp.asarray(0.0305),
+                duration_s=jnp.asarray(0.005), link=jnp.asarray(3))
+    grip = np.arange(n) < 10
+    m = metrics.rollout_metrics(MODEL, _record(n, W_p_T, grip), jnp.zeros(3), push, dt)
+    assert float(m.release_motion_m) == pytest.approx(0.0001 * 20, rel=1e-9)  # rows 10..29 before the push
+    assert float(m.rest_drift_m) == 0.0  # gripped: no rest window
+    terms = metrics.rollout_loss_terms(MODEL, _record(n, W_p_T, grip), jnp.zeros(3), push, dt)
+    d = 0.0001 * np.arange(1, 21)
+    assert float(terms.release) == pytest.approx(np.mean(d**2) / 0.002**2, rel=1e-9)
+    # nobody grips: the drift from the start, before the push
+    free = metrics.rollout_metrics(MODEL, _record(n, W_p_T - W_p_T[0], np.zeros(n)), jnp.zeros(3), push, dt)
+    assert float(free.rest_drift_m) == pytest.approx(0.0001 * 20, rel=1e-9) and float(free.release_motion_m) == 0.0
+
+
+def test_worst_group():
+    w = metrics.worst_group([1.0, 3.0, 2.0, 6.0], {"k": np.array(["a", "a", "b", "b"])})
+    assert w["k"]["worst"] == "b" and w["k"]["mean"] == 4.0 and w["k"]["by"] == {"a": 2.0, "b": 4.0}
+
+
+def test_soft_peak_of_the_hand_force():
+    """The loss's peak term: a constant 12 N while gripped has soft peak 12 N exactly (a p-norm mean of equal
+    values); a 10-row spike of 30 N among 90 rows of 10 N lies between the mean and the maximum and equals
+    its closed form; the rows not gripped do not count; nobody gripping gives 0 with a finite gradient."""
+    import jax
+    import jax.numpy as jnp
+
+    from gen3jax.sim.scenarios import Push
+
+    n, p = 100, metrics.PEAK_FORCE_P
+    grip = jnp.asarray(np.arange(n) < 90, float)
+    F = np.zeros((n, 3))
+    F[:90, 1] = 12.0
+    F[90:, 1] = 100.0  # after the release: not the hand's effort
+    assert float(metrics.soft_peak_force_n(jnp.asarray(F), grip)) == pytest.approx(12.0, rel=1e-12)
+    F[:80, 1], F[80:90, 1] = 10.0, 30.0
+    soft = float(metrics.soft_peak_force_n(jnp.asarray(F), grip))
+    assert soft == pytest.approx((80 / 90 * 10.0**p + 10 / 90 * 30.0**p) ** (1 / p), rel=1e-12)
+    assert 30.0 * (10 / 90) ** (1 / p) < soft < 30.0
+    none = jnp.zeros(n)
+    g = jax.grad(lambda f: metrics.soft_peak_force_n(f, none))(jnp.asarray(F))
+    assert float(metrics.soft_peak_force_n(jnp.asarray(F), none)) == 0.0 and bool(jnp.all(jnp.isfinite(g)))
+    # in the loss terms: (P / 15 N)^2, and the rollout figure is the hard maximum while gripped
+    rec = _record(n, np.zeros((n, 3)), grip)._replace(W_F=jnp.asarray(F))
+    push = Push(force_n=jnp.asarray(0.0), W_u=jnp.asarray([1.0, 0, 0]), onset_s=jnp.asarray(1.0),
+                duration_s=jnp.asarray(0.0), link=jnp.asarray(3))
+    terms = metrics.rollout_loss_terms(MODEL, rec, jnp.zeros(3), push, 1e-3)
+    assert float(terms.peak) == pytest.approx((soft / 15.0) ** 2, rel=1e-12)
+    assert float(metrics.rollout_metrics(MODEL, rec, jnp.zeros(3), push, 1e-3).peak_force_n) == pytest.approx(30.0)

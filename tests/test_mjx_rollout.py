@@ -170,3 +170,37 @@ def test_simarm_trace_lines_up_with_the_run_log(setup):
     # delivered (decoded from Kortex degrees, wrapped) vs MuJoCo's: the degree round trip, ~1e-15 rad
     q_true = rec.q[n_div - 1:-1:n_div]
     np.testing.assert_allclose(log["q"][1:], np.pi - np.mod(np.pi - q_true, 2 * np.pi), rtol=0, atol=1e-12)
+
+
+def test_whole_use_scenarios_match_run_loop(setup):
+    """The fields added with the whole use reach both plants alike: an unknown tool's weight (MJX: J^T F
+    through qfrc_applied; SimArm: a second push through xfrc_applied), constant sensor offsets (the sensor
+    state's start) and the servo lag (per scenario), with a release after the hold, behind feedback delays of
+    1-3 ms; noise-free.
+
+    The joint-space law (the compiled controller of the test above; a new scenario pytree, so one more
+    forward compilation). Agreement 1e-9 as above: the same equations behind the same boundary functions.
+    Both plants fill the delay line by running the sensors at rest before t = 0 (``delay`` cycles), so a
+    sensor offset has decayed alike by t = 0 (exp(-delay dt / 60 s): 5e-5 relative at 3 ms, which the
+    comparison sees: filling the MJX line with copies of the first sample differed by up to 7.6e-6 rad).
+    """
+    model, plant, gains = setup
+    dist = scenarios.ScenarioDist(
+        horizon_s=0.6, q0_spread=0.1, hand_amplitude=(0.02, 0.05), hand_start_s=0.0, hand_move_s=0.15,
+        hand_hold_s=(0.05, 0.1), release=True, push_force=(15.0, 30.0), push_duration=(0.02, 0.05),
+        push_onset=(0.1, 0.2), delay=(1, 3), noise_std=(0.0, 0.0), offset_std=(0.0, 0.0), tool_mass=(0.3, 0.5),
+        sensor_offset=(0.2, 0.5), servo_lag=(0.015, 0.035))
+    scn = scenarios.sample(dist, 2, 4, model)
+    assert np.asarray(scn.delay).min() > 0
+    _, rec = mjx_rollout.simulate(plant, CFG, gains, scn)
+    step = make_step(model, CFG.controller)
+    for i in range(scn.n):
+        ref = cpu_rollout(model, CFG, gains, scn, i, step=step)
+        assert ref.grip[0] == 1 and ref.grip[-1] == 0  # let go inside the horizon
+        for field in ("q", "W_p_T", "cmd"):
+            np.testing.assert_allclose(np.asarray(getattr(rec, field)[i]), getattr(ref, field), rtol=0, atol=1e-9,
+                                       err_msg=f"scenario {i}: {field}")
+    # the weight and the lag change the motion (the comparison is not blind to them)
+    plain = scn._replace(load=None, servo_lag=None, sensor_offset=None)
+    _, rec0 = mjx_rollout.simulate(plant, CFG, gains, plain)
+    assert np.abs(np.asarray(rec0.q) - np.asarray(rec.q)).max() > 1e-4

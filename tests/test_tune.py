@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from gen3jax.control.admittance import ControllerConfig
+from gen3jax.control.cartesian import default_cartesian_gains
 from gen3jax.control.gains import default_gains, save_gains
 from gen3jax.model import gen3
 from gen3jax.sim import mjx_rollout, scenarios
@@ -80,6 +82,9 @@ def test_adam_lowers_the_loss_and_resumes(setup, tmp_path):
     # resuming a finished run replays nothing and returns the same best theta
     again = optimize.adam(PROBLEM, plant, base, scn, iterations=4, lr=0.1, checkpoint=ck, resume=True, progress=False)
     assert again.loss == hist.loss
+    # every iterate (theta = 0 first, the final theta last) is kept, and a resume restores them
+    assert len(hist.iterates) == 5 and all(np.all(np.asarray(v) == 0) for v in hist.iterates[0].values())
+    assert again.iterates == hist.iterates
     for k in hist.theta:
         np.testing.assert_array_equal(np.asarray(again.theta[k]), np.asarray(hist.theta[k]))
     tuned = params.checked_gains(SPEC, base, hist.theta)
@@ -194,6 +199,8 @@ BAD_CONFIGS = [  # (config object, a phrase of the message: the field, and what 
     ({"weights": {"trackin": 1.0}}, r"weights: unknown field\(s\) \['trackin'\]; allowed: \['tracking'"),
     ({"scales": {"tracking_m": 0.0}}, "scales.tracking_m must be a finite number > 0"),
     ({"scales": {"effort_n": True}}, "scales.effort_n must be a number"),
+    ({"select_points": -1}, "select_points must be an integer >= 0"),
+    ({"weights": {"peak": -1.0}}, "weights: peak must be a finite number >= 0"),
     ([{"lr": 0.05}], "a config is a JSON object"),
 ]
 
@@ -211,8 +218,11 @@ def test_committed_configs_load_and_bad_json_is_refused(tmp_path):
     from gen3jax.tuning import run as tune
 
     configs = pathlib.Path(__file__).resolve().parents[1] / "configs"
-    assert tune.TuneConfig.from_file(configs / "tune_default.json") == tune.TuneConfig()  # the default run
-    assert tune.TuneConfig.from_file(configs / "tune_gpu.json").n_train > 8
+    default = tune.TuneConfig.from_file(configs / "tune_default.json")
+    assert default.mode == "cartesian" and default.spec.kind == "cartesian" and default.scenarios.release
+    assert tune.TuneConfig.from_dict(default.to_dict()) == default  # round trip
+    gpu = tune.TuneConfig.from_file(configs / "tune_gpu.json")
+    assert gpu.n_train > default.n_train and set(gpu.scenarios.divisors) == {1, 25}
     path = tmp_path / "c.json"
     path.write_text('{"lr": 0.05,')
     with pytest.raises(ValueError, match="is not valid JSON"):
@@ -270,3 +280,186 @@ def test_validate_only_a_stopped_run(setup, tmp_path):
     assert json.loads((tmp_path / "results.json").read_text())["validation"] == json.loads(
         json.dumps(results["validation"], default=float))
     assert "validation on the CPU SimArm" in tune.report(results)
+
+
+# --- mode "cartesian" (issue 11's controller) on the whole use: grip, pull, hold, let go, untouched ------------
+
+CART_DIST = scenarios.ScenarioDist(
+    horizon_s=0.55, q0_spread=0.1, hand_stiffness=(200.0, 5000.0), hand_amplitude=(0.03, 0.05), hand_start_s=0.06,
+    hand_move_s=0.1, hand_move_max_s=0.12, hand_hold_s=(0.02, 0.04), release=True, push_force=(10.0, 20.0),
+    push_duration=(0.02, 0.05), push_onset=(0.1, 0.15), delay=(0, 3), noise_std=(0.0, 0.0), offset_std=(0.0, 0.0),
+    tool_mass=(0.1, 0.3), sensor_offset=(0.1, 0.3), servo_lag=(0.015, 0.035))
+"""0.55 s of the whole use (zeroing shortened to 50 ms so that the hand moves within it), noise-free."""
+CART_SPEC = params.cartesian_spec()
+CART_PROBLEM = optimize.Problem(
+    cfg=mjx_rollout.RolloutConfig(n_steps=550, max_delay=3, chunk=275, remat=True,
+                                  controller=ControllerConfig(mode="cartesian", zero_s=0.05)),
+    spec=CART_SPEC)
+
+
+@pytest.fixture(scope="module")
+def cart_setup():
+    model = gen3()
+    return (model, mjx_rollout.make_plant(model), default_cartesian_gains(model),
+            scenarios.sample(CART_DIST, 2, 5, model))
+
+
+def test_cartesian_gradient_matches_central_differences(cart_setup):
+    """The Cartesian law (eigvalsh of J J^T, Cholesky least squares, dead zones, guard, hold) through 550
+    periods of the closed loop with a release, an unknown tool, sensor offsets and the servo lag: the full
+    gradient is finite and matches central differences along a random direction.
+
+    float64, h = 1e-4 in log-gain space. The guard's and the hold's switches carry no gradient, so the loss
+    is piecewise smooth (the gradient is the branch's); no switch falls within +-h here: measured agreement
+    5e-9 relative (3e-7 at h = 1e-3, 3e-8 at 1e-5). rtol 1e-4, as for the joint-space law: far above
+    rounding, far below a missing path through the state (tens of percent).
+    """
+    model, plant, base, scn = cart_setup
+    theta = CART_SPEC.init(jnp.float64)
+    (loss, aux), grad = optimize.value_and_grad(CART_PROBLEM, plant, base, theta, scn, truncate=False)
+    flat = optimize.flatten(CART_SPEC, grad)
+    assert np.all(np.isfinite(flat)) and np.abs(flat).max() > 0 and np.isfinite(float(aux.min_margin_rad))
+    assert float(aux.terms.release) > 0  # the hand let go inside the horizon, and the arm moved after it
+    rng = np.random.default_rng(0)
+    v = {k: jnp.asarray(rng.normal(size=x.shape)) for k, x in theta.items()}
+    h = 1e-4
+
+    def at(s):
+        th = {k: theta[k] + s * h * v[k] for k in theta}
+        return float(optimize.value_and_grad(CART_PROBLEM, plant, base, th, scn, truncate=False)[0][0])
+
+    fd = (at(1.0) - at(-1.0)) / (2 * h)
+    ad = float(sum(jnp.vdot(grad[k], v[k]) for k in theta))
+    assert ad == pytest.approx(fd, rel=1e-4)
+
+
+def test_cartesian_optimisers_at_equal_env_steps(cart_setup, tmp_path):
+    """Adam (cosine schedule), CMA-ES and the (1+1)-ES on the same budget; every theta stays a valid gains
+    file; the trace records the env-steps."""
+    model, plant, base, scn = cart_setup
+    hist = optimize.adam(CART_PROBLEM, plant, base, scn, iterations=4, lr=0.2, schedule="cosine", progress=False)
+    budget = hist.env_steps
+    assert budget == 4 * 2 * 550 and [k for k, _ in hist.trace] == [1100, 2200, 3300, 4400]
+    cm = optimize.cmaes_search(CART_PROBLEM, plant, base, scn, env_steps=budget, popsize=4, progress=False)
+    rs = optimize.random_search(CART_PROBLEM, plant, base, scn, env_steps=budget, progress=False)
+    assert cm.env_steps == rs.env_steps == budget and len(cm.loss) == 4 and len(rs.loss) == 4
+    assert cm.best_loss == min(cm.loss) and rs.best_loss == min(rs.loss)
+    for h in (hist, cm, rs):
+        save_gains(tmp_path / "g.json", params.checked_gains(CART_SPEC, base, h.theta))  # valid gains files
+    with pytest.raises(ValueError, match="generation"):
+        optimize.cmaes_search(CART_PROBLEM, plant, base, scn, env_steps=3300, popsize=4, progress=False)
+    # Adam's returned theta picked on a held-out selection pool (same shapes: the compiled forward loss of
+    # the baselines), theta = 0 among the candidates: never above the defaults' selection loss
+    pool = scenarios.sample(CART_DIST, 2, 6, model)
+    sel = optimize.select_iterate(CART_PROBLEM, plant, base, pool, hist.iterates, 3)
+    assert sel["iterations"] == [0, 2, 4] and sel["env_steps"] == 3 * 2 * 550
+    loss0 = float(optimize.value(CART_PROBLEM, plant, base, CART_SPEC.init(jnp.float64), pool)[0])
+    assert sel["losses"][0] == pytest.approx(loss0, rel=1e-12)
+    assert sel["losses"][sel["iterations"].index(sel["chosen"])] == min(sel["losses"]) <= loss0
+    assert sel["theta"] == hist.iterates[sel["chosen"]]
+
+
+def test_selection_points():
+    assert optimize.selection_points(21, 11) == list(range(0, 21, 2))
+    assert optimize.selection_points(5, 1) == [4] and optimize.selection_points(1, 3) == [0]
+    assert optimize.selection_points(3, 8) == [0, 1, 2]
+
+
+def test_cartesian_bounds_keep_every_theta_valid():
+    """At every corner of the bounds the gains validate: the dead zones stay true (edge follows radius), the
+    guard's mass growth stays passive (rate capped), each field within cartesian.BOUNDS."""
+    model = gen3()
+    base = default_cartesian_gains(model)
+    spec = params.cartesian_spec(fields=(("mass", "each"), ("damping", "group"), ("deadband", "each"),
+                                         ("intent", "all"), ("guard_rate", "all")))
+    lo, hi = spec.bounds(base)
+    assert hi["intent"][0] == pytest.approx(np.log(0.9 / 0.3))  # BOUNDS["intent"].hi = 0.9 over the default 0.3
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        theta = {k: jnp.asarray(np.where(rng.uniform(size=lo[k].shape) < 0.5, lo[k], hi[k])) for k in lo}
+        g = params.checked_gains(spec, base, theta)  # raises if not valid
+        assert np.all(np.asarray(g.deadband_width) <= np.asarray(g.deadband))
+    far = spec.clip({k: jnp.full(v.shape, 50.0) for k, v in lo.items()}, (lo, hi))
+    np.testing.assert_allclose(np.asarray(far["intent"]), hi["intent"])
+    with pytest.raises(ValueError, match="grouping"):
+        params.cartesian_spec(fields=(("cutoff_hz", "group"),))
+    with pytest.raises(ValueError, match="field in"):
+        params.cartesian_spec(fields=(("stiffness", "each"),))  # no spring toward an anchor by default
+    with pytest.raises(ValueError, match="do not fit"):
+        dataclasses.replace(PROBLEM, spec=CART_SPEC)
+
+
+def test_cartesian_margin_falls_with_grip_stiffness():
+    """The linearised margin of the Cartesian loop: lower for a stiffer grip and a longer delay, differentiable."""
+    from gen3jax.tuning import margin
+
+    model = gen3()
+    g = default_cartesian_gains(model)
+    config = ControllerConfig(mode="cartesian")
+    pm = [float(margin.cartesian_phase_margins(config, g, k, 10.0, 0, 1, 0.025)[0]) for k in (200.0, 1000.0, 5000.0)]
+    assert pm[0] > pm[1] > pm[2]
+    assert float(margin.cartesian_phase_margins(config, g, 1000.0, 10.0, 5, 1, 0.025)[0]) < pm[1]
+    d = jax.grad(lambda m: margin.cartesian_phase_margins(config, g._replace(mass=g.mass * m), 3000.0, 10.0, 2, 1,
+                                                          0.025)[0])(1.0)
+    assert np.isfinite(float(d)) and float(d) < 0  # a heavier virtual mass lowers the margin
+
+
+def test_whole_use_scenarios():
+    """Release after the hold, an unknown tool's weight, sensor offsets, servo lags, starts near a limit."""
+    model = gen3()
+    dist = dataclasses.replace(CART_DIST, p_near_limit=1.0, q0_poses=("retract",), p_free=0.5)
+    scn = scenarios.sample(dist, 32, 3, model)
+    grip = np.asarray(scn.hand.grip_knots)
+    t = np.asarray(scn.hand.t_knots)
+    gripped = grip[:, 0] > 0
+    assert 0 < gripped.sum() < 32 and np.all(grip[gripped, 3:] == 0)  # let go at knot 3
+    release = t[:, 3]
+    assert np.all(release >= t[:, 2] + 0.02 - 1e-12) and np.all(release <= t[:, 2] + 0.04 + 1e-12)
+    np.testing.assert_allclose(np.asarray(scn.load.force_n) / 9.81, np.clip(np.asarray(scn.load.force_n) / 9.81,
+                                                                             0.1, 0.3))
+    off = np.abs(np.asarray(scn.sensor_offset))
+    assert off.min() >= 0.1 - 1e-12 and off.max() <= 0.3 + 1e-12
+    lag = np.asarray(scn.servo_lag)
+    assert lag.min() >= 0.015 and lag.max() <= 0.035
+    q0, lo, hi = np.asarray(scn.q0), np.asarray(model.q_lower), np.asarray(model.q_upper)
+    depth = np.minimum(q0 - lo, hi - q0)[:, [1, 3, 5]].min(axis=1)
+    assert np.all((depth >= 0.1 - 1e-9) & (depth <= 0.2 + 1e-9))
+    with pytest.raises(ValueError, match="hand motion must end"):
+        dataclasses.replace(CART_DIST, hand_hold_s=(0.1, 0.2))
+    with pytest.raises(ValueError, match="hand_move_max_s"):
+        dataclasses.replace(CART_DIST, hand_move_max_s=0.05)
+    with pytest.raises(ValueError, match="unknown"):
+        dataclasses.replace(CART_DIST, q0_poses=("upside_down",))
+    # the distributions without the added fields carry none of them (and draw as they did)
+    old = scenarios.sample(DIST, 3, 11, model)
+    assert old.load is None and old.sensor_offset is None and old.servo_lag is None
+
+
+def test_tune_cli_method_options(tmp_path, capsys):
+    """--mode swaps in that mode's default fields; --cmaes and --no-cmaes exclude each other (status 2, one line)."""
+    import argparse
+
+    from gen3jax.cli import main
+    from gen3jax.cli import tune as tune_cli
+
+    assert main(["tune", "--cmaes", "--no-cmaes", "--out", str(tmp_path / "run")]) == 2
+    assert "exclude each other" in capsys.readouterr().err
+    args = argparse.Namespace(config=None, iterations=None, n_train=None, n_val=None, seed=None, no_random_search=True,
+                              no_validate=False, mode="cartesian", schedule="cosine", validation="mjx", cmaes=True,
+                              no_cmaes=False)
+    config = tune_cli._config(args)
+    assert config.mode == "cartesian" and config.spec.kind == "cartesian" and config.cmaes
+    assert config.schedule == "cosine" and config.validation == "mjx" and not config.random_search
+
+
+def test_gradient_over_cmaes_env_steps():
+    """The ratio of env-steps to CMA-ES's best validation loss, from the curves; a CMA-ES that found nothing
+    better than the common start (theta = 0, the defaults) leaves it undefined (None), not 0 / 0."""
+    from gen3jax.tuning import run as tune
+
+    adam = [[0, 10.0], [100, 9.0], [200, 7.0], [300, 8.0]]
+    assert tune.gradient_over_cmaes({"curves": {"adam": adam, "cmaes": [[0, 10.0], [400, 7.5]]}}) == 0.5
+    assert tune.gradient_over_cmaes({"curves": {"adam": adam, "cmaes": [[0, 10.0], [400, 6.0]]}}) == float("inf")
+    assert tune.gradient_over_cmaes({"curves": {"adam": adam, "cmaes": [[0, 10.0], [400, 12.0]]}}) is None
+    assert tune.gradient_over_cmaes({"curves": {"adam": adam, "cmaes": [[400, 9.5]]}}) == 0.25
+    assert tune.gradient_over_cmaes({"curves": {"adam": adam}}) is None

@@ -5,9 +5,9 @@ Each scenario is one :func:`gen3jax.runtime.loop.run_loop` run on a :class:`gen3
 
 - **pull**: the arm at rest and untouched while the controller zeroes (0.6 s), the hand grips and
   pulls the tool 20 cm in 1 s (minimum jerk) along x, y or z, holds still 2 s, lets go, and
-  the arm is watched 5 s; ``rot`` twists the tool 15 degrees about the vertical instead (a
-  rotational spring-damper, ``TwistingArm`` of :func:`make_twisting_arm`, as the force hand cannot
-  apply a moment);
+  the arm is watched 5 s; ``rot`` twists the tool 15 degrees about the vertical instead, holding
+  the grip point (the simulated hand's rotational spring-damper, K_h r^2 and D_h r^2 on a lever
+  r of 10 cm, beside its translational one: :func:`gen3jax.sim.hand.hand_from_knots`);
 - the matrix: directions x, y, z, rot x hand 200 / 1000 / 3000 / 5000 N/m (damping 30 N s/m;
   5000 N/m also with 10 N s/m, the least damped grip) x 40 Hz and 1 kHz control;
 - **specials** (1 kHz and 40 Hz): a fast pull (0.5 m/s), a quick jerk (4 cm in 0.15 s), starts
@@ -21,7 +21,15 @@ force while gripped, the force ripple and the band RMS of the force over the las
 hold (band :func:`gen3jax.runtime.metrics.feel_band_hz`, tied to the control rate) with its growth
 over the hold, the tool's motion from the release instant over 5 s, the time to stop, the drift of
 an untouched arm, limit violations. Targets (those of issue 11) are checked over the matrix;
-``--json`` prints ``{"targets": [...], "rows": [...], "margins": ...}``.
+``--json`` prints ``{"targets": [...], "rows": [...], "margins": ..., "bounds": ...}`` (``bounds``: the lightest
+feel whose linearised loop alone keeps each hand stable, :func:`bounds`).
+
+``--gains FILE``: a gains file of the mode. A file that records its control rates
+(``meta.control_rates_hz``, as ``gen3jax tune`` writes them) is used at those rates only, and the
+scenarios at the other rate run the hand-set defaults of that rate
+(:func:`gen3jax.control.cartesian.default_cartesian_gains` differs per rate), which the report states
+(``gains``, and the first line of the tables); a file whose rates the matrix does not run is refused in
+one line (:class:`GainsRateError`); a file that records none is used at every rate (said too).
 
 ``--mode admittance`` (the joint-space law, today's default) or ``--mode paper`` (the report's
 P-law, at 10 and 20 Hz) run the same matrix for comparison. ``--quick``: 8 scenarios (a few
@@ -36,6 +44,8 @@ import time
 from typing import NamedTuple
 
 import numpy as np
+
+from gen3jax.types import Gen3jaxError
 
 HAND_STIFFNESS = (200.0, 1000.0, 3000.0, 5000.0)
 """Hand springs of the matrix [N/m]: relaxed to braced (5000: beyond the simulated hand's validated range)."""
@@ -64,8 +74,9 @@ TARGETS = {
     "drift_m": 1e-3,
     "limit_violations": 0,
 }
-"""Targets of issue 11's table; 40 Hz: the bound of the lightest stable feel (module docstring of
-:mod:`gen3jax.control.cartesian`) with the margin the guard needs."""
+"""Targets of issue 11's table. The peak forces are those of the default gains with the guard: hands of
+200-1000 N/m stay inside the linearised loop's stability with 30 degrees of margin (:func:`bounds`), 3000 N/m
+does not at either rate (40 Hz: no feel lighter than ~54 N alone), so its peak is the guard's."""
 ROW_KEYS = ("peak_force_N", "mean_force_N", "peak_moment_Nm", "ripple_N", "band_rms_N", "growth",
             "release_motion_m", "stop_time_s", "drift_m", "limit_violations", "guard_level", "stop_reason")
 
@@ -94,73 +105,6 @@ class Scenario(NamedTuple):
     offsets: tuple | None = None
     """Torque-sensor offsets [N m], shape (7,) (constant)."""
     group: str = "matrix"
-
-
-# --- the twisting hand ---------------------------------------------------------------------------
-
-
-def _min_jerk(s):
-    s = np.clip(s, 0.0, 1.0)
-    return s**3 * (10 - 15 * s + 6 * s * s), 30 * s * s * (1 - s) ** 2
-
-
-def _rotvec(R):
-    w = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    s, c = np.linalg.norm(w), 0.5 * (np.trace(R) - 1.0)
-    return w * (math.atan2(s, c) / s if s > 1e-12 else 1.0)
-
-
-def _axis_rotation(u, angle):
-    u = np.asarray(u, float) / np.linalg.norm(u)
-    K = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
-
-
-def make_twisting_arm(base_cls):
-    """A SimArm subclass whose hand twists the tool (built lazily: the bench imports MuJoCo only when run)."""
-
-    class TwistingArm(base_cls):
-        """A SimArm with a twisting hand: a rotational spring-damper [N m/rad, N m s/rad] between the tool
-        orientation and a scripted one, applied as a pure moment on the last link (``xfrc_applied``).
-
-        The scripted orientation turns by ``angle`` about ``axis`` (base frame) in ``move_s`` (minimum
-        jerk) from ``t_grip``; the hand grips from ``t_grip`` to ``t_release``. :attr:`moments` holds the
-        moment [N m] of every physics period.
-        """
-
-        def __init__(self, model, *, axis, angle, t_grip, move_s, t_release, k_rot, d_rot, **kwargs):
-            import mujoco
-
-            super().__init__(model, hand="none", **kwargs)
-            self._mujoco = mujoco
-            self._body = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, self.model.link_names[-1])
-            self._R0 = self.mj_data.site_xmat[self._tool_site].reshape(3, 3).copy()
-            self._axis = np.asarray(axis, float) / np.linalg.norm(axis)
-            self._script = (angle, t_grip, move_s, t_release)
-            self._k_rot, self._d_rot = k_rot, d_rot
-            self._jacp, self._jacr = np.zeros((3, self.mj_model.nv)), np.zeros((3, self.mj_model.nv))
-            self.moments, self.grips = [], []
-
-        def _moment(self):
-            angle, t_grip, move_s, t_release = self._script
-            t = self.sim_time
-            grip = t_grip <= t < t_release
-            s, ds = _min_jerk((t - t_grip) / move_s)
-            R_h = _axis_rotation(self._axis, angle * s) @ self._R0
-            R = self.mj_data.site_xmat[self._tool_site].reshape(3, 3)
-            self._mujoco.mj_jacSite(self.mj_model, self.mj_data, self._jacp, self._jacr, self._tool_site)
-            w = self._jacr @ self.mj_data.qvel
-            m = self._k_rot * _rotvec(R_h @ R.T) + self._d_rot * (self._axis * angle * ds / move_s - w)
-            return (m if grip else np.zeros(3)), grip
-
-        def step(self) -> None:
-            m, grip = self._moment()
-            self.mj_data.xfrc_applied[self._body, 3:] = m
-            super().step()
-            self.moments.append(m)
-            self.grips.append(grip)
-
-    return TwistingArm
 
 
 # --- the matrix ----------------------------------------------------------------------------------
@@ -238,15 +182,36 @@ def scenarios(quick: bool = False, rates=(1000.0, 40.0)) -> list[Scenario]:
 # --- one run -------------------------------------------------------------------------------------
 
 
-def _hand(sc: Scenario, W_p_T0, dtype):
+def _hand(sc: Scenario, W_R_T0, W_p_T0, dtype):
+    """The scenario's hand: grip after the zeroing, move, hold, let go (a pull moves the grip point, a twist
+    turns the grip about the twist axis, base frame, and holds the point)."""
     from gen3jax.sim import hand as hand_model
 
     p0 = np.asarray(W_p_T0, float)
+    times = [0.0, ZERO_S, ZERO_S + sc.move_s, ZERO_S + sc.move_s + HOLD_S]
+    grips = [0, 1, 1, 0]
+    if sc.kind == "twist":
+        r = np.asarray(sc.direction, float) / np.linalg.norm(sc.direction) * sc.distance
+        return hand_model.hand_from_knots(times, [p0] * 4, grips, stiffness=sc.hand_k, damping=sc.hand_d,
+                                          dtype=dtype, rot_stiffness=sc.hand_k * TWIST_LEVER_M**2,
+                                          rot_damping=sc.hand_d * TWIST_LEVER_M**2,
+                                          W_r_knots=[0 * r, 0 * r, r, r], W_R_ref=np.asarray(W_R_T0, float))
     d = np.asarray(sc.direction, float) * sc.distance
-    t_end = ZERO_S + sc.move_s
-    t_rel = t_end + HOLD_S
-    return hand_model.hand_from_knots([0.0, ZERO_S, t_end, t_rel], [p0, p0, p0 + d, p0 + d], [0, 1, 1, 0],
-                                      stiffness=sc.hand_k, damping=sc.hand_d, dtype=dtype)
+    return hand_model.hand_from_knots(times, [p0, p0, p0 + d, p0 + d], grips, stiffness=sc.hand_k,
+                                      damping=sc.hand_d, dtype=dtype)
+
+
+def hand_moments(hand, model, W_q, W_qd, dt: float = 1e-3):
+    """The hand's moment [N m] (n, 3) of every row of a trace (rows k at time (k + 1) dt: joint positions
+    ``W_q`` [rad] and speeds ``W_qd`` [rad/s], (n, 7)), as the plant applied it."""
+    import jax
+    import jax.numpy as jnp
+
+    from gen3jax.sim import hand as hand_model
+
+    t = (np.arange(len(W_q)) + 1) * dt
+    fn = jax.jit(jax.vmap(lambda t, q, qd: hand_model.hand_joint_wrench(hand, model, t, q, qd)[2]))
+    return np.asarray(fn(jnp.asarray(t), jnp.asarray(W_q), jnp.asarray(W_qd)))
 
 
 def run_scenario(sc: Scenario, mode: str, gains_for, controllers: dict, seed: int = 0) -> dict:
@@ -285,17 +250,11 @@ def run_scenario(sc: Scenario, mode: str, gains_for, controllers: dict, seed: in
     kwargs = dict(q0=np.asarray(sc.q0) if sc.q0 is not None else "home", seed=seed, trace=True)
     if sc.offsets is not None:
         kwargs["sensor"] = SensorParams(offset0=np.asarray(sc.offsets), offset_std=0.0, offset_tau=1e9)
-    t_grip, t_rel = ZERO_S, ZERO_S + sc.move_s + HOLD_S
-    if sc.kind == "twist":
-        arm_cls = make_twisting_arm(SimArm)
-        k_rot, d_rot = sc.hand_k * TWIST_LEVER_M**2, sc.hand_d * TWIST_LEVER_M**2
-        arm = arm_cls(arm_model, axis=sc.direction, angle=sc.distance, t_grip=t_grip, move_s=sc.move_s,
-                      t_release=t_rel, k_rot=k_rot, d_rot=d_rot, **kwargs)
-    else:
-        q_start = pose("home") if sc.q0 is None else np.asarray(sc.q0)
-        W_p_T0 = np.asarray(jax.jit(kinematics.tool_pose)(arm_model, q_start)[1])
-        hand = "none" if sc.kind == "still" else _hand(sc, W_p_T0, arm_model.dtype)
-        arm = SimArm(arm_model, hand=hand, **kwargs)
+    t_rel = ZERO_S + sc.move_s + HOLD_S
+    q_start = pose("home") if sc.q0 is None else np.asarray(sc.q0)
+    W_R_T0, W_p_T0 = (np.asarray(a) for a in jax.jit(kinematics.tool_pose)(arm_model, q_start))
+    hand = "none" if sc.kind == "still" else _hand(sc, W_R_T0, W_p_T0, arm_model.dtype)
+    arm = SimArm(arm_model, hand=hand, **kwargs)
     duration = STILL_S + ZERO_S if sc.kind == "still" else t_rel + WATCH_S
     started = time.perf_counter()
     # The report's P-law has no plausibility checks of its own: its estimate G + C qd - tau_th is the whole
@@ -304,12 +263,13 @@ def run_scenario(sc: Scenario, mode: str, gains_for, controllers: dict, seed: in
     result = run_loop(arm, controller, gains, loop)
     wall = time.perf_counter() - started
     tr = arm.trace()
-    n = len(tr.q)
     pdt = 1e-3
-    k_grip, k_rel = round(t_grip / pdt), min(round(t_rel / pdt), n - 1)
-    k_hold = round((t_rel - RIPPLE_WINDOW_S) / pdt)
+    # rows k_grip..k_rel - 1 are gripped (row k is the state at (k + 1) ms); row k_rel is the release instant
+    gripped_rows = np.flatnonzero(np.asarray(tr.grip) > 0.5)
+    k_grip, k_rel = (int(gripped_rows[0]), int(gripped_rows[-1]) + 1) if len(gripped_rows) else (0, 0)
+    k_hold = k_rel - round(RIPPLE_WINDOW_S / pdt)
     if sc.kind == "twist":
-        moment = np.asarray(arm.moments)[:n]
+        moment = hand_moments(hand, arm_model, tr.q, tr.qd, pdt)
         force = moment / TWIST_LEVER_M  # the force at the lever that makes the moment
     else:
         moment = None
@@ -418,21 +378,31 @@ def phase_margin_deg(mass, damping, rate_hz, hand_k, hand_d, cutoff_hz, observer
     (:math:`n` physics periods per control period: half a period of hold, one of transport). The
     margin at the highest gain crossover; -180 where the loop gain stays above 1 at 10^4 rad/s.
     """
-    w = np.logspace(-1, 4, 20000)
+    return float(_phase_margins(np.atleast_1d(mass), damping, rate_hz, hand_k, hand_d, cutoff_hz, observer_gain,
+                                servo_lag_s, delay_periods)[0])
+
+
+def _phase_margins(masses, damping, rate_hz, hand_k, hand_d, cutoff_hz, observer_gain, servo_lag_s,
+                   delay_periods: int = 0, n_freq: int = 20000):
+    """:func:`phase_margin_deg` of several masses (m,) at once [deg], shape (m,)."""
+    w = np.logspace(-1, 4, n_freq)
     s = 1j * w
     n = round(1000.0 / rate_hz)
     T_d = (0.5 * n + 1 + delay_periods) * 1e-3
     wc = 2 * np.pi * cutoff_hz
-    L = ((hand_k + hand_d * s) / (s * (mass * s + damping)) * observer_gain / (s + observer_gain) * wc / (s + wc)
-         * np.exp(-s * T_d) / (servo_lag_s * s + 1))
+    rest = ((hand_k + hand_d * s) / s * observer_gain / (s + observer_gain) * wc / (s + wc)
+            * np.exp(-s * T_d) / (servo_lag_s * s + 1))
+    L = rest[None, :] / (np.asarray(masses, float)[:, None] * s[None, :] + damping)
     mag = np.abs(L)
-    cross = np.flatnonzero((mag[:-1] >= 1) & (mag[1:] < 1))
-    if mag[-1] >= 1:
-        return -180.0
-    if len(cross) == 0:
-        return 180.0
-    phase = np.degrees(np.unwrap(np.angle(L)))  # from -90 degrees at low frequency, falling
-    return float(180.0 + phase[cross[-1]])
+    phase = np.degrees(np.unwrap(np.angle(L), axis=1))  # from -90 degrees at low frequency, falling
+    out = np.full(len(masses), 180.0)
+    for i in range(len(masses)):
+        cross = np.flatnonzero((mag[i, :-1] >= 1) & (mag[i, 1:] < 1))
+        if mag[i, -1] >= 1:
+            out[i] = -180.0
+        elif len(cross):
+            out[i] = 180.0 + phase[i, cross[-1]]
+    return out
 
 
 def margins(gains_for) -> dict:
@@ -459,23 +429,69 @@ def lightest_stable(rate_hz: float, hand_k: float, hand_d: float, cutoff_hz: flo
     for which some mass on a grid (0.05-20 kg) keeps it, with that mass."""
     from gen3jax.sim import servo
 
+    masses = np.geomspace(0.05, 20.0, 40)
     for d in np.geomspace(5.0, 2000.0, 120):
-        for m in np.geomspace(0.05, 20.0, 40):
-            if phase_margin_deg(m, d, rate_hz, hand_k, hand_d, cutoff_hz, observer_gain, servo.TAU_LAG) >= margin_deg:
-                return float(d), float(m)
+        pm = _phase_margins(masses, d, rate_hz, hand_k, hand_d, cutoff_hz, observer_gain, servo.TAU_LAG,
+                            n_freq=4000)
+        ok = np.flatnonzero(pm >= margin_deg)
+        if len(ok):
+            return float(d), float(masses[ok[0]])
     return math.nan, math.nan
+
+
+PULL_SPEED_M_S = 1.875 * PULL_M / PULL_S
+PULL_ACCEL_M_S2 = 5.7735 * PULL_M / PULL_S**2
+"""Peak speed [m/s] and acceleration [m/s^2] of the matrix's minimum-jerk pull (15/8 and 10/sqrt(3) of d/T, d/T^2)."""
+
+
+def bounds(gains_for, margin_deg: float = 30.0) -> dict:
+    """The lightest linearly stable feel of each rate and hand (damping 30 N s/m), with the filter and observer of
+    the gains: ``{rate: {hand N/m: {"damping", "mass", "peak_N"}}}``, ``peak_N`` = D v + M a + the dead zone's
+    inner edge of the matrix's pull (:data:`PULL_SPEED_M_S`, :data:`PULL_ACCEL_M_S2`): the least peak force a
+    feel can have whose loop alone (no guard) keeps that hand stable with ``margin_deg`` of phase margin."""
+    from gen3jax.model import gen3
+
+    model = gen3()
+    out = {}
+    for rate in (1000.0, 40.0):
+        g = gains_for(model, round(1000.0 / rate) * 1e-3)
+        cutoff, k_o = float(np.asarray(g.cutoff_hz)), float(np.asarray(g.observer_gain)[0])
+        edge = float(np.asarray(g.deadband)[0] - np.asarray(g.deadband_width)[0])
+        rows = {}
+        for k in HAND_STIFFNESS:
+            d, m = lightest_stable(rate, k, HAND_DAMPING, cutoff, k_o, margin_deg)
+            rows[f"{k:g}"] = {"damping": d, "mass": m, "peak_N": d * PULL_SPEED_M_S + m * PULL_ACCEL_M_S2 + edge}
+        out[f"{rate:g}Hz"] = rows
+    return out
 
 
 # --- the command ---------------------------------------------------------------------------------
 
 
-def _gains_for(mode: str, path):
-    from gen3jax.control.cartesian import default_cartesian_gains
-    from gen3jax.control.gains import default_gains, default_paper_gains, load_gains
+class GainsRateError(Gen3jaxError, ValueError):
+    """A gains file tuned at control rates none of which the benchmark's matrix runs."""
 
-    if path is not None:
-        gains, _ = load_gains(path)
-        return lambda model, dt: gains
+
+def gains_rates_hz(meta: dict, path) -> tuple | None:
+    """The control rates [Hz] a gains file records (``meta["control_rates_hz"]``), or None if it records none.
+
+    Raises:
+      ValueError: a record that is not a non-empty list of positive, finite numbers (names the file).
+    """
+    rates = meta.get("control_rates_hz") if isinstance(meta, dict) else None
+    if rates is None:
+        return None
+    ok = isinstance(rates, list) and rates and all(
+        isinstance(r, int | float) and not isinstance(r, bool) and math.isfinite(r) and r > 0 for r in rates)
+    if not ok:
+        raise ValueError(f"gains file {path}: meta.control_rates_hz must be a list of rates > 0 [Hz], got {rates!r}")
+    return tuple(float(r) for r in rates)
+
+
+def _default_for(mode: str):
+    from gen3jax.control.cartesian import default_cartesian_gains
+    from gen3jax.control.gains import default_gains, default_paper_gains
+
     if mode == "cartesian":
         return default_cartesian_gains
     if mode == "paper":
@@ -483,10 +499,53 @@ def _gains_for(mode: str, path):
     return lambda model, dt: default_gains(model)
 
 
+def _same_rate(a: float, b: float) -> bool:
+    return abs(a - b) <= 1e-6 * max(a, b)
+
+
+def gains_plan(mode: str, path, rates) -> tuple:
+    """``(gains_for, info)``: ``gains_for(model, dt)`` gives the gains of a control period ``dt`` [s]; ``info``
+    says which rates run the file (``{"file", "rates_hz" (recorded; None), "file_at_hz", "defaults_at_hz",
+    "note"}``; None without a file). Module docstring for the rule.
+
+    Raises:
+      GainsRateError: the file records rates and none is one of ``rates`` [Hz].
+    """
+    from gen3jax.control.gains import load_gains
+
+    defaults = _default_for(mode)
+    if path is None:
+        return defaults, None
+    gains, meta = load_gains(path)
+    recorded = gains_rates_hz(meta, path)
+    if recorded is None:
+        use = tuple(rates)
+    else:
+        use = tuple(r for r in rates if any(_same_rate(r, f) for f in recorded))
+        if not use:
+            raise GainsRateError(f"gains file {path} was tuned at {', '.join(f'{r:g}' for r in recorded)} Hz; "
+                                 f"bench feel (mode {mode}) runs {', '.join(f'{r:g}' for r in rates)} Hz: none matches")
+    rest = tuple(r for r in rates if r not in use)
+    if recorded is None:
+        note = f"gains {path}: no control rate recorded; used at every rate ({', '.join(f'{r:g}' for r in use)} Hz)"
+    else:
+        note = (f"gains {path}: tuned at {', '.join(f'{r:g}' for r in recorded)} Hz; used at "
+                f"{', '.join(f'{r:g}' for r in use)} Hz" + (f"; the {', '.join(f'{r:g}' for r in rest)} Hz "
+                                                           "scenarios run the hand-set defaults" if rest else ""))
+
+    def gains_for(model, dt):
+        return gains if any(_same_rate(1.0 / dt, r) for r in use) else defaults(model, dt)
+
+    info = {"file": str(path), "rates_hz": None if recorded is None else list(recorded), "file_at_hz": list(use),
+            "defaults_at_hz": list(rest), "note": note}
+    return gains_for, info
+
+
 def collect(mode: str = "cartesian", quick: bool = False, gains_path=None, seed: int = 0, progress=None) -> dict:
-    """Run the matrix; ``{"mode", "targets", "rows", "margins", "wall_s"}``."""
+    """Run the matrix; ``{"mode", "targets", "rows", "margins", "wall_s"}`` (and ``"gains"``,
+    :func:`gains_plan`'s info, with a gains file; refused before any run: :class:`GainsRateError`)."""
     rates = (20.0, 10.0) if mode == "paper" else (1000.0, 40.0)
-    gains_for = _gains_for(mode, gains_path)
+    gains_for, gains_info = gains_plan(mode, gains_path, rates)
     controllers: dict = {}
     rows = []
     started = time.perf_counter()
@@ -498,8 +557,11 @@ def collect(mode: str = "cartesian", quick: bool = False, gains_path=None, seed:
         if progress is not None:
             progress(row)
     report = {"mode": mode, "targets": targets(rows, rates), "rows": rows, "wall_s": time.perf_counter() - started}
+    if gains_info is not None:
+        report["gains"] = gains_info
     if mode == "cartesian" and gains_path is None:
         report["margins"] = margins(gains_for)
+        report["bounds"] = bounds(gains_for)
     return report
 
 
@@ -514,7 +576,7 @@ def format_report(report) -> str:
     from gen3jax.bench.timing import target_table
 
     out = [f"gen3jax bench feel (mode {report['mode']}), {len(report['rows'])} scenarios, "
-           f"{report['wall_s']:.0f} s", ""]
+           f"{report['wall_s']:.0f} s"] + ([report["gains"]["note"]] if report.get("gains") else []) + [""]
     head = f"  {'scenario':<26} {'peak N':>7} {'mean N':>7} {'ripple':>7} {'band':>6} {'growth':>6} " \
            f"{'release mm':>10} {'stop s':>6} {'drift mm':>8} {'viol':>4} {'guard':>5}"
     out.append(head)
@@ -530,6 +592,11 @@ def format_report(report) -> str:
         out += ["", "  phase margin of the linearised loop [deg] (hand N/m _ damping N s/m):"]
         for rate, m in report["margins"].items():
             out.append(f"    {rate:>7}: " + ", ".join(f"{k} {v:.0f}" for k, v in m.items()))
+    if "bounds" in report:
+        out += ["", "  lightest feel whose loop alone keeps the hand stable (30 deg margin, hand damping 30 N s/m):"]
+        for rate, b in report["bounds"].items():
+            out.append(f"    {rate:>7}: " + ", ".join(f"{k} N/m: D {v['damping']:.0f} N s/m, peak ~{v['peak_N']:.0f} N"
+                                                   for k, v in b.items()))
     out += ["", *[row.replace(" pass", " PASS") for row in target_table(report["targets"], 62)]]
     return "\n".join(out)
 

@@ -13,7 +13,18 @@ import os
 import pathlib
 import sys
 
-from gen3jax.cli.common import SEED, CommandError, command_name, integer, output_folder, real, setup
+from gen3jax.cli.common import (
+    SEED,
+    CommandError,
+    add_payload_options,
+    command_name,
+    integer,
+    output_folder,
+    payload,
+    payload_model,
+    real,
+    setup,
+)
 from gen3jax.files import read_text
 from gen3jax.types import Gen3jaxError
 
@@ -31,9 +42,11 @@ _CONFIG_ERRORS = (Gen3jaxError, ValueError, TypeError, KeyError, OSError)
 
 def register(subparsers) -> None:
     """Add ``tune`` and ``recover`` to the ``gen3jax`` command."""
-    p = subparsers.add_parser("tune", help="tune the admittance gains through batched MJX rollouts",
-                              description="Tune the admittance gains by gradient descent through batched MJX "
-                                          "rollouts; validate them on the CPU simulated arm.")
+    p = subparsers.add_parser("tune", help="tune the drag gains through batched MJX rollouts",
+                              description="Tune the drag gains (joint-space or Cartesian admittance) by gradient "
+                                          "descent through batched MJX rollouts, against CMA-ES and a (1+1)-ES at "
+                                          "equal env-steps; validate them on held-out scenarios (batched in MJX "
+                                          "with joint limits, or on the CPU simulated arm).")
     p.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE.json",
                    help="a tuning config (JSON, see configs/ and results/tuning/README.md); default: the built-in "
                         "defaults")
@@ -45,15 +58,27 @@ def register(subparsers) -> None:
                    help=f"override the training pool size, 1-{MAX_TRAIN}")
     p.add_argument("--n-val", type=integer(1, MAX_VAL), default=None, metavar="N",
                    help=f"override the number of validation scenarios, 1-{MAX_VAL}")
-    p.add_argument("--seed", type=SEED, default=None, help="override the seed, >= 0 (validation uses seed + 1)")
-    p.add_argument("--no-random-search", action="store_true", help="skip the derivative-free baseline")
-    p.add_argument("--no-validate", action="store_true", help="skip the CPU SimArm validation")
+    p.add_argument("--seed", type=SEED, default=None,
+                   help="override the seed, >= 0 (validation uses seed + 1, Adam's selection pool seed + 2)")
+    p.add_argument("--mode", choices=("admittance", "cartesian"), default=None,
+                   help="override the config's controller: joint-space admittance or the Cartesian admittance "
+                        "(its default tuned fields)")
+    p.add_argument("--schedule", choices=("constant", "cosine"), default=None,
+                   help="override Adam's learning-rate schedule (cosine: warm-up, then cosine decay)")
+    p.add_argument("--no-cmaes", action="store_true", help="skip the CMA-ES baseline")
+    p.add_argument("--cmaes", action="store_true", help="run the CMA-ES baseline (the config may leave it off)")
+    p.add_argument("--no-random-search", action="store_true", help="skip the (1+1)-ES baseline")
+    p.add_argument("--validation", choices=("mjx", "cpu"), default=None,
+                   help="override where the held-out scenarios run: batched in MJX with joint limits (curves, "
+                        "worst cases, a CPU spot check) or one by one on the CPU SimArm")
+    p.add_argument("--no-validate", action="store_true", help="skip the validation")
     p.add_argument("--resume", action="store_true",
                    help="continue from OUT/checkpoint.json (written by the same config)")
     p.add_argument("--validate-only", action="store_true",
                    help="only validate the gains files already in OUT (a run stopped during its validation, or "
                    "tuned elsewhere) and add the result to OUT/results.json")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
+    add_payload_options(p)
     p.set_defaults(func=_tune)
 
     r = subparsers.add_parser("recover", help="disturbance-recovery study (pushes on the hand-held arm)",
@@ -62,9 +87,9 @@ def register(subparsers) -> None:
     r.add_argument("--n", type=integer(1, MAX_SCENARIOS), default=64,
                    help=f"number of scenarios, 1-{MAX_SCENARIOS} (default 64)")
     r.add_argument("--seed", type=SEED, default=0, help="seed of the scenario distribution, >= 0 (default 0)")
-    r.add_argument("--mode", choices=("admittance", "paper"), default=None,
-                   help="controller: the admittance law (default) or the report's P-law (default gains of each; "
-                   "with --gains, the file's kind)")
+    r.add_argument("--mode", choices=("admittance", "paper", "cartesian"), default=None,
+                   help="controller: the joint-space admittance law (default), the report's P-law or the Cartesian "
+                   "admittance (default gains of each; with --gains, the file's kind)")
     r.add_argument("--gains", type=pathlib.Path, default=None, metavar="FILE.json",
                    help="a gains file (default: hand-set defaults)")
     r.add_argument("--backend", choices=("mjx", "cpu"), default="mjx",
@@ -76,6 +101,7 @@ def register(subparsers) -> None:
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.add_argument("--plots", type=pathlib.Path, default=None, metavar="FOLDER",
                    help="write PNG plots to this folder")
+    add_payload_options(r)
     r.set_defaults(func=_recover)
 
 
@@ -103,6 +129,17 @@ def _config(args: argparse.Namespace):
                                  ("seed", args.seed)) if v is not None}
     if os.environ.get(SMALL_ENV) == "1":
         changes = {"iterations": 2, "n_train": 2, "n_val": 1, **changes}
+    if args.no_cmaes and args.cmaes:
+        raise CommandError("--cmaes and --no-cmaes exclude each other")
+    for flag, field in ((args.mode, "mode"), (args.schedule, "schedule"), (args.validation, "validation")):
+        if flag is not None:
+            changes[field] = flag
+    if args.mode is not None and args.mode != config.mode:
+        from gen3jax.tuning.params import TuneSpec, cartesian_spec
+
+        changes["spec"] = cartesian_spec() if args.mode == "cartesian" else TuneSpec()
+    if args.cmaes or args.no_cmaes:
+        changes["cmaes"] = bool(args.cmaes)
     if args.no_random_search:
         changes["random_search"] = False
     if args.no_validate:
@@ -124,16 +161,18 @@ def _tune(args: argparse.Namespace) -> int:
     if args.resume and not (out / "checkpoint.json").is_file():
         raise CommandError(f"--resume: {out / 'checkpoint.json'} not found, nothing to continue (drop --resume to "
                            "start a run)")
+    payload(args)  # a bad --tool / --payload-kg before anything is computed
     setup(command_name(args))  # float64: validated against the float64 CPU SimArm
     config = _config(args)
+    model = payload_model(args)
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if args.json else print
     if args.validate_only:
-        results = validate_run(config, out, log=log)
+        results = validate_run(config, out, log=log, model=model)
     else:
         from gen3jax.tuning.optimize import CheckpointMismatchError
 
         try:
-            results = run(config, out, resume=args.resume, progress=not args.json, log=log)
+            results = run(config, out, resume=args.resume, progress=not args.json, log=log, model=model)
         except CheckpointMismatchError as err:  # refused before anything is computed or written
             raise CommandError(str(err)) from None
     if args.json:
@@ -141,16 +180,17 @@ def _tune(args: argparse.Namespace) -> int:
         print()
     else:
         print(report(results))
-        print(f"gains: {out / 'gains_tuned.json'} (gen3jax drag --gains ...)")
+        print(f"gains: {out / 'gains_tuned.json'} (gen3jax drag --gains ..., gen3jax bench feel --gains ...)")
     return 0
 
 
 def _recover(args: argparse.Namespace) -> int:
     if args.plots is not None:
         output_folder(args.plots, "--plots")
+    payload(args)  # a bad --tool / --payload-kg before anything is computed
     setup(command_name(args))  # float64: validated against the float64 CPU SimArm
+    from gen3jax.control.cartesian import CartesianGains
     from gen3jax.control.gains import PaperGains, load_gains
-    from gen3jax.model import gen3
     from gen3jax.tuning import recovery
 
     dist = recovery.RECOVERY_DIST
@@ -168,12 +208,13 @@ def _recover(args: argparse.Namespace) -> int:
             gains, _ = load_gains(args.gains)
         except (OSError, ValueError) as err:
             raise CommandError(f"--gains: {err}") from None
-        kind = "paper" if isinstance(gains, PaperGains) else "admittance"
+        kind = ("paper" if isinstance(gains, PaperGains) else "cartesian" if isinstance(gains, CartesianGains)
+                else "admittance")
         if args.mode not in (None, kind):
             raise CommandError(f"--mode {args.mode} but {args.gains} holds {kind} gains")
         mode = kind
     eps = {} if args.eps is None else {"eps": args.eps}
-    result = recovery.run_study(gen3(), n=args.n, seed=args.seed, dist=dist, mode=mode, gains=gains,
+    result = recovery.run_study(payload_model(args), n=args.n, seed=args.seed, dist=dist, mode=mode, gains=gains,
                                 backend=args.backend, **eps)
     if args.plots is not None:
         for path in recovery.plots(result, args.plots):

@@ -3,7 +3,8 @@ r"""The closed loop in MJX: batched, jit-compiled, differentiable rollouts of th
 One physics period (1 ms) is exactly a period of the CPU :class:`gen3jax.robot.sim_arm.SimArm`, with
 MuJoCo's C step replaced by ``mjx.step``:
 
-1. the push torque :math:`\tau_{push} = J_c(q)^\top F(t)` (force at the pushed link's CoM) joins
+1. the push torque :math:`\tau_{push} = J_c(q)^\top F(t)` (force at the pushed link's CoM; and the
+   same of a scenario's constant ``load``, an unknown tool's weight) joins
    the torque :func:`gen3jax.sim.plant.sim_cycle` computed at the end of the previous period
    (Kortex-like speed servo + hand), through ``qfrc_applied``; ``mjx.step`` advances the arm;
 2. :func:`~gen3jax.sim.plant.sim_cycle` at the new time: torque sensors (noise, drifting offset),
@@ -29,6 +30,8 @@ constraints and actuators the solver is skipped and gradients match finite diffe
 controller's limit repulsion keeps the joints inside their limits; rollouts report violations
 (:func:`gen3jax.runtime.metrics.position_limit_excess_rad`). With no joint damping and no actuators,
 Euler and implicitfast are the same update (the SimArm uses implicitfast, with limits).
+``make_plant(model, limits=True)`` is the evaluation plant: limits as constraints, implicitfast, as
+on the SimArm, for forward rollouts (validation) only.
 
 Time structure: one scan over control periods, each a scan over its ``divisor`` physics periods
 (left out for divisor 1). Truncated back-propagation scales the gradient through the state by
@@ -114,10 +117,16 @@ class Plant:
 
 
 def make_plant(model: Model, *, armature=ARMATURE, servo: servo_model.ServoParams | None = None,
-               integrator: str = "Euler") -> Plant:
-    """The differentiable MJX plant of ``model`` (module docstring), in the model's dtype."""
+               integrator: str | None = None, limits: bool = False) -> Plant:
+    """The MJX plant of ``model`` (module docstring), in the model's dtype.
+
+    ``limits=False`` (default): differentiable, no constraints, Euler. ``limits=True``: the evaluation
+    plant, joint limits as constraints and implicitfast as on the SimArm; forward only (reverse mode
+    through the constraint solver fails or gives NaN).
+    """
+    integrator = ("implicitfast" if limits else "Euler") if integrator is None else integrator
     mj = mujoco.MjModel.from_xml_string(
-        to_mjcf(model, actuators=None, limits=False, armature=armature, timestep=DT, integrator=integrator)
+        to_mjcf(model, actuators=None, limits=limits, armature=armature, timestep=DT, integrator=integrator)
     )
     mj.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)  # not read; ~30 % of a step
     dtype = model.dtype
@@ -213,18 +222,27 @@ def push_torque(model: Model, push: Push, t, q):
 def sim_params(plant: Plant, scn: Scenarios) -> SimParams:
     """The SimArm parameters of one scenario (no batch axis)."""
     dtype = plant.model.dtype
+    offset0 = jnp.zeros((), dtype) if scn.sensor_offset is None else jnp.asarray(scn.sensor_offset, dtype)
     sensor = sensor_model.SensorParams(noise_std=scn.noise_std, offset_std=scn.offset_std,
-                                       offset_tau=jnp.asarray(sensor_model.OFFSET_TAU, dtype),
-                                       offset0=jnp.zeros((), dtype))
+                                       offset_tau=jnp.asarray(sensor_model.OFFSET_TAU, dtype), offset0=offset0)
     faults = fault_model.fault_arrays(fault_model.FaultConfig(), dtype)
     faults = faults._replace(latency=jnp.asarray(scn.delay, jnp.int32))
-    return SimParams(servo=plant.servo, sensor=sensor, hand=scn.hand, faults=faults, armature=plant.armature)
+    servo = plant.servo if scn.servo_lag is None else plant.servo._replace(tau_lag=jnp.asarray(scn.servo_lag, dtype))
+    return SimParams(servo=servo, sensor=sensor, hand=scn.hand, faults=faults, armature=plant.armature)
 
 
 def _noise(cfg: RolloutConfig, scn: Scenarios, k, dtype):
     if not cfg.noise:
         return jnp.zeros(2 * N_JOINTS, dtype)
     return sensor_model.sensor_noise(jax.random.fold_in(jax.random.key(scn.seed), k), dtype=dtype).reshape(-1)
+
+
+def _prefill_noise(cfg: RolloutConfig, scn: Scenarios, j: int, dtype):
+    """Sensor noise of the delay line's history cycle at t = -j dt (:func:`init_carry`)."""
+    if not cfg.noise:
+        return jnp.zeros(2 * N_JOINTS, dtype)
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(scn.seed), 0), j)
+    return sensor_model.sensor_noise(key, dtype=dtype).reshape(-1)
 
 
 def _cycle(plant: Plant, cfg: RolloutConfig, sp, state, t, first, q, qd, qacc, passive, cmd, torque_mode, noise):
@@ -253,14 +271,28 @@ def held_command(cfg: RolloutConfig, model: Model, cmd, q):
 
 
 def init_carry(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios) -> Carry:
-    """The state at t = 0 of one scenario: at rest at ``scn.q0``, held by the servo (as a new SimArm)."""
+    """The state at t = 0 of one scenario: at rest at ``scn.q0``, held by the servo (as a new SimArm).
+
+    With a feedback delay d > 0 (``scn.delay``), the delay line starts with a history at rest, as the
+    SimArm's does: d plant cycles at t = -d dt, ..., -dt (the first initialises the state), then the one
+    at t = 0, so the sensors' state (a decaying offset, noise) has run d periods before t = 0 and the
+    first deliveries carry distinct, earlier time stamps. ``cfg.max_delay`` cycles are traced; those
+    before the scenario's own -d dt leave the state as it is (``jnp.where``), so one compiled rollout
+    serves every delay. Noise of the cycle at t = -j dt: key ``fold_in(fold_in(seed, 0), j)``.
+    """
     dtype = plant.model.dtype
     sp = sim_params(plant, scn)
     zero = jnp.zeros(N_JOINTS, dtype)
     q0 = jnp.asarray(scn.q0, dtype)
     speed = jnp.asarray(False)
-    state, out = _cycle(plant, cfg, sp, initial_state(sp, cfg.fault_shape, dtype), 0.0, 1.0, q0, zero, zero, zero,
-                        zero, speed, _noise(cfg, scn, 0, dtype))
+    delay = jnp.asarray(scn.delay) if cfg.max_delay else 0
+    state = initial_state(sp, cfg.fault_shape, dtype)
+    for j in range(cfg.max_delay, -1, -1):  # at rest, the last one at t = 0 (its output is the first sample)
+        noise = _noise(cfg, scn, 0, dtype) if j == 0 else _prefill_noise(cfg, scn, j, dtype)
+        first = jnp.asarray(j == delay, dtype) if cfg.max_delay else 1.0
+        s_j, out = _cycle(plant, cfg, sp, state, -j * plant.dt, first, q0, zero, zero, zero, zero, speed, noise)
+        run = j <= delay  # the cycle at t = 0 always runs
+        state = s_j if j == 0 else jax.tree.map(lambda a, b, run=run: jnp.where(run, a, b), s_j, state)
     ctrl = init_state(cfg.controller, gains, plant.model, delivered(plant.model, out))
     return Carry(qpos=q0, qvel=zero, sim=state, out=out, ctrl=ctrl, cmd=zero, torque_mode=speed)
 
@@ -269,6 +301,8 @@ def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry,
     """One physics period from time k dt (k: int, the period index): ``(carry, record)``."""
     t = k * plant.dt
     tau = carry.out[O_TAU] + push_torque(plant.model, scn.push, t, carry.qpos)
+    if scn.load is not None:  # an unknown tool's weight
+        tau = tau + push_torque(plant.model, scn.load, t, carry.qpos)
     d = mjx.step(plant.mjx_model, plant.data0.replace(qpos=carry.qpos, qvel=carry.qvel, qfrc_applied=tau))
     dtype = plant.model.dtype
     sim, out = _cycle(plant, cfg, sim_params(plant, scn), carry.sim, t + plant.dt, 0.0, d.qpos, d.qvel, d.qacc,

@@ -9,9 +9,19 @@ a :class:`Scenarios` of arrays with a leading batch axis, ready for ``vmap`` (an
 along that axis, :mod:`gen3jax.sim.sharding`).
 
 The hand path of every scenario is: grip the tool at its start position p0, hold still until
-``hand_start_s``, move by ``d = amplitude * direction`` over ``hand_move_s`` (minimum jerk), hold
-still to the end. Amplitude 0 is a hand that just holds the tool (the recovery study); a
-scenario without grip (``p_free``) is an arm nobody touches.
+``hand_start_s``, move by ``d = amplitude * direction`` over a duration drawn in
+``[hand_move_s, hand_move_max_s]`` (minimum jerk), hold still; with ``release`` the hand lets go
+after a hold drawn from ``hand_hold_s`` and nobody touches the arm for the rest of the horizon (the
+whole use: grip, pull, hold, let go, untouched). Amplitude 0 is a hand that just holds the tool
+(the recovery study); a scenario without grip (``p_free``) is an arm nobody touches.
+
+What start-up zeroing leaves and the plant's spread: an unknown tool's weight
+(``tool_mass``: a constant downward force at the bracelet's CoM, :attr:`Scenarios.load`; zeroing
+removes its torque at the start pose, not its change as the arm moves), a constant torque-sensor
+offset per joint (``sensor_offset``, which zeroing should remove), the servo's reference lag
+(``servo_lag``) and the feedback delay; start poses from several named poses (``q0_poses``) with a
+spread, and with probability ``p_near_limit`` one of joints 2, 4, 6 started 0.1-0.2 rad inside a
+position limit.
 
 Example::
 
@@ -72,6 +82,12 @@ class Scenarios(NamedTuple):
     """Torque-sensor drifting offset, stationary standard deviation [N m], shape (B,)."""
     seed: Any
     """Per-scenario seed of the sensor noise, uint32, shape (B,)."""
+    load: Push | None = None
+    """A constant force over the whole horizon (an unknown tool's weight at link 6's CoM); None: none."""
+    sensor_offset: Any = None
+    """Constant torque-sensor offset [N m], shape (B, 7) (start of the drifting offset); None: 0."""
+    servo_lag: Any = None
+    """The servo's reference lag [s], shape (B,); None: the plant's."""
 
     @property
     def n(self) -> int:
@@ -105,7 +121,15 @@ class ScenarioDist:
     hand_amplitude: tuple = (0.02, 0.08)
     """Distance the hand moves the tool [m] (0: it holds the tool still)."""
     hand_start_s: float = 0.1
+    """Time the hand starts moving [s] (>= the controller's zeroing window in mode ``"cartesian"``)."""
     hand_move_s: float = 0.5
+    """Shortest duration of the hand's move [s]."""
+    hand_move_max_s: float = 0.0
+    """Longest duration of the move [s] (drawn uniformly; 0: always ``hand_move_s``)."""
+    hand_hold_s: tuple = (0.0, 0.0)
+    """Hold still after the move, before the release [s] (with ``release``)."""
+    release: bool = False
+    """The hand lets go after the hold; the rest of the horizon nobody touches the arm."""
     p_free: float = 0.0
     """Probability that nobody grips the tool."""
     push_force: tuple = (5.0, 30.0)
@@ -124,27 +148,48 @@ class ScenarioDist:
     """Torque-sensor white noise [N m]."""
     offset_std: tuple = (0.0, 0.1)
     """Torque-sensor offset drift [N m]."""
+    q0_poses: tuple = ()
+    """More named start poses, drawn uniformly with ``q0`` (() : ``q0`` only)."""
+    p_near_limit: float = 0.0
+    """Probability that one of joints 2, 4, 6 starts 0.1-0.2 rad inside one of its position limits."""
+    tool_mass: tuple = (0.0, 0.0)
+    """Unknown tool mass [kg] (its weight acts at link 6's CoM; the controller is not told)."""
+    sensor_offset: tuple = (0.0, 0.0)
+    """Largest constant torque-sensor offset per joint [N m] (drawn uniformly in +-(low..high), signed)."""
+    servo_lag: tuple = (0.0, 0.0)
+    """The servo's reference lag [s]; (0, 0): the plant's (:data:`gen3jax.sim.servo.TAU_LAG`)."""
 
     def __post_init__(self):
         if not (np.isfinite(self.horizon_s) and self.horizon_s > 0):
             raise ValueError(f"ScenarioDist: horizon_s must be positive, got {self.horizon_s!r}")
         if not (np.isfinite(self.q0_spread) and 0 <= self.q0_spread <= 1.0):
             raise ValueError(f"ScenarioDist: q0_spread must be in [0, 1] rad, got {self.q0_spread!r}")
-        pose(self.q0)  # ValueError for an unknown pose name
+        for name in (self.q0, *self.q0_poses):
+            pose(name)  # ValueError for an unknown pose name
         _pair("hand_stiffness", self.hand_stiffness, lo=hand_model.STIFFNESS_RANGE[0], hi=hand_model.STIFFNESS_RANGE[1])
         _pair("hand_damping", self.hand_damping, lo=hand_model.DAMPING_RANGE[0], hi=hand_model.DAMPING_RANGE[1])
         _pair("hand_amplitude", self.hand_amplitude, hi=0.5)
-        for name in ("hand_start_s", "hand_move_s"):
+        for name in ("hand_start_s", "hand_move_s", "hand_move_max_s"):
             v = getattr(self, name)
-            if not (np.isfinite(v) and v >= (0 if name == "hand_start_s" else 1e-3)):
+            if not (np.isfinite(v) and v >= (1e-3 if name == "hand_move_s" else 0)):
                 raise ValueError(f"ScenarioDist: {name} must be a non-negative time [s], got {v!r}")
-        if not 0.0 <= self.p_free <= 1.0:
-            raise ValueError(f"ScenarioDist: p_free must be a probability, got {self.p_free!r}")
+        if self.hand_move_max_s and self.hand_move_max_s < self.hand_move_s:
+            raise ValueError(f"ScenarioDist: hand_move_max_s ({self.hand_move_max_s:g}) must be 0 or >= hand_move_s "
+                             f"({self.hand_move_s:g})")
+        _pair("hand_hold_s", self.hand_hold_s)
+        if not isinstance(self.release, bool):
+            raise ValueError(f"ScenarioDist: release must be true or false, got {self.release!r}")
+        for name in ("p_free", "p_near_limit"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"ScenarioDist: {name} must be a probability, got {getattr(self, name)!r}")
+        _pair("tool_mass", self.tool_mass, hi=5.0)
+        _pair("sensor_offset", self.sensor_offset, hi=5.0)
+        _pair("servo_lag", self.servo_lag, hi=0.2)
         _pair("push_force", self.push_force)
         _pair("push_duration", self.push_duration)
         _pair("push_onset", self.push_onset)
         for what, end in (("a push", self.push_onset[1] + self.push_duration[1]),
-                          ("the hand motion", self.hand_start_s + self.hand_move_s)):
+                          ("the hand motion", self.hand_end_s)):
             if end + QUIET_S > self.horizon_s + 1e-12:
                 raise ValueError(f"ScenarioDist: {what} must end {QUIET_S:g} s before the horizon "
                                  f"({end:g} s + {QUIET_S:g} s > {self.horizon_s:g} s)")
@@ -155,6 +200,16 @@ class ScenarioDist:
         _pair("delay", self.delay, integer=True)
         _pair("noise_std", self.noise_std)
         _pair("offset_std", self.offset_std)
+
+    @property
+    def longest_move_s(self) -> float:
+        """The longest move of the hand [s]."""
+        return max(self.hand_move_s, self.hand_move_max_s)
+
+    @property
+    def hand_end_s(self) -> float:
+        """The latest end of the hand's motion (the release with ``release``) [s]."""
+        return self.hand_start_s + self.longest_move_s + (self.hand_hold_s[1] if self.release else 0.0)
 
     @classmethod
     def from_dict(cls, d: dict) -> ScenarioDist:
@@ -187,11 +242,30 @@ def _unit(rng, n):
     return v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
-def hand_knots(p0, d, grip: bool, t_start: float, t_move: float):
-    """Knot table (times (K,), positions (K, 3), grips (K,)) of the path: hold, move by d, hold."""
-    times = [0.0, t_start, t_start + t_move] + [t_start + t_move] * (hand_model.N_KNOTS - 3)
+def hand_knots(p0, d, grip: bool, t_start: float, t_move: float, t_release: float | None = None):
+    """Knot table (times (K,), positions (K, 3), grips (K,)) of the path: hold, move by d, hold (and let go at
+    ``t_release`` [s], after the move, if given)."""
+    t_end = t_start + t_move
+    times = [0.0, t_start, t_end] + [t_end] * (hand_model.N_KNOTS - 3)
     pos = [p0, p0, p0 + d] + [p0 + d] * (hand_model.N_KNOTS - 3)
-    return np.array(times), np.array(pos), np.full(hand_model.N_KNOTS, 1.0 if grip else 0.0)
+    grips = np.full(hand_model.N_KNOTS, 1.0 if grip else 0.0)
+    if t_release is not None:
+        times[3:] = [max(t_release, t_end)] * (hand_model.N_KNOTS - 3)
+        grips[3:] = 0.0
+    return np.array(times), np.array(pos), grips
+
+
+def near_limit_poses(rng, q0, lo, hi, near) -> np.ndarray:
+    """``q0`` (n, 7) with, where ``near`` (n,) is True, one of joints 2, 4, 6 moved 0.1-0.2 rad inside a limit."""
+    q0 = q0.copy()
+    n = len(q0)
+    joint = rng.choice(np.array([1, 3, 5]), size=n)
+    depth = rng.uniform(0.1, 0.2, size=n)
+    upper = rng.uniform(size=n) < 0.5
+    for i in np.flatnonzero(near):
+        j = joint[i]
+        q0[i, j] = hi[j] - depth[i] if upper[i] else lo[j] + depth[i]
+    return q0
 
 
 def sample(dist: ScenarioDist, n: int, seed: int, model: Model) -> Scenarios:
@@ -207,13 +281,22 @@ def sample(dist: ScenarioDist, n: int, seed: int, model: Model) -> Scenarios:
     lo, hi = np.asarray(model.q_lower, float), np.asarray(model.q_upper, float)
     q0 = pose(dist.q0) + rng.uniform(-dist.q0_spread, dist.q0_spread, size=(n, N_JOINTS))
     q0 = np.clip(q0, lo + 0.3, hi - 0.3)  # start clear of the repulsion zones
+    extra = _extended_draws(dist, n, rng, lo, hi) if _extended(dist) else None
+    if extra is not None:
+        q0 = extra.pop("q0")
     W_p_T0 = np.asarray(_tool_positions(model, jnp.asarray(q0, model.dtype)))
     log_k = rng.uniform(*np.log(dist.hand_stiffness), size=n)
     hand_d = rng.uniform(*dist.hand_damping, size=n)
     amp = rng.uniform(*dist.hand_amplitude, size=n)
     hand_u = _unit(rng, n)
     grip = rng.uniform(size=n) >= dist.p_free
-    knots = [hand_knots(W_p_T0[i], amp[i] * hand_u[i], grip[i], dist.hand_start_s, dist.hand_move_s) for i in range(n)]
+    if extra is None:
+        knots = [hand_knots(W_p_T0[i], amp[i] * hand_u[i], grip[i], dist.hand_start_s, dist.hand_move_s)
+                 for i in range(n)]
+    else:
+        move, release = extra.pop("move_s"), extra.pop("release_s")
+        knots = [hand_knots(W_p_T0[i], amp[i] * hand_u[i], grip[i], dist.hand_start_s, move[i],
+                            None if release is None else release[i]) for i in range(n)]
     push = Push(
         force_n=rng.uniform(*dist.push_force, size=n),
         W_u=_unit(rng, n),
@@ -244,7 +327,33 @@ def sample(dist: ScenarioDist, n: int, seed: int, model: Model) -> Scenarios:
         offset_std=rng.uniform(*dist.offset_std, size=n),
         seed=rng.integers(0, 2**32, size=n, dtype=np.uint32),
     )
+    if extra is not None:
+        scn = scn._replace(**extra)
     return as_arrays(validate(scn), model.dtype)
+
+
+def _extended(dist: ScenarioDist) -> bool:
+    """Whether ``dist`` uses a field added with the whole use (older distributions draw as they did)."""
+    return bool(dist.hand_move_max_s or dist.release or dist.q0_poses or dist.p_near_limit or dist.tool_mass[1]
+                or dist.sensor_offset[1] or dist.servo_lag[1])
+
+
+def _extended_draws(dist: ScenarioDist, n: int, rng, lo, hi) -> dict:
+    """The draws of the added fields (after those of the older ones, so these stay as they were)."""
+    names = (dist.q0, *dist.q0_poses)
+    base = np.stack([pose(names[k]) for k in rng.integers(0, len(names), size=n)])
+    q0 = np.clip(base + rng.uniform(-dist.q0_spread, dist.q0_spread, size=(n, N_JOINTS)), lo + 0.3, hi - 0.3)
+    q0 = near_limit_poses(rng, q0, lo, hi, rng.uniform(size=n) < dist.p_near_limit)
+    move = rng.uniform(dist.hand_move_s, dist.longest_move_s, size=n)
+    hold = rng.uniform(*dist.hand_hold_s, size=n)
+    mass = rng.uniform(*dist.tool_mass, size=n)
+    sign = np.where(rng.uniform(size=(n, N_JOINTS)) < 0.5, -1.0, 1.0)
+    offset = sign * rng.uniform(*dist.sensor_offset, size=(n, N_JOINTS))
+    lag = rng.uniform(*dist.servo_lag, size=n) if dist.servo_lag[1] > 0 else None
+    load = Push(force_n=9.81 * mass, W_u=np.tile([0.0, 0.0, -1.0], (n, 1)), onset_s=np.zeros(n),
+                duration_s=np.full(n, dist.horizon_s + 1.0), link=np.full(n, N_JOINTS - 1, np.int32))
+    return dict(q0=q0, move_s=move, release_s=dist.hand_start_s + move + hold if dist.release else None,
+                load=load, sensor_offset=offset, servo_lag=lag)
 
 
 def as_arrays(scn: Scenarios, dtype) -> Scenarios:
@@ -256,14 +365,17 @@ def as_arrays(scn: Scenarios, dtype) -> Scenarios:
     return jax.tree.map(cast, scn)
 
 
-_NONNEG = ("push.force_n", "push.onset_s", "push.duration_s", "noise_std", "offset_std", "hand.damping", "delay")
+_NONNEG = ("push.force_n", "push.onset_s", "push.duration_s", "noise_std", "offset_std", "hand.damping", "delay",
+           "load.force_n", "load.duration_s")
 
 
 def _leaves(scn: Scenarios) -> dict:
     out = {}
     for name, value in scn._asdict().items():
+        if value is None:
+            continue
         if isinstance(value, tuple):
-            out.update({f"{name}.{k}": v for k, v in value._asdict().items()})
+            out.update({f"{name}.{k}": v for k, v in value._asdict().items() if v is not None})
         else:
             out[name] = value
     return out
@@ -288,18 +400,21 @@ def validate(scn: Scenarios) -> Scenarios:
         if np.issubdtype(v.dtype, np.floating) and not np.all(np.isfinite(v)):
             i = int(np.argwhere(~np.isfinite(v.reshape(n, -1)))[0, 0])
             raise ValueError(f"scenarios: {name} of scenario {i} is NaN or inf")
-    for name in _NONNEG:
+    for name in (k for k in _NONNEG if k in leaves):
         if (bad := np.flatnonzero(np.reshape(leaves[name] < 0, (n, -1)).any(axis=1))).size:
             raise ValueError(f"scenarios: {name} of scenario {int(bad[0])} is negative ({leaves[name][bad[0]]})")
     checks = (
         ("divisor", leaves["divisor"] < 1, "must be >= 1"),
         ("push.link", (leaves["push.link"] < 0) | (leaves["push.link"] >= N_JOINTS), "must be a link index 0-6"),
         ("push.W_u", np.abs(np.linalg.norm(leaves["push.W_u"], axis=1) - 1.0) > 1e-6, "must be a unit vector"),
+        ("servo_lag", leaves.get("servo_lag", np.ones(n)) <= 0, "must be a positive time [s]"),
         ("hand.stiffness", (leaves["hand.stiffness"] < hand_model.STIFFNESS_RANGE[0])
          | (leaves["hand.stiffness"] > hand_model.STIFFNESS_RANGE[1]),
          f"must be within {hand_model.STIFFNESS_RANGE} N/m"),
     )
     for name, bad, what in checks:
+        if name not in leaves:
+            continue
         if (idx := np.flatnonzero(bad)).size:
             raise ValueError(f"scenarios: {name} of scenario {int(idx[0])} {what}, got {leaves[name][idx[0]]}")
     return scn

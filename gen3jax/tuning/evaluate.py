@@ -3,8 +3,10 @@
 :func:`cpu_rollout` runs one scenario exactly as ``gen3jax drag`` runs the arm: ``run_loop`` (read,
 watchdog checks, controller step, command, ``divisor`` physics steps per cycle) on a
 :class:`gen3jax.robot.sim_arm.SimArm` built from the scenario, with its push given to the arm
-(``pushes=``: MuJoCo's ``xfrc_applied`` at the pushed link's CoM; the MJX rollout applies the same
-force as J^T F through ``qfrc_applied``, so comparing the two also checks that). The plant is the
+(``pushes=``: MuJoCo's ``xfrc_applied`` at the pushed link's CoM, with the scenario's ``load``, an
+unknown tool's weight, as a second push; the MJX rollout applies the same forces as J^T F through
+``qfrc_applied``, so comparing the two also checks that). The scenario's sensor offset and servo
+lag go to the SimArm's sensor and servo parameters. The plant is the
 SimArm's: joint limits as constraints, implicitfast.
 
 The record: ``run_loop``'s :class:`gen3jax.runtime.log.RunLog` holds one row per control cycle of
@@ -27,6 +29,7 @@ from gen3jax.model.types import Model
 from gen3jax.robot.sim_arm import SimArm
 from gen3jax.runtime.loop import Controller, LoopConfig, run_loop
 from gen3jax.sim import faults, sensors
+from gen3jax.sim import servo as servo_model
 from gen3jax.sim.mjx_rollout import RolloutConfig
 from gen3jax.sim.plant import DT, Record
 from gen3jax.sim.scenarios import Scenarios, take
@@ -67,8 +70,12 @@ def cpu_rollout(model: Model, cfg: RolloutConfig, gains, scn: Scenarios, i: int,
     hand = jax.tree.map(lambda x: jax.numpy.asarray(x, model.dtype), take(scn, i).hand)
     noise = float(one.noise_std) if cfg.noise else 0.0
     offset = float(one.offset_std) if cfg.noise else 0.0
-    arm = SimArm(model, q0=one.q0, hand=hand, sensor=sensors.SensorParams(noise_std=noise, offset_std=offset),
-                 faults=faults.FaultConfig(latency=int(one.delay)), seed=int(one.seed), pushes=one.push, trace=True)
+    offset0 = 0.0 if one.sensor_offset is None else np.asarray(one.sensor_offset, float)
+    sensor = sensors.SensorParams(noise_std=noise, offset_std=offset, offset0=offset0)
+    pushes = one.push if one.load is None else jax.tree.map(lambda a, b: np.stack([a, b]), one.push, one.load)
+    servo = None if one.servo_lag is None else servo_model.servo_params(model, tau_lag=float(one.servo_lag))
+    arm = SimArm(model, q0=one.q0, hand=hand, sensor=sensor, servo=servo, seed=int(one.seed), pushes=pushes,
+                 faults=faults.FaultConfig(latency=int(one.delay)), trace=True)
     result = run_loop(arm, controller_of(model, cfg.controller, step), gains, loop_config(cfg, int(one.delay)))
     if result.stop_reason is not None:
         raise types.SafetyError(f"cpu_rollout: scenario {i}: the loop stopped the arm in cycle {result.stop_cycle}: "

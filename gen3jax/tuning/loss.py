@@ -1,5 +1,5 @@
-r"""The tuning loss over a batch of scenarios: hand-path tracking, human effort, oscillation, recovery
-time (smooth), joint limits, and a stability-margin penalty.
+r"""The tuning loss over a batch of scenarios: hand-path tracking, human effort and peak force, oscillation,
+recovery time (smooth), joint limits, motion after the release and at rest, and a stability-margin penalty.
 
 Per scenario, with the normalised terms of :func:`gen3jax.runtime.metrics.rollout_loss_terms` and the phase
 margins :math:`\mathrm{PM}_j` of :func:`gen3jax.tuning.margin.phase_margins`,
@@ -7,11 +7,32 @@ margins :math:`\mathrm{PM}_j` of :func:`gen3jax.tuning.margin.phase_margins`,
 .. math::
 
    \ell = w_{tr}\, T_{tr} + w_{ef}\, T_{ef} + w_{osc}\, T_{osc} + w_{rec}\, T_{rec} + w_{lim}\, T_{lim}
-      \;+\; w_{pm}\, \frac{1}{7}\sum_j \Big(\frac{\max(0, \mathrm{PM}^* - \mathrm{PM}_j)}{\mathrm{PM}^*}\Big)^2,
+      + w_{rel}\, T_{rel} + w_{rest}\, T_{rest} + w_{pk}\, T_{pk}
+      \;+\; w_{pm}\, \frac{1}{n}\sum_j \Big(\frac{\max(0, \mathrm{PM}^* - \mathrm{PM}_j)}{\mathrm{PM}^*}\Big)^2,
 
-and the batch loss is the mean of :math:`\ell`. The first five terms, the *trajectory loss*, are
-what validation compares on the CPU SimArm (the margin is a property of the gains, defined for the
-admittance law only).
+   T_{pk} = \Big(\frac{P}{F_0}\Big)^2, \qquad
+   P = F_0 \Big(\frac{1}{n_g}\sum_{k\,\in\,\mathrm{grip}} \big(\lVert F_k \rVert / F_0\big)^p\Big)^{1/p}
+
+(:math:`T_{rel}`: motion after the release, :math:`T_{rest}`: drift of an untouched arm,
+:math:`T_{pk}`: the peak hand force while gripped, a soft maximum, :math:`p` =
+:data:`gen3jax.runtime.metrics.PEAK_FORCE_P`, :math:`F_0` = ``LossScales.peak_n``, 15 N, the feel
+benchmark's target) and the batch loss is the mean of :math:`\ell`. Why the peak term: the release and
+rest terms (normalised by 2 mm and 1 mm) are bought most cheaply with virtual damping, which the mean
+squared effort :math:`T_{ef}` (10 N, weight 0.5) barely charges; :math:`T_{pk}` charges the heaviness
+a person feels at the pull's fastest instant (a 4x damping turns a 10 N peak into ~40 N: about +5
+at :math:`w_{pk}` = 1). It is 0 for a scenario nobody grips. It ranks the virtual damping only where the
+peak is :math:`D v`, in pulls as slow as the feel benchmark's; in short fast ones the hand's spring and
+the guard set it (measured: results/tuning/README.md). The terms but the margin, the *trajectory
+loss*, are what validation compares (the margin is a property of the gains: of each joint's loop in mode
+``"admittance"``, :func:`gen3jax.tuning.margin.phase_margins`, of each translational axis in mode
+``"cartesian"``, :func:`gen3jax.tuning.margin.cartesian_phase_margins`).
+
+Smoothness: the loss is differentiable almost everywhere; it has kinks and steps where the
+controller switches (dead zones with a smooth edge, the guard's thresholds, the Cartesian hold that
+engages inside the dead zone, the servo's torque clip, the hand's grip and release, the margin's
+crossover index). Gradients are those of the branch taken (``jnp.where``); the guard's and the
+hold's switches carry none across the switch, so the optimiser sees their effect only through the
+branch it is on (the derivative-free baselines see it fully).
 """
 
 from __future__ import annotations
@@ -38,6 +59,12 @@ class Weights:
     recovery: float = 1.0
     limits: float = 10.0
     margin: float = 1.0
+    release: float = 1.0
+    """Motion after the release (:attr:`gen3jax.runtime.metrics.LossTerms.release`)."""
+    rest: float = 1.0
+    """Drift of an untouched arm (:attr:`gen3jax.runtime.metrics.LossTerms.rest`)."""
+    peak: float = 1.0
+    """Peak hand force while gripped (:attr:`gen3jax.runtime.metrics.LossTerms.peak`)."""
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -58,7 +85,8 @@ class LossAux(NamedTuple):
 def trajectory_loss(terms: metrics.LossTerms, w: Weights):
     """The weighted sum of the trajectory terms (any batch shape)."""
     return (w.tracking * terms.tracking + w.effort * terms.effort + w.oscillation * terms.oscillation
-            + w.recovery * terms.recovery + w.limits * terms.limits)
+            + w.recovery * terms.recovery + w.limits * terms.limits + w.release * terms.release
+            + w.rest * terms.rest + w.peak * terms.peak)
 
 
 def scenario_terms(plant: mjx_rollout.Plant, rec, scn: Scenarios, scales: metrics.LossScales) -> metrics.LossTerms:
@@ -70,11 +98,16 @@ def scenario_terms(plant: mjx_rollout.Plant, rec, scn: Scenarios, scales: metric
 
 
 def margins(plant: mjx_rollout.Plant, cfg: mjx_rollout.RolloutConfig, gains, scn: Scenarios):
-    """Phase margins of every scenario's joints [rad], shape (B, 7) (pi where nobody grips)."""
+    """Phase margins of every scenario's loops [rad]: joints (B, 7), or translational axes (B, 3) in mode
+    ``"cartesian"`` (pi where nobody grips)."""
     def one(s):
         k = s.hand.stiffness * jnp.max(s.hand.grip_knots)
+        lag = plant.servo.tau_lag if s.servo_lag is None else s.servo_lag
+        if cfg.controller.mode == "cartesian":
+            return stability_margin.cartesian_phase_margins(cfg.controller, gains, k, s.hand.damping, s.delay,
+                                                            cfg.divisor, lag, plant.dt)
         return stability_margin.phase_margins(plant.model, cfg.controller, gains, s.q0, k, s.hand.damping, s.delay,
-                                cfg.divisor, plant.servo.tau_lag, plant.dt)
+                                              cfg.divisor, lag, plant.dt)
 
     return jax.vmap(one)(scn)
 

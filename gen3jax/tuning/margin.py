@@ -29,6 +29,12 @@ loop (the phase of L falls monotonically here, so the Nyquist criterion reduces 
 crossover (a loop gain below 1 everywhere, or no hand) counts as :math:`\pi`. The estimate ignores
 the coupling between joints and the servo's own speed loop: a guide and a penalty, not a proof;
 the rollouts are the judge.
+
+Mode ``"cartesian"`` (:func:`cartesian_phase_margins`): per translational axis of the tool, the
+hand (:math:`K_h, D_h` directly, no Jacobian), the observer, the wrench filter, the same delays and
+the servo lag, and the virtual mass-damper :math:`1/(s (M s + D))` from force to position (no
+virtual spring): the loop above with :math:`k = K_h, c = D_h, m = M, d = D, k_v = 0`. The guard
+(which only raises damping and mass) is left out: the margin is that of the gains as set.
 """
 
 from __future__ import annotations
@@ -62,18 +68,39 @@ def phase_margins(model: Model, config: ControllerConfig, gains, q0, hand_k, han
     else:
         M = dynamics_terms(model, q0, jnp.zeros_like(q0), need_bias=False, need_mass=True).M
         m = gains.inertia_scale * jnp.diagonal(M)
-    w = OMEGA.astype(q0.dtype)[:, None]
-    k, c = hand_k * r2, hand_d * r2
-    wc = 2.0 * jnp.pi * gains.cutoff_hz
-    T_d = (delay + 0.5 * divisor + 1.0) * dt
-    re, im = gains.stiffness - m * w * w, gains.damping * w
+    observer_gain = gains.observer_gain if config.observer == "momentum" else None
+    return loop_margins(hand_k * r2, hand_d * r2, m, gains.damping, gains.stiffness, gains.cutoff_hz, observer_gain,
+                        (delay + 0.5 * divisor + 1.0) * dt, tau_servo, q0.dtype)
+
+
+def cartesian_phase_margins(config: ControllerConfig, gains, hand_k, hand_d, delay, divisor, tau_servo,
+                            dt: float = 1e-3):
+    """Phase margin [rad] of each translational axis of mode ``"cartesian"`` (module docstring), shape (3,).
+
+    Args: as :func:`phase_margins`, with ``gains`` a :class:`gen3jax.control.cartesian.CartesianGains`
+    (the smallest observer gain of its joints is used).
+    """
+    dtype = jnp.result_type(gains.mass)
+    observer_gain = jnp.min(gains.observer_gain) if config.observer == "momentum" else None
+    zero = jnp.zeros(3, dtype)
+    return loop_margins(hand_k + zero, hand_d + zero, gains.mass[:3], gains.damping[:3], zero, gains.cutoff_hz,
+                        observer_gain, (delay + 0.5 * divisor + 1.0) * dt, tau_servo, dtype)
+
+
+def loop_margins(k, c, m, d, kv, cutoff_hz, observer_gain, T_d, tau_servo, dtype):
+    """Phase margins [rad] of the loops (module docstring) of hand spring k and damper c, virtual inertia m,
+    damping d and stiffness kv (each shape (n,) or ()), filter cut-off [Hz], observer gain [1/s] (None: no
+    observer), delay T_d [s] and servo lag [s]: shape (n,)."""
+    w = OMEGA.astype(dtype)[:, None]
+    wc = 2.0 * jnp.pi * cutoff_hz
+    re, im = kv - m * w * w, d * w
     log_mag = (0.5 * jnp.log(k * k + (c * w) ** 2 + 1e-30) - 0.5 * jnp.log1p((w / wc) ** 2)
                - 0.5 * jnp.log1p((tau_servo * w) ** 2) - 0.5 * jnp.log(re * re + im * im))
     phase = (jnp.arctan2(c * w, k) - jnp.arctan(w / wc) - w * T_d - jnp.arctan(tau_servo * w)
              - jnp.arctan2(im, re))
-    if config.observer == "momentum":
-        log_mag = log_mag - 0.5 * jnp.log1p((w / gains.observer_gain) ** 2)
-        phase = phase - jnp.arctan(w / gains.observer_gain)
+    if observer_gain is not None:
+        log_mag = log_mag - 0.5 * jnp.log1p((w / observer_gain) ** 2)
+        phase = phase - jnp.arctan(w / observer_gain)
     down = (log_mag[:-1] >= 0.0) & (log_mag[1:] < 0.0)  # gain crossovers, (n - 1, 7)
     n = down.shape[0]
     i = jnp.max(jnp.where(down, jnp.arange(n)[:, None], -1), axis=0)  # the highest one, -1: none

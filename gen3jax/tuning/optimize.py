@@ -9,6 +9,19 @@ env-steps), and so does one candidate evaluation of the random search.
 The random search is a (1+1) evolution strategy in log space with the 1/5th success rule: a
 candidate ``theta + sigma * N(0, I)`` replaces theta when its loss is lower, and sigma grows by
 ``1.5`` on success and shrinks by ``1.5 ** -0.25`` on failure (stationary at a success rate of 1/5).
+
+CMA-ES (:func:`cmaes_search`) is the ``cmaes`` library's (Nomura and Shibata's maintained
+implementation of Hansen's CMA-ES, with box bounds): per generation ``popsize`` candidates, each one
+evaluation of the batch loss. Adam may follow a warm-up + cosine schedule (``schedule="cosine"``:
+``optax.warmup_cosine_decay_schedule``, a tenth of the iterations of warm-up, decay to 5 % of lr).
+
+Every optimiser keeps the bounds of :meth:`gen3jax.tuning.params.TuneSpec.bounds` (so each theta is a
+valid gains file) and returns in :attr:`History.trace` the best theta so far after each
+iteration or generation with the env-steps spent, from which the run draws validation curves.
+
+Several rate divisors: ``problem`` and ``scn`` may be tuples (one problem and pool per divisor, each
+its own compiled rollout); the loss is then the mean over the scenarios of all pools (each pool's
+batch loss weighted by its size), and one iteration costs the sum of the pools' env-steps.
 """
 
 from __future__ import annotations
@@ -100,6 +113,64 @@ class History(NamedTuple):
     best_loss: float
     env_steps: int
     wall_s: float
+    trace: list = []
+    """``(env_steps, best theta so far as JSON)`` after every iteration / generation."""
+    iterates: list = []
+    """Adam: theta as JSON at every iteration (before its update), then the final theta (iterations + 1)."""
+
+
+def _groups(problem, scn):
+    """``(problems, pools)`` as tuples (one per rate divisor)."""
+    if isinstance(problem, Problem):
+        return (problem,), (scn,)
+    if len(problem) != len(scn) or not problem:
+        raise ValueError("optimize: one scenario pool per problem (rate divisor) required")
+    return tuple(problem), tuple(scn)
+
+
+def _group_loss(problems, plant, base, theta, pools, grad: bool, truncate: bool = True):
+    """The size-weighted mean of the pools' batch losses (and its gradient): ``(loss, aux of the first, grad)``."""
+    total = sum(b.n for b in pools)
+    loss, grad_sum, aux0 = 0.0, None, None
+    for prob, b in zip(problems, pools, strict=True):
+        w = b.n / total
+        if grad:
+            (lv, aux), g = value_and_grad(prob, plant, base, theta, b, truncate)
+            grad_sum = jax.tree.map(lambda x: w * x, g) if grad_sum is None else jax.tree.map(
+                lambda a, x: a + w * x, grad_sum, g)
+        else:
+            lv, aux = value(prob, plant, base, theta, b)
+        loss = loss + w * float(lv)
+        aux0 = aux if aux0 is None else aux0
+    return loss, aux0, grad_sum
+
+
+def flatten(spec: params.TuneSpec, theta: dict) -> np.ndarray:
+    """theta as one vector, the spec's field order."""
+    return np.concatenate([np.asarray(theta[f], float).reshape(-1) for f, _ in spec.fields])
+
+
+def unflatten(spec: params.TuneSpec, x, like: dict) -> dict:
+    """The theta (the dtypes of ``like``) of a vector of :func:`flatten`."""
+    out, i = {}, 0
+    for f, _ in spec.fields:
+        n = int(np.size(like[f]))
+        out[f] = jnp.asarray(np.asarray(x[i:i + n]), like[f].dtype)
+        i += n
+    return out
+
+
+SCHEDULES = ("constant", "cosine")
+
+
+def learning_rate(schedule: str, lr: float, iterations: int):
+    """The learning rate of ``schedule`` (:data:`SCHEDULES`) over ``iterations``: a float or an optax schedule."""
+    if schedule == "constant":
+        return lr
+    if schedule == "cosine":
+        return optax.warmup_cosine_decay_schedule(0.1 * lr, lr, max(1, iterations // 10), max(2, iterations),
+                                                  end_value=0.05 * lr)
+    raise ValueError(f"adam: schedule must be one of {SCHEDULES}, got {schedule!r}")
 
 
 def _placed(tree, like):
@@ -149,15 +220,17 @@ def config_hash(config: dict) -> str:
 
 
 def save_checkpoint(path, theta, opt_state, it: int, best_theta, best_loss: float, losses: list, env_steps: int,
-                    config: dict | None = None):
+                    config: dict | None = None, iterates: list | None = None):
     """Write the optimiser state to ``path`` atomically (JSON: theta, Adam moments as flat lists, history).
 
     ``config``: a JSON object of what shapes the run (:meth:`gen3jax.tuning.run.TuneConfig.checkpoint_config`),
-    stored with its :func:`config_hash` so that a resume with another config is refused.
+    stored with its :func:`config_hash` so that a resume with another config is refused. ``iterates``: the
+    thetas (JSON) of the iterations so far (:attr:`History.iterates`), for the selection of a resumed run.
     """
     leaves = [np.asarray(x).tolist() for x in jax.tree.leaves(opt_state)]
     doc = dict(iteration=it, theta=params.theta_to_json(theta), best_theta=params.theta_to_json(best_theta),
-               best_loss=best_loss, losses=losses, env_steps=env_steps, opt_state=leaves)
+               best_loss=best_loss, losses=losses, env_steps=env_steps, opt_state=leaves,
+               iterates=list(iterates or []))
     if config is not None:
         doc.update(config=config, config_sha256=config_hash(config))
     write_text_atomic(path, json.dumps(doc))
@@ -218,13 +291,15 @@ def load_checkpoint(path, spec: params.TuneSpec, opt_state_like, dtype, config: 
         raise ValueError(f"checkpoint {path}: not a tuning checkpoint ({type(err).__name__}: {err})") from None
 
 
-def adam(problem: Problem, plant: mjx_rollout.Plant, base, scn: Scenarios, *, iterations: int, lr: float = 0.05,
+def adam(problem, plant: mjx_rollout.Plant, base, scn, *, iterations: int, lr: float = 0.05,
          clip: float = 1.0, batch: int | None = None, seed: int = 0, checkpoint=None, checkpoint_every: int = 5,
          resume: bool = False, truncate: bool = True, progress: bool = True, on_iteration=None,
-         checkpoint_config: dict | None = None) -> History:
+         checkpoint_config: dict | None = None, schedule: str = "constant") -> History:
     """Adam on theta from 0 (the defaults), ``iterations`` steps over batches of the scenario pool.
 
     Args:
+      problem, scn: a :class:`Problem` and its pool, or tuples of them (one per rate divisor; whole pools).
+      schedule: the learning rate, :func:`learning_rate` (``"constant"`` or ``"cosine"``).
       batch: scenarios per iteration (default: the whole pool, the same every iteration).
       checkpoint: a JSON path written every ``checkpoint_every`` iterations and at the end;
         ``resume`` continues from it when it exists.
@@ -235,19 +310,27 @@ def adam(problem: Problem, plant: mjx_rollout.Plant, base, scn: Scenarios, *, it
     """
     if iterations < 0 or not (lr > 0) or not (clip > 0):
         raise ValueError(f"adam: iterations >= 0, lr > 0 and clip > 0 required, got {iterations}, {lr}, {clip}")
-    batch = scn.n if batch is None else int(batch)
-    if not 1 <= batch <= scn.n:
-        raise ValueError(f"adam: batch must be in 1..{scn.n} (the pool), got {batch}")
-    opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
+    problems, pools = _groups(problem, scn)
+    if len(pools) > 1 and batch is not None:
+        raise ValueError("adam: several rate divisors train on their whole pools (batch None)")
+    spec = problems[0].spec
+    batch = pools[0].n if batch is None else int(batch)
+    if not 1 <= batch <= pools[0].n:
+        raise ValueError(f"adam: batch must be in 1..{pools[0].n} (the pool), got {batch}")
+    opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate(schedule, lr, iterations)))
     dtype = plant.model.dtype
-    theta = _placed(problem.spec.init(dtype), base)
+    bounds = spec.bounds(base)
+    theta = _placed(spec.init(dtype), base)
     state = opt.init(theta)
     start, best_theta, best_loss, losses, env_steps = 0, theta, math.inf, [], 0
     if resume and checkpoint is not None and pathlib.Path(checkpoint).exists():
         theta, state, start, best_theta, best_loss, losses, env_steps = load_checkpoint(
-            checkpoint, problem.spec, state, dtype, checkpoint_config)
+            checkpoint, spec, state, dtype, checkpoint_config)
         theta, state = _placed(theta, base), _placed(state, base)
-    stream = _batches(scn, batch, seed)
+    trace, iterates = [], []
+    if start and checkpoint is not None:
+        iterates = list(_read_checkpoint(checkpoint).get("iterates", []))[:start]
+    stream = _batches(pools[0], batch, seed)
     for _ in range(start):  # the same batch sequence as an uninterrupted run
         next(stream)
     bar = _progress(iterations, "tune") if progress else None
@@ -255,17 +338,18 @@ def adam(problem: Problem, plant: mjx_rollout.Plant, base, scn: Scenarios, *, it
         bar.update(start)
     t0 = time.perf_counter()
     for it in range(start, iterations):
-        b = next(stream)
-        (loss, aux), grad = value_and_grad(problem, plant, base, theta, b, truncate)
-        loss = float(loss)
+        b = (next(stream),) + pools[1:]
+        loss, aux, grad = _group_loss(problems, plant, base, theta, b, grad=True, truncate=truncate)
         if not math.isfinite(loss):
             raise FloatingPointError(f"adam: loss is {loss} at iteration {it}")
         if loss < best_loss:
             best_loss, best_theta = loss, theta
         losses.append(loss)
-        env_steps += b.n * problem.cfg.n_steps
+        iterates.append(params.theta_to_json(theta))
+        env_steps += sum(x.n * p.cfg.n_steps for x, p in zip(b, problems, strict=True))
+        trace.append((env_steps, params.theta_to_json(best_theta)))
         updates, state = opt.update(grad, state, theta)
-        theta = problem.spec.clip(optax.apply_updates(theta, updates))
+        theta = spec.clip(optax.apply_updates(theta, updates), bounds)
         if on_iteration is not None:
             on_iteration(it, loss, aux)
         if bar is not None:
@@ -273,38 +357,133 @@ def adam(problem: Problem, plant: mjx_rollout.Plant, base, scn: Scenarios, *, it
             bar.set_postfix_str(f"loss {loss:.4g} best {best_loss:.4g}")
         if checkpoint is not None and ((it + 1) % checkpoint_every == 0 or it + 1 == iterations):
             save_checkpoint(checkpoint, theta, state, it + 1, best_theta, best_loss, losses, env_steps,
-                            checkpoint_config)
+                            checkpoint_config, iterates)
     if bar is not None:
         bar.close()
-    return History(best_theta, losses, best_loss, env_steps, time.perf_counter() - t0)
+    iterates.append(params.theta_to_json(theta))
+    return History(best_theta, losses, best_loss, env_steps, time.perf_counter() - t0, trace, iterates)
 
 
-def random_search(problem: Problem, plant: mjx_rollout.Plant, base, scn: Scenarios, *, env_steps: int,
+def selection_points(n_iterates: int, points: int) -> list[int]:
+    """Indices into :attr:`History.iterates` (``n_iterates`` long) of ``points`` candidates for the selection:
+    evenly spaced, the first (theta = 0, the defaults) and the last (the final theta) included."""
+    if points < 2 or n_iterates < 2:
+        return list(range(n_iterates))[-max(1, points):]
+    return sorted({round(i * (n_iterates - 1) / (points - 1)) for i in range(points)})
+
+
+def select_iterate(problem, plant: mjx_rollout.Plant, base, scn, iterates: list, points: int) -> dict:
+    """Pick Adam's returned theta by the loss on a held-out selection pool ``scn`` (not the validation set).
+
+    ``iterates``: :attr:`History.iterates`; ``points`` of them (:func:`selection_points`) are evaluated, forward
+    only, with the batch loss of the training problem (margin included), and the lowest wins. theta = 0 is a
+    candidate, so the returned theta's selection loss is never above the defaults'. The cost,
+    ``points x pool x n_steps`` env-steps, is reported apart from the optimisers' budgets (``env_steps``).
+    ``scn``: a pool (or a tuple, one per rate divisor) of the training pool's shapes: the compiled forward
+    loss of the derivative-free baselines serves it.
+
+    Returns:
+      ``{"iterations": [index into iterates], "losses": [selection loss], "chosen": index, "theta": JSON,
+      "env_steps": int}``.
+    """
+    problems, pools = _groups(problem, scn)
+    spec = problems[0].spec
+    idx = selection_points(len(iterates), points)
+    per_eval = sum(b.n * p.cfg.n_steps for b, p in zip(pools, problems, strict=True))
+    losses = []
+    for i in idx:
+        theta = _placed(params.theta_from_json(spec, iterates[i], plant.model.dtype), base)
+        losses.append(_group_loss(problems, plant, base, theta, pools, grad=False)[0])
+    k = int(np.argmin([v if math.isfinite(v) else math.inf for v in losses]))
+    return dict(iterations=idx, losses=losses, chosen=idx[k], theta=iterates[idx[k]], env_steps=len(idx) * per_eval)
+
+
+def random_search(problem, plant: mjx_rollout.Plant, base, scn, *, env_steps: int,
                   sigma: float = 0.3, seed: int = 0, progress: bool = True) -> History:
     """(1+1)-ES in log space (module docstring) on the whole pool, within ``env_steps`` env-steps, from theta = 0."""
-    per_eval = scn.n * problem.cfg.n_steps
+    problems, pools = _groups(problem, scn)
+    spec = problems[0].spec
+    per_eval = sum(b.n * p.cfg.n_steps for b, p in zip(pools, problems, strict=True))
     n_evals = env_steps // per_eval
     if n_evals < 1:
         raise ValueError(f"random_search: a budget of {env_steps} env-steps is less than one evaluation ({per_eval})")
     rng = np.random.default_rng(seed)
-    theta = _placed(problem.spec.init(plant.model.dtype), base)
-    best = float(value(problem, plant, base, theta, scn)[0])
+    bounds = spec.bounds(base)
+    theta = _placed(spec.init(plant.model.dtype), base)
+    best = _group_loss(problems, plant, base, theta, pools, grad=False)[0]
     losses = [best]
+    trace = [(per_eval, params.theta_to_json(theta))]
     bar = _progress(n_evals, "random search") if progress else None
     t0 = time.perf_counter()
-    for _ in range(n_evals - 1):
+    for i in range(n_evals - 1):
         # sorted: device_put returns dicts in key order, so theta's order differs between 1 and N devices
         step = {k: sigma * jnp.asarray(rng.normal(size=theta[k].shape), theta[k].dtype) for k in sorted(theta)}
-        cand = problem.spec.clip({k: theta[k] + step[k] for k in theta})
-        loss = float(value(problem, plant, base, cand, scn)[0])
+        cand = spec.clip({k: theta[k] + step[k] for k in theta}, bounds)
+        loss = _group_loss(problems, plant, base, cand, pools, grad=False)[0]
         if loss < best:
             theta, best, sigma = cand, loss, sigma * 1.5
         else:
             sigma *= 1.5**-0.25
         losses.append(loss)
+        trace.append(((i + 2) * per_eval, params.theta_to_json(theta)))
         if bar is not None:
             bar.update(1)
             bar.set_postfix_str(f"best {best:.4g} sigma {sigma:.3g}")
     if bar is not None:
         bar.close()
-    return History(theta, losses, best, n_evals * per_eval, time.perf_counter() - t0)
+    return History(theta, losses, best, n_evals * per_eval, time.perf_counter() - t0, trace)
+
+
+def cmaes_search(problem, plant: mjx_rollout.Plant, base, scn, *, env_steps: int, sigma: float = 0.5,
+                 popsize: int | None = None, seed: int = 0, progress: bool = True) -> History:
+    """CMA-ES (``cmaes.CMA``, box-bounded to :meth:`~gen3jax.tuning.params.TuneSpec.bounds`) from theta = 0 on the
+    whole pool within ``env_steps`` env-steps: as many whole generations of ``popsize`` evaluations as fit
+    (``popsize`` None: the library's default, 4 + 3 ln n, or fewer (>= 4) where the budget holds fewer
+    evaluations: one generation then).
+
+    Raises:
+      ValueError: a budget below one generation.
+    """
+    import cmaes
+
+    if popsize is not None and popsize < 4:
+        raise ValueError(f"cmaes_search: popsize must be >= 4 (CMA-ES's recombination weights), got {popsize}")
+    problems, pools = _groups(problem, scn)
+    spec = problems[0].spec
+    per_eval = sum(b.n * p.cfg.n_steps for b, p in zip(pools, problems, strict=True))
+    like = spec.init(plant.model.dtype)
+    lo, hi = spec.bounds(base)
+    box = np.stack([flatten(spec, lo), flatten(spec, hi)], axis=1)
+    box[:, 1] = np.maximum(box[:, 1], box[:, 0] + 1e-9)  # CMA wants lo < hi
+    x0 = np.clip(np.zeros(len(box)), box[:, 0] + 1e-12, box[:, 1] - 1e-12)
+    if popsize is None:
+        default = 4 + int(3 * math.log(len(box)))  # the library's default
+        popsize = max(4, min(default, env_steps // per_eval))
+    opt = cmaes.CMA(mean=x0, sigma=sigma, bounds=box, seed=seed, population_size=popsize)
+    generations = env_steps // (per_eval * opt.population_size)
+    if generations < 1:
+        raise ValueError(f"cmaes_search: a budget of {env_steps} env-steps is less than one generation "
+                         f"({opt.population_size} x {per_eval})")
+    best, best_x, losses, trace, spent = math.inf, x0, [], [], 0
+    bar = _progress(generations, "cma-es") if progress else None
+    t0 = time.perf_counter()
+    for _ in range(generations):
+        told = []
+        for _ in range(opt.population_size):
+            x = opt.ask()
+            theta = _placed(unflatten(spec, x, like), base)
+            loss = _group_loss(problems, plant, base, theta, pools, grad=False)[0]
+            spent += per_eval
+            losses.append(loss)
+            told.append((x, loss if math.isfinite(loss) else 1e30))
+            if loss < best:
+                best, best_x = loss, x
+        opt.tell(told)
+        trace.append((spent, params.theta_to_json(unflatten(spec, best_x, like))))
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"best {best:.4g}")
+    if bar is not None:
+        bar.close()
+    return History(_placed(unflatten(spec, best_x, like), base), losses, best, spent, time.perf_counter() - t0,
+                   trace)

@@ -1,4 +1,4 @@
-r"""Tunable admittance gains in log space: per joint, per group of joints, or one for all.
+r"""Tunable gains in log space: per joint (axis), per group, or one for all; with bounds that keep them sane.
 
 A tuned field is its hand-set default times a positive factor,
 
@@ -12,7 +12,15 @@ joints 1-4 and the wrist 5-7, as :func:`gen3jax.control.gains.default_gains` set
 ``"all"`` (1). Positivity holds by construction, :math:`\theta = 0` are the defaults, and equal
 steps in :math:`\theta` are equal ratios, which suits gains spanning decades. A zero default
 (stiffness) starts from its floor. :math:`\theta` is clipped to :math:`\pm\theta_{max}` after every
-optimiser step (a factor of ``exp(theta_max)`` either way).
+optimiser step (a factor of ``exp(theta_max)`` either way), and further to the plausible range of
+the field (:meth:`TuneSpec.bounds`), so every theta is a valid gains file.
+
+Mode ``"cartesian"`` (``TuneSpec(kind="cartesian")``, :class:`gen3jax.control.cartesian.CartesianGains`):
+groupings ``"each"`` (one per entry), ``"group"`` (translation / rotation of a 6-vector; joints 1-4 /
+5-7 of a 7-vector) and ``"all"``; the bounds come from :data:`gen3jax.control.cartesian.BOUNDS`, and
+three couplings keep :func:`~gen3jax.control.cartesian.validate_cartesian_gains` true for every theta:
+the edge of each dead zone scales with its radius (a true dead zone stays one), and the guard's
+rate is capped at ``0.99 * 4 min(D / M)`` (the passivity of its mass growth).
 """
 
 from __future__ import annotations
@@ -24,10 +32,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from gen3jax.control.admittance import ControllerConfig
-from gen3jax.control.gains import AdmittanceGains, validate_gains
+from gen3jax.control.gains import validate_gains
 from gen3jax.model.types import N_JOINTS
 
 TUNABLE = ("inertia", "inertia_scale", "damping", "stiffness", "deadband", "cutoff_hz")
+CARTESIAN_TUNABLE = ("mass", "damping", "deadband", "cutoff_hz", "hold_gain", "null_damping", "null_deadband",
+                     "observer_gain", "guard_threshold", "guard_rate", "guard_max", "intent", "intent_power",
+                     "accel_max")
+"""Fields of mode ``"cartesian"`` that may be tuned (not the stiffness: no spring toward an anchor unless asked)."""
+KINDS = ("admittance", "cartesian")
 GROUPS = {
     "joint": np.arange(N_JOINTS),
     "group": np.array([0, 0, 0, 0, 1, 1, 1]),
@@ -35,6 +48,32 @@ GROUPS = {
 }
 FLOORS = {"stiffness": 0.5}
 """Base value [N m/rad] of a field whose default is 0."""
+LINKED = {"deadband": "deadband_width", "null_deadband": "null_deadband_width"}
+"""Mode ``"cartesian"``: a field that follows the factor of another (edge <= radius stays true)."""
+GUARD_PASSIVITY = 0.99
+"""Mode ``"cartesian"``: the guard's rate is capped at this fraction of 4 min(D / M)."""
+
+
+def _cartesian_shape(field: str) -> tuple:
+    from gen3jax.control import cartesian
+
+    return cartesian.SHAPES.get(field, ())
+
+
+def group_index(kind: str, field: str, grouping: str) -> np.ndarray:
+    """The group of every entry of ``field`` (an int array of its size, 1 for a scalar)."""
+    if kind == "admittance":
+        return GROUPS[grouping]
+    shape = _cartesian_shape(field)
+    n = int(np.prod(shape)) if shape else 1
+    if grouping == "all":
+        return np.zeros(n, dtype=int)
+    if grouping in ("each", "joint"):
+        return np.arange(n)
+    if grouping == "group" and n in (6, 7):
+        return np.array([0, 0, 0, 1, 1, 1] if n == 6 else [0, 0, 0, 0, 1, 1, 1])
+    raise ValueError(f"TuneSpec: grouping {grouping!r} does not fit {field!r} (shape {shape}); use 'each', 'all'"
+                     + (" or 'group'" if n in (6, 7) else ""))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,14 +85,21 @@ class TuneSpec:
     """(field, grouping) pairs; fields of :data:`TUNABLE`, groupings of :data:`GROUPS`."""
     theta_max: float = math.log(10.0)
     """Bound on |theta| (a factor of 10 either way by default)."""
+    kind: str = "admittance"
+    """The gains tuned: ``"admittance"`` (joint space, AdmittanceGains) or ``"cartesian"`` (CartesianGains)."""
 
     def __post_init__(self):
         object.__setattr__(self, "fields", tuple(tuple(f) for f in self.fields))
+        if self.kind not in KINDS:
+            raise ValueError(f"TuneSpec: kind must be one of {KINDS}, got {self.kind!r}")
+        tunable = TUNABLE if self.kind == "admittance" else CARTESIAN_TUNABLE
+        groups = tuple(GROUPS) if self.kind == "admittance" else ("each", "group", "all")
         seen = set()
         for item in self.fields:
-            if len(item) != 2 or item[0] not in TUNABLE or item[1] not in GROUPS:
-                raise ValueError(f"TuneSpec: each entry must be (field in {TUNABLE}, grouping in {tuple(GROUPS)}), "
+            if len(item) != 2 or item[0] not in tunable or item[1] not in groups:
+                raise ValueError(f"TuneSpec: each entry must be (field in {tunable}, grouping in {groups}), "
                                  f"got {item!r}")
+            group_index(self.kind, *item)  # the grouping fits the field's shape
             if item[0] in seen:
                 raise ValueError(f"TuneSpec: field {item[0]!r} listed twice")
             seen.add(item[0])
@@ -63,26 +109,71 @@ class TuneSpec:
             raise ValueError(f"TuneSpec: theta_max must be positive, got {self.theta_max!r}")
 
     def check(self, config: ControllerConfig) -> None:
-        """ValueError for a field the controller config does not read."""
+        """ValueError for a field the controller config does not read (or gains of another mode)."""
+        if (config.mode == "cartesian") != (self.kind == "cartesian"):
+            raise ValueError(f"TuneSpec: kind {self.kind!r} gains do not fit ControllerConfig(mode={config.mode!r})")
+        if self.kind == "cartesian":
+            return
         unused = {"diagonal": "inertia_scale", "scaled_m": "inertia"}[config.inertia]
         if any(f == unused for f, _ in self.fields):
             raise ValueError(f"TuneSpec: {unused!r} has no effect with ControllerConfig(inertia={config.inertia!r})")
 
     def init(self, dtype=jnp.float32) -> dict:
         """theta = 0 (the defaults): ``{field: array (n_groups,)}``."""
-        return {f: jnp.zeros(int(GROUPS[g].max()) + 1, dtype) for f, g in self.fields}
+        return {f: jnp.zeros(int(group_index(self.kind, f, g).max()) + 1, dtype) for f, g in self.fields}
 
-    def clip(self, theta: dict) -> dict:
-        return {k: jnp.clip(v, -self.theta_max, self.theta_max) for k, v in theta.items()}
+    def size(self) -> int:
+        """Number of tuned parameters."""
+        return sum(int(group_index(self.kind, f, g).max()) + 1 for f, g in self.fields)
 
-    def gains(self, base: AdmittanceGains, theta: dict) -> AdmittanceGains:
+    def bounds(self, base) -> tuple[dict, dict]:
+        """``(lo, hi)``: per field, the theta range (n_groups,) that keeps every entry within +-theta_max and
+        within the field's plausible range (:data:`gen3jax.control.gains.BOUNDS` or
+        :data:`gen3jax.control.cartesian.BOUNDS`, an open end moved in by 0.1 %) for every entry of its group."""
+        if self.kind == "cartesian":
+            from gen3jax.control.cartesian import BOUNDS as table
+        else:
+            from gen3jax.control.gains import BOUNDS as table
+        lo, hi = {}, {}
+        for field, grouping in self.fields:
+            idx = group_index(self.kind, field, grouping)
+            b = np.asarray(getattr(base, field), dtype=float).reshape(-1)
+            b = np.where(b > 0, b, FLOORS.get(field, 0.0))
+            bound = table[field]
+            low = bound.lo * 1.001 if (bound.lo_open if self.kind == "cartesian" else False) else bound.lo
+            high = bound.hi * (0.999 if getattr(bound, "hi_open", False) else 1.0)
+            with np.errstate(divide="ignore"):
+                t_lo, t_hi = np.log(np.maximum(low, 0.0) / b), np.log(high / b)
+            n = int(idx.max()) + 1
+            lo[field] = np.array([max(-self.theta_max, t_lo[idx == g].max()) for g in range(n)])
+            hi[field] = np.array([min(self.theta_max, t_hi[idx == g].min()) for g in range(n)])
+            if np.any(lo[field] > hi[field]):
+                raise ValueError(f"TuneSpec: the default {field} lies outside its plausible range")
+        return lo, hi
+
+    def clip(self, theta: dict, bounds: tuple[dict, dict] | None = None) -> dict:
+        """theta clipped to +-theta_max, and to ``bounds`` (:meth:`bounds`) when given."""
+        out = {k: jnp.clip(v, -self.theta_max, self.theta_max) for k, v in theta.items()}
+        if bounds is not None:
+            out = {k: jnp.clip(v, jnp.asarray(bounds[0][k], v.dtype), jnp.asarray(bounds[1][k], v.dtype))
+                   for k, v in out.items()}
+        return out
+
+    def gains(self, base, theta: dict):
         """The gains of ``theta`` (traceable; differentiable w.r.t. theta)."""
         changes = {}
         for field, grouping in self.fields:
             b = getattr(base, field)
             b = jnp.where(b > 0, b, FLOORS.get(field, 0.0))
-            changes[field] = b * jnp.exp(theta[field][GROUPS[grouping]].astype(b.dtype))
-        return base._replace(**changes)
+            factor = jnp.exp(theta[field][group_index(self.kind, field, grouping)].astype(b.dtype))
+            changes[field] = b * factor.reshape(jnp.shape(b))
+            if self.kind == "cartesian" and field in LINKED:
+                changes[LINKED[field]] = getattr(base, LINKED[field]) * factor.reshape(jnp.shape(b))
+        g = base._replace(**changes)
+        if self.kind == "cartesian":
+            cap = GUARD_PASSIVITY * 4.0 * jnp.min(g.damping / g.mass)
+            g = g._replace(guard_rate=jnp.minimum(g.guard_rate, cap))
+        return g
 
 
 def theta_to_json(theta: dict) -> dict:
@@ -101,7 +192,17 @@ def theta_from_json(spec: TuneSpec, d: dict, dtype=jnp.float32) -> dict:
     return out
 
 
-def checked_gains(spec: TuneSpec, base: AdmittanceGains, theta: dict) -> AdmittanceGains:
+CARTESIAN_FIELDS = (("mass", "group"), ("damping", "group"), ("deadband", "each"), ("cutoff_hz", "all"),
+                    ("hold_gain", "all"), ("observer_gain", "all"), ("guard_threshold", "all"), ("intent", "all"))
+"""The default fields of mode ``"cartesian"`` (10 parameters)."""
+
+
+def cartesian_spec(fields=CARTESIAN_FIELDS, theta_max: float = math.log(10.0)) -> TuneSpec:
+    """A :class:`TuneSpec` of mode ``"cartesian"``."""
+    return TuneSpec(fields=fields, theta_max=theta_max, kind="cartesian")
+
+
+def checked_gains(spec: TuneSpec, base, theta: dict):
     """:meth:`TuneSpec.gains` on concrete values, validated (ValueError naming the field)."""
     g = spec.gains(base, theta)
     validate_gains(g)

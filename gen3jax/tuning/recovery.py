@@ -27,7 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from gen3jax.control.admittance import ControllerConfig, make_step
-from gen3jax.control.gains import AdmittanceGains, default_gains, default_paper_gains
+from gen3jax.control.cartesian import CartesianGains, default_cartesian_gains
+from gen3jax.control.gains import AdmittanceGains, PaperGains, default_gains, default_paper_gains
 from gen3jax.model.types import Model
 from gen3jax.runtime import metrics
 from gen3jax.sim import mjx_rollout, sharding
@@ -52,14 +53,21 @@ class StudyResult(NamedTuple):
     summary: dict
 
 
+MODES = ("admittance", "paper", "cartesian")
+
+
 def controller_for(model: Model, mode: str, gains=None, inertia: str = "diagonal"):
-    """``(gains, config_factory)`` of a controller: mode ``"admittance"`` (default or given gains) or
-    ``"paper"`` (the report's P-law with :func:`default_paper_gains`, or given PaperGains)."""
-    if mode not in ("admittance", "paper"):
-        raise ValueError(f"mode: must be 'admittance' or 'paper', got {mode!r}")
+    """``(gains, config_factory)`` of a controller: mode ``"admittance"`` (default or given gains),
+    ``"paper"`` (the report's P-law with :func:`default_paper_gains`, or given PaperGains) or ``"cartesian"``
+    (issue 11's, :func:`gen3jax.control.cartesian.default_cartesian_gains` of the 1 kHz rate, or given
+    CartesianGains)."""
+    if mode not in MODES:
+        raise ValueError(f"mode: must be one of {MODES}, got {mode!r}")
     if gains is None:
-        gains = default_gains(model) if mode == "admittance" else default_paper_gains(model)
-    if isinstance(gains, AdmittanceGains) != (mode == "admittance"):
+        gains = {"admittance": default_gains, "paper": default_paper_gains,
+                 "cartesian": default_cartesian_gains}[mode](model)
+    kind = {AdmittanceGains: "admittance", PaperGains: "paper", CartesianGains: "cartesian"}.get(type(gains))
+    if kind != mode:
         raise ValueError(f"mode {mode!r} does not match gains of kind {type(gains).__name__}")
 
     def config(divisor: int) -> ControllerConfig:
@@ -200,7 +208,11 @@ def checked_scenario_dist(d, where: str, base: dict | None = None) -> sim_scenar
     defaults = sim_scenarios.ScenarioDist()
     for k, v in d.items():
         default = getattr(defaults, k, None)
-        if isinstance(default, tuple):
+        if k == "q0_poses":
+            ok, what = isinstance(v, list | tuple) and all(isinstance(x, str) for x in v), "a list of pose names"
+        elif isinstance(default, bool):
+            ok, what = isinstance(v, bool), "true or false"
+        elif isinstance(default, tuple):
             ok, what = isinstance(v, list | tuple) and all(_is_number(x) for x in v), "a list of numbers"
         elif isinstance(default, str):
             ok, what = isinstance(v, str), "a string"

@@ -1,22 +1,31 @@
-"""Tune the admittance gains by gradient descent through batched MJX rollouts; validate on the CPU SimArm.
+"""Tune the drag gains through batched MJX rollouts: Adam against CMA-ES and a (1+1)-ES; validate at scale.
 
 A run (:func:`run`, ``gen3jax tune``):
 
 1. draws a training pool and held-out validation scenarios from one :class:`ScenarioDist`
-   (seeds ``seed`` and ``seed + 1``);
-2. runs Adam with global-norm clipping on the log-space gains (:mod:`gen3jax.tuning.params`)
-   against the batch loss (:mod:`gen3jax.tuning.loss`), with truncated back-propagation through
-   time (gradient stopped every ``chunk`` periods) and remat, the batch sharded over every visible
-   device; checkpoints every few iterations;
-3. runs the derivative-free baseline, a (1+1)-ES in log space, on the same pool with the same
-   env-step budget;
-4. validates on the CPU SimArm (not MJX), held-out scenarios, four controllers: the hand-set
-   defaults, the report's P-law, the tuned gains and the random-search gains; the trajectory loss
-   and every figure of :func:`gen3jax.runtime.metrics.validation_summary`, relative to the defaults
-   (:func:`validate_on_simarm`, :func:`compare`);
-5. writes ``gains_tuned.json`` and ``gains_random.json`` (:func:`gen3jax.control.gains.save_gains`,
-   loadable by ``gen3jax drag --gains``), ``checkpoint.json`` and ``results.json`` to the output
-   directory, each atomically (:mod:`gen3jax.files`).
+   (seeds ``seed`` and ``seed + 1``; one pool per rate divisor in mode ``"cartesian"``);
+2. runs Adam (optax; global-norm clipping, an optional warm-up + cosine schedule) on the log-space
+   gains (:mod:`gen3jax.tuning.params`: the joint-space ``"admittance"`` or the ``"cartesian"``
+   controller of issue 11, its guard included) against the batch loss (:mod:`gen3jax.tuning.loss`),
+   with truncated back-propagation through time (gradient stopped every ``chunk`` periods) and
+   remat, the batch sharded over every visible device; checkpoints every few iterations;
+3. runs the derivative-free baselines with the same env-step budget: CMA-ES (``cmaes``) and the
+   (1+1)-ES;
+4. validates. ``validation="mjx"``: the held-out scenarios batched in MJX on the evaluation plant
+   (joint limits as constraints, implicitfast: :func:`gen3jax.sim.mjx_rollout.make_plant` with
+   ``limits=True``), the validation loss of each method's best-so-far theta against env-steps (the
+   convergence curves, ``curves.png``), ``gradient_over_cmaes_env_steps``, the worst case over hand
+   stiffness and feedback delay, then a CPU SimArm spot check of ``cpu_spot`` scenarios
+   (:func:`gen3jax.tuning.evaluate.cpu_rollout`). ``validation="cpu"``: the held-out scenarios on the
+   CPU SimArm one at a time (:func:`validate_on_simarm`), the hand-set defaults, the report's P-law
+   and the tuned gains;
+5. writes ``gains_tuned.json`` (Adam: the iterate a held-out selection pool picks, ``select_points``, or
+   the lowest training loss), ``gains_cmaes.json``, ``gains_random.json``
+   (:func:`gen3jax.control.gains.save_gains`, loadable by ``gen3jax drag --gains`` and ``gen3jax bench
+   feel --gains``; each records the control rates it was tuned at, ``meta.control_rates_hz``, and bench
+   feel applies it at those only), ``checkpoint.json`` and ``results.json`` to the output directory, each atomically
+   (:mod:`gen3jax.files`); ``results.json`` after every stage, so that ``--resume`` skips the stages a
+   stopped run finished (and Adam continues from its checkpoint).
 
 The config is checked when it is built or loaded (:class:`TuneConfig`), and ``--resume`` refuses a
 checkpoint another config wrote (:meth:`TuneConfig.checkpoint_config`), both before the output
@@ -35,7 +44,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gen3jax import types
 from gen3jax.control.admittance import ControllerConfig
+from gen3jax.control.cartesian import default_cartesian_gains
 from gen3jax.control.gains import default_gains, default_paper_gains, load_gains, save_gains
 from gen3jax.files import write_text_atomic
 from gen3jax.model import gen3
@@ -47,16 +58,25 @@ from gen3jax.tuning import loss, optimize, params, recovery
 
 LOWER_IS_BETTER = ("trajectory_loss", "rollout_tracking_rms_m", "effort_rms_n", "oscillation_m_s",
                    "recovery_time_capped_s", "push_deviation_m", "overshoot_m", "peak_speed_rad_s",
-                   "scenarios_beyond_position_limits")
+                   "scenarios_beyond_position_limits", "release_motion_m", "release_motion_m_max", "rest_drift_m",
+                   "rest_drift_m_max", "trajectory_loss_worst_stiffness", "trajectory_loss_worst_delay",
+                   "trajectory_loss_max", "peak_force_n", "peak_force_n_max")
 """Validation figures (:func:`validate_on_simarm`) where lower is better (all but ``success_rate``)."""
 INERTIA_MODES = ("diagonal", "scaled_m")
 """Values of :attr:`TuneConfig.inertia` (:class:`gen3jax.control.admittance.ControllerConfig`)."""
-_INTEGERS = {"n_train": 1, "n_val": 1, "seed": 0, "iterations": 1, "chunk": 1, "checkpoint_every": 1}
+MODES = ("admittance", "cartesian")
+"""Values of :attr:`TuneConfig.mode`: the controller tuned."""
+VALIDATIONS = ("cpu", "mjx")
+"""Values of :attr:`TuneConfig.validation`."""
+STIFFNESS_BINS_N_M = (200.0, 500.0, 1500.0, 5000.0)
+"""Edges of the hand-stiffness groups of the worst-case validation figures [N/m]."""
+_INTEGERS = {"n_train": 1, "n_val": 1, "seed": 0, "iterations": 1, "chunk": 1, "checkpoint_every": 1,
+             "curve_points": 0, "cpu_spot": 0, "select_points": 0}
 """Integer fields of :class:`TuneConfig` and their smallest allowed value."""
-_POSITIVE = ("lr", "clip", "rs_sigma")
-_BOOLEANS = ("random_search", "validate")
+_POSITIVE = ("lr", "clip", "rs_sigma", "cmaes_sigma")
+_BOOLEANS = ("random_search", "validate", "cmaes", "truncate")
 _CHECKPOINT_FIELDS = ("scenarios", "n_train", "seed", "lr", "clip", "batch", "chunk", "spec", "weights", "scales",
-                      "inertia")
+                      "inertia", "mode", "schedule", "truncate")
 """The fields that shape the Adam run (a checkpoint records them; the others may change on a resume)."""
 
 
@@ -108,8 +128,45 @@ class TuneConfig:
     """Validate on the CPU SimArm after tuning."""
     checkpoint_every: int = 5
     """Iterations between checkpoints (>= 1)."""
+    mode: str = "admittance"
+    """The controller tuned, one of :data:`MODES` (``"cartesian"``: issue 11's, with its guard)."""
+    schedule: str = "constant"
+    """Adam's learning rate, one of :data:`gen3jax.tuning.optimize.SCHEDULES`."""
+    cmaes: bool = False
+    """Run CMA-ES (the ``cmaes`` library) with the same env-step budget."""
+    cmaes_sigma: float = 0.5
+    """CMA-ES's initial step in log space (> 0)."""
+    cmaes_popsize: int | None = None
+    """CMA-ES's population (None: the library's 4 + 3 ln n)."""
+    validation: str = "cpu"
+    """``"cpu"``: held-out scenarios on the CPU SimArm one at a time; ``"mjx"``: batched in MJX on the plant with
+    joint limits, convergence curves and a CPU spot check (module docstring)."""
+    curve_points: int = 8
+    """Validation losses per method along its run (``validation="mjx"``; 0: the final one only)."""
+    cpu_spot: int = 2
+    """Held-out scenarios rerun on the CPU SimArm (``validation="mjx"``; 0: none)."""
+    curve_n_val: int | None = None
+    """Held-out scenarios of the convergence curves (the first ones of the validation set; None: all n_val)."""
+    select_points: int = 0
+    """Adam's returned theta: 0, the lowest training loss; k >= 1, the lowest loss on a held-out selection pool
+    (seed + 2, the training pool's size, not the validation set) of k iterates evenly spaced from theta = 0 (the
+    defaults) to the final one (:func:`gen3jax.tuning.optimize.select_iterate`); its env-steps are reported
+    apart (``adam.selection.env_steps``), not in the budget the baselines get."""
+    truncate: bool = True
+    """Adam's gradient: truncated back-propagation through time (stopped every ``chunk`` periods; False: the
+    full gradient, the same compiled function). The whole use needs the full one: its release and rest terms
+    depend on the state carried over seconds, and the truncated gradient pointed uphill there (measured)."""
 
     def __post_init__(self):
+        if self.mode == "cartesian" and self.spec == params.TuneSpec():
+            object.__setattr__(self, "spec", params.cartesian_spec())
+        if self.curve_n_val is not None:
+            _check_integer("curve_n_val", self.curve_n_val, 1)
+        if self.cmaes_popsize is not None:
+            _check_integer("cmaes_popsize", self.cmaes_popsize, 4)  # below 4 CMA-ES's recombination weights fail
+        for name, allowed in (("mode", MODES), ("validation", VALIDATIONS), ("schedule", optimize.SCHEDULES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"TuneConfig: {name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name, low in _INTEGERS.items():
             _check_integer(name, getattr(self, name), low)
         if self.batch is not None:
@@ -133,11 +190,13 @@ class TuneConfig:
         for name, v in self.scales._asdict().items():
             if not (_is_number(v) and math.isfinite(v) and v > 0):
                 raise ValueError(f"TuneConfig: scales.{name} must be a finite number > 0, got {v!r}")
-        if len(self.scenarios.divisors) != 1:
+        if len(self.scenarios.divisors) != 1 and self.mode != "cartesian":
             raise ValueError(f"TuneConfig: tuning uses one rate divisor, got scenarios.divisors "
-                             f"{list(self.scenarios.divisors)}")
+                             f"{list(self.scenarios.divisors)} (several: mode 'cartesian')")
+        if len(self.scenarios.divisors) > 1 and self.batch is not None:
+            raise ValueError("TuneConfig: several rate divisors train on their whole pools (batch null)")
         try:
-            self.problem()  # the rollout's shape (chunk) and the spec against the controller
+            self.problems()  # the rollouts' shapes (chunk) and the spec against the controller
         except ValueError as err:
             raise ValueError(f"TuneConfig: {err}") from None
 
@@ -145,11 +204,28 @@ class TuneConfig:
     def n_steps(self) -> int:
         return round(self.scenarios.horizon_s / DT)
 
+    def controller(self, divisor: int) -> ControllerConfig:
+        """The controller config at a rate divisor."""
+        if self.mode == "cartesian":
+            return ControllerConfig(mode="cartesian", dt=divisor * DT)
+        return ControllerConfig(inertia=self.inertia, dt=divisor * DT)
+
+    def base_gains(self, model):
+        """The gains theta = 0 stands for: the hand-set defaults (mode ``"cartesian"``: of the first divisor's rate)."""
+        if self.mode == "cartesian":
+            return default_cartesian_gains(model, int(self.scenarios.divisors[0]) * DT)
+        return default_gains(model)
+
+    def problems(self) -> tuple:
+        """One :class:`gen3jax.tuning.optimize.Problem` per rate divisor."""
+        return tuple(self._problem(int(d)) for d in self.scenarios.divisors)
+
     def problem(self) -> optimize.Problem:
-        divisor = int(self.scenarios.divisors[0])
-        controller = ControllerConfig(inertia=self.inertia, dt=divisor * DT)
+        return self._problem(int(self.scenarios.divisors[0]))
+
+    def _problem(self, divisor: int) -> optimize.Problem:
         chunk = min(self.chunk, self.n_steps)
-        cfg = mjx_rollout.RolloutConfig(n_steps=self.n_steps, divisor=divisor, controller=controller,
+        cfg = mjx_rollout.RolloutConfig(n_steps=self.n_steps, divisor=divisor, controller=self.controller(divisor),
                                         max_delay=int(self.scenarios.delay[1]), chunk=chunk, remat=True)
         return optimize.Problem(cfg=cfg, spec=self.spec, weights=self.weights, scales=self.scales)
 
@@ -167,7 +243,10 @@ class TuneConfig:
         if "scenarios" in d:
             d["scenarios"] = recovery.checked_scenario_dist(d["scenarios"], "TuneConfig: scenarios")
         if "spec" in d:
-            d["spec"] = _spec(d["spec"])
+            spec_doc = d["spec"]
+            if d.get("mode") == "cartesian" and isinstance(spec_doc, dict) and "kind" not in spec_doc:
+                spec_doc = {**spec_doc, "kind": "cartesian"}
+            d["spec"] = _spec(spec_doc)
         if "weights" in d:
             weights = _numbers("weights", d["weights"], [f.name for f in dataclasses.fields(loss.Weights)])
             try:
@@ -190,7 +269,8 @@ class TuneConfig:
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["scenarios"] = self.scenarios.to_dict()
-        d["spec"] = {"fields": [list(f) for f in self.spec.fields], "theta_max": self.spec.theta_max}
+        d["spec"] = {"fields": [list(f) for f in self.spec.fields], "theta_max": self.spec.theta_max,
+                     **({"kind": self.spec.kind} if self.spec.kind != "admittance" else {})}
         d["weights"] = dataclasses.asdict(self.weights)
         d["scales"] = self.scales._asdict()
         return d
@@ -203,9 +283,9 @@ class TuneConfig:
 
 
 def _spec(d) -> params.TuneSpec:
-    if not isinstance(d, dict) or set(d) - {"fields", "theta_max"}:
+    if not isinstance(d, dict) or set(d) - {"fields", "theta_max", "kind"}:
         raise ValueError(f"TuneConfig: spec must be a JSON object with 'fields' (a list of [field, grouping]) and "
-                         f"'theta_max', got {d!r}")
+                         f"'theta_max' (and 'kind'), got {d!r}")
     fields = d.get("fields", params.TuneSpec.fields)
     if not (isinstance(fields, list | tuple)
             and all(isinstance(f, list | tuple) and all(isinstance(x, str) for x in f) for f in fields)):
@@ -213,6 +293,8 @@ def _spec(d) -> params.TuneSpec:
                          f"got {fields!r}")
     if "theta_max" in d and not _is_number(d["theta_max"]):
         raise ValueError(f"TuneConfig: spec.theta_max must be a number > 0, got {d['theta_max']!r}")
+    if d.get("kind") == "cartesian" and "fields" not in d:
+        d = {**d, "fields": params.CARTESIAN_FIELDS}
     try:
         return params.TuneSpec(**d)
     except ValueError as err:
@@ -236,26 +318,97 @@ def _pool(config: TuneConfig, model, seed: int, n: int, n_dev: int) -> sim_scena
     return sim_scenarios.sample(config.scenarios, -(-n // n_dev) * n_dev, seed, model)
 
 
+def _pools(config: TuneConfig, model, seed: int, n: int, n_dev: int) -> tuple:
+    """One pool per rate divisor (n split evenly, each rounded up to the devices; the first divisor draws with
+    ``seed`` as a one-divisor run does)."""
+    divisors = config.scenarios.divisors
+    if len(divisors) == 1:
+        return (_pool(config, model, seed, n, n_dev),)
+    per = -(-n // len(divisors))
+    return tuple(sim_scenarios.sample(dataclasses.replace(config.scenarios, divisors=(int(d),)),
+                                      -(-per // n_dev) * n_dev, seed + 1000 * k, model)
+                 for k, d in enumerate(divisors))
+
+
+def _controllers(config: TuneConfig, model, tuned: dict) -> dict:
+    """``{name: (mode, gains)}``: the hand-set defaults (and the P-law for the CPU validation), then ``tuned``."""
+    mode = "cartesian" if config.mode == "cartesian" else "admittance"
+    out = {"defaults": (mode, config.base_gains(model))}
+    if config.validation == "cpu":
+        out["paper"] = ("paper", default_paper_gains(model))
+    return {**out, **{k: (mode, g) for k, g in tuned.items()}}
+
+
+def _config_for(config: TuneConfig, mode: str):
+    if mode == "paper":
+        return lambda divisor: ControllerConfig(mode="paper", dt=divisor * DT)
+    return config.controller
+
+
 def validate_on_simarm(config: TuneConfig, model, controllers: dict) -> dict:
     """Held-out CPU SimArm rollouts of each ``{name: (mode, gains)}``: ``{name: figures}``, the figures the
     trajectory loss and :func:`gen3jax.runtime.metrics.validation_summary` (means over the scenarios)."""
     scn = sim_scenarios.sample(config.scenarios, config.n_val, config.seed + 1, model)
+    return {name: _figures(config, model, scn, recovery.rollout_records(
+        model, config.scenarios, scn, gains, _config_for(config, mode), backend="cpu"))[0]
+        for name, (mode, gains) in controllers.items()}
+
+
+def _figures(config: TuneConfig, model, scn, rec) -> tuple[dict, np.ndarray]:
+    """``(figures, per-scenario trajectory loss (n,))`` of records ``rec`` of the scenarios ``scn``: the mean
+    loss, its worst group over hand stiffness and delay and its largest scenario, and every figure of
+    :func:`gen3jax.runtime.metrics.validation_summary`."""
     time_left = config.scenarios.horizon_s - np.asarray(scn.push.onset_s + scn.push.duration_s, float)
-    out = {}
-    for name, (mode, gains) in controllers.items():
-        gains, config_for = recovery.controller_for(model, mode, gains, config.inertia)
-        rec = recovery.rollout_records(model, config.scenarios, scn, gains, config_for, backend="cpu")
-        m = recovery.score_rollouts(model, scn, rec)
-        recj = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
-        terms = jax.vmap(lambda r, s: metrics.rollout_loss_terms(model, r, s.hand.W_p_knots[0], s.push, DT,
-                                                                 config.scales))(recj, scn)
-        out[name] = dict(trajectory_loss=float(jnp.mean(loss.trajectory_loss(terms, config.weights))),
-                         **metrics.validation_summary(m, time_left))
-    return out
+    m = recovery.score_rollouts(model, scn, rec)
+    recj = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
+    terms = jax.vmap(lambda r, s: metrics.rollout_loss_terms(model, r, s.hand.W_p_knots[0], s.push, DT,
+                                                             config.scales))(recj, scn)
+    per = np.asarray(loss.trajectory_loss(terms, config.weights), float)
+    worst = metrics.worst_group(per, _groups_of(scn))
+    figures = dict(trajectory_loss=float(np.mean(per)),
+                   trajectory_loss_worst_stiffness=worst["hand_stiffness"]["mean"],
+                   trajectory_loss_worst_delay=worst["delay"]["mean"], trajectory_loss_max=float(np.max(per)),
+                   **metrics.validation_summary(m, time_left))
+    return figures, per
+
+
+def _groups_of(scn) -> dict:
+    """Group labels of the held-out scenarios: hand stiffness (:data:`STIFFNESS_BINS_N_M`) and delay [periods]."""
+    k = np.asarray(scn.hand.stiffness, float)
+    edges = STIFFNESS_BINS_N_M
+    i = np.clip(np.searchsorted(edges, k, side="right") - 1, 0, len(edges) - 2)
+    return {"hand_stiffness": np.array([f"{edges[j]:g}-{edges[j + 1]:g} N/m" for j in i]),
+            "delay": np.array([f"{int(d)} ms" for d in np.asarray(scn.delay)])}
+
+
+class _MjxValidation:
+    """The held-out scenarios batched in MJX on the evaluation plant (joint limits, implicitfast); forward only."""
+
+    def __init__(self, config: TuneConfig, model, n: int | None = None):
+        self.config, self.model = config, model
+        self.scn = sim_scenarios.sample(config.scenarios, config.n_val, config.seed + 1, model)
+        if n is not None and n < self.scn.n:
+            self.scn = sim_scenarios.take(self.scn, np.arange(n))
+        self.plant = mjx_rollout.make_plant(model, limits=True)
+        self.wall_s = 0.0
+
+    def records(self, mode: str, gains):
+        t0 = time.perf_counter()
+        rec = recovery.rollout_records(self.model, self.config.scenarios, self.scn, gains,
+                                       _config_for(self.config, mode), backend="mjx", plant=self.plant)
+        self.wall_s += time.perf_counter() - t0
+        return rec
+
+    def figures(self, mode: str, gains) -> tuple[dict, np.ndarray]:
+        return _figures(self.config, self.model, self.scn, self.records(mode, gains))
+
+    def loss(self, mode: str, gains) -> float:
+        return self.figures(mode, gains)[0]["trajectory_loss"]
 
 
 def compare(val: dict, name: str, reference: str = "defaults", tolerance: float = 0.05) -> dict:
-    """Relative change of every metric of ``name`` against ``reference`` and the metrics worse by > tolerance."""
+    """Relative change of every metric of ``name`` against ``reference`` and the metrics worse by > tolerance
+    (an absolute 0.1 mm on the distances below 1 mm: they are at the simulation's resolution)."""
     ref, new = val[reference], val[name]
     change, worse = {}, []
     for k, v in new.items():
@@ -266,13 +419,92 @@ def compare(val: dict, name: str, reference: str = "defaults", tolerance: float 
                 worse.append(k)
             continue
         change[k] = (v - r) / r if r else (0.0 if v == r else math.inf)
-        if k in LOWER_IS_BETTER and (v - r) > tolerance * abs(r) + (1e-12 if r else 0.0):
+        floor = 1e-4 if k.endswith("_m") or k.endswith("_m_max") else 0.0
+        if k in LOWER_IS_BETTER and (v - r) > max(tolerance * abs(r), floor) + (1e-12 if r else 0.0):
             worse.append(k)
     return dict(change=change, worse=worse)
 
 
-def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = True, log=print) -> dict:
+def env_steps_to_reach(curve: list, target: float):
+    """The env-steps of the first point of ``curve`` (``[[env_steps, loss], ...]``) at or below ``target``;
+    None if none."""
+    for steps, value in curve:
+        if value <= target:
+            return steps
+    return None
+
+
+def gradient_over_cmaes(results: dict):
+    """``gradient_over_cmaes_env_steps``: env-steps Adam's validation curve needs to reach CMA-ES's best
+    validation loss, over the env-steps CMA-ES needed for it; None without both curves, ``inf`` if Adam
+    never reaches it; also None where CMA-ES found nothing better than the curves' common start (theta = 0
+    at 0 env-steps, the defaults): there is no best of its own to reach (and the defaults reach it at 0)."""
+    curves = results.get("curves", {})
+    start = [v for s, v in curves.get("cmaes", []) if s == 0]
+    adam = [p for p in curves.get("adam", []) if p[0] > 0]
+    cmaes = [p for p in curves.get("cmaes", []) if p[0] > 0]
+    if not adam or not cmaes:
+        return None
+    best = min(v for _, v in cmaes)
+    if start and best >= start[0]:
+        return None
+    cm = env_steps_to_reach(cmaes, best)
+    ad = env_steps_to_reach(adam, best)
+    return math.inf if ad is None else ad / cm
+
+
+def _curve(config: TuneConfig, val: _MjxValidation, mode: str, base, trace: list, log) -> list:
+    """``[[env_steps, validation loss], ...]`` at up to ``curve_points`` points of an optimiser's trace
+    (evenly spaced, the last included; theta = 0 at 0 env-steps first)."""
+    points = [(0, None)]
+    if trace:
+        k = max(1, config.curve_points)
+        idx = sorted({round(i * (len(trace) - 1) / max(1, k - 1)) for i in range(k)} if k > 1 else {len(trace) - 1})
+        points += [trace[i] for i in idx]
+    out = []
+    for steps, theta_json in points:
+        theta = config.spec.init(val.model.dtype) if theta_json is None else params.theta_from_json(
+            config.spec, theta_json, val.model.dtype)
+        out.append([int(steps), val.loss(mode, params.checked_gains(config.spec, base, theta))])
+    log(f"  curve: {', '.join(f'{s}: {v:.4g}' for s, v in out)}")
+    return out
+
+
+def plot_curves(results: dict, path) -> pathlib.Path:
+    """Validation loss against env-steps of every method (one PNG), with Adam's returned iterate where a
+    selection pool picked it (``adam.selection``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    labels = {"adam": "Adam (gradient)", "cmaes": "CMA-ES", "random_search": "(1+1)-ES"}
+    for name, curve in results.get("curves", {}).items():
+        x, y = zip(*curve, strict=True)
+        ax.plot(x, y, marker="o", label=labels.get(name, name))
+    sel, adam, val = results.get("adam", {}).get("selection"), results.get("adam", {}), results.get("validation", {})
+    if sel and "tuned" in val and adam.get("losses"):  # the returned iterate (its env-steps: iterations spent)
+        ax.plot([sel["chosen"] * adam["env_steps"] / len(adam["losses"])], [val["tuned"]["trajectory_loss"]], "*",
+                ms=14, color="C0", label="Adam, returned (selection pool)")
+    if "validation" in results and "defaults" in results["validation"]:
+        ax.axhline(results["validation"]["defaults"]["trajectory_loss"], color="gray", ls="--", label="defaults")
+    ax.set(xlabel="env-steps (scenario x 1 ms periods)", ylabel="held-out validation loss",
+           title="Convergence at equal env-steps")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    path = pathlib.Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = True, log=print, model=None) -> dict:
     """A tuning run (module docstring); returns the results dict also written to ``results.json``.
+
+    ``model``: the arm (default ``gen3()``), a declared tool included: the plant and the controller both
+    carry it (an undeclared tool is the scenarios' ``tool_mass``).
 
     Raises:
       gen3jax.tuning.optimize.CheckpointMismatchError: ``resume`` with a checkpoint in ``out_dir``
@@ -290,49 +522,152 @@ def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = T
     writer = jax.process_index() == 0  # several hosts: one writes
     if writer:
         out.mkdir(parents=True, exist_ok=True)
-    model = gen3()
+    previous = {}
+    if resume and (out / "results.json").exists() and checkpoint.exists():
+        previous = _read_json(out / "results.json")  # the stages a stopped run finished (the same config)
+    model = gen3() if model is None else model
     plant = mjx_rollout.make_plant(model)
-    base = default_gains(model)
-    problem = config.problem()
-    pool = _pool(config, model, config.seed, config.n_train, mesh.size)
-    pool_s = sharding.shard(pool, mesh)
+    base = config.base_gains(model)
+    problems = config.problems()
+    pools = _pools(config, model, config.seed, config.n_train, mesh.size)
+    pools_s = tuple(sharding.shard(p, mesh) for p in pools)
     plant_r, base_r = sharding.replicate(plant, mesh), sharding.replicate(base, mesh)
-    log(f"tuning {[f for f, _ in config.spec.fields]} on {pool.n} scenarios x {config.n_steps} periods, "
-        f"{mesh.size} device(s), {config.iterations} iterations")
+    one = len(problems) == 1
+    prob, pool_arg = (problems[0], pools_s[0]) if one else (problems, pools_s)
+    log(f"tuning {config.mode} {[f for f, _ in config.spec.fields]} ({config.spec.size()} parameters) on "
+        f"{sum(p.n for p in pools)} scenarios x {config.n_steps} periods (divisors "
+        f"{list(config.scenarios.divisors)}), {mesh.size} device(s), {config.iterations} iterations")
     t0 = time.perf_counter()
-    hist = optimize.adam(problem, plant_r, base_r, pool_s, iterations=config.iterations, lr=config.lr,
+    hist = optimize.adam(prob, plant_r, base_r, pool_arg, iterations=config.iterations, lr=config.lr,
                          clip=config.clip, batch=batch, seed=config.seed, checkpoint=checkpoint if writer else None,
                          checkpoint_every=config.checkpoint_every, resume=resume, progress=progress,
-                         checkpoint_config=checkpoint_config)
-    tuned = params.checked_gains(config.spec, base, hist.theta)
+                         checkpoint_config=checkpoint_config, schedule=config.schedule, truncate=config.truncate)
     results = dict(config=config.to_dict(), devices=mesh.size, device=str(jax.devices()[0].device_kind),
-                   adam=dict(losses=hist.loss, best_loss=hist.best_loss, env_steps=hist.env_steps,
-                             wall_s=time.perf_counter() - t0, theta=params.theta_to_json(hist.theta)))
+                   adam=_history(hist, time.perf_counter() - t0))
+    if "adam" in previous and previous["adam"].get("trace") and len(previous["adam"]["losses"]) == len(hist.loss):
+        results["adam"] = previous["adam"]  # a resumed run keeps the trace of the iterations before the stop
+    theta_adam = hist.theta
+    if config.select_points and hist.iterates:
+        sel = results["adam"].get("selection")
+        if not (sel and sel.get("n_iterates") == len(hist.iterates) and sel.get("points") == config.select_points):
+            t1 = time.perf_counter()  # (a resumed run whose Adam stage had finished keeps its selection)
+            sel_pools = tuple(sharding.shard(p, mesh) for p in _pools(config, model, config.seed + 2, config.n_train,
+                                                                        mesh.size))
+            sel = optimize.select_iterate(prob, plant_r, base_r, sel_pools[0] if one else sel_pools, hist.iterates,
+                                          config.select_points)
+            sel = dict(sel, n_iterates=len(hist.iterates), points=config.select_points,
+                       wall_s=time.perf_counter() - t1)
+            results["adam"]["selection"] = sel
+        theta_adam = params.theta_from_json(config.spec, sel["theta"], model.dtype)
+        log(f"Adam selection (held-out pool, seed {config.seed + 2}): iterates {sel['iterations']} -> losses "
+            f"{', '.join(f'{v:.4g}' for v in sel['losses'])}; returned iterate {sel['chosen']}")
+    tuned = params.checked_gains(config.spec, base, theta_adam)
+    rates = [1.0 / (int(d) * DT) for d in config.scenarios.divisors]
     if writer:
-        save_gains(out / "gains_tuned.json", tuned, meta=dict(source="gen3jax tune (Adam)",
+        save_gains(out / "gains_tuned.json", tuned, meta=dict(source=f"gen3jax tune (Adam, {config.mode})",
                                                               best_train_loss=hist.best_loss, env_steps=hist.env_steps,
-                                                              theta=params.theta_to_json(hist.theta)))
-    controllers = {"defaults": ("admittance", base), "paper": ("paper", default_paper_gains(model)),
-                   "tuned": ("admittance", tuned)}
-    if config.random_search and hist.env_steps > 0:
-        t0 = time.perf_counter()
-        rs = optimize.random_search(problem, plant_r, base_r, pool_s, env_steps=hist.env_steps,
-                                    sigma=config.rs_sigma, seed=config.seed, progress=progress)
-        rs_gains = params.checked_gains(config.spec, base, rs.theta)
-        results["random_search"] = dict(losses=rs.loss, best_loss=rs.best_loss, env_steps=rs.env_steps,
-                                        wall_s=time.perf_counter() - t0, theta=params.theta_to_json(rs.theta))
-        if writer:
-            save_gains(out / "gains_random.json", rs_gains, meta=dict(source="gen3jax tune (random search)",
-                                                                      best_train_loss=rs.best_loss,
-                                                                      env_steps=rs.env_steps))
-        controllers["random_search"] = ("admittance", rs_gains)
-    if writer:  # before the validation, so that a run stopped there keeps its tuning results
+                                                              theta=params.theta_to_json(theta_adam),
+                                                              control_rates_hz=rates,
+                                                              selected_iterate=results["adam"].get(
+                                                                  "selection", {}).get("chosen")))
         _write_results(out, results)
+    tuned_all = {"tuned": tuned}
+    baselines = (("cmaes", config.cmaes, "gains_cmaes.json", "CMA-ES"),
+                 ("random_search", config.random_search, "gains_random.json", "(1+1)-ES"))
+    for name, wanted, filename, label in baselines:
+        if not wanted or hist.env_steps <= 0:
+            continue
+        if name in previous and previous[name].get("env_steps") == hist.env_steps:
+            results[name] = previous[name]
+            theta = params.theta_from_json(config.spec, results[name]["theta"], model.dtype)
+        else:
+            t0 = time.perf_counter()
+            if name == "cmaes":
+                h = optimize.cmaes_search(prob, plant_r, base_r, pool_arg, env_steps=hist.env_steps,
+                                          sigma=config.cmaes_sigma, popsize=config.cmaes_popsize, seed=config.seed,
+                                          progress=progress)
+            else:
+                h = optimize.random_search(prob, plant_r, base_r, pool_arg, env_steps=hist.env_steps,
+                                           sigma=config.rs_sigma, seed=config.seed, progress=progress)
+            results[name] = _history(h, time.perf_counter() - t0)
+            theta = h.theta
+        gains = params.checked_gains(config.spec, base, theta)
+        tuned_all[name] = gains
+        if writer:
+            save_gains(out / filename, gains, meta=dict(source=f"gen3jax tune ({label}, {config.mode})",
+                                                        best_train_loss=results[name]["best_loss"],
+                                                        env_steps=results[name]["env_steps"],
+                                                        control_rates_hz=rates))
+            _write_results(out, results)  # before the validation: a run stopped there keeps its tuning results
     if config.validate:
-        _add_validation(config, model, controllers, results, log)
+        if config.validation == "mjx":
+            _add_mjx_validation(config, model, base, tuned_all, results, log)
+            if writer:
+                plot_curves(results, out / "curves.png")
+        else:
+            _add_validation(config, model, _controllers(config, model, tuned_all), results, log)
         if writer:
             _write_results(out, results)
     return results
+
+
+def _history(h: optimize.History, wall_s: float) -> dict:
+    return dict(losses=h.loss, best_loss=h.best_loss, env_steps=h.env_steps, wall_s=wall_s,
+                theta=params.theta_to_json(h.theta), trace=[[int(k), t] for k, t in h.trace])
+
+
+def _add_mjx_validation(config: TuneConfig, model, base, tuned: dict, results: dict, log) -> None:
+    """Curves, figures and comparison on the MJX evaluation plant, the ratio, and the CPU spot check."""
+    mode = "cartesian" if config.mode == "cartesian" else "admittance"
+    log(f"validating in MJX ({config.n_val} held-out scenarios, joint limits as constraints) ...")
+    t0 = time.perf_counter()
+    val = _MjxValidation(config, model)
+    curve_val = val if config.curve_n_val is None else _MjxValidation(config, model, config.curve_n_val)
+    curve_val.plant = val.plant
+    names = {"tuned": "adam", "cmaes": "cmaes", "random_search": "random_search"}
+    results["curves"] = {}
+    for key in tuned:
+        trace = results.get(names[key], {}).get("trace", [])
+        if config.curve_points and trace:
+            log(f"  {names[key]}:")
+            results["curves"][names[key]] = _curve(config, curve_val, mode, base, trace, log)
+    results["curve_scenarios"] = curve_val.scn.n
+    figures, per = {}, {}
+    for name, gains in {"defaults": base, **tuned}.items():
+        figures[name], per[name] = val.figures(mode, gains)
+    results["validation"] = figures
+    results["validation_per_scenario"] = {k: v.tolist() for k, v in per.items()}
+    results["validation_groups"] = {k: v.tolist() for k, v in _groups_of(val.scn).items()}
+    results["comparison"] = {k: compare(figures, k) for k in figures if k != "defaults"}
+    results["gradient_over_cmaes_env_steps"] = gradient_over_cmaes(results)
+    results["validation_backend"] = "mjx, joint limits as constraints (implicitfast)"
+    results["validation_wall_s"] = time.perf_counter() - t0
+    results["validation_rollout_wall_s"] = val.wall_s + (curve_val.wall_s if curve_val is not val else 0.0)
+    if config.cpu_spot:
+        t0 = time.perf_counter()
+        k = min(config.cpu_spot, val.scn.n)
+        spot = {name: _spot_check(config, model, val.scn, k, mode, gains, per[name])
+                for name, gains in {"defaults": base, "tuned": tuned["tuned"]}.items()}
+        results["cpu_spot_check"] = dict(scenarios=k, wall_s=time.perf_counter() - t0, **spot)
+
+
+def _spot_check(config: TuneConfig, model, scn, k: int, mode: str, gains, mjx_loss) -> dict:
+    """The first ``k`` held-out scenarios on the CPU SimArm through ``run_loop``: their trajectory losses beside
+    the MJX evaluation plant's, or why the loop stopped the arm (its plausibility checks, which the MJX
+    rollout does not apply)."""
+    cpu, stopped = [], {}
+    for i in range(k):
+        part = sim_scenarios.take(scn, np.arange(i, i + 1))
+        try:
+            rec = recovery.rollout_records(model, config.scenarios, part, gains, _config_for(config, mode),
+                                           backend="cpu")
+            cpu.append(float(_figures(config, model, part, rec)[1][0]))
+        except types.SafetyError as err:
+            cpu.append(None)
+            stopped[str(i)] = str(err)
+    diffs = [abs(c - m) for c, m in zip(cpu, mjx_loss[:k], strict=True) if c is not None]
+    return dict(cpu=cpu, mjx=[float(x) for x in mjx_loss[:k]], max_abs_diff=max(diffs) if diffs else None,
+                stopped=stopped)
 
 
 def _write_results(out: pathlib.Path, results: dict) -> None:
@@ -359,7 +694,7 @@ def _add_validation(config: TuneConfig, model, controllers: dict, results: dict,
     results["validation_wall_s"] = time.perf_counter() - t0
 
 
-def validate_run(config: TuneConfig, out_dir, log=print) -> dict:
+def validate_run(config: TuneConfig, out_dir, log=print, model=None) -> dict:
     """Validate the gains files a run left in ``out_dir`` (``gains_tuned.json``, and
     ``gains_random.json`` where present) as :func:`run` does, and add the result to its
     ``results.json``: for a run stopped during its validation, or tuned on one machine and
@@ -379,12 +714,15 @@ def validate_run(config: TuneConfig, out_dir, log=print) -> dict:
         doc = _read_json(out / "checkpoint.json") if (out / "checkpoint.json").exists() else {}
         results = dict(config=config.to_dict(), adam=dict(losses=doc.get("losses", []), best_loss=doc.get("best_loss"),
                                                           env_steps=doc.get("env_steps"), wall_s=None))
-    model = gen3()
-    controllers = {"defaults": ("admittance", default_gains(model)), "paper": ("paper", default_paper_gains(model)),
-                   "tuned": ("admittance", load_gains(tuned)[0])}
-    if (out / "gains_random.json").exists():
-        controllers["random_search"] = ("admittance", load_gains(out / "gains_random.json")[0])
-    _add_validation(config, model, controllers, results, log)
+    model = gen3() if model is None else model
+    files = {"tuned": tuned, "cmaes": out / "gains_cmaes.json", "random_search": out / "gains_random.json"}
+    gains = {k: load_gains(f, model.dtype)[0] for k, f in files.items() if f.exists()}
+    if config.validation == "mjx":
+        _add_mjx_validation(config, model, config.base_gains(model), gains, results, log)
+        if jax.process_index() == 0:
+            plot_curves(results, out / "curves.png")
+    else:
+        _add_validation(config, model, _controllers(config, model, gains), results, log)
     if jax.process_index() == 0:
         _write_results(out, results)
     return results
@@ -398,14 +736,21 @@ def report(results: dict) -> str:
     if a.get("losses"):
         lines.append(f"Adam: train loss {a['losses'][0]:.4g} -> best {a['best_loss']:.4g} ({a['env_steps']} env-steps"
                      f"{wall})")
-    if "random_search" in results:
-        r = results["random_search"]
-        lines.append(f"random search: train loss {r['losses'][0]:.4g} -> best {r['best_loss']:.4g} "
-                     f"({r['env_steps']} env-steps, {r['wall_s']:.0f} s)")
+    if a.get("selection"):
+        sel = a["selection"]
+        lines.append(f"Adam selection (held-out pool, {sel['env_steps']} env-steps apart from the budget): iterates "
+                     f"{sel['iterations']}, losses {', '.join(f'{v:.4g}' for v in sel['losses'])}; returned iterate "
+                     f"{sel['chosen']}")
+    for name, label in (("cmaes", "CMA-ES"), ("random_search", "random search")):
+        if name in results:
+            r = results[name]
+            lines.append(f"{label}: train loss {r['losses'][0]:.4g} -> best {r['best_loss']:.4g} "
+                         f"({r['env_steps']} env-steps, {r['wall_s']:.0f} s)")
     val = results.get("validation")
     if val:
         keys = list(next(iter(val.values())))
-        lines.append("validation on the CPU SimArm (held-out scenarios):")
+        backend = results.get("validation_backend", "the CPU SimArm")
+        lines.append(f"validation on {backend} (held-out scenarios):")
         width = max(len(k) for k in keys)
         lines.append(f"{'metric':>{width}} " + " ".join(f"{k:>14}" for k in val))
         for k in keys:
@@ -413,4 +758,14 @@ def report(results: dict) -> str:
         for name, c in results["comparison"].items():
             lines.append(f"{name}: validation loss {100 * c['change']['trajectory_loss']:+.1f} % vs defaults; "
                          f"worse by > 5 %: {', '.join(c['worse']) or 'none'}")
+    if results.get("gradient_over_cmaes_env_steps") is not None:
+        lines.append(f"gradient_over_cmaes_env_steps: {results['gradient_over_cmaes_env_steps']:.3g} (env-steps Adam "
+                     "needs to reach CMA-ES's best validation loss, over CMA-ES's own)")
+    if "cpu_spot_check" in results:
+        c = results["cpu_spot_check"]
+        for name in ("defaults", "tuned"):
+            d = c[name]
+            diff = "--" if d["max_abs_diff"] is None else f"{d['max_abs_diff']:.3g}"
+            lines.append(f"CPU SimArm spot check, {name} ({c['scenarios']} scenarios): |loss CPU - loss MJX| <= "
+                         f"{diff}; the loop stopped the arm in {len(d['stopped'])}")
     return "\n".join(lines)
