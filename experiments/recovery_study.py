@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     p.add_argument("--n", type=int, default=4 if os.environ.get("GEN3JAX_SMALL") == "1" else 64)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gains", type=pathlib.Path, default=None, help="tuned gains file to add to the comparison")
-    p.add_argument("--backend", choices=("mjx", "cpu"), default="mjx")
+    p.add_argument("--rollouts", choices=("mjx", "cpu"), default="mjx")
     p.add_argument("--out", type=pathlib.Path,
                    default=pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments" / "recovery")
     args = p.parse_args(argv)
@@ -44,7 +44,7 @@ def main(argv=None) -> int:
         controllers["tuned"] = ("paper" if type(gains).__name__ == "PaperGains" else "admittance", gains)
     summaries = {}
     for name, (mode, gains) in controllers.items():
-        result = recover.run_study(model, n=args.n, seed=args.seed, mode=mode, gains=gains, backend=args.backend)
+        result = recover.run_study(model, n=args.n, seed=args.seed, mode=mode, gains=gains, backend=args.rollouts)
         print(f"== {name}")
         print(recover.table(result, rows=5))
         for path in recover.plots(result, args.out / name):

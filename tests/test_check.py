@@ -151,6 +151,15 @@ def test_a_session_must_declare_the_tool_the_check_passed_with(standin, model, t
     with pytest.raises(check.CheckRequiredError, match="passed its check with a 0.00 kg tool declared, this session "
                                                        "declares 0.80 kg"):
         check.require_passed_check(IP, path=records, payload_kg=0.8)
+    stored = json.loads(records.read_text())
+    del stored[IP]["payload_kg"]  # a record from before tools were declared: the bare arm was checked
+    records.write_text(json.dumps(stored))
+    with pytest.raises(check.CheckRequiredError, match="passed its check with a 0.00 kg tool declared"):
+        check.require_passed_check(IP, path=records, payload_kg=0.8)
+    records.write_text(json.dumps({IP: {**stored[IP], "payload_kg": "heavy"}}))
+    with pytest.raises(check.CheckRequiredError, match="no readable tool mass"):
+        check.require_passed_check(IP, path=records, payload_kg=0.0)
+    records.write_text(json.dumps({IP: {**stored[IP], "payload_kg": 0.0}}))
 
     def no_arm(*args, **kwargs):
         raise AssertionError("an arm was opened")

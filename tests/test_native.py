@@ -136,9 +136,10 @@ def test_controller_step_agrees_with_xla(built64, model64):
 
 MODES = {
     "scaled_m": dict(inertia="scaled_m"), "torque": dict(output="torque"), "direct": dict(observer="direct"),
-    "paper": dict(mode="paper", observer="direct"), "cartesian": dict(mode="cartesian"),
+    "paper": dict(mode="paper", observer="direct"), "cartesian": dict(mode="cartesian", zero_s=0.0),
 }
-"""Every mode and output beside the default (velocity output, momentum observer, diagonal inertia)."""
+"""Every mode and output beside the default (velocity output, momentum observer, diagonal inertia); the
+Cartesian law without its start-up zeroing (which holds the command at zero for 0.4 s)."""
 
 
 @pytest.mark.parametrize("mode", list(MODES))
@@ -156,12 +157,15 @@ def test_every_controller_mode_agrees_with_xla(cache, model64, mode):
                        opt_level="O0", cache_path=cache, backend="native")
     xla_step = admittance.make_step(model64, config)
     s_native, s_xla = state, state
+    largest = 0.0
     for k in range(8):
         fb = Feedback(1e-3 * k, rng.uniform(-1, 1, 7), rng.uniform(-0.3, 0.3, 7), rng.uniform(-8, 8, 7), 0)
         (s_native, c_native), (s_xla, c_xla) = step(gains, s_native, fb), xla_step(gains, s_xla, fb)
         for a, b in zip(jax.tree_util.tree_leaves((s_native, c_native)), jax.tree_util.tree_leaves((s_xla, c_xla)),
                         strict=True):
             assert rel(a, b) < RTOL64, (mode, k)
+        largest = max(largest, float(np.abs(np.asarray(c_xla)).max()))
+    assert largest > 1e-3, mode  # the law acted (no dead zone or zeroing hid it): the comparison can fail
 
 
 def test_outputs_are_read_only_and_a_new_state_object_is_read(built64, model64):

@@ -678,7 +678,7 @@ def test_bench_dispatch_runs_both_modes(capsys):
     assert a > 0 and s > 0 and out["async_over_sync_median"] == [a / s]
 
 
-@pytest.mark.parametrize("value", [0, 100, 10.0, True])
+@pytest.mark.parametrize("value", [0, 99, 10.0, True])  # 99: the watchdog runs one above the loop
 def test_a_bad_realtime_priority_is_refused(value):
     with pytest.raises(ValueError, match="LoopConfig: realtime_priority must be an integer in"):
         LoopConfig(realtime_priority=value)
@@ -699,6 +699,10 @@ class PolicySpy:
         return threading.get_native_id() if tid == 0 else tid
 
     def set_policy(self, tid, policy, param):
+        reset = getattr(os, "SCHED_RESET_ON_FORK", 0)
+        if policy & ~reset == os.SCHED_FIFO:  # threads the loop starts must not inherit a real-time policy
+            assert policy & reset == reset
+        policy &= ~reset
         if self.refuse and policy == os.SCHED_FIFO and self.tid(tid) == self.main:
             raise PermissionError(1, "Operation not permitted")
         self.policy[self.tid(tid)] = (policy, param.sched_priority)
@@ -758,16 +762,24 @@ def test_a_realtime_policy_for_real_where_permitted():
     probe.join()
     if not box[0]:
         pytest.skip("SCHED_FIFO not permitted here")
-    policies = []
+    policies, started = [], []
+
+    def own_policy(out):
+        out.append(os.sched_getscheduler(0))
 
     class PolicyArm(FakeArm):
         def read(self):
             policies.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+            thread = threading.Thread(target=own_policy, args=(started,))  # as a client library might
+            thread.start()
+            thread.join()
             return super().read()
 
     before = os.sched_getscheduler(0)
     res = run_loop(PolicyArm(), p_controller(dt=2e-3), None, LoopConfig(
         rate_hz=500.0, duration_s=0.02, realtime=True, realtime_priority=10))
     assert res.stop_reason is None and res.log.meta["thread_policy"] == "SCHED_FIFO 10"
-    assert policies[0] == (before, 0) and set(policies[1:]) == {(os.SCHED_FIFO, 10)}
+    fifo = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)  # threads it starts: the normal policy
+    assert policies[0] == (before, 0) and set(policies[1:]) == {(fifo, 10)}
+    assert set(started) == {os.SCHED_OTHER}
     assert os.sched_getscheduler(0) == before

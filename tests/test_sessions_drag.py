@@ -96,3 +96,17 @@ def test_the_default_session_runs_the_cartesian_law_and_reports_the_feel_figures
     assert set(drag.REQUIRED_KEYS) | set(drag.FEEL_KEYS) <= set(summary)
     assert summary["limit_violations"] == 0
     assert 0.0 < summary["mean_force_N"] < 30.0  # the push path's hand is gripping and pressing
+
+
+def test_a_gains_file_is_used_only_at_the_control_rates_it_records(model, tmp_path):
+    from gen3jax.control.cartesian import default_cartesian_gains
+    from gen3jax.control.gains import GainsRateError, save_gains
+
+    path = tmp_path / "tuned.json"
+    save_gains(path, default_cartesian_gains(model, 1e-3), {"control_rates_hz": [1000.0]})
+    assert type(drag.drag_gains(model, "cartesian", path, 1e-3)).__name__ == "CartesianGains"
+    with pytest.raises(GainsRateError, match=r"tuned at 1000 Hz, not at the control rate 40 Hz"):
+        drag.drag_gains(model, "cartesian", path, 1.0 / 40.0)
+    unrecorded = tmp_path / "any_rate.json"
+    save_gains(unrecorded, default_cartesian_gains(model, 1e-3), {})
+    drag.drag_gains(model, "cartesian", unrecorded, 1.0 / 40.0)  # no rate recorded: used at any rate

@@ -46,6 +46,8 @@ import time
 
 import numpy as np
 
+from gen3jax.runtime.loop import MAX_REALTIME_PRIORITY
+
 TARGETS = {
     "median_us": 150.0,
     "p99_us": 500.0,
@@ -583,8 +585,9 @@ def add_arguments(parser) -> None:
         default=5.0,
         help="seconds of the paced 1 kHz loop on the simulated arm (0: skip; default 5)",
     )
-    parser.add_argument("--realtime-priority", type=_int_in(1, 99), metavar="N",
-                        help="the paced loops' thread under SCHED_FIFO at priority N in [1, 99] (default: off)")
+    parser.add_argument("--realtime-priority", type=_int_in(1, MAX_REALTIME_PRIORITY), metavar="N",
+                        help="the paced loops' thread under SCHED_FIFO at priority N in [1, 98], the watchdog one "
+                             "above (default: off)")
     parser.add_argument("--no-paper", action="store_true", help="skip the JAX paper-mode path")
     parser.add_argument("--seed", type=int, default=0, help="seed of the feedback samples")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")

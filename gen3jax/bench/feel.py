@@ -45,7 +45,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from gen3jax.types import Gen3jaxError
+from gen3jax.control.gains import GainsRateError, gains_rates_hz
 
 HAND_STIFFNESS = (200.0, 1000.0, 3000.0, 5000.0)
 """Hand springs of the matrix [N/m]: relaxed to braced (5000: beyond the simulated hand's validated range)."""
@@ -466,26 +466,6 @@ def bounds(gains_for, margin_deg: float = 30.0) -> dict:
 
 
 # --- the command ---------------------------------------------------------------------------------
-
-
-class GainsRateError(Gen3jaxError, ValueError):
-    """A gains file tuned at control rates none of which the benchmark's matrix runs."""
-
-
-def gains_rates_hz(meta: dict, path) -> tuple | None:
-    """The control rates [Hz] a gains file records (``meta["control_rates_hz"]``), or None if it records none.
-
-    Raises:
-      ValueError: a record that is not a non-empty list of positive, finite numbers (names the file).
-    """
-    rates = meta.get("control_rates_hz") if isinstance(meta, dict) else None
-    if rates is None:
-        return None
-    ok = isinstance(rates, list) and rates and all(
-        isinstance(r, int | float) and not isinstance(r, bool) and math.isfinite(r) and r > 0 for r in rates)
-    if not ok:
-        raise ValueError(f"gains file {path}: meta.control_rates_hz must be a list of rates > 0 [Hz], got {rates!r}")
-    return tuple(float(r) for r in rates)
 
 
 def _default_for(mode: str):

@@ -42,6 +42,7 @@ from gen3jax.cli.common import (
     require_bringup_check,
     setup,
 )
+from gen3jax.runtime.loop import MAX_REALTIME_PRIORITY
 from gen3jax.sessions.drag import (
     DEFAULT_MODE,
     HAND_PATHS,
@@ -207,8 +208,9 @@ def register(subparsers) -> None:
                       help="simulated arm: pace the loop on the wall clock (the real arm always is)")
     drag.add_argument("--watchdog-periods", type=WATCHDOG_PERIODS, default=10.0, metavar="N",
                       help="paced runs: stop when a cycle takes longer than N periods, N in [1, 50] (default 10)")
-    drag.add_argument("--realtime-priority", type=integer(1, 99), metavar="N",
-                      help="paced runs: the control loop's thread under SCHED_FIFO at priority N in [1, 99] (10-50 "
-                           "is modest); where not permitted the run goes on normally, with one note (default: off)")
+    drag.add_argument("--realtime-priority", type=integer(1, MAX_REALTIME_PRIORITY), metavar="N",
+                      help="paced runs: the control loop's thread under SCHED_FIFO at priority N in [1, 98], the "
+                           "watchdog one above (10-50 is modest); where not permitted the run goes on normally, "
+                           "with one note (default: off)")
     drag.add_argument("--out", metavar="FILE.png", help="also write the figure of the run (PNG)")
     drag.set_defaults(func=run_drag)

@@ -331,7 +331,8 @@ def register(subparsers) -> None:
                     "NAME.partial.npz and never replaces FILE.")
     _common(teach_parser)
     teach_parser.add_argument("--mode", choices=MODES, default=DEFAULT_MODE,
-                              help=f"drag controller while recording, as gen3jax drag (default {DEFAULT_MODE})")
+                              help=f"drag controller while recording, as gen3jax drag (default {DEFAULT_MODE}); "
+                                   "--kortex-mode low_level_torque needs --mode admittance")
     teach_parser.add_argument("--out", required=True, metavar="FILE.npz", help="teach file to write (.npz)")
     teach_parser.add_argument("--duration", type=DURATION, default=7.0, metavar="S",
                               help=f"recording length [s], in (0, {MAX_DURATION_S:g}] (default 7)")

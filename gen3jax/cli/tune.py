@@ -92,7 +92,7 @@ def register(subparsers) -> None:
                    "admittance (default gains of each; with --gains, the file's kind)")
     r.add_argument("--gains", type=pathlib.Path, default=None, metavar="FILE.json",
                    help="a gains file (default: hand-set defaults)")
-    r.add_argument("--backend", choices=("mjx", "cpu"), default="mjx",
+    r.add_argument("--rollouts", choices=("mjx", "cpu"), default="mjx",
                    help="batched MJX rollouts (default) or the CPU SimArm, one scenario at a time")
     r.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE.json",
                    help="JSON file whose 'scenarios' object overrides the recovery distribution")
@@ -215,7 +215,7 @@ def _recover(args: argparse.Namespace) -> int:
         mode = kind
     eps = {} if args.eps is None else {"eps": args.eps}
     result = recovery.run_study(payload_model(args), n=args.n, seed=args.seed, dist=dist, mode=mode, gains=gains,
-                                backend=args.backend, **eps)
+                                backend=args.rollouts, **eps)
     if args.plots is not None:
         for path in recovery.plots(result, args.plots):
             print(f"wrote {path}", file=sys.stderr if args.json else sys.stdout)

@@ -26,6 +26,7 @@ import numpy as np
 
 from gen3jax.files import read_text, write_text_atomic
 from gen3jax.model.types import N_JOINTS, Model
+from gen3jax.types import Gen3jaxError
 
 LIMITED_JOINTS = (1, 3, 5)
 """0-based indices of the Gen3 joints with position limits (joints 2, 4, 6); the others are continuous."""
@@ -303,3 +304,36 @@ def load_gains(path, dtype=None) -> tuple:
     except ValueError as err:
         raise ValueError(f"gains file {path}: {err}") from err
     return gains, meta
+
+
+class GainsRateError(Gen3jaxError, ValueError):
+    """A gains file tuned at control rates none of which the run uses."""
+
+
+def gains_rates_hz(meta: dict, path) -> tuple | None:
+    """The control rates [Hz] a gains file records (``meta["control_rates_hz"]``), or None if it records none.
+
+    Raises:
+      ValueError: a record that is not a non-empty list of positive, finite numbers (names the file).
+    """
+    rates = meta.get("control_rates_hz") if isinstance(meta, dict) else None
+    if rates is None:
+        return None
+    ok = isinstance(rates, list) and rates and all(
+        isinstance(r, int | float) and not isinstance(r, bool) and math.isfinite(r) and r > 0 for r in rates)
+    if not ok:
+        raise ValueError(f"gains file {path}: meta.control_rates_hz must be a list of rates > 0 [Hz], got {rates!r}")
+    return tuple(float(r) for r in rates)
+
+
+def check_gains_rate(meta: dict, path, rate_hz: float) -> None:
+    """Refuse a gains file whose recorded control rates (:func:`gains_rates_hz`) do not include ``rate_hz``
+    [Hz] (relative tolerance 1e-6); a file that records none passes.
+
+    Raises:
+      GainsRateError: the file records rates and ``rate_hz`` is not one of them (names the file and the rates).
+    """
+    recorded = gains_rates_hz(meta, path)
+    if recorded is not None and not any(abs(rate_hz - r) <= 1e-6 * max(rate_hz, r) for r in recorded):
+        raise GainsRateError(f"gains file {path} was tuned at {', '.join(f'{r:g}' for r in recorded)} Hz, "
+                             f"not at the control rate {rate_hz:g} Hz (tune at this rate, or use the defaults)")

@@ -111,7 +111,8 @@ def torque_limits(tau_max, tau_cmd):
 DRAW_CHUNK = 50
 """Periods of random draws made at once. The generators' streams do not depend on how they are cut, so
 the draws are those of blocks of :data:`gen3jax.sim.plant.NOISE_BLOCK` periods (the same numbers for a
-seed), made in smaller pieces: the largest costs ~10 us instead of ~0.3 ms in one period."""
+seed), made in smaller pieces, so that no single period pays for a whole block's draws (an overrun of a paced
+1 kHz loop every block otherwise)."""
 
 
 class KortexSample(NamedTuple):

@@ -51,17 +51,6 @@ def controller_init(model: Model, config: ControllerConfig, gains, feedback: Fee
     return init_state(config, gains, model, feedback)
 
 
-def controller_functions(model: Model, config: ControllerConfig, gains=None) -> dict:
-    """``{"step": (fn, args), "init": (fn, args)}`` for :func:`gen3jax.native.build` (model, config closed over)."""
-    gains = example_gains(model, config) if gains is None else gains
-    fb = example_feedback(model)
-    init = functools.partial(controller_init, model, config)
-    shapes = jax.eval_shape(init, gains, fb)  # traced only: no XLA compilation
-    state = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes)
-    return {"step": (functools.partial(controller_step, model, config), (gains, state, fb)),
-            "init": (init, (gains, fb))}
-
-
 class NativeBuild:
     """Native callables built in a background thread by ``work(backend, options) -> {name: callable}``.
 

@@ -94,6 +94,8 @@ log = logging.getLogger(__name__)
 STOP_SIGNALS = ("SIGINT", "SIGTERM", "SIGHUP")
 MOVING_RAD_S = 0.01
 """A joint faster than this moves; a speed command beyond it is a command to move [rad/s]."""
+MAX_REALTIME_PRIORITY = 98
+"""Highest ``LoopConfig.realtime_priority``: the watchdog runs one above it, and SCHED_FIFO ends at 99."""
 WATCHDOG_JOIN_S = 2.0  # the longest the main thread waits for a watchdog that is stopping the arm
 
 
@@ -134,9 +136,10 @@ class LoopConfig:
     speed_margin: float = 0.25
     """A measured speed beyond ``(1 + speed_margin)`` times the model's limit stops the arm."""
     realtime_priority: int | None = None
-    """Paced runs: the loop thread runs its cycles under ``SCHED_FIFO`` at this priority (1-99; a modest
-    one, 10-50, stays below the kernel's own real-time threads); None: the normal policy. Where it is
-    not permitted (no CAP_SYS_NICE, RLIMIT_RTPRIO 0) the run goes on normally, with one note."""
+    """Paced runs: the loop thread runs its cycles under ``SCHED_FIFO`` at this priority (1-98, the
+    watchdog one above; a modest one, 10-50, stays below the kernel's own real-time threads); None: the
+    normal policy. Where it is not permitted (no CAP_SYS_NICE, an RLIMIT_RTPRIO below the watchdog's)
+    the run goes on normally, with one note."""
 
     def __post_init__(self):
         for name in ("rate_hz", "duration_s", "max_cycle_periods", "frozen_s"):
@@ -156,8 +159,9 @@ class LoopConfig:
         if not (isinstance(self.speed_margin, int | float) and 0.0 <= self.speed_margin < 10.0):
             raise ValueError(f"LoopConfig: speed_margin must be in [0, 10), got {self.speed_margin!r}")
         if self.realtime_priority is not None and not (type(self.realtime_priority) is int
-                                                       and 1 <= self.realtime_priority <= 99):
-            raise ValueError(f"LoopConfig: realtime_priority must be an integer in [1, 99] or None, "
+                                                       and 1 <= self.realtime_priority <= MAX_REALTIME_PRIORITY):
+            raise ValueError(f"LoopConfig: realtime_priority must be an integer in [1, {MAX_REALTIME_PRIORITY}] "
+                             f"or None, "
                              f"got {self.realtime_priority!r}")
         if self.max_external_torque is not None:
             limit = np.asarray(self.max_external_torque, dtype=float)
@@ -421,20 +425,26 @@ class _ThreadPolicy:
 
     def _set(self, tid: int, priority: int) -> None:
         old = (os.sched_getscheduler(tid), os.sched_getparam(tid))
-        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))  # 0: this thread (Linux)
+        # 0: this thread (Linux); reset-on-fork: threads and processes it starts get the normal policy
+        policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+        os.sched_setscheduler(tid, policy, os.sched_param(priority))
         self._restore.append((tid, *old))
 
     def __enter__(self) -> _ThreadPolicy:
         if self.priority is None:
             return self
+        asked = self.priority
         try:
             if self.guard is not None:
-                self._set(self.guard, min(self.priority + 1, 99))
-            self._set(0, self.priority)
+                asked = self.priority + 1  # the watchdog's
+                self._set(self.guard, asked)
+            asked = self.priority
+            self._set(0, asked)
             self.applied = f"SCHED_FIFO {self.priority}"
         except (OSError, AttributeError) as err:
             self.__exit__()
-            self.note = (f"run_loop: SCHED_FIFO {self.priority} not permitted here "
+            who = "the watchdog's " if asked != self.priority else ""
+            self.note = (f"run_loop: {who}SCHED_FIFO {asked} not permitted here "
                          f"({getattr(err, 'strerror', None) or err}); running with the normal policy")
             log.warning("%s", self.note)
         return self
@@ -750,7 +760,7 @@ def _cycles(robot, controller, gains, config, cyc: _Cycle, n_cycles, period_s, p
     cyc.last_t = fb.t - period_s
     if config.realtime and config.watchdog_thread:
         cyc.watchdog = _Watchdog(cyc.control_lock, limit_s)
-        cyc.watchdog.start()  # before the policy below: the watchdog keeps the normal one, on any CPU
+        cyc.watchdog.start()  # before the policy below, which raises it one priority above the loop
     guard = cyc.watchdog.native_id if cyc.watchdog is not None else None
     with _ThreadPolicy(config.realtime_priority if config.realtime else None, guard) as policy:
         cyc.A_meta.update(thread_policy=policy.applied, thread_policy_note=policy.note)

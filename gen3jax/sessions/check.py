@@ -392,8 +392,10 @@ def require_passed_check(ip: str, override: bool = False, *, mode: str | None = 
         raise CheckRequiredError(f"the record of the arm at {ip} has no confirmed torque sign: {how}")
     if mode == "low_level_torque" and not record.get("modes", {}).get("low_level_torque"):
         raise CheckRequiredError(f"torque mode on the arm at {ip} needs a passed torque-mode test: {how}")
-    checked = record.get("payload_kg")
-    if payload_kg is not None and isinstance(checked, int | float) and abs(payload_kg - checked) > TOOL_TOL_KG:
+    checked = record.get("payload_kg", 0.0)  # a record from before tools were declared: checked bare
+    if not isinstance(checked, int | float) or isinstance(checked, bool):
+        raise CheckRequiredError(f"the record of the arm at {ip} has no readable tool mass: {how} again")
+    if payload_kg is not None and abs(payload_kg - checked) > TOOL_TOL_KG:
         raise CheckRequiredError(f"the arm at {ip} passed its check with a {checked:.2f} kg tool declared, this "
                                  f"session declares {payload_kg:.2f} kg: declare the same tool (--tool FILE or "
                                  f"--payload-kg KG), or run `gen3jax check --robot {ip}` with this one")

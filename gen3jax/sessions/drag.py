@@ -55,10 +55,11 @@ def drag_gains(model, mode: str, path, dt: float = 1e-3):
 
     Raises:
       FileNotFoundError, OSError, ValueError: from :func:`gen3jax.control.gains.load_gains` (the message
-        names the file and the field), or a file holding the other mode's gains.
+        names the file and the field), or a file holding the other mode's gains;
+        :class:`gen3jax.control.gains.GainsRateError`: a file tuned at other control rates than ``1 / dt``.
     """
     from gen3jax.control.cartesian import default_cartesian_gains
-    from gen3jax.control.gains import default_gains, default_paper_gains, load_gains
+    from gen3jax.control.gains import check_gains_rate, default_gains, default_paper_gains, load_gains
 
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -66,9 +67,10 @@ def drag_gains(model, mode: str, path, dt: float = 1e-3):
         if mode == "cartesian":
             return default_cartesian_gains(model, dt)
         return default_gains(model) if mode == "admittance" else default_paper_gains(model)
-    gains, _ = load_gains(path, dtype=model.dtype)
+    gains, meta = load_gains(path, dtype=model.dtype)
     if type(gains).__name__ != GAINS_CLASS[mode]:
         raise ValueError(f"gains file {path} holds {type(gains).__name__}, not gains for --mode {mode}")
+    check_gains_rate(meta, path, 1.0 / dt)
     return gains
 
 
@@ -98,7 +100,8 @@ def guide(robot, model, mode: str = DEFAULT_MODE, gains=None, *, rate_hz: float,
     Args:
       model: the arm the controller uses (its payload included); gains: the mode's gains (default: the
         defaults at the control period).
-      rate_hz: control rate [Hz]; a SimArm runs 1000 / round(1000 / rate_hz) physics periods per cycle.
+      rate_hz: control rate [Hz]; a SimArm runs round(1000 / rate_hz) physics periods per cycle, at
+        1000 / round(1000 / rate_hz) Hz.
       output: ``"velocity"`` or ``"torque"`` (:func:`controller_output`).
       backend: ``"auto"``, ``"native"`` or ``"xla"``, of the controller step
         (:func:`gen3jax.runtime.loop.make_controller`).

@@ -9,6 +9,7 @@ prints them.
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -101,6 +102,13 @@ def _interrupt_work(model, config, params, approach: bool, backend: str, options
                         **options)
 
 
+MAX_NATIVE_PARAMS = 6000
+"""Largest packed interrupt params (numbers, the trajectory's knots most of them) that ``backend="auto"``
+compiles to C: the knots are unrolled into the code, whose compile time grows faster than they do
+(2026-12-20, this 2-core machine: 4313 numbers, the default ``track``, 1.5 s of gcc -Os; 9373, a teach
+file of tests/test_teach.py, more than 4 minutes). Beyond it, XLA with a one-line note."""
+
+
 def interrupt_controller(model, config, approach: bool = True, *, params=None, backend: str = "xla", **options):
     """A runner :class:`~gen3jax.runtime.loop.Controller` of the interrupt machine, and its trace.
 
@@ -112,7 +120,8 @@ def interrupt_controller(model, config, approach: bool = True, *, params=None, b
     ``backend``: ``"xla"`` (the jitted flat step), ``"auto"`` or ``"native"`` (the flat step compiled to C
     by :mod:`gen3jax.native` in a background thread from here on, for params of the structure and
     shapes of ``params``, which these backends need; ``init`` waits for the build, and refuses params
-    of other shapes with ValueError). ``options``: for :func:`gen3jax.native.build` (``opt_level``, ...).
+    of other shapes with ValueError; ``"auto"`` runs XLA, with a note, for params of more than
+    :data:`MAX_NATIVE_PARAMS` numbers). ``options``: for :func:`gen3jax.native.build` (``opt_level``, ...).
     """
     from jax.flatten_util import ravel_pytree
 
@@ -126,9 +135,14 @@ def interrupt_controller(model, config, approach: bool = True, *, params=None, b
     trace: list = []
     flat: list = []
     build = None
+    if backend != "xla" and params is None:
+        raise ValueError(f"interrupt_controller: backend {backend!r} needs the params (their shapes) to build")
+    if backend == "auto" and ravel_pytree(params)[0].size > MAX_NATIVE_PARAMS:
+        warnings.warn(f"gen3jax.sessions.track: a trajectory of {ravel_pytree(params)[0].size} numbers (more than "
+                      f"{MAX_NATIVE_PARAMS}) would be unrolled into minutes of C compilation; using XLA",
+                      native.NativeFallback, stacklevel=2)
+        backend = "xla"
     if backend != "xla":
-        if params is None:
-            raise ValueError(f"interrupt_controller: backend {backend!r} needs the params (their shapes) to build")
         build = NativeBuild(backend, functools.partial(_interrupt_work, model, config, params, approach),
                             "gen3jax-interrupt-build", **options)
         p_size = ravel_pytree(params)[0].shape
