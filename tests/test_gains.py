@@ -16,6 +16,7 @@ from gen3jax.control.gains import (
     PaperGains,
     default_gains,
     default_paper_gains,
+    gains_rates_hz,
     load_gains,
     save_gains,
     validate_gains,
@@ -94,7 +95,8 @@ def test_committed_gains_files_load():
     assert files, "results/tuning/*/gains_*.json"
     for path in files:
         gains, meta = load_gains(path)
-        assert isinstance(gains, AdmittanceGains) and "source" in meta
+        assert type(gains).__name__ in ("AdmittanceGains", "CartesianGains") and "source" in meta, path
+        gains_rates_hz(meta, path)  # a recorded control rate is well-formed (ValueError otherwise)
 
 
 def test_validation_shapes_and_paper_fields(model):
