@@ -226,7 +226,7 @@ ROWS = [
     ("recover --config {tmp}/missing.json", 2, "no such file"),
     ("recover --config {tc_badjson}", 2, "JSON"),
     ("recover --plots {gains_good}", 2, "is a file, not a folder"),
-    ("recover --backend gpu", 2, "invalid choice: 'gpu'"),
+    ("recover --rollouts gpu", 2, "invalid choice: 'gpu'"),
     # verify
     ("verify --n 0", 2, "--n: must be an integer in [1,"),
     ("verify --n many", 2, "--n"),
