@@ -91,3 +91,16 @@ def signal_guard():
     for n, handler in old.items():
         signal.signal(n, handler)
     assert signal.getsignal(signal.SIGINT) is old_int  # restored by run_loop
+
+
+@pytest.fixture
+def jax_cache_kept(monkeypatch):
+    """The commands switch the compile cache on (process-wide): keep the test session's directory and settings."""
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+             "jax_persistent_cache_min_entry_size_bytes")
+    saved = {name: jax.config.values[name] for name in names}
+    if saved["jax_compilation_cache_dir"]:
+        monkeypatch.setenv("GEN3JAX_CACHE_DIR", saved["jax_compilation_cache_dir"])
+    yield
+    for name, value in saved.items():
+        jax.config.update(name, value)

@@ -7,7 +7,6 @@ they were given and raise :class:`Reached`), so no simulation runs here.
 
 import json
 
-import jax
 import numpy as np
 import pytest
 
@@ -21,19 +20,6 @@ MOVING = ("demo", "drag", "track", "teach", "replay")
 
 class Reached(Exception):  # noqa: N818 (not an error: where the spy stops the run)
     """Raised by a spy: the run got as far as the spied constructor."""
-
-
-@pytest.fixture
-def jax_cache_kept(monkeypatch):
-    """The commands switch the compile cache on (process-wide): keep the test session's directory and settings."""
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-             "jax_persistent_cache_min_entry_size_bytes")
-    saved = {name: jax.config.values[name] for name in names}
-    if saved["jax_compilation_cache_dir"]:
-        monkeypatch.setenv("GEN3JAX_CACHE_DIR", saved["jax_compilation_cache_dir"])
-    yield
-    for name, value in saved.items():
-        jax.config.update(name, value)
 
 
 def argv_of(command: str, tmp_path) -> list:
