@@ -11,6 +11,7 @@ problem (its kernel loads the compiled program from the suite's persistent cache
 import dataclasses
 import json
 import pathlib
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -285,6 +286,8 @@ def test_validate_only_a_stopped_run(setup, tmp_path):
     assert results["adam"]["losses"] == [2.0]
     change = results["comparison"]["tuned"]["change"]["trajectory_loss"]
     assert np.isfinite(change) and change != 0.0  # 1.5x the damping changes the validation loss
+    tuned = results["validation"]["tuned"]  # one scenario: its loss is the mean, the median and the largest
+    assert tuned["trajectory_loss_median"] == tuned["trajectory_loss"] == tuned["trajectory_loss_max"]
     assert json.loads((tmp_path / "results.json").read_text())["validation"] == json.loads(
         json.dumps(results["validation"], default=float))
     assert "validation on the CPU SimArm" in tune.report(results)
@@ -399,6 +402,46 @@ def test_lbfgs_descends_within_its_evaluations_and_resumes(cart_setup, tmp_path)
     assert optimize.lbfgs(CART_PROBLEM, plant, base, scn, resume=True, **strict).loss == stop.loss
     with pytest.raises(ValueError, match="lbfgs: evaluations"):
         optimize.lbfgs(CART_PROBLEM, plant, base, scn, evaluations=0, progress=False)
+
+
+def test_lbfgs_leaves_a_pressed_bound_out_of_its_model(monkeypatch):
+    """A cap the loss presses on (the damping's feel bound) takes no part in the quasi-Newton model: on a
+    quadratic of condition 1e3 whose unconstrained minimum lies beyond the cap, 60 evaluations close the
+    gap to the constrained minimum (solved exactly: the capped coordinate fixed, the others a linear
+    solve) to 2.4e-7 of the start's; with the capped coordinate left in the direction and the curvature
+    pairs the same run stalled at 1.2e-3 (measured), so the bound 1e-5 separates the two."""
+    spec = dataclasses.replace(CART_SPEC, caps=(("damping", (30.0, None)),))
+    base = default_cartesian_gains(gen3())
+    bounds = spec.bounds(base)
+    lo, hi = (optimize.flatten(spec, b) for b in bounds)
+    n = spec.size()
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    a = q @ np.diag(np.logspace(0, 3, n)) @ q.T
+    names = [f for f, _ in spec.fields]
+    capped = sum(bounds[0][f].size for f in names[:names.index("damping")])  # damping's translational group
+    centre = np.clip(0.5 * (lo + hi), -1.0, 1.0)
+    centre[capped] = hi[capped] + 1.0  # the unconstrained minimum beyond the cap
+    like = spec.init(jnp.float64)
+
+    def quadratic(problems, plant, base, theta, pools, grad, truncate=True):
+        r = optimize.flatten(spec, theta) - centre
+        return float(0.5 * r @ a @ r), None, optimize.unflatten(spec, jnp.asarray(a @ r), like)
+
+    problem = optimize.Problem(cfg=CART_PROBLEM.cfg, spec=spec)
+    monkeypatch.setattr(optimize, "_group_loss", quadratic)
+    monkeypatch.setattr(optimize, "_groups", lambda p, s: ((p,), (SimpleNamespace(n=1),)))
+    x = centre.copy()
+    x[capped] = hi[capped]
+    free = np.arange(n) != capped
+    x[free] -= np.linalg.solve(a[np.ix_(free, free)], a[free, capped] * (x[capped] - centre[capped]))
+    assert np.all((x >= lo) & (x <= hi)) and (a @ (x - centre))[capped] < 0  # KKT: the cap holds it
+    f_star, f_0 = 0.5 * (x - centre) @ a @ (x - centre), 0.5 * centre @ a @ centre
+    plant = SimpleNamespace(model=SimpleNamespace(dtype=jnp.float64))
+    hist = optimize.lbfgs(problem, plant, base, None, evaluations=60, progress=False)
+    assert (hist.best_loss - f_star) / (f_0 - f_star) < 1e-5
+    best = optimize.flatten(spec, hist.theta)
+    assert best[capped] == hi[capped] and np.all((best >= lo) & (best <= hi))
 
 
 def test_selection_points():

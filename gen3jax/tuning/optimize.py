@@ -380,8 +380,17 @@ def lbfgs(problem, plant: mjx_rollout.Plant, base, scn, *, evaluations: int, mem
     ``memory`` accepted steps (``optax.scale_by_lbfgs``; with an empty memory P = min(1, 1/|g|) I, a
     first step of length at most 1 in log space):
 
-        d_k = -P_k g_k,   theta(a) = clip(theta_k + a d_k),   a = 1, shrink, shrink^2, ...  (``trials``)
+        F_k = {i : not (theta_i = lo_i and g_i > 0 or theta_i = hi_i and g_i < 0)}   (the free set)
+        d_k = -P_k g_k|F,   d_k,i = 0 outside F_k,
+        theta(a) = clip(theta_k + a d_k),   a = 1, shrink, shrink^2, ...  (``trials``)
         accept the first a with  f(theta(a)) <= f(theta_k) + armijo * g_k . (theta(a) - theta_k).
+
+    g|F is g with the components outside the free set zeroed: a coordinate held at its bound by a gradient
+    pointing out of the box takes no part in the direction nor in the curvature pairs (the memory is
+    emptied where the free set changes), so the quasi-Newton model is of the free coordinates only (a
+    two-metric projection; without it a cap the loss presses on, the damping's feel bound, fills the memory
+    with steps the clip undid). A point where g|F = 0 satisfies the bounds' optimality conditions: the run
+    stops there.
 
     Where no trial meets that but one lowers the loss, ``simple_decrease`` takes the lowest (the linear
     model was wrong: a gradient blown up by a switch or by the long horizon's sensitivity predicted far
@@ -447,14 +456,29 @@ def lbfgs(problem, plant: mjx_rollout.Plant, base, scn, *, evaluations: int, mem
     def dot(a, b):
         return float(sum(jnp.vdot(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)))
 
+    def free_set(x, grad):  # False where x sits on a bound and -grad points out of the box
+        return {k: ~(((v <= jnp.asarray(bounds[0][k], v.dtype)) & (grad[k] > 0))
+                     | ((v >= jnp.asarray(bounds[1][k], v.dtype)) & (grad[k] < 0))) for k, v in x.items()}
+
+    def on(mask, tree):
+        return {k: jnp.where(mask[k], v, 0) for k, v in tree.items()}
+
     f, g = evaluate(theta) if done < evaluations and not stopped else (best_loss, None)
-    state, fresh, a_start = direction.init(theta), True, 1.0
+    state, fresh, a_start, free_was = direction.init(theta), True, 1.0, None
     while done < evaluations and not stopped:
-        d, new_state = direction.update(g, state, theta)
-        d = jax.tree.map(lambda x: -x, d)
+        free = free_set(theta, g)
+        key = tuple(bool(b) for k in sorted(free) for b in np.asarray(free[k]).reshape(-1))
+        if key != free_was:  # another free set: the memory's pairs are of other coordinates
+            state, fresh, free_was = direction.init(theta), True, key
+        g_free = on(free, g)
+        if dot(g_free, g_free) == 0:  # stationary on the free coordinates: a KKT point of the box
+            stopped = True
+            break
+        d, new_state = direction.update(g_free, state, theta)
+        d = on(free, jax.tree.map(lambda x: -x, d))
         if dot(g, d) >= 0:  # lost curvature: steepest descent from an empty memory
-            d, new_state = direction.update(g, direction.init(theta), theta)
-            d, fresh, a_start = jax.tree.map(lambda x: -x, d), True, 1.0
+            d, new_state = direction.update(g_free, direction.init(theta), theta)
+            d, fresh, a_start = on(free, jax.tree.map(lambda x: -x, d)), True, 1.0
         state, a, accepted, lowest = new_state, a_start, None, None
         for _ in range(trials):
             if done >= evaluations:

@@ -57,8 +57,8 @@ from gen3jax.sim import scenarios as sim_scenarios
 from gen3jax.sim.plant import DT
 from gen3jax.tuning import loss, optimize, params, recovery
 
-LOWER_IS_BETTER = ("trajectory_loss", "rollout_tracking_rms_m", "effort_rms_n", "oscillation_m_s",
-                   "recovery_time_capped_s", "push_deviation_m", "overshoot_m", "peak_speed_rad_s",
+LOWER_IS_BETTER = ("trajectory_loss", "trajectory_loss_median", "rollout_tracking_rms_m", "effort_rms_n",
+                   "oscillation_m_s", "recovery_time_capped_s", "push_deviation_m", "overshoot_m", "peak_speed_rad_s",
                    "scenarios_beyond_position_limits", "release_motion_m", "release_motion_m_max", "rest_drift_m",
                    "rest_drift_m_max", "trajectory_loss_worst_stiffness", "trajectory_loss_worst_delay",
                    "trajectory_loss_max", "peak_force_n", "peak_force_n_max")
@@ -377,7 +377,8 @@ def validate_on_simarm(config: TuneConfig, model, controllers: dict) -> dict:
 
 def _figures(config: TuneConfig, model, scn, rec) -> tuple[dict, np.ndarray]:
     """``(figures, per-scenario trajectory loss (n,))`` of records ``rec`` of the scenarios ``scn``: the mean
-    loss, its worst group over hand stiffness and delay and its largest scenario, and every figure of
+    loss, its median (the typical scenario: a tail of costly ones carries much of the mean), its worst
+    group over hand stiffness and delay and its largest scenario, and every figure of
     :func:`gen3jax.runtime.metrics.validation_summary`."""
     time_left = config.scenarios.horizon_s - np.asarray(scn.push.onset_s + scn.push.duration_s, float)
     m = recovery.score_rollouts(model, scn, rec)
@@ -386,7 +387,7 @@ def _figures(config: TuneConfig, model, scn, rec) -> tuple[dict, np.ndarray]:
                                                              config.scales))(recj, scn)
     per = np.asarray(loss.trajectory_loss(terms, config.weights), float)
     worst = metrics.worst_group(per, _groups_of(scn))
-    figures = dict(trajectory_loss=float(np.mean(per)),
+    figures = dict(trajectory_loss=float(np.mean(per)), trajectory_loss_median=float(np.median(per)),
                    trajectory_loss_worst_stiffness=worst["hand_stiffness"]["mean"],
                    trajectory_loss_worst_delay=worst["delay"]["mean"], trajectory_loss_max=float(np.max(per)),
                    **metrics.validation_summary(m, time_left))
