@@ -232,6 +232,10 @@ def test_committed_configs_load_and_bad_json_is_refused(tmp_path):
     feel = tune.TuneConfig.from_file(configs / "tune_cpu_feel.json")  # a cap and L-BFGS, round trip too
     assert feel.spec.caps == (("damping", (30.0, None)),) and feel.optimizer == "lbfgs"
     assert tune.TuneConfig.from_dict(feel.to_dict()) == feel
+    noguard = tune.TuneConfig.from_file(configs / "tune_gpu_noguard.json")  # the guard's threshold left alone
+    assert "guard_threshold" not in dict(noguard.spec.fields) and noguard.spec.size() == 10
+    for path in sorted(configs.glob("*.json")):  # every committed config loads
+        tune.TuneConfig.from_file(path)
     path = tmp_path / "c.json"
     path.write_text('{"lr": 0.05,')
     with pytest.raises(ValueError, match="is not valid JSON"):

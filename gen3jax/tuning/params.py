@@ -216,7 +216,7 @@ def theta_from_json(spec: TuneSpec, d: dict, dtype=jnp.float32) -> dict:
 
 CARTESIAN_FIELDS = (("mass", "group"), ("damping", "group"), ("deadband", "each"), ("cutoff_hz", "all"),
                     ("hold_gain", "all"), ("observer_gain", "all"), ("guard_threshold", "all"), ("intent", "all"))
-"""The default fields of mode ``"cartesian"`` (10 parameters)."""
+"""The default fields of mode ``"cartesian"`` (11 parameters: two groups for mass, damping and deadband)."""
 
 
 def cartesian_spec(fields=CARTESIAN_FIELDS, theta_max: float = math.log(10.0)) -> TuneSpec:
