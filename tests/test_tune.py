@@ -292,6 +292,8 @@ def test_validate_only_a_stopped_run(setup, tmp_path):
     assert np.isfinite(change) and change != 0.0  # 1.5x the damping changes the validation loss
     tuned = results["validation"]["tuned"]  # one scenario: its loss is the mean, the median and the largest
     assert tuned["trajectory_loss_median"] == tuned["trajectory_loss"] == tuned["trajectory_loss_max"]
+    split = [tuned[f"loss_{k}"] for k in tuning_loss.TRAJECTORY_TERMS]  # the mean split by term
+    assert sum(split) == pytest.approx(tuned["trajectory_loss"], rel=1e-12) and max(split) > 0
     assert json.loads((tmp_path / "results.json").read_text())["validation"] == json.loads(
         json.dumps(results["validation"], default=float))
     assert "validation on the CPU SimArm" in tune.report(results)
@@ -409,43 +411,46 @@ def test_lbfgs_descends_within_its_evaluations_and_resumes(cart_setup, tmp_path)
 
 
 def test_lbfgs_leaves_a_pressed_bound_out_of_its_model(monkeypatch):
-    """A cap the loss presses on (the damping's feel bound) takes no part in the quasi-Newton model: on a
-    quadratic of condition 1e3 whose unconstrained minimum lies beyond the cap, 60 evaluations close the
+    """A cap the loss presses on (the damping's feel bound) takes no part in the quasi-Newton model: on
+    quadratics of condition 1e3 whose unconstrained minimum lies beyond the cap, 60 evaluations close the
     gap to the constrained minimum (solved exactly: the capped coordinate fixed, the others a linear
-    solve) to 2.4e-7 of the start's; with the capped coordinate left in the direction and the curvature
-    pairs the same run stalled at 1.2e-3 (measured), so the bound 1e-5 separates the two."""
+    solve). Measured over seeds 0-2 (a random rotation each): gaps 2.4e-7, 8.3e-6 and 4.6e-5 of the
+    start's; with the capped coordinate left in the direction and the curvature pairs, 1.2e-3, 7.9e-4 and
+    1.2e-2. The median's bound 1e-4 sits 12x from both medians."""
     spec = dataclasses.replace(CART_SPEC, caps=(("damping", (30.0, None)),))
     base = default_cartesian_gains(gen3())
     bounds = spec.bounds(base)
     lo, hi = (optimize.flatten(spec, b) for b in bounds)
     n = spec.size()
-    rng = np.random.default_rng(0)
-    q, _ = np.linalg.qr(rng.normal(size=(n, n)))
-    a = q @ np.diag(np.logspace(0, 3, n)) @ q.T
     names = [f for f, _ in spec.fields]
     capped = sum(bounds[0][f].size for f in names[:names.index("damping")])  # damping's translational group
-    centre = np.clip(0.5 * (lo + hi), -1.0, 1.0)
-    centre[capped] = hi[capped] + 1.0  # the unconstrained minimum beyond the cap
     like = spec.init(jnp.float64)
-
-    def quadratic(problems, plant, base, theta, pools, grad, truncate=True):
-        r = optimize.flatten(spec, theta) - centre
-        return float(0.5 * r @ a @ r), None, optimize.unflatten(spec, jnp.asarray(a @ r), like)
-
     problem = optimize.Problem(cfg=CART_PROBLEM.cfg, spec=spec)
-    monkeypatch.setattr(optimize, "_group_loss", quadratic)
-    monkeypatch.setattr(optimize, "_groups", lambda p, s: ((p,), (SimpleNamespace(n=1),)))
-    x = centre.copy()
-    x[capped] = hi[capped]
-    free = np.arange(n) != capped
-    x[free] -= np.linalg.solve(a[np.ix_(free, free)], a[free, capped] * (x[capped] - centre[capped]))
-    assert np.all((x >= lo) & (x <= hi)) and (a @ (x - centre))[capped] < 0  # KKT: the cap holds it
-    f_star, f_0 = 0.5 * (x - centre) @ a @ (x - centre), 0.5 * centre @ a @ centre
     plant = SimpleNamespace(model=SimpleNamespace(dtype=jnp.float64))
-    hist = optimize.lbfgs(problem, plant, base, None, evaluations=60, progress=False)
-    assert (hist.best_loss - f_star) / (f_0 - f_star) < 1e-5
-    best = optimize.flatten(spec, hist.theta)
-    assert best[capped] == hi[capped] and np.all((best >= lo) & (best <= hi))
+    monkeypatch.setattr(optimize, "_groups", lambda p, s: ((p,), (SimpleNamespace(n=1),)))
+    gaps = []
+    for seed in range(3):
+        q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(n, n)))
+        a = q @ np.diag(np.logspace(0, 3, n)) @ q.T
+        centre = np.clip(0.5 * (lo + hi), -1.0, 1.0)
+        centre[capped] = hi[capped] + 1.0  # the unconstrained minimum beyond the cap
+
+        def quadratic(problems, plant, base, theta, pools, grad, truncate=True, a=a, centre=centre):
+            r = optimize.flatten(spec, theta) - centre
+            return float(0.5 * r @ a @ r), None, optimize.unflatten(spec, jnp.asarray(a @ r), like)
+
+        monkeypatch.setattr(optimize, "_group_loss", quadratic)
+        x = centre.copy()
+        x[capped] = hi[capped]
+        free = np.arange(n) != capped
+        x[free] -= np.linalg.solve(a[np.ix_(free, free)], a[free, capped] * (x[capped] - centre[capped]))
+        assert np.all((x >= lo) & (x <= hi)) and (a @ (x - centre))[capped] < 0  # KKT: the cap holds it
+        f_star, f_0 = 0.5 * (x - centre) @ a @ (x - centre), 0.5 * centre @ a @ centre
+        hist = optimize.lbfgs(problem, plant, base, None, evaluations=60, progress=False)
+        best = optimize.flatten(spec, hist.theta)
+        assert best[capped] == hi[capped] and np.all((best >= lo) & (best <= hi))
+        gaps.append((hist.best_loss - f_star) / (f_0 - f_star))
+    assert np.median(gaps) < 1e-4, gaps
 
 
 def test_selection_points():

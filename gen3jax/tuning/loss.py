@@ -82,11 +82,20 @@ class LossAux(NamedTuple):
     min_margin_rad: jnp.ndarray
 
 
+TRAJECTORY_TERMS = ("tracking", "effort", "oscillation", "recovery", "limits", "release", "rest", "peak")
+"""The terms of the trajectory loss (:class:`gen3jax.runtime.metrics.LossTerms`' fields), in its order."""
+
+
+def term_contributions(terms: metrics.LossTerms, w: Weights) -> dict:
+    """Each trajectory term times its weight, ``{term: array}`` of the terms' batch shape: what each adds to
+    :func:`trajectory_loss`."""
+    return {name: getattr(w, name) * getattr(terms, name) for name in TRAJECTORY_TERMS}
+
+
 def trajectory_loss(terms: metrics.LossTerms, w: Weights):
     """The weighted sum of the trajectory terms (any batch shape)."""
-    return (w.tracking * terms.tracking + w.effort * terms.effort + w.oscillation * terms.oscillation
-            + w.recovery * terms.recovery + w.limits * terms.limits + w.release * terms.release
-            + w.rest * terms.rest + w.peak * terms.peak)
+    parts = list(term_contributions(terms, w).values())
+    return sum(parts[1:], parts[0])
 
 
 def scenario_terms(plant: mjx_rollout.Plant, rec, scn: Scenarios, scales: metrics.LossScales) -> metrics.LossTerms:

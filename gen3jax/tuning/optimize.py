@@ -377,7 +377,7 @@ def lbfgs(problem, plant: mjx_rollout.Plant, base, scn, *, evaluations: int, mem
     """Projected L-BFGS with a backtracking line search on the whole pool, from theta = 0 (the defaults).
 
     With f the batch loss, g its gradient and P_k the L-BFGS inverse-Hessian estimate of the last
-    ``memory`` accepted steps (``optax.scale_by_lbfgs``; with an empty memory P = min(1, 1/|g|) I, a
+    ``memory`` accepted steps (``optax.scale_by_lbfgs``; with an empty memory P = min(1, 1/|g|F|) I, a
     first step of length at most 1 in log space):
 
         F_k = {i : not (theta_i = lo_i and g_i > 0 or theta_i = hi_i and g_i < 0)}   (the free set)

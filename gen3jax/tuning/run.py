@@ -378,7 +378,8 @@ def validate_on_simarm(config: TuneConfig, model, controllers: dict) -> dict:
 def _figures(config: TuneConfig, model, scn, rec) -> tuple[dict, np.ndarray]:
     """``(figures, per-scenario trajectory loss (n,))`` of records ``rec`` of the scenarios ``scn``: the mean
     loss, its median (the typical scenario: a tail of costly ones carries much of the mean), its worst
-    group over hand stiffness and delay and its largest scenario, and every figure of
+    group over hand stiffness and delay and its largest scenario, the mean split by term (``loss_<term>``,
+    :func:`gen3jax.tuning.loss.term_contributions`: they sum to the mean) and every figure of
     :func:`gen3jax.runtime.metrics.validation_summary`."""
     time_left = config.scenarios.horizon_s - np.asarray(scn.push.onset_s + scn.push.duration_s, float)
     m = recovery.score_rollouts(model, scn, rec)
@@ -387,9 +388,11 @@ def _figures(config: TuneConfig, model, scn, rec) -> tuple[dict, np.ndarray]:
                                                              config.scales))(recj, scn)
     per = np.asarray(loss.trajectory_loss(terms, config.weights), float)
     worst = metrics.worst_group(per, _groups_of(scn))
+    split = loss.term_contributions(terms, config.weights)
     figures = dict(trajectory_loss=float(np.mean(per)), trajectory_loss_median=float(np.median(per)),
                    trajectory_loss_worst_stiffness=worst["hand_stiffness"]["mean"],
                    trajectory_loss_worst_delay=worst["delay"]["mean"], trajectory_loss_max=float(np.max(per)),
+                   **{f"loss_{k}": float(np.mean(v)) for k, v in split.items()},
                    **metrics.validation_summary(m, time_left))
     return figures, per
 

@@ -1,0 +1,110 @@
+"""Which loss terms carry a tuning run's held-out mean: its hardest scenarios, term by term.
+
+Ranks a finished run's held-out scenarios by the defaults' trajectory loss (``validation_per_scenario`` in
+its ``results.json``), draws them again (the run's config, seed + 1), reruns the hardest fraction and a
+seeded sample of the others in MJX on the evaluation plant (joint limits as constraints), and prints the
+mean of each weighted term (:func:`gen3jax.tuning.loss.term_contributions`) per band and controller:
+the defaults and the run's gains files. Run::
+
+    python experiments/tuning_tail.py results/tuning/cartesian_gpu_feel [--hardest 0.1] [--others 60]
+
+On this 2-core machine (2026-12-23) the rollouts took about 1.5 s per scenario and controller (2500 periods).
+``summary.json`` goes to ``runs/experiments/tuning_tail/`` (``--out`` to change).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+from gen3jax.control.gains import load_gains  # noqa: E402  (after float64 is switched on)
+from gen3jax.model import gen3  # noqa: E402
+from gen3jax.runtime import metrics  # noqa: E402
+from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402
+from gen3jax.sim import mjx_rollout  # noqa: E402
+from gen3jax.sim import scenarios as sim_scenarios  # noqa: E402
+from gen3jax.sim.plant import DT  # noqa: E402
+from gen3jax.tuning import loss as tuning_loss  # noqa: E402
+from gen3jax.tuning import recovery  # noqa: E402
+from gen3jax.tuning.run import TuneConfig  # noqa: E402
+
+FILES = {"tuned": "gains_tuned.json", "cmaes": "gains_cmaes.json", "random_search": "gains_random.json"}
+"""The run's gains files by their name in ``results.json``."""
+
+
+def bands(defaults_loss: np.ndarray, hardest: float, others: int, seed: int = 0) -> dict:
+    """``{"hardest": indices, "others": indices}``: the ``hardest`` fraction of the scenarios by the defaults'
+    loss (at least one) and a seeded sample of ``others`` of the rest (all of them where fewer remain)."""
+    order = np.argsort(defaults_loss)
+    k = max(1, round(hardest * len(order)))
+    rest = order[:-k]
+    sample = np.random.default_rng(seed).choice(rest, min(others, len(rest)), replace=False)
+    return {"hardest": np.sort(order[-k:]), "others": np.sort(sample)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", type=pathlib.Path, help="a finished tuning run's folder (results.json, gains files)")
+    p.add_argument("--hardest", type=float, default=0.1, help="fraction of the held-out scenarios, (0, 1]")
+    p.add_argument("--others", type=int, default=60, help="scenarios sampled from the rest (>= 0)")
+    p.add_argument("--out", type=pathlib.Path,
+                   default=pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments" / "tuning_tail")
+    args = p.parse_args(argv)
+    if not 0 < args.hardest <= 1 or args.others < 0:
+        p.error(f"--hardest must be in (0, 1] and --others >= 0, got {args.hardest} and {args.others}")
+    results_path = args.run / "results.json"
+    if not results_path.is_file():
+        p.error(f"{results_path}: no such file (a finished `gen3jax tune` run's folder is expected)")
+    results = json.loads(results_path.read_text())
+    per_scenario = results.get("validation_per_scenario")
+    if not per_scenario or "defaults" not in per_scenario:
+        p.error(f"{results_path}: no validation_per_scenario (a run validated in MJX is expected)")
+    enable_compilation_cache()
+    config, model = TuneConfig.from_dict(results["config"]), gen3()
+    defaults_loss = np.asarray(per_scenario["defaults"], float)
+    scn_all = sim_scenarios.sample(config.scenarios, config.n_val, config.seed + 1, model)
+    if scn_all.n != len(defaults_loss):
+        p.error(f"{results_path}: {len(defaults_loss)} held-out losses, the config draws {scn_all.n} scenarios")
+    picked = bands(defaults_loss, args.hardest, args.others)
+    idx = np.concatenate([picked["hardest"], picked["others"]])
+    scn = sim_scenarios.take(scn_all, idx)
+    plant = mjx_rollout.make_plant(model, limits=True)
+    controllers = {"defaults": config.base_gains(model)}
+    controllers |= {name: load_gains(args.run / f)[0] for name, f in FILES.items() if (args.run / f).is_file()}
+    n_hard, summary = len(picked["hardest"]), {}
+    for name, gains in controllers.items():
+        rec = recovery.rollout_records(model, config.scenarios, scn, gains, config.controller, backend="mjx",
+                                       plant=plant)
+        rec = jax.tree.map(lambda x: jax.numpy.asarray(x, model.dtype), rec)
+        terms = jax.vmap(lambda r, s: metrics.rollout_loss_terms(model, r, s.hand.W_p_knots[0], s.push, DT,
+                                                                 config.scales))(rec, scn)
+        split = {k: np.asarray(v, float) for k, v in tuning_loss.term_contributions(terms, config.weights).items()}
+        total = sum(split.values())
+        recorded = np.asarray(per_scenario.get(name, [np.nan] * len(defaults_loss)), float)[idx]
+        summary[name] = {}
+        for band, part in (("hardest", slice(0, n_hard)), ("others", slice(n_hard, None))):
+            if not len(total[part]):
+                continue
+            summary[name][band] = dict(n=len(total[part]), trajectory_loss=float(total[part].mean()),
+                                       recorded=float(np.nanmean(recorded[part])),
+                                       **{f"loss_{k}": float(v[part].mean()) for k, v in split.items()})
+            row = summary[name][band]
+            terms_text = ", ".join(f"{k} {row[f'loss_{k}']:.1f}" for k in tuning_loss.TRAJECTORY_TERMS)
+            print(f"{name:14s} {band:8s} n={row['n']:4d}  loss {row['trajectory_loss']:8.1f} (the run recorded "
+                  f"{row['recorded']:.1f})  {terms_text}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.json").write_text(json.dumps(dict(run=str(args.run), hardest=args.hardest,
+                                                           others=args.others, bands=summary), indent=1) + "\n")
+    print(f"wrote {args.out / 'summary.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
