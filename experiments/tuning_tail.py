@@ -8,7 +8,8 @@ the defaults and the run's gains files. Run::
 
     python experiments/tuning_tail.py results/tuning/cartesian_gpu_feel [--hardest 0.1] [--others 60]
 
-On this 2-core machine (2026-12-23) the rollouts took about 1.5 s per scenario and controller (2500 periods).
+On this 2-core machine (2026-12-23) the default bands (162 scenarios x 2500 periods) took 6 min 15 s for four
+controllers, about 0.6 s per scenario and controller.
 ``summary.json`` goes to ``runs/experiments/tuning_tail/`` (``--out`` to change).
 """
 
@@ -22,15 +23,14 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gen3jax.control.gains import load_gains  # noqa: E402  (after float64 is switched on)
 from gen3jax.model import gen3  # noqa: E402
-from gen3jax.runtime import metrics  # noqa: E402
 from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402
 from gen3jax.sim import mjx_rollout  # noqa: E402
 from gen3jax.sim import scenarios as sim_scenarios  # noqa: E402
-from gen3jax.sim.plant import DT  # noqa: E402
 from gen3jax.tuning import loss as tuning_loss  # noqa: E402
 from gen3jax.tuning import recovery  # noqa: E402
 from gen3jax.tuning.run import TuneConfig  # noqa: E402
@@ -66,6 +66,10 @@ def main(argv=None) -> int:
     per_scenario = results.get("validation_per_scenario")
     if not per_scenario or "defaults" not in per_scenario:
         p.error(f"{results_path}: no validation_per_scenario (a run validated in MJX is expected)")
+    try:  # before the rollouts: a folder that cannot be written fails now, not after minutes
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        p.error(f"--out {args.out}: {err.strerror}")
     enable_compilation_cache()
     config, model = TuneConfig.from_dict(results["config"]), gen3()
     defaults_loss = np.asarray(per_scenario["defaults"], float)
@@ -82,9 +86,8 @@ def main(argv=None) -> int:
     for name, gains in controllers.items():
         rec = recovery.rollout_records(model, config.scenarios, scn, gains, config.controller, backend="mjx",
                                        plant=plant)
-        rec = jax.tree.map(lambda x: jax.numpy.asarray(x, model.dtype), rec)
-        terms = jax.vmap(lambda r, s: metrics.rollout_loss_terms(model, r, s.hand.W_p_knots[0], s.push, DT,
-                                                                 config.scales))(rec, scn)
+        rec = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
+        terms = tuning_loss.scenario_terms(plant, rec, scn, config.scales)
         split = {k: np.asarray(v, float) for k, v in tuning_loss.term_contributions(terms, config.weights).items()}
         total = sum(split.values())
         recorded = np.asarray(per_scenario.get(name, [np.nan] * len(defaults_loss)), float)[idx]
@@ -99,7 +102,6 @@ def main(argv=None) -> int:
             terms_text = ", ".join(f"{k} {row[f'loss_{k}']:.1f}" for k in tuning_loss.TRAJECTORY_TERMS)
             print(f"{name:14s} {band:8s} n={row['n']:4d}  loss {row['trajectory_loss']:8.1f} (the run recorded "
                   f"{row['recorded']:.1f})  {terms_text}")
-    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.json").write_text(json.dumps(dict(run=str(args.run), hardest=args.hardest,
                                                            others=args.others, bands=summary), indent=1) + "\n")
     print(f"wrote {args.out / 'summary.json'}")
