@@ -6,9 +6,12 @@ seeded sample of the others in MJX on the evaluation plant (joint limits as cons
 mean of each weighted term (:func:`gen3jax.tuning.loss.term_contributions`) per band and controller:
 the defaults and the run's gains files. Run::
 
-    python experiments/tuning_tail.py results/tuning/cartesian_gpu_feel [--hardest 0.1] [--others 60]
+    python experiments/tuning_tail.py results/tuning/cartesian_gpu_feel [--hardest 0.1] [--others 60] [--speeds-only]
 
-On this 2-core machine (2026-12-23) the default bands (162 scenarios x 2500 periods) took 6 min 15 s for four
+First, from the recorded losses alone (no rollout), the held-out scenarios by the mean speed of the hand's
+pull (its distance over its move time, :data:`SPEED_EDGES_M_S`; 0 where nobody grips): how many, their share
+of the defaults' summed loss and every controller's mean loss; ``--speeds-only`` stops there. On this
+2-core machine (2026-12-23) the default bands (162 scenarios x 2500 periods) took 6 min 15 s for four
 controllers, about 0.6 s per scenario and controller.
 ``summary.json`` goes to ``runs/experiments/tuning_tail/`` (``--out`` to change).
 """
@@ -38,6 +41,31 @@ from gen3jax.tuning.run import TuneConfig  # noqa: E402
 FILES = {"tuned": "gains_tuned.json", "cmaes": "gains_cmaes.json", "random_search": "gains_random.json"}
 """The run's gains files by their name in ``results.json``."""
 
+SPEED_EDGES_M_S = (0.0, 0.2, 0.4, 0.6, np.inf)
+"""Band edges of the pull speed [m/s] (the feel benchmark's pulls: 20 cm in 1 s, 0.2 m/s on average)."""
+
+
+def pull_speeds(scn: sim_scenarios.Scenarios) -> np.ndarray:
+    """Mean speed of each scenario's pull [m/s], shape (B,): the hand's distance between its second and third
+    knots (:func:`gen3jax.sim.scenarios.hand_knots`: the move) over their time; 0 where the hand never grips."""
+    t, p = np.asarray(scn.hand.t_knots, float), np.asarray(scn.hand.W_p_knots, float)
+    gripped = np.asarray(scn.hand.grip_knots, float)[:, 1] > 0
+    return np.where(gripped, np.linalg.norm(p[:, 2] - p[:, 1], axis=1) / (t[:, 2] - t[:, 1]), 0.0)
+
+
+def by_speed(per_scenario: dict, speeds: np.ndarray, edges=SPEED_EDGES_M_S) -> list[dict]:
+    """One row per speed band ``[edges[i], edges[i + 1])`` that holds a scenario: ``band``, ``n``, ``share``
+    (of the defaults' summed loss) and ``mean`` (every controller's mean loss over the band)."""
+    total = float(np.sum(per_scenario["defaults"]))
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        inside = (speeds >= lo) & (speeds < hi)
+        if inside.any():
+            rows.append(dict(band=f"{lo:g}-{hi:g} m/s", n=int(inside.sum()),
+                             share=float(np.sum(np.asarray(per_scenario["defaults"])[inside]) / total),
+                             mean={k: float(np.mean(np.asarray(v)[inside])) for k, v in per_scenario.items()}))
+    return rows
+
 
 def bands(defaults_loss: np.ndarray, hardest: float, others: int, seed: int = 0) -> dict:
     """``{"hardest": indices, "others": indices}``: the ``hardest`` fraction of the scenarios by the defaults'
@@ -54,6 +82,7 @@ def main(argv=None) -> int:
     p.add_argument("run", type=pathlib.Path, help="a finished tuning run's folder (results.json, gains files)")
     p.add_argument("--hardest", type=float, default=0.1, help="fraction of the held-out scenarios, (0, 1]")
     p.add_argument("--others", type=int, default=60, help="scenarios sampled from the rest (>= 0)")
+    p.add_argument("--speeds-only", action="store_true", help="only the table by pull speed (no rollout)")
     p.add_argument("--out", type=pathlib.Path,
                    default=pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments" / "tuning_tail")
     args = p.parse_args(argv)
@@ -76,6 +105,15 @@ def main(argv=None) -> int:
     scn_all = sim_scenarios.sample(config.scenarios, config.n_val, config.seed + 1, model)
     if scn_all.n != len(defaults_loss):
         p.error(f"{results_path}: {len(defaults_loss)} held-out losses, the config draws {scn_all.n} scenarios")
+    speed_rows = by_speed(per_scenario, pull_speeds(scn_all))
+    print("by pull speed: n, share of the defaults' summed loss, mean loss per controller")
+    for row in speed_rows:
+        means = ", ".join(f"{k} {v:.1f}" for k, v in row["mean"].items())
+        print(f"  {row['band']:>12s} n={row['n']:4d}  share {row['share']:.3f}  {means}")
+    if args.speeds_only:
+        (args.out / "speeds.json").write_text(json.dumps(dict(run=str(args.run), by_speed=speed_rows), indent=1) + "\n")
+        print(f"wrote {args.out / 'speeds.json'}")
+        return 0
     picked = bands(defaults_loss, args.hardest, args.others)
     idx = np.concatenate([picked["hardest"], picked["others"]])
     scn = sim_scenarios.take(scn_all, idx)
@@ -103,7 +141,8 @@ def main(argv=None) -> int:
             print(f"{name:14s} {band:8s} n={row['n']:4d}  loss {row['trajectory_loss']:8.1f} (the run recorded "
                   f"{row['recorded']:.1f})  {terms_text}")
     (args.out / "summary.json").write_text(json.dumps(dict(run=str(args.run), hardest=args.hardest,
-                                                           others=args.others, bands=summary), indent=1) + "\n")
+                                                           others=args.others, bands=summary, by_speed=speed_rows),
+                                                      indent=1) + "\n")
     print(f"wrote {args.out / 'summary.json'}")
     return 0
 
