@@ -125,7 +125,7 @@ def main(argv=None) -> int:
         rec = recovery.rollout_records(model, config.scenarios, scn, gains, config.controller, backend="mjx",
                                        plant=plant)
         rec = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
-        terms = tuning_loss.scenario_terms(plant, rec, scn, config.scales)
+        terms = tuning_loss.scenario_terms(model, plant.dt, rec, scn, config.scales)
         split = {k: np.asarray(v, float) for k, v in tuning_loss.term_contributions(terms, config.weights).items()}
         total = sum(split.values())
         recorded = np.asarray(per_scenario.get(name, [np.nan] * len(defaults_loss)), float)[idx]

@@ -98,10 +98,11 @@ def trajectory_loss(terms: metrics.LossTerms, w: Weights):
     return sum(parts[1:], parts[0])
 
 
-def scenario_terms(plant: mjx_rollout.Plant, rec, scn: Scenarios, scales: metrics.LossScales) -> metrics.LossTerms:
-    """:func:`gen3jax.runtime.metrics.rollout_loss_terms` of every scenario of a batch, shape (B,) each."""
+def scenario_terms(model, dt: float, rec, scn: Scenarios, scales: metrics.LossScales) -> metrics.LossTerms:
+    """:func:`gen3jax.runtime.metrics.rollout_loss_terms` of every scenario of a batch, shape (B,) each: records
+    ``rec`` of either backend, sampled every physics period ``dt`` [s]."""
     def one(r, s):
-        return metrics.rollout_loss_terms(plant.model, r, s.hand.W_p_knots[0], s.push, plant.dt, scales)
+        return metrics.rollout_loss_terms(model, r, s.hand.W_p_knots[0], s.push, dt, scales)
 
     return jax.vmap(one)(rec, scn)
 
@@ -129,7 +130,7 @@ def batch_loss(plant: mjx_rollout.Plant, cfg: mjx_rollout.RolloutConfig, gains, 
     (:func:`gen3jax.sim.mjx_rollout.rollout`).
     """
     _, rec = mjx_rollout.rollout_batch(plant, cfg, gains, scn, carry_grad=carry_grad)
-    terms = scenario_terms(plant, rec, scn, scales)
+    terms = scenario_terms(plant.model, plant.dt, rec, scn, scales)
     traj = trajectory_loss(terms, w)
     pm = margins(plant, cfg, gains, scn)
     pen = jax.vmap(stability_margin.margin_penalty)(pm)

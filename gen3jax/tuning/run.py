@@ -384,8 +384,7 @@ def _figures(config: TuneConfig, model, scn, rec) -> tuple[dict, np.ndarray]:
     time_left = config.scenarios.horizon_s - np.asarray(scn.push.onset_s + scn.push.duration_s, float)
     m = recovery.score_rollouts(model, scn, rec)
     recj = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
-    terms = jax.vmap(lambda r, s: metrics.rollout_loss_terms(model, r, s.hand.W_p_knots[0], s.push, DT,
-                                                             config.scales))(recj, scn)
+    terms = loss.scenario_terms(model, DT, recj, scn, config.scales)
     per = np.asarray(loss.trajectory_loss(terms, config.weights), float)
     worst = metrics.worst_group(per, _groups_of(scn))
     split = loss.term_contributions(terms, config.weights)
