@@ -13,7 +13,8 @@ pull (its distance over its move time, :data:`SPEED_EDGES_M_S`; 0 where nobody g
 of the defaults' summed loss and every controller's mean loss; ``--speeds-only`` stops there. On this
 2-core machine (2026-12-23) the default bands (162 scenarios x 2500 periods) took 6 min 15 s for four
 controllers, about 0.6 s per scenario and controller.
-``summary.json`` goes to ``runs/experiments/tuning_tail/`` (``--out`` to change).
+``summary.json`` (``speeds.json`` with ``--speeds-only``) goes to ``runs/experiments/tuning_tail/`` (``--out``
+to change).
 """
 
 from __future__ import annotations
