@@ -31,7 +31,7 @@ gen3jax.enable_float64()
 import numpy as np  # noqa: E402
 
 from gen3jax.control import interrupt, trajectory  # noqa: E402
-from gen3jax.control.admittance import ControllerConfig  # noqa: E402
+from gen3jax.control.step import ControllerConfig  # noqa: E402
 from gen3jax.files import json_safe  # noqa: E402
 from gen3jax.model import gen3  # noqa: E402
 from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
-from gen3jax.control.gains import default_gains
+from gen3jax.control.joint import default_gains
 from gen3jax.model import gen3
 from gen3jax.runtime.cache import enable_compilation_cache
 from gen3jax.sim import mjx_rollout, scenarios

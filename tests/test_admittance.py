@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from gen3jax import dynamics
-from gen3jax.control import admittance
-from gen3jax.control.admittance import ControllerConfig, controller_step, init_state, make_step
-from gen3jax.control.gains import default_gains
+from gen3jax.control import shaping
+from gen3jax.control import step as control_step
+from gen3jax.control.joint import default_gains
+from gen3jax.control.step import ControllerConfig, controller_step, init_state, make_step
 from gen3jax.model import gen3, pose
 from gen3jax.types import FAULT_LIMIT, FAULT_STALE, Feedback
 
@@ -72,30 +73,30 @@ def test_smooth_deadband():
     d, w = 1.0, 0.4
     x = np.linspace(0.0, 3.0, 3001)
     x = np.concatenate([-x[::-1], x[1:]])
-    y = np.asarray(admittance.smooth_deadband(x, d, w))
+    y = np.asarray(shaping.smooth_deadband(x, d, w))
     inner, outer = np.abs(x) <= d - w, np.abs(x) >= d + w
     assert np.all(y[inner] == 0.0)  # exactly zero, not merely small
     np.testing.assert_allclose(y[outer], x[outer] - np.sign(x[outer]) * d, rtol=0, atol=1e-15)
     np.testing.assert_array_equal(y, -y[::-1])  # odd, exactly (x is symmetric by construction)
     assert np.all(np.diff(y) >= 0.0)  # monotone
-    slope = jax.vmap(jax.grad(admittance.smooth_deadband), in_axes=(0, None, None))
+    slope = jax.vmap(jax.grad(shaping.smooth_deadband), in_axes=(0, None, None))
     for edge in (d - w, d + w):  # C1: the slope is continuous across both joints of the parabola
         left, right = np.asarray(slope(jnp.array([edge - 1e-9, edge + 1e-9]), d, w))
         assert abs(left - right) < 1e-8
     # A width wider than the band leaves a leak of slope 1 - d/w around 0, still odd and continuous.
-    np.testing.assert_allclose(admittance.smooth_deadband(0.01, 0.2, 0.5), 0.01 * (1 - 0.2 / 0.5), rtol=1e-12)
+    np.testing.assert_allclose(shaping.smooth_deadband(0.01, 0.2, 0.5), 0.01 * (1 - 0.2 / 0.5), rtol=1e-12)
 
 
 def test_soft_clip():
     limit = 2.0
     x = np.linspace(-50.0, 50.0, 20001)
-    y = np.asarray(admittance.soft_clip(x, limit))
-    knee = np.abs(x) <= admittance.SOFT_KNEE * limit
+    y = np.asarray(shaping.soft_clip(x, limit))
+    knee = np.abs(x) <= shaping.SOFT_KNEE * limit
     np.testing.assert_array_equal(y[knee], x[knee])  # the identity below the knee, exactly
     assert np.all(np.abs(y) <= limit) and np.abs(y).max() > 0.999 * limit
     assert np.all(np.diff(y) >= 0.0)
-    slope = jax.grad(admittance.soft_clip)
-    b = admittance.SOFT_KNEE * limit
+    slope = jax.grad(shaping.soft_clip)
+    b = shaping.SOFT_KNEE * limit
     assert abs(slope(b - 1e-9, limit) - slope(b + 1e-9, limit)) < 1e-8
     assert slope(0.0, limit) == 1.0
 
@@ -103,7 +104,7 @@ def test_soft_clip():
 def test_low_pass_alpha():
     # y_n = 1 - (1 - alpha)^n must equal the continuous step response 1 - exp(-2 pi fc t) at t = n dt.
     fc, dt = 3.0, 1e-3
-    alpha = float(admittance.low_pass_alpha(fc, dt))
+    alpha = float(shaping.low_pass_alpha(fc, dt))
     n = np.arange(200)
     np.testing.assert_allclose(1 - (1 - alpha) ** n, 1 - np.exp(-2 * np.pi * fc * n * dt), rtol=1e-12, atol=1e-15)
 
@@ -119,7 +120,7 @@ def test_low_pass_step_response_through_the_controller(model, gains, steps, home
     g = gains._replace(deadband=jnp.zeros(7), cutoff_hz=jnp.full(7, 4.0))
     tau_ext = np.array([0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     fb = Feedback(0.0, q, np.zeros(7), G - tau_ext)
-    state = init_state(DEFAULT, g, model, fb)
+    state = init_state(model, DEFAULT, g, fb)
     step = steps(DEFAULT)
     n = np.arange(1, 101)
     tau_f = []
@@ -138,7 +139,7 @@ def test_no_drift_without_external_torque(model, gains, steps, home, config):
     rng = np.random.default_rng(3)
     offset = rng.uniform(-1.0, 1.0, 7) * 0.9 * np.asarray(gains.deadband - gains.deadband_width)
     fb = Feedback(0.0, q, np.zeros(7), G + offset)
-    state = init_state(config, gains, model, fb)
+    state = init_state(model, config, gains, fb)
     state, commands = _run(steps(config), gains, state, fb, 500)
     assert np.all(commands == 0.0)
     assert np.all(np.asarray(state.qd_cmd) == 0.0) and np.all(np.asarray(state.tau_f) == 0.0)
@@ -153,7 +154,7 @@ def test_constant_torque_converges_to_deadbanded_torque_over_damping(model, gain
     q, G = home
     tau_ext = np.array([0.0, 4.0, 0.0, 0.0, 0.0, 0.0, -0.8])
     fb = Feedback(0.0, q, np.zeros(7), G - tau_ext)
-    state = init_state(config, gains, model, fb)
+    state = init_state(model, config, gains, fb)
     _, commands = _run(steps(config), gains, state, fb, 3000)
     d, D = np.asarray(gains.deadband), np.asarray(gains.damping)
     expected = np.sign(tau_ext) * np.maximum(np.abs(tau_ext) - d, 0.0) / D
@@ -166,7 +167,7 @@ def test_speed_limit_holds_under_huge_torques(model, gains, steps, home):
     rng = np.random.default_rng(11)
     tau_ext = rng.choice([-1.0, 1.0], 7) * 1e4
     fb = Feedback(0.0, q, np.zeros(7), G - tau_ext)
-    state = init_state(DEFAULT, gains, model, fb)
+    state = init_state(model, DEFAULT, gains, fb)
     _, commands = _run(steps(DEFAULT), gains, state, fb, 400)
     v_max = np.asarray(gains.speed_fraction * model.qd_max)
     assert np.all(np.abs(commands) <= v_max)
@@ -186,7 +187,7 @@ def test_limit_repulsion_and_zero_speed_into_the_limit(model, gains, steps, home
         q[1] = q1
         G = _gravity(model, q)
         fb = Feedback(0.0, q, np.zeros(7), G - np.eye(7)[1] * push)
-        state = init_state(DEFAULT, gains, model, fb)
+        state = init_state(model, DEFAULT, gains, fb)
         return _run(step, gains, state, fb, 2000)[1][:, 1]
 
     # Pushing into the limit while standing on it (10 N m, more than the repulsion k z = 4 N m):
@@ -218,14 +219,14 @@ def test_torque_output_is_inertia_shaping_law(model, gains, steps, home):
     q, G = home
     tau_ext = np.eye(7)[1] * 2.0
     fb = Feedback(0.0, q, np.zeros(7), G - tau_ext)
-    state = init_state(TORQUE, gains, model, fb)
+    state = init_state(model, TORQUE, gains, fb)
     step = steps(TORQUE)
     state, _ = _run(step, gains, state, fb, 1500)  # the filtered torque settles (> 40 filter time constants)
     _, tau = step(gains, state, fb)
     dt, m_v, D = TORQUE.dt, float(gains.inertia[1]), float(gains.damping[1])
     tau_f = 2.0 - float(gains.deadband[1])
     qdd = tau_f / (m_v + dt * D)
-    assert qdd < admittance.SOFT_KNEE * float(gains.accel_max[1])
+    assert qdd < shaping.SOFT_KNEE * float(gains.accel_max[1])
     expected = G + np.asarray(_mass_and_gravity(model, q)[0])[:, 1] * qdd - np.eye(7)[1] * tau_f
     np.testing.assert_allclose(tau, expected, rtol=0, atol=1e-9)
 
@@ -234,7 +235,7 @@ def test_faults_stop_and_hold_state(model, gains, steps, home):
     q, G = home
     step = steps(DEFAULT)
     good = Feedback(0.0, q, np.zeros(7), G - np.eye(7)[1] * 4.0)
-    state = init_state(DEFAULT, gains, model, good)
+    state = init_state(model, DEFAULT, gains, good)
     state, commands = _run(step, gains, state, good, 200)
     assert commands[-1, 1] > 0.05
     for bad in (
@@ -258,17 +259,17 @@ def test_no_retrace_across_calls(model, gains, home, monkeypatch):
     # first trace, for numpy and jax arrays alike (the real-time loop sends numpy arrays, a
     # Python float t and a Python int fault).
     traces = []
-    original = admittance.controller_step
+    original = control_step.controller_step
 
     def counting(*args):
         traces.append(1)
         return original(*args)
 
-    monkeypatch.setattr(admittance, "controller_step", counting)
+    monkeypatch.setattr(control_step, "controller_step", counting)
     q, G = home
     step = make_step(model, DEFAULT)
     rng = np.random.default_rng(5)
-    state = init_state(DEFAULT, gains, model, Feedback(0.0, q, np.zeros(7), G))
+    state = init_state(model, DEFAULT, gains, Feedback(0.0, q, np.zeros(7), G))
     for i in range(5):
         fb = Feedback(1.0 + 1e-3 * i, q + 0.01 * rng.normal(size=7), 0.1 * rng.normal(size=7), G, i % 2)
         g = gains._replace(damping=gains.damping * (1 + 0.1 * i))
@@ -313,7 +314,7 @@ def test_gradient_of_rollout_matches_finite_differences(model, gains, config):
     def rollout_loss(g):
         def one(fb_seq):
             first = jax.tree_util.tree_map(lambda a: a[0], fb_seq)
-            state = init_state(config, g, model, first)
+            state = init_state(model, config, g, first)
             state = state._replace(qd_cmd=state.qd_cmd.at[0].set(0.5))  # start near the speed limit (0.70 rad/s)
 
             def body(s, fb):
@@ -368,7 +369,7 @@ def test_float32(gains):
     G = _gravity(gen3(), q)
     tau_ext = np.eye(7)[1] * 4.0
     fb = Feedback(0.0, q, np.zeros(7), G - tau_ext)
-    state = init_state(DEFAULT, g32, model32, fb)
+    state = init_state(model32, DEFAULT, g32, fb)
     step = make_step(model32, DEFAULT)
     state, commands = _run(step, g32, state, fb, 2000)
     assert all(leaf.dtype == jnp.float32 for leaf in jax.tree_util.tree_leaves(state))
@@ -384,10 +385,10 @@ def test_joint_mode_zeroing_removes_an_offset_when_asked(model, gains, steps, ho
     config = ControllerConfig(zero_s=0.2)
     assert DEFAULT.zero_samples == 0 and config.zero_samples == 200
     fb = Feedback(0.0, q, np.zeros(7), G - np.eye(7)[1] * 3.0)
-    state = init_state(config, gains, model, fb)
+    state = init_state(model, config, gains, fb)
     state, commands = _run(steps(config), gains, state, fb, 600)
     assert float(state.zero.guiding) == 1.0 and np.all(commands == 0.0)
-    _, moved = _run(steps(DEFAULT), gains, init_state(DEFAULT, gains, model, fb), fb, 600)
+    _, moved = _run(steps(DEFAULT), gains, init_state(model, DEFAULT, gains, fb), fb, 600)
     assert moved[-1, 1] > 0.1
 
 

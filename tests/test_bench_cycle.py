@@ -9,8 +9,8 @@ as there: the observer's difference (p_k - p_k-1)/dt amplifies the 1e-13 agreeme
 import numpy as np
 import pytest
 
-from gen3jax.control.admittance import ControllerConfig
-from gen3jax.control.gains import default_gains
+from gen3jax.control.joint import default_gains
+from gen3jax.control.step import ControllerConfig
 from gen3jax.runtime.loop import make_controller, normalize_feedback
 from gen3jax.types import Feedback
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from gen3jax import dynamics, kinematics
-from gen3jax.control import cartesian
-from gen3jax.control.admittance import ControllerConfig, controller_step, init_state, make_step
-from gen3jax.control.gains import default_gains
+from gen3jax.control import cartesian, task_space
+from gen3jax.control.joint import default_gains
+from gen3jax.control.step import ControllerConfig, controller_step, init_state, make_step
 from gen3jax.model import gen3, pose
 from gen3jax.robot.sim_arm import SimArm
 from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
@@ -54,7 +54,7 @@ def _push(step, gains, config, q, wrench, n_ramp=500, n_hold=1000, offset=None):
     returns the state and the commands (n, 7)."""
     G, J = (np.asarray(a) for a in _gravity_and_jacobian(MODEL, q))
     offset = np.zeros(7) if offset is None else offset
-    state = init_state(config, gains, MODEL, Feedback(0.0, q, np.zeros(7), G + offset))
+    state = init_state(MODEL, config, gains, Feedback(0.0, q, np.zeros(7), G + offset))
     commands = []
     for k in range(n_ramp + n_hold):
         s = min(k / n_ramp, 1.0)
@@ -81,7 +81,7 @@ def test_the_same_push_gives_the_same_tool_motion_along_x_y_z(gains, steps):
             twist = J @ commands[-1]
             np.testing.assert_allclose(twist[:3], expected * axis, rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(twist[3:], 0.0, atol=1e-12)  # no moment: the orientation is held
-            assert float(jnp.exp(state.cart.guard.log_level)) == 1.0  # a deliberate push is no oscillation
+            assert float(jnp.exp(state.law_state.guard.log_level)) == 1.0  # a deliberate push is no oscillation
             speeds.append(np.linalg.norm(twist[:3]))
     assert max(speeds) / min(speeds) == pytest.approx(1.0, abs=1e-9)
 
@@ -117,7 +117,7 @@ def test_zeroing_waits_for_a_steady_estimate(gains, steps):
     q = pose("home")
     G, J = (np.asarray(a) for a in _gravity_and_jacobian(MODEL, q))
     step = steps(ZEROING)
-    state = init_state(ZEROING, gains, MODEL, Feedback(0.0, q, np.zeros(7), G))
+    state = init_state(MODEL, ZEROING, gains, Feedback(0.0, q, np.zeros(7), G))
     for k in range(1000):
         F = 6.0 * np.sin(2 * np.pi * 1.0 * 1e-3 * k) * np.array([1.0, 0, 0, 0, 0, 0])
         state, command = step(gains, state, Feedback(1e-3 * k, q, np.zeros(7), G - J.T @ F))
@@ -131,7 +131,7 @@ def test_step_is_jittable_vmaps_and_differentiates(gains):
     q = pose("home")
     G, J = (np.asarray(a) for a in _gravity_and_jacobian(MODEL, q))
     fb = Feedback(0.0, jnp.asarray(q), jnp.zeros(7), jnp.asarray(G - J.T @ np.array([4.0, 0, 0, 0, 0, 0])), 0)
-    state = init_state(NO_ZERO, gains, MODEL, fb)
+    state = init_state(MODEL, NO_ZERO, gains, fb)
 
     def rollout(g, n=20):
         def body(s, _):
@@ -151,7 +151,7 @@ def test_step_is_jittable_vmaps_and_differentiates(gains):
 
 
 def test_config_and_gains_are_validated(gains):
-    with pytest.raises(ValueError, match="torque output"):
+    with pytest.raises(ValueError, match="commands joint speeds; output must be .velocity."):
         ControllerConfig(mode="cartesian", output="torque")
     with pytest.raises(ValueError, match="frame"):
         ControllerConfig(mode="cartesian", frame="world")
@@ -230,7 +230,7 @@ def test_the_dead_zone_widens_where_the_estimate_amplifies_noise():
     @jax.jit
     def scale(q):
         J = kinematics.tool_jacobian(MODEL, q)
-        return cartesian.noise_scale(cartesian.wrench_map(J, cartesian.singular_damping(J, g.singular_value,
+        return task_space.noise_scale(task_space.wrench_map(J, task_space.singular_damping(J, g.singular_value,
                                                                                           g.singular_damping)))
 
     np.testing.assert_array_equal(scale(jnp.asarray(pose("home"))), [1.0, 1.0])
@@ -243,7 +243,7 @@ def test_a_moving_arm_yields_down_to_the_narrower_dead_zone(gains, steps):
     # stall) moves the arm at the speed of the narrower zone of a moving arm, dz(F; s d, s w) / D with
     # s = SLIDE_FRACTION, to float64 rounding (1e-9 relative); a force that flips between +-0.9 N every 50 ms
     # (beyond the narrow zone's inner edge, inside the resting one's) never starts a motion: exactly zero.
-    from gen3jax.control.admittance import smooth_deadband
+    from gen3jax.control.shaping import smooth_deadband
 
     q = pose("home")
     G, J = (np.asarray(a) for a in _gravity_and_jacobian(MODEL, q))
@@ -253,7 +253,7 @@ def test_a_moving_arm_yields_down_to_the_narrower_dead_zone(gains, steps):
     assert cartesian.SLIDE_FRACTION * (d - w) < 0.9 < d - w < 1.2 < d
 
     def commands(profile):
-        state = init_state(NO_ZERO, gains, MODEL, Feedback(0.0, q, np.zeros(7), G))
+        state = init_state(MODEL, NO_ZERO, gains, Feedback(0.0, q, np.zeros(7), G))
         out = []
         for k, f in enumerate(profile):
             state, command = step(gains, state, Feedback(1e-3 * k, q, np.zeros(7), G - J.T @ (f * axis)))
@@ -280,7 +280,7 @@ def test_the_hold_may_return_to_where_the_hand_let_go_but_never_past_a_limit():
     a, lag = cartesian.BRAKE_FRACTION * g.accel_max, cartesian.BRAKE_LAG_S
 
     def lower(q_keep):
-        return float(cartesian.braking_bounds(MODEL, q, v_max, g.limit_zone, a, lag, q_keep)[0][3])
+        return float(task_space.braking_bounds(MODEL, q, v_max, g.limit_zone, a, lag, q_keep)[0][3])
 
     plain = lower(None)
     a3 = float(a[3])

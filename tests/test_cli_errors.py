@@ -21,7 +21,8 @@ import pytest
 import gen3jax.tuning.run  # noqa: F401  (imported here: MuJoCo's mjx prints two lines at its first import)
 from gen3jax.cli import main
 from gen3jax.control import teach, trajectory
-from gen3jax.control.gains import default_gains, save_gains
+from gen3jax.control.gains import save_gains
+from gen3jax.control.joint import default_gains
 from gen3jax.model import gen3, pose
 
 MODEL = gen3()

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from gen3jax.bench.cycle import PinocchioCycle, feedback_samples
-from gen3jax.control.admittance import ControllerConfig
-from gen3jax.control.gains import default_gains, default_paper_gains
+from gen3jax.control.joint import default_gains
+from gen3jax.control.paper import default_paper_gains
+from gen3jax.control.step import ControllerConfig
 from gen3jax.model import gen3
 from gen3jax.robot.kortex import KortexArm
 from gen3jax.robot.sim_arm import SimArm

@@ -9,18 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gen3jax.control.gains import (
-    BOUNDS,
-    GAINS_VERSION,
-    AdmittanceGains,
-    PaperGains,
-    default_gains,
-    default_paper_gains,
-    gains_rates_hz,
-    load_gains,
-    save_gains,
-    validate_gains,
-)
+from gen3jax.control.gains import GAINS_VERSION, gains_rates_hz, load_gains, save_gains, validate_gains
+from gen3jax.control.joint import AdmittanceGains, default_gains
+from gen3jax.control.laws import LAWS
+from gen3jax.control.paper import PaperGains, default_paper_gains
 from gen3jax.model import gen3
 
 
@@ -87,7 +79,8 @@ def test_bounds_hold_the_defaults_and_the_tuning_range(model):
     validate_gains(default_paper_gains(model)._replace(k=jnp.asarray(999.0)))
     with pytest.raises(ValueError, match=re.escape("k = 1000 is implausible: allowed [0.1, 1000) 1/s")):
         validate_gains(default_paper_gains(model)._replace(k=jnp.asarray(1000.0)))
-    assert set(BOUNDS) == set(AdmittanceGains._fields) | set(PaperGains._fields)
+    for law in LAWS.values():  # every field of every law has a range
+        assert set(law.bounds) == set(law.gains_type._fields), law.name
 
 
 def test_committed_gains_files_load():

@@ -8,7 +8,7 @@ import pytest
 
 from gen3jax import dynamics
 from gen3jax.control import detect, interrupt, trajectory
-from gen3jax.control.admittance import ControllerConfig
+from gen3jax.control.step import ControllerConfig
 from gen3jax.model import gen3
 from gen3jax.sessions.track import HandPush, default_task, simulate_track
 from gen3jax.types import Feedback
@@ -87,8 +87,8 @@ def test_switches_are_bumpless(synthetic):
 
 def test_without_the_widened_speed_limit_the_switch_would_jump():
     """The negative control: the default admittance speed limit (0.5 qd_max) clips a fast command at once."""
-    from gen3jax.control.admittance import controller_step, init_state
-    from gen3jax.control.gains import default_gains
+    from gen3jax.control.joint import default_gains
+    from gen3jax.control.step import controller_step, init_state
 
     step = jax.jit(controller_step, static_argnums=1)
 
@@ -96,7 +96,7 @@ def test_without_the_widened_speed_limit_the_switch_would_jump():
     fb = Feedback(0.0, q, np.zeros(7), np.asarray(dynamics.gravity(MODEL, jnp.asarray(q))), 0)
     fast = jnp.asarray(0.95 * np.asarray(PARAMS.limits.qd_max))  # within the motion limits
     for gains, jumps in ((default_gains(MODEL), True), (PARAMS.gains, False)):
-        state = init_state(CONFIG.controller, gains, MODEL, fb)._replace(qd_cmd=fast)
+        state = init_state(MODEL, CONFIG.controller, gains, fb)._replace(qd_cmd=fast)
         _, v = step(MODEL, CONFIG.controller, gains, state, fb)
         change = np.abs(np.asarray(v) - np.asarray(fast))
         assert np.any(change > 0.05) == jumps, change  # 0.05 rad/s: 8x the largest admittance step per sample

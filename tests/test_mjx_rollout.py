@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from gen3jax import types
-from gen3jax.control.admittance import ControllerConfig, make_step
-from gen3jax.control.gains import default_gains
+from gen3jax.control.joint import default_gains
+from gen3jax.control.step import ControllerConfig, make_step
 from gen3jax.model import gen3
 from gen3jax.robot.sim_arm import SimArm
 from gen3jax.runtime.loop import Controller, LoopConfig, run_loop

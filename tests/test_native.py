@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from gen3jax import dynamics, native
-from gen3jax.control import admittance
-from gen3jax.control.gains import default_gains
+from gen3jax.control import step as control_step
+from gen3jax.control.joint import default_gains
 from gen3jax.model import gen3
 from gen3jax.native import compiler
 from gen3jax.types import Feedback
@@ -44,11 +44,11 @@ def random_states(m, n, seed):
 
 
 def controller_example(m):
-    config = admittance.ControllerConfig()
+    config = control_step.ControllerConfig()
     gains = default_gains(m)
     rng = np.random.default_rng(3)
     fb = Feedback(0.0, rng.uniform(-1, 1, 7), rng.uniform(-0.3, 0.3, 7), rng.uniform(-3, 3, 7), 0)
-    state = admittance.init_state(config, gains, m, fb)
+    state = control_step.init_state(m, config, gains, fb)
     return config, gains, state, fb
 
 
@@ -65,7 +65,7 @@ def model64():
 @pytest.fixture(scope="module")
 def built64(model64, cache):
     config, gains, state, fb = controller_example(model64)
-    step_fn = functools.partial(admittance.controller_step, model64, config)
+    step_fn = functools.partial(control_step.controller_step, model64, config)
     return native.realtime_set(model64, (step_fn, gains, state, fb), opt_level="O0", cache_path=cache,
                                backend="native")
 
@@ -115,7 +115,7 @@ def test_dynamics_agree_with_xla_float32(built32, name):
 def test_controller_step_agrees_with_xla(built64, model64):
     """50 samples of the default admittance step, the state fed back; a NaN and a faulted sample included."""
     config, gains, state, _ = controller_example(model64)
-    step, xla_step = built64["step"], admittance.make_step(model64, config)
+    step, xla_step = built64["step"], control_step.make_step(model64, config)
     assert step.backend == "native"
     rng = np.random.default_rng(4)
     s_native, s_xla = state, state
@@ -145,17 +145,17 @@ Cartesian law without its start-up zeroing (which holds the command at zero for 
 @pytest.mark.parametrize("mode", list(MODES))
 def test_every_controller_mode_agrees_with_xla(cache, model64, mode):
     from gen3jax.control import cartesian
-    from gen3jax.control.gains import default_paper_gains
+    from gen3jax.control.paper import default_paper_gains
 
-    config = admittance.ControllerConfig(**MODES[mode])
+    config = control_step.ControllerConfig(**MODES[mode])
     gains = {"paper": default_paper_gains, "cartesian": cartesian.default_cartesian_gains}.get(
         config.mode, default_gains)(model64)
     rng = np.random.default_rng(7)
     fb = Feedback(0.0, rng.uniform(-1, 1, 7), rng.uniform(-0.3, 0.3, 7), rng.uniform(-3, 3, 7), 0)
-    state = admittance.init_state(config, gains, model64, fb)
-    step = native.step(functools.partial(admittance.controller_step, model64, config), gains, state, fb,
+    state = control_step.init_state(model64, config, gains, fb)
+    step = native.step(functools.partial(control_step.controller_step, model64, config), gains, state, fb,
                        opt_level="O0", cache_path=cache, backend="native")
-    xla_step = admittance.make_step(model64, config)
+    xla_step = control_step.make_step(model64, config)
     s_native, s_xla = state, state
     largest = 0.0
     for k in range(8):
@@ -170,7 +170,7 @@ def test_every_controller_mode_agrees_with_xla(cache, model64, mode):
 
 def test_outputs_are_read_only_and_a_new_state_object_is_read(built64, model64):
     config, gains, state, fb = controller_example(model64)
-    step, xla_step = built64["step"], admittance.make_step(model64, config)
+    step, xla_step = built64["step"], control_step.make_step(model64, config)
     s1, _ = step(gains, state, fb)
     assert not s1.tau_ext.flags.writeable
     # an equal-structured state that is not the one returned: read leaf by leaf
@@ -400,12 +400,12 @@ def test_a_long_function_is_split_into_parts(model64, monkeypatch):
     monkeypatch.setattr(split, "SPLIT_ABOVE", 1000)
     monkeypatch.setattr(split, "PART_NODES", 2000)
     config, gains, state, fb = controller_example(model64)
-    step_fn = functools.partial(admittance.controller_step, model64, config)
+    step_fn = functools.partial(control_step.controller_step, model64, config)
     assert native.lower(step_fn, gains, state, fb).source.count(compiler.FILE_MARK) >= 3
     built = native.realtime_set(model64, (step_fn, gains, state, fb), opt_level="O0", cache=False, backend="native")
     q, qd, tau = (x[0] for x in random_states(model64, 1, seed=14))
     assert rel(built["forward_dynamics"](q, qd, tau), xla_reference(model64, "forward_dynamics")(q, qd, tau)) < RTOL64
-    (s_native, c_native), (s_xla, c_xla) = built["step"](gains, state, fb), admittance.make_step(model64, config)(
+    (s_native, c_native), (s_xla, c_xla) = built["step"](gains, state, fb), control_step.make_step(model64, config)(
         gains, state, fb)
     for a, b in zip(jax.tree_util.tree_leaves((s_native, c_native)), jax.tree_util.tree_leaves((s_xla, c_xla)),
                     strict=True):

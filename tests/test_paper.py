@@ -6,8 +6,8 @@ import pytest
 
 from gen3jax import dynamics
 from gen3jax.control import paper
-from gen3jax.control.admittance import ControllerConfig, init_state, make_step
-from gen3jax.control.gains import PaperGains, default_paper_gains
+from gen3jax.control.paper import PaperGains, default_paper_gains
+from gen3jax.control.step import ControllerConfig, init_state, make_step
 from gen3jax.model import pose
 from gen3jax.types import Feedback
 
@@ -48,7 +48,7 @@ def test_step_matches_line_by_line_reference(model, step):
         tau = G + rng.uniform(-2.0, 2.0, 7)
         tau[rng.integers(7)] = 0.3  # one entry surely below the threshold
         fb = Feedback(0.0, q, qd, tau)
-        state, qd_u = step(g, init_state(PAPER, g, model, fb), fb)
+        state, qd_u = step(g, init_state(model, PAPER, g, fb), fb)
 
         tau_th = np.where(np.abs(tau) < 1.0, 0.0, tau)
         qdd = np.linalg.solve(M, G + Cqd - tau_th)  # the report's M^-1 (tau - G - C qd), Kortex sign
@@ -82,7 +82,7 @@ def _closed_loop(model, step, a, delay, inertial, n=30, seed=4):
         M, G, Cqd = (np.asarray(x) for x in _mgc(model, q, qd))
         tau = M @ qdd + Cqd + G  # inverse dynamics
         fb = Feedback(0.0, q, qd, tau)
-        state = init_state(PAPER, g, model, fb) if state is None else state
+        state = init_state(model, PAPER, g, fb) if state is None else state
         state, u = step(g, state, fb)
         pending.append(np.asarray(u))
         qd_prev, qd = qd, pending.pop(0)
@@ -144,7 +144,7 @@ def test_threshold_on_raw_torque_leaves_a_phantom_push(model, step):
     M, G, _ = (np.asarray(x) for x in _mgc(model, q, np.zeros(7)))
     fb = Feedback(0.0, q, np.zeros(7), G)
     g = _gains(model, 7.0, 1.0)
-    _, qd_u = step(g, init_state(PAPER, g, model, fb), fb)
+    _, qd_u = step(g, init_state(model, PAPER, g, fb), fb)
     small = np.abs(G) < 1.0
     assert small.any() and (~small).any()
     qdd = np.linalg.solve(M, np.where(small, G, 0.0))

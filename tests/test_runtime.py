@@ -24,7 +24,7 @@ import pytest
 
 from gen3jax import cli as gen3jax_cli
 from gen3jax.cli import drag as drag_cli
-from gen3jax.control.admittance import ControllerConfig
+from gen3jax.control.step import ControllerConfig
 from gen3jax.model import gen3, pose
 from gen3jax.robot.base import Robot
 from gen3jax.runtime import cache, metrics

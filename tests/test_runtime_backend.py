@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from gen3jax import native
-from gen3jax.control.admittance import ControllerConfig
-from gen3jax.control.gains import default_gains
+from gen3jax.control.joint import default_gains
+from gen3jax.control.step import ControllerConfig
 from gen3jax.robot.sim_arm import SimArm
 from gen3jax.runtime import metrics
 from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop

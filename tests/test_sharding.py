@@ -24,7 +24,7 @@ SCRIPT = textwrap.dedent(
     import numpy as np
     jax.config.update("jax_enable_x64", True)
     jax.config.update("jax_compilation_cache_dir", os.environ["GEN3JAX_TEST_CACHE"])  # the suite's cache
-    from gen3jax.control.gains import default_gains
+    from gen3jax.control.joint import default_gains
     from gen3jax.model import gen3
     from gen3jax.sim import mjx_rollout, scenarios, sharding
 

@@ -18,9 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gen3jax.control.admittance import ControllerConfig
 from gen3jax.control.cartesian import default_cartesian_gains
-from gen3jax.control.gains import default_gains, save_gains
+from gen3jax.control.gains import save_gains
+from gen3jax.control.joint import default_gains
+from gen3jax.control.step import ControllerConfig
 from gen3jax.model import gen3
 from gen3jax.sim import mjx_rollout, scenarios
 from gen3jax.tuning import loss as tuning_loss

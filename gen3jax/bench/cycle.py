@@ -1,7 +1,7 @@
 """``gen3jax bench cycle``: the drag control cycle as the runner calls it, against Pinocchio and the report's method.
 
 One cycle is what :func:`gen3jax.runtime.loop.run_loop` does between ``read()`` and the command:
-a feedback sample of NumPy arrays in, the jitted step (:func:`gen3jax.control.admittance.make_step`,
+a feedback sample of NumPy arrays in, the jitted step (:func:`gen3jax.control.step.make_step`,
 default configuration: diagonal virtual inertia, momentum observer, joint-speed output), the
 command back as NumPy. Timed side by side in one run, in interleaved blocks (so that a change of
 load on a shared machine hits every path alike), on the same sequence of samples:
@@ -85,14 +85,14 @@ class PinocchioCycle:
 
     Args:
       model: the gen3jax model (exported with ``to_urdf``; gravity set from ``model.W_g``).
-      gains: :class:`gen3jax.control.gains.AdmittanceGains`.
+      gains: :class:`gen3jax.control.joint.AdmittanceGains`.
       dt: control period [s].
     """
 
     def __init__(self, model, gains, dt: float = 1e-3):
         import pinocchio as pin
 
-        from gen3jax.control.gains import LIMITED_JOINTS
+        from gen3jax.control.shaping import LIMITED_JOINTS
         from gen3jax.model import to_urdf
 
         self.pin = pin
@@ -134,7 +134,7 @@ class PinocchioCycle:
         return M @ qd, C.T @ qd - G, C @ qd + G
 
     def init(self, fb) -> None:
-        """The state at the first sample (as :func:`gen3jax.control.admittance.init_state`)."""
+        """The state at the first sample (as :func:`gen3jax.control.step.init_state`)."""
         q, qd, tau = (np.asarray(x, float) for x in (fb.q, fb.qd, fb.tau))
         p, dL, bias = self.terms(q, qd)
         self.p, self.u, self.r = p, tau + dL, bias - tau
@@ -240,8 +240,9 @@ def collect(
     :class:`gen3jax.runtime.loop.LoopConfig` fields of the paced loops (``realtime_priority``)."""
     import jax
 
-    from gen3jax.control.admittance import ControllerConfig
-    from gen3jax.control.gains import default_gains, default_paper_gains
+    from gen3jax.control.joint import default_gains
+    from gen3jax.control.paper import default_paper_gains
+    from gen3jax.control.step import ControllerConfig
     from gen3jax.model import gen3
     from gen3jax.runtime.loop import make_controller, normalize_feedback
 
@@ -358,7 +359,7 @@ def realtime_run(model, gains, seconds: float, backend: str = "auto", **loop_kwa
     """A paced 1 kHz drag on the simulated arm, controller and plant cycle on ``backend``; overruns and
     cycle statistics (``backend``: what ran, ``"native"`` or ``"xla"``; ``thread_policy``: the loop
     thread's, from ``loop_kwargs``, more :class:`gen3jax.runtime.loop.LoopConfig` fields)."""
-    from gen3jax.control.admittance import ControllerConfig
+    from gen3jax.control.step import ControllerConfig
     from gen3jax.robot.sim_arm import SimArm
     from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
 
@@ -475,8 +476,8 @@ def robot_cycle_costs(ip: str, mode: str = "low_level_velocity", n_cycles: int =
 
     ``arm_factory(model, ip=..., mode=..., profile=True)`` opens the arm (default KortexArm).
     """
-    from gen3jax.control.admittance import ControllerConfig
-    from gen3jax.control.gains import default_gains
+    from gen3jax.control.joint import default_gains
+    from gen3jax.control.step import ControllerConfig
     from gen3jax.model import gen3
     from gen3jax.robot.kortex import KortexArm, model_gravity
     from gen3jax.runtime.loop import make_controller, normalize_feedback, warm_up

@@ -47,16 +47,16 @@ import numpy as np
 import gen3jax
 gen3jax.enable_float64()
 from gen3jax import native
-from gen3jax.control import admittance
-from gen3jax.control.gains import default_gains
+from gen3jax.control import step
+from gen3jax.control.joint import default_gains
 from gen3jax.model import gen3
 from gen3jax.types import Feedback
 model = gen3()
-config = admittance.ControllerConfig()
+config = step.ControllerConfig()
 gains = default_gains(model)
 fb = Feedback(0.0, np.full(7, 0.3), np.zeros(7), np.zeros(7), 0)
-state = admittance.init_state(config, gains, model, fb)
-controller = (functools.partial(admittance.controller_step, model, config), gains, state, fb)
+state = step.init_state(model, config, gains, fb)
+controller = (functools.partial(step.controller_step, model, config), gains, state, fb)
 t = time.perf_counter()
 fns = native.realtime_set(model, controller, cache_path=sys.argv[1], opt_level=sys.argv[2])
 seconds = time.perf_counter() - t

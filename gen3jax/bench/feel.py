@@ -222,7 +222,7 @@ def run_scenario(sc: Scenario, mode: str, gains_for, controllers: dict, seed: in
     import jax
 
     from gen3jax import kinematics
-    from gen3jax.control.admittance import ControllerConfig
+    from gen3jax.control.step import ControllerConfig
     from gen3jax.model import Payload, gen3, pose
     from gen3jax.robot.sim_arm import SimArm
     from gen3jax.runtime import metrics
@@ -470,7 +470,8 @@ def bounds(gains_for, margin_deg: float = 30.0) -> dict:
 
 def _default_for(mode: str):
     from gen3jax.control.cartesian import default_cartesian_gains
-    from gen3jax.control.gains import default_gains, default_paper_gains
+    from gen3jax.control.joint import default_gains
+    from gen3jax.control.paper import default_paper_gains
 
     if mode == "cartesian":
         return default_cartesian_gains

@@ -110,7 +110,7 @@ def _device_counts(requested):
 def run(args) -> int:
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
-    from gen3jax.control.gains import default_gains
+    from gen3jax.control.joint import default_gains
     from gen3jax.model import gen3
     from gen3jax.runtime.cache import enable_compilation_cache
     from gen3jax.sim import mjx_rollout, scenarios, sharding
@@ -179,7 +179,7 @@ def _mb(n):
 def _tune_iteration(args, model, plant, dist, n_dev):
     import optax
 
-    from gen3jax.control.gains import default_gains
+    from gen3jax.control.joint import default_gains
     from gen3jax.sim import mjx_rollout, scenarios, sharding
     from gen3jax.tuning import loss as tuning_loss
     from gen3jax.tuning import params

@@ -68,8 +68,8 @@ DURATION_FROM_0 = real(0.0, MAX_DURATION_S, unit="s")
 
 
 def _config(args, dt: float, output: str = "velocity"):
-    from gen3jax.control.admittance import ControllerConfig
     from gen3jax.control.interrupt import InterruptConfig
+    from gen3jax.control.step import ControllerConfig
 
     return InterruptConfig(ControllerConfig(dt=dt, output=output), signal=args.signal, target=args.target)
 

@@ -202,7 +202,8 @@ def _recover(args: argparse.Namespace) -> int:
     payload(args)  # a bad --tool / --payload-kg before anything is computed
     setup(command_name(args))  # float64: validated against the float64 CPU SimArm
     from gen3jax.control.cartesian import CartesianGains
-    from gen3jax.control.gains import PaperGains, load_gains
+    from gen3jax.control.gains import load_gains
+    from gen3jax.control.paper import PaperGains
     from gen3jax.tuning import recovery
 
     dist = recovery.RECOVERY_DIST

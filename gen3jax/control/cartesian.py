@@ -1,4 +1,4 @@
-r"""Cartesian admittance at the tool: mode ``"cartesian"`` of :func:`gen3jax.control.admittance.controller_step`.
+r"""Cartesian admittance at the tool: the law ``"cartesian"`` (:func:`gen3jax.control.step.controller_step`).
 
 The hand's wrench at the tool flange drives a virtual mass-damper (optional spring) for
 translation and rotation in a frame the user picks (``ControllerConfig(frame="base" | "tool")``),
@@ -25,7 +25,8 @@ Per sample (period :math:`\Delta t`; :math:`r` the external-torque estimate of
        \mathrm{dz}(x; d, w) = \mathrm{db}(\lVert x \rVert; d, w)\, x / \lVert x \rVert
        && \text{radial dead zone, exactly 0 inside } s (d - w) \\
    s_f &= \max\big(1, \lVert A_f \rVert_2 / n_f\big), \quad s_m = \max\big(1, \lVert A_m \rVert_2 / n_m\big)
-       && A = (J J^\top + \lambda^2 I)^{-1} J, \text{ rows } A_f, A_m \text{ (:func:`noise_scale`)} \\
+       && A = (J J^\top + \lambda^2 I)^{-1} J, \text{ rows } A_f, A_m
+       \text{ (:func:`~gen3jax.control.task_space.noise_scale`)} \\
    D' &= D\, L\, \iota, \quad M' = M \sqrt{L}
        && \text{guard } L \ge 1, \text{ intent } \iota \ (:mod:`gen3jax.control.guard`) \\
    \nu^{*} &= \frac{M' \nu_0 + \Delta t\,(R^\top \tilde F - K\, R^\top e)}{M' + \Delta t D' + \Delta t^2 K}
@@ -33,7 +34,8 @@ Per sample (period :math:`\Delta t`; :math:`r` the external-torque estimate of
 
 :math:`R` is the identity (frame ``"base"``) or :math:`W_R_T` (``"tool"``); :math:`\nu` the
 virtual twist [m/s; rad/s] in that frame, :math:`(v^*, \omega^*) = R \nu^*` in the base frame;
-:math:`n_f, n_m` (:data:`NOISE_GAIN_HOME`) the noise gains of the estimate at Home, so that the dead
+:math:`n_f, n_m` (:data:`~gen3jax.control.task_space.NOISE_GAIN_HOME`) the noise gains of the estimate at
+Home, so that the dead
 zone grows where the estimate amplifies the torque sensors' noise more (near a singularity); while the
 arm moves under a sustained push (the guard's slow force, low-passed at :math:`f_1`, beyond
 :math:`s_f (d_f - w_f)`), :math:`s_f` is multiplied by :math:`\kappa` = :data:`SLIDE_FRACTION`: like sliding
@@ -70,8 +72,8 @@ yields. Then the joint limits, in this order, from the last command :math:`v_0`
    \nu_0 &\leftarrow R^\top J v
        && \text{the twist the arm is sent: no wind-up}
 
-with :math:`\underline v, \overline v` of :func:`braking_bounds`: those of
-:func:`gen3jax.control.admittance.speed_bounds` (zero toward a limit at it), tightened to
+with :math:`\underline v, \overline v` of :func:`~gen3jax.control.task_space.braking_bounds`: those of
+:func:`gen3jax.control.shaping.speed_bounds` (zero toward a limit at it), tightened to
 :math:`\sqrt{2 a \delta + (a T)^2} - a T` so that a servo with lag :math:`T` braking at :math:`a`
 stops at the limit; a joint brakes to rest at its limit and no force ever pushes it away. The
 one exception is the hold where dropped (``hold_gain``): it may return a joint toward the pose
@@ -109,7 +111,7 @@ Example::
     config = ControllerConfig(mode="cartesian", frame="base", dt=1e-3)
     gains = default_cartesian_gains(model)
     step = make_step(model, config)
-    state = init_state(config, gains, model, robot.read())
+    state = init_state(model, config, gains, robot.read())
     state, qd_cmd = step(gains, state, robot.read())
 
 References: ros2_controllers ``admittance_controller`` (Cartesian M, D, K); Chiaverini 1997 (damped
@@ -121,29 +123,26 @@ admittance from intent); Dimeas and Aspragathos 2016 (online instability detecti
 
 from __future__ import annotations
 
-import math
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 
 from gen3jax import kinematics
 from gen3jax.control import guard as osc_guard
-from gen3jax.control.admittance import low_pass_alpha, smooth_deadband, speed_bounds
-from gen3jax.control.gains import LIMITED_JOINTS
+from gen3jax.control import observer as torque_observer
+from gen3jax.control import task_space
+from gen3jax.control.law import Bound, ControlLaw, ControllerState, Sample, Tuning, check_fields
+from gen3jax.control.shaping import low_pass_alpha
 from gen3jax.model.types import N_JOINTS, Model
 
 FRAMES = ("base", "tool")
 ZERO_S = 0.4
 """Default start-up zeroing window of mode ``"cartesian"`` [s]."""
 BRAKE_FRACTION = 0.5
-"""Braking toward a position limit at this fraction of ``accel_max`` (:func:`braking_bounds`)."""
-NOISE_GAIN_HOME = (6.0, 2.4)
-"""Spectral norms of the force [1/m] and moment [1] rows of the wrench map at the Gen3's Home pose (5.9 and 2.3):
-the dead zone is the gains' one where the estimate amplifies the torque sensors' noise no more than there, and
-grows with that gain elsewhere (1.7x and 2.3x at the wrist singularity's 3 degrees, :func:`noise_scale`)."""
+"""Braking toward a position limit at this fraction of ``accel_max``
+(:func:`~gen3jax.control.task_space.braking_bounds`)."""
 SLIDE_FRACTION = 2.0 / 3.0
 """The force's dead zone of an arm already moving, as a fraction of that of an arm at rest (like sliding friction below
 static friction): a hand that brings the arm to rest leaves less force on it (the servo gives it back as a
@@ -240,16 +239,6 @@ class CartesianState(NamedTuple):
     """Joint positions where the hand let go [rad], shape (7,): the last sample at which the raw wrench
     estimate was outside the dead zone while engaged (the low-passed one, which ends the engagement, lags
     it by the filter's time constant, while the servo already springs back)."""
-
-
-class Bound(NamedTuple):
-    """Plausible range [lo, hi] of a gains field (lo excluded where ``lo_open``)."""
-
-    lo: float
-    hi: float
-    unit: str
-    why: str
-    lo_open: bool = False
 
 
 BOUNDS = {
@@ -365,24 +354,9 @@ def validate_cartesian_gains(gains: CartesianGains) -> None:
     """
     if not isinstance(gains, CartesianGains):
         raise TypeError(f"gains: expected CartesianGains, got {type(gains).__name__}")
-    values = {}
-    for field in CartesianGains._fields:
-        value = getattr(gains, field)
-        if isinstance(value, jax.core.Tracer):
-            return
-        v = np.asarray(value, dtype=float)
-        shape = SHAPES.get(field, ())
-        if v.shape != shape:
-            raise ValueError(f"gains: {field} must have shape {shape}, got {v.shape}")
-        b = BOUNDS[field]
-        bad = ~np.isfinite(v) | (v > b.hi) | ((v <= b.lo) if b.lo_open else (v < b.lo))
-        if bad.any():
-            idx = tuple(np.argwhere(np.atleast_1d(bad))[0])
-            where = f"[{idx[0]}]" if v.ndim else ""
-            got = np.atleast_1d(v)[idx]
-            allowed = f"{'(' if b.lo_open else '['}{b.lo:g}, {b.hi:g}]" + (f" {b.unit}" if b.unit else "")
-            raise ValueError(f"gains: {field}{where} = {got:g} is implausible: allowed {allowed} ({b.why})")
-        values[field] = v
+    values = check_fields(gains, SHAPES, BOUNDS)
+    if values is None:
+        return
     if np.any(values["deadband_width"] > values["deadband"]) or values["null_deadband_width"] > values["null_deadband"]:
         raise ValueError("gains: deadband_width must be <= deadband (and null_deadband_width <= null_deadband): "
                          "a wider edge leaks a slope through zero, no true dead zone")
@@ -394,131 +368,6 @@ def validate_cartesian_gains(gains: CartesianGains) -> None:
                          "the guard's mass growth would not be passive")
 
 
-# --- geometry ------------------------------------------------------------------------------------
-
-
-def rotation_error(W_R_T, W_R_A):
-    r"""Rotation vector of :math:`W_R_T\, W_R_A^\top` (from A to T, base frame) [rad], shape (3,).
-
-    :math:`\theta\, u` with :math:`\sin\theta\, u = \mathrm{vee}(E - E^\top)/2` and
-    :math:`\cos\theta = (\mathrm{tr} E - 1)/2`; finite with finite gradients at :math:`\theta = 0`.
-    """
-    E = W_R_T @ W_R_A.T
-    w = 0.5 * jnp.stack([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-    s = jnp.sqrt(jnp.sum(w * w) + 1e-30)
-    theta = jnp.arctan2(s, 0.5 * (jnp.trace(E) - 1.0))
-    return w * jnp.where(s > 1e-9, theta / s, 1.0)
-
-
-def radial_deadband(x, band, width):
-    """Dead zone on the norm of ``x`` (..., n): x db(|x|) / |x|, exactly 0 for |x| <= band - width (width <= band)."""
-    n = jnp.sqrt(jnp.sum(x * x, axis=-1, keepdims=True) + 1e-30)
-    return x * (smooth_deadband(n, band, width) / n)
-
-
-def singular_damping(J, sigma0, lambda_max):
-    """lambda^2 = lambda_max^2 (1 - sigma_min^2 / sigma_0^2)_+ [m^2/rad^2] of a (6, 7) Jacobian, shape ()."""
-    s2 = jnp.maximum(jnp.linalg.eigvalsh(J @ J.T)[0], 0.0)
-    return lambda_max**2 * jnp.maximum(1.0 - s2 / sigma0**2, 0.0)
-
-
-def tool_wrench(J, tau, lam2):
-    """Least-squares wrench F = (J J^T + lambda^2 I)^-1 J tau at the tool [N; N m], base frame, shape (6,)."""
-    return wrench_map(J, lam2) @ tau
-
-
-def wrench_map(J, lam2):
-    """The (6, 7) map A = (J J^T + lambda^2 I)^-1 J from joint torques [N m] to the tool wrench [N; N m]."""
-    A = J @ J.T + lam2 * jnp.eye(6, dtype=J.dtype)
-    return jsl.cho_solve(jsl.cho_factor(A, lower=True), J)
-
-
-def noise_scale(A):
-    """(s_f, s_m) >= 1, shape (2,): how much more than at Home the estimate of the force and of the moment
-    amplifies an error of the joint torques: the spectral norms of the force and moment rows of A (6, 7),
-    over :data:`NOISE_GAIN_HOME`, floored at 1."""
-    gains = jnp.stack([jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(A[:3] @ A[:3].T)[-1], 0.0)),
-                       jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(A[3:] @ A[3:].T)[-1], 0.0))])
-    return jnp.maximum(gains / jnp.asarray(NOISE_GAIN_HOME, A.dtype), 1.0)
-
-
-def limit_weights(model: Model, q, direction, zone, c):
-    """Weights w (7,) of the limit-weighted pseudo-inverse (module docstring): > 1 only for joints 2, 4, 6
-    within ``zone`` (3,) [rad] of a limit that ``direction`` (7,) (the wanted motion, J^T of the twist)
-    points into."""
-    idx = jnp.array(LIMITED_JOINTS)
-    q_l, v_l = q[idx], direction[idx]
-    d_lo, d_up = q_l - model.q_lower[idx], model.q_upper[idx] - q_l
-    d = jnp.where(v_l < 0.0, d_lo, d_up)
-    extra = c * jnp.maximum(zone - d, 0.0) / jnp.maximum(d, 1e-3)
-    return jnp.ones_like(q).at[idx].add(jnp.where(v_l != 0.0, extra, 0.0))
-
-
-def braking_bounds(model: Model, q, v_max, zone, accel, lag_s, q_keep=None):
-    r"""Speed bounds [rad/s] (7,) each: :func:`gen3jax.control.admittance.speed_bounds`, tightened on joints
-    2, 4, 6 so that a servo with a lag ``lag_s`` [s] braking at ``accel`` [rad/s^2] (7,) stops at the limit:
-    :math:`|v| \le \sqrt{2 a \delta + (a T)^2} - a T` toward a limit at distance :math:`\delta`; with
-    ``q_keep`` (7,) [rad], a pose measured inside the limits (clipped to them), a joint may always move
-    toward it at the bound of a stop there (the hold's way back to where the hand let go)."""
-    lo, hi = speed_bounds(model, q, v_max, zone)
-    idx = jnp.array(LIMITED_JOINTS)
-    a = accel[idx]
-    d_lo = jnp.maximum(q[idx] - model.q_lower[idx], 0.0)
-    d_up = jnp.maximum(model.q_upper[idx] - q[idx], 0.0)
-
-    def stop(d):
-        return jnp.sqrt(2.0 * a * d + (a * lag_s) ** 2) - a * lag_s
-
-    lo, hi = lo.at[idx].set(jnp.maximum(lo[idx], -stop(d_lo))), hi.at[idx].set(jnp.minimum(hi[idx], stop(d_up)))
-    if q_keep is not None:
-        k = jnp.clip(q_keep[idx], model.q_lower[idx], model.q_upper[idx])
-        lo = lo.at[idx].set(jnp.minimum(lo[idx], -stop(jnp.maximum(q[idx] - k, 0.0))))
-        hi = hi.at[idx].set(jnp.maximum(hi[idx], stop(jnp.maximum(k - q[idx], 0.0))))
-    return lo, hi
-
-
-def _dls(A, w, lam2):
-    """Rows A (m, 7) -> the map x -> W^-1 A^T (A W^-1 A^T + lambda^2 I)^-1 x, as a (7, m) matrix."""
-    Aw = A / w[None, :]
-    B = Aw @ A.T + lam2 * jnp.eye(A.shape[0], dtype=A.dtype)
-    return jsl.cho_solve(jsl.cho_factor(B, lower=True), Aw).T
-
-
-def prioritized_speeds(J, w, lam2, v, omega, rot_sigma0=0.0, rot_lambda=0.0):
-    """Joint speeds [rad/s] (7,) of a tool velocity v [m/s] (3,) first and an angular velocity omega [rad/s] (3,)
-    in what it leaves free: (translation part, rotation part, null-space projector of both (7, 7)).
-
-    q_t = J_t^#_W v; q_r = N_t (J_r N_t)^#_W (omega - J_r q_t), N_t = I - J_t^#_W J_t, both damped by lambda^2;
-    the rotation also by its own conditioning, lambda_r^2 = rot_lambda^2 (1 - sigma_min^2(J_r N_t) / rot_sigma0^2)_+
-    [1] (the wrist's singularity, which the whole Jacobian's sigma_min hardly tells from Home's: see
-    :data:`ROTATION_SINGULAR_VALUE`), the larger of the two.
-    """
-    eye = jnp.eye(J.shape[1], dtype=J.dtype)
-    P_t = _dls(J[:3], w, lam2)
-    N_t = eye - P_t @ J[:3]
-    J_rn = J[3:] @ N_t
-    s2 = jnp.maximum(jnp.linalg.eigvalsh(J_rn @ J_rn.T)[0], 0.0)
-    lam2_r = jnp.maximum(lam2, rot_lambda**2 * jnp.maximum(1.0 - s2 / jnp.maximum(rot_sigma0, 1e-12) ** 2, 0.0))
-    P_r = N_t @ _dls(J_rn, w, lam2_r)
-    q_t = P_t @ v
-    return q_t, P_r @ (omega - J[3:] @ q_t), N_t - P_r @ J_rn
-
-
-def rotation_share(a, b, v_max):
-    """Largest s in [0, 1] with |a + s b| <= v_max for a feasible ``a`` (|a| <= v_max), all shape (7,)."""
-    room = (v_max - jnp.sign(b) * a) / jnp.maximum(jnp.abs(b), 1e-12)
-    return jnp.clip(jnp.min(room), 0.0, 1.0)
-
-
-def _frame_rotation(frame: str, W_R_T):
-    return W_R_T if frame == "tool" else jnp.eye(3, dtype=W_R_T.dtype)
-
-
-def _rotate(R, x6, inverse: bool):
-    Rm = R.T if inverse else R
-    return jnp.concatenate([Rm @ x6[:3], Rm @ x6[3:]])
-
-
 # --- the step ------------------------------------------------------------------------------------
 
 
@@ -528,6 +377,57 @@ def cartesian_init(model: Model, q) -> CartesianState:
     zero6 = jnp.zeros(6, q.dtype)
     return CartesianState(twist=zero6, wrench_f=zero6, guard=osc_guard.guard_init(zero6), W_p_anchor=W_p_T,
                           W_R_anchor=W_R_T, q_hold=q)
+
+
+def _wrench(g: CartesianGains, cs: CartesianState, J, tau, dt, was_guiding):
+    """The wrench stage: (F (6,), A (6, 7), lambda^2, low-passed F, the guard's new state and its fresh one,
+    the dead-zoned wrench F_db (6,), the force's dead-zone scale s_f and the moment's s_m)."""
+    lam2 = task_space.singular_damping(J, g.singular_value, g.singular_damping)
+    A = task_space.wrench_map(J, lam2)
+    F = A @ tau
+    wrench_f = cs.wrench_f + low_pass_alpha(g.cutoff_hz, dt) * (F - cs.wrench_f)
+    signal = jnp.concatenate([F[:3], F[3:] / g.moment_length])
+    fresh = osc_guard.guard_init(signal)
+    previous = jax.tree.map(lambda a, b: jnp.where(was_guiding, a, b), cs.guard, fresh)
+    guard = osc_guard.guard_step(previous, signal, dt, g.guard_band_hz, g.guard_power_hz, g.guard_threshold,
+                                 g.guard_ratio, g.guard_rate, g.guard_relax_s, g.guard_max)
+    # The force's dead zone narrows (SLIDE_FRACTION) while the arm moves under a sustained push: a slow force
+    # (the guard's low-pass at f1) beyond the inner edge of the zone at rest, which noise does not reach.
+    s_f, s_m = task_space.noise_scale(A)
+    slow_f = jnp.sqrt(jnp.sum(guard.slow2[:3] ** 2))
+    sliding = jnp.any(cs.twist != 0.0) & (slow_f > s_f * (g.deadband[0] - g.deadband_width[0]))
+    s_f = s_f * jnp.where(sliding, SLIDE_FRACTION, 1.0)
+    F_db = jnp.concatenate([
+        task_space.radial_deadband(wrench_f[:3], s_f * g.deadband[0], s_f * g.deadband_width[0]),
+        task_space.radial_deadband(wrench_f[3:], s_m * g.deadband[1], s_m * g.deadband_width[1])])
+    return F, lam2, wrench_f, guard, fresh, F_db, s_f, s_m
+
+
+def _virtual_twist(g: CartesianGains, cs: CartesianState, guard, R, F_db, W_R_T, W_p_T, dt):
+    """The virtual mass-damper(-spring) of one step in the frame R: (the twist nu* (6,), the guard's multiplier L)."""
+    F_c = task_space.rotate(R, F_db, inverse=True)
+    e = task_space.rotate(R, jnp.concatenate([W_p_T - cs.W_p_anchor,
+                                              task_space.rotation_error(W_R_T, cs.W_R_anchor)]), inverse=True)
+    nu0 = cs.twist
+    level = osc_guard.level(guard)
+    net = F_c - g.damping * nu0 - g.stiffness * e
+    iota = osc_guard.intent_scale(jnp.sum(nu0 * net), g.intent_power, g.intent)
+    D = g.damping * level * iota
+    M = g.mass * jnp.sqrt(level)
+    return (M * nu0 + dt * (F_c - g.stiffness * e)) / (M + dt * D + dt * dt * g.stiffness), level
+
+
+def _limited_speeds(model: Model, g: CartesianGains, q, q_hold, v0, a, q_r, dt):
+    """Joint speeds [rad/s] (7,) of the wanted motion ``a`` (translation, elbow, hold) and rotation ``q_r`` within
+    the speed, acceleration and position limits, from the last command ``v0``."""
+    v_max = g.speed_fraction * model.qd_max
+    a = a * jnp.minimum(1.0, jnp.min(v_max / jnp.maximum(jnp.abs(a), 1e-12)))
+    u = a + task_space.rotation_share(a, q_r, v_max) * q_r
+    du = u - v0
+    step = jnp.minimum(1.0, jnp.min(dt * g.accel_max / jnp.maximum(jnp.abs(du), 1e-12)))
+    bounds = task_space.braking_bounds(model, q, v_max, g.limit_zone, BRAKE_FRACTION * g.accel_max, BRAKE_LAG_S,
+                                       q_hold)
+    return jnp.clip(v0 + step * du, *bounds)
 
 
 def cartesian_command(model: Model, frame: str, dt: float, g: CartesianGains, cs: CartesianState, tau_f_null,
@@ -549,68 +449,44 @@ def cartesian_command(model: Model, frame: str, dt: float, g: CartesianGains, cs
     """
     W_R_T, W_p_T = kinematics.tool_pose(model, q)
     J = kinematics.tool_jacobian(model, q)
-    lam2 = singular_damping(J, g.singular_value, g.singular_damping)
-    A = wrench_map(J, lam2)
-    F = A @ tau
-    alpha = low_pass_alpha(g.cutoff_hz, dt)
-    wrench_f = cs.wrench_f + alpha * (F - cs.wrench_f)
-    signal = jnp.concatenate([F[:3], F[3:] / g.moment_length])
-    fresh = osc_guard.guard_init(signal)
-    previous = jax.tree.map(lambda a, b: jnp.where(was_guiding, a, b), cs.guard, fresh)
-    guard = osc_guard.guard_step(previous, signal, dt, g.guard_band_hz, g.guard_power_hz, g.guard_threshold,
-                                 g.guard_ratio, g.guard_rate, g.guard_relax_s, g.guard_max)
-    # The force's dead zone narrows (SLIDE_FRACTION) while the arm moves under a sustained push: a slow force
-    # (the guard's low-pass at f1) beyond the inner edge of the zone at rest, which noise does not reach.
-    s_f, s_m = noise_scale(A)
-    slow_f = jnp.sqrt(jnp.sum(guard.slow2[:3] ** 2))
-    sliding = jnp.any(cs.twist != 0.0) & (slow_f > s_f * (g.deadband[0] - g.deadband_width[0]))
-    s_f = s_f * jnp.where(sliding, SLIDE_FRACTION, 1.0)
-    F_db = jnp.concatenate([radial_deadband(wrench_f[:3], s_f * g.deadband[0], s_f * g.deadband_width[0]),
-                            radial_deadband(wrench_f[3:], s_m * g.deadband[1], s_m * g.deadband_width[1])])
-
-    R = _frame_rotation(frame, W_R_T)
-    F_c = _rotate(R, F_db, inverse=True)
-    e = _rotate(R, jnp.concatenate([W_p_T - cs.W_p_anchor, rotation_error(W_R_T, cs.W_R_anchor)]), inverse=True)
-    nu0 = cs.twist
-    level = osc_guard.level(guard)
-    net = F_c - g.damping * nu0 - g.stiffness * e
-    iota = osc_guard.intent_scale(jnp.sum(nu0 * net), g.intent_power, g.intent)
-    D = g.damping * level * iota
-    M = g.mass * jnp.sqrt(level)
-    nu_star = (M * nu0 + dt * (F_c - g.stiffness * e)) / (M + dt * D + dt * dt * g.stiffness)
-
-    nu_W = _rotate(R, nu_star, inverse=False)
-    w = limit_weights(model, q, J.T @ nu_W, g.limit_zone, g.limit_weight)
-    q_t, q_r, N = prioritized_speeds(J, w, lam2, nu_W[:3], nu_W[3:], ROTATION_SINGULAR_VALUE,
-                                     ROTATION_SINGULAR_DAMPING)
-    tau_f_null = tau_f_null + alpha * (tau - J.T @ F - tau_f_null)
-    null_db = radial_deadband(tau_f_null, g.null_deadband, g.null_deadband_width)
+    F, lam2, wrench_f, guard, fresh, F_db, s_f, s_m = _wrench(g, cs, J, tau, dt, was_guiding)
+    R = task_space.frame_rotation(frame, W_R_T)
+    nu_star, level = _virtual_twist(g, cs, guard, R, F_db, W_R_T, W_p_T, dt)
+    nu_W = task_space.rotate(R, nu_star, inverse=False)
+    w = task_space.limit_weights(model, q, J.T @ nu_W, g.limit_zone, g.limit_weight)
+    q_t, q_r, N = task_space.prioritized_speeds(J, w, lam2, nu_W[:3], nu_W[3:], ROTATION_SINGULAR_VALUE,
+                                                ROTATION_SINGULAR_DAMPING)
+    tau_f_null = tau_f_null + low_pass_alpha(g.cutoff_hz, dt) * (tau - J.T @ F - tau_f_null)
+    null_db = task_space.radial_deadband(tau_f_null, g.null_deadband, g.null_deadband_width)
     qd_null = N @ (null_db / g.null_damping)
     engaged = jnp.any(F_db != 0.0) | jnp.any(null_db != 0.0)
     offset = q - cs.q_hold
     offset = jnp.where(jnp.isinf(model.q_upper), jnp.arctan2(jnp.sin(offset), jnp.cos(offset)), offset)
     hold = jnp.where(engaged, 0.0, -g.hold_gain * offset)
-
-    v_max = g.speed_fraction * model.qd_max
-    a = q_t + qd_null + hold
-    a = a * jnp.minimum(1.0, jnp.min(v_max / jnp.maximum(jnp.abs(a), 1e-12)))
-    u = a + rotation_share(a, q_r, v_max) * q_r
-    du = u - v0
-    step = jnp.minimum(1.0, jnp.min(dt * g.accel_max / jnp.maximum(jnp.abs(du), 1e-12)))
-    v = jnp.clip(v0 + step * du, *braking_bounds(model, q, v_max, g.limit_zone, BRAKE_FRACTION * g.accel_max,
-                                                 BRAKE_LAG_S, cs.q_hold))
+    v = _limited_speeds(model, g, q, cs.q_hold, v0, q_t + qd_null + hold, q_r, dt)
 
     v = jnp.where(guiding, v, 0.0)
-    twist = jnp.where(guiding & engaged, _rotate(R, J @ v, inverse=True), 0.0)  # the hold is no virtual motion
+    twist = jnp.where(guiding & engaged, task_space.rotate(R, J @ v, inverse=True), 0.0)  # the hold: no virtual motion
     loaded = ((jnp.linalg.norm(F[:3]) > s_f * g.deadband[0]) | (jnp.linalg.norm(F[3:]) > s_m * g.deadband[1])
               | jnp.any(null_db != 0.0))
     q_hold = jnp.where(guiding & ~(engaged & loaded), cs.q_hold, q)
-    wrench_f = jnp.where(guiding, wrench_f, 0.0)
-    tau_f_null = jnp.where(guiding, tau_f_null, 0.0)
     guard = jax.tree.map(lambda a, b: jnp.where(guiding, a, b), guard, fresh)
-    new = CartesianState(twist=twist, wrench_f=wrench_f, guard=guard, W_p_anchor=cs.W_p_anchor,
-                         W_R_anchor=cs.W_R_anchor, q_hold=q_hold)
-    return new, tau_f_null, v, {"wrench": F, "level": level}
+    new = CartesianState(twist=twist, wrench_f=jnp.where(guiding, wrench_f, 0.0), guard=guard,
+                         W_p_anchor=cs.W_p_anchor, W_R_anchor=cs.W_R_anchor, q_hold=q_hold)
+    return new, jnp.where(guiding, tau_f_null, 0.0), v, {"wrench": F, "level": level}
+
+
+def cartesian_step(model: Model, config, g: CartesianGains, state: ControllerState, sample: Sample):
+    """The law's sample for the dispatcher: the estimate and its zeroing, then :func:`cartesian_command`."""
+    observer_state, tau_ext, zero, tau_zeroed = torque_observer.estimate(
+        config.observer, config.dt, config.zero_samples, g.observer_gain, g.zero_tol, g.zero_speed, state.observer,
+        state.zero, sample.qd, sample.tau, sample.terms)
+    cart, tau_f, v, _ = cartesian_command(model, config.frame, config.dt, g, state.law_state, state.tau_f,
+                                          state.qd_cmd, sample.q, tau_zeroed, zero.guiding > 0.5,
+                                          state.zero.guiding > 0.5)
+    new = ControllerState(tau_ext=tau_ext, tau_f=tau_f, qd_cmd=v, q_anchor=state.q_anchor, observer=observer_state,
+                          zero=zero, law_state=cart)
+    return new, v
 
 
 def check_frame(frame: str) -> None:
@@ -619,6 +495,38 @@ def check_frame(frame: str) -> None:
         raise ValueError(f"ControllerConfig: frame must be one of {FRAMES}, got {frame!r}")
 
 
-def zero_samples(zero_s: float, dt: float) -> int:
-    """Samples of the zeroing window: ceil(zero_s / dt) (0: no zeroing)."""
-    return 0 if zero_s <= 0 else max(1, math.ceil(zero_s / dt - 1e-9))
+GUARD_PASSIVITY = 0.99
+"""Tuning: the guard's rate is capped at this fraction of 4 min(D / M) (the passivity of its mass growth)."""
+
+
+def passive_guard(g: CartesianGains) -> CartesianGains:
+    """The gains with the guard's rate capped at ``GUARD_PASSIVITY * 4 min(D / M)`` (traceable), so that tuned
+    damping and mass keep :func:`validate_cartesian_gains` true."""
+    return g._replace(guard_rate=jnp.minimum(g.guard_rate, GUARD_PASSIVITY * 4.0 * jnp.min(g.damping / g.mass)))
+
+
+LAW = ControlLaw(
+    name="cartesian",
+    summary="Cartesian admittance at the tool, with its oscillation guard (the default)",
+    gains_type=CartesianGains,
+    default_gains=default_cartesian_gains,
+    validate=validate_cartesian_gains,
+    command=cartesian_step,
+    bounds=BOUNDS,
+    shapes=SHAPES,
+    init=cartesian_init,
+    outputs=("velocity",),
+    zero_s=ZERO_S,
+    needs_bias=lambda config: config.observer == "direct",
+    needs_mass=lambda config: False,
+    check_config=lambda config: check_frame(config.frame),
+    tuning=Tuning(
+        fields=("mass", "damping", "deadband", "cutoff_hz", "hold_gain", "null_damping", "null_deadband",
+                "observer_gain", "guard_threshold", "guard_rate", "guard_max", "intent", "intent_power", "accel_max"),
+        spec=(("mass", "group"), ("damping", "group"), ("deadband", "each"), ("cutoff_hz", "all"),
+              ("hold_gain", "all"), ("observer_gain", "all"), ("guard_threshold", "all"), ("intent", "all")),
+        linked={"deadband": "deadband_width", "null_deadband": "null_deadband_width"},
+        constrain=passive_guard,
+    ),
+)
+"""The Cartesian admittance at the tool (not its stiffness: no spring toward an anchor unless asked)."""

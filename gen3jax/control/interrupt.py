@@ -13,7 +13,7 @@ Modes (``InterruptState.mode``)::
   acceleration, :math:`\bar a` the motion limit), so that
   :math:`|\dot\sigma \dot q_r + \sigma^2 \ddot q_r| \le 1.5 V/T_r + A \le \bar a`: the restart is
   within the limits even mid-motion.
-- YIELD: the admittance controller :func:`gen3jax.control.admittance.controller_step`. It runs on
+- YIELD: the admittance controller :func:`gen3jax.control.step.controller_step`. It runs on
   every sample (its observer residual is the detection signal) with its integrator reset to the
   current command, so at the switch it continues from the command of the previous sample
   (bumpless; afterwards its acceleration limit bounds the change per sample). The detector of
@@ -52,9 +52,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from gen3jax.control import admittance, observer, trajectory
 from gen3jax.control import detect as detection
-from gen3jax.control.gains import AdmittanceGains, default_gains
+from gen3jax.control import joint, law, observer, shaping, step, trajectory
 from gen3jax.model.types import Model
 from gen3jax.types import FAULT_LIMIT, Feedback
 
@@ -68,7 +67,7 @@ N_NEAREST = 512  # trajectory samples searched for the nearest point
 class InterruptConfig:
     """Static choices (hashable: a ``jit`` static argument)."""
 
-    controller: admittance.ControllerConfig = admittance.ControllerConfig()
+    controller: step.ControllerConfig = step.ControllerConfig()
     """The admittance step used while yielding: period ``dt``, output path, observer."""
     signal: str = "momentum"
     """Detection signal: ``"momentum"`` (observer residual) or ``"acceleration"`` (the report's trigger)."""
@@ -77,8 +76,9 @@ class InterruptConfig:
 
     def __post_init__(self):
         c = self.controller
-        if not isinstance(c, admittance.ControllerConfig) or c.mode != "admittance":
-            raise ValueError("InterruptConfig: controller must be a ControllerConfig in mode 'admittance'")
+        if not isinstance(c, step.ControllerConfig) or c.law is not joint.LAW:
+            raise ValueError(f"InterruptConfig: controller must be a ControllerConfig of the joint-space law "
+                             f"(mode {joint.LAW.name!r})")
         if self.signal not in detection.SIGNALS:
             raise ValueError(f"InterruptConfig: signal must be one of {detection.SIGNALS}, got {self.signal!r}")
         if self.signal == "momentum" and c.observer != "momentum":
@@ -94,7 +94,7 @@ class InterruptParams(NamedTuple):
     """The task."""
     track: trajectory.TrackGains
     detect: detection.DetectorParams
-    gains: AdmittanceGains
+    gains: joint.AdmittanceGains
     """Admittance gains while yielding (speed limit at least the motion limit, so that the switch never
     clips, see :func:`interrupt_params`)."""
     limits: trajectory.Limits
@@ -123,7 +123,7 @@ class InterruptState(NamedTuple):
     move_t: Any
     """Time along the return move [s], shape ()."""
     detector: detection.DetectorState
-    controller: admittance.ControllerState
+    controller: law.ControllerState
     """Admittance state (its observer runs on every sample)."""
     qd_cmd: Any
     """Last joint-speed command [rad/s], shape (7,) (0 in torque output)."""
@@ -140,19 +140,19 @@ def interrupt_params(
     config: InterruptConfig,
     traj: trajectory.Trajectory,
     *,
-    gains: AdmittanceGains | None = None,
+    gains: joint.AdmittanceGains | None = None,
     track: trajectory.TrackGains | None = None,
     detect: detection.DetectorParams | None = None,
     limits: trajectory.Limits | None = None,
 ) -> InterruptParams:
     """Validated :class:`InterruptParams` (host-side, concrete arrays).
 
-    Defaults: :func:`~gen3jax.control.gains.default_gains`, :func:`~gen3jax.control.trajectory.track_gains`,
+    Defaults: :func:`~gen3jax.control.joint.default_gains`, :func:`~gen3jax.control.trajectory.track_gains`,
     :func:`~gen3jax.control.detect.detector_params` for the config's signal and rate, and motion limits of
     0.6 of the arm's speed and 0.8 of its acceleration.
 
     The admittance speed limit is raised, where needed, to the motion limit ``limits.qd_max``: the
-    tracking commands are clipped to the same bounds (:func:`gen3jax.control.admittance.speed_bounds`),
+    tracking commands are clipped to the same bounds (:func:`gen3jax.control.shaping.speed_bounds`),
     so the admittance's clip is the identity on them and entering YIELD never jumps.
 
     Raises:
@@ -160,7 +160,7 @@ def interrupt_params(
         leaves no headroom below it (a restart mid-motion would then exceed the limit).
     """
     dt = config.controller.dt
-    gains = default_gains(model) if gains is None else gains
+    gains = joint.default_gains(model) if gains is None else gains
     track = trajectory.track_gains(model) if track is None else track
     detect = detection.detector_params(model, config.signal, dt) if detect is None else detect
     limits = trajectory.limits(model, speed=0.6, accel=0.8) if limits is None else limits
@@ -190,7 +190,7 @@ def _pick(c, a, b):
 def interrupt_init(model: Model, config: InterruptConfig, params: InterruptParams, feedback: Feedback,
                    approach: bool = True) -> InterruptState:
     """The state at the first sample: RETURN towards the trajectory's start (``approach``), else TRACK at s = 0."""
-    ctrl = admittance.init_state(config.controller, params.gains, model, feedback)
+    ctrl = step.init_state(model, config.controller, params.gains, feedback)
     q = ctrl.q_anchor
     zero = jnp.zeros_like(q)
     move = trajectory.plan_move(model, q, zero, params.traj.q[0], params.limits)
@@ -229,7 +229,7 @@ def interrupt_step(model: Model, config: InterruptConfig, params: InterruptParam
     velocity = config.controller.output == "velocity"
 
     # The admittance step on every sample, its integrator starting from the current command.
-    ctrl, adm_cmd = admittance.controller_step(model, config.controller, params.gains,
+    ctrl, adm_cmd = step.controller_step(model, config.controller, params.gains,
                                         state.controller._replace(qd_cmd=state.qd_cmd), feedback)
     # The servo lag of the speed path is the lead the tracking inverts; torque output expects nothing.
     v_hat = detection.expected_speed(state.v_hat, state.qd_cmd, params.track.lead, dt) if velocity else state.v_hat
@@ -262,7 +262,7 @@ def interrupt_step(model: Model, config: InterruptConfig, params: InterruptParam
     if velocity:
         # Within the motion limits, shrunk near a position limit as the admittance's are (so that these
         # commands always lie inside its bounds), whatever the position error.
-        bounds = admittance.speed_bounds(model, q, params.limits.qd_max, params.gains.repulsion_zone)
+        bounds = shaping.speed_bounds(model, q, params.limits.qd_max, params.gains.repulsion_zone)
         cmd_track = jnp.clip(trajectory.track_velocity(model, params.traj, params.track, s, sigma, q), *bounds)
         cmd_move = jnp.clip(trajectory.track_velocity(model, move, params.track, move_t, 1.0, q), *bounds)
     else:

@@ -221,3 +221,28 @@ def request_zeroing(state: ZeroState) -> ZeroState:
     """Zero again ("on request"): guiding off until a new steady window has been measured."""
     zero = jnp.zeros_like(state.count)
     return state._replace(total=jnp.zeros_like(state.total), count=zero, guiding=zero)
+
+
+def estimate(kind: str, dt: float, n_window: int, gain, zero_tol, zero_speed, observer_state: ObserverState,
+             zero: ZeroState, qd, tau, terms: DynamicsTerms):
+    """The hand's torque of one sample: the estimate of ``kind``, then the start-up zeroing.
+
+    Args:
+      kind: ``"momentum"`` (:func:`momentum_observer_step`) or ``"direct"`` (:func:`direct_estimate`), static.
+      dt: sample period [s]; n_window: samples of the zeroing window (static, 0: no zeroing).
+      gain: K_O [1/s], shape (7,); zero_tol [N m], shape (7,); zero_speed [rad/s], shape (): of :func:`zeroing_step`.
+      observer_state, zero: the previous :class:`ObserverState` and :class:`ZeroState`.
+      qd: measured joint speeds [rad/s]; tau: measured joint torques [N m], shape (7,).
+      terms: :func:`dynamics_terms` at the sample.
+
+    Returns:
+      (observer state, raw estimate [N m], zeroing state, zeroed estimate [N m]).
+    """
+    if kind == "momentum":
+        observer_state = momentum_observer_step(terms, observer_state, tau, gain, dt)
+        tau_ext = observer_state.r
+    else:
+        tau_ext = direct_estimate(terms, tau)
+    if n_window:
+        zero = zeroing_step(zero, tau_ext, qd, n_window, zero_tol, zero_speed)
+    return observer_state, tau_ext, zero, tau_ext - zero.offset

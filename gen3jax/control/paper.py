@@ -1,6 +1,7 @@
 r"""The report's Algorithm 1 (drag by threshold-filtered torques), kept faithful for comparison.
 
-Run it through the common step with ``ControllerConfig(mode="paper")`` and :class:`PaperGains`.
+Run it through :func:`gen3jax.control.step.controller_step` with ``ControllerConfig(mode="paper")`` and
+:class:`PaperGains`.
 Per sample, with the loop period :math:`\Delta T`:
 
 .. math::
@@ -32,11 +33,45 @@ The hard threshold has zero derivative almost everywhere: gradients w.r.t. ``thr
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import numpy as np
 
-from gen3jax.control.gains import PaperGains
+from gen3jax.control.law import FASTEST_RATE_HZ, Bound, ControlLaw, ControllerState, Sample, check_fields
 from gen3jax.control.observer import DynamicsTerms
+from gen3jax.model.types import N_JOINTS, Model
+
+
+class PaperGains(NamedTuple):
+    """Gains of the report's Algorithm 1."""
+
+    k: Any
+    """Position gain of the speed command qd_u = -k (q - q_d) [1/s], shape ()."""
+    threshold: Any
+    """Torque threshold: measured torques with |tau| below it are zeroed [N m], shape (7,)."""
+
+
+SHAPES = {"k": (), "threshold": (N_JOINTS,)}
+SIGNS = {"k": "pos", "threshold": "nonneg"}
+BOUNDS = {
+    "k": Bound(0.1, FASTEST_RATE_HZ, "1/s", "k dT < 1 at the 1 kHz control rate", hi_open=True),
+    "threshold": Bound(0.0, 50.0, "N m", "above the joints' torques nothing would move"),
+}
+"""Plausible range per field, checked after the sign."""
+
+
+def default_paper_gains(model: Model, dt: float | None = None) -> PaperGains:
+    """Gains for Algorithm 1 that stay stable at 1 kHz (k dT = 0.01); not the report's own numbers. The same at
+    every control period ``dt`` [s]."""
+    del dt
+    return PaperGains(k=jnp.asarray(10.0, model.dtype), threshold=jnp.asarray(np.ones(N_JOINTS), model.dtype))
+
+
+def validate_paper_gains(gains: PaperGains) -> None:
+    """Raise ValueError naming the field with a wrong shape, NaN/inf, a bad sign or an implausible value."""
+    check_fields(gains, SHAPES, BOUNDS, SIGNS)
 
 
 def hard_threshold(tau, threshold):
@@ -62,3 +97,35 @@ def paper_command(gains: PaperGains, q, qd, tau, terms: DynamicsTerms, dt):
     qd_d = qd + qdd * dt
     q_d = q + qd_d * dt + 0.5 * qdd * dt * dt
     return -gains.k * (q - q_d)
+
+
+def paper_step(model: Model, config, gains: PaperGains, state: ControllerState, sample: Sample):
+    """The law's sample for the dispatcher: the command, and the algorithm's torque estimate kept in the state."""
+    del model
+    command = paper_command(gains, sample.q, sample.qd, sample.tau, sample.terms, config.dt)
+    return state._replace(tau_ext=torque_estimate(gains, sample.tau, sample.terms), qd_cmd=command), command
+
+
+def _check_config(config) -> None:
+    if config.zero_s:
+        raise ValueError("ControllerConfig: mode 'paper' is the report's algorithm as written: no zeroing")
+
+
+LAW = ControlLaw(
+    name="paper",
+    summary="the report's P-law (Algorithm 1), kept faithful for comparison",
+    gains_type=PaperGains,
+    default_gains=default_paper_gains,
+    validate=validate_paper_gains,
+    command=paper_step,
+    bounds=BOUNDS,
+    shapes=SHAPES,
+    outputs=("velocity",),
+    zero_s=None,
+    needs_bias=lambda config: True,
+    needs_mass=lambda config: True,
+    check_config=_check_config,
+    rates_hz=(20.0, 10.0),
+    plausibility=False,
+)
+"""The report's P-law, run at the report's 10-20 Hz by ``gen3jax bench feel``."""

@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gen3jax.control.admittance import _anchor_offset as joint_offset
+from gen3jax.control.shaping import anchor_offset as joint_offset
 from gen3jax.model.types import N_JOINTS, Model
 
 QDD_MAX = 5.0

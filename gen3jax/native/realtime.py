@@ -111,7 +111,7 @@ def gravity(model: Model, *, form: str = DEFAULT_FORM, **options):
 def step(step_fn, gains, state, feedback, **options):
     """A native ``(gains, state, feedback) -> (state, command)`` from a pure step function.
 
-    ``step_fn`` is e.g. ``functools.partial(gen3jax.control.admittance.controller_step, model, config)``
+    ``step_fn`` is e.g. ``functools.partial(gen3jax.control.step.controller_step, model, config)``
     (model and config closed over: constants of the C code); ``gains``, ``state`` and ``feedback``
     are examples of the pytrees it is called with (``feedback.t`` a Python float and
     ``feedback.fault`` a Python int, as :func:`gen3jax.runtime.loop.normalize_feedback` sends them).

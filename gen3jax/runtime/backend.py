@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from gen3jax import native
-from gen3jax.control.admittance import ControllerConfig, controller_step, init_state
+from gen3jax.control.step import ControllerConfig, controller_step, init_state
 from gen3jax.model.types import N_JOINTS, Model
 from gen3jax.types import Feedback
 
@@ -37,18 +37,8 @@ def example_feedback(model: Model) -> Feedback:
 
 
 def example_gains(model: Model, config: ControllerConfig):
-    """The default gains of ``config.mode`` (their structure and shapes are those of any valid gains)."""
-    from gen3jax.control import cartesian
-    from gen3jax.control.gains import default_gains, default_paper_gains
-
-    if config.mode == "cartesian":
-        return cartesian.default_cartesian_gains(model, config.dt)
-    return default_paper_gains(model) if config.mode == "paper" else default_gains(model)
-
-
-def controller_init(model: Model, config: ControllerConfig, gains, feedback: Feedback):
-    """:func:`gen3jax.control.admittance.init_state` with model and config first (to close them over)."""
-    return init_state(config, gains, model, feedback)
+    """The default gains of ``config``'s law (their structure and shapes are those of any valid gains)."""
+    return config.law.default_gains(model, config.dt)
 
 
 class NativeBuild:
@@ -104,7 +94,7 @@ def _controller_work(model: Model, config: ControllerConfig, gains, backend: str
     # shapes, so that a cached start only loads two libraries)
     gains = example_gains(model, config) if gains is None else gains
     fb = example_feedback(model)
-    init = functools.partial(controller_init, model, config)
+    init = functools.partial(init_state, model, config)
     built = native.build({"init": (init, (gains, fb))}, backend=backend, **options)
     state = jax.tree_util.tree_map(np.asarray, built["init"](gains, fb))
     step = functools.partial(controller_step, model, config)

@@ -9,7 +9,7 @@ Per cycle (period :math:`T = 1/\\text{rate}`):
    CPU it runs on, for ``spin_s`` of each period);
 2. ``robot.read()``; the checks below run on the sample;
 3. ``state, command = step(gains, state, feedback)``, the step of
-   :func:`gen3jax.control.admittance.controller_step`, the same function the simulated arm and the MJX
+   :func:`gen3jax.control.step.controller_step`, the same function the simulated arm and the MJX
    rollouts run (on every sample, a repeated one included, as there), compiled to C by
    :mod:`gen3jax.native` or jitted by XLA (:func:`make_controller`'s ``backend``; the log's metadata
    says which ran: ``backend``, ``backend_note``, ``plant_backend``); the command comes back as NumPy;
@@ -59,6 +59,7 @@ so no collection pauses a cycle.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import gc
 import logging
 import math
@@ -73,7 +74,7 @@ import jax
 import numpy as np
 
 from gen3jax import kinematics, native
-from gen3jax.control.admittance import ControllerConfig, init_state, make_step
+from gen3jax.control.step import ControllerConfig, init_state, make_step
 from gen3jax.model.types import N_JOINTS, Model
 from gen3jax.runtime import backend as controller_backend
 from gen3jax.runtime import metrics
@@ -197,7 +198,7 @@ class Controller(NamedTuple):
 
 
 def make_controller(model: Model, config: ControllerConfig, backend: str = "auto", **options) -> Controller:
-    """The :class:`Controller` of :func:`gen3jax.control.admittance.controller_step` for this arm and config.
+    """The :class:`Controller` of :func:`gen3jax.control.step.controller_step` for this arm and config.
 
     Args:
       model: the arm (closed over: its numbers are constants of the compiled step).
@@ -221,7 +222,7 @@ def make_controller(model: Model, config: ControllerConfig, backend: str = "auto
     if backend == "xla":
         step = make_step(model, config)
         # jitted: one compilation (and one persistent-cache entry) instead of an op-by-op first call
-        init = jax.jit(lambda gains, fb: init_state(config, gains, model, fb))
+        init = jax.jit(functools.partial(init_state, model, config))
         return Controller(config=config, step=step, init=init)
     gains = options.pop("gains", None)
     build = controller_backend.ControllerBuild(model, config, backend, gains, **options)

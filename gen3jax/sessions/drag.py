@@ -3,7 +3,7 @@
 :func:`simulate_drag` drags the simulated arm along a scripted hand path with the standard runner
 and returns the run and its figures (:func:`gen3jax.runtime.metrics.summarize`); :func:`guide`
 runs the same loop on any arm (the real one through ``KortexArm``); :func:`feel_figures` adds the
-per-run feel figures of issue 11 (release motion, ripple, band RMS and growth while held, mean force).
+per-run feel figures (release motion, ripple, band RMS and growth while held, mean force).
 ``gen3jax demo`` and ``gen3jax drag`` (:mod:`gen3jax.cli.drag`) print them.
 """
 
@@ -13,19 +13,19 @@ import math
 
 import numpy as np
 
+from gen3jax.control.laws import DEFAULT_LAW, LAWS, get_law, torque_laws
+
 HAND_PATHS = ("push", "pull", "push_pull_hold_release", "circle", "none")
 KORTEX_MODES = ("high_level", "low_level_velocity", "low_level_torque")
 REQUIRED_KEYS = ("effort_Ns", "peak_force_N", "tracking_rms_m", "drift_m", "oscillation_index",
                  "limit_violations", "cycle_median_us", "cycle_p99_us", "overruns")
 
 
-MODES = ("cartesian", "admittance", "paper")
-"""Drag controllers: Cartesian admittance at the tool, joint-space admittance, the report's P-law."""
-DEFAULT_MODE = "cartesian"
+MODES = tuple(LAWS)
+"""Drag controllers, the laws of :data:`gen3jax.control.laws.LAWS`: Cartesian admittance at the tool, joint-space
+admittance, the report's P-law."""
+DEFAULT_MODE = DEFAULT_LAW
 """The drag mode of every session and command that does not name one: the same feel in every direction."""
-TORQUE_MODES = ("admittance",)
-"""Modes with a joint-torque output (Kortex ``low_level_torque``); the others command joint speeds."""
-GAINS_CLASS = {"admittance": "AdmittanceGains", "cartesian": "CartesianGains", "paper": "PaperGains"}
 HOLD_WINDOW_S = 1.0
 """The end of the grip before the release over which :func:`feel_figures` takes ripple, band RMS and growth [s]
 (the last second of ``push_pull_hold_release``'s 1.5 s hold)."""
@@ -43,9 +43,9 @@ def controller_output(mode: str, kortex_mode: str | None) -> str:
     """
     if kortex_mode != "low_level_torque":
         return "velocity"
-    if mode not in TORQUE_MODES:
+    if "torque" not in get_law(mode).outputs:
         raise ValueError(f"--mode {mode} commands joint speeds; it cannot run in --kortex-mode low_level_torque "
-                         f"(use --mode {' or '.join(TORQUE_MODES)}, or a velocity --kortex-mode)")
+                         f"(use --mode {' or '.join(torque_laws())}, or a velocity --kortex-mode)")
     return "torque"
 
 
@@ -58,17 +58,15 @@ def drag_gains(model, mode: str, path, dt: float = 1e-3):
         names the file and the field), or a file holding the other mode's gains;
         :class:`gen3jax.control.gains.GainsRateError`: a file tuned at other control rates than ``1 / dt``.
     """
-    from gen3jax.control.cartesian import default_cartesian_gains
-    from gen3jax.control.gains import check_gains_rate, default_gains, default_paper_gains, load_gains
+    from gen3jax.control.gains import check_gains_rate, load_gains
 
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    law = get_law(mode)
     if path is None:
-        if mode == "cartesian":
-            return default_cartesian_gains(model, dt)
-        return default_gains(model) if mode == "admittance" else default_paper_gains(model)
+        return law.default_gains(model, dt)
     gains, meta = load_gains(path, dtype=model.dtype)
-    if type(gains).__name__ != GAINS_CLASS[mode]:
+    if not isinstance(gains, law.gains_type):
         raise ValueError(f"gains file {path} holds {type(gains).__name__}, not gains for --mode {mode}")
     check_gains_rate(meta, path, 1.0 / dt)
     return gains
@@ -85,7 +83,7 @@ def drag_controller(model, mode: str = DEFAULT_MODE, *, dt: float, output: str =
                     backend: str = "auto"):
     """The :class:`gen3jax.runtime.loop.Controller` of a drag in ``mode`` at period ``dt`` [s]; its native build
     starts now, in the background (:func:`gen3jax.runtime.loop.make_controller`)."""
-    from gen3jax.control.admittance import ControllerConfig
+    from gen3jax.control.step import ControllerConfig
     from gen3jax.runtime.loop import make_controller
 
     return make_controller(model, ControllerConfig(mode=mode, output=output, dt=dt), backend=backend)

@@ -170,7 +170,7 @@ def pose_controller(model, poses, rate_hz: float, durations, dwell_s: float = DW
     import jax
     import jax.numpy as jnp
 
-    from gen3jax.control.admittance import ControllerConfig
+    from gen3jax.control.step import ControllerConfig
     from gen3jax.runtime.loop import Controller
 
     dtype = model.dtype

@@ -14,7 +14,7 @@ MuJoCo's C step replaced by ``mjx.step``:
 Every ``divisor`` periods the controller runs, before the physics, behind the boundary the SimArm
 has, traced here in jnp (the same functions the SimArm runs in NumPy): the sample, in the Kortex
 units sim_cycle encodes it in, is delivered by :func:`gen3jax.types.kortex_feedback` (continuous
-joints wrapped to (-pi, pi], NaN/limit flags); :func:`gen3jax.control.admittance.controller_step`
+joints wrapped to (-pi, pi], NaN/limit flags); :func:`gen3jax.control.step.controller_step`
 (the function of the real-time loop) computes the command; :func:`gen3jax.types.limit_velocity`
 (or :func:`~gen3jax.types.limit_torque`) clips it to the limits and the arm holds it until the next
 control period. A refused command (NaN/inf) is held as zero speed in speed mode, as a SimArm that
@@ -64,7 +64,8 @@ with contextlib.redirect_stdout(io.StringIO()):  # mjx prints "Failed to import 
     from mujoco import mjx
 
 from gen3jax import kinematics, types
-from gen3jax.control.admittance import ControllerConfig, ControllerState, controller_step, init_state
+from gen3jax.control.law import ControllerState
+from gen3jax.control.step import ControllerConfig, controller_step, init_state
 from gen3jax.model.mjcf import to_mjcf
 from gen3jax.model.types import Model
 from gen3jax.sim import faults as fault_model
@@ -293,7 +294,7 @@ def init_carry(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios) -> Carry
         s_j, out = _cycle(plant, cfg, sp, state, -j * plant.dt, first, q0, zero, zero, zero, zero, speed, noise)
         run = j <= delay  # the cycle at t = 0 always runs
         state = s_j if j == 0 else jax.tree.map(lambda a, b, run=run: jnp.where(run, a, b), s_j, state)
-    ctrl = init_state(cfg.controller, gains, plant.model, delivered(plant.model, out))
+    ctrl = init_state(plant.model, cfg.controller, gains, delivered(plant.model, out))
     return Carry(qpos=q0, qvel=zero, sim=state, out=out, ctrl=ctrl, cmd=zero, torque_mode=speed)
 
 

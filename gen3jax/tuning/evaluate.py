@@ -20,11 +20,13 @@ after the arm's limits; the log's ``tool_position[c]`` is ``Record.W_p_T[c D - 1
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import numpy as np
 
 from gen3jax import types
-from gen3jax.control.admittance import ControllerConfig, init_state, make_step
+from gen3jax.control.step import ControllerConfig, init_state, make_step
 from gen3jax.model.types import Model
 from gen3jax.robot.sim_arm import SimArm
 from gen3jax.runtime.loop import Controller, LoopConfig, run_loop
@@ -35,13 +37,13 @@ from gen3jax.sim.plant import DT, Record
 from gen3jax.sim.scenarios import Scenarios, take
 
 # one compilation per controller config (and model structure), shared by every call
-_init = jax.jit(init_state, static_argnums=(0,))
+_init = jax.jit(init_state, static_argnums=(1,))
 
 
 def controller_of(model: Model, config: ControllerConfig, step=None) -> Controller:
     """The ``run_loop`` controller of ``config``; ``step``: a jitted ``make_step(model, config)`` to reuse."""
     step = make_step(model, config) if step is None else step
-    return Controller(config=config, step=step, init=lambda gains, fb: _init(config, gains, model, fb))
+    return Controller(config=config, step=step, init=functools.partial(_init, model, config))
 
 
 def loop_config(cfg: RolloutConfig, delay: int) -> LoopConfig:

@@ -42,8 +42,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from gen3jax import kinematics
-from gen3jax.control.admittance import ControllerConfig
 from gen3jax.control.observer import dynamics_terms
+from gen3jax.control.step import ControllerConfig
 from gen3jax.model.types import Model
 
 OMEGA = jnp.logspace(-1.0, 4.0, 400)

@@ -8,7 +8,7 @@ A tuned field is its hand-set default times a positive factor,
    |\theta| \le \theta_{max},
 
 with :math:`\gamma(j)` the group of joint j: ``"joint"`` (7 parameters), ``"group"`` (2: the big
-joints 1-4 and the wrist 5-7, as :func:`gen3jax.control.gains.default_gains` sets them) or
+joints 1-4 and the wrist 5-7, as :func:`gen3jax.control.joint.default_gains` sets them) or
 ``"all"`` (1). Positivity holds by construction, :math:`\theta = 0` are the defaults, and equal
 steps in :math:`\theta` are equal ratios, which suits gains spanning decades. A zero default
 (stiffness) starts from its floor. :math:`\theta` is clipped to :math:`\pm\theta_{max}` after every
@@ -31,8 +31,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from gen3jax.control.admittance import ControllerConfig
 from gen3jax.control.gains import validate_gains
+from gen3jax.control.step import ControllerConfig
 from gen3jax.model.types import N_JOINTS
 
 TUNABLE = ("inertia", "inertia_scale", "damping", "stiffness", "deadband", "cutoff_hz")
@@ -148,7 +148,7 @@ class TuneSpec:
         if self.kind == "cartesian":
             from gen3jax.control.cartesian import BOUNDS as table
         else:
-            from gen3jax.control.gains import BOUNDS as table
+            from gen3jax.control.joint import BOUNDS as table
         lo, hi = {}, {}
         for field, grouping in self.fields:
             idx = group_index(self.kind, field, grouping)

@@ -26,9 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gen3jax.control.admittance import ControllerConfig, make_step
 from gen3jax.control.cartesian import CartesianGains, default_cartesian_gains
-from gen3jax.control.gains import AdmittanceGains, PaperGains, default_gains, default_paper_gains
+from gen3jax.control.joint import AdmittanceGains, default_gains
+from gen3jax.control.paper import PaperGains, default_paper_gains
+from gen3jax.control.step import ControllerConfig, make_step
 from gen3jax.model.types import Model
 from gen3jax.runtime import metrics
 from gen3jax.sim import mjx_rollout, sharding

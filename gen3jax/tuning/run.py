@@ -46,9 +46,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from gen3jax import types
-from gen3jax.control.admittance import ControllerConfig
 from gen3jax.control.cartesian import default_cartesian_gains
-from gen3jax.control.gains import default_gains, default_paper_gains, load_gains, save_gains
+from gen3jax.control.gains import load_gains, save_gains
+from gen3jax.control.joint import default_gains
+from gen3jax.control.paper import default_paper_gains
+from gen3jax.control.step import ControllerConfig
 from gen3jax.files import write_text_atomic
 from gen3jax.model import gen3
 from gen3jax.runtime import metrics
@@ -64,7 +66,7 @@ LOWER_IS_BETTER = ("trajectory_loss", "trajectory_loss_median", "rollout_trackin
                    "trajectory_loss_max", "peak_force_n", "peak_force_n_max")
 """Validation figures (:func:`validate_on_simarm`) where lower is better (all but ``success_rate``)."""
 INERTIA_MODES = ("diagonal", "scaled_m")
-"""Values of :attr:`TuneConfig.inertia` (:class:`gen3jax.control.admittance.ControllerConfig`)."""
+"""Values of :attr:`TuneConfig.inertia` (:class:`gen3jax.control.step.ControllerConfig`)."""
 MODES = ("admittance", "cartesian")
 """Values of :attr:`TuneConfig.mode`: the controller tuned."""
 VALIDATIONS = ("cpu", "mjx")

@@ -1,0 +1,291 @@
+r"""The joint-space admittance law (``ControllerConfig(mode="admittance")``): a virtual mass-damper per joint.
+
+Run through :func:`gen3jax.control.step.controller_step` like every law; plain ``jnp``, every traced
+decision a ``jnp.where``, the output path and the virtual inertia chosen by the static config.
+
+Per sample (period :math:`\Delta t`; :math:`\hat\tau_{ext}` from :mod:`gen3jax.control.observer`):
+
+.. math::
+
+   x &= \mathrm{db}(\hat\tau_{ext};\, d, w)
+       && \text{smooth deadband} \\
+   \tau_f &\leftarrow \tau_f + \alpha (x - \tau_f), \quad \alpha = 1 - e^{-2\pi f_c \Delta t}
+       && \text{first-order low-pass, exact at the samples} \\
+   A\, v_f &= M_v v_0 + \Delta t\,\big(\tau_f - K_v\,(q \ominus q_a)\big),
+       \quad A = M_v + \Delta t D_v + \Delta t^2 K_v
+       && M_v \ddot q + D_v \dot q + K_v (q - q_a) = \tau_f \\
+   v^{*}_j &= \begin{cases} \mathrm{clip}\big(v_{b,j};\ \min(v_{f,j}, 0), \max(v_{f,j}, 0)\big) &
+       \tau_{rep,j}\, v_{f,j} < 0 \\ v_{b,j} & \text{else} \end{cases}, \quad
+       A\, v_b = A\, v_f + \Delta t\, \tau_{rep}(q)|_{\tau_{rep} v_f < 0}
+       && \text{limit brake} \\
+   \underline v, \overline v &= -\phi \dot q_{max}\, s(\delta_{lo}/z),\ \phi \dot q_{max}\, s(\delta_{up}/z)
+       && \text{speed bounds, 0 toward a limit at it} \\
+   v &= \mathrm{clip}\big(v_0 + \Delta t\, \mathrm{sat}((v^{*} - v_0)/\Delta t;\, \ddot q_{max});\,
+       \underline v, \overline v\big)
+       && \text{output "velocity", } v_0 = \text{last command} \\
+   \ddot q_d &= \mathrm{sat}\big((\mathrm{clip}(v^{*}; \underline v, \overline v) - v_0)/\Delta t;\,
+       \ddot q_{max}\big)
+       && \text{output "torque", } v_0 = \dot q \text{ measured}
+
+:math:`q \ominus q_a` is the difference wrapped to :math:`(-\pi, \pi]` on the continuous joints;
+:math:`\tau_{rep}` and the bounds are :func:`~gen3jax.control.shaping.limit_repulsion` and
+:func:`~gen3jax.control.shaping.speed_bounds`, sat is :func:`~gen3jax.control.shaping.soft_clip`, :math:`\phi`
+the speed fraction. The limit repulsion is a brake, not a spring: it acts only on joints whose free
+motion :math:`v_f` points into a limit, and at most stops them, so an arm that nobody pushes never
+moves, even inside the zone.
+
+Start-up zeroing (``ControllerConfig.zero_s``, off by default in this mode): the estimate's mean
+over a steady window at rest is removed from it (:func:`gen3jax.control.observer.zeroing_step`);
+until then the command is zero.
+
+Integration: semi-implicit (damping and spring taken at the end of the step,
+:math:`q_{k+1} \approx q_k + \Delta t\, v^*`). For one joint
+:math:`v^* = \frac{m}{m + \Delta t d + \Delta t^2 k} v_0 + \dots`, a contraction for every
+:math:`d, k \ge 0` at any :math:`\Delta t`, where explicit Euler diverges once
+:math:`d \Delta t / m > 2`. The limits are non-expansive maps of :math:`v_0` (slopes in [0, 1]), so
+the limited step stays stable.
+
+Virtual inertia: ``"scaled_m"`` :math:`M_v = S M(q) S`, :math:`S = \mathrm{diag}(\sqrt{s})`
+(the arm's own inertia, scaled; coupled, solved by Cholesky), or ``"diagonal"``
+:math:`M_v = \mathrm{diag}(m_v)` (decoupled, no M(q) needed).
+
+Command: output ``"velocity"`` sends :math:`v` [rad/s]; the bounds hold exactly, even where they
+shrink faster than :math:`\ddot q_{max}` could follow. Output ``"torque"`` (the low-level path)
+sends the inertia-shaping law
+
+.. math::
+
+   \tau_{cmd} = G + C \dot q + M(q)\,\ddot q_d - \tau_f
+
+which makes the arm follow the virtual dynamics when :math:`\hat\tau_{ext}` is right (with
+:math:`M_v = M` and no limit active it is :math:`G + C\dot q + \tau_{rep} - D_v v^* - K_v(q\ominus q_a)`,
+gravity and Coriolis compensation plus implicit damping). The commanded acceleration stays within
+:math:`\ddot q_{max}`, so the speed bounds are reached by braking at most that hard (a hand can
+always overpower a torque-controlled arm). The direct estimate neglects :math:`M\ddot q`, which is
+not small in torque mode: use the momentum observer there.
+
+Smoothness: the deadband and the limit repulsion (a C1 potential) are C1, the acceleration limit
+(:mod:`gen3jax.control.shaping`) C2. The speed limit is a projection (a clip) onto bounds that
+are C1 in q, on purpose: it acts on the integrated speed, the state, so nothing winds up against
+it, while a smooth saturation there settles a sustained push below the limit at a level set by
+:math:`\Delta t\,\ddot q_{max}` (0.61 of 0.70 rad/s at 1 kHz with the default gains), so the feel
+would change with the loop rate. The acceleration limit acts on the step, not the state, and is the
+identity near rest, so steady states are exact.
+
+Example::
+
+    config = ControllerConfig(mode="admittance", dt=1e-3)
+    gains = LAW.default_gains(model, config.dt)
+    step = make_step(model, config)
+    state = init_state(model, config, gains, robot.read())
+    while running:
+        state, qd_cmd = step(gains, state, robot.read())
+        robot.command_velocity(np.asarray(qd_cmd))
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+
+from gen3jax.control import observer as torque_observer
+from gen3jax.control.law import FASTEST_RATE_HZ, Bound, ControlLaw, ControllerState, Sample, Tuning, check_fields
+from gen3jax.control.shaping import (
+    anchor_offset,
+    limit_repulsion,
+    low_pass_alpha,
+    smooth_deadband,
+    soft_clip,
+    speed_bounds,
+)
+from gen3jax.model.types import N_JOINTS, Model
+
+INERTIAS = ("scaled_m", "diagonal")
+ZERO_TOL = (1.0, 1.0, 1.0, 1.0, 0.4, 0.4, 0.4)
+"""Zeroing: largest departure of the estimate from its window mean [N m], per joint."""
+ZERO_SPEED = 0.02
+"""Zeroing: largest joint speed of an arm at rest [rad/s]."""
+
+
+class AdmittanceGains(NamedTuple):
+    """Gains of the joint-space law (every field an array in SI units: traced, batched or differentiated)."""
+
+    inertia_scale: Any
+    """Virtual inertia as a scale of the arm's own, shape (7,) [1]: M_v = S M(q) S, S = diag(sqrt(scale))
+    (inertia ``"scaled_m"``)."""
+    inertia: Any
+    """Diagonal virtual inertia [kg m^2], shape (7,) (inertia ``"diagonal"``)."""
+    damping: Any
+    """Virtual damping D_v [N m s/rad], shape (7,)."""
+    stiffness: Any
+    """Virtual stiffness K_v toward the anchor pose [N m/rad], shape (7,) (0: off)."""
+    deadband: Any
+    """Half-width of the torque deadband [N m], shape (7,)."""
+    deadband_width: Any
+    """Half-width of the smooth transition around the deadband edge [N m], shape (7,)."""
+    cutoff_hz: Any
+    """Cut-off frequency of the first-order low-pass on the external torque [Hz], shape (7,)."""
+    speed_fraction: Any
+    """Speed limit as a fraction of the model's ``qd_max``, shape (7,), in (0, 1]."""
+    accel_max: Any
+    """Acceleration limit of the commanded motion [rad/s^2], shape (7,)."""
+    repulsion_gain: Any
+    """Stiffness of the limit-repulsion potential [N m/rad], shape (3,) (joints 2, 4, 6; 0: off)."""
+    repulsion_zone: Any
+    """Width of the zone inside each position limit where repulsion acts [rad], shape (3,)."""
+    observer_gain: Any
+    """Momentum-observer gain K_O [1/s], shape (7,) (observer ``"momentum"``)."""
+
+
+SHAPES = {name: ((3,) if name.startswith("repulsion") else (N_JOINTS,)) for name in AdmittanceGains._fields}
+SIGNS = {"inertia_scale": "pos", "inertia": "pos", "damping": "pos", "stiffness": "nonneg", "deadband": "nonneg",
+         "deadband_width": "pos", "cutoff_hz": "pos", "speed_fraction": "fraction", "accel_max": "pos",
+         "repulsion_gain": "nonneg", "repulsion_zone": "pos", "observer_gain": "pos"}
+"""Sign of every field (:data:`gen3jax.control.law.SIGN_RULES`), checked before its range."""
+BOUNDS = {
+    "inertia_scale": Bound(1e-2, 100.0, "", "a scale of the arm's own inertia"),
+    "inertia": Bound(1e-3, 50.0, "kg m^2", "lighter feels weightless and rings, heavier cannot be moved"),
+    "damping": Bound(0.1, 1000.0, "N m s/rad", "a floor: below it a push gives runaway speeds"),
+    "stiffness": Bound(0.0, 500.0, "N m/rad", "a spring the hand can still move"),
+    "deadband": Bound(0.0, 50.0, "N m", "above the joints' torques nothing would move"),
+    "deadband_width": Bound(0.0, 50.0, "N m", "above the joints' torques"),
+    "cutoff_hz": Bound(0.1, FASTEST_RATE_HZ / 2, "Hz", "below the Nyquist frequency of the 1 kHz loop", hi_open=True),
+    "speed_fraction": Bound(0.0, 1.0, "", "a fraction of the speed limit"),
+    "accel_max": Bound(1e-2, 100.0, "rad/s^2", "a plausible joint acceleration limit"),
+    "repulsion_gain": Bound(0.0, 1000.0, "N m/rad", "a spring the hand can still move"),
+    "repulsion_zone": Bound(0.0, 1.0, "rad", "a zone inside the position limits"),
+    "observer_gain": Bound(1.0, FASTEST_RATE_HZ, "1/s", "below the 1 kHz control rate", hi_open=True),
+}
+"""Plausible range per field, checked after the sign (:func:`validate_admittance_gains`). The hand-set defaults and
+tuning's range (a factor of 10 either way of them, :mod:`gen3jax.tuning.params`) lie well inside."""
+
+
+def default_gains(model: Model, dt: float = 1e-3) -> AdmittanceGains:
+    """Hand-set joint-space gains that feel light and stay stable at 1 kHz (dtype of the model; the same at every
+    control period ``dt`` [s]).
+
+    Chosen so that a push of about 5 N m on a shoulder/elbow joint (10 N at half a metre) or 1 N m
+    on a wrist joint gives 0.4-0.5 rad/s ((|tau| - deadband) / damping), with virtual time constants
+    m/D of 30-50 ms, a deadband above the torque noise and model error of the sensors, and a 5 Hz
+    torque filter.
+    """
+    del dt
+
+    def per_joint(big, wrist):  # joints 1-4 (shoulder, elbow), joints 5-7 (wrist)
+        return [big] * 4 + [wrist] * 3
+
+    values = dict(
+        inertia_scale=[1.0] * N_JOINTS,
+        inertia=[0.5, 0.5, 0.3, 0.3, 0.05, 0.05, 0.05],
+        damping=per_joint(10.0, 1.5),
+        stiffness=[0.0] * N_JOINTS,
+        deadband=per_joint(1.0, 0.3),
+        deadband_width=per_joint(0.5, 0.15),
+        cutoff_hz=[5.0] * N_JOINTS,
+        speed_fraction=[0.5] * N_JOINTS,
+        accel_max=per_joint(3.0, 6.0),
+        repulsion_gain=[20.0, 20.0, 3.0],
+        repulsion_zone=[0.2, 0.2, 0.2],
+        observer_gain=[50.0] * N_JOINTS,
+    )
+    return AdmittanceGains(**{k: jnp.asarray(np.asarray(v, dtype=float), dtype=model.dtype) for k, v in values.items()})
+
+
+def validate_admittance_gains(gains: AdmittanceGains) -> None:
+    """Raise ValueError naming the field (and joint) with a wrong shape, NaN/inf, a bad sign or an implausible value.
+
+    The plausible ranges are :data:`BOUNDS` (e.g. the observer gain below the 1 kHz control rate, the
+    torque cut-off below its Nyquist frequency, floors on damping and inertia). Skipped for traced
+    values (inside jit/grad), where the checks cannot run.
+    """
+    check_fields(gains, SHAPES, BOUNDS, SIGNS)
+
+
+def _free_motion(config, g: AdmittanceGains, v0, force, terms):
+    """(v_free, solve): the virtual dynamics' step from ``v0`` under ``force`` [N m], and its linear solve."""
+    dt = config.dt
+    diag = dt * g.damping + dt * dt * g.stiffness
+    if config.inertia == "diagonal":
+        def solve(rhs):
+            return rhs / (g.inertia + diag)
+
+        return solve(g.inertia * v0 + dt * force), solve
+    sqrt_s = jnp.sqrt(g.inertia_scale)
+    M_v = sqrt_s[:, None] * terms.M * sqrt_s[None, :]
+    factor = jsl.cho_factor(M_v + jnp.diag(diag), lower=True)
+
+    def solve(rhs):
+        return jsl.cho_solve(factor, rhs)
+
+    return solve(M_v @ v0 + dt * force), solve
+
+
+def joint_command(model: Model, config, g: AdmittanceGains, state: ControllerState, sample: Sample):
+    """One sample of the joint-space law (module docstring): ``(state, command)``."""
+    q, qd, tau, terms = sample
+    dt = config.dt
+    observer_state, tau_ext, zero, tau_zeroed = torque_observer.estimate(
+        config.observer, dt, config.zero_samples, g.observer_gain, jnp.asarray(ZERO_TOL, q.dtype), ZERO_SPEED,
+        state.observer, state.zero, qd, tau, terms)
+    guiding = zero.guiding > 0.5
+    x = smooth_deadband(tau_zeroed, g.deadband, g.deadband_width)
+    tau_f = state.tau_f + low_pass_alpha(g.cutoff_hz, dt) * (x - state.tau_f)
+
+    v0 = state.qd_cmd if config.output == "velocity" else qd
+    force = tau_f - g.stiffness * anchor_offset(model, q, state.q_anchor)
+    v_free, solve = _free_motion(config, g, v0, force, terms)
+    # The limit repulsion brakes motion into a limit, and only that: it acts where the free motion
+    # points into the limit and stops at zero speed, so it never pushes an arm that is left alone.
+    repulsion = limit_repulsion(model, q, g.repulsion_gain, g.repulsion_zone)
+    into = repulsion * v_free < 0.0
+    v_braked = v_free + solve(dt * jnp.where(into, repulsion, 0.0))
+    v_star = jnp.where(into, jnp.where(v_free < 0.0, jnp.minimum(v_braked, 0.0), jnp.maximum(v_braked, 0.0)),
+                       v_braked)
+
+    bounds = speed_bounds(model, q, g.speed_fraction * model.qd_max, g.repulsion_zone)
+    if config.output == "velocity":  # the bounds hold exactly, even where they shrink faster than a_max allows
+        v = jnp.clip(v0 + dt * soft_clip((v_star - v0) / dt, g.accel_max), *bounds)
+        v = jnp.where(guiding, v, 0.0)
+        command, qd_cmd = v, v
+    else:  # the commanded acceleration, and so the torque, stays bounded: brake at most at a_max
+        qdd = soft_clip((jnp.clip(v_star, *bounds) - v0) / dt, g.accel_max)
+        tau_f = jnp.where(guiding, tau_f, 0.0)
+        qdd = jnp.where(guiding, qdd, -jnp.clip(qd / dt, -g.accel_max, g.accel_max))  # zeroing: hold at rest
+        command, qd_cmd = terms.bias + terms.M @ qdd - tau_f, jnp.zeros_like(v0)
+    tau_f = jnp.where(guiding, tau_f, 0.0)
+    new = ControllerState(tau_ext=tau_ext, tau_f=tau_f, qd_cmd=qd_cmd, q_anchor=state.q_anchor, observer=observer_state,
+                          zero=zero, law_state=None)
+    return new, command
+
+
+def _check_config(config) -> None:
+    if config.inertia not in INERTIAS:
+        raise ValueError(f"ControllerConfig: inertia must be one of {INERTIAS}, got {config.inertia!r}")
+
+
+LAW = ControlLaw(
+    name="admittance",
+    summary="joint-space admittance: a virtual mass-damper per joint",
+    gains_type=AdmittanceGains,
+    default_gains=default_gains,
+    validate=validate_admittance_gains,
+    command=joint_command,
+    bounds=BOUNDS,
+    shapes=SHAPES,
+    outputs=("velocity", "torque"),
+    zero_s=0.0,
+    needs_bias=lambda config: config.observer == "direct" or config.output == "torque",
+    needs_mass=lambda config: config.inertia == "scaled_m" or config.output == "torque",
+    check_config=_check_config,
+    tuning=Tuning(
+        fields=("inertia", "inertia_scale", "damping", "stiffness", "deadband", "cutoff_hz"),
+        spec=(("inertia", "group"), ("damping", "joint"), ("stiffness", "all"), ("deadband", "group"),
+              ("cutoff_hz", "all")),
+        floors={"stiffness": 0.5},
+        unused=lambda config: ({"diagonal": "inertia_scale", "scaled_m": "inertia"}[config.inertia],),
+    ),
+)
+"""The joint-space admittance law."""
