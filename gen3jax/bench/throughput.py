@@ -12,7 +12,6 @@ forward_dynamics float64 row gives its rate over Pinocchio's at the same batch (
 
 from __future__ import annotations
 
-import json
 import time
 
 import jax
@@ -27,17 +26,6 @@ FUNCTIONS = {
     "bias": lambda m, q, qd, tau, form: dynamics.bias(m, q, qd, form=form),
     "gravity": lambda m, q, qd, tau, form: dynamics.gravity(m, q, form=form),
 }
-
-
-def add_arguments(parser) -> None:
-    parser.add_argument("--batch", type=int, nargs="+", default=[1024, 65536], help="vmap batch sizes")
-    parser.add_argument("--dtype", nargs="+", choices=["float32", "float64"], default=["float32"])
-    parser.add_argument("--functions", nargs="+", choices=sorted(FUNCTIONS), default=["forward_dynamics"])
-    parser.add_argument("--form", nargs="+", choices=dynamics.FORMS, default=list(dynamics.FORMS),
-                        help="formulations (gen3jax.dynamics: 'ops' for single calls, 'flops' for batches)")
-    parser.add_argument("--repeats", type=int, default=10, help="timed calls per point (median)")
-    parser.add_argument("--no-native", action="store_true", help="skip the native backend and Pinocchio rows")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def measure(fn_name: str, batch: int, dtype: str, repeats: int, seed: int = 0, form: str = "ops") -> dict:
@@ -168,48 +156,33 @@ def _out_of_memory(err: Exception) -> bool:
     return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
 
 
-def run(args) -> int:
-    if "float64" in args.dtype:
+def collect(functions=("forward_dynamics",), forms=dynamics.FORMS, dtypes=("float32",), batches=(1024, 65536),
+            repeats: int = 10, native: bool = True) -> dict:
+    """Every XLA row (function x form x dtype x batch: :func:`measure`; a batch too large for the device is a
+    row with ``"error": "out of memory"``) and, with ``native``, the CPU rows (:func:`cpu_rows`; a native build
+    that fails is one row with its error); ``{"device", "jax", "rows"}``. A float64 dtype turns float64 on."""
+    if "float64" in dtypes:
         from gen3jax import enable_float64
 
-        enable_float64()  # float64 on for this command only
+        enable_float64()  # only where a float64 row is asked for
     device = jax.devices()[0]
     rows = []
-    for fn_name in args.functions:
-        for form in args.form:
-            for dtype in args.dtype:
-                for batch in args.batch:
+    for fn_name in functions:
+        for form in forms:
+            for dtype in dtypes:
+                for batch in batches:
                     try:
-                        rows.append(measure(fn_name, batch, dtype, args.repeats, form=form))
+                        rows.append(measure(fn_name, batch, dtype, repeats, form=form))
                     except Exception as err:  # a batch too large for the device: say so, go on with the rest
                         if not _out_of_memory(err):
                             raise
                         rows.append({"function": fn_name, "form": form, "batch": batch, "dtype": dtype,
                                      "error": "out of memory"})
-    if not args.no_native:
+    if native:
         from gen3jax.native import NativeError
 
         try:
-            rows += cpu_rows(args.functions, args.form, args.dtype, args.batch, args.repeats)
+            rows += cpu_rows(functions, forms, dtypes, batches, repeats)
         except NativeError as err:  # no compiler, or a build that failed: say so, keep the XLA rows
             rows.append({"function": "native", "form": "-", "batch": 0, "dtype": "-", "error": str(err)})
-    result = {"device": f"{device.platform}:{device.device_kind}", "jax": jax.__version__, "rows": rows}
-    if args.json:
-        print(json.dumps(result))
-        return 0
-    print(f"device {result['device']}, jax {result['jax']} (median of {args.repeats} calls, on-device data)")
-    print(f"{'function':<18} {'form':<5} {'dtype':<8} {'batch':>9} {'states/s':>12} {'ms/call':>9} {'compile s':>10} "
-          f"{'temp kB/state':>13} {'flops/state':>11}  backend")
-    for r in rows:
-        if "error" in r:
-            print(f"{r['function']:<18} {r['form']:<5} {r['dtype']:<8} {r['batch']:>9d} {r['error']}")
-            continue
-        per_state = "-" if r["temp_bytes"] is None else f"{r['temp_bytes'] / r['batch'] / 1e3:.1f}"
-        flops = "-" if r["flops_per_state"] is None else f"{r['flops_per_state']:.3g}"
-        ratio = f", {r['over_pinocchio']:.2f}x Pinocchio" if "over_pinocchio" in r else ""
-        print(
-            f"{r['function']:<18} {r['form']:<5} {r['dtype']:<8} {r['batch']:>9d} {r['states_per_s']:>12.3e} "
-            f"{r['seconds_per_call'] * 1e3:>9.3f} {r['compile_s']:>10.2f} {per_state:>13} {flops:>11}  "
-            f"{r.get('backend', 'XLA ' + result['device'])}{ratio}"
-        )
-    return 0
+    return {"device": f"{device.platform}:{device.device_kind}", "jax": jax.__version__, "rows": rows}

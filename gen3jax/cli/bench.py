@@ -1,8 +1,9 @@
 """``gen3jax bench NAME``: benchmarks are commands, not tests.
 
-Each module of :data:`SUBCOMMANDS` (in :mod:`gen3jax.bench`) has ``add_arguments(parser)`` and
-``run(args) -> int`` (the exit status); :data:`HELP` is what ``--help`` says of it. The numeric
-flags of every benchmark are bounded here (:data:`BOUNDS`, checked when the command line is parsed
+Each module of :data:`SUBCOMMANDS` (``gen3jax.cli.bench_<name>``) has ``add_arguments(parser)`` and
+``run(args) -> int`` (the exit status): it parses, calls the benchmark's library function in
+:mod:`gen3jax.bench` and prints its report (tables, or ``--json``); :data:`HELP` is what ``--help`` says
+of it. The numeric flags of every benchmark are bounded here (:data:`BOUNDS`, checked when the command line is parsed
 and shown in ``--help``), so that a zero batch or a negative count is a one-line usage error, not a
 failure half-way through a benchmark.
 """
@@ -14,14 +15,14 @@ import importlib
 from gen3jax.cli.common import MAX_DURATION_S, SEED_MAX, Parser, integer, real
 
 SUBCOMMANDS = {
-    "dynamics": "gen3jax.bench.dynamics",
-    "cycle": "gen3jax.bench.cycle",
-    "scale": "gen3jax.bench.scale",
-    "throughput": "gen3jax.bench.throughput",
-    "dispatch": "gen3jax.bench.dispatch",
-    "feel": "gen3jax.bench.feel",
+    "dynamics": "gen3jax.cli.bench_dynamics",
+    "cycle": "gen3jax.cli.bench_cycle",
+    "scale": "gen3jax.cli.bench_scale",
+    "throughput": "gen3jax.cli.bench_throughput",
+    "dispatch": "gen3jax.cli.bench_dispatch",
+    "feel": "gen3jax.cli.bench_feel",
 }
-"""Sub-command name -> its module."""
+"""Sub-command name -> its command-line module."""
 HELP = {
     "dynamics": "latency, throughput, compile and start-up time of the dynamics (CPU)",
     "cycle": "the admittance control cycle, against Pinocchio and the report's method",
