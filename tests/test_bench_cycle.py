@@ -37,7 +37,7 @@ def samples_into_a_limit(model, n: int = 300, dt: float = 1e-3):
 
 
 def test_the_pinocchio_mirror_brakes_at_the_limits_as_the_law_does(model):
-    from gen3jax.bench.cycle import PinocchioCycle
+    from gen3jax.bench.reference_cycles import PinocchioCycle
 
     gains = default_gains(model)
     samples = samples_into_a_limit(model)

@@ -92,21 +92,21 @@ def test_throughput_counts_states():
 
 
 def test_bench_cli_registers_every_module(monkeypatch):
-    from gen3jax.bench import dynamics
     from gen3jax.cli import bench as bench_cli
-    from gen3jax.cli import build_parser
+    from gen3jax.cli import bench_dynamics, build_parser
 
     assert set(bench_cli.available()) == set(bench_cli.SUBCOMMANDS)
-    monkeypatch.setitem(bench_cli.SUBCOMMANDS, "not_written_yet", "gen3jax.bench.not_written_yet")
+    monkeypatch.setitem(bench_cli.SUBCOMMANDS, "not_written_yet", "gen3jax.cli.bench_not_written_yet")
     with pytest.raises(ModuleNotFoundError):  # a missing module is an error, never silently left out
         bench_cli.available()
     monkeypatch.delitem(bench_cli.SUBCOMMANDS, "not_written_yet")
     args = build_parser().parse_args(["bench", "dynamics", "--n-calls", "5", "--batch", "8", "--no-startup"])
-    assert args.func is dynamics.run and args.batch == [8] and args.n_calls == 5 and not args.strict
+    assert args.func is bench_dynamics.run and args.batch == [8] and args.n_calls == 5 and not args.strict
 
 
 def test_bench_report_targets_and_table():
     from gen3jax.bench import dynamics
+    from gen3jax.cli.bench_dynamics import format_report
 
     lat = {"median_us": 50.0, "p99_us": 80.0, "min_us": 40.0, "n_calls": 100}
     report = {
@@ -128,5 +128,5 @@ def test_bench_report_targets_and_table():
         "forward_dynamics / Pinocchio aba": True,
     }
     report["targets"] = dynamics._targets(report)
-    text = dynamics.format_report(report)
+    text = format_report(report)
     assert "FAIL" in text and "fusion:kLoop 41" in text

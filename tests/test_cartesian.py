@@ -223,7 +223,7 @@ def test_the_dead_zone_widens_where_the_estimate_amplifies_noise():
     # At Home the wrench map's noise gains are those the defaults are set for (scale exactly 1); at the
     # wrist singularity's 3 degrees the estimate amplifies a torque error more (force 1.7x, moment 2.3x at
     # 1 kHz's damping), so the dead zone grows with it.
-    from gen3jax.bench import feel
+    from gen3jax.bench import feel_matrix
 
     g = cartesian.default_cartesian_gains(MODEL)
 
@@ -234,7 +234,7 @@ def test_the_dead_zone_widens_where_the_estimate_amplifies_noise():
                                                                                           g.singular_damping)))
 
     np.testing.assert_array_equal(scale(jnp.asarray(pose("home"))), [1.0, 1.0])
-    wrist = next(s for s in feel.scenarios() if s.name == "wrist_singular_1000Hz").q0
+    wrist = next(s for s in feel_matrix.scenarios() if s.name == "wrist_singular_1000Hz").q0
     assert np.all(np.asarray(scale(jnp.asarray(wrist))) > 1.5)
 
 

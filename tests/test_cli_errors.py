@@ -257,11 +257,11 @@ ROWS = [
 @pytest.fixture
 def no_work(monkeypatch):
     """Starting a run, opening the arm, tuning, a study or a benchmark raises AssertionError."""
-    import gen3jax.bench.cycle
-    import gen3jax.bench.dispatch
-    import gen3jax.bench.dynamics
-    import gen3jax.bench.scale
-    import gen3jax.bench.throughput
+    import gen3jax.cli.bench_cycle
+    import gen3jax.cli.bench_dispatch
+    import gen3jax.cli.bench_dynamics
+    import gen3jax.cli.bench_scale
+    import gen3jax.cli.bench_throughput
     import gen3jax.robot.kortex
     import gen3jax.robot.sim_arm
     import gen3jax.runtime.loop
@@ -275,9 +275,9 @@ def no_work(monkeypatch):
     for module, name in ((gen3jax.robot.sim_arm, "SimArm"), (gen3jax.robot.kortex, "KortexArm"),
                          (gen3jax.runtime.loop, "run_loop"), (gen3jax.tuning.optimize, "adam"),
                          (gen3jax.tuning.run, "validate_run"), (gen3jax.tuning.recovery, "run_study"),
-                         (gen3jax.verify.run, "run_verify"), (gen3jax.bench.cycle, "run"),
-                         (gen3jax.bench.dispatch, "run"), (gen3jax.bench.dynamics, "run"),
-                         (gen3jax.bench.scale, "run"), (gen3jax.bench.throughput, "run")):
+                         (gen3jax.verify.run, "run_verify"), (gen3jax.cli.bench_cycle, "run"),
+                         (gen3jax.cli.bench_dispatch, "run"), (gen3jax.cli.bench_dynamics, "run"),
+                         (gen3jax.cli.bench_scale, "run"), (gen3jax.cli.bench_throughput, "run")):
         monkeypatch.setattr(module, name, started)
 
 

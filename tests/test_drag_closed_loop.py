@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gen3jax.bench.cycle import PinocchioCycle, feedback_samples
+from gen3jax.bench.cycle import feedback_samples
+from gen3jax.bench.reference_cycles import PinocchioCycle
 from gen3jax.control.admittance import ControllerConfig
 from gen3jax.control.gains import default_gains, default_paper_gains
 from gen3jax.model import gen3

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from gen3jax.bench import feel
+from gen3jax.bench import feel, feel_matrix, feel_run, loop_margin
 from gen3jax.runtime import metrics
 
 
@@ -40,7 +40,7 @@ def test_ripple_growth_release_and_anisotropy():
 def test_targets_pass_and_fail_on_synthetic_rows():
     def row(name, rate, k, peak, **extra):
         return {"name": name, "group": "matrix", "kind": "pull", "rate_hz": rate, "hand_k": k,
-                "hand_d": feel.HAND_DAMPING, "peak_force_N": peak, "ripple_N": 0.5, "growth": 0.3,
+                "hand_d": feel_matrix.HAND_DAMPING, "peak_force_N": peak, "ripple_N": 0.5, "growth": 0.3,
                 "release_motion_m": 2e-4, "limit_violations": 0, "stop_reason": None, **extra}
 
     good = [row(f"{a}_1000_1000Hz", 1000.0, 1000.0, p) for a, p in zip("xyz", (10.0, 11.0, 12.0), strict=True)]
@@ -53,22 +53,22 @@ def test_targets_pass_and_fail_on_synthetic_rows():
 
 
 def test_phase_margin_falls_with_a_stiffer_hand_and_a_slower_loop():
-    soft = feel.phase_margin_deg(0.2, 25.0, 1000.0, 200.0, 10.0, 20.0, 200.0, 0.025)
-    stiff = feel.phase_margin_deg(0.2, 25.0, 1000.0, 5000.0, 10.0, 20.0, 200.0, 0.025)
-    slow = feel.phase_margin_deg(0.2, 25.0, 40.0, 200.0, 10.0, 20.0, 200.0, 0.025)
+    soft = loop_margin.phase_margin_deg(0.2, 25.0, 1000.0, 200.0, 10.0, 20.0, 200.0, 0.025)
+    stiff = loop_margin.phase_margin_deg(0.2, 25.0, 1000.0, 5000.0, 10.0, 20.0, 200.0, 0.025)
+    slow = loop_margin.phase_margin_deg(0.2, 25.0, 40.0, 200.0, 10.0, 20.0, 200.0, 0.025)
     assert soft > 30.0 and stiff < 0.0 and slow < soft
 
 
 def test_the_matrix_covers_the_issue():
-    names = {s.name for s in feel.scenarios()}
+    names = {s.name for s in feel_matrix.scenarios()}
     for rate in ("1000Hz", "40Hz"):
-        for axis in feel.DIRECTIONS:
-            for k in feel.HAND_STIFFNESS:
+        for axis in feel_matrix.DIRECTIONS:
+            for k in feel_matrix.HAND_STIFFNESS:
                 assert f"{axis}_{k:g}_{rate}" in names
         for special in ("fast_x", "jerk_y", "near_j4_limit", "near_j6_limit", "wrist_singular"):
             assert f"{special}_{rate}" in names
     assert {"identified_tool_still_1000Hz", "offsets_still_1000Hz"} <= names
-    assert len(feel.scenarios(quick=True)) == 8
+    assert len(feel_matrix.scenarios(quick=True)) == 8
 
 
 def test_the_twist_scenario_uses_the_simulated_hand():
@@ -76,15 +76,15 @@ def test_the_twist_scenario_uses_the_simulated_hand():
     # the move with the tool still where it started, its moment is K_h r^2 times the twist about the axis.
     import jax.numpy as jnp
 
-    sc = next(s for s in feel.scenarios() if s.name == "rot_1000_1000Hz")
+    sc = next(s for s in feel_matrix.scenarios() if s.name == "rot_1000_1000Hz")
     R0, p0 = np.eye(3), np.array([0.4, 0.0, 0.4])
-    hand = feel._hand(sc, R0, p0, jnp.zeros(()).dtype)
+    hand = feel_run._hand(sc, R0, p0, jnp.zeros(()).dtype)
     from gen3jax.sim import hand as hand_model
 
-    t = feel.ZERO_S + sc.move_s + 0.5
+    t = feel_matrix.ZERO_S + sc.move_s + 0.5
     M = np.asarray(hand_model.hand_moment(hand, t, jnp.asarray(R0), jnp.zeros(3)))
-    k_r = sc.hand_k * feel.TWIST_LEVER_M**2
-    np.testing.assert_allclose(M, k_r * feel.TWIST_RAD * np.asarray(sc.direction), rtol=1e-12)
+    k_r = sc.hand_k * feel_matrix.TWIST_LEVER_M**2
+    np.testing.assert_allclose(M, k_r * feel_matrix.TWIST_RAD * np.asarray(sc.direction), rtol=1e-12)
     assert not np.any(np.asarray(hand_model.hand_wrench(hand, t, jnp.asarray(p0), jnp.zeros(3))))
 
 
@@ -92,11 +92,11 @@ def test_the_bound_of_the_lightest_stable_feel():
     # The vectorised margins equal the scalar ones (same loop, same frequency grid), and the lightest damping
     # that keeps 30 degrees of margin grows with the hand's stiffness and with the slower loop's lag.
     m = np.array([0.2, 0.3, 1.0])
-    many = feel._phase_margins(m, 50.0, 40.0, 1000.0, 30.0, 10.0, 80.0, 0.025)
-    one = [feel.phase_margin_deg(x, 50.0, 40.0, 1000.0, 30.0, 10.0, 80.0, 0.025) for x in m]
+    many = loop_margin._phase_margins(m, 50.0, 40.0, 1000.0, 30.0, 10.0, 80.0, 0.025)
+    one = [loop_margin.phase_margin_deg(x, 50.0, 40.0, 1000.0, 30.0, 10.0, 80.0, 0.025) for x in m]
     np.testing.assert_allclose(many, one, rtol=0, atol=1e-9)
-    soft, stiff = (feel.lightest_stable(40.0, k, 30.0, 10.0, 80.0)[0] for k in (1000.0, 3000.0))
-    fast = feel.lightest_stable(1000.0, 3000.0, 30.0, 20.0, 200.0)[0]
+    soft, stiff = (loop_margin.lightest_stable(40.0, k, 30.0, 10.0, 80.0)[0] for k in (1000.0, 3000.0))
+    fast = loop_margin.lightest_stable(1000.0, 3000.0, 30.0, 20.0, 200.0)[0]
     assert soft < stiff and fast < stiff
 
 
