@@ -152,7 +152,7 @@ def bounds(gains_for, margin_deg: float = 30.0) -> dict:
     return out
 
 
-# --- the command ---------------------------------------------------------------------------------
+# --- the benchmark -------------------------------------------------------------------------------
 
 
 def _default_for(mode: str):
@@ -209,8 +209,10 @@ def gains_plan(mode: str, path, rates) -> tuple:
 
 
 def collect(mode: str = "cartesian", quick: bool = False, gains_path=None, seed: int = 0, progress=None) -> dict:
-    """Run the matrix; ``{"mode", "targets", "rows", "margins", "wall_s"}`` (and ``"gains"``,
-    :func:`gains_plan`'s info, with a gains file; refused before any run: :class:`GainsRateError`)."""
+    """Run the matrix; ``{"mode", "targets", "rows", "wall_s"}``, with ``"margins"`` and ``"bounds"`` for the
+    hand-set Cartesian gains and ``"gains"`` (:func:`gains_plan`'s info) with a gains file (``gains_path``;
+    refused before any run: :class:`GainsRateError`). ``progress(row)``, if given, is called after each scenario.
+    """
     rates = (20.0, 10.0) if mode == "paper" else (1000.0, 40.0)
     gains_for, gains_info = gains_plan(mode, gains_path, rates)
     controllers: dict = {}
