@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gen3jax.bench.cycle import PinocchioCycle, feedback_samples
+from gen3jax.bench.cycle import feedback_samples
+from gen3jax.bench.reference_cycles import PinocchioCycle
 from gen3jax.control.joint import default_gains
 from gen3jax.control.paper import default_paper_gains
 from gen3jax.control.step import ControllerConfig
