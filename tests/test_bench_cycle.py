@@ -11,7 +11,7 @@ import pytest
 
 from gen3jax.control.admittance import ControllerConfig
 from gen3jax.control.gains import default_gains
-from gen3jax.runtime.loop import make_controller, normalize_feedback
+from gen3jax.runtime.controller import make_controller, normalize_feedback
 from gen3jax.types import Feedback
 
 pytest.importorskip("pinocchio")

@@ -17,7 +17,8 @@ from gen3jax.control.admittance import ControllerConfig, controller_step, init_s
 from gen3jax.control.gains import default_gains
 from gen3jax.model import gen3, pose
 from gen3jax.robot.sim_arm import SimArm
-from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
+from gen3jax.runtime.controller import make_controller
+from gen3jax.runtime.loop import LoopConfig, run_loop
 from gen3jax.sim import hand as hand_model
 from gen3jax.types import Feedback
 

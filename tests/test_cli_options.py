@@ -12,6 +12,7 @@ import pytest
 
 from gen3jax.cli import build_parser, main
 from gen3jax.cli.common import CommandError, Parser, add_payload_options, payload, payload_model
+from gen3jax.robot.base import SimulatedRobot
 from gen3jax.sessions.identify import TOOL_FORMAT, TOOL_VERSION
 
 MOVING = ("demo", "drag", "track", "teach", "replay")
@@ -79,6 +80,7 @@ def spies(monkeypatch):
     runners and the check stop the run (:class:`Reached`), after the controller and the arm were made."""
     import gen3jax.robot.kortex
     import gen3jax.robot.sim_arm
+    import gen3jax.runtime.controller
     import gen3jax.runtime.loop
     import gen3jax.sessions.check
     import gen3jax.sessions.teach
@@ -94,6 +96,8 @@ def spies(monkeypatch):
 
         def step(self):
             raise AssertionError("the spy arm never steps")
+
+    SimulatedRobot.register(Arm)  # a simulated arm to the sessions (whole physics periods per control period)
 
     class RealArm:
         def __init__(self, model, **kwargs):
@@ -122,7 +126,7 @@ def spies(monkeypatch):
 
     monkeypatch.setattr(gen3jax.robot.sim_arm, "SimArm", Arm)
     monkeypatch.setattr(gen3jax.robot.kortex, "KortexArm", RealArm)
-    monkeypatch.setattr(gen3jax.runtime.loop, "make_controller", make_controller)
+    monkeypatch.setattr(gen3jax.runtime.controller, "make_controller", make_controller)
     monkeypatch.setattr(gen3jax.runtime.loop, "run_loop", run_loop)
     for module in (gen3jax.sessions.track, gen3jax.sessions.teach):
         monkeypatch.setattr(module, "interrupt_controller", interrupt_controller)

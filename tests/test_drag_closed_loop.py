@@ -19,7 +19,8 @@ from gen3jax.model import gen3
 from gen3jax.robot.kortex import KortexArm
 from gen3jax.robot.sim_arm import SimArm
 from gen3jax.runtime import metrics
-from gen3jax.runtime.loop import Controller, LoopConfig, make_controller, normalize_feedback, run_loop
+from gen3jax.runtime.controller import Controller, make_controller, normalize_feedback
+from gen3jax.runtime.loop import LoopConfig, run_loop
 from gen3jax.sim.faults import FaultConfig
 from gen3jax.sim.sensors import SensorParams
 from gen3jax.types import FAULT_NAN, FAULT_STALE

@@ -532,7 +532,7 @@ def p_controller(dt, target=None, *, at=None, action=None):
         return state + 1, 2.0 * (goal.get("q", np.asarray(fb.q)) - np.asarray(fb.q))
 
     from gen3jax.control.admittance import ControllerConfig
-    from gen3jax.runtime.loop import Controller
+    from gen3jax.runtime.controller import Controller
 
     return Controller(ControllerConfig(dt=dt), step, init)
 

@@ -15,7 +15,8 @@ from gen3jax.control.admittance import ControllerConfig, make_step
 from gen3jax.control.gains import default_gains
 from gen3jax.model import gen3
 from gen3jax.robot.sim_arm import SimArm
-from gen3jax.runtime.loop import Controller, LoopConfig, run_loop
+from gen3jax.runtime.controller import Controller
+from gen3jax.runtime.loop import LoopConfig, run_loop
 from gen3jax.sim import mjx_rollout, scenarios, sensors
 from gen3jax.tuning.evaluate import cpu_rollout
 

@@ -26,10 +26,11 @@ from gen3jax import cli as gen3jax_cli
 from gen3jax.cli import drag as drag_cli
 from gen3jax.control.admittance import ControllerConfig
 from gen3jax.model import gen3, pose
-from gen3jax.robot.base import Robot
+from gen3jax.robot.base import Robot, SimulatedRobot
 from gen3jax.runtime import cache, metrics
+from gen3jax.runtime.controller import Controller
 from gen3jax.runtime.log import FIELDS, RunLog, fresh_rows, load_log, save_log
-from gen3jax.runtime.loop import Controller, LoopConfig, RunInterrupted, physics_steps, run_loop
+from gen3jax.runtime.loop import LoopConfig, RunInterrupted, physics_steps, run_loop
 from gen3jax.sessions.drag import REQUIRED_KEYS
 from gen3jax.types import FAULT_ARM, FAULT_LIMIT, FAULT_STALE, Feedback, SafetyError, safe_velocity
 from gen3jax.verify import reference
@@ -39,10 +40,11 @@ Q0 = pose("home")
 Q_TARGET = Q0 + 0.05
 
 
-class FakeArm(Robot):
-    """Joints follow the commanded speed exactly; faults are injected at given cycles (read counts)."""
+class ClockFreeArm(Robot):
+    """Joints follow the commanded speed exactly; faults are injected at given cycles (read counts). No
+    simulated clock: as an arm of hardware, it runs paced only (:class:`FakeArm` adds the clock)."""
 
-    def __init__(self, *, nan_at=None, flag_at=None, flag=FAULT_ARM, freeze_t_at=None, refuse_at=None, step=True):
+    def __init__(self, *, nan_at=None, flag_at=None, flag=FAULT_ARM, freeze_t_at=None, refuse_at=None):
         self.model = MODEL
         self.dt = 1e-3
         self.q = Q0.copy()
@@ -54,8 +56,6 @@ class FakeArm(Robot):
         self.nan_at, self.flag_at, self.flag = nan_at, flag_at, flag
         self.freeze_t_at, self.refuse_at = freeze_t_at, refuse_at
         self._t_frozen = None
-        if not step:
-            self.step = None  # a backend without a simulated clock
 
     def cycle(self):
         return self.reads - 2  # the runner's cycle index of the latest read (the init read is -1)
@@ -100,7 +100,25 @@ class FakeArm(Robot):
         self.calls.append("stop")
         self.cmd = np.zeros(7)
 
-    def step(self):  # noqa: F811 (replaced by None for a backend without a simulated clock)
+
+
+class FakeArm(ClockFreeArm, SimulatedRobot):
+    """:class:`ClockFreeArm` with a simulated clock (``step()`` integrates the held speed over ``dt``) and no
+    simulated hand: its ground truth is unknown (NaN), not zero."""
+
+    hand_attached = False
+
+    @property
+    def hand_force(self):
+        return np.full(3, np.nan)
+
+    def hand_target(self):
+        return np.full(3, np.nan)
+
+    def tool_position(self):
+        return np.full(3, np.nan)
+
+    def step(self):
         self.calls.append("step")
         self.step_cmds.append(self.cmd.copy())
         self.q = self.q + self.cmd * self.dt
@@ -161,7 +179,7 @@ def test_rates_and_periods_are_checked():
     with pytest.raises(ValueError, match="divided by an integer"):
         physics_steps(FakeArm(), LoopConfig(rate_hz=300.0))
     with pytest.raises(ValueError, match="realtime"):
-        run_loop(FakeArm(step=False), p_controller(), None, LoopConfig(duration_s=0.1))
+        run_loop(ClockFreeArm(), p_controller(), None, LoopConfig(duration_s=0.1))
     with pytest.raises(ValueError, match="rate_hz"):
         LoopConfig(rate_hz=0.0)
 
@@ -483,7 +501,7 @@ def test_a_repeated_sample_is_logged_as_not_fresh():
 
 
 def test_paced_rates_outside_the_robots_range_are_refused():
-    arm = FakeArm(step=False)
+    arm = ClockFreeArm()
     arm.rate_range_hz = (10.0, 100.0)
     with pytest.raises(ValueError, match=r"\[10, 100\] Hz"):
         run_loop(arm, p_controller(dt=1.0), None, LoopConfig(rate_hz=1.0, duration_s=1.0, realtime=True))

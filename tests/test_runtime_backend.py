@@ -20,7 +20,8 @@ from gen3jax.control.admittance import ControllerConfig
 from gen3jax.control.gains import default_gains
 from gen3jax.robot.sim_arm import SimArm
 from gen3jax.runtime import metrics
-from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
+from gen3jax.runtime.controller import make_controller
+from gen3jax.runtime.loop import LoopConfig, run_loop
 from gen3jax.sim.faults import FaultConfig
 
 RTOL = 1e-9

@@ -46,7 +46,7 @@ import time
 
 import numpy as np
 
-from gen3jax.runtime.loop import MAX_REALTIME_PRIORITY
+from gen3jax.runtime.realtime import MAX_REALTIME_PRIORITY
 
 TARGETS = {
     "median_us": 150.0,
@@ -243,7 +243,7 @@ def collect(
     from gen3jax.control.admittance import ControllerConfig
     from gen3jax.control.gains import default_gains, default_paper_gains
     from gen3jax.model import gen3
-    from gen3jax.runtime.loop import make_controller, normalize_feedback
+    from gen3jax.runtime.controller import make_controller, normalize_feedback
 
     model = gen3()
     gains, pgains = default_gains(model), default_paper_gains(model)
@@ -341,8 +341,8 @@ def collect(
 
 
 def _cycle_of(controller, gains, first):
-    """``fb -> command`` (NumPy) of a controller from :func:`gen3jax.runtime.loop.make_controller`."""
-    from gen3jax.runtime.loop import normalize_feedback
+    """``fb -> command`` (NumPy) of a controller from :func:`gen3jax.runtime.controller.make_controller`."""
+    from gen3jax.runtime.controller import normalize_feedback
 
     state = [controller.init(gains, normalize_feedback(first))]
     step = controller.step
@@ -360,7 +360,8 @@ def realtime_run(model, gains, seconds: float, backend: str = "auto", **loop_kwa
     thread's, from ``loop_kwargs``, more :class:`gen3jax.runtime.loop.LoopConfig` fields)."""
     from gen3jax.control.admittance import ControllerConfig
     from gen3jax.robot.sim_arm import SimArm
-    from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
+    from gen3jax.runtime.controller import make_controller
+    from gen3jax.runtime.loop import LoopConfig, run_loop
 
     ctrl = make_controller(model, ControllerConfig(), backend)  # built while the arm is made
     arm = SimArm(model, hand="push_pull_hold_release", realtime=True, backend=backend)
@@ -479,7 +480,7 @@ def robot_cycle_costs(ip: str, mode: str = "low_level_velocity", n_cycles: int =
     from gen3jax.control.gains import default_gains
     from gen3jax.model import gen3
     from gen3jax.robot.kortex import KortexArm, model_gravity
-    from gen3jax.runtime.loop import make_controller, normalize_feedback, warm_up
+    from gen3jax.runtime.controller import make_controller, normalize_feedback, warm_up
     from gen3jax.types import SafetyError
 
     model = gen3() if model is None else model

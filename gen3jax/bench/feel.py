@@ -226,7 +226,8 @@ def run_scenario(sc: Scenario, mode: str, gains_for, controllers: dict, seed: in
     from gen3jax.model import Payload, gen3, pose
     from gen3jax.robot.sim_arm import SimArm
     from gen3jax.runtime import metrics
-    from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
+    from gen3jax.runtime.controller import make_controller
+    from gen3jax.runtime.loop import LoopConfig, run_loop
     from gen3jax.sim.sensors import SensorParams
 
     model = gen3()

@@ -42,7 +42,7 @@ from gen3jax.cli.common import (
     require_bringup_check,
     setup,
 )
-from gen3jax.runtime.loop import MAX_REALTIME_PRIORITY
+from gen3jax.runtime.realtime import MAX_REALTIME_PRIORITY
 from gen3jax.sessions.drag import (
     DEFAULT_MODE,
     HAND_PATHS,

@@ -114,7 +114,7 @@ def step(step_fn, gains, state, feedback, **options):
     ``step_fn`` is e.g. ``functools.partial(gen3jax.control.admittance.controller_step, model, config)``
     (model and config closed over: constants of the C code); ``gains``, ``state`` and ``feedback``
     are examples of the pytrees it is called with (``feedback.t`` a Python float and
-    ``feedback.fault`` a Python int, as :func:`gen3jax.runtime.loop.normalize_feedback` sends them).
+    ``feedback.fault`` a Python int, as :func:`gen3jax.runtime.controller.normalize_feedback` sends them).
     The returned state's leaves are read-only NumPy arrays; passing it back costs no copy.
     """
     return api.jit(step_fn, gains, state, feedback, **options)

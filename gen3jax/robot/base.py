@@ -1,4 +1,4 @@
-"""The protocol every robot backend implements (simulated arm, Kortex).
+"""The protocols of the robot backends: :class:`Robot` (every arm) and :class:`SimulatedRobot` (a simulation).
 
 Units inside gen3jax are SI and radians; every backend converts at its own boundary (Kortex:
 degrees 0-360, deg/s, reversed torque sign). The feedback type and the limit checks are in
@@ -8,6 +8,8 @@ degrees 0-360, deg/s, reversed torque sign). The feedback type and the limit che
 from __future__ import annotations
 
 import abc
+
+import numpy as np
 
 from gen3jax.types import Feedback
 
@@ -22,6 +24,8 @@ class Robot(abc.ABC):
       model: the :class:`gen3jax.model.Model` of this arm (limits are read from it).
       dt: the backend's native period [s] (1 ms for the simulated arm and Kortex low level).
       rate_range_hz: (lowest, highest) control rate [Hz] the backend accepts in a paced run; None: any.
+      mode: the backend's control path where it has several (Kortex: ``"high_level"``,
+        ``"low_level_velocity"``, ``"low_level_torque"``), named in the loop's errors; None: one path.
       backend: what computes a simulated arm's plant, ``"native"`` or ``"xla"`` (the run log's
         ``plant_backend``); None for an arm of hardware.
     """
@@ -29,6 +33,7 @@ class Robot(abc.ABC):
     model = None
     dt: float = 1e-3
     rate_range_hz: tuple[float, float] | None = None
+    mode: str | None = None
     backend: str | None = None
 
     @abc.abstractmethod
@@ -73,3 +78,34 @@ class Robot(abc.ABC):
     def __exit__(self, exc_type, exc, tb) -> bool:
         self.close()
         return False
+
+
+class SimulatedRobot(Robot):
+    """A robot in a simulated world: its own clock, and the ground truth only a simulation knows.
+
+    The loop runs it unpaced if asked (simulated time advances one ``dt`` per :meth:`step`, whatever
+    the wall clock does), calls :meth:`step` as many times as periods ``dt`` fit one control period,
+    and logs the hand and the tool of every cycle.
+    """
+
+    @abc.abstractmethod
+    def step(self) -> None:
+        """Advance the physics by one period ``dt`` under the held command and take the next sample."""
+
+    @property
+    @abc.abstractmethod
+    def hand_force(self) -> np.ndarray:
+        """The hand's force on the tool now, world frame [N], shape (3,) (zero when released)."""
+
+    @property
+    @abc.abstractmethod
+    def hand_attached(self) -> bool:
+        """Whether the simulated hand grips the tool now."""
+
+    @abc.abstractmethod
+    def hand_target(self) -> np.ndarray:
+        """The hand's point now, world frame [m], shape (3,)."""
+
+    @abc.abstractmethod
+    def tool_position(self) -> np.ndarray:
+        """The true tool-flange position now, world frame [m], shape (3,)."""

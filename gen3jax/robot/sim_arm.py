@@ -130,7 +130,7 @@ class KortexSample(NamedTuple):
     """types.FAULT_* flags added on the way (stale)."""
 
 
-class SimArm(base.Robot):
+class SimArm(base.SimulatedRobot):
     """The simulated Gen3 (CPU MuJoCo, 1 kHz), the default backend.
 
     Args:

@@ -6,16 +6,18 @@ Per cycle (period :math:`T = 1/\\text{rate}`):
    spin on ``time.perf_counter_ns``; asked for (``LoopConfig.realtime_priority``), the loop thread
    runs its cycles under ``SCHED_FIFO``, the watchdog thread one priority above it (threads started
    before, a robot client's included, keep their policy; a spin at real-time priority holds only the
-   CPU it runs on, for ``spin_s`` of each period);
-2. ``robot.read()``; the checks below run on the sample;
+   CPU it runs on, for ``spin_s`` of each period) (:mod:`gen3jax.runtime.realtime`);
+2. ``robot.read()``; the checks of :mod:`gen3jax.runtime.checks` run on the sample;
 3. ``state, command = step(gains, state, feedback)``, the step of
    :func:`gen3jax.control.admittance.controller_step`, the same function the simulated arm and the MJX
    rollouts run (on every sample, a repeated one included, as there), compiled to C by
-   :mod:`gen3jax.native` or jitted by XLA (:func:`make_controller`'s ``backend``; the log's metadata
-   says which ran: ``backend``, ``backend_note``, ``plant_backend``); the command comes back as NumPy;
+   :mod:`gen3jax.native` or jitted by XLA (:func:`gen3jax.runtime.controller.make_controller`'s
+   ``backend``; the log's metadata says which ran: ``backend``, ``backend_note``, ``plant_backend``);
+   the command comes back as NumPy;
 4. ``robot.command_velocity`` (or ``command_torque`` for a torque-output controller);
-5. on the simulated arm, ``robot.step()`` as many times as physics periods fit one control period
-   (a 40 Hz controller on the 1 kHz simulation: 25 physics steps, the command held in between);
+5. on a simulated arm (:class:`gen3jax.robot.base.SimulatedRobot`), ``robot.step()`` as many times as
+   physics periods fit one control period (a 40 Hz controller on the 1 kHz simulation: 25 physics
+   steps, the command held in between);
 6. one log row (:mod:`gen3jax.runtime.log`); ``fresh`` is 0 when the sample repeats the previous
    one's time stamp (a missed frame), so a recording never takes it for a new sample.
 
@@ -23,15 +25,11 @@ Always inside ``with robot:``: leaving the runner, normally, on an exception or 
 arm. A run ends early, with ``robot.stop()`` called in the same cycle and before any further
 command, when
 
-- the feedback carries a flag of ``LoopConfig.stop_faults`` (stale, NaN, arm fault; a joint at its
-  position limit is left to the controller, which refuses motion outward there);
-- the feedback has NaN/inf, a wrong shape, or its time stamp has not advanced for
-  ``stale_cycles`` cycles;
-- the feedback is implausible (``LoopConfig.plausibility``, every backend): a measured speed beyond
-  the limit (with ``speed_margin``); torques, or positions and speeds, repeated bit for bit for
-  ``frozen_s`` while the arm moves or is commanded to (a dead or stuck sensor, old data under new
-  stamps); the controller's estimate of the external torque (``state.tau_ext`` where the state has
-  it) beyond ``max_external_torque``, more than a hand gives;
+- the feedback fails a check of :mod:`gen3jax.runtime.checks`: a flag of ``LoopConfig.stop_faults``
+  (stale, NaN, arm fault; a joint at its position limit is left to the controller, which refuses
+  motion outward there), NaN/inf, a wrong shape, a time stamp that has not advanced for
+  ``stale_cycles`` cycles, or (``LoopConfig.plausibility``, every backend) implausible readings or
+  an external-torque estimate beyond ``max_external_torque``;
 - the command is not finite, or the robot refuses it (``SafetyError``);
 - (paced runs) a cycle takes longer than ``max_cycle_periods`` periods: checked at the end of
   every cycle and, while a cycle is still running, by a watchdog thread that calls ``robot.stop()``
@@ -45,15 +43,15 @@ The stop is owned by the main thread: the watchdog is stopped and joined before 
 and only stops the arm itself under the command lock, never after the close. A signal before the
 robot opens ends the run with :class:`RunInterrupted` (nothing moved).
 
-Not paced (``realtime=False``, the simulated arm only): simulated time advances one period per
+Not paced (``realtime=False``, a simulated arm only): simulated time advances one period per
 cycle whatever the wall clock does, as fast as the machine allows; the control compute is still
 timed, and a cycle counts as an overrun when that compute alone exceeds the period.
 
 The controller's compilation happens before ``with robot:`` (a warm-up call on a synthetic sample
-of the same shapes and dtypes; a native build started by :func:`make_controller` is waited for
-there), so no real arm waits in servoing mode for a compiler. The garbage collector is off while
-the cycles run (objects alive before are frozen; what a cycle allocates is freed by reference counts),
-so no collection pauses a cycle.
+of the same shapes and dtypes; a native build started by ``make_controller`` is waited for there),
+so no real arm waits in servoing mode for a compiler. The garbage collector is off while the cycles
+run (objects alive before are frozen; what a cycle allocates is freed by reference counts), so no
+collection pauses a cycle.
 """
 
 from __future__ import annotations
@@ -62,41 +60,31 @@ import dataclasses
 import gc
 import logging
 import math
-import os
-import signal
-import threading
 import time
-from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
 import numpy as np
 
-from gen3jax import kinematics, native
-from gen3jax.control.admittance import ControllerConfig, init_state, make_step
+from gen3jax import kinematics
 from gen3jax.model.types import N_JOINTS, Model
+from gen3jax.robot.base import SimulatedRobot
 from gen3jax.runtime import backend as controller_backend
 from gen3jax.runtime import metrics
+from gen3jax.runtime.checks import Plausibility, feedback_problem
+from gen3jax.runtime.controller import Controller, normalize_feedback, warm_up
 from gen3jax.runtime.log import RunLog
-from gen3jax.types import (
-    FAULT_ARM,
-    FAULT_LIMIT,
-    FAULT_NAN,
-    FAULT_STALE,
-    Feedback,
-    Gen3jaxError,
-    SafetyError,
-    feedback_fault,
+from gen3jax.runtime.realtime import (
+    MAX_REALTIME_PRIORITY,
+    Signals,
+    StopControl,
+    ThreadPolicy,
+    Watchdog,
+    wait_until,
 )
+from gen3jax.types import FAULT_ARM, FAULT_NAN, FAULT_STALE, Feedback, Gen3jaxError, SafetyError
 
 log = logging.getLogger(__name__)
-
-STOP_SIGNALS = ("SIGINT", "SIGTERM", "SIGHUP")
-MOVING_RAD_S = 0.01
-"""A joint faster than this moves; a speed command beyond it is a command to move [rad/s]."""
-MAX_REALTIME_PRIORITY = 98
-"""Highest ``LoopConfig.realtime_priority``: the watchdog runs one above it, and SCHED_FIFO ends at 99."""
-WATCHDOG_JOIN_S = 2.0  # the longest the main thread waits for a watchdog that is stopping the arm
 
 
 class RunInterrupted(Gen3jaxError):
@@ -174,60 +162,6 @@ class LoopConfig:
         return 1.0 / self.rate_hz
 
 
-class Controller(NamedTuple):
-    """A controller as the runner calls it."""
-
-    config: ControllerConfig
-    step: Callable
-    """``step(gains, state, feedback) -> (state, command)`` (:func:`make_step`, or its native build)."""
-    init: Callable
-    """``init(gains, feedback) -> state``."""
-    build: Any = None
-    """The native build (:class:`gen3jax.runtime.backend.ControllerBuild`); None: XLA asked for."""
-
-    @property
-    def backend(self) -> str:
-        """``"native"`` or ``"xla"`` (what runs; waits for a build in progress)."""
-        return "xla" if self.build is None else self.build.backend
-
-    @property
-    def note(self) -> str | None:
-        """Why ``backend="auto"`` runs XLA (one line); None otherwise."""
-        return None if self.build is None else self.build.note
-
-
-def make_controller(model: Model, config: ControllerConfig, backend: str = "auto", **options) -> Controller:
-    """The :class:`Controller` of :func:`gen3jax.control.admittance.controller_step` for this arm and config.
-
-    Args:
-      model: the arm (closed over: its numbers are constants of the compiled step).
-      config: :class:`ControllerConfig` (every mode and output).
-      backend: ``"auto"`` (native where a C compiler builds it, else XLA with a one-line note),
-        ``"native"`` (raise when it cannot be built) or ``"xla"`` (``jax.jit``).
-      options: for :func:`gen3jax.native.build` (``opt_level``, ``cache_path``, ``gains``: example gains
-        of another structure than the mode's defaults).
-
-    The native build starts here in a background thread (:mod:`gen3jax.runtime.backend`); the first
-    call of ``step`` or ``init`` (the runner's warm-up) waits for it.
-
-    Raises:
-      gen3jax.native.UnknownBackend: another backend name.
-      gen3jax.native.CompilerNotFound: ``backend="native"`` and no C compiler (a failed build raises
-        its :class:`gen3jax.native.NativeError` at the first call).
-    """
-    native.check_backend(backend)
-    if not isinstance(config, ControllerConfig):
-        raise TypeError(f"config must be a ControllerConfig, got {type(config).__name__}")
-    if backend == "xla":
-        step = make_step(model, config)
-        # jitted: one compilation (and one persistent-cache entry) instead of an op-by-op first call
-        init = jax.jit(lambda gains, fb: init_state(config, gains, model, fb))
-        return Controller(config=config, step=step, init=init)
-    gains = options.pop("gains", None)
-    build = controller_backend.ControllerBuild(model, config, backend, gains, **options)
-    return Controller(config=config, step=controller_backend.Deferred(build, "step"),
-                      init=controller_backend.Deferred(build, "init"), build=build)
-
 
 class CycleStats(NamedTuple):
     """Timing of a run's cycles (control compute: read, controller step, command)."""
@@ -255,36 +189,11 @@ class LoopResult(NamedTuple):
     """The controller state after the last cycle."""
 
 
-def _float64_array(x) -> bool:
-    return type(x) is np.ndarray and x.dtype == np.float64
-
-
-def normalize_feedback(fb: Feedback) -> Feedback:
-    """The sample as the jitted step always sees it: float t, float64 arrays, int flags (no retrace)."""
-    if (type(fb) is Feedback and type(fb.t) is float and type(fb.fault) is int and _float64_array(fb.q)
-            and _float64_array(fb.qd) and _float64_array(fb.tau)):
-        return fb  # already so (the simulated arm's samples): no new object
-    return Feedback(
-        t=float(fb.t),
-        q=np.asarray(fb.q, dtype=np.float64),
-        qd=np.asarray(fb.qd, dtype=np.float64),
-        tau=np.asarray(fb.tau, dtype=np.float64),
-        fault=int(fb.fault),
-    )
-
-
-def warm_up(controller: Controller, gains, model: Model) -> None:
-    """Compile the step (or wait for its native build) and run it on a synthetic sample at rest (shapes and
-    dtypes of a real one)."""
-    q = np.clip(np.zeros(N_JOINTS), np.asarray(model.q_lower, float), np.asarray(model.q_upper, float))
-    fb = normalize_feedback(Feedback(0.0, q, np.zeros(N_JOINTS), np.zeros(N_JOINTS), 0))
-    state = controller.init(gains, fb)
-    jax.block_until_ready(controller.step(gains, state, fb))
-
 
 def physics_steps(robot, config: LoopConfig) -> int:
-    """Physics steps per cycle: 0 for a robot without ``step()``; ValueError if the rates do not divide."""
-    if not callable(getattr(robot, "step", None)):
+    """Physics steps per cycle: 0 for a robot without a simulated clock (not a
+    :class:`~gen3jax.robot.base.SimulatedRobot`); ValueError if the rates do not divide."""
+    if not isinstance(robot, SimulatedRobot):
         return 0
     if config.physics_per_cycle is not None:
         return config.physics_per_cycle
@@ -298,255 +207,42 @@ def physics_steps(robot, config: LoopConfig) -> int:
 
 def check_rate(robot, rate_hz: float) -> None:
     """ValueError when a paced run's rate [Hz] is outside the robot's ``rate_range_hz``."""
-    bounds = getattr(robot, "rate_range_hz", None)
+    bounds = robot.rate_range_hz
     if bounds is not None and not bounds[0] * (1 - 1e-9) <= rate_hz <= bounds[1] * (1 + 1e-9):
-        mode = getattr(robot, "mode", None)
+        mode = robot.mode
         name = f"{type(robot).__name__} ({mode})" if mode else type(robot).__name__
         raise ValueError(f"rate {rate_hz:g} Hz is outside what {name} accepts: [{bounds[0]:g}, {bounds[1]:g}] Hz")
 
 
-class _Signals:
-    """SIGINT / SIGTERM / SIGHUP handlers for one run (main thread only; the old ones restored after).
 
-    The first signal only records a request (``reason``): the loop stops the arm at its next check,
-    within one period, and closes normally. A second one raises KeyboardInterrupt (``escalated``).
-    """
+class _Timing(NamedTuple):
+    """The clock of one run."""
 
-    def __init__(self):
-        self.reason: str | None = None
-        self.escalated: str | None = None
-        self._old: dict = {}
-
-    def __enter__(self) -> _Signals:
-        if threading.current_thread() is threading.main_thread():
-            for name in STOP_SIGNALS:
-                number = getattr(signal, name, None)
-                if number is None:
-                    continue
-                try:
-                    old = signal.signal(number, self._handle)
-                except (ValueError, OSError):  # not settable here
-                    continue
-                self._old[number] = signal.SIG_DFL if old is None else old
-        return self
-
-    def __exit__(self, *exc) -> bool:
-        for number, old in self._old.items():
-            signal.signal(number, old)
-        self._old = {}
-        return False
-
-    def _handle(self, number, frame) -> None:
-        name = signal.Signals(number).name
-        if self.reason is None:
-            self.reason = "interrupted (Ctrl-C, SIGINT)" if name == "SIGINT" else f"stopped by {name}"
-            return
-        self.escalated = f"second signal ({name}): fastest safe stop"
-        raise KeyboardInterrupt(self.escalated)
+    period_s: float
+    """The cycle period [s]."""
+    period_ns: int
+    spin_ns: int
+    """The last part of each wait spent spinning [ns]."""
+    limit_s: float
+    """A cycle longer than this stops the arm [s] (paced runs)."""
+    n_cycles: int
+    n_phys: int
+    """Physics steps per cycle (0: a robot without a simulated clock)."""
 
 
-class _StopControl:
-    """Commands and the watchdog's stop under one lock; once ``closed`` the watchdog does nothing."""
-
-    def __init__(self, robot, send, signals: _Signals):
-        self.robot, self._send, self.signals = robot, send, signals
-        self.lock = threading.Lock()
-        self.reason: str | None = None  # the watchdog's
-        self.closed = False
-
-    def send(self, command) -> str | None:
-        """Send ``command`` unless a stop was asked for (its reason is returned then)."""
-        with self.lock:
-            if self.reason is not None:
-                return self.reason
-            if self.signals.reason is not None:
-                return self.signals.reason
-            self._send(command)
-        return None
-
-    def watchdog_stop(self, reason: str, wait_s: float) -> None:
-        """The watchdog's stop: waits ``wait_s`` for a command in flight (then stops anyway), never after close."""
-        got = self.lock.acquire(timeout=wait_s)
-        try:
-            if self.closed:
-                return
-            self.reason = reason
-            self.robot.stop()
-        finally:
-            if got:
-                self.lock.release()
-
-    def close(self) -> None:
-        with self.lock:
-            self.closed = True
-
-
-class _Watchdog(threading.Thread):
-    """Stops the robot when no cycle has started for ``limit_s`` (a cycle hangs)."""
-
-    def __init__(self, control: _StopControl, limit_s: float):
-        super().__init__(name="gen3jax-watchdog", daemon=True)
-        self.control, self.limit_s = control, limit_s
-        self.last = time.perf_counter()
-        self.done = threading.Event()
-
-    def beat(self) -> None:
-        self.last = time.perf_counter()
-
-    def run(self) -> None:
-        check = min(max(self.limit_s / 10.0, 5e-4), 0.05)
-        while not self.done.wait(check):
-            idle = time.perf_counter() - self.last
-            if idle > self.limit_s:
-                self.control.watchdog_stop(f"watchdog: a cycle ran for more than {idle * 1e3:.1f} ms",
-                                           0.5 * self.limit_s)
-                return
-
-    def finish(self) -> None:
-        """Stop watching and wait for a stop in progress (bounded: the robot's stop is)."""
-        self.done.set()
-        if self.is_alive():
-            self.join(WATCHDOG_JOIN_S)
-
-
-class _ThreadPolicy:
-    """The calling thread under ``SCHED_FIFO`` at ``priority`` (None: left as it is), restored on exit; not
-    permitted, the reason is ``note`` (logged once) and nothing changes.
-
-    ``guard``: the native id of the watchdog thread, raised to ``SCHED_FIFO`` ``priority + 1`` with the
-    loop (a real-time loop that hangs in a spin would otherwise keep a normal-policy watchdog off its CPU).
-    """
-
-    def __init__(self, priority: int | None, guard: int | None = None):
-        self.priority, self.guard = priority, guard
-        self.applied: str | None = None
-        self.note: str | None = None
-        self._restore: list = []  # (thread id, 0 for this one; old policy, old param)
-
-    def _set(self, tid: int, priority: int) -> None:
-        old = (os.sched_getscheduler(tid), os.sched_getparam(tid))
-        # 0: this thread (Linux); reset-on-fork: threads and processes it starts get the normal policy
-        policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
-        os.sched_setscheduler(tid, policy, os.sched_param(priority))
-        self._restore.append((tid, *old))
-
-    def __enter__(self) -> _ThreadPolicy:
-        if self.priority is None:
-            return self
-        asked = self.priority
-        try:
-            if self.guard is not None:
-                asked = self.priority + 1  # the watchdog's
-                self._set(self.guard, asked)
-            asked = self.priority
-            self._set(0, asked)
-            self.applied = f"SCHED_FIFO {self.priority}"
-        except (OSError, AttributeError) as err:
-            self.__exit__()
-            who = "the watchdog's " if asked != self.priority else ""
-            self.note = (f"run_loop: {who}SCHED_FIFO {asked} not permitted here "
-                         f"({getattr(err, 'strerror', None) or err}); running with the normal policy")
-            log.warning("%s", self.note)
-        return self
-
-    def __exit__(self, *exc) -> bool:
-        for tid, policy, param in reversed(self._restore):
-            try:
-                os.sched_setscheduler(tid, policy, param)
-            except OSError as err:  # a thread that ended meanwhile
-                log.debug("run_loop: could not restore the policy of thread %s: %s", tid, err)
-        self._restore = []
-        return False
-
-
-def _wait_until(deadline_ns: int, spin_ns: int) -> None:
-    remaining = deadline_ns - time.perf_counter_ns()
-    if remaining > spin_ns:
-        time.sleep((remaining - spin_ns) * 1e-9)
-    while time.perf_counter_ns() < deadline_ns:
-        pass
-
-
-def _feedback_problem(fb: Feedback, config: LoopConfig, q_lower, q_upper, same_t: int) -> str | None:
-    """Why ``fb`` must stop the arm, or None. Kept cheap: it runs in every cycle (a few us)."""
-    if fb.q.shape != (N_JOINTS,) or fb.qd.shape != (N_JOINTS,) or fb.tau.shape != (N_JOINTS,):
-        return "feedback has a wrong shape"
-    # a NaN or inf anywhere makes the sum non-finite (finite values overflow only near 1e308: a stop too)
-    total = fb.t + np.add.reduce(fb.q) + np.add.reduce(fb.qd) + np.add.reduce(fb.tau)
-    flags = fb.fault if math.isfinite(total) else fb.fault | FAULT_NAN
-    if config.stop_faults & FAULT_LIMIT and not flags & FAULT_NAN:
-        flags = feedback_fault(fb, q_lower, q_upper)
-    if flags & FAULT_NAN:
-        return "feedback has NaN/inf"
-    if flags & config.stop_faults & FAULT_STALE:
-        return "feedback flagged stale"
-    if flags & config.stop_faults & FAULT_ARM:
-        return "the arm reports a fault"
-    if flags & config.stop_faults:
-        return f"feedback fault flags {flags:#x}"
-    if same_t >= config.stale_cycles:
-        return f"feedback time stamp has not advanced for {same_t} cycles"
-    return None
-
-
-class _Plausibility:
-    """The plausibility checks of the module docstring, on new samples only (a few us a cycle)."""
-
-    def __init__(self, config: LoopConfig, model: Model, period_s: float, output: str):
-        self.enabled = bool(config.plausibility)
-        self.n_frozen = max(2, math.ceil(config.frozen_s / period_s - 1e-9))
-        self.frozen_ms = 1e3 * self.n_frozen * period_s
-        self.margin = float(config.speed_margin)
-        self.qd_limit = (1.0 + self.margin) * np.asarray(model.qd_max, dtype=float)
-        limit = model.tau_max if config.max_external_torque is None else config.max_external_torque
-        self.tau_ext_max = np.broadcast_to(np.asarray(limit, dtype=float), (N_JOINTS,))
-        self.velocity_output = output == "velocity"
-        self.previous = None  # (q, qd, tau) of the last new sample
-        self.frozen_tau = self.frozen_state = 0
-
-    def feedback(self, fb: Feedback, last_command) -> str | None:
-        """Speed beyond the limit, or readings frozen while the arm moves or is commanded to."""
-        speed = np.abs(fb.qd)
-        if (speed > self.qd_limit).any():
-            ratio = speed / self.qd_limit
-            j = int(np.argmax(ratio))
-            return (f"implausible feedback: joint {j + 1} measured at {fb.qd[j]:+.3f} rad/s, beyond its limit "
-                    f"{self.qd_limit[j] / (1.0 + self.margin):.3f} rad/s (+{100 * self.margin:.0f} %)")
-        moving = speed.max() > MOVING_RAD_S or (
-            self.velocity_output and np.abs(last_command).max() > MOVING_RAD_S)
-        # bit for bit: the bytes of the readings (NaN never gets here: it stops the run first)
-        now = (fb.q.tobytes(), fb.qd.tobytes(), fb.tau.tobytes())
-        previous = self.previous
-        if previous is not None and moving:
-            same_tau = now[2] == previous[2]
-            same_state = now[0] == previous[0] and now[1] == previous[1]
-            self.frozen_tau = self.frozen_tau + 1 if same_tau else 0
-            self.frozen_state = self.frozen_state + 1 if same_state else 0
-        else:
-            self.frozen_tau = self.frozen_state = 0
-        self.previous = now
-        if self.frozen_tau >= self.n_frozen:
-            return (f"implausible feedback: the torques repeated bit for bit for {self.frozen_ms:.0f} ms while the "
-                    f"arm moves or is commanded (a dead or stuck torque sensor)")
-        if self.frozen_state >= self.n_frozen:
-            return (f"implausible feedback: positions and speeds repeated bit for bit for {self.frozen_ms:.0f} ms "
-                    f"while the time stamps advance and the arm is commanded (old data under new stamps)")
-        return None
-
-    def estimate(self, state) -> str | None:
-        """The controller's external-torque estimate (``state.tau_ext``) beyond what a hand gives."""
-        tau_ext = getattr(state, "tau_ext", None)
-        if tau_ext is None:
-            return None
-        e = tau_ext if type(tau_ext) is np.ndarray and tau_ext.dtype == np.float64 else np.asarray(tau_ext, float)
-        if e.shape != (N_JOINTS,):
-            return None
-        size = np.abs(e)
-        if not (size > self.tau_ext_max).any():
-            return None
-        j = int(np.argmax(size / self.tau_ext_max))
-        return (f"implausible external torque: joint {j + 1} estimated at {e[j]:+.1f} N m, beyond "
-                f"{self.tau_ext_max[j]:.1f} N m (no hand pushes that hard: a sensor or model fault)")
+def _timing(robot, controller: Controller, config: LoopConfig) -> _Timing:
+    """The run's periods and counts; ValueError as :func:`run_loop` says."""
+    n_phys = physics_steps(robot, config)
+    if n_phys == 0 and not config.realtime:
+        raise ValueError("a robot without a simulated clock (no step()) must run with realtime=True")
+    period_s = n_phys * robot.dt if n_phys else config.period_s
+    if abs(controller.config.dt - period_s) > 1e-9 * period_s:
+        raise ValueError(f"controller dt {controller.config.dt:g} s does not match the cycle period {period_s:g} s")
+    if config.realtime:
+        check_rate(robot, 1.0 / period_s)
+    return _Timing(period_s=period_s, period_ns=round(period_s * 1e9), spin_ns=round(config.spin_s * 1e9),
+                   limit_s=config.max_cycle_periods * period_s,
+                   n_cycles=max(1, round(config.duration_s / period_s)), n_phys=n_phys)
 
 
 def _stats(log: RunLog, period_us: float, realtime: bool) -> CycleStats:
@@ -590,13 +286,14 @@ class _Cycle:
         self.A, self.A_meta, self.n_phys = log.arrays, log.meta, n_phys
         send = robot.command_torque if controller.config.output == "torque" else robot.command_velocity
         self.signals = signals
-        self.control_lock = _StopControl(robot, send, signals)
+        self.control_lock = StopControl(robot, send, signals)
         model = robot.model
         self.q_lower, self.q_upper = np.asarray(model.q_lower, float), np.asarray(model.q_upper, float)
-        self.checks = _Plausibility(config, model, period_s, controller.config.output)
-        self.sim_extras = all(hasattr(robot, a) for a in ("hand_force", "hand_target", "hand_attached",
-                                                          "tool_position"))
-        self.watchdog = None
+        self.checks = Plausibility(model, period_s, controller.config.output, enabled=config.plausibility,
+                                   frozen_s=config.frozen_s, speed_margin=config.speed_margin,
+                                   max_external_torque=config.max_external_torque)
+        self.simulated = isinstance(robot, SimulatedRobot)
+        self.watchdog: Watchdog | None = None
         self.step = controller.step
         self.state = None
         self.last_t = -math.inf
@@ -615,7 +312,8 @@ class _Cycle:
                 self.last_t = max(self.last_t, fb.t)
             if self.signals.reason is not None:
                 return fb, command, self.signals.reason, new
-            reason = _feedback_problem(fb, self.config, self.q_lower, self.q_upper, self.same_t)
+            reason = feedback_problem(fb, self.config.stop_faults, self.config.stale_cycles, self.q_lower,
+                                      self.q_upper, self.same_t)
             if reason is None and new and self.checks.enabled:
                 reason = self.checks.feedback(fb, self.last_command)
             if reason is not None:
@@ -648,7 +346,7 @@ class _Cycle:
                 value = getattr(fb, name)
                 if value.shape == (N_JOINTS,):  # a malformed sample stays NaN in the log
                     A[name][i] = value
-        if self.sim_extras:
+        if self.simulated:
             A["hand_force"][i] = self.robot.hand_force
             A["hand_position"][i] = self.robot.hand_target()
             A["hand_attached"][i] = float(self.robot.hand_attached)
@@ -656,8 +354,7 @@ class _Cycle:
 
     def stop(self) -> None:
         """Stop the robot now: its fastest safe stop after a second signal."""
-        fast = getattr(self.robot, "fast_stop", None) if self.signals.escalated is not None else None
-        (fast if callable(fast) else self.robot.stop)()
+        (self.robot.fast_stop if self.signals.escalated is not None else self.robot.stop)()
 
 
 def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConfig(), *,  # noqa: B008 (frozen)
@@ -666,7 +363,8 @@ def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConf
 
     Args:
       robot: a :class:`gen3jax.robot.base.Robot` (entered with ``with`` here).
-      controller: from :func:`make_controller`; its ``config.dt`` must equal the cycle period.
+      controller: from :func:`gen3jax.runtime.controller.make_controller`; its ``config.dt`` must equal the
+        cycle period.
       gains: the controller's gains pytree.
       config: :class:`LoopConfig`.
       meta: extra metadata for the log.
@@ -682,63 +380,18 @@ def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConf
       RunInterrupted: a signal came before the robot was opened (nothing moved).
     """
     model = robot.model
-    n_phys = physics_steps(robot, config)
-    if n_phys == 0 and not config.realtime:
-        raise ValueError("a robot without a simulated clock (no step()) must run with realtime=True")
-    period_s = n_phys * robot.dt if n_phys else config.period_s
-    if abs(controller.config.dt - period_s) > 1e-9 * period_s:
-        raise ValueError(f"controller dt {controller.config.dt:g} s does not match the cycle period {period_s:g} s")
-    if config.realtime:
-        check_rate(robot, 1.0 / period_s)
-    period_ns = round(period_s * 1e9)
-    spin_ns = round(config.spin_s * 1e9)
-    limit_s = config.max_cycle_periods * period_s
-    n_cycles = max(1, round(config.duration_s / period_s))
-    log_ = RunLog.empty(n_cycles, {
+    timing = _timing(robot, controller, config)
+    period_s = timing.period_s
+    log_ = RunLog.empty(timing.n_cycles, {
         "robot": type(robot).__name__, "mode": controller.config.mode, "output": controller.config.output,
         "inertia": controller.config.inertia, "observer": controller.config.observer,
-        "rate_hz": 1.0 / period_s, "period_s": period_s, "physics_per_cycle": n_phys,
+        "rate_hz": 1.0 / period_s, "period_s": period_s, "physics_per_cycle": timing.n_phys,
         "realtime": bool(config.realtime), "duration_s": config.duration_s, **(meta or {}),
     })
-    stop_reason, stop_cycle, i = None, None, 0
-    with _Signals() as signals:
-        cyc = _Cycle(robot, controller, gains, config, log_, signals, n_phys, period_s)
-        try:
-            warm_up(controller, gains, model)  # waits for a native build in progress
-            log_.meta.update(backend=controller.backend, backend_note=controller.note,
-                             plant_backend=getattr(robot, "backend", None))
-            set_period = getattr(robot, "set_control_period", None)
-            if callable(set_period):
-                set_period(period_s)
-            gc.collect()
-        except KeyboardInterrupt as err:
-            raise RunInterrupted(f"interrupted before the robot was opened ({signals.escalated or 'Ctrl-C'}): "
-                                 "nothing moved") from err
-        if signals.reason is not None:
-            raise RunInterrupted(f"{signals.reason} before the robot was opened: nothing moved")
-        gc.freeze()  # objects alive now never need scanning again
-        collecting = gc.isenabled()
-        gc.disable()  # no collection pauses in the cycles (what a cycle allocates is freed by reference counts)
-        opened = False
-        try:
-            with robot:
-                opened = True
-                try:
-                    stop_reason, stop_cycle, i = _cycles(robot, controller, gains, config, cyc, n_cycles,
-                                                         period_s, period_ns, spin_ns, limit_s, n_phys)
-                finally:
-                    if cyc.watchdog is not None:
-                        cyc.watchdog.finish()  # joined before the robot closes
-                    cyc.control_lock.close()
-        except KeyboardInterrupt as err:  # a second signal or Ctrl-C while the robot opened or closed
-            if not opened:
-                raise RunInterrupted(f"interrupted while the robot opened ({err}): it was stopped and closed") from err
-            if stop_reason is None:
-                stop_reason, stop_cycle = f"interrupted while closing the robot ({err or 'Ctrl-C'})", i
-        finally:
-            if collecting:
-                gc.enable()
-            gc.unfreeze()
+    with Signals() as signals:
+        cyc = _Cycle(robot, controller, gains, config, log_, signals, timing.n_phys, period_s)
+        _prepare(robot, controller, gains, log_, signals, period_s)
+        stop_reason, stop_cycle, i = _run_open(robot, controller, gains, config, cyc, timing)
         if stop_reason is None and signals.reason is not None:  # came after the last cycle's checks
             stop_reason, stop_cycle = signals.reason, i
     if stop_reason is not None:
@@ -752,30 +405,75 @@ def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConf
     return LoopResult(log=log_, stats=stats, stop_reason=stop_reason, stop_cycle=stop_cycle, state=cyc.state)
 
 
-def _cycles(robot, controller, gains, config, cyc: _Cycle, n_cycles, period_s, period_ns, spin_ns, limit_s, n_phys):
+def _prepare(robot, controller: Controller, gains, log_: RunLog, signals: Signals, period_s: float) -> None:
+    """Before the robot opens: the controller compiled (or its build waited for), the robot told the period;
+    RunInterrupted when a signal came meanwhile."""
+    try:
+        warm_up(controller, gains, robot.model)  # waits for a native build in progress
+        log_.meta.update(backend=controller.backend, backend_note=controller.note, plant_backend=robot.backend)
+        robot.set_control_period(period_s)
+        gc.collect()
+    except KeyboardInterrupt as err:
+        raise RunInterrupted(f"interrupted before the robot was opened ({signals.escalated or 'Ctrl-C'}): "
+                             "nothing moved") from err
+    if signals.reason is not None:
+        raise RunInterrupted(f"{signals.reason} before the robot was opened: nothing moved")
+
+
+def _run_open(robot, controller: Controller, gains, config: LoopConfig, cyc: _Cycle, timing: _Timing):
+    """The cycles inside ``with robot:``, the garbage collector off: (stop reason, stop cycle, index of the
+    last cycle run); RunInterrupted when a second signal came while the robot opened."""
+    stop_reason, stop_cycle, i = None, None, 0
+    gc.freeze()  # objects alive now never need scanning again
+    collecting = gc.isenabled()
+    gc.disable()  # no collection pauses in the cycles (what a cycle allocates is freed by reference counts)
+    opened = False
+    try:
+        with robot:
+            opened = True
+            try:
+                stop_reason, stop_cycle, i = _cycles(robot, controller, gains, config, cyc, timing)
+            finally:
+                if cyc.watchdog is not None:
+                    cyc.watchdog.finish()  # joined before the robot closes
+                cyc.control_lock.close()
+    except KeyboardInterrupt as err:  # a second signal or Ctrl-C while the robot opened or closed
+        if not opened:
+            raise RunInterrupted(f"interrupted while the robot opened ({err}): it was stopped and closed") from err
+        if stop_reason is None:
+            stop_reason, stop_cycle = f"interrupted while closing the robot ({err or 'Ctrl-C'})", i
+    finally:
+        if collecting:
+            gc.enable()
+        gc.unfreeze()
+    return stop_reason, stop_cycle, i
+
+
+def _cycles(robot, controller: Controller, gains, config: LoopConfig, cyc: _Cycle, timing: _Timing):
     """The cycles of an open robot: (stop reason, stop cycle, index of the last cycle run)."""
     cyc.step = controller_backend.resolved(controller.step)  # built by now (warm_up): no wrapper per call
     fb = normalize_feedback(robot.read())
     cyc.state = controller.init(gains, fb)
-    cyc.last_t = fb.t - period_s
+    cyc.last_t = fb.t - timing.period_s
     if config.realtime and config.watchdog_thread:
-        cyc.watchdog = _Watchdog(cyc.control_lock, limit_s)
+        cyc.watchdog = Watchdog(cyc.control_lock, timing.limit_s)
         cyc.watchdog.start()  # before the policy below, which raises it one priority above the loop
     guard = cyc.watchdog.native_id if cyc.watchdog is not None else None
-    with _ThreadPolicy(config.realtime_priority if config.realtime else None, guard) as policy:
+    with ThreadPolicy(config.realtime_priority if config.realtime else None, guard) as policy:
         cyc.A_meta.update(thread_policy=policy.applied, thread_policy_note=policy.note)
-        return _paced_cycles(robot, config, cyc, n_cycles, period_s, period_ns, spin_ns, limit_s, n_phys)
+        return _paced_cycles(robot, config, cyc, timing)
 
 
-def _paced_cycles(robot, config, cyc: _Cycle, n_cycles, period_s, period_ns, spin_ns, limit_s, n_phys):
+def _paced_cycles(robot, config: LoopConfig, cyc: _Cycle, timing: _Timing):
     """The cycle loop of :func:`_cycles` (module docstring)."""
     A = cyc.A
+    period_ns, limit_s = timing.period_ns, timing.limit_s
     deadline = time.perf_counter_ns()
     i = 0
     try:
-        for i in range(n_cycles):  # noqa: B007 (i is read after the loop)
+        for i in range(timing.n_cycles):  # noqa: B007 (i is read after the loop)
             if config.realtime:
-                _wait_until(deadline, spin_ns)
+                wait_until(deadline, timing.spin_ns)
             t0 = time.perf_counter_ns()
             if cyc.watchdog is not None:
                 cyc.watchdog.beat()
@@ -785,7 +483,7 @@ def _paced_cycles(robot, config, cyc: _Cycle, n_cycles, period_s, period_ns, spi
                 cyc.stop()  # in the same cycle, before anything else
             cyc.record(i, fb, command, new)
             if reason is None:
-                for _ in range(n_phys):
+                for _ in range(timing.n_phys):
                     robot.step()
             t2 = time.perf_counter_ns()
             A["cycle_us"][i], A["busy_us"][i] = (t1 - t0) * 1e-3, (t2 - t0) * 1e-3

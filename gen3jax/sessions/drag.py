@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+from gen3jax.robot.base import SimulatedRobot
+
 HAND_PATHS = ("push", "pull", "push_pull_hold_release", "circle", "none")
 KORTEX_MODES = ("high_level", "low_level_velocity", "low_level_torque")
 REQUIRED_KEYS = ("effort_Ns", "peak_force_N", "tracking_rms_m", "drift_m", "oscillation_index",
@@ -76,17 +78,17 @@ def drag_gains(model, mode: str, path, dt: float = 1e-3):
 
 def control_period(robot, rate_hz: float) -> float:
     """The control period [s] at ``rate_hz`` on ``robot``: whole physics periods on a simulated arm."""
-    if callable(getattr(robot, "step", None)):  # a simulated arm: whole physics periods per control period
+    if isinstance(robot, SimulatedRobot):  # whole physics periods per control period
         return max(1, round(1.0 / (rate_hz * robot.dt))) * robot.dt
     return 1.0 / rate_hz
 
 
 def drag_controller(model, mode: str = DEFAULT_MODE, *, dt: float, output: str = "velocity",
                     backend: str = "auto"):
-    """The :class:`gen3jax.runtime.loop.Controller` of a drag in ``mode`` at period ``dt`` [s]; its native build
-    starts now, in the background (:func:`gen3jax.runtime.loop.make_controller`)."""
+    """The :class:`gen3jax.runtime.controller.Controller` of a drag in ``mode`` at period ``dt`` [s]; its native build
+    starts now, in the background (:func:`gen3jax.runtime.controller.make_controller`)."""
     from gen3jax.control.admittance import ControllerConfig
-    from gen3jax.runtime.loop import make_controller
+    from gen3jax.runtime.controller import make_controller
 
     return make_controller(model, ControllerConfig(mode=mode, output=output, dt=dt), backend=backend)
 
@@ -104,7 +106,7 @@ def guide(robot, model, mode: str = DEFAULT_MODE, gains=None, *, rate_hz: float,
         1000 / round(1000 / rate_hz) Hz.
       output: ``"velocity"`` or ``"torque"`` (:func:`controller_output`).
       backend: ``"auto"``, ``"native"`` or ``"xla"``, of the controller step
-        (:func:`gen3jax.runtime.loop.make_controller`).
+        (:func:`gen3jax.runtime.controller.make_controller`).
       loop_kwargs: more :class:`gen3jax.runtime.loop.LoopConfig` fields; meta: more run-log metadata.
       controller: the :func:`drag_controller` made beforehand, of this mode, output and period (its build then
         overlaps what came between); None: made here.

@@ -161,7 +161,7 @@ def schedule(durations, dwell_s: float = DWELL_S) -> list[tuple[float, float]]:
 
 
 def pose_controller(model, poses, rate_hz: float, durations, dwell_s: float = DWELL_S):
-    """A :class:`gen3jax.runtime.loop.Controller` that visits ``poses`` [rad] (P, 7) in turn and stands still.
+    """A :class:`gen3jax.runtime.controller.Controller` that visits ``poses`` [rad] (P, 7) in turn and stands still.
 
     Segment i moves from pose i - 1 (the start pose for i = 0) to pose i in ``durations[i]`` [s] on a
     minimum-jerk path, then holds it for ``dwell_s``: ``v = dq_ref/dt + KP (q_ref - q)``, clipped to
@@ -171,7 +171,7 @@ def pose_controller(model, poses, rate_hz: float, durations, dwell_s: float = DW
     import jax.numpy as jnp
 
     from gen3jax.control.admittance import ControllerConfig
-    from gen3jax.runtime.loop import Controller
+    from gen3jax.runtime.controller import Controller
 
     dtype = model.dtype
     table = jnp.asarray(np.asarray(poses, float), dtype)

@@ -14,6 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from gen3jax.robot.base import SimulatedRobot
 from gen3jax.runtime import metrics
 
 TASK_POSES = ((0.7, 0.55, 3.5, -1.8, 0.4, 0.6, 2.2), (-0.5, 0.1, 2.8, -2.0, -0.4, 1.2, 1.0))
@@ -110,7 +111,7 @@ file of tests/test_teach.py, more than 4 minutes). Beyond it, XLA with a one-lin
 
 
 def interrupt_controller(model, config, approach: bool = True, *, params=None, backend: str = "xla", **options):
-    """A runner :class:`~gen3jax.runtime.loop.Controller` of the interrupt machine, and its trace.
+    """A runner :class:`~gen3jax.runtime.controller.Controller` of the interrupt machine, and its trace.
 
     The controller runs :func:`gen3jax.control.interrupt.make_flat_step` (params and state packed into
     one vector each; the runner's ``gains`` argument is the :class:`InterruptParams`, packed at ``init``).
@@ -128,7 +129,7 @@ def interrupt_controller(model, config, approach: bool = True, *, params=None, b
     from gen3jax import native
     from gen3jax.control import interrupt
     from gen3jax.runtime.backend import NativeBuild
-    from gen3jax.runtime.loop import Controller
+    from gen3jax.runtime.controller import Controller
 
     native.check_backend(backend)
     init_j = interrupt.make_init(model, config)
@@ -188,7 +189,7 @@ def run_interrupt(robot, model, config, params, duration_s: float, *, approach: 
 
     controller, trace = (interrupt_controller(model, config, approach, params=params, backend=backend)
                          if controller is None else controller)
-    n_phys = round(config.controller.dt / robot.dt) if callable(getattr(robot, "step", None)) else None
+    n_phys = round(config.controller.dt / robot.dt) if isinstance(robot, SimulatedRobot) else None
     loop = LoopConfig(rate_hz=1.0 / config.controller.dt, duration_s=duration_s, realtime=realtime,
                       physics_per_cycle=n_phys)
     result = run_loop(robot, controller, params, loop, meta={"target": config.target, "signal": config.signal,

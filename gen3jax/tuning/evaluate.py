@@ -27,7 +27,8 @@ from gen3jax import types
 from gen3jax.control.admittance import ControllerConfig, init_state, make_step
 from gen3jax.model.types import Model
 from gen3jax.robot.sim_arm import SimArm
-from gen3jax.runtime.loop import Controller, LoopConfig, run_loop
+from gen3jax.runtime.controller import Controller
+from gen3jax.runtime.loop import LoopConfig, run_loop
 from gen3jax.sim import faults, sensors
 from gen3jax.sim import servo as servo_model
 from gen3jax.sim.mjx_rollout import RolloutConfig

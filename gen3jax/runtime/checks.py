@@ -1,0 +1,129 @@
+"""The checks of every feedback sample the loop reads, before the controller sees it.
+
+A sample stops the arm (the reason is one line) when
+
+- it has a wrong shape or NaN/inf, carries a fault flag the loop stops on (stale, NaN, arm fault;
+  a joint at its position limit is left to the controller), or its time stamp has not advanced
+  for ``stale_cycles`` cycles (:func:`feedback_problem`);
+- it is implausible (:class:`Plausibility`, new samples only): a measured speed beyond the model's
+  limit (with a margin); torques, or positions and speeds, repeated bit for bit for ``frozen_s``
+  while the arm moves or is commanded to (a dead or stuck sensor, old data under new stamps); the
+  controller's estimate of the external torque (``state.tau_ext`` where the state has it) beyond
+  what a hand gives.
+
+Kept cheap: they run in every cycle (a few us).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gen3jax.model.types import N_JOINTS, Model
+from gen3jax.types import FAULT_ARM, FAULT_LIMIT, FAULT_NAN, FAULT_STALE, Feedback, feedback_fault
+
+MOVING_RAD_S = 0.01
+"""A joint faster than this moves; a speed command beyond it is a command to move [rad/s]."""
+
+
+def feedback_problem(fb: Feedback, stop_faults: int, stale_cycles: int, q_lower, q_upper, same_t: int) -> str | None:
+    """Why ``fb`` must stop the arm, or None.
+
+    Args:
+      fb: the sample (float64 arrays, :func:`gen3jax.runtime.controller.normalize_feedback`).
+      stop_faults: the ``gen3jax.types.FAULT_*`` flags that stop the arm.
+      stale_cycles: cycles without an advancing time stamp that make the feedback stale.
+      q_lower, q_upper: the position limits [rad], shape (7,) (for ``FAULT_LIMIT`` in ``stop_faults``).
+      same_t: cycles in a row whose time stamp has not advanced.
+    """
+    if fb.q.shape != (N_JOINTS,) or fb.qd.shape != (N_JOINTS,) or fb.tau.shape != (N_JOINTS,):
+        return "feedback has a wrong shape"
+    # a NaN or inf anywhere makes the sum non-finite (finite values overflow only near 1e308: a stop too)
+    total = fb.t + np.add.reduce(fb.q) + np.add.reduce(fb.qd) + np.add.reduce(fb.tau)
+    flags = fb.fault if math.isfinite(total) else fb.fault | FAULT_NAN
+    if stop_faults & FAULT_LIMIT and not flags & FAULT_NAN:
+        flags = feedback_fault(fb, q_lower, q_upper)
+    if flags & FAULT_NAN:
+        return "feedback has NaN/inf"
+    if flags & stop_faults & FAULT_STALE:
+        return "feedback flagged stale"
+    if flags & stop_faults & FAULT_ARM:
+        return "the arm reports a fault"
+    if flags & stop_faults:
+        return f"feedback fault flags {flags:#x}"
+    if same_t >= stale_cycles:
+        return f"feedback time stamp has not advanced for {same_t} cycles"
+    return None
+
+
+class Plausibility:
+    """The plausibility checks of the module docstring, on new samples only (a few us a cycle).
+
+    Args:
+      model: the arm (its speed limit ``qd_max`` [rad/s] and torque limit ``tau_max`` [N m]).
+      period_s: the control period [s].
+      output: the controller's output, ``"velocity"`` (a speed command counts as moving) or ``"torque"``.
+      enabled: run the checks (``LoopConfig.plausibility``); the fields below are ``LoopConfig``'s.
+      frozen_s: readings repeated bit for bit this long [s] (two samples at least) are frozen.
+      speed_margin: a measured speed beyond ``(1 + speed_margin)`` times the limit is implausible.
+      max_external_torque: largest plausible external-torque estimate [N m], scalar or shape (7,); None:
+        the model's ``tau_max``.
+    """
+
+    def __init__(self, model: Model, period_s: float, output: str, *, enabled: bool, frozen_s: float,
+                 speed_margin: float, max_external_torque):
+        self.enabled = bool(enabled)
+        self.n_frozen = max(2, math.ceil(frozen_s / period_s - 1e-9))
+        self.frozen_ms = 1e3 * self.n_frozen * period_s
+        self.margin = float(speed_margin)
+        self.qd_limit = (1.0 + self.margin) * np.asarray(model.qd_max, dtype=float)
+        limit = model.tau_max if max_external_torque is None else max_external_torque
+        self.tau_ext_max = np.broadcast_to(np.asarray(limit, dtype=float), (N_JOINTS,))
+        self.velocity_output = output == "velocity"
+        self.previous = None  # (q, qd, tau) of the last new sample
+        self.frozen_tau = self.frozen_state = 0
+
+    def feedback(self, fb: Feedback, last_command) -> str | None:
+        """Speed beyond the limit, or readings frozen while the arm moves or is commanded to."""
+        speed = np.abs(fb.qd)
+        if (speed > self.qd_limit).any():
+            ratio = speed / self.qd_limit
+            j = int(np.argmax(ratio))
+            return (f"implausible feedback: joint {j + 1} measured at {fb.qd[j]:+.3f} rad/s, beyond its limit "
+                    f"{self.qd_limit[j] / (1.0 + self.margin):.3f} rad/s (+{100 * self.margin:.0f} %)")
+        moving = speed.max() > MOVING_RAD_S or (
+            self.velocity_output and np.abs(last_command).max() > MOVING_RAD_S)
+        # bit for bit: the bytes of the readings (NaN never gets here: it stops the run first)
+        now = (fb.q.tobytes(), fb.qd.tobytes(), fb.tau.tobytes())
+        previous = self.previous
+        if previous is not None and moving:
+            same_tau = now[2] == previous[2]
+            same_state = now[0] == previous[0] and now[1] == previous[1]
+            self.frozen_tau = self.frozen_tau + 1 if same_tau else 0
+            self.frozen_state = self.frozen_state + 1 if same_state else 0
+        else:
+            self.frozen_tau = self.frozen_state = 0
+        self.previous = now
+        if self.frozen_tau >= self.n_frozen:
+            return (f"implausible feedback: the torques repeated bit for bit for {self.frozen_ms:.0f} ms while the "
+                    f"arm moves or is commanded (a dead or stuck torque sensor)")
+        if self.frozen_state >= self.n_frozen:
+            return (f"implausible feedback: positions and speeds repeated bit for bit for {self.frozen_ms:.0f} ms "
+                    f"while the time stamps advance and the arm is commanded (old data under new stamps)")
+        return None
+
+    def estimate(self, state) -> str | None:
+        """The controller's external-torque estimate (``state.tau_ext``) beyond what a hand gives."""
+        tau_ext = getattr(state, "tau_ext", None)
+        if tau_ext is None:
+            return None
+        e = tau_ext if type(tau_ext) is np.ndarray and tau_ext.dtype == np.float64 else np.asarray(tau_ext, float)
+        if e.shape != (N_JOINTS,):
+            return None
+        size = np.abs(e)
+        if not (size > self.tau_ext_max).any():
+            return None
+        j = int(np.argmax(size / self.tau_ext_max))
+        return (f"implausible external torque: joint {j + 1} estimated at {e[j]:+.1f} N m, beyond "
+                f"{self.tau_ext_max[j]:.1f} N m (no hand pushes that hard: a sensor or model fault)")

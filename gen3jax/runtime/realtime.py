@@ -1,0 +1,193 @@
+"""The real-time side of the loop: the pacing wait, the thread policy, the stop signals and the watchdog.
+
+- :func:`wait_until`: sleep until ``spin_ns`` before a deadline, then spin on ``time.perf_counter_ns``.
+- :class:`ThreadPolicy`: the loop thread under ``SCHED_FIFO`` for the cycles (the watchdog one priority
+  above it), restored after; where not permitted, one note and the normal policy.
+- :class:`Signals`: SIGINT / SIGTERM / SIGHUP for one run, installed from the main thread: the first asks
+  for a stop, a second raises KeyboardInterrupt (the robot's fastest safe stop).
+- :class:`StopControl`: commands and the watchdog's stop under one lock, so no command follows a stop and
+  the watchdog never stops the arm once the main thread has closed it.
+- :class:`Watchdog`: the thread that stops the robot when a cycle hangs.
+
+The main thread owns the stop: it stops the arm on every exit path of the loop, and finishes the
+watchdog (:meth:`Watchdog.finish`) and closes the control (:meth:`StopControl.close`) before the robot
+closes.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+import time
+
+log = logging.getLogger(__name__)
+
+STOP_SIGNALS = ("SIGINT", "SIGTERM", "SIGHUP")
+MAX_REALTIME_PRIORITY = 98
+"""Highest ``LoopConfig.realtime_priority``: the watchdog runs one above it, and SCHED_FIFO ends at 99."""
+WATCHDOG_JOIN_S = 2.0  # the longest the main thread waits for a watchdog that is stopping the arm
+
+
+class Signals:
+    """SIGINT / SIGTERM / SIGHUP handlers for one run (main thread only; the old ones restored after).
+
+    The first signal only records a request (``reason``): the loop stops the arm at its next check,
+    within one period, and closes normally. A second one raises KeyboardInterrupt (``escalated``).
+    """
+
+    def __init__(self):
+        self.reason: str | None = None
+        self.escalated: str | None = None
+        self._old: dict = {}
+
+    def __enter__(self) -> Signals:
+        if threading.current_thread() is threading.main_thread():
+            for name in STOP_SIGNALS:
+                number = getattr(signal, name, None)
+                if number is None:
+                    continue
+                try:
+                    old = signal.signal(number, self._handle)
+                except (ValueError, OSError):  # not settable here
+                    continue
+                self._old[number] = signal.SIG_DFL if old is None else old
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        for number, old in self._old.items():
+            signal.signal(number, old)
+        self._old = {}
+        return False
+
+    def _handle(self, number, frame) -> None:
+        name = signal.Signals(number).name
+        if self.reason is None:
+            self.reason = "interrupted (Ctrl-C, SIGINT)" if name == "SIGINT" else f"stopped by {name}"
+            return
+        self.escalated = f"second signal ({name}): fastest safe stop"
+        raise KeyboardInterrupt(self.escalated)
+
+
+class StopControl:
+    """Commands and the watchdog's stop under one lock; once ``closed`` the watchdog does nothing."""
+
+    def __init__(self, robot, send, signals: Signals):
+        self.robot, self._send, self.signals = robot, send, signals
+        self.lock = threading.Lock()
+        self.reason: str | None = None  # the watchdog's
+        self.closed = False
+
+    def send(self, command) -> str | None:
+        """Send ``command`` unless a stop was asked for (its reason is returned then)."""
+        with self.lock:
+            if self.reason is not None:
+                return self.reason
+            if self.signals.reason is not None:
+                return self.signals.reason
+            self._send(command)
+        return None
+
+    def watchdog_stop(self, reason: str, wait_s: float) -> None:
+        """The watchdog's stop: waits ``wait_s`` for a command in flight (then stops anyway), never after close."""
+        got = self.lock.acquire(timeout=wait_s)
+        try:
+            if self.closed:
+                return
+            self.reason = reason
+            self.robot.stop()
+        finally:
+            if got:
+                self.lock.release()
+
+    def close(self) -> None:
+        with self.lock:
+            self.closed = True
+
+
+class Watchdog(threading.Thread):
+    """Stops the robot when no cycle has started for ``limit_s`` (a cycle hangs)."""
+
+    def __init__(self, control: StopControl, limit_s: float):
+        super().__init__(name="gen3jax-watchdog", daemon=True)
+        self.control, self.limit_s = control, limit_s
+        self.last = time.perf_counter()
+        self.done = threading.Event()
+
+    def beat(self) -> None:
+        self.last = time.perf_counter()
+
+    def run(self) -> None:
+        check = min(max(self.limit_s / 10.0, 5e-4), 0.05)
+        while not self.done.wait(check):
+            idle = time.perf_counter() - self.last
+            if idle > self.limit_s:
+                self.control.watchdog_stop(f"watchdog: a cycle ran for more than {idle * 1e3:.1f} ms",
+                                           0.5 * self.limit_s)
+                return
+
+    def finish(self) -> None:
+        """Stop watching and wait for a stop in progress (bounded: the robot's stop is)."""
+        self.done.set()
+        if self.is_alive():
+            self.join(WATCHDOG_JOIN_S)
+
+
+class ThreadPolicy:
+    """The calling thread under ``SCHED_FIFO`` at ``priority`` (None: left as it is), restored on exit; not
+    permitted, the reason is ``note`` (logged once) and nothing changes.
+
+    ``guard``: the native id of the watchdog thread, raised to ``SCHED_FIFO`` ``priority + 1`` with the
+    loop (a real-time loop that hangs in a spin would otherwise keep a normal-policy watchdog off its CPU).
+    """
+
+    def __init__(self, priority: int | None, guard: int | None = None):
+        self.priority, self.guard = priority, guard
+        self.applied: str | None = None
+        self.note: str | None = None
+        self._restore: list = []  # (thread id, 0 for this one; old policy, old param)
+
+    def _set(self, tid: int, priority: int) -> None:
+        old = (os.sched_getscheduler(tid), os.sched_getparam(tid))
+        # 0: this thread (Linux); reset-on-fork: threads and processes it starts get the normal policy
+        policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+        os.sched_setscheduler(tid, policy, os.sched_param(priority))
+        self._restore.append((tid, *old))
+
+    def __enter__(self) -> ThreadPolicy:
+        if self.priority is None:
+            return self
+        asked = self.priority
+        try:
+            if self.guard is not None:
+                asked = self.priority + 1  # the watchdog's
+                self._set(self.guard, asked)
+            asked = self.priority
+            self._set(0, asked)
+            self.applied = f"SCHED_FIFO {self.priority}"
+        except (OSError, AttributeError) as err:
+            self.__exit__()
+            who = "the watchdog's " if asked != self.priority else ""
+            self.note = (f"run_loop: {who}SCHED_FIFO {asked} not permitted here "
+                         f"({getattr(err, 'strerror', None) or err}); running with the normal policy")
+            log.warning("%s", self.note)
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        for tid, policy, param in reversed(self._restore):
+            try:
+                os.sched_setscheduler(tid, policy, param)
+            except OSError as err:  # a thread that ended meanwhile
+                log.debug("run_loop: could not restore the policy of thread %s: %s", tid, err)
+        self._restore = []
+        return False
+
+
+def wait_until(deadline_ns: int, spin_ns: int) -> None:
+    """Return at ``deadline_ns`` (``time.perf_counter_ns``): sleep until ``spin_ns`` [ns] before it, then spin."""
+    remaining = deadline_ns - time.perf_counter_ns()
+    if remaining > spin_ns:
+        time.sleep((remaining - spin_ns) * 1e-9)
+    while time.perf_counter_ns() < deadline_ns:
+        pass
