@@ -10,20 +10,21 @@ Three modes:
   :meth:`read` returns the feedback of the last cycle.
 
 Every call to the arm has an explicit timeout (the stubs' default is 10 s): in the loop at most a few
-control periods (:attr:`KortexArm.timeouts_ms`), in the stop sequence 50 ms per call and
-:data:`STOP_BUDGET_S` for the whole sequence, before servoing starts :data:`SETUP_TIMEOUT_MS`.
+control periods (:attr:`KortexArm.timeouts_ms`), in the stop sequence (:mod:`gen3jax.robot.kortex_stop`)
+50 ms per call and 0.5 s for the whole sequence, before servoing starts :data:`SETUP_TIMEOUT_MS`.
 
 Safety: speed commands are clipped to :attr:`KortexArm.speed_bounds`, just inside the arm's own
-joint speed limits (read from ``ControlConfig``; 80 / 70 deg/s exactly if it cannot be read), and
-pass :func:`safe_velocity` / :func:`safe_torque`. A bad command (NaN, wrong shape, wrong mode), an
-exception from the API, no fresh feedback for ``stale_timeout_s``, or a fault reported by the arm
-stops the arm (zero speed, actuators back to POSITION mode, SINGLE_LEVEL_SERVOING) and every later
-command raises :class:`SafetyError` until :meth:`resume`; an unanswered ``SendJointSpeedsCommand`` is
-tolerated as a missed frame is, until none has been answered for ``stale_timeout_s``. A feedback that
-repeats the previous answer's frame id (old data) is not fresh. In torque mode every held torque, at
-the start and in the stop, is the model's gravity torque at the measured pose, never the measured
-torque (which holds the push of whoever touches the arm). Leaving the ``with`` block, normally, on an exception or on
-Ctrl-C, runs the same sequence, then closes the sessions and disconnects the transports.
+joint speed limits (:mod:`gen3jax.robot.kortex_limits`: read from ``ControlConfig``; 80 / 70 deg/s
+exactly if it cannot be read), and pass :func:`safe_velocity` / :func:`safe_torque`. A bad command
+(NaN, wrong shape, wrong mode), an exception from the API, no fresh feedback for ``stale_timeout_s``,
+or a fault reported by the arm stops the arm (zero speed, actuators back to POSITION mode,
+SINGLE_LEVEL_SERVOING) and every later command raises :class:`SafetyError` until :meth:`resume`; an
+unanswered ``SendJointSpeedsCommand`` is tolerated as a missed frame is, until none has been answered
+for ``stale_timeout_s``. A feedback that repeats the previous answer's frame id (old data) is not
+fresh. In torque mode every held torque, at the start and in the stop, is the model's gravity torque
+at the measured pose, never the measured torque (which holds the push of whoever touches the arm).
+Leaving the ``with`` block, normally, on an exception or on Ctrl-C, runs the same sequence, then
+closes the sessions and disconnects the transports.
 
 Threads: every call to the arm, the stop sequence included, runs under one lock, so a watchdog
 thread may call :meth:`stop` while the loop runs; after :meth:`close` it does nothing.
@@ -41,15 +42,29 @@ from collections.abc import Callable
 import numpy as np
 
 from gen3jax.robot.base import Robot
-from gen3jax.robot.kortex_cyclic import CyclicFrame, JointSpeedsCommand, arm_fault_text, feedback_from_kortex
-from gen3jax.robot.kortex_session import SETUP_TIMEOUT_MS, KortexConnection, import_kortex_api, send_options
+from gen3jax.robot.kortex_cyclic import CyclicFrame, FrameIds, JointSpeedsCommand, decode_answer
+from gen3jax.robot.kortex_limits import (
+    ARM_SPEED_LIMIT_DEG_S,
+    LIMIT_MARGIN_RAD,
+    RATE_RANGE_HZ,
+    command_speed_bounds,
+    read_speed_limits,
+)
+from gen3jax.robot.kortex_session import (
+    MODE_TIMEOUT_MS,
+    SETUP_TIMEOUT_MS,
+    KortexConnection,
+    import_kortex_api,
+    loop_timeouts_ms,
+    send_options,
+)
+from gen3jax.robot.kortex_stop import STOP_BUDGET_S, STOP_CALL_TIMEOUT_MS, run_stop_sequence
 from gen3jax.types import (
     FAULT_ARM,
     FAULT_NAN,
     FAULT_STALE,
     Feedback,
     SafetyError,
-    feedback_fault,
     safe_torque,
     safe_velocity,
 )
@@ -59,22 +74,7 @@ log = logging.getLogger(__name__)
 
 MODES = ("high_level", "low_level_velocity", "low_level_torque")
 DEFAULT_IP = "192.168.1.10"
-CYCLIC_TIMEOUT_MS = 3  # Refresh at 1 kHz: a late answer is a missed frame (3 periods)
-FEEDBACK_TIMEOUT_MS = 20  # RefreshFeedback in high-level mode (at most 0.8 period)
-COMMAND_TIMEOUT_MS = 50  # SendJointSpeedsCommand (at most 2 periods)
-MODE_TIMEOUT_MS = 100  # SetServoingMode / SetControlMode while (re)starting servoing
-STOP_CALL_TIMEOUT_MS = 50  # each call of the stop sequence
-FAST_STOP_TIMEOUT_MS = 10  # each call once a second Ctrl-C / signal asks for the fastest stop
-STOP_BUDGET_S = 0.5  # the whole stop sequence never waits longer on a hung link
 STALE_TIMEOUT_S = {"high_level": 0.1, "low_level_velocity": 0.02, "low_level_torque": 0.02}
-ARM_SPEED_LIMIT_DEG_S = (80.0, 80.0, 80.0, 80.0, 70.0, 70.0, 70.0)
-"""A Gen3's joint speed limits [deg/s] (big, small actuators), used when ControlConfig cannot be read."""
-SPEED_MARGIN = 0.01
-"""Command bounds are this fraction inside the arm's limits (80 -> 79.2 deg/s): float32 rounding and
-the arm's own checks never see a speed at the limit."""
-LIMIT_MARGIN_RAD = float(np.deg2rad(2.0))
-RATE_RANGE_HZ = {"high_level": (10.0, 100.0), "low_level_velocity": (500.0, 1000.0),
-                 "low_level_torque": (500.0, 1000.0)}
 CANDLE_TOL_RAD = float(np.deg2rad(2.0))
 START_ATTEMPTS = 3  # RefreshFeedback (or first Refresh) calls before giving up on starting
 
@@ -95,13 +95,6 @@ def _jitted_gravity():
 def model_gravity(model, q) -> np.ndarray:
     """G(q) of ``model`` [N m], shape (7,), as NumPy (one compilation per process)."""
     return np.asarray(_jitted_gravity()(model, np.asarray(q, dtype=float)), dtype=float)
-
-
-def command_speed_bounds(arm_limits_deg_s, qd_model) -> np.ndarray:
-    """The speed bounds commands are clipped to [rad/s], shape (7,): :data:`SPEED_MARGIN` inside the
-    arm's limits ``arm_limits_deg_s`` [deg/s] and never above the model's ``qd_model`` [rad/s]."""
-    inside = np.deg2rad(np.asarray(arm_limits_deg_s, dtype=float) * (1.0 - SPEED_MARGIN))
-    return np.minimum(np.asarray(qd_model, dtype=float), inside)
 
 
 class CycleCosts:
@@ -181,8 +174,7 @@ class KortexArm(Robot):
         self._stopping = False
         self._lock = threading.RLock()
         self._period_s = self.dt
-        self._last_frame_id: int | None = None
-        self._frame_ids_advance = False  # the arm has answered with changing frame ids in this mode
+        self._frame_ids = FrameIds()  # of the answers in this servoing mode
 
     # ----------------------------------------------------------------------------------------- session
     def set_control_period(self, period_s: float) -> None:
@@ -194,10 +186,7 @@ class KortexArm(Robot):
     @property
     def timeouts_ms(self) -> dict:
         """The timeout of each kind of call [ms]: the loop's (cyclic or feedback and command), the stop's."""
-        period_ms = 1e3 * self._period_s
-        feedback = FEEDBACK_TIMEOUT_MS if self.low_level else min(FEEDBACK_TIMEOUT_MS, 0.8 * period_ms)
-        return {"cyclic": CYCLIC_TIMEOUT_MS, "feedback": feedback,
-                "command": min(COMMAND_TIMEOUT_MS, 2.0 * period_ms), "stop_call": STOP_CALL_TIMEOUT_MS,
+        return {**loop_timeouts_ms(self._period_s, self.low_level), "stop_call": STOP_CALL_TIMEOUT_MS,
                 "stop_budget": 1e3 * STOP_BUDGET_S, "setup": SETUP_TIMEOUT_MS}
 
     def _make_options(self) -> None:
@@ -264,7 +253,7 @@ class KortexArm(Robot):
             pb = self._api.Base_pb2
             self.stop_reason, self._fb = None, None
             self._t_fresh = self._t_command = self._clock()
-            self._last_frame_id, self._frame_ids_advance = None, False
+            self._frame_ids.reset()
             for _ in range(START_ATTEMPTS):
                 self._poll_feedback()
                 if self._fb is not None or self.stop_reason is not None:
@@ -282,7 +271,7 @@ class KortexArm(Robot):
                             lambda: self._set_servoing(pb.LOW_LEVEL_SERVOING, self._opts_mode))
             self._low_level_active = True
             self._t_fresh = self._clock()  # the stale clock starts once the base servoes at low level
-            self._last_frame_id, self._frame_ids_advance = None, False
+            self._frame_ids.reset()
             answered = self._exchange(self._frame.command)  # the first frame equals the measurement: no jump
             for _ in range(START_ATTEMPTS - 1):
                 if answered or self.stop_reason is not None:
@@ -406,23 +395,7 @@ class KortexArm(Robot):
         """What the arm says about itself: firmware version, serial number, servoing mode (None where refused)."""
         with self._lock:
             self._require_open()
-            info = {"ip": self.ip, "firmware": None, "serial": None, "servoing_mode": None,
-                    "speed_limits_source": self.speed_limits_source}
-            try:
-                v = int(self._conn.device_config.GetFirmwareVersion(0, self._opts_setup).firmware_version)
-                info["firmware"] = f"{v >> 16 & 0xFF}.{v >> 8 & 0xFF}.{v & 0xFF}"
-            except Exception as e:
-                log.warning("kortex: GetFirmwareVersion failed: %r", e)
-            try:
-                info["serial"] = str(self._conn.device_config.GetSerialNumber(0, self._opts_setup).serial_number)
-            except Exception as e:
-                log.warning("kortex: GetSerialNumber failed: %r", e)
-            try:
-                mode = self._conn.base.GetServoingMode(0, self._opts_setup).servoing_mode
-                info["servoing_mode"] = self._api.Base_pb2.ServoingMode.Name(mode)
-            except Exception as e:
-                log.warning("kortex: GetServoingMode failed: %r", e)
-            return info
+            return {"ip": self.ip, **self._conn.device_info(), "speed_limits_source": self.speed_limits_source}
 
     def zero_torque_offsets(self, tol_rad: float = CANDLE_TOL_RAD, qd_tol: float = 0.02) -> None:
         """Zero every actuator's torque sensor (``ActuatorConfig.SetTorqueOffset``) in the candle pose.
@@ -475,30 +448,9 @@ class KortexArm(Robot):
         return t
 
     def _read_speed_limits(self) -> None:
-        """The arm's joint speed limits: ControlConfig's hard limits and, at high level, the soft limits of
-        ANGULAR_JOYSTICK (joint speeds); the lowest of these and :data:`ARM_SPEED_LIMIT_DEG_S`."""
-        read = [np.array(ARM_SPEED_LIMIT_DEG_S)]
-        sources = []
-        pb = self._api.ControlConfig_pb2
-        calls = [("hard", lambda: self._conn.control_config.GetKinematicHardLimits(0, self._opts_setup))]
-        if not self.low_level:
-            info = pb.ControlModeInformation()
-            info.control_mode = pb.ControlMode.Value("ANGULAR_JOYSTICK")
-            calls.append(("soft", lambda: self._conn.control_config.GetKinematicSoftLimits(info, 0, self._opts_setup)))
-        for name, call in calls:
-            try:
-                limits = np.array(list(call().joint_speed_limits), dtype=float)
-            except Exception as e:
-                log.warning("kortex: the arm's %s joint speed limits could not be read (%r); using %s deg/s",
-                            name, e, ARM_SPEED_LIMIT_DEG_S)
-                continue
-            if limits.shape == (7,) and np.all(np.isfinite(limits)) and np.all(limits > 0):
-                read.append(limits)
-                sources.append(name)
-            else:
-                log.warning("kortex: the arm's %s joint speed limits are unusable: %s", name, limits)
-        self.arm_speed_limits_deg_s = np.min(read, axis=0)
-        self.speed_limits_source = f"ControlConfig ({', '.join(sources)})" if sources else "defaults"
+        """The arm's joint speed limits (:func:`gen3jax.robot.kortex_limits.read_speed_limits`) and the bounds."""
+        self.arm_speed_limits_deg_s, self.speed_limits_source = read_speed_limits(
+            self._conn.control_config, self._api.ControlConfig_pb2, self._opts_setup, self.low_level)
         self.speed_bounds = command_speed_bounds(self.arm_speed_limits_deg_s, self._qd_model)
 
     def _hold_torque(self, raw) -> np.ndarray:
@@ -556,31 +508,20 @@ class KortexArm(Robot):
         if self.stop_reason is not None:
             raise SafetyError(self.stop_reason)
 
-    def _repeats_old_frame(self, frame_id: int, sent: int | None) -> bool:
-        """An answer with the previous answer's frame id (and not the one just sent) carries old data.
-
-        Only once this arm has shown changing frame ids in this servoing mode: an arm that leaves the
-        field constant is judged by its data alone (the loop's frozen-feedback check).
-        """
-        previous, self._last_frame_id = self._last_frame_id, frame_id
-        if previous is not None and frame_id != previous:
-            self._frame_ids_advance = True
-        return self._frame_ids_advance and frame_id == previous and frame_id != sent
-
     def _accept(self, raw, sent_frame_id: int | None) -> bool:
         """Decode an answer; True when it is a fresh, finite sample (the stale clock restarts)."""
-        if self._repeats_old_frame(int(raw.frame_id), sent_frame_id):
+        if self._frame_ids.repeats(int(raw.frame_id), sent_frame_id):
             self._missed(RuntimeError(f"the answer repeats frame id {raw.frame_id} (old data)"))
             return False
-        fb = feedback_from_kortex(raw, self._clock(), self._api.Common_pb2.ARMSTATE_IN_FAULT)
-        fb = fb._replace(fault=feedback_fault(fb, self._q_lower, self._q_upper))
+        fb, problem = decode_answer(raw, self._clock(), self._api.Common_pb2.ARMSTATE_IN_FAULT, self._q_lower,
+                                    self._q_upper)
         self._fb = fb
         if fb.fault & FAULT_NAN:  # not fresh: the stop frame mirrors the last good positions
-            self._halt_once("feedback is not finite or does not have 7 actuators")
+            self._halt_once(problem)
             return False
         self._raw, self._t_fresh = raw, fb.t
-        if fb.fault & FAULT_ARM:
-            self._halt_once(f"the arm reports a fault: {arm_fault_text(raw, self._api.Common_pb2.ARMSTATE_IN_FAULT)}")
+        if problem is not None:
+            self._halt_once(problem)
         return True
 
     def _missed(self, error: Exception) -> None:
@@ -608,48 +549,35 @@ class KortexArm(Robot):
             self._halt(reason)
 
     def _halt(self, reason: str, level: int = logging.ERROR, fast: bool = False) -> None:
-        """Record why and run the stop sequence (under the lock); every step runs even if one fails or
-        Ctrl-C comes (after which the rest runs with the fast timeouts), within :data:`STOP_BUDGET_S`."""
+        """Record why and run the stop sequence under the lock (:func:`gen3jax.robot.kortex_stop.run_stop_sequence`:
+        every step runs even if one fails or Ctrl-C comes, within its time budget)."""
         with self._lock:
             if self.stop_reason in (None, "not open"):
                 log.log(level, "kortex: stopping the arm: %s", reason)
                 self.stop_reason = reason
             if self._stopping:
                 return
-            self._stopping, interrupted, failed = True, None, []
-            deadline = time.monotonic() + STOP_BUDGET_S
-            call_ms = FAST_STOP_TIMEOUT_MS if fast else STOP_CALL_TIMEOUT_MS
-            position = self._api.ActuatorConfig_pb2.ControlMode.Value("POSITION")
-            steps = [("zero speed", self._send_zero)]
-            if not self._low_level_active:
-                steps.append(("Base.Stop", lambda o: self._conn.base.Stop(0, o)))
-            else:
-                steps += [(f"POSITION mode, device {d}", lambda o, d=d: self._set_control_mode(position, d, o))
-                          for d in self._device_ids]
-            steps.append(("SINGLE_LEVEL_SERVOING",
-                          lambda o: self._set_servoing(self._api.Base_pb2.SINGLE_LEVEL_SERVOING, o)))
+            self._stopping = True
             try:
-                for name, step in steps:
-                    remaining_ms = 1e3 * (deadline - time.monotonic())
-                    if remaining_ms < 1.0:
-                        failed.append(name)
-                        log.error("kortex stop sequence: %s skipped (the %.0f ms budget is spent)", name,
-                                  1e3 * STOP_BUDGET_S)
-                        continue
-                    try:
-                        step(send_options(self._api, min(call_ms, remaining_ms)))
-                    except KeyboardInterrupt as e:  # finish the sequence first (fast), re-raise after
-                        interrupted, call_ms = e, FAST_STOP_TIMEOUT_MS
-                        failed.append(name)
-                    except Exception as e:
-                        failed.append(name)
-                        log.error("kortex stop sequence: %s failed: %r", name, e)
+                done = run_stop_sequence(self._stop_steps(), functools.partial(send_options, self._api), fast)
             finally:
                 self._stopping = False
-            if not failed:
+            if done:
                 self._low_level_active = False
-            if interrupted is not None:
-                raise interrupted
+
+    def _stop_steps(self) -> list:
+        """``(name, call(options))`` of the stop sequence: zero speed, ``Base.Stop`` (high level) or every
+        actuator to POSITION mode (low level), SINGLE_LEVEL_SERVOING."""
+        position = self._api.ActuatorConfig_pb2.ControlMode.Value("POSITION")
+        steps = [("zero speed", self._send_zero)]
+        if not self._low_level_active:
+            steps.append(("Base.Stop", lambda o: self._conn.base.Stop(0, o)))
+        else:
+            steps += [(f"POSITION mode, device {d}", lambda o, d=d: self._set_control_mode(position, d, o))
+                      for d in self._device_ids]
+        single_level = self._api.Base_pb2.SINGLE_LEVEL_SERVOING
+        steps.append(("SINGLE_LEVEL_SERVOING", lambda o: self._set_servoing(single_level, o)))
+        return steps
 
     def _send_zero(self, options) -> None:
         if not self._low_level_active:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gen3jax.types import FAULT_ARM, FAULT_NONE, N_JOINTS, Feedback
+from gen3jax.types import FAULT_ARM, FAULT_NAN, FAULT_NONE, N_JOINTS, Feedback, feedback_fault
 from gen3jax.units import kortex_deg_to_rad, kortex_speed_to_rad, kortex_torque_to_joint
 
 SERVOING_FLAG = 1  # ActuatorCommand.flags: the actuator follows the cyclic command
@@ -41,6 +41,42 @@ def feedback_from_kortex(raw, t: float, in_fault_state: int) -> Feedback:
         fault |= FAULT_ARM
     return Feedback(t=t, q=kortex_deg_to_rad(pos), qd=kortex_speed_to_rad(vel), tau=kortex_torque_to_joint(tau),
                     fault=fault)
+
+
+def decode_answer(raw, t: float, in_fault_state: int, q_lower, q_upper) -> tuple[Feedback, str | None]:
+    """An answer's sample (:func:`feedback_from_kortex`) with every fault flag (:func:`gen3jax.types.feedback_fault`
+    at the position limits ``q_lower``, ``q_upper`` [rad]), and why it stops the arm (None: it does not)."""
+    fb = feedback_from_kortex(raw, t, in_fault_state)
+    fb = fb._replace(fault=feedback_fault(fb, q_lower, q_upper))
+    if fb.fault & FAULT_NAN:
+        return fb, "feedback is not finite or does not have 7 actuators"
+    if fb.fault & FAULT_ARM:
+        return fb, f"the arm reports a fault: {arm_fault_text(raw, in_fault_state)}"
+    return fb, None
+
+
+class FrameIds:
+    """The frame ids of the answers in one servoing mode: an answer that repeats the previous answer's id
+    (and not the one just sent) carries old data.
+
+    Only once the arm has shown changing frame ids in this mode: an arm that leaves the field constant
+    is judged by its data alone (the loop's frozen-feedback check).
+    """
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self) -> None:
+        """A new servoing mode: no id seen."""
+        self.last: int | None = None
+        self.advance = False
+
+    def repeats(self, frame_id: int, sent: int | None) -> bool:
+        """Whether the answer of ``frame_id`` repeats old data (``sent``: the id of the frame sent, or None)."""
+        previous, self.last = self.last, frame_id
+        if previous is not None and frame_id != previous:
+            self.advance = True
+        return self.advance and frame_id == previous and frame_id != sent
 
 
 def arm_fault_text(raw, in_fault_state: int) -> str:

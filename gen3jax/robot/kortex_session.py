@@ -29,6 +29,10 @@ log = logging.getLogger(__name__)
 TCP_PORT = 10000
 UDP_PORT = 10001
 SETUP_TIMEOUT_MS = 1000  # calls made before servoing starts (sessions, device list, limits): nothing moves
+CYCLIC_TIMEOUT_MS = 3  # Refresh at 1 kHz: a late answer is a missed frame (3 periods)
+FEEDBACK_TIMEOUT_MS = 20  # RefreshFeedback in high-level mode (at most 0.8 period)
+COMMAND_TIMEOUT_MS = 50  # SendJointSpeedsCommand (at most 2 periods)
+MODE_TIMEOUT_MS = 100  # SetServoingMode / SetControlMode while (re)starting servoing
 CLOSE_TIMEOUT_MS = 200  # CloseSession: the arm is stopped by then; a dead link must not hold the exit
 
 INSTALL_HELP = """\
@@ -144,6 +148,15 @@ def send_options(api: KortexApi, timeout_ms: float):
     return options
 
 
+def loop_timeouts_ms(period_s: float, low_level: bool) -> dict:
+    """The timeouts [ms] of the calls made in a loop of period ``period_s`` [s]: ``cyclic`` (Refresh),
+    ``feedback`` (RefreshFeedback: at most 0.8 period at high level) and ``command``
+    (SendJointSpeedsCommand: at most 2 periods)."""
+    period_ms = 1e3 * period_s
+    feedback = FEEDBACK_TIMEOUT_MS if low_level else min(FEEDBACK_TIMEOUT_MS, 0.8 * period_ms)
+    return {"cyclic": CYCLIC_TIMEOUT_MS, "feedback": feedback, "command": min(COMMAND_TIMEOUT_MS, 2.0 * period_ms)}
+
+
 def _router_error(exception) -> None:
     """RouterClient error callback: frames the router could not match or decode (late answers too)."""
     log.warning("kortex router error: %s", exception)
@@ -220,6 +233,25 @@ class KortexConnection:
         devices = self.device_manager.ReadAllDevices(0, self.setup_options)
         handles = [h for h in devices.device_handle if h.device_type in kinds]
         return [int(h.device_identifier) for h in sorted(handles, key=lambda h: h.order)]
+
+    def device_info(self) -> dict:
+        """The arm's ``firmware`` version, ``serial`` number and ``servoing_mode`` (None where a call failed)."""
+        info = {"firmware": None, "serial": None, "servoing_mode": None}
+        try:
+            v = int(self.device_config.GetFirmwareVersion(0, self.setup_options).firmware_version)
+            info["firmware"] = f"{v >> 16 & 0xFF}.{v >> 8 & 0xFF}.{v & 0xFF}"
+        except Exception as e:
+            log.warning("kortex: GetFirmwareVersion failed: %r", e)
+        try:
+            info["serial"] = str(self.device_config.GetSerialNumber(0, self.setup_options).serial_number)
+        except Exception as e:
+            log.warning("kortex: GetSerialNumber failed: %r", e)
+        try:
+            mode = self.base.GetServoingMode(0, self.setup_options).servoing_mode
+            info["servoing_mode"] = self.api.Base_pb2.ServoingMode.Name(mode)
+        except Exception as e:
+            log.warning("kortex: GetServoingMode failed: %r", e)
+        return info
 
     def close(self) -> list[str]:
         """Close every session, then disconnect every transport; returns the errors.
