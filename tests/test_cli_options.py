@@ -5,13 +5,14 @@ The runs are stopped where the arm, the controller or the check would be built (
 they were given and raise :class:`Reached`), so no simulation runs here.
 """
 
+import argparse
 import json
 
 import numpy as np
 import pytest
 
 from gen3jax.cli import build_parser, main
-from gen3jax.cli.common import CommandError, Parser, add_payload_options, payload, payload_model
+from gen3jax.cli.common import CommandError, Parser, add_payload_options, payload, payload_model, robot_from_args
 from gen3jax.robot.base import SimulatedRobot
 from gen3jax.sessions.identify import TOOL_FORMAT, TOOL_VERSION
 
@@ -180,6 +181,23 @@ def test_the_tool_file_reaches_the_real_arm_and_its_controller(spies, tmp_path, 
     (arm_model, arm_kwargs), (controller_model, config, backend) = spies["real_arm"], spies["controller"]
     assert float(arm_model.payload_mass) == 0.8 and controller_model is arm_model
     assert arm_kwargs["mode"] == "low_level_torque" and config.output == "torque" and backend == "xla"
+
+
+def test_robot_from_args_builds_the_arm_of_the_flags(spies):
+    model = object()
+    robot_from_args(argparse.Namespace(robot=None, kortex_mode="high_level"), model, hand="none", seed=3)
+    assert spies["arm"] == (model, {"hand": "none", "seed": 3}) and "real_arm" not in spies
+    robot_from_args(argparse.Namespace(robot="192.0.2.1", kortex_mode="low_level_velocity"), model)
+    assert spies["real_arm"] == (model, {"ip": "192.0.2.1", "mode": "low_level_velocity"})
+
+
+def test_track_builds_its_real_arm_from_the_flags(spies, tmp_path, monkeypatch, jax_cache_kept):
+    monkeypatch.setenv("GEN3JAX_CHECK_FILE", str(tmp_path / "checks.json"))
+    with pytest.raises(Reached):
+        main(["track", "--robot", "192.0.2.1", "--skip-check", "--kortex-mode", "low_level_velocity",
+              "--backend", "xla"])
+    arm_model, arm_kwargs = spies["real_arm"]
+    assert arm_kwargs == {"ip": "192.0.2.1", "mode": "low_level_velocity"} and float(arm_model.payload_mass) == 0.0
 
 
 def test_check_compares_with_the_declared_tool(spies, tmp_path, jax_cache_kept):

@@ -1,4 +1,4 @@
-"""What every command shares: the parser that reports in one line, flag and path checks, setup, errors, output.
+"""What every command shares: the one-line parser, flag and path checks, setup, errors, output, the robot.
 
 A usage error (a bad flag, a bad value, an unreadable or invalid input file, an output path that
 cannot be written) is reported before anything runs as ``gen3jax CMD: <what is wrong and what is
@@ -8,7 +8,7 @@ one line with exit status 1. No command prints a traceback for an error a user c
 Flag values are checked by the argparse ``type`` functions below (:func:`integer`, :func:`real`,
 :func:`finite`), output paths by :func:`output_file` and :func:`output_folder` before a run starts:
 an output file's folder must exist, except folders under ``runs/`` (the default output root), which
-are created.
+are created. The arm a command runs on, real (``--robot IP``) or simulated, is :func:`robot_from_args`'s.
 """
 
 from __future__ import annotations
@@ -368,3 +368,28 @@ def add_backend_option(parser, help: str = BACKEND_HELP) -> None:  # noqa: A002 
     """``--backend {auto,native,xla}`` (default auto): what computes the controller step and the simulated arm
     (``help``: the option's help text, for a command where it computes less)."""
     parser.add_argument("--backend", choices=BACKENDS, default="auto", help=help)
+
+
+# --- the robot a command runs on -----------------------------------------------------------------------------
+
+
+def robot_from_args(args, model, **sim_options):
+    """The arm of a command's flags, not opened yet: the real one with ``--robot IP``, else the simulated one.
+
+    Args:
+      args: parsed flags; ``args.robot`` (the arm's address, None: the simulated arm) and, with it,
+        ``args.kortex_mode`` (the Kortex control path).
+      model: the arm the robot carries and enforces the limits of (:func:`payload_model`).
+      sim_options: more arguments of :class:`gen3jax.robot.sim_arm.SimArm` (``hand``, ``seed``, ...).
+
+    Returns:
+      a :class:`gen3jax.robot.kortex.KortexArm` (``ip=args.robot``, ``mode=args.kortex_mode``), or a
+      :class:`gen3jax.robot.sim_arm.SimArm`.
+    """
+    if args.robot is None:
+        from gen3jax.robot.sim_arm import SimArm
+
+        return SimArm(model, **sim_options)
+    from gen3jax.robot.kortex import KortexArm
+
+    return KortexArm(model, ip=args.robot, mode=args.kortex_mode)

@@ -40,6 +40,7 @@ from gen3jax.cli.common import (
     payload_model,
     print_json,
     require_bringup_check,
+    robot_from_args,
     setup,
 )
 from gen3jax.runtime.realtime import MAX_REALTIME_PRIORITY
@@ -155,9 +156,7 @@ def run_drag(args) -> int:
                                         loop_kwargs=loop_kwargs)
         return _finish(args, result, summary, model)
 
-    from gen3jax.robot.kortex import KortexArm
-
-    robot = KortexArm(model, ip=args.robot, mode=args.kortex_mode)
+    robot = robot_from_args(args, model)
     result = guide(robot, model, args.mode, gains, rate_hz=rate, duration_s=args.duration, output=output,
                    backend=args.backend, loop_kwargs=loop_kwargs,
                    meta={"ip": args.robot, "kortex_mode": args.kortex_mode})

@@ -21,6 +21,7 @@ from gen3jax.cli.common import (
     output_file,
     print_json,
     real,
+    robot_from_args,
     setup,
 )
 
@@ -43,16 +44,13 @@ def run_identify(args) -> int:
     from gen3jax.types import Gen3jaxError
 
     model = gen3()
-    if args.robot is None:
-        from gen3jax.robot.sim_arm import SimArm
-
+    realtime = args.robot is not None
+    if realtime:
+        robot = robot_from_args(args, model)
+    else:  # the simulated arm may carry a tool its controller does not know
         com = tuple(args.sim_payload_com) if args.sim_payload_com is not None else (0.0, 0.0, 0.0)
         arm_model = gen3(payload=Payload(args.sim_payload_kg, com)) if args.sim_payload_kg else model
-        robot, realtime = SimArm(arm_model, hand="none", seed=args.seed), False
-    else:
-        from gen3jax.robot.kortex import KortexArm
-
-        robot, realtime = KortexArm(model, ip=args.robot, mode=args.kortex_mode), True
+        robot = robot_from_args(args, arm_model, hand="none", seed=args.seed)
     if not args.json:
         print(f"{command_name(args)}: moving through the poses ({'real arm' if realtime else 'simulated arm'})...",
               file=sys.stderr)

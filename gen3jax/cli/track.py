@@ -55,6 +55,7 @@ from gen3jax.cli.common import (
     print_json,
     real,
     require_bringup_check,
+    robot_from_args,
     setup,
 )
 from gen3jax.files import read_text
@@ -92,11 +93,9 @@ def _check(args, out_suffix: str = ".png") -> None:
 
 
 def _real_arm(args, model):
-    from gen3jax.robot.kortex import KortexArm
-
     rate = control_rate(args.rate, args.robot, args.kortex_mode)
     output = "torque" if args.kortex_mode == "low_level_torque" else "velocity"
-    return KortexArm(model, ip=args.robot, mode=args.kortex_mode), 1.0 / rate, output
+    return robot_from_args(args, model), 1.0 / rate, output
 
 
 def _emit(args, report: dict, lines) -> None:

@@ -206,6 +206,32 @@ class SimArm(base.SimulatedRobot):
         self._rows = [] if trace else None
         W_p_T0 = self.mj_data.site_xpos[self._tool_site].copy()
 
+        self.params = self._sim_params(servo, sensor, hand, hand_stiffness, hand_damping, W_p_T0)
+        # Random draws come in blocks of DRAW_CHUNK periods from numpy generators seeded by `seed`
+        # (no jax.random dispatch or compilation per period); the pure functions also take keys.
+        seq_sensor, seq_fault = np.random.SeedSequence(seed).spawn(2)
+        if faults.seed is not None:
+            seq_fault = np.random.SeedSequence(faults.seed)
+        self._rng_sensor, self._rng_fault = np.random.default_rng(seq_sensor), np.random.default_rng(seq_fault)
+        self._build_plant(initial_state(self.params, faults.shape, dtype), backend)
+        self._x = self._xs[:X_SIZE]
+        self._draws = np.zeros((0, N_DRAWS))
+        self._block = -1
+        self._cmd = np.zeros(N_JOINTS)
+        self._torque_mode = False
+        self._k = 0  # physics periods run
+        self._n = 0  # plant cycles run (the index of the random draws)
+        self._t0 = time.monotonic() if self.realtime else 0.0
+        # With a delay, the delay line starts with a history at rest (samples of distinct, earlier time
+        # stamps) rather than copies of one sample: the first deliveries are the arm at rest, delayed.
+        history = faults.depth - 1 if faults.active else 0
+        rest = np.zeros(N_JOINTS)
+        for j in range(history, -1, -1):  # at rest, held by the servo, the last one at t = 0
+            self._run_cycle(t=-j * DT, first=j == history, qacc=rest)
+
+    def _sim_params(self, servo, sensor, hand, hand_stiffness, hand_damping, W_p_T0) -> SimParams:
+        """The plant's parameters (arguments as :class:`SimArm`'s; ``W_p_T0``: the tool at the start [m], (3,))."""
+        dtype = self.model.dtype
         servo = servo_model.servo_params(self.model) if servo is None else servo
         sensor = sensor_model.validate_sensor(sensor_model.SensorParams() if sensor is None else sensor)
         if isinstance(hand, hand_model.HandParams):
@@ -217,21 +243,18 @@ class SimArm(base.SimulatedRobot):
         def arr(v):
             return jax.tree.map(lambda a: jnp.asarray(a, dtype), v)
 
-        params = SimParams(
+        return SimParams(
             servo=arr(servo._replace(model=None)),
             sensor=arr(sensor),
             hand=hand_p,
-            faults=fault_model.fault_arrays(faults, dtype),
+            faults=fault_model.fault_arrays(self.faults, dtype),
             armature=jnp.asarray(self.mj_model.dof_armature, dtype),
         )
-        # Random draws come in blocks of DRAW_CHUNK periods from numpy generators seeded by `seed`
-        # (no jax.random dispatch or compilation per period); the pure functions also take keys.
-        seq_sensor, seq_fault = np.random.SeedSequence(seed).spawn(2)
-        if faults.seed is not None:
-            seq_fault = np.random.SeedSequence(faults.seed)
-        self._rng_sensor, self._rng_fault = np.random.default_rng(seq_sensor), np.random.default_rng(seq_fault)
-        state = initial_state(params, faults.shape, dtype)
-        self.params = params
+
+    def _build_plant(self, state: SimState, backend: str) -> None:
+        """The plant cycle of ``backend`` from the plant state ``state``: the native build (with the command
+        limits), or, for ``"xla"`` or an ``"auto"`` build that fell back, the jitted cycle."""
+        params, faults, dtype = self.params, self.faults, self.model.dtype
         self._native = self._limit_velocity = self._limit_torque = self.backend_note = None
         if backend != "xla":
             x, v = np.zeros(X_SIZE, dtype=np.dtype(dtype)), np.zeros(N_JOINTS)
@@ -255,20 +278,6 @@ class SimArm(base.SimulatedRobot):
         else:
             self._xs = np.zeros(X_SIZE, dtype=np.dtype(dtype))
             self._plant_state = state
-        self._x = self._xs[:X_SIZE]
-        self._draws = np.zeros((0, N_DRAWS))
-        self._block = -1
-        self._cmd = np.zeros(N_JOINTS)
-        self._torque_mode = False
-        self._k = 0  # physics periods run
-        self._n = 0  # plant cycles run (the index of the random draws)
-        self._t0 = time.monotonic() if self.realtime else 0.0
-        # With a delay, the delay line starts with a history at rest (samples of distinct, earlier time
-        # stamps) rather than copies of one sample: the first deliveries are the arm at rest, delayed.
-        history = faults.depth - 1 if faults.active else 0
-        rest = np.zeros(N_JOINTS)
-        for j in range(history, -1, -1):  # at rest, held by the servo, the last one at t = 0
-            self._run_cycle(t=-j * DT, first=j == history, qacc=rest)
 
     def _push_table(self, pushes: scenarios.Push):
         """(bodies, forces [N] (P, 3), onsets [s], ends [s]) of the pushes; ValueError on bad ones."""
