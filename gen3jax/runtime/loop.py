@@ -63,14 +63,11 @@ import math
 import time
 from typing import Any, NamedTuple
 
-import jax
 import numpy as np
 
-from gen3jax import kinematics
-from gen3jax.model.types import N_JOINTS, Model
+from gen3jax.model.types import N_JOINTS
 from gen3jax.robot.base import SimulatedRobot
 from gen3jax.runtime import backend as controller_backend
-from gen3jax.runtime import metrics
 from gen3jax.runtime.checks import Plausibility, feedback_problem
 from gen3jax.runtime.controller import Controller, normalize_feedback, warm_up
 from gen3jax.runtime.log import RunLog
@@ -82,6 +79,7 @@ from gen3jax.runtime.realtime import (
     Watchdog,
     wait_until,
 )
+from gen3jax.runtime.result import LoopResult, cycle_stats, fill_tool_positions
 from gen3jax.types import FAULT_ARM, FAULT_NAN, FAULT_STALE, Feedback, Gen3jaxError, SafetyError
 
 log = logging.getLogger(__name__)
@@ -162,34 +160,6 @@ class LoopConfig:
         return 1.0 / self.rate_hz
 
 
-
-class CycleStats(NamedTuple):
-    """Timing of a run's cycles (control compute: read, controller step, command)."""
-
-    median_us: float
-    p99_us: float
-    max_us: float
-    n_cycles: int
-    overruns: int
-    """Cycles that missed their deadline (:func:`gen3jax.runtime.metrics.overruns`)."""
-    overrun_pct: float
-
-
-class LoopResult(NamedTuple):
-    """What a run returns."""
-
-    log: RunLog
-    """One row per cycle run (the stopping cycle included)."""
-    stats: CycleStats
-    stop_reason: str | None
-    """Why the run stopped early (watchdog, checks, signal); None when it ran its full duration."""
-    stop_cycle: int | None
-    """Index of the cycle in which the arm was stopped (None: not stopped early)."""
-    state: Any
-    """The controller state after the last cycle."""
-
-
-
 def physics_steps(robot, config: LoopConfig) -> int:
     """Physics steps per cycle: 0 for a robot without a simulated clock (not a
     :class:`~gen3jax.robot.base.SimulatedRobot`); ValueError if the rates do not divide."""
@@ -212,7 +182,6 @@ def check_rate(robot, rate_hz: float) -> None:
         mode = robot.mode
         name = f"{type(robot).__name__} ({mode})" if mode else type(robot).__name__
         raise ValueError(f"rate {rate_hz:g} Hz is outside what {name} accepts: [{bounds[0]:g}, {bounds[1]:g}] Hz")
-
 
 
 class _Timing(NamedTuple):
@@ -243,39 +212,6 @@ def _timing(robot, controller: Controller, config: LoopConfig) -> _Timing:
     return _Timing(period_s=period_s, period_ns=round(period_s * 1e9), spin_ns=round(config.spin_s * 1e9),
                    limit_s=config.max_cycle_periods * period_s,
                    n_cycles=max(1, round(config.duration_s / period_s)), n_phys=n_phys)
-
-
-def _stats(log: RunLog, period_us: float, realtime: bool) -> CycleStats:
-    a = log.arrays
-    n = len(log)
-    over = metrics.overruns(a["cycle_us"], a["busy_us"], a["late_us"], period_us, realtime)
-    c = a["cycle_us"][np.isfinite(a["cycle_us"])]
-    return CycleStats(
-        median_us=metrics.cycle_median_us(c),
-        p99_us=metrics.cycle_p99_us(c),
-        max_us=float(c.max()) if len(c) else math.nan,
-        n_cycles=n,
-        overruns=over,
-        overrun_pct=100.0 * over / n if n else 0.0,
-    )
-
-
-@jax.jit
-def _tool_positions(model: Model, q):
-    return jax.vmap(lambda x: kinematics.tool_pose(model, x)[1])(q)
-
-
-def _fill_tool_positions(log: RunLog, model: Model) -> None:
-    """Tool positions from the logged joint angles where the backend gave none (real arm)."""
-    tool = log.arrays["tool_position"]
-    q = log.arrays["q"]
-    missing = ~np.isfinite(tool).all(axis=1) & np.isfinite(q).all(axis=1)
-    if missing.any():
-        n = len(q)
-        rows = max(4096, 1 << max(n - 1, 1).bit_length())  # 4096 or a power of two: few compilations
-        padded = np.zeros((rows, N_JOINTS))
-        padded[:n] = np.where(np.isfinite(q), q, 0.0)
-        tool[missing] = np.asarray(_tool_positions(model, padded))[:n][missing]
 
 
 class _Cycle:
@@ -397,10 +333,10 @@ def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConf
     if stop_reason is not None:
         log.warning("run_loop: stopped in cycle %s: %s", stop_cycle, stop_reason)
     log_ = log_.truncated(i + 1)
-    _fill_tool_positions(log_, model)
+    fill_tool_positions(log_, model)
     log_.meta.update(stop_reason=stop_reason, stop_cycle=stop_cycle,
                      repeated_samples=int(np.sum(log_.arrays["fresh"] == 0.0)))
-    stats = _stats(log_, period_s * 1e6, config.realtime)
+    stats = cycle_stats(log_, period_s * 1e6, config.realtime)
     log_.meta["stats"] = stats._asdict()
     return LoopResult(log=log_, stats=stats, stop_reason=stop_reason, stop_cycle=stop_cycle, state=cyc.state)
 

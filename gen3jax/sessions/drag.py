@@ -97,7 +97,7 @@ def guide(robot, model, mode: str = DEFAULT_MODE, gains=None, *, rate_hz: float,
              output: str = "velocity", backend: str = "auto", realtime: bool = True, loop_kwargs: dict | None = None,
              meta: dict | None = None, controller=None):
     """Hand guiding of ``robot`` (a :class:`gen3jax.robot.base.Robot`: the SimArm or ``KortexArm``) in ``mode``
-    with the standard runner; returns the :class:`gen3jax.runtime.loop.LoopResult`.
+    with the standard runner; returns the :class:`gen3jax.runtime.result.LoopResult`.
 
     Args:
       model: the arm the controller uses (its payload included); gains: the mode's gains (default: the
@@ -140,7 +140,7 @@ def simulate_drag(mode: str = DEFAULT_MODE, hand: str = "push_pull_hold_release"
       loop_kwargs: more :class:`gen3jax.runtime.loop.LoopConfig` fields.
 
     Returns:
-      (result, summary): the :class:`gen3jax.runtime.loop.LoopResult` and the metrics dict of
+      (result, summary): the :class:`gen3jax.runtime.result.LoopResult` and the metrics dict of
       :func:`gen3jax.runtime.metrics.summarize` with :func:`feel_figures`.
     """
     from gen3jax.model import gen3

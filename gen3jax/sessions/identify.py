@@ -225,7 +225,7 @@ def identify_tool(robot, model=None, pose_offsets=POSE_OFFSETS, rate_hz: float =
         duration of the first move.
 
     Returns:
-      (fit, result): the :class:`ToolFit` and the :class:`gen3jax.runtime.loop.LoopResult` of the moves.
+      (fit, result): the :class:`ToolFit` and the :class:`gen3jax.runtime.result.LoopResult` of the moves.
 
     Raises:
       Gen3jaxError: the run stopped early (its reason), so the poses were not all measured.
