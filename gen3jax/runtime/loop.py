@@ -403,13 +403,13 @@ def _cycles(robot, controller: Controller, gains, config: LoopConfig, cyc: _Cycl
 def _paced_cycles(robot, config: LoopConfig, cyc: _Cycle, timing: _Timing):
     """The cycle loop of :func:`_cycles` (module docstring)."""
     A = cyc.A
-    period_ns, limit_s = timing.period_ns, timing.limit_s
+    period_ns, spin_ns, limit_s, n_phys = timing.period_ns, timing.spin_ns, timing.limit_s, timing.n_phys
     deadline = time.perf_counter_ns()
     i = 0
     try:
         for i in range(timing.n_cycles):  # noqa: B007 (i is read after the loop)
             if config.realtime:
-                wait_until(deadline, timing.spin_ns)
+                wait_until(deadline, spin_ns)
             t0 = time.perf_counter_ns()
             if cyc.watchdog is not None:
                 cyc.watchdog.beat()
@@ -419,7 +419,7 @@ def _paced_cycles(robot, config: LoopConfig, cyc: _Cycle, timing: _Timing):
                 cyc.stop()  # in the same cycle, before anything else
             cyc.record(i, fb, command, new)
             if reason is None:
-                for _ in range(timing.n_phys):
+                for _ in range(n_phys):
                     robot.step()
             t2 = time.perf_counter_ns()
             A["cycle_us"][i], A["busy_us"][i] = (t1 - t0) * 1e-3, (t2 - t0) * 1e-3
