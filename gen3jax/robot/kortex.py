@@ -42,7 +42,7 @@ from collections.abc import Callable
 import numpy as np
 
 from gen3jax.robot.base import Robot
-from gen3jax.robot.kortex_cyclic import CyclicFrame, FrameIds, JointSpeedsCommand, decode_answer
+from gen3jax.robot.kortex_cyclic import CycleCosts, CyclicFrame, FrameIds, JointSpeedsCommand, decode_answer
 from gen3jax.robot.kortex_limits import (
     ARM_SPEED_LIMIT_DEG_S,
     LIMIT_MARGIN_RAD,
@@ -95,23 +95,6 @@ def _jitted_gravity():
 def model_gravity(model, q) -> np.ndarray:
     """G(q) of ``model`` [N m], shape (7,), as NumPy (one compilation per process)."""
     return np.asarray(_jitted_gravity()(model, np.asarray(q, dtype=float)), dtype=float)
-
-
-class CycleCosts:
-    """Client-side time of each phase of the calls to the arm [us], one list per phase.
-
-    ``command``: checks and unit conversion of a command; ``build``: the message changed in place;
-    ``send_receive``: the RPC (Refresh, RefreshFeedback, SendJointSpeedsCommand); ``parse``: the
-    feedback decoded and checked. Low level: one of each per cycle; high level: two ``send_receive``.
-    """
-
-    PHASES = ("command", "build", "send_receive", "parse")
-
-    def __init__(self):
-        self.us: dict[str, list[float]] = {p: [] for p in self.PHASES}
-
-    def add(self, phase: str, ns: int) -> None:
-        self.us[phase].append(ns * 1e-3)
 
 
 class KortexArm(Robot):

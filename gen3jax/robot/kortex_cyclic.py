@@ -8,7 +8,7 @@ A commanded ``torque_joint`` is along the actuator direction, which is the model
 
 The messages sent every cycle (:class:`CyclicFrame`, :class:`JointSpeedsCommand`) are built once and
 changed in place: pure-Python protobuf (what kortex_api allows) costs tens of microseconds per
-message built.
+message built; :class:`CycleCosts` records what each phase of an exchange costs the client.
 """
 
 from __future__ import annotations
@@ -150,3 +150,20 @@ class JointSpeedsCommand:
 def measured_joint_torque(raw_feedback) -> np.ndarray:
     """The measured torques of a BaseCyclic Feedback along the joint axes [N m], shape (7,)."""
     return kortex_torque_to_joint([a.torque for a in raw_feedback.actuators])
+
+
+class CycleCosts:
+    """Client-side time of each phase of the calls to the arm [us], one list per phase.
+
+    ``command``: checks and unit conversion of a command; ``build``: the message changed in place;
+    ``send_receive``: the RPC (Refresh, RefreshFeedback, SendJointSpeedsCommand); ``parse``: the
+    feedback decoded and checked. Low level: one of each per cycle; high level: two ``send_receive``.
+    """
+
+    PHASES = ("command", "build", "send_receive", "parse")
+
+    def __init__(self):
+        self.us: dict[str, list[float]] = {p: [] for p in self.PHASES}
+
+    def add(self, phase: str, ns: int) -> None:
+        self.us[phase].append(ns * 1e-3)
