@@ -11,7 +11,7 @@ import pytest
 
 from gen3jax.control.joint import default_gains
 from gen3jax.control.step import ControllerConfig
-from gen3jax.runtime.loop import make_controller, normalize_feedback
+from gen3jax.runtime.controller import make_controller, normalize_feedback
 from gen3jax.types import Feedback
 
 pytest.importorskip("pinocchio")
@@ -37,7 +37,7 @@ def samples_into_a_limit(model, n: int = 300, dt: float = 1e-3):
 
 
 def test_the_pinocchio_mirror_brakes_at_the_limits_as_the_law_does(model):
-    from gen3jax.bench.reference_cycles import PinocchioCycle
+    from gen3jax.bench.cycle import PinocchioCycle
 
     gains = default_gains(model)
     samples = samples_into_a_limit(model)

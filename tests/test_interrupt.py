@@ -96,7 +96,7 @@ def test_without_the_widened_speed_limit_the_switch_would_jump():
     fb = Feedback(0.0, q, np.zeros(7), np.asarray(dynamics.gravity(MODEL, jnp.asarray(q))), 0)
     fast = jnp.asarray(0.95 * np.asarray(PARAMS.limits.qd_max))  # within the motion limits
     for gains, jumps in ((default_gains(MODEL), True), (PARAMS.gains, False)):
-        state = init_state(MODEL, CONFIG.controller, gains, fb)._replace(qd_cmd=fast)
+        state = init_state(gains, MODEL, CONFIG.controller, fb)._replace(qd_cmd=fast)
         _, v = step(MODEL, CONFIG.controller, gains, state, fb)
         change = np.abs(np.asarray(v) - np.asarray(fast))
         assert np.any(change > 0.05) == jumps, change  # 0.05 rad/s: 8x the largest admittance step per sample

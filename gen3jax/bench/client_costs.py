@@ -36,7 +36,7 @@ def robot_cycle_costs(ip: str, mode: str = "low_level_velocity", n_cycles: int =
     from gen3jax.control.step import ControllerConfig
     from gen3jax.model import gen3
     from gen3jax.robot.kortex import KortexArm, model_gravity
-    from gen3jax.runtime.loop import make_controller, normalize_feedback, warm_up
+    from gen3jax.runtime.controller import make_controller, normalize_feedback, warm_up
     from gen3jax.types import SafetyError
 
     model = gen3() if model is None else model

@@ -144,7 +144,7 @@ def _paths(model, gains, pgains, first, paper: bool) -> tuple[dict, str | None, 
     """``(paths, native_note, (xla controller, native controller))``: every timed path, name -> ``fb ->
     command`` (NumPy), each started at the sample ``first``; ``native_note``: why a native path is missing."""
     from gen3jax.control.step import ControllerConfig
-    from gen3jax.runtime.loop import make_controller
+    from gen3jax.runtime.controller import make_controller
 
     paths = {}
     ctrl = make_controller(model, ControllerConfig(), "xla")
@@ -204,9 +204,9 @@ def _timed(paths: dict, samples, fd_cycles: int) -> dict:
 
 
 def _cycle_of(controller, gains, first):
-    """``fb -> command`` (NumPy) of a controller from :func:`gen3jax.runtime.loop.make_controller`, its state
+    """``fb -> command`` (NumPy) of a controller from :func:`gen3jax.runtime.controller.make_controller`, its state
     started at the sample ``first``; ``cycle.init(fb)`` starts it again at ``fb``."""
-    from gen3jax.runtime.loop import normalize_feedback
+    from gen3jax.runtime.controller import normalize_feedback
 
     state = [controller.init(gains, normalize_feedback(first))]
     step = controller.step
@@ -228,7 +228,8 @@ def realtime_run(model, gains, seconds: float, backend: str = "auto", **loop_kwa
     thread's, from ``loop_kwargs``, more :class:`gen3jax.runtime.loop.LoopConfig` fields)."""
     from gen3jax.control.step import ControllerConfig
     from gen3jax.robot.sim_arm import SimArm
-    from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
+    from gen3jax.runtime.controller import make_controller
+    from gen3jax.runtime.loop import LoopConfig, run_loop
 
     ctrl = make_controller(model, ControllerConfig(), backend)  # built while the arm is made
     arm = SimArm(model, hand="push_pull_hold_release", realtime=True, backend=backend)

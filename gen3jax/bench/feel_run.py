@@ -66,7 +66,8 @@ def run_scenario(sc: Scenario, mode: str, gains_for, controllers: dict, seed: in
     from gen3jax.control.step import ControllerConfig
     from gen3jax.model import Payload, gen3
     from gen3jax.runtime import metrics
-    from gen3jax.runtime.loop import LoopConfig, make_controller, run_loop
+    from gen3jax.runtime.controller import make_controller
+    from gen3jax.runtime.loop import LoopConfig, run_loop
 
     model = gen3()
     arm_model = gen3(payload=Payload(sc.payload_kg, TOOL_COM_M)) if sc.payload_kg else model

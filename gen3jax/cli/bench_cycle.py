@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from gen3jax.bench.cycle import CHECK_CYCLES
 from gen3jax.cli.common import integer, print_json
-from gen3jax.runtime.loop import MAX_REALTIME_PRIORITY
+from gen3jax.runtime.realtime import MAX_REALTIME_PRIORITY
 
 
 def add_arguments(parser) -> None:

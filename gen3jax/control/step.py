@@ -185,7 +185,7 @@ def make_step(model: Model, config: ControllerConfig):
     arithmetic), and a new model means a new ``make_step``. Gains, state and feedback are traced, so
     new values of the same shapes and dtypes never retrace. Send ``t`` as a Python float and
     ``fault`` as a Python int (weakly typed): a NumPy scalar has another type and traces once more
-    (:func:`gen3jax.runtime.loop.normalize_feedback` does this). To vmap over models (or
+    (:func:`gen3jax.runtime.controller.normalize_feedback` does this). To vmap over models (or
     differentiate w.r.t. them), jit :func:`controller_step` with ``config`` static instead.
     """
     if not isinstance(config, ControllerConfig):

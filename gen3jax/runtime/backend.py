@@ -1,6 +1,6 @@
 """The controller's backend: its step and init compiled to C by :mod:`gen3jax.native`, or XLA.
 
-:func:`gen3jax.runtime.loop.make_controller` with ``backend="auto"`` or ``"native"`` starts a
+:func:`gen3jax.runtime.controller.make_controller` with ``backend="auto"`` or ``"native"`` starts a
 :class:`ControllerBuild` in a background thread at once (tracing, the compiler, or a load from the
 disk cache ``$GEN3JAX_NATIVE_CACHE_DIR`` in milliseconds), so that the build overlaps what the
 start-up does next (the simulated arm's own build, a robot's connection); the first call of the
