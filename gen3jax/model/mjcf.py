@@ -97,6 +97,111 @@ def _capsule(indent: str, name: str, p_to) -> str:
     )
 
 
+def _joint_options(model: Model, actuators, kv, armature, damping, frictionloss) -> dict:
+    """The per-joint options of :func:`to_mjcf`, checked, as (7,) arrays: armature, damping, frictionloss, kv."""
+    opts = dict(armature=_per_joint(armature, "armature"), damping=_per_joint(damping, "damping"),
+                frictionloss=_per_joint(frictionloss, "frictionloss"))
+    opts["kv"] = np.asarray(model.tau_max, float).copy() if kv is None else _per_joint(kv, "kv")
+    if actuators == "velocity" and np.any(opts["kv"] <= 0):
+        raise ValueError(f"kv: must be positive, got {opts['kv']}")
+    return opts
+
+
+def _names(model: Model) -> tuple[tuple, tuple]:
+    """(joint names, link names), 7 each: the model's, or ``joint_i``/``link_i``."""
+    joint_names = model.joint_names or tuple(f"joint_{i + 1}" for i in range(N_JOINTS))
+    link_names = model.link_names or tuple(f"link_{i + 1}" for i in range(N_JOINTS))
+    return joint_names, link_names
+
+
+def _tool_end(model: Model, ind: str, hand_site: bool) -> list[str]:
+    """The bracelet's ``tool`` site (and ``hand`` site), and the payload body welded at the tool frame."""
+    B_p_T = np.asarray(model.B_p_T, float)
+    q_tool = _v(matrix_to_quat(np.asarray(model.B_R_T, float)))
+    out = [f'{ind}<site name="tool" pos="{_v(B_p_T)}" quat="{q_tool}" size="0.01"/>\n']
+    if hand_site:
+        out.append(f'{ind}<site name="hand" pos="{_v(B_p_T)}" quat="{q_tool}" size="0.015" group="2"/>\n')
+    if float(model.payload_mass) > 0:
+        out.append(f'{ind}<body name="payload" pos="{_v(B_p_T)}" quat="{q_tool}">\n')
+        out.append(_inertial(ind + "  ", model.payload_mass, model.T_c_payload, model.T_I_payload))
+        out.append(f"{ind}</body>\n")
+    return out
+
+
+def _worldbody(model: Model, opts: dict, limits: bool, hand_site: bool) -> list[str]:
+    """``<worldbody>``: the base, the chain of seven link bodies with their hinges, the tool end."""
+    joint_names, link_names = _names(model)
+    P_R_J, P_p_J = np.asarray(model.P_R_J, float), np.asarray(model.P_p_J, float)
+    mass, L_c, L_I = np.asarray(model.mass, float), np.asarray(model.L_c, float), np.asarray(model.L_I, float)
+    q_lo, q_hi = np.asarray(model.q_lower, float), np.asarray(model.q_upper, float)
+    B_p_T = np.asarray(model.B_p_T, float)
+    out = ["  <worldbody>\n", f"    <body name={quoteattr(model.base_name)}>\n"]
+    if float(model.base_mass) > 0:
+        out.append(_inertial("      ", model.base_mass, model.base_c, model.base_I))
+    out.append(_capsule("      ", model.base_name + "_geom", P_p_J[0]))
+    ind = "      "
+    for i in range(N_JOINTS):
+        out.append(
+            f'{ind}<body name={quoteattr(link_names[i])} pos="{_v(P_p_J[i])}" quat="{_v(matrix_to_quat(P_R_J[i]))}">\n'
+        )
+        ind += "  "
+        out.append(_inertial(ind, mass[i], L_c[i], L_I[i]))
+        finite = np.isfinite(q_lo[i]) and np.isfinite(q_hi[i])
+        rng = f' range="{_f(q_lo[i])} {_f(q_hi[i])}"' if finite else ""
+        limited = "true" if (limits and finite) else "false"
+        out.append(
+            f'{ind}<joint name={quoteattr(joint_names[i])} type="hinge" axis="0 0 1" limited="{limited}"{rng} '
+            f'armature="{_f(opts["armature"][i])}" damping="{_f(opts["damping"][i])}" '
+            f'frictionloss="{_f(opts["frictionloss"][i])}"/>\n'
+        )
+        p_next = P_p_J[i + 1] if i + 1 < N_JOINTS else B_p_T
+        out.append(_capsule(ind, link_names[i] + "_geom", p_next))
+    out += _tool_end(model, ind, hand_site)
+    for _ in range(N_JOINTS + 1):
+        ind = ind[:-2]
+        out.append(f"{ind}</body>\n")
+    out.append("  </worldbody>\n")
+    return out
+
+
+def _actuator(model: Model, actuators: str | None, kv) -> list[str]:
+    """``<actuator>``: a velocity servo or a torque motor per joint; nothing for ``actuators=None``."""
+    if actuators is None:
+        return []
+    tau_max, qd_max = np.asarray(model.tau_max, float), np.asarray(model.qd_max, float)
+    out = ["  <actuator>\n"]
+    for i, j in enumerate(_names(model)[0]):
+        if actuators == "velocity":
+            out.append(
+                f'    <velocity name={quoteattr(j)} joint={quoteattr(j)} kv="{_f(kv[i])}" '
+                f'ctrllimited="true" ctrlrange="{_f(-qd_max[i])} {_f(qd_max[i])}" '
+                f'forcelimited="true" forcerange="{_f(-tau_max[i])} {_f(tau_max[i])}"/>\n'
+            )
+        else:
+            out.append(
+                f'    <motor name={quoteattr(j)} joint={quoteattr(j)} '
+                f'ctrllimited="true" ctrlrange="{_f(-tau_max[i])} {_f(tau_max[i])}"/>\n'
+            )
+    out.append("  </actuator>\n")
+    return out
+
+
+def _sensors_and_keys(model: Model) -> list[str]:
+    """``<sensor>`` (joint position, speed and torque, the tool site's frame) and ``<keyframe>`` (home, retract)."""
+    out = ["  <sensor>\n"]
+    for kind, prefix in (("jointpos", "q"), ("jointvel", "qd"), ("jointactuatorfrc", "tau")):
+        for j in _names(model)[0]:
+            out.append(f"    <{kind} name={quoteattr(prefix + '_' + j)} joint={quoteattr(j)}/>\n")
+    out.append('    <framepos name="tool_pos" objtype="site" objname="tool"/>\n')
+    out.append('    <framequat name="tool_quat" objtype="site" objname="tool"/>\n')
+    out.append("  </sensor>\n")
+    out.append("  <keyframe>\n")
+    for name in ("home", "retract"):
+        out.append(f'    <key name="{name}" qpos="{_v(params.POSES[name])}"/>\n')
+    out.append("  </keyframe>\n")
+    return out
+
+
 def to_mjcf(
     model: Model,
     *,
@@ -134,89 +239,13 @@ def to_mjcf(
         raise ValueError(f"actuators: must be one of {ACTUATORS}, got {actuators!r}")
     if not timestep > 0:
         raise ValueError(f"timestep: must be positive, got {timestep!r}")
-    armature = _per_joint(armature, "armature")
-    damping = _per_joint(damping, "damping")
-    frictionloss = _per_joint(frictionloss, "frictionloss")
-    tau_max = np.asarray(model.tau_max, float)
-    qd_max = np.asarray(model.qd_max, float)
-    kv = tau_max.copy() if kv is None else _per_joint(kv, "kv")
-    if actuators == "velocity" and np.any(kv <= 0):
-        raise ValueError(f"kv: must be positive, got {kv}")
-    joint_names = model.joint_names or tuple(f"joint_{i + 1}" for i in range(N_JOINTS))
-    link_names = model.link_names or tuple(f"link_{i + 1}" for i in range(N_JOINTS))
-    P_R_J, P_p_J = np.asarray(model.P_R_J, float), np.asarray(model.P_p_J, float)
-    mass, L_c, L_I = np.asarray(model.mass, float), np.asarray(model.L_c, float), np.asarray(model.L_I, float)
-    q_lo, q_hi = np.asarray(model.q_lower, float), np.asarray(model.q_upper, float)
-    B_R_T, B_p_T = np.asarray(model.B_R_T, float), np.asarray(model.B_p_T, float)
-    q_tool = _v(matrix_to_quat(B_R_T))
-
-    out = [f'<mujoco model={quoteattr("gen3jax_" + model.variant)}>\n']
-    out.append('  <compiler angle="radian" autolimits="false"/>\n')
-    out.append(
-        f'  <option timestep="{_f(timestep)}" integrator={quoteattr(integrator)} '
-        f'gravity="{_v(model.W_g)}"/>\n'
-    )
-    out.append("  <worldbody>\n")
-    out.append(f"    <body name={quoteattr(model.base_name)}>\n")
-    if float(model.base_mass) > 0:
-        out.append(_inertial("      ", model.base_mass, model.base_c, model.base_I))
-    out.append(_capsule("      ", model.base_name + "_geom", P_p_J[0]))
-    ind = "      "
-    for i in range(N_JOINTS):
-        out.append(
-            f'{ind}<body name={quoteattr(link_names[i])} pos="{_v(P_p_J[i])}" quat="{_v(matrix_to_quat(P_R_J[i]))}">\n'
-        )
-        ind += "  "
-        out.append(_inertial(ind, mass[i], L_c[i], L_I[i]))
-        finite = np.isfinite(q_lo[i]) and np.isfinite(q_hi[i])
-        rng = f' range="{_f(q_lo[i])} {_f(q_hi[i])}"' if finite else ""
-        limited = "true" if (limits and finite) else "false"
-        out.append(
-            f'{ind}<joint name={quoteattr(joint_names[i])} type="hinge" axis="0 0 1" limited="{limited}"{rng} '
-            f'armature="{_f(armature[i])}" damping="{_f(damping[i])}" frictionloss="{_f(frictionloss[i])}"/>\n'
-        )
-        p_next = P_p_J[i + 1] if i + 1 < N_JOINTS else B_p_T
-        out.append(_capsule(ind, link_names[i] + "_geom", p_next))
-    out.append(f'{ind}<site name="tool" pos="{_v(B_p_T)}" quat="{q_tool}" size="0.01"/>\n')
-    if hand_site:
-        out.append(f'{ind}<site name="hand" pos="{_v(B_p_T)}" quat="{q_tool}" size="0.015" group="2"/>\n')
-    if float(model.payload_mass) > 0:
-        out.append(f'{ind}<body name="payload" pos="{_v(B_p_T)}" quat="{q_tool}">\n')
-        out.append(_inertial(ind + "  ", model.payload_mass, model.T_c_payload, model.T_I_payload))
-        out.append(f"{ind}</body>\n")
-    for _ in range(N_JOINTS + 1):
-        ind = ind[:-2]
-        out.append(f"{ind}</body>\n")
-    out.append("  </worldbody>\n")
-
-    if actuators is not None:
-        out.append("  <actuator>\n")
-        for i, j in enumerate(joint_names):
-            if actuators == "velocity":
-                out.append(
-                    f'    <velocity name={quoteattr(j)} joint={quoteattr(j)} kv="{_f(kv[i])}" '
-                    f'ctrllimited="true" ctrlrange="{_f(-qd_max[i])} {_f(qd_max[i])}" '
-                    f'forcelimited="true" forcerange="{_f(-tau_max[i])} {_f(tau_max[i])}"/>\n'
-                )
-            else:
-                out.append(
-                    f'    <motor name={quoteattr(j)} joint={quoteattr(j)} '
-                    f'ctrllimited="true" ctrlrange="{_f(-tau_max[i])} {_f(tau_max[i])}"/>\n'
-                )
-        out.append("  </actuator>\n")
-
-    out.append("  <sensor>\n")
-    for kind, prefix in (("jointpos", "q"), ("jointvel", "qd"), ("jointactuatorfrc", "tau")):
-        for j in joint_names:
-            out.append(f"    <{kind} name={quoteattr(prefix + '_' + j)} joint={quoteattr(j)}/>\n")
-    out.append('    <framepos name="tool_pos" objtype="site" objname="tool"/>\n')
-    out.append('    <framequat name="tool_quat" objtype="site" objname="tool"/>\n')
-    out.append("  </sensor>\n")
-
-    out.append("  <keyframe>\n")
-    for name in ("home", "retract"):
-        out.append(f'    <key name="{name}" qpos="{_v(params.POSES[name])}"/>\n')
-    out.append("  </keyframe>\n")
+    opts = _joint_options(model, actuators, kv, armature, damping, frictionloss)
+    out = [f'<mujoco model={quoteattr("gen3jax_" + model.variant)}>\n',
+           '  <compiler angle="radian" autolimits="false"/>\n',
+           f'  <option timestep="{_f(timestep)}" integrator={quoteattr(integrator)} gravity="{_v(model.W_g)}"/>\n']
+    out += _worldbody(model, opts, limits, hand_site)
+    out += _actuator(model, actuators, opts["kv"])
+    out += _sensors_and_keys(model)
     out.append("</mujoco>\n")
     return "".join(out)
 

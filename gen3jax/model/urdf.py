@@ -152,16 +152,8 @@ def _merge(parts):
     return m, c, I
 
 
-def from_urdf(text_or_path, *, tool_link: str | None = None, gravity=MOUNTS["table"], dtype=None) -> Model:
-    """A Model from a URDF (text or file path) of a serial 7-joint chain; see the module docstring.
-
-    Args:
-      text_or_path: URDF XML text, or a path to a URDF file.
-      tool_link: the link whose frame is the tool frame (a fixed link after the last joint, or
-        the last moving link itself); default: the last massless fixed link after the last joint.
-      gravity: a mount name or a 3-vector in the root (base) link frame [m/s^2] (URDF has none).
-      dtype: array dtype, as in :func:`gen3jax.model.from_arrays`.
-    """
+def _tree(text_or_path):
+    """(robot element, links by name, each link's child joints, the root link's name) of a URDF."""
     s = os.fspath(text_or_path)
     root_el = ET.fromstring(s) if s.lstrip().startswith("<") else ET.parse(s).getroot()
     links = {el.get("name"): el for el in root_el.findall("link")}
@@ -180,10 +172,20 @@ def from_urdf(text_or_path, *, tool_link: str | None = None, gravity=MOUNTS["tab
     roots = [n for n in links if n not in child_of]
     if len(roots) != 1:
         raise ValueError(f"robot: expected one root link, found {roots}")
+    return root_el, links, children, roots[0]
 
-    frames = {}  # link name -> (body index, R, p): the link frame in its body's frame
-    parts: list[list] = [[]]  # per body (0 = base, k = link of moving joint k), rigid parts in body frame
-    moving = []  # (joint element, body-frame origin (R, p) in the parent body)
+
+def _bodies(links: dict, children: dict, root: str):
+    """Walk the tree from ``root``, lumping fixed links into the body of the moving joint before them.
+
+    Returns (frames, parts, moving): link name -> (body index, R (3, 3), p (3,)), the link frame in its
+    body's frame (body 0 = base, k = the link of moving joint k); per body, its rigid parts
+    (m, c (3,), I (3, 3), link name) in the body frame; the moving joints as (joint element, the body
+    frame's R, p in the parent body).
+    """
+    frames = {}
+    parts: list[list] = [[]]
+    moving = []
 
     def visit(name, body, R, p):
         frames[name] = (body, R, p)
@@ -205,11 +207,16 @@ def from_urdf(text_or_path, *, tool_link: str | None = None, gravity=MOUNTS["tab
             else:
                 visit(child, body, R2, p2)
 
-    visit(roots[0], 0, np.eye(3), np.zeros(3))
+    visit(root, 0, np.eye(3), np.zeros(3))
     if len(moving) != N_JOINTS:
         raise ValueError(f"robot: expected {N_JOINTS} revolute/continuous joints, found {len(moving)}")
+    return frames, parts, moving
 
-    q_lo, q_hi, qd_max, tau_max = [], [], [], []
+
+def _joint_limits(moving) -> dict:
+    """``q_lower``, ``q_upper`` [rad] (infinite for continuous joints), ``qd_max`` [rad/s], ``tau_max`` [N m]
+    of the moving joints, lists of 7; ValueError for an axis other than local +z or a missing limit."""
+    out = dict(q_lower=[], q_upper=[], qd_max=[], tau_max=[])
     for j, _, _ in moving:
         jn = j.get("name")
         ax = j.find("axis")
@@ -219,17 +226,21 @@ def from_urdf(text_or_path, *, tool_link: str | None = None, gravity=MOUNTS["tab
         lim = j.find("limit")
         if lim is None:
             raise ValueError(f"joint {jn!r}: limit missing (effort and velocity are needed)")
-        tau_max.append(float(_floats(lim.get("effort"), 1, f"joint {jn!r}: limit effort")[0]))
-        qd_max.append(float(_floats(lim.get("velocity"), 1, f"joint {jn!r}: limit velocity")[0]))
+        out["tau_max"].append(float(_floats(lim.get("effort"), 1, f"joint {jn!r}: limit effort")[0]))
+        out["qd_max"].append(float(_floats(lim.get("velocity"), 1, f"joint {jn!r}: limit velocity")[0]))
         if j.get("type") == "revolute":
-            q_lo.append(float(_floats(lim.get("lower"), 1, f"joint {jn!r}: limit lower", (0,))[0]))
-            q_hi.append(float(_floats(lim.get("upper"), 1, f"joint {jn!r}: limit upper", (0,))[0]))
+            out["q_lower"].append(float(_floats(lim.get("lower"), 1, f"joint {jn!r}: limit lower", (0,))[0]))
+            out["q_upper"].append(float(_floats(lim.get("upper"), 1, f"joint {jn!r}: limit upper", (0,))[0]))
         else:
-            q_lo.append(-np.inf)
-            q_hi.append(np.inf)
+            out["q_lower"].append(-np.inf)
+            out["q_upper"].append(np.inf)
+    return out
 
-    link_names = [j.find("child").get("link") for j, _, _ in moving]
-    last = link_names[-1]
+
+def _tool_link(tool_link, links: dict, children: dict, frames: dict, moving) -> str:
+    """The tool link: ``tool_link`` checked, or by default the last massless fixed link after the last joint
+    (the last link of that fixed chain, or the last moving link, where none is massless)."""
+    last = moving[-1][0].find("child").get("link")
     if tool_link is None:
         path, cur = [], last
         while children[cur]:
@@ -238,10 +249,29 @@ def from_urdf(text_or_path, *, tool_link: str | None = None, gravity=MOUNTS["tab
             cur = children[cur][0].find("child").get("link")
             path.append(cur)
         massless = [n for n in path if _link_inertial(links[n])[0] == 0.0]
-        tool_link = massless[-1] if massless else (path[-1] if path else last)
-    elif tool_link not in frames or frames[tool_link][0] != N_JOINTS:
+        return massless[-1] if massless else (path[-1] if path else last)
+    if tool_link not in frames or frames[tool_link][0] != N_JOINTS:
         last_joint = moving[-1][0].get("name")
         raise ValueError(f"tool_link {tool_link!r}: not a fixed link after the last joint {last_joint!r}")
+    return tool_link
+
+
+def from_urdf(text_or_path, *, tool_link: str | None = None, gravity=MOUNTS["table"], dtype=None) -> Model:
+    """A Model from a URDF (text or file path) of a serial 7-joint chain; see the module docstring.
+
+    Args:
+      text_or_path: URDF XML text, or a path to a URDF file.
+      tool_link: the link whose frame is the tool frame (a fixed link after the last joint, or
+        the last moving link itself); default: the last massless fixed link after the last joint.
+      gravity: a mount name or a 3-vector in the root (base) link frame [m/s^2] (URDF has none).
+      dtype: array dtype, as in :func:`gen3jax.model.from_arrays`.
+    """
+    root_el, links, children, root = _tree(text_or_path)
+    frames, parts, moving = _bodies(links, children, root)
+    limits = _joint_limits(moving)
+    link_names = [j.find("child").get("link") for j, _, _ in moving]
+    last = link_names[-1]
+    tool_link = _tool_link(tool_link, links, children, frames, moving)
     _, B_R_T, B_p_T = frames[tool_link]
 
     own = [p[:3] for p in parts[N_JOINTS] if p[3] == last]
@@ -256,17 +286,14 @@ def from_urdf(text_or_path, *, tool_link: str | None = None, gravity=MOUNTS["tab
         L_I=[I for _, _, I in inertials],
         B_R_T=B_R_T,
         B_p_T=B_p_T,
-        q_lower=q_lo,
-        q_upper=q_hi,
-        qd_max=qd_max,
-        tau_max=tau_max,
+        **limits,
         gravity=gravity,
         payload=Payload(pm, pc, pI) if pm > 0 else None,
         base=_merge([p[:3] for p in parts[0]]),
         variant=root_el.get("name") or "urdf",
         link_names=link_names,
         joint_names=[j.get("name") for j, _, _ in moving],
-        base_name=roots[0],
+        base_name=root,
         tool_name=tool_link,
         dtype=dtype,
     )
