@@ -1,24 +1,30 @@
 """'Guide and Repeat' on the simulated arm: a hand guides the arm through a 3-D loop, the arm repeats it.
 
-1. Teach: the admittance controller follows a scripted hand (grip at rest, a loop through three points
-   with pauses, back, hold, let go) for 7 s; the run is processed (trim, zero-phase smoothing,
-   resampling, time scaling) and saved to ``runs/experiments/guide.npz``.
+1. Teach: the default drag law (the Cartesian admittance, as ``gen3jax teach``) follows a scripted hand
+   (grip at rest, a loop through three points with pauses, back, hold, let go) for 7 s; the run is
+   processed (trim, zero-phase smoothing, resampling, time scaling) and saved to ``guide.npz``
+   (:func:`gen3jax.sessions.teach.save_recording`).
 2. Load (validated) and replay from Retract (an approach move first) at 1x, 0.5x and 2x the recorded
    pace; a replay is compared with the recording (joint RMS, tool-path RMS).
 3. Replay at 1x again, pushed mid-way (15 N): it yields, holds, returns to where it paused and finishes.
 
-Prints the metrics, writes ``guide_and_repeat.json``, PNG figures (and a GIF where MuJoCo's offscreen
-renderer works) to ``runs/experiments/``.
+Replays run the interrupt machine of ``gen3jax replay`` (its yield is the joint-space admittance law,
+the one law :class:`gen3jax.control.interrupt.InterruptConfig` takes). Prints the metrics, writes
+``guide_and_repeat.json``, PNG figures (and a GIF where MuJoCo's offscreen renderer works) to ``--out``
+(default ``runs/experiments/``). ``--quick``: one leg out and back, replayed at 1x from Home (no approach)
+and pushed (the test suite's size).
 
-    python experiments/guide_and_repeat.py
+    python experiments/guide_and_repeat.py [--quick] [--out DIR]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import pathlib
 import sys
+from typing import NamedTuple
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering for the GIF, where available
 
@@ -37,21 +43,41 @@ from gen3jax.model import gen3, pose  # noqa: E402
 from gen3jax.runtime.cache import enable_compilation_cache  # noqa: E402
 from gen3jax.runtime.plots import plot_track, render_gif  # noqa: E402
 from gen3jax.sessions.drag import simulate_drag  # noqa: E402
-from gen3jax.sessions.teach import simulate_replay  # noqa: E402
+from gen3jax.sessions.teach import save_recording, simulate_replay  # noqa: E402
 from gen3jax.sessions.track import HandPush  # noqa: E402
 from gen3jax.sim import hand  # noqa: E402
 
 OUT = pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments"
-LOOP = ((0.10, 0.0, 0.0), (0.10, 0.12, 0.05), (0.0, 0.12, -0.05), (0.0, 0.0, 0.0))  # m, from the start point
-SPEEDS = (1.0, 0.5, 2.0)
+class Size(NamedTuple):
+    """What the script runs."""
+
+    loop: tuple
+    """Points the hand visits from the start point [m], 1 s per leg, the last back at the start."""
+    speeds: tuple
+    """Replay speeds (a fraction of the recorded pace)."""
+    q0: str
+    """Pose the replays start from (an approach move first, where it is not the recording's start)."""
 
 
-def guide_hand(model):
-    """Knots: approach (released) until 0.5 s, grip, the loop (1 s per leg, pausing at each point), hold, let go."""
+FULL = Size(loop=((0.10, 0.0, 0.0), (0.10, 0.12, 0.05), (0.0, 0.12, -0.05), (0.0, 0.0, 0.0)),
+            speeds=(1.0, 0.5, 2.0), q0="retract")
+QUICK = Size(loop=((0.10, 0.0, 0.0), (0.0, 0.0, 0.0)), speeds=(1.0,), q0="home")
+"""``--quick``: one leg out and back, the 1x replay only, from Home (the test suite's size)."""
+
+
+def teach_seconds(size: Size) -> float:
+    """Length of the guided run [s]: approach, the loop, a 1 s hold at the start point, 1.5 s after."""
+    return 2.0 + len(size.loop) + 1.0
+
+
+def guide_hand(model, size: Size = FULL):
+    """Knots: approach (released) until 0.5 s, grip, the loop (1 s per leg, pausing at each point), hold 1 s,
+    let go, withdraw 5 cm up."""
     p0 = np.asarray(kinematics.tool_pose(model, jnp.asarray(pose("home")))[1])
-    times = [0.0, 0.5, 1.5, 2.5, 3.5, 4.5, 5.5, 6.0]
-    pos = [p0, p0] + [p0 + np.asarray(d) for d in LOOP] + [p0, p0 + np.array([0.0, 0.0, 0.05])]
-    grip = [0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0]
+    n = len(size.loop)
+    times = [0.0, 0.5] + [1.5 + k for k in range(n)] + [1.5 + n, 2.0 + n]
+    pos = [p0, p0] + [p0 + np.asarray(d) for d in size.loop] + [p0, p0 + np.array([0.0, 0.0, 0.05])]
+    grip = [0.0] + [1.0] * (n + 1) + [0.0, 0.0]
     return hand.hand_from_knots(times, np.stack(pos), grip, dtype=model.dtype)
 
 
@@ -103,51 +129,68 @@ def plot_repeat(model, arrays, meta, runs, path):
     fig.savefig(path, dpi=110)
 
 
-def main() -> int:
-    enable_compilation_cache()
-    OUT.mkdir(parents=True, exist_ok=True)
-    model = gen3()
-    report = {}
+def teach_loop(model, size: Size, out: pathlib.Path) -> tuple[pathlib.Path, dict]:
+    """Guide the arm through the loop (the default drag law) and save the teach file; ``(path, report)``."""
+    result, summary = simulate_drag(hand=guide_hand(model, size), duration_s=teach_seconds(size), model=model)
+    report = save_recording(model, result.log, out / "guide.npz", {"robot": "SimArm"})
+    report["drag_tracking_rms_m"] = summary["tracking_rms_m"]
+    return pathlib.Path(report["file"]), report
 
-    # 1. Teach.
-    result, summary = simulate_drag("admittance", guide_hand(model), 7.0, 1000.0, model=model)
-    config = teach.ProcessConfig()
-    _, arrays, info = teach.process(model, teach.recording_from_log(result.log), trajectory.limits(model), config)
-    path = teach.save_teach(OUT / "guide.npz", model, arrays, info, config, {"source": {"robot": "SimArm"}})
-    report["teach"] = {"recorded_s": 7.0, "samples": len(arrays["t"]), **info,
-                       "drag_tracking_rms_m": summary["tracking_rms_m"], "file": path.name}
-    print(f"teach: {json.dumps(json_safe(report['teach']))}", flush=True)
-    _, arrays, meta = teach.load_teach(path, model)
 
-    # 2. Replay at several speeds, from Retract.
+def replay_speeds(model, path, arrays, meta, size: Size, out: pathlib.Path, report: dict):
+    """Replays of the teach file at the speeds of ``size`` (report rows ``replay_<speed>x``, figures);
+    returns the 1x replay's log."""
     runs = {}
-    for speed in SPEEDS:
-        res, rep, params = simulate_replay(model, path, speed, q0="retract")
+    for speed in size.speeds:
+        res, rep, params = simulate_replay(model, path, speed, q0=size.q0)
         rep["tool_path_rms_m"] = tool_path_rms_m(model, res.log, arrays, meta, rep["speed_used"])
         report[f"replay_{speed:g}x"] = rep
         runs[f"replay {rep['speed_used']:.3g}x"] = (res.log, rep["speed_used"])
         print(f"replay {speed:g}x: {json.dumps(json_safe(rep))}", flush=True)
         if speed == 1.0:
-            plot_track(res.log, model, params, OUT / "guide_and_repeat_replay.png",
-                       title="Guide and Repeat: approach from Retract, then the replay at 1x")
-            print(render_gif(res.log, model, OUT / "guide_and_repeat.gif"))
+            plot_track(res.log, model, params, out / "guide_and_repeat_replay.png",
+                       title=f"Guide and Repeat: the replay at 1x from {size.q0}")
+            print(render_gif(res.log, model, out / "guide_and_repeat.gif"))
             replay_1x = res.log
-    plot_repeat(model, arrays, meta, runs, OUT / "guide_and_repeat_paths.png")
+    plot_repeat(model, arrays, meta, runs, out / "guide_and_repeat_paths.png")
+    return replay_1x
 
-    # 3. An interrupted replay: the tool position where the undisturbed replay is 1.2 s into the motion.
+
+def replay_pushed(model, path, arrays, meta, replay_1x, size: Size, out: pathlib.Path) -> dict:
+    """The 1x replay pushed (15 N) where the undisturbed one is 1.2 s into the motion; its report."""
     a = replay_1x.arrays
     first = np.flatnonzero(a["mode"] == interrupt.TRACK)[0]
     t_push = float(a["t"][first] - a["t"][0]) + 1.2
     grip = a["tool_position"][int(np.searchsorted(a["t"] - a["t"][0], t_push))]
-    res, rep, params = simulate_replay(model, path, 1.0, q0="retract", pushes=[HandPush(t_push, 15.0)], grips=[grip],
+    res, rep, params = simulate_replay(model, path, 1.0, q0=size.q0, pushes=[HandPush(t_push, 15.0)], grips=[grip],
                                        tail_s=2.0)
     rep["tool_path_rms_m"] = tool_path_rms_m(model, res.log, arrays, meta, rep["speed_used"])
-    report["replay_pushed"] = rep
-    plot_track(res.log, model, params, OUT / "guide_and_repeat_pushed.png",
+    plot_track(res.log, model, params, out / "guide_and_repeat_pushed.png",
                title="Guide and Repeat, pushed mid-replay (15 N): yield, hold, return, resume")
     print(f"replay pushed: {json.dumps(json_safe(rep))}", flush=True)
-    (OUT / "guide_and_repeat.json").write_text(json.dumps(json_safe(report), indent=1) + "\n")
-    print(f"wrote {OUT / 'guide_and_repeat.json'}")
+    return rep
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="a shorter loop, replayed at 1x from Home (test size)")
+    p.add_argument("--out", type=pathlib.Path, default=OUT, metavar="DIR", help=f"output folder (default {OUT})")
+    args = p.parse_args(argv)
+    size = QUICK if args.quick else FULL
+    if args.quick:
+        print(f"quick: a loop of {len(size.loop)} legs, replays at {', '.join(f'{s:g}x' for s in size.speeds)} "
+              f"from {size.q0}, then pushed", flush=True)
+    enable_compilation_cache()
+    args.out.mkdir(parents=True, exist_ok=True)
+    model = gen3()
+    path, teach_report = teach_loop(model, size, args.out)
+    report = {"teach": teach_report}
+    print(f"teach: {json.dumps(json_safe(teach_report))}", flush=True)
+    _, arrays, meta = teach.load_teach(path, model)
+    replay_1x = replay_speeds(model, path, arrays, meta, size, args.out, report)
+    report["replay_pushed"] = replay_pushed(model, path, arrays, meta, replay_1x, size, args.out)
+    (args.out / "guide_and_repeat.json").write_text(json.dumps(json_safe(report), indent=1) + "\n")
+    print(f"wrote {args.out / 'guide_and_repeat.json'}")
     return 0
 
 
