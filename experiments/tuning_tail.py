@@ -7,6 +7,7 @@ mean of each weighted term (:func:`gen3jax.tuning.loss.term_contributions`) per 
 the defaults and the run's gains files. Run::
 
     python experiments/tuning_tail.py results/tuning/cartesian_gpu_feel [--hardest 0.1] [--others 60] [--speeds-only]
+        [--quick] [--out DIR]
 
 First, from the recorded losses alone (no rollout), the held-out scenarios by the mean speed of the hand's
 pull (its distance over its move time, :data:`SPEED_EDGES_M_S`; 0 where nobody grips): how many, their share
@@ -14,7 +15,8 @@ of the defaults' summed loss and every controller's mean loss; ``--speeds-only``
 2-core machine (2026-12-23) the default bands (162 scenarios x 2500 periods) took 6 min 15 s for four
 controllers, about 0.6 s per scenario and controller.
 ``summary.json`` (``speeds.json`` with ``--speeds-only``) goes to ``runs/experiments/tuning_tail/`` (``--out``
-to change).
+to change). ``--quick``: the hardest scenario and one other, the defaults and the run's ``gains_tuned.json`` only
+(the test suite's size).
 """
 
 from __future__ import annotations
@@ -39,8 +41,11 @@ from gen3jax.tuning import loss as tuning_loss  # noqa: E402
 from gen3jax.tuning import recovery  # noqa: E402
 from gen3jax.tuning.run import TuneConfig  # noqa: E402
 
+OUT = pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments" / "tuning_tail"
 FILES = {"tuned": "gains_tuned.json", "cmaes": "gains_cmaes.json", "random_search": "gains_random.json"}
 """The run's gains files by their name in ``results.json``."""
+QUICK_FILES = ("tuned",)
+"""The gains files of ``--quick``."""
 
 SPEED_EDGES_M_S = (0.0, 0.2, 0.4, 0.6, np.inf)
 """Band edges of the pull speed [m/s] (the feel benchmark's pulls: 20 cm in 1 s, 0.2 m/s on average)."""
@@ -78,14 +83,43 @@ def bands(defaults_loss: np.ndarray, hardest: float, others: int, seed: int = 0)
     return {"hardest": np.sort(order[-k:]), "others": np.sort(sample)}
 
 
+def band_terms(model, config: TuneConfig, scn, controllers: dict, per_scenario: dict, idx, n_hard: int,
+               plant) -> dict:
+    """Rerun the scenarios ``scn`` (the run's held-out ones at ``idx``, the ``n_hard`` hardest first) per
+    controller in MJX on ``plant``; ``{controller: {band: n, trajectory_loss, recorded, loss_<term>}}``
+    (means over the band), printed as it goes."""
+    summary = {}
+    for name, gains in controllers.items():
+        rec = recovery.rollout_records(model, config.scenarios, scn, gains, config.controller, backend="mjx",
+                                       plant=plant)
+        rec = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
+        terms = tuning_loss.scenario_terms(model, plant.dt, rec, scn, config.scales)
+        split = {k: np.asarray(v, float) for k, v in tuning_loss.term_contributions(terms, config.weights).items()}
+        total = sum(split.values())
+        recorded = np.asarray(per_scenario.get(name, [np.nan] * len(per_scenario["defaults"])), float)[idx]
+        summary[name] = {}
+        for band, part in (("hardest", slice(0, n_hard)), ("others", slice(n_hard, None))):
+            if not len(total[part]):
+                continue
+            summary[name][band] = dict(n=len(total[part]), trajectory_loss=float(total[part].mean()),
+                                       recorded=float(np.nanmean(recorded[part])),
+                                       **{f"loss_{k}": float(v[part].mean()) for k, v in split.items()})
+            row = summary[name][band]
+            terms_text = ", ".join(f"{k} {row[f'loss_{k}']:.1f}" for k in tuning_loss.TRAJECTORY_TERMS)
+            print(f"{name:14s} {band:8s} n={row['n']:4d}  loss {row['trajectory_loss']:8.1f} (the run recorded "
+                  f"{row['recorded']:.1f})  {terms_text}")
+    return summary
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run", type=pathlib.Path, help="a finished tuning run's folder (results.json, gains files)")
     p.add_argument("--hardest", type=float, default=0.1, help="fraction of the held-out scenarios, (0, 1]")
     p.add_argument("--others", type=int, default=60, help="scenarios sampled from the rest (>= 0)")
     p.add_argument("--speeds-only", action="store_true", help="only the table by pull speed (no rollout)")
-    p.add_argument("--out", type=pathlib.Path,
-                   default=pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments" / "tuning_tail")
+    p.add_argument("--quick", action="store_true",
+                   help="the hardest scenario and one other, the defaults and gains_tuned.json (the test suite's size)")
+    p.add_argument("--out", type=pathlib.Path, default=OUT, metavar="DIR", help=f"output folder (default {OUT})")
     args = p.parse_args(argv)
     if not 0 < args.hardest <= 1 or args.others < 0:
         p.error(f"--hardest must be in (0, 1] and --others >= 0, got {args.hardest} and {args.others}")
@@ -115,34 +149,20 @@ def main(argv=None) -> int:
         (args.out / "speeds.json").write_text(json.dumps(dict(run=str(args.run), by_speed=speed_rows), indent=1) + "\n")
         print(f"wrote {args.out / 'speeds.json'}")
         return 0
-    picked = bands(defaults_loss, args.hardest, args.others)
+    hardest, others, files = args.hardest, args.others, FILES
+    if args.quick:
+        hardest, others = 1 / len(defaults_loss), 1
+        files = {name: FILES[name] for name in QUICK_FILES}
+        print("quick: the hardest scenario and one other; the defaults and " + ", ".join(files.values()), flush=True)
+    picked = bands(defaults_loss, hardest, others)
     idx = np.concatenate([picked["hardest"], picked["others"]])
     scn = sim_scenarios.take(scn_all, idx)
     plant = mjx_rollout.make_plant(model, limits=True)
     controllers = {"defaults": config.base_gains(model)}
-    controllers |= {name: load_gains(args.run / f)[0] for name, f in FILES.items() if (args.run / f).is_file()}
-    n_hard, summary = len(picked["hardest"]), {}
-    for name, gains in controllers.items():
-        rec = recovery.rollout_records(model, config.scenarios, scn, gains, config.controller, backend="mjx",
-                                       plant=plant)
-        rec = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
-        terms = tuning_loss.scenario_terms(model, plant.dt, rec, scn, config.scales)
-        split = {k: np.asarray(v, float) for k, v in tuning_loss.term_contributions(terms, config.weights).items()}
-        total = sum(split.values())
-        recorded = np.asarray(per_scenario.get(name, [np.nan] * len(defaults_loss)), float)[idx]
-        summary[name] = {}
-        for band, part in (("hardest", slice(0, n_hard)), ("others", slice(n_hard, None))):
-            if not len(total[part]):
-                continue
-            summary[name][band] = dict(n=len(total[part]), trajectory_loss=float(total[part].mean()),
-                                       recorded=float(np.nanmean(recorded[part])),
-                                       **{f"loss_{k}": float(v[part].mean()) for k, v in split.items()})
-            row = summary[name][band]
-            terms_text = ", ".join(f"{k} {row[f'loss_{k}']:.1f}" for k in tuning_loss.TRAJECTORY_TERMS)
-            print(f"{name:14s} {band:8s} n={row['n']:4d}  loss {row['trajectory_loss']:8.1f} (the run recorded "
-                  f"{row['recorded']:.1f})  {terms_text}")
-    (args.out / "summary.json").write_text(json.dumps(dict(run=str(args.run), hardest=args.hardest,
-                                                           others=args.others, bands=summary, by_speed=speed_rows),
+    controllers |= {name: load_gains(args.run / f)[0] for name, f in files.items() if (args.run / f).is_file()}
+    summary = band_terms(model, config, scn, controllers, per_scenario, idx, len(picked["hardest"]), plant)
+    (args.out / "summary.json").write_text(json.dumps(dict(run=str(args.run), hardest=hardest,
+                                                           others=others, bands=summary, by_speed=speed_rows),
                                                       indent=1) + "\n")
     print(f"wrote {args.out / 'summary.json'}")
     return 0
