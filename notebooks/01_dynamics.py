@@ -23,11 +23,13 @@
 #
 # The report this project grows from computed C and G by finite differences instead. Here we
 # compare the two on the real arm and look at how the finite-difference error depends on the
-# step. Set `GEN3JAX_SMALL=1` to run with fewer samples (the test suite does).
+# step. `QUICK = True` in the first cell runs it with fewer samples (the test suite does).
+
+# %% tags=["parameters"]
+QUICK = False  # True: the small sizes of the test suite (tests/test_notebooks.py sets it)
 
 # %%
 import io
-import os
 
 import gen3jax
 
@@ -47,8 +49,7 @@ from gen3jax.runtime.cache import enable_compilation_cache
 from gen3jax.verify import compare, reference
 
 enable_compilation_cache()  # compiled programs are loaded from disk on the next run
-SMALL = os.environ.get("GEN3JAX_SMALL", "") == "1"
-N_STATES = 3 if SMALL else 20
+N_STATES = 3 if QUICK else 20
 model = gen3("v12")  # Kinova's V12 parameters, table mount, g = 9.81 m/s^2
 
 # %% [markdown]

@@ -25,12 +25,13 @@
 # `make_step(model, config)` that also runs on the real arm; the runner
 # (`gen3jax.runtime.loop.run_loop`) calls it once per 1 ms cycle.
 #
-# The same run is `gen3jax demo` on the command line. Set `GEN3JAX_SMALL=1` to shorten it (the
-# test suite does).
+# The same run is `gen3jax demo` on the command line. `QUICK = True` in the first cell shortens it
+# (the test suite does).
+
+# %% tags=["parameters"]
+QUICK = False  # True: the small sizes of the test suite (tests/test_notebooks.py sets it)
 
 # %%
-import os
-
 import gen3jax
 
 gen3jax.enable_float64()  # before any array is made
@@ -46,8 +47,7 @@ from gen3jax.runtime.plots import plot_run
 from gen3jax.sessions.drag import DEFAULT_MODE, simulate_drag
 
 enable_compilation_cache()  # compiling the controller takes tens of seconds once, then it is cached
-SMALL = os.environ.get("GEN3JAX_SMALL", "") == "1"
-DURATION = 2.5 if SMALL else 7.0  # s of simulated time (the small run stops after the push)
+DURATION = 2.5 if QUICK else 7.0  # s of simulated time (the small run stops after the push)
 model = gen3()
 
 # %% [markdown]

@@ -19,7 +19,10 @@
 # motion, and it repeats it. Everything runs on the simulated arm (CPU MuJoCo at 1 kHz, a
 # Kortex-like speed servo, noisy torque sensors) with the standard runner.
 #
-# Set `GEN3JAX_SMALL=1` for a short version (the test suite does).
+# `QUICK = True` in the first cell runs a short version (the test suite does).
+
+# %% tags=["parameters"]
+QUICK = False  # True: the small sizes of the test suite (tests/test_notebooks.py sets it)
 
 # %%
 import io
@@ -47,7 +50,6 @@ from gen3jax.sessions.teach import simulate_replay
 from gen3jax.sessions.track import HandPush, default_task, simulate_track
 
 enable_compilation_cache()  # compiled programs are loaded from disk on the next run
-SMALL = os.environ.get("GEN3JAX_SMALL", "") == "1"
 model = gen3()
 
 
@@ -65,7 +67,7 @@ def show(fig):
 # slowest joint; the profile is a pure `jnp` function of time, so it runs inside the jitted step.
 
 # %%
-waypoints = np.asarray(default_task()[:2] if SMALL else default_task())
+waypoints = np.asarray(default_task()[:2] if QUICK else default_task())
 lim = trajectory.limits(model)  # half the arm's speed and half of 5 rad/s^2
 traj = trajectory.from_waypoints(model, waypoints, lim)
 t = jnp.linspace(0.0, float(traj.t[-1]), 1000)
@@ -122,11 +124,12 @@ show(plot_track(result.log, model, params))
 #
 # A recording while dragging (here: a synthetic one, the arm moved through a raised-cosine motion with
 # sensor noise), processed (trim, zero-phase smoothing, resampling, time scaling), saved, loaded with
-# validation, and replayed after an approach move from Retract.
+# validation, and replayed after an approach move from Retract (the quick run starts at Home, where
+# the recording does).
 
 # %%
 rng = np.random.default_rng(0)
-T = 2.5 if SMALL else 5.0
+T = 2.5 if QUICK else 5.0
 tt = np.arange(0.0, T, 1e-3)
 u = np.clip((tt - 0.5) / (T - 1.0), 0, 1)
 amp = np.array([0.3, 0.2, 0.3, -0.25, 0.3, 0.3, 0.5])
@@ -137,9 +140,10 @@ traj_t, arrays, info = teach.process(model, rec, lim)
 path = os.path.join(tempfile.mkdtemp(), "motion.npz")
 teach.save_teach(path, model, arrays, info, teach.ProcessConfig())
 print(info)
-result, report, params = simulate_replay(model, path, 1.0, q0="retract", tail_s=0.3)
+start = "home" if QUICK else "retract"  # the quick run starts where the recording does: no approach move
+result, report, params = simulate_replay(model, path, 1.0, q0=start, tail_s=0.3)
 print({k: report[k] for k in ("replay_rms_rad", "approach_s", "replay_s", "limit_violations", "finished")})
-show(plot_track(result.log, model, params, title="approach from Retract, then the replay"))
+show(plot_track(result.log, model, params, title=f"approach from {start}, then the replay"))
 
 # %% [markdown]
 # A bad file is refused with a clear error, before anything moves:

@@ -17,13 +17,15 @@
 # simulated hand, a push on one link, and the same admittance controller as the real-time loop)
 # runs in MJX, vmapped over scenarios and differentiable w.r.t. the gains. This notebook draws a
 # few scenarios, looks at one rollout, runs a small recovery study, and takes gradient steps on the
-# gains. `GEN3JAX_SMALL=1` shrinks every size to the quick-check shapes of the test suite
-# (`gen3jax.sim.scenarios.QUICK`, 0.6 s; the notebook test sets it and the kernel loads the
+# gains. `QUICK = True` in the first cell shrinks every size to the quick-check shapes of the test
+# suite (`gen3jax.sim.scenarios.QUICK`, 0.6 s; the notebook test sets it and the kernel loads the
 # suite's compiled programs from the persistent cache).
+
+# %% tags=["parameters"]
+QUICK = False  # True: the small sizes of the test suite (tests/test_notebooks.py sets it)
 
 # %%
 import dataclasses
-import os
 
 import jax
 
@@ -40,7 +42,6 @@ from gen3jax.tuning import optimize, params
 from gen3jax.tuning import recovery as recover
 
 enable_compilation_cache()
-SMALL = os.environ.get("GEN3JAX_SMALL") == "1"
 model = gen3()
 plant = mjx_rollout.make_plant(model)
 gains = default_gains(model)
@@ -51,8 +52,8 @@ gains = default_gains(model)
 # a link; delays, noise and hand stiffness vary. The same seed gives the same batch.
 
 # %%
-dist = scenarios.QUICK if SMALL else scenarios.ScenarioDist()
-scn = scenarios.sample(dist, 3 if SMALL else 8, seed=0, model=model)
+dist = scenarios.QUICK if QUICK else scenarios.ScenarioDist()
+scn = scenarios.sample(dist, 3 if QUICK else 8, seed=0, model=model)
 print("push [N]", np.round(np.asarray(scn.push.force_n), 1), "links", np.asarray(scn.push.link) + 1,
       "hand stiffness [N/m]", np.round(np.asarray(scn.hand.stiffness)))
 
@@ -79,8 +80,8 @@ plt.show()
 # limit violations and success, then a summary.
 
 # %%
-study_dist = dataclasses.replace(scenarios.QUICK, hand_amplitude=(0.0, 0.0)) if SMALL else recover.RECOVERY_DIST
-study = recover.run_study(model, n=3 if SMALL else 32, seed=0, dist=study_dist)
+study_dist = dataclasses.replace(scenarios.QUICK, hand_amplitude=(0.0, 0.0)) if QUICK else recover.RECOVERY_DIST
+study = recover.run_study(model, n=3 if QUICK else 32, seed=0, dist=study_dist)
 print(recover.table(study, rows=5))
 
 # %% [markdown]
@@ -91,14 +92,14 @@ print(recover.table(study, rows=5))
 
 # %%
 spec = params.TuneSpec()  # inertia (group), damping (joint), stiffness, deadband (group), cut-off: 13 parameters
-chunk = cfg.n_steps // 2 if SMALL else 100
+chunk = cfg.n_steps // 2 if QUICK else 100
 problem = optimize.Problem(
     cfg=mjx_rollout.RolloutConfig(n_steps=cfg.n_steps, max_delay=cfg.max_delay, chunk=chunk, remat=True), spec=spec)
-train = scenarios.take(scn, slice(0, 2)) if SMALL else scn
+train = scenarios.take(scn, slice(0, 2)) if QUICK else scn
 (loss0, aux0), grad = optimize.value_and_grad(problem, plant, gains, spec.init(jnp.float64), train)
 print(f"loss at the defaults {float(loss0):.4g}; d loss / d theta:",
       {k: np.round(np.asarray(v), 3).tolist() for k, v in grad.items()})
-hist = optimize.adam(problem, plant, gains, train, iterations=2 if SMALL else 15, lr=0.05, progress=False)
+hist = optimize.adam(problem, plant, gains, train, iterations=2 if QUICK else 15, lr=0.05, progress=False)
 print("training loss per iteration:", np.round(hist.loss, 4))
 tuned = params.checked_gains(spec, gains, hist.theta)
 print("damping [N m s/rad]:", np.round(np.asarray(gains.damping), 2), "->", np.round(np.asarray(tuned.damping), 2))
