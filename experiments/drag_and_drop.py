@@ -102,7 +102,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     timeline = QUICK if args.quick else FULL
     if args.quick:
-        print(f"quick: drag 20 cm in {timeline.drag:g} s, drop at {timeline.drop:g} s, {timeline.after:g} s after it", flush=True)
+        print(f"quick: drag 20 cm in {timeline.drag:g} s, drop at {timeline.drop:g} s, {timeline.after:g} s after it",
+              flush=True)
     enable_compilation_cache()
     args.out.mkdir(parents=True, exist_ok=True)
     model = gen3()

@@ -13,7 +13,8 @@ Measures, for the momentum-observer residual (default) and the report's accelera
 The interrupt machine is the one of ``gen3jax track`` (its yield is the joint-space admittance law, the
 one law :class:`gen3jax.control.interrupt.InterruptConfig` takes). Prints a table, writes
 ``interrupting.json`` and PNG figures to ``--out`` (default ``runs/experiments/``). ``--quick`` runs a
-reduced set (:data:`QUICK`: one strength, 1 s at rest, the task's first segment, one return target).
+reduced set (:data:`QUICK`: 1 s quiet at rest, one push strength in motion, the task's first segment,
+one return target).
 
     python experiments/interrupting.py [--quick] [--out DIR]
 """
@@ -54,6 +55,10 @@ class Size(NamedTuple):
     """Nominal push strengths [N]."""
     rest_s: float
     """Length of the quiet run at rest [s]."""
+    quiet_motions: tuple
+    """Where nobody touches the arm: ``"rest"``, ``"fast"`` (the task)."""
+    push_motions: tuple
+    """Where the pushes come: ``"rest"`` (at 0.5 s), ``"fast"`` (at 1.2 s, mid-segment)."""
     waypoints: int
     """Waypoints of :func:`gen3jax.sessions.track.default_task` the task takes (the first ones)."""
     half_levels: int
@@ -62,10 +67,12 @@ class Size(NamedTuple):
     """Return targets of the demonstration."""
 
 
-FULL = Size(forces=(3.0, 5.0, 10.0, 20.0, 40.0), rest_s=10.0, waypoints=4, half_levels=4,
-            targets=("resume", "initial"))
-QUICK = Size(forces=(20.0,), rest_s=1.0, waypoints=2, half_levels=1, targets=("resume",))
-"""``--quick``: one strength, 1 s at rest, the task's first segment, one sensitivity row, one target."""
+FULL = Size(forces=(3.0, 5.0, 10.0, 20.0, 40.0), rest_s=10.0, quiet_motions=("rest", "fast"),
+            push_motions=("rest", "fast"), waypoints=4, half_levels=4, targets=("resume", "initial"))
+QUICK = Size(forces=(20.0,), rest_s=1.0, quiet_motions=("rest",), push_motions=("fast",), waypoints=2,
+             half_levels=1, targets=("resume",))
+"""``--quick``: 1 s quiet at rest, one push strength in motion, the task's first segment, one sensitivity row,
+one return target."""
 
 
 def config(signal: str, target: str = "resume") -> interrupt.InterruptConfig:
@@ -97,8 +104,10 @@ def signal_peaks(log):
 
 def quiet(model, T, size: Size, report: dict) -> None:
     """1. Nobody touches the arm, at rest and in the fast task: false positives, signal peaks."""
+    runs = {"rest": (T["rest"], size.rest_s), "fast": (T["fast"], float(T["fast"].t[-1]) + 0.5)}
     for signal in SIGNALS:
-        for name, traj, dur in (("rest", T["rest"], size.rest_s), ("fast", T["fast"], float(T["fast"].t[-1]) + 0.5)):
+        for name in size.quiet_motions:
+            traj, dur = runs[name]
             result, m, _ = run(model, traj, signal, duration=dur)
             report["quiet"][f"{signal}/{name}"] = {"duration_s": dur, "false_positives": m["false_positives"],
                                                    "signal_peak": signal_peaks(result.log),
@@ -111,8 +120,8 @@ def quiet(model, T, size: Size, report: dict) -> None:
 def pushes(model, T, size: Size, report: dict) -> None:
     """2. Pushes of increasing strength, at rest (at 0.5 s) and in fast motion (at 1.2 s, mid-segment)."""
     for signal in SIGNALS:
-        for name, t_push in (("rest", 0.5), ("fast", 1.2)):
-            traj = T[name]
+        for name in size.push_motions:
+            traj, t_push = T[name], {"rest": 0.5, "fast": 1.2}[name]
             for force in size.forces:
                 dur = (3.0 if name == "rest" else float(traj.t[-1]) + 3.0)
                 _, m, _ = run(model, traj, signal, [HandPush(t_push, force)], duration=dur)
@@ -168,8 +177,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     size = QUICK if args.quick else FULL
     if args.quick:
-        print(f"quick: pushes of {', '.join(f'{f:g}' for f in size.forces)} N, {size.rest_s:g} s at rest, "
-              f"the first {size.waypoints} waypoints of the task, targets {', '.join(size.targets)}", flush=True)
+        print(f"quick: quiet {'/'.join(size.quiet_motions)} ({size.rest_s:g} s at rest), pushes of "
+              f"{', '.join(f'{f:g}' for f in size.forces)} N in {'/'.join(size.push_motions)} motion, the first "
+              f"{size.waypoints} waypoints of the task, targets {', '.join(size.targets)}", flush=True)
     enable_compilation_cache()
     args.out.mkdir(parents=True, exist_ok=True)
     model = gen3()

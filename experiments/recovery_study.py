@@ -9,12 +9,13 @@ under the law its kind names (:func:`gen3jax.control.gains.load_gains`). Run::
     python experiments/recovery_study.py --n 64 --seed 0 [--gains results/tuning/cartesian_gpu_feel/gains_tuned.json]
 
 Plots and ``summary.json`` go to ``runs/experiments/recovery/`` (``--out`` to change).
-``--quick``: 2 scenarios (the test suite's size).
+``--quick``: 2 scenarios of 1 s (the test suite's size).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 
@@ -31,6 +32,8 @@ from gen3jax.tuning import recovery as recover  # noqa: E402  (after float64 is 
 OUT = pathlib.Path(__file__).resolve().parent.parent / "runs" / "experiments" / "recovery"
 QUICK_N = 2
 """Scenarios of ``--quick``."""
+QUICK_HORIZON_S = 1.0
+"""Their length [s] (the default distribution's pushes end by 0.7 s)."""
 
 
 def law_of(gains) -> str:
@@ -50,7 +53,8 @@ def controllers(gains_file: pathlib.Path | None) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=None, help=f"scenarios (default 64; {QUICK_N} with --quick)")
-    p.add_argument("--quick", action="store_true", help=f"{QUICK_N} scenarios (the test suite's size)")
+    p.add_argument("--quick", action="store_true",
+                   help=f"{QUICK_N} scenarios of {QUICK_HORIZON_S:g} s (the test suite's size)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gains", type=pathlib.Path, default=None, help="tuned gains file to add to the comparison")
     p.add_argument("--rollouts", choices=("mjx", "cpu"), default="mjx")
@@ -63,13 +67,17 @@ def main(argv=None) -> int:
         chosen = controllers(args.gains)
     except (OSError, ValueError) as err:
         p.error(f"--gains: {err}")
-    print(f"{n} scenarios, seed {args.seed}, {args.rollouts} rollouts" + (" (quick)" if args.quick else ""),
-          flush=True)
+    dist = recover.RECOVERY_DIST
+    if args.quick:
+        dist = dataclasses.replace(dist, horizon_s=QUICK_HORIZON_S)
+    print(f"{n} scenarios of {dist.horizon_s:g} s, seed {args.seed}, {args.rollouts} rollouts"
+          + (" (quick)" if args.quick else ""), flush=True)
     enable_compilation_cache()
     model = gen3()
     summaries = {}
     for name, (mode, gains) in chosen.items():
-        result = recover.run_study(model, n=n, seed=args.seed, mode=mode, gains=gains, backend=args.rollouts)
+        result = recover.run_study(model, n=n, seed=args.seed, dist=dist, mode=mode, gains=gains,
+                                   backend=args.rollouts)
         print(f"== {name} ({mode})")
         print(recover.table(result, rows=5))
         for path in recover.plots(result, args.out / name):

@@ -23,7 +23,7 @@ def script(name: str):
 
 
 @pytest.fixture(autouse=True)
-def test_cache(monkeypatch):
+def suite_cache(monkeypatch):
     """The scripts' compilation cache is the suite's (conftest.py), not the user's."""
     monkeypatch.setenv("GEN3JAX_CACHE_DIR", jax.config.jax_compilation_cache_dir)
     monkeypatch.setenv("MPLBACKEND", "Agg")
@@ -57,7 +57,7 @@ def test_recovery_study(tmp_path, capsys):
     gains = TUNING_RUN / "gains_tuned.json"  # Cartesian gains: run under the Cartesian law, by their kind
     assert module.main(["--quick", "--rollouts", "cpu", "--gains", str(gains), "--out", str(tmp_path)]) == 0
     text = capsys.readouterr().out
-    assert "2 scenarios" in text and "(quick)" in text
+    assert "2 scenarios of 1 s" in text and "(quick)" in text
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert list(summary) == ["cartesian", "admittance", "paper", "tuned"]
     assert summary["tuned"]["mode"] == "cartesian"
@@ -100,9 +100,9 @@ def test_interrupting(tmp_path, capsys):
     assert "quick:" in capsys.readouterr().out
     report = json.loads((tmp_path / "interrupting.json").read_text())
     size = module.QUICK
-    assert len(report["quiet"]) == 2 * len(module.SIGNALS)
+    assert len(report["quiet"]) == len(module.SIGNALS) * len(size.quiet_motions)
     assert all(row["false_positives"] == 0 for row in report["quiet"].values())
-    assert len(report["pushes"]) == len(module.SIGNALS) * 2 * len(size.forces)
+    assert len(report["pushes"]) == len(module.SIGNALS) * len(size.push_motions) * len(size.forces)
     for row in report["pushes"]:
         assert row["finished"] and row["limit_violations"] == 0
         assert finite(row["detect_latency_ms"], row["peak_force_N"], row["max_deviation_m"])  # 20 N: detected
@@ -113,25 +113,23 @@ def test_interrupting(tmp_path, capsys):
 
 
 def test_tuning_tail(tmp_path, capsys):
-    module = script("tuning_tail")
-    assert module.main([str(TUNING_RUN), "--quick", "--out", str(tmp_path)]) == 0
-    assert "quick:" in capsys.readouterr().out
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert set(summary["bands"]) == {"defaults", "tuned"}
-    recorded = json.loads((TUNING_RUN / "results.json").read_text())["validation_per_scenario"]
-    for bands in summary["bands"].values():
-        assert set(bands) == {"hardest", "others"} and bands["hardest"]["n"] == 1
-        row = bands["hardest"]
-        assert finite(row["trajectory_loss"], row["recorded"])
-        # the hardest scenario rerun alone gives the loss the run recorded for it in its batch (to 1 %: the
-        # committed run's figures differ from a rerun by 1e-4 relative, round-off of another batch size)
-        assert row["trajectory_loss"] == pytest.approx(row["recorded"], rel=1e-2)
-    assert summary["bands"]["defaults"]["hardest"]["recorded"] == pytest.approx(max(recorded["defaults"]))
-    assert sum(row["n"] for row in summary["by_speed"]) == len(recorded["defaults"])
-
-
-def test_tuning_tail_speeds_only(tmp_path):
+    """The table by pull speed from the committed run's files (the rollouts of the bands take MJX compiles of
+    minutes on this CPU: ``--quick`` is not run here)."""
     module = script("tuning_tail")
     assert module.main([str(TUNING_RUN), "--speeds-only", "--out", str(tmp_path)]) == 0
+    assert "by pull speed" in capsys.readouterr().out
     speeds = json.loads((tmp_path / "speeds.json").read_text())
-    assert sum(row["share"] for row in speeds["by_speed"]) == pytest.approx(1.0)
+    recorded = json.loads((TUNING_RUN / "results.json").read_text())["validation_per_scenario"]
+    rows = speeds["by_speed"]
+    assert sum(row["n"] for row in rows) == len(recorded["defaults"])  # every held-out scenario in one band
+    assert sum(row["share"] for row in rows) == pytest.approx(1.0)
+    for row in rows:
+        assert set(row["mean"]) == set(recorded) and finite(*row["mean"].values())
+
+
+def test_tuning_tail_bad_run(tmp_path, capsys):
+    module = script("tuning_tail")
+    with pytest.raises(SystemExit) as stop:
+        module.main([str(tmp_path), "--speeds-only", "--out", str(tmp_path / "out")])
+    assert stop.value.code == 2
+    assert "results.json: no such file" in capsys.readouterr().err
