@@ -55,7 +55,7 @@ def _push(step, gains, config, q, wrench, n_ramp=500, n_hold=1000, offset=None):
     returns the state and the commands (n, 7)."""
     G, J = (np.asarray(a) for a in _gravity_and_jacobian(MODEL, q))
     offset = np.zeros(7) if offset is None else offset
-    state = init_state(gains, MODEL, config, Feedback(0.0, q, np.zeros(7), G + offset))
+    state = init_state(MODEL, config, gains, Feedback(0.0, q, np.zeros(7), G + offset))
     commands = []
     for k in range(n_ramp + n_hold):
         s = min(k / n_ramp, 1.0)
@@ -118,7 +118,7 @@ def test_zeroing_waits_for_a_steady_estimate(gains, steps):
     q = pose("home")
     G, J = (np.asarray(a) for a in _gravity_and_jacobian(MODEL, q))
     step = steps(ZEROING)
-    state = init_state(gains, MODEL, ZEROING, Feedback(0.0, q, np.zeros(7), G))
+    state = init_state(MODEL, ZEROING, gains, Feedback(0.0, q, np.zeros(7), G))
     for k in range(1000):
         F = 6.0 * np.sin(2 * np.pi * 1.0 * 1e-3 * k) * np.array([1.0, 0, 0, 0, 0, 0])
         state, command = step(gains, state, Feedback(1e-3 * k, q, np.zeros(7), G - J.T @ F))
@@ -132,7 +132,7 @@ def test_step_is_jittable_vmaps_and_differentiates(gains):
     q = pose("home")
     G, J = (np.asarray(a) for a in _gravity_and_jacobian(MODEL, q))
     fb = Feedback(0.0, jnp.asarray(q), jnp.zeros(7), jnp.asarray(G - J.T @ np.array([4.0, 0, 0, 0, 0, 0])), 0)
-    state = init_state(gains, MODEL, NO_ZERO, fb)
+    state = init_state(MODEL, NO_ZERO, gains, fb)
 
     def rollout(g, n=20):
         def body(s, _):
@@ -254,7 +254,7 @@ def test_a_moving_arm_yields_down_to_the_narrower_dead_zone(gains, steps):
     assert cartesian.SLIDE_FRACTION * (d - w) < 0.9 < d - w < 1.2 < d
 
     def commands(profile):
-        state = init_state(gains, MODEL, NO_ZERO, Feedback(0.0, q, np.zeros(7), G))
+        state = init_state(MODEL, NO_ZERO, gains, Feedback(0.0, q, np.zeros(7), G))
         out = []
         for k, f in enumerate(profile):
             state, command = step(gains, state, Feedback(1e-3 * k, q, np.zeros(7), G - J.T @ (f * axis)))
