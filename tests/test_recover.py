@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from gen3jax.cli import main
-from gen3jax.runtime import metrics
 from gen3jax.sim import scenarios
 from gen3jax.sim.plant import Record
+from gen3jax.tuning import figures
 from gen3jax.tuning import recovery as recover
 
 SMALL = dataclasses.replace(scenarios.QUICK, hand_amplitude=(0.0, 0.0))  # the hand holds the tool still
@@ -40,8 +40,8 @@ def test_metrics_of_a_known_trajectory(model):
                    duration_s=jnp.array(0.05), link=jnp.array(3))
     x = np.where(t < 0.1, 0.0, 0.03 * np.sin(np.pi * (t - 0.1) / 0.2))  # peak 30 mm at t = 0.2
     x = np.where(t > 0.3, -0.004 * np.exp(-(t - 0.3) / 0.05), x)  # then -4 mm decaying
-    figures = jax.jit(lambda rec: metrics.rollout_metrics(model, rec, jnp.zeros(3), push, dt))
-    m = figures(_record(model, x))
+    scored = jax.jit(lambda rec: figures.rollout_metrics(model, rec, jnp.zeros(3), push, dt))
+    m = scored(_record(model, x))
     # last time outside eps: 0.1 + 0.2 * (1 - asin(1/3) / pi) on the way down, after the push end 0.15
     t_out = 0.1 + 0.2 * (1 - np.arcsin(1 / 3) / np.pi)
     assert float(m.recovery_time_s) == pytest.approx(t_out - 0.15, abs=dt)
@@ -50,13 +50,13 @@ def test_metrics_of_a_known_trajectory(model):
     assert bool(m.success) and int(m.position_limit_periods) == 0
     assert float(m.rollout_tracking_rms_m) == pytest.approx(np.sqrt(np.mean(x**2)), rel=1e-9)
     # still outside at the end: not recovered, no success
-    stuck = figures(_record(model, np.where(t < 0.1, 0.0, 0.02)))
+    stuck = scored(_record(model, np.where(t < 0.1, 0.0, 0.02)))
     assert np.isinf(float(stuck.recovery_time_s)) and not bool(stuck.success)
     # a joint beyond its limit: counted per period
     rec = _record(model, x)
     q = np.asarray(rec.q).copy()
     q[100:110, 1] = float(model.q_upper[1]) + 0.01
-    viol = figures(rec._replace(q=jnp.asarray(q)))
+    viol = scored(rec._replace(q=jnp.asarray(q)))
     assert int(viol.position_limit_periods) == 10 and not bool(viol.success)
 
 

@@ -1,4 +1,4 @@
-r"""Every figure a command prints, one name per figure: of run logs (NumPy) and of rollout records (jnp).
+r"""Every figure a command prints of a run log or a feel trace, one name per figure (NumPy).
 
 **Run logs** (:class:`gen3jax.runtime.log.RunLog`, one row per control cycle; NumPy, JAX only for
 the planned path of :func:`track_metrics`):
@@ -42,82 +42,18 @@ name (function or key)      what [unit]                                         
 
 (``detect_latency_ms`` to ``finished``: keys of :func:`track_metrics`; ``replay`` prints a part of them.)
 
-**Rollout records** (:class:`gen3jax.sim.plant.Record` of one scenario, leading axis time,
-record k at :math:`t_k = (k+1)\Delta t`; jnp, vmapped over a batch), so that MJX and CPU SimArm
-rollouts are scored by the same code: the per-scenario :class:`RolloutMetrics`
-(:func:`rollout_metrics`) that ``gen3jax recover`` summarises (:func:`recovery_summary`: ``_p50``,
-``_p95`` percentiles, ``_max``, ``_total``) and the validation of ``gen3jax tune`` averages over its
-held-out scenarios (:func:`validation_summary`), and the smooth loss terms tuning differentiates
-(:func:`rollout_loss_terms`). The reference the tool should be at is the hand point while the hand
-grips, the tool's position at the release :math:`p_{rel}` once the hand has let go, and the start
-position :math:`p_0` of an arm nobody grips:
-
-.. math::
-
-   e_k = \lVert p_{T,k} - r_k \rVert, \qquad r_k = \begin{cases} p_{H,k} & \text{grip} \\
-       p_{rel} & \text{after the release} \\ p_0 & \text{never gripped} \end{cases}
-
-====================================  ================================================================  =============
-name (field or key)                   what [unit]                                                       printed by
-====================================  ================================================================  =============
-``push_deviation_m``                  :math:`\max_{t_k \ge t_{on}} e_k`, from the push onset on [m]     recover, tune
-``recovery_time_s``                   :math:`t_{last} - t_e` (below) [s]; ``inf``: not recovered        recover
-``recovery_time_capped_s``            the same, capped at the time left after the push [s]              tune
-``overshoot_m``                       past the reference after the largest deviation (below) [m]        recover, tune
-``peak_speed_rad_s``                  :math:`\max_{k,j} |\dot q_{j,k}|` [rad/s]                         recover, tune
-``position_limit_periods``            periods with a joint beyond its position limits [count]           recover
-                                      (:func:`position_limit_excess_rad`)
-``scenarios_beyond_position_limits``  scenarios with such a period [count]                              recover, tune
-``success``                           recovered, no limit period, finite [bool] (``success_rate`` [1])  recover, tune
-``recovered``                         scenarios with a finite recovery time [count]                     recover
-``rollout_tracking_rms_m``            RMS of e while gripped [m] (0 without grip): the rollout          tune
-                                      counterpart of :func:`tracking_rms_m`
-``effort_rms_n``                      RMS hand force while gripped [N]                                  tune
-``oscillation_m_s``                   RMS tool speed relative to the reference over the last            recover, tune
-                                      :data:`OSCILLATION_WINDOW_S` [m/s]
-``release_motion_m``                  largest tool distance from where the hand let go, after it [m]    tune
-                                      (``_max``: the worst scenario)
-``rest_drift_m``                      largest tool distance from the start of an arm nobody grips [m]   tune
-                                      (``_max``: the worst scenario)
-``peak_force_n``                      largest hand force while gripped [N] (0 without grip)             tune
-                                      (``_max``: the worst scenario)
-====================================  ================================================================  =============
-
-Recovery, after a push that ends at :math:`t_e`: :math:`t_{last}` is the last time with
-:math:`e_k > \varepsilon` (:data:`RECOVERY_EPS_M`), the recovery time 0 if the tool never leaves
-the ball after :math:`t_e`; the overshoot is :math:`\max(0, \max_{k > k^*} -(p_{T,k} - r_k)\cdot
-u)`, :math:`u` the direction of the largest deviation (at :math:`k^*`). The oscillation speed is
-taken over the final window, when nothing drives the arm any more (the scenario distributions end
-hand motion and pushes before it): zero for a loop that settles, about the amplitude times the
-frequency of a limit cycle (the coupled hand-arm instability) otherwise.
-
-Smooth surrogates for gradients (:class:`LossTerms`, normalised by :class:`LossScales`): the
-recovery time becomes the time spent outside the :math:`\varepsilon` ball after the push,
-:math:`\sum_{t_k \ge t_e} \sigma((e_k - \varepsilon)/w)\,\Delta t` (equal to the recovery time when
-the tool leaves the ball once), the motion after the release and the drift at rest the mean
-squared distance from :math:`p_{rel}` (resp. :math:`p_0`) over those rows (cut at a push that
-follows), and the limit penalty the mean of :math:`(\max(0, |q - q_{mid}| -
-(h - m)) / m)^2` with a margin :math:`m` inside each limit; the peak hand force becomes the
-:math:`p`-norm mean :math:`P = (\frac{1}{n_g}\sum_{grip} (\lVert F_k \rVert / F_0)^p)^{1/p}\, F_0`
-(:data:`PEAK_FORCE_P`; :math:`F_0` = ``LossScales.peak_n``, its term :math:`(P / F_0)^2`), a soft
-maximum that stays differentiable. ``trajectory_loss`` (tune) is their
-weighted sum, :func:`gen3jax.tuning.loss.trajectory_loss` (the weights are tuning's); ``tune``'s
-``comparison`` (changes against the defaults) is :func:`gen3jax.tuning.run.compare`, its training
-losses come from :mod:`gen3jax.tuning.optimize`. ``recover`` and ``tune`` print nothing else that
-is measured (the rest is their inputs: seed, mode, config).
+The figures of rollout records (``gen3jax recover``, ``gen3jax tune``) and the smooth loss terms
+tuning differentiates are in :mod:`gen3jax.tuning.figures` and :mod:`gen3jax.tuning.terms`.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from gen3jax.model.types import Model
-from gen3jax.sim.scenarios import QUIET_S
 
 OSCILLATION_BAND_HZ = (2.0, 10.0)
 """Band of :func:`oscillation_index`: above the 0.2-1 Hz of deliberate hand motion, below the servo."""
@@ -127,17 +63,6 @@ SETTLE_S = 0.5
 """Time after a release that :func:`drift_m` leaves out (the arm coasting to rest) [s]."""
 F_ONSET_N = 1.0
 """Hand force from which a push counts as started (:func:`track_metrics`) [N]."""
-RECOVERY_EPS_M = 0.01
-"""Recovery ball radius [m] (:func:`rollout_metrics`)."""
-RECOVERY_SIGMOID_WIDTH_M = 0.002
-"""Width of the smooth step of the recovery-time surrogate [m] (:func:`rollout_loss_terms`)."""
-OSCILLATION_WINDOW_S = QUIET_S
-"""Final window of ``oscillation_m_s`` [s] (:data:`gen3jax.sim.scenarios.QUIET_S`)."""
-LIMIT_PENALTY_MARGIN_RAD = 0.1
-"""Distance inside the position limits where the limit penalty starts [rad] (:func:`rollout_loss_terms`)."""
-PEAK_FORCE_P = 8
-"""Exponent of the soft peak of the hand force (:func:`soft_peak_force_n`): a minimum-jerk pull's
-p-norm mean is 0.85-0.9 of its maximum at p = 8 (larger p: closer to the maximum, a spikier gradient)."""
 
 
 # ------------------------------------------------------------------------------------------ run logs
@@ -469,263 +394,6 @@ def replay_metrics(model: Model, log, arrays, meta, speed_used: float) -> dict:
         "approach_s": float(a["t"][tracking[0]] - a["t"][0]) if len(tracking) else math.nan,
         "replay_s": float(arrays["t"][-1]) / speed_used,
     }
-
-
-# ----------------------------------------------------------------------------------- rollout records
-class RolloutMetrics(NamedTuple):
-    """Per-scenario figures of a rollout (second table of the module docstring); each shape () per
-    scenario (a batch axis under vmap)."""
-
-    push_deviation_m: jnp.ndarray
-    recovery_time_s: jnp.ndarray
-    overshoot_m: jnp.ndarray
-    peak_speed_rad_s: jnp.ndarray
-    position_limit_periods: jnp.ndarray
-    success: jnp.ndarray
-    rollout_tracking_rms_m: jnp.ndarray
-    effort_rms_n: jnp.ndarray
-    oscillation_m_s: jnp.ndarray
-    release_motion_m: jnp.ndarray
-    """Largest tool distance from its position at the release, after it (before a later push) [m]; 0: no release."""
-    rest_drift_m: jnp.ndarray
-    """Largest tool distance from the start of an arm nobody grips (before a push) [m]; 0: gripped."""
-    peak_force_n: jnp.ndarray = 0.0
-    """Largest hand force while gripped [N]; 0: never gripped."""
-
-
-class LossTerms(NamedTuple):
-    """Smooth loss terms of one scenario (module docstring), each shape () and normalised by :class:`LossScales`."""
-
-    tracking: jnp.ndarray
-    effort: jnp.ndarray
-    oscillation: jnp.ndarray
-    recovery: jnp.ndarray
-    limits: jnp.ndarray
-    release: jnp.ndarray = 0.0
-    """Mean squared tool distance from its release position after the release / release_m^2."""
-    rest: jnp.ndarray = 0.0
-    """Mean squared tool distance from the start of an untouched arm / rest_m^2."""
-    peak: jnp.ndarray = 0.0
-    """(soft peak of the hand force while gripped / peak_n)^2 (:func:`soft_peak_force_n`; 0 if never gripped)."""
-
-
-class LossScales(NamedTuple):
-    """Normalisers of the loss terms (a term equals 1 at these values)."""
-
-    tracking_m: float = 0.01
-    effort_n: float = 10.0
-    oscillation_m_s: float = 0.02
-    recovery_s: float = 0.2
-    release_m: float = 0.002
-    rest_m: float = 0.001
-    peak_n: float = 15.0
-    """The feel benchmark's peak-force target (issue 11: a 20 cm pull in 1 s takes at most 15 N) [N]."""
-
-
-def position_limit_excess_rad(model: Model, q):
-    """How far each joint is beyond its position limits [rad], shape of q (0 inside; continuous joints: 0)."""
-    return jnp.maximum(model.q_lower - q, 0.0) + jnp.maximum(q - model.q_upper, 0.0)
-
-
-def _phases(rec):
-    """``(released, untouched)`` masks (n,) of a record: rows after the hand's last release, and rows of a
-    scenario nobody ever grips; and the release row's tool position (3,) (p at row 0 without a release)."""
-    grip = rec.grip > 0.5
-    n = grip.shape[0]
-    k = jnp.arange(n)
-    ever = jnp.any(grip)
-    k_last = jnp.max(jnp.where(grip, k, -1))  # last gripped row
-    released = ever & (k > k_last)
-    p_rel = rec.W_p_T[jnp.clip(k_last, 0, n - 1)]
-    return released, ~ever & jnp.ones(n, bool), p_rel
-
-
-def release_reference(rec, p0):
-    """The reference of every row [m], (n, 3): the hand point while gripped, the tool's position at the
-    release after the hand let go, ``p0`` (the start) in a scenario nobody grips."""
-    released, _, p_rel = _phases(rec)
-    grip = rec.grip[:, None] > 0.5
-    return jnp.where(grip, rec.W_p_H, jnp.where(released[:, None], p_rel, p0))
-
-
-def _error(rec, p0):
-    return rec.W_p_T - release_reference(rec, p0)
-
-
-def _rest_windows(rec, p0, push, dt):
-    """``(released, untouched, p_rel)`` of :func:`_phases`, both masks cut at a push onset that follows (the
-    push moves an admittance on purpose: motion at rest is judged before it)."""
-    released, untouched, p_rel = _phases(rec)
-    t = (jnp.arange(rec.grip.shape[0]) + 1) * dt
-    before = (t < push.onset_s) | (push.force_n <= 0)
-    k = jnp.arange(rec.grip.shape[0])
-    k_rel = jnp.min(jnp.where(released, k, k.shape[0]))
-    t_rel = (k_rel + 1) * dt
-    cut = jnp.where(push.onset_s >= t_rel, before, True)  # a push before the release does not cut
-    return released & cut, untouched & before, p_rel
-
-
-def soft_peak_force_n(W_F, grip, f0: float = 15.0, p: int = PEAK_FORCE_P):
-    r"""Soft maximum of the hand force [N] over the gripped rows: :math:`f_0 (\frac{1}{n_g}\sum_k g_k
-    (\lVert F_k\rVert / f_0)^p)^{1/p}`, differentiable (0 where nobody grips).
-
-    Args:
-      W_F: hand force on the tool, base frame [N], (n, 3); grip: grip flag (n,) (> 0.5: gripped).
-      f0: normaliser [N] (numerics only: the value does not depend on it); p: the exponent.
-    """
-    g = (grip > 0.5).astype(W_F.dtype)
-    f = jnp.sqrt(jnp.sum(W_F * W_F, axis=-1) + 1e-12) / f0
-    m = jnp.sum(g * f**p) / jnp.maximum(jnp.sum(g), 1.0)
-    return jnp.where(m > 0, f0 * jnp.where(m > 0, m, 1.0) ** (1.0 / p), 0.0)  # no 0^(1/p): a finite gradient
-
-
-def _guidance(rec, err, dt):
-    """Mean squares of the tracking error and hand force while gripped, and of the final-window speed."""
-    grip = (rec.grip > 0.5).astype(err.dtype)
-    n_grip = jnp.maximum(jnp.sum(grip), 1.0)
-    e2 = jnp.sum(err * err, axis=-1)
-    f2 = jnp.sum(rec.W_F * rec.W_F, axis=-1)
-    n_win = max(2, round(OSCILLATION_WINDOW_S / dt))
-    v = jnp.diff(err[-n_win:], axis=0) / dt
-    return jnp.sum(grip * e2) / n_grip, jnp.sum(grip * f2) / n_grip, jnp.mean(jnp.sum(v * v, axis=-1))
-
-
-def rollout_metrics(model: Model, rec, p0, push, dt: float, eps: float = RECOVERY_EPS_M) -> RolloutMetrics:
-    """The :class:`RolloutMetrics` of one scenario (module docstring).
-
-    Args:
-      rec: its :class:`gen3jax.sim.plant.Record` (leading axis: physics periods).
-      p0: the tool's start position [m], (3,); push: its :class:`gen3jax.sim.scenarios.Push` (fields shape ()).
-      dt: physics period [s]; eps: recovery ball radius [m].
-    """
-    err = _error(rec, p0)
-    e = jnp.linalg.norm(err, axis=-1)
-    n = e.shape[0]
-    t = (jnp.arange(n) + 1) * dt
-    t_end = push.onset_s + push.duration_s
-    after_on = t >= push.onset_s
-    e_on = jnp.where(after_on, e, 0.0)
-    k_star = jnp.argmax(e_on)
-    u = err[k_star] / jnp.maximum(e_on[k_star], 1e-12)
-    past = jnp.where(jnp.arange(n) > k_star, -(err @ u), 0.0)
-    out = (e > eps) & (t >= t_end)
-    t_last = jnp.max(jnp.where(out, t, t_end))
-    recovered = ~out[-1]
-    rec_time = jnp.where(recovered, t_last - t_end, jnp.inf)
-    periods = jnp.sum(jnp.any(position_limit_excess_rad(model, rec.q) > 0, axis=-1))
-    e2, f2, v2 = _guidance(rec, err, dt)
-    finite = jnp.all(jnp.isfinite(rec.q)) & jnp.all(jnp.isfinite(rec.W_p_T))
-    released, untouched, p_rel = _rest_windows(rec, p0, push, dt)
-    d_rel = jnp.linalg.norm(rec.W_p_T - p_rel, axis=-1)
-    d_rest = jnp.linalg.norm(rec.W_p_T - p0, axis=-1)
-    return RolloutMetrics(
-        push_deviation_m=jnp.max(e_on),
-        recovery_time_s=rec_time,
-        overshoot_m=jnp.maximum(jnp.max(past), 0.0),
-        peak_speed_rad_s=jnp.max(jnp.abs(rec.qd)),
-        position_limit_periods=periods,
-        success=recovered & (periods == 0) & finite,
-        rollout_tracking_rms_m=jnp.sqrt(e2),
-        effort_rms_n=jnp.sqrt(f2),
-        oscillation_m_s=jnp.sqrt(v2),
-        release_motion_m=jnp.max(jnp.where(released, d_rel, 0.0)),
-        rest_drift_m=jnp.max(jnp.where(untouched, d_rest, 0.0)),
-        peak_force_n=jnp.max(jnp.where(rec.grip > 0.5, jnp.linalg.norm(rec.W_F, axis=-1), 0.0)),
-    )
-
-
-def rollout_loss_terms(model: Model, rec, p0, push, dt: float, scales: LossScales = LossScales(),  # noqa: B008
-                       eps: float = RECOVERY_EPS_M) -> LossTerms:
-    """Smooth, normalised loss terms of one scenario (module docstring); arguments as :func:`rollout_metrics`."""
-    err = _error(rec, p0)
-    e = jnp.sqrt(jnp.sum(err * err, axis=-1) + 1e-12)
-    n = e.shape[0]
-    t = (jnp.arange(n) + 1) * dt
-    after = (t >= push.onset_s + push.duration_s).astype(e.dtype)
-    outside = jax.nn.sigmoid((e - eps) / RECOVERY_SIGMOID_WIDTH_M)
-    e2, f2, v2 = _guidance(rec, err, dt)
-    mid = jnp.where(jnp.isfinite(model.q_upper), 0.5 * (model.q_upper + model.q_lower), 0.0)
-    half = jnp.where(jnp.isfinite(model.q_upper), 0.5 * (model.q_upper - model.q_lower), jnp.inf)
-    over = jnp.maximum(jnp.abs(rec.q - mid) - (half - LIMIT_PENALTY_MARGIN_RAD), 0.0) / LIMIT_PENALTY_MARGIN_RAD
-    released, untouched, p_rel = _rest_windows(rec, p0, push, dt)
-    n_rel, n_rest = jnp.maximum(jnp.sum(released), 1), jnp.maximum(jnp.sum(untouched), 1)
-    d_rel2 = jnp.sum(jnp.square(rec.W_p_T - p_rel), axis=-1)
-    d_rest2 = jnp.sum(jnp.square(rec.W_p_T - p0), axis=-1)
-    return LossTerms(
-        tracking=e2 / scales.tracking_m**2,
-        effort=f2 / scales.effort_n**2,
-        oscillation=v2 / scales.oscillation_m_s**2,
-        recovery=jnp.sum(after * outside) * dt / scales.recovery_s,
-        limits=jnp.mean(jnp.sum(over * over, axis=-1)),
-        release=jnp.sum(jnp.where(released, d_rel2, 0.0)) / n_rel / scales.release_m**2,
-        rest=jnp.sum(jnp.where(untouched, d_rest2, 0.0)) / n_rest / scales.rest_m**2,
-        peak=jnp.square(soft_peak_force_n(rec.W_F, rec.grip, scales.peak_n) / scales.peak_n),
-    )
-
-
-def _percentile(x, q):
-    with np.errstate(invalid="ignore"):  # inf - inf where the percentile falls between unrecovered scenarios
-        v = float(np.percentile(x, q))
-    return v if math.isfinite(v) else None
-
-
-def recovery_summary(m: dict) -> dict:
-    """What ``gen3jax recover`` prints of a study: ``m`` holds the :class:`RolloutMetrics` fields as
-    arrays (n,). JSON-ready; a percentile that falls on an unrecovered scenario is None."""
-    rec = m["recovery_time_s"]
-    return dict(
-        n=len(m["success"]),
-        success_rate=float(np.mean(m["success"])),
-        recovered=int(np.sum(np.isfinite(rec))),
-        recovery_time_s_p50=_percentile(rec, 50),
-        recovery_time_s_p95=_percentile(rec, 95),
-        push_deviation_m_p50=_percentile(m["push_deviation_m"], 50),
-        push_deviation_m_p95=_percentile(m["push_deviation_m"], 95),
-        overshoot_m_p95=_percentile(m["overshoot_m"], 95),
-        peak_speed_rad_s_max=float(np.max(m["peak_speed_rad_s"])),
-        scenarios_beyond_position_limits=int(np.sum(m["position_limit_periods"] > 0)),
-        position_limit_periods_total=int(np.sum(m["position_limit_periods"])),
-        oscillation_m_s_p95=_percentile(m["oscillation_m_s"], 95),
-    )
-
-
-def validation_summary(m: dict, recovery_cap_s) -> dict:
-    """What the validation of ``gen3jax tune`` prints per controller (but ``trajectory_loss``): means
-    over the scenarios of the :class:`RolloutMetrics` fields in ``m`` (arrays (n,)), the recovery
-    time capped at ``recovery_cap_s`` [s] (scalar or (n,): the time left after each push), the
-    scenarios beyond a position limit [count] and the success rate [1]."""
-    capped = np.minimum(m["recovery_time_s"], recovery_cap_s)
-    return dict(
-        rollout_tracking_rms_m=float(np.mean(m["rollout_tracking_rms_m"])),
-        effort_rms_n=float(np.mean(m["effort_rms_n"])),
-        oscillation_m_s=float(np.mean(m["oscillation_m_s"])),
-        recovery_time_capped_s=float(np.mean(capped)),
-        push_deviation_m=float(np.mean(m["push_deviation_m"])),
-        overshoot_m=float(np.mean(m["overshoot_m"])),
-        peak_speed_rad_s=float(np.mean(m["peak_speed_rad_s"])),
-        scenarios_beyond_position_limits=int(np.sum(m["position_limit_periods"] > 0)),
-        success_rate=float(np.mean(m["success"])),
-        **({} if "release_motion_m" not in m else dict(
-            release_motion_m=float(np.mean(m["release_motion_m"])),
-            release_motion_m_max=float(np.max(m["release_motion_m"])),
-            rest_drift_m=float(np.mean(m["rest_drift_m"])),
-            rest_drift_m_max=float(np.max(m["rest_drift_m"])))),
-        **({} if "peak_force_n" not in m else dict(
-            peak_force_n=float(np.mean(m["peak_force_n"])), peak_force_n_max=float(np.max(m["peak_force_n"])))),
-    )
-
-
-def worst_group(values, keys: dict) -> dict:
-    """The worst (largest) mean of ``values`` (n,) over the groups of each grouping in ``keys`` (``{name:
-    labels (n,)}``): ``{name: {"worst": label, "mean": its mean, "by": {label: mean}}}`` (NumPy; JSON-ready)."""
-    values = np.asarray(values, dtype=float)
-    out = {}
-    for name, labels in keys.items():
-        labels = np.asarray(labels)
-        by = {str(k): float(np.mean(values[labels == k])) for k in np.unique(labels)}
-        worst = max(by, key=by.get)
-        out[name] = {"worst": worst, "mean": by[worst], "by": by}
-    return out
 
 
 # ------------------------------------------------------------------------------ hand-guiding feel

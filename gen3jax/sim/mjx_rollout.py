@@ -28,7 +28,7 @@ through ``mjx.step`` fails in the constraint solver's ``while_loop`` and gives N
 constraints, and MJX position/velocity actuators under implicitfast give zero gradients; without
 constraints and actuators the solver is skipped and gradients match finite differences. The
 controller's limit repulsion keeps the joints inside their limits; rollouts report violations
-(:func:`gen3jax.runtime.metrics.position_limit_excess_rad`). With no joint damping and no actuators,
+(:func:`gen3jax.tuning.figures.position_limit_excess_rad`). With no joint damping and no actuators,
 Euler and implicitfast are the same update (the SimArm uses implicitfast, with limits).
 ``make_plant(model, limits=True)`` is the evaluation plant: limits as constraints, implicitfast, as
 on the SimArm, for forward rollouts (validation) only.

@@ -232,6 +232,42 @@ to 3), so that they share compiled rollouts through the persistent compilation c
 
 
 @jax.jit
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def checked_scenario_dist(d, where: str, base: dict | None = None) -> ScenarioDist:
+    """A :class:`ScenarioDist` from a JSON object ``d`` (over ``base``, a ``to_dict()``; default: the
+    class defaults), its values type-checked against the fields' defaults (``true`` is no number).
+
+    Raises:
+      ValueError: ``"{where}: <field> must be ..."`` for a wrong type, an unknown field or a bad value.
+    """
+    if not isinstance(d, dict):
+        raise ValueError(f"{where} must be a JSON object, got {d!r}")
+    defaults = ScenarioDist()
+    for k, v in d.items():
+        default = getattr(defaults, k, None)
+        if k == "q0_poses":
+            ok, what = isinstance(v, list | tuple) and all(isinstance(x, str) for x in v), "a list of pose names"
+        elif isinstance(default, bool):
+            ok, what = isinstance(v, bool), "true or false"
+        elif isinstance(default, tuple):
+            ok, what = isinstance(v, list | tuple) and all(_is_number(x) for x in v), "a list of numbers"
+        elif isinstance(default, str):
+            ok, what = isinstance(v, str), "a string"
+        elif default is not None:
+            ok, what = _is_number(v), "a number"
+        else:
+            continue  # unknown: ScenarioDist.from_dict names it
+        if not ok:
+            raise ValueError(f"{where}: {k} must be {what}, got {v!r}")
+    try:
+        return ScenarioDist.from_dict({**(base or {}), **d})
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"{where}: {str(err).removeprefix('ScenarioDist: ')}") from None
+
+
 def _tool_positions(model: Model, q):
     """Tool-flange positions [m], (n, 3), of joint positions q (n, 7)."""
     return jax.vmap(lambda x: kinematics.tool_pose(model, x)[1])(q)

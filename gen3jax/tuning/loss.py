@@ -1,7 +1,7 @@
 r"""The tuning loss over a batch of scenarios: hand-path tracking, human effort and peak force, oscillation,
 recovery time (smooth), joint limits, motion after the release and at rest, and a stability-margin penalty.
 
-Per scenario, with the normalised terms of :func:`gen3jax.runtime.metrics.rollout_loss_terms` and the phase
+Per scenario, with the normalised terms of :func:`gen3jax.tuning.terms.rollout_loss_terms` and the phase
 margins :math:`\mathrm{PM}_j` of :func:`gen3jax.tuning.margin.phase_margins`,
 
 .. math::
@@ -15,7 +15,7 @@ margins :math:`\mathrm{PM}_j` of :func:`gen3jax.tuning.margin.phase_margins`,
 
 (:math:`T_{rel}`: motion after the release, :math:`T_{rest}`: drift of an untouched arm,
 :math:`T_{pk}`: the peak hand force while gripped, a soft maximum, :math:`p` =
-:data:`gen3jax.runtime.metrics.PEAK_FORCE_P`, :math:`F_0` = ``LossScales.peak_n``, 15 N, the feel
+:data:`gen3jax.tuning.terms.PEAK_FORCE_P`, :math:`F_0` = ``LossScales.peak_n``, 15 N, the feel
 benchmark's target) and the batch loss is the mean of :math:`\ell`. Why the peak term: the release and
 rest terms (normalised by 2 mm and 1 mm) are bought most cheaply with virtual damping, which the mean
 squared effort :math:`T_{ef}` (10 N, weight 0.5) barely charges; :math:`T_{pk}` charges the heaviness
@@ -43,10 +43,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from gen3jax.runtime import metrics
 from gen3jax.sim import mjx_rollout
 from gen3jax.sim.scenarios import Scenarios
 from gen3jax.tuning import margin as stability_margin
+from gen3jax.tuning.terms import LossScales, LossTerms, rollout_loss_terms
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,11 +60,11 @@ class Weights:
     limits: float = 10.0
     margin: float = 1.0
     release: float = 1.0
-    """Motion after the release (:attr:`gen3jax.runtime.metrics.LossTerms.release`)."""
+    """Motion after the release (:attr:`gen3jax.tuning.terms.LossTerms.release`)."""
     rest: float = 1.0
-    """Drift of an untouched arm (:attr:`gen3jax.runtime.metrics.LossTerms.rest`)."""
+    """Drift of an untouched arm (:attr:`gen3jax.tuning.terms.LossTerms.rest`)."""
     peak: float = 1.0
-    """Peak hand force while gripped (:attr:`gen3jax.runtime.metrics.LossTerms.peak`)."""
+    """Peak hand force while gripped (:attr:`gen3jax.tuning.terms.LossTerms.peak`)."""
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -76,33 +76,33 @@ class Weights:
 class LossAux(NamedTuple):
     """Batch means of the terms (for progress and logs) and the smallest phase margin [rad]."""
 
-    terms: metrics.LossTerms
+    terms: LossTerms
     trajectory: jnp.ndarray
     margin_penalty: jnp.ndarray
     min_margin_rad: jnp.ndarray
 
 
 TRAJECTORY_TERMS = ("tracking", "effort", "oscillation", "recovery", "limits", "release", "rest", "peak")
-"""The terms of the trajectory loss (:class:`gen3jax.runtime.metrics.LossTerms`' fields), in its order."""
+"""The terms of the trajectory loss (:class:`gen3jax.tuning.terms.LossTerms`' fields), in its order."""
 
 
-def term_contributions(terms: metrics.LossTerms, w: Weights) -> dict:
+def term_contributions(terms: LossTerms, w: Weights) -> dict:
     """Each trajectory term times its weight, ``{term: array}`` of the terms' batch shape: what each adds to
     :func:`trajectory_loss`."""
     return {name: getattr(w, name) * getattr(terms, name) for name in TRAJECTORY_TERMS}
 
 
-def trajectory_loss(terms: metrics.LossTerms, w: Weights):
+def trajectory_loss(terms: LossTerms, w: Weights):
     """The weighted sum of the trajectory terms (any batch shape)."""
     parts = list(term_contributions(terms, w).values())
     return sum(parts[1:], parts[0])
 
 
-def scenario_terms(model, dt: float, rec, scn: Scenarios, scales: metrics.LossScales) -> metrics.LossTerms:
-    """:func:`gen3jax.runtime.metrics.rollout_loss_terms` of every scenario of a batch, shape (B,) each: records
+def scenario_terms(model, dt: float, rec, scn: Scenarios, scales: LossScales) -> LossTerms:
+    """:func:`gen3jax.tuning.terms.rollout_loss_terms` of every scenario of a batch, shape (B,) each: records
     ``rec`` of either backend, sampled every physics period ``dt`` [s]."""
     def one(r, s):
-        return metrics.rollout_loss_terms(model, r, s.hand.W_p_knots[0], s.push, dt, scales)
+        return rollout_loss_terms(model, r, s.hand.W_p_knots[0], s.push, dt, scales)
 
     return jax.vmap(one)(rec, scn)
 
@@ -123,7 +123,7 @@ def margins(plant: mjx_rollout.Plant, cfg: mjx_rollout.RolloutConfig, gains, scn
 
 
 def batch_loss(plant: mjx_rollout.Plant, cfg: mjx_rollout.RolloutConfig, gains, scn: Scenarios, w: Weights,
-               scales: metrics.LossScales = metrics.LossScales(), carry_grad=1.0):  # noqa: B008 (frozen)
+               scales: LossScales = LossScales(), carry_grad=1.0):  # noqa: B008 (frozen)
     """``(loss, LossAux)`` of one batch (module docstring); differentiable w.r.t. ``gains``.
 
     ``carry_grad``: 1 full back-propagation through time, 0 truncated at every ``cfg.chunk``

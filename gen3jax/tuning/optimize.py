@@ -44,11 +44,11 @@ import numpy as np
 import optax
 
 from gen3jax.files import write_text_atomic
-from gen3jax.runtime import metrics
 from gen3jax.sim import mjx_rollout
 from gen3jax.sim.scenarios import Scenarios, take
 from gen3jax.tuning import loss as tuning_loss
 from gen3jax.tuning import params
+from gen3jax.tuning.terms import LossScales
 from gen3jax.types import Gen3jaxError
 
 
@@ -63,7 +63,7 @@ class Problem:
     cfg: mjx_rollout.RolloutConfig
     spec: params.TuneSpec = params.TuneSpec()
     weights: tuning_loss.Weights = tuning_loss.Weights()
-    scales: metrics.LossScales = metrics.LossScales()
+    scales: LossScales = LossScales()
 
     def __post_init__(self):
         if not self.cfg.record:

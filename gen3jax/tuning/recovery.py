@@ -4,9 +4,9 @@ A study draws ``n`` scenarios from :data:`RECOVERY_DIST` (the hand grips the too
 still; one push of 5-40 N for 20-200 ms on one of links 3-7 at 0.2-0.5 s; feedback delay 0-3 ms;
 torque noise and drift), runs them in batched MJX rollouts (or one by one on the CPU SimArm,
 ``backend="cpu"``) with the chosen controller and scores each with
-:func:`gen3jax.runtime.metrics.rollout_metrics`: largest deviation of the tool from the hand after
+:func:`gen3jax.tuning.figures.rollout_metrics`: largest deviation of the tool from the hand after
 the push onset, time to come back within ``eps`` of it after the push, overshoot, peak joint speed,
-periods beyond a position limit and success; :func:`gen3jax.runtime.metrics.recovery_summary` is
+periods beyond a position limit and success; :func:`gen3jax.tuning.figures.recovery_summary` is
 what ``gen3jax recover`` prints. The same ``(dist, n, seed)`` always gives the same scenarios, hence the same study.
 
 Example::
@@ -30,11 +30,10 @@ from gen3jax.control.admittance import ControllerConfig, make_step
 from gen3jax.control.cartesian import CartesianGains, default_cartesian_gains
 from gen3jax.control.gains import AdmittanceGains, PaperGains, default_gains, default_paper_gains
 from gen3jax.model.types import Model
-from gen3jax.runtime import metrics
 from gen3jax.sim import mjx_rollout, sharding
 from gen3jax.sim import scenarios as sim_scenarios
 from gen3jax.sim.plant import DT
-from gen3jax.tuning import evaluate
+from gen3jax.tuning import evaluate, figures
 
 RECOVERY_DIST = sim_scenarios.ScenarioDist(
     horizon_s=1.5, q0_spread=0.15, hand_stiffness=(500.0, 2000.0), hand_damping=(10.0, 40.0),
@@ -48,7 +47,7 @@ RECOVERY_DIST = sim_scenarios.ScenarioDist(
 class StudyResult(NamedTuple):
     scenarios: sim_scenarios.Scenarios
     metrics: dict
-    """Per-scenario figures: :class:`gen3jax.runtime.metrics.RolloutMetrics` field, ``push_force_n``,
+    """Per-scenario figures: :class:`gen3jax.tuning.figures.RolloutMetrics` field, ``push_force_n``,
     ``push_link`` -> numpy array (n,)."""
     summary: dict
 
@@ -107,16 +106,16 @@ def rollout_records(model: Model, dist: sim_scenarios.ScenarioDist, scn: sim_sce
     return jax.tree.map(lambda *xs: np.stack(xs), *out)
 
 
-def score_rollouts(model: Model, scn: sim_scenarios.Scenarios, rec, eps: float = metrics.RECOVERY_EPS_M) -> dict:
-    """Per-scenario :class:`gen3jax.runtime.metrics.RolloutMetrics` of the records ``rec`` (leading axes
+def score_rollouts(model: Model, scn: sim_scenarios.Scenarios, rec, eps: float = figures.RECOVERY_EPS_M) -> dict:
+    """Per-scenario :class:`gen3jax.tuning.figures.RolloutMetrics` of the records ``rec`` (leading axes
     scenario and time) of the scenarios ``scn``: ``{field: numpy array (n,)}``."""
     rec = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
-    m = jax.vmap(lambda r, s: metrics.rollout_metrics(model, r, s.hand.W_p_knots[0], s.push, DT, eps))(rec, scn)
+    m = jax.vmap(lambda r, s: figures.rollout_metrics(model, r, s.hand.W_p_knots[0], s.push, DT, eps))(rec, scn)
     return {k: np.asarray(v, dtype=float) for k, v in m._asdict().items()}
 
 
 def run_study(model: Model, *, n: int = 64, seed: int = 0, dist: sim_scenarios.ScenarioDist = RECOVERY_DIST,
-              mode: str = "admittance", gains=None, backend: str = "mjx", eps: float = metrics.RECOVERY_EPS_M,
+              mode: str = "admittance", gains=None, backend: str = "mjx", eps: float = figures.RECOVERY_EPS_M,
               noise: bool = True) -> StudyResult:
     """Draw, simulate and score a study (module docstring)."""
     if not (math.isfinite(eps) and eps > 0):
@@ -127,7 +126,7 @@ def run_study(model: Model, *, n: int = 64, seed: int = 0, dist: sim_scenarios.S
     m = score_rollouts(model, scn, rec, eps)
     m["push_force_n"] = np.asarray(scn.push.force_n, float)
     m["push_link"] = np.asarray(scn.push.link)
-    summary = metrics.recovery_summary(m)
+    summary = figures.recovery_summary(m)
     summary.update(seed=seed, mode=mode, backend=backend, eps_m=eps, horizon_s=dist.horizon_s)
     return StudyResult(scn, m, summary)
 
@@ -192,47 +191,11 @@ def plots(result: StudyResult, directory) -> list[pathlib.Path]:
     return paths
 
 
-def _is_number(v) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
-
-
-def checked_scenario_dist(d, where: str, base: dict | None = None) -> sim_scenarios.ScenarioDist:
-    """A :class:`ScenarioDist` from a JSON object ``d`` (over ``base``, a ``to_dict()``; default: the
-    class defaults), its values type-checked against the fields' defaults (``true`` is no number).
-
-    Raises:
-      ValueError: ``"{where}: <field> must be ..."`` for a wrong type, an unknown field or a bad value.
-    """
-    if not isinstance(d, dict):
-        raise ValueError(f"{where} must be a JSON object, got {d!r}")
-    defaults = sim_scenarios.ScenarioDist()
-    for k, v in d.items():
-        default = getattr(defaults, k, None)
-        if k == "q0_poses":
-            ok, what = isinstance(v, list | tuple) and all(isinstance(x, str) for x in v), "a list of pose names"
-        elif isinstance(default, bool):
-            ok, what = isinstance(v, bool), "true or false"
-        elif isinstance(default, tuple):
-            ok, what = isinstance(v, list | tuple) and all(_is_number(x) for x in v), "a list of numbers"
-        elif isinstance(default, str):
-            ok, what = isinstance(v, str), "a string"
-        elif default is not None:
-            ok, what = _is_number(v), "a number"
-        else:
-            continue  # unknown: ScenarioDist.from_dict names it
-        if not ok:
-            raise ValueError(f"{where}: {k} must be {what}, got {v!r}")
-    try:
-        return sim_scenarios.ScenarioDist.from_dict({**(base or {}), **d})
-    except (ValueError, TypeError) as err:
-        raise ValueError(f"{where}: {str(err).removeprefix('ScenarioDist: ')}") from None
-
-
 def dist_from_file(path) -> sim_scenarios.ScenarioDist:
     """A :class:`ScenarioDist` from a JSON file whose ``"scenarios"`` object overrides :data:`RECOVERY_DIST`.
 
     Raises:
-      ValueError: not JSON, not an object, or a bad ``"scenarios"`` (:func:`checked_scenario_dist`).
+      ValueError: not JSON, not an object, or a bad ``"scenarios"`` (:func:`gen3jax.sim.scenarios.checked_scenario_dist`).
     """
     try:
         doc = json.loads(pathlib.Path(path).read_text())
@@ -240,4 +203,4 @@ def dist_from_file(path) -> sim_scenarios.ScenarioDist:
         raise ValueError(f"{path} is not valid JSON ({err})") from None
     if not isinstance(doc, dict):
         raise ValueError(f"{path} must hold a JSON object with a 'scenarios' object")
-    return checked_scenario_dist(doc.get("scenarios", {}), f"{path}: scenarios", RECOVERY_DIST.to_dict())
+    return sim_scenarios.checked_scenario_dist(doc.get("scenarios", {}), f"{path}: scenarios", RECOVERY_DIST.to_dict())

@@ -1,0 +1,109 @@
+r"""The smooth loss terms of one scenario's rollout record, which tuning differentiates.
+
+Smooth surrogates for gradients (:class:`LossTerms`, normalised by :class:`LossScales`): the
+recovery time becomes the time spent outside the :math:`\varepsilon` ball after the push,
+:math:`\sum_{t_k \ge t_e} \sigma((e_k - \varepsilon)/w)\,\Delta t` (equal to the recovery time when
+the tool leaves the ball once), the motion after the release and the drift at rest the mean
+squared distance from :math:`p_{rel}` (resp. :math:`p_0`) over those rows (cut at a push that
+follows), and the limit penalty the mean of :math:`(\max(0, |q - q_{mid}| -
+(h - m)) / m)^2` with a margin :math:`m` inside each limit; the peak hand force becomes the
+:math:`p`-norm mean :math:`P = (\frac{1}{n_g}\sum_{grip} (\lVert F_k \rVert / F_0)^p)^{1/p}\, F_0`
+(:data:`PEAK_FORCE_P`; :math:`F_0` = ``LossScales.peak_n``, its term :math:`(P / F_0)^2`), a soft
+maximum that stays differentiable.
+
+The reference :math:`r_k`, the tracking error :math:`e_k` and the rows of each phase are those of the
+figures (:mod:`gen3jax.tuning.figures`); :func:`gen3jax.tuning.loss.trajectory_loss` weights the terms.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from gen3jax.model.types import Model
+from gen3jax.tuning.figures import RECOVERY_EPS_M, guidance_squares, rest_windows, tracking_error
+
+RECOVERY_SIGMOID_WIDTH_M = 0.002
+"""Width of the smooth step of the recovery-time surrogate [m] (:func:`rollout_loss_terms`)."""
+LIMIT_PENALTY_MARGIN_RAD = 0.1
+"""Distance inside the position limits where the limit penalty starts [rad] (:func:`rollout_loss_terms`)."""
+PEAK_FORCE_P = 8
+"""Exponent of the soft peak of the hand force (:func:`soft_peak_force_n`): a minimum-jerk pull's
+p-norm mean is 0.85-0.9 of its maximum at p = 8 (larger p: closer to the maximum, a spikier gradient)."""
+
+
+class LossTerms(NamedTuple):
+    """Smooth loss terms of one scenario (module docstring), each shape () and normalised by :class:`LossScales`."""
+
+    tracking: jnp.ndarray
+    effort: jnp.ndarray
+    oscillation: jnp.ndarray
+    recovery: jnp.ndarray
+    limits: jnp.ndarray
+    release: jnp.ndarray = 0.0
+    """Mean squared tool distance from its release position after the release / release_m^2."""
+    rest: jnp.ndarray = 0.0
+    """Mean squared tool distance from the start of an untouched arm / rest_m^2."""
+    peak: jnp.ndarray = 0.0
+    """(soft peak of the hand force while gripped / peak_n)^2 (:func:`soft_peak_force_n`; 0 if never gripped)."""
+
+
+class LossScales(NamedTuple):
+    """Normalisers of the loss terms (a term equals 1 at these values)."""
+
+    tracking_m: float = 0.01
+    effort_n: float = 10.0
+    oscillation_m_s: float = 0.02
+    recovery_s: float = 0.2
+    release_m: float = 0.002
+    rest_m: float = 0.001
+    peak_n: float = 15.0
+    """The feel benchmark's peak-force target (issue 11: a 20 cm pull in 1 s takes at most 15 N) [N]."""
+
+
+def soft_peak_force_n(W_F, grip, f0: float = 15.0, p: int = PEAK_FORCE_P):
+    r"""Soft maximum of the hand force [N] over the gripped rows: :math:`f_0 (\frac{1}{n_g}\sum_k g_k
+    (\lVert F_k\rVert / f_0)^p)^{1/p}`, differentiable (0 where nobody grips).
+
+    Args:
+      W_F: hand force on the tool, base frame [N], (n, 3); grip: grip flag (n,) (> 0.5: gripped).
+      f0: normaliser [N] (numerics only: the value does not depend on it); p: the exponent.
+    """
+    g = (grip > 0.5).astype(W_F.dtype)
+    f = jnp.sqrt(jnp.sum(W_F * W_F, axis=-1) + 1e-12) / f0
+    m = jnp.sum(g * f**p) / jnp.maximum(jnp.sum(g), 1.0)
+    return jnp.where(m > 0, f0 * jnp.where(m > 0, m, 1.0) ** (1.0 / p), 0.0)  # no 0^(1/p): a finite gradient
+
+
+def rollout_loss_terms(model: Model, rec, p0, push, dt: float, scales: LossScales = LossScales(),  # noqa: B008
+                       eps: float = RECOVERY_EPS_M) -> LossTerms:
+    """Smooth, normalised loss terms of one scenario (module docstring).
+
+    Arguments as :func:`gen3jax.tuning.figures.rollout_metrics`; ``scales``: the normalisers.
+    """
+    err = tracking_error(rec, p0)
+    e = jnp.sqrt(jnp.sum(err * err, axis=-1) + 1e-12)
+    n = e.shape[0]
+    t = (jnp.arange(n) + 1) * dt
+    after = (t >= push.onset_s + push.duration_s).astype(e.dtype)
+    outside = jax.nn.sigmoid((e - eps) / RECOVERY_SIGMOID_WIDTH_M)
+    e2, f2, v2 = guidance_squares(rec, err, dt)
+    mid = jnp.where(jnp.isfinite(model.q_upper), 0.5 * (model.q_upper + model.q_lower), 0.0)
+    half = jnp.where(jnp.isfinite(model.q_upper), 0.5 * (model.q_upper - model.q_lower), jnp.inf)
+    over = jnp.maximum(jnp.abs(rec.q - mid) - (half - LIMIT_PENALTY_MARGIN_RAD), 0.0) / LIMIT_PENALTY_MARGIN_RAD
+    released, untouched, p_rel = rest_windows(rec, p0, push, dt)
+    n_rel, n_rest = jnp.maximum(jnp.sum(released), 1), jnp.maximum(jnp.sum(untouched), 1)
+    d_rel2 = jnp.sum(jnp.square(rec.W_p_T - p_rel), axis=-1)
+    d_rest2 = jnp.sum(jnp.square(rec.W_p_T - p0), axis=-1)
+    return LossTerms(
+        tracking=e2 / scales.tracking_m**2,
+        effort=f2 / scales.effort_n**2,
+        oscillation=v2 / scales.oscillation_m_s**2,
+        recovery=jnp.sum(after * outside) * dt / scales.recovery_s,
+        limits=jnp.mean(jnp.sum(over * over, axis=-1)),
+        release=jnp.sum(jnp.where(released, d_rel2, 0.0)) / n_rel / scales.release_m**2,
+        rest=jnp.sum(jnp.where(untouched, d_rest2, 0.0)) / n_rest / scales.rest_m**2,
+        peak=jnp.square(soft_peak_force_n(rec.W_F, rec.grip, scales.peak_n) / scales.peak_n),
+    )
