@@ -36,7 +36,7 @@ from gen3jax.control.gains import default_gains
 from gen3jax.model import gen3
 from gen3jax.runtime.cache import enable_compilation_cache
 from gen3jax.sim import mjx_rollout, scenarios
-from gen3jax.tuning import optimize, params
+from gen3jax.tuning import gradient, optimize, params
 from gen3jax.tuning import recovery as recover
 
 enable_compilation_cache()
@@ -98,7 +98,7 @@ train = scenarios.take(scn, slice(0, 2)) if SMALL else scn
 (loss0, aux0), grad = optimize.value_and_grad(problem, plant, gains, spec.init(jnp.float64), train)
 print(f"loss at the defaults {float(loss0):.4g}; d loss / d theta:",
       {k: np.round(np.asarray(v), 3).tolist() for k, v in grad.items()})
-hist = optimize.adam(problem, plant, gains, train, iterations=2 if SMALL else 15, lr=0.05, progress=False)
+hist = gradient.adam(problem, plant, gains, train, iterations=2 if SMALL else 15, lr=0.05, progress=False)
 print("training loss per iteration:", np.round(hist.loss, 4))
 tuned = params.checked_gains(spec, gains, hist.theta)
 print("damping [N m s/rad]:", np.round(np.asarray(gains.damping), 2), "->", np.round(np.asarray(tuned.damping), 2))

@@ -265,7 +265,7 @@ def no_work(monkeypatch):
     import gen3jax.robot.kortex
     import gen3jax.robot.sim_arm
     import gen3jax.runtime.loop
-    import gen3jax.tuning.optimize
+    import gen3jax.tuning.gradient
     import gen3jax.tuning.recovery
     import gen3jax.verify.run
 
@@ -273,7 +273,7 @@ def no_work(monkeypatch):
         raise AssertionError("a bad input got past the checks: the work started")
 
     for module, name in ((gen3jax.robot.sim_arm, "SimArm"), (gen3jax.robot.kortex, "KortexArm"),
-                         (gen3jax.runtime.loop, "run_loop"), (gen3jax.tuning.optimize, "adam"),
+                         (gen3jax.runtime.loop, "run_loop"), (gen3jax.tuning.gradient, "adam"),
                          (gen3jax.tuning.run, "validate_run"), (gen3jax.tuning.recovery, "run_study"),
                          (gen3jax.verify.run, "run_verify"), (gen3jax.bench.cycle, "run"),
                          (gen3jax.bench.dispatch, "run"), (gen3jax.bench.dynamics, "run"),

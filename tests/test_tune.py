@@ -24,7 +24,7 @@ from gen3jax.control.gains import default_gains, save_gains
 from gen3jax.model import gen3
 from gen3jax.sim import mjx_rollout, scenarios
 from gen3jax.tuning import loss as tuning_loss
-from gen3jax.tuning import optimize, params
+from gen3jax.tuning import baselines, checkpoint, gradient, optimize, params
 
 DIST = scenarios.QUICK
 SPEC = params.TuneSpec(fields=(("inertia", "group"), ("damping", "joint"), ("stiffness", "all"), ("deadband", "group"),
@@ -73,7 +73,7 @@ def test_gradient_matches_central_differences(setup):
 def test_adam_lowers_the_loss_and_resumes(setup, tmp_path):
     model, plant, base, scn = setup
     ck = tmp_path / "checkpoint.json"
-    hist = optimize.adam(PROBLEM, plant, base, scn, iterations=4, lr=0.1, checkpoint=ck, checkpoint_every=2,
+    hist = gradient.adam(PROBLEM, plant, base, scn, iterations=4, lr=0.1, checkpoint=ck, checkpoint_every=2,
                     progress=False)
     assert len(hist.loss) == 4 and hist.env_steps == 4 * 2 * 600
     assert hist.best_loss < hist.loss[0]
@@ -81,7 +81,7 @@ def test_adam_lowers_the_loss_and_resumes(setup, tmp_path):
     assert doc["iteration"] == 4 and doc["losses"] == hist.loss
     assert [f.name for f in tmp_path.iterdir()] == ["checkpoint.json"]  # written atomically: no temporary left
     # resuming a finished run replays nothing and returns the same best theta
-    again = optimize.adam(PROBLEM, plant, base, scn, iterations=4, lr=0.1, checkpoint=ck, resume=True, progress=False)
+    again = gradient.adam(PROBLEM, plant, base, scn, iterations=4, lr=0.1, checkpoint=ck, resume=True, progress=False)
     assert again.loss == hist.loss
     # every iterate (theta = 0 first, the final theta last) is kept, and a resume restores them
     assert len(hist.iterates) == 5 and all(np.all(np.asarray(v) == 0) for v in hist.iterates[0].values())
@@ -94,16 +94,16 @@ def test_adam_lowers_the_loss_and_resumes(setup, tmp_path):
 
 def test_random_search_budget(setup, monkeypatch):
     model, plant, base, scn = setup
-    hist = optimize.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1,
+    hist = baselines.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1,
                                   progress=False)
     assert hist.env_steps == 3 * 2 * 600 and len(hist.loss) == 3
     assert hist.best_loss == min(hist.loss)
     with pytest.raises(ValueError, match="budget"):
-        optimize.random_search(PROBLEM, plant, base, scn, env_steps=10, progress=False)
+        baselines.random_search(PROBLEM, plant, base, scn, env_steps=10, progress=False)
     # theta's dict order (spec order on one device, key order after device_put on several) does not
     # change the draws
-    monkeypatch.setattr(optimize, "_placed", lambda tree, like: dict(reversed(list(tree.items()))))
-    again = optimize.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1,
+    monkeypatch.setattr(optimize, "placed", lambda tree, like: dict(reversed(list(tree.items()))))
+    again = baselines.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1,
                                    progress=False)
     assert again.loss == hist.loss
 
@@ -138,7 +138,7 @@ def test_bad_configurations(setup):
     with pytest.raises(ValueError, match="record"):
         optimize.Problem(cfg=mjx_rollout.RolloutConfig(n_steps=500, record=False))
     with pytest.raises(ValueError, match="lr"):
-        optimize.adam(PROBLEM, plant, base, scn, iterations=1, lr=0.0, progress=False)
+        gradient.adam(PROBLEM, plant, base, scn, iterations=1, lr=0.0, progress=False)
     with pytest.raises(ValueError, match="empty"):
         optimize.value_and_grad(PROBLEM, plant, base, SPEC.init(), scenarios.take(scn, slice(0, 0)))
 
@@ -244,7 +244,7 @@ def test_committed_configs_load_and_bad_json_is_refused(tmp_path):
 
 def test_resume_refuses_a_checkpoint_of_another_config(setup, tmp_path):
     """A checkpoint records the config that shapes the Adam run (a hash and the fields); resuming with
-    another one is refused before any iteration (optimize.adam) and before run() computes or writes."""
+    another one is refused before any iteration (gradient.adam) and before run() computes or writes."""
     from gen3jax.tuning import run as tune
 
     model, plant, base, scn = setup
@@ -252,22 +252,22 @@ def test_resume_refuses_a_checkpoint_of_another_config(setup, tmp_path):
     other = dataclasses.replace(config, lr=0.1, seed=3)
     ck = tmp_path / "checkpoint.json"
     ours = config.checkpoint_config(2, 2)
-    optimize.save_checkpoint(ck, SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200, config=ours)
-    optimize.check_checkpoint_config(ck, ours)  # the same config: accepted
+    checkpoint.save_checkpoint(ck, SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200, config=ours)
+    checkpoint.check_checkpoint_config(ck, ours)  # the same config: accepted
     # what does not shape the Adam run may change on a resume (more iterations, another validation)
-    optimize.check_checkpoint_config(ck, dataclasses.replace(config, iterations=60, n_val=4).checkpoint_config(2, 2))
+    checkpoint.check_checkpoint_config(ck, dataclasses.replace(config, iterations=60, n_val=4).checkpoint_config(2, 2))
     with pytest.raises(ValueError, match=r"another tuning config \(different lr, seed\)"):
-        optimize.check_checkpoint_config(ck, other.checkpoint_config(2, 2))
+        checkpoint.check_checkpoint_config(ck, other.checkpoint_config(2, 2))
     with pytest.raises(ValueError, match=r"different batch_size, pool_size"):
-        optimize.check_checkpoint_config(ck, config.checkpoint_config(4, 4))  # another device count
+        checkpoint.check_checkpoint_config(ck, config.checkpoint_config(4, 4))  # another device count
     with pytest.raises(ValueError, match="another tuning config"):
-        optimize.adam(PROBLEM, plant, base, scn, iterations=2, checkpoint=ck, resume=True, progress=False,
+        gradient.adam(PROBLEM, plant, base, scn, iterations=2, checkpoint=ck, resume=True, progress=False,
                       checkpoint_config=other.checkpoint_config(2, 2))
     before = {f.name: f.read_bytes() for f in tmp_path.iterdir()}
     with pytest.raises(ValueError, match="another tuning config"):
         tune.run(other, tmp_path, resume=True, progress=False, log=lambda *a: None)
     assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before  # nothing written
-    optimize.save_checkpoint(ck, SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200)  # an older gen3jax's
+    checkpoint.save_checkpoint(ck, SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200)  # an older gen3jax's
     with pytest.raises(ValueError, match="records no tuning config"):
         tune.run(config, tmp_path, resume=True, progress=False, log=lambda *a: None)
 
@@ -284,7 +284,7 @@ def test_validate_only_a_stopped_run(setup, tmp_path):
     with pytest.raises(FileNotFoundError, match="gains_tuned.json"):
         tune.validate_run(config, tmp_path, log=lambda *a: None)
     save_gains(tmp_path / "gains_tuned.json", base._replace(damping=1.5 * base.damping))
-    optimize.save_checkpoint(tmp_path / "checkpoint.json", SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200)
+    checkpoint.save_checkpoint(tmp_path / "checkpoint.json", SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200)
     results = tune.validate_run(config, tmp_path, log=lambda *a: None)
     assert sorted(results["validation"]) == ["defaults", "paper", "tuned"]
     assert results["adam"]["losses"] == [2.0]
@@ -354,21 +354,21 @@ def test_cartesian_optimisers_at_equal_env_steps(cart_setup, tmp_path):
     """Adam (cosine schedule), CMA-ES and the (1+1)-ES on the same budget; every theta stays a valid gains
     file; the trace records the env-steps."""
     model, plant, base, scn = cart_setup
-    hist = optimize.adam(CART_PROBLEM, plant, base, scn, iterations=4, lr=0.2, schedule="cosine", progress=False)
+    hist = gradient.adam(CART_PROBLEM, plant, base, scn, iterations=4, lr=0.2, schedule="cosine", progress=False)
     budget = hist.env_steps
     assert budget == 4 * 2 * 550 and [k for k, _ in hist.trace] == [1100, 2200, 3300, 4400]
-    cm = optimize.cmaes_search(CART_PROBLEM, plant, base, scn, env_steps=budget, popsize=4, progress=False)
-    rs = optimize.random_search(CART_PROBLEM, plant, base, scn, env_steps=budget, progress=False)
+    cm = baselines.cmaes_search(CART_PROBLEM, plant, base, scn, env_steps=budget, popsize=4, progress=False)
+    rs = baselines.random_search(CART_PROBLEM, plant, base, scn, env_steps=budget, progress=False)
     assert cm.env_steps == rs.env_steps == budget and len(cm.loss) == 4 and len(rs.loss) == 4
     assert cm.best_loss == min(cm.loss) and rs.best_loss == min(rs.loss)
     for h in (hist, cm, rs):
         save_gains(tmp_path / "g.json", params.checked_gains(CART_SPEC, base, h.theta))  # valid gains files
     with pytest.raises(ValueError, match="generation"):
-        optimize.cmaes_search(CART_PROBLEM, plant, base, scn, env_steps=3300, popsize=4, progress=False)
+        baselines.cmaes_search(CART_PROBLEM, plant, base, scn, env_steps=3300, popsize=4, progress=False)
     # Adam's returned theta picked on a held-out selection pool (same shapes: the compiled forward loss of
     # the baselines), theta = 0 among the candidates: never above the defaults' selection loss
     pool = scenarios.sample(CART_DIST, 2, 6, model)
-    sel = optimize.select_iterate(CART_PROBLEM, plant, base, pool, hist.iterates, 3)
+    sel = gradient.select_iterate(CART_PROBLEM, plant, base, pool, hist.iterates, 3)
     assert sel["iterations"] == [0, 2, 4] and sel["env_steps"] == 3 * 2 * 550
     loss0 = float(optimize.value(CART_PROBLEM, plant, base, CART_SPEC.init(jnp.float64), pool)[0])
     assert sel["losses"][0] == pytest.approx(loss0, rel=1e-12)
@@ -382,7 +382,7 @@ def test_lbfgs_descends_within_its_evaluations_and_resumes(cart_setup, tmp_path)
     continues from the accepted theta (evaluated again) with the history kept."""
     model, plant, base, scn = cart_setup
     ck = tmp_path / "checkpoint.json"
-    hist = optimize.lbfgs(CART_PROBLEM, plant, base, scn, evaluations=4, checkpoint=ck, progress=False)
+    hist = gradient.lbfgs(CART_PROBLEM, plant, base, scn, evaluations=4, checkpoint=ck, progress=False)
     assert len(hist.loss) == 4 and hist.env_steps == 4 * 2 * 550
     assert [k for k, _ in hist.trace] == [1100, 2200, 3300, 4400]
     assert hist.best_loss == min(hist.loss) < hist.loss[0]
@@ -393,7 +393,7 @@ def test_lbfgs_descends_within_its_evaluations_and_resumes(cart_setup, tmp_path)
     assert len(hist.iterates) == 5 and all(np.all(np.asarray(v) == 0) for v in hist.iterates[0].values())
     doc = json.loads(ck.read_text())
     assert doc["iteration"] == 4 and doc["losses"] == hist.loss and doc["opt_state"] == []
-    again = optimize.lbfgs(CART_PROBLEM, plant, base, scn, evaluations=5, checkpoint=ck, resume=True, progress=False)
+    again = gradient.lbfgs(CART_PROBLEM, plant, base, scn, evaluations=5, checkpoint=ck, resume=True, progress=False)
     assert again.loss[:4] == hist.loss and len(again.loss) == 5 and again.env_steps == 5 * 2 * 550
     assert again.trace[:4] == hist.trace  # the best thetas before the resume, from the checkpoint's history
     assert any(again.loss[4] == pytest.approx(v, rel=1e-9) for v in hist.loss)  # the accepted theta, again
@@ -403,11 +403,11 @@ def test_lbfgs_descends_within_its_evaluations_and_resumes(cart_setup, tmp_path)
     ck2 = tmp_path / "stopped.json"
     strict = dict(evaluations=4, armijo=1 - 1e-9, trials=1, min_step=10.0, simple_decrease=False, checkpoint=ck2,
                   progress=False)
-    stop = optimize.lbfgs(CART_PROBLEM, plant, base, scn, **strict)
+    stop = gradient.lbfgs(CART_PROBLEM, plant, base, scn, **strict)
     assert len(stop.loss) == 2 and stop.env_steps == 2 * 2 * 550 and json.loads(ck2.read_text())["finished"]
-    assert optimize.lbfgs(CART_PROBLEM, plant, base, scn, resume=True, **strict).loss == stop.loss
+    assert gradient.lbfgs(CART_PROBLEM, plant, base, scn, resume=True, **strict).loss == stop.loss
     with pytest.raises(ValueError, match="lbfgs: evaluations"):
-        optimize.lbfgs(CART_PROBLEM, plant, base, scn, evaluations=0, progress=False)
+        gradient.lbfgs(CART_PROBLEM, plant, base, scn, evaluations=0, progress=False)
 
 
 def test_lbfgs_leaves_a_pressed_bound_out_of_its_model(monkeypatch):
@@ -427,7 +427,7 @@ def test_lbfgs_leaves_a_pressed_bound_out_of_its_model(monkeypatch):
     like = spec.init(jnp.float64)
     problem = optimize.Problem(cfg=CART_PROBLEM.cfg, spec=spec)
     plant = SimpleNamespace(model=SimpleNamespace(dtype=jnp.float64))
-    monkeypatch.setattr(optimize, "_groups", lambda p, s: ((p,), (SimpleNamespace(n=1),)))
+    monkeypatch.setattr(optimize, "groups", lambda p, s: ((p,), (SimpleNamespace(n=1),)))
     gaps = []
     for seed in range(3):
         q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(n, n)))
@@ -439,14 +439,14 @@ def test_lbfgs_leaves_a_pressed_bound_out_of_its_model(monkeypatch):
             r = optimize.flatten(spec, theta) - centre
             return float(0.5 * r @ a @ r), None, optimize.unflatten(spec, jnp.asarray(a @ r), like)
 
-        monkeypatch.setattr(optimize, "_group_loss", quadratic)
+        monkeypatch.setattr(optimize, "group_loss", quadratic)
         x = centre.copy()
         x[capped] = hi[capped]
         free = np.arange(n) != capped
         x[free] -= np.linalg.solve(a[np.ix_(free, free)], a[free, capped] * (x[capped] - centre[capped]))
         assert np.all((x >= lo) & (x <= hi)) and (a @ (x - centre))[capped] < 0  # KKT: the cap holds it
         f_star, f_0 = 0.5 * (x - centre) @ a @ (x - centre), 0.5 * centre @ a @ centre
-        hist = optimize.lbfgs(problem, plant, base, None, evaluations=60, progress=False)
+        hist = gradient.lbfgs(problem, plant, base, None, evaluations=60, progress=False)
         best = optimize.flatten(spec, hist.theta)
         assert best[capped] == hi[capped] and np.all((best >= lo) & (best <= hi))
         gaps.append((hist.best_loss - f_star) / (f_0 - f_star))
@@ -454,9 +454,9 @@ def test_lbfgs_leaves_a_pressed_bound_out_of_its_model(monkeypatch):
 
 
 def test_selection_points():
-    assert optimize.selection_points(21, 11) == list(range(0, 21, 2))
-    assert optimize.selection_points(5, 1) == [4] and optimize.selection_points(1, 3) == [0]
-    assert optimize.selection_points(3, 8) == [0, 1, 2]
+    assert gradient.selection_points(21, 11) == list(range(0, 21, 2))
+    assert gradient.selection_points(5, 1) == [4] and gradient.selection_points(1, 3) == [0]
+    assert gradient.selection_points(3, 8) == [0, 1, 2]
 
 
 def test_curve_points_are_where_the_best_theta_changed():

@@ -7,9 +7,7 @@ created (exit status 2): a bad config never leaves an empty output folder behind
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import os
 import pathlib
 import sys
 
@@ -28,7 +26,6 @@ from gen3jax.cli.common import (
 from gen3jax.files import read_text
 from gen3jax.types import Gen3jaxError
 
-SMALL_ENV = "GEN3JAX_SMALL"
 MAX_ITERATIONS = 100_000
 MAX_TRAIN = 65_536
 """Largest training pool (the GPU runs of results/tuning use 1024)."""
@@ -48,8 +45,8 @@ def register(subparsers) -> None:
                                           "equal env-steps; validate them on held-out scenarios (batched in MJX "
                                           "with joint limits, or on the CPU simulated arm).")
     p.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE.json",
-                   help="a tuning config (JSON, see configs/ and results/tuning/README.md); default: the built-in "
-                        "defaults")
+                   help="a tuning config (JSON, see configs/ and results/tuning/README.md); default: "
+                        "configs/tune_default.json (the Cartesian law, guard included)")
     p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/tune"), metavar="FOLDER",
                    help="output folder (gains files, checkpoint, results.json; default runs/tune)")
     p.add_argument("--iterations", type=integer(1, MAX_ITERATIONS), default=None, metavar="N",
@@ -80,6 +77,9 @@ def register(subparsers) -> None:
     p.add_argument("--curves-only", action="store_true",
                    help="only draw the convergence curves of the run in OUT again (from its results.json's traces: "
                    "each method's best theta where it changed) and its gradient_over_cmaes_env_steps")
+    p.add_argument("--quick", action="store_true",
+                   help="a smoke run of the pipeline, not a tuning: 2 iterations, 2 training and 1 held-out scenario "
+                        "(flags given win; printed, and recorded in results.json as \"quick\": true)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     add_payload_options(p)
     p.set_defaults(func=_tune)
@@ -116,45 +116,54 @@ def _check_readable(path) -> None:
         raise CommandError(f"--config: {err}") from None
 
 
-def _config(args: argparse.Namespace):
-    """The TuneConfig of ``--config`` and the overriding flags; CommandError (status 2) for a bad one."""
-    from gen3jax.tuning.run import TuneConfig
+QUICK = {"optimizer": {"iterations": 2}, "problem": {"n_train": 2}, "validation": {"n_val": 1}}
+"""What ``--quick`` shrinks (a smoke run of the pipeline, not a tuning); the flags given win over it."""
 
-    if args.config is None:
-        config = TuneConfig()
-    else:
-        _check_readable(args.config)
-        try:
-            config = TuneConfig.from_file(args.config)
-        except _CONFIG_ERRORS as err:
-            raise CommandError(f"--config {args.config}: {err}") from None
-    changes = {k: v for k, v in (("iterations", args.iterations), ("n_train", args.n_train), ("n_val", args.n_val),
-                                 ("seed", args.seed)) if v is not None}
-    if os.environ.get(SMALL_ENV) == "1":
-        changes = {"iterations": 2, "n_train": 2, "n_val": 1, **changes}
+
+def _config(args: argparse.Namespace):
+    """The TuneConfig of ``--config`` (default: :data:`gen3jax.tuning.config.DEFAULT_CONFIG`) and the overriding
+    flags; CommandError (status 2) for a bad one."""
+    from gen3jax.tuning.config import DEFAULT_CONFIG, TuneConfig
+
+    path = DEFAULT_CONFIG if args.config is None else args.config
+    if args.config is None and not DEFAULT_CONFIG.is_file():
+        raise CommandError(f"the default config {DEFAULT_CONFIG} is not there (a copy of gen3jax without configs/): "
+                           "pass --config FILE.json")
+    _check_readable(path)
+    try:
+        config = TuneConfig.from_file(path)
+    except _CONFIG_ERRORS as err:
+        raise CommandError(f"--config {path}: {err}") from None
+    changes = {group: dict(fields) for group, fields in QUICK.items()} if args.quick else {}
+    for group, field, flag in (("optimizer", "iterations", args.iterations), ("problem", "n_train", args.n_train),
+                               ("validation", "n_val", args.n_val), ("problem", "seed", args.seed),
+                               ("problem", "mode", args.mode), ("optimizer", "schedule", args.schedule),
+                               ("validation", "backend", args.validation)):
+        if flag is not None:
+            changes.setdefault(group, {})[field] = flag
     if args.no_cmaes and args.cmaes:
         raise CommandError("--cmaes and --no-cmaes exclude each other")
-    for flag, field in ((args.mode, "mode"), (args.schedule, "schedule"), (args.validation, "validation")):
-        if flag is not None:
-            changes[field] = flag
-    if args.mode is not None and args.mode != config.mode:
+    if args.mode is not None and args.mode != config.problem.mode:
         from gen3jax.tuning.params import TuneSpec, cartesian_spec
 
-        changes["spec"] = cartesian_spec() if args.mode == "cartesian" else TuneSpec()
+        changes.setdefault("problem", {})["spec"] = cartesian_spec() if args.mode == "cartesian" else TuneSpec()
     if args.cmaes or args.no_cmaes:
-        changes["cmaes"] = bool(args.cmaes)
+        changes.setdefault("baselines", {})["cmaes"] = bool(args.cmaes)
     if args.no_random_search:
-        changes["random_search"] = False
+        changes.setdefault("baselines", {})["random_search"] = False
     if args.no_validate:
-        changes["validate"] = False
+        changes.setdefault("validation", {})["enabled"] = False
     try:
-        return dataclasses.replace(config, **changes)
+        return config.replace(**changes)
     except _CONFIG_ERRORS as err:
         raise CommandError(str(err)) from None
 
 
 def _tune(args: argparse.Namespace) -> int:
-    from gen3jax.tuning.run import recompute_curves, report, run, validate_run
+    from gen3jax.tuning.curves import recompute_curves
+    from gen3jax.tuning.results import report
+    from gen3jax.tuning.run import run
+    from gen3jax.tuning.validate import validate_run
 
     only = [f for f, on in (("--resume", args.resume), ("--validate-only", args.validate_only),
                             ("--curves-only", args.curves_only)) if on]
@@ -173,6 +182,9 @@ def _tune(args: argparse.Namespace) -> int:
     config = _config(args)
     model = payload_model(args)
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if args.json else print
+    if args.quick:
+        log(f"--quick: a smoke run, not a tuning ({config.optimizer.iterations} iterations, {config.problem.n_train} "
+            f"training and {config.validation.n_val} held-out scenarios); recorded in results.json")
     if args.validate_only:
         results = validate_run(config, out, log=log, model=model)
     elif args.curves_only:
@@ -181,10 +193,11 @@ def _tune(args: argparse.Namespace) -> int:
         except ValueError as err:
             raise CommandError(f"--curves-only: {err}") from None
     else:
-        from gen3jax.tuning.optimize import CheckpointMismatchError
+        from gen3jax.tuning.checkpoint import CheckpointMismatchError
 
         try:
-            results = run(config, out, resume=args.resume, progress=not args.json, log=log, model=model)
+            results = run(config, out, resume=args.resume, progress=not args.json, log=log, model=model,
+                          quick=args.quick)
         except CheckpointMismatchError as err:  # refused before anything is computed or written
             raise CommandError(str(err)) from None
     if args.json:

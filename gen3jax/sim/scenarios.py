@@ -231,7 +231,6 @@ QUICK = ScenarioDist(horizon_s=0.6, hand_start_s=0.0, hand_move_s=0.2, hand_ampl
 to 3), so that they share compiled rollouts through the persistent compilation cache."""
 
 
-@jax.jit
 def _is_number(v) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
@@ -268,6 +267,7 @@ def checked_scenario_dist(d, where: str, base: dict | None = None) -> ScenarioDi
         raise ValueError(f"{where}: {str(err).removeprefix('ScenarioDist: ')}") from None
 
 
+@jax.jit
 def _tool_positions(model: Model, q):
     """Tool-flange positions [m], (n, 3), of joint positions q (n, 7)."""
     return jax.vmap(lambda x: kinematics.tool_pose(model, x)[1])(q)

@@ -195,7 +195,8 @@ def dist_from_file(path) -> sim_scenarios.ScenarioDist:
     """A :class:`ScenarioDist` from a JSON file whose ``"scenarios"`` object overrides :data:`RECOVERY_DIST`.
 
     Raises:
-      ValueError: not JSON, not an object, or a bad ``"scenarios"`` (:func:`gen3jax.sim.scenarios.checked_scenario_dist`).
+      ValueError: not JSON, not an object, or a bad ``"scenarios"``
+        (:func:`gen3jax.sim.scenarios.checked_scenario_dist`).
     """
     try:
         doc = json.loads(pathlib.Path(path).read_text())
