@@ -23,8 +23,9 @@ from gen3jax.control.cartesian import default_cartesian_gains
 from gen3jax.control.gains import default_gains, save_gains
 from gen3jax.model import gen3
 from gen3jax.sim import mjx_rollout, scenarios
-from gen3jax.tuning import loss as tuning_loss
 from gen3jax.tuning import baselines, checkpoint, gradient, optimize, params
+from gen3jax.tuning import config as tune_config
+from gen3jax.tuning import loss as tuning_loss
 
 DIST = scenarios.QUICK
 SPEC = params.TuneSpec(fields=(("inertia", "group"), ("damping", "joint"), ("stiffness", "all"), ("deadband", "group"),
@@ -144,102 +145,141 @@ def test_bad_configurations(setup):
 
 
 def test_tune_config_from_file(tmp_path):
-    from gen3jax.tuning import run as tune
-
     path = tmp_path / "c.json"
-    doc = {"n_train": 4, "scenarios": {"horizon_s": 2.0}, "spec": {"fields": [["damping", "all"]]}}
+    doc = {"problem": {"n_train": 4, "scenarios": {"horizon_s": 2.0}, "spec": {"fields": [["damping", "all"]]}},
+           "optimizer": {"iterations": 3}}
     path.write_text(json.dumps(doc))
-    c = tune.TuneConfig.from_file(path)
-    assert c.n_train == 4 and c.scenarios.horizon_s == 2.0 and c.spec.fields == (("damping", "all"),)
-    assert tune.TuneConfig.from_dict(c.to_dict()) == c
-    path.write_text(json.dumps({"n_trian": 4}))
+    c = tune_config.TuneConfig.from_file(path)
+    assert c.problem.n_train == 4 and c.problem.scenarios.horizon_s == 2.0
+    assert c.problem.spec.fields == (("damping", "all"),) and c.optimizer.iterations == 3
+    assert tune_config.TuneConfig.from_dict(c.to_dict()) == c
+    path.write_text(json.dumps({"problem": {"n_trian": 4}}))
     with pytest.raises(ValueError, match="unknown"):
-        tune.TuneConfig.from_file(path)
+        tune_config.TuneConfig.from_file(path)
     with pytest.raises(ValueError, match="one rate divisor"):
-        tune.TuneConfig(scenarios=scenarios.ScenarioDist(divisors=(1, 2)))
+        tune_config.ProblemConfig(scenarios=scenarios.ScenarioDist(divisors=(1, 2)))
+    with pytest.raises(ValueError, match=r"optimizer.batch must be at most problem.n_train \(4\)"):
+        c.replace(optimizer={"batch": 5})
 
 
-BAD_CONFIGS = [  # (config object, a phrase of the message: the field, and what it allows)
-    ({"n_trian": 4}, r"unknown field\(s\) \['n_trian'\]; allowed: \[.*'n_train'"),
-    ({"lr": float("nan")}, "lr must be a finite number > 0"),
-    ({"lr": -0.1}, "lr must be a finite number > 0"),
-    ({"lr": True}, "lr must be a finite number > 0, got True"),
-    ({"clip": 0}, "clip must be"),
-    ({"rs_sigma": "0.3"}, "rs_sigma must be"),
-    ({"batch": 0}, "batch must be an integer >= 1"),
-    ({"batch": 9}, r"batch must be at most n_train \(8\)"),
-    ({"iterations": 0}, "iterations must be an integer >= 1"),
-    ({"iterations": -1}, "iterations must be an integer >= 1"),
-    ({"iterations": 2.5}, "iterations must be an integer"),
-    ({"n_train": 0}, "n_train must be an integer >= 1"),
-    ({"n_train": True}, "n_train must be an integer >= 1, got True"),
-    ({"n_val": 0}, "n_val must be an integer >= 1"),
-    ({"seed": -1}, "seed must be an integer >= 0"),
-    ({"checkpoint_every": 0}, "checkpoint_every must be"),
-    ({"chunk": 7}, r"chunk \(7\) must be a multiple of divisor \(1\) that divides n_steps \(1500\)"),
-    ({"inertia": "full"}, r"inertia must be one of \('diagonal', 'scaled_m'\)"),
-    ({"validate": 1}, "validate must be true or false"),
-    ({"random_search": "yes"}, "random_search must be true or false"),
-    ({"scenarios": [1.5]}, "scenarios must be a JSON object"),
-    ({"scenarios": {"horizon_s": True}}, "scenarios: horizon_s must be a number, got True"),
-    ({"scenarios": {"horizon_s": -1.0}}, "scenarios: horizon_s must be positive"),
-    ({"scenarios": {"push_force": "big"}}, "scenarios: push_force must be a list of numbers"),
-    ({"scenarios": {"push_force": [10.0, 5.0]}}, r"scenarios: push_force must be a \(low, high\) pair"),
-    ({"scenarios": {"push_force": [1.0, 2.0, 3.0]}}, r"scenarios: push_force must be a \(low, high\) pair"),
-    ({"scenarios": {"delay": [0, 1.5]}}, "scenarios: delay must be whole numbers"),
-    ({"scenarios": {"q0": 3}}, "scenarios: q0 must be a string"),
-    ({"scenarios": {"push_strength": [1, 2]}}, r"scenarios: unknown field\(s\) \['push_strength'\]"),
-    ({"scenarios": {"divisors": [1, 2]}}, r"one rate divisor, got scenarios.divisors \[1, 2\]"),
-    ({"spec": {"fields": [["mass", "joint"]]}}, r"spec: each entry must be \(field in \("),
-    ({"spec": {"fields": [["inertia_scale", "all"]]}}, "no effect"),
-    ({"spec": {"fields": "damping"}}, "spec.fields must be a list of"),
-    ({"spec": {"theta_max": True}}, "spec.theta_max must be a number"),
-    ({"spec": {"field": []}}, "spec must be a JSON object with 'fields'"),
-    ({"weights": {"tracking": True}}, "weights.tracking must be a number, got True"),
-    ({"weights": {"tracking": -1.0}}, "weights: tracking must be a finite number >= 0"),
-    ({"weights": {"trackin": 1.0}}, r"weights: unknown field\(s\) \['trackin'\]; allowed: \['tracking'"),
-    ({"scales": {"tracking_m": 0.0}}, "scales.tracking_m must be a finite number > 0"),
-    ({"scales": {"effort_n": True}}, "scales.effort_n must be a number"),
-    ({"select_points": -1}, "select_points must be an integer >= 0"),
-    ({"weights": {"peak": -1.0}}, "weights: peak must be a finite number >= 0"),
-    ({"mode": "cartesian", "spec": {"kind": "cartesian", "caps": {"dampin": [1.0, None]}}},
-     r"spec: caps: 'dampin' is not a tuned field"),
-    ({"mode": "cartesian", "spec": {"kind": "cartesian", "caps": {"damping": 30}}}, "spec.caps must be a JSON object"),
-    ({"optimizer": "sgd"}, r"optimizer must be one of \('adam', 'lbfgs'\), got 'sgd'"),
-    ({"optimizer": "lbfgs", "n_train": 4, "batch": 2}, "optimizer 'lbfgs' evaluates the whole pool"),
-    ([{"lr": 0.05}], "a config is a JSON object"),
+def test_a_flat_config_converts_in_one_place():
+    """The older flat form (what the committed runs' results.json hold): nest_flat places every field in its
+    record, to_flat is its inverse, and a committed run's checkpoint accepts the converted config (the same
+    hash of the flat fields that shape the gradient run): ``--resume`` of it still works."""
+    flat = {"comment": "c", "n_train": 4, "lr": 0.2, "optimizer": "lbfgs", "validation": "mjx", "validate": False,
+            "curve_points": 3, "cmaes": True, "mode": "cartesian"}
+    nested = tune_config.nest_flat(flat)
+    assert nested == {"comment": "c", "problem": {"n_train": 4, "mode": "cartesian"},
+                      "optimizer": {"lr": 0.2, "method": "lbfgs"}, "validation": {"backend": "mjx", "enabled": False},
+                      "curves": {"points": 3}, "baselines": {"cmaes": True}}
+    assert tune_config.is_flat(flat) and not tune_config.is_flat(nested) and not tune_config.is_flat({})
+    c = tune_config.TuneConfig.from_dict(flat)
+    assert c == tune_config.TuneConfig.from_dict(nested) and c.problem.spec.kind == "cartesian"
+    assert c.to_flat()["optimizer"] == "lbfgs" and tune_config.TuneConfig.from_dict(c.to_flat()) == c
+    assert set(c.to_flat()) == set(tune_config.FLAT_FIELDS)
+    run_dir = pathlib.Path(__file__).resolve().parents[1] / "results" / "tuning" / "cartesian_cpu"
+    results = json.loads((run_dir / "results.json").read_text())
+    assert "n_train" in results["config"]  # committed in the flat form
+    recorded = json.loads((run_dir / "checkpoint.json").read_text())["config"]
+    mine = tune_config.TuneConfig.from_dict(results["config"]).checkpoint_config(recorded["pool_size"],
+                                                                                 recorded["batch_size"])
+    checkpoint.check_checkpoint_config(run_dir / "checkpoint.json", mine)  # raises if the hash differs
+
+
+BAD_CONFIGS = [  # (config object, a phrase of the message: the record and field, and what it allows)
+    ({"problme": {}}, r"unknown field\(s\) \['problme'\]; allowed: \['problem', 'optimizer'"),
+    ({"problem": {"n_trian": 4}}, r"problem: unknown field\(s\) \['n_trian'\]; allowed: \[.*'n_train'"),
+    ({"problem": [4]}, "problem must be a JSON object with keys among"),
+    ({"optimizer": {"lr": float("nan")}}, "optimizer.lr must be a finite number > 0"),
+    ({"optimizer": {"lr": -0.1}}, "optimizer.lr must be a finite number > 0"),
+    ({"optimizer": {"lr": True}}, "optimizer.lr must be a finite number > 0, got True"),
+    ({"optimizer": {"clip": 0}}, "optimizer.clip must be"),
+    ({"baselines": {"rs_sigma": "0.3"}}, "baselines.rs_sigma must be"),
+    ({"optimizer": {"batch": 0}}, "optimizer.batch must be an integer >= 1"),
+    ({"optimizer": {"batch": 9}}, r"optimizer.batch must be at most problem.n_train \(8\)"),
+    ({"optimizer": {"iterations": 0}}, "optimizer.iterations must be an integer >= 1"),
+    ({"optimizer": {"iterations": -1}}, "optimizer.iterations must be an integer >= 1"),
+    ({"optimizer": {"iterations": 2.5}}, "optimizer.iterations must be an integer"),
+    ({"problem": {"n_train": 0}}, "problem.n_train must be an integer >= 1"),
+    ({"problem": {"n_train": True}}, "problem.n_train must be an integer >= 1, got True"),
+    ({"validation": {"n_val": 0}}, "validation.n_val must be an integer >= 1"),
+    ({"problem": {"seed": -1}}, "problem.seed must be an integer >= 0"),
+    ({"curves": {"checkpoint_every": 0}}, "curves.checkpoint_every must be"),
+    ({"curves": {"n_val": 0}}, "curves.n_val must be an integer >= 1"),
+    ({"problem": {"chunk": 7}}, r"chunk \(7\) must be a multiple of divisor \(1\) that divides n_steps \(1500\)"),
+    ({"problem": {"inertia": "full"}}, r"problem.inertia must be one of \('diagonal', 'scaled_m'\)"),
+    ({"validation": {"enabled": 1}}, "validation.enabled must be true or false"),
+    ({"validation": {"backend": "gpu"}}, r"validation.backend must be one of \('cpu', 'mjx'\)"),
+    ({"baselines": {"random_search": "yes"}}, "baselines.random_search must be true or false"),
+    ({"baselines": {"cmaes_popsize": 3}}, "baselines.cmaes_popsize must be an integer >= 4"),
+    ({"problem": {"scenarios": [1.5]}}, "problem.scenarios must be a JSON object"),
+    ({"problem": {"scenarios": {"horizon_s": True}}}, "problem.scenarios: horizon_s must be a number, got True"),
+    ({"problem": {"scenarios": {"horizon_s": -1.0}}}, "problem.scenarios: horizon_s must be positive"),
+    ({"problem": {"scenarios": {"push_force": "big"}}}, "problem.scenarios: push_force must be a list of numbers"),
+    ({"problem": {"scenarios": {"push_force": [10.0, 5.0]}}}, r"scenarios: push_force must be a \(low, high\) pair"),
+    ({"problem": {"scenarios": {"push_force": [1.0, 2.0, 3.0]}}}, r"push_force must be a \(low, high\) pair"),
+    ({"problem": {"scenarios": {"delay": [0, 1.5]}}}, "problem.scenarios: delay must be whole numbers"),
+    ({"problem": {"scenarios": {"q0": 3}}}, "problem.scenarios: q0 must be a string"),
+    ({"problem": {"scenarios": {"push_strength": [1, 2]}}}, r"scenarios: unknown field\(s\) \['push_strength'\]"),
+    ({"problem": {"scenarios": {"divisors": [1, 2]}}}, r"one rate divisor, got problem.scenarios.divisors \[1, 2\]"),
+    ({"problem": {"spec": {"fields": [["mass", "joint"]]}}}, r"problem.spec: each entry must be \(field in \("),
+    ({"problem": {"spec": {"fields": [["inertia_scale", "all"]]}}}, "no effect"),
+    ({"problem": {"spec": {"fields": "damping"}}}, "problem.spec.fields must be a list of"),
+    ({"problem": {"spec": {"theta_max": True}}}, "problem.spec.theta_max must be a number"),
+    ({"problem": {"spec": {"field": []}}}, "problem.spec must be a JSON object with 'fields'"),
+    ({"problem": {"weights": {"tracking": True}}}, "problem.weights.tracking must be a number, got True"),
+    ({"problem": {"weights": {"tracking": -1.0}}}, "problem.weights: tracking must be a finite number >= 0"),
+    ({"problem": {"weights": {"trackin": 1.0}}}, r"weights: unknown field\(s\) \['trackin'\]; allowed: \['tracking'"),
+    ({"problem": {"scales": {"tracking_m": 0.0}}}, "problem.scales.tracking_m must be a finite number > 0"),
+    ({"problem": {"scales": {"effort_n": True}}}, "problem.scales.effort_n must be a number"),
+    ({"optimizer": {"select_points": -1}}, "optimizer.select_points must be an integer >= 0"),
+    ({"problem": {"weights": {"peak": -1.0}}}, "problem.weights: peak must be a finite number >= 0"),
+    ({"problem": {"mode": "cartesian", "spec": {"kind": "cartesian", "caps": {"dampin": [1.0, None]}}}},
+     r"problem.spec: caps: 'dampin' is not a tuned field"),
+    ({"problem": {"mode": "cartesian", "spec": {"kind": "cartesian", "caps": {"damping": 30}}}},
+     "problem.spec.caps must be a JSON object"),
+    ({"optimizer": {"method": "sgd"}}, r"optimizer.method must be one of \('adam', 'lbfgs'\), got 'sgd'"),
+    ({"problem": {"n_train": 4}, "optimizer": {"method": "lbfgs", "batch": 2}},
+     "optimizer.method 'lbfgs' evaluates the whole pool"),
+    ([{"optimizer": {"lr": 0.05}}], "a config is a JSON object"),
+    # the flat form: converted (nest_flat), then checked the same way; a record beside flat fields is refused
+    ({"lr": -0.1}, "optimizer.lr must be a finite number > 0"),
+    ({"optimizer": "sgd"}, r"optimizer.method must be one of \('adam', 'lbfgs'\)"),
+    ({"n_train": 4, "problem": {"seed": 1}}, r"unknown field\(s\) \['problem'\] in a flat config"),
+    ({"n_trian": 4, "lr": 0.1}, r"unknown field\(s\) \['n_trian'\] in a flat config; .*'n_train'"),
 ]
 
 
 @pytest.mark.parametrize("doc, message", BAD_CONFIGS, ids=[str(d) for d, _ in BAD_CONFIGS])
 def test_tune_config_refuses_a_bad_field(doc, message):
     """Checked when loaded (no rollout, nothing written): ValueError naming the field and what it allows."""
-    from gen3jax.tuning import run as tune
-
     with pytest.raises(ValueError, match=r"^TuneConfig: .*" + message):
-        tune.TuneConfig.from_dict(doc)
+        tune_config.TuneConfig.from_dict(doc)
 
 
 def test_committed_configs_load_and_bad_json_is_refused(tmp_path):
-    from gen3jax.tuning import run as tune
-
+    TuneConfig = tune_config.TuneConfig
     configs = pathlib.Path(__file__).resolve().parents[1] / "configs"
-    default = tune.TuneConfig.from_file(configs / "tune_default.json")
-    assert default.mode == "cartesian" and default.spec.kind == "cartesian" and default.scenarios.release
-    assert tune.TuneConfig.from_dict(default.to_dict()) == default  # round trip
-    gpu = tune.TuneConfig.from_file(configs / "tune_gpu.json")
-    assert gpu.n_train > default.n_train and gpu.n_val >= 1024 and gpu.scenarios.release
-    feel = tune.TuneConfig.from_file(configs / "tune_cpu_feel.json")  # a cap and L-BFGS, round trip too
-    assert feel.spec.caps == (("damping", (30.0, None)),) and feel.optimizer == "lbfgs"
-    assert tune.TuneConfig.from_dict(feel.to_dict()) == feel
-    noguard = tune.TuneConfig.from_file(configs / "tune_gpu_noguard.json")  # the guard's threshold left alone
-    assert "guard_threshold" not in dict(noguard.spec.fields) and noguard.spec.size() == 10
-    for path in sorted(configs.glob("*.json")):  # every committed config loads
-        tune.TuneConfig.from_file(path)
+    assert tune_config.DEFAULT_CONFIG == configs / "tune_default.json"
+    default = TuneConfig.from_file(configs / "tune_default.json")
+    p = default.problem
+    assert p.mode == "cartesian" and p.spec.kind == "cartesian" and p.scenarios.release
+    assert default.baselines.cmaes and default.validation.backend == "mjx"
+    assert TuneConfig.from_dict(default.to_dict()) == default  # round trip
+    gpu = TuneConfig.from_file(configs / "tune_gpu.json")
+    assert gpu.problem.n_train > p.n_train and gpu.validation.n_val >= 1024 and gpu.problem.scenarios.release
+    feel = TuneConfig.from_file(configs / "tune_cpu_feel.json")  # a cap and L-BFGS, round trip too
+    assert feel.problem.spec.caps == (("damping", (30.0, None)),) and feel.optimizer.method == "lbfgs"
+    assert TuneConfig.from_dict(feel.to_dict()) == feel
+    noguard = TuneConfig.from_file(configs / "tune_gpu_noguard.json")  # the guard's threshold left alone
+    assert "guard_threshold" not in dict(noguard.problem.spec.fields) and noguard.problem.spec.size() == 10
+    for path in sorted(configs.glob("*.json")):  # every committed config loads, nested
+        assert not tune_config.is_flat(json.loads(path.read_text())), path
+        TuneConfig.from_file(path)
     path = tmp_path / "c.json"
-    path.write_text('{"lr": 0.05,')
+    path.write_text('{"optimizer": {"lr": 0.05},')
     with pytest.raises(ValueError, match="is not valid JSON"):
-        tune.TuneConfig.from_file(path)
+        TuneConfig.from_file(path)
 
 
 def test_resume_refuses_a_checkpoint_of_another_config(setup, tmp_path):
@@ -248,14 +288,17 @@ def test_resume_refuses_a_checkpoint_of_another_config(setup, tmp_path):
     from gen3jax.tuning import run as tune
 
     model, plant, base, scn = setup
-    config = tune.TuneConfig(scenarios=DIST, n_train=2, n_val=1, iterations=2, spec=SPEC)
-    other = dataclasses.replace(config, lr=0.1, seed=3)
+    config = tune_config.TuneConfig(problem=tune_config.ProblemConfig(scenarios=DIST, n_train=2, spec=SPEC),
+                                    optimizer=tune_config.OptimizerConfig(iterations=2),
+                                    validation=tune_config.ValidationConfig(n_val=1))
+    other = config.replace(optimizer={"lr": 0.1}, problem={"seed": 3})
     ck = tmp_path / "checkpoint.json"
     ours = config.checkpoint_config(2, 2)
     checkpoint.save_checkpoint(ck, SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200, config=ours)
     checkpoint.check_checkpoint_config(ck, ours)  # the same config: accepted
     # what does not shape the Adam run may change on a resume (more iterations, another validation)
-    checkpoint.check_checkpoint_config(ck, dataclasses.replace(config, iterations=60, n_val=4).checkpoint_config(2, 2))
+    checkpoint.check_checkpoint_config(ck, config.replace(optimizer={"iterations": 60},
+                                                          validation={"n_val": 4}).checkpoint_config(2, 2))
     with pytest.raises(ValueError, match=r"another tuning config \(different lr, seed\)"):
         checkpoint.check_checkpoint_config(ck, other.checkpoint_config(2, 2))
     with pytest.raises(ValueError, match=r"different batch_size, pool_size"):
@@ -277,15 +320,18 @@ def test_validate_only_a_stopped_run(setup, tmp_path):
 
     One 0.6 s held-out scenario of QUICK on the CPU SimArm, three controllers (no random search).
     """
-    from gen3jax.tuning import run as tune
+    from gen3jax.tuning import results as tune_results
+    from gen3jax.tuning import validate
 
     model, plant, base, scn = setup
-    config = tune.TuneConfig(scenarios=DIST, n_train=2, n_val=1, iterations=1)
+    config = tune_config.TuneConfig(problem=tune_config.ProblemConfig(scenarios=DIST, n_train=2),
+                                    optimizer=tune_config.OptimizerConfig(iterations=1),
+                                    validation=tune_config.ValidationConfig(n_val=1))
     with pytest.raises(FileNotFoundError, match="gains_tuned.json"):
-        tune.validate_run(config, tmp_path, log=lambda *a: None)
+        validate.validate_run(config, tmp_path, log=lambda *a: None)
     save_gains(tmp_path / "gains_tuned.json", base._replace(damping=1.5 * base.damping))
     checkpoint.save_checkpoint(tmp_path / "checkpoint.json", SPEC.init(), {}, 1, SPEC.init(), 2.0, [2.0], 1200)
-    results = tune.validate_run(config, tmp_path, log=lambda *a: None)
+    results = validate.validate_run(config, tmp_path, log=lambda *a: None)
     assert sorted(results["validation"]) == ["defaults", "paper", "tuned"]
     assert results["adam"]["losses"] == [2.0]
     change = results["comparison"]["tuned"]["change"]["trajectory_loss"]
@@ -296,7 +342,7 @@ def test_validate_only_a_stopped_run(setup, tmp_path):
     assert sum(split) == pytest.approx(tuned["trajectory_loss"], rel=1e-12) and max(split) > 0
     assert json.loads((tmp_path / "results.json").read_text())["validation"] == json.loads(
         json.dumps(results["validation"], default=float))
-    assert "validation on the CPU SimArm" in tune.report(results)
+    assert "validation on the CPU SimArm" in tune_results.report(results)
 
 
 # --- mode "cartesian" (issue 11's controller) on the whole use: grip, pull, hold, let go, untouched ------------
@@ -460,7 +506,7 @@ def test_selection_points():
 
 
 def test_curve_points_are_where_the_best_theta_changed():
-    from gen3jax.tuning.run import curve_points
+    from gen3jax.tuning.curves import curve_points
 
     trace = [(1, "a"), (2, "a"), (3, "b"), (4, "b"), (5, "c"), (6, "d"), (7, "d")]
     assert curve_points(trace, 8) == [0, 2, 4, 5]  # every change: the curve is exact between them
@@ -555,7 +601,8 @@ def test_whole_use_scenarios():
 
 
 def test_tune_cli_method_options(tmp_path, capsys):
-    """--mode swaps in that mode's default fields; --cmaes and --no-cmaes exclude each other (status 2, one line)."""
+    """No --config: configs/tune_default.json; --mode swaps in that mode's default fields; --quick shrinks the sizes
+    (the flags given win); --cmaes and --no-cmaes exclude each other (status 2, one line)."""
     import argparse
 
     from gen3jax.cli import main
@@ -563,18 +610,26 @@ def test_tune_cli_method_options(tmp_path, capsys):
 
     assert main(["tune", "--cmaes", "--no-cmaes", "--out", str(tmp_path / "run")]) == 2
     assert "exclude each other" in capsys.readouterr().err
-    args = argparse.Namespace(config=None, iterations=None, n_train=None, n_val=None, seed=None, no_random_search=True,
-                              no_validate=False, mode="cartesian", schedule="cosine", validation="mjx", cmaes=True,
-                              no_cmaes=False)
+    flags = dict(config=None, iterations=None, n_train=None, n_val=None, seed=None, no_random_search=False,
+                 no_validate=False, mode=None, schedule=None, validation=None, cmaes=False, no_cmaes=False, quick=False)
+    # no --config: the committed default config, as it is
+    default = tune_config.TuneConfig.from_file(tune_config.DEFAULT_CONFIG)
+    assert tune_cli._config(argparse.Namespace(**flags)) == default
+    args = argparse.Namespace(**dict(flags, no_random_search=True, mode="admittance", schedule="constant",
+                                     validation="cpu", no_cmaes=True))
     config = tune_cli._config(args)
-    assert config.mode == "cartesian" and config.spec.kind == "cartesian" and config.cmaes
-    assert config.schedule == "cosine" and config.validation == "mjx" and not config.random_search
+    assert config.problem.mode == "admittance" and config.problem.spec == params.TuneSpec()
+    assert config.optimizer.schedule == "constant" and config.validation.backend == "cpu"
+    assert not config.baselines.cmaes and not config.baselines.random_search
+    # --quick: the smoke sizes, the flags given winning over them
+    quick = tune_cli._config(argparse.Namespace(**dict(flags, quick=True, n_val=3)))
+    assert (quick.optimizer.iterations, quick.problem.n_train, quick.validation.n_val) == (2, 2, 3)
 
 
 def test_gradient_over_cmaes_env_steps():
     """The ratio of env-steps to CMA-ES's best validation loss, from the curves; a CMA-ES that found nothing
     better than the common start (theta = 0, the defaults) leaves it undefined (None), not 0 / 0."""
-    from gen3jax.tuning import run as tune
+    from gen3jax.tuning import curves as tune
 
     adam = [[0, 10.0], [100, 9.0], [200, 7.0], [300, 8.0]]
     assert tune.gradient_over_cmaes({"curves": {"adam": adam, "cmaes": [[0, 10.0], [400, 7.5]]}}) == 0.5
