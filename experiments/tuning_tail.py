@@ -37,7 +37,7 @@ from gen3jax.sim import mjx_rollout  # noqa: E402
 from gen3jax.sim import scenarios as sim_scenarios  # noqa: E402
 from gen3jax.tuning import loss as tuning_loss  # noqa: E402
 from gen3jax.tuning import recovery  # noqa: E402
-from gen3jax.tuning.run import TuneConfig  # noqa: E402
+from gen3jax.tuning.config import TuneConfig  # noqa: E402
 
 FILES = {"tuned": "gains_tuned.json", "cmaes": "gains_cmaes.json", "random_search": "gains_random.json"}
 """The run's gains files by their name in ``results.json``."""
@@ -103,7 +103,7 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     config, model = TuneConfig.from_dict(results["config"]), gen3()
     defaults_loss = np.asarray(per_scenario["defaults"], float)
-    scn_all = sim_scenarios.sample(config.scenarios, config.n_val, config.seed + 1, model)
+    scn_all = sim_scenarios.sample(config.problem.scenarios, config.validation.n_val, config.problem.seed + 1, model)
     if scn_all.n != len(defaults_loss):
         p.error(f"{results_path}: {len(defaults_loss)} held-out losses, the config draws {scn_all.n} scenarios")
     speed_rows = by_speed(per_scenario, pull_speeds(scn_all))
@@ -119,15 +119,16 @@ def main(argv=None) -> int:
     idx = np.concatenate([picked["hardest"], picked["others"]])
     scn = sim_scenarios.take(scn_all, idx)
     plant = mjx_rollout.make_plant(model, limits=True)
-    controllers = {"defaults": config.base_gains(model)}
+    controllers = {"defaults": config.problem.base_gains(model)}
     controllers |= {name: load_gains(args.run / f)[0] for name, f in FILES.items() if (args.run / f).is_file()}
     n_hard, summary = len(picked["hardest"]), {}
     for name, gains in controllers.items():
-        rec = recovery.rollout_records(model, config.scenarios, scn, gains, config.controller, backend="mjx",
-                                       plant=plant)
+        rec = recovery.rollout_records(model, config.problem.scenarios, scn, gains, config.problem.controller,
+                                       backend="mjx", plant=plant)
         rec = jax.tree.map(lambda x: jnp.asarray(x, model.dtype), rec)
-        terms = tuning_loss.scenario_terms(model, plant.dt, rec, scn, config.scales)
-        split = {k: np.asarray(v, float) for k, v in tuning_loss.term_contributions(terms, config.weights).items()}
+        terms = tuning_loss.scenario_terms(model, plant.dt, rec, scn, config.problem.scales)
+        split = {k: np.asarray(v, float)
+                 for k, v in tuning_loss.term_contributions(terms, config.problem.weights).items()}
         total = sum(split.values())
         recorded = np.asarray(per_scenario.get(name, [np.nan] * len(defaults_loss)), float)[idx]
         summary[name] = {}

@@ -267,6 +267,7 @@ def no_work(monkeypatch):
     import gen3jax.runtime.loop
     import gen3jax.tuning.gradient
     import gen3jax.tuning.recovery
+    import gen3jax.tuning.validate
     import gen3jax.verify.run
 
     def started(*args, **kwargs):
@@ -274,7 +275,7 @@ def no_work(monkeypatch):
 
     for module, name in ((gen3jax.robot.sim_arm, "SimArm"), (gen3jax.robot.kortex, "KortexArm"),
                          (gen3jax.runtime.loop, "run_loop"), (gen3jax.tuning.gradient, "adam"),
-                         (gen3jax.tuning.run, "validate_run"), (gen3jax.tuning.recovery, "run_study"),
+                         (gen3jax.tuning.validate, "validate_run"), (gen3jax.tuning.recovery, "run_study"),
                          (gen3jax.verify.run, "run_verify"), (gen3jax.bench.cycle, "run"),
                          (gen3jax.bench.dispatch, "run"), (gen3jax.bench.dynamics, "run"),
                          (gen3jax.bench.scale, "run"), (gen3jax.bench.throughput, "run")):
