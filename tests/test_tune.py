@@ -345,7 +345,7 @@ def test_validate_only_a_stopped_run(setup, tmp_path):
     assert "validation on the CPU SimArm" in tune_results.report(results)
 
 
-# --- mode "cartesian" (issue 11's controller) on the whole use: grip, pull, hold, let go, untouched ------------
+# --- mode "cartesian" (the Cartesian admittance) on the whole use: grip, pull, hold, let go, untouched -------
 
 CART_DIST = scenarios.ScenarioDist(
     horizon_s=0.55, q0_spread=0.1, hand_stiffness=(200.0, 5000.0), hand_amplitude=(0.03, 0.05), hand_start_s=0.06,

@@ -59,7 +59,7 @@ def curve_points(trace: list, k: int) -> list[int]:
 
 def _curve(config: TuneConfig, val: heldout.MjxValidation, mode: str, base, trace: list, log, seen: dict) -> list:
     """``[[env_steps, validation loss], ...]`` of an optimiser's best theta so far: theta = 0 at 0 env-steps,
-    then at :func:`curve_points` (``curve_points`` of the config), then the trace's last env-steps with the
+    then at :func:`curve_points` (``curves.points`` of the config), then the trace's last env-steps with the
     last point's loss. ``seen``: losses by theta (JSON text), shared by the methods: a theta is evaluated once."""
     theta0 = params.theta_to_json(config.problem.spec.init(val.model.dtype))
     points = [(0, theta0)] + [trace[i] for i in curve_points(trace, max(1, config.curves.points))] if trace else []
@@ -91,7 +91,7 @@ def add_curves(config: TuneConfig, curve_val: heldout.MjxValidation, mode: str, 
 
 def recompute_curves(config: TuneConfig, out_dir, log=print, model=None) -> dict:
     """The convergence curves (:func:`_curve`) and ``gradient_over_cmaes_env_steps`` of a finished run in
-    ``out_dir`` again, from the traces in its ``results.json``, on the config's ``curve_n_val`` held-out
+    ``out_dir`` again, from the traces in its ``results.json``, on the config's ``curves.n_val`` held-out
     scenarios; the rest of ``results.json`` (the validation included) is kept. ``gen3jax tune
     --curves-only``.
 

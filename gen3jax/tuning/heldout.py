@@ -45,7 +45,7 @@ def controllers_of(config: TuneConfig, model, tuned: dict) -> dict:
 
 
 def config_for(config: TuneConfig, mode: str):
-    """The controller config at a rate divisor (a function of it) of a controller ``mode`` of :func:`controllers_of`."""
+    """The controller config of ``mode`` (of :func:`controllers_of`) as a function of the rate divisor."""
     if mode == "paper":
         return lambda divisor: ControllerConfig(mode="paper", dt=divisor * DT)
     return config.problem.controller

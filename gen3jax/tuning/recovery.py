@@ -58,7 +58,7 @@ MODES = ("admittance", "paper", "cartesian")
 def controller_for(model: Model, mode: str, gains=None, inertia: str = "diagonal"):
     """``(gains, config_factory)`` of a controller: mode ``"admittance"`` (default or given gains),
     ``"paper"`` (the report's P-law with :func:`default_paper_gains`, or given PaperGains) or ``"cartesian"``
-    (issue 11's, :func:`gen3jax.control.cartesian.default_cartesian_gains` of the 1 kHz rate, or given
+    (:func:`gen3jax.control.cartesian.default_cartesian_gains` of the 1 kHz rate, or given
     CartesianGains)."""
     if mode not in MODES:
         raise ValueError(f"mode: must be one of {MODES}, got {mode!r}")

@@ -24,7 +24,7 @@ def read_json(path: pathlib.Path) -> dict:
 
 
 def report(results: dict) -> str:
-    """A text summary of :func:`run`'s results."""
+    """A text summary of the results of :func:`gen3jax.tuning.run.run`."""
     a = results["adam"]
     wall = "" if a.get("wall_s") is None else f", {a['wall_s']:.0f} s"
     gradient = GRADIENT_LABELS.get(a.get("optimizer", "adam"), "Adam")

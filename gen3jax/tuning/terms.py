@@ -60,7 +60,7 @@ class LossScales(NamedTuple):
     release_m: float = 0.002
     rest_m: float = 0.001
     peak_n: float = 15.0
-    """The feel benchmark's peak-force target (issue 11: a 20 cm pull in 1 s takes at most 15 N) [N]."""
+    """The feel benchmark's peak-force target (a 20 cm pull in 1 s takes at most 15 N) [N]."""
 
 
 def soft_peak_force_n(W_F, grip, f0: float = 15.0, p: int = PEAK_FORCE_P):

@@ -24,7 +24,8 @@ from gen3jax.tuning.results import read_json, write_results
 
 
 def add_mjx_validation(config: TuneConfig, model, base, tuned: dict, results: dict, log) -> None:
-    """Curves, figures and comparison on the MJX evaluation plant, the ratio, and the CPU spot check."""
+    """Curves, figures and comparison on the MJX evaluation plant, the ratio, and the CPU spot check, into
+    ``results`` (module docstring); ``base``: the hand-set defaults, ``tuned``: ``{name: gains}``."""
     mode = "cartesian" if config.problem.mode == "cartesian" else "admittance"
     log(f"validating in MJX ({config.validation.n_val} held-out scenarios, joint limits as constraints) ...")
     t0 = time.perf_counter()
@@ -54,7 +55,8 @@ def add_mjx_validation(config: TuneConfig, model, base, tuned: dict, results: di
 
 
 def add_cpu_validation(config: TuneConfig, model, controllers: dict, results: dict, log) -> None:
-    """:func:`validate_on_simarm` and :func:`compare` into ``results`` (``validation``, ``comparison``)."""
+    """:func:`gen3jax.tuning.heldout.validate_on_simarm` and :func:`gen3jax.tuning.heldout.compare` into
+    ``results`` (``validation``, ``comparison``)."""
     log(f"validating on the CPU SimArm ({config.validation.n_val} held-out scenarios x {len(controllers)} "
         f"controllers) ...")
     t0 = time.perf_counter()
@@ -66,7 +68,7 @@ def add_cpu_validation(config: TuneConfig, model, controllers: dict, results: di
 
 def validate_run(config: TuneConfig, out_dir, log=print, model=None) -> dict:
     """Validate the gains files a run left in ``out_dir`` (``gains_tuned.json``, and
-    ``gains_random.json`` where present) as :func:`run` does, and add the result to its
+    ``gains_random.json`` where present) as :func:`gen3jax.tuning.run.run` does, and add the result to its
     ``results.json``: for a run stopped during its validation, or tuned on one machine and
     validated on another.
 
