@@ -71,7 +71,7 @@ def test_bounds_hold_the_defaults_and_the_tuning_range(model):
     floor): every such corner, and the paper law's k dT < 1 at 1 kHz, stays within the bounds."""
     from gen3jax.tuning import params
 
-    spec = params.TuneSpec(fields=tuple((field, "all") for field in params.TUNABLE))
+    spec = params.TuneSpec(fields=tuple((field, "all") for field in params.JOINT_LAW.tuning.fields))
     base = default_gains(model)
     for sign in (-1.0, 1.0):
         theta = {k: v + sign * spec.theta_max for k, v in spec.init(model.dtype).items()}

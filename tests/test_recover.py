@@ -61,9 +61,9 @@ def test_metrics_of_a_known_trajectory(model):
 
 
 def test_study_is_reproducible_from_its_seed(model):
-    a = recover.run_study(model, n=3, seed=5, dist=SMALL)
-    b = recover.run_study(model, n=3, seed=5, dist=SMALL)
-    c = recover.run_study(model, n=3, seed=6, dist=SMALL)
+    a = recover.run_study(model, n=3, seed=5, dist=SMALL, mode="admittance")
+    b = recover.run_study(model, n=3, seed=5, dist=SMALL, mode="admittance")
+    c = recover.run_study(model, n=3, seed=6, dist=SMALL, mode="admittance")
     for k in a.metrics:
         np.testing.assert_array_equal(a.metrics[k], b.metrics[k])
     assert a.summary == b.summary
@@ -112,7 +112,7 @@ def test_scenario_validation(model):
     with pytest.raises(ValueError, match="unknown"):
         scenarios.ScenarioDist.from_dict({"push_strength": [1, 2]})
     with pytest.raises(ValueError, match="eps"):
-        recover.run_study(model, n=1, dist=SMALL, eps=-1.0)
+        recover.run_study(model, n=1, dist=SMALL, eps=-1.0, mode="admittance")
 
 
 def test_sampling_is_seeded(model):

@@ -118,7 +118,7 @@ def test_log_space_gains(setup):
     np.testing.assert_allclose(np.asarray(g.damping)[:4], 2 * np.asarray(base.damping)[:4])
     np.testing.assert_allclose(np.asarray(g.damping)[4:], np.asarray(base.damping)[4:])
     # a zero default starts at its floor
-    np.testing.assert_allclose(np.asarray(g.stiffness), params.FLOORS["stiffness"])
+    np.testing.assert_allclose(np.asarray(g.stiffness), params.JOINT_LAW.tuning.floors["stiffness"])
     clipped = spec.clip({"damping": jnp.array([5.0, -5.0]), "stiffness": jnp.array([0.5])})
     np.testing.assert_allclose(np.asarray(clipped["damping"]), [1.0, -1.0])
 

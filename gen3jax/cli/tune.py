@@ -23,6 +23,7 @@ from gen3jax.cli.common import (
     real,
     setup,
 )
+from gen3jax.control.laws import DEFAULT_LAW, LAWS, get_law, law_of_gains, tunable_laws
 from gen3jax.files import read_text
 from gen3jax.types import Gen3jaxError
 
@@ -57,9 +58,10 @@ def register(subparsers) -> None:
                    help=f"override the number of validation scenarios, 1-{MAX_VAL}")
     p.add_argument("--seed", type=SEED, default=None,
                    help="override the seed, >= 0 (validation uses seed + 1, Adam's selection pool seed + 2)")
-    p.add_argument("--mode", choices=("admittance", "cartesian"), default=None,
-                   help="override the config's controller: joint-space admittance or the Cartesian admittance "
-                        "(its default tuned fields)")
+    p.add_argument("--mode", choices=tunable_laws(), default=None,
+                   help="override the config's controller: " + "; ".join(f"{n}, {get_law(n).summary}"
+                                                                          for n in tunable_laws())
+                        + " (with the law's default tuned fields)")
     p.add_argument("--schedule", choices=("constant", "cosine"), default=None,
                    help="override Adam's learning-rate schedule (cosine: warm-up, then cosine decay)")
     p.add_argument("--no-cmaes", action="store_true", help="skip the CMA-ES baseline")
@@ -90,9 +92,10 @@ def register(subparsers) -> None:
     r.add_argument("--n", type=integer(1, MAX_SCENARIOS), default=64,
                    help=f"number of scenarios, 1-{MAX_SCENARIOS} (default 64)")
     r.add_argument("--seed", type=SEED, default=0, help="seed of the scenario distribution, >= 0 (default 0)")
-    r.add_argument("--mode", choices=("admittance", "paper", "cartesian"), default=None,
-                   help="controller: the joint-space admittance law (default), the report's P-law or the Cartesian "
-                   "admittance (default gains of each; with --gains, the file's kind)")
+    r.add_argument("--mode", choices=tuple(LAWS), default=None,
+                   help=f"controller (default {DEFAULT_LAW}): "
+                        + "; ".join(f"{n}, {law.summary}" for n, law in LAWS.items())
+                        + " (default gains of each; with --gains, the file's kind)")
     r.add_argument("--gains", type=pathlib.Path, default=None, metavar="FILE.json",
                    help="a gains file (default: hand-set defaults)")
     r.add_argument("--rollouts", choices=("mjx", "cpu"), default="mjx",
@@ -143,10 +146,10 @@ def _config(args: argparse.Namespace):
             changes.setdefault(group, {})[field] = flag
     if args.no_cmaes and args.cmaes:
         raise CommandError("--cmaes and --no-cmaes exclude each other")
-    if args.mode is not None and args.mode != config.problem.mode:
-        from gen3jax.tuning.params import TuneSpec, cartesian_spec
+    if args.mode is not None and get_law(args.mode) is not get_law(config.problem.mode):
+        from gen3jax.tuning.params import law_spec
 
-        changes.setdefault("problem", {})["spec"] = cartesian_spec() if args.mode == "cartesian" else TuneSpec()
+        changes.setdefault("problem", {})["spec"] = law_spec(args.mode)
     if args.cmaes or args.no_cmaes:
         changes.setdefault("baselines", {})["cmaes"] = bool(args.cmaes)
     if args.no_random_search:
@@ -214,9 +217,7 @@ def _recover(args: argparse.Namespace) -> int:
         output_folder(args.plots, "--plots")
     payload(args)  # a bad --tool / --payload-kg before anything is computed
     setup(command_name(args))  # float64: validated against the float64 CPU SimArm
-    from gen3jax.control.cartesian import CartesianGains
     from gen3jax.control.gains import load_gains
-    from gen3jax.control.paper import PaperGains
     from gen3jax.tuning import recovery
 
     dist = recovery.RECOVERY_DIST
@@ -228,15 +229,14 @@ def _recover(args: argparse.Namespace) -> int:
             raise CommandError(f"--config {args.config}: not JSON ({err})") from None
         except _CONFIG_ERRORS as err:
             raise CommandError(f"--config {args.config}: {err}") from None
-    gains, mode = None, args.mode or "admittance"
+    gains, mode = None, args.mode or DEFAULT_LAW
     if args.gains is not None:
         try:
             gains, _ = load_gains(args.gains)
         except (OSError, ValueError) as err:
             raise CommandError(f"--gains: {err}") from None
-        kind = ("paper" if isinstance(gains, PaperGains) else "cartesian" if isinstance(gains, CartesianGains)
-                else "admittance")
-        if args.mode not in (None, kind):
+        kind = law_of_gains(gains).name
+        if args.mode is not None and get_law(args.mode) is not law_of_gains(gains):
             raise CommandError(f"--mode {args.mode} but {args.gains} holds {kind} gains")
         mode = kind
     eps = {} if args.eps is None else {"eps": args.eps}

@@ -527,6 +527,7 @@ LAW = ControlLaw(
               ("hold_gain", "all"), ("observer_gain", "all"), ("guard_threshold", "all"), ("intent", "all")),
         linked={"deadband": "deadband_width", "null_deadband": "null_deadband_width"},
         constrain=passive_guard,
+        multirate=True,
     ),
 )
 """The Cartesian admittance at the tool (not its stiffness: no spring toward an anchor unless asked)."""

@@ -284,6 +284,7 @@ LAW = ControlLaw(
         fields=("inertia", "inertia_scale", "damping", "stiffness", "deadband", "cutoff_hz"),
         spec=(("inertia", "group"), ("damping", "joint"), ("stiffness", "all"), ("deadband", "group"),
               ("cutoff_hz", "all")),
+        groupings=("joint", "group", "all"),
         floors={"stiffness": 0.5},
         unused=lambda config: ({"diagonal": "inertia_scale", "scaled_m": "inertia"}[config.inertia],),
     ),

@@ -145,12 +145,16 @@ class Tuning(NamedTuple):
     """Names of the fields that may be tuned."""
     spec: tuple
     """The default ``(field, grouping)`` pairs of a tuning run."""
+    groupings: tuple = ("each", "group", "all")
+    """How tuned entries may be grouped (:func:`gen3jax.tuning.params.group_index`)."""
     linked: Mapping[str, str] = {}
     """field -> a field that follows its factor (a dead zone's edge scales with its radius)."""
     floors: Mapping[str, float] = {}
     """Base value of a field whose default is 0 (a factor of 0 would stay 0)."""
     constrain: Callable[[Any], Any] = identity
     """gains -> gains: the couplings that keep tuned gains valid (traceable)."""
+    multirate: bool = False
+    """Whether one tuning run may train over several control rates (the law's defaults differ per rate)."""
     unused: Callable[[Any], tuple] = lambda config: ()
     """config -> the fields a ``ControllerConfig`` does not read (tuning them would have no effect)."""
 

@@ -23,8 +23,7 @@ import json
 import math
 import pathlib
 
-from gen3jax.control.cartesian import default_cartesian_gains
-from gen3jax.control.joint import default_gains
+from gen3jax.control.laws import get_law, tunable_laws
 from gen3jax.control.step import ControllerConfig
 from gen3jax.sim import mjx_rollout
 from gen3jax.sim import scenarios as sim_scenarios
@@ -36,8 +35,8 @@ DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parents[2] / "configs" / "tune
 """The committed default run (the Cartesian law, guard included): what ``gen3jax tune`` runs without ``--config``."""
 INERTIA_MODES = ("diagonal", "scaled_m")
 """Values of :attr:`ProblemConfig.inertia` (:class:`gen3jax.control.step.ControllerConfig`)."""
-MODES = ("admittance", "cartesian")
-"""Values of :attr:`ProblemConfig.mode`: the controller tuned."""
+MODES = tunable_laws()
+"""Values of :attr:`ProblemConfig.mode`: the law tuned (those with a ``tuning`` record)."""
 VALIDATIONS = ("cpu", "mjx")
 """Values of :attr:`ValidationConfig.backend`."""
 OPTIMIZERS = ("adam", "lbfgs")
@@ -82,11 +81,11 @@ class ProblemConfig:
     """What is tuned against what: the controller, the scenarios, the parameters, the loss, the pool, the seed."""
 
     mode: str = "admittance"
-    """The controller tuned, one of :data:`MODES` (``"cartesian"``: the Cartesian admittance, its guard included)."""
+    """The law tuned, one of :data:`MODES` (``"cartesian"``: the Cartesian admittance, its guard included)."""
     scenarios: sim_scenarios.ScenarioDist = sim_scenarios.ScenarioDist()
     """Training and validation scenarios (one rate divisor; several in mode ``"cartesian"``)."""
     spec: params.TuneSpec = params.TuneSpec()
-    """The tuned parameters (mode ``"cartesian"`` with the joint-space default: :func:`params.cartesian_spec`)."""
+    """The tuned parameters (left at the joint-space default: the law's own, :func:`params.law_spec`)."""
     weights: loss.Weights = loss.Weights()
     scales: LossScales = LossScales()
     inertia: str = "diagonal"
@@ -99,10 +98,10 @@ class ProblemConfig:
     """Physics periods per chunk of truncated BPTT (>= 1; must divide the horizon's periods)."""
 
     def __post_init__(self):
-        if self.mode == "cartesian" and self.spec == params.TuneSpec():
-            object.__setattr__(self, "spec", params.cartesian_spec())
         _check(self, "problem", integers={"n_train": 1, "seed": 0, "chunk": 1},
                choices={"mode": MODES, "inertia": INERTIA_MODES})
+        if self.spec == params.TuneSpec():
+            object.__setattr__(self, "spec", params.law_spec(self.mode))
         for name, kind in (("scenarios", sim_scenarios.ScenarioDist), ("spec", params.TuneSpec),
                            ("weights", loss.Weights), ("scales", LossScales)):
             if not isinstance(v := getattr(self, name), kind):
@@ -110,9 +109,10 @@ class ProblemConfig:
         for name, v in self.scales._asdict().items():
             if not (_is_number(v) and math.isfinite(v) and v > 0):
                 raise ValueError(f"TuneConfig: problem.scales.{name} must be a finite number > 0, got {v!r}")
-        if len(self.scenarios.divisors) != 1 and self.mode != "cartesian":
+        if len(self.scenarios.divisors) != 1 and not get_law(self.mode).tuning.multirate:
+            several = [name for name in MODES if get_law(name).tuning.multirate]
             raise ValueError(f"TuneConfig: tuning uses one rate divisor, got problem.scenarios.divisors "
-                             f"{list(self.scenarios.divisors)} (several: mode 'cartesian')")
+                             f"{list(self.scenarios.divisors)} (several: mode {' or '.join(map(repr, several))})")
         try:
             self.problems()  # the rollouts' shapes (chunk) and the spec against the controller
         except ValueError as err:
@@ -125,15 +125,11 @@ class ProblemConfig:
 
     def controller(self, divisor: int) -> ControllerConfig:
         """The controller config at a rate divisor."""
-        if self.mode == "cartesian":
-            return ControllerConfig(mode="cartesian", dt=divisor * DT)
-        return ControllerConfig(inertia=self.inertia, dt=divisor * DT)
+        return ControllerConfig(mode=self.mode, inertia=self.inertia, dt=divisor * DT)
 
     def base_gains(self, model):
-        """The gains theta = 0 stands for: the hand-set defaults (mode ``"cartesian"``: of the first divisor's rate)."""
-        if self.mode == "cartesian":
-            return default_cartesian_gains(model, int(self.scenarios.divisors[0]) * DT)
-        return default_gains(model)
+        """The gains theta = 0 stands for: the law's hand-set defaults at the first divisor's rate."""
+        return get_law(self.mode).default_gains(model, int(self.scenarios.divisors[0]) * DT)
 
     def problems(self) -> tuple:
         """One :class:`gen3jax.tuning.optimize.Problem` per rate divisor."""
@@ -350,7 +346,7 @@ class TuneConfig:
         out["problem"].update(
             scenarios=p.scenarios.to_dict(), weights=dataclasses.asdict(p.weights), scales=p.scales._asdict(),
             spec={"fields": [list(f) for f in p.spec.fields], "theta_max": p.spec.theta_max,
-                  **({"kind": p.spec.kind} if p.spec.kind != "admittance" else {}),
+                  **({"kind": p.spec.kind} if p.spec.kind != params.TuneSpec.kind else {}),
                   **({"caps": {f: list(v) for f, v in p.spec.caps}} if p.spec.caps else {})})
         return out
 
@@ -376,8 +372,8 @@ def _problem_fields(d: dict) -> dict:
         d["scenarios"] = sim_scenarios.checked_scenario_dist(d["scenarios"], "TuneConfig: problem.scenarios")
     if "spec" in d:
         spec_doc = d["spec"]
-        if d.get("mode") == "cartesian" and isinstance(spec_doc, dict) and "kind" not in spec_doc:
-            spec_doc = {**spec_doc, "kind": "cartesian"}
+        if isinstance(spec_doc, dict) and "kind" not in spec_doc and d.get("mode") in MODES:
+            spec_doc = {**spec_doc, "kind": d["mode"]}  # a spec tunes the gains of the config's law
         d["spec"] = _spec(spec_doc)
     if "weights" in d:
         weights = _numbers("weights", d["weights"], [f.name for f in dataclasses.fields(loss.Weights)])
@@ -407,8 +403,8 @@ def _spec(d) -> params.TuneSpec:
                          f"got {fields!r}")
     if "theta_max" in d and not _is_number(d["theta_max"]):
         raise ValueError(f"TuneConfig: problem.spec.theta_max must be a number > 0, got {d['theta_max']!r}")
-    if d.get("kind") == "cartesian" and "fields" not in d:
-        d = {**d, "fields": params.CARTESIAN_FIELDS}
+    if d.get("kind") in MODES and "fields" not in d:
+        d = {**d, "fields": get_law(d["kind"]).tuning.spec}
     try:
         return params.TuneSpec(**d)
     except ValueError as err:

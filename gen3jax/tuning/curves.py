@@ -106,7 +106,7 @@ def recompute_curves(config: TuneConfig, out_dir, log=print, model=None) -> dict
     if not any(results.get(k, {}).get("trace") for k in ("adam", "cmaes", "random_search")):
         raise ValueError(f"{out / 'results.json'} holds no optimiser trace to draw curves from")
     model = gen3() if model is None else model
-    mode = "cartesian" if config.problem.mode == "cartesian" else "admittance"
+    mode = config.problem.mode
     log(f"convergence curves in MJX ({config.curves.n_val or config.validation.n_val} held-out scenarios) ...")
     t0 = time.perf_counter()
     add_curves(config, heldout.MjxValidation(config, model, config.curves.n_val), mode,

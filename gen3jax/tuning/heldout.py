@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gen3jax import types
-from gen3jax.control.paper import default_paper_gains
+from gen3jax.control import paper
 from gen3jax.control.step import ControllerConfig
 from gen3jax.sim import mjx_rollout
 from gen3jax.sim import scenarios as sim_scenarios
@@ -36,18 +36,20 @@ STIFFNESS_BINS_N_M = (200.0, 500.0, 1500.0, 5000.0)
 
 
 def controllers_of(config: TuneConfig, model, tuned: dict) -> dict:
-    """``{name: (mode, gains)}``: the hand-set defaults (and the P-law for the CPU validation), then ``tuned``."""
-    mode = "cartesian" if config.problem.mode == "cartesian" else "admittance"
+    """``{name: (mode, gains)}``: the hand-set defaults (and the report's P-law for the CPU validation), then
+    ``tuned``."""
+    mode = config.problem.mode
     out = {"defaults": (mode, config.problem.base_gains(model))}
     if config.validation.backend == "cpu":
-        out["paper"] = ("paper", default_paper_gains(model))
+        out[paper.LAW.name] = (paper.LAW.name, paper.LAW.default_gains(model, DT))
     return {**out, **{k: (mode, g) for k, g in tuned.items()}}
 
 
 def config_for(config: TuneConfig, mode: str):
-    """The controller config of ``mode`` (of :func:`controllers_of`) as a function of the rate divisor."""
-    if mode == "paper":
-        return lambda divisor: ControllerConfig(mode="paper", dt=divisor * DT)
+    """The controller config of ``mode`` (of :func:`controllers_of`) as a function of the rate divisor: the tuned
+    law's of the run, another law's defaults."""
+    if mode != config.problem.mode:
+        return lambda divisor: ControllerConfig(mode=mode, dt=divisor * DT)
     return config.problem.controller
 
 

@@ -43,6 +43,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from gen3jax.control import cartesian
 from gen3jax.sim import mjx_rollout
 from gen3jax.sim.scenarios import Scenarios
 from gen3jax.tuning import margin as stability_margin
@@ -113,7 +114,7 @@ def margins(plant: mjx_rollout.Plant, cfg: mjx_rollout.RolloutConfig, gains, scn
     def one(s):
         k = s.hand.stiffness * jnp.max(s.hand.grip_knots)
         lag = plant.servo.tau_lag if s.servo_lag is None else s.servo_lag
-        if cfg.controller.mode == "cartesian":
+        if cfg.controller.law is cartesian.LAW:  # the translational axes of the tool
             return stability_margin.cartesian_phase_margins(cfg.controller, gains, k, s.hand.damping, s.delay,
                                                             cfg.divisor, lag, plant.dt)
         return stability_margin.phase_margins(plant.model, cfg.controller, gains, s.q0, k, s.hand.damping, s.delay,

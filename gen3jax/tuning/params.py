@@ -15,12 +15,13 @@ steps in :math:`\theta` are equal ratios, which suits gains spanning decades. A 
 optimiser step (a factor of ``exp(theta_max)`` either way), and further to the plausible range of
 the field (:meth:`TuneSpec.bounds`), so every theta is a valid gains file.
 
-Mode ``"cartesian"`` (``TuneSpec(kind="cartesian")``, :class:`gen3jax.control.cartesian.CartesianGains`):
-groupings ``"each"`` (one per entry), ``"group"`` (translation / rotation of a 6-vector; joints 1-4 /
-5-7 of a 7-vector) and ``"all"``; the bounds come from :data:`gen3jax.control.cartesian.BOUNDS`, and
-three couplings keep :func:`~gen3jax.control.cartesian.validate_cartesian_gains` true for every theta:
-the edge of each dead zone scales with its radius (a true dead zone stays one), and the guard's
-rate is capped at ``0.99 * 4 min(D / M)`` (the passivity of its mass growth).
+Which fields a law lets tuning move, their default groupings, the fields that follow another's factor
+(a dead zone's edge scales with its radius, so a true dead zone stays one), the floors of fields whose
+default is 0 and the couplings that keep tuned gains valid (the Cartesian guard's rate capped at
+``0.99 * 4 min(D / M)``, the passivity of its mass growth) are the law's own
+(:class:`gen3jax.control.law.Tuning`, ``LAW.tuning``); the bounds are its ``LAW.bounds``. Groupings by
+a field's shape: ``"each"`` (or ``"joint"``: one per entry), ``"group"`` (joints 1-4 / 5-7 of a
+7-vector, translation / rotation of a 6-vector) and ``"all"``, as far as the law allows them.
 """
 
 from __future__ import annotations
@@ -31,40 +32,24 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from gen3jax.control.cartesian import LAW as CARTESIAN_LAW
 from gen3jax.control.gains import validate_gains
+from gen3jax.control.joint import LAW as JOINT_LAW
+from gen3jax.control.laws import get_law, tunable_laws
 from gen3jax.control.step import ControllerConfig
-from gen3jax.model.types import N_JOINTS
-
-TUNABLE = ("inertia", "inertia_scale", "damping", "stiffness", "deadband", "cutoff_hz")
-CARTESIAN_TUNABLE = ("mass", "damping", "deadband", "cutoff_hz", "hold_gain", "null_damping", "null_deadband",
-                     "observer_gain", "guard_threshold", "guard_rate", "guard_max", "intent", "intent_power",
-                     "accel_max")
-"""Fields of mode ``"cartesian"`` that may be tuned (not the stiffness: no spring toward an anchor unless asked)."""
-KINDS = ("admittance", "cartesian")
-GROUPS = {
-    "joint": np.arange(N_JOINTS),
-    "group": np.array([0, 0, 0, 0, 1, 1, 1]),
-    "all": np.zeros(N_JOINTS, dtype=int),
-}
-FLOORS = {"stiffness": 0.5}
-"""Base value [N m/rad] of a field whose default is 0."""
-LINKED = {"deadband": "deadband_width", "null_deadband": "null_deadband_width"}
-"""Mode ``"cartesian"``: a field that follows the factor of another (edge <= radius stays true)."""
-GUARD_PASSIVITY = 0.99
-"""Mode ``"cartesian"``: the guard's rate is capped at this fraction of 4 min(D / M)."""
 
 
-def _cartesian_shape(field: str) -> tuple:
-    from gen3jax.control import cartesian
-
-    return cartesian.SHAPES.get(field, ())
+def tuning_of(kind: str):
+    """The law named ``kind`` and its :class:`gen3jax.control.law.Tuning` (ValueError: not a law tuning can move)."""
+    if kind not in tunable_laws():
+        raise ValueError(f"TuneSpec: kind must be one of {tunable_laws()}, got {kind!r}")
+    law = get_law(kind)
+    return law, law.tuning
 
 
 def group_index(kind: str, field: str, grouping: str) -> np.ndarray:
-    """The group of every entry of ``field`` (an int array of its size, 1 for a scalar)."""
-    if kind == "admittance":
-        return GROUPS[grouping]
-    shape = _cartesian_shape(field)
+    """The group of every entry of ``field`` of law ``kind`` (an int array of its size, 1 for a scalar)."""
+    shape = get_law(kind).shapes.get(field, ())
     n = int(np.prod(shape)) if shape else 1
     if grouping == "all":
         return np.zeros(n, dtype=int)
@@ -80,13 +65,12 @@ def group_index(kind: str, field: str, grouping: str) -> np.ndarray:
 class TuneSpec:
     """Which gains are tuned and how they are grouped."""
 
-    fields: tuple = (("inertia", "group"), ("damping", "joint"), ("stiffness", "all"), ("deadband", "group"),
-                     ("cutoff_hz", "all"))
-    """(field, grouping) pairs; fields of :data:`TUNABLE`, groupings of :data:`GROUPS`."""
+    fields: tuple = JOINT_LAW.tuning.spec
+    """(field, grouping) pairs: fields of the law's ``tuning.fields``, groupings of its ``tuning.groupings``."""
     theta_max: float = math.log(10.0)
     """Bound on |theta| (a factor of 10 either way by default)."""
-    kind: str = "admittance"
-    """The gains tuned: ``"admittance"`` (joint space, AdmittanceGains) or ``"cartesian"`` (CartesianGains)."""
+    kind: str = JOINT_LAW.name
+    """The law whose gains are tuned (a name of :func:`gen3jax.control.laws.tunable_laws`)."""
     caps: tuple = ()
     """Upper bounds in the gains' own units, tighter than the plausible ranges: ``(field, (cap per group or
     None, ...))`` pairs of tuned fields, e.g. ``(("damping", (30.0, None)),)`` for a Cartesian translational
@@ -96,10 +80,8 @@ class TuneSpec:
     def __post_init__(self):
         object.__setattr__(self, "fields", tuple(tuple(f) for f in self.fields))
         object.__setattr__(self, "caps", tuple((f, tuple(v)) for f, v in self.caps))
-        if self.kind not in KINDS:
-            raise ValueError(f"TuneSpec: kind must be one of {KINDS}, got {self.kind!r}")
-        tunable = TUNABLE if self.kind == "admittance" else CARTESIAN_TUNABLE
-        groups = tuple(GROUPS) if self.kind == "admittance" else ("each", "group", "all")
+        _, tuning = tuning_of(self.kind)
+        tunable, groups = tuning.fields, tuning.groupings
         seen = set()
         for item in self.fields:
             if len(item) != 2 or item[0] not in tunable or item[1] not in groups:
@@ -124,14 +106,14 @@ class TuneSpec:
                                  f"got {list(values)!r}")
 
     def check(self, config: ControllerConfig) -> None:
-        """ValueError for a field the controller config does not read (or gains of another mode)."""
-        if (config.mode == "cartesian") != (self.kind == "cartesian"):
+        """ValueError for gains of another law than the config's, or a field the config does not read."""
+        law, tuning = tuning_of(self.kind)
+        if config.law is not law:
             raise ValueError(f"TuneSpec: kind {self.kind!r} gains do not fit ControllerConfig(mode={config.mode!r})")
-        if self.kind == "cartesian":
-            return
-        unused = {"diagonal": "inertia_scale", "scaled_m": "inertia"}[config.inertia]
-        if any(f == unused for f, _ in self.fields):
-            raise ValueError(f"TuneSpec: {unused!r} has no effect with ControllerConfig(inertia={config.inertia!r})")
+        for unused in tuning.unused(config):
+            if any(f == unused for f, _ in self.fields):
+                raise ValueError(f"TuneSpec: {unused!r} has no effect with "
+                                 f"ControllerConfig(inertia={config.inertia!r})")
 
     def init(self, dtype=jnp.float32) -> dict:
         """theta = 0 (the defaults): ``{field: array (n_groups,)}``."""
@@ -143,20 +125,17 @@ class TuneSpec:
 
     def bounds(self, base) -> tuple[dict, dict]:
         """``(lo, hi)``: per field, the theta range (n_groups,) that keeps every entry within +-theta_max and
-        within the field's plausible range (:data:`gen3jax.control.gains.BOUNDS` or
-        :data:`gen3jax.control.cartesian.BOUNDS`, an open end moved in by 0.1 %) for every entry of its group."""
-        if self.kind == "cartesian":
-            from gen3jax.control.cartesian import BOUNDS as table
-        else:
-            from gen3jax.control.joint import BOUNDS as table
+        within the field's plausible range (the law's ``bounds``, an open end moved in by 0.1 %) for every entry
+        of its group."""
+        law, tuning = tuning_of(self.kind)
         lo, hi = {}, {}
         for field, grouping in self.fields:
             idx = group_index(self.kind, field, grouping)
             b = np.asarray(getattr(base, field), dtype=float).reshape(-1)
-            b = np.where(b > 0, b, FLOORS.get(field, 0.0))
-            bound = table[field]
-            low = bound.lo * 1.001 if (bound.lo_open if self.kind == "cartesian" else False) else bound.lo
-            high = bound.hi * (0.999 if getattr(bound, "hi_open", False) else 1.0)
+            b = np.where(b > 0, b, tuning.floors.get(field, 0.0))
+            bound = law.bounds[field]
+            low = bound.lo * 1.001 if bound.lo_open else bound.lo
+            high = bound.hi * (0.999 if bound.hi_open else 1.0)
             with np.errstate(divide="ignore"):  # 1e-12 inside: b exp(theta) at a corner rounds past its edge
                 t_lo, t_hi = np.log(np.maximum(low, 0.0) / b) + 1e-12, np.log(high / b) - 1e-12
             n = int(idx.max()) + 1
@@ -183,19 +162,16 @@ class TuneSpec:
 
     def gains(self, base, theta: dict):
         """The gains of ``theta`` (traceable; differentiable w.r.t. theta)."""
+        _, tuning = tuning_of(self.kind)
         changes = {}
         for field, grouping in self.fields:
             b = getattr(base, field)
-            b = jnp.where(b > 0, b, FLOORS.get(field, 0.0))
+            b = jnp.where(b > 0, b, tuning.floors.get(field, 0.0))
             factor = jnp.exp(theta[field][group_index(self.kind, field, grouping)].astype(b.dtype))
             changes[field] = b * factor.reshape(jnp.shape(b))
-            if self.kind == "cartesian" and field in LINKED:
-                changes[LINKED[field]] = getattr(base, LINKED[field]) * factor.reshape(jnp.shape(b))
-        g = base._replace(**changes)
-        if self.kind == "cartesian":
-            cap = GUARD_PASSIVITY * 4.0 * jnp.min(g.damping / g.mass)
-            g = g._replace(guard_rate=jnp.minimum(g.guard_rate, cap))
-        return g
+            if field in tuning.linked:
+                changes[tuning.linked[field]] = getattr(base, tuning.linked[field]) * factor.reshape(jnp.shape(b))
+        return tuning.constrain(base._replace(**changes))
 
 
 def theta_to_json(theta: dict) -> dict:
@@ -214,14 +190,19 @@ def theta_from_json(spec: TuneSpec, d: dict, dtype=jnp.float32) -> dict:
     return out
 
 
-CARTESIAN_FIELDS = (("mass", "group"), ("damping", "group"), ("deadband", "each"), ("cutoff_hz", "all"),
-                    ("hold_gain", "all"), ("observer_gain", "all"), ("guard_threshold", "all"), ("intent", "all"))
-"""The default fields of mode ``"cartesian"`` (11 parameters: two groups for mass, damping and deadband)."""
+CARTESIAN_FIELDS = CARTESIAN_LAW.tuning.spec
+"""The default fields of the Cartesian law (11 parameters: two groups for mass, damping and deadband)."""
+
+
+def law_spec(kind: str, fields=None, theta_max: float = math.log(10.0)) -> TuneSpec:
+    """A :class:`TuneSpec` of the law ``kind``; ``fields`` None: the law's default ``tuning.spec``."""
+    _, tuning = tuning_of(kind)
+    return TuneSpec(fields=tuning.spec if fields is None else fields, theta_max=theta_max, kind=kind)
 
 
 def cartesian_spec(fields=CARTESIAN_FIELDS, theta_max: float = math.log(10.0)) -> TuneSpec:
-    """A :class:`TuneSpec` of mode ``"cartesian"``."""
-    return TuneSpec(fields=fields, theta_max=theta_max, kind="cartesian")
+    """A :class:`TuneSpec` of the Cartesian law (:func:`law_spec`)."""
+    return law_spec(CARTESIAN_LAW.name, fields, theta_max)
 
 
 def checked_gains(spec: TuneSpec, base, theta: dict):

@@ -26,9 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gen3jax.control.cartesian import CartesianGains, default_cartesian_gains
-from gen3jax.control.joint import AdmittanceGains, default_gains
-from gen3jax.control.paper import PaperGains, default_paper_gains
+from gen3jax.control.laws import DEFAULT_LAW, LAWS, get_law
 from gen3jax.control.step import ControllerConfig, make_step
 from gen3jax.model.types import Model
 from gen3jax.sim import mjx_rollout, sharding
@@ -53,21 +51,19 @@ class StudyResult(NamedTuple):
     summary: dict
 
 
-MODES = ("admittance", "paper", "cartesian")
+MODES = tuple(LAWS)
+"""The laws a study runs (:data:`gen3jax.control.laws.LAWS`)."""
 
 
 def controller_for(model: Model, mode: str, gains=None, inertia: str = "diagonal"):
-    """``(gains, config_factory)`` of a controller: mode ``"admittance"`` (default or given gains),
-    ``"paper"`` (the report's P-law with :func:`default_paper_gains`, or given PaperGains) or ``"cartesian"``
-    (:func:`gen3jax.control.cartesian.default_cartesian_gains` of the 1 kHz rate, or given
-    CartesianGains)."""
+    """``(gains, config_factory)`` of a controller: the law ``mode`` (one of :data:`MODES`) with its 1 kHz defaults
+    (``LAW.default_gains``) or the given gains of its type."""
     if mode not in MODES:
         raise ValueError(f"mode: must be one of {MODES}, got {mode!r}")
+    law = get_law(mode)
     if gains is None:
-        gains = {"admittance": default_gains, "paper": default_paper_gains,
-                 "cartesian": default_cartesian_gains}[mode](model)
-    kind = {AdmittanceGains: "admittance", PaperGains: "paper", CartesianGains: "cartesian"}.get(type(gains))
-    if kind != mode:
+        gains = law.default_gains(model, DT)
+    if not isinstance(gains, law.gains_type):
         raise ValueError(f"mode {mode!r} does not match gains of kind {type(gains).__name__}")
 
     def config(divisor: int) -> ControllerConfig:
@@ -116,7 +112,7 @@ def score_rollouts(model: Model, scn: sim_scenarios.Scenarios, rec, eps: float =
 
 
 def run_study(model: Model, *, n: int = 64, seed: int = 0, dist: sim_scenarios.ScenarioDist = RECOVERY_DIST,
-              mode: str = "admittance", gains=None, backend: str = "mjx", eps: float = figures.RECOVERY_EPS_M,
+              mode: str = DEFAULT_LAW, gains=None, backend: str = "mjx", eps: float = figures.RECOVERY_EPS_M,
               noise: bool = True) -> StudyResult:
     """Draw, simulate and score a study (module docstring)."""
     if not (math.isfinite(eps) and eps > 0):

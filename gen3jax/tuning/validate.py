@@ -26,7 +26,7 @@ from gen3jax.tuning.results import read_json, write_results
 def add_mjx_validation(config: TuneConfig, model, base, tuned: dict, results: dict, log) -> None:
     """Curves, figures and comparison on the MJX evaluation plant, the ratio, and the CPU spot check, into
     ``results`` (module docstring); ``base``: the hand-set defaults, ``tuned``: ``{name: gains}``."""
-    mode = "cartesian" if config.problem.mode == "cartesian" else "admittance"
+    mode = config.problem.mode
     log(f"validating in MJX ({config.validation.n_val} held-out scenarios, joint limits as constraints) ...")
     t0 = time.perf_counter()
     val = heldout.MjxValidation(config, model)
