@@ -514,7 +514,7 @@ def test_torque_offset_zeroing_in_the_candle_pose(standin, model):
             arm.zero_torque_offsets()
 
 
-# ------------------------------------------------------------------- issue 12: ready for a real Gen3
+# --- ready for a real Gen3 ------------------------------------------------------------------------
 HIGH_PERIOD_S = 0.025
 
 

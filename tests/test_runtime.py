@@ -303,7 +303,7 @@ def test_tool_positions_come_from_kinematics_without_a_simulated_hand():
     assert np.all(np.isnan(res.log["hand_force"]))  # unknown on this backend, not zero
 
 
-# --- safe on every exit, signal and sensor fault (issue 12) ------------------------------------
+# --- safe on every exit, signal and sensor fault -------------------------------------------------
 
 
 class ThreadedArm(FakeArm):
