@@ -1,5 +1,6 @@
-"""The package's layers: each package imports only from the packages below it (no cycle), no private
-name crosses a package, and gen3jax modules are imported under their own names (no short aliases).
+"""The package's layers: each package imports only from the packages below it (no cycle), no module
+imports itself back through others (no cycle between modules either), no private name crosses a
+package, and gen3jax modules are imported under their own names (no short aliases).
 
 A pure syntax walk over every module (``ast``; nothing is imported), so it checks imports inside
 functions too.
@@ -38,8 +39,9 @@ def package_of(module: str) -> str:
     return ".".join(parts[:2])
 
 
-def module_name(path: pathlib.Path) -> str:
-    rel = path.relative_to(ROOT.parent).with_suffix("")
+def module_name(path: pathlib.Path, root: pathlib.Path = ROOT) -> str:
+    """Dotted module name of a file under ``root`` (``gen3jax/control/step.py`` -> ``gen3jax.control.step``)."""
+    rel = path.relative_to(root.parent).with_suffix("")
     parts = list(rel.parts)
     if parts[-1] == "__init__":
         parts.pop()
@@ -96,3 +98,79 @@ def test_the_check_finds_an_upward_import(tmp_path):
     found = list(imports(bad))
     assert found == [(2, "gen3jax.cli", [("main", "m")])]
     assert RANK[package_of(found[0][1])] > RANK["gen3jax.control"]
+
+
+def module_edges(path: pathlib.Path, root: pathlib.Path) -> set[str]:
+    """The gen3jax modules a file imports, those inside functions too: ``import a.b`` imports ``a.b``,
+    ``from a import b`` imports the module ``a.b`` where ``b`` is one (a file or a package under
+    ``root``), else ``a``; relative imports are resolved against the file's package."""
+    here = module_name(path, root)
+    package = here if path.name == "__init__.py" else here.rpartition(".")[0]
+    top = root.name
+
+    def is_module(name: str) -> bool:
+        rel = pathlib.Path(*name.split(".")[1:])
+        return (root / rel).with_suffix(".py").is_file() or (root / rel / "__init__.py").is_file()
+
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names if alias.name.split(".")[0] == top)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                source = ".".join(base + ([node.module] if node.module else []))
+            else:
+                source = node.module or ""
+            if source.split(".")[0] != top:
+                continue
+            for alias in node.names:
+                candidate = f"{source}.{alias.name}"
+                found.add(candidate if is_module(candidate) else source)
+    found.discard(here)
+    return found
+
+
+def import_graph(root: pathlib.Path) -> dict[str, set[str]]:
+    """Module name -> the modules of the package it imports (only those that exist under ``root``)."""
+    paths = sorted(root.rglob("*.py"))
+    names = {module_name(p, root) for p in paths}
+    return {module_name(p, root): module_edges(p, root) & names for p in paths}
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Every elementary cycle of the graph, each once: it starts at its smallest module name and ends
+    there again (``[a, b, a]``). A depth-first search from each module through larger names only."""
+    found = []
+    for start in sorted(graph):
+        stack = [(start, [start])]
+        while stack:
+            node, path = stack.pop()
+            for successor in sorted(graph[node], reverse=True):
+                if successor == start:
+                    found.append(path + [start])
+                elif successor > start and successor not in path:
+                    stack.append((successor, path + [successor]))
+    return sorted(found)
+
+
+def test_no_import_cycle_between_modules():
+    """No module imports, directly or through others, a module that imports it back (imports inside
+    functions count: they run, and an order that works today depends on who is imported first)."""
+    found = cycles(import_graph(ROOT))
+    assert found == [], f"{len(found)} import cycles:\n" + "\n".join(" -> ".join(c) for c in found)
+
+
+def test_the_cycle_check_finds_a_cycle_through_a_function(tmp_path):
+    """A synthetic package: a.py imports b at the top, b.py imports a's module inside a function
+    (``from pkg import a``), c.py imports b by a relative import and nothing imports c back. The
+    check must find exactly the one cycle pkg.a -> pkg.b -> pkg.a."""
+    package = tmp_path / "pkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "a.py").write_text("import pkg.b\n")
+    (package / "b.py").write_text("def f():\n    from pkg import a\n    return a\n")
+    (package / "c.py").write_text("from . import b\nfrom .b import f\n")
+    graph = import_graph(package)
+    assert graph == {"pkg": set(), "pkg.a": {"pkg.b"}, "pkg.b": {"pkg.a"}, "pkg.c": {"pkg.b"}}
+    assert cycles(graph) == [["pkg.a", "pkg.b", "pkg.a"]]
