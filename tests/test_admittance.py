@@ -299,6 +299,7 @@ def _synthetic_feedback(model, n, dt):
     return batch._replace(tau=jnp.stack([tau, G - 0.5 * push]))  # scenario 2: a softer push
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "config",
     [ControllerConfig(inertia="scaled_m"), ControllerConfig(observer="direct", output="torque")],

@@ -248,12 +248,3 @@ def test_the_runner_drives_the_kortex_backend_at_40_hz(kortex_standin):
     assert res.log["q"][-1, 0] - q0[0] > 0.01
     assert np.isfinite(res.log["tool_position"]).all() and np.isnan(res.log["hand_force"]).all()
     np.testing.assert_allclose(np.diff(res.log["t"]), 0.025, atol=1e-9)  # the stand-in's clock
-
-
-def test_report_measured_values(untouched, dragged, pushed_paper, pushed_admittance, capsys):
-    # Not a check: prints the figures the thresholds above were set from (pytest -s shows them).
-    keys = ("drift_m", "tracking_rms_m", "stop_time_s", "peak_force_N", "oscillation_index", "limit_violations")
-    with capsys.disabled():
-        for name, (_, _, s) in (("untouched", untouched), ("dragged", dragged), ("paper k=1000", pushed_paper),
-                                ("admittance push", pushed_admittance)):
-            print(f"\n{name:16s} " + " ".join(f"{k}={s[k]:.4g}" for k in keys))

@@ -38,6 +38,7 @@ def setup():
     return model, mjx_rollout.make_plant(model), default_gains(model), scenarios.sample(DIST, 2, 11, model)
 
 
+@pytest.mark.slow
 def test_gradient_matches_central_differences(setup):
     """d loss / d theta along a random direction, reverse mode through 600 periods of mjx.step, the servo,
     sensors (with noise), delay buffer, hand, push and controller, against central differences.
@@ -321,6 +322,7 @@ def cart_setup():
             scenarios.sample(CART_DIST, 2, 5, model))
 
 
+@pytest.mark.slow
 def test_cartesian_gradient_matches_central_differences(cart_setup):
     """The Cartesian law (eigvalsh of J J^T, Cholesky least squares, dead zones, guard, hold) through 550
     periods of the closed loop with a release, an unknown tool, sensor offsets and the servo lag: the full
