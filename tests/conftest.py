@@ -6,6 +6,13 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "disable")
+# XLA's CPU backend with LLVM at -O0, for this process and the subprocesses it starts (the CLI, the
+# notebooks' kernels, the sharding script). The tests check values, not speed: the HLO passes (fusion,
+# the float64 program) are those of a default build, and only the machine code is less optimised, which
+# changes results at rounding level (the suite's tolerances are set far above it). Measured on the MJX
+# rollout of 600 periods (3 scenarios, 2 cores): compiled in 79 s instead of 135 s, run 4x slower (3 s).
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 import jax  # noqa: E402
 

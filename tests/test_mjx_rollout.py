@@ -179,7 +179,9 @@ def test_whole_use_scenarios_match_run_loop(setup):
     1-3 ms; noise-free.
 
     The joint-space law (the compiled controller of the test above; a new scenario pytree, so one more
-    forward compilation). Agreement 1e-9 as above: the same equations behind the same boundary functions.
+    forward compilation). 3 scenarios, as above: the run without the added fields then has the shapes of
+    the test above and reuses its compiled rollout. Agreement 1e-9 as above: the same equations behind
+    the same boundary functions.
     Both plants fill the delay line by running the sensors at rest before t = 0 (``delay`` cycles), so a
     sensor offset has decayed alike by t = 0 (exp(-delay dt / 60 s): 5e-5 relative at 3 ms, which the
     comparison sees: filling the MJX line with copies of the first sample differed by up to 7.6e-6 rad).
@@ -190,7 +192,7 @@ def test_whole_use_scenarios_match_run_loop(setup):
         hand_hold_s=(0.05, 0.1), release=True, push_force=(15.0, 30.0), push_duration=(0.02, 0.05),
         push_onset=(0.1, 0.2), delay=(1, 3), noise_std=(0.0, 0.0), offset_std=(0.0, 0.0), tool_mass=(0.3, 0.5),
         sensor_offset=(0.2, 0.5), servo_lag=(0.015, 0.035))
-    scn = scenarios.sample(dist, 2, 4, model)
+    scn = scenarios.sample(dist, 3, 4, model)
     assert np.asarray(scn.delay).min() > 0
     _, rec = mjx_rollout.simulate(plant, CFG, gains, scn)
     step = make_step(model, CFG.controller)
