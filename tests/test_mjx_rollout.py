@@ -172,6 +172,7 @@ def test_simarm_trace_lines_up_with_the_run_log(setup):
     np.testing.assert_allclose(log["q"][1:], np.pi - np.mod(np.pi - q_true, 2 * np.pi), rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_whole_use_scenarios_match_run_loop(setup):
     """The fields added with the whole use reach both plants alike: an unknown tool's weight (MJX: J^T F
     through qfrc_applied; SimArm: a second push through xfrc_applied), constant sensor offsets (the sensor
@@ -179,8 +180,9 @@ def test_whole_use_scenarios_match_run_loop(setup):
     1-3 ms; noise-free.
 
     The joint-space law (the compiled controller of the test above; a new scenario pytree, so one more
-    forward compilation). 3 scenarios, as above: the run without the added fields then has the shapes of
-    the test above and reuses its compiled rollout. Agreement 1e-9 as above: the same equations behind
+    forward compilation; the slow tier). 3 scenarios, as above: the run without the added fields then has
+    the shapes of the test above and reuses its compiled rollout (from the persistent cache after plain
+    ``pytest``). Agreement 1e-9 as above: the same equations behind
     the same boundary functions.
     Both plants fill the delay line by running the sensors at rest before t = 0 (``delay`` cycles), so a
     sensor offset has decayed alike by t = 0 (exp(-delay dt / 60 s): 5e-5 relative at 3 ms, which the

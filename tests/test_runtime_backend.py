@@ -137,13 +137,18 @@ def test_a_delayed_arm_runs_from_the_start(model, latency, jitter, backend):
                          ids=["cartesian", "torque", "paper"])
 def test_every_mode_and_output_runs_native_in_the_loop(model, config):
     """make_controller's native init and step against XLA's on 30 cycles of a SimArm drag (1e-12 relative
-    per cycle, as tests/test_native.py); the runner takes either unchanged."""
+    per cycle, as tests/test_native.py); the runner takes either unchanged.
+
+    The C of these steps is built at -O0 (``opt_level="O0"``, as tests/test_native.py builds it): the same
+    generated code and the same path through make_controller, in seconds instead of minutes of the
+    C compiler's optimiser; the default level is built and run by the ``runs`` fixture above."""
     from gen3jax.runtime.backend import example_gains
 
     gains = example_gains(model, config)
     runs = {}
     for backend in ("native", "xla"):
-        controller = make_controller(model, config, backend)
+        options = {"opt_level": "O0"} if backend == "native" else {}
+        controller = make_controller(model, config, backend, **options)
         arm = SimArm(model, hand="push", seed=2, backend="xla")
         runs[backend] = run_loop(arm, controller, gains, LoopConfig(duration_s=0.03))
         assert runs[backend].log.meta["backend"] == backend
