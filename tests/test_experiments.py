@@ -52,6 +52,7 @@ def test_drag_and_drop(tmp_path, capsys):
         assert report[mode]["dragged_m"] > 0.15  # of the 20 cm dragged
 
 
+@pytest.mark.slow
 def test_recovery_study(tmp_path, capsys):
     module = script("recovery_study")
     gains = TUNING_RUN / "gains_tuned.json"  # Cartesian gains: run under the Cartesian law, by their kind
@@ -75,6 +76,7 @@ def test_recovery_study_bad_gains(tmp_path, capsys):
     assert "--gains" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_guide_and_repeat(tmp_path, capsys):
     module = script("guide_and_repeat")
     assert module.main(["--quick", "--out", str(tmp_path)]) == 0
@@ -94,6 +96,7 @@ def test_guide_and_repeat(tmp_path, capsys):
     assert report["replay_pushed"]["detections"] >= 1  # the push is seen
 
 
+@pytest.mark.slow
 def test_interrupting(tmp_path, capsys):
     module = script("interrupting")
     assert module.main(["--quick", "--out", str(tmp_path)]) == 0

@@ -74,6 +74,25 @@ VISCOUS = control_law.ControlLaw(
 )
 
 
+def test_a_registered_law_drags_the_simulated_arm(monkeypatch):
+    """The registered law through ``run_loop`` on the SimArm (XLA): the scripted hand pulls the tool and the law's
+    joint speeds move it after the hand (more than 1 cm), with no stop."""
+    from gen3jax.robot.sim_arm import SimArm
+    from gen3jax.runtime.controller import make_controller
+    from gen3jax.runtime.loop import LoopConfig, run_loop
+
+    monkeypatch.setitem(laws.LAWS, "viscous", VISCOUS)
+    model = gen3()
+    config = ControllerConfig(mode="viscous")
+    arm = SimArm(model, hand="pull", backend="xla")
+    result = run_loop(arm, make_controller(model, config, backend="xla"), VISCOUS.default_gains(model, config.dt),
+                      LoopConfig(rate_hz=1000.0, duration_s=1.0))
+    assert result.stop_reason is None
+    W_p_T = np.asarray(result.log["tool_position"])
+    assert np.linalg.norm(W_p_T[-1] - W_p_T[0]) > 0.01
+
+
+@pytest.mark.slow
 def test_a_registered_law_runs_in_the_loop_and_in_mjx_alike(monkeypatch, tmp_path):
     """One record and one registry entry: the same law, through ``controller_step``, on ``run_loop`` with the CPU
     SimArm and in the batched MJX rollout, agrees to 1e-9 (the tolerance of the MJX parity test: float64 rounding

@@ -20,7 +20,12 @@ def quick(nb) -> None:
     code[0].source = "QUICK = True\n"
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+SLOW = ("04_tuning_and_recovery.py",)
+"""Notebooks in the slow tier (their gradient program alone compiles for most of a minute here)."""
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW else p for p in NOTEBOOKS],
+                         ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs(path, monkeypatch):
     jupytext = pytest.importorskip("jupytext", reason="jupytext is in the test extra: pip install gen3jax[test]")
     nbclient = pytest.importorskip("nbclient", reason="nbclient is in the test extra: pip install gen3jax[test]")

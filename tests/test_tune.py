@@ -399,6 +399,7 @@ def test_cartesian_gradient_matches_central_differences(cart_setup):
     assert ad == pytest.approx(fd, rel=1e-4)
 
 
+@pytest.mark.slow
 def test_cartesian_optimisers_at_equal_env_steps(cart_setup, tmp_path):
     """Adam (cosine schedule), CMA-ES and the (1+1)-ES on the same budget; every theta stays a valid gains
     file; the trace records the env-steps."""
@@ -425,6 +426,7 @@ def test_cartesian_optimisers_at_equal_env_steps(cart_setup, tmp_path):
     assert sel["theta"] == hist.iterates[sel["chosen"]]
 
 
+@pytest.mark.slow
 def test_lbfgs_descends_within_its_evaluations_and_resumes(cart_setup, tmp_path):
     """L-BFGS with its line search: every trial is one loss-and-gradient evaluation (an Adam iteration's
     env-steps), every theta stays inside the bounds, the accepted steps lower the loss, and a resume
