@@ -262,8 +262,8 @@ def test_tune_config_refuses_a_bad_field(doc, message):
 def test_committed_configs_load_and_bad_json_is_refused(tmp_path):
     TuneConfig = tune_config.TuneConfig
     configs = pathlib.Path(__file__).resolve().parents[1] / "configs"
-    assert tune_config.DEFAULT_CONFIG == configs / "tune_default.json"
     default = TuneConfig.from_file(configs / "tune_default.json")
+    assert TuneConfig.from_file(tune_config.DEFAULT_CONFIG) == default  # the checkout's, or the installed copy
     p = default.problem
     assert p.mode == "cartesian" and p.spec.kind == "cartesian" and p.scenarios.release
     assert default.baselines.cmaes and default.validation.backend == "mjx"

@@ -22,6 +22,7 @@ import dataclasses
 import json
 import math
 import pathlib
+import sys
 
 from gen3jax.control.laws import get_law, tunable_laws
 from gen3jax.control.step import ControllerConfig
@@ -31,7 +32,17 @@ from gen3jax.sim.plant import DT
 from gen3jax.tuning import gradient, loss, optimize, params
 from gen3jax.tuning.terms import LossScales
 
-DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parents[2] / "configs" / "tune_default.json"
+
+
+def default_config_path() -> pathlib.Path:
+    """``configs/tune_default.json`` of a source checkout, else the copy ``pip install`` puts under
+    ``<prefix>/share/gen3jax/configs`` (``data-files`` in ``pyproject.toml``)."""
+    checkout = pathlib.Path(__file__).resolve().parents[2] / "configs" / "tune_default.json"
+    installed = pathlib.Path(sys.prefix) / "share" / "gen3jax" / "configs" / "tune_default.json"
+    return checkout if checkout.is_file() or not installed.is_file() else installed
+
+
+DEFAULT_CONFIG = default_config_path()
 """The committed default run (the Cartesian law, guard included): what ``gen3jax tune`` runs without ``--config``."""
 INERTIA_MODES = ("diagonal", "scaled_m")
 """Values of :attr:`ProblemConfig.inertia` (:class:`gen3jax.control.step.ControllerConfig`)."""
