@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from gen3jax.bench.feel_matrix import HOLD_S, STILL_S, TOOL_COM_M, TWIST_LEVER_M, WATCH_S, ZERO_S, Scenario
+from gen3jax.control import cartesian
 from gen3jax.control.laws import get_law
 
 RIPPLE_WINDOW_S = 1.0
@@ -96,8 +97,9 @@ def run_scenario(sc: Scenario, mode: str, gains_for, controllers: dict, seed: in
            "stop_reason": result.stop_reason, "limit_violations": counts["any"],
            "tool_kg": None if tool is None else tool.mass}
     state = result.state
-    cart = getattr(state, "cart", None)
-    row["guard_level"] = float(np.exp(cart.guard.log_level)) if cart is not None else None
+    law_state = state.law_state  # the Cartesian law's carries its oscillation guard
+    row["guard_level"] = (float(np.exp(law_state.guard.log_level)) if isinstance(law_state, cartesian.CartesianState)
+                          else None)
     row.update(trace_figures(sc, arm.trace(), hand, arm_model))
     return row
 
