@@ -33,7 +33,6 @@ from gen3jax.tuning import gradient, loss, optimize, params
 from gen3jax.tuning.terms import LossScales
 
 
-
 def default_config_path() -> pathlib.Path:
     """``configs/tune_default.json`` of a source checkout, else the copy ``pip install`` puts under
     ``<prefix>/share/gen3jax/configs`` (``data-files`` in ``pyproject.toml``)."""
