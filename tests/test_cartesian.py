@@ -126,6 +126,7 @@ def test_zeroing_waits_for_a_steady_estimate(gains, steps):
     assert float(state.zero.guiding) == 0.0
 
 
+@pytest.mark.slow
 def test_step_is_jittable_vmaps_and_differentiates(gains):
     # A batch of two damping values through vmap equals two single calls; the gradient of a short
     # rollout w.r.t. the damping is finite and non-zero (what an MJX tuning run needs).
@@ -186,6 +187,7 @@ def cartesian_controller():
     return make_controller(MODEL, ZEROING)
 
 
+@pytest.mark.slow
 def test_guard_stops_the_oscillation_of_a_stiff_grip(gains, cartesian_controller):
     # A braced hand (5000 N/m, 10 N s/m: stiffer and less damped than the default design allows) drives
     # the light default feel into a growing oscillation; the guard raises damping and mass until it

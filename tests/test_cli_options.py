@@ -212,6 +212,7 @@ TODAY_KEYS = ("effort_Ns", "peak_force_N", "tracking_rms_m", "drift_m", "stop_ti
 """The keys of ``gen3jax demo --json`` before the Cartesian default (they stay)."""
 
 
+@pytest.mark.slow
 def test_demo_json_keeps_its_keys_and_adds_the_feel_figures(tmp_path, monkeypatch, capsys, jax_cache_kept):
     """1.5 s of the demo's hand path (XLA): gripped at 0.5 s, not yet let go, so the release figures are null."""
     from gen3jax.sessions.drag import FEEL_KEYS

@@ -33,6 +33,7 @@ def finite(*values) -> bool:
     return all(isinstance(v, int | float) and math.isfinite(v) for v in values)
 
 
+@pytest.mark.slow
 def test_drag_and_drop(tmp_path, capsys):
     module = script("drag_and_drop")
     assert module.main(["--quick", "--out", str(tmp_path)]) == 0

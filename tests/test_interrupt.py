@@ -170,6 +170,7 @@ def test_step_vmaps_over_a_batch_of_arms():
     assert cmd.shape == (3, 7) and out.mode.shape == (3,) and out.move.q.shape == (3, 2, 7)
 
 
+@pytest.mark.slow
 def test_the_machine_at_the_kortex_high_level_rate():
     """40 Hz (Kortex high-level joint speeds) on the 1 kHz simulated arm: same behaviour, coarser steps."""
     config = interrupt.InterruptConfig(ControllerConfig(dt=0.025))

@@ -20,8 +20,9 @@ def quick(nb) -> None:
     code[0].source = "QUICK = True\n"
 
 
-SLOW = ("04_tuning_and_recovery.py",)
-"""Notebooks in the slow tier (their gradient program alone compiles for most of a minute here)."""
+SLOW = ("03_interrupt_and_teach.py", "04_tuning_and_recovery.py")
+"""Notebooks in the slow tier (04's gradient program alone compiles for most of a minute here, 03 compiles the
+interrupt machine)."""
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW else p for p in NOTEBOOKS],

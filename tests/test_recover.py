@@ -72,6 +72,7 @@ def test_study_is_reproducible_from_its_seed(model):
     assert np.all(a.metrics["push_deviation_m"] > 0)  # every scenario was pushed off the hand
 
 
+@pytest.mark.slow
 def test_recover_cli_json_and_plots(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("GEN3JAX_CACHE_DIR", str(tmp_path / "cache"))
     cfg = tmp_path / "dist.json"

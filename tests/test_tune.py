@@ -73,6 +73,7 @@ def test_gradient_matches_central_differences(setup):
     assert np.all(np.isfinite(flat_t)) and not np.allclose(flat_t, flat)
 
 
+@pytest.mark.slow
 def test_adam_lowers_the_loss_and_resumes(setup, tmp_path):
     model, plant, base, scn = setup
     ck = tmp_path / "checkpoint.json"
@@ -95,6 +96,7 @@ def test_adam_lowers_the_loss_and_resumes(setup, tmp_path):
     save_gains(tmp_path / "g.json", tuned)  # a valid gains file
 
 
+@pytest.mark.slow
 def test_random_search_budget(setup, monkeypatch):
     model, plant, base, scn = setup
     hist = baselines.random_search(PROBLEM, plant, base, scn, env_steps=3 * 2 * 600 + 10, sigma=0.3, seed=1,
@@ -317,6 +319,7 @@ def test_resume_refuses_a_checkpoint_of_another_config(setup, tmp_path):
         tune.run(config, tmp_path, resume=True, progress=False, log=lambda *a: None)
 
 
+@pytest.mark.slow
 def test_validate_only_a_stopped_run(setup, tmp_path):
     """A run stopped during its validation leaves gains files and a checkpoint; validate_run finishes it.
 
@@ -461,6 +464,7 @@ def test_lbfgs_descends_within_its_evaluations_and_resumes(cart_setup, tmp_path)
         gradient.lbfgs(CART_PROBLEM, plant, base, scn, evaluations=0, progress=False)
 
 
+@pytest.mark.slow
 def test_lbfgs_leaves_a_pressed_bound_out_of_its_model(monkeypatch):
     """A cap the loss presses on (the damping's feel bound) takes no part in the quasi-Newton model: on
     quadratics of condition 1e3 whose unconstrained minimum lies beyond the cap, 60 evaluations close the

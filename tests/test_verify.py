@@ -96,6 +96,7 @@ def test_pykinovagen3(states):
     assert len(rows) == 3 and all(r.passed for r in rows), rows
 
 
+@pytest.mark.slow
 def test_verify_command_json(capsys):
     from gen3jax.cli import main
 
