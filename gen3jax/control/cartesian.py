@@ -489,12 +489,6 @@ def cartesian_step(model: Model, config, g: CartesianGains, state: ControllerSta
     return new, v
 
 
-def check_frame(frame: str) -> None:
-    """ValueError unless ``frame`` is one of :data:`FRAMES`."""
-    if frame not in FRAMES:
-        raise ValueError(f"ControllerConfig: frame must be one of {FRAMES}, got {frame!r}")
-
-
 GUARD_PASSIVITY = 0.99
 """Tuning: the guard's rate is capped at this fraction of 4 min(D / M) (the passivity of its mass growth)."""
 
@@ -519,7 +513,6 @@ LAW = ControlLaw(
     zero_s=ZERO_S,
     needs_bias=lambda config: config.observer == "direct",
     needs_mass=lambda config: False,
-    check_config=lambda config: check_frame(config.frame),
     tuning=Tuning(
         fields=("mass", "damping", "deadband", "cutoff_hz", "hold_gain", "null_damping", "null_deadband",
                 "observer_gain", "guard_threshold", "guard_rate", "guard_max", "intent", "intent_power", "accel_max"),

@@ -201,6 +201,8 @@ def validate_admittance_gains(gains: AdmittanceGains) -> None:
     torque cut-off below its Nyquist frequency, floors on damping and inertia). Skipped for traced
     values (inside jit/grad), where the checks cannot run.
     """
+    if not isinstance(gains, AdmittanceGains):
+        raise TypeError(f"gains: expected AdmittanceGains, got {type(gains).__name__}")
     check_fields(gains, SHAPES, BOUNDS, SIGNS)
 
 
@@ -261,11 +263,6 @@ def joint_command(model: Model, config, g: AdmittanceGains, state: ControllerSta
     return new, command
 
 
-def _check_config(config) -> None:
-    if config.inertia not in INERTIAS:
-        raise ValueError(f"ControllerConfig: inertia must be one of {INERTIAS}, got {config.inertia!r}")
-
-
 LAW = ControlLaw(
     name="admittance",
     summary="joint-space admittance: a virtual mass-damper per joint",
@@ -279,7 +276,6 @@ LAW = ControlLaw(
     zero_s=0.0,
     needs_bias=lambda config: config.observer == "direct" or config.output == "torque",
     needs_mass=lambda config: config.inertia == "scaled_m" or config.output == "torque",
-    check_config=_check_config,
     tuning=Tuning(
         fields=("inertia", "inertia_scale", "damping", "stiffness", "deadband", "cutoff_hz"),
         spec=(("inertia", "group"), ("damping", "joint"), ("stiffness", "all"), ("deadband", "group"),

@@ -6,7 +6,8 @@ its command of one sample, what it needs from the dynamics, its outputs and zero
 may move. The dispatcher :func:`gen3jax.control.step.controller_step` runs every law the same way
 (the common checks of the sample, the dynamics terms the law asks for, then ``law.command``); the
 registry :data:`gen3jax.control.laws.LAWS` names them. A new law is one module that defines a
-``LAW`` plus one line in the registry.
+``LAW`` plus one line in the registry (tuning's stability-margin term knows the joint-space and the
+Cartesian laws only: :func:`gen3jax.tuning.loss.margins`).
 
 Every law shares :class:`ControllerState` (the torque estimate, its zeroing, the last command), with
 its own state in ``law_state``.
@@ -14,6 +15,7 @@ its own state in ``law_state``.
 
 from __future__ import annotations
 
+import types
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
@@ -147,9 +149,9 @@ class Tuning(NamedTuple):
     """The default ``(field, grouping)`` pairs of a tuning run."""
     groupings: tuple = ("each", "group", "all")
     """How tuned entries may be grouped (:func:`gen3jax.tuning.params.group_index`)."""
-    linked: Mapping[str, str] = {}
+    linked: Mapping[str, str] = types.MappingProxyType({})
     """field -> a field that follows its factor (a dead zone's edge scales with its radius)."""
-    floors: Mapping[str, float] = {}
+    floors: Mapping[str, float] = types.MappingProxyType({})
     """Base value of a field whose default is 0 (a factor of 0 would stay 0)."""
     constrain: Callable[[Any], Any] = identity
     """gains -> gains: the couplings that keep tuned gains valid (traceable)."""
@@ -160,7 +162,7 @@ class Tuning(NamedTuple):
 
 
 class ControlLaw(NamedTuple):
-    """One control law (hashable by identity of its functions: a static part of ``ControllerConfig``'s law).
+    """One control law: a record of data and pure functions, looked up by name (``ControllerConfig.mode``).
 
     ``command(model, config, gains, state, sample) -> (state, command)`` and ``init(model, q) -> law_state`` are
     pure and jit-able; ``config`` is the static :class:`gen3jax.control.step.ControllerConfig`.

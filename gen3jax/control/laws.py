@@ -21,6 +21,8 @@ def get_law(name: str) -> ControlLaw:
     law = LAWS.get(name) if isinstance(name, str) else None
     if law is None:
         raise ValueError(f"unknown control law {name!r}: expected one of {tuple(LAWS)}")
+    if law.name != name:
+        raise ValueError(f"control law registered as {name!r} is named {law.name!r}: register it under its name")
     return law
 
 

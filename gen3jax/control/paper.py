@@ -71,6 +71,8 @@ def default_paper_gains(model: Model, dt: float | None = None) -> PaperGains:
 
 def validate_paper_gains(gains: PaperGains) -> None:
     """Raise ValueError naming the field with a wrong shape, NaN/inf, a bad sign or an implausible value."""
+    if not isinstance(gains, PaperGains):
+        raise TypeError(f"gains: expected PaperGains, got {type(gains).__name__}")
     check_fields(gains, SHAPES, BOUNDS, SIGNS)
 
 

@@ -76,8 +76,7 @@ class ControllerConfig:
     def __post_init__(self):
         if not isinstance(self.mode, str) or self.mode not in LAWS:
             raise ValueError(f"ControllerConfig: mode must be one of {tuple(LAWS)}, got {self.mode!r}")
-        for field, allowed in (("inertia", INERTIAS), ("observer", OBSERVERS), ("output", OUTPUTS),
-                               ("frame", FRAMES)):
+        for field, allowed in (("inertia", INERTIAS), ("observer", OBSERVERS), ("output", OUTPUTS)):
             if getattr(self, field) not in allowed:
                 raise ValueError(f"ControllerConfig: {field} must be one of {allowed}, got {getattr(self, field)!r}")
         if not (isinstance(self.dt, int | float) and math.isfinite(self.dt) and self.dt > 0):
@@ -87,10 +86,14 @@ class ControllerConfig:
             what = " or ".join("joint speeds" if o == "velocity" else "joint torques" for o in law.outputs)
             allowed = repr(law.outputs[0]) if len(law.outputs) == 1 else f"one of {law.outputs}"
             raise ValueError(f"ControllerConfig: mode {self.mode!r} commands {what}; output must be {allowed}")
+        if self.frame not in FRAMES:
+            raise ValueError(f"ControllerConfig: frame must be one of {FRAMES}, got {self.frame!r}")
         z = self.zero_s
         if z is not None and not (isinstance(z, int | float) and math.isfinite(z) and 0 <= z <= 10.0):
             raise ValueError(f"ControllerConfig: zero_s must be None or a window in [0, 10] s, got {z!r}")
         law.check_config(self)
+        if law.zero_s is None and z:
+            raise ValueError(f"ControllerConfig: mode {self.mode!r} takes no zeroing; zero_s must be None or 0")
 
     @property
     def law(self) -> ControlLaw:
@@ -125,14 +128,17 @@ def init_state(model: Model, config: ControllerConfig, gains, feedback: Feedback
     ``gains`` is accepted so that every function shares one argument order; no law reads it at init. The
     observer residual starts at the direct estimate, so an arm at rest starts without a transient;
     with zeroing on (``config.zero_samples``) the window starts at it and guiding is off. Jit-compiled
-    (once per model structure, law and zeroing choice); also callable inside jit.
+    (once per model structure, law's init and zeroing choice); also callable inside jit.
     """
     del gains
-    return _init_state(config.mode, config.zero_samples > 0, model, *_inputs(model, feedback))
+    if not isinstance(config, ControllerConfig):
+        raise TypeError(f"init_state(model, config, gains, feedback): config must be a ControllerConfig, "
+                        f"got {type(config).__name__}")
+    return _init_state(config.law.init, config.zero_samples > 0, model, *_inputs(model, feedback))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def _init_state(mode: str, zeroing: bool, model: Model, q, qd, tau) -> ControllerState:
+def _init_state(law_init, zeroing: bool, model: Model, q, qd, tau) -> ControllerState:
     terms = torque_observer.dynamics_terms(model, q, qd, need_bias=True, need_mass=False)
     zero = jnp.zeros_like(q)
     tau_ext = torque_observer.direct_estimate(terms, tau)
@@ -143,7 +149,7 @@ def _init_state(mode: str, zeroing: bool, model: Model, q, qd, tau) -> Controlle
         q_anchor=q,
         observer=torque_observer.observer_init(terms, tau),
         zero=torque_observer.zeroing_init(tau_ext, zeroing),
-        law_state=get_law(mode).init(model, q),
+        law_state=law_init(model, q),
     )
 
 

@@ -56,13 +56,13 @@ def drag_gains(model, mode: str, path, dt: float = 1e-3):
 
     Raises:
       FileNotFoundError, OSError, ValueError: from :func:`gen3jax.control.gains.load_gains` (the message
-        names the file and the field), or a file holding the other mode's gains;
+        names the file and the field), or a file holding another law's gains;
         :class:`gen3jax.control.gains.GainsRateError`: a file tuned at other control rates than ``1 / dt``.
     """
     from gen3jax.control.gains import check_gains_rate, load_gains
 
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode not in LAWS:
+        raise ValueError(f"mode must be one of {tuple(LAWS)}, got {mode!r}")
     law = get_law(mode)
     if path is None:
         return law.default_gains(model, dt)

@@ -93,7 +93,8 @@ class ProblemConfig:
     mode: str = "admittance"
     """The law tuned, one of :data:`MODES` (``"cartesian"``: the Cartesian admittance, its guard included)."""
     scenarios: sim_scenarios.ScenarioDist = sim_scenarios.ScenarioDist()
-    """Training and validation scenarios (one rate divisor; several in mode ``"cartesian"``)."""
+    """Training and validation scenarios (one rate divisor; several for a law with ``tuning.multirate``, the
+    Cartesian one)."""
     spec: params.TuneSpec = params.TuneSpec()
     """The tuned parameters (left at the joint-space default: the law's own, :func:`params.law_spec`)."""
     weights: loss.Weights = loss.Weights()
@@ -109,7 +110,7 @@ class ProblemConfig:
 
     def __post_init__(self):
         _check(self, "problem", integers={"n_train": 1, "seed": 0, "chunk": 1},
-               choices={"mode": MODES, "inertia": INERTIA_MODES})
+               choices={"mode": tunable_laws(), "inertia": INERTIA_MODES})
         if self.spec == params.TuneSpec():
             object.__setattr__(self, "spec", params.law_spec(self.mode))
         for name, kind in (("scenarios", sim_scenarios.ScenarioDist), ("spec", params.TuneSpec),

@@ -112,8 +112,8 @@ class TuneSpec:
             raise ValueError(f"TuneSpec: kind {self.kind!r} gains do not fit ControllerConfig(mode={config.mode!r})")
         for unused in tuning.unused(config):
             if any(f == unused for f, _ in self.fields):
-                raise ValueError(f"TuneSpec: {unused!r} has no effect with "
-                                 f"ControllerConfig(inertia={config.inertia!r})")
+                raise ValueError(f"TuneSpec: {unused!r} has no effect with this ControllerConfig "
+                                 f"(mode={config.mode!r}, inertia={config.inertia!r})")
 
     def init(self, dtype=jnp.float32) -> dict:
         """theta = 0 (the defaults): ``{field: array (n_groups,)}``."""

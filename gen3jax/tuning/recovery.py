@@ -58,8 +58,8 @@ MODES = tuple(LAWS)
 def controller_for(model: Model, mode: str, gains=None, inertia: str = "diagonal"):
     """``(gains, config_factory)`` of a controller: the law ``mode`` (one of :data:`MODES`) with its 1 kHz defaults
     (``LAW.default_gains``) or the given gains of its type."""
-    if mode not in MODES:
-        raise ValueError(f"mode: must be one of {MODES}, got {mode!r}")
+    if mode not in LAWS:
+        raise ValueError(f"mode: must be one of {tuple(LAWS)}, got {mode!r}")
     law = get_law(mode)
     if gains is None:
         gains = law.default_gains(model, DT)
