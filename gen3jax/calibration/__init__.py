@@ -1,1 +1,41 @@
-"""tmp"""
+"""Calibration of the twin to a real arm (issue 24): the excitation, the regressor and the dynamics fit.
+
+Layer 4b: imports only ``types``, ``units``, ``files``, ``model``, ``kinematics`` and ``dynamics``.
+"""
+
+from gen3jax.calibration.excitation import (
+    Excitation,
+    ExcitationError,
+    check_excitation,
+    condition_number,
+    design_excitation,
+    excitation_trajectory,
+)
+from gen3jax.calibration.fit import (
+    CalibrationDataError,
+    DynamicsFit,
+    fit_dynamics,
+    model_with_fit,
+    normalized_parameters,
+    parameter_names,
+    predict_torque,
+)
+from gen3jax.calibration.inertial import log_cholesky_from_pseudo, pseudo_from_log_cholesky
+
+__all__ = [
+    "CalibrationDataError",
+    "DynamicsFit",
+    "Excitation",
+    "ExcitationError",
+    "check_excitation",
+    "condition_number",
+    "design_excitation",
+    "excitation_trajectory",
+    "fit_dynamics",
+    "log_cholesky_from_pseudo",
+    "model_with_fit",
+    "normalized_parameters",
+    "parameter_names",
+    "predict_torque",
+    "pseudo_from_log_cholesky",
+]

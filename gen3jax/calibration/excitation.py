@@ -156,8 +156,8 @@ def identifiable_basis(model: Model, *, n_states: int = 400, seed: int = 0, rtol
     """The column scales (98,) and an orthonormal basis (98, r) of the structurally identifiable subspace.
 
     From the regressor at ``n_states`` random states (positions within limits, speeds and accelerations
-    of the order of the limits); columns are scaled to unit norm there, and the basis holds the right
-    singular vectors with singular values above ``rtol`` times the largest.
+    of the order of the limits); columns are scaled to unit norm there (those at rounding level to 0), and
+    the basis holds the right singular vectors with singular values above ``rtol`` times the largest.
     """
     rng = np.random.default_rng(seed)
     lo = np.where(np.isfinite(model.q_lower), np.asarray(model.q_lower), -np.pi)
@@ -168,8 +168,9 @@ def identifiable_basis(model: Model, *, n_states: int = 400, seed: int = 0, rtol
     W, _ = _full_regressor(model, q, qd, qdd)
     W = W.reshape(-1, W.shape[-1])
     norms = np.linalg.norm(W, axis=0)
-    scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
-    _, s, Vt = np.linalg.svd(W * scale, full_matrices=False)
+    seen = norms > 1e-9 * norms.max()  # a column at rounding level (link 1's Ixx, Iyy, Ixy) is a zero column
+    scale = np.where(seen, 1.0 / np.where(seen, norms, 1.0), 0.0)
+    _, s, Vt = np.linalg.svd(np.linalg.qr(W * scale, mode="r"))  # R's SVD is W's: a square one is quicker
     return scale, Vt[s > rtol * s[0]].T
 
 
@@ -182,8 +183,15 @@ def condition_number(model: Model, exc: Excitation, basis=None, *, n_samples: in
     t = np.arange(n_samples) * exc.period_s / n_samples
     p, pd, pdd = _fourier(exc, t)
     W, _ = _full_regressor(model, np.asarray(exc.q_center) + p, pd, pdd)
-    s = np.linalg.svd((W.reshape(-1, W.shape[-1]) * scale) @ V, compute_uv=False)
-    return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
+    return _cond(W, scale, V)
+
+
+def _cond(W, scale, V) -> float:
+    """sigma_max / sigma_min of (W scale) V, from the eigenvalues of its Gram matrix (r, r): the condition numbers
+    here are below 1e6, so squaring them loses nothing that matters, and it is ~40x quicker than an SVD of W."""
+    A = (W.reshape(-1, W.shape[-1]) * scale) @ V
+    eig = np.linalg.eigvalsh(A.T @ A)
+    return float(np.sqrt(eig[-1] / eig[0])) if eig[0] > 0 else float("inf")
 
 
 @jax.jit
@@ -309,10 +317,9 @@ def design_excitation(model: Model, *, period_s: float = 12.0, harmonics: int = 
         t = np.arange(64) * period_s / 64
         p, pd, pdd = _fourier(exc, t)
         W, tau = _full_regressor(tool_model, qc + p, pd, pdd)
-        s = np.linalg.svd((W.reshape(-1, W.shape[-1]) * basis[0]) @ basis[1], compute_uv=False)
         h = np.asarray(_heights(model, jnp.asarray(qc + p, model.dtype)))
         excess = np.maximum(np.abs(tau) / tau_bound - 1, 0).sum() + np.maximum(min_height_m - h, 0).sum() * 10
-        return np.log(s[0] / max(s[-1], 1e-300)) + 100.0 * excess
+        return np.log(_cond(W, *basis)) + 100.0 * excess
 
     x = rng.normal(size=(2, N_JOINTS, harmonics))
     best, f_best = make(x), None

@@ -23,8 +23,11 @@ Bayesian one at ``prior_weight = 1``: its standard deviations are what is believ
 With thousands of samples at the sensor's noise the data outweigh it on every combination the
 excitation sees; it decides only those it does not see (the split of link 1's I_zz and armature 1,
 the common scale of sensors and inertials). That common scale is exactly unseen without a known
-reference: :math:`s \cdot (Y p + D d) = (s/k)(Y\, k p + D\, k d)`. A tool of known mass in the model
-(``model.payload_mass``) anchors it (its torque is not scaled with p), otherwise the URDF prior does.
+reference: :math:`s \cdot (Y p + D d) = (s/k)(Y\, k p + D\, k d)`. A tool fixed to the flange for the
+whole run does not anchor it either: its pseudo-inertia adds to the last link's, which is fitted
+(:math:`p_7 \to k p_7 + (k-1) p_{tool}` absorbs it). A known tool on for part of the data and off for
+the rest does (``tool_on``: two runs, the tool's torque the only difference); otherwise the URDF prior
+decides the common scale and the report lists it as unseen.
 
 Uncertainty: the Gauss-Newton covariance :math:`(J^\top J)^{-1}` (prior included) mapped to each
 physical parameter. What the excitation could not see: the singular vectors of the prior-free,
@@ -311,7 +314,8 @@ def _describe_unseen(V, std, names) -> tuple:
 def fit_dynamics(model: Model, t, q, qd, tau, *, prior_weight: float = 1.0, noise_std: float = NOISE_STD,
                  drive_seen: bool = True, armature=0.0, viscous=0.0, coulomb=0.0,
                  friction_eps: float = excitation.FRICTION_EPS, qdd_cutoff_hz: float = 5.0,
-                 max_samples: int = 3000, max_iterations: int = 50, seen_std: float = 0.02) -> DynamicsFit:
+                 max_samples: int = 3000, max_iterations: int = 50, seen_std: float = 0.02,
+                 tool_on=None) -> DynamicsFit:
     """Fit the dynamics (module docstring) to a logged motion.
 
     Args:
@@ -330,17 +334,25 @@ def fit_dynamics(model: Model, t, q, qd, tau, *, prior_weight: float = 1.0, nois
       max_samples: the data are thinned evenly to at most this many samples (after qdd is estimated).
       max_iterations: Levenberg-Marquardt iterations; seen_std: a combination is seen when its
         standard error, in normalised units (:func:`normalized_parameters`), is below this.
+      tool_on: (T,) bool, the samples taken with the model's payload on the flange (default: all); the
+        payload's torque is left out of the others. Runs with and without a known tool anchor the sensor
+        scale (module docstring).
 
     Returns:
       a :class:`DynamicsFit`.
     """
     t, q, qd, tau = _check_data(t, q, qd, tau)
+    tool_on = np.ones(t.size, bool) if tool_on is None else np.asarray(tool_on)
+    if tool_on.shape != t.shape or tool_on.dtype != bool:
+        raise CalibrationDataError(f"tool_on: must be a bool array of shape {t.shape}, got {tool_on.dtype} "
+                                   f"{tool_on.shape}")
     if not (np.isfinite(prior_weight) and prior_weight > 0) or not (np.isfinite(noise_std) and noise_std > 0):
         raise CalibrationDataError(f"prior_weight and noise_std must be > 0, got {prior_weight}, {noise_std}")
     qdd = estimate_acceleration(t, qd, qdd_cutoff_hz)
     keep = np.unique(np.linspace(0, t.size - 1, min(max_samples, t.size)).round().astype(int))
     q, qd, qdd, tau = q[keep], qd[keep], qdd[keep], tau[keep]
     Y, tau_tool = regressor_model.regressor(model, q, qd, qdd)
+    tau_tool = tau_tool * tool_on[keep, None]
     D = excitation.drive_columns(qd, qdd, friction_eps) * (1.0 if drive_seen else 0.0)
     theta0 = _initial_theta(model, armature, viscous, coulomb)
     sqrt_w = np.sqrt(prior_weight) / _prior_std()
@@ -389,7 +401,7 @@ def _summarise(model, theta, A, A_pi, residual_rms, drive_seen, friction_eps, se
         stds.append(std_flat[start:start + v.size].reshape(v.shape))
         start += v.size
     # The seen combinations: right singular vectors of the prior-free Jacobian in the normalised parameters.
-    _, sv, Vt = np.linalg.svd(A_pi * _normalisation(model), full_matrices=False)
+    _, sv, Vt = np.linalg.svd(np.linalg.qr(A_pi * _normalisation(model), mode="r"))  # R's SVD is A_pi's
     std_dir = 1.0 / np.maximum(sv, 1e-300)
     seen = std_dir <= seen_std
     vec = Vt.T
