@@ -88,6 +88,7 @@ def test_design_lowers_the_condition_number(model, designed):
     # A naive excitation: every joint the same single sinusoid, at the same speed bound.
     naive = excitation.Excitation(12.0, np.zeros(7), np.tile([[0.5, 0, 0, 0]], (7, 1)), np.zeros((7, 4)), 1, 3.0)
     cond_naive = excitation.condition_number(model, naive, basis)
+    print(f"\ncondition number: designed {cond:.1f}, its random start {cond_start:.1f}, naive {cond_naive:.3g}")
     assert basis[1].shape[1] == 69, f"41 link base parameters + 21 drive + 7 offsets expected, got {basis[1].shape}"
     assert cond < 0.8 * cond_start, f"design {cond:.1f} not below its random start {cond_start:.1f}"
     assert cond < 1e-2 * cond_naive, f"design {cond:.1f} against the naive {cond_naive:.3g}"

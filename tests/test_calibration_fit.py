@@ -1,11 +1,13 @@
 """The dynamics fit on a hidden truth: inertias +-20 %, friction, armature, sensor offsets and scales, torques from
 MuJoCo's inverse dynamics (an independent implementation) with the sensor noise of gen3jax.sim.sensors (0.2 N m)."""
 
+import time
+
 import mujoco
 import numpy as np
 import pytest
 
-from gen3jax.calibration import excitation, fit
+from gen3jax.calibration import excitation, fit, report
 from gen3jax.calibration import regressor as regressor_model
 from gen3jax.model import Payload, gen3, to_mjmodel
 from gen3jax.sim.sensors import NOISE_STD
@@ -70,7 +72,9 @@ def case():
     t = np.concatenate([bare[0], tooled[0] + exc.duration_s])  # both runs start and end at rest at q_center
     q, qd, tau = (np.concatenate([bare[k], tooled[k]]) for k in (1, 2, 4))
     tool_on = np.arange(t.size) >= bare[0].size
+    start = time.perf_counter()
     fitted = fit.fit_dynamics(urdf, t, q, qd, tau, tool_on=tool_on)
+    print(f"\nfit of {t.size} samples: {time.perf_counter() - start:.2f} s, {fitted.iterations} iterations")
     held_out = measured(truth, drive, sensor, excitation.design_excitation(urdf, iterations=1, seed=7), seed=2)
     return urdf, truth, drive, sensor, fitted, held_out
 
@@ -83,7 +87,7 @@ def test_fit_recovers_the_identifiable_combinations(case):
     beta_urdf = V.T @ fit.normalized_parameters(urdf, urdf_fit(fitted, urdf))
     error = np.linalg.norm(beta_fit - beta_true) / np.linalg.norm(beta_true)
     error_urdf = np.linalg.norm(beta_urdf - beta_true) / np.linalg.norm(beta_true)
-    print(f"\n{V.shape[1]} seen, error {error:.3%}, URDF {error_urdf:.3%}, iterations {fitted.iterations}")
+    print(f"\n{V.shape[1]} combinations seen, off by {error:.3%} (URDF {error_urdf:.3%})")
     assert V.shape[1] >= 15, f"only {V.shape[1]} combinations seen"
     assert error < 0.02, f"identifiable combinations off by {error:.2%} (URDF: {error_urdf:.2%})"
     assert error_urdf > 0.2, f"the hidden truth should differ from the URDF, {error_urdf:.2%}"
@@ -150,3 +154,13 @@ def test_bad_data_is_refused_in_one_line(model):
         fit.fit_dynamics(model, np.r_[t[:50], t[50:] + 1.0], q, q, q)
     with pytest.raises(fit.CalibrationDataError, match="prior_weight"):
         fit.fit_dynamics(model, t, q, q, q, prior_weight=0.0)
+
+
+def test_report_gives_the_held_out_error_against_the_urdf(case):
+    urdf, _, _, _, fitted, (t, q, qd, qdd, tau) = case
+    rep = report(urdf, fitted, t, q, qd, tau)
+    # Independent: the same RMS from the exact qdd of the trajectory (the report estimates it from qd).
+    exact = np.sqrt(np.mean((fit.predict_torque(urdf, fitted, q, qd, qdd) - tau) ** 2, axis=0))
+    np.testing.assert_allclose(rep.rms_calibrated, exact, rtol=0.02, err_msg="report's calibrated RMS")
+    assert rep.n_samples == len(t) and rep.noise_std == NOISE_STD
+    assert np.all(rep.rms_urdf > rep.rms_calibrated), f"URDF {rep.rms_urdf} against {rep.rms_calibrated}"

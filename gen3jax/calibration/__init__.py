@@ -20,6 +20,7 @@ from gen3jax.calibration.fit import (
     parameter_names,
     predict_torque,
 )
+from gen3jax.calibration.heldout import TorqueReport, report
 from gen3jax.calibration.inertial import log_cholesky_from_pseudo, pseudo_from_log_cholesky
 
 __all__ = [
@@ -27,6 +28,7 @@ __all__ = [
     "DynamicsFit",
     "Excitation",
     "ExcitationError",
+    "TorqueReport",
     "check_excitation",
     "condition_number",
     "design_excitation",
@@ -38,4 +40,5 @@ __all__ = [
     "parameter_names",
     "predict_torque",
     "pseudo_from_log_cholesky",
+    "report",
 ]

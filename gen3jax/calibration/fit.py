@@ -55,6 +55,7 @@ from gen3jax.types import Gen3jaxError
 
 __all__ = [
     "PRIOR_STD",
+    "check_data",
     "CalibrationDataError",
     "DynamicsFit",
     "estimate_acceleration",
@@ -78,6 +79,7 @@ PRIOR_STD = {
     "scale": 0.05,  # [1]
 }
 """Prior standard deviations of the fitted parameters (log-Cholesky coordinates, drive, sensor)."""
+MAX_GAP = 5.0  # a gap over 5 sample periods is refused (a few dropped samples are not: the smoothing takes them)
 CONVERGED_CHI2 = 1e-2  # an accepted step that lowers chi^2 by less than this ends the fit (~0.1 std moves)
 LENGTH_M = 0.1  # characteristic length of a link [m], for the normalised parameters
 N_DRIVE = 3 * N_JOINTS
@@ -172,7 +174,8 @@ def estimate_acceleration(t, qd, cutoff_hz: float = 5.0) -> np.ndarray:
     return np.gradient(smooth, t, axis=0)
 
 
-def _check_data(t, q, qd, tau) -> tuple:
+def check_data(t, q, qd, tau) -> tuple:
+    """(t (T,), q, qd, tau (T, 7)) as float arrays; CalibrationDataError for bad shapes, NaN, time stamps, gaps."""
     t = np.asarray(t, float)
     arrays = {"q": q, "qd": qd, "tau": tau}
     if t.ndim != 1 or t.size < 50:
@@ -188,7 +191,7 @@ def _check_data(t, q, qd, tau) -> tuple:
     if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
         raise CalibrationDataError("t: time stamps must be finite and strictly increasing")
     dt = np.diff(t)
-    if dt.max() > 2.0 * np.median(dt):
+    if dt.max() > MAX_GAP * np.median(dt):
         raise CalibrationDataError(f"t: a gap of {dt.max():.4f} s in samples {np.median(dt):.4f} s apart "
                                    "(the acceleration needs evenly spaced samples)")
     return tuple(out)
@@ -314,7 +317,7 @@ def _describe_unseen(V, std, names) -> tuple:
 def fit_dynamics(model: Model, t, q, qd, tau, *, prior_weight: float = 1.0, noise_std: float = NOISE_STD,
                  drive_seen: bool = True, armature=0.0, viscous=0.0, coulomb=0.0,
                  friction_eps: float = excitation.FRICTION_EPS, qdd_cutoff_hz: float = 5.0,
-                 max_samples: int = 3000, max_iterations: int = 50, seen_std: float = 0.02,
+                 max_samples: int = 6000, max_iterations: int = 50, seen_std: float = 0.02,
                  tool_on=None) -> DynamicsFit:
     """Fit the dynamics (module docstring) to a logged motion.
 
@@ -339,9 +342,12 @@ def fit_dynamics(model: Model, t, q, qd, tau, *, prior_weight: float = 1.0, nois
         scale (module docstring).
 
     Returns:
-      a :class:`DynamicsFit`.
+      a :class:`DynamicsFit`. Float64 must be on (``gen3jax.enable_float64()``): the normal equations square
+      the regressor's condition number.
     """
-    t, q, qd, tau = _check_data(t, q, qd, tau)
+    if jnp.zeros(()).dtype != jnp.float64:
+        raise CalibrationDataError("fit_dynamics needs float64: call gen3jax.enable_float64() before the model")
+    t, q, qd, tau = check_data(t, q, qd, tau)
     tool_on = np.ones(t.size, bool) if tool_on is None else np.asarray(tool_on)
     if tool_on.shape != t.shape or tool_on.dtype != bool:
         raise CalibrationDataError(f"tool_on: must be a bool array of shape {t.shape}, got {tool_on.dtype} "
