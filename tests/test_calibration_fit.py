@@ -154,6 +154,8 @@ def test_bad_data_is_refused_in_one_line(model):
         fit.fit_dynamics(model, np.r_[t[:50], t[50:] + 1.0], q, q, q)
     with pytest.raises(fit.CalibrationDataError, match="prior_weight"):
         fit.fit_dynamics(model, t, q, q, q, prior_weight=0.0)
+    with pytest.raises(fit.CalibrationDataError, match=r"tool_on: must be a bool array of shape \(100,\)"):
+        fit.fit_dynamics(model, t, q, q, q, tool_on=np.ones(100))
 
 
 def test_report_gives_the_held_out_error_against_the_urdf(case):
