@@ -33,8 +33,8 @@ Uncertainty: the Gauss-Newton covariance :math:`(J^\top J)^{-1}` (prior included
 physical parameter. What the excitation could not see: the singular vectors of the prior-free,
 noise-whitened Jacobian in the normalised parameters (:func:`parameter_names`,
 :func:`normalized_parameters`) whose standard error is above ``seen_std``, in words. Those no motion
-can see (a standard error over :data:`STRUCTURAL_STD`) are rotated to reduced row-echelon form, so
-each line reads as one parameter and what it trades against: ``"link_1.m: not seen at all"``,
+can see (a standard error over :data:`identifiability.STRUCTURAL_STD`) are rotated to reduced
+row-echelon form, so each line reads as one parameter and what it trades against: ``"link_1.m: not seen at all"``,
 ``"not seen: link_1.Izz - 0.14 armature_1"`` (a change along this combination, in normalised units,
 leaves every torque unchanged: only link 1's I_zz plus armature 1 is seen); the rest are
 ``"poorly seen (std ...)"`` with the largest components of their direction.
@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gen3jax.calibration import excitation, inertial
+from gen3jax.calibration import excitation, identifiability, inertial
 from gen3jax.calibration import regressor as regressor_model
 from gen3jax.model.types import N_JOINTS, Model
 from gen3jax.types import Gen3jaxError
@@ -269,51 +269,6 @@ def _prior_std() -> np.ndarray:
                            np.full(N_JOINTS, s["scale"])])
 
 
-STRUCTURAL_STD = 1e6  # a combination with a larger standard error (normalised) is invisible to any motion
-
-
-def _sparse_basis(N) -> np.ndarray:
-    """A basis of span(N) (P, k) in reduced row-echelon form: each vector is 1 on its own pivot parameter and 0
-    on the others' (Gauss-Jordan on N^T with the largest pivot first), so each reads as one parameter and what
-    it trades against."""
-    R = np.array(N.T, float)
-    pivots = []
-    for r in range(R.shape[0]):
-        masked = np.abs(R[r:]).copy()
-        masked[:, pivots] = 0.0
-        i, c = np.unravel_index(int(np.argmax(masked)), masked.shape)
-        R[[r, r + i]] = R[[r + i, r]]
-        R[r] /= R[r, c]
-        others = np.arange(R.shape[0]) != r
-        R[others] -= np.outer(R[others, c], R[r])
-        pivots.append(c)
-    R[np.abs(R) < 1e-9] = 0.0
-    return R.T
-
-
-def _terms(v, names, limit: int = 6) -> str:
-    """The largest components of v as text, ``a name + b name ...`` (at most ``limit``, |v_k| >= 0.01 max)."""
-    order = [k for k in np.argsort(-np.abs(v), kind="stable") if abs(v[k]) >= 0.01 * np.abs(v).max()]
-    text = " ".join(f"{'-' if v[k] < 0 else '+'} {abs(v[k]):.2g} {names[k]}" for k in order[:limit])
-    more = f" (and {len(order) - limit} smaller terms)" if len(order) > limit else ""
-    return text.lstrip("+ ") + more
-
-
-def _describe_unseen(V, std, names) -> tuple:
-    """Words for the unseen directions V (P, k) with standard errors std (k,) [normalised units]."""
-    structural = std > STRUCTURAL_STD
-    out = []
-    for v in _sparse_basis(V[:, structural]).T:
-        pivot = int(np.argmax(v == 1.0))
-        if np.count_nonzero(v) == 1:
-            out.append(f"{names[pivot]}: not seen at all")
-        else:
-            out.append(f"not seen: {_terms(v, names)}")
-    for v, s in sorted(zip(V[:, ~structural].T, std[~structural], strict=True), key=lambda x: -x[1]):
-        out.append(f"poorly seen (std {s:.2g}, normalised units): {_terms(v, names)}")
-    return tuple(out)
-
-
 def fit_dynamics(model: Model, t, q, qd, tau, *, prior_weight: float = 1.0, noise_std: float = NOISE_STD,
                  drive_seen: bool = True, armature=0.0, viscous=0.0, coulomb=0.0,
                  friction_eps: float = excitation.FRICTION_EPS, qdd_cutoff_hz: float = 5.0,
@@ -412,7 +367,7 @@ def _summarise(model, theta, A, A_pi, residual_rms, drive_seen, friction_eps, se
     seen = std_dir <= seen_std
     vec = Vt.T
     names = parameter_names(model)
-    unseen = _describe_unseen(vec[:, ~seen], std_dir[~seen], names)
+    unseen = identifiability.describe_unseen(vec[:, ~seen], std_dir[~seen], names)
     return DynamicsFit(*values, *stds, unidentified=unseen, residual_rms=residual_rms,
                        seen_directions=vec[:, seen], friction_eps=float(friction_eps), drive_seen=bool(drive_seen),
                        iterations=int(iterations))
