@@ -1,0 +1,320 @@
+r"""Calibrate the twin on an arm: an excitation, speed steps, the fits, the held-out report.
+
+One run of :func:`gen3jax.runtime.loop.run_loop` (its watchdog, checks of every sample, signals and stop)
+follows one table of references at the control rate, segment after segment:
+
+1. ``move``: a minimum-jerk path from where the arm stands to the excitation's centre, slow
+   (:data:`MOVE_SPEED` at most), then a still dwell;
+2. ``fit``: the excitation (:func:`gen3jax.calibration.excitation.excitation_trajectory`: starts and ends at
+   rest at the centre), then a dwell;
+3. ``heldout``: the same excitation played backwards in time (the same poses at opposite speeds: friction,
+   Coriolis and the servo's effort change sign), which the fit never sees, then a dwell;
+4. ``servo``: speed steps on every joint (:func:`gen3jax.calibration.servo.servo_steps`), commanded as they
+   are, without position feedback; the first half of the steps is fitted, the second half held out.
+
+The controller (:func:`table_controller`) commands ``qd_ref + KP (q_ref - q)`` (``KP`` 0 in the servo
+segment), clipped to :data:`SPEED_FRACTION` of the speed limits, zero on a non-finite sample; the robot clips
+again and refuses motion outward at a limit. A stop of any kind (Ctrl-C, a bad sample, the watchdog) stops
+the arm at once and :func:`calibrate` raises :class:`CalibrationStopped`: nothing is fitted or written.
+
+The fits: :func:`gen3jax.calibration.fit.fit_dynamics` on the ``fit`` rows, :func:`fit_servo` on the first
+half of the steps. The report compares, on the held-out rows, the measured torque with the calibrated
+prediction (:func:`gen3jax.calibration.fit.predict_torque`) and with the URDF model's inverse dynamics (the
+same accelerations), RMS per joint [N m]; and the measured speeds of the held-out steps with the fitted
+servo's prediction (:func:`gen3jax.calibration.servo.predict_speed`), RMS relative to the step size.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from gen3jax.types import N_JOINTS, Gen3jaxError
+
+MOVE_SPEED = 0.35
+"""Largest joint speed of the move to the excitation's start [rad/s]."""
+DWELL_S = 0.5
+"""Still time after each segment [s]."""
+KP = 4.0
+"""Proportional correction toward the reference [1/s]."""
+SPEED_FRACTION = 0.6
+"""Commands are clipped to this fraction of the speed limits (the excitation runs under 0.4)."""
+SERVO_AMPLITUDE = 0.06
+"""Speed steps [rad/s]: under the servo's rate limit times its lag (5 rad/s^2 x 25 ms = 0.125 rad/s)."""
+SEGMENTS = ("move", "fit", "heldout", "servo")
+PROGRESS_EVERY_S = 0.5
+"""Run time between calls of ``progress`` [s]."""
+ACCEL_FILTER_S = 0.02
+"""Width of the moving average on the speeds before their differences give the accelerations [s]."""
+
+
+class CalibrationStopped(Gen3jaxError):
+    """The calibration run stopped before its end (its reason); the arm was stopped, nothing was fitted."""
+
+
+class Plan(NamedTuple):
+    """The references of one run at the control rate (N rows)."""
+
+    q_ref: np.ndarray
+    """Joint positions [rad], (N, 7)."""
+    qd_ref: np.ndarray
+    """Joint speeds [rad/s], (N, 7)."""
+    kp: np.ndarray
+    """Position correction [1/s], (N,)."""
+    segment: np.ndarray
+    """Index into :data:`SEGMENTS` of each row, (N,) (-1: a dwell)."""
+    servo_split: int
+    """Row of the servo segment's half (the steps before are fitted, after held out)."""
+
+
+def _minimum_jerk(q_a, q_b, rate_hz):
+    """(q, qd) of a minimum-jerk path from ``q_a`` to ``q_b`` [rad] under :data:`MOVE_SPEED` (>= 1 s)."""
+    d = np.asarray(q_b, float) - np.asarray(q_a, float)
+    T = max(1.0, 1.875 * float(np.abs(d).max()) / MOVE_SPEED)
+    u = np.arange(int(np.ceil(T * rate_hz)) + 1) / rate_hz / T
+    u = np.clip(u, 0.0, 1.0)[:, None]
+    s = u**3 * (10 - 15 * u + 6 * u * u)
+    ds = 30 * u * u * (1 - u) ** 2 / T
+    return q_a + s * d, ds * d
+
+
+def plan(model, exc, q_start, rate_hz: float, *, servo_amplitude=SERVO_AMPLITUDE, servo_hold_s: float = 0.3,
+         servo_steps_n: int = 8, seed: int = 0) -> Plan:
+    """The references of :func:`calibrate` (module docstring) from ``q_start`` [rad] (7,) at ``rate_hz``."""
+    from gen3jax.calibration.excitation import excitation_trajectory
+    from gen3jax.calibration.servo import servo_steps
+
+    dt = 1.0 / rate_hz
+    center = np.asarray(exc.q_center, float)
+    start = np.asarray(q_start, float)
+    continuous = ~np.isfinite(np.asarray(model.q_upper, float))
+    d = center - start
+    center = np.where(continuous, start + np.angle(np.exp(1j * d)), center)  # the short way round
+    parts = []
+
+    def add(q, qd, kp, seg):
+        parts.append((np.asarray(q, float), np.asarray(qd, float), np.full(len(q), kp), np.full(len(q), seg)))
+
+    def dwell(q):
+        n = int(round(DWELL_S * rate_hz))
+        add(np.repeat(q[None], n, 0), np.zeros((n, N_JOINTS)), KP, -1)
+
+    q, qd = _minimum_jerk(start, center, rate_hz)
+    add(q, qd, KP, 0)
+    dwell(center)
+    t = np.arange(int(np.ceil(float(exc.period_s) * rate_hz)) + 1) * dt
+    q, qd, _ = (np.asarray(x, float) for x in excitation_trajectory(exc, t))
+    q = q - np.asarray(exc.q_center, float) + center
+    add(q, qd, KP, 1)
+    dwell(center)
+    add(q[::-1], -qd[::-1], KP, 2)
+    dwell(center)
+    cmd = servo_steps(rate_hz, amplitude_rad_s=servo_amplitude, hold_s=servo_hold_s, n_steps=servo_steps_n,
+                      seed=seed)
+    q_servo = center + np.concatenate([np.zeros((1, N_JOINTS)), np.cumsum(cmd, axis=0)[:-1] * dt])
+    rows_before = sum(len(p[0]) for p in parts)
+    quiet = int(round(0.4 * rate_hz))
+    split = rows_before + quiet + (servo_steps_n // 2) * int(round(servo_hold_s * rate_hz))
+    add(q_servo, cmd, 0.0, 3)
+    dwell(q_servo[-1])
+    q_ref, qd_ref, kp, seg = (np.concatenate([p[k] for p in parts]) for k in range(4))
+    return Plan(q_ref=q_ref, qd_ref=qd_ref, kp=kp, segment=seg.astype(int), servo_split=split)
+
+
+class TableState(NamedTuple):
+    """State of :func:`table_controller`."""
+
+    t0: float
+    """Time stamp of the first sample [s]."""
+    next_progress: float
+    """Run time of the next ``progress`` call [s]."""
+
+
+def table_controller(model, p: Plan, rate_hz: float, progress=None):
+    """A :class:`gen3jax.runtime.controller.Controller` (NumPy, nothing to compile) that follows the plan by the
+    samples' time stamps: ``qd_ref + kp (q_ref - q)`` (continuous joints the short way), clipped to
+    :data:`SPEED_FRACTION` of the speed limits; zero on a non-finite sample and after the last row.
+    ``progress(fraction)`` is called every :data:`PROGRESS_EVERY_S` of run time (from the loop's thread)."""
+    from gen3jax.control.step import ControllerConfig
+    from gen3jax.runtime.controller import Controller
+
+    limit = SPEED_FRACTION * np.asarray(model.qd_max, float)
+    continuous = ~np.isfinite(np.asarray(model.q_upper, float))
+    n = len(p.kp)
+    duration = n / rate_hz
+
+    def init(gains, fb):
+        del gains
+        return TableState(t0=float(fb.t), next_progress=0.0)
+
+    def step(gains, state: TableState, fb):
+        del gains
+        q = np.asarray(fb.q, float)
+        tau = float(fb.t) - state.t0
+        k = int(round(tau * rate_hz))
+        if progress is not None and tau >= state.next_progress:
+            progress(min(1.0, tau / duration))
+            state = state._replace(next_progress=tau + PROGRESS_EVERY_S)
+        if not (0 <= k < n and np.all(np.isfinite(q)) and np.isfinite(tau)):
+            return state, np.zeros(N_JOINTS)
+        e = p.q_ref[k] - q
+        e = np.where(continuous, np.angle(np.exp(1j * e)), e)
+        return state, np.clip(p.qd_ref[k] + p.kp[k] * e, -limit, limit)
+
+    config = ControllerConfig(dt=1.0 / rate_hz, zero_s=0.0)  # the period only: it runs from the first sample
+    return Controller(config=config, step=step, init=init)
+
+
+def _accelerations(t, qd):
+    """Joint accelerations [rad/s^2] (T, 7): central differences of speeds smoothed over :data:`ACCEL_FILTER_S`."""
+    h = float(np.median(np.diff(t)))
+    w = max(1, int(round(ACCEL_FILTER_S / h)))
+    kernel = np.ones(w) / w
+    pad = np.pad(qd, ((w, w), (0, 0)), mode="edge")
+    smooth = np.stack([np.convolve(pad[:, j], kernel, mode="same") for j in range(N_JOINTS)], axis=1)[w:-w]
+    return np.gradient(smooth, t, axis=0)
+
+
+def urdf_torque(model, q, qd, qdd):
+    """The model's inverse dynamics M qdd + C qd + G [N m], (T, 7) (the URDF's prediction of the sensors)."""
+    import jax
+    import jax.numpy as jnp
+
+    from gen3jax import dynamics
+
+    f = jax.jit(jax.vmap(lambda a, b, c: dynamics.inverse_dynamics(model, a, b, c)))
+    return np.asarray(f(*(jnp.asarray(x, model.dtype) for x in (q, qd, qdd))))
+
+
+def rms(x, axis=0):
+    """Root mean square along ``axis``."""
+    return np.sqrt(np.mean(np.square(x), axis=axis))
+
+
+def step_curves(t, cmd, qd, amplitude, rate_hz, window_s: float = 0.3):
+    """The mean response to the steps of ``cmd`` (T, 7) [rad/s], signed and scaled to one step, over ``window_s``
+    after each change of command, per joint: (times [s] (W,), response [1] (W, 7))."""
+    w = int(round(window_s * rate_hz))
+    out = np.zeros((w, N_JOINTS))
+    for j in range(N_JOINTS):
+        changes = np.flatnonzero(np.diff(cmd[:, j]) != 0) + 1
+        curves = []
+        for c in changes:
+            if c + w <= len(cmd) and c >= 1:
+                du = cmd[c, j] - cmd[c - 1, j]
+                curves.append((qd[c:c + w, j] - qd[c - 1, j]) / du)
+        out[:, j] = np.mean(curves, axis=0) if curves else np.nan
+    return np.arange(w) / rate_hz, out
+
+
+def calibrate(robot, model=None, *, excitation=None, rate_hz: float = 1000.0, realtime: bool = False,
+              progress=None, start_q=None, seed: int = 0, servo_amplitude=SERVO_AMPLITUDE, arm=None,
+              fit_options=None):
+    """Run the calibration on ``robot`` and fit it (module docstring).
+
+    Args:
+      robot: a :class:`gen3jax.robot.base.Robot` (simulated: not paced; a real one: ``realtime``).
+      model: the arm's nominal model (the URDF's; default ``gen3()``).
+      excitation: an :class:`gen3jax.calibration.excitation.Excitation` (default ``design_excitation(model)``),
+        checked against the model's limits first.
+      rate_hz: control rate [Hz] (the robot's: 1000 low level, 10-100 high level).
+      progress: ``progress(fraction)`` with the fraction of the run done, every 0.5 s of run time.
+      start_q: where the arm stands [rad] (7,) (default: read from the robot, opened and closed for it).
+      seed: seed of the servo steps' order.
+      servo_amplitude: size of the speed steps [rad/s], scalar or (7,).
+      arm: ``{"robot", "serial", "firmware"}`` strings for the file (default ``{"robot": type name}``).
+      fit_options: more keyword arguments of ``fit_dynamics``.
+
+    Returns:
+      (cal, result): the :class:`gen3jax.calibration.file.Calibration` and the run's
+      :class:`gen3jax.runtime.result.LoopResult`.
+
+    Raises:
+      Gen3jaxError: an excitation outside the limits (before anything moves); CalibrationStopped: the run
+      stopped early (Ctrl-C, a bad sample, the watchdog): the arm was stopped, nothing fitted.
+    """
+    import gen3jax
+    from gen3jax.calibration.excitation import check_excitation, design_excitation
+    from gen3jax.calibration.file import Calibration, now_utc
+    from gen3jax.calibration.fit import fit_dynamics, predict_torque
+    from gen3jax.calibration.servo import fit_servo, predict_speed, step_response
+    from gen3jax.model import gen3
+    from gen3jax.runtime.loop import LoopConfig, run_loop
+
+    model = gen3() if model is None else model
+    exc = design_excitation(model) if excitation is None else excitation
+    check_excitation(model, exc)
+    if start_q is None:
+        with robot:
+            start_q = robot.read().q
+    p = plan(model, exc, start_q, rate_hz, servo_amplitude=servo_amplitude, seed=seed)
+    controller = table_controller(model, p, rate_hz, progress)
+    duration = len(p.kp) / rate_hz
+    result = run_loop(robot, controller, None, LoopConfig(rate_hz=rate_hz, duration_s=duration, realtime=realtime),
+                      meta={"session": "calibrate"})
+    if result.stop_reason is not None:
+        raise CalibrationStopped(f"calibrate: the run stopped, the arm was stopped and nothing was fitted or "
+                                 f"written: {result.stop_reason}")
+    if progress is not None:
+        progress(1.0)
+    a = result.log.arrays
+    t, q, qd, tau, cmd = (np.asarray(a[k], float) for k in ("t", "q", "qd", "tau", "command"))
+    k = np.clip(np.round((t - t[0]) * rate_hz).astype(int), 0, len(p.kp) - 1)
+    seg = p.segment[k]
+    fit_rows, held_rows = seg == 1, seg == 2
+    dyn = fit_dynamics(model, t[fit_rows], q[fit_rows], qd[fit_rows], tau[fit_rows], **(fit_options or {}))
+    qdd = _accelerations(t, qd)
+    h = held_rows
+    err_cal = tau[h] - np.asarray(predict_torque(model, dyn, q[h], qd[h], qdd[h]))
+    err_urdf = tau[h] - urdf_torque(model, q[h], qd[h], qdd[h])
+
+    servo_rows = np.flatnonzero(seg == 3)
+    first, second = servo_rows[servo_rows < p.servo_split], servo_rows[servo_rows >= p.servo_split]
+    servo = fit_servo(t[first], cmd[first], qd[first])
+    pred = predict_speed(servo, t[second], cmd[second], qd[second[0]])
+    amp = np.broadcast_to(np.asarray(servo_amplitude, float), (N_JOINTS,))
+    step_t, measured = step_curves(t[servo_rows], cmd[servo_rows], qd[servo_rows], amp, rate_hz)
+    predicted = step_response(servo, step_t)
+    report = {
+        "heldout_tau_rms_nm": {"calibrated": rms(err_cal).tolist(), "urdf": rms(err_urdf).tolist()},
+        "heldout_samples": int(h.sum()),
+        "fit_samples": int(fit_rows.sum()),
+        "servo_heldout_rms_relative": (rms(qd[second] - pred) / amp).tolist(),
+        "servo_step": {"t_s": step_t.tolist(), "measured": measured.tolist(), "predicted": predicted.tolist()},
+        "step_response_error_relative": float(np.nanmax(np.abs(measured - predicted))),
+        "rate_hz": float(rate_hz),
+        "duration_s": float(t[-1] - t[0]),
+    }
+    cal = Calibration(dynamics=dyn, servo=servo, report=report, arm=dict(arm or {"robot": type(robot).__name__}),
+                      date=now_utc(), gen3jax_version=gen3jax.__version__)
+    return cal, result
+
+
+def plot_calibration(cal, path) -> None:
+    """A PNG of the report: each joint's step response, measured against predicted, and the held-out torque
+    error per joint, calibrated against the URDF model."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from gen3jax.files import write_atomic
+
+    r = cal.report
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    t = np.asarray(r["servo_step"]["t_s"]) * 1e3
+    for j, (m, pr) in enumerate(zip(np.asarray(r["servo_step"]["measured"]).T,
+                                    np.asarray(r["servo_step"]["predicted"]).T, strict=True)):
+        ax1.plot(t, m, color=f"C{j}", label=f"joint {j + 1}")
+        ax1.plot(t, pr, color=f"C{j}", linestyle="--")
+    ax1.set(xlabel="time after the step [ms]", ylabel="speed / step [1]", title="servo: measured (-), predicted (--)")
+    ax1.legend(fontsize=7)
+    x = np.arange(1, N_JOINTS + 1)
+    ax2.bar(x - 0.2, r["heldout_tau_rms_nm"]["urdf"], 0.4, label="URDF model")
+    ax2.bar(x + 0.2, r["heldout_tau_rms_nm"]["calibrated"], 0.4, label="calibrated")
+    ax2.set(xlabel="joint", ylabel="RMS [N m]", title="held-out torque prediction error")
+    ax2.legend()
+    fig.tight_layout()
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=90))
+    plt.close(fig)
