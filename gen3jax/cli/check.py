@@ -20,6 +20,7 @@ import sys
 from gen3jax.cli.common import (
     EXIT_FAILURE,
     CommandError,
+    add_calibration_option,
     add_payload_options,
     payload,
     payload_model,
@@ -109,5 +110,6 @@ def register(subparsers) -> None:
     p.add_argument("--no-record", action="store_true",
                    help="do not record a pass (the record before stays); a failure is always recorded")
     add_payload_options(p)
+    add_calibration_option(p)
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
     p.set_defaults(func=run)

@@ -455,7 +455,60 @@ def payload_model(args, **gen3_kwargs):
     """
     from gen3jax.model import gen3
 
-    return gen3(payload=payload(args), **gen3_kwargs)
+    model = gen3(payload=payload(args), **gen3_kwargs)
+    cal = calibration(args)
+    if cal is None:
+        return model
+    from gen3jax.calibration.file import calibrated_model
+
+    return calibrated_model(model, cal)
+
+
+# --- the calibrated twin: --calibration FILE on every command that uses the model or the simulated arm ----------
+
+
+def add_calibration_option(parser) -> None:
+    """``--calibration FILE.json``: a file of ``gen3jax calibrate``; :func:`payload_model` then returns the
+    calibrated arm (the controller's gravity and torque estimate) and :func:`twin_options` the simulated arm's
+    servo, friction, armature, sensor offsets and feedback latency."""
+    parser.add_argument("--calibration", metavar="FILE.json",
+                        help="a calibration file of gen3jax calibrate: the model (gravity, torque estimate) and the "
+                             "simulated arm (servo, friction, armature, sensor offsets, latency) take it "
+                             "(default: none, the URDF's arm)")
+
+
+def calibration(args):
+    """The :class:`gen3jax.calibration.file.Calibration` of ``--calibration`` (read once), or None without it.
+
+    Raises:
+      CommandError: an unreadable or invalid file, every bad field in the one line (status 2).
+    """
+    path = getattr(args, "calibration", None)
+    if path is None:
+        return None
+    cached = getattr(args, "_calibration_read", None)
+    if cached is not None and cached[0] == path:
+        return cached[1]
+    from gen3jax.calibration.file import read_calibration
+
+    try:
+        cal = read_calibration(path)
+    except (OSError, ValueError) as err:
+        raise CommandError("--calibration: " + "; ".join(str(err).splitlines())) from None
+    args._calibration_read = (path, cal)
+    return cal
+
+
+def twin_options(args, model, **sim_options) -> dict:
+    """``sim_options`` (arguments of :class:`gen3jax.robot.sim_arm.SimArm`) with the calibration of
+    ``--calibration`` put in (:func:`gen3jax.robot.sim_arm.twin_options`; ``model``: the calibrated arm),
+    unchanged without it."""
+    cal = calibration(args)
+    if cal is None:
+        return sim_options
+    from gen3jax.robot.sim_arm import twin_options as sim_twin
+
+    return sim_twin(cal, model, **sim_options)
 
 
 BACKEND_HELP = ("compute backend of the controller step and the simulated arm: native C code when a C compiler "
@@ -479,7 +532,8 @@ def robot_from_args(args, model, **sim_options):
       args: parsed flags; ``args.robot`` (the arm's address, None: the simulated arm) and, with it,
         ``args.kortex_mode`` (the Kortex control path).
       model: the arm the robot carries and enforces the limits of (:func:`payload_model`).
-      sim_options: more arguments of :class:`gen3jax.robot.sim_arm.SimArm` (``hand``, ``seed``, ...).
+      sim_options: more arguments of :class:`gen3jax.robot.sim_arm.SimArm` (``hand``, ``seed``, ...); with
+        ``--calibration`` the simulated arm is its twin (:func:`twin_options`).
 
     Returns:
       a :class:`gen3jax.robot.kortex.KortexArm` (``ip=args.robot``, ``mode=args.kortex_mode``), or a
@@ -491,7 +545,7 @@ def robot_from_args(args, model, **sim_options):
     if args.robot is None:
         from gen3jax.robot.sim_arm import SimArm
 
-        return SimArm(model, **sim_options)
+        return SimArm(model, **twin_options(args, model, **sim_options))
     from gen3jax.robot import kortex
     from gen3jax.robot.kortex_session import import_kortex_api
 

@@ -32,6 +32,7 @@ from gen3jax.cli.common import (
     WATCHDOG_PERIODS,
     CommandError,
     add_backend_option,
+    add_calibration_option,
     add_payload_options,
     add_skip_check,
     command_name,
@@ -45,6 +46,7 @@ from gen3jax.cli.common import (
     robot_address,
     robot_from_args,
     setup,
+    twin_options,
 )
 from gen3jax.runtime.realtime import MAX_REALTIME_PRIORITY, hold_signals
 from gen3jax.sessions.drag import (
@@ -132,7 +134,8 @@ def run_demo(args) -> int:
         print("gen3jax demo: compiling the controller and the simulated arm (cached after the first run)...",
               file=sys.stderr)
     result, summary = simulate_drag(args.mode, "push_pull_hold_release", args.duration, 1000.0, gains,
-                                    model=model, seed=args.seed, backend=args.backend)
+                                    model=model, seed=args.seed, backend=args.backend,
+                                    sim_kwargs=twin_options(args, model))
     return _finish(args, result, summary, model)
 
 
@@ -156,7 +159,7 @@ def run_drag(args) -> int:
     if args.robot is None:
         result, summary = simulate_drag(args.mode, args.hand_path, args.duration, rate, gains, model=model,
                                         seed=args.seed, realtime=args.realtime, backend=args.backend,
-                                        loop_kwargs=loop_kwargs)
+                                        loop_kwargs=loop_kwargs, sim_kwargs=twin_options(args, model))
         with hold_signals():
             return _finish(args, result, summary, model)
 
@@ -174,6 +177,7 @@ def _common(p: argparse.ArgumentParser, duration: float) -> None:
                         "admittance, the joint-space law; paper, the report's Algorithm 1")
     p.add_argument("--gains", metavar="FILE", help="gains file (JSON, as gen3jax tune writes) of the chosen mode")
     add_payload_options(p)
+    add_calibration_option(p)
     add_backend_option(p)
     p.add_argument("--duration", type=DURATION, default=duration, metavar="S",
                    help=f"run length [s], in (0, {MAX_DURATION_S:g}] (default {duration:g})")

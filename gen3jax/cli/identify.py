@@ -19,10 +19,12 @@ from gen3jax.cli.common import (
     RATE,
     SEED,
     CommandError,
+    add_calibration_option,
     add_skip_check,
     command_name,
     control_rate,
     output_file,
+    payload_model,
     print_json,
     real,
     require_bringup_check,
@@ -47,17 +49,21 @@ def run_identify(args) -> int:
     if args.robot is not None:
         require_bringup_check(args, compare_tool=False)  # the tool is the unknown here
     setup(command_name(args))
-    from gen3jax.model import Payload, gen3
+    import dataclasses
+
+    import jax.numpy as jnp
+
     from gen3jax.sessions.identify import identify_tool, save_tool
     from gen3jax.types import Gen3jaxError
 
-    model = gen3()
+    model = payload_model(args)  # the bare arm (the tool is the unknown), calibrated with --calibration
     realtime = args.robot is not None
     if realtime:
         robot = robot_from_args(args, model)
     else:  # the simulated arm may carry a tool its controller does not know
         com = tuple(args.sim_payload_com) if args.sim_payload_com is not None else (0.0, 0.0, 0.0)
-        arm_model = gen3(payload=Payload(args.sim_payload_kg, com)) if args.sim_payload_kg else model
+        arm_model = dataclasses.replace(model, payload_mass=jnp.asarray(args.sim_payload_kg, model.dtype),
+                                        T_c_payload=jnp.asarray(com, model.dtype)) if args.sim_payload_kg else model
         robot = robot_from_args(args, arm_model, hand="none", seed=args.seed)
     if not args.json:
         print(f"{command_name(args)}: moving through the poses ({'real arm' if realtime else 'simulated arm'})...",
@@ -99,6 +105,7 @@ def register(subparsers) -> None:
                    help="simulated arm: mass of a tool its controller does not know (default 0)")
     p.add_argument("--sim-payload-com", type=COM, nargs=3, metavar=("X", "Y", "Z"),
                    help="simulated arm: that tool's centre of mass in the tool frame [m] (default 0 0 0)")
+    add_calibration_option(p)
     add_skip_check(p)
     p.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed of the simulated arm (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object of the fit, nothing else")

@@ -41,6 +41,7 @@ from gen3jax.cli.common import (
     SEED,
     CommandError,
     add_backend_option,
+    add_calibration_option,
     add_payload_options,
     add_skip_check,
     command_name,
@@ -56,6 +57,7 @@ from gen3jax.cli.common import (
     robot_address,
     robot_from_args,
     setup,
+    twin_options,
 )
 from gen3jax.files import JsonInputError, parse_json, read_text
 from gen3jax.runtime.realtime import hold_signals
@@ -183,7 +185,8 @@ def run_track(args) -> int:
             else []
         result, report, params = track_session.simulate_track(model, traj, pushes, config=_config(args, 1e-3),
                                                               duration_s=duration, seed=args.seed,
-                                                              backend=args.backend)
+                                                              backend=args.backend,
+                                                              sim_kwargs=twin_options(args, model))
     else:
         from gen3jax.control import interrupt
 
@@ -218,7 +221,7 @@ def run_teach(args) -> int:
     model = payload_model(args)
     if args.robot is None:
         result, _ = simulate_drag(args.mode, args.hand_path, args.duration, 1000.0, model=model, seed=args.seed,
-                                  backend=args.backend)
+                                  backend=args.backend, sim_kwargs=twin_options(args, model))
         source = {"robot": "SimArm", "hand_path": args.hand_path, "seed": args.seed, "mode": args.mode}
     else:
         robot, dt, _ = _real_arm(args, model)
@@ -264,7 +267,8 @@ def run_replay(args) -> int:
     if args.robot is None:
         result, report, params = teach_session.simulate_replay(model, args.file, args.speed,
                                                                config=_config(args, 1e-3), seed=args.seed,
-                                                               backend=args.backend)
+                                                               backend=args.backend,
+                                                               sim_kwargs=twin_options(args, model))
     else:
         from gen3jax.control import interrupt
 
@@ -295,6 +299,7 @@ def _common(p: argparse.ArgumentParser) -> None:
                         "low-level paths (the simulated arm runs at 1000)")
     add_skip_check(p)
     add_payload_options(p)
+    add_calibration_option(p)
     add_backend_option(p, "compute backend of the controller (the interrupt machine of track and replay, teach's "
                           "drag controller) and of the simulated arm: native C code when a C compiler builds it, "
                           "else XLA with a one-line note (auto, default), native only, or xla")

@@ -147,7 +147,8 @@ class SimArm(base.SimulatedRobot):
       realtime: the runner paces this arm with its clock; time stamps are then on the monotonic
         clock (``time.monotonic()`` at construction + sim time). SimArm itself never sleeps.
       armature: rotor inertia [kg m^2], scalar or (7,); damping: motor-side viscous loss
-        [N m s/rad], scalar or (7,).
+        [N m s/rad], scalar or (7,); frictionloss: motor-side dry friction [N m], scalar or (7,) (MuJoCo's;
+        :func:`twin_options` gives all three, and the servo, sensors and latency, of a calibration).
       pushes: a :class:`gen3jax.sim.scenarios.Push` of scalars (one push) or with a leading axis
         (several): each a constant force ``force_n * W_u`` [N] (world frame) on link ``link``'s
         CoM while ``onset_s <= sim_time < onset_s + duration_s`` (the time at the start of a period).
@@ -176,6 +177,7 @@ class SimArm(base.SimulatedRobot):
         realtime: bool = False,
         armature=ARMATURE,
         damping=0.0,
+        frictionloss=0.0,
         pushes: scenarios.Push | None = None,
         trace: bool = False,
         backend: str = "auto",
@@ -195,7 +197,8 @@ class SimArm(base.SimulatedRobot):
         self._tau_max = np.asarray(self.model.tau_max, dtype=float)
 
         self.mj_model = to_mjmodel(
-            self.model, actuators=None, limits=True, armature=armature, damping=damping, timestep=DT,
+            self.model, actuators=None, limits=True, armature=armature, damping=damping, frictionloss=frictionloss,
+            timestep=DT,
             integrator="implicitfast",
         )
         self.mj_data = mujoco.MjData(self.mj_model)
@@ -472,6 +475,33 @@ class SimArm(base.SimulatedRobot):
     def true_state(self) -> tuple[np.ndarray, np.ndarray]:
         """MuJoCo's joint positions [rad] (unwrapped) and speeds [rad/s], shape (7,) each."""
         return self.mj_data.qpos.copy(), self.mj_data.qvel.copy()
+
+
+def twin_options(cal, model: Model, **given) -> dict:
+    """:class:`SimArm` keyword arguments that make it the twin of a calibration (a
+    :class:`gen3jax.calibration.file.Calibration`): its servo lag (on ``given``'s servo, else the default of
+    ``model``, the calibrated arm), feedback latency (on ``given``'s faults), armature, joint friction as MuJoCo
+    ``damping`` / ``frictionloss``, and the torque sensors' offsets at start (on ``given``'s sensor); the other
+    ``given`` arguments pass unchanged."""
+    import dataclasses
+
+    from gen3jax.calibration.file import twin_options as calibration_twin
+
+    twin = calibration_twin(cal)
+    servo = given.pop("servo", None)
+    servo = servo_model.servo_params(model) if servo is None else servo
+    sensor = given.pop("sensor", None)
+    sensor = sensor_model.SensorParams() if sensor is None else sensor
+    faults = given.pop("faults", fault_model.FaultConfig())
+    return {
+        **given,
+        "servo": servo._replace(tau_lag=jnp.asarray(twin.servo["tau_lag"], servo.Kv.dtype)),
+        "faults": dataclasses.replace(faults, latency=faults.latency + twin.latency),
+        "sensor": sensor._replace(offset0=twin.sensor_offset),
+        "armature": twin.armature,
+        "damping": twin.damping,
+        "frictionloss": twin.frictionloss,
+    }
 
 
 def benchmark(steps: int = 3000, backend: str = "auto") -> dict:

@@ -103,7 +103,7 @@ def plan(model, exc, q_start, rate_hz: float, *, servo_amplitude=SERVO_AMPLITUDE
     q, qd = _minimum_jerk(start, center, rate_hz)
     add(q, qd, KP, 0)
     dwell(center)
-    t = np.arange(int(np.ceil(float(exc.period_s) * rate_hz)) + 1) * dt
+    t = np.arange(int(np.ceil(float(exc.duration_s) * rate_hz)) + 1) * dt
     q, qd, _ = (np.asarray(x, float) for x in excitation_trajectory(exc, t))
     q = q - np.asarray(exc.q_center, float) + center
     add(q, qd, KP, 1)
@@ -289,6 +289,44 @@ def calibrate(robot, model=None, *, excitation=None, rate_hz: float = 1000.0, re
     cal = Calibration(dynamics=dyn, servo=servo, report=report, arm=dict(arm or {"robot": type(robot).__name__}),
                       date=now_utc(), gen3jax_version=gen3jax.__version__)
     return cal, result
+
+
+UNKNOWN_ARM = {"mass_spread": 0.2, "inertia_spread": 0.2, "com_shift_m": 0.01, "armature_scale": 1.3,
+               "damping": (0.6, 0.6, 0.6, 0.6, 0.2, 0.2, 0.2), "frictionloss": (0.4, 0.4, 0.4, 0.4, 0.15, 0.15, 0.15),
+               "offset_nm": 0.5, "tau_lag_s": 0.035, "latency_ms": 3}
+"""The simulated "unknown arm" of ``gen3jax calibrate`` (:func:`unknown_arm`): link masses and inertias within
++-20 % of the URDF's, centres of mass shifted up to 1 cm, 30 % more rotor inertia, joint friction (viscous
+[N m s/rad], dry [N m]), torque-sensor offsets up to 0.5 N m, a 35 ms servo lag and 3 ms of feedback latency."""
+
+
+def unknown_arm(model, seed: int = 0):
+    """A simulated arm that differs from ``model`` as :data:`UNKNOWN_ARM` says, drawn with ``seed``:
+    ``(truth, sim_options)``, the true model and the :class:`gen3jax.robot.sim_arm.SimArm` arguments of the rest."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from gen3jax.sim import servo as servo_model
+    from gen3jax.sim.faults import FaultConfig
+    from gen3jax.sim.sensors import SensorParams
+
+    u = UNKNOWN_ARM
+    rng = np.random.default_rng(seed)
+    mass = np.asarray(model.mass, float) * (1 + rng.uniform(-u["mass_spread"], u["mass_spread"], N_JOINTS))
+    inertia = np.asarray(model.L_I, float) * (1 + rng.uniform(-u["inertia_spread"], u["inertia_spread"],
+                                                              (N_JOINTS, 1, 1)))
+    com = np.asarray(model.L_c, float) + rng.uniform(-u["com_shift_m"], u["com_shift_m"], (N_JOINTS, 3))
+    dtype = model.dtype
+    truth = dataclasses.replace(model, mass=jnp.asarray(mass, dtype), L_I=jnp.asarray(inertia, dtype),
+                                L_c=jnp.asarray(com, dtype))
+    options = {
+        "armature": u["armature_scale"] * np.asarray(servo_model.ROTOR_INERTIA),
+        "damping": np.asarray(u["damping"]), "frictionloss": np.asarray(u["frictionloss"]),
+        "sensor": SensorParams(offset0=rng.uniform(-u["offset_nm"], u["offset_nm"], N_JOINTS)),
+        "servo": servo_model.servo_params(truth, tau_lag=u["tau_lag_s"]),
+        "faults": FaultConfig(latency=u["latency_ms"]),
+    }
+    return truth, options
 
 
 def plot_calibration(cal, path) -> None:

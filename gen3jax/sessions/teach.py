@@ -31,13 +31,14 @@ def save_recording(model, log, path, source: dict) -> dict:
 
 
 def simulate_replay(model, path, speed: float = 1.0, *, config=None, seed: int = 0, q0="home", pushes=(),
-                    grips=None, tail_s: float = 1.0, arm_model=None, backend: str = "auto"):
+                    grips=None, tail_s: float = 1.0, arm_model=None, backend: str = "auto",
+                    sim_kwargs: dict | None = None):
     """Replay a teach file on the simulated arm (approach move first); ``(result, report, params)``.
 
     ``pushes`` need ``grips``, the tool positions at their grip times (e.g. from an undisturbed replay).
     ``model`` is the arm the controller knows (its payload included), ``arm_model`` the one simulated
     (default ``model``); ``backend`` (``"auto"``, ``"native"``, ``"xla"``) computes the interrupt machine's
-    step and the simulated arm.
+    step and the simulated arm; ``sim_kwargs``: more SimArm arguments (a calibrated twin's).
 
     Raises:
       FileNotFoundError, TeachFileError: from :func:`gen3jax.control.teach.load_teach` (nothing has moved).
@@ -56,7 +57,8 @@ def simulate_replay(model, path, speed: float = 1.0, *, config=None, seed: int =
     approach = float(trajectory.move_duration(offset, np.zeros(7), params.limits))
     hand = push_hand(grips, pushes, dtype=model.dtype) if pushes else "none"
     controller = interrupt_controller(model, config, params=params, backend=backend)  # builds meanwhile
-    robot = SimArm(model if arm_model is None else arm_model, q0=q_start, hand=hand, seed=seed, backend=backend)
+    robot = SimArm(model if arm_model is None else arm_model, q0=q_start, hand=hand, seed=seed, backend=backend,
+                   **(sim_kwargs or {}))
     result = run_interrupt(robot, model, config, params, approach + float(traj.t[-1]) + tail_s,
                            meta={"file": str(path), "speed": used}, controller=controller)
     report = replay_report(model, params, result, arrays, meta, speed, used)

@@ -199,14 +199,16 @@ def run_interrupt(robot, model, config, params, duration_s: float, *, approach: 
 
 
 def simulate_track(model, traj, pushes=(), *, config=None, duration_s=None, seed: int = 0, stiffness=1000.0,
-                   params_kwargs=None, grips=None, q0=None, arm_model=None, backend: str = "auto"):
+                   params_kwargs=None, grips=None, q0=None, arm_model=None, backend: str = "auto",
+                   sim_kwargs: dict | None = None):
     """The task ``traj`` on the simulated arm, starting on it, pushed by ``pushes`` (:class:`HandPush`);
     ``(result, metrics, params)``.
 
     Grip positions default to the reference tool position at each grip time (``grips`` overrides them).
     ``model`` is the arm the controller knows (its payload included), ``arm_model`` the one simulated
     (default ``model``); ``backend`` (``"auto"``, ``"native"``, ``"xla"``) computes the interrupt machine's
-    step (:func:`interrupt_controller`) and the simulated arm (:class:`gen3jax.robot.sim_arm.SimArm`).
+    step (:func:`interrupt_controller`) and the simulated arm (:class:`gen3jax.robot.sim_arm.SimArm`);
+    ``sim_kwargs``: more SimArm arguments (a calibrated twin's).
     """
     from gen3jax import kinematics
     from gen3jax.control import interrupt, trajectory
@@ -222,7 +224,8 @@ def simulate_track(model, traj, pushes=(), *, config=None, duration_s=None, seed
     else:
         hand = "none"
     controller = interrupt_controller(model, config, False, params=params, backend=backend)  # builds meanwhile
-    robot = SimArm(model if arm_model is None else arm_model, q0=q0, hand=hand, seed=seed, backend=backend)
+    robot = SimArm(model if arm_model is None else arm_model, q0=q0, hand=hand, seed=seed, backend=backend,
+                   **(sim_kwargs or {}))
     duration_s = float(traj.t[-1]) + 1.0 if duration_s is None else duration_s
     result = run_interrupt(robot, model, config, params, duration_s, approach=False, meta={"seed": seed},
                            controller=controller)
