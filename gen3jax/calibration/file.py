@@ -94,7 +94,7 @@ def _array(value, shape, name, problems):
     except (TypeError, ValueError):
         problems.append(f"{name}: must be numbers of shape {shape}, got {str(value)[:40]}")
         return None
-    if isinstance(value, bool) or (shape is not None and a.shape != shape):
+    if isinstance(value, bool) or a.dtype == object or (shape is not None and a.shape != shape):
         problems.append(f"{name}: must have shape {shape}, got {a.shape}")
         return None
     if not np.all(np.isfinite(a)):
@@ -123,6 +123,16 @@ def _read_dynamics(doc, problems):
             out[field] = tuple(value)
             continue
         base = field.removesuffix("_std")
+        default = DynamicsFit._field_defaults.get(field)
+        if isinstance(default, bool | int | float) and base not in SHAPES:  # a flag or a count or a width
+            kind = type(default)
+            ok = isinstance(value, bool) if kind is bool else (is_number(value) and (kind is float or (
+                isinstance(value, int) and not isinstance(value, bool))))
+            if not ok:
+                problems.append(f"{name}: must be a {'boolean' if kind is bool else 'number'}, got {value!r}"[:120])
+                continue
+            out[field] = kind(value)
+            continue
         if isinstance(value, dict):  # standard errors as one dict of arrays
             sub = {}
             for key, v in value.items():

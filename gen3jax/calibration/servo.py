@@ -189,19 +189,22 @@ def step_response(fit: ServoFit, t, amplitude_rad_s=1.0) -> np.ndarray:
 def servo_steps(rate_hz: float, *, amplitude_rad_s=0.06, hold_s: float = 0.3, n_steps: int = 8,
                 quiet_s: float = 0.4, seed: int = 0) -> np.ndarray:
     """Joint-speed commands [rad/s], shape (T, 7) at ``rate_hz``, for :func:`fit_servo`: still for ``quiet_s``,
-    then ``n_steps`` (even) holds of ``hold_s`` each at +-``amplitude_rad_s`` (scalar or (7,)) per joint in a
-    seeded order of their own, as many up as down (each joint ends where it started), then still again.
-    The largest excursion is ``amplitude * hold_s * n_steps / 2`` [rad] (in the worst order)."""
-    if n_steps < 2 or n_steps % 2:
-        raise ServoFitError(f"servo_steps: n_steps must be even and >= 2, got {n_steps}")
+    then ``n_steps`` (a multiple of 4) holds of ``hold_s`` each, every other one at rest and the others at
+    +-``amplitude_rad_s`` (scalar or (7,)) per joint in a seeded order of their own, as many up as down (each
+    joint ends where it started; no step reverses the speed, so dry friction acts alike on every step), then
+    still again. The largest excursion is ``amplitude * hold_s * n_steps / 4`` [rad] (in the worst order)."""
+    if n_steps < 4 or n_steps % 4:
+        raise ServoFitError(f"servo_steps: n_steps must be a multiple of 4, got {n_steps}")
     amp = np.broadcast_to(np.asarray(amplitude_rad_s, float), (N_JOINTS,))
     if not (np.all(np.isfinite(amp)) and np.all(amp > 0) and hold_s > 0 and quiet_s >= 0 and rate_hz > 0):
         raise ServoFitError("servo_steps: amplitudes, hold and rate must be positive and finite")
     rng = np.random.default_rng(seed)
-    signs = np.stack([rng.permutation(np.repeat([1.0, -1.0], n_steps // 2)) for _ in range(N_JOINTS)], axis=1)
+    signs = np.stack([rng.permutation(np.repeat([1.0, -1.0], n_steps // 4)) for _ in range(N_JOINTS)], axis=1)
+    holds = np.zeros((n_steps, N_JOINTS))
+    holds[0::2] = signs  # each move from rest and back to rest: no speed reversal inside a step
     per = int(round(hold_s * rate_hz))
     quiet = np.zeros((int(round(quiet_s * rate_hz)), N_JOINTS))
-    return np.concatenate([quiet, np.repeat(signs * amp, per, axis=0), quiet, quiet])
+    return np.concatenate([quiet, np.repeat(holds * amp, per, axis=0), quiet])
 
 
 def servo_kwargs(fit: ServoFit) -> dict:

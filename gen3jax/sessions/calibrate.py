@@ -80,7 +80,7 @@ def _minimum_jerk(q_a, q_b, rate_hz):
 
 
 def plan(model, exc, q_start, rate_hz: float, *, servo_amplitude=SERVO_AMPLITUDE, servo_hold_s: float = 0.3,
-         servo_steps_n: int = 8, seed: int = 0) -> Plan:
+         servo_steps_n: int = 16, seed: int = 0) -> Plan:
     """The references of :func:`calibrate` (module docstring) from ``q_start`` [rad] (7,) at ``rate_hz``."""
     from gen3jax.calibration.excitation import excitation_trajectory
     from gen3jax.calibration.servo import servo_steps
@@ -224,7 +224,9 @@ def calibrate(robot, model=None, *, excitation=None, rate_hz: float = 1000.0, re
       seed: seed of the servo steps' order.
       servo_amplitude: size of the speed steps [rad/s], scalar or (7,).
       arm: ``{"robot", "serial", "firmware"}`` strings for the file (default ``{"robot": type name}``).
-      fit_options: more keyword arguments of ``fit_dynamics``.
+      fit_options: more keyword arguments of ``fit_dynamics`` (default ``drive_seen=False``: the Gen3's torque
+        sensors sit on the link side of the drive, so its rotor inertia and friction stay at their priors, the
+        simulated arm's :data:`gen3jax.sim.plant.ARMATURE` and no friction, and are listed as unidentified).
 
     Returns:
       (cal, result): the :class:`gen3jax.calibration.file.Calibration` and the run's
@@ -241,6 +243,7 @@ def calibrate(robot, model=None, *, excitation=None, rate_hz: float = 1000.0, re
     from gen3jax.calibration.servo import fit_servo, predict_speed, step_response
     from gen3jax.model import gen3
     from gen3jax.runtime.loop import LoopConfig, run_loop
+    from gen3jax.sim.plant import ARMATURE
 
     model = gen3() if model is None else model
     exc = design_excitation(model) if excitation is None else excitation
@@ -263,7 +266,8 @@ def calibrate(robot, model=None, *, excitation=None, rate_hz: float = 1000.0, re
     k = np.clip(np.round((t - t[0]) * rate_hz).astype(int), 0, len(p.kp) - 1)
     seg = p.segment[k]
     fit_rows, held_rows = seg == 1, seg == 2
-    dyn = fit_dynamics(model, t[fit_rows], q[fit_rows], qd[fit_rows], tau[fit_rows], **(fit_options or {}))
+    options = {"drive_seen": False, "armature": ARMATURE, **(fit_options or {})}
+    dyn = fit_dynamics(model, t[fit_rows], q[fit_rows], qd[fit_rows], tau[fit_rows], **options)
     qdd = _accelerations(t, qd)
     h = held_rows
     err_cal = tau[h] - np.asarray(predict_torque(model, dyn, q[h], qd[h], qdd[h]))
