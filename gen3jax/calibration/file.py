@@ -117,7 +117,7 @@ def _read_dynamics(doc, problems):
             continue
         value = doc[field]
         if field == "unidentified":
-            if not (isinstance(value, list) and all(isinstance(v, str) and len(v) <= 200 for v in value)):
+            if not (isinstance(value, list) and all(isinstance(v, str) and len(v) <= 1000 for v in value)):
                 problems.append(f"{name}: must be a list of strings")
                 continue
             out[field] = tuple(value)

@@ -1,0 +1,154 @@
+"""The calibration file (gen3jax.calibration.file): written and read back exactly, every bad field named on a line
+of its own, the calibrated model and the twin's options taken from it."""
+
+import json
+
+import numpy as np
+import pytest
+
+from gen3jax.calibration.file import (
+    Calibration,
+    CalibrationFileError,
+    calibrated_model,
+    read_calibration,
+    twin_options,
+    write_calibration,
+)
+from gen3jax.calibration.servo import ServoFit
+
+
+def a_fit(model, seed=0):
+    """A DynamicsFit with every field filled: the URDF's inertials scaled by a seeded +-10 %, friction, offsets."""
+    from gen3jax.calibration.fit import DynamicsFit
+
+    rng = np.random.default_rng(seed)
+    values = {
+        "mass": np.asarray(model.mass) * (1 + rng.uniform(-0.1, 0.1, 7)),
+        "L_c": np.asarray(model.L_c) + rng.uniform(-0.01, 0.01, (7, 3)),
+        "L_I": np.asarray(model.L_I) * (1 + rng.uniform(-0.1, 0.1, (7, 1, 1))),
+        "viscous": rng.uniform(0, 1, 7), "coulomb": rng.uniform(0, 0.5, 7), "armature": np.full(7, 0.1),
+        "sensor_offset": rng.uniform(-0.5, 0.5, 7), "sensor_scale": rng.uniform(0.98, 1.02, 7),
+        "residual_rms": np.full(7, 0.2), "unidentified": ("link_1.m: not seen at all", "scale_1 + link_2.m"),
+    }
+    out = {}
+    for field in DynamicsFit._fields:
+        base = field.removesuffix("_std")
+        if field in values:
+            out[field] = values[field]
+        elif field.endswith("_std") and base in values:
+            out[field] = np.abs(values[base]) * 0.01
+        elif field in DynamicsFit._field_defaults:
+            out[field] = DynamicsFit._field_defaults[field]
+        else:  # an array this test does not know the meaning of: any shape is kept as it is
+            out[field] = rng.normal(size=(5, 3))
+    return DynamicsFit(**out)
+
+
+def a_calibration(model):
+    servo = ServoFit(lag_s=np.full(7, 0.035), delay_s=np.full(7, 0.004), gain=np.full(7, 0.99),
+                     rms_rad_s=np.full(7, 1e-3), amplitude_rad_s=np.full(7, 0.05))
+    return Calibration(dynamics=a_fit(model), servo=servo, report={"heldout_tau_rms_nm": {"urdf": [0.5] * 7}},
+                       arm={"robot": "SimArm", "serial": None}, date="2026-12-25T03:00:00+00:00",
+                       gen3jax_version="0.1.0")
+
+
+def test_written_and_read_back_exactly(model, tmp_path):
+    cal = a_calibration(model)
+    path = tmp_path / "cal.json"
+    write_calibration(path, cal)
+    back = read_calibration(path)
+    for field in cal.dynamics._fields:
+        a, b = getattr(cal.dynamics, field), getattr(back.dynamics, field)
+        if isinstance(a, tuple | str | bool | int | float):
+            assert a == b, field
+        else:
+            np.testing.assert_array_equal(np.asarray(b), np.asarray(a), err_msg=field)
+    for field in cal.servo._fields:
+        np.testing.assert_array_equal(getattr(back.servo, field), getattr(cal.servo, field), err_msg=field)
+    assert (back.report, back.arm, back.date, back.format_version) == (cal.report, cal.arm, cal.date, 1)
+
+
+def test_calibrated_model_and_twin_options(model):
+    from gen3jax import dynamics
+    from gen3jax.model import pose
+    from gen3jax.robot.sim_arm import SimArm
+    from gen3jax.robot.sim_arm import twin_options as sim_twin
+
+    cal = a_calibration(model)
+    arm_model = calibrated_model(model, cal)
+    np.testing.assert_allclose(np.asarray(arm_model.mass), cal.dynamics.mass, rtol=1e-12)
+    assert not np.allclose(dynamics.gravity(arm_model, pose("retract")), dynamics.gravity(model, pose("retract")))
+    twin = twin_options(cal)
+    assert twin.servo == {"tau_lag": 0.035} and twin.latency == 4
+    np.testing.assert_array_equal(twin.damping, cal.dynamics.viscous)
+    np.testing.assert_array_equal(twin.frictionloss, cal.dynamics.coulomb)
+    options = sim_twin(cal, arm_model, hand="none")
+    arm = SimArm(arm_model, **options)
+    assert float(arm.params.servo.tau_lag) == pytest.approx(0.035) and arm.faults.latency == 4
+    np.testing.assert_allclose(arm.mj_model.dof_frictionloss, cal.dynamics.coulomb)
+    np.testing.assert_allclose(arm.mj_model.dof_damping, cal.dynamics.viscous)
+    np.testing.assert_allclose(np.asarray(arm.params.sensor.offset0), cal.dynamics.sensor_offset)
+
+
+def broken(doc, case):
+    d, s = doc["dynamics"], doc["servo"]
+    if case == "mass":
+        d["mass"][2] = -1.0
+    elif case == "shape":
+        d["L_c"] = d["L_c"][:6]
+    elif case == "inertia":
+        d["L_I"][1] = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]
+    elif case == "scale":
+        d["sensor_scale"][0] = 5.0
+    elif case == "lag":
+        s["lag_s"][3] = 7.0
+    elif case == "missing":
+        del s["delay_s"]
+    elif case == "string":
+        d["viscous"] = "fast"
+    elif case == "unknown":
+        doc["colour"] = "blue"
+    return doc
+
+
+@pytest.mark.parametrize("case, names", [
+    ("mass", "dynamics.mass"), ("shape", "dynamics.L_c"), ("inertia", "dynamics.L_I"),
+    ("scale", "dynamics.sensor_scale"), ("lag", "servo.lag_s"), ("missing", "servo.delay_s: missing"),
+    ("string", "dynamics.viscous"), ("unknown", "unknown field colour"),
+])
+def test_a_bad_field_is_named(model, tmp_path, case, names):
+    path = tmp_path / "cal.json"
+    write_calibration(path, a_calibration(model))
+    path.write_text(json.dumps(broken(json.loads(path.read_text()), case)))
+    with pytest.raises(CalibrationFileError) as err:
+        read_calibration(path)
+    lines = str(err.value).splitlines()
+    assert len(lines) == 1 and names in lines[0] and str(path) in lines[0], lines
+
+
+def test_every_bad_field_gets_its_line(model, tmp_path):
+    path = tmp_path / "cal.json"
+    write_calibration(path, a_calibration(model))
+    doc = json.loads(path.read_text())
+    for case in ("mass", "lag", "scale"):
+        doc = broken(doc, case)
+    path.write_text(json.dumps(doc))
+    with pytest.raises(CalibrationFileError) as err:
+        read_calibration(path)
+    assert len(str(err.value).splitlines()) == 3, str(err.value)
+
+
+@pytest.mark.parametrize("text, match", [
+    ('{"format": "gen3jax.tool"}', "not a gen3jax.calibration file"),
+    ('{"format": "gen3jax.calibration", "format_version": 2}', "format_version 2"),
+    ('{"format": "gen3jax.calibration", "format_version": true}', "format_version True"),
+    ('{"format": "gen3jax.calibration", "format_version": 1, "x": NaN}', "NaN"),
+    ("[1, 2", "calibration file"),
+])
+def test_not_a_calibration_file(tmp_path, text, match):
+    path = tmp_path / "cal.json"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        read_calibration(path)
+    with pytest.raises(FileNotFoundError):
+        read_calibration(tmp_path / "none.json")

@@ -1,0 +1,120 @@
+"""The calibration session (gen3jax.sessions.calibrate): its plan, a stop at any time, a refused excitation, and
+the whole run on a simulated arm whose hidden truth differs from the URDF."""
+
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from gen3jax.sessions.calibrate import CalibrationStopped, calibrate, plan, table_controller, unknown_arm
+
+
+def small_excitation(model, period_s=4.0):
+    """A hand-made excitation about Home (no design: fast), 0.1-0.2 rad of motion per joint."""
+    from gen3jax.calibration.excitation import Excitation
+    from gen3jax.model import pose
+
+    rng = np.random.default_rng(0)
+    return Excitation(period_s=period_s, q_center=pose("home"), a=rng.uniform(-0.1, 0.1, (7, 2)),
+                      b=rng.uniform(-0.1, 0.1, (7, 2)), n_periods=1, fade_s=1.0)
+
+
+def test_plan_starts_where_the_arm_stands_and_ends_at_rest_within_the_limits(model):
+    from gen3jax.model import pose
+
+    exc = small_excitation(model)
+    q_start = pose("home") + 0.3
+    p = plan(model, exc, q_start, 100.0)
+    np.testing.assert_allclose(p.q_ref[0], q_start, atol=1e-12, err_msg="starts where the arm stands")
+    np.testing.assert_allclose(p.qd_ref[[0, -1]], 0.0, atol=1e-12, err_msg="starts and ends at rest")
+    assert set(np.unique(p.segment)) == {-1, 0, 1, 2, 3}
+    assert np.all(np.abs(p.qd_ref) <= 0.6 * np.asarray(model.qd_max)), "under the controller's speed bound"
+    move = p.qd_ref[p.segment == 0]
+    assert np.abs(move).max() <= 0.35 + 1e-9, "the move to the start is slow"
+    fit, held = p.q_ref[p.segment == 1], p.q_ref[p.segment == 2]
+    np.testing.assert_allclose(held, fit[::-1], atol=1e-12, err_msg="the held-out motion is the fit's, backwards")
+    servo = p.segment == 3
+    assert np.all(p.kp[servo] == 0.0) and np.all(p.kp[~servo] > 0.0), "the speed steps run without feedback"
+
+
+def test_the_controller_follows_the_plan_and_commands_zero_on_a_bad_sample(model):
+    from gen3jax.model import pose
+    from gen3jax.types import Feedback
+
+    p = plan(model, small_excitation(model), pose("home"), 100.0)
+    c = table_controller(model, p, 100.0)
+    fb = Feedback(10.0, p.q_ref[0], np.zeros(7), np.zeros(7), 0)
+    state = c.init(None, fb)
+    k = 250
+    q = p.q_ref[k] + 0.01
+    _, v = c.step(None, state, fb._replace(t=10.0 + k / 100.0, q=q))
+    np.testing.assert_allclose(v, np.clip(p.qd_ref[k] - 4.0 * 0.01, -0.6 * np.asarray(model.qd_max), None),
+                               atol=1e-12)
+    _, v = c.step(None, state, fb._replace(t=10.5, q=np.full(7, np.nan)))
+    assert np.all(v == 0.0)
+    _, v = c.step(None, state, fb._replace(t=10.0 + len(p.kp) / 100.0 + 1.0))
+    assert np.all(v == 0.0), "after the last row"
+
+
+def test_ctrl_c_mid_run_stops_the_arm_and_fits_nothing(model):
+    from gen3jax.robot.sim_arm import SimArm
+
+    arm = SimArm(model, hand="none")
+    seen = []
+
+    def progress(fraction):
+        seen.append(fraction)
+        if fraction > 0.3 and len(seen) < 100:
+            os.kill(os.getpid(), signal.SIGINT)
+            seen.extend([0.0] * 100)
+
+    with pytest.raises(CalibrationStopped, match="interrupted") as err:
+        calibrate(arm, model, excitation=small_excitation(model), rate_hz=100.0, progress=progress)
+    assert "nothing was fitted or written" in str(err.value) and "\n" not in str(err.value)
+    assert np.all(arm.held_command == 0.0) and not arm.torque_mode, "the arm was stopped"
+    assert 0.3 < seen[0 if len(seen) == 1 else -101] < 0.6
+
+
+def test_an_excitation_beyond_the_limits_is_refused_before_anything_moves(model):
+    from gen3jax.robot.sim_arm import SimArm
+    from gen3jax.types import Gen3jaxError
+
+    exc = small_excitation(model)
+    exc = exc._replace(a=exc.a * 40.0)  # several rad/s
+    arm = SimArm(model, hand="none")
+    with pytest.raises(Gen3jaxError, match="joint"):
+        calibrate(arm, model, excitation=exc, rate_hz=100.0)
+    assert arm.sim_time == 0.0
+
+
+@pytest.mark.slow  # a designed excitation, 40 s of simulated motion at 1 kHz and the fits: about 2 min here
+def test_an_unknown_arm_is_calibrated(model):
+    """The SimArm's truth (sessions.calibrate.UNKNOWN_ARM): masses and inertias +-20 %, CoMs 1 cm, friction, 30 %
+    more armature, sensor offsets, a 35 ms servo lag and 3 ms latency. The calibrated model predicts the truth's
+    gravity within 2 % (the identifiable part: every link's mass moment seen through the poses), the held-out
+    torques at the sensors' noise, and the fitted servo's step response the measured one within 5 %."""
+    from gen3jax import dynamics
+    from gen3jax.calibration.excitation import design_excitation
+    from gen3jax.calibration.file import calibrated_model
+    from gen3jax.robot.sim_arm import SimArm
+
+    truth, options = unknown_arm(model, seed=0)
+    arm = SimArm(truth, hand="none", seed=1, **options)
+    exc = design_excitation(model, period_s=12.0, seed=0)
+    cal, _ = calibrate(arm, model, excitation=exc, rate_hz=1000.0)
+    fitted = calibrated_model(model, cal)
+    rng = np.random.default_rng(5)
+    qs = rng.uniform(np.maximum(model.q_lower, -2.0), np.minimum(model.q_upper, 2.0), (50, 7))
+    g_true = np.array([dynamics.gravity(truth, q) for q in qs])
+    g_fit = np.array([dynamics.gravity(fitted, q) for q in qs])
+    g_urdf = np.array([dynamics.gravity(model, q) for q in qs])
+    rel = np.linalg.norm(g_fit - g_true) / np.linalg.norm(g_true)
+    rel_urdf = np.linalg.norm(g_urdf - g_true) / np.linalg.norm(g_true)
+    assert rel < 0.02 < rel_urdf, (rel, rel_urdf)
+    r = cal.report
+    cal_rms, urdf_rms = np.array(r["heldout_tau_rms_nm"]["calibrated"]), np.array(r["heldout_tau_rms_nm"]["urdf"])
+    # 0.2 N m white noise, 0.1 N m of wandering offset, and the accelerations' estimate: 0.3 N m at most
+    assert np.all(cal_rms < 0.3) and np.all(cal_rms <= urdf_rms + 0.02), (cal_rms, urdf_rms)
+    assert r["step_response_error_relative"] < 0.05 or np.max(r["servo_heldout_rms_relative"][:4]) < 0.05, r
+    np.testing.assert_allclose(cal.dynamics.sensor_offset, options["sensor"].offset0, atol=0.15)
