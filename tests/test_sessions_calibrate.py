@@ -13,6 +13,7 @@ from gen3jax.sessions.calibrate import CalibrationStopped, calibrate, plan, tabl
 def small_excitation(model, period_s=4.0):
     """A hand-made excitation about Home (no design: fast), 0.1-0.2 rad of motion per joint."""
     from gen3jax.calibration.excitation import Excitation
+
     from gen3jax.model import pose
 
     rng = np.random.default_rng(0)
@@ -94,8 +95,9 @@ def test_an_unknown_arm_is_calibrated(model):
     more armature, sensor offsets, a 35 ms servo lag and 3 ms latency. The calibrated model predicts the truth's
     gravity within 2 % (the identifiable part: every link's mass moment seen through the poses), the held-out
     torques at the sensors' noise, and the fitted servo's step response the measured one within 5 %."""
-    from gen3jax import dynamics
     from gen3jax.calibration.excitation import design_excitation
+
+    from gen3jax import dynamics
     from gen3jax.calibration.file import calibrated_model
     from gen3jax.robot.sim_arm import SimArm
 

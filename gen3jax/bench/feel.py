@@ -330,12 +330,13 @@ def gains_plan(mode: str, path, rates) -> tuple:
 
 
 def collect(mode: str = "cartesian", quick: bool = False, gains_path=None, seed: int = 0, progress=None,
-            n: int = N_DEFAULT, only: str | None = None) -> dict:
+            n: int = N_DEFAULT, only: str | None = None, calibration=None) -> dict:
     """Run the matrix and ``n`` randomised draws of ``seed`` (:mod:`gen3jax.bench.feel_random`); ``{"mode",
     "targets", "rows", "wall_s", "seed", "n"}``, with ``"margins"`` and ``"bounds"`` for the hand-set Cartesian
     gains and ``"gains"`` (:func:`gains_plan`'s info) with a gains file (``gains_path``; refused before any run:
     :class:`GainsRateError`). ``only``: the one matrix scenario or draw of that name (``r007``, a row's name).
-    ``progress(row)``, if given, is called after each run.
+    ``progress(row)``, if given, is called after each run. ``calibration`` (a
+    :class:`gen3jax.calibration.file.Calibration`): every arm and controller model is that calibration's twin.
     """
     law = get_law(mode)
     rates = law.rates_hz
@@ -350,12 +351,12 @@ def collect(mode: str = "cartesian", quick: bool = False, gains_path=None, seed:
     for sc in matrix:
         if law.zero_s is None and sc.kind == "still":  # the untouched arm is judged after its zeroing
             continue
-        row = run_scenario(sc, mode, gains_for, controllers, seed)
+        row = run_scenario(sc, mode, gains_for, controllers, seed, calibration)
         rows.append(row)
         if progress is not None:
             progress(row)
     for d in randomised:
-        row = run_random(d, mode, gains_for, controllers, seed)
+        row = run_random(d, mode, gains_for, controllers, seed, calibration)
         rows.append(row)
         if progress is not None:
             progress(row)

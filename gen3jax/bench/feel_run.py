@@ -63,8 +63,18 @@ def hand_moments(hand, model, W_q, W_qd, dt: float = 1e-3):
     return np.asarray(fn(jnp.asarray(t), jnp.asarray(W_q), jnp.asarray(W_qd)))
 
 
-def run_scenario(sc: Scenario, mode: str, gains_for, controllers: dict, seed: int = 0) -> dict:
+def calibrated(model, calibration):
+    """``model`` with a calibration's inertials (:func:`gen3jax.calibration.file.calibrated_model`); None: as it is."""
+    if calibration is None:
+        return model
+    from gen3jax.calibration.file import calibrated_model
+
+    return calibrated_model(model, calibration)
+
+
+def run_scenario(sc: Scenario, mode: str, gains_for, controllers: dict, seed: int = 0, calibration=None) -> dict:
     """Run one scenario; its row of figures (:data:`ROW_KEYS`) with the scenario's name and settings.
+    ``calibration``: the arm and the controller's model are that calibration's twin.
 
     ``gains_for(model, dt)`` gives the gains; ``controllers`` caches compiled controllers by (mode, dt, payload).
     """
@@ -75,18 +85,18 @@ def run_scenario(sc: Scenario, mode: str, gains_for, controllers: dict, seed: in
     from gen3jax.runtime.controller import make_controller
     from gen3jax.runtime.loop import LoopConfig, run_loop
 
-    model = gen3()
-    arm_model = gen3(payload=Payload(sc.payload_kg, TOOL_COM_M)) if sc.payload_kg else model
+    model = calibrated(gen3(), calibration)
+    arm_model = calibrated(gen3(payload=Payload(sc.payload_kg, TOOL_COM_M)), calibration) if sc.payload_kg else model
     tool = _controller_tool(sc, arm_model, model, seed)
     n_phys = round(1000.0 / sc.rate_hz)
     dt = n_phys * 1e-3
     key = (mode, dt, tool)
     if key not in controllers:
-        ctrl_model = model if tool is None else gen3(payload=tool)
+        ctrl_model = model if tool is None else calibrated(gen3(payload=tool), calibration)
         controllers[key] = make_controller(ctrl_model, ControllerConfig(mode=mode, dt=dt))
     controller = controllers[key]
     gains = gains_for(model, dt)
-    arm, hand = _scenario_arm(sc, arm_model, seed)
+    arm, hand = _scenario_arm(sc, arm_model, seed, calibration)
     t_rel = ZERO_S + sc.move_s + HOLD_S
     duration = STILL_S + ZERO_S if sc.kind == "still" else t_rel + WATCH_S
     started = time.perf_counter()
@@ -127,9 +137,9 @@ def _controller_tool(sc: Scenario, arm_model, model, seed: int):
     return tool
 
 
-def _scenario_arm(sc: Scenario, arm_model, seed: int):
-    """``(arm, hand)``: the simulated arm of a scenario (its start pose, sensor offsets, hand; traced) and
-    its hand (``"none"`` when untouched)."""
+def _scenario_arm(sc: Scenario, arm_model, seed: int, calibration=None):
+    """``(arm, hand)``: the simulated arm of a scenario (its start pose, sensor offsets, hand; traced; a
+    calibration's twin) and its hand (``"none"`` when untouched)."""
     import jax
 
     from gen3jax import kinematics
@@ -143,6 +153,10 @@ def _scenario_arm(sc: Scenario, arm_model, seed: int):
     q_start = pose("home") if sc.q0 is None else np.asarray(sc.q0)
     W_R_T0, W_p_T0 = (np.asarray(a) for a in jax.jit(kinematics.tool_pose)(arm_model, q_start))
     hand = "none" if sc.kind == "still" else _hand(sc, W_R_T0, W_p_T0, arm_model.dtype)
+    if calibration is not None:
+        from gen3jax.robot.sim_arm import twin_options
+
+        kwargs = twin_options(calibration, arm_model, **kwargs)
     return SimArm(arm_model, hand=hand, **kwargs), hand
 
 
@@ -228,11 +242,11 @@ def named_mass_kg(texts) -> float | None:
     return None
 
 
-def run_random(d, mode: str, gains_for, controllers: dict, seed: int = 0) -> dict:
+def run_random(d, mode: str, gains_for, controllers: dict, seed: int = 0, calibration=None) -> dict:
     """Run one randomised draw (:class:`gen3jax.bench.feel_random.Draw`); its row: the draw's settings and
     parameters, ``stop_reason`` (a refusal raised by the runner included, ``refused``), the ``lines`` logged or
     printed during the run and those its result carries (the first 5), and its figures (:func:`random_figures`).
-    The controller's model never knows the tool."""
+    The controller's model never knows the tool; ``calibration``: the arm and that model are its twin."""
     from gen3jax import kinematics
     from gen3jax.control.step import ControllerConfig
     from gen3jax.model import Payload, gen3
@@ -245,8 +259,8 @@ def run_random(d, mode: str, gains_for, controllers: dict, seed: int = 0) -> dic
     from gen3jax.sim.sensors import SensorParams
     from gen3jax.types import Gen3jaxError
 
-    model = gen3()
-    arm_model = gen3(payload=Payload(d.payload_kg, d.payload_com)) if d.payload_kg else model
+    model = calibrated(gen3(), calibration)
+    arm_model = calibrated(gen3(payload=Payload(d.payload_kg, d.payload_com)), calibration) if d.payload_kg else model
     dt = round(1000.0 / d.rate_hz) * 1e-3
     key = (mode, dt, None)
     if key not in controllers:
@@ -269,7 +283,12 @@ def run_random(d, mode: str, gains_for, controllers: dict, seed: int = 0) -> dic
         sensor = SensorParams(noise_std=d.noise_std)
     faults = FaultConfig(**d.faults) if d.faults else FaultConfig()
     sim_seed = 1000 * seed + d.params["draw"]
-    arm = SimArm(arm_model, q0=q0, hand=hand, sensor=sensor, faults=faults, seed=sim_seed, trace=True)
+    options = dict(q0=q0, hand=hand, sensor=sensor, faults=faults, seed=sim_seed, trace=True)
+    if calibration is not None:
+        from gen3jax.robot.sim_arm import twin_options
+
+        options = twin_options(calibration, arm_model, **options)
+    arm = SimArm(arm_model, **options)
     # two control periods more: the trace then covers the whole watch at every rate
     loop = LoopConfig(rate_hz=d.rate_hz, duration_s=d.duration_s + 2 * dt, plausibility=get_law(mode).plausibility)
     lines = _Lines()

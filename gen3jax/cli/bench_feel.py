@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 
 from gen3jax.bench.feel_random import N_DEFAULT
-from gen3jax.cli.common import print_json
+from gen3jax.cli.common import add_calibration_option, calibration, print_json
 from gen3jax.control.laws import DEFAULT_LAW, LAWS
 
 
@@ -31,12 +31,14 @@ def add_arguments(parser) -> None:
     parser.add_argument("--only", metavar="NAME", help="run only this matrix scenario or draw (r007, r000_pull3_b)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
     parser.add_argument("--strict", action="store_true", help="exit 1 when a target is missed")
+    add_calibration_option(parser)
 
 
 def run(args) -> int:
     """Run ``gen3jax bench feel``; 0 unless ``--strict`` and a target is missed."""
     import sys
 
+    cal = calibration(args)  # a bad --calibration file: one line before anything runs
     import gen3jax
     from gen3jax.bench.feel import collect
     from gen3jax.runtime.cache import enable_compilation_cache
@@ -48,7 +50,8 @@ def run(args) -> int:
         if not args.json:
             print(f"  ran {row['name']} ({row['wall_s']:.0f} s)", file=sys.stderr)
 
-    report = collect(args.mode, args.quick, args.gains, args.seed, progress, n=args.n, only=args.only)
+    report = collect(args.mode, args.quick, args.gains, args.seed, progress, n=args.n, only=args.only,
+                     calibration=cal)
     if args.json:
         print_json(report)
     else:

@@ -419,10 +419,11 @@ def payload(args):
 
     Raises:
       CommandError: ``--payload-com`` without ``--payload-kg`` or beside ``--tool``, a centre of mass beyond
-        :data:`PAYLOAD_COM_MAX_M`, an unreadable or invalid tool file (status 2).
+        :data:`PAYLOAD_COM_MAX_M`, an unreadable or invalid tool file or ``--calibration`` file (status 2).
     """
     from gen3jax.model import Payload
 
+    calibration(args)  # a bad --calibration file too: one line, before anything is built
     tool, mass, com = getattr(args, "tool", None), getattr(args, "payload_kg", None), getattr(args, "payload_com", None)
     if com is not None and mass is None:
         raise CommandError("--payload-com needs --payload-kg (a tool file holds its own centre of mass)"

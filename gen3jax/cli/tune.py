@@ -14,6 +14,7 @@ import sys
 from gen3jax.cli.common import (
     SEED,
     CommandError,
+    add_calibration_option,
     add_payload_options,
     command_name,
     integer,
@@ -84,6 +85,7 @@ def register(subparsers) -> None:
                         "(flags given win; printed, and recorded in results.json as \"quick\": true)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     add_payload_options(p)
+    add_calibration_option(p)
     p.set_defaults(func=_tune)
 
     r = subparsers.add_parser("recover", help="disturbance-recovery study (pushes on the hand-held arm)",
@@ -108,6 +110,7 @@ def register(subparsers) -> None:
     r.add_argument("--plots", type=pathlib.Path, default=None, metavar="FOLDER",
                    help="write PNG plots to this folder")
     add_payload_options(r)
+    add_calibration_option(r)
     r.set_defaults(func=_recover)
 
 

@@ -481,7 +481,7 @@ def twin_options(cal, model: Model, **given) -> dict:
     """:class:`SimArm` keyword arguments that make it the twin of a calibration (a
     :class:`gen3jax.calibration.file.Calibration`): its servo lag (on ``given``'s servo, else the default of
     ``model``, the calibrated arm), feedback latency (on ``given``'s faults), armature, joint friction as MuJoCo
-    ``damping`` / ``frictionloss``, and the torque sensors' offsets at start (on ``given``'s sensor); the other
+    ``damping`` / ``frictionloss``, and the torque sensors' offsets at start (added to ``given``'s sensor's); the other
     ``given`` arguments pass unchanged."""
     import dataclasses
 
@@ -497,7 +497,7 @@ def twin_options(cal, model: Model, **given) -> dict:
         **given,
         "servo": servo._replace(tau_lag=jnp.asarray(twin.servo["tau_lag"], servo.Kv.dtype)),
         "faults": dataclasses.replace(faults, latency=faults.latency + twin.latency),
-        "sensor": sensor._replace(offset0=twin.sensor_offset),
+        "sensor": sensor._replace(offset0=np.asarray(sensor.offset0, float) + twin.sensor_offset),
         "armature": twin.armature,
         "damping": twin.damping,
         "frictionloss": twin.frictionloss,
