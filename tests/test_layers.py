@@ -20,6 +20,7 @@ LAYERS = (
     ("gen3jax.dynamics",),
     ("gen3jax.native",),
     ("gen3jax.control",),
+    ("gen3jax.calibration",),
     ("gen3jax.sim",),
     ("gen3jax.robot",),
     ("gen3jax.runtime",),
