@@ -97,13 +97,14 @@ def test_an_unknown_arm_is_calibrated(model):
     from gen3jax import dynamics
     from gen3jax.calibration.excitation import design_excitation
     from gen3jax.calibration.file import calibrated_model
-    from gen3jax.calibration.fit import predict_torque
+    from gen3jax.calibration.fit import estimate_acceleration, predict_torque
     from gen3jax.robot.sim_arm import SimArm
+    from gen3jax.sessions.calibrate import rms, urdf_torque
 
     truth, options = unknown_arm(model, seed=0)
     arm = SimArm(truth, hand="none", seed=1, **options)
     exc = design_excitation(model, period_s=12.0, seed=0)
-    cal, _ = calibrate(arm, model, excitation=exc, rate_hz=1000.0)
+    cal, result = calibrate(arm, model, excitation=exc, rate_hz=1000.0)
     rng = np.random.default_rng(5)
     qs = rng.uniform(np.maximum(model.q_lower, -2.0), np.minimum(model.q_upper, 2.0), (50, 7))
     g_true = np.array([dynamics.gravity(truth, q) for q in qs])
@@ -118,8 +119,20 @@ def test_an_unknown_arm_is_calibrated(model):
     rel_urdf = np.linalg.norm(g_urdf - g_true) / np.linalg.norm(g_true)
     assert rel < 0.02 < rel_urdf, (rel, rel_urdf)
     r = cal.report
+    # the floor: the truth's own inverse dynamics and initial offsets against the same held-out samples (white
+    # noise 0.2 N m, the offsets' wander of 0.1 N m, the accelerations' estimate)
+    a = result.log.arrays
+    seg = plan(model, exc, a["q"][0], 1000.0).segment[:len(a["t"])]
+    held = seg == 2
+    qdd = estimate_acceleration(a["t"], a["qd"])[held]
+    floor = rms(a["tau"][held] - urdf_torque(truth, a["q"][held], a["qd"][held], qdd) - options["sensor"].offset0)
     cal_rms, urdf_rms = np.array(r["heldout_tau_rms_nm"]["calibrated"]), np.array(r["heldout_tau_rms_nm"]["urdf"])
-    # 0.2 N m white noise, 0.1 N m of wandering offset, and the accelerations' estimate: 0.3 N m at most
-    assert np.all(cal_rms < 0.3) and np.all(cal_rms <= urdf_rms + 0.02), (cal_rms, urdf_rms)
-    assert r["step_response_error_relative"] < 0.05 or np.max(r["servo_heldout_rms_relative"][:4]) < 0.05, r
+    assert np.all(cal_rms < 1.1 * floor + 0.02) and np.all(cal_rms < urdf_rms), (cal_rms, floor, urdf_rms)
+    # the servo: lag and dead time; the step response within 5 % on the large joints, whose friction is small
+    # against their PI gains (the wrist's dry friction, 0.15 N m against Kv = 6 N m s/rad, makes its steps' start
+    # depend on their size: no first-order model holds them within 5 %)
+    np.testing.assert_allclose(np.median(cal.servo.lag_s), 0.035, rtol=0.1)
+    measured, predicted = (np.array(r["servo_step"][k]) for k in ("measured", "predicted"))
+    assert np.abs(measured - predicted)[:, :4].max() < 0.05, np.abs(measured - predicted).max(axis=0)
+    assert r["step_response_error_relative"] < 0.1, r["step_response_error_relative"]
     np.testing.assert_allclose(cal.dynamics.sensor_offset, options["sensor"].offset0, atol=0.15)

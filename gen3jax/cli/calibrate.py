@@ -128,8 +128,8 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="runs/calibration.json", metavar="FILE.json",
                    help="calibration file to write (default runs/calibration.json; the PNG beside it)")
     p.add_argument("--period", type=PERIOD, default=12.0, metavar="S",
-                   help="base period of the excitation [s], 4-60 (default 12); the run lasts about 2.5 times it "
-                        "plus the moves")
+                   help="base period of the excitation [s], 4-60 (default 12); the motion lasts twice the excitation "
+                        "(the fitted and the held-out run) plus about 10 s of steps and moves")
     p.add_argument("--sim-truth", choices=("unknown", "nominal"), default="unknown",
                    help="simulated arm: an 'unknown arm' that differs from the URDF (default), or the URDF's own")
     add_skip_check(p)

@@ -20,8 +20,9 @@ the arm at once and :func:`calibrate` raises :class:`CalibrationStopped`: nothin
 The fits: :func:`gen3jax.calibration.fit.fit_dynamics` on the ``fit`` rows, :func:`fit_servo` on the first
 half of the steps. The report compares, on the held-out rows, the measured torque with the calibrated
 prediction (:func:`gen3jax.calibration.fit.predict_torque`) and with the URDF model's inverse dynamics (the
-same accelerations), RMS per joint [N m]; and the measured speeds of the held-out steps with the fitted
-servo's prediction (:func:`gen3jax.calibration.servo.predict_speed`), RMS relative to the step size.
+same accelerations, :func:`gen3jax.calibration.fit.estimate_acceleration`), RMS per joint [N m]; and the
+measured speeds of the held-out steps with the fitted servo's prediction
+(:func:`gen3jax.calibration.servo.predict_speed`), RMS relative to the step size.
 """
 
 from __future__ import annotations
@@ -45,8 +46,6 @@ SERVO_AMPLITUDE = 0.06
 SEGMENTS = ("move", "fit", "heldout", "servo")
 PROGRESS_EVERY_S = 0.5
 """Run time between calls of ``progress`` [s]."""
-ACCEL_FILTER_S = 0.02
-"""Width of the moving average on the speeds before their differences give the accelerations [s]."""
 
 
 class CalibrationStopped(Gen3jaxError):
@@ -166,16 +165,6 @@ def table_controller(model, p: Plan, rate_hz: float, progress=None):
     return Controller(config=config, step=step, init=init)
 
 
-def _accelerations(t, qd):
-    """Joint accelerations [rad/s^2] (T, 7): central differences of speeds smoothed over :data:`ACCEL_FILTER_S`."""
-    h = float(np.median(np.diff(t)))
-    w = max(1, int(round(ACCEL_FILTER_S / h)))
-    kernel = np.ones(w) / w
-    pad = np.pad(qd, ((w, w), (0, 0)), mode="edge")
-    smooth = np.stack([np.convolve(pad[:, j], kernel, mode="same") for j in range(N_JOINTS)], axis=1)[w:-w]
-    return np.gradient(smooth, t, axis=0)
-
-
 def urdf_torque(model, q, qd, qdd):
     """The model's inverse dynamics M qdd + C qd + G [N m], (T, 7) (the URDF's prediction of the sensors)."""
     import jax
@@ -239,7 +228,7 @@ def calibrate(robot, model=None, *, excitation=None, rate_hz: float = 1000.0, re
     import gen3jax
     from gen3jax.calibration.excitation import check_excitation, design_excitation
     from gen3jax.calibration.file import Calibration, now_utc
-    from gen3jax.calibration.fit import fit_dynamics, predict_torque
+    from gen3jax.calibration.fit import estimate_acceleration, fit_dynamics, predict_torque
     from gen3jax.calibration.servo import fit_servo, predict_speed, step_response
     from gen3jax.model import gen3
     from gen3jax.runtime.loop import LoopConfig, run_loop
@@ -268,7 +257,7 @@ def calibrate(robot, model=None, *, excitation=None, rate_hz: float = 1000.0, re
     fit_rows, held_rows = seg == 1, seg == 2
     options = {"drive_seen": False, "armature": ARMATURE, **(fit_options or {})}
     dyn = fit_dynamics(model, t[fit_rows], q[fit_rows], qd[fit_rows], tau[fit_rows], **options)
-    qdd = _accelerations(t, qd)
+    qdd = estimate_acceleration(t, qd)  # as the fit estimates them
     h = held_rows
     err_cal = tau[h] - np.asarray(predict_torque(model, dyn, q[h], qd[h], qdd[h]))
     err_urdf = tau[h] - urdf_torque(model, q[h], qd[h], qdd[h])
