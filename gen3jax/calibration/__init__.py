@@ -11,6 +11,14 @@ from gen3jax.calibration.excitation import (
     design_excitation,
     excitation_trajectory,
 )
+from gen3jax.calibration.file import (
+    Calibration,
+    CalibrationFileError,
+    calibrated_model,
+    read_calibration,
+    twin_options,
+    write_calibration,
+)
 from gen3jax.calibration.fit import (
     CalibrationDataError,
     DynamicsFit,
@@ -21,21 +29,34 @@ from gen3jax.calibration.fit import (
     predict_torque,
 )
 from gen3jax.calibration.inertial import log_cholesky_from_pseudo, pseudo_from_log_cholesky
+from gen3jax.calibration.servo import ServoFit, ServoFitError, fit_servo, predict_speed, servo_steps, step_response
 
 __all__ = [
+    "Calibration",
     "CalibrationDataError",
+    "CalibrationFileError",
     "DynamicsFit",
     "Excitation",
     "ExcitationError",
+    "ServoFit",
+    "ServoFitError",
+    "calibrated_model",
     "check_excitation",
     "condition_number",
     "design_excitation",
     "excitation_trajectory",
     "fit_dynamics",
+    "fit_servo",
     "log_cholesky_from_pseudo",
     "model_with_fit",
     "normalized_parameters",
     "parameter_names",
+    "predict_speed",
     "predict_torque",
     "pseudo_from_log_cholesky",
+    "read_calibration",
+    "servo_steps",
+    "step_response",
+    "twin_options",
+    "write_calibration",
 ]
