@@ -152,3 +152,13 @@ def test_not_a_calibration_file(tmp_path, text, match):
         read_calibration(path)
     with pytest.raises(FileNotFoundError):
         read_calibration(tmp_path / "none.json")
+
+
+def test_a_calibration_that_could_not_be_read_is_not_written(model, tmp_path):
+    cal = a_calibration(model)
+    scale = cal.dynamics.sensor_scale.copy()
+    scale[4] = 0.05  # a sensor that reads a twentieth of its torque: no plausible arm
+    path = tmp_path / "cal.json"
+    with pytest.raises(CalibrationFileError, match=r"calibration: dynamics.sensor_scale: must lie in \[0.5, 2\]"):
+        write_calibration(path, cal._replace(dynamics=cal.dynamics._replace(sensor_scale=scale)))
+    assert not path.exists()

@@ -30,6 +30,7 @@ def test_real_client_calibrate_end_to_end(wire, model, tmp_path, monkeypatch, ca
     assert main(["check", "--robot", "127.0.0.1", "--json"]) == 0, capsys.readouterr()
     assert json.loads(capsys.readouterr().out)["passed"]
     truth, options = unknown_arm(model, seed=0)
+    options.pop("faults")  # the feedback's delay is the wire's own here
     device.sim = SimArm(truth, q0="home", hand="none", seed=0, **options)
     out = tmp_path / "cal.json"
     assert main(["calibrate", "--robot", "127.0.0.1", "--period", "4", "--json", "--out", str(out)]) == 0, \

@@ -83,7 +83,9 @@ def calibration_document(cal: Calibration) -> dict:
 
 
 def write_calibration(path, cal: Calibration) -> None:
-    """Write ``cal`` to ``path`` atomically (JSON, module docstring); ValueError on a non-finite number."""
+    """Write ``cal`` to ``path`` atomically (JSON, module docstring), checked first (:func:`check_calibration`):
+    CalibrationFileError naming every field :func:`read_calibration` would refuse, and nothing written."""
+    check_calibration(cal)
     write_text_atomic(path, json.dumps(calibration_document(cal), indent=1, allow_nan=False) + "\n")
 
 
@@ -203,8 +205,17 @@ def read_calibration(path) -> Calibration:
       FileNotFoundError / OSError: unreadable (``files.read_json``'s one line); CalibrationFileError: not a
       calibration file of this format version, or bad fields, one line each ("calibration file PATH: ...").
     """
-    doc = read_json(path, "calibration file")
-    where = f"calibration file {path}"
+    return calibration_from_document(read_json(path, "calibration file"), f"calibration file {path}")
+
+
+def check_calibration(cal: Calibration) -> None:
+    """Raise :class:`CalibrationFileError` (one line per bad field) for a calibration :func:`read_calibration` would
+    refuse (e.g. a fit outside the physical ranges), so that no file is written that cannot be read."""
+    calibration_from_document(json.loads(json.dumps(calibration_document(cal), allow_nan=False)), "calibration")
+
+
+def calibration_from_document(doc, where: str) -> Calibration:
+    """The :class:`Calibration` of a parsed JSON document; CalibrationFileError naming every bad field."""
     if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
         raise CalibrationFileError(f"{where}: not a {CALIBRATION_FORMAT} file")
     version = doc.get("format_version")

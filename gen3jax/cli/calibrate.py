@@ -62,7 +62,7 @@ def run_calibrate(args) -> int:
         require_bringup_check(args, compare_tool=False)
     setup(command_name(args))
     from gen3jax.calibration.excitation import design_excitation
-    from gen3jax.calibration.file import write_calibration
+    from gen3jax.calibration.file import check_calibration, write_calibration
     from gen3jax.model import gen3
     from gen3jax.runtime.realtime import hold_signals
     from gen3jax.sessions.calibrate import calibrate, plot_calibration, unknown_arm
@@ -85,8 +85,9 @@ def run_calibrate(args) -> int:
         cal, _ = calibrate(robot, model, excitation=exc, rate_hz=rate, realtime=realtime, seed=args.seed,
                            progress=None if args.json else progress_bar(f"{name}: running"),
                            arm={"robot": args.robot or f"SimArm ({args.sim_truth} arm, seed {args.seed})"})
+        check_calibration(cal)  # a fit outside the physical ranges: nothing written
     except Gen3jaxError as err:
-        raise CommandError(str(err), 1) from None
+        raise CommandError("; ".join(str(err).splitlines()), 1) from None
     png = pathlib.Path(out).with_suffix(".png")
     with hold_signals():  # a Ctrl-C now waits for the files
         write_calibration(out, cal)

@@ -285,11 +285,13 @@ def calibrate(robot, model=None, *, excitation=None, rate_hz: float = 1000.0, re
 
 
 UNKNOWN_ARM = {"mass_spread": 0.2, "inertia_spread": 0.2, "com_shift_m": 0.01, "armature_scale": 1.3,
-               "damping": (0.6, 0.6, 0.6, 0.6, 0.2, 0.2, 0.2), "frictionloss": (0.4, 0.4, 0.4, 0.4, 0.15, 0.15, 0.15),
-               "offset_nm": 0.5, "tau_lag_s": 0.035, "latency_ms": 3}
+               "damping": (0.6, 0.6, 0.6, 0.6, 0.2, 0.2, 0.2), "offset_nm": 0.5, "tau_lag_s": 0.035,
+               "latency_ms": 3}
 """The simulated "unknown arm" of ``gen3jax calibrate`` (:func:`unknown_arm`): link masses and inertias within
-+-20 % of the URDF's, centres of mass shifted up to 1 cm, 30 % more rotor inertia, joint friction (viscous
-[N m s/rad], dry [N m]), torque-sensor offsets up to 0.5 N m, a 35 ms servo lag and 3 ms of feedback latency."""
++-20 % of the URDF's, centres of mass shifted up to 1 cm, 30 % more rotor inertia, viscous joint friction
+[N m s/rad], torque-sensor offsets up to 0.5 N m, a 35 ms servo lag and 3 ms of feedback latency. No dry friction:
+MuJoCo's ``frictionloss`` is a constraint force, which the simulated sensors would see on the link side (they take
+only ``qfrc_passive`` as the drive's), unlike a real drive's."""
 
 
 def unknown_arm(model, seed: int = 0):
@@ -314,7 +316,7 @@ def unknown_arm(model, seed: int = 0):
                                 L_c=jnp.asarray(com, dtype))
     options = {
         "armature": u["armature_scale"] * np.asarray(servo_model.ROTOR_INERTIA),
-        "damping": np.asarray(u["damping"]), "frictionloss": np.asarray(u["frictionloss"]),
+        "damping": np.asarray(u["damping"]),
         "sensor": SensorParams(offset0=rng.uniform(-u["offset_nm"], u["offset_nm"], N_JOINTS)),
         "servo": servo_model.servo_params(truth, tau_lag=u["tau_lag_s"]),
         "faults": FaultConfig(latency=u["latency_ms"]),
