@@ -7,6 +7,7 @@ import signal
 
 import numpy as np
 import pytest
+from test_cli_options import MOVING, Reached, argv_of, spies, teach_file  # noqa: F401 (the spies' fixtures)
 
 from gen3jax.cli import main
 
@@ -81,3 +82,29 @@ def test_calibrate_writes_the_file_the_twin_runs_on(capsys, tmp_path):
     assert main(["demo", "--calibration", str(out), "--duration", "2", "--json"]) == 0
     demo = json.loads(capsys.readouterr().out)
     assert demo.get("stop_reason") is None, demo
+
+
+@pytest.mark.parametrize("command", MOVING)
+def test_the_calibration_reaches_the_arm_and_the_controller(command, spies, teach_file,  # noqa: F811 (fixtures)
+                                                             tmp_path, monkeypatch, model, jax_cache_kept):
+    """--calibration FILE on the commands that run the simulated arm: the controller's model and the arm's carry the
+    fitted inertials; the arm gets the fitted servo lag, latency, friction, armature and sensor offsets."""
+    from test_calibration_file import a_calibration
+
+    from gen3jax.calibration.file import write_calibration
+
+    cal = a_calibration(model)
+    path = tmp_path / "cal.json"
+    write_calibration(path, cal)
+    monkeypatch.chdir(tmp_path)
+    argv = ["replay", str(teach_file)] if command == "replay" else argv_of(command, tmp_path)
+    with pytest.raises(Reached):
+        main([*argv, "--calibration", str(path), "--backend", "xla"])
+    arm_model, arm_kwargs = spies["arm"]
+    controller_model = spies["controller"][0]
+    for m in (arm_model, controller_model):
+        np.testing.assert_allclose(np.asarray(m.mass), cal.dynamics.mass, rtol=1e-12)
+    assert float(arm_kwargs["servo"].tau_lag) == pytest.approx(0.035) and arm_kwargs["faults"].latency == 4
+    np.testing.assert_allclose(arm_kwargs["damping"], cal.dynamics.viscous)
+    np.testing.assert_allclose(arm_kwargs["armature"], cal.dynamics.armature)
+    np.testing.assert_allclose(np.asarray(arm_kwargs["sensor"].offset0), cal.dynamics.sensor_offset)
