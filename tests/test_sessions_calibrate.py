@@ -88,10 +88,10 @@ def test_an_excitation_beyond_the_limits_is_refused_before_anything_moves(model)
     assert arm.sim_time == 0.0
 
 
-@pytest.mark.slow  # a designed excitation, 40 s of simulated motion at 1 kHz and the fits: about 2 min here
+@pytest.mark.slow  # a designed excitation, 48 s of simulated motion at 1 kHz and the fits: 2-5 min here
 def test_an_unknown_arm_is_calibrated(model):
-    """The SimArm's truth (sessions.calibrate.UNKNOWN_ARM): masses and inertias +-20 %, CoMs 1 cm, friction, 30 %
-    more armature, sensor offsets, a 35 ms servo lag and 3 ms latency. The calibrated model predicts the truth's
+    """The SimArm's truth (sessions.calibrate.UNKNOWN_ARM): masses and inertias +-20 %, CoMs 1 cm, viscous friction,
+    30 % more armature, sensor offsets, a 35 ms servo lag and 3 ms latency. The calibrated model predicts the truth's
     gravity within 2 % (the identifiable part: every link's mass moment seen through the poses), the held-out
     torques at the sensors' noise, and the fitted servo's step response the measured one within 5 %."""
     from gen3jax import dynamics
@@ -99,7 +99,7 @@ def test_an_unknown_arm_is_calibrated(model):
     from gen3jax.calibration.file import calibrated_model
     from gen3jax.calibration.fit import estimate_acceleration, predict_torque
     from gen3jax.robot.sim_arm import SimArm
-    from gen3jax.sessions.calibrate import urdf_torque
+    from gen3jax.sessions.calibrate import rms, urdf_torque
 
     truth, options = unknown_arm(model, seed=0)
     arm = SimArm(truth, hand="none", seed=1, **options)
@@ -119,25 +119,24 @@ def test_an_unknown_arm_is_calibrated(model):
     rel_urdf = np.linalg.norm(g_urdf - g_true) / np.linalg.norm(g_true)
     assert rel < 0.02 < rel_urdf, (rel, rel_urdf)
     r = cal.report
-    # the noise level: the truth's own inverse dynamics against the same held-out samples, their mean (the offsets)
-    # taken off (white noise 0.2 N m, the offsets' wander, the accelerations' estimate)
+    # the noise level: the truth's own inverse dynamics against the same held-out samples, with the constant offsets
+    # that fit the fitted rows best (white noise 0.2 N m, the offsets' wander between the two, the accelerations'
+    # estimate): what the best model with constant offsets would do
     a = result.log.arrays
     seg = plan(model, exc, a["q"][0], 1000.0).segment[:len(a["t"])]
-    held = seg == 2
-    qdd = estimate_acceleration(a["t"], a["qd"])[held]
-    floor = np.std(a["tau"][held] - urdf_torque(truth, a["q"][held], a["qd"][held], qdd), axis=0)
+    qdd = estimate_acceleration(a["t"], a["qd"])
+    resid = {k: a["tau"][seg == k] - urdf_torque(truth, a["q"][seg == k], a["qd"][seg == k], qdd[seg == k])
+             for k in (1, 2)}
+    floor = rms(resid[2] - resid[1].mean(axis=0))
     cal_rms, urdf_rms = np.array(r["heldout_tau_rms_nm"]["calibrated"]), np.array(r["heldout_tau_rms_nm"]["urdf"])
     print("held-out torque RMS [N m]: calibrated", cal_rms.round(3), "noise level", floor.round(3), "URDF",
           urdf_rms.round(3))
     assert np.all(cal_rms < 1.1 * floor + 0.02), (cal_rms, floor)
     assert np.mean(cal_rms) < np.mean(urdf_rms), (cal_rms, urdf_rms)  # where the URDF's is at the floor, no better
-    # the servo: lag and dead time; the step response within 5 % on the large joints, whose friction is small
-    # against their PI gains (the wrist's dry friction, 0.15 N m against Kv = 6 N m s/rad, makes its steps' start
-    # depend on their size: no first-order model holds them within 5 %)
+    # the servo: its lag and the step response within 5 % on every joint
     print("servo lag [s]", cal.servo.lag_s.round(4), "dead time [s]", cal.servo.delay_s, "step error",
           r["step_response_error_relative"], "gravity", rel, rel_urdf)
     np.testing.assert_allclose(np.median(cal.servo.lag_s), 0.035, rtol=0.1)
     measured, predicted = (np.array(r["servo_step"][k]) for k in ("measured", "predicted"))
-    assert np.abs(measured - predicted)[:, :4].max() < 0.05, np.abs(measured - predicted).max(axis=0)
-    assert r["step_response_error_relative"] < 0.1, r["step_response_error_relative"]
+    assert np.abs(measured - predicted).max() < 0.05, np.abs(measured - predicted).max(axis=0)
     np.testing.assert_allclose(cal.dynamics.sensor_offset, options["sensor"].offset0, atol=0.15)
