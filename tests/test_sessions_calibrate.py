@@ -139,4 +139,6 @@ def test_an_unknown_arm_is_calibrated(model):
     np.testing.assert_allclose(np.median(cal.servo.lag_s), 0.035, rtol=0.1)
     measured, predicted = (np.array(r["servo_step"][k]) for k in ("measured", "predicted"))
     assert np.abs(measured - predicted).max() < 0.05, np.abs(measured - predicted).max(axis=0)
-    np.testing.assert_allclose(cal.dynamics.sensor_offset, options["sensor"].offset0, atol=0.15)
+    # the offsets, against their true mean over the fitted rows (they wander by 0.1 N m: offset0 is long gone)
+    print("offsets: fitted", cal.dynamics.sensor_offset.round(3), "true", resid[1].mean(axis=0).round(3))
+    np.testing.assert_allclose(cal.dynamics.sensor_offset, resid[1].mean(axis=0), atol=0.1)
