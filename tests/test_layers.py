@@ -27,6 +27,7 @@ LAYERS = (
     ("gen3jax.tuning",),
     ("gen3jax.verify",),
     ("gen3jax.bench",),
+    ("gen3jax.view",),
     ("gen3jax.cli",),
 )
 """Bottom to top; a package may import from its own layer's package and the ones before it."""

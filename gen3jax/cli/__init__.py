@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "gen3jax.cli.bench",  # bench dynamics | throughput | dispatch | cycle | scale | feel
     "gen3jax.cli.check",  # check (bring-up of a real arm)
     "gen3jax.cli.identify",  # identify (tool mass and centre of mass)
+    "gen3jax.cli.view",  # view (the browser twin)
 )
 
 EXIT_INTERRUPTED = 130

@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from gen3jax import native, types
 from gen3jax.model import gen3, pose
@@ -128,6 +129,10 @@ class KortexSample(NamedTuple):
     """Measured joint torques in Kortex's (reversed) sign [N m], shape (7,)."""
     fault: int
     """types.FAULT_* flags added on the way (stale)."""
+
+
+class HandTargetError(types.Gen3jaxError, ValueError):
+    """A live hand target (:meth:`SimArm.set_hand_target`) that is not finite, or a hand out of range."""
 
 
 class SimArm(base.SimulatedRobot):
@@ -464,6 +469,38 @@ class SimArm(base.SimulatedRobot):
     def hand_target(self) -> np.ndarray:
         """The scripted hand point now, world frame [m], shape (3,)."""
         return self._out[O_P_H].copy()
+
+    def set_hand_target(self, W_p_H, grip: bool = True, *, stiffness: float | None = None,
+                        blend_s: float = 0.05) -> None:
+        """A live hand (a mouse, a tracker): from now the hand point goes to ``W_p_H`` and stays there.
+
+        The hand's path becomes one minimum-jerk segment of ``blend_s`` [s] from the hand point now to
+        ``W_p_H`` (world frame [m], shape (3,)), gripping (``grip``) from now on; ``stiffness`` [N/m]
+        (None: unchanged) within :data:`gen3jax.sim.hand.STIFFNESS_RANGE`. Safe from another thread
+        than the one stepping the arm: the new hand replaces the old one in one assignment.
+
+        Raises:
+          HandTargetError: a target that is not a finite 3-vector, a stiffness out of range or a
+            ``blend_s`` outside [0.001, 1] s (the hand is left as it was).
+        """
+        W_p_H = np.asarray(W_p_H, dtype=float)
+        if W_p_H.shape != (3,) or not np.all(np.isfinite(W_p_H)):
+            raise HandTargetError(f"hand target: must be a finite 3-vector [m], got {W_p_H!r}")
+        if not (isinstance(blend_s, int | float) and 1e-3 <= blend_s <= 1.0):
+            raise HandTargetError(f"hand target: blend_s must be in [0.001, 1] s, got {blend_s!r}")
+        old = self.params.hand
+        k = float(old.stiffness) if stiffness is None else stiffness
+        t_now = self._k * DT
+        g = 1.0 if grip else 0.0
+        try:
+            hand = hand_model.hand_from_knots([t_now, t_now + blend_s], [self._out[O_P_H], W_p_H], [g, g],
+                                              stiffness=k, damping=float(old.damping), dtype=self.model.dtype)
+        except ValueError as err:
+            raise HandTargetError(f"hand target: {err}") from None
+        params = self.params._replace(hand=hand)
+        if self._native is None:  # the jitted cycle reads the raveled params
+            self._p = ravel_pytree(params)[0]
+        self.params, self.hand_params = params, hand
 
     def servo_reference(self) -> np.ndarray:
         """The servo's shaped speed reference for the next period [rad/s], shape (7,)."""

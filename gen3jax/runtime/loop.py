@@ -303,7 +303,7 @@ class _Cycle:
 
 
 def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConfig(), *,  # noqa: B008 (frozen)
-             meta: dict | None = None) -> LoopResult:
+             meta: dict | None = None, signals: Signals | None = None) -> LoopResult:
     """Run ``controller`` on ``robot`` at ``config.rate_hz`` for ``config.duration_s`` (module docstring).
 
     Args:
@@ -313,6 +313,9 @@ def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConf
       gains: the controller's gains pytree.
       config: :class:`LoopConfig`.
       meta: extra metadata for the log.
+      signals: the run's stop requests (default a new :class:`gen3jax.runtime.realtime.Signals`); a caller on
+        another thread keeps it to stop the run with :meth:`~gen3jax.runtime.realtime.Signals.request` (its
+        handlers are installed from the main thread only).
 
     Returns:
       :class:`LoopResult`; a stop (watchdog, checks, signal, Ctrl-C) is reported in ``stop_reason``,
@@ -333,7 +336,7 @@ def run_loop(robot, controller: Controller, gains, config: LoopConfig = LoopConf
         "rate_hz": 1.0 / period_s, "period_s": period_s, "physics_per_cycle": timing.n_phys,
         "realtime": bool(config.realtime), "duration_s": config.duration_s, **(meta or {}),
     })
-    with Signals() as signals:
+    with (Signals() if signals is None else signals) as signals:
         cyc = _Cycle(robot, controller, gains, config, log_, signals, timing.n_phys, period_s)
         _prepare(robot, controller, gains, log_, signals, period_s)
         stop_reason, stop_cycle, i = _run_open(robot, controller, gains, config, cyc, timing)

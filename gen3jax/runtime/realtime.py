@@ -88,6 +88,12 @@ class Signals:
         self._old = install_stop_handlers(self._handle)
         return self
 
+    def request(self, reason: str) -> None:
+        """Ask for a stop as a first signal does, from any thread (a page's stop button): the loop stops the
+        arm at its next check, within one period, and closes normally."""
+        if self.reason is None and not self.holding:
+            self.reason = reason
+
     def hold(self) -> None:
         """From now on a signal is only recorded: the robot is closed, what the run produced is being kept."""
         self.holding = True

@@ -1,0 +1,60 @@
+"""``gen3jax view [--port P]``: the browser twin, the simulated arm in real time, dragged with the mouse.
+
+One line with the page's address once it is served, then the page runs until Ctrl-C (or SIGTERM): the loop
+stops the arm, the page closes and one line per run says its cycles and overruns. The work is
+:func:`gen3jax.view.page.run_page`; viser is optional (``pip install "gen3jax[view]"``).
+"""
+
+from __future__ import annotations
+
+import sys
+
+from gen3jax.cli.common import EXIT_FAILURE, CommandError, add_backend_option, command_name, integer, setup
+from gen3jax.control.laws import DEFAULT_LAW, LAWS
+
+VIEW_RATES = ("1000", "40", "20", "10")
+"""The control rates ``--rate`` takes [Hz] (:data:`gen3jax.view.twin.RATES_HZ`)."""
+
+
+def run_view(args) -> int:
+    """``gen3jax view``."""
+    try:
+        import viser  # noqa: F401 (only whether it is installed)
+    except ImportError:
+        raise CommandError('the browser view needs viser: pip install "gen3jax[view]"', EXIT_FAILURE) from None
+    from gen3jax.view.page import run_page
+    from gen3jax.view.twin import TwinError, TwinSettings
+
+    name = command_name(args)
+    setup(name)
+    try:
+        settings = TwinSettings(law=args.mode, rate_hz=float(args.rate), gains_path=args.gains, seed=args.seed,
+                                backend=args.backend)
+        report = run_page(settings, host=args.host, port=args.port,
+                          ready=lambda url: print(f"{name}: {url} (Ctrl-C to stop)", flush=True),
+                          notify=lambda line: print(f"{name}: {line}", file=sys.stderr, flush=True))
+    except TwinError as err:
+        raise CommandError(str(err)) from None
+    except OSError as err:
+        raise CommandError(f"cannot serve on {args.host}:{args.port}: {err}", EXIT_FAILURE) from None
+    for run in report["runs"]:
+        print(f"{name}: ran {run['law']} at {run['rate_hz']:g} Hz: {run['cycles']} cycles, "
+              f"overruns {run['overrun_pct']:.2f} %, p99 {run['p99_us']:.0f} us")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``view`` to the ``gen3jax`` command."""
+    p = subparsers.add_parser(
+        "view", help="the browser twin: drag the simulated arm with the mouse (needs gen3jax[view])",
+        description="Serve a web page with the simulated arm running in real time: drag the handle at the tool, "
+                    "a virtual hand pulls the arm through the admittance. Prints one line with the address.")
+    p.add_argument("--port", type=integer(1, 65535), default=8080, help="TCP port (default 8080)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to serve on (default 127.0.0.1, this machine only; 0.0.0.0 for the lab network)")
+    p.add_argument("--mode", choices=tuple(LAWS), default=DEFAULT_LAW, help=f"control law (default {DEFAULT_LAW})")
+    p.add_argument("--rate", choices=VIEW_RATES, default="1000", help="control rate [Hz] (default 1000)")
+    p.add_argument("--gains", metavar="FILE", help="gains file (JSON, as gen3jax tune writes) of the chosen mode")
+    p.add_argument("--seed", type=integer(0, 2**31 - 1), default=0, help="sensor-noise seed (default 0)")
+    add_backend_option(p)
+    p.set_defaults(func=run_view)

@@ -1,0 +1,306 @@
+"""The browser page of the twin (viser): the arm, the hand's handle, live figures and the controls.
+
+:func:`serve` starts a viser server and a :class:`gen3jax.view.twin.Twin`, and returns a :class:`Page`; its
+updater thread draws a :meth:`~gen3jax.view.twin.Twin.snapshot` at :data:`FPS` (never waiting on the loop). The
+page's controls call the twin: the handle moves the virtual hand (:meth:`~gen3jax.view.twin.Twin.set_hand`), the
+stop button asks the loop to stop (:meth:`~gen3jax.view.twin.Twin.stop`, a signal's request), "apply" and
+"reset" restart it with the page's settings. viser is imported here only (``pip install "gen3jax[view]"``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import math
+import sys
+import threading
+import time
+
+import numpy as np
+import viser
+
+from gen3jax.control.laws import LAWS
+from gen3jax.model import gen3
+from gen3jax.sim.hand import STIFFNESS_RANGE
+from gen3jax.view.scene import ArmDrawing
+from gen3jax.view.twin import (
+    FAULTS,
+    NOISE_RANGE_NM,
+    RATES_HZ,
+    TOOL_MASS_RANGE_KG,
+    Twin,
+    TwinSettings,
+    tunable_fields,
+)
+
+FPS = 40.0
+"""Page updates per second the updater aims at [1/s]."""
+FORCE_SCALE_M_PER_N = 0.005
+"""Length of the force arrow per newton [m/N] (20 N: 10 cm)."""
+SWITCH_INTERVAL_S = 2e-4
+"""Python's thread switch interval while the page runs [s] (default 5 ms): the loop thread waits at most this
+long for the interpreter when the page's threads hold it."""
+CAMERA_POSITION_M = (1.45, -0.35, 0.75)
+"""Where the page's camera starts, world frame [m] (in front of the arm at home, its y axis across the view)."""
+CAMERA_LOOK_AT_M = (0.35, 0.0, 0.35)
+CAMERA_FOV_RAD = 50.0 * math.pi / 180.0
+"""The camera's vertical field of view [rad]."""
+LINK_COLOR = (95, 105, 125)
+HAND_COLOR = (235, 120, 40)
+
+
+class Page:
+    """The running page: its server, twin and updater thread. ``close()`` stops the arm, then the server."""
+
+    def __init__(self, server: viser.ViserServer, twin: Twin, url: str):
+        self.server, self.twin, self.url = server, twin, url
+        model = gen3()
+        self.drawing = ArmDrawing(model)
+        self.q_lower, self.q_upper = np.asarray(model.q_lower, dtype=float), np.asarray(model.q_upper, dtype=float)
+        self.frames_sent = 0
+        self.fps = math.nan
+        self._done = threading.Event()
+        self._gripping = False
+        self._gain_sliders: dict = {}
+        self._build_scene()
+        self._build_gui()
+        self._thread = threading.Thread(target=self._update_forever, name="gen3jax-view-page", daemon=True)
+
+    # --- the scene and the controls -------------------------------------------------------------------
+    def _build_scene(self) -> None:
+        scene = self.server.scene
+        scene.set_up_direction("+z")
+        camera = self.server.initial_camera
+        camera.position, camera.look_at, camera.fov = CAMERA_POSITION_M, CAMERA_LOOK_AT_M, CAMERA_FOV_RAD
+        camera.up = (0.0, 0.0, 1.0)
+        scene.add_grid("/ground", width=2.0, height=2.0, cell_size=0.1, section_size=0.5)
+        self.link_frames = []
+        for link in self.drawing.links:
+            frame = scene.add_frame(f"/arm/{link.name}", show_axes=False)
+            scene.add_mesh_simple(f"/arm/{link.name}/mesh", link.vertices, link.faces, color=LINK_COLOR,
+                                  side="double")
+            self.link_frames.append(frame)
+        self.tool_marker = scene.add_icosphere("/tool", radius=0.012, color=(40, 120, 230))
+        self.hand_marker = scene.add_icosphere("/hand", radius=0.015, color=HAND_COLOR)
+        self.force_arrow = scene.add_line_segments("/hand_force", np.zeros((1, 2, 3)), (220, 40, 40),
+                                                   thickness=0.008)
+        self.handle = scene.add_transform_controls("/handle", scale=0.18, disable_rotations=True,
+                                                   translation_limits=((-1.2, 1.2), (-1.2, 1.2), (-0.1, 1.4)),
+                                                   depth_test=False)
+        self.handle.on_drag_start(lambda _event: self._grip(True))
+        self.handle.on_update(lambda event: self._hand_moved(np.asarray(event.target.position, dtype=float)))
+
+    def _build_gui(self) -> None:
+        gui, s = self.server.gui, self.twin.settings
+        gui.add_markdown("**gen3jax twin**: drag the orange handle; the virtual hand pulls the tool toward it.")
+        live = gui.add_folder("Live")
+        with live:
+            self.t_force = gui.add_text("hand force [N]", "0.0", disabled=True)
+            self.t_tool = gui.add_text("tool [m]", "", disabled=True)
+            self.t_state = gui.add_text("state", "building", disabled=True)
+            self.t_guard = gui.add_text("guard level", "", disabled=True)
+            self.t_cycle = gui.add_text("cycle [us]", "", disabled=True)
+            self.t_fps = gui.add_text("page [fps]", "", disabled=True)
+            self.t_stop = gui.add_text("stop reason", "", disabled=True)
+            self.joint_bars = [gui.add_progress_bar(50.0, animated=False) for _ in range(7)]
+            gui.add_markdown("joints 1-7 above: position within its limits (0-100 %; a continuous joint: angle)")
+        with gui.add_folder("Hand"):
+            self.c_stiffness = gui.add_slider("stiffness [N/m]", STIFFNESS_RANGE[0], STIFFNESS_RANGE[1], 50.0,
+                                              s.hand_stiffness)
+            self.c_stiffness.on_update(lambda _e: self._stiffness())
+            self.c_grip = gui.add_checkbox("gripping", False)
+            self.c_grip.on_update(lambda _e: self._grip(bool(self.c_grip.value)))
+        with gui.add_folder("Controller"):
+            self.c_law = gui.add_dropdown("law", tuple(LAWS), initial_value=s.law)
+            self.c_law.on_update(lambda _e: self._law_changed())
+            self.c_rate = gui.add_dropdown("rate [Hz]", tuple(f"{r:g}" for r in RATES_HZ),
+                                           initial_value=f"{s.rate_hz:g}")
+            self.c_gains_file = gui.add_text("gains file", s.gains_path or "")
+            self.gains_folder = gui.add_folder("gains (times the default)")
+            self._make_gain_sliders(s.law)
+        with gui.add_folder("Arm"):
+            self.c_tool = gui.add_slider("tool mass [kg]", TOOL_MASS_RANGE_KG[0], TOOL_MASS_RANGE_KG[1], 0.05,
+                                         s.tool_mass_kg)
+            self.c_declared = gui.add_checkbox("tool declared", s.tool_declared)
+            self.c_noise = gui.add_slider("sensor noise [N m]", NOISE_RANGE_NM[0], NOISE_RANGE_NM[1], 0.05,
+                                          s.sensor_noise_nm)
+            self.c_fault = gui.add_dropdown("sensor fault", tuple(FAULTS), initial_value=s.fault)
+        self.b_apply = gui.add_button("apply")
+        self.b_apply.on_click(lambda _e: self._apply(reset=False))
+        self.b_reset = gui.add_button("reset")
+        self.b_reset.on_click(lambda _e: self._apply(reset=True))
+        self.b_stop = gui.add_button("stop", color="red")
+        self.b_stop.on_click(lambda _e: self.twin.stop())
+        self.b_resume = gui.add_button("resume")
+        self.b_resume.on_click(lambda _e: self.twin.resume())
+        self.t_message = gui.add_text("message", "", disabled=True)
+
+    def _make_gain_sliders(self, law: str) -> None:
+        for slider in self._gain_sliders.values():
+            slider.remove()
+        self._gain_sliders = {}
+        with self.gains_folder:
+            for field, (lo, hi) in tunable_fields(law).items():
+                self._gain_sliders[field] = self.server.gui.add_slider(field, round(lo, 2), round(hi, 2), 0.05,
+                                                                       min(max(1.0, lo), hi))
+
+    # --- the controls' callbacks (viser's threads) -----------------------------------------------------
+    def _hand_moved(self, W_p_H) -> None:
+        if not self._gripping:
+            self._grip(True)
+        self._send_hand(W_p_H)
+
+    def _send_hand(self, W_p_H) -> None:
+        try:
+            self.twin.set_hand(W_p_H, self._gripping)
+        except ValueError as err:
+            self.t_message.value = str(err)
+
+    def _grip(self, on: bool) -> None:
+        self._gripping = on
+        if self.c_grip.value != on:
+            self.c_grip.value = on
+        self._send_hand(np.asarray(self.handle.position if on else self.twin.snapshot().W_p_T, dtype=float))
+
+    def _stiffness(self) -> None:
+        self.twin.settings = dataclasses.replace(self.twin.settings, hand_stiffness=float(self.c_stiffness.value))
+        self._send_hand(np.asarray(self.handle.position, dtype=float) if self._gripping
+                        else self.twin.snapshot().W_p_T)
+
+    def _law_changed(self) -> None:
+        self._make_gain_sliders(self.c_law.value)
+
+    def _apply(self, reset: bool) -> None:
+        s = self.twin.settings
+        factors = tuple((f, float(sl.value)) for f, sl in self._gain_sliders.items() if float(sl.value) != 1.0)
+        new = dataclasses.replace(
+            s, law=self.c_law.value, rate_hz=float(self.c_rate.value), factors=factors,
+            gains_path=self.c_gains_file.value.strip() or None, tool_mass_kg=float(self.c_tool.value),
+            tool_declared=bool(self.c_declared.value), sensor_noise_nm=float(self.c_noise.value),
+            fault=self.c_fault.value, hand_stiffness=float(self.c_stiffness.value))
+        try:
+            self.twin.configure(new, reset=reset)
+            self.t_message.value = "reset: a new arm at home" if reset else "applied"
+        except ValueError as err:
+            self.t_message.value = str(err)
+        if reset:
+            self._grip(False)
+
+    # --- the updater thread ----------------------------------------------------------------------------
+    def start(self) -> Page:
+        self.twin.start()
+        self._thread.start()
+        return self
+
+    def _update_forever(self) -> None:
+        period = 1.0 / FPS
+        next_t = time.perf_counter()
+        window_t, window_n = next_t, 0
+        while not self._done.is_set():
+            self.draw()
+            window_n += 1
+            now = time.perf_counter()
+            if now - window_t >= 1.0:
+                self.fps, window_t, window_n = window_n / (now - window_t), now, 0
+            next_t = max(next_t + period, now)
+            self._done.wait(max(0.0, next_t - time.perf_counter()))
+
+    def draw(self) -> None:
+        """One page update from the twin's snapshot."""
+        snap = self.twin.snapshot()
+        model = self.drawing
+        with self.server.atomic():
+            if np.all(np.isfinite(snap.q)):
+                positions, quats = model.link_poses(snap.q)
+                for frame, p, wxyz in zip(self.link_frames, positions, quats, strict=True):
+                    frame.position, frame.wxyz = p, wxyz
+                for bar, q, a, b in zip(self.joint_bars, snap.q, self.q_lower, self.q_upper, strict=True):
+                    frac = (q - a) / (b - a) if np.isfinite(b - a) else (math.remainder(q, 2 * math.pi) / math.tau
+                                                                         + 0.5)
+                    bar.value = float(np.clip(100.0 * frac, 0.0, 100.0))
+                    bar.color = "red" if not 0.03 < frac < 0.97 else "blue"
+            if np.all(np.isfinite(snap.W_p_T)):
+                self.tool_marker.position = snap.W_p_T
+                if not self._gripping:
+                    self.handle.position = snap.W_p_T
+                hand = snap.W_p_H if self._gripping else snap.W_p_T
+                self.hand_marker.position = hand
+                force = np.nan_to_num(snap.W_F_H)
+                self.force_arrow.points = np.stack([snap.W_p_T, snap.W_p_T + FORCE_SCALE_M_PER_N * force])[None]
+                self.t_tool.value = " ".join(f"{v:+.4f}" for v in snap.W_p_T)
+            force_n = float(np.linalg.norm(np.nan_to_num(snap.W_F_H)))
+            self.t_force.value = f"{force_n:.2f}  ({' '.join(f'{v:+.1f}' for v in np.nan_to_num(snap.W_F_H))})"
+            zeroing = "guiding" if snap.guiding else "zeroing (keep still)"
+            fault = f", sensor fault {snap.sensor_fault}" if snap.sensor_fault else ""
+            self.t_state.value = f"{snap.phase}, {zeroing}{fault}, t = {snap.t_s:.1f} s"
+            self.t_guard.value = "n/a" if not math.isfinite(snap.guard_level) else f"{snap.guard_level:.2f}x damping"
+            self.t_cycle.value = (f"step {snap.step_us:.0f}, longest gap {snap.cycle_max_us:.0f}; last run overruns "
+                                  f"{snap.overrun_pct:.2f} %")
+            self.t_fps.value = f"{self.fps:.1f}"
+            self.t_stop.value = snap.stop_reason or ""
+            if snap.message:
+                self.t_message.value = snap.message
+        self.frames_sent += 1
+
+    def close(self) -> None:
+        """Stop the arm (the loop's stop), then the updater and the server."""
+        self.twin.close()
+        self._done.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+        self.server.stop()
+
+
+def serve(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1", port: int = 8080,  # noqa: B008
+          notify=None) -> Page:
+    """Start the page on ``host:port`` and the twin behind it; returns the running :class:`Page` (its ``url``).
+
+    Raises:
+      TwinError: a setting out of range; OSError: the port cannot be bound.
+    """
+    with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner: the command prints one line
+        server = viser.ViserServer(host=host, port=port, verbose=False)
+    twin = Twin(settings, notify=notify)
+    return Page(server, twin, f"http://{host}:{server.get_port()}").start()
+
+
+def run_page(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1", port: int = 8080,  # noqa: B008
+             ready=None, notify=None) -> dict:
+    """Serve the page until a stop signal (Ctrl-C, SIGTERM, ...: the loop stops the arm, then the page closes).
+
+    ``ready(url)`` is called once the page is served (the command prints its one line there); ``notify(line)``
+    gets the twin's stops and errors. Returns what ran: ``{"url", "runs": [{"law", "rate_hz", "cycles",
+    "overrun_pct", "p99_us"}...], "page_fps", "signal"}``.
+
+    Raises:
+      TwinError: a setting out of range; OSError: the port cannot be bound.
+    """
+    from gen3jax.runtime.realtime import install_stop_handlers, restore_handlers
+
+    received: list[str] = []
+    done = threading.Event()
+
+    def on_signal(number, frame):
+        import signal
+
+        received.append(signal.Signals(number).name)
+        done.set()
+
+    old = install_stop_handlers(on_signal)
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    try:
+        page = serve(settings, host=host, port=port, notify=notify)
+        try:
+            if ready is not None:
+                ready(page.url)
+            done.wait()
+        finally:
+            page.close()
+    finally:
+        sys.setswitchinterval(switch)
+        restore_handlers(old)
+    runs = [{"law": s.law, "rate_hz": s.rate_hz, "cycles": st.n_cycles, "overrun_pct": st.overrun_pct,
+             "p99_us": st.p99_us} for s, st in page.twin.results]
+    return {"url": page.url, "runs": runs, "page_fps": page.fps, "signal": received[0] if received else None}

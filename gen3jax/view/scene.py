@@ -1,0 +1,95 @@
+"""The arm as the page draws it: MuJoCo's geoms of the model's MJCF (capsules; no meshes), posed from joint angles.
+
+:class:`ArmDrawing` holds one triangle mesh per link in the link's own frame (:func:`capsule_mesh` of each geom
+of :func:`gen3jax.model.mjcf.to_mjmodel`) and gives the world poses of the links at a joint vector
+(:meth:`ArmDrawing.link_poses`, MuJoCo's forward kinematics on a data of its own: the loop's is never touched).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+
+from gen3jax.model.mjcf import to_mjmodel
+from gen3jax.model.types import Model
+from gen3jax.types import N_JOINTS
+
+
+def capsule_mesh(radius: float, half_length: float, n_around: int = 16, n_cap: int = 4):
+    """A capsule along z, centred at the origin: ``(vertices [m] (V, 3), faces (F, 3) int32)``, outward normals.
+
+    A lathe of a profile: a hemisphere of ``radius`` at each end of a cylinder of length ``2 half_length``.
+    """
+    top = [(radius * np.sin(a), half_length + radius * np.cos(a)) for a in np.linspace(0.0, np.pi / 2, n_cap + 1)]
+    bottom = [(r, -z) for r, z in reversed(top)]
+    profile = np.array(top + bottom)  # (r, z) from the top pole to the bottom pole
+    phi = np.linspace(0.0, 2 * np.pi, n_around, endpoint=False)
+    r, z = profile[:, 0:1], profile[:, 1:2]
+    vertices = np.stack([r * np.cos(phi), r * np.sin(phi), np.repeat(z, n_around, axis=1)], axis=-1).reshape(-1, 3)
+    faces = []
+    rows = len(profile)
+    for i in range(rows - 1):
+        for j in range(n_around):
+            a, b = i * n_around + j, i * n_around + (j + 1) % n_around
+            c, d = a + n_around, b + n_around
+            faces += [(a, c, b), (b, c, d)]
+    return vertices.astype(np.float32), np.asarray(faces, dtype=np.int32)
+
+
+def _quat_matrix(wxyz) -> np.ndarray:
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, np.asarray(wxyz, dtype=float))
+    return m.reshape(3, 3)
+
+
+class LinkMesh(NamedTuple):
+    """The geometry of one link, in the link's frame."""
+
+    name: str
+    """The link's body name in the MJCF."""
+    vertices: np.ndarray
+    """Vertices [m], shape (V, 3), float32, link frame."""
+    faces: np.ndarray
+    """Triangles, shape (F, 3), int32."""
+
+
+class ArmDrawing:
+    """The links' meshes of ``model`` and their world poses at a joint vector (module docstring)."""
+
+    def __init__(self, model: Model):
+        self.mj_model = to_mjmodel(model, actuators=None, limits=True)
+        self.mj_data = mujoco.MjData(self.mj_model)
+        m = self.mj_model
+        self.bodies = sorted({int(b) for b in m.geom_bodyid if b > 0})
+        self.links = []
+        for body in self.bodies:
+            parts, n = [], 0
+            for g in np.flatnonzero(m.geom_bodyid == body):
+                if m.geom_type[g] != mujoco.mjtGeom.mjGEOM_CAPSULE:
+                    continue  # the MJCF of the model holds capsules only
+                v, f = capsule_mesh(float(m.geom_size[g, 0]), float(m.geom_size[g, 1]))
+                v = v @ _quat_matrix(m.geom_quat[g]).T + m.geom_pos[g]
+                parts.append((v, f + n))
+                n += len(v)
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, body)
+            self.links.append(LinkMesh(name, np.concatenate([p[0] for p in parts]).astype(np.float32),
+                                       np.concatenate([p[1] for p in parts]).astype(np.int32)))
+        self.tool_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool")
+
+    def link_poses(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """World poses of the drawn links at joint positions ``q`` [rad], shape (7,): positions [m] (L, 3) and
+        orientations as quaternions w, x, y, z (L, 4), in the order of :attr:`links`."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"q: need a finite shape ({N_JOINTS},) array [rad], got {q!r}")
+        d = self.mj_data
+        d.qpos[:] = q
+        mujoco.mj_kinematics(self.mj_model, d)
+        return d.xpos[self.bodies].copy(), d.xquat[self.bodies].copy()
+
+    def tool_position(self, q) -> np.ndarray:
+        """The tool flange's world position [m], shape (3,), at ``q`` [rad] (after :meth:`link_poses`' kinematics)."""
+        self.link_poses(q)
+        return self.mj_data.site_xpos[self.tool_site].copy()
