@@ -36,6 +36,8 @@ from gen3jax.view.twin import (
 
 FPS = 40.0
 """Page updates per second the updater aims at [1/s]."""
+HANDLE_SCALE_M = 0.18
+"""Size of the handle's arrows [m] (world units: the page's test aims at them)."""
 FORCE_SCALE_M_PER_N = 0.005
 """Length of the force arrow per newton [m/N] (20 N: 10 cm)."""
 SWITCH_INTERVAL_S = 2e-4
@@ -85,7 +87,7 @@ class Page:
         self.hand_marker = scene.add_icosphere("/hand", radius=0.015, color=HAND_COLOR)
         self.force_arrow = scene.add_line_segments("/hand_force", np.zeros((1, 2, 3)), (220, 40, 40),
                                                    thickness=0.008)
-        self.handle = scene.add_transform_controls("/handle", scale=0.18, disable_rotations=True,
+        self.handle = scene.add_transform_controls("/handle", scale=HANDLE_SCALE_M, disable_rotations=True,
                                                    translation_limits=((-1.2, 1.2), (-1.2, 1.2), (-0.1, 1.4)),
                                                    depth_test=False)
         self.handle.on_drag_start(lambda _event: self._grip(True))
@@ -98,6 +100,7 @@ class Page:
         with live:
             self.t_force = gui.add_text("hand force [N]", "0.0", disabled=True)
             self.t_tool = gui.add_text("tool [m]", "", disabled=True)
+            self.t_hand = gui.add_text("hand [m]", "", disabled=True)
             self.t_state = gui.add_text("state", "building", disabled=True)
             self.t_guard = gui.add_text("guard level", "", disabled=True)
             self.t_cycle = gui.add_text("cycle [us]", "", disabled=True)
@@ -229,6 +232,7 @@ class Page:
                 force = np.nan_to_num(snap.W_F_H)
                 self.force_arrow.points = np.stack([snap.W_p_T, snap.W_p_T + FORCE_SCALE_M_PER_N * force])[None]
                 self.t_tool.value = " ".join(f"{v:+.4f}" for v in snap.W_p_T)
+                self.t_hand.value = " ".join(f"{v:+.4f}" for v in hand)
             force_n = float(np.linalg.norm(np.nan_to_num(snap.W_F_H)))
             self.t_force.value = f"{force_n:.2f}  ({' '.join(f'{v:+.1f}' for v in np.nan_to_num(snap.W_F_H))})"
             zeroing = "guiding" if snap.guiding else "zeroing (keep still)"

@@ -18,23 +18,29 @@ from gen3jax.types import N_JOINTS
 
 
 def capsule_mesh(radius: float, half_length: float, n_around: int = 16, n_cap: int = 4):
-    """A capsule along z, centred at the origin: ``(vertices [m] (V, 3), faces (F, 3) int32)``, outward normals.
+    """A closed capsule along z, centred at the origin: ``(vertices [m] (V, 3) float32, faces (F, 3) int32)``.
 
-    A lathe of a profile: a hemisphere of ``radius`` at each end of a cylinder of length ``2 half_length``.
+    A lathe of a profile: a hemisphere of ``radius`` at each end of a cylinder of length ``2 half_length``; rings
+    of ``n_around`` vertices, ``n_cap`` rings per hemisphere (its equator included), one vertex at each pole.
     """
-    top = [(radius * np.sin(a), half_length + radius * np.cos(a)) for a in np.linspace(0.0, np.pi / 2, n_cap + 1)]
-    bottom = [(r, -z) for r, z in reversed(top)]
-    profile = np.array(top + bottom)  # (r, z) from the top pole to the bottom pole
+    a = np.linspace(0.0, np.pi / 2, n_cap + 1)[1:]  # from the pole (excluded) to the equator
+    top = [(radius * np.sin(x), half_length + radius * np.cos(x)) for x in a]
+    rings = np.array(top + [(r, -z) for r, z in reversed(top)])  # (r, z) of each ring, top to bottom
     phi = np.linspace(0.0, 2 * np.pi, n_around, endpoint=False)
-    r, z = profile[:, 0:1], profile[:, 1:2]
-    vertices = np.stack([r * np.cos(phi), r * np.sin(phi), np.repeat(z, n_around, axis=1)], axis=-1).reshape(-1, 3)
+    r, z = rings[:, 0:1], rings[:, 1:2]
+    ring_v = np.stack([r * np.cos(phi), r * np.sin(phi), np.repeat(z, n_around, axis=1)], axis=-1).reshape(-1, 3)
+    n_ring = len(rings) * n_around
+    vertices = np.concatenate([ring_v, [[0.0, 0.0, half_length + radius], [0.0, 0.0, -half_length - radius]]])
+    top_pole, bottom_pole = n_ring, n_ring + 1
     faces = []
-    rows = len(profile)
-    for i in range(rows - 1):
-        for j in range(n_around):
-            a, b = i * n_around + j, i * n_around + (j + 1) % n_around
-            c, d = a + n_around, b + n_around
-            faces += [(a, c, b), (b, c, d)]
+    for j in range(n_around):
+        k = (j + 1) % n_around
+        faces.append((top_pole, j, k))
+        last = (len(rings) - 1) * n_around
+        faces.append((bottom_pole, last + k, last + j))
+        for i in range(len(rings) - 1):
+            p, q = i * n_around + j, i * n_around + k
+            faces += [(p, p + n_around, q), (q, p + n_around, q + n_around)]
     return vertices.astype(np.float32), np.asarray(faces, dtype=np.int32)
 
 

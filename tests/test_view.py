@@ -1,0 +1,258 @@
+"""The browser twin (gen3jax.view, ``gen3jax view``): the live hand of the SimArm, the twin's settings, the arm's
+drawing, the command without viser, and (slow tier) a real browser dragging the handle with the mouse.
+
+The browser test drives Debian's chromium through Playwright (never ``playwright install``: no network). The drag
+is a real mouse drag on the handle's y arrow, aimed by projecting the arrow through the page's fixed initial
+camera (:data:`gen3jax.view.page.CAMERA_POSITION_M`, ``CAMERA_LOOK_AT_M``, ``CAMERA_FOV_RAD``): the three.js
+gizmo turns the pointer ray into a displacement along the axis, so the drag's length in the world is the
+projected one. What the page shows is read in the page itself (a requestAnimationFrame recorder of the live
+fields), so the figures do not depend on how slowly Playwright's round trips come back on a loaded machine.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pathlib
+import queue
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from gen3jax import kinematics
+from gen3jax.model import gen3
+from gen3jax.robot.sim_arm import HandTargetError, SimArm
+from gen3jax.view.scene import ArmDrawing, capsule_mesh
+from gen3jax.view.twin import TwinError, TwinSettings, check_settings, tunable_fields
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else None)
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+# --- the live hand of the SimArm --------------------------------------------------------------------------------
+def test_set_hand_target_blends_to_the_target_and_pulls_as_a_spring_damper():
+    arm = SimArm(hand="none", seed=3)
+    model = arm.model
+    W_p_T0 = arm.tool_position()
+    W_d = np.array([0.0, 0.08, -0.02])
+    k, blend_s = 1500.0, 0.05
+    arm.set_hand_target(W_p_T0 + W_d, True, stiffness=k, blend_s=blend_s)
+    for _ in range(25):  # half the blend: the minimum-jerk blend is exactly half way at s = 1/2
+        arm.step()
+    np.testing.assert_allclose(arm.hand_target(), W_p_T0 + 0.5 * W_d, atol=1e-9,
+                               err_msg="hand point half way through the blend")
+    for _ in range(75):
+        arm.step()
+    np.testing.assert_allclose(arm.hand_target(), W_p_T0 + W_d, atol=1e-12, err_msg="hand point after the blend")
+    assert arm.hand_attached, "the live hand grips"
+    # the force, recomputed from the spring-damper law: K (p_H - p_T) + D (0 - J_T qd), the hand at rest
+    q, qd = arm.true_state()
+    W_v_T = np.asarray(kinematics.tool_jacobian(model, q))[:3] @ qd
+    expected = k * (arm.hand_target() - arm.tool_position()) - float(arm.hand_params.damping) * W_v_T
+    # the plant computes it at the same sample in float64: agreement to rounding of ~100 N terms
+    np.testing.assert_allclose(arm.hand_force, expected, atol=1e-6, err_msg="hand force of the live hand")
+    assert np.linalg.norm(arm.hand_force) > 10.0, "the hand pulls (tens of newtons at 8 cm)"
+
+
+def test_set_hand_target_refuses_bad_input_and_keeps_the_hand():
+    arm = SimArm(hand="none")
+    before = arm.hand_params
+    for target, kwargs, words in (([np.nan, 0.0, 0.0], {}, "finite 3-vector"), ([0.1, 0.2], {}, "finite 3-vector"),
+                                  ([0.4, 0.0, 0.4], {"stiffness": 10.0}, "stiffness"),
+                                  ([0.4, 0.0, 0.4], {"blend_s": 0.0}, "blend_s")):
+        with pytest.raises(HandTargetError, match=words):
+            arm.set_hand_target(target, True, **kwargs)
+        assert arm.hand_params is before, f"a refused target ({words}) leaves the hand as it was"
+
+
+# --- the twin's settings and the drawing -------------------------------------------------------------------------
+@pytest.mark.parametrize("change, words", [
+    ({"law": "pid"}, "law: must be one of"), ({"rate_hz": 500.0}, "rate: must be one of"),
+    ({"hand_stiffness": 6000.0}, "hand stiffness: must be in"), ({"tool_mass_kg": -0.1}, "tool mass"),
+    ({"sensor_noise_nm": math.nan}, "sensor noise"), ({"fault": "gremlins"}, "fault: must be one of"),
+    ({"factors": (("mass", 10.0),)}, "gain mass: factor must be in"),
+    ({"law": "paper", "factors": (("mass", 1.0),)}, "the paper law tunes nothing"),
+])
+def test_twin_settings_out_of_range_are_one_line_errors(change, words):
+    with pytest.raises(TwinError, match=words) as err:
+        check_settings(TwinSettings(**change))
+    assert "\n" not in str(err.value)
+
+
+def test_gain_factors_stay_within_the_laws_bounds():
+    from gen3jax.control.laws import get_law
+
+    for law in ("cartesian", "admittance"):
+        rec = get_law(law)
+        gains = rec.default_gains(gen3(), 1e-3)
+        fields = tunable_fields(law)
+        assert fields, f"{law}: some tunable fields"
+        for field, (lo, hi) in fields.items():
+            v = np.abs(np.asarray(getattr(gains, field), dtype=float))
+            bound = rec.bounds[field]
+            assert bound.lo <= lo * v.min() and hi * v.max() <= bound.hi + 1e-9, f"{law}.{field} within {bound}"
+            rec.validate(gains._replace(**{field: np.asarray(getattr(gains, field)) * hi}))  # raises if not
+
+
+def test_capsule_mesh_is_closed_and_the_drawing_matches_mujoco():
+    r, h = 0.04, 0.1
+    v, f = capsule_mesh(r, h)
+    assert np.all(np.hypot(v[:, 0], v[:, 1]) <= r + 1e-6) and np.isclose(np.abs(v[:, 2]).max(), h + r)
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    # a closed surface: every edge has two triangles
+    assert np.all(counts == 2), "every edge of the capsule is shared by two triangles"
+    drawing = ArmDrawing(gen3())
+    q = np.random.default_rng(0).uniform(-1.0, 1.0, 7)
+    np.testing.assert_allclose(drawing.tool_position(q), np.asarray(kinematics.tool_pose(gen3(), q)[1]), atol=1e-9,
+                               err_msg="the drawn tool where the model's kinematics puts it")
+
+
+def test_view_without_viser_says_how_to_install(monkeypatch, capsys):
+    from gen3jax.cli import main
+
+    monkeypatch.setitem(sys.modules, "viser", None)  # import viser raises ImportError
+    assert main(["view", "--port", "8999"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ['gen3jax view: the browser view needs viser: pip install "gen3jax[view]"'], err
+
+
+# --- a real browser ---------------------------------------------------------------------------------------------
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _pixel(W_p, size):
+    """Screen pixel (x, y) of a world point [m] seen by the page's initial camera in a viewport ``size``."""
+    from gen3jax.view.page import CAMERA_FOV_RAD, CAMERA_LOOK_AT_M, CAMERA_POSITION_M
+
+    C, L = np.asarray(CAMERA_POSITION_M), np.asarray(CAMERA_LOOK_AT_M)
+    f = (L - C) / np.linalg.norm(L - C)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    d = np.asarray(W_p) - C
+    z, t = d @ f, math.tan(CAMERA_FOV_RAD / 2)
+    w, h = size
+    return ((d @ r) / (z * t * w / h) + 1) / 2 * w, (1 - (d @ u) / (z * t)) / 2 * h
+
+
+RECORDER = """() => {
+  const field = (name) => { const l = [...document.querySelectorAll('label')].find(e => e.textContent === name);
+                            return l ? l.closest('.mantine-Flex-root').querySelector('input') : null; };
+  const names = ['tool [m]', 'hand [m]', 'hand force [N]', 'state', 'stop reason'];
+  window.rec = []; let last = '';
+  const frame = () => { const v = names.map(n => { const e = field(n); return e ? e.value : ''; });
+                        const key = v.join('|'); if (key !== last) { window.rec.push([performance.now(), ...v]);
+                        last = key; } requestAnimationFrame(frame); };
+  requestAnimationFrame(frame);
+}"""
+
+
+def _parse(rows):
+    """(wall [s], sim t [s], tool (n, 3), hand (n, 3), force [N], states, stop reasons) of the recorder's rows."""
+    wall, t, tool, hand, force, states, reasons = [], [], [], [], [], [], []
+    for ms, tool_s, hand_s, force_s, state, reason in rows:
+        m = re.search(r"t = ([0-9.]+) s", state)
+        if not (m and tool_s and hand_s and force_s):
+            continue
+        wall.append(ms * 1e-3)
+        t.append(float(m.group(1)))
+        tool.append([float(x) for x in tool_s.split()])
+        hand.append([float(x) for x in hand_s.split()])
+        force.append(float(force_s.split()[0]))
+        states.append(state)
+        reasons.append(reason)
+    return np.array(wall), np.array(t), np.array(tool), np.array(hand), np.array(force), states, reasons
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium installed (apt-get install chromium)")
+def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
+    pytest.importorskip("viser", reason="viser not installed (pip install 'gen3jax[view]')")
+    playwright = pytest.importorskip("playwright.sync_api", reason="playwright not installed")
+    from gen3jax.view.page import HANDLE_SCALE_M
+
+    port = _free_port()
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    t_start = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from gen3jax.cli import main; sys.exit(main())",
+                             "view", "--port", str(port)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
+    try:
+        first = lines.get(timeout=120)
+        start_s = time.perf_counter() - t_start
+        assert first.strip() == f"gen3jax view: http://127.0.0.1:{port} (Ctrl-C to stop)", first
+        size = (900, 600)
+        with playwright.sync_playwright() as p, tempfile.TemporaryDirectory() as profile:
+            browser = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True,
+                                                           args=CHROMIUM_ARGS,
+                                                           viewport={"width": size[0], "height": size[1]})
+            page = browser.new_page()
+            page.goto(f"http://127.0.0.1:{port}")
+            page.evaluate(RECORDER)
+            page.wait_for_function("() => window.rec.length && window.rec.at(-1)[4].includes('guiding')",
+                                   timeout=120_000)
+            _, _, tool0, _, force0, _, _ = _parse(page.evaluate("window.rec"))
+            W_p_T0 = tool0[-1]
+            grab = W_p_T0 + [0.0, 0.6 * HANDLE_SCALE_M, 0.0]  # on the y arrow, past the plane handles
+            (x0, y0), (x1, y1) = _pixel(grab, size), _pixel(grab + [0.0, 0.1, 0.0], size)
+            page.mouse.move(x0, y0)
+            page.mouse.down()
+            for k in range(1, 11):
+                page.mouse.move(x0 + (x1 - x0) * k / 10, y0 + (y1 - y0) * k / 10)
+            page.wait_for_function(f"() => window.rec.length && parseFloat(window.rec.at(-1)[1].split(' ')[1]) > "
+                                   f"{W_p_T0[1] + 0.07}", timeout=120_000)
+            page.wait_for_timeout(1500)
+            (ROOT / "runs").mkdir(exist_ok=True)
+            page.screenshot(path=str(ROOT / "runs" / "view_test.png"))
+            page.get_by_role("button", name="stop", exact=True).click()
+            page.wait_for_function("() => window.rec.at(-1)[5] === 'stopped from the page'", timeout=60_000)
+            page.wait_for_timeout(1500)
+            wall, t, tool, hand, force, states, reasons = _parse(page.evaluate("window.rec"))
+            page.mouse.up()
+            browser.close()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+
+    stopped = np.array([r == "stopped from the page" for r in reasons])
+    live = ~stopped
+    dy_hand = hand[live, 1] - W_p_T0[1]
+    dy_tool = tool[:, 1] - W_p_T0[1]
+    moved = float(np.median(dy_hand[-5:]))
+    assert 0.08 <= moved <= 0.12, f"the mouse drag moved the hand {moved * 100:.1f} cm along y (aimed 10 cm)"
+    arrived = int(np.flatnonzero(live)[np.argmax(dy_hand >= 0.98 * moved)])  # the hand's arrival (a row of all)
+    near = live & (np.abs(dy_tool - moved) <= 0.1 * moved) & (t >= t[arrived])
+    assert near.any(), f"the tool never came within 10 % of the hand's {moved * 100:.1f} cm"
+    follow_s = float(t[np.argmax(near)] - t[arrived])
+    assert follow_s <= 0.5, f"the tool came within 10 % of the hand {follow_s:.2f} s (simulated) after it arrived"
+    assert force[live].max() > force0[-1] + 2.0, "the force display showed the hand's pull"
+    # stopped: the loop ended (the simulated clock stands, the page says why) and the tool no longer creeps (the
+    # hand still pulls: running, it drifted ~3 mm/s here)
+    assert stopped.sum() >= 1, "the page showed the stop reason"
+    first_stop = int(np.argmax(stopped))
+    assert t[-1] - t[first_stop] < 0.01, f"the simulated arm ran on {t[-1] - t[first_stop]:.2f} s after the stop"
+    assert np.linalg.norm(tool[-1] - tool[first_stop]) < 1e-3, "the arm stays where the stop left it"
+    assert any(s.startswith("stopped") for s in np.array(states)[stopped]), "the page says stopped"
+    fps = (len(wall) - 1) / (wall[-1] - wall[0])
+    ran = [line for line in out.splitlines() if "ran cartesian at 1000 Hz" in line]
+    assert ran, out
+    print(f"\nview: address after {start_s:.1f} s; page {fps:.1f} updates/s; tool within 10 % {follow_s:.2f} s after "
+          f"the hand; {ran[-1]}")
