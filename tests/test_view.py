@@ -193,7 +193,8 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
                              "view", "--port", str(port)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     lines: queue.Queue = queue.Queue()
-    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
+    reader = threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True)
+    reader.start()
     try:
         first = lines.get(timeout=120)
         start_s = time.perf_counter() - t_start
@@ -218,6 +219,7 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
                 page.mouse.move(x0 + (x1 - x0) * k / 10, y0 + (y1 - y0) * k / 10)
             page.wait_for_function(f"() => window.rec.length && parseFloat(window.rec.at(-1)[1].split(' ')[1]) > "
                                    f"{W_p_T0[1] + 0.07}", timeout=120_000)
+            page.mouse.up()  # the hand keeps its grip at the handle (the page's "gripping" stays on)
             page.wait_for_timeout(1500)
             (ROOT / "runs").mkdir(exist_ok=True)
             page.screenshot(path=str(ROOT / "runs" / "view_test.png"))
@@ -225,12 +227,14 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
             page.wait_for_function("() => window.rec.at(-1)[5] === 'stopped from the page'", timeout=60_000)
             page.wait_for_timeout(1500)
             wall, t, tool, hand, force, states, reasons = _parse(page.evaluate("window.rec"))
-            page.mouse.up()
             browser.close()
     finally:
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=60)
+        proc.wait(timeout=60)
+        reader.join(10)
+        err = proc.stderr.read()
     assert proc.returncode == 0, err
+    out = "".join(lines.get() for _ in range(lines.qsize()))  # what came after the address line
 
     stopped = np.array([r == "stopped from the page" for r in reasons])
     live = ~stopped
@@ -251,7 +255,8 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
     assert t[-1] - t[first_stop] < 0.01, f"the simulated arm ran on {t[-1] - t[first_stop]:.2f} s after the stop"
     assert np.linalg.norm(tool[-1] - tool[first_stop]) < 1e-3, "the arm stays where the stop left it"
     assert any(s.startswith("stopped") for s in np.array(states)[stopped]), "the page says stopped"
-    fps = (len(wall) - 1) / (wall[-1] - wall[0])
+    running = np.flatnonzero(live)
+    fps = (len(running) - 1) / (wall[running[-1]] - wall[running[0]])  # distinct page states shown per second
     ran = [line for line in out.splitlines() if "ran cartesian at 1000 Hz" in line]
     assert ran, out
     print(f"\nview: address after {start_s:.1f} s; page {fps:.1f} updates/s; tool within 10 % {follow_s:.2f} s after "
