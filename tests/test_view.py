@@ -217,8 +217,14 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
             page.mouse.down()
             for k in range(1, 11):
                 page.mouse.move(x0 + (x1 - x0) * k / 10, y0 + (y1 - y0) * k / 10)
-            page.wait_for_function(f"() => window.rec.length && parseFloat(window.rec.at(-1)[1].split(' ')[1]) > "
-                                   f"{W_p_T0[1] + 0.07}", timeout=120_000)
+            try:
+                page.wait_for_function(f"() => parseFloat(window.rec.at(-1)[1].split(' ')[1]) > {W_p_T0[1] + 0.07}",
+                                       timeout=120_000)
+            except playwright.TimeoutError:
+                (ROOT / "runs").mkdir(exist_ok=True)
+                page.screenshot(path=str(ROOT / "runs" / "view_test_failed.png"))
+                pytest.fail(f"the tool did not follow the drag from {W_p_T0} (pixels {x0:.0f},{y0:.0f} -> "
+                            f"{x1:.0f},{y1:.0f}); the page shows {page.evaluate('window.rec.at(-1)')}")
             page.mouse.up()  # the hand keeps its grip at the handle (the page's "gripping" stays on)
             page.wait_for_timeout(1500)
             (ROOT / "runs").mkdir(exist_ok=True)

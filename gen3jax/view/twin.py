@@ -93,6 +93,8 @@ class TwinSettings:
     """Seed of the sensor noise and the faults."""
     backend: str = "auto"
     """Compute backend of the controller and the arm (``auto``, ``native``, ``xla``)."""
+    realtime_priority: int | None = None
+    """The loop thread under ``SCHED_FIFO`` at this priority (``LoopConfig.realtime_priority``); None: normal."""
 
 
 def check_settings(s: TwinSettings) -> None:
@@ -336,7 +338,8 @@ class Twin:
         controller = controller._replace(step=probe)
         law = get_law(s.law)
         config = LoopConfig(rate_hz=1.0 / dt, duration_s=SEGMENT_S, realtime=True, plausibility=law.plausibility,
-                            max_cycle_periods=max(10.0, min(WATCHDOG_PERIODS, 0.2 / dt)))
+                            max_cycle_periods=max(10.0, min(WATCHDOG_PERIODS, 0.2 / dt)),
+                            realtime_priority=s.realtime_priority)
         signals = Signals()
         self._signals, self._probe = signals, probe
         if self._closing or self._pending is not None:
