@@ -3,7 +3,7 @@ drawing, the command without viser, and (slow tier) a real browser dragging the 
 
 The browser test drives Debian's chromium through Playwright (never ``playwright install``: no network). The drag
 is a real mouse drag on the handle's y arrow, aimed by projecting the arrow through the page's fixed initial
-camera (:data:`gen3jax.view.page.CAMERA_POSITION_M`, ``CAMERA_LOOK_AT_M``, ``CAMERA_FOV_RAD``): the three.js
+camera (:data:`gen3jax.view.scene.CAMERA_POSITION_M`, ``CAMERA_LOOK_AT_M``, ``CAMERA_FOV_RAD``): the three.js
 gizmo turns the pointer ray into a displacement along the axis, so the drag's length in the world is the
 projected one. What the page shows is read in the page itself (a requestAnimationFrame recorder of the live
 fields), so the figures do not depend on how slowly Playwright's round trips come back on a loaded machine.
@@ -128,6 +128,30 @@ def test_view_without_viser_says_how_to_install(monkeypatch, capsys):
     assert err == ['gen3jax view: the browser view needs viser: pip install "gen3jax[view]"'], err
 
 
+def test_replay_frames_of_a_run_log(tmp_path):
+    pytest.importorskip("viser", reason="viser not installed (pip install 'gen3jax[view]')")
+    from gen3jax.runtime.log import RunLog, save_log
+    from gen3jax.view.replay import ReplayError, replay_frames
+
+    n = 50
+    log = RunLog.empty(n, {"stop_reason": "stopped from the page"})
+    a = log.arrays
+    a["t"][:] = 10.0 + 1e-3 * np.arange(n)
+    a["fresh"][:] = 1.0
+    a["fresh"][7] = 0.0  # a repeated sample is not played
+    a["q"][:] = np.linspace(0.0, 0.5, n)[:, None]
+    a["q"][3, 2] = np.nan  # nor one without finite angles
+    a["tool_position"][:] = np.outer(0.2 * a["t"], [0.0, 1.0, 0.0])  # 0.2 m/s along y
+    a["hand_force"][:] = [0.0, 5.0, 0.0]
+    path = save_log(tmp_path / "run.npz", log)
+    f = replay_frames(path)
+    assert len(f.t_s) == n - 2 and f.t_s[0] == 0.0 and f.stop_reason == "stopped from the page"
+    np.testing.assert_allclose(f.tool_speed[1:], 0.2, rtol=1e-9, err_msg="tool speed by finite differences")
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(ReplayError, match="bad.npz"):
+        replay_frames(tmp_path / "bad.npz")
+
+
 # --- a real browser ---------------------------------------------------------------------------------------------
 def _free_port() -> int:
     with socket.socket() as s:
@@ -137,7 +161,7 @@ def _free_port() -> int:
 
 def _pixel(W_p, size):
     """Screen pixel (x, y) of a world point [m] seen by the page's initial camera in a viewport ``size``."""
-    from gen3jax.view.page import CAMERA_FOV_RAD, CAMERA_LOOK_AT_M, CAMERA_POSITION_M
+    from gen3jax.view.scene import CAMERA_FOV_RAD, CAMERA_LOOK_AT_M, CAMERA_POSITION_M
 
     C, L = np.asarray(CAMERA_POSITION_M), np.asarray(CAMERA_LOOK_AT_M)
     f = (L - C) / np.linalg.norm(L - C)

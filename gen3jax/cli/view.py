@@ -1,4 +1,5 @@
-"""``gen3jax view [--port P]``: the browser twin, the simulated arm in real time, dragged with the mouse.
+"""``gen3jax view [--port P]``: the browser twin, the simulated arm in real time, dragged with the mouse;
+``gen3jax view RUN.npz``: a run log played in 3D with a time slider, force and speed plotted beside it.
 
 One line with the page's address once it is served, then the page runs until Ctrl-C (or SIGTERM): the loop
 stops the arm, the page closes and one line per run says its cycles and overruns. The work is
@@ -27,6 +28,7 @@ def run_view(args) -> int:
     except ImportError:
         raise CommandError('the browser view needs viser: pip install "gen3jax[view]"', EXIT_FAILURE) from None
     from gen3jax.view.page import run_page
+    from gen3jax.view.replay import ReplayError
     from gen3jax.view.twin import TwinError, TwinSettings
 
     name = command_name(args)
@@ -36,8 +38,9 @@ def run_view(args) -> int:
                                 backend=args.backend, realtime_priority=args.realtime_priority or None)
         report = run_page(settings, host=args.host, port=args.port,
                           ready=lambda url: print(f"{name}: {url} (Ctrl-C to stop)", flush=True),
-                          notify=lambda line: print(f"{name}: {line}", file=sys.stderr, flush=True))
-    except TwinError as err:
+                          notify=lambda line: print(f"{name}: {line}", file=sys.stderr, flush=True),
+                          replay=args.log)
+    except (TwinError, ReplayError) as err:
         raise CommandError(str(err)) from None
     except OSError as err:
         raise CommandError(f"cannot serve on {args.host}:{args.port}: {err}", EXIT_FAILURE) from None
@@ -53,6 +56,8 @@ def register(subparsers) -> None:
         "view", help="the browser twin: drag the simulated arm with the mouse (needs gen3jax[view])",
         description="Serve a web page with the simulated arm running in real time: drag the handle at the tool, "
                     "a virtual hand pulls the arm through the admittance. Prints one line with the address.")
+    p.add_argument("log", nargs="?", metavar="RUN.npz",
+                   help="a run log (gen3jax drag --log, demo --log) to play in 3D with a time slider instead")
     p.add_argument("--port", type=integer(1, 65535), default=8080, help="TCP port (default 8080)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to serve on (default 127.0.0.1, this machine only; 0.0.0.0 for the lab network)")

@@ -23,7 +23,7 @@ import viser
 from gen3jax.control.laws import LAWS
 from gen3jax.model import gen3
 from gen3jax.sim.hand import STIFFNESS_RANGE
-from gen3jax.view.scene import ArmDrawing
+from gen3jax.view.scene import CAMERA_FOV_RAD, CAMERA_LOOK_AT_M, CAMERA_POSITION_M, LINK_COLOR, ArmDrawing
 from gen3jax.view.twin import (
     FAULTS,
     NOISE_RANGE_NM,
@@ -43,12 +43,6 @@ FORCE_SCALE_M_PER_N = 0.005
 SWITCH_INTERVAL_S = 2e-4
 """Python's thread switch interval while the page runs [s] (default 5 ms): the loop thread waits at most this
 long for the interpreter when the page's threads hold it."""
-CAMERA_POSITION_M = (1.45, -0.35, 0.75)
-"""Where the page's camera starts, world frame [m] (in front of the arm at home, its y axis across the view)."""
-CAMERA_LOOK_AT_M = (0.35, 0.0, 0.35)
-CAMERA_FOV_RAD = 50.0 * math.pi / 180.0
-"""The camera's vertical field of view [rad]."""
-LINK_COLOR = (95, 105, 125)
 HAND_COLOR = (235, 120, 40)
 
 
@@ -222,7 +216,7 @@ class Page:
                     frac = (q - a) / (b - a) if np.isfinite(b - a) else (math.remainder(q, 2 * math.pi) / math.tau
                                                                          + 0.5)
                     bar.value = float(np.clip(100.0 * frac, 0.0, 100.0))
-                    bar.color = "red" if not 0.03 < frac < 0.97 else "blue"
+                    bar.color = "red" if np.isfinite(b - a) and not 0.03 < frac < 0.97 else "blue"
             if np.all(np.isfinite(snap.W_p_T)):
                 self.tool_marker.position = snap.W_p_T
                 if not self._gripping:
@@ -270,8 +264,10 @@ def serve(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1", p
 
 
 def run_page(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1", port: int = 8080,  # noqa: B008
-             ready=None, notify=None) -> dict:
+             ready=None, notify=None, replay=None) -> dict:
     """Serve the page until a stop signal (Ctrl-C, SIGTERM, ...: the loop stops the arm, then the page closes).
+
+    ``replay``: a run log (``.npz``) to play instead of the live twin (:mod:`gen3jax.view.replay`; no arm runs).
 
     ``ready(url)`` is called once the page is served (the command prints its one line there); ``notify(line)``
     gets the twin's stops and errors. Returns what ran: ``{"url", "runs": [{"law", "rate_hz", "cycles",
@@ -295,7 +291,12 @@ def run_page(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1"
     switch = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
-        page = serve(settings, host=host, port=port, notify=notify)
+        if replay is not None:
+            from gen3jax.view.replay import serve_replay
+
+            page = serve_replay(replay, host=host, port=port)
+        else:
+            page = serve(settings, host=host, port=port, notify=notify)
         try:
             if ready is not None:
                 ready(page.url)
@@ -305,6 +306,7 @@ def run_page(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1"
     finally:
         sys.setswitchinterval(switch)
         restore_handlers(old)
+    results = page.twin.results if isinstance(page, Page) else []
     runs = [{"law": s.law, "rate_hz": s.rate_hz, "cycles": st.n_cycles, "overrun_pct": st.overrun_pct,
-             "p99_us": st.p99_us} for s, st in page.twin.results]
-    return {"url": page.url, "runs": runs, "page_fps": page.fps, "signal": received[0] if received else None}
+             "p99_us": st.p99_us} for s, st in results]
+    return {"url": page.url, "runs": runs, "signal": received[0] if received else None}

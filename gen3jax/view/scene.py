@@ -7,6 +7,7 @@ of :func:`gen3jax.model.mjcf.to_mjmodel`) and gives the world poses of the links
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import mujoco
@@ -15,6 +16,15 @@ import numpy as np
 from gen3jax.model.mjcf import to_mjmodel
 from gen3jax.model.types import Model
 from gen3jax.types import N_JOINTS
+
+CAMERA_POSITION_M = (1.45, -0.35, 0.75)
+"""Where the page's camera starts, world frame [m] (in front of the arm at home, its y axis across the view)."""
+CAMERA_LOOK_AT_M = (0.35, 0.0, 0.35)
+"""Where the camera looks, world frame [m]."""
+CAMERA_FOV_RAD = 50.0 * math.pi / 180.0
+"""The camera's vertical field of view [rad]."""
+LINK_COLOR = (95, 105, 125)
+"""The links' colour (RGB)."""
 
 
 def capsule_mesh(radius: float, half_length: float, n_around: int = 16, n_cap: int = 4):
