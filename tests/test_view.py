@@ -76,6 +76,35 @@ def test_set_hand_target_refuses_bad_input_and_keeps_the_hand():
         assert arm.hand_params is before, f"a refused target ({words}) leaves the hand as it was"
 
 
+def _wait(condition, timeout_s: float, what: str) -> None:
+    end = time.perf_counter() + timeout_s
+    while not condition():
+        assert time.perf_counter() < end, f"no {what} within {timeout_s:g} s"
+        time.sleep(0.02)
+
+
+def test_twin_stop_is_the_loops_stop_and_holds():
+    from gen3jax.view.twin import Twin
+
+    twin = Twin(TwinSettings(seed=1)).start()
+    try:
+        _wait(lambda: twin.snapshot().guiding, 120.0, "guiding (zeroing done)")
+        snap = twin.snapshot()
+        twin.set_hand(snap.W_p_T + [0.0, 0.02, 0.0], True)
+        _wait(lambda: twin.snapshot().W_p_T[1] > snap.W_p_T[1] + 0.005, 30.0, "motion toward the hand")
+        twin.stop()
+        _wait(lambda: twin.phase == "stopped", 10.0, "stop")
+        assert twin.stop_reason == "stopped from the page", twin.stop_reason
+        np.testing.assert_array_equal(twin.arm.held_command, np.zeros(7), err_msg="the loop's stop: zero speed")
+        t_stop = twin.snapshot().t_s
+        time.sleep(0.3)
+        assert twin.snapshot().t_s == t_stop, "no cycle runs after the stop until resume"
+        assert twin.results and twin.results[-1][1].n_cycles > 100, "the run's stats are kept"
+    finally:
+        twin.close()
+    assert not twin._thread.is_alive(), "close() ends the loop thread"
+
+
 # --- the twin's settings and the drawing -------------------------------------------------------------------------
 @pytest.mark.parametrize("change, words", [
     ({"law": "pid"}, "law: must be one of"), ({"rate_hz": 500.0}, "rate: must be one of"),
