@@ -58,7 +58,8 @@ def register(subparsers) -> None:
                     "a virtual hand pulls the arm through the admittance. Prints one line with the address.")
     p.add_argument("log", nargs="?", metavar="RUN.npz",
                    help="a run log (gen3jax drag --log, demo --log) to play in 3D with a time slider instead")
-    p.add_argument("--port", type=integer(1, 65535), default=8080, help="TCP port (default 8080)")
+    p.add_argument("--port", type=integer(1, 65535), default=8080,
+                   help="TCP port (default 8080; taken, the next free one: the line printed says which)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to serve on (default 127.0.0.1, this machine only; 0.0.0.0 for the lab network)")
     p.add_argument("--mode", choices=tuple(LAWS), default=DEFAULT_LAW, help=f"control law (default {DEFAULT_LAW})")

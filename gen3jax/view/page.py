@@ -247,7 +247,8 @@ class Page:
         self._done.set()
         if self._thread.is_alive():
             self._thread.join(2.0)
-        self.server.stop()
+        with contextlib.redirect_stdout(io.StringIO()):  # viser's "Server stopped" line
+            self.server.stop()
 
 
 def serve(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1", port: int = 8080,  # noqa: B008

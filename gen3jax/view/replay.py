@@ -7,6 +7,8 @@ joint angles); :class:`ReplayPage` is the page (viser).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import threading
 import time
@@ -142,7 +144,8 @@ class ReplayPage:
         self._done.set()
         if self._thread.is_alive():
             self._thread.join(2.0)
-        self.server.stop()
+        with contextlib.redirect_stdout(io.StringIO()):  # viser's "Server stopped" line
+            self.server.stop()
 
 
 def serve_replay(path, *, host: str = "127.0.0.1", port: int = 8080) -> ReplayPage:
@@ -151,9 +154,6 @@ def serve_replay(path, *, host: str = "127.0.0.1", port: int = 8080) -> ReplayPa
     Raises:
       ReplayError: a log it cannot play (before the server starts); OSError: the port cannot be bound.
     """
-    import contextlib
-    import io
-
     frames = replay_frames(path)
     with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner: the command prints one line
         server = viser.ViserServer(host=host, port=port, verbose=False)
