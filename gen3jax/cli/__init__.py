@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "gen3jax.cli.check",  # check (bring-up of a real arm)
     "gen3jax.cli.identify",  # identify (tool mass and centre of mass)
     "gen3jax.cli.calibrate",  # calibrate (the twin: dynamics and servo of the arm)
+    "gen3jax.cli.view",  # view (the browser twin)
 )
 
 EXIT_INTERRUPTED = 130
