@@ -85,15 +85,19 @@ def test_noise_gain_against_filtered_white_noise(cutoff, gain, dt):
 
 @pytest.mark.parametrize("rate", RATES)
 def test_cartesian_defaults_keep_their_margin_at_every_rate(rate):
-    # The design hand (1000 N/m, 30 N s/m) keeps 45 degrees at every rate (two significant digits of D move
-    # it by under 1 degree), the hold keeps 45, the gains are valid, and 1 kHz is the hand-set design.
+    # Up to 5 ms the design hand (1000 N/m, 30 N s/m) keeps 45 degrees; slower, the soft design hand (400 N/m)
+    # keeps the 30 degrees of the bound bench feel prints (two significant digits of D move either by under
+    # 2 degrees); the hold keeps 45, the gains are valid, and 1 kHz is the hand-set design.
     dt = round(1000.0 / rate) * 1e-3
     g = cartesian.default_cartesian_gains(MODEL, dt)
     cartesian.validate_cartesian_gains(g)
     m, d = float(g.mass[0]), float(g.damping[0])
-    pm = stability.phase_margin_deg(m, d, rate, *cartesian.DESIGN_HAND, float(g.cutoff_hz),
-                                    float(g.observer_gain[0]))
-    assert 44.0 <= pm <= 47.0, f"{rate:g} Hz: D {d:g} N s/m keeps {pm:.1f} deg"
+    slow = dt > 5e-3
+    hand, margin = ((cartesian.SLOW_DESIGN_HAND, cartesian.SLOW_MARGIN_DEG) if slow
+                    else (cartesian.DESIGN_HAND, cartesian.DESIGN_MARGIN_DEG))
+    pm = stability.phase_margin_deg(m, d, rate, *hand, float(g.cutoff_hz), float(g.observer_gain[0]))
+    assert margin - 1.0 <= pm <= margin + 2.0, f"{rate:g} Hz: D {d:g} N s/m keeps {pm:.1f} deg"
+    assert m == (cartesian.SLOW_MASS if slow else 0.2)
     assert stability.hold_margin_deg(float(g.hold_gain), rate) >= cartesian.HOLD_MARGIN_DEG - 0.1
     if rate == 1000.0:
         assert (d, m, float(g.hold_gain), float(g.deadband[0])) == (25.0, 0.2, 20.0, 1.5)
