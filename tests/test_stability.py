@@ -120,6 +120,10 @@ def test_joint_defaults_scale_with_the_rate():
         g = joint.default_gains(MODEL, dt)
         joint.validate_admittance_gains(g)
         scales.append(float(g.damping[0]) / 10.0)
+        # the scale is the ratio of the lightest damping keeping the bound's margin with the soft design grip
+        need = [stability.lightest_damping(r, *stability.SOFT_DESIGN_HAND, joint.CUTOFF_HZ, joint.OBSERVER_GAIN,
+                                          joint.DESIGN_MASS, stability.BOUND_MARGIN_DEG) for r in (rate, 1000.0)]
+        assert scales[-1] == pytest.approx(max(1.0, need[0] / need[1]), rel=1e-9), f"{rate:g} Hz"
         np.testing.assert_allclose(np.asarray(g.damping) / np.asarray(fast.damping), scales[-1], rtol=1e-6)
         floor = joint.DEADBAND_NOISE * stability.TORQUE_NOISE_NM * stability.noise_gain(joint.CUTOFF_HZ,
                                                                                           joint.OBSERVER_GAIN, dt)

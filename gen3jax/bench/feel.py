@@ -38,7 +38,7 @@ from gen3jax.bench.feel_matrix import HAND_DAMPING, HAND_STIFFNESS, PULL_M, PULL
 from gen3jax.bench.feel_random import N_DEFAULT, RATES, draws
 from gen3jax.bench.feel_run import run_random, run_scenario
 from gen3jax.bench.loop_margin import lightest_stable, phase_margin_deg
-from gen3jax.control import cartesian
+from gen3jax.control import cartesian, stability
 from gen3jax.control.gains import GainsRateError, gains_rates_hz
 from gen3jax.control.laws import get_law
 from gen3jax.types import Gen3jaxError
@@ -263,11 +263,14 @@ BOUND_RATES = (1000.0, 40.0, 20.0, 10.0)
 """The rates whose bounds the report prints [Hz]."""
 
 
-def bounds(gains_for, margin_deg: float = 30.0, rates=BOUND_RATES) -> dict:
+def bounds(gains_for, margin_deg: float = stability.BOUND_MARGIN_DEG, rates=BOUND_RATES) -> dict:
     """The lightest linearly stable feel of each rate and hand (damping 30 N s/m), with the filter and observer of
     the gains: ``{rate: {hand N/m: {"damping", "mass", "peak_N"}}}``, ``peak_N`` = D v + M a + the dead zone's
-    inner edge of the matrix's pull (:data:`PULL_SPEED_M_S`, :data:`PULL_ACCEL_M_S2`): the least peak force a
-    feel can have whose loop alone (no guard) keeps that hand stable with ``margin_deg`` of phase margin."""
+    inner edge of the matrix's pull (:data:`PULL_SPEED_M_S`, :data:`PULL_ACCEL_M_S2`) of the feel with the least
+    damping whose loop alone (no guard) keeps that hand stable with ``margin_deg`` of phase margin (and the least
+    mass that allows it: :func:`gen3jax.bench.loop_margin.lightest_stable`). Not always the least peak: with a hand
+    damped more than the virtual damping the least damping needs kilograms of mass, and a lighter, more damped feel
+    can peak lower (a 266 N/m, 37 N s/m hand at 40 Hz: 10.1 N s/m with 5 kg against 20.5 N s/m with 0.05 kg)."""
     from gen3jax.model import gen3
 
     model = gen3()

@@ -16,7 +16,7 @@ _phase_margins = stability.phase_margins  # the vectorised margins under their o
 
 
 def lightest_stable(rate_hz: float, hand_k: float, hand_d: float, cutoff_hz: float, observer_gain: float,
-                    margin_deg: float = 30.0) -> tuple[float, float]:
+                    margin_deg: float = stability.BOUND_MARGIN_DEG) -> tuple[float, float]:
     """(D [N s/m], M [kg]) of the lightest feel with a phase margin >= ``margin_deg``
     (:func:`gen3jax.control.stability.lightest_stable` with the simulated servo's lag)."""
     from gen3jax.sim import servo

@@ -323,14 +323,12 @@ guard's."""
 DESIGN_MARGIN_DEG = 45.0
 """Phase margin of the linearised loop with :data:`DESIGN_HAND` at the default damping up to 5 ms (25 N s/m at
 1 kHz: the hand-set design that ``gen3jax bench feel`` passes with)."""
-SLOW_DESIGN_HAND = (400.0, 30.0)
-"""The hand the damping is designed for at periods over 5 ms: (K_h [N/m], D_h [N s/m]). At 10-40 Hz the lightest
-stable damping grows with the hand's stiffness about in proportion (its loop gain per sample is K_h dt / D), so a
-law designed for a 1000 N/m grip is two to three times heavier than a soft grip allows; a soft grip sets the feel
-there and stiffer ones are the guard's and the passivity layer's (:mod:`gen3jax.control.guard`)."""
-SLOW_MARGIN_DEG = 30.0
-"""Phase margin with :data:`SLOW_DESIGN_HAND` at the default damping over 5 ms: that of the lightest stable feel
-``gen3jax bench feel`` prints (its ``bounds``), so the law sits at the printed bound of that hand."""
+SLOW_DESIGN_HAND = stability.SOFT_DESIGN_HAND
+"""The hand the damping is designed for at periods over 5 ms (400 N/m, 30 N s/m): a soft grip sets the feel there
+(:data:`gen3jax.control.stability.SOFT_DESIGN_HAND`)."""
+SLOW_MARGIN_DEG = stability.BOUND_MARGIN_DEG
+"""Phase margin with :data:`SLOW_DESIGN_HAND` at the default damping over 5 ms (30 degrees): that of the lightest
+stable feel ``gen3jax bench feel`` prints, so the law sits at the printed bound of that hand."""
 SLOW_MASS = 1.0
 """Virtual mass over 5 ms [kg]: at 10-40 Hz the mass is also the command's smoothing from one sample to the next
 (time constant M / D, 25-45 ms at these rates); at 0.3 kg the pull of a stiff grip broke away at the dead zone's
