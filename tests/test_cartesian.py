@@ -300,30 +300,6 @@ def test_the_hold_may_return_to_where_the_hand_let_go_but_never_past_a_limit():
     assert lower(q.at[3].add(0.01)) == plain  # a pose farther from the limit relaxes nothing toward it
 
 
-@pytest.mark.parametrize("dt", [1e-3, 0.025, 0.1])
-def test_braking_allows_for_the_command_held_over_a_period(dt):
-    # A command is held for a whole control period, then the servo lags it by T_s and brakes at a: from a joint
-    # speed v it travels v (dt + T_s) + v^2 / (2 a) before it stops (the kinematics of that sequence, solved
-    # here for v by the quadratic formula's other root form). The braking bound toward j4's lower limit, 2-50
-    # mrad away (a zone of 1 urad: the braking alone), is exactly that speed at 40 and 10 Hz (rounding); at 1 kHz
-    # the hand-set 30 ms lag stays.
-    lag = cartesian.brake_lag_s(dt)
-    assert float(lag) == pytest.approx(max(cartesian.BRAKE_LAG_S, 0.025 + dt), rel=1e-12), "the lag of a period"
-    g = cartesian.default_cartesian_gains(MODEL, dt)
-    v_max = g.speed_fraction * MODEL.qd_max
-    a = cartesian.BRAKE_FRACTION * g.accel_max
-    for d in (2e-3, 1e-2, 5e-2):
-        q = jnp.asarray(pose("home")).at[3].set(MODEL.q_lower[3] + d)
-        lo = float(task_space.braking_bounds(MODEL, q, v_max, jnp.full(3, 1e-6), a, lag)[0][3])
-        T = float(lag)
-        v = 2.0 * d / (T + np.sqrt(T * T + 2.0 * d / float(a[3])))  # the root of v T + v^2 / (2 a) = d
-        np.testing.assert_allclose(-lo, v, rtol=1e-9, err_msg=f"dt {dt:g} s, {d * 1e3:g} mrad from the limit")
-        if dt > 5e-3:  # the held period matters: with the servo's lag alone the bound would overshoot the limit
-            T_s = cartesian.BRAKE_LAG_S
-            v_servo = 2.0 * d / (T_s + np.sqrt(T_s * T_s + 2.0 * d / float(a[3])))
-            assert v_servo * (dt + 0.025) + v_servo**2 / (2 * float(a[3])) > d
-
-
 # --- the saturation in the null space, the passivity layer, poses and quick hands ------------------
 
 

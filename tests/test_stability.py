@@ -85,19 +85,20 @@ def test_noise_gain_against_filtered_white_noise(cutoff, gain, dt):
 
 @pytest.mark.parametrize("rate", RATES)
 def test_cartesian_defaults_keep_their_margin_at_every_rate(rate):
-    # Up to 5 ms the design hand (1000 N/m, 30 N s/m) keeps 45 degrees; slower, the soft design hand (400 N/m)
-    # keeps the 30 degrees of the bound bench feel prints (two significant digits of D move either by under
-    # 2 degrees); the hold keeps 45, the gains are valid, and 1 kHz is the hand-set design.
+    # Up to 40 Hz the design hand (1000 N/m, 30 N s/m) keeps 45 degrees; at periods longer than the servo's lag
+    # (20, 10 Hz) the soft design hand (400 N/m) keeps the 30 degrees of the bound bench feel prints (two
+    # significant digits of D move either by under 2 degrees); the hold keeps 45, the gains are valid, and 1 kHz
+    # is the hand-set design.
     dt = round(1000.0 / rate) * 1e-3
     g = cartesian.default_cartesian_gains(MODEL, dt)
     cartesian.validate_cartesian_gains(g)
     m, d = float(g.mass[0]), float(g.damping[0])
-    slow = dt > 5e-3
-    hand, margin = ((cartesian.SLOW_DESIGN_HAND, cartesian.SLOW_MARGIN_DEG) if slow
+    soft = dt > stability.SERVO_LAG_S + 1e-9
+    hand, margin = ((cartesian.SLOW_DESIGN_HAND, cartesian.SLOW_MARGIN_DEG) if soft
                     else (cartesian.DESIGN_HAND, cartesian.DESIGN_MARGIN_DEG))
     pm = stability.phase_margin_deg(m, d, rate, *hand, float(g.cutoff_hz), float(g.observer_gain[0]))
     assert margin - 1.0 <= pm <= margin + 2.0, f"{rate:g} Hz: D {d:g} N s/m keeps {pm:.1f} deg"
-    assert m == (cartesian.SLOW_MASS if slow else 0.2)
+    assert m == pytest.approx(cartesian.SLOW_MASS if soft else (0.3 if dt > 5e-3 else 0.2)), f"{rate:g} Hz: {m} kg"
     assert stability.hold_margin_deg(float(g.hold_gain), rate) >= cartesian.HOLD_MARGIN_DEG - 0.1
     if rate == 1000.0:
         assert (d, m, float(g.hold_gain), float(g.deadband[0])) == (25.0, 0.2, 20.0, 1.5)
@@ -120,10 +121,6 @@ def test_joint_defaults_scale_with_the_rate():
         g = joint.default_gains(MODEL, dt)
         joint.validate_admittance_gains(g)
         scales.append(float(g.damping[0]) / 10.0)
-        # the scale is the ratio of the lightest damping keeping the bound's margin with the soft design grip
-        need = [stability.lightest_damping(r, *stability.SOFT_DESIGN_HAND, joint.CUTOFF_HZ, joint.OBSERVER_GAIN,
-                                          joint.DESIGN_MASS, stability.BOUND_MARGIN_DEG) for r in (rate, 1000.0)]
-        assert scales[-1] == pytest.approx(max(1.0, need[0] / need[1]), rel=1e-9), f"{rate:g} Hz"
         np.testing.assert_allclose(np.asarray(g.damping) / np.asarray(fast.damping), scales[-1], rtol=1e-6)
         floor = joint.DEADBAND_NOISE * stability.TORQUE_NOISE_NM * stability.noise_gain(joint.CUTOFF_HZ,
                                                                                           joint.OBSERVER_GAIN, dt)

@@ -168,13 +168,6 @@ BRAKE_LAG_S = 0.03
 """Lag of the arm's speed servo that the braking allows for [s] (Kortex-like: 25 ms, :mod:`gen3jax.sim.servo`)."""
 
 
-def brake_lag_s(dt):
-    """The lag the braking toward a limit allows for [s], shape (): the servo's (:data:`BRAKE_LAG_S`, at least) plus
-    the control period ``dt`` [s] over which a command is held, max(BRAKE_LAG_S, T_s + dt) (30 ms at 1 kHz, 50 ms
-    at 40 Hz, 125 ms at 10 Hz: with the servo's lag alone a stiff grip pulled joint 6 past its limit at 10 Hz)."""
-    return jnp.maximum(BRAKE_LAG_S, stability.SERVO_LAG_S + dt)
-
-
 class CartesianGains(NamedTuple):
     """Gains of mode ``"cartesian"`` (a pytree: every field may be traced, batched or differentiated)."""
 
@@ -318,21 +311,24 @@ SHAPES = {
 
 
 DESIGN_HAND = (1000.0, 30.0)
-"""The hand the damping is designed for at periods up to 5 ms: (K_h [N/m], D_h [N s/m]); stiffer grips are the
+"""The hand the damping is designed for at 40 Hz and faster: (K_h [N/m], D_h [N s/m]); stiffer grips are the
 guard's."""
 DESIGN_MARGIN_DEG = 45.0
-"""Phase margin of the linearised loop with :data:`DESIGN_HAND` at the default damping up to 5 ms (25 N s/m at
-1 kHz: the hand-set design that ``gen3jax bench feel`` passes with)."""
+"""Phase margin of the linearised loop with :data:`DESIGN_HAND` at the default damping, 40 Hz and faster (25 N s/m
+at 1 kHz, 53 at 40 Hz: the hand-set designs that ``gen3jax bench feel`` passed with)."""
 SLOW_DESIGN_HAND = stability.SOFT_DESIGN_HAND
-"""The hand the damping is designed for at periods over 5 ms (400 N/m, 30 N s/m): a soft grip sets the feel there
-(:data:`gen3jax.control.stability.SOFT_DESIGN_HAND`)."""
+"""The hand the damping is designed for at periods longer than the servo's lag (20 Hz and slower; 400 N/m,
+30 N s/m): a soft grip sets the feel there (:data:`gen3jax.control.stability.SOFT_DESIGN_HAND`). Not at 40-100 Hz:
+there, with the narrower dead zone of those rates, the lighter damping (21 N s/m at 40 Hz against 53) let an offset
+drifting 0.05 N m/s move the released arm 1.1 m in 60 s (the bias tracker follows only a still arm; 40 and
+49 N s/m kept it under 1 mm: the drift test of ``tests/test_faults_detect.py``)."""
 SLOW_MARGIN_DEG = stability.BOUND_MARGIN_DEG
-"""Phase margin with :data:`SLOW_DESIGN_HAND` at the default damping over 5 ms (30 degrees): that of the lightest
-stable feel ``gen3jax bench feel`` prints, so the law sits at the printed bound of that hand."""
+"""Phase margin with :data:`SLOW_DESIGN_HAND` at the default damping (30 degrees): that of the lightest stable feel
+``gen3jax bench feel`` prints, so the law sits at the printed bound of that hand."""
 SLOW_MASS = 1.0
-"""Virtual mass over 5 ms [kg]: at 10-40 Hz the mass is also the command's smoothing from one sample to the next
-(time constant M / D, 25-45 ms at these rates); at 0.3 kg the pull of a stiff grip broke away at the dead zone's
-edge in one sample and rang at 5 Hz."""
+"""Virtual mass at periods longer than the servo's lag [kg] (0.3 at 40-100 Hz): there the mass is also the command's
+smoothing from one sample to the next (time constant M / D, 30-40 ms at 20 and 10 Hz); at 0.3 kg a pull broke away
+at the dead zone's edge in one sample and rang."""
 HOLD_MARGIN_DEG = 45.0
 """Phase margin of the hold where dropped (:func:`gen3jax.control.stability.hold_margin_deg`)."""
 HOLD_GAIN_MAX = 20.0
@@ -353,14 +349,15 @@ def rate_design(dt: float, mass: float) -> dict:
     """The rate-dependent part of the defaults at a control period ``dt`` [s] and virtual ``mass`` [kg] (floats):
     ``cutoff_hz``, ``observer_gain``, ``damping`` [N s/m] (two significant digits of
     :func:`gen3jax.control.stability.lightest_damping` at :data:`DESIGN_HAND`, :data:`DESIGN_MARGIN_DEG`; over
-    5 ms at :data:`SLOW_DESIGN_HAND`, :data:`SLOW_MARGIN_DEG`),
+    the servo's lag at :data:`SLOW_DESIGN_HAND`, :data:`SLOW_MARGIN_DEG`),
     ``hold_gain`` [1/s] (:func:`gen3jax.control.stability.largest_hold_gain`), ``noise`` (the noise gain of one
     sample) and the dead zone's inner edges ``edge_f`` [N], ``edge_m`` [N m] (periods over 5 ms)."""
     rate = 1.0 / dt
     slow = dt > 5e-3
     cutoff, k_o = SLOW_FILTER if slow else FAST_FILTER
     noise = stability.noise_gain(cutoff, k_o, dt)
-    hand, margin = (SLOW_DESIGN_HAND, SLOW_MARGIN_DEG) if slow else (DESIGN_HAND, DESIGN_MARGIN_DEG)
+    soft = dt > stability.SERVO_LAG_S + 1e-9  # periods beyond the servo's lag: 20 Hz and slower
+    hand, margin = (SLOW_DESIGN_HAND, SLOW_MARGIN_DEG) if soft else (DESIGN_HAND, DESIGN_MARGIN_DEG)
     d = stability.lightest_damping(rate, *hand, cutoff, k_o, mass, margin)
     f_f, f_m = LONG_PERIOD_EDGE if dt > stability.SERVO_LAG_S + 1e-9 else (1.0, 1.0)
     return dict(cutoff_hz=cutoff, observer_gain=k_o, damping=float(f"{d:.2g}"), noise=noise,
@@ -374,11 +371,11 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
     Damping: the least whose linearised loop (:mod:`gen3jax.control.stability`: the filter, the observer, the
     servo's 25 ms lag, half a period of hold and a period of transport) keeps :data:`DESIGN_MARGIN_DEG` with a
     1000 N/m hand (30 N s/m): 25 N s/m at 1 kHz (0.2 kg: a 20 cm pull in 1 s, 0.375 m/s at its peak, takes about
-    10 N). At periods over 5 ms the law sits at the bound ``gen3jax bench feel`` prints for a 400 N/m hand
-    (:data:`SLOW_DESIGN_HAND`, 30 degrees, 1 kg: :data:`SLOW_MASS`): 19 N s/m at 100 Hz, 22 at 40 Hz, 27 at 20 Hz,
-    34 at 10 Hz (the 1000 N/m design gave 53, 68 and 98 at 40, 20 and 10 Hz: 1.5-1.65 times the printed bound of
-    a 266 N/m hand); stiffer grips are the guard's and the passivity layer's. Rotation: 0.06 N m s/rad per N s/m
-    of it (1.5 at 1 kHz) and 0.01 kg m^2.
+    10 N), 44 at 100 Hz and 53 at 40 Hz (0.3 kg). At periods longer than the servo's lag the law sits at the bound
+    ``gen3jax bench feel`` prints for a 400 N/m hand (:data:`SLOW_DESIGN_HAND`, 30 degrees, 1 kg:
+    :data:`SLOW_MASS`): 27 N s/m at 20 Hz and 34 at 10 Hz (the 1000 N/m design gave 68 and 98: 1.5 times the
+    printed bound of a 266 N/m hand); stiffer grips are the guard's and the passivity layer's. Rotation:
+    0.06 N m s/rad per N s/m of it (1.5 at 1 kHz) and 0.01 kg m^2.
 
     Filter and observer: 20 Hz and 200/s; at periods over 5 ms 10 Hz and 80/s (at 10-20 Hz they cut little
     noise, but the faster pair let the arm's own accelerations, which the observer sees between samples taken
@@ -397,9 +394,9 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
     (the servo overshoots a slow command held while a stiff hand pulls; 0.9 at 1 kHz).
     """
     slow = dt > 5e-3
-    mass = SLOW_MASS if slow else 0.2
+    mass = (SLOW_MASS if dt > stability.SERVO_LAG_S + 1e-9 else 0.3) if slow else 0.2
     r = rate_design(float(dt), mass)
-    slow_tol = max(1.0, r["noise"] / rate_design(0.025, SLOW_MASS)["noise"])
+    slow_tol = max(1.0, r["noise"] / rate_design(0.025, 0.3)["noise"])
     values = dict(
         mass=[mass] * 3 + [0.01] * 3,
         damping=[r["damping"]] * 3 + [round(0.06 * r["damping"], 2)] * 3,
@@ -519,7 +516,7 @@ def limited_speeds(model: Model, g: CartesianGains, q, q_hold, v0, J, w, lam2, N
     its part in the null space ``N`` (7, 7), so that a joint at its acceleration limit leaves its share of the
     change to the others), clipped to the braking bounds."""
     v_max = g.speed_fraction * model.qd_max
-    lo, hi = task_space.braking_bounds(model, q, v_max, g.limit_zone, BRAKE_FRACTION * g.accel_max, brake_lag_s(dt),
+    lo, hi = task_space.braking_bounds(model, q, v_max, g.limit_zone, BRAKE_FRACTION * g.accel_max, BRAKE_LAG_S,
                                        q_hold)
     u = task_space.saturated_speeds(J, w, lam2, nu_W[:3], nu_W[3:], extra, lo, hi, ROTATION_SINGULAR_VALUE,
                                     ROTATION_SINGULAR_DAMPING)

@@ -183,8 +183,7 @@ filter (:func:`gen3jax.control.stability.noise_gain`): 0.7 N m at 10 Hz, where e
 @functools.lru_cache(maxsize=64)
 def _rate_terms(dt: float) -> tuple[float, float]:
     """(damping scale [1], the floor of the deadband [N m]) at the control period ``dt`` [s]."""
-    scale = stability.damping_scale(1.0 / dt, CUTOFF_HZ, OBSERVER_GAIN, DESIGN_MASS, stability.SOFT_DESIGN_HAND,
-                                    stability.BOUND_MARGIN_DEG)
+    scale = stability.damping_scale(1.0 / dt, CUTOFF_HZ, OBSERVER_GAIN, DESIGN_MASS)
     return scale, DEADBAND_NOISE * stability.TORQUE_NOISE_NM * stability.noise_gain(CUTOFF_HZ, OBSERVER_GAIN, dt)
 
 
@@ -194,11 +193,9 @@ def default_gains(model: Model, dt: float = 1e-3) -> AdmittanceGains:
     At 1 kHz: a push of about 5 N m on a shoulder/elbow joint (10 N at half a metre) or 1 N m
     on a wrist joint gives 0.4-0.5 rad/s ((|tau| - deadband) / damping), with virtual time constants
     m/D of 30-50 ms, a deadband above the torque noise and model error of the sensors, and a 5 Hz
-    torque filter. At slower rates the damping grows as the linearised loop's needs with the soft design grip
-    (:func:`gen3jax.control.stability.damping_scale` at :data:`gen3jax.control.stability.SOFT_DESIGN_HAND` and
-    the printed bound's 30 degrees, as the Cartesian law: 1.09 at 100 Hz, 1.23 at 40 Hz, 1.45 at 20 Hz, 1.85 at
-    10 Hz; with a 1000 N/m grip at 45 degrees 1.10, 1.27, 1.56, 2.13) and the deadband is at least
-    :data:`DEADBAND_NOISE` standard deviations of one sample's noise.
+    torque filter. At slower rates the damping grows as the linearised loop's needs with a 1000 N/m hand
+    (:func:`gen3jax.control.stability.damping_scale`: 1.10 at 100 Hz, 1.27 at 40 Hz, 1.56 at 20 Hz, 2.13 at
+    10 Hz) and the deadband is at least :data:`DEADBAND_NOISE` standard deviations of one sample's noise.
     """
     scale, floor = _rate_terms(float(dt))
 

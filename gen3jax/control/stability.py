@@ -37,10 +37,10 @@ PHYSICS_DT = 1e-3
 TORQUE_NOISE_NM = 0.2
 """White noise of one torque reading the designs assume [N m] (the simulated arm's :mod:`gen3jax.sim.sensors`)."""
 SOFT_DESIGN_HAND = (400.0, 30.0)
-"""The grip the laws' damping is designed for at control periods over 5 ms: (K_h [N/m], D_h [N s/m]). There the
-lightest stable damping grows about in proportion to the hand's stiffness (the loop gain of one sample is
-K_h dt / D), so a design for a 1000 N/m grip is two to three times heavier than a soft one allows; stiffer grips are
-the oscillation guard's and the passivity layer's."""
+"""The grip the Cartesian law's damping is designed for at control periods longer than the servo's lag (20 Hz and
+slower): (K_h [N/m], D_h [N s/m]). There the lightest stable damping grows about in proportion to the hand's
+stiffness (the loop gain of one sample is K_h dt / D), so a design for a 1000 N/m grip is two to three times heavier
+than a soft one allows; stiffer grips are the oscillation guard's and the passivity layer's."""
 BOUND_MARGIN_DEG = 30.0
 """The phase margin of the lightest stable feel ``gen3jax bench feel`` prints (its ``bounds``) [deg]; a law designed
 with it at :data:`SOFT_DESIGN_HAND` sits at the printed bound of that hand."""
