@@ -356,8 +356,8 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
     quiet = n_still >= max(1, round(p.still_s / dt))
     pred = jnp.where(quiet, s.a1, 2.0 * s.a1 - s.a2)
     e = tau - pred
-    level = (jnp.maximum(p.jump_sigma * safe_sqrt(jnp.where(quiet, 2.0, 6.0) * s.noise2), p.jump_floor)
-             + jnp.where(quiet, p.hand_rate * dt, p.hand_jerk * dt * dt))
+    noise_level = jnp.maximum(p.jump_sigma * safe_sqrt(jnp.where(quiet, 2.0, 6.0) * s.noise2), p.jump_floor)
+    level = noise_level + jnp.where(quiet, p.hand_rate * dt, p.hand_jerk * dt * dt)
     out = jnp.abs(e) > jnp.where(s.held > 0.0, 0.5 * level, level)  # a run of outliers ends below half the level
     n_persist = max(p.persist_min, round(p.persist_s / dt))
     held = jnp.where(out, s.held + 1.0, 0.0)
@@ -365,7 +365,9 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
     decided = out & (held > n_persist)
     away = jnp.abs(est - e) > jnp.abs(est)  # the estimate (G - tau - b) changes by -e
     # a step stays where it jumped, every sample of the run; a ramp (a hand) goes on
-    flat = jnp.where(out & (s.held > 0.0), s.flat * (jnp.abs(e - jump) <= 0.5 * level), 1.0)
+    # within the noise alone: the hand's allowance of a period (hand_jerk dt^2: 10 N m at 10 Hz) is what a hand may
+    # change in one period, not how still a sensor's step stays
+    flat = jnp.where(out & (s.held > 0.0), s.flat * (jnp.abs(e - jump) <= 0.5 * noise_level), 1.0)
     flat = flat > 0.5
     step_bad = decided & away & flat & guiding
     letgo = decided  # decided either way: the history restarts at the new level (the fault, if any, is raised)

@@ -9,7 +9,7 @@ A sample stops the arm (the reason is one line) when
   limit (with a margin); torques, or positions and speeds, repeated bit for bit for ``frozen_s``
   while the arm moves or is commanded to (a dead or stuck sensor, old data under new stamps); the
   controller's estimate of the external torque (``state.tau_ext`` where the state has it) beyond
-  what a hand gives, once guiding is on (while zeroing the command is zero and a hand on the arm is told
+  what a hand can give at the current pose through the arm's levers (:func:`hand_torque_bound`), once guiding is on (while zeroing the command is zero and a hand on the arm is told
   to let go, :class:`ZeroingMonitor`, not blamed on the sensor);
 - the controller's own checks raised a fault (``state.zero.fault``, :mod:`gen3jax.control.detect`): an
   undeclared tool or torques that oppose gravity at zeroing, a torque step, too many spikes, an encoder
@@ -20,6 +20,7 @@ Kept cheap: they run in every cycle (a few us).
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 
@@ -33,6 +34,48 @@ log = logging.getLogger(__name__)
 
 MOVING_RAD_S = 0.01
 """A joint faster than this moves; a speed command beyond it is a command to move [rad/s]."""
+HAND_FORCE_N = 300.0
+"""The largest force a person's hand (one arm, braced) plausibly exerts on the arm [N] (a design figure: about what
+one arm pulls at most standing; the benchmark's braced jerks peak near 190 N)."""
+HAND_MOMENT_NM = 10.0
+"""The largest moment a hand plausibly twists a link or the tool with, about any axis [N m] (a design figure)."""
+BOUND_STEP_RAD = 0.005
+"""The hand's bound is evaluated again once a joint has turned this far from where it was [rad] (a few hundred us
+each time; the levers change by millimetres)."""
+LINK_RADIUS_M = 0.06
+"""How far a hand's grip lies beyond a link frame's origin, off its axis [m] (the Gen3's links are about 0.1 m
+across: a margin on the lever)."""
+
+
+@functools.cache
+def _frame_points():
+    """The jitted ``(model, q) -> (W_z_L (7, 3), W_p_L (7, 3), W_p_T (3,))``: joint axes, link origins, flange."""
+    import jax
+
+    from gen3jax import kinematics
+
+    def points(model, q):
+        W_R_L, W_p_L = kinematics.link_poses(model, q)
+        return W_R_L[:, :, 2], W_p_L, kinematics.tool_pose(model, q)[1]
+
+    return jax.jit(points)
+
+
+def hand_levers(model: Model, q) -> np.ndarray:
+    """The longest lever a hand on the arm has about each joint axis at pose ``q`` [rad] (7,): the largest distance
+    from axis j of the link origins beyond it and of the flange, plus :data:`LINK_RADIUS_M` [m], shape (7,)."""
+    W_z, W_p, W_p_T = (np.asarray(a, float) for a in _frame_points()(model, np.asarray(q, float)))
+    points = np.concatenate([W_p, W_p_T[None]], axis=0)  # (8, 3): link origins 1-7, flange
+    r = points[None, :, :] - W_p[:, None, :]  # (7, 8, 3): from the origin of axis j
+    off_axis = np.linalg.norm(np.cross(r, W_z[:, None, :]), axis=-1)  # (7, 8)
+    beyond = np.arange(8)[None, :] > np.arange(N_JOINTS)[:, None]  # the points axis j moves
+    return np.max(np.where(beyond, off_axis, 0.0), axis=1) + LINK_RADIUS_M
+
+
+def hand_torque_bound(model: Model, q, force_N: float = HAND_FORCE_N, moment_Nm: float = HAND_MOMENT_NM):
+    """The largest torque [N m] (7,) a hand exerting at most ``force_N`` [N] and ``moment_Nm`` [N m] anywhere on
+    the arm gives on each joint at pose ``q`` [rad] (7,): ``force_N * lever + moment_Nm`` (:func:`hand_levers`)."""
+    return force_N * hand_levers(model, q) + moment_Nm
 
 
 def feedback_problem(fb: Feedback, stop_faults: int, stale_cycles: int, q_lower, q_upper, same_t: int) -> str | None:
@@ -75,8 +118,9 @@ class Plausibility:
       enabled: run the checks (``LoopConfig.plausibility``); the fields below are ``LoopConfig``'s.
       frozen_s: readings repeated bit for bit this long [s] (two samples at least) are frozen.
       speed_margin: a measured speed beyond ``(1 + speed_margin)`` times the limit is implausible.
-      max_external_torque: largest plausible external-torque estimate [N m], scalar or shape (7,); None:
-        the model's ``tau_max``.
+      max_external_torque: largest plausible external-torque estimate [N m], scalar or shape (7,); None: what a
+        hand gives at the pose of the last new sample (:func:`hand_torque_bound`), never below the model's
+        ``tau_max`` (evaluated only for an estimate beyond ``tau_max``: a few us a cycle otherwise).
     """
 
     def __init__(self, model: Model, period_s: float, output: str, *, enabled: bool, frozen_s: float,
@@ -88,12 +132,19 @@ class Plausibility:
         self.qd_limit = (1.0 + self.margin) * np.asarray(model.qd_max, dtype=float)
         limit = model.tau_max if max_external_torque is None else max_external_torque
         self.tau_ext_max = np.broadcast_to(np.asarray(limit, dtype=float), (N_JOINTS,))
+        self.model = model
+        self.pose_bound = max_external_torque is None  # the hand's levers at the pose
+        self.q = None  # positions of the last new sample [rad]
+        self.bound_q, self.bound = None, None  # the pose where the hand's bound was evaluated, and the bound [N m]
+        if self.enabled and self.pose_bound:
+            hand_levers(model, np.zeros(N_JOINTS))  # compiled now, not in a cycle
         self.velocity_output = output == "velocity"
         self.previous = None  # (q, qd, tau) of the last new sample
         self.frozen_tau = self.frozen_state = 0
 
     def feedback(self, fb: Feedback, last_command) -> str | None:
         """Speed beyond the limit, or readings frozen while the arm moves or is commanded to."""
+        self.q = fb.q
         speed = np.abs(fb.qd)
         if (speed > self.qd_limit).any():
             ratio = speed / self.qd_limit
@@ -140,9 +191,18 @@ class Plausibility:
         size = np.abs(e)
         if not (size > self.tau_ext_max).any():
             return None
-        j = int(np.argmax(size / self.tau_ext_max))
+        limit = self.tau_ext_max
+        if self.pose_bound and self.q is not None and np.all(np.isfinite(self.q)):
+            if self.bound_q is None or np.abs(self.q - self.bound_q).max() > BOUND_STEP_RAD:
+                self.bound_q = self.q.copy()
+                self.bound = np.maximum(limit, hand_torque_bound(self.model, self.q))
+            limit = self.bound
+            if not (size > limit).any():
+                return None
+        j = int(np.argmax(size / limit))
         return (f"implausible external torque: joint {j + 1} estimated at {e[j]:+.1f} N m, beyond "
-                f"{self.tau_ext_max[j]:.1f} N m (no hand pushes that hard: a sensor or model fault)")
+                f"{limit[j]:.1f} N m (more than {HAND_FORCE_N:.0f} N anywhere on the arm gives there: a sensor or "
+                "model fault)")
 
 
 FIX_TOOL = "declare the tool: gen3jax identify, then --tool FILE.json, or --payload-kg KG"
