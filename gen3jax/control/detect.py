@@ -201,8 +201,10 @@ class SensorCheckParams(NamedTuple):
     """A second difference beyond this many of its noise's standard deviations is an outlier."""
     jump_floor: float = 0.5
     """Smallest outlier level [N m] (a sensor without noise)."""
-    hand_rate: float = 40.0
-    """Torque rate a hand may reach in a period from rest [N m/s], added (x dt) to the level of a still arm."""
+    hand_rate: float = 10.0
+    """Torque rate a hand may reach in a period from rest [N m/s], added (x dt) to the level of a still arm (1 N m
+    at 10 Hz: a 3 N m step on a still arm is an outlier at every rate; a hand's grip that begins faster is held
+    one sample, then accepted once it moves on)."""
     hand_jerk: float = 1000.0
     """Second derivative of a hand's torque the linear prediction may miss [N m/s^2], added (x dt^2) to its level
     (1 kHz: 0.001 N m; 40 Hz: 0.6; 10 Hz: 10: at slow rates a hand moves far in a period)."""
@@ -362,14 +364,15 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
     n_persist = max(p.persist_min, round(p.persist_s / dt))
     held = jnp.where(out, s.held + 1.0, 0.0)
     jump = jnp.where(out & (s.held == 0.0), e, s.jump)
-    decided = out & (held > n_persist)
+    lasted = out & (held > n_persist)
     away = jnp.abs(est - e) > jnp.abs(est)  # the estimate (G - tau - b) changes by -e
-    # a step stays where it jumped, every sample of the run; a ramp (a hand) goes on
-    # within the noise alone: the hand's allowance of a period (hand_jerk dt^2: 10 N m at 10 Hz) is what a hand may
-    # change in one period, not how still a sensor's step stays
-    flat = jnp.where(out & (s.held > 0.0), s.flat * (jnp.abs(e - jump) <= 0.5 * noise_level), 1.0)
+    # a step stays where it jumped, every sample of the run, within the noise alone (the hand's allowance of a
+    # period, hand_jerk dt^2 = 10 N m at 10 Hz, is what a hand may change in a period, not how still a step stays);
+    # a ramp (a hand) goes on: accepted as soon as it has left where it jumped, so a hand is held one sample only
+    flat = jnp.where(out & (s.held > 0.0), s.flat * (jnp.abs(e - jump) <= noise_level), 1.0)
     flat = flat > 0.5
-    step_bad = decided & away & flat & guiding
+    step_bad = lasted & away & flat & guiding
+    decided = lasted | (out & ~flat)
     letgo = decided  # decided either way: the history restarts at the new level (the fault, if any, is raised)
     spike = jnp.any((~out) & (s.held > 0.0))
     clean = jnp.where(out & ~letgo, pred, tau)
