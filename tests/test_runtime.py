@@ -549,12 +549,12 @@ class EstimateState(NamedTuple):
     tau_ext: np.ndarray
 
 
-@pytest.mark.parametrize("limit, stops", [(None, True), (100.0, False)])
+@pytest.mark.parametrize("limit, stops", [(None, True), (600.0, False)])
 def test_an_external_torque_estimate_no_hand_gives_stops_the_arm(limit, stops):
-    # from cycle 30 the controller estimates 60 N m on joint 2 (its actuator holds 39 N m)
+    # from cycle 30 the controller estimates 500 N m on joint 2 (beyond 300 N at the arm's full reach)
     def step(gains, state, fb):
         k = state.tau_ext[0] + 1
-        tau_ext = np.array([k, 60.0 if k > 30 else 1.0, 0, 0, 0, 0, 0])
+        tau_ext = np.array([k, 500.0 if k > 30 else 1.0, 0, 0, 0, 0, 0])
         return EstimateState(tau_ext), np.zeros(7)
 
     ctrl = Controller(config=ControllerConfig(), step=step, init=lambda g, fb: EstimateState(np.zeros(7)))
@@ -901,10 +901,10 @@ class ZeroingEstimateState(NamedTuple):
 
 @pytest.mark.parametrize("guiding, stops", [(0.0, False), (1.0, True)])
 def test_a_hand_on_the_arm_while_zeroing_is_not_blamed_on_the_sensor(guiding, stops):
-    # 60 N m on joint 2 (a hand pulling on an arm that zeroing holds at rest): while zeroing the command is zero
+    # 500 N m on joint 2 (a hand pulling on an arm that zeroing holds at rest): while zeroing the command is zero
     # and the estimate is a hand, not a sensor fault; once guiding, the same estimate stops the arm
     def step(gains, state, fb):
-        return ZeroingEstimateState(np.array([0, 60.0, 0, 0, 0, 0, 0]), _ZeroingState(guiding)), np.zeros(7)
+        return ZeroingEstimateState(np.array([0, 500.0, 0, 0, 0, 0, 0]), _ZeroingState(guiding)), np.zeros(7)
 
     init = lambda g, fb: ZeroingEstimateState(np.zeros(7), _ZeroingState(guiding))  # noqa: E731
     ctrl = Controller(config=ControllerConfig(), step=step, init=init)

@@ -324,11 +324,17 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
       run of outliers has begun). The sample is replaced by :math:`\hat\tau_k`. An outlier that ends within
       ``persist_s`` (and ``persist_min`` samples) was a spike (counted: more than ``spike_rate``
       of the samples stops the arm); one that lasts is a step: away from zero (the zeroed estimate ``est`` grows)
-      and flat (every sample within half the level of where it jumped) it is a fault; toward zero (a let-go) or
-      still moving (a
-      hand's ramp that began abruptly) it is accepted; either way the history restarts at it, so no data is
-      hidden for longer than the run. A hand's torque is smooth
-      (its second difference is small at any rate), a sensor's step is not.
+      and flat (every sample within the noise's level, :math:`\max(k \sqrt{6}\,\hat\sigma, \tau_{floor})`
+      without the hand's allowance, of where it jumped) it is a fault; toward zero (a let-go) it is accepted; one
+      that leaves where it jumped (a hand's ramp that began abruptly) is accepted at that sample; either way the
+      history restarts at it, so no data is hidden for longer than the run. A hand's torque is smooth and never
+      stays put within the sensor's noise while it pushes (its second difference is small at any rate, and it
+      varies); a sensor's step jumps within one sample and then stays.
+    - **gain**: a sample whose departure projected on the last accepted torque's direction :math:`u`,
+      :math:`|e \cdot u|`, exceeds the same level for that one direction (the noise of
+      :math:`\sum_j u_j^2 \hat\sigma_j^2`) starts a run on every joint whose share :math:`|e \cdot u\, u_j|` and
+      own departure exceed half its level: a gain or sign change jumps along the torque itself, spread over the
+      joints (at a pose of little gravity no joint alone shows it).
     - **encoder**: :math:`|\mathrm{wrap}(q_k - q_{k-1}) - \Delta t (\dot q_k + \dot q_{k-1})/2| >`
       ``encoder_tol`` :math:`+ \Delta t \max(|\dot q_k|, |\dot q_{k-1}|)`.
     - **frozen**: the mean square change over ``frozen_s``/4 below ``(frozen_ratio * noise)^2`` for ``frozen_s``
@@ -361,6 +367,14 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
     noise_level = jnp.maximum(p.jump_sigma * safe_sqrt(jnp.where(quiet, 2.0, 6.0) * s.noise2), p.jump_floor)
     level = noise_level + jnp.where(quiet, p.hand_rate * dt, p.hand_jerk * dt * dt)
     out = jnp.abs(e) > jnp.where(s.held > 0.0, 0.5 * level, level)  # a run of outliers ends below half the level
+    # a gain change scales every torque at once: its jump lies along the torque itself (u), where the noise of
+    # the projection is that of one joint while each joint sees only its share (a low-gravity pose)
+    u = s.a1 / safe_sqrt(jnp.sum(s.a1 * s.a1))
+    c_u = jnp.sum(e * u)
+    noise_u = p.jump_sigma * safe_sqrt(jnp.where(quiet, 2.0, 6.0) * jnp.sum(u * u * s.noise2))
+    level_u = jnp.maximum(noise_u, p.jump_floor) + jnp.where(quiet, p.hand_rate * dt, p.hand_jerk * dt * dt)
+    along = (jnp.abs(c_u) > level_u) & jnp.all(s.held == 0.0)
+    out = out | (along & (jnp.abs(c_u * u) > 0.5 * level) & (jnp.abs(e) > 0.5 * level))
     n_persist = max(p.persist_min, round(p.persist_s / dt))
     held = jnp.where(out, s.held + 1.0, 0.0)
     jump = jnp.where(out & (s.held == 0.0), e, s.jump)
