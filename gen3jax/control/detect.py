@@ -254,6 +254,8 @@ class SensorCheckState(NamedTuple):
     """1.0 while every sample of the current run of outliers stayed within half the level of its first, (7,)."""
     jump: Any
     """The torque's departure from its prediction at the first sample of the current run of outliers [N m], (7,)."""
+    began_still: Any
+    """1.0 where the current run of outliers began on a still arm (the last value predicts the next), (7,)."""
     noise2: Any
     """Running variance of one reading's noise, from second differences [N m^2], (7,)."""
     n_still: Any
@@ -292,7 +294,7 @@ class SensorVerdict(NamedTuple):
 def sensor_check_init(params: SensorCheckParams, q, qd, tau) -> SensorCheckState:
     """Checks at the first sample (``q``, ``qd``, ``tau``, shapes (7,)): history at it, noise at the prior."""
     zero = jnp.zeros_like(tau)
-    return SensorCheckState(a1=tau, a2=tau, held=zero, flat=zero + 1.0, jump=zero,
+    return SensorCheckState(a1=tau, a2=tau, held=zero, flat=zero + 1.0, jump=zero, began_still=zero,
                             noise2=zero + params.noise_prior ** 2,
                             n_still=zero[0],
                             short2=zero + params.noise_prior ** 2, n_frozen=zero, spikes=zero[0], q_prev=q,
@@ -322,12 +324,15 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
       :math:`\hat\sigma^2` the running variance of the accepted second differences / 6 (first differences / 2
       while quiet), each clipped at 3 sigma; half that level once a
       run of outliers has begun). The sample is replaced by :math:`\hat\tau_k`. An outlier that ends within
-      ``persist_s`` (and ``persist_min`` samples) was a spike (counted: more than ``spike_rate``
-      of the samples stops the arm); one that lasts is a step: away from zero (the zeroed estimate ``est`` grows)
+      ``persist_s`` (and ``persist_min`` samples) was a spike if it was the only joint's run (counted: more than
+      ``spike_rate`` of the samples stops the arm; runs on several joints at once, a hand's jerk through
+      :math:`J^\top` at a slow rate, are rejected but not counted); one that lasts is a step: away from zero (the zeroed estimate ``est`` grows)
       and flat (every sample within the noise's level, :math:`\max(k \sqrt{6}\,\hat\sigma, \tau_{floor})`
       without the hand's allowance, of where it jumped) it is a fault; toward zero (a let-go) it is accepted; one
       that leaves where it jumped (a hand's ramp that began abruptly) is accepted at that sample; either way the
-      history restarts at it, so no data is hidden for longer than the run. A hand's torque is smooth and never
+      history restarts at it, so no data is hidden for longer than the run. Below 64 Hz (where a hand's push
+      changes by more than a quarter of the noise floor in a period, ``hand_jerk`` :math:`\Delta t^2`) only a run
+      that began on a still arm is a fault. A hand's torque is smooth and never
       stays put within the sensor's noise while it pushes (its second difference is small at any rate, and it
       varies); a sensor's step jumps within one sample and then stays.
     - **gain**: a sample whose departure projected on the last accepted torque's direction :math:`u`,
@@ -378,6 +383,11 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
     n_persist = max(p.persist_min, round(p.persist_s / dt))
     held = jnp.where(out, s.held + 1.0, 0.0)
     jump = jnp.where(out & (s.held == 0.0), e, s.jump)
+    began_still = jnp.where(out & (s.held == 0.0), quiet.astype(dtype), s.began_still)
+    # on a moving arm a hand's push may change by hand_jerk dt^2 in a period, beyond the noise below 64 Hz (0.25 N m
+    # at 63 Hz, 10 N m at 10 Hz): its runs stay flat as often as a sensor's step; there, only a step on a still arm
+    # is one
+    moving_steps = p.hand_jerk * dt * dt <= 0.5 * p.jump_floor
     lasted = out & (held > n_persist)
     away = jnp.abs(est - e) > jnp.abs(est)  # the estimate (G - tau - b) changes by -e
     # a step stays where it jumped, every sample of the run, within the noise alone (the hand's allowance of a
@@ -385,10 +395,12 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
     # a ramp (a hand) goes on: accepted as soon as it has left where it jumped, so a hand is held one sample only
     flat = jnp.where(out & (s.held > 0.0), s.flat * (jnp.abs(e - jump) <= noise_level), 1.0)
     flat = flat > 0.5
-    step_bad = lasted & away & flat & guiding
+    step_bad = lasted & away & flat & guiding & ((began_still > 0.5) | moving_steps)
     decided = lasted | (out & ~flat)
     letgo = decided  # decided either way: the history restarts at the new level (the fault, if any, is raised)
-    spike = jnp.any((~out) & (s.held > 0.0))
+    # a spike is one joint's lie for a sample; a run on several joints at once is a wrench through J^T (a hand's
+    # jerk at a slow rate, gone within a period): rejected as well, not counted
+    spike = jnp.any((~out) & (s.held > 0.0)) & (jnp.sum(s.held > 0.0) == 1)
     clean = jnp.where(out & ~letgo, pred, tau)
     a2 = jnp.where(letgo, tau, s.a1)
     held = jnp.where(letgo, 0.0, held)
@@ -418,7 +430,8 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
     n_motion = jnp.where(unexplained, s.n_motion + 1.0, 0.0)
     motion_bad = fast & (n_motion >= max(2, round(p.motion_s / dt)))
 
-    new = SensorCheckState(a1=clean, a2=a2, held=held, flat=flat.astype(dtype), jump=jump, noise2=noise2,
+    new = SensorCheckState(a1=clean, a2=a2, held=held, flat=flat.astype(dtype), jump=jump, began_still=began_still,
+                           noise2=noise2,
                            n_still=n_still, short2=short2,
                            n_frozen=n_frozen,
                            spikes=rate, q_prev=q, qd_prev=qd, tau_prev=tau, v_hat=v_hat, n_motion=n_motion)
