@@ -9,8 +9,9 @@ A sample stops the arm (the reason is one line) when
   limit (with a margin); torques, or positions and speeds, repeated bit for bit for ``frozen_s``
   while the arm moves or is commanded to (a dead or stuck sensor, old data under new stamps); the
   controller's estimate of the external torque (``state.tau_ext`` where the state has it) beyond
-  what a hand can give at the current pose through the arm's levers (:func:`hand_torque_bound`), once guiding is on (while zeroing the command is zero and a hand on the arm is told
-  to let go, :class:`ZeroingMonitor`, not blamed on the sensor);
+  what a hand can give at the current pose through the arm's levers (:func:`hand_torque_bound`), once guiding is
+  on (while zeroing the command is zero and a hand on the arm is told to let go, :class:`ZeroingMonitor`, not
+  blamed on the sensor);
 - the controller's own checks raised a fault (``state.zero.fault``, :mod:`gen3jax.control.detect`): an
   undeclared tool or torques that oppose gravity at zeroing, a torque step, too many spikes, an encoder
   jump, a near-frozen torque, motion no hand explains (:func:`fault_reason` words it).
