@@ -329,7 +329,8 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
       :math:`J^\top` at a slow rate, are rejected but not counted); one that lasts is a step: away from zero (the
       zeroed estimate ``est`` grows) and flat (every sample within the noise's level,
       :math:`\max(k \sqrt{6}\,\hat\sigma, \tau_{floor})` without the hand's allowance, of where it jumped)
-      it is a fault; toward zero (a let-go) it is accepted; one that leaves where it jumped (a hand's ramp that began abruptly) is accepted at that sample; either way the
+      it is a fault; toward zero (a let-go) it is accepted; one that leaves where it jumped (a hand's ramp that
+      began abruptly) is accepted at that sample; either way the
       history restarts at it, so no data is hidden for longer than the run. Below 64 Hz (where a hand's push
       changes by more than a quarter of the noise floor in a period, ``hand_jerk`` :math:`\Delta t^2`) only a run
       that began on a still arm is a fault. A hand's torque is smooth and never
