@@ -90,19 +90,3 @@ def test_the_bound_never_falls_below_the_actuator_limit_and_a_fixed_limit_is_kep
     fixed = checks_at(pose("home"), limit=5.0)
     assert "beyond 5.0 N m" in fixed.estimate(Estimate([0, 0, 0, 0, 0, 6.0, 0]))
     assert HAND_MOMENT_NM > 0.0
-
-
-def test_a_wrist_overpowered_by_a_hand_is_not_implausible_but_a_free_overspeed_is():
-    # joint 6 measured at 1.5x its limit (issue 22's pull into a limit at 40 Hz: the hand drives the wrist, whose
-    # actuator brakes at 9 N m against the motion): real; the same speed with a torque that does not brake is not
-    checks = checks_at(pose("home"))
-    qd = np.zeros(7)
-    qd[5] = -1.5 * float(MODEL.qd_max[5])
-    tau = np.zeros(7)
-    tau[5] = +0.95 * float(MODEL.tau_max[5])
-    assert checks.feedback(Feedback(0.001, pose("home"), qd, tau), np.zeros(7)) is None
-    line = checks.feedback(Feedback(0.002, pose("home"), qd, -tau), np.zeros(7))
-    assert line is not None and "joint 6 measured at" in line, line
-    # and beyond 1.5 times the limit with its margin, even braking
-    qd[5] = -2.0 * float(MODEL.qd_max[5])
-    assert "joint 6 measured at" in checks.feedback(Feedback(0.003, pose("home"), qd, tau), np.zeros(7))

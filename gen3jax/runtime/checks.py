@@ -6,9 +6,7 @@ A sample stops the arm (the reason is one line) when
   a joint at its position limit is left to the controller), or its time stamp has not advanced
   for ``stale_cycles`` cycles (:func:`feedback_problem`);
 - it is implausible (:class:`Plausibility`, new samples only): a measured speed beyond the model's
-  limit (with a margin; up to 1.5 times that on a joint whose torque brakes at 90 % of its actuator's limit
-  against the motion: driven by a push it cannot hold); torques, or positions and speeds, repeated bit for bit
-  for ``frozen_s``
+  limit (with a margin); torques, or positions and speeds, repeated bit for bit for ``frozen_s``
   while the arm moves or is commanded to (a dead or stuck sensor, old data under new stamps); the
   controller's estimate of the external torque (``state.tau_ext`` where the state has it) beyond
   what a hand can give at the current pose through the arm's levers (:func:`hand_torque_bound`), once guiding is
@@ -42,11 +40,6 @@ HAND_FORCE_N = 300.0
 one arm pulls at most standing; the benchmark's braced jerks peak near 190 N)."""
 HAND_MOMENT_NM = 10.0
 """The largest moment a hand plausibly twists a link or the tool with, about any axis [N m] (a design figure)."""
-OVERPOWERED = 0.9
-"""A measured torque at this fraction of the actuator's limit, against the joint's motion, is a joint braking at its
-limit while something drives it [1]."""
-OVERPOWERED_SPEED = 1.5
-"""Such a joint may be measured up to this many times the speed limit with its margin before it is implausible [1]."""
 BOUND_STEP_RAD = 0.005
 """The hand's bound is evaluated again once a joint has turned this far from where it was [rad] (a few hundred us
 each time; the levers change by millimetres)."""
@@ -141,7 +134,6 @@ class Plausibility:
         limit = model.tau_max if max_external_torque is None else max_external_torque
         self.tau_ext_max = np.broadcast_to(np.asarray(limit, dtype=float), (N_JOINTS,))
         self.model = model
-        self.tau_max = np.asarray(model.tau_max, dtype=float)
         self.pose_bound = max_external_torque is None  # the hand's levers at the pose
         self.q = None  # positions of the last new sample [rad]
         self.bound_q, self.bound = None, None  # the pose where the hand's bound was evaluated, and the bound [N m]
@@ -155,14 +147,8 @@ class Plausibility:
         """Speed beyond the limit, or readings frozen while the arm moves or is commanded to."""
         self.q = fb.q
         speed = np.abs(fb.qd)
-        over = speed > self.qd_limit
-        if over.any():
-            # a joint that brakes at its actuator's limit against its motion is driven by a push it cannot hold (a
-            # hand overpowering the wrist into a wall): that speed is real, up to twice the margin
-            braking = (fb.tau * fb.qd < 0.0) & (np.abs(fb.tau) >= OVERPOWERED * self.tau_max)
-            over = over & ~(braking & (speed <= OVERPOWERED_SPEED * self.qd_limit))
-        if over.any():
-            ratio = np.where(over, speed / self.qd_limit, 0.0)
+        if (speed > self.qd_limit).any():
+            ratio = speed / self.qd_limit
             j = int(np.argmax(ratio))
             return (f"implausible feedback: joint {j + 1} measured at {fb.qd[j]:+.3f} rad/s, beyond its limit "
                     f"{self.qd_limit[j] / (1.0 + self.margin):.3f} rad/s (+{100 * self.margin:.0f} %)")
