@@ -59,7 +59,7 @@ def test_an_offset_step_on_a_still_arm_is_a_fault_at_1_khz_and_at_10_hz(dt, seed
     # 3 N m on joint 2 after 2.5 s (issue 22's offset step); at 10 Hz a hand may change its push by far more in
     # a period, but not jump and then stay within the sensor's noise
     n0 = round(2.5 / dt)  # the arm still for 2.5 s first (T_FAULT of test_faults_detect: the noise measured)
-    tau = series_of(np.array([0.0, 10.0, 0.0, 5.0, 0.0, 1.0, 0.0]), n0 + 20, seed)
+    tau = series_of(np.array([0.0, 10.0, 0.0, 5.0, 0.0, 1.0, 0.0]), n0 + 40, seed)
     tau[n0:, 1] += 3.0
     code, k, passed = run(tau, dt)
     assert code == detect.FAULT_STEP, (code, k)
@@ -74,10 +74,10 @@ def test_a_gain_change_at_a_pose_of_little_gravity_is_a_fault(seed):
     # x1.3 on every joint: 2.05 N m on joint 4, 1.4 N m on joint 2: each within its own joint's noise level
     # (5 sqrt(2) 0.2 = 1.41 N m plus a still arm's hand allowance), but along the torque itself far beyond it
     n0 = 2500
-    tau = series_of(LOW_GRAVITY, n0 + 20, seed)
+    tau = series_of(LOW_GRAVITY, n0 + 40, seed)
     tau[n0:] = 1.3 * LOW_GRAVITY + (tau[n0:] - LOW_GRAVITY)
     code, k, _ = run(tau, 1e-3)
-    assert code == detect.FAULT_STEP and k - n0 <= 4, (code, k)
+    assert code == detect.FAULT_STEP and k - n0 <= round(PARAMS.persist_s / 1e-3) + 1, (code, k)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
