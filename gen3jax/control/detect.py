@@ -218,10 +218,8 @@ class SensorCheckParams(NamedTuple):
     """An arm still this long predicts its torque by the mean since it is still instead of a line [s]."""
     still_mean_s: float = 1.0
     """Time constant of that mean at most [s] (an offset drifting 0.05 N m/s lags it by 0.05 N m)."""
-    persist_s: float = 0.02
-    """An outlier that lasts this long is a step, not a spike [s] ... (20 ms: a hand whose speed changes at once,
-    a braced jerk's onset through the hand's damping, jumps by a few N m in 1 ms and then ramps on at its
-    stiffness, less than the noise in 3 ms but beyond it in 20; a step stays, and the arm does not move on it)"""
+    persist_s: float = 0.003
+    """An outlier that lasts this long is a step, not a spike [s] ..."""
     persist_min: int = 2
     """... and this many samples after the first at least (at 40 Hz 75 ms: a hand's sharp onset at a slow rate
     rises over more than a period, and is then not flat)."""
