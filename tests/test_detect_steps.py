@@ -3,8 +3,7 @@
 against what a hand does (jumps at a slow rate too, then moves on). Seeded white noise of 0.2 N m, the nominal.
 
 The arm is still and uncommanded (an untouched arm, the sensor-fault rows of ``bench feel``), guiding is on, the
-zeroed estimate of the last sample follows its torque's departure from where it started (what the observer
-would give)."""
+zeroed estimate follows the torque's departure from where it started (what the observer would give)."""
 
 import functools
 
@@ -39,11 +38,10 @@ def run(series, dt):
     step = stepper(dt)
     s = detect.sensor_check_init(PARAMS, jnp.zeros(7), jnp.zeros(7), jnp.asarray(series[0]))
     passed = []
-    est = np.zeros(7)
     for k, tau in enumerate(series):
+        est = -(tau - series[0])  # the estimate G - tau - b of an arm that has not moved
         s, v = step(s, jnp.asarray(tau), jnp.asarray(est))
         passed.append(np.asarray(v.tau))
-        est = -(passed[-1] - series[0])  # the next sample's estimate G - tau - b, of an arm that has not moved
         if float(v.code) != 0.0:
             return int(float(v.code)), k, np.array(passed)
     return 0, None, np.array(passed)
@@ -89,12 +87,12 @@ def test_a_hand_that_jumps_at_10_hz_and_moves_on_is_passed_after_one_sample(seed
     tau[n0:, 3] += push
     code, k, passed = run(tau, 0.1)
     assert code == 0, (code, k)
-    # held one sample (its prediction), then passed as measured as it moves on; on a still arm a new jump is held
-    # again (the arm, still, is allowed 1 N m a period), never longer than a step's persistence (3 samples)
+    # held one sample (its prediction), then passed as measured; on a still arm each new jump of the hand is held
+    # again for one sample (the arm, still, is allowed 1 N m a period), never two in a row
     assert abs(passed[n0, 3] - tau[n0 - 1, 3]) < 1.5
     assert np.isclose(passed[n0 + 1, 3], tau[n0 + 1, 3])
     held = ~np.isclose(passed[n0:, 3], tau[n0:, 3])
-    assert not np.any(held[2:] & held[1:-1] & held[:-2]), held
+    assert not np.any(held[1:] & held[:-1]), held
 
 
 def test_a_hand_that_presses_and_lets_go_at_10_hz_is_no_fault():

@@ -215,9 +215,7 @@ class SensorCheckParams(NamedTuple):
     still_speed: float = 0.02
     """A joint speed and command below this is still [rad/s]."""
     still_s: float = 0.2
-    """An arm still this long predicts its torque by the mean since it is still instead of a line [s]."""
-    still_mean_s: float = 1.0
-    """Time constant of that mean at most [s] (an offset drifting 0.05 N m/s lags it by 0.05 N m)."""
+    """An arm still this long predicts its torque by the last value instead of a line [s]."""
     persist_s: float = 0.003
     """An outlier that lasts this long is a step, not a spike [s] ..."""
     persist_min: int = 2
@@ -258,9 +256,6 @@ class SensorCheckState(NamedTuple):
     """The torque's departure from its prediction at the first sample of the current run of outliers [N m], (7,)."""
     began_still: Any
     """1.0 where the current run of outliers began on a still arm (the last value predicts the next), (7,)."""
-    still_mean: Any
-    """Mean of the accepted torques since the arm is still, over ``still_mean_s`` at most [N m], (7,) (a still
-    arm's prediction: one sample's noise, not two)."""
     noise2: Any
     """Running variance of one reading's noise, from second differences [N m^2], (7,)."""
     n_still: Any
@@ -299,7 +294,7 @@ class SensorVerdict(NamedTuple):
 def sensor_check_init(params: SensorCheckParams, q, qd, tau) -> SensorCheckState:
     """Checks at the first sample (``q``, ``qd``, ``tau``, shapes (7,)): history at it, noise at the prior."""
     zero = jnp.zeros_like(tau)
-    return SensorCheckState(a1=tau, a2=tau, held=zero, flat=zero + 1.0, jump=zero, began_still=zero, still_mean=tau,
+    return SensorCheckState(a1=tau, a2=tau, held=zero, flat=zero + 1.0, jump=zero, began_still=zero,
                             noise2=zero + params.noise_prior ** 2,
                             n_still=zero[0],
                             short2=zero + params.noise_prior ** 2, n_frozen=zero, spikes=zero[0], q_prev=q,
@@ -322,14 +317,12 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
     r"""One sample of the sensor checks: ``(state, verdict)``. Pure, jit-able, no branches on traced values.
 
     Per joint, with :math:`\hat\tau_k = 2 a_1 - a_2` the linear prediction from the last two accepted torques
-    (the mean of the accepted torques since the arm is still, once it has been for ``still_s``, over
-    ``still_mean_s`` at most: no ramp of its own motion to follow, and one reading's noise):
+    (:math:`a_1`, the last one, once the arm has been still for ``still_s``: no ramp of its own motion to follow):
 
     - **outlier**: :math:`|\tau_k - \hat\tau_k| > \max(k \sqrt{6}\,\hat\sigma, \tau_{floor}) + \ddot\tau_h \Delta t^2`
-      (``jump_sigma``, ``hand_jerk``; :math:`\sqrt{1 + v_m}` (the mean's variance :math:`v_m`) and
-      :math:`\dot\tau_h \Delta t`, ``hand_rate``, while still;
-      :math:`\hat\sigma^2` the running variance of the accepted second differences / 6 (departures from the
-      mean / (1 + its variance) while quiet), each clipped at 3 sigma; half that level once a
+      (``jump_sigma``, ``hand_jerk``; :math:`\sqrt 2` and :math:`\dot\tau_h \Delta t`, ``hand_rate``, while still;
+      :math:`\hat\sigma^2` the running variance of the accepted second differences / 6 (first differences / 2
+      while quiet), each clipped at 3 sigma; half that level once a
       run of outliers has begun). The sample is replaced by :math:`\hat\tau_k`. An outlier that ends within
       ``persist_s`` (and ``persist_min`` samples) was a spike if it was the only joint's run (counted: more than
       ``spike_rate`` of the samples stops the arm; runs on several joints at once, a hand's jerk through
@@ -375,20 +368,16 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
     still = jnp.all(jnp.abs(qd) <= p.still_speed) & jnp.all(jnp.abs(qd_cmd) <= p.still_speed)
     n_still = jnp.where(still, jnp.minimum(s.n_still + 1.0, 1e7), 0.0)
     quiet = n_still >= max(1, round(p.still_s / dt))
-    pred = jnp.where(quiet, s.still_mean, 2.0 * s.a1 - s.a2)
+    pred = jnp.where(quiet, s.a1, 2.0 * s.a1 - s.a2)
     e = tau - pred
-    # variance of e over one reading's: 1 + that of the mean (running, then exponential) while quiet; 6 for a line
-    b_mean = min(1.0, dt / p.still_mean_s)
-    v_mean = jnp.maximum(b_mean / (2.0 - b_mean), 1.0 / jnp.maximum(s.n_still, 1.0))
-    var_e = jnp.where(quiet, 1.0 + v_mean, 6.0)
-    noise_level = jnp.maximum(p.jump_sigma * safe_sqrt(var_e * s.noise2), p.jump_floor)
+    noise_level = jnp.maximum(p.jump_sigma * safe_sqrt(jnp.where(quiet, 2.0, 6.0) * s.noise2), p.jump_floor)
     level = noise_level + jnp.where(quiet, p.hand_rate * dt, p.hand_jerk * dt * dt)
     out = jnp.abs(e) > jnp.where(s.held > 0.0, 0.5 * level, level)  # a run of outliers ends below half the level
     # a gain change scales every torque at once: its jump lies along the torque itself (u), where the noise of
     # the projection is that of one joint while each joint sees only its share (a low-gravity pose)
     u = s.a1 / safe_sqrt(jnp.sum(s.a1 * s.a1))
     c_u = jnp.sum(e * u)
-    noise_u = p.jump_sigma * safe_sqrt(var_e * jnp.sum(u * u * s.noise2))
+    noise_u = p.jump_sigma * safe_sqrt(jnp.where(quiet, 2.0, 6.0) * jnp.sum(u * u * s.noise2))
     level_u = jnp.maximum(noise_u, p.jump_floor) + jnp.where(quiet, p.hand_rate * dt, p.hand_jerk * dt * dt)
     along = (jnp.abs(c_u) > level_u) & jnp.all(s.held == 0.0)
     out = out | (along & (jnp.abs(c_u * u) > 0.5 * level) & (jnp.abs(e) > 0.5 * level))
@@ -417,9 +406,7 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
     a2 = jnp.where(letgo, tau, s.a1)
     held = jnp.where(letgo, 0.0, held)
     beta = min(1.0, dt / p.noise_s)
-    d2 = jnp.minimum(e * e / var_e, 9.0 * s.noise2)  # clipped at 3 sigma: robust to steps
-    beta_mean = jnp.maximum(b_mean, 1.0 / jnp.maximum(n_still, 1.0))
-    still_mean = jnp.where(still & ~letgo, s.still_mean + beta_mean * (clean - s.still_mean), clean)
+    d2 = jnp.minimum(e * e / jnp.where(quiet, 2.0, 6.0), 9.0 * s.noise2)  # clipped at 3 sigma: robust to steps
     noise2 = jnp.where(out, s.noise2, s.noise2 + beta * (d2 - s.noise2))
     rate = s.spikes + min(1.0, dt / p.spike_window_s) * (spike.astype(dtype) - s.spikes)
     # near-frozen torques
@@ -445,7 +432,6 @@ def sensor_check_step(params: SensorCheckParams, s: SensorCheckState, q, qd, tau
     motion_bad = fast & (n_motion >= max(2, round(p.motion_s / dt)))
 
     new = SensorCheckState(a1=clean, a2=a2, held=held, flat=flat.astype(dtype), jump=jump, began_still=began_still,
-                           still_mean=still_mean,
                            noise2=noise2,
                            n_still=n_still, short2=short2,
                            n_frozen=n_frozen,
