@@ -651,3 +651,35 @@ def test_an_interrupted_build_leaves_no_compiler_running(tmp_path):
     worker.join(5.0)
     assert not worker.is_alive() and done["result"].returncode == -9
     assert not _running(int(pids.read_text()))
+
+
+def stacks(x, y):
+    """jnp.stack / jnp.unstack along each axis: the ``stack``/``unstack`` primitives under jax >= 0.7,
+    broadcast_in_dim, concatenate and slices under 0.6."""
+    s0, s1 = jnp.stack([x, 2.0 * x, y[0]], axis=0), jnp.stack([y, y * x], axis=2)
+    parts = jnp.unstack(s1, axis=1)
+    return {"s0": s0, "s1": s1, "parts": sum(p * (k + 1) for k, p in enumerate(parts)), "cols": jnp.unstack(y)[2]}
+
+
+def test_stack_and_unstack_agree_with_xla(cache):
+    """Also the rules themselves, on the primitives' own parameters, whatever jax version emits them."""
+    rng = np.random.default_rng(11)
+    x, y = rng.uniform(-1, 1, 3), rng.uniform(-1, 1, (3, 3))
+    fn = native.jit(stacks, x, y, opt_level="O0", cache_path=cache, backend="native")
+    out, expected = fn(x, y), jax.jit(stacks)(x, y)
+    for name in expected:
+        assert np.asarray(out[name]).shape == np.asarray(expected[name]).shape, name
+        assert rel(out[name], expected[name]) < RTOL64, name
+    names = {e.primitive.name for e in jax.make_jaxpr(stacks)(x, y).jaxpr.eqns}
+    if hasattr(jax.lax, "stack_p"):  # jax >= 0.7: the primitives this test is for are in the jaxpr
+        assert {"stack", "unstack"} <= names, names
+    from gen3jax.native import arrays
+    from gen3jax.native.graph import Graph
+    from gen3jax.native.rules import RULES
+
+    a, b = arrays.Arr(np.float64, const=np.arange(6.0).reshape(2, 3)), arrays.Arr(np.float64, const=np.ones((2, 3)))
+    (st,) = RULES["stack"](Graph(), {"axis": 1}, [a, b], [jax.ShapeDtypeStruct((2, 2, 3), np.float64)])
+    np.testing.assert_array_equal(st.const, np.stack([a.const, b.const], axis=1), err_msg="stack rule")
+    un = RULES["unstack"](Graph(), {"axis": 1}, [a], [jax.ShapeDtypeStruct((2,), np.float64)] * 3)
+    for k in range(3):
+        np.testing.assert_array_equal(un[k].const, a.const[:, k], err_msg=f"unstack rule, part {k}")

@@ -76,19 +76,48 @@ class Lowered:
     """States per vector of ``batch_source``."""
 
 
+def _dtype_of(x) -> np.dtype:
+    """The dtype of an array or a Python scalar (``np.result_type`` of an array warns under NumPy >= 2.5)."""
+    return np.dtype(x.dtype) if hasattr(x, "dtype") else np.result_type(x)
+
+
 def _cast(example_args, dtype):
     if dtype is None:
         return example_args
     dtype = np.dtype(dtype)
 
     def cast(x):
-        return np.asarray(x, dtype) if np.issubdtype(np.result_type(x), np.floating) else x
+        return np.asarray(x, dtype) if np.issubdtype(_dtype_of(x), np.floating) else x
 
     return jax.tree_util.tree_map(cast, example_args)
 
 
-def lower(fn, *example_args) -> Lowered:
-    """Trace ``fn`` on the example arguments to a jaxpr, evaluate it element by element, emit C."""
+@dataclasses.dataclass(frozen=True)
+class Traced:
+    """A traced function as a scalar graph: ``outputs`` (flat, C order of each output leaf, leaves in
+    ``out_tree``'s order) are constants or nodes of ``graph`` whose ``in`` nodes are ``(leaf, index)`` of the
+    flat inputs (:mod:`gen3jax.native.emit`)."""
+
+    graph: Graph
+    outputs: list
+    in_avals: tuple
+    """(shape, dtype) of each flat input leaf."""
+    out_avals: tuple
+    """(shape, dtype) of each flat output leaf."""
+    in_tree: object
+    out_tree: object
+    live: list
+    """:func:`gen3jax.native.emit.live_nodes` of the outputs."""
+    trace_s: float
+
+    @property
+    def nodes(self) -> int:
+        """Live scalar operations (inputs excluded)."""
+        return sum(1 for i in self.live if self.graph.nodes[i].op != "in")
+
+
+def trace_graph(fn, *example_args) -> Traced:
+    """Trace ``fn`` on the example arguments to a jaxpr and evaluate it element by element (module docstring)."""
     start = time.perf_counter()
     closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(*example_args)
     for aval in closed.in_avals:
@@ -106,9 +135,17 @@ def lower(fn, *example_args) -> Lowered:
     with np.errstate(all="ignore"):
         outs = trace.evaluate_closed(g, closed, inputs)
         flat = [g.materialize(v) for out in outs for v in out.objects().reshape(-1)]
-    layout = emit.Layout.of([(a.shape, a.dtype) for a in closed.in_avals], [(s.shape, s.dtype) for s in out_structs])
-    live = emit.live_nodes(flat)
-    nodes = sum(1 for i in live if g.nodes[i].op != "in")
+    in_avals = tuple((tuple(a.shape), np.dtype(a.dtype)) for a in closed.in_avals)
+    out_avals = tuple((tuple(s.shape), np.dtype(s.dtype)) for s in out_structs)
+    return Traced(g, flat, in_avals, out_avals, in_tree, out_tree, emit.live_nodes(flat), time.perf_counter() - start)
+
+
+def lower(fn, *example_args) -> Lowered:
+    """Trace ``fn`` on the example arguments to a jaxpr, evaluate it element by element, emit C."""
+    traced = trace_graph(fn, *example_args)
+    g, flat, live = traced.graph, traced.outputs, traced.live
+    layout = emit.Layout.of(traced.in_avals, traced.out_avals)
+    nodes = traced.nodes
     if nodes > split.SPLIT_ABOVE:  # several files, compiled side by side
         source = split.split_source(g, flat, layout, SYMBOL, live)
     else:
@@ -117,7 +154,7 @@ def lower(fn, *example_args) -> Lowered:
     if vector.vectorizable(g, live, layout):
         lanes = vector.lanes_for(layout.in_groups[0], compiler.processor_identity())
         batch = vector.batch_source(g, flat, layout, SYMBOL, live, lanes)
-    return Lowered(source, layout, in_tree, out_tree, nodes, time.perf_counter() - start, batch, lanes)
+    return Lowered(source, layout, traced.in_tree, traced.out_tree, nodes, traced.trace_s, batch, lanes)
 
 
 _PRIVATE_DIR = None
@@ -150,7 +187,7 @@ def _cache_directory(cache_path) -> pathlib.Path | None:
 
 def _fast_key(fn, example_args, key, cc: str, flags: tuple) -> str | None:
     leaves, tree = jax.tree_util.tree_flatten(example_args)
-    avals = [(type(x).__name__, np.shape(x), np.result_type(x).str) for x in leaves]
+    avals = [(type(x).__name__, np.shape(x), _dtype_of(x).str) for x in leaves]
     fingerprint = keys.function_fingerprint(fn, extra=(key, str(tree), avals))
     if fingerprint is None:
         return None

@@ -139,7 +139,17 @@ def _iota(g, params, args, out_avals):
     return [Arr(params["dtype"], const=np.broadcast_to(index, shape).astype(params["dtype"]))]
 
 
-RULES.update(split=_split, iota=_iota)
+def _unstack(g, params, args, out_avals):
+    """jax >= 0.7: one array per index along ``axis`` (that axis dropped)."""
+    x, axis = args[0], params["axis"]
+    data = x.data()
+    return [arrays.reshape_data(np.take(data, k, axis=axis), x.dtype) for k in range(data.shape[axis])]
+
+
+RULES.update(split=_split, iota=_iota, unstack=_unstack)
+# jax >= 0.7 emits ``stack`` (equal-shape operands joined along a new axis) where 0.6 emitted
+# broadcast_in_dim and concatenate
+RULES["stack"] = _shape_rule(lambda p, aval, *xs: np.stack(xs, axis=p["axis"]))
 
 
 # -- reductions --------------------------------------------------------------------------------

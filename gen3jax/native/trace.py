@@ -70,8 +70,31 @@ def evaluate(g, jaxpr, consts, args):
 
 
 def evaluate_closed(g, closed, args):
-    """The outputs of a ClosedJaxpr (its consts closed over) on ``args``."""
+    """The outputs of a ClosedJaxpr (its consts closed over) on ``args``; an open Jaxpr without consts (what
+    jax >= 0.7 puts in the parameters of ``scan``, ``while`` and ``cond``) likewise."""
+    if not hasattr(closed, "consts"):
+        return evaluate(g, closed, [], args)
     return evaluate(g, closed.jaxpr, [const_arr(c) for c in closed.consts], args)
+
+
+def _out_avals(jaxpr) -> list:
+    """The output avals of a ClosedJaxpr or an open Jaxpr."""
+    return list(jaxpr.out_avals) if hasattr(jaxpr, "out_avals") else [v.aval for v in jaxpr.outvars]
+
+
+def _scan_counts(params, n_args: int) -> tuple:
+    """``(consts, carry)`` operand counts of a scan: ``num_consts``/``num_carry`` up to jax 0.6; from jax 0.7 the
+    leaves of the first two groups of ``ft_in`` (a flat tree of groups consts, carry, xs), checked against the
+    ``n_args`` operands."""
+    if "num_consts" in params:
+        return params["num_consts"], params["num_carry"]
+    groups = getattr(params["ft_in"], "elts", None)
+    if groups is None or len(groups) != 3:
+        raise UnsupportedPrimitive("scan", "an operand layout (ft_in) of an unknown form")
+    consts, carry, xs = (len(list(group.vals)) for group in groups)
+    if consts + carry + xs != n_args:
+        raise UnsupportedPrimitive("scan", f"ft_in describes {consts + carry + xs} operands, not {n_args}")
+    return consts, carry
 
 
 def _call(key):
@@ -91,18 +114,17 @@ def _custom_vjp(g, params, args):
 
 def _scan(g, params, args):
     """Unrolled: carry through ``length`` steps, the per-step outputs stacked along a new axis 0."""
-    n_consts, n_carry, length = params["num_consts"], params["num_carry"], params["length"]
+    (n_consts, n_carry), length = _scan_counts(params, len(args)), params["length"]
     consts, carry, xs = args[:n_consts], list(args[n_consts : n_consts + n_carry]), args[n_consts + n_carry :]
     body = params["jaxpr"]
-    body_consts = [const_arr(c) for c in body.consts]
     steps = range(length - 1, -1, -1) if params["reverse"] else range(length)
     ys = [None] * length
     for i in steps:
         x_i = [arrays.structural(lambda d, i=i: d[i, ...], x.dtype, x) for x in xs]
-        out = evaluate(g, body.jaxpr, body_consts, list(consts) + carry + x_i)
+        out = evaluate_closed(g, body, list(consts) + carry + x_i)
         carry, ys[i] = out[:n_carry], out[n_carry:]
     stacked = []
-    for k, aval in enumerate(body.out_avals[n_carry:]):
+    for k, aval in enumerate(_out_avals(body)[n_carry:]):
         parts = [step[k] for step in ys]
         stacked.append(arrays.structural(lambda *d: np.stack(d), aval.dtype, *parts) if length else
                        arrays.full((0, *aval.shape), 0, aval.dtype))
@@ -139,7 +161,7 @@ def _cond(g, params, args):
     clamped = arrays.elementwise(g, "min", index.dtype, arrays.elementwise(
         g, "max", index.dtype, index, arrays.full((), 0, index.dtype)), last)
     return [arrays.elementwise(g, "select", aval.dtype, clamped, *[o[k] for o in outs])
-            for k, aval in enumerate(branches[0].out_avals)]
+            for k, aval in enumerate(_out_avals(branches[0]))]
 
 
 HIGHER_ORDER = {

@@ -1,0 +1,183 @@
+r"""The closed loop without contacts on gen3jax's own dynamics: the MJX rollout with ``mjx.step`` replaced.
+
+The MJX plant of :func:`gen3jax.sim.mjx_rollout.make_plant` (``limits=False``) is the arm with rotor
+inertia, no joint damping, no constraints and MuJoCo's Euler integrator. Here the same period is
+
+.. math::
+
+    \ddot q = (M(q) + \mathrm{diag}(a))^{-1} (\tau - C(q, \dot q)\dot q - G(q)), \quad
+    \dot q' = \dot q + h \ddot q, \quad q' = q + h \dot q'
+
+(:func:`gen3jax.dynamics.mass_matrix_and_bias`, a Cholesky solve; semi-implicit Euler as MuJoCo's),
+followed by exactly what :func:`gen3jax.sim.mjx_rollout.physics_step` does: the push, the plant cycle
+:func:`gen3jax.sim.plant.sim_cycle` (servo, sensors, delay line, hand) and, every ``divisor``
+periods, :func:`gen3jax.control.step.controller_step` (through the MJX rollout's own
+``control_period`` helpers). So it follows the plant, the servo and the laws as they change.
+
+Two forms of one rollout (``engine``):
+
+- ``"xla"``: ``vmap`` over scenarios of a ``lax.scan`` over control periods (like the MJX rollout);
+  reverse- and forward-mode differentiable, records every period;
+- ``"lanes"``: one control period of one scenario traced by :mod:`gen3jax.native` into its scalar
+  graph (constants folded, common subexpressions shared) and run as a batch of scalars
+  (:mod:`gen3jax.native.lanes`): every scalar operation one elementwise operation on a (B,)
+  vector, inside a ``lax.fori_loop`` over control periods, so XLA fuses a period into a few
+  kernels, one thread per scenario, state in registers; final state only. Sensor noise is drawn
+  in plain JAX per period (the same keys as the MJX rollout) and enters the graph as an input.
+
+Example::
+
+    plant = mjx_rollout.make_plant(model)
+    cfg = mjx_rollout.RolloutConfig(n_steps=1000, record=False)
+    final = simulate(plant, cfg, gains, scn, engine="lanes").qpos   # (B, 7)
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+
+from gen3jax import dynamics
+from gen3jax.sim import mjx_rollout
+from gen3jax.sim.mjx_rollout import Carry, Plant, RolloutConfig
+from gen3jax.sim.plant import O_F, O_GRIP, O_P_H, O_P_T, O_TAU, Record
+from gen3jax.sim.scenarios import Scenarios
+from gen3jax.types import N_JOINTS, Gen3jaxError
+
+ENGINES = ("xla", "lanes")
+FORM = "flops"
+"""The dynamics formulation of the fused plant (:data:`gen3jax.dynamics.FORMS`; fewer operations per state)."""
+
+
+class FusedRolloutError(Gen3jaxError, ValueError):
+    """A fused rollout asked for what it does not do (an unknown engine, records from lanes)."""
+
+
+def euler_step(plant: Plant, q, qd, tau):
+    """One semi-implicit Euler period of the contact-free arm: ``(q', qd', qdd)``, each (7,) [rad, rad/s,
+    rad/s^2], from joint positions ``q``, speeds ``qd`` and applied torque ``tau`` [N m] (module docstring)."""
+    M, b = dynamics.mass_matrix_and_bias(plant.model, q, qd, form=FORM)
+    M = M + jnp.diag(plant.armature)
+    qdd = jsl.cho_solve(jsl.cho_factor(M, lower=True), jnp.asarray(tau, M.dtype) - b)
+    qd1 = qd + plant.dt * qdd
+    return q + plant.dt * qd1, qd1, qdd
+
+
+def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry, k, noise=None):
+    """:func:`gen3jax.sim.mjx_rollout.physics_step` with :func:`euler_step` for ``mjx.step``: ``(carry, record)``.
+
+    ``noise``: the sensor normals of period k + 1, shape (14,); None: drawn here (the MJX rollout's keys).
+    """
+    model, dtype = plant.model, plant.model.dtype
+    t = k * plant.dt
+    tau = carry.out[O_TAU] + mjx_rollout.push_torque(model, scn.push, t, carry.qpos)
+    if scn.load is not None:
+        tau = tau + mjx_rollout.push_torque(model, scn.load, t, carry.qpos)
+    q, qd, qdd = euler_step(plant, carry.qpos, carry.qvel, tau)
+    noise = mjx_rollout._noise(cfg, scn, k + 1, dtype) if noise is None else noise
+    sim, out = mjx_rollout._cycle(plant, cfg, mjx_rollout.sim_params(plant, scn), carry.sim, t + plant.dt, 0.0, q,
+                                  qd, qdd, jnp.zeros(N_JOINTS, dtype), carry.cmd, carry.torque_mode, noise)
+    carry = carry._replace(qpos=q, qvel=qd, sim=sim, out=out)
+    rec = Record(q=q, qd=qd, W_p_T=out[O_P_T], W_p_H=out[O_P_H], W_F=out[O_F], grip=out[O_GRIP],
+                 cmd=carry.cmd) if cfg.record else None
+    return carry, rec
+
+
+def control_period(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carry: Carry, k0, noise=None):
+    """The controller on the delivered sample, then ``divisor`` physics periods from index ``k0``:
+    ``(carry, records with leading axis divisor or None)``. ``noise``: (divisor, 14) or None (drawn here)."""
+    ctrl, cmd = mjx_rollout.controller_step(plant.model, cfg.controller, gains, carry.ctrl,
+                                            mjx_rollout.delivered(plant.model, carry.out))
+    held, torque_mode = mjx_rollout.held_command(cfg, plant.model, cmd, carry.qpos)
+    carry = carry._replace(ctrl=ctrl, cmd=held, torque_mode=torque_mode)
+    recs = []
+    for j in range(cfg.divisor):  # unrolled: one straight-line period for the lanes form
+        carry, rec = physics_step(plant, cfg, scn, carry, k0 + j, None if noise is None else noise[j])
+        recs.append(rec)
+    return carry, (jax.tree.map(lambda *r: jnp.stack(r), *recs) if cfg.record else None)
+
+
+def rollout(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios):
+    """One scenario (no batch axis) in the ``"xla"`` form: ``(final Carry, Record with leading axis n_steps or
+    None)``, as :func:`gen3jax.sim.mjx_rollout.rollout` (no truncated BPTT: ``cfg.chunk`` is ignored)."""
+    n_periods = cfg.n_steps // cfg.divisor
+    body = functools.partial(control_period, plant, cfg, gains, scn)
+    if cfg.remat:
+        body = jax.checkpoint(body)
+    ks = jnp.arange(n_periods, dtype=jnp.int32) * cfg.divisor
+    carry, rec = jax.lax.scan(body, mjx_rollout.init_carry(plant, cfg, gains, scn), ks)
+    if rec is not None:
+        rec = jax.tree.map(lambda r: r.reshape((cfg.n_steps,) + r.shape[2:]), rec)
+    return carry, rec
+
+
+def rollout_batch(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, gains_batched: bool = False):
+    """:func:`rollout` vmapped over the scenarios' leading axis (and the gains' if ``gains_batched``)."""
+    return jax.vmap(rollout, in_axes=(None, None, 0 if gains_batched else None, 0))(plant, cfg, gains, scn)
+
+
+_PROGRAMS: dict = {}
+
+
+def lanes_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios):
+    """The :class:`gen3jax.native.lanes.Program` of one control period of one scenario: inputs (gains, scenario,
+    Carry, k0, noise (divisor, 14)), output the Carry. Traced once per plant object, config and argument
+    structure (shapes and dtypes) in a process."""
+    from gen3jax.native import lanes
+
+    if cfg.record:
+        raise FusedRolloutError("fused rollout: the lanes engine returns the final state only (record=False)")
+    scn1 = jax.tree.map(lambda x: jnp.asarray(x)[0], scn)
+    shapes = jax.eval_shape(lambda s: mjx_rollout.init_carry(plant, cfg, gains, s), scn1)
+    carry1 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    structure = jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x).name), (gains, scn1, carry1))
+    key = (id(plant), cfg, str(jax.tree.structure(structure)), tuple(jax.tree.leaves(structure)))
+    prog = _PROGRAMS.get(key)
+    if prog is None:
+        def period(gains, scn, carry, k0, noise):
+            return control_period(plant, cfg, gains, scn, carry, k0, noise)[0]
+
+        noise = jnp.zeros((cfg.divisor, 2 * N_JOINTS), plant.model.dtype)
+        prog = _PROGRAMS[key] = lanes.program(period, gains, scn1, carry1, jnp.int32(0), noise)
+    return prog
+
+
+def rollout_lanes(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, program=None) -> Carry:
+    """The ``"lanes"`` form over the batch (leading axis B of ``scn``; gains shared): the final Carry."""
+    prog = lanes_program(plant, cfg, gains, scn) if program is None else program
+    dtype = plant.model.dtype
+    batch = scn.n
+    carry0 = jax.vmap(lambda s: mjx_rollout.init_carry(plant, cfg, gains, s))(scn)
+    g_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), gains)
+    n_fixed = len(jax.tree.leaves((g_b, scn)))
+    fixed = prog.split((g_b, scn))
+    n_carry = len(jax.tree.leaves(carry0))
+
+    def body(i, xs):
+        k0 = (i * cfg.divisor).astype(jnp.int32)
+        ks = k0 + jnp.arange(cfg.divisor, dtype=jnp.int32)
+        noise = jax.vmap(lambda s: jax.vmap(lambda k: mjx_rollout._noise(cfg, s, k + 1, dtype))(ks))(scn)
+        extra = prog.split((jnp.broadcast_to(k0, (batch,)), noise), first=n_fixed + n_carry)
+        return tuple(prog.flat(fixed + list(xs) + extra))
+
+    xs0 = tuple(prog.split(carry0, first=n_fixed))
+    return prog.join(list(jax.lax.fori_loop(0, cfg.n_steps // cfg.divisor, body, xs0)))
+
+
+def simulate(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, engine: str = "xla"):
+    """Jitted rollout after :func:`gen3jax.sim.mjx_rollout.check_batch`: ``"xla"``: ``(final Carry, Record)``;
+    ``"lanes"``: ``(final Carry, None)``. Bad input: :class:`FusedRolloutError` (one line)."""
+    if engine not in ENGINES:
+        raise FusedRolloutError(f"fused rollout: engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    mjx_rollout.check_batch(cfg, scn)
+    if engine == "xla":
+        return _xla_jit(plant, cfg, gains, scn)
+    prog = lanes_program(plant, cfg, gains, scn)
+    return _lanes_jit(plant, cfg, gains, scn, prog), None
+
+
+_xla_jit = jax.jit(rollout_batch, static_argnums=(1,))
+_lanes_jit = jax.jit(rollout_lanes, static_argnums=(1, 4))
