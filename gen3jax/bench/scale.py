@@ -10,11 +10,18 @@ batch, sharded along the batch (:mod:`gen3jax.sim.sharding`):
 - ``bare_state``: ``mjx.step`` alone carrying only qpos/qvel and rebuilding the Data from a
   template each period (as the closed loop does);
 
+- ``fused`` (``fused=True``): the same closed loop on gen3jax's own dynamics
+  (:mod:`gen3jax.sim.fused_rollout`, contacts and constraints off as in the MJX plant): the ``xla`` form
+  (vmap of a scan) and the ``lanes`` form (a control period's scalar graph as a batch of scalars in
+  a ``fori_loop``: one fused program per period), final state only;
+
 throughput = batch x steps / median wall time of a call (after a compiling call), and the ratio
 closed / bare. With several devices, strong scaling keeps each batch fixed across device
 counts and weak scaling multiplies it by the device count. ``tune_batch`` times one tuning
 iteration (value and gradient of the loss over a ``steps`` horizon, truncated BPTT with chunks of
-100 periods and remat, plus the optax update). :func:`collect` runs it all. Example (GPU)::
+100 periods and remat, plus the optax update); with ``fused``, also on the fused plant (``xla`` form,
+reverse mode with remat per control period, full BPTT: the same loss terms on its records).
+:func:`collect` runs it all. Example (GPU)::
 
     gen3jax bench scale --batch 1024 8192 65536 --steps 200 --dtype float32 --json
 """
@@ -93,13 +100,14 @@ def _device_counts(requested):
 
 
 def collect(batches=(16, 64), steps: int = 200, dtype: str = "float32", divisor: int = 1, repeats: int = 3,
-            devices=None, tune_batch: int | None = None) -> dict:
+            devices=None, tune_batch: int | None = None, fused: bool = True) -> dict:
     """Every row (module docstring) and the tuning iteration; the report dict (``device``, ``platform``,
     ``visible_devices``, ``dtype``, ``divisor``, ``rows``, ``tuning_iteration``).
 
     ``batches``: batch sizes; ``steps``: physics periods per rollout; ``divisor``: physics periods per control
     period; ``repeats``: timed calls per point (median); ``devices``: device counts (None: 1, 2, 4, ... up to
-    every visible device); ``tune_batch``: batch of the tuning iteration (None: the smallest batch; 0: none).
+    every visible device); ``tune_batch``: batch of the tuning iteration (None: the smallest batch; 0: none);
+    ``fused``: the fused rows and tuning iteration too.
     ``dtype="float64"`` turns JAX's float64 on.
 
     Raises:
@@ -139,7 +147,8 @@ def collect(batches=(16, 64), steps: int = 200, dtype: str = "float32", divisor:
                 t_bare, c_bare, m_bare = _time(bare, p, d, repeats=repeats)
                 t_state, _, _ = _time(bare_state, p, scn.q0, jnp.zeros_like(scn.q0), repeats=repeats)
                 env = batch * steps
-                rows.append(dict(devices=n_dev, scaling=scaling, batch=batch, steps=steps,
+                extra = _fused_row(plant, cfg, g, scn, repeats, env) if fused else {}
+                rows.append(dict(**extra, devices=n_dev, scaling=scaling, batch=batch, steps=steps,
                                  closed_env_steps_s=env / t_closed, bare_env_steps_s=env / t_bare,
                                  bare_state_env_steps_s=env / t_state, ratio_closed_bare=t_bare / t_closed,
                                  ratio_closed_bare_state=t_state / t_closed,
@@ -147,11 +156,45 @@ def collect(batches=(16, 64), steps: int = 200, dtype: str = "float32", divisor:
                                  temp_bare_bytes=m_bare, peak_device_bytes=_peak_bytes()))
     tune = _tune_iteration(tune_batch or min(batches), steps, divisor, repeats, model, plant, dist, counts[-1]) \
         if (tune_batch or tune_batch is None) else None
+    tune_fused = _tune_iteration(tune_batch or min(batches), steps, divisor, repeats, model, plant, dist, 1,
+                                 plant_kind="fused") if fused and (tune_batch or tune_batch is None) else None
     return dict(device=str(jax.devices()[0].device_kind), platform=jax.default_backend(),
-                visible_devices=jax.device_count(), dtype=dtype, divisor=divisor, rows=rows, tuning_iteration=tune)
+                visible_devices=jax.device_count(), dtype=dtype, divisor=divisor, rows=rows, tuning_iteration=tune,
+                tuning_iteration_fused=tune_fused)
 
 
-def _tune_iteration(batch: int, steps: int, divisor: int, repeats: int, model, plant, dist, n_dev: int) -> dict:
+def _fused_row(plant, cfg, gains, scn, repeats: int, env: int) -> dict:
+    """The fused closed loop's env-steps/s, both forms, on the batch of the MJX row (module docstring)."""
+    from gen3jax.sim import fused_rollout
+
+    xla = jax.jit(lambda p, g, s: fused_rollout.rollout_batch(p, cfg, g, s)[0].qpos)
+    t_xla, c_xla, _ = _time(xla, plant, gains, scn, repeats=repeats)
+    t0 = time.perf_counter()
+    prog = fused_rollout.lanes_program(plant, cfg, gains, scn)
+    trace_s = time.perf_counter() - t0
+    lanes = jax.jit(lambda p, g, s: fused_rollout.rollout_lanes(p, cfg, g, s, prog).qpos)
+    t_lanes, c_lanes, m_lanes = _time(lanes, plant, gains, scn, repeats=repeats)
+    return dict(fused_xla_env_steps_s=env / t_xla, fused_lanes_env_steps_s=env / t_lanes, compile_fused_xla_s=c_xla,
+                compile_fused_lanes_s=c_lanes, trace_lanes_s=trace_s, lanes_nodes=prog.nodes,
+                temp_fused_lanes_bytes=m_lanes)
+
+
+def _fused_loss(plant, cfg, gains, scn, w):
+    """The loss of :func:`gen3jax.tuning.loss.batch_loss` (its terms and margin penalty) on the fused plant."""
+    from gen3jax.sim import fused_rollout
+    from gen3jax.tuning import loss as tuning_loss
+    from gen3jax.tuning import margin as stability_margin
+    from gen3jax.tuning import terms as tuning_terms
+
+    _, rec = fused_rollout.rollout_batch(plant, cfg, gains, scn)
+    traj = tuning_loss.trajectory_loss(tuning_loss.scenario_terms(plant.model, plant.dt, rec, scn,
+                                                                  tuning_terms.LossScales()), w)
+    pen = jax.vmap(stability_margin.margin_penalty)(tuning_loss.margins(plant, cfg, gains, scn))
+    return jnp.mean(traj + w.margin * pen), None
+
+
+def _tune_iteration(batch: int, steps: int, divisor: int, repeats: int, model, plant, dist, n_dev: int,
+                    plant_kind: str = "mjx") -> dict:
     """One tuning iteration at ``batch`` (value and gradient of the loss over ``steps`` periods, the optax
     update) on ``n_dev`` devices, timed: seconds per call, compile seconds, env-steps/s, memory."""
     import optax
@@ -173,16 +216,18 @@ def _tune_iteration(batch: int, steps: int, divisor: int, repeats: int, model, p
     scn = sharding.shard(scn, mesh)
     theta = sharding.replicate(spec.init(model.dtype), mesh)
 
+    def loss(th):
+        if plant_kind == "fused":
+            return _fused_loss(plant, cfg, spec.gains(base, th), scn, tuning_loss.Weights())
+        return tuning_loss.batch_loss(plant, cfg, spec.gains(base, th), scn, tuning_loss.Weights(), carry_grad=0.0)
+
     @jax.jit
     def iteration(theta, state, scn):
-        (loss, _), grad = jax.value_and_grad(
-            lambda th: tuning_loss.batch_loss(plant, cfg, spec.gains(base, th), scn, tuning_loss.Weights(),
-                                              carry_grad=0.0),
-            has_aux=True)(theta)
+        (loss_value, _), grad = jax.value_and_grad(loss, has_aux=True)(theta)
         updates, state = opt.update(grad, state, theta)
-        return spec.clip(optax.apply_updates(theta, updates)), state, loss
+        return spec.clip(optax.apply_updates(theta, updates)), state, loss_value
 
     state = opt.init(theta)
     seconds, compile_s, temp = _time(iteration, theta, state, scn, repeats=repeats)
-    return dict(batch=scn.n, steps=steps, devices=n_dev, seconds=seconds, compile_s=compile_s,
+    return dict(plant=plant_kind, batch=scn.n, steps=steps, devices=n_dev, seconds=seconds, compile_s=compile_s,
                 env_steps_s=scn.n * steps / seconds, temp_bytes=temp, peak_device_bytes=_peak_bytes())

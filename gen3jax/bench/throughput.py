@@ -4,6 +4,11 @@ Inputs live on the device and results stay there (``block_until_ready``, no host
 the rate a batched rollout or tuning loop sees, on the CPU or a GPU. For the latency a control
 loop sees (NumPy in, NumPy out), use ``gen3jax bench dynamics``.
 
+Beside them, on the same device and batch (``fused=True``): ``mjx.forward`` and ``mjx.step`` of the MJX plant
+(:func:`gen3jax.sim.mjx_rollout.make_plant`: no contacts, no constraints; qpos, qvel random, qfrc_applied the
+same torques) and each function as a batch of scalars (:mod:`gen3jax.native.lanes`: its native scalar graph,
+every operation one elementwise XLA operation on a (B,) vector; backend ``lanes``).
+
 Beside the XLA rows, on the CPU: the native backend (:mod:`gen3jax.native`, the C loop over a batch
 on one core, NumPy in and out, the packing of the inputs included) and, for forward_dynamics,
 Pinocchio's ``abaInParallel`` with one thread (float64) where Pinocchio is installed; each native
@@ -70,6 +75,104 @@ def measure(fn_name: str, batch: int, dtype: str, repeats: int, seed: int = 0, f
         "temp_bytes": temp,
         "flops_per_state": flops,
     }
+
+
+def _timed(compiled, args, repeats: int) -> float:
+    jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def measure_lanes(fn_name: str, batch: int, dtype: str, repeats: int, seed: int = 0, form: str = "flops") -> dict:
+    """Median states/s of the function's scalar graph as a batch of scalars (:mod:`gen3jax.native.lanes`),
+    on-device data, trace and compile apart."""
+    from gen3jax.native import lanes
+
+    m = model.gen3(dtype=jnp.dtype(dtype))
+    f = FUNCTIONS[fn_name]
+    n_args = NATIVE_ARGS[fn_name]
+    t0 = time.perf_counter()
+    zero = np.zeros(7, np.dtype(dtype))
+    prog = lanes.program(lambda *a: f(m, *(a + (zero,) * (3 - n_args)), form), *(zero,) * n_args)
+    trace_s = time.perf_counter() - t0
+    args = tuple(jnp.asarray(x) for x in _states(m, batch, seed)[:n_args])
+    t0 = time.perf_counter()
+    compiled = jax.jit(prog).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    sec = _timed(compiled, args, repeats)
+    return {"function": fn_name, "form": form, "batch": batch, "dtype": dtype, "backend": "lanes",
+            "states_per_s": batch / sec, "seconds_per_call": sec, "compile_s": compile_s, "trace_s": trace_s,
+            "nodes": prog.nodes, "temp_bytes": _temp(compiled), "flops_per_state": _flops(compiled, batch)}
+
+
+def measure_mjx(which: str, batch: int, dtype: str, repeats: int, seed: int = 0) -> dict:
+    """Median states/s of ``vmap(mjx.forward)`` or ``vmap(mjx.step)`` (``which``) on the MJX plant, on-device data."""
+    from mujoco import mjx
+
+    from gen3jax.sim import mjx_rollout
+
+    m = model.gen3(dtype=jnp.dtype(dtype))
+    plant = mjx_rollout.make_plant(m)
+    q, qd, tau = (jnp.asarray(x) for x in _states(m, batch, seed))
+    fn = mjx.forward if which == "forward" else mjx.step
+
+    @jax.jit
+    def run(plant, q, qd, tau):
+        d = jax.vmap(lambda a, b, c: fn(plant.mjx_model, plant.data0.replace(qpos=a, qvel=b, qfrc_applied=c)))(
+            q, qd, tau)
+        return d.qacc if which == "forward" else d.qvel
+
+    t0 = time.perf_counter()
+    compiled = run.lower(plant, q, qd, tau).compile()
+    compile_s = time.perf_counter() - t0
+    sec = _timed(compiled, (plant, q, qd, tau), repeats)
+    return {"function": f"mjx.{which}", "form": "-", "batch": batch, "dtype": dtype, "backend": "MJX",
+            "states_per_s": batch / sec, "seconds_per_call": sec, "compile_s": compile_s,
+            "temp_bytes": _temp(compiled), "flops_per_state": _flops(compiled, batch)}
+
+
+def _temp(compiled):
+    try:
+        return int(compiled.memory_analysis().temp_size_in_bytes)
+    except Exception:  # not every backend reports it
+        return None
+
+
+def _flops(compiled, batch: int):
+    try:
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, list) else cost
+        return float(cost["flops"]) / batch
+    except Exception:  # not every backend reports it
+        return None
+
+
+def fused_rows(functions, dtypes, batches, repeats: int) -> list:
+    """``mjx.forward`` and ``mjx.step`` rows (when forward_dynamics is asked for) and the lanes rows."""
+    rows = []
+    for dtype in dtypes:
+        for batch in batches:
+            for which in ("forward", "step") if "forward_dynamics" in functions else ():
+                rows.append(_guarded(measure_mjx, which, batch, dtype, repeats,
+                                     label=dict(function=f"mjx.{which}", form="-", batch=batch, dtype=dtype)))
+            for fn_name in functions:
+                rows.append(_guarded(measure_lanes, fn_name, batch, dtype, repeats,
+                                     label=dict(function=fn_name, form="flops", batch=batch, dtype=dtype)))
+    return rows
+
+
+def _guarded(fn, *args, label: dict) -> dict:
+    """``fn(*args)``, or the label with ``"error": "out of memory"`` where the device ran out of memory."""
+    try:
+        return fn(*args)
+    except Exception as err:
+        if not _out_of_memory(err):
+            raise
+        return {**label, "error": "out of memory"}
 
 
 def _states(m, batch: int, seed: int):
@@ -157,9 +260,10 @@ def _out_of_memory(err: Exception) -> bool:
 
 
 def collect(functions=("forward_dynamics",), forms=dynamics.FORMS, dtypes=("float32",), batches=(1024, 65536),
-            repeats: int = 10, native: bool = True) -> dict:
+            repeats: int = 10, native: bool = True, fused: bool = True) -> dict:
     """Every XLA row (function x form x dtype x batch: :func:`measure`; a batch too large for the device is a
-    row with ``"error": "out of memory"``) and, with ``native``, the CPU rows (:func:`cpu_rows`; a native build
+    row with ``"error": "out of memory"``), with ``fused`` the MJX and lanes rows (:func:`fused_rows`) and, with
+    ``native``, the CPU rows (:func:`cpu_rows`; a native build
     that fails is one row with its error); ``{"device", "jax", "rows"}``. A float64 dtype turns float64 on."""
     if "float64" in dtypes:
         from gen3jax import enable_float64
@@ -178,6 +282,8 @@ def collect(functions=("forward_dynamics",), forms=dynamics.FORMS, dtypes=("floa
                             raise
                         rows.append({"function": fn_name, "form": form, "batch": batch, "dtype": dtype,
                                      "error": "out of memory"})
+    if fused:
+        rows += fused_rows(functions, dtypes, batches, repeats)
     if native:
         from gen3jax.native import NativeError
 

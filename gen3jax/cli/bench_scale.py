@@ -18,6 +18,8 @@ def add_arguments(parser) -> None:
                         help="device counts to run on (default: 1, 2, 4, ... up to every visible device)")
     parser.add_argument("--tune-batch", type=int, default=None,
                         help="batch of the timed tuning iteration (default: the smallest --batch; 0: skip)")
+    parser.add_argument("--no-fused", action="store_true",
+                        help="skip the fused plant's rows and tuning iteration (gen3jax.sim.fused_rollout)")
     parser.add_argument("--json", action="store_true", help="print one JSON document instead of a table")
 
 
@@ -25,8 +27,9 @@ def run(args) -> int:
     """Run ``gen3jax bench scale``; 0 (a ``--devices`` count this process does not see: 1)."""
     from gen3jax.bench.scale import collect
 
-    doc = collect(args.batch, args.steps, args.dtype, args.divisor, args.repeats, args.devices, args.tune_batch)
-    rows, tune = doc["rows"], doc["tuning_iteration"]
+    doc = collect(args.batch, args.steps, args.dtype, args.divisor, args.repeats, args.devices, args.tune_batch,
+                  fused=not args.no_fused)
+    rows = doc["rows"]
     if args.json:
         json.dump(doc, sys.stdout, indent=1)
         print()
@@ -38,8 +41,17 @@ def run(args) -> int:
         print(f"{r['devices']:>3} {r['scaling']:>7} {r['batch']:>7} {r['closed_env_steps_s']:>11.4g} "
               f"{r['bare_env_steps_s']:>11.4g} {r['bare_state_env_steps_s']:>12.4g} {r['ratio_closed_bare']:>11.3f} "
               f"{r['compile_closed_s']:>9.1f} {_mb(r['temp_closed_bytes']):>8}")
-    if tune:
-        print(f"tuning iteration: batch {tune['batch']}, {tune['steps']} steps on {tune['devices']} device(s): "
+    for r in rows:
+        if "fused_lanes_env_steps_s" in r:
+            ratio = r["fused_lanes_env_steps_s"] / r["closed_env_steps_s"]
+            print(f"fused, batch {r['batch']}: xla {r['fused_xla_env_steps_s']:.4g} env-steps/s, lanes "
+                  f"{r['fused_lanes_env_steps_s']:.4g} ({ratio:.2f}x closed MJX; "
+                  f"{r['lanes_nodes']} scalar ops a period, compile {r['compile_fused_lanes_s']:.1f} s)")
+    for tune in (doc["tuning_iteration"], doc.get("tuning_iteration_fused")):
+        if not tune:
+            continue
+        print(f"tuning iteration ({tune['plant']}): batch {tune['batch']}, {tune['steps']} steps on "
+              f"{tune['devices']} device(s): "
               f"{tune['seconds']:.3g} s ({tune['env_steps_s']:.4g} env-steps/s incl. gradient), "
               f"compile {tune['compile_s']:.1f} s, temp {_mb(tune['temp_bytes'])} MB")
     return 0

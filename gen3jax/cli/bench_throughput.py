@@ -18,6 +18,8 @@ def add_arguments(parser) -> None:
                         help="formulations (gen3jax.dynamics: 'ops' for single calls, 'flops' for batches)")
     parser.add_argument("--repeats", type=int, default=10, help="timed calls per point (median)")
     parser.add_argument("--no-native", action="store_true", help="skip the native backend and Pinocchio rows")
+    parser.add_argument("--no-fused", action="store_true",
+                        help="skip the mjx.forward / mjx.step rows and the fused (lanes) rows")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -25,7 +27,8 @@ def run(args) -> int:
     """Run ``gen3jax bench throughput``; 0."""
     from gen3jax.bench.throughput import collect
 
-    result = collect(args.functions, args.form, args.dtype, args.batch, args.repeats, native=not args.no_native)
+    result = collect(args.functions, args.form, args.dtype, args.batch, args.repeats, native=not args.no_native,
+                     fused=not args.no_fused)
     rows = result["rows"]
     if args.json:
         print(json.dumps(result))

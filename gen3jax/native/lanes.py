@@ -70,7 +70,8 @@ def _apply(n: Node, a: list):
         which = a[0]
         if np.dtype(which.dtype) != np.bool_:
             which = lax.convert_element_type(which, np.int32)
-        return lax.select_n(which, *a[1:])
+        shape = jnp.broadcast_shapes(*(jnp.shape(c) for c in a))
+        return lax.select_n(jnp.broadcast_to(which, shape), *(jnp.broadcast_to(c, shape) for c in a[1:]))
     if op == "cvt":
         if dtype.kind == "b":
             return lax.ne(a[0], np.zeros((), a[0].dtype))

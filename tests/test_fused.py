@@ -1,0 +1,137 @@
+"""The fused rollout: native.lanes (a scalar graph as a batch of scalars) and sim.fused_rollout.
+
+Tolerances. lanes against ``vmap`` of the same JAX function: both are XLA evaluating the same IEEE
+operations, the graph only folded and shared, so float64 agrees to 1e-12 relative (max entry error
+over max |entry|; measured ~1e-15) and float32 to 1e-5 (measured 5e-7). The fused plant against the
+MJX rollout (``mjx.step`` with Euler, no constraints, the same arm): the same equations of motion
+computed by different algorithms (MuJoCo's composite-rigid-body and recursive Newton-Euler against
+gen3jax's Lagrangian), so each period differs by rounding amplified by cond(M) and the closed loop
+carries it on: float64 over 40 periods to 1e-9 relative (measured ~1e-13 over 50).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gen3jax.native import lanes
+
+RTOL64, RTOL32 = 1e-12, 1e-5
+
+
+def rel(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    scale = np.abs(b).max()
+    return float(np.abs(a - b).max() / scale) if scale > 0 else float(np.abs(a - b).max())
+
+
+def small(x, k):
+    """Most node ops of the graph on x (4,) and an int32 k: float functions, comparisons, selects, integer
+    arithmetic and conversions, rounding, a Cholesky solve, a total-order max."""
+    a = jnp.sin(x) * jnp.cos(x) + jnp.arctan2(x, 1.5 - x) + jnp.exp(-x * x) + jnp.tanh(x) + jax.lax.rsqrt(x * x + 2)
+    b = jnp.where((x > 0) & ~(x > 1), x, -x) + jnp.maximum(x, 0.1) + jnp.abs(x) ** 1.5 + jnp.sign(x)
+    ints = (x * 10.0).astype(jnp.int32) // 3 + k % 3
+    spd = jnp.outer(x[:3], x[:3]) + 3.0 * jnp.eye(3)
+    sol = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(spd, lower=True), x[1:])
+    return {"a": a, "b": b, "ints": ints, "round": jnp.round(3.3 * x), "sol": sol, "argmax": jnp.argmax(x),
+            "cum": jnp.cumsum(a), "bool": x > 0.2, "mod": jnp.fmod(x, 0.3)}
+
+
+@pytest.mark.parametrize("dtype, rtol", [(np.float64, RTOL64), (np.float32, RTOL32)])
+def test_lanes_agrees_with_vmap(dtype, rtol):
+    if dtype == np.float64 and not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    rng = np.random.default_rng(4)
+    x, k = rng.uniform(-1.5, 1.5, (9, 4)).astype(dtype), rng.integers(-5, 5, 9).astype(np.int32)
+    x[0, 1], x[1, 2] = np.nan, np.inf  # NaN and infinity propagate as under XLA
+    prog = lanes.program(small, x[0], k[0])
+    assert lanes.unsupported_ops(prog.traced) == set()
+    out, ref = jax.jit(prog)(x, k), jax.vmap(small)(x, k)
+    for name in ref:
+        got, want = np.asarray(out[name]), np.asarray(ref[name])
+        assert got.shape == want.shape and got.dtype == want.dtype, name
+        np.testing.assert_array_equal(np.isnan(got), np.isnan(want), err_msg=f"{name}: NaN pattern")
+        ok = np.isfinite(want)
+        assert rel(got[ok], want[ok]) < rtol, name
+
+
+def test_lanes_tangents_match_the_jax_function():
+    """Forward mode through the lanes program (every node a JAX op) gives the function's own JVP."""
+    rng = np.random.default_rng(7)
+    x, v = rng.uniform(-1, 1, (5, 4)), rng.normal(size=(5, 4))
+    k = np.zeros(5, np.int32)
+
+    def f(fn):
+        return lambda x: fn(x, k)["sol"]
+
+    prog = lanes.program(small, x[0], k[0])
+    _, t_lanes = jax.jvp(f(prog), (x,), (v,))
+    _, t_ref = jax.jvp(f(jax.vmap(small)), (x,), (v,))
+    assert rel(t_lanes, t_ref) < 1e-10
+
+
+def test_lanes_refuses_arguments_of_the_wrong_shape():
+    prog = lanes.program(small, np.zeros(4), np.int32(0))
+    with pytest.raises(ValueError, match=r"expected \(B, \*\(4,\)\)"):
+        prog(np.zeros((3, 5)), np.zeros(3, np.int32))
+    with pytest.raises(ValueError, match="input vectors"):
+        prog.flat([jnp.zeros(3)])
+
+
+def test_unknown_engine_and_records_from_lanes_are_refused():
+    from gen3jax.model import gen3
+    from gen3jax.control.joint import default_gains
+    from gen3jax.sim import fused_rollout, mjx_rollout, scenarios
+
+    m = gen3()
+    plant = mjx_rollout.make_plant(m)
+    scn = scenarios.sample(scenarios.ScenarioDist(), 2, 0, m)._replace(divisor=jnp.ones(2, jnp.int32))
+    cfg = mjx_rollout.RolloutConfig(n_steps=4, max_delay=5)
+    with pytest.raises(fused_rollout.FusedRolloutError, match="engine must be one of xla, lanes"):
+        fused_rollout.simulate(plant, cfg, default_gains(m), scn, engine="cuda")
+    with pytest.raises(fused_rollout.FusedRolloutError, match="final state only"):
+        fused_rollout.simulate(plant, cfg, default_gains(m), scn, engine="lanes")
+
+
+@pytest.fixture(scope="module")
+def loop64():
+    from gen3jax.control.joint import default_gains
+    from gen3jax.model import gen3
+    from gen3jax.sim import mjx_rollout, scenarios
+
+    m = gen3()
+    plant = mjx_rollout.make_plant(m)
+    dist = scenarios.ScenarioDist()
+    scn = scenarios.sample(dist, 3, 1, m)._replace(divisor=jnp.ones(3, jnp.int32))
+    cfg = mjx_rollout.RolloutConfig(n_steps=40, max_delay=int(dist.delay[1]), record=False)
+    return plant, cfg, default_gains(m), scn
+
+
+@pytest.mark.slow
+def test_fused_plant_matches_the_mjx_rollout_float64(loop64):
+    """Scenario for scenario, q and qd after 40 closed-loop periods (servo, sensors, delay, hand, push, law)."""
+    if not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    from gen3jax.sim import fused_rollout, mjx_rollout
+
+    plant, cfg, gains, scn = loop64
+    ref = mjx_rollout.simulate(plant, cfg, gains, scn)[0]
+    got = fused_rollout.simulate(plant, cfg, gains, scn, engine="xla")[0]
+    assert float(jnp.abs(ref.qvel).max()) > 1e-4, "the arm moves in these scenarios"
+    for name in ("qpos", "qvel", "cmd"):
+        for b in range(scn.n):
+            assert rel(getattr(got, name)[b], getattr(ref, name)[b]) < 1e-9, (name, b)
+
+
+@pytest.mark.slow
+def test_lanes_rollout_matches_the_xla_form_float64(loop64):
+    """The fused period (one scalar graph a control period) gives the xla form's final state."""
+    if not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    from gen3jax.sim import fused_rollout
+
+    plant, cfg, gains, scn = loop64
+    ref = fused_rollout.simulate(plant, cfg, gains, scn, engine="xla")[0]
+    got = fused_rollout.simulate(plant, cfg, gains, scn, engine="lanes")[0]
+    for name in ("qpos", "qvel", "cmd"):
+        assert rel(getattr(got, name), getattr(ref, name)) < 1e-12, name
