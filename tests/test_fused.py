@@ -10,6 +10,7 @@ carries it on: float64 over 40 periods to 1e-9 relative (measured ~1e-13 over 50
 """
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -79,8 +80,8 @@ def test_lanes_refuses_arguments_of_the_wrong_shape():
 
 
 def test_unknown_engine_and_records_from_lanes_are_refused():
-    from gen3jax.model import gen3
     from gen3jax.control.joint import default_gains
+    from gen3jax.model import gen3
     from gen3jax.sim import fused_rollout, mjx_rollout, scenarios
 
     m = gen3()
@@ -135,3 +136,49 @@ def test_lanes_rollout_matches_the_xla_form_float64(loop64):
     got = fused_rollout.simulate(plant, cfg, gains, scn, engine="lanes")[0]
     for name in ("qpos", "qvel", "cmd"):
         assert rel(getattr(got, name), getattr(ref, name)) < 1e-12, name
+
+
+@pytest.mark.slow
+def test_forward_sensitivities_match_the_xla_gradient_and_central_differences(loop64):
+    """dq/dtheta of the joint-space law's tuned parameters: jacfwd through the fused loop against reverse mode
+    (jacrev) to 1e-8 relative (both exact derivatives of one program: rounding), and against central differences
+    (step 1e-5, truncation ~1e-10 relative: 1e-5 relative)."""
+    if not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    from gen3jax.sim import fused_rollout
+    from gen3jax.tuning import params
+
+    plant, cfg, gains, scn = loop64
+    spec = params.TuneSpec()
+    theta = jax.tree.map(lambda t: t + 0.1, spec.init(jnp.float64))
+    flat, unravel = jax.flatten_util.ravel_pytree(theta)
+
+    def gains_of(th):
+        return spec.gains(gains, th)
+
+    q, dq = fused_rollout.final_sensitivities(plant, cfg, gains_of, theta, scn, engine="xla")
+    assert dq.shape == q.shape + flat.shape
+    assert float(jnp.abs(dq).max()) > 1e-8, "the gains move the arm"
+
+    def final_q(th):
+        return fused_rollout.rollout_batch(plant, cfg, gains_of(unravel(th)), scn)[0].qpos
+
+    rev = jax.jit(jax.jacrev(final_q))(flat)
+    assert rel(dq, rev) < 1e-8
+    h = 1e-5
+    f = jax.jit(final_q)
+    for p in range(flat.size):
+        e = jnp.zeros_like(flat).at[p].set(h)
+        fd = (f(flat + e) - f(flat - e)) / (2 * h)
+        assert rel(dq[..., p], fd) < 1e-5 * max(1.0, float(jnp.abs(dq).max() / jnp.abs(dq[..., p]).max())), p
+
+
+def test_bench_scale_refuses_an_unknown_plant(capsys):
+    from gen3jax.cli import main
+
+    assert main(["bench", "scale", "--plant", "warp"]) == 2
+    assert "invalid choice: 'warp'" in capsys.readouterr().err
+    from gen3jax.bench import scale
+
+    with pytest.raises(ValueError, match="plants must be some of mjx, fused"):
+        scale.collect(batches=(2,), steps=2, plants=("warp",))

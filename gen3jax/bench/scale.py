@@ -100,14 +100,14 @@ def _device_counts(requested):
 
 
 def collect(batches=(16, 64), steps: int = 200, dtype: str = "float32", divisor: int = 1, repeats: int = 3,
-            devices=None, tune_batch: int | None = None, fused: bool = True) -> dict:
+            devices=None, tune_batch: int | None = None, plants=("mjx", "fused")) -> dict:
     """Every row (module docstring) and the tuning iteration; the report dict (``device``, ``platform``,
     ``visible_devices``, ``dtype``, ``divisor``, ``rows``, ``tuning_iteration``).
 
     ``batches``: batch sizes; ``steps``: physics periods per rollout; ``divisor``: physics periods per control
     period; ``repeats``: timed calls per point (median); ``devices``: device counts (None: 1, 2, 4, ... up to
     every visible device); ``tune_batch``: batch of the tuning iteration (None: the smallest batch; 0: none);
-    ``fused``: the fused rows and tuning iteration too.
+    ``plants``: the tuning iteration's plants (``"mjx"``, ``"fused"``); with ``"fused"`` the fused rows too.
     ``dtype="float64"`` turns JAX's float64 on.
 
     Raises:
@@ -120,6 +120,10 @@ def collect(batches=(16, 64), steps: int = 200, dtype: str = "float32", divisor:
     from gen3jax.runtime.cache import enable_compilation_cache
     from gen3jax.sim import mjx_rollout, scenarios, sharding
 
+    bad = [p for p in plants if p not in ("mjx", "fused")]
+    if bad or not plants:
+        raise ValueError(f"plants must be some of mjx, fused, got {list(plants)!r}")
+    fused = "fused" in plants
     enable_compilation_cache()
     jdtype = jnp.float32 if dtype == "float32" else jnp.float64
     model = gen3(dtype=jdtype)
@@ -155,7 +159,7 @@ def collect(batches=(16, 64), steps: int = 200, dtype: str = "float32", divisor:
                                  compile_closed_s=c_closed, compile_bare_s=c_bare, temp_closed_bytes=m_closed,
                                  temp_bare_bytes=m_bare, peak_device_bytes=_peak_bytes()))
     tune = _tune_iteration(tune_batch or min(batches), steps, divisor, repeats, model, plant, dist, counts[-1]) \
-        if (tune_batch or tune_batch is None) else None
+        if "mjx" in plants and (tune_batch or tune_batch is None) else None
     tune_fused = _tune_iteration(tune_batch or min(batches), steps, divisor, repeats, model, plant, dist, 1,
                                  plant_kind="fused") if fused and (tune_batch or tune_batch is None) else None
     return dict(device=str(jax.devices()[0].device_kind), platform=jax.default_backend(),
@@ -231,3 +235,36 @@ def _tune_iteration(batch: int, steps: int, divisor: int, repeats: int, model, p
     seconds, compile_s, temp = _time(iteration, theta, state, scn, repeats=repeats)
     return dict(plant=plant_kind, batch=scn.n, steps=steps, devices=n_dev, seconds=seconds, compile_s=compile_s,
                 env_steps_s=scn.n * steps / seconds, temp_bytes=temp, peak_device_bytes=_peak_bytes())
+
+
+def fused_parity(batch: int = 64, steps: int = 2500, dtype: str = "float32", seed: int = 0) -> dict:
+    """The fused plant against the MJX rollout, scenario for scenario, on the default device: the largest
+    relative difference (max entry error over max |entry| of each scenario) of the final q, qd and command, for
+    the ``xla`` and ``lanes`` forms, and of lanes against xla (same equations, same algorithm)."""
+    if dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    from gen3jax.control.joint import default_gains
+    from gen3jax.model import gen3
+    from gen3jax.sim import fused_rollout, mjx_rollout, scenarios
+
+    model = gen3(dtype=jnp.float32 if dtype == "float32" else jnp.float64)
+    plant = mjx_rollout.make_plant(model)
+    dist = scenarios.ScenarioDist()
+    scn = scenarios.sample(dist, batch, seed, model)._replace(divisor=jnp.ones(batch, jnp.int32))
+    cfg = mjx_rollout.RolloutConfig(n_steps=steps, max_delay=int(dist.delay[1]), record=False)
+    gains = default_gains(model)
+    ref = mjx_rollout.simulate(plant, cfg, gains, scn)[0]
+    xla = fused_rollout.simulate(plant, cfg, gains, scn, engine="xla")[0]
+    lanes = fused_rollout.simulate(plant, cfg, gains, scn, engine="lanes")[0]
+
+    def worst(a, b):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        scale = np.maximum(np.abs(b).max(axis=1), 1e-300)
+        return float((np.abs(a - b).max(axis=1) / scale).max())
+
+    out = dict(device=str(jax.devices()[0].device_kind), batch=batch, steps=steps, dtype=dtype)
+    for name in ("qpos", "qvel", "cmd"):
+        out[f"xla_vs_mjx_{name}"] = worst(getattr(xla, name), getattr(ref, name))
+        out[f"lanes_vs_mjx_{name}"] = worst(getattr(lanes, name), getattr(ref, name))
+        out[f"lanes_vs_xla_{name}"] = worst(getattr(lanes, name), getattr(xla, name))
+    return out

@@ -18,8 +18,9 @@ def add_arguments(parser) -> None:
                         help="device counts to run on (default: 1, 2, 4, ... up to every visible device)")
     parser.add_argument("--tune-batch", type=int, default=None,
                         help="batch of the timed tuning iteration (default: the smallest --batch; 0: skip)")
-    parser.add_argument("--no-fused", action="store_true",
-                        help="skip the fused plant's rows and tuning iteration (gen3jax.sim.fused_rollout)")
+    parser.add_argument("--plant", choices=("mjx", "fused", "both"), default="both",
+                        help="the tuning iteration's plant; fused or both also time the fused closed loop "
+                             "(gen3jax.sim.fused_rollout) beside the MJX rows (default both)")
     parser.add_argument("--json", action="store_true", help="print one JSON document instead of a table")
 
 
@@ -28,7 +29,7 @@ def run(args) -> int:
     from gen3jax.bench.scale import collect
 
     doc = collect(args.batch, args.steps, args.dtype, args.divisor, args.repeats, args.devices, args.tune_batch,
-                  fused=not args.no_fused)
+                  plants=("mjx", "fused") if args.plant == "both" else (args.plant,))
     rows = doc["rows"]
     if args.json:
         json.dump(doc, sys.stdout, indent=1)

@@ -37,6 +37,7 @@ from __future__ import annotations
 import functools
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
@@ -125,12 +126,17 @@ _PROGRAMS: dict = {}
 def lanes_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios):
     """The :class:`gen3jax.native.lanes.Program` of one control period of one scenario: inputs (gains, scenario,
     Carry, k0, noise (divisor, 14)), output the Carry. Traced once per plant object, config and argument
-    structure (shapes and dtypes) in a process."""
+    structure (shapes and dtypes) in a process; call it outside ``jax.jit`` (the plant's numbers become the
+    graph's constants), as :func:`simulate` and :func:`final_sensitivities` do."""
     from gen3jax.native import lanes
 
     if cfg.record:
         raise FusedRolloutError("fused rollout: the lanes engine returns the final state only (record=False)")
-    scn1 = jax.tree.map(lambda x: jnp.asarray(x)[0], scn)
+    def example(x):  # zeros of one record's shape: the program is traced once, whatever traces the caller runs
+        return jnp.zeros(jnp.shape(x), jnp.result_type(x))
+
+    gains = jax.tree.map(example, gains)
+    scn1 = jax.tree.map(lambda x: example(x)[0], scn)
     shapes = jax.eval_shape(lambda s: mjx_rollout.init_carry(plant, cfg, gains, s), scn1)
     carry1 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     structure = jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x).name), (gains, scn1, carry1))
@@ -177,6 +183,31 @@ def simulate(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, engine: st
         return _xla_jit(plant, cfg, gains, scn)
     prog = lanes_program(plant, cfg, gains, scn)
     return _lanes_jit(plant, cfg, gains, scn, prog), None
+
+
+def final_sensitivities(plant: Plant, cfg: RolloutConfig, gains_of, theta, scn: Scenarios, engine: str = "lanes"):
+    """Final joint positions and their forward-mode sensitivities to the tuned parameters.
+
+    ``gains_of(theta)`` maps the parameters ``theta`` (a pytree, e.g. :meth:`gen3jax.tuning.params.TuneSpec.init`'s
+    dict) to the gains (e.g. ``partial(spec.gains, base)``). Returns ``(q (B, 7) [rad], dq/dtheta (B, 7, P)
+    [rad per unit of theta])``, P the parameters in ``jax.flatten_util.ravel_pytree`` order, by ``jax.jacfwd``:
+    P tangents carried through the time loop beside the state (in the lanes form inside the same fused
+    period), no stored trajectory, no rematerialisation.
+    """
+    flat, unravel = jax.flatten_util.ravel_pytree(theta)
+    if engine not in ENGINES:
+        raise FusedRolloutError(f"fused rollout: engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    mjx_rollout.check_batch(cfg, scn)
+    if engine == "lanes":
+        prog = lanes_program(plant, cfg, gains_of(theta), scn)
+
+        def final_q(th):
+            return rollout_lanes(plant, cfg, gains_of(unravel(th)), scn, prog).qpos
+    else:
+        def final_q(th):
+            return rollout_batch(plant, cfg, gains_of(unravel(th)), scn)[0].qpos
+
+    return jax.jit(lambda th: (final_q(th), jax.jacfwd(final_q)(th)))(flat)
 
 
 _xla_jit = jax.jit(rollout_batch, static_argnums=(1,))
