@@ -12,7 +12,9 @@ compiled by the system C compiler, cached on disk and called through ctypes::
 
 ``backend="auto"`` (the default) returns the XLA function, with the reason in its ``note``, when no
 compiler is found or the build fails; ``"native"`` raises instead. A callable's ``batch(*args)`` runs
-it over a leading batch axis in a C loop (SIMD across states for the dynamics).
+it over a leading batch axis in a C loop (SIMD across states for the dynamics). The same scalar graph
+(:func:`trace_graph`) also runs as a JAX function over a batch, one elementwise operation a node
+(:mod:`~gen3jax.native.lanes`: any JAX device, differentiable).
 
 Modules: :mod:`~gen3jax.native.api` (build, cache, fallback), :mod:`~gen3jax.native.realtime` (the
 dynamics and the controller step), :mod:`~gen3jax.native.trace` with :mod:`~gen3jax.native.rules`,
@@ -24,7 +26,17 @@ folding in :mod:`~gen3jax.native.scalar_ops` and NaN bookkeeping in :mod:`~gen3j
 tracing), :mod:`~gen3jax.native.function` (the callable).
 """
 
-from gen3jax.native.api import BACKENDS, Lowered, NativeFallback, build, check_backend, jit, lower
+from gen3jax.native.api import (
+    BACKENDS,
+    Lowered,
+    NativeFallback,
+    Traced,
+    build,
+    check_backend,
+    jit,
+    lower,
+    trace_graph,
+)
 from gen3jax.native.background import start_build
 from gen3jax.native.compiler import DEFAULT_OPT, OPT_LEVELS, cache_dir, find_compiler
 from gen3jax.native.errors import (
@@ -51,8 +63,9 @@ from gen3jax.native.realtime import (
 
 __all__ = [
     "BACKENDS", "DEFAULT_OPT", "OPT_LEVELS", "BuildError", "CompileTimeout", "CompilerNotFound", "Lowered",
-    "NativeError", "NativeFallback", "NativeFunction", "UnknownBackend", "UnsupportedPrimitive", "XlaFunction", "bias",
+    "NativeError", "NativeFallback", "NativeFunction", "Traced", "UnknownBackend", "UnsupportedPrimitive",
+    "XlaFunction", "bias",
     "build", "cache_dir", "check_backend", "coriolis", "dynamics_functions", "find_compiler", "forward_dynamics",
     "forward_dynamics_jacobian", "gravity", "jit", "lower", "mass_matrix", "realtime_set", "start_build",
-    "start_realtime_set", "step",
+    "start_realtime_set", "step", "trace_graph",
 ]

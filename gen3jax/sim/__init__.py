@@ -6,8 +6,10 @@
   :mod:`~gen3jax.sim.faults`: its parts.
 - :mod:`~gen3jax.sim.scenarios`: batches of seeded scenarios (hand, push, delay, noise).
 - :mod:`~gen3jax.sim.mjx_rollout`: the closed loop in MJX; :mod:`~gen3jax.sim.sharding`: over devices.
+- :mod:`~gen3jax.sim.fused_rollout`: the same closed loop without contacts on gen3jax's own dynamics, as XLA
+  or as one fused scalar program a control period (:mod:`gen3jax.native.lanes`).
 
 Nothing is imported here: importing the CPU plant must not import MJX.
 """
 
-__all__ = ["faults", "hand", "mjx_rollout", "plant", "scenarios", "sensors", "servo", "sharding"]
+__all__ = ["faults", "fused_rollout", "hand", "mjx_rollout", "plant", "scenarios", "sensors", "servo", "sharding"]
