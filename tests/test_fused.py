@@ -126,16 +126,25 @@ def test_fused_plant_matches_the_mjx_rollout_float64(loop64):
 
 @pytest.mark.slow
 def test_lanes_rollout_matches_the_xla_form_float64(loop64):
-    """The fused period (one scalar graph a control period) gives the xla form's final state."""
+    """The fused period (one scalar graph a control period, in the fori_loop of rollout_lanes) gives the xla
+    form's final state, 3 periods. Both run op by op (``jax.disable_jit``): XLA's compile of the 31k-operation
+    period takes over 17 min and 9 GB on the 2-core CI machine (measured), eager runs take ~2 min. Tolerance
+    1e-9: the graph's folded constants reassociate products, and the servo's feed-forward divides a speed
+    difference by dt (1 ms), so rounding is amplified ~1e3 (measured 8e-11 on qd)."""
     if not jax.config.jax_enable_x64:
         pytest.skip("float64 is off")
-    from gen3jax.sim import fused_rollout
+    from gen3jax.sim import fused_rollout, mjx_rollout
 
     plant, cfg, gains, scn = loop64
-    ref = fused_rollout.simulate(plant, cfg, gains, scn, engine="xla")[0]
-    got = fused_rollout.simulate(plant, cfg, gains, scn, engine="lanes")[0]
+    cfg = mjx_rollout.RolloutConfig(n_steps=3, max_delay=cfg.max_delay, record=False)
+    prog = fused_rollout.lanes_program(plant, cfg, gains, scn)
+    assert prog.nodes > 10_000, "the whole closed-loop period is one graph"
+    with jax.disable_jit():
+        got = fused_rollout.rollout_lanes(plant, cfg, gains, scn, prog)
+        ref = fused_rollout.rollout_batch(plant, cfg, gains, scn)[0]
+    assert float(jnp.abs(ref.qvel).max()) > 1e-6, "the arm moves"
     for name in ("qpos", "qvel", "cmd"):
-        assert rel(getattr(got, name), getattr(ref, name)) < 1e-12, name
+        assert rel(getattr(got, name), getattr(ref, name)) < 1e-9, name
 
 
 @pytest.mark.slow

@@ -163,7 +163,7 @@ def rollout_lanes(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, progr
     n_carry = len(jax.tree.leaves(carry0))
 
     def body(i, xs):
-        k0 = (i * cfg.divisor).astype(jnp.int32)
+        k0 = jnp.asarray(i * cfg.divisor, jnp.int32)
         ks = k0 + jnp.arange(cfg.divisor, dtype=jnp.int32)
         noise = jax.vmap(lambda s: jax.vmap(lambda k: mjx_rollout._noise(cfg, s, k + 1, dtype))(ks))(scn)
         extra = prog.split((jnp.broadcast_to(k0, (batch,)), noise), first=n_fixed + n_carry)
