@@ -132,6 +132,7 @@ def lanes_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios):
 
     if cfg.record:
         raise FusedRolloutError("fused rollout: the lanes engine returns the final state only (record=False)")
+
     def example(x):  # zeros of one record's shape: the program is traced once, whatever traces the caller runs
         return jnp.zeros(jnp.shape(x), jnp.result_type(x))
 
@@ -141,14 +142,15 @@ def lanes_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios):
     carry1 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     structure = jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x).name), (gains, scn1, carry1))
     key = (id(plant), cfg, str(jax.tree.structure(structure)), tuple(jax.tree.leaves(structure)))
-    prog = _PROGRAMS.get(key)
-    if prog is None:
+    entry = _PROGRAMS.get(key)
+    if entry is None:
         def period(gains, scn, carry, k0, noise):
             return control_period(plant, cfg, gains, scn, carry, k0, noise)[0]
 
         noise = jnp.zeros((cfg.divisor, 2 * N_JOINTS), plant.model.dtype)
-        prog = _PROGRAMS[key] = lanes.program(period, gains, scn1, carry1, jnp.int32(0), noise)
-    return prog
+        # the plant is kept with its program, so its id is not reused while the entry lives
+        entry = _PROGRAMS[key] = (plant, lanes.program(period, gains, scn1, carry1, jnp.int32(0), noise))
+    return entry[1]
 
 
 def rollout_lanes(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, program=None) -> Carry:
