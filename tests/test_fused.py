@@ -110,7 +110,9 @@ def loop64():
 
 @pytest.mark.slow
 def test_fused_plant_matches_the_mjx_rollout_float64(loop64):
-    """Scenario for scenario, q and qd after 40 closed-loop periods (servo, sensors, delay, hand, push, law)."""
+    """Scenario for scenario, q, qd and the command after 40 closed-loop periods (servo, sensors, delay, hand, push,
+    law): to 1e-9 of the scenario's largest entry, or of 1e-6 (rad/s, rad, rad/s) where an arm held still has
+    entries of 1e-17 (rounding of a servo holding at rest: a relative error of such a scenario means nothing)."""
     if not jax.config.jax_enable_x64:
         pytest.skip("float64 is off")
     from gen3jax.sim import fused_rollout, mjx_rollout
@@ -121,7 +123,8 @@ def test_fused_plant_matches_the_mjx_rollout_float64(loop64):
     assert float(jnp.abs(ref.qvel).max()) > 1e-4, "the arm moves in these scenarios"
     for name in ("qpos", "qvel", "cmd"):
         for b in range(scn.n):
-            assert rel(getattr(got, name)[b], getattr(ref, name)[b]) < 1e-9, (name, b)
+            a, r = np.asarray(getattr(got, name)[b]), np.asarray(getattr(ref, name)[b])
+            assert np.abs(a - r).max() <= 1e-9 * max(np.abs(r).max(), 1e-6), (name, b, np.abs(a - r).max())
 
 
 @pytest.mark.slow
