@@ -1,0 +1,196 @@
+"""The fused rollout: native.lanes (a scalar graph as a batch of scalars) and sim.fused_rollout.
+
+Tolerances. lanes against ``vmap`` of the same JAX function: both are XLA evaluating the same IEEE
+operations, the graph only folded and shared, so float64 agrees to 1e-12 relative (max entry error
+over max |entry|; measured ~1e-15) and float32 to 1e-5 (measured 5e-7). The fused plant against the
+MJX rollout (``mjx.step`` with Euler, no constraints, the same arm): the same equations of motion
+computed by different algorithms (MuJoCo's composite-rigid-body and recursive Newton-Euler against
+gen3jax's Lagrangian), so each period differs by rounding amplified by cond(M) and the closed loop
+carries it on: float64 over 40 periods to 1e-9 relative (measured ~1e-13 over 50).
+"""
+
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gen3jax.native import lanes
+
+RTOL64, RTOL32 = 1e-12, 1e-5
+
+
+def rel(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    scale = np.abs(b).max()
+    return float(np.abs(a - b).max() / scale) if scale > 0 else float(np.abs(a - b).max())
+
+
+def small(x, k):
+    """Most node ops of the graph on x (4,) and an int32 k: float functions, comparisons, selects, integer
+    arithmetic and conversions, rounding, a Cholesky solve, a total-order max."""
+    a = jnp.sin(x) * jnp.cos(x) + jnp.arctan2(x, 1.5 - x) + jnp.exp(-x * x) + jnp.tanh(x) + jax.lax.rsqrt(x * x + 2)
+    b = jnp.where((x > 0) & ~(x > 1), x, -x) + jnp.maximum(x, 0.1) + jnp.abs(x) ** 1.5 + jnp.sign(x)
+    ints = (x * 10.0).astype(jnp.int32) // 3 + k % 3
+    spd = jnp.outer(x[:3], x[:3]) + 3.0 * jnp.eye(3)
+    sol = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(spd, lower=True), x[1:])
+    return {"a": a, "b": b, "ints": ints, "round": jnp.round(3.3 * x), "sol": sol, "argmax": jnp.argmax(x),
+            "cum": jnp.cumsum(a), "bool": x > 0.2, "mod": jnp.fmod(x, 0.3)}
+
+
+@pytest.mark.parametrize("dtype, rtol", [(np.float64, RTOL64), (np.float32, RTOL32)])
+def test_lanes_agrees_with_vmap(dtype, rtol):
+    if dtype == np.float64 and not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    rng = np.random.default_rng(4)
+    x, k = rng.uniform(-1.5, 1.5, (9, 4)).astype(dtype), rng.integers(-5, 5, 9).astype(np.int32)
+    x[0, 1], x[1, 2] = np.nan, np.inf  # NaN and infinity propagate as under XLA
+    prog = lanes.program(small, x[0], k[0])
+    assert lanes.unsupported_ops(prog.traced) == set()
+    out, ref = jax.jit(prog)(x, k), jax.vmap(small)(x, k)
+    for name in ref:
+        got, want = np.asarray(out[name]), np.asarray(ref[name])
+        assert got.shape == want.shape and got.dtype == want.dtype, name
+        np.testing.assert_array_equal(np.isnan(got), np.isnan(want), err_msg=f"{name}: NaN pattern")
+        ok = np.isfinite(want)
+        assert rel(got[ok], want[ok]) < rtol, name
+
+
+def test_lanes_tangents_match_the_jax_function():
+    """Forward mode through the lanes program (every node a JAX op) gives the function's own JVP."""
+    rng = np.random.default_rng(7)
+    x, v = rng.uniform(-1, 1, (5, 4)), rng.normal(size=(5, 4))
+    k = np.zeros(5, np.int32)
+
+    def f(fn):
+        return lambda x: fn(x, k)["sol"]
+
+    prog = lanes.program(small, x[0], k[0])
+    _, t_lanes = jax.jvp(f(prog), (x,), (v,))
+    _, t_ref = jax.jvp(f(jax.vmap(small)), (x,), (v,))
+    assert rel(t_lanes, t_ref) < 1e-10
+
+
+def test_lanes_refuses_arguments_of_the_wrong_shape():
+    prog = lanes.program(small, np.zeros(4), np.int32(0))
+    with pytest.raises(ValueError, match=r"expected \(B, \*\(4,\)\)"):
+        prog(np.zeros((3, 5)), np.zeros(3, np.int32))
+    with pytest.raises(ValueError, match="input vectors"):
+        prog.flat([jnp.zeros(3)])
+
+
+def test_unknown_engine_and_records_from_lanes_are_refused():
+    from gen3jax.control.joint import default_gains
+    from gen3jax.model import gen3
+    from gen3jax.sim import fused_rollout, mjx_rollout, scenarios
+
+    m = gen3()
+    plant = mjx_rollout.make_plant(m)
+    scn = scenarios.sample(scenarios.ScenarioDist(), 2, 0, m)._replace(divisor=jnp.ones(2, jnp.int32))
+    cfg = mjx_rollout.RolloutConfig(n_steps=4, max_delay=5)
+    with pytest.raises(fused_rollout.FusedRolloutError, match="engine must be one of xla, lanes"):
+        fused_rollout.simulate(plant, cfg, default_gains(m), scn, engine="cuda")
+    with pytest.raises(fused_rollout.FusedRolloutError, match="final state only"):
+        fused_rollout.simulate(plant, cfg, default_gains(m), scn, engine="lanes")
+
+
+@pytest.fixture(scope="module")
+def loop64():
+    from gen3jax.control.joint import default_gains
+    from gen3jax.model import gen3
+    from gen3jax.sim import mjx_rollout, scenarios
+
+    m = gen3()
+    plant = mjx_rollout.make_plant(m)
+    dist = scenarios.ScenarioDist()
+    scn = scenarios.sample(dist, 3, 1, m)._replace(divisor=jnp.ones(3, jnp.int32))
+    cfg = mjx_rollout.RolloutConfig(n_steps=40, max_delay=int(dist.delay[1]), record=False)
+    return plant, cfg, default_gains(m), scn
+
+
+@pytest.mark.slow
+def test_fused_plant_matches_the_mjx_rollout_float64(loop64):
+    """Scenario for scenario, q, qd and the command after 40 closed-loop periods (servo, sensors, delay, hand, push,
+    law): to 1e-9 of the scenario's largest entry, or of 1e-6 (rad/s, rad, rad/s) where an arm held still has
+    entries of 1e-17 (rounding of a servo holding at rest: a relative error of such a scenario means nothing)."""
+    if not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    from gen3jax.sim import fused_rollout, mjx_rollout
+
+    plant, cfg, gains, scn = loop64
+    ref = mjx_rollout.simulate(plant, cfg, gains, scn)[0]
+    got = fused_rollout.simulate(plant, cfg, gains, scn, engine="xla")[0]
+    assert float(jnp.abs(ref.qvel).max()) > 1e-4, "the arm moves in these scenarios"
+    for name in ("qpos", "qvel", "cmd"):
+        for b in range(scn.n):
+            a, r = np.asarray(getattr(got, name)[b]), np.asarray(getattr(ref, name)[b])
+            assert np.abs(a - r).max() <= 1e-9 * max(np.abs(r).max(), 1e-6), (name, b, np.abs(a - r).max())
+
+
+@pytest.mark.slow
+def test_lanes_rollout_matches_the_xla_form_float64(loop64):
+    """The fused period (one scalar graph a control period, in the fori_loop of rollout_lanes) gives the xla
+    form's final state, 3 periods. Both run op by op (``jax.disable_jit``): XLA's compile of the 31k-operation
+    period takes over 17 min and 9 GB on the 2-core CI machine (measured), eager runs take ~2 min. Tolerance
+    1e-9: the graph's folded constants reassociate products, and the servo's feed-forward divides a speed
+    difference by dt (1 ms), so rounding is amplified ~1e3 (measured 8e-11 on qd)."""
+    if not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    from gen3jax.sim import fused_rollout, mjx_rollout
+
+    plant, cfg, gains, scn = loop64
+    cfg = mjx_rollout.RolloutConfig(n_steps=3, max_delay=cfg.max_delay, record=False)
+    prog = fused_rollout.lanes_program(plant, cfg, gains, scn)
+    assert prog.nodes > 10_000, "the whole closed-loop period is one graph"
+    with jax.disable_jit():
+        got = fused_rollout.rollout_lanes(plant, cfg, gains, scn, prog)
+        ref = fused_rollout.rollout_batch(plant, cfg, gains, scn)[0]
+    assert float(jnp.abs(ref.qvel).max()) > 1e-6, "the arm moves"
+    for name in ("qpos", "qvel", "cmd"):
+        assert rel(getattr(got, name), getattr(ref, name)) < 1e-9, name
+
+
+@pytest.mark.slow
+def test_forward_sensitivities_match_the_xla_gradient_and_central_differences(loop64):
+    """dq/dtheta of the joint-space law's tuned parameters: jacfwd through the fused loop against reverse mode
+    (jacrev) to 1e-8 relative (both exact derivatives of one program: rounding), and against central differences
+    (step 1e-5, truncation ~1e-10 relative: 1e-5 relative)."""
+    if not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    from gen3jax.sim import fused_rollout
+    from gen3jax.tuning import params
+
+    plant, cfg, gains, scn = loop64
+    spec = params.TuneSpec()
+    theta = jax.tree.map(lambda t: t + 0.1, spec.init(jnp.float64))
+    flat, unravel = jax.flatten_util.ravel_pytree(theta)
+
+    def gains_of(th):
+        return spec.gains(gains, th)
+
+    q, dq = fused_rollout.final_sensitivities(plant, cfg, gains_of, theta, scn, engine="xla")
+    assert dq.shape == q.shape + flat.shape
+    assert float(jnp.abs(dq).max()) > 1e-8, "the gains move the arm"
+
+    def final_q(th):
+        return fused_rollout.rollout_batch(plant, cfg, gains_of(unravel(th)), scn)[0].qpos
+
+    rev = jax.jit(jax.jacrev(final_q))(flat)
+    assert rel(dq, rev) < 1e-8
+    h = 1e-5
+    f = jax.jit(final_q)
+    for p in range(flat.size):
+        e = jnp.zeros_like(flat).at[p].set(h)
+        fd = (f(flat + e) - f(flat - e)) / (2 * h)
+        assert rel(dq[..., p], fd) < 1e-5 * max(1.0, float(jnp.abs(dq).max() / jnp.abs(dq[..., p]).max())), p
+
+
+def test_bench_scale_refuses_an_unknown_plant(capsys):
+    from gen3jax.cli import main
+
+    assert main(["bench", "scale", "--plant", "warp"]) == 2
+    assert "invalid choice: 'warp'" in capsys.readouterr().err
+    from gen3jax.bench import scale
+
+    with pytest.raises(ValueError, match="plants must be some of mjx, fused"):
+        scale.collect(batches=(2,), steps=2, plants=("warp",))
