@@ -48,13 +48,16 @@ from gen3jax.cli.common import (
     setup,
     twin_options,
 )
+from gen3jax.cli.view import add_watch_options, check_watch_args, open_watch_page
 from gen3jax.runtime.realtime import MAX_REALTIME_PRIORITY, hold_signals
 from gen3jax.sessions.drag import (
     DEFAULT_MODE,
     HAND_PATHS,
     KORTEX_MODES,
     MODES,
+    control_period,
     controller_output,
+    drag_controller,
     drag_gains,
     feel_figures,
     guide,
@@ -141,6 +144,7 @@ def run_demo(args) -> int:
 
 def run_drag(args) -> int:
     """``gen3jax drag``."""
+    check_watch_args(args)
     rate = control_rate(args.rate, args.robot, args.kortex_mode)
     try:
         output = controller_output(args.mode, None if args.robot is None else args.kortex_mode)
@@ -164,9 +168,19 @@ def run_drag(args) -> int:
             return _finish(args, result, summary, model)
 
     robot = robot_from_args(args, model)
-    result = guide(robot, model, args.mode, gains, rate_hz=rate, duration_s=args.duration, output=output,
-                   backend=args.backend, loop_kwargs=loop_kwargs,
-                   meta={"ip": args.robot, "kortex_mode": args.kortex_mode})
+    page = open_watch_page(args, control_period(robot, rate), output)  # --view: served before any motion
+    try:
+        controller = None if page is None else page.watch.wrap(
+            drag_controller(model, args.mode, dt=control_period(robot, rate), output=output, backend=args.backend))
+        result = guide(robot, model, args.mode, gains, rate_hz=rate, duration_s=args.duration, output=output,
+                       backend=args.backend, loop_kwargs=loop_kwargs, controller=controller,
+                       signals=None if page is None else page.watch.signals,
+                       meta={"ip": args.robot, "kortex_mode": args.kortex_mode})
+        if page is not None:
+            page.watch.done(result.stop_reason)
+    finally:
+        if page is not None:
+            page.close()
     with hold_signals():  # a Ctrl-C now waits for the log and the JSON
         return _finish(args, result, {**metrics.summarize(result.log, model), **feel_figures(result.log)}, model)
 
@@ -222,4 +236,5 @@ def register(subparsers) -> None:
                            "watchdog one above (10-50 is modest); where not permitted the run goes on normally, "
                            "with one note (default: off)")
     drag.add_argument("--out", metavar="FILE.png", help="also write the figure of the run (PNG)")
+    add_watch_options(drag)
     drag.set_defaults(func=run_drag)

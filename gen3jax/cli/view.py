@@ -50,6 +50,52 @@ def run_view(args) -> int:
     return 0
 
 
+def add_watch_options(p) -> None:
+    """``--view``, ``--view-port``, ``--view-host`` of a command that runs the real arm (drag, track)."""
+    p.add_argument("--view", action="store_true",
+                   help="with --robot: watch the arm live in a browser page (measured arm, the model's prediction, "
+                        "hand force, limits, guard, zeroing, cycle time, a stop button; needs gen3jax[view])")
+    p.add_argument("--view-port", type=integer(0, 65535), default=8080, metavar="P",
+                   help="--view: TCP port (default 8080; taken, the next free one; 0: any free one)")
+    p.add_argument("--view-host", default="127.0.0.1", metavar="ADDR",
+                   help="--view: address to serve on (default 127.0.0.1; 0.0.0.0 for the lab network)")
+
+
+def check_watch_args(args) -> None:
+    """CommandError (status 2, before anything runs) for ``--view`` without ``--robot``."""
+    if getattr(args, "view", False) and args.robot is None:
+        raise CommandError("--view watches the real arm (--robot IP); the simulated one: gen3jax view")
+
+
+def open_watch_page(args, dt: float, output: str):
+    """The page of ``--view`` (:func:`gen3jax.view.watch_page.serve_watch`), served before any motion; None
+    without ``--view``. Its one line (the address) goes to stderr.
+
+    Raises:
+      CommandError: ``--view`` without ``--robot``, viser missing, or the address cannot be bound (status 1:
+        the arm never started).
+    """
+    if not getattr(args, "view", False):
+        return None
+    check_watch_args(args)
+    name = command_name(args)
+    try:
+        from gen3jax.view.watch_page import serve_watch
+    except ImportError as err:
+        raise CommandError(f'--view: the browser view needs viser: pip install "gen3jax[view]" ({err})',
+                           EXIT_FAILURE) from None
+    from gen3jax.view.watch import ArmWatch
+
+    try:
+        page = serve_watch(ArmWatch(dt, output), host=args.view_host, port=args.view_port)
+    except OSError as err:
+        raise CommandError(f"--view: cannot serve on {args.view_host}:{args.view_port}: {err}", EXIT_FAILURE) \
+            from None
+    print(f"{name}: watching the arm at {page.url} (the page can stop it, never move it)", file=sys.stderr,
+          flush=True)
+    return page
+
+
 def register(subparsers) -> None:
     """Add ``view`` to the ``gen3jax`` command."""
     p = subparsers.add_parser(

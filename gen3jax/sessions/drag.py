@@ -92,7 +92,7 @@ def drag_controller(model, mode: str = DEFAULT_MODE, *, dt: float, output: str =
 
 def guide(robot, model, mode: str = DEFAULT_MODE, gains=None, *, rate_hz: float, duration_s: float,
              output: str = "velocity", backend: str = "auto", realtime: bool = True, loop_kwargs: dict | None = None,
-             meta: dict | None = None, controller=None):
+             meta: dict | None = None, controller=None, signals=None):
     """Hand guiding of ``robot`` (a :class:`gen3jax.robot.base.Robot`: the SimArm or ``KortexArm``) in ``mode``
     with the standard runner; returns the :class:`gen3jax.runtime.result.LoopResult`.
 
@@ -107,6 +107,7 @@ def guide(robot, model, mode: str = DEFAULT_MODE, gains=None, *, rate_hz: float,
       loop_kwargs: more :class:`gen3jax.runtime.loop.LoopConfig` fields; meta: more run-log metadata.
       controller: the :func:`drag_controller` made beforehand, of this mode, output and period (its build then
         overlaps what came between); None: made here.
+      signals: the run's :class:`gen3jax.runtime.realtime.Signals` (a page's stop button keeps it); None: a new one.
     """
     from gen3jax.runtime.loop import LoopConfig, run_loop
 
@@ -115,7 +116,7 @@ def guide(robot, model, mode: str = DEFAULT_MODE, gains=None, *, rate_hz: float,
     if controller is None:
         controller = drag_controller(model, mode, dt=dt, output=output, backend=backend)
     config = LoopConfig(rate_hz=1.0 / dt, duration_s=duration_s, realtime=realtime, **(loop_kwargs or {}))
-    return run_loop(robot, controller, gains, config, meta=meta or {})
+    return run_loop(robot, controller, gains, config, meta=meta or {}, signals=signals)
 
 
 def simulate_drag(mode: str = DEFAULT_MODE, hand: str = "push_pull_hold_release", duration_s: float = 7.0,
