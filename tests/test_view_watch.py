@@ -86,16 +86,17 @@ def test_drag_view_serves_a_page_that_follows_the_arm_and_its_stop_stops_it(stan
     assert np.all(device.speeds_deg_s == 0.0), f"the arm left moving: {device.speeds_deg_s}"
 
 
-def test_drag_view_without_a_robot_or_a_free_address_never_starts_the_arm(standin, model, monkeypatch, capsys):
+@pytest.mark.parametrize("command", [["drag"], ["teach", "--out", "runs/never-written.npz"]])
+def test_view_without_a_robot_or_a_free_address_never_starts_the_arm(command, standin, model, monkeypatch, capsys):
     from gen3jax.cli import main
 
-    assert main(["drag", "--view", "--duration", "1"]) == 2
+    assert main([*command, "--view", "--duration", "1"]) == 2
     assert capsys.readouterr().err.strip().endswith("--view watches the real arm (--robot IP); the simulated one: "
                                                     "gen3jax view")
     device = standin.Gen3Device(SimArm(model, q0="home", hand="none", seed=0), feedback_period_ms=5)
     monkeypatch.setattr(kortex, "KortexArm", functools.partial(KortexArm, clock=device.clock))
-    code = main(["drag", "--robot", device.ip, "--skip-check", "--duration", "1", "--view", "--view-host",
+    code = main([*command, "--robot", device.ip, "--skip-check", "--duration", "1", "--view", "--view-host",
                  "192.0.2.1"])  # TEST-NET: not an address of this machine
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 1 and err[-1].startswith("gen3jax drag: --view: cannot serve on 192.0.2.1:8080"), err
+    assert code == 1 and err[-1].startswith(f"gen3jax {command[0]}: --view: cannot serve on 192.0.2.1:8080"), err
     assert device.events == [], "nothing was sent to the arm"

@@ -48,7 +48,7 @@ from gen3jax.cli.common import (
     setup,
     twin_options,
 )
-from gen3jax.cli.view import add_watch_options, check_watch_args, open_watch_page
+from gen3jax.cli.view import add_watch_options, check_watch_args, guide_watched
 from gen3jax.runtime.realtime import MAX_REALTIME_PRIORITY, hold_signals
 from gen3jax.sessions.drag import (
     DEFAULT_MODE,
@@ -57,10 +57,8 @@ from gen3jax.sessions.drag import (
     MODES,
     control_period,
     controller_output,
-    drag_controller,
     drag_gains,
     feel_figures,
-    guide,
     simulate_drag,
 )
 
@@ -168,19 +166,9 @@ def run_drag(args) -> int:
             return _finish(args, result, summary, model)
 
     robot = robot_from_args(args, model)
-    page = open_watch_page(args, control_period(robot, rate), output)  # --view: served before any motion
-    try:
-        controller = None if page is None else page.watch.wrap(
-            drag_controller(model, args.mode, dt=control_period(robot, rate), output=output, backend=args.backend))
-        result = guide(robot, model, args.mode, gains, rate_hz=rate, duration_s=args.duration, output=output,
-                       backend=args.backend, loop_kwargs=loop_kwargs, controller=controller,
-                       signals=None if page is None else page.watch.signals,
-                       meta={"ip": args.robot, "kortex_mode": args.kortex_mode})
-        if page is not None:
-            page.watch.done(result.stop_reason)
-    finally:
-        if page is not None:
-            page.close()
+    result = guide_watched(args, robot, model, args.mode, dt=control_period(robot, rate), output=output,
+                           gains=gains, duration_s=args.duration, backend=args.backend, loop_kwargs=loop_kwargs,
+                           meta={"ip": args.robot, "kortex_mode": args.kortex_mode})  # --view: the page
     with hold_signals():  # a Ctrl-C now waits for the log and the JSON
         return _finish(args, result, {**metrics.summarize(result.log, model), **feel_figures(result.log)}, model)
 

@@ -59,6 +59,7 @@ from gen3jax.cli.common import (
     setup,
     twin_options,
 )
+from gen3jax.cli.view import add_watch_options
 from gen3jax.files import JsonInputError, parse_json, read_text
 from gen3jax.runtime.realtime import hold_signals
 from gen3jax.sessions import teach as teach_session
@@ -216,7 +217,10 @@ def run_teach(args) -> int:
         raise CommandError(str(err)) from None
     _check(args, ".npz")
     setup(command_name(args))
-    from gen3jax.sessions.drag import guide, simulate_drag
+    from gen3jax.cli.view import check_watch_args, guide_watched
+    from gen3jax.sessions.drag import simulate_drag
+
+    check_watch_args(args)
 
     model = payload_model(args)
     if args.robot is None:
@@ -227,8 +231,8 @@ def run_teach(args) -> int:
         robot, dt, _ = _real_arm(args, model)
         if not args.json:
             print(f"gen3jax teach: guide the arm for {args.duration:g} s", file=sys.stderr)
-        result = guide(robot, model, args.mode, rate_hz=1.0 / dt, duration_s=args.duration, output=output,
-                       backend=args.backend)
+        result = guide_watched(args, robot, model, args.mode, dt=dt, output=output, duration_s=args.duration,
+                               backend=args.backend)  # --view: the page
         source = {"robot": "KortexArm", "ip": args.robot, "mode": args.mode}
     with hold_signals():  # a Ctrl-C now waits for the recording (or its partial file) and the JSON
         return _keep_recording(args, model, result, source)
@@ -357,6 +361,7 @@ def register(subparsers) -> None:
     teach_parser.add_argument("--hand-path", default="push_pull_hold_release",
                               choices=("push", "pull", "push_pull_hold_release", "circle"),
                               help="simulated arm: the scripted hand that guides it (default push_pull_hold_release)")
+    add_watch_options(teach_parser)
     teach_parser.set_defaults(func=run_teach)
 
     replay = subparsers.add_parser(

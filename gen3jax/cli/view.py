@@ -96,6 +96,29 @@ def open_watch_page(args, dt: float, output: str):
     return page
 
 
+def guide_watched(args, robot, model, mode: str, *, dt: float, output: str, **guide_kwargs):
+    """:func:`gen3jax.sessions.drag.guide` of ``robot`` at period ``dt`` [s], with ``--view``'s page around it
+    (served before any motion, closed after; the run's stop is the page's); without ``--view``, ``guide`` as is.
+
+    Raises:
+      CommandError: the page cannot be served (:func:`open_watch_page`; the arm never started).
+    """
+    from gen3jax.sessions.drag import drag_controller, guide
+
+    page = open_watch_page(args, dt, output)
+    if page is None:
+        return guide(robot, model, mode, rate_hz=1.0 / dt, output=output, **guide_kwargs)
+    try:
+        controller = page.watch.wrap(drag_controller(model, mode, dt=dt, output=output,
+                                                     backend=guide_kwargs.get("backend", "auto")))
+        result = guide(robot, model, mode, rate_hz=1.0 / dt, output=output, controller=controller,
+                       signals=page.watch.signals, **guide_kwargs)
+        page.watch.done(result.stop_reason)
+        return result
+    finally:
+        page.close()
+
+
 def register(subparsers) -> None:
     """Add ``view`` to the ``gen3jax`` command."""
     p = subparsers.add_parser(
