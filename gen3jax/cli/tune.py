@@ -16,6 +16,7 @@ from gen3jax.cli.common import (
     CommandError,
     add_calibration_option,
     add_payload_options,
+    calibration,
     command_name,
     integer,
     output_folder,
@@ -165,6 +166,19 @@ def _config(args: argparse.Namespace):
         raise CommandError(str(err)) from None
 
 
+def _plant_calibration(args: argparse.Namespace, model):
+    """``--calibration``'s calibration (None without it), checked that the MJX plant takes it (one line)."""
+    from gen3jax.sim.mjx_rollout import PlantCalibrationError, plant_options
+
+    cal = calibration(args)
+    if cal is not None:
+        try:
+            plant_options(cal, model)
+        except PlantCalibrationError as err:
+            raise CommandError(f"--calibration {args.calibration}: {err}") from None
+    return cal
+
+
 def _tune(args: argparse.Namespace) -> int:
     from gen3jax.tuning.curves import recompute_curves
     from gen3jax.tuning.results import report
@@ -187,15 +201,16 @@ def _tune(args: argparse.Namespace) -> int:
     setup(command_name(args))  # float64: validated against the float64 CPU SimArm
     config = _config(args)
     model = payload_model(args)
+    cal = _plant_calibration(args, model)
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if args.json else print
     if args.quick:
         log(f"--quick: a smoke run, not a tuning ({config.optimizer.iterations} iterations, {config.problem.n_train} "
             f"training and {config.validation.n_val} held-out scenarios); recorded in results.json")
     if args.validate_only:
-        results = validate_run(config, out, log=log, model=model)
+        results = validate_run(config, out, log=log, model=model, calibration=cal)
     elif args.curves_only:
         try:
-            results = recompute_curves(config, out, log=log, model=model)
+            results = recompute_curves(config, out, log=log, model=model, calibration=cal)
         except ValueError as err:
             raise CommandError(f"--curves-only: {err}") from None
     else:
@@ -203,7 +218,7 @@ def _tune(args: argparse.Namespace) -> int:
 
         try:
             results = run(config, out, resume=args.resume, progress=not args.json, log=log, model=model,
-                          quick=args.quick)
+                          quick=args.quick, calibration=cal)
         except CheckpointMismatchError as err:  # refused before anything is computed or written
             raise CommandError(str(err)) from None
     if args.json:
@@ -243,8 +258,9 @@ def _recover(args: argparse.Namespace) -> int:
             raise CommandError(f"--mode {args.mode} but {args.gains} holds {kind} gains")
         mode = kind
     eps = {} if args.eps is None else {"eps": args.eps}
-    result = recovery.run_study(payload_model(args), n=args.n, seed=args.seed, dist=dist, mode=mode, gains=gains,
-                                backend=args.rollouts, **eps)
+    model = payload_model(args)
+    result = recovery.run_study(model, n=args.n, seed=args.seed, dist=dist, mode=mode, gains=gains,
+                                backend=args.rollouts, calibration=_plant_calibration(args, model), **eps)
     if args.plots is not None:
         for path in recovery.plots(result, args.plots):
             print(f"wrote {path}", file=sys.stderr if args.json else sys.stdout)

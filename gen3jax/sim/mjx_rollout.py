@@ -33,6 +33,13 @@ Euler and implicitfast are the same update (the SimArm uses implicitfast, with l
 ``make_plant(model, limits=True)`` is the evaluation plant: limits as constraints, implicitfast, as
 on the SimArm, for forward rollouts (validation) only.
 
+The calibrated twin (``make_plant(model, calibration=cal)``, a :class:`gen3jax.calibration.file.Calibration`;
+``model``: the calibrated arm): :func:`plant_options` puts the fitted servo lag, feedback latency (added to
+every scenario's delay), armature, viscous damping and torque-sensor offsets (added to the scenarios') into
+the plant, as :func:`gen3jax.robot.sim_arm.twin_options` does into the SimArm. The dry friction
+(``frictionloss``, a constraint in MuJoCo) goes only into the evaluation plant (``limits=True``): the
+differentiable plant has no constraint solver, so its gradient sees the Coulomb friction nowhere.
+
 Time structure: one scan over control periods, each a scan over its ``divisor`` physics periods
 (left out for divisor 1). Truncated back-propagation scales the gradient through the state by
 ``carry_grad`` at the start of every ``chunk`` of periods, inside the same scan (a nested scan over
@@ -93,13 +100,13 @@ from gen3jax.sim.plant import (
     sim_cycle,
 )
 from gen3jax.sim.scenarios import Push, Scenarios
-from gen3jax.types import N_JOINTS
+from gen3jax.types import N_JOINTS, Gen3jaxError
 
 
 @functools.partial(
     jax.tree_util.register_dataclass,
-    data_fields=["model", "mjx_model", "data0", "servo", "armature"],
-    meta_fields=["dt"],
+    data_fields=["model", "mjx_model", "data0", "servo", "armature", "sensor_offset"],
+    meta_fields=["dt", "latency"],
 )
 @dataclasses.dataclass(frozen=True)
 class Plant:
@@ -114,21 +121,71 @@ class Plant:
     """The joint servo (``model`` None: the cycle passes the gravity torque)."""
     armature: Any
     """Rotor inertia [kg m^2], shape (7,)."""
+    sensor_offset: Any = 0.0
+    """Torque-sensor offsets at start [N m], shape (7,), added to every scenario's (a calibration's)."""
     dt: float = DT
     """Physics period [s]."""
+    latency: int = 0
+    """Feedback latency [physics periods] added to every scenario's delay (a calibration's); static."""
+
+
+MAX_TWIN_LATENCY = 20
+"""Largest calibrated feedback latency the MJX plant takes [1 ms periods]: the delay line's history is traced
+cycle by cycle (:func:`init_carry`), so compile time grows with it; the SimArm's own transport is 1-2 ms."""
+
+
+class PlantCalibrationError(Gen3jaxError, ValueError):
+    """A calibration the MJX plant cannot take (one line)."""
+
+
+def plant_options(cal, model: Model) -> dict:
+    """Keyword arguments of :func:`make_plant` that make it the twin of the calibration ``cal`` (module
+    docstring; ``model``: the calibrated arm): ``servo`` (the fitted lag on ``model``'s servo), ``latency``
+    [periods], ``armature`` [kg m^2], ``damping`` [N m s/rad], ``frictionloss`` [N m], ``sensor_offset`` [N m],
+    shapes (7,).
+
+    Raises:
+      PlantCalibrationError: a latency over :data:`MAX_TWIN_LATENCY`, or a field not of shape (7,), finite, >= 0.
+    """
+    from gen3jax.calibration.file import twin_options
+
+    twin = twin_options(cal)
+    if not 0 <= twin.latency <= MAX_TWIN_LATENCY:
+        raise PlantCalibrationError(f"calibration: feedback latency {twin.latency} ms (servo.delay_s) exceeds the "
+                                    f"MJX plant's {MAX_TWIN_LATENCY} ms")
+    for name in ("armature", "damping", "frictionloss", "sensor_offset"):
+        a = np.asarray(getattr(twin, name), float)
+        if a.shape != (N_JOINTS,) or not np.all(np.isfinite(a)) or (name != "sensor_offset" and np.any(a < 0)):
+            raise PlantCalibrationError(f"calibration: {name} must be {N_JOINTS} finite numbers"
+                                        f"{'' if name == 'sensor_offset' else ' >= 0'}, got {a.tolist()}"[:160])
+    return dict(servo=servo_model.servo_params(model, **twin.servo), latency=int(twin.latency),
+                armature=twin.armature, damping=twin.damping, frictionloss=twin.frictionloss,
+                sensor_offset=twin.sensor_offset)
 
 
 def make_plant(model: Model, *, armature=ARMATURE, servo: servo_model.ServoParams | None = None,
-               integrator: str | None = None, limits: bool = False) -> Plant:
+               integrator: str | None = None, limits: bool = False, damping=0.0, frictionloss=0.0, latency: int = 0,
+               sensor_offset=0.0, calibration=None) -> Plant:
     """The MJX plant of ``model`` (module docstring), in the model's dtype.
 
     ``limits=False`` (default): differentiable, no constraints, Euler. ``limits=True``: the evaluation
     plant, joint limits as constraints and implicitfast as on the SimArm; forward only (reverse mode
-    through the constraint solver fails or gives NaN).
+    through the constraint solver fails or gives NaN). ``damping`` [N m s/rad], ``frictionloss`` [N m] (only
+    with ``limits=True``), ``latency`` [periods] and ``sensor_offset`` [N m]: :class:`Plant`.
+    ``calibration``: the twin of a :class:`gen3jax.calibration.file.Calibration` (:func:`plant_options`; it
+    replaces those arguments and ``servo``).
+
+    Raises:
+      PlantCalibrationError: a calibration the plant cannot take (:func:`plant_options`).
     """
+    if calibration is not None:
+        opts = plant_options(calibration, model)
+        servo, latency, armature, damping = opts["servo"], opts["latency"], opts["armature"], opts["damping"]
+        frictionloss, sensor_offset = opts["frictionloss"], opts["sensor_offset"]
     integrator = ("implicitfast" if limits else "Euler") if integrator is None else integrator
     mj = mujoco.MjModel.from_xml_string(
-        to_mjcf(model, actuators=None, limits=limits, armature=armature, timestep=DT, integrator=integrator)
+        to_mjcf(model, actuators=None, limits=limits, armature=armature, damping=damping,
+                frictionloss=frictionloss if limits else 0.0, timestep=DT, integrator=integrator)
     )
     mj.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)  # not read; ~30 % of a step
     dtype = model.dtype
@@ -144,6 +201,8 @@ def make_plant(model: Model, *, armature=ARMATURE, servo: servo_model.ServoParam
         data0=jax.tree.map(cast, mjx.make_data(m)),
         servo=jax.tree.map(lambda a: jnp.asarray(a, dtype), servo._replace(model=None)),
         armature=jnp.asarray(mj.dof_armature, dtype),
+        sensor_offset=jnp.broadcast_to(jnp.asarray(sensor_offset, dtype), (N_JOINTS,)),
+        latency=int(latency),
     )
 
 
@@ -241,7 +300,7 @@ def push_torque(model: Model, push: Push, t, q):
 def sim_params(plant: Plant, scn: Scenarios) -> SimParams:
     """The SimArm parameters of one scenario (no batch axis)."""
     dtype = plant.model.dtype
-    offset0 = jnp.zeros((), dtype) if scn.sensor_offset is None else jnp.asarray(scn.sensor_offset, dtype)
+    offset0 = plant.sensor_offset + (0.0 if scn.sensor_offset is None else jnp.asarray(scn.sensor_offset, dtype))
     sensor = sensor_model.SensorParams(noise_std=scn.noise_std, offset_std=scn.offset_std,
                                        offset_tau=jnp.asarray(sensor_model.OFFSET_TAU, dtype), offset0=offset0)
     faults = fault_model.fault_arrays(fault_model.FaultConfig(), dtype)
@@ -361,6 +420,9 @@ def rollout(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carry_grad=
     start of every chunk of ``cfg.chunk`` periods: 1 is full back-propagation through time, 0
     truncated BPTT (the values are the same, and one compilation serves both).
     """
+    if plant.latency:  # a calibrated twin's feedback latency: on every scenario's delay
+        cfg = dataclasses.replace(cfg, max_delay=cfg.max_delay + plant.latency)
+        scn = scn._replace(delay=jnp.asarray(scn.delay) + plant.latency)
     chunk = cfg.n_steps if cfg.chunk is None else cfg.chunk
     n_periods, per_chunk = cfg.n_steps // cfg.divisor, chunk // cfg.divisor
     ks = jnp.arange(cfg.n_steps, dtype=jnp.int32).reshape(n_periods, cfg.divisor)

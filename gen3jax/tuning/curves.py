@@ -89,7 +89,7 @@ def add_curves(config: TuneConfig, curve_val: heldout.MjxValidation, mode: str, 
     results["gradient_over_cmaes_env_steps"] = gradient_over_cmaes(results)
 
 
-def recompute_curves(config: TuneConfig, out_dir, log=print, model=None) -> dict:
+def recompute_curves(config: TuneConfig, out_dir, log=print, model=None, calibration=None) -> dict:
     """The convergence curves (:func:`_curve`) and ``gradient_over_cmaes_env_steps`` of a finished run in
     ``out_dir`` again, from the traces in its ``results.json``, on the config's ``curves.n_val`` held-out
     scenarios; the rest of ``results.json`` (the validation included) is kept. ``gen3jax tune
@@ -109,7 +109,7 @@ def recompute_curves(config: TuneConfig, out_dir, log=print, model=None) -> dict
     mode = config.problem.mode
     log(f"convergence curves in MJX ({config.curves.n_val or config.validation.n_val} held-out scenarios) ...")
     t0 = time.perf_counter()
-    add_curves(config, heldout.MjxValidation(config, model, config.curves.n_val), mode,
+    add_curves(config, heldout.MjxValidation(config, model, config.curves.n_val, calibration), mode,
                config.problem.base_gains(model), results, log)
     results["curves_wall_s"] = time.perf_counter() - t0
     if jax.process_index() == 0:

@@ -28,7 +28,7 @@ import numpy as np
 from gen3jax import types
 from gen3jax.control.step import ControllerConfig, init_state, make_step
 from gen3jax.model.types import Model
-from gen3jax.robot.sim_arm import SimArm
+from gen3jax.robot.sim_arm import SimArm, twin_options
 from gen3jax.runtime.controller import Controller
 from gen3jax.runtime.loop import LoopConfig, run_loop
 from gen3jax.sim import faults, sensors
@@ -57,11 +57,15 @@ def loop_config(cfg: RolloutConfig, delay: int) -> LoopConfig:
                       stale_cycles=3 + -(-delay // cfg.divisor))
 
 
-def cpu_rollout(model: Model, cfg: RolloutConfig, gains, scn: Scenarios, i: int, step=None) -> Record:
+def cpu_rollout(model: Model, cfg: RolloutConfig, gains, scn: Scenarios, i: int, step=None,
+                calibration=None) -> Record:
     """Scenario ``i`` of the batch ``scn`` on ``run_loop`` and a fresh SimArm: a :class:`Record`, leading axis n_steps.
 
     ``step``: a jitted controller step (``make_step(model, cfg.controller)``) to reuse across calls.
     Sensor noise follows ``cfg.noise`` (the draws differ from MJX's: only noise-free runs match).
+    ``calibration``: the SimArm is that calibration's twin (:func:`gen3jax.robot.sim_arm.twin_options`; ``model``
+    the calibrated arm), as the MJX plant of ``make_plant(model, calibration=...)``; a scenario's own servo lag
+    still replaces the fitted one, as in MJX.
 
     Raises:
       ValueError: the scenario's divisor is not the config's.
@@ -77,9 +81,14 @@ def cpu_rollout(model: Model, cfg: RolloutConfig, gains, scn: Scenarios, i: int,
     sensor = sensors.SensorParams(noise_std=noise, offset_std=offset, offset0=offset0)
     pushes = one.push if one.load is None else jax.tree.map(lambda a, b: np.stack([a, b]), one.push, one.load)
     servo = None if one.servo_lag is None else servo_model.servo_params(model, tau_lag=float(one.servo_lag))
-    arm = SimArm(model, q0=one.q0, hand=hand, sensor=sensor, servo=servo, seed=int(one.seed), pushes=pushes,
-                 faults=faults.FaultConfig(latency=int(one.delay)), trace=True)
-    result = run_loop(arm, controller_of(model, cfg.controller, step), gains, loop_config(cfg, int(one.delay)))
+    options = dict(sensor=sensor, servo=servo, faults=faults.FaultConfig(latency=int(one.delay)))
+    if calibration is not None:
+        options = twin_options(calibration, model, **options)
+        if servo is not None:  # the scenario's lag over the fitted one, as in MJX (mjx_rollout.sim_params)
+            options["servo"] = servo
+    arm = SimArm(model, q0=one.q0, hand=hand, seed=int(one.seed), pushes=pushes, trace=True, **options)
+    delay = int(options["faults"].latency)
+    result = run_loop(arm, controller_of(model, cfg.controller, step), gains, loop_config(cfg, delay))
     if result.stop_reason is not None:
         raise types.SafetyError(f"cpu_rollout: scenario {i}: the loop stopped the arm in cycle {result.stop_cycle}: "
                                 f"{result.stop_reason}")

@@ -52,12 +52,14 @@ def config_for(config: TuneConfig, mode: str):
     return config.problem.controller
 
 
-def validate_on_simarm(config: TuneConfig, model, controllers: dict) -> dict:
+def validate_on_simarm(config: TuneConfig, model, controllers: dict, calibration=None) -> dict:
     """Held-out CPU SimArm rollouts of each ``{name: (mode, gains)}``: ``{name: figures}``, the figures the
-    trajectory loss and :func:`gen3jax.tuning.figures.validation_summary` (means over the scenarios)."""
+    trajectory loss and :func:`gen3jax.tuning.figures.validation_summary` (means over the scenarios).
+    ``calibration``: on that calibration's twin (``model``: the calibrated arm)."""
     scn = sim_scenarios.sample(config.problem.scenarios, config.validation.n_val, config.problem.seed + 1, model)
     return {name: scenario_figures(config, model, scn, recovery.rollout_records(
-        model, config.problem.scenarios, scn, gains, config_for(config, mode), backend="cpu"))[0]
+        model, config.problem.scenarios, scn, gains, config_for(config, mode), backend="cpu",
+        calibration=calibration))[0]
         for name, (mode, gains) in controllers.items()}
 
 
@@ -94,13 +96,13 @@ def groups_of(scn) -> dict:
 class MjxValidation:
     """The held-out scenarios batched in MJX on the evaluation plant (joint limits, implicitfast); forward only."""
 
-    def __init__(self, config: TuneConfig, model, n: int | None = None):
-        self.config, self.model = config, model
+    def __init__(self, config: TuneConfig, model, n: int | None = None, calibration=None):
+        self.config, self.model = config, model  # calibration: its twin (model: the calibrated arm)
         self.scn = sim_scenarios.sample(config.problem.scenarios, config.validation.n_val, config.problem.seed + 1,
                                         model)
         if n is not None and n < self.scn.n:
             self.scn = sim_scenarios.take(self.scn, np.arange(n))
-        self.plant = mjx_rollout.make_plant(model, limits=True)
+        self.plant = mjx_rollout.make_plant(model, limits=True, calibration=calibration)
         self.wall_s = 0.0
 
     def records(self, mode: str, gains):
@@ -136,16 +138,16 @@ def compare(val: dict, name: str, reference: str = "defaults", tolerance: float 
     return dict(change=change, worse=worse)
 
 
-def spot_check(config: TuneConfig, model, scn, k: int, mode: str, gains, mjx_loss) -> dict:
+def spot_check(config: TuneConfig, model, scn, k: int, mode: str, gains, mjx_loss, calibration=None) -> dict:
     """The first ``k`` held-out scenarios on the CPU SimArm through ``run_loop``: their trajectory losses beside
     the MJX evaluation plant's, or why the loop stopped the arm (its plausibility checks, which the MJX
-    rollout does not apply)."""
+    rollout does not apply). ``calibration``: on that calibration's twin, as the MJX plant."""
     cpu, stopped = [], {}
     for i in range(k):
         part = sim_scenarios.take(scn, np.arange(i, i + 1))
         try:
             rec = recovery.rollout_records(model, config.problem.scenarios, part, gains, config_for(config, mode),
-                                           backend="cpu")
+                                           backend="cpu", calibration=calibration)
             cpu.append(float(scenario_figures(config, model, part, rec)[1][0]))
         except types.SafetyError as err:
             cpu.append(None)

@@ -115,9 +115,11 @@ def margins(plant: mjx_rollout.Plant, cfg: mjx_rollout.RolloutConfig, gains, scn
         k = s.hand.stiffness * jnp.max(s.hand.grip_knots)
         lag = plant.servo.tau_lag if s.servo_lag is None else s.servo_lag
         if cfg.controller.law is cartesian.LAW:  # the translational axes of the tool
-            return stability_margin.cartesian_phase_margins(cfg.controller, gains, k, s.hand.damping, s.delay,
+            return stability_margin.cartesian_phase_margins(cfg.controller, gains, k, s.hand.damping,
+                                                            s.delay + plant.latency,
                                                             cfg.divisor, lag, plant.dt)
-        return stability_margin.phase_margins(plant.model, cfg.controller, gains, s.q0, k, s.hand.damping, s.delay,
+        return stability_margin.phase_margins(plant.model, cfg.controller, gains, s.q0, k, s.hand.damping,
+                                              s.delay + plant.latency,
                                               cfg.divisor, lag, plant.dt)
 
     return jax.vmap(one)(scn)

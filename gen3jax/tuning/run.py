@@ -83,6 +83,7 @@ class _Stage:
     rates: list
     progress: bool
     log: object
+    calibration: object = None
 
     def write(self, results: dict) -> None:
         if self.writer:
@@ -90,12 +91,15 @@ class _Stage:
 
 
 def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = True, log=print, model=None,
-        quick: bool = False) -> dict:
+        quick: bool = False, calibration=None) -> dict:
     """A tuning run (module docstring); returns the results dict also written to ``results.json``.
 
     ``model``: the arm (default ``gen3()``), a declared tool included: the plant and the controller both
     carry it (an undeclared tool is the scenarios' ``tool_mass``). ``quick``: the config was shrunk to a
-    smoke run (``gen3jax tune --quick``), recorded as ``"quick": true`` in ``results.json``.
+    smoke run (``gen3jax tune --quick``), recorded as ``"quick": true`` in ``results.json``. ``calibration``: a
+    :class:`gen3jax.calibration.file.Calibration`; the training and evaluation plants and the CPU check are its
+    twin (``mjx_rollout.make_plant(model, calibration=...)``; ``model``: the calibrated arm), its arm and date
+    recorded in ``results.json``.
 
     Raises:
       gen3jax.tuning.checkpoint.CheckpointMismatchError: ``resume`` with a checkpoint in ``out_dir``
@@ -123,9 +127,10 @@ def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = T
     pools = _pools(config, model, config.problem.seed, config.problem.n_train, mesh.size)
     pools_s = tuple(sharding.shard(p, mesh) for p in pools)
     one = len(problems) == 1
-    stage = _Stage(config, model, out, writer, base, sharding.replicate(mjx_rollout.make_plant(model), mesh),
+    plant = mjx_rollout.make_plant(model, calibration=calibration)  # a calibration: its twin
+    stage = _Stage(config, model, out, writer, base, sharding.replicate(plant, mesh),
                    sharding.replicate(base, mesh), problems[0] if one else problems, pools_s[0] if one else pools_s,
-                   [1.0 / (int(d) * DT) for d in config.problem.scenarios.divisors], progress, log)
+                   [1.0 / (int(d) * DT) for d in config.problem.scenarios.divisors], progress, log, calibration)
     log(f"tuning {config.problem.mode} {[f for f, _ in config.problem.spec.fields]} ({config.problem.spec.size()} "
         f"parameters) on {sum(p.n for p in pools)} scenarios x {config.problem.n_steps} periods (divisors "
         f"{list(config.problem.scenarios.divisors)}), {mesh.size} device(s), {config.optimizer.iterations} iterations")
@@ -134,6 +139,8 @@ def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = T
     results = dict(config=config.to_dict(), **({"quick": True} if quick else {}), devices=mesh.size,
                    device=str(jax.devices()[0].device_kind),
                    adam=dict(_history(hist, time.perf_counter() - t0), optimizer=config.optimizer.method))
+    if calibration is not None:  # the twin it was tuned on
+        results["calibration"] = dict(arm=dict(calibration.arm), date=str(calibration.date))
     if "adam" in previous and previous["adam"].get("trace") and len(previous["adam"]["losses"]) == len(hist.loss):
         results["adam"] = previous["adam"]  # a resumed run keeps the trace of the iterations before the stop
     theta_adam = _selected(stage, hist, results, mesh, one) if config.optimizer.select_points and hist.iterates \
@@ -226,11 +233,12 @@ def _validation(stage: _Stage, tuned: dict, results: dict) -> None:
     """The validation stage (:mod:`gen3jax.tuning.validate`) into ``results``, ``curves.png`` and results.json."""
     c = stage.config
     if c.validation.backend == "mjx":
-        add_mjx_validation(c, stage.model, stage.base, tuned, results, stage.log)
+        add_mjx_validation(c, stage.model, stage.base, tuned, results, stage.log, stage.calibration)
         if stage.writer:
             plot_curves(results, stage.out / "curves.png")
     else:
-        add_cpu_validation(c, stage.model, heldout.controllers_of(c, stage.model, tuned), results, stage.log)
+        add_cpu_validation(c, stage.model, heldout.controllers_of(c, stage.model, tuned), results, stage.log,
+                           stage.calibration)
     stage.write(results)
 
 

@@ -23,13 +23,14 @@ from gen3jax.tuning.curves import add_curves, plot_curves
 from gen3jax.tuning.results import read_json, write_results
 
 
-def add_mjx_validation(config: TuneConfig, model, base, tuned: dict, results: dict, log) -> None:
+def add_mjx_validation(config: TuneConfig, model, base, tuned: dict, results: dict, log, calibration=None) -> None:
     """Curves, figures and comparison on the MJX evaluation plant, the ratio, and the CPU spot check, into
-    ``results`` (module docstring); ``base``: the hand-set defaults, ``tuned``: ``{name: gains}``."""
+    ``results`` (module docstring); ``base``: the hand-set defaults, ``tuned``: ``{name: gains}``;
+    ``calibration``: on that calibration's twin (``model``: the calibrated arm)."""
     mode = config.problem.mode
     log(f"validating in MJX ({config.validation.n_val} held-out scenarios, joint limits as constraints) ...")
     t0 = time.perf_counter()
-    val = heldout.MjxValidation(config, model)
+    val = heldout.MjxValidation(config, model, calibration=calibration)
     curve_val = val if config.curves.n_val is None else heldout.MjxValidation(config, model, config.curves.n_val)
     curve_val.plant = val.plant
     add_curves(config, curve_val, mode, base, results, log)
@@ -49,28 +50,29 @@ def add_mjx_validation(config: TuneConfig, model, base, tuned: dict, results: di
     if config.validation.cpu_spot:
         t0 = time.perf_counter()
         k = min(config.validation.cpu_spot, val.scn.n)
-        spot = {name: heldout.spot_check(config, model, val.scn, k, mode, gains, per[name])
+        spot = {name: heldout.spot_check(config, model, val.scn, k, mode, gains, per[name],
+                                         calibration=calibration)
                 for name, gains in {"defaults": base, "tuned": tuned["tuned"]}.items()}
         results["cpu_spot_check"] = dict(scenarios=k, wall_s=time.perf_counter() - t0, **spot)
 
 
-def add_cpu_validation(config: TuneConfig, model, controllers: dict, results: dict, log) -> None:
+def add_cpu_validation(config: TuneConfig, model, controllers: dict, results: dict, log, calibration=None) -> None:
     """:func:`gen3jax.tuning.heldout.validate_on_simarm` and :func:`gen3jax.tuning.heldout.compare` into
     ``results`` (``validation``, ``comparison``)."""
     log(f"validating on the CPU SimArm ({config.validation.n_val} held-out scenarios x {len(controllers)} "
         f"controllers) ...")
     t0 = time.perf_counter()
-    val = heldout.validate_on_simarm(config, model, controllers)
+    val = heldout.validate_on_simarm(config, model, controllers, calibration=calibration)
     results["validation"] = val
     results["comparison"] = {k: heldout.compare(val, k) for k in val if k != "defaults"}
     results["validation_wall_s"] = time.perf_counter() - t0
 
 
-def validate_run(config: TuneConfig, out_dir, log=print, model=None) -> dict:
+def validate_run(config: TuneConfig, out_dir, log=print, model=None, calibration=None) -> dict:
     """Validate the gains files a run left in ``out_dir`` (``gains_tuned.json``, and
     ``gains_random.json`` where present) as :func:`gen3jax.tuning.run.run` does, and add the result to its
     ``results.json``: for a run stopped during its validation, or tuned on one machine and
-    validated on another.
+    validated on another. ``calibration``: on that calibration's twin (``model``: the calibrated arm).
 
     Raises:
       FileNotFoundError: the run's gains file is missing.
@@ -90,11 +92,12 @@ def validate_run(config: TuneConfig, out_dir, log=print, model=None) -> dict:
     files = {"tuned": tuned, "cmaes": out / "gains_cmaes.json", "random_search": out / "gains_random.json"}
     gains = {k: load_gains(f, model.dtype)[0] for k, f in files.items() if f.exists()}
     if config.validation.backend == "mjx":
-        add_mjx_validation(config, model, config.problem.base_gains(model), gains, results, log)
+        add_mjx_validation(config, model, config.problem.base_gains(model), gains, results, log, calibration)
         if jax.process_index() == 0:
             plot_curves(results, out / "curves.png")
     else:
-        add_cpu_validation(config, model, heldout.controllers_of(config, model, gains), results, log)
+        add_cpu_validation(config, model, heldout.controllers_of(config, model, gains), results, log,
+                           calibration)
     if jax.process_index() == 0:
         write_results(out, results)
     return results
