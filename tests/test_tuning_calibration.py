@@ -84,7 +84,8 @@ def test_a_longer_fitted_lag_answers_a_push_later(model):
     80 ms: the joint speed reaches half its peak later in every scenario. The law's command answers the
     push's force at once; the servo's speed follows it through the lag, a first order whose half-rise time is
     tau ln 2, so the 55 ms more lag gives ~38 ms later (less where the law's own dynamics share the rise); at
-    least a third of it is asked, a margin no nominal-vs-nominal difference (exactly 0) comes near."""
+    least a third of it is asked, a margin no nominal-vs-nominal difference (exactly 0) comes near. Measured
+    (seed 7): half-rise 85, 156, 216 ms nominal, 105, 201, 292 ms calibrated: 20, 45, 76 ms later."""
     gains = default_gains(model)
     scn = scenarios.sample(PUSH, 3, 7, model)
     nominal = mjx_rollout.make_plant(model)
