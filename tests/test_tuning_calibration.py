@@ -136,3 +136,23 @@ def test_a_calibration_the_plant_cannot_take_is_one_line(model, tmp_path, capsys
         lines = capsys.readouterr().err.strip().splitlines()
         assert len(lines) == 1 and "--calibration" in lines[0] and "exceeds the MJX plant's 20 ms" in lines[0], lines
     assert not (tmp_path / "run").exists(), "tune wrote its folder for a calibration it refused"
+
+
+def test_the_cpu_check_runs_the_same_twin(model):
+    """The CPU spot check (``cpu_rollout`` with the calibration: the SimArm of ``robot.sim_arm.twin_options``)
+    and the MJX plant of the same calibration (lag 80 ms, armature 0.15 kg m^2, sensor offsets, no friction, the
+    rollout's own 3 ms delay) give the same trajectories to 1e-9, as test_mjx_rollout's nominal parity: float64
+    rounding through 600 closed-loop periods (measured ~1e-13 N on gen3jax calibrate's twin)."""
+    from gen3jax.control.step import make_step
+    from gen3jax.tuning.evaluate import cpu_rollout
+
+    gains = default_gains(model)
+    cal = a_calibration(model, lag_s=0.08, armature=0.15)
+    scn = scenarios.sample(scenarios.QUICK, 3, 7, model)
+    _, rec = mjx_rollout.simulate(mjx_rollout.make_plant(model, calibration=cal), CFG, gains, scn)
+    step = make_step(model, CFG.controller)
+    for i in (1,):  # a 3 ms delay (one scenario: the CPU loop is the cost here)
+        ref = cpu_rollout(model, CFG, gains, scn, i, step=step, calibration=cal)
+        for field in ("q", "qd", "W_F", "cmd"):
+            np.testing.assert_allclose(np.asarray(getattr(rec, field)[i]), getattr(ref, field), rtol=0, atol=1e-9,
+                                       err_msg=f"scenario {i}: {field}")
