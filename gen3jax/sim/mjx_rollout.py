@@ -413,6 +413,15 @@ def _scale_gradient(tree, c):
     return jax.tree.map(one, tree)
 
 
+def with_plant_latency(plant: Plant, cfg: RolloutConfig, scn: Scenarios):
+    """``(cfg, scn)`` with the plant's feedback latency (a calibrated twin's, static) on every scenario's delay
+    and on ``cfg.max_delay``; unchanged for latency 0. Every rollout of a plant starts with it."""
+    if not plant.latency:
+        return cfg, scn
+    return (dataclasses.replace(cfg, max_delay=cfg.max_delay + plant.latency),
+            scn._replace(delay=jnp.asarray(scn.delay) + plant.latency))
+
+
 def rollout(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carry_grad=1.0):
     """One scenario (no batch axis): ``(final Carry, Record with leading axis n_steps or None)``.
 
@@ -420,9 +429,7 @@ def rollout(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carry_grad=
     start of every chunk of ``cfg.chunk`` periods: 1 is full back-propagation through time, 0
     truncated BPTT (the values are the same, and one compilation serves both).
     """
-    if plant.latency:  # a calibrated twin's feedback latency: on every scenario's delay
-        cfg = dataclasses.replace(cfg, max_delay=cfg.max_delay + plant.latency)
-        scn = scn._replace(delay=jnp.asarray(scn.delay) + plant.latency)
+    cfg, scn = with_plant_latency(plant, cfg, scn)
     chunk = cfg.n_steps if cfg.chunk is None else cfg.chunk
     n_periods, per_chunk = cfg.n_steps // cfg.divisor, chunk // cfg.divisor
     ks = jnp.arange(cfg.n_steps, dtype=jnp.int32).reshape(n_periods, cfg.divisor)
