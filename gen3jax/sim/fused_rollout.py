@@ -1,16 +1,18 @@
 r"""The closed loop without contacts on gen3jax's own dynamics: the MJX rollout with ``mjx.step`` replaced.
 
 The MJX plant of :func:`gen3jax.sim.mjx_rollout.make_plant` (``limits=False``) is the arm with rotor
-inertia, no joint damping, no constraints and MuJoCo's Euler integrator. Here the same period is
+inertia ``a``, viscous joint damping ``d`` (0 unless a calibration sets it), no constraints and MuJoCo's Euler
+integrator (the damping implicit). Here the same period is
 
 .. math::
 
-    \ddot q = (M(q) + \mathrm{diag}(a))^{-1} (\tau - C(q, \dot q)\dot q - G(q)), \quad
+    \ddot q = (M(q) + \mathrm{diag}(a + h d))^{-1} (\tau - C(q, \dot q)\dot q - G(q) - d \dot q), \quad
     \dot q' = \dot q + h \ddot q, \quad q' = q + h \dot q'
 
 (:func:`gen3jax.dynamics.mass_matrix_and_bias`, a Cholesky solve; semi-implicit Euler as MuJoCo's),
-followed by exactly what :func:`gen3jax.sim.mjx_rollout.physics_step` does: the push, the plant cycle
-:func:`gen3jax.sim.plant.sim_cycle` (servo, sensors, delay line, hand) and, every ``divisor``
+followed by exactly what :func:`gen3jax.sim.mjx_rollout.physics_step` does (a calibrated plant's feedback latency
+on every scenario's delay, :func:`gen3jax.sim.mjx_rollout.with_plant_latency`, as the MJX rollout): the push,
+the plant cycle :func:`gen3jax.sim.plant.sim_cycle` (servo, sensors, delay line, hand) and, every ``divisor``
 periods, :func:`gen3jax.control.step.controller_step` (through the MJX rollout's own
 ``control_period`` helpers). So it follows the plant, the servo and the laws as they change.
 
@@ -61,8 +63,9 @@ def euler_step(plant: Plant, q, qd, tau):
     """One semi-implicit Euler period of the contact-free arm: ``(q', qd', qdd)``, each (7,) [rad, rad/s,
     rad/s^2], from joint positions ``q``, speeds ``qd`` and applied torque ``tau`` [N m] (module docstring)."""
     M, b = dynamics.mass_matrix_and_bias(plant.model, q, qd, form=FORM)
-    M = M + jnp.diag(plant.armature)
-    qdd = jsl.cho_solve(jsl.cho_factor(M, lower=True), jnp.asarray(tau, M.dtype) - b)
+    damping = jnp.asarray(plant.mjx_model.dof_damping, M.dtype)  # a calibrated twin's viscous friction, else 0
+    M = M + jnp.diag(plant.armature + plant.dt * damping)  # MuJoCo's Euler: the damping implicit
+    qdd = jsl.cho_solve(jsl.cho_factor(M, lower=True), jnp.asarray(tau, M.dtype) - b - damping * qd)
     qd1 = qd + plant.dt * qdd
     return q + plant.dt * qd1, qd1, qdd
 
@@ -104,6 +107,7 @@ def control_period(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carr
 def rollout(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios):
     """One scenario (no batch axis) in the ``"xla"`` form: ``(final Carry, Record with leading axis n_steps or
     None)``, as :func:`gen3jax.sim.mjx_rollout.rollout` (no truncated BPTT: ``cfg.chunk`` is ignored)."""
+    cfg, scn = mjx_rollout.with_plant_latency(plant, cfg, scn)
     n_periods = cfg.n_steps // cfg.divisor
     body = functools.partial(control_period, plant, cfg, gains, scn)
     if cfg.remat:
@@ -132,6 +136,7 @@ def lanes_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios):
 
     if cfg.record:
         raise FusedRolloutError("fused rollout: the lanes engine returns the final state only (record=False)")
+    cfg, scn = mjx_rollout.with_plant_latency(plant, cfg, scn)
 
     def example(x):  # zeros of one record's shape: the program is traced once, whatever traces the caller runs
         return jnp.zeros(jnp.shape(x), jnp.result_type(x))
@@ -156,6 +161,7 @@ def lanes_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios):
 def rollout_lanes(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, program=None) -> Carry:
     """The ``"lanes"`` form over the batch (leading axis B of ``scn``; gains shared): the final Carry."""
     prog = lanes_program(plant, cfg, gains, scn) if program is None else program
+    cfg, scn = mjx_rollout.with_plant_latency(plant, cfg, scn)  # as lanes_program did
     dtype = plant.model.dtype
     batch = scn.n
     carry0 = jax.vmap(lambda s: mjx_rollout.init_carry(plant, cfg, gains, s))(scn)
