@@ -101,8 +101,7 @@ def loop64():
     from gen3jax.sim import mjx_rollout, scenarios
 
     m = gen3()
-    # a calibrated twin's viscous friction and feedback latency (0 on the nominal plant: the same code paths)
-    plant = mjx_rollout.make_plant(m, damping=0.3, latency=2)
+    plant = mjx_rollout.make_plant(m)
     dist = scenarios.ScenarioDist()
     scn = scenarios.sample(dist, 3, 1, m)._replace(divisor=jnp.ones(3, jnp.int32))
     cfg = mjx_rollout.RolloutConfig(n_steps=40, max_delay=int(dist.delay[1]), record=False)

@@ -633,7 +633,7 @@ def test_tune_cli_method_options(tmp_path, capsys):
     assert not config.baselines.cmaes and not config.baselines.random_search
     # --quick: the smoke sizes, the flags given winning over them
     quick = tune_cli._config(argparse.Namespace(**dict(flags, quick=True, n_val=3)))
-    assert (quick.optimizer.iterations, quick.problem.n_train, quick.validation.n_val) == (2, 2, 3)
+    assert (quick.optimizer.iterations, quick.problem.n_train, quick.validation.n_val) == (4, 2, 3)
 
 
 def test_gradient_over_cmaes_env_steps():

@@ -123,8 +123,9 @@ def _check_readable(path) -> None:
         raise CommandError(f"--config: {err}") from None
 
 
-QUICK = {"optimizer": {"iterations": 2}, "problem": {"n_train": 2}, "validation": {"n_val": 1}}
-"""What ``--quick`` shrinks (a smoke run of the pipeline, not a tuning); the flags given win over it."""
+QUICK = {"optimizer": {"iterations": 4}, "problem": {"n_train": 2}, "validation": {"n_val": 1}}
+"""What ``--quick`` shrinks (a smoke run of the pipeline, not a tuning); the flags given win over it. Four
+iterations: the baselines get the gradient's env-steps, and CMA-ES's smallest generation is 4 evaluations."""
 
 
 def _config(args: argparse.Namespace):
