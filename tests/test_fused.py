@@ -194,3 +194,29 @@ def test_bench_scale_refuses_an_unknown_plant(capsys):
 
     with pytest.raises(ValueError, match="plants must be some of mjx, fused"):
         scale.collect(batches=(2,), steps=2, plants=("warp",))
+
+
+@pytest.mark.slow
+def test_fused_plant_follows_a_calibrated_twin_float64():
+    """A calibrated plant (viscous damping 0.3 N m s/rad, a 2 ms feedback latency): the fused rollout gives the MJX
+    rollout's final state to 1e-9 of its largest entry (measured 1e-16), while the nominal plant's differs by far
+    more (measured 1e-3 rad/s on qd after 40 periods): the damping and latency are modelled, not ignored."""
+    if not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    from gen3jax.control.joint import default_gains
+    from gen3jax.model import gen3
+    from gen3jax.sim import fused_rollout, mjx_rollout, scenarios
+
+    m = gen3()
+    plant = mjx_rollout.make_plant(m, damping=0.3, latency=2)
+    dist = scenarios.ScenarioDist()
+    scn = scenarios.sample(dist, 3, 1, m)._replace(divisor=jnp.ones(3, jnp.int32))
+    cfg = mjx_rollout.RolloutConfig(n_steps=40, max_delay=int(dist.delay[1]), record=False)
+    gains = default_gains(m)
+    ref = mjx_rollout.simulate(plant, cfg, gains, scn)[0]
+    got = fused_rollout.simulate(plant, cfg, gains, scn, engine="xla")[0]
+    nominal = fused_rollout.simulate(mjx_rollout.make_plant(m), cfg, gains, scn, engine="xla")[0]
+    for name in ("qpos", "qvel", "cmd"):
+        a, r, n = (np.asarray(getattr(x, name)) for x in (got, ref, nominal))
+        assert np.abs(a - r).max() <= 1e-9 * np.abs(r).max(), name
+        assert np.abs(n - r).max() > 1e3 * np.abs(a - r).max() + 1e-9, f"{name}: the calibration changes nothing"
