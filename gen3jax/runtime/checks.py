@@ -201,9 +201,10 @@ class Plausibility:
             if not (size > limit).any():
                 return None
         j = int(np.argmax(size / limit))
+        why = (f"more than {HAND_FORCE_N:.0f} N anywhere on the arm gives there" if self.pose_bound
+               else "the loop's max_external_torque")
         return (f"implausible external torque: joint {j + 1} estimated at {e[j]:+.1f} N m, beyond "
-                f"{limit[j]:.1f} N m (more than {HAND_FORCE_N:.0f} N anywhere on the arm gives there: a sensor or "
-                "model fault)")
+                f"{limit[j]:.1f} N m ({why}: a sensor or model fault)")
 
 
 FIX_TOOL = "declare the tool: gen3jax identify, then --tool FILE.json, or --payload-kg KG"
