@@ -98,6 +98,8 @@ def broken(doc, case):
         d["L_c"] = d["L_c"][:6]
     elif case == "inertia":
         d["L_I"][1] = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]
+    elif case == "triangle":  # positive definite, yet no body has it (1 + 1 < 3)
+        d["L_I"][4] = [[0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.0, 0.0, 0.03]]
     elif case == "scale":
         d["sensor_scale"][0] = 5.0
     elif case == "lag":
@@ -112,7 +114,8 @@ def broken(doc, case):
 
 
 @pytest.mark.parametrize("case, names", [
-    ("mass", "dynamics.mass"), ("shape", "dynamics.L_c"), ("inertia", "dynamics.L_I"),
+    ("mass", "dynamics.mass"), ("shape", "dynamics.L_c"), ("inertia", "dynamics.L_I[1]"),
+    ("triangle", "dynamics.L_I[4]: link inertia [kg m^2] violates the triangle inequality"),
     ("scale", "dynamics.sensor_scale"), ("lag", "servo.lag_s"), ("missing", "servo.delay_s: missing"),
     ("string", "dynamics.viscous"), ("unknown", "unknown field colour"),
 ])

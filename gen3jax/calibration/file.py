@@ -25,6 +25,7 @@ import numpy as np
 
 from gen3jax.calibration.servo import ServoFit, feedback_latency, servo_kwargs
 from gen3jax.files import is_number, read_json, write_text_atomic
+from gen3jax.model.types import check_inertia
 from gen3jax.types import N_JOINTS, Gen3jaxError
 
 CALIBRATION_FORMAT = "gen3jax.calibration"
@@ -155,9 +156,12 @@ def _read_dynamics(doc, problems):
             problems.append(f"{name}: must be >= 0")
         elif field == "sensor_scale" and not np.all((a >= SCALE_RANGE[0]) & (a <= SCALE_RANGE[1])):
             problems.append(f"{name}: must lie in [{SCALE_RANGE[0]:g}, {SCALE_RANGE[1]:g}]")
-        elif field == "L_I" and not all(np.allclose(I, I.T, atol=1e-9) and np.all(np.linalg.eigvalsh(I) >= 0)
-                                        for I in a):
-            problems.append(f"{name}: every link inertia must be symmetric positive semi-definite [kg m^2]")
+        elif field == "L_I":
+            for j, I in enumerate(a):  # the model's own rule: symmetric, positive definite, triangle inequality
+                try:
+                    check_inertia(I, f"{name}[{j}]", "link inertia [kg m^2]")
+                except ValueError as err:
+                    problems.append(str(err))
         out[field] = a
     extra = set(doc) - set(DynamicsFit._fields)
     if extra:
