@@ -237,6 +237,15 @@ class CartesianGains(NamedTuple):
     put in: 0.5 J left a 3000 N/m hand at 10 Hz rippling by 106 N, 0.05 J by 0.9 N)."""
     tank_energy: Any = 0.005
     """E_0 [J], shape (): a deficit of the tank that adds one time the damping (up to ``guard_max`` times)."""
+    edge_damping: Any = 1.0
+    """The damping's multiple at the dead zone's edge [1], shape () (1: off): D (1 + (k - 1) e^{-|F| / F_e}) with
+    |F| the dead-zoned force's (moment's) size and F_e the zone's smooth edge (``deadband_width``, scaled with it),
+    so that a push that only just leaves the zone, as noise and a slowly drifting offset do, moves the arm slowly
+    enough for the bias tracker to see it still (:func:`edge_scale`), while a hand's push feels the light damping."""
+    sampled_inertia: Any = 0.0
+    """c: the share of the momentum observer's rate of momentum that is the arm's own acceleration as the sampled
+    torques miss it [1], shape () (:func:`gen3jax.control.stability.sampled_inertia_fraction`; 0: off), taken
+    out of the estimate (:func:`inertial_push`)."""
 
 
 class CartesianState(NamedTuple):
@@ -265,6 +274,9 @@ class CartesianState(NamedTuple):
     """Joint positions of the last sample [rad], shape (7,) (the port's motion is J (q - q_port))."""
     F_port: Any = None
     """The dead-zoned wrench of the last sample [N; N m], base frame, shape (6,)."""
+    inertial: Any = None
+    """The estimate's part that is the arm's own acceleration between samples [N m], shape (7,)
+    (:func:`inertial_push`)."""
 
 
 BOUNDS = {
@@ -300,6 +312,8 @@ BOUNDS = {
     "hold_gain": Bound(0.0, 100.0, "1/s", "below the servo's bandwidth"),
     "tank_max": Bound(0.0, 100.0, "J", "an energy a hand gives the arm in a pull", True),
     "tank_energy": Bound(0.0, 10.0, "J", "a small energy", True),
+    "edge_damping": Bound(1.0, 100.0, "", ">= 1: heavier at the dead zone's edge, never lighter"),
+    "sampled_inertia": Bound(0.0, 1.0, "", "a share of the momentum's rate"),
 }
 """Plausible range of every field (:func:`validate_cartesian_gains`)."""
 SHAPES = {
@@ -311,17 +325,25 @@ SHAPES = {
 
 
 DESIGN_HAND = (1000.0, 30.0)
-"""The hand the damping is designed for at 40 Hz and faster: (K_h [N/m], D_h [N s/m]); stiffer grips are the
-guard's."""
+"""The hand the damping is designed for at periods up to 5 ms (1 kHz): (K_h [N/m], D_h [N s/m]); stiffer grips are
+the guard's."""
 DESIGN_MARGIN_DEG = 45.0
-"""Phase margin of the linearised loop with :data:`DESIGN_HAND` at the default damping, 40 Hz and faster (25 N s/m
-at 1 kHz, 53 at 40 Hz: the hand-set designs that ``gen3jax bench feel`` passed with)."""
+"""Phase margin of the linearised loop with :data:`DESIGN_HAND` at the default damping, periods up to 5 ms (25 N s/m
+at 1 kHz: the hand-set design that ``gen3jax bench feel`` passed with)."""
+LAG_DESIGN_HAND = (200.0, 30.0)
+"""The hand the damping is designed for at periods over 5 ms up to the servo's lag (100 and 40 Hz), with
+:data:`SLOW_MARGIN_DEG`: the softest grip of the feel table (200-3000 N/m), since the printed bound of the softest
+grip is the tightest a law must meet there. Stiffer grips keep their stability through the guard and the passivity
+layer, once the sampled inertia is taken out of the estimate (:func:`inertial_push`): at 40 Hz (18 N s/m, 0.3 kg)
+a 20 cm pull peaked at 12.6 N with a 900 N/m grip and 16 N with 3000 N/m (printed bounds 14.1 and 54 N; measured
+2026-12-25). With the sampled inertia left in, the same damping rang at 4 Hz with a 900 N/m grip, and 53 N s/m (the
+1000 N/m design) took 1.65 times the printed bound of a 266 N/m grip."""
 SLOW_DESIGN_HAND = stability.SOFT_DESIGN_HAND
 """The hand the damping is designed for at periods longer than the servo's lag (20 Hz and slower; 400 N/m,
-30 N s/m): a soft grip sets the feel there (:data:`gen3jax.control.stability.SOFT_DESIGN_HAND`). Not at 40-100 Hz:
-there, with the narrower dead zone of those rates, the lighter damping (21 N s/m at 40 Hz against 53) let an offset
-drifting 0.05 N m/s move the released arm 1.1 m in 60 s (the bias tracker follows only a still arm; 40 and
-49 N s/m kept it under 1 mm: the drift test of ``tests/test_faults_detect.py``)."""
+30 N s/m): a soft grip sets the feel there (:data:`gen3jax.control.stability.SOFT_DESIGN_HAND`); the sampled
+inertia is not taken out there (its share, 0.69 at 20 Hz and 0.93 at 10 Hz, holds for a steady ramp, but the servo
+settles within such a period: at 10 Hz taking it out made a 3400 N/m jerk trip the encoder check and a reversal
+ring by 8 N)."""
 SLOW_MARGIN_DEG = stability.BOUND_MARGIN_DEG
 """Phase margin with :data:`SLOW_DESIGN_HAND` at the default damping (30 degrees): that of the lightest stable feel
 ``gen3jax bench feel`` prints, so the law sits at the printed bound of that hand."""
@@ -333,6 +355,10 @@ HOLD_MARGIN_DEG = 45.0
 """Phase margin of the hold where dropped (:func:`gen3jax.control.stability.hold_margin_deg`)."""
 HOLD_GAIN_MAX = 20.0
 """The hold's gain where the delay allows it [1/s] (faster holds against the servo's spring-back)."""
+INTENT = 0.3
+"""beta of the variable damping from intent (:func:`gen3jax.control.guard.intent_scale`), but at periods over 5 ms
+up to the servo's lag, where it is 0: lowering the damping while the arm accelerates made the arm overshoot the
+hand at the breakaway (at 40 Hz, 18 N s/m: a 266 N/m grip peaked at 13.5 N with it, 10.7 N without)."""
 FAST_FILTER, SLOW_FILTER = (20.0, 200.0), (10.0, 80.0)
 """(wrench cut-off [Hz], observer gain [1/s]) of the 1 kHz design and of the slow one."""
 EDGE_PER_NOISE = (2.0 / 0.594, 0.4 / 0.594)
@@ -357,10 +383,20 @@ def rate_design(dt: float, mass: float) -> dict:
     cutoff, k_o = SLOW_FILTER if slow else FAST_FILTER
     noise = stability.noise_gain(cutoff, k_o, dt)
     soft = dt > stability.SERVO_LAG_S + 1e-9  # periods beyond the servo's lag: 20 Hz and slower
-    hand, margin = (SLOW_DESIGN_HAND, SLOW_MARGIN_DEG) if soft else (DESIGN_HAND, DESIGN_MARGIN_DEG)
+    lag = slow and not soft  # over 5 ms up to the servo's lag: 100 and 40 Hz
+    if soft:
+        hand, margin = SLOW_DESIGN_HAND, SLOW_MARGIN_DEG
+    else:
+        hand, margin = (LAG_DESIGN_HAND, SLOW_MARGIN_DEG) if lag else (DESIGN_HAND, DESIGN_MARGIN_DEG)
     d = stability.lightest_damping(rate, *hand, cutoff, k_o, mass, margin)
-    f_f, f_m = LONG_PERIOD_EDGE if dt > stability.SERVO_LAG_S + 1e-9 else (1.0, 1.0)
-    return dict(cutoff_hz=cutoff, observer_gain=k_o, damping=float(f"{d:.2g}"), noise=noise,
+    d = float(f"{d:.2g}")
+    # at the dead zone's edge the damping of the 1000 N/m design, which kept a drifting offset from moving the arm
+    heavy = float(f"{stability.lightest_damping(rate, *DESIGN_HAND, cutoff, k_o, mass, DESIGN_MARGIN_DEG):.2g}")
+    f_f, f_m = LONG_PERIOD_EDGE if soft else (1.0, 1.0)
+    return dict(cutoff_hz=cutoff, observer_gain=k_o, damping=d, noise=noise, rot_damping=heavy if lag else d,
+                edge_damping=round(max(1.0, heavy / d), 2) if lag else 1.0,
+                sampled_inertia=0.0 if soft else stability.sampled_inertia_fraction(dt),
+                intent=0.0 if lag else INTENT,
                 hold_gain=round(stability.largest_hold_gain(rate, HOLD_GAIN_MAX, HOLD_MARGIN_DEG), 1),
                 edge_f=f_f * EDGE_PER_NOISE[0] * noise, edge_m=f_m * EDGE_PER_NOISE[1] * noise)
 
@@ -399,7 +435,7 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
     slow_tol = max(1.0, r["noise"] / rate_design(0.025, 0.3)["noise"])
     values = dict(
         mass=[mass] * 3 + [0.01] * 3,
-        damping=[r["damping"]] * 3 + [round(0.06 * r["damping"], 2)] * 3,
+        damping=[r["damping"]] * 3 + [round(0.06 * r["rot_damping"], 2)] * 3,
         stiffness=[0.0] * 6,
         deadband=[r["edge_f"] + 0.5, r["edge_m"] + 0.2] if slow else [1.5, 0.3],
         deadband_width=[0.5, 0.2] if slow else [0.5, 0.1],
@@ -424,11 +460,13 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
         guard_relax_s=3.0,
         guard_max=30.0,
         moment_length=0.3,
-        intent=0.3,
+        intent=r["intent"],
         intent_power=0.5,
         hold_gain=r["hold_gain"],
         tank_max=0.05,
         tank_energy=0.005,
+        edge_damping=r["edge_damping"],
+        sampled_inertia=r["sampled_inertia"],
     )
     return CartesianGains(**{k: jnp.asarray(np.asarray(v, dtype=float), dtype=model.dtype) for k, v in values.items()})
 
@@ -465,7 +503,8 @@ def cartesian_init(model: Model, q) -> CartesianState:
     zero6 = jnp.zeros(6, q.dtype)
     return CartesianState(twist=zero6, wrench_f=zero6, guard=osc_guard.guard_init(zero6), W_p_anchor=W_p_T,
                           W_R_anchor=W_R_T, q_hold=q, tank=jnp.zeros((), q.dtype),
-                          passive_log=jnp.zeros((), q.dtype), q_port=q, F_port=zero6)
+                          passive_log=jnp.zeros((), q.dtype), q_port=q, F_port=zero6,
+                          inertial=jnp.zeros(N_JOINTS, q.dtype))
 
 
 def _wrench(g: CartesianGains, cs: CartesianState, J, tau, dt, was_guiding, noise_ratio=1.0):
@@ -493,9 +532,21 @@ def _wrench(g: CartesianGains, cs: CartesianState, J, tau, dt, was_guiding, nois
     return F, lam2, wrench_f, guard, fresh, F_db, s_f, s_m
 
 
+def edge_scale(F_db, width_f, width_m, k):
+    r"""The damping's multiple at the dead zone's edge, shape (6,): :math:`1 + (k - 1)\, e^{-\lVert f \rVert / w_f}`
+    on the three forces and the same with the moment and :math:`w_m` on the three moments; ``F_db`` the dead-zoned
+    wrench [N; N m] (6,), ``width_f`` [N], ``width_m`` [N m] the zone's smooth edges as scaled, ``k`` >= 1 [1].
+    A damping that depends on the force only is still a damping: the virtual mass's energy can only fall by it."""
+    f = jnp.sqrt(jnp.sum(F_db[:3] ** 2))
+    m = jnp.sqrt(jnp.sum(F_db[3:] ** 2))
+    s_f = 1.0 + (k - 1.0) * jnp.exp(-f / width_f)
+    s_m = 1.0 + (k - 1.0) * jnp.exp(-m / width_m)
+    return jnp.concatenate([jnp.broadcast_to(s_f, (3,)), jnp.broadcast_to(s_m, (3,))])
+
+
 def _virtual_twist(g: CartesianGains, cs: CartesianState, guard, R, F_db, W_R_T, W_p_T, dt, passive=1.0):
     """The virtual mass-damper(-spring) of one step in the frame R: (the twist nu* (6,), the guard's multiplier L,
-    the damping D' (6,)); ``passive`` multiplies the damping (the passivity layer's)."""
+    the damping D' (6,)); ``passive`` multiplies the damping (the passivity layer's, and :func:`edge_scale`'s)."""
     F_c = task_space.rotate(R, F_db, inverse=True)
     e = task_space.rotate(R, jnp.concatenate([W_p_T - cs.W_p_anchor,
                                               task_space.rotation_error(W_R_T, cs.W_R_anchor)]), inverse=True)
@@ -558,7 +609,8 @@ def cartesian_command(model: Model, frame: str, dt: float, g: CartesianGains, cs
     tank0 = jnp.where(was_guiding, cs.tank, 0.0)
     tank, passive, passive_log = osc_guard.tank_step(tank0, energy, jnp.where(was_guiding, cs.passive_log, 0.0), dt,
                                                      g.tank_max, g.tank_energy, g.guard_max, g.guard_relax_s)
-    nu_star, level, D_eff = _virtual_twist(g, cs, guard, R, F_db, W_R_T, W_p_T, dt, passive)
+    edge = edge_scale(F_db, s_f * g.deadband_width[0], s_m * g.deadband_width[1], g.edge_damping)
+    nu_star, level, D_eff = _virtual_twist(g, cs, guard, R, F_db, W_R_T, W_p_T, dt, passive * edge)
     tank = osc_guard.tank_credit(tank, (1.0 - 1.0 / passive) * jnp.sum(D_eff * nu_star**2), dt, g.tank_max)
     nu_W = task_space.rotate(R, nu_star, inverse=False)
     w = task_space.limit_weights(model, q, J.T @ nu_W, g.limit_zone, g.limit_weight)
@@ -582,7 +634,7 @@ def cartesian_command(model: Model, frame: str, dt: float, g: CartesianGains, cs
     new = CartesianState(twist=twist, wrench_f=jnp.where(guiding, wrench_f, 0.0), guard=guard,
                          W_p_anchor=cs.W_p_anchor, W_R_anchor=cs.W_R_anchor, q_hold=q_hold,
                          tank=jnp.where(guiding, tank, 0.0), passive_log=jnp.where(guiding, passive_log, 0.0),
-                         q_port=q, F_port=jnp.where(guiding, F_db, 0.0))
+                         q_port=q, F_port=jnp.where(guiding, F_db, 0.0), inertial=cs.inertial)
     return new, jnp.where(guiding, tau_f_null, 0.0), v, {"wrench": F, "level": level, "passive": passive}
 
 
@@ -604,13 +656,34 @@ def noise_ratio(noise):
     return jnp.maximum(rms / (NOISE_ALLOWANCE * DESIGN_TORQUE_NOISE), 1.0)
 
 
+def inertial_push(share, gain, inertial, p, p_prev, dt):
+    r"""The part of the momentum observer's estimate that is the arm's own acceleration [N m], shape (7,):
+    :math:`\iota_k = a\, \iota_{k-1} + (1 - a)\, c\, (p_k - p_{k-1}) / \Delta t`, :math:`a = e^{-K_O \Delta t}`
+    (the observer's own first-order response), ``share`` c [1] ()
+    (:func:`gen3jax.control.stability.sampled_inertia_fraction`), ``gain`` K_O [1/s] (7,), ``inertial`` the last
+    :math:`\iota` [N m] (7,), ``p``, ``p_prev`` the momenta M(q) qd of this sample and the last [kg m^2/s] (7,),
+    ``dt`` [s]. Zero at rest; subtracted from the estimate, it removes the negative mass the sampled torques put
+    in the loop at control periods near the servo's lag and longer (at 40 Hz a pull with a 900 N/m grip rang at
+    4 Hz on it, the estimate 7-9 N above the hand's force while the arm accelerated)."""
+    a = jnp.exp(-gain * dt)
+    return a * inertial + (1.0 - a) * share * (p - p_prev) / dt
+
+
 def cartesian_step(model: Model, config, g: CartesianGains, state: ControllerState, sample: Sample):
-    """The law's sample for the dispatcher: the estimate and its zeroing, then :func:`cartesian_command`."""
+    """The law's sample for the dispatcher: the estimate and its zeroing, less the arm's own acceleration as the
+    sampled observer sees it (:func:`inertial_push`, observer ``"momentum"``), then :func:`cartesian_command`."""
     observer_state, tau_ext, zero, tau_zeroed = torque_observer.estimate(model, config, g.observer_gain, g.zero_speed,
                                                                          state, sample)
-    cart, tau_f, v, _ = cartesian_command(model, config.frame, config.dt, g, state.law_state, state.tau_f,
-                                          state.qd_cmd, sample.q, tau_zeroed, zero.guiding > 0.5,
+    cs = state.law_state
+    if config.observer == "momentum":
+        inertial = inertial_push(g.sampled_inertia, g.observer_gain, cs.inertial, sample.terms.p, state.observer.p,
+                                 config.dt)
+    else:
+        inertial = jnp.zeros_like(tau_zeroed)
+    cart, tau_f, v, _ = cartesian_command(model, config.frame, config.dt, g, cs, state.tau_f,
+                                          state.qd_cmd, sample.q, tau_zeroed - inertial, zero.guiding > 0.5,
                                           state.zero.guiding > 0.5, noise_ratio(zero.noise))
+    cart = cart._replace(inertial=inertial)
     new = ControllerState(tau_ext=tau_ext, tau_f=tau_f, qd_cmd=v, q_anchor=state.q_anchor, observer=observer_state,
                           zero=zero, law_state=cart)
     return new, v

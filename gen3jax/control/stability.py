@@ -46,6 +46,21 @@ BOUND_MARGIN_DEG = 30.0
 with it at :data:`SOFT_DESIGN_HAND` sits at the printed bound of that hand."""
 
 
+def sampled_inertia_fraction(dt: float, servo_lag_s: float = SERVO_LAG_S) -> float:
+    r"""The share [1] of the arm's own rate of momentum that a momentum observer sampled every ``dt`` [s] reads as an
+    external torque, behind a speed servo of lag ``servo_lag_s`` [s]: :math:`c = 1 - x / (e^x - 1)`, :math:`x = \Delta
+    t / T_s` (0.02 at 1 kHz, 0.19 at 100 Hz, 0.42 at 40 Hz, 0.69 at 20 Hz, 0.93 at 10 Hz).
+
+    After each command step the servo's reference accelerates as :math:`a_0 e^{-t / T_s}`, so the torque that
+    drives the arm is largest just after a sample and smallest just before the next one, where the sensors are
+    read: in a steady ramp the trapezoid of the sampled torques is :math:`x / (e^x - 1)` of their mean, which the
+    momentum difference :math:`(p_k - p_{k-1}) / \Delta t` holds in full. The rest, :math:`c\,\Delta p / \Delta t`,
+    is read as a push along the arm's own acceleration: a negative mass in the loop (:math:`c\,\Lambda`, 0.8-2 kg
+    at Home at 40 Hz) that feeds the admittance's own motion back as force."""
+    x = dt / servo_lag_s
+    return float(x / 2.0 if x < 1e-6 else 1.0 - x / math.expm1(x))
+
+
 def feedback_delay_s(rate_hz: float, delay_periods: int = 0) -> float:
     """T_d [s]: half a control period of hold, one physics period of transport, ``delay_periods`` more."""
     n = round(1.0 / (rate_hz * PHYSICS_DT))
