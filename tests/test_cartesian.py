@@ -401,3 +401,57 @@ def test_reversals_retract_and_a_pull_into_a_limit_run_without_a_stop(gains, car
     assert max(peaks[f"retract_{a}"] for a in "xyz") <= 15.0, peaks
     assert max(peaks[f"retract_{a}"] for a in "xyz") / min(peaks[f"retract_{a}"] for a in "xyz") <= 1.5, peaks
     assert peaks["reversal_3000"] <= 15.0, peaks
+
+
+def test_inertial_push_takes_the_arm_own_acceleration_out_of_a_40_hz_estimate():
+    # An untouched arm on the simulated servo (25 ms lag), commanded every 25 ms along a speed ramp and back
+    # (joints 1, 2, 4, 6 to 0.6 rad/s in 0.3 s): the momentum observer sampled at 40 Hz reads part of the arm's own
+    # acceleration as a push (the servo's torque is largest just after each command step, where no sample falls);
+    # inertial_push, with the share of stability.sampled_inertia_fraction, takes most of it out (measured: RMS
+    # 0.171 -> 0.032 N m). Sensor noise off, so that only the sampling is seen; bounds: the raw estimate peaks over
+    # 0.3 N m and the corrected RMS is under a third of the raw one (the share holds for a steady ramp; the ramp's
+    # corners are transients it under- or over-shoots).
+    from gen3jax.control import observer, stability
+    from gen3jax.sim.sensors import SensorParams
+
+    dt, n_phys = 0.025, 25
+    arm = SimArm(MODEL, hand="none", seed=3, sensor=SensorParams(noise_std=0.0))
+    terms_fn = jax.jit(lambda q, qd: observer.dynamics_terms(MODEL, q, qd, need_bias=True, need_mass=False))
+    share = stability.sampled_inertia_fraction(dt)
+    gain = jnp.full(7, 80.0)
+    push = jax.jit(lambda i, p, p0: cartesian.inertial_push(share, gain, i, p, p0, dt))
+    with arm:
+        fb = arm.read()
+        terms = terms_fn(fb.q, fb.qd)
+        obs = observer.observer_init(terms, jnp.asarray(fb.tau))
+        r0, inertial, raw, fixed = obs.r, jnp.zeros(7), [], []
+        profile = np.concatenate([np.linspace(0.0, 0.6, 13), np.linspace(0.6, 0.0, 13), np.zeros(8)])
+        for s in profile:
+            arm.command_velocity(np.array([s, s, 0.0, -s, 0.0, s, 0.0]))
+            for _ in range(n_phys):
+                arm.step()
+            fb = arm.read()
+            terms = terms_fn(fb.q, fb.qd)
+            p_prev = obs.p
+            obs = observer.momentum_observer_step(terms, obs, jnp.asarray(fb.tau), gain, dt)
+            inertial = push(inertial, terms.p, p_prev)
+            raw.append(np.asarray(obs.r - r0))
+            fixed.append(np.asarray(obs.r - r0 - inertial))
+    raw_rms, fixed_rms = np.sqrt(np.mean(np.square(raw))), np.sqrt(np.mean(np.square(fixed)))
+    print(f"40 Hz estimate of an untouched arm on a speed ramp: RMS {raw_rms:.3f} N m raw, {fixed_rms:.3f} corrected")
+    assert np.max(np.abs(raw)) > 0.3, np.max(np.abs(raw))  # measured 0.48 N m (corrected: 0.18)
+    assert fixed_rms < raw_rms / 3.0, (raw_rms, fixed_rms)
+
+
+def test_edge_scale_is_heavy_at_the_dead_zone_edge_and_light_beyond():
+    # k at a wrench just leaving the zone, 1 + (k - 1)/e one smooth edge beyond it, 1 far beyond; forces and
+    # moments each by their own size and edge (closed forms of edge_scale's definition)
+    k, w_f, w_m = 3.0, 0.5, 0.2
+    at_edge = np.asarray(cartesian.edge_scale(jnp.zeros(6), w_f, w_m, k))
+    np.testing.assert_allclose(at_edge, [k] * 6, rtol=1e-6)
+    F = jnp.asarray([0.3, 0.0, 0.4, 0.0, 0.0, 0.0])  # |f| = 0.5 N = one edge, no moment
+    np.testing.assert_allclose(np.asarray(cartesian.edge_scale(F, w_f, w_m, k)),
+                               [1.0 + (k - 1.0) / np.e] * 3 + [k] * 3, rtol=1e-6)
+    far = jnp.asarray([10.0, 0.0, 0.0, 0.0, 0.0, 4.0])
+    np.testing.assert_allclose(np.asarray(cartesian.edge_scale(far, w_f, w_m, k)), [1.0] * 6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(cartesian.edge_scale(jnp.zeros(6), w_f, w_m, 1.0)), [1.0] * 6)  # off

@@ -85,26 +85,43 @@ def test_noise_gain_against_filtered_white_noise(cutoff, gain, dt):
 
 @pytest.mark.parametrize("rate", RATES)
 def test_cartesian_defaults_keep_their_margin_at_every_rate(rate):
-    # Up to 40 Hz the design hand (1000 N/m, 30 N s/m) keeps 45 degrees; at periods longer than the servo's lag
-    # (20, 10 Hz) the soft design hand (400 N/m) keeps the 30 degrees of the bound bench feel prints (two
-    # significant digits of D move either by under 2 degrees); the hold keeps 45, the gains are valid, and 1 kHz
-    # is the hand-set design.
+    # At 1 kHz the design hand (1000 N/m, 30 N s/m) keeps 45 degrees; over 5 ms up to the servo's lag (100, 40 Hz)
+    # the softest grip of the feel table (200 N/m) keeps the 30 degrees of the bound bench feel prints, and at the
+    # dead zone's edge (edge_damping) and on rotation the damping is the 1000 N/m design's (45 degrees); at periods
+    # longer than the servo's lag (20, 10 Hz) the soft design hand (400 N/m) keeps the 30 degrees (two significant
+    # digits of D move either by up to 2.1 degrees: 15.4 to 15 at 100 Hz); the hold keeps 45, the gains are valid,
+    # 1 kHz is the hand-set design; the sampled inertia is taken out up to the servo's lag, intent is off over 5 ms
+    # up to it.
     dt = round(1000.0 / rate) * 1e-3
     g = cartesian.default_cartesian_gains(MODEL, dt)
     cartesian.validate_cartesian_gains(g)
     m, d = float(g.mass[0]), float(g.damping[0])
     soft = dt > stability.SERVO_LAG_S + 1e-9
-    hand, margin = ((cartesian.SLOW_DESIGN_HAND, cartesian.SLOW_MARGIN_DEG) if soft
-                    else (cartesian.DESIGN_HAND, cartesian.DESIGN_MARGIN_DEG))
-    pm = stability.phase_margin_deg(m, d, rate, *hand, float(g.cutoff_hz), float(g.observer_gain[0]))
-    assert margin - 1.0 <= pm <= margin + 2.0, f"{rate:g} Hz: D {d:g} N s/m keeps {pm:.1f} deg"
+    lag = dt > 5e-3 and not soft
+    if soft:
+        hand, margin = cartesian.SLOW_DESIGN_HAND, cartesian.SLOW_MARGIN_DEG
+    else:
+        hand, margin = ((cartesian.LAG_DESIGN_HAND, cartesian.SLOW_MARGIN_DEG) if lag
+                        else (cartesian.DESIGN_HAND, cartesian.DESIGN_MARGIN_DEG))
+    cutoff, k_o = float(g.cutoff_hz), float(g.observer_gain[0])
+    pm = stability.phase_margin_deg(m, d, rate, *hand, cutoff, k_o)
+    assert margin - 2.5 <= pm <= margin + 2.0, f"{rate:g} Hz: D {d:g} N s/m keeps {pm:.1f} deg"
     assert m == pytest.approx(cartesian.SLOW_MASS if soft else (0.3 if dt > 5e-3 else 0.2)), f"{rate:g} Hz: {m} kg"
+    heavy = d * float(g.edge_damping)  # the damping at the dead zone's edge, 1 elsewhere than 100 and 40 Hz
+    assert (float(g.edge_damping) > 2.0) if lag else (float(g.edge_damping) == 1.0), f"{rate:g} Hz"
+    if lag:
+        pm = stability.phase_margin_deg(m, heavy, rate, *cartesian.DESIGN_HAND, cutoff, k_o)
+        assert cartesian.DESIGN_MARGIN_DEG - 1.0 <= pm <= cartesian.DESIGN_MARGIN_DEG + 2.0, f"{rate:g} Hz: {pm:.1f}"
+    assert float(g.damping[3]) == pytest.approx(0.06 * heavy, abs=0.01), f"{rate:g} Hz: rotation"
+    assert float(g.intent) == (0.0 if lag else cartesian.INTENT), f"{rate:g} Hz"
+    c = 0.0 if soft else stability.sampled_inertia_fraction(dt)
+    assert float(g.sampled_inertia) == pytest.approx(c, rel=1e-6), f"{rate:g} Hz"
     assert stability.hold_margin_deg(float(g.hold_gain), rate) >= cartesian.HOLD_MARGIN_DEG - 0.1
     if rate == 1000.0:
         assert (d, m, float(g.hold_gain), float(g.deadband[0])) == (25.0, 0.2, 20.0, 1.5)
     else:  # the dead zone's edge grows with the noise of one sample
         edge = float(g.deadband[0] - g.deadband_width[0])
-        noise = stability.noise_gain(float(g.cutoff_hz), float(g.observer_gain[0]), dt)
+        noise = stability.noise_gain(cutoff, k_o, dt)
         factor = cartesian.LONG_PERIOD_EDGE[0] if rate < 40.0 else 1.0  # beyond the servo's lag
         assert edge == pytest.approx(factor * cartesian.EDGE_PER_NOISE[0] * noise, rel=1e-6)
 
@@ -126,3 +143,26 @@ def test_joint_defaults_scale_with_the_rate():
                                                                                           joint.OBSERVER_GAIN, dt)
         assert np.all(np.asarray(g.deadband) >= floor - 1e-6)
     assert 1.0 < scales[0] < scales[1] < scales[2] < scales[3] < 3.0
+
+
+@pytest.mark.parametrize("x", [0.04, 0.4, 1.0, 2.0, 4.0])
+def test_sampled_inertia_fraction_is_what_the_trapezoid_misses_of_a_steady_ramp(x):
+    # Independent reference: the servo's reference speed follows a command that steps up by one unit each period
+    # h through a lag T (50 exact sub-steps a period); once steady, the trapezoid of the accelerations sampled just
+    # before each step (what the momentum observer integrates) falls short of the period's mean acceleration (the
+    # momentum difference over h) by the fraction c. Tolerance: rounding only (1e-9).
+    T = stability.SERVO_LAG_S
+    h, n = x * T, 50
+    decay = math.exp(-h / n / T)
+    v, a_before, v_start = 0.0, [], []
+    for k in range(int(30.0 / x) + 10):  # the transient e^{-x k} is gone
+        command = float(k + 1)
+        a_before.append((command - 1.0 - v) / T)  # the sample at the period's start sees the last command
+        v_start.append(v)
+        for _ in range(n):
+            v = command + (v - command) * decay
+    mean = (v - v_start[-1]) / h
+    trapezoid = 0.5 * (a_before[-1] + (command - v) / T)  # this period's two samples
+    c = 1.0 - trapezoid / mean
+    assert stability.sampled_inertia_fraction(h) == pytest.approx(c, rel=1e-9, abs=1e-12), (x, c)
+    assert 0.0 < c < 1.0

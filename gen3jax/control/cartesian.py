@@ -14,7 +14,8 @@ Per sample (period :math:`\Delta t`; :math:`r` the external-torque estimate of
 
 .. math::
 
-   \tau &= r - b && \text{zeroed estimate [N m]} \\
+   \tau &= r - b - \iota && \text{zeroed estimate [N m], less the sampled inertia } \iota
+       \text{ (:func:`inertial_push`)} \\
    \lambda^2 &= \lambda_{max}^2 \big(1 - \sigma_{min}^2(J) / \sigma_0^2\big)_+
        && \text{grows near a singularity} \\
    F &= (J J^\top + \lambda^2 I)^{-1} J \tau
@@ -27,9 +28,9 @@ Per sample (period :math:`\Delta t`; :math:`r` the external-torque estimate of
    s_f &= \max\big(1, \lVert A_f \rVert_2 / n_f\big), \quad s_m = \max\big(1, \lVert A_m \rVert_2 / n_m\big)
        && A = (J J^\top + \lambda^2 I)^{-1} J, \text{ rows } A_f, A_m
        \text{ (:func:`~gen3jax.control.task_space.noise_scale`)} \\
-   D' &= D\, L\, \iota\, P, \quad M' = M \sqrt{L}
-       && \text{guard } L \ge 1, \text{ intent } \iota, \text{ passivity } P \ge 1
-       \ (:mod:`gen3jax.control.guard`) \\
+   D' &= D\, L\, i\, P\, E, \quad M' = M \sqrt{L}
+       && \text{guard } L \ge 1, \text{ intent } i, \text{ passivity } P \ge 1
+       \ (:mod:`gen3jax.control.guard`), \text{ edge } E \ge 1 \ (:func:`edge_scale`) \\
    \nu^{*} &= \frac{M' \nu_0 + \Delta t\,(R^\top \tilde F - K\, R^\top e)}{M' + \Delta t D' + \Delta t^2 K}
        && M \dot\nu + D \nu + K e = F, \text{ per axis, frame } R
 
@@ -407,7 +408,13 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
     Damping: the least whose linearised loop (:mod:`gen3jax.control.stability`: the filter, the observer, the
     servo's 25 ms lag, half a period of hold and a period of transport) keeps :data:`DESIGN_MARGIN_DEG` with a
     1000 N/m hand (30 N s/m): 25 N s/m at 1 kHz (0.2 kg: a 20 cm pull in 1 s, 0.375 m/s at its peak, takes about
-    10 N), 44 at 100 Hz and 53 at 40 Hz (0.3 kg). At periods longer than the servo's lag the law sits at the bound
+    10 N). Over 5 ms up to the servo's lag the same with the softest grip of the feel table and the bound's 30
+    degrees (:data:`LAG_DESIGN_HAND`): 15 N s/m at 100 Hz and 18 at 40 Hz (0.3 kg; the 1000 N/m design gave 44 and
+    53), with the sampled inertia taken out of the estimate (``sampled_inertia``, :func:`inertial_push`), no
+    intent (:data:`INTENT`) and the 1000 N/m design's damping at the dead zone's edge (``edge_damping``, 2.9 times)
+    and on rotation (2.6 and 3.2 N m s/rad): an offset drifting 0.05 N m/s on every joint moved the released arm
+    0.4 mm in 60 s at 40 Hz (1.13 m with the light damping on rotation too, the wrist twitching with the noise faster
+    than the bias tracker's still arm). At periods longer than the servo's lag the law sits at the bound
     ``gen3jax bench feel`` prints for a 400 N/m hand (:data:`SLOW_DESIGN_HAND`, 30 degrees, 1 kg:
     :data:`SLOW_MASS`): 27 N s/m at 20 Hz and 34 at 10 Hz (the 1000 N/m design gave 68 and 98: 1.5 times the
     printed bound of a 266 N/m hand); stiffer grips are the guard's and the passivity layer's. Rotation:
@@ -721,6 +728,7 @@ LAW = ControlLaw(
         linked={"deadband": "deadband_width", "null_deadband": "null_deadband_width"},
         constrain=passive_guard,
         multirate=True,
+        floors={"intent": 0.03},  # intent is 0 at 100 and 40 Hz: tuned from there in log space
     ),
 )
 """The Cartesian admittance at the tool (not its stiffness: no spring toward an anchor unless asked)."""
