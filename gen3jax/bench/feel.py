@@ -259,7 +259,7 @@ PULL_ACCEL_M_S2 = 5.7735 * PULL_M / PULL_S**2
 """Peak speed [m/s] and acceleration [m/s^2] of the matrix's minimum-jerk pull (15/8 and 10/sqrt(3) of d/T, d/T^2)."""
 
 
-BOUND_RATES = (1000.0, 40.0, 20.0, 10.0)
+BOUND_RATES = (1000.0, 100.0, 40.0, 20.0, 10.0)
 """The rates whose bounds the report prints [Hz]."""
 
 
