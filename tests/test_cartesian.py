@@ -455,3 +455,20 @@ def test_edge_scale_is_heavy_at_the_dead_zone_edge_and_light_beyond():
     far = jnp.asarray([10.0, 0.0, 0.0, 0.0, 0.0, 4.0])
     np.testing.assert_allclose(np.asarray(cartesian.edge_scale(far, w_f, w_m, k)), [1.0] * 6, atol=1e-6)
     np.testing.assert_allclose(np.asarray(cartesian.edge_scale(jnp.zeros(6), w_f, w_m, 1.0)), [1.0] * 6)  # off
+
+
+def test_tuning_can_move_intent_at_40_hz_where_it_is_0():
+    # intent is 0 at 100 and 40 Hz: its tuning starts from the law's floor in log space (a factor of 0 would stay
+    # 0), so theta moves it, every bound is finite and theta = 0 lies inside them
+    from gen3jax.tuning.params import law_spec
+
+    spec = law_spec("cartesian")
+    base = cartesian.default_cartesian_gains(MODEL, 0.025)
+    assert float(base.intent) == 0.0
+    lo, hi = spec.bounds(base)
+    for field in lo:
+        assert np.all(np.isfinite(lo[field])) and np.all(np.isfinite(hi[field])), field
+        assert np.all(lo[field] <= 0.0) and np.all(hi[field] >= 0.0), field
+    theta = {k: jnp.asarray(v) for k, v in spec.init(jnp.float64).items()}
+    theta["intent"] = jnp.asarray(hi["intent"])
+    assert 0.0 < float(spec.gains(base, theta).intent) <= cartesian.BOUNDS["intent"].hi
