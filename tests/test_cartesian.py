@@ -443,6 +443,20 @@ def test_inertial_push_takes_the_arm_own_acceleration_out_of_a_40_hz_estimate():
     assert fixed_rms < raw_rms / 3.0, (raw_rms, fixed_rms)
 
 
+def test_edge_scale_is_heavy_at_the_dead_zone_edge_and_light_beyond():
+    # k at a wrench just leaving the zone, 1 + (k - 1)/e one smooth edge beyond it, 1 far beyond; forces and
+    # moments each by their own size and edge (closed forms of edge_scale's definition)
+    k, w_f, w_m = 3.0, 0.5, 0.2
+    at_edge = np.asarray(cartesian.edge_scale(jnp.zeros(6), w_f, w_m, k))
+    np.testing.assert_allclose(at_edge, [k] * 6, rtol=1e-6)
+    F = jnp.asarray([0.3, 0.0, 0.4, 0.0, 0.0, 0.0])  # |f| = 0.5 N = one edge, no moment
+    np.testing.assert_allclose(np.asarray(cartesian.edge_scale(F, w_f, w_m, k)),
+                               [1.0 + (k - 1.0) / np.e] * 3 + [k] * 3, rtol=1e-6)
+    far = jnp.asarray([10.0, 0.0, 0.0, 0.0, 0.0, 4.0])
+    np.testing.assert_allclose(np.asarray(cartesian.edge_scale(far, w_f, w_m, k)), [1.0] * 6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(cartesian.edge_scale(jnp.zeros(6), w_f, w_m, 1.0)), [1.0] * 6)  # off
+
+
 def test_tuning_can_move_intent_at_40_hz_where_it_is_0():
     # intent is 0 at 100 and 40 Hz: its tuning starts from the law's floor in log space (a factor of 0 would stay
     # 0), so theta moves it, every bound is finite and theta = 0 lies inside them

@@ -86,8 +86,8 @@ def test_noise_gain_against_filtered_white_noise(cutoff, gain, dt):
 @pytest.mark.parametrize("rate", RATES)
 def test_cartesian_defaults_keep_their_margin_at_every_rate(rate):
     # At 1 kHz the design hand (1000 N/m, 30 N s/m) keeps 45 degrees; over 5 ms up to the servo's lag (100, 40 Hz)
-    # the softest grip of the feel table (200 N/m) keeps the 30 degrees of the bound bench feel prints, and on
-    # rotation the damping is the 1000 N/m design's (45 degrees, 0.06 of it); at periods
+    # the softest grip of the feel table (200 N/m) keeps the 30 degrees of the bound bench feel prints, and at the
+    # dead zone's edge (edge_damping) and on rotation the damping is the 1000 N/m design's (45 degrees); at periods
     # longer than the servo's lag (20, 10 Hz) the soft design hand (400 N/m) keeps the 30 degrees (two significant
     # digits of D move either by up to 2.1 degrees: 15.4 to 15 at 100 Hz); the hold keeps 45, the gains are valid,
     # 1 kHz is the hand-set design; the sampled inertia is taken out up to the servo's lag, intent is off over 5 ms
@@ -107,12 +107,11 @@ def test_cartesian_defaults_keep_their_margin_at_every_rate(rate):
     pm = stability.phase_margin_deg(m, d, rate, *hand, cutoff, k_o)
     assert margin - 2.5 <= pm <= margin + 2.0, f"{rate:g} Hz: D {d:g} N s/m keeps {pm:.1f} deg"
     assert m == pytest.approx(cartesian.SLOW_MASS if soft else (0.3 if dt > 5e-3 else 0.2)), f"{rate:g} Hz: {m} kg"
-    heavy = d  # the damping whose 0.06 is the rotation's: at 100 and 40 Hz that of the 1000 N/m design (45 degrees)
+    heavy = d * float(g.edge_damping)  # the damping at the dead zone's edge, 1 elsewhere than 100 and 40 Hz
+    assert (float(g.edge_damping) > 2.0) if lag else (float(g.edge_damping) == 1.0), f"{rate:g} Hz"
     if lag:
-        heavy = float(g.damping[3]) / 0.06
         pm = stability.phase_margin_deg(m, heavy, rate, *cartesian.DESIGN_HAND, cutoff, k_o)
-        assert cartesian.DESIGN_MARGIN_DEG - 2.5 <= pm <= cartesian.DESIGN_MARGIN_DEG + 2.0, f"{rate:g} Hz: {pm:.1f}"
-        assert heavy > 2.0 * d, f"{rate:g} Hz: rotation {heavy:g} against {d:g}"
+        assert cartesian.DESIGN_MARGIN_DEG - 1.0 <= pm <= cartesian.DESIGN_MARGIN_DEG + 2.0, f"{rate:g} Hz: {pm:.1f}"
     assert float(g.damping[3]) == pytest.approx(0.06 * heavy, abs=0.01), f"{rate:g} Hz: rotation"
     assert float(g.intent) == (0.0 if lag else cartesian.INTENT), f"{rate:g} Hz"
     c = 0.0 if soft else stability.sampled_inertia_fraction(dt)

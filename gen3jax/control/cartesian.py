@@ -28,9 +28,9 @@ Per sample (period :math:`\Delta t`; :math:`r` the external-torque estimate of
    s_f &= \max\big(1, \lVert A_f \rVert_2 / n_f\big), \quad s_m = \max\big(1, \lVert A_m \rVert_2 / n_m\big)
        && A = (J J^\top + \lambda^2 I)^{-1} J, \text{ rows } A_f, A_m
        \text{ (:func:`~gen3jax.control.task_space.noise_scale`)} \\
-   D' &= D\, L\, i\, P, \quad M' = M \sqrt{L}
+   D' &= D\, L\, i\, P\, E, \quad M' = M \sqrt{L}
        && \text{guard } L \ge 1, \text{ intent } i, \text{ passivity } P \ge 1
-       \ (:mod:`gen3jax.control.guard`) \\
+       \ (:mod:`gen3jax.control.guard`), \text{ edge } E \ge 1 \ (:func:`edge_scale`) \\
    \nu^{*} &= \frac{M' \nu_0 + \Delta t\,(R^\top \tilde F - K\, R^\top e)}{M' + \Delta t D' + \Delta t^2 K}
        && M \dot\nu + D \nu + K e = F, \text{ per axis, frame } R
 
@@ -238,6 +238,11 @@ class CartesianGains(NamedTuple):
     put in: 0.5 J left a 3000 N/m hand at 10 Hz rippling by 106 N, 0.05 J by 0.9 N)."""
     tank_energy: Any = 0.005
     """E_0 [J], shape (): a deficit of the tank that adds one time the damping (up to ``guard_max`` times)."""
+    edge_damping: Any = 1.0
+    """The damping's multiple at the dead zone's edge [1], shape () (1: off): D (1 + (k - 1) e^{-|F| / F_e}) with
+    |F| the dead-zoned force's (moment's) size and F_e the zone's smooth edge (``deadband_width``, scaled with it),
+    so that a push that only just leaves the zone, as noise and a slowly drifting offset do, moves the arm slowly
+    enough for the bias tracker to see it still (:func:`edge_scale`), while a hand's push feels the light damping."""
     sampled_inertia: Any = 0.0
     """c: the share of the momentum observer's rate of momentum that is the arm's own acceleration as the sampled
     torques miss it [1], shape () (:func:`gen3jax.control.stability.sampled_inertia_fraction`; 0: off), taken
@@ -308,6 +313,7 @@ BOUNDS = {
     "hold_gain": Bound(0.0, 100.0, "1/s", "below the servo's bandwidth"),
     "tank_max": Bound(0.0, 100.0, "J", "an energy a hand gives the arm in a pull", True),
     "tank_energy": Bound(0.0, 10.0, "J", "a small energy", True),
+    "edge_damping": Bound(1.0, 100.0, "", ">= 1: heavier at the dead zone's edge, never lighter"),
     "sampled_inertia": Bound(0.0, 1.0, "", "a share of the momentum's rate"),
 }
 """Plausible range of every field (:func:`validate_cartesian_gains`)."""
@@ -329,16 +335,16 @@ LAG_DESIGN_HAND = (200.0, 30.0)
 """The hand the damping is designed for at periods over 5 ms up to the servo's lag (100 and 40 Hz), with
 :data:`SLOW_MARGIN_DEG`: the softest grip of the feel table (200-3000 N/m), since the printed bound of the softest
 grip is the tightest a law must meet there. Stiffer grips keep their stability through the guard and the passivity
-layer, once the sampled inertia is taken out of the estimate (:func:`inertial_push`). Measured 2026-12-25, at 40 Hz
-(18 N s/m, 0.3 kg), 20 cm pulls: 10.7 N with a 266 N/m grip, 11.2-12.7 N with 900 N/m, 17.5 N with 3000 N/m
-(printed bounds 10.8, 14.1 and 54 N). With the sampled inertia left in, 22 N s/m rang at 4 Hz with the 900 N/m grip
-(18-20 N), and 53 N s/m (the 1000 N/m design) took 1.65 times the printed bound of the 266 N/m grip."""
+layer, once the sampled inertia is taken out of the estimate (:func:`inertial_push`): at 40 Hz (18 N s/m, 0.3 kg)
+a 20 cm pull peaked at 12.6 N with a 900 N/m grip and 16 N with 3000 N/m (printed bounds 14.1 and 54 N; measured
+2026-12-25). With the sampled inertia left in, the same damping rang at 4 Hz with a 900 N/m grip, and 53 N s/m (the
+1000 N/m design) took 1.65 times the printed bound of a 266 N/m grip."""
 SLOW_DESIGN_HAND = stability.SOFT_DESIGN_HAND
 """The hand the damping is designed for at periods longer than the servo's lag (20 Hz and slower; 400 N/m,
 30 N s/m): a soft grip sets the feel there (:data:`gen3jax.control.stability.SOFT_DESIGN_HAND`); the sampled
 inertia is not taken out there (its share, 0.69 at 20 Hz and 0.93 at 10 Hz, holds for a steady ramp, but the servo
-settles within such a period: at 10 Hz taking it out made a 3400 N/m jerk trip the encoder check, a joint moving
-0.07 rad beyond its measured speed in one period)."""
+settles within such a period: at 10 Hz taking it out made a 3400 N/m jerk trip the encoder check and a reversal
+ring by 8 N)."""
 SLOW_MARGIN_DEG = stability.BOUND_MARGIN_DEG
 """Phase margin with :data:`SLOW_DESIGN_HAND` at the default damping (30 degrees): that of the lightest stable feel
 ``gen3jax bench feel`` prints, so the law sits at the printed bound of that hand."""
@@ -385,10 +391,11 @@ def rate_design(dt: float, mass: float) -> dict:
         hand, margin = (LAG_DESIGN_HAND, SLOW_MARGIN_DEG) if lag else (DESIGN_HAND, DESIGN_MARGIN_DEG)
     d = stability.lightest_damping(rate, *hand, cutoff, k_o, mass, margin)
     d = float(f"{d:.2g}")
-    # on rotation the damping of the 1000 N/m design, which kept a drifting offset from moving the arm
+    # at the dead zone's edge the damping of the 1000 N/m design, which kept a drifting offset from moving the arm
     heavy = float(f"{stability.lightest_damping(rate, *DESIGN_HAND, cutoff, k_o, mass, DESIGN_MARGIN_DEG):.2g}")
     f_f, f_m = LONG_PERIOD_EDGE if soft else (1.0, 1.0)
     return dict(cutoff_hz=cutoff, observer_gain=k_o, damping=d, noise=noise, rot_damping=heavy if lag else d,
+                edge_damping=round(max(1.0, heavy / d), 2) if lag else 1.0,
                 sampled_inertia=0.0 if soft else stability.sampled_inertia_fraction(dt),
                 intent=0.0 if lag else INTENT,
                 hold_gain=round(stability.largest_hold_gain(rate, HOLD_GAIN_MAX, HOLD_MARGIN_DEG), 1),
@@ -404,11 +411,10 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
     10 N). Over 5 ms up to the servo's lag the same with the softest grip of the feel table and the bound's 30
     degrees (:data:`LAG_DESIGN_HAND`): 15 N s/m at 100 Hz and 18 at 40 Hz (0.3 kg; the 1000 N/m design gave 44 and
     53), with the sampled inertia taken out of the estimate (``sampled_inertia``, :func:`inertial_push`), no
-    intent (:data:`INTENT`) and the 1000 N/m design's damping on rotation (2.6 and 3.2 N m s/rad, 0.06 of 44 and
-    53): with the light damping on rotation too, an offset drifting 0.05 N m/s on every joint moved the released
-    arm 1.13 m in 60 s at 40 Hz (the wrist twitched with the noise at 0.16-0.25 rad/s, beyond the bias tracker's
-    still arm, so the tracker stopped following the drift). At periods longer than the servo's lag the law sits at
-    the bound
+    intent (:data:`INTENT`) and the 1000 N/m design's damping at the dead zone's edge (``edge_damping``, 2.9 times)
+    and on rotation (2.6 and 3.2 N m s/rad): an offset drifting 0.05 N m/s on every joint moved the released arm
+    0.4 mm in 60 s at 40 Hz (1.13 m with the light damping on rotation too, the wrist twitching with the noise faster
+    than the bias tracker's still arm). At periods longer than the servo's lag the law sits at the bound
     ``gen3jax bench feel`` prints for a 400 N/m hand (:data:`SLOW_DESIGN_HAND`, 30 degrees, 1 kg:
     :data:`SLOW_MASS`): 27 N s/m at 20 Hz and 34 at 10 Hz (the 1000 N/m design gave 68 and 98: 1.5 times the
     printed bound of a 266 N/m hand); stiffer grips are the guard's and the passivity layer's. Rotation:
@@ -466,6 +472,7 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
         hold_gain=r["hold_gain"],
         tank_max=0.05,
         tank_energy=0.005,
+        edge_damping=r["edge_damping"],
         sampled_inertia=r["sampled_inertia"],
     )
     return CartesianGains(**{k: jnp.asarray(np.asarray(v, dtype=float), dtype=model.dtype) for k, v in values.items()})
@@ -532,9 +539,21 @@ def _wrench(g: CartesianGains, cs: CartesianState, J, tau, dt, was_guiding, nois
     return F, lam2, wrench_f, guard, fresh, F_db, s_f, s_m
 
 
+def edge_scale(F_db, width_f, width_m, k):
+    r"""The damping's multiple at the dead zone's edge, shape (6,): :math:`1 + (k - 1)\, e^{-\lVert f \rVert / w_f}`
+    on the three forces and the same with the moment and :math:`w_m` on the three moments; ``F_db`` the dead-zoned
+    wrench [N; N m] (6,), ``width_f`` [N], ``width_m`` [N m] the zone's smooth edges as scaled, ``k`` >= 1 [1].
+    A damping that depends on the force only is still a damping: the virtual mass's energy can only fall by it."""
+    f = jnp.sqrt(jnp.sum(F_db[:3] ** 2))
+    m = jnp.sqrt(jnp.sum(F_db[3:] ** 2))
+    s_f = 1.0 + (k - 1.0) * jnp.exp(-f / width_f)
+    s_m = 1.0 + (k - 1.0) * jnp.exp(-m / width_m)
+    return jnp.concatenate([jnp.broadcast_to(s_f, (3,)), jnp.broadcast_to(s_m, (3,))])
+
+
 def _virtual_twist(g: CartesianGains, cs: CartesianState, guard, R, F_db, W_R_T, W_p_T, dt, passive=1.0):
     """The virtual mass-damper(-spring) of one step in the frame R: (the twist nu* (6,), the guard's multiplier L,
-    the damping D' (6,)); ``passive`` multiplies the damping (the passivity layer's)."""
+    the damping D' (6,)); ``passive`` multiplies the damping (the passivity layer's, and :func:`edge_scale`'s)."""
     F_c = task_space.rotate(R, F_db, inverse=True)
     e = task_space.rotate(R, jnp.concatenate([W_p_T - cs.W_p_anchor,
                                               task_space.rotation_error(W_R_T, cs.W_R_anchor)]), inverse=True)
@@ -597,7 +616,8 @@ def cartesian_command(model: Model, frame: str, dt: float, g: CartesianGains, cs
     tank0 = jnp.where(was_guiding, cs.tank, 0.0)
     tank, passive, passive_log = osc_guard.tank_step(tank0, energy, jnp.where(was_guiding, cs.passive_log, 0.0), dt,
                                                      g.tank_max, g.tank_energy, g.guard_max, g.guard_relax_s)
-    nu_star, level, D_eff = _virtual_twist(g, cs, guard, R, F_db, W_R_T, W_p_T, dt, passive)
+    edge = edge_scale(F_db, s_f * g.deadband_width[0], s_m * g.deadband_width[1], g.edge_damping)
+    nu_star, level, D_eff = _virtual_twist(g, cs, guard, R, F_db, W_R_T, W_p_T, dt, passive * edge)
     tank = osc_guard.tank_credit(tank, (1.0 - 1.0 / passive) * jnp.sum(D_eff * nu_star**2), dt, g.tank_max)
     nu_W = task_space.rotate(R, nu_star, inverse=False)
     w = task_space.limit_weights(model, q, J.T @ nu_W, g.limit_zone, g.limit_weight)
