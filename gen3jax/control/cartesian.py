@@ -242,7 +242,10 @@ class CartesianGains(NamedTuple):
     """The damping's multiple at the dead zone's edge [1], shape () (1: off): D (1 + (k - 1) e^{-|F| / F_e}) with
     |F| the dead-zoned force's (moment's) size and F_e the zone's smooth edge (``deadband_width``, scaled with it),
     so that a push that only just leaves the zone, as noise and a slowly drifting offset do, moves the arm slowly
-    enough for the bias tracker to see it still (:func:`edge_scale`), while a hand's push feels the light damping."""
+    (:func:`edge_scale`), while a hand's push feels the light damping. At 40 Hz (2.94, the 1000 N/m design's
+    damping at the edge) an offset drifting 0.05 N m/s on every joint moved the released arm 0.38 mm in 60 s, 0.88 mm
+    without it (the drift test of ``tests/test_faults_detect.py``; the rotation's heavier damping took it from
+    1.13 m)."""
     sampled_inertia: Any = 0.0
     """c: the share of the momentum observer's rate of momentum that is the arm's own acceleration as the sampled
     torques miss it [1], shape () (:func:`gen3jax.control.stability.sampled_inertia_fraction`; 0: off), taken
@@ -335,16 +338,16 @@ LAG_DESIGN_HAND = (200.0, 30.0)
 """The hand the damping is designed for at periods over 5 ms up to the servo's lag (100 and 40 Hz), with
 :data:`SLOW_MARGIN_DEG`: the softest grip of the feel table (200-3000 N/m), since the printed bound of the softest
 grip is the tightest a law must meet there. Stiffer grips keep their stability through the guard and the passivity
-layer, once the sampled inertia is taken out of the estimate (:func:`inertial_push`): at 40 Hz (18 N s/m, 0.3 kg)
-a 20 cm pull peaked at 12.6 N with a 900 N/m grip and 16 N with 3000 N/m (printed bounds 14.1 and 54 N; measured
-2026-12-25). With the sampled inertia left in, the same damping rang at 4 Hz with a 900 N/m grip, and 53 N s/m (the
-1000 N/m design) took 1.65 times the printed bound of a 266 N/m grip."""
+layer, once the sampled inertia is taken out of the estimate (:func:`inertial_push`). Measured 2026-12-25, at 40 Hz
+(18 N s/m, 0.3 kg), 20 cm pulls: 10.7 N with a 266 N/m grip, 11.2-12.7 N with 900 N/m, 17.5 N with 3000 N/m
+(printed bounds 10.8, 14.1 and 54 N). With the sampled inertia left in, 22 N s/m rang at 4 Hz with the 900 N/m grip
+(18-20 N), and 53 N s/m (the 1000 N/m design) took 1.65 times the printed bound of the 266 N/m grip."""
 SLOW_DESIGN_HAND = stability.SOFT_DESIGN_HAND
 """The hand the damping is designed for at periods longer than the servo's lag (20 Hz and slower; 400 N/m,
 30 N s/m): a soft grip sets the feel there (:data:`gen3jax.control.stability.SOFT_DESIGN_HAND`); the sampled
 inertia is not taken out there (its share, 0.69 at 20 Hz and 0.93 at 10 Hz, holds for a steady ramp, but the servo
-settles within such a period: at 10 Hz taking it out made a 3400 N/m jerk trip the encoder check and a reversal
-ring by 8 N)."""
+settles within such a period: at 10 Hz taking it out made a 3400 N/m jerk trip the encoder check, a joint moving
+0.07 rad beyond its measured speed in one period)."""
 SLOW_MARGIN_DEG = stability.BOUND_MARGIN_DEG
 """Phase margin with :data:`SLOW_DESIGN_HAND` at the default damping (30 degrees): that of the lightest stable feel
 ``gen3jax bench feel`` prints, so the law sits at the printed bound of that hand."""
@@ -413,8 +416,9 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
     53), with the sampled inertia taken out of the estimate (``sampled_inertia``, :func:`inertial_push`), no
     intent (:data:`INTENT`) and the 1000 N/m design's damping at the dead zone's edge (``edge_damping``, 2.9 times)
     and on rotation (2.6 and 3.2 N m s/rad): an offset drifting 0.05 N m/s on every joint moved the released arm
-    0.4 mm in 60 s at 40 Hz (1.13 m with the light damping on rotation too, the wrist twitching with the noise faster
-    than the bias tracker's still arm). At periods longer than the servo's lag the law sits at the bound
+    0.38 mm in 60 s at 40 Hz (1.13 m with the light damping on rotation too: the wrist twitched with the noise at
+    0.16-0.25 rad/s, beyond the bias tracker's still arm, so the tracker stopped following the drift). At periods
+    longer than the servo's lag the law sits at the bound
     ``gen3jax bench feel`` prints for a 400 N/m hand (:data:`SLOW_DESIGN_HAND`, 30 degrees, 1 kg:
     :data:`SLOW_MASS`): 27 N s/m at 20 Hz and 34 at 10 Hz (the 1000 N/m design gave 68 and 98: 1.5 times the
     printed bound of a 266 N/m hand); stiffer grips are the guard's and the passivity layer's. Rotation:
