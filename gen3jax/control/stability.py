@@ -17,6 +17,10 @@ The hold where dropped, :math:`v = -k_h (q - q_{hold})`, closes :math:`k_h e^{-s
 around each joint; :func:`hold_margin_deg` is its margin at :math:`\omega = k_h` (the crossover without the lag,
 a lower bound on the margin) and :func:`largest_hold_gain` the largest gain that keeps one.
 
+:func:`sampled_inertia_fraction`: the share of the arm's own rate of momentum that a momentum observer sampled once a
+control period reads as a push behind the lagged servo (a negative mass this loop does not hold; the Cartesian law
+takes it out of its estimate up to periods of the servo's lag).
+
 :func:`noise_gain`: how much of the torque sensors' white noise of one sample reaches the wrench after the
 momentum observer (trapezoid input, exact first-order residual) and the wrench filter, an RMS ratio.
 
