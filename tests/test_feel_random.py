@@ -253,6 +253,26 @@ def test_targets_of_the_table_on_synthetic_rows():
     assert next(v for k, v in t.items() if k.startswith("start-up, noise"))["passed"] is True
 
 
+def test_the_hold_ends_at_the_last_gripped_row_not_at_the_let_go():
+    """A hand that holds 3.5 N still and lets go: no ripple and no growth. The let-go's row (the release instant,
+    force 0) is not the hold's; with it the ripple read as the held force itself (3.5 N against its trend)."""
+    from types import SimpleNamespace
+
+    n, k_rel = 3000, 2500  # rows at 1 ms; the hand lets go at row k_rel (t_release = (k_rel + 1) ms rounds there)
+    rng = np.random.default_rng(0)
+    grip = (np.arange(n) < k_rel - 1).astype(float)  # rows up to k_rel - 2 gripped, as the plant's trace has it
+    force = np.where(grip[:, None] > 0.5, np.array([3.5, 0.0, 0.0]) + 1e-3 * rng.normal(size=(n, 3)), 0.0)
+    tr = SimpleNamespace(W_p_T=np.zeros((n, 3)), W_F=force, grip=grip)
+    d = SimpleNamespace(hand={}, t_release=k_rel * 1e-3, rate_hz=1000.0, t_guide=None, params={})
+    out = feel_run.random_figures(d, tr, None, [])
+    assert out["ripple_N"] < 0.01, f"a still hold of 3.5 N read as {out['ripple_N']:.3f} N of ripple"
+    assert out["growth"] < 1.5, out["growth"]
+    bad = force.copy()
+    bad[k_rel - 300:k_rel - 1] += np.array([0.0, 2.0, 0.0]) * np.sin(np.arange(299) * 2 * np.pi / 50)[:, None]
+    out = feel_run.random_figures(d, SimpleNamespace(W_p_T=tr.W_p_T, W_F=bad, grip=grip), None, [])
+    assert out["ripple_N"] == pytest.approx(2.0, abs=0.1), f"a 2 N ripple in the hold read as {out['ripple_N']}"
+
+
 # --- the command ---------------------------------------------------------------------------------
 
 

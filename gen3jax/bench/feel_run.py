@@ -331,7 +331,8 @@ def run_random(d, mode: str, gains_for, controllers: dict, seed: int = 0, calibr
 def random_figures(d, tr, stop_t: float | None, texts) -> dict:
     """The figures of a draw's ground-truth trace ``tr`` (rows at :data:`TRACE_DT`): ``motion_m`` (the tool's
     largest distance from its start [m]; ``motion_before_stop_m`` up to ``stop_t`` [s]), ``drift_m`` (untouched:
-    after the zeroing), the hand's peak force [N], ripple over the hold's last second, growth over the hold,
+    after the zeroing), the hand's peak force [N], ripple over the hold's last second (up to the last gripped row:
+    the let-go's row, with no force, is not the hold's), growth over the hold,
     ``release_motion_m`` over :data:`gen3jax.bench.feel_random.WATCH_S` after the let-go (None when the run did
     not last that long), and for ``t_guide`` draws ``pull_progress`` (the share of the pull followed by its end),
     ``guided``, ``clear_line`` (a logged line before the pull that tells why: :data:`LINE_RE`) and, for a hand on
@@ -360,9 +361,12 @@ def random_figures(d, tr, stop_t: float | None, texts) -> dict:
     if d.t_release is not None:
         k_rel = round(d.t_release / pdt)
         if k_rel <= len(p):
-            held = force[max(0, k_rel - round(RIPPLE_WINDOW_S / pdt)):k_rel]
+            # the hold ends at the last gripped row, as the matrix's (trace_figures): the let-go's own row (the
+            # force 0) is no ripple of the hold
+            k_end = min(k_rel, int(gripped[-1]) + 1) if len(gripped) else k_rel
+            held = force[max(0, k_end - round(RIPPLE_WINDOW_S / pdt)):k_end]
             out["ripple_N"] = metrics.force_ripple_N(held)
-            out["growth"] = metrics.oscillation_growth(force[max(0, k_rel - round(HOLD_S / pdt)):k_rel], 1000.0, band)
+            out["growth"] = metrics.oscillation_growth(force[max(0, k_end - round(HOLD_S / pdt)):k_end], 1000.0, band)
         n_watch = round(WATCH_S / pdt)
         out["release_motion_m"] = (metrics.release_motion_m(tr.W_p_T, k_rel, n_watch)
                                    if k_rel + n_watch <= len(p) and stop_t is None else None)
