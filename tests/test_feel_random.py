@@ -273,6 +273,22 @@ def test_the_hold_ends_at_the_last_gripped_row_not_at_the_let_go():
     assert out["ripple_N"] == pytest.approx(2.0, abs=0.1), f"a 2 N ripple in the hold read as {out['ripple_N']}"
 
 
+@pytest.mark.slow
+def test_a_braced_hand_that_jerked_is_held_without_creep_at_1khz():
+    """Seed 0's draw 22: a braced 4600 N/m hand jerks 3.5 cm out and back in 0.32 s, then holds still for 2 s. The
+    jerk raises the guard's and the passivity layer's damping (up to ~100 times); relaxed over 3 s, the arm crept
+    back to the hand for seconds and the force read 11.7 N of ripple over the hold's last second (2026-12-25). At
+    1 kHz the multipliers relax over 0.5 s (the law at its own damping does not ring there): the hold is still."""
+    from gen3jax.control.laws import get_law
+
+    (d,) = feel_random.draws(0, 23, only="r022")
+    assert d.kind == "jerk" and d.rate_hz == 1000.0 and d.hand["k"] > 4000.0, d
+    row = feel_run.run_random(d, "cartesian", get_law("cartesian").default_gains, {}, seed=0)
+    assert row["stop_reason"] is None, row["stop_reason"]
+    assert row["ripple_N"] <= feel.TARGETS["ripple_N"], f"ripple once held {row['ripple_N']:.2f} N"
+    assert row["growth"] <= feel.TARGETS["growth_max"], row["growth"]
+
+
 # --- the command ---------------------------------------------------------------------------------
 
 

@@ -387,6 +387,12 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
     servo's compliance gives back as a spring-back at the let-go
     (:data:`SLIDE_FRACTION`). Zeroing tolerances grow with the same noise.
 
+    The guard's and the passivity layer's multipliers relax over 0.5 s at 1 kHz, 3 s at periods over 5 ms: after a
+    jerk of a braced 4600 N/m hand the 3 s relaxation held the damping ~100 times up for seconds, and the arm crept
+    back to the hand with up to 180 N (11.7 N of "ripple" once held); at 1 kHz the law at its own damping rang with
+    no hand of the benchmark's randomised seeds 0-6, while at 10 Hz a 0.5 s relaxation let a stiff grip ring again
+    (26-48 N; measured 2026-12-25).
+
     Hold where dropped: 20/s where its loop (the servo's lag and the delay) keeps :data:`HOLD_MARGIN_DEG`, less
     at low rates (10.4/s at 10 Hz, where 20/s rings). Below 200 Hz the least squares are damped to 0.2 below
     sigma 0.15 (Home's sigma_min is 0.159: untouched), which halves the joint speeds that the noise of the
@@ -421,7 +427,7 @@ def default_cartesian_gains(model: Model, dt: float = 1e-3) -> CartesianGains:
         guard_threshold=1.5,
         guard_ratio=0.3,
         guard_rate=8.0,
-        guard_relax_s=3.0,
+        guard_relax_s=3.0 if slow else 0.5,
         guard_max=30.0,
         moment_length=0.3,
         intent=0.3,
