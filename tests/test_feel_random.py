@@ -253,6 +253,42 @@ def test_targets_of_the_table_on_synthetic_rows():
     assert next(v for k, v in t.items() if k.startswith("start-up, noise"))["passed"] is True
 
 
+def test_the_hold_ends_at_the_last_gripped_row_not_at_the_let_go():
+    """A hand that holds 3.5 N still and lets go: no ripple and no growth. The let-go's row (the release instant,
+    force 0) is not the hold's; with it the ripple read as the held force itself (3.5 N against its trend)."""
+    from types import SimpleNamespace
+
+    n, k_rel = 3000, 2500  # rows at 1 ms; the hand lets go at row k_rel (t_release = (k_rel + 1) ms rounds there)
+    rng = np.random.default_rng(0)
+    grip = (np.arange(n) < k_rel - 1).astype(float)  # rows up to k_rel - 2 gripped, as the plant's trace has it
+    force = np.where(grip[:, None] > 0.5, np.array([3.5, 0.0, 0.0]) + 1e-3 * rng.normal(size=(n, 3)), 0.0)
+    tr = SimpleNamespace(W_p_T=np.zeros((n, 3)), W_F=force, grip=grip)
+    d = SimpleNamespace(hand={}, t_release=k_rel * 1e-3, rate_hz=1000.0, t_guide=None, params={})
+    out = feel_run.random_figures(d, tr, None, [])
+    assert out["ripple_N"] < 0.01, f"a still hold of 3.5 N read as {out['ripple_N']:.3f} N of ripple"
+    assert out["growth"] < 1.5, out["growth"]
+    bad = force.copy()
+    bad[k_rel - 300:k_rel - 1] += np.array([0.0, 2.0, 0.0]) * np.sin(np.arange(299) * 2 * np.pi / 50)[:, None]
+    out = feel_run.random_figures(d, SimpleNamespace(W_p_T=tr.W_p_T, W_F=bad, grip=grip), None, [])
+    assert out["ripple_N"] == pytest.approx(2.0, abs=0.1), f"a 2 N ripple in the hold read as {out['ripple_N']}"
+
+
+@pytest.mark.slow
+def test_a_braced_hand_that_jerked_is_held_without_creep_at_1khz():
+    """Seed 0's draw 22: a braced 4600 N/m hand jerks 3.5 cm out and back in 0.32 s, then holds still for 2 s. The
+    jerk raises the guard's and the passivity layer's damping (up to ~100 times); relaxed over 3 s, the arm crept
+    back to the hand for seconds and the force read 11.7 N of ripple over the hold's last second (2026-12-25). At
+    1 kHz the multipliers relax over 0.5 s (the law at its own damping does not ring there): the hold is still."""
+    from gen3jax.control.laws import get_law
+
+    (d,) = feel_random.draws(0, 23, only="r022")
+    assert d.kind == "jerk" and d.rate_hz == 1000.0 and d.hand["k"] > 4000.0, d
+    row = feel_run.run_random(d, "cartesian", get_law("cartesian").default_gains, {}, seed=0)
+    assert row["stop_reason"] is None, row["stop_reason"]
+    assert row["ripple_N"] <= feel.TARGETS["ripple_N"], f"ripple once held {row['ripple_N']:.2f} N"
+    assert row["growth"] <= feel.TARGETS["growth_max"], row["growth"]
+
+
 # --- the command ---------------------------------------------------------------------------------
 
 
