@@ -65,6 +65,84 @@ def test_set_hand_target_blends_to_the_target_and_pulls_as_a_spring_damper():
     assert np.linalg.norm(arm.hand_force) > 10.0, "the hand pulls (tens of newtons at 8 cm)"
 
 
+def _hand_motion(rec):
+    """Per-period hand-point speed [m/s] (n-1,) and acceleration [m/s^2] (n-2,) of a trace, by differences."""
+    v = np.diff(rec.W_p_H, axis=0) / 1e-3
+    return np.linalg.norm(v, axis=1), np.linalg.norm(np.diff(v, axis=0), axis=1) / 1e-3
+
+
+def test_a_late_caller_cannot_step_the_live_hand():
+    """The flake's cause: the hand's move was built from the time and hand point read when the page's thread
+    called, and took effect when that thread got the interpreter back, tens of periods later in simulated time
+    (the 1 kHz loop at SCHED_FIFO ran on): the hand jumped to where the move would be by then (10 mm in one
+    period, 31 N, a "torque sensor fault"). Now the stepping thread starts each move when it takes it. A thread
+    posts a 10 cm mouse drag (1 cm events) while this one steps the arm as fast as it can, the interpreter
+    switching threads every 0.1 ms: the hand stays within its speed and acceleration bounds, whatever the
+    interleaving."""
+    from gen3jax.view.twin import HAND_ACCEL_M_S2, HAND_SPEED_M_S
+
+    arm = SimArm(hand="none", seed=5, trace=True)
+    W_p_T0 = arm.tool_position()
+    kwargs = dict(stiffness=1000.0, blend_s=0.02, max_speed_m_s=HAND_SPEED_M_S, max_accel_m_s2=HAND_ACCEL_M_S2)
+    arm.set_hand_target(W_p_T0, True, **kwargs)
+    done = threading.Event()
+
+    def mouse():
+        rng = np.random.default_rng(0)
+        for k in range(1, 11):
+            time.sleep(float(rng.uniform(0.0, 0.004)))
+            arm.set_hand_target(W_p_T0 + [0.0, 0.01 * k, 0.0], True, **kwargs)
+            sum(i * i for i in range(int(rng.integers(1000, 20000))))  # the page's own Python work
+        done.set()
+
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(1e-4)
+    try:
+        poster = threading.Thread(target=mouse)
+        poster.start()
+        while not done.is_set():
+            arm.step()
+        poster.join()
+    finally:
+        sys.setswitchinterval(switch)
+    for _ in range(1500):  # the rest of the moves (at most ~0.6 s for 10 cm at 0.5 m/s) and a hold
+        arm.step()
+    speed, accel = _hand_motion(arm.trace())
+    # a minimum-jerk move peaks at the bound exactly when the speed bound sets its length: 1e-9 is rounding
+    assert speed.max() <= HAND_SPEED_M_S * (1 + 1e-9), f"hand speed {speed.max():.3f} m/s in one period"
+    # second differences of a quintic sampled at 1 ms: within 0.2 % of its peak acceleration
+    assert accel.max() <= HAND_ACCEL_M_S2 * 1.002, f"hand acceleration {accel.max():.1f} m/s^2"
+    np.testing.assert_allclose(arm.hand_target(), W_p_T0 + [0.0, 0.1, 0.0], atol=1e-12,
+                               err_msg="the hand ends at the last target")
+
+
+def test_live_hand_moves_start_and_end_at_rest_and_a_new_stiffness_keeps_the_force():
+    arm = SimArm(hand="none", seed=4)
+    W_p_T0 = arm.tool_position()
+    arm.set_hand_target(W_p_T0 + [0.0, 0.02, 0.0], True, stiffness=1000.0, blend_s=0.1)
+    arm.step()
+    # the grip takes hold at the tool: the spring starts at zero (only the damper, the arm at rest: ~0)
+    assert np.linalg.norm(arm.hand_force) < 0.5, arm.hand_force
+    for _ in range(49):
+        arm.step()
+    arm.set_hand_target(W_p_T0 + [0.0, 0.04, 0.0], True, blend_s=0.1)  # mid-move: taken when the move ends
+    for _ in range(50):
+        arm.step()
+    np.testing.assert_allclose(arm.hand_target(), W_p_T0 + [0.0, 0.02, 0.0], atol=1e-12,
+                               err_msg="the first move ends where it was going, at its own time")
+    for _ in range(120):
+        arm.step()
+    np.testing.assert_allclose(arm.hand_target(), W_p_T0 + [0.0, 0.04, 0.0], atol=1e-12,
+                               err_msg="then the second target")
+    F0 = arm.hand_force
+    arm.set_hand_target(W_p_T0 + [0.0, 0.04, 0.0], True, stiffness=4000.0)
+    arm.step()
+    # four times the spring at a point 4x nearer the tool: the same force, up to one period of the arm's motion
+    # under a ~40 N pull (the tool moves < 0.05 mm in 1 ms here: 4000 N/m x 0.05 mm = 0.2 N)
+    assert np.linalg.norm(arm.hand_force - F0) < 0.5, (F0, arm.hand_force)
+    assert np.linalg.norm(F0) > 5.0, "the spring pulls before the change"
+
+
 def test_set_hand_target_refuses_bad_input_and_keeps_the_hand():
     arm = SimArm(hand="none")
     before = arm.hand_params

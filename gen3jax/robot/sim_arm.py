@@ -31,6 +31,7 @@ the arm, then raises ``SafetyError``).
 from __future__ import annotations
 
 import functools
+import math
 import time
 from typing import NamedTuple
 
@@ -38,7 +39,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from jax.flatten_util import ravel_pytree
 
 from gen3jax import native, types
 from gen3jax.model import gen3, pose
@@ -129,6 +129,29 @@ class KortexSample(NamedTuple):
     """Measured joint torques in Kortex's (reversed) sign [N m], shape (7,)."""
     fault: int
     """types.FAULT_* flags added on the way (stale)."""
+
+
+MIN_JERK_PEAK_SPEED = 1.875
+"""Peak speed of a minimum-jerk move over its mean speed [1] (the blend's rate 30 s^2 (1 - s)^2 at s = 1/2)."""
+MIN_JERK_PEAK_ACCEL = 10.0 / math.sqrt(3.0)
+"""Peak acceleration of a minimum-jerk move of length d over duration T, times T^2 / d [1] (5.77)."""
+
+
+class LiveHand(NamedTuple):
+    """A live hand's request (:meth:`SimArm.set_hand_target`), as posted."""
+
+    W_p_H: np.ndarray
+    """Where the hand point goes, world frame [m], shape (3,) (read-only)."""
+    grip: bool
+    """Gripping from the request on."""
+    stiffness: float | None
+    """The hand's spring [N/m] (None: unchanged)."""
+    blend_s: float
+    """The move's shortest duration [s]."""
+    max_speed_m_s: float | None
+    """The move's peak speed bound [m/s] (None: none)."""
+    max_accel_m_s2: float | None
+    """The move's peak acceleration bound [m/s^2] (None: none)."""
 
 
 class HandTargetError(types.Gen3jaxError, ValueError):
@@ -228,6 +251,9 @@ class SimArm(base.SimulatedRobot):
         self._cmd = np.zeros(N_JOINTS)
         self._torque_mode = False
         self._k = 0  # physics periods run
+        self._hand_request: LiveHand | None = None  # posted by set_hand_target (any thread) ...
+        self._hand_taken: LiveHand | None = None  # ... and the last one step() took
+        self._hand_busy_until = -math.inf  # when the live hand's current move ends [s]
         self._n = 0  # plant cycles run (the index of the random draws)
         self._t0 = time.monotonic() if self.realtime else 0.0
         # With a delay, the delay line starts with a history at rest (samples of distinct, earlier time
@@ -347,6 +373,8 @@ class SimArm(base.SimulatedRobot):
 
     def step(self) -> None:
         """Advance the physics by one period (1 ms) under the held command and take the next sample."""
+        if self._hand_request is not self._hand_taken:
+            self._take_hand_request(self._hand_request)
         d = self.mj_data
         d.qfrc_applied[:] = self._out[O_TAU]
         if self._pushes is not None:
@@ -474,36 +502,89 @@ class SimArm(base.SimulatedRobot):
         return self._out[O_P_H].copy()
 
     def set_hand_target(self, W_p_H, grip: bool = True, *, stiffness: float | None = None,
-                        blend_s: float = 0.05) -> None:
-        """A live hand (a mouse, a tracker): from now the hand point goes to ``W_p_H`` and stays there.
+                        blend_s: float = 0.05, max_speed_m_s: float | None = None,
+                        max_accel_m_s2: float | None = None) -> None:
+        """A live hand (a mouse, a tracker): the hand point goes to ``W_p_H`` and stays there.
 
-        The hand's path becomes one minimum-jerk segment of ``blend_s`` [s] from the hand point now to
-        ``W_p_H`` (world frame [m], shape (3,)), gripping (``grip``) from now on; ``stiffness`` [N/m]
-        (None: unchanged) within :data:`gen3jax.sim.hand.STIFFNESS_RANGE`. Safe from another thread
-        than the one stepping the arm: the new hand replaces the old one in one assignment.
+        Safe from another thread than the one stepping the arm, however late that thread runs: this call only
+        checks the request and posts it (one assignment); :meth:`step` takes it at the start of a period and
+        builds the hand's move there, in simulated time, from the hand as it is then (:data:`LiveHand`):
+
+        - gripping, the hand first ends its current move (each move starts and ends at rest, so the hand point
+          is continuous in position, speed and acceleration), then moves to ``W_p_H`` along one minimum-jerk
+          segment lasting at least ``blend_s`` [s] and long enough that its peak speed stays within
+          ``max_speed_m_s`` [m/s] and its peak acceleration within ``max_accel_m_s2`` [m/s^2] (None: no bound);
+        - a new ``stiffness`` [N/m] (None: unchanged) within :data:`gen3jax.sim.hand.STIFFNESS_RANGE` is taken
+          with the hand at rest and its point moved so that the spring's force is the same on both sides;
+        - a grip (released -> gripping) takes hold at the tool where it is (no spring force at first), at once;
+          a let-go (gripping -> released) is at once (the force drops to zero).
+
+        ``W_p_H``: world frame [m], shape (3,). A later call replaces a request not yet taken.
 
         Raises:
-          HandTargetError: a target that is not a finite 3-vector, a stiffness out of range or a
-            ``blend_s`` outside [0.001, 1] s (the hand is left as it was).
+          HandTargetError: a target that is not a finite 3-vector, a stiffness out of range, a ``blend_s``
+            outside [0.001, 1] s or a bound that is not positive (the hand is left as it was).
         """
-        W_p_H = np.asarray(W_p_H, dtype=float)
+        W_p_H = np.array(W_p_H, dtype=float)
         if W_p_H.shape != (3,) or not np.all(np.isfinite(W_p_H)):
             raise HandTargetError(f"hand target: must be a finite 3-vector [m], got {W_p_H!r}")
         if not (isinstance(blend_s, int | float) and 1e-3 <= blend_s <= 1.0):
             raise HandTargetError(f"hand target: blend_s must be in [0.001, 1] s, got {blend_s!r}")
-        old = self.params.hand
-        k = float(old.stiffness) if stiffness is None else stiffness
+        lo, hi = hand_model.STIFFNESS_RANGE
+        if stiffness is not None and not (isinstance(stiffness, int | float) and lo <= stiffness <= hi):
+            raise HandTargetError(f"hand target: stiffness must be in [{lo:g}, {hi:g}] N/m, got {stiffness!r}")
+        for name, bound in (("max_speed_m_s", max_speed_m_s), ("max_accel_m_s2", max_accel_m_s2)):
+            if bound is not None and not (isinstance(bound, int | float) and 0.0 < bound < math.inf):
+                raise HandTargetError(f"hand target: {name} must be positive and finite, got {bound!r}")
+        W_p_H.flags.writeable = False
+        self._hand_request = LiveHand(W_p_H, bool(grip), None if stiffness is None else float(stiffness),
+                                      float(blend_s), max_speed_m_s, max_accel_m_s2)
+
+    def _take_hand_request(self, req: LiveHand) -> None:
+        """Build the posted live hand ``req`` (:meth:`set_hand_target`) now, at ``sim_time``, if it can start now
+        (the stepping thread; it never writes the request's slot, so no later request is lost)."""
         t_now = self._k * DT
-        g = 1.0 if grip else 0.0
-        try:
-            hand = hand_model.hand_from_knots([t_now, t_now + blend_s], [self._out[O_P_H], W_p_H], [g, g],
-                                              stiffness=k, damping=float(old.damping), dtype=self.model.dtype)
-        except ValueError as err:
-            raise HandTargetError(f"hand target: {err}") from None
+        old = self.params.hand
+        gripping = bool(self._out[O_GRIP] > 0.5)
+        if req.grip and gripping and t_now < self._hand_busy_until:
+            return  # the hand ends its move first (at rest), then takes the request
+        self._hand_taken = req
+        dtype = np.dtype(self.model.dtype)
+        k_old = float(old.stiffness)
+        k = k_old if req.stiffness is None else req.stiffness
+        W_p_T = self._out[O_P_T]
+        if req.grip and not gripping:
+            W_p0 = W_p_T.copy()  # a grip takes hold at the tool
+        elif req.grip:
+            W_p0 = W_p_T + (k_old / k) * (self._out[O_P_H] - W_p_T)  # the same spring force with the new k
+        else:
+            W_p0 = self._out[O_P_H].copy()
+        d = float(np.linalg.norm(req.W_p_H - W_p0))
+        blend = req.blend_s
+        if req.max_speed_m_s is not None:
+            blend = max(blend, MIN_JERK_PEAK_SPEED * d / req.max_speed_m_s)
+        if req.max_accel_m_s2 is not None:
+            blend = max(blend, math.sqrt(MIN_JERK_PEAK_ACCEL * d / req.max_accel_m_s2))
+        g = 1.0 if req.grip else 0.0
+        pad = hand_model.N_KNOTS - 2
+
+        def const(x):
+            a = np.array(x, dtype=dtype)
+            a.flags.writeable = False  # immutable: the native cycle copies it once
+            return a
+
+        fields = dict(stiffness=const(k), t_knots=const([t_now] + [t_now + blend] * (pad + 1)),
+                      W_p_knots=const([W_p0] + [req.W_p_H] * (pad + 1)), grip_knots=const([g] * (pad + 2)),
+                      circle_radius=const(0.0))
+        if old.W_r_knots is not None:  # a twisting hand holds the orientation its path ended at
+            fields["W_r_knots"] = const(np.repeat(np.asarray(old.W_r_knots)[-1:], pad + 2, axis=0))
+        hand = old._replace(**fields)
         params = self.params._replace(hand=hand)
         if self._native is None:  # the jitted cycle reads the raveled params
-            self._p = ravel_pytree(params)[0]
+            self._p = jnp.asarray(np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(params)]),
+                                  dtype=self._p.dtype)
         self.params, self.hand_params = params, hand
+        self._hand_busy_until = t_now + blend
 
     def servo_reference(self) -> np.ndarray:
         """The servo's shaped speed reference for the next period [rad/s], shape (7,)."""

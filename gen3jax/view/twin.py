@@ -32,8 +32,10 @@ RATES_HZ = (1000.0, 40.0, 20.0, 10.0)
 SEGMENT_S = 60.0
 """Length of one ``run_loop`` call [s] (its log, preallocated, is 22 MB at 1 kHz)."""
 HAND_SPEED_M_S = 0.5
-"""How fast the virtual hand follows the handle [m/s] (a person's hand guiding an arm; a mouse jump would
+"""The virtual hand's peak speed following the handle [m/s] (a person's hand guiding an arm; a mouse jump would
 otherwise be a hand that teleports, a force no hand makes)."""
+HAND_ACCEL_M_S2 = 10.0
+"""The virtual hand's peak acceleration [m/s^2] (a brisk human reach)."""
 MIN_BLEND_S = 0.02
 """The shortest move of the virtual hand to a new handle position [s]."""
 WATCHDOG_PERIODS = 200.0
@@ -236,13 +238,9 @@ class Twin:
           HandTargetError: a target that is not a finite 3-vector (nothing changes).
         """
         arm = self.arm
-        if arm is None:
-            return
-        W_p_H = np.asarray(W_p_H, dtype=float)
-        with np.errstate(invalid="ignore"):
-            distance = float(np.linalg.norm(W_p_H - arm.hand_target()))
-        blend_s = min(1.0, max(MIN_BLEND_S, distance / HAND_SPEED_M_S)) if math.isfinite(distance) else MIN_BLEND_S
-        arm.set_hand_target(W_p_H, grip, stiffness=self.settings.hand_stiffness, blend_s=blend_s)
+        if arm is not None:  # the arm moves the hand in its own (simulated) time, speed and acceleration bounded
+            arm.set_hand_target(W_p_H, grip, stiffness=self.settings.hand_stiffness, blend_s=MIN_BLEND_S,
+                                max_speed_m_s=HAND_SPEED_M_S, max_accel_m_s2=HAND_ACCEL_M_S2)
 
     def stop(self, reason: str = "stopped from the page") -> None:
         """Ask the loop to stop the arm (a signal's request) and to wait for :meth:`resume`."""
