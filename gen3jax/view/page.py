@@ -15,7 +15,6 @@ import io
 import math
 import sys
 import threading
-import time
 
 import numpy as np
 import viser
@@ -23,7 +22,8 @@ import viser
 from gen3jax.control.laws import LAWS
 from gen3jax.model import gen3
 from gen3jax.sim.hand import STIFFNESS_RANGE
-from gen3jax.view.scene import CAMERA_FOV_RAD, CAMERA_LOOK_AT_M, CAMERA_POSITION_M, LINK_COLOR, ArmDrawing
+from gen3jax.view.live import ArmNodes, JointBars, Sent, Updater, add_arm, configure_scene
+from gen3jax.view.scene import LINK_COLOR, ArmDrawing
 from gen3jax.view.twin import (
     FAULTS,
     NOISE_RANGE_NM,
@@ -34,8 +34,6 @@ from gen3jax.view.twin import (
     tunable_fields,
 )
 
-FPS = 40.0
-"""Page updates per second the updater aims at [1/s]."""
 HANDLE_SCALE_M = 0.18
 """Size of the handle's arrows [m] (world units: the page's test aims at them)."""
 FORCE_SCALE_M_PER_N = 0.005
@@ -54,31 +52,22 @@ class Page:
         model = gen3()
         self.drawing = ArmDrawing(model)
         self.q_lower, self.q_upper = np.asarray(model.q_lower, dtype=float), np.asarray(model.q_upper, dtype=float)
-        self.frames_sent = 0
-        self.fps = math.nan
-        self._done = threading.Event()
+        self.sent = Sent()
         self._gripping = False
         self._gain_sliders: dict = {}
         self._build_scene()
         self._build_gui()
-        self._thread = threading.Thread(target=self._update_forever, name="gen3jax-view-page", daemon=True)
+        self.updater = Updater(self.draw, "gen3jax-view-page", on_error=self._page_error)
 
     # --- the scene and the controls -------------------------------------------------------------------
     def _build_scene(self) -> None:
         scene = self.server.scene
-        scene.set_up_direction("+z")
-        camera = self.server.initial_camera
-        camera.position, camera.look_at, camera.fov = CAMERA_POSITION_M, CAMERA_LOOK_AT_M, CAMERA_FOV_RAD
-        camera.up = (0.0, 0.0, 1.0)
-        scene.add_grid("/ground", width=2.0, height=2.0, cell_size=0.1, section_size=0.5)
-        self.link_frames = []
-        for link in self.drawing.links:
-            frame = scene.add_frame(f"/arm/{link.name}", show_axes=False)
-            scene.add_mesh_simple(f"/arm/{link.name}/mesh", link.vertices, link.faces, color=LINK_COLOR,
-                                  side="double")
-            self.link_frames.append(frame)
-        self.tool_marker = scene.add_icosphere("/tool", radius=0.012, color=(40, 120, 230))
-        self.hand_marker = scene.add_icosphere("/hand", radius=0.015, color=HAND_COLOR)
+        configure_scene(self.server)
+        self.arm_nodes = ArmNodes(self.drawing, add_arm(scene, self.drawing, "/arm", LINK_COLOR))
+        self.tool_marker = scene.add_icosphere("/tool", radius=0.012, color=(40, 120, 230), subdivisions=2,
+                                               cast_shadow=False, receive_shadow=False)
+        self.hand_marker = scene.add_icosphere("/hand", radius=0.015, color=HAND_COLOR, subdivisions=2,
+                                               cast_shadow=False, receive_shadow=False)
         self.force_arrow = scene.add_line_segments("/hand_force", np.zeros((1, 2, 3)), (220, 40, 40),
                                                    thickness=0.008)
         self.handle = scene.add_transform_controls("/handle", scale=HANDLE_SCALE_M, disable_rotations=True,
@@ -100,7 +89,7 @@ class Page:
             self.t_cycle = gui.add_text("cycle [us]", "", disabled=True)
             self.t_fps = gui.add_text("page [fps]", "", disabled=True)
             self.t_stop = gui.add_text("stop reason", "", disabled=True)
-            self.joint_bars = [gui.add_progress_bar(50.0, animated=False) for _ in range(7)]
+            self.joint_bars = JointBars(gui, self.q_lower, self.q_upper)
             gui.add_markdown("joints 1-7 above: position within its limits (0-100 %; a continuous joint: angle)")
         with gui.add_folder("Hand"):
             self.c_stiffness = gui.add_slider("stiffness [N/m]", STIFFNESS_RANGE[0], STIFFNESS_RANGE[1], 50.0,
@@ -187,66 +176,64 @@ class Page:
     # --- the updater thread ----------------------------------------------------------------------------
     def start(self) -> Page:
         self.twin.start()
-        self._thread.start()
+        self.updater.start()
         return self
 
-    def _update_forever(self) -> None:
-        period = 1.0 / FPS
-        next_t = time.perf_counter()
-        window_t, window_n = next_t, 0
-        while not self._done.is_set():
-            self.draw()
-            window_n += 1
-            now = time.perf_counter()
-            if now - window_t >= 1.0:
-                self.fps, window_t, window_n = window_n / (now - window_t), now, 0
-            next_t = max(next_t + period, now)
-            self._done.wait(max(0.0, next_t - time.perf_counter()))
+    @property
+    def frames_sent(self) -> int:
+        """Page updates drawn so far."""
+        return self.updater.frames
 
-    def draw(self) -> None:
-        """One page update from the twin's snapshot."""
+    @property
+    def fps(self) -> float:
+        """Scene updates the updater kept over the last second [1/s]."""
+        return self.updater.fps
+
+    def _page_error(self, err: Exception) -> None:
+        self.t_message.value = f"page error: {type(err).__name__}: {err}".splitlines()[0]
+
+    def draw(self, gui: bool = True) -> None:
+        """One page update from the twin's snapshot: the scene where it moved, the text and bars too if ``gui``."""
         snap = self.twin.snapshot()
-        model = self.drawing
+        sent = self.sent
+        hand = snap.W_p_H if self._gripping else snap.W_p_T
+        force = np.nan_to_num(snap.W_F_H)
         with self.server.atomic():
-            if np.all(np.isfinite(snap.q)):
-                positions, quats = model.link_poses(snap.q)
-                for frame, p, wxyz in zip(self.link_frames, positions, quats, strict=True):
-                    frame.position, frame.wxyz = p, wxyz
-                for bar, q, a, b in zip(self.joint_bars, snap.q, self.q_lower, self.q_upper, strict=True):
-                    frac = (q - a) / (b - a) if np.isfinite(b - a) else (math.remainder(q, 2 * math.pi) / math.tau
-                                                                         + 0.5)
-                    bar.value = float(np.clip(100.0 * frac, 0.0, 100.0))
-                    bar.color = "red" if np.isfinite(b - a) and not 0.03 < frac < 0.97 else "blue"
-            if np.all(np.isfinite(snap.W_p_T)):
+            self.arm_nodes.show(snap.q)
+            if sent.moved("tool", snap.W_p_T, 1e-4):
                 self.tool_marker.position = snap.W_p_T
                 if not self._gripping:
                     self.handle.position = snap.W_p_T
-                hand = snap.W_p_H if self._gripping else snap.W_p_T
+            if sent.moved("hand", hand, 1e-4):
                 self.hand_marker.position = hand
-                force = np.nan_to_num(snap.W_F_H)
-                self.force_arrow.points = np.stack([snap.W_p_T, snap.W_p_T + FORCE_SCALE_M_PER_N * force])[None]
-                self.t_tool.value = " ".join(f"{v:+.4f}" for v in snap.W_p_T)
-                self.t_hand.value = " ".join(f"{v:+.4f}" for v in hand)
-            force_n = float(np.linalg.norm(np.nan_to_num(snap.W_F_H)))
-            self.t_force.value = f"{force_n:.2f}  ({' '.join(f'{v:+.1f}' for v in np.nan_to_num(snap.W_F_H))})"
-            zeroing = "guiding" if snap.guiding else "zeroing (keep still)"
-            fault = f", sensor fault {snap.sensor_fault}" if snap.sensor_fault else ""
-            self.t_state.value = f"{snap.phase}, {zeroing}{fault}, t = {snap.t_s:.1f} s"
-            self.t_guard.value = "n/a" if not math.isfinite(snap.guard_level) else f"{snap.guard_level:.2f}x damping"
-            self.t_cycle.value = (f"step {snap.step_us:.0f}, longest gap {snap.cycle_max_us:.0f}; last run overruns "
-                                  f"{snap.overrun_pct:.2f} %")
-            self.t_fps.value = f"{self.fps:.1f}"
-            self.t_stop.value = snap.stop_reason or ""
-            if snap.message:
-                self.t_message.value = snap.message
-        self.frames_sent += 1
+            arrow = np.stack([snap.W_p_T, snap.W_p_T + FORCE_SCALE_M_PER_N * force])[None]
+            if sent.moved("arrow", arrow, 1e-4):
+                self.force_arrow.points = arrow
+            if gui:
+                self._draw_gui(snap, hand, force)
+
+    def _draw_gui(self, snap, hand, force) -> None:
+        text = self.sent.text
+        self.joint_bars.show(snap.q)
+        if np.all(np.isfinite(snap.W_p_T)):
+            text(self.t_tool, " ".join(f"{v:+.4f}" for v in snap.W_p_T))
+            text(self.t_hand, " ".join(f"{v:+.4f}" for v in hand))
+        text(self.t_force, f"{float(np.linalg.norm(force)):.2f}  ({' '.join(f'{v:+.1f}' for v in force)})")
+        zeroing = "guiding" if snap.guiding else "zeroing (keep still)"
+        fault = f", sensor fault {snap.sensor_fault}" if snap.sensor_fault else ""
+        text(self.t_state, f"{snap.phase}, {zeroing}{fault}, t = {snap.t_s:.1f} s")
+        text(self.t_guard, "n/a" if not math.isfinite(snap.guard_level) else f"{snap.guard_level:.2f}x damping")
+        text(self.t_cycle, f"step {snap.step_us:.0f}, longest gap {snap.cycle_max_us:.0f}; last run overruns "
+                           f"{snap.overrun_pct:.2f} %")
+        text(self.t_fps, f"{self.fps:.1f}")
+        text(self.t_stop, snap.stop_reason or "")
+        if snap.message:
+            text(self.t_message, snap.message)
 
     def close(self) -> None:
         """Stop the arm (the loop's stop), then the updater and the server."""
         self.twin.close()
-        self._done.set()
-        if self._thread.is_alive():
-            self._thread.join(2.0)
+        self.updater.close()
         with contextlib.redirect_stdout(io.StringIO()):  # viser's "Server stopped" line
             self.server.stop()
 

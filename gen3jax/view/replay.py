@@ -20,7 +20,8 @@ import viser
 from gen3jax.model import gen3
 from gen3jax.runtime.log import fresh_rows, load_log
 from gen3jax.types import N_JOINTS, Gen3jaxError
-from gen3jax.view.scene import CAMERA_FOV_RAD, CAMERA_LOOK_AT_M, CAMERA_POSITION_M, LINK_COLOR, ArmDrawing
+from gen3jax.view.live import add_arm, configure_scene
+from gen3jax.view.scene import LINK_COLOR, ArmDrawing
 
 MAX_PLOT_POINTS = 2000
 """Points of each plot (the log decimated evenly)."""
@@ -82,13 +83,8 @@ class ReplayPage:
         self.server, self.frames, self.url = server, frames, url
         self.drawing = ArmDrawing(gen3())
         scene, gui = server.scene, server.gui
-        camera = server.initial_camera
-        camera.position, camera.look_at, camera.fov = CAMERA_POSITION_M, CAMERA_LOOK_AT_M, CAMERA_FOV_RAD
-        scene.add_grid("/ground", width=2.0, height=2.0, cell_size=0.1, section_size=0.5)
-        self.link_frames = []
-        for link in self.drawing.links:
-            self.link_frames.append(scene.add_frame(f"/arm/{link.name}", show_axes=False))
-            scene.add_mesh_simple(f"/arm/{link.name}/mesh", link.vertices, link.faces, color=LINK_COLOR, side="double")
+        configure_scene(server)
+        self.link_frames = add_arm(scene, self.drawing, "/arm", LINK_COLOR)
         self.force_arrow = scene.add_line_segments("/hand_force", np.zeros((1, 2, 3)), (220, 40, 40), thickness=0.008)
         t = frames.t_s
         gui.add_markdown(f"**run log replay**: {len(t)} samples, {t[-1]:.2f} s"
