@@ -59,7 +59,7 @@ from gen3jax.cli.common import (
     setup,
     twin_options,
 )
-from gen3jax.cli.view import add_watch_options
+from gen3jax.cli.view import add_watch_options, check_watch_args, guide_watched, interrupt_watched
 from gen3jax.files import JsonInputError, parse_json, read_text
 from gen3jax.runtime.realtime import hold_signals
 from gen3jax.sessions import teach as teach_session
@@ -89,6 +89,7 @@ def _check(args, out_suffix: str = ".png") -> None:
     else:
         control_rate(args.rate, args.robot, args.kortex_mode)
     payload(args)
+    check_watch_args(args)
     if args.robot is not None:
         require_bringup_check(args)
     if args.log:
@@ -194,8 +195,8 @@ def run_track(args) -> int:
         robot, dt, output = _real_arm(args, model)
         config = _config(args, dt, output)
         params = interrupt.interrupt_params(model, config, traj)
-        result = track_session.run_interrupt(robot, model, config, params, duration + 10.0, realtime=True,
-                                             meta={"ip": args.robot}, backend=args.backend)
+        result = interrupt_watched(args, robot, model, config, params, duration + 10.0,
+                                   meta={"ip": args.robot})  # --view: the page
         from gen3jax.runtime.metrics import track_metrics
 
         with hold_signals():  # a Ctrl-C now waits for the log and the JSON
@@ -217,10 +218,7 @@ def run_teach(args) -> int:
         raise CommandError(str(err)) from None
     _check(args, ".npz")
     setup(command_name(args))
-    from gen3jax.cli.view import check_watch_args, guide_watched
     from gen3jax.sessions.drag import simulate_drag
-
-    check_watch_args(args)
 
     model = payload_model(args)
     if args.robot is None:
@@ -280,8 +278,8 @@ def run_replay(args) -> int:
         robot, dt, output = _real_arm(args, model)
         config = _config(args, dt, output)
         params = interrupt.interrupt_params(model, config, traj)
-        result = track_session.run_interrupt(robot, model, config, params, float(traj.t[-1]) + 15.0, realtime=True,
-                                             meta={"ip": args.robot, "file": str(args.file)}, backend=args.backend)
+        result = interrupt_watched(args, robot, model, config, params, float(traj.t[-1]) + 15.0,
+                                   meta={"ip": args.robot, "file": str(args.file)})  # --view: the page
         with hold_signals():  # a Ctrl-C now waits for the log and the JSON
             report = teach_session.replay_report(model, params, result, arrays, meta, args.speed, used)
     if report["speed_used"] < report["speed_requested"] and not args.json:
@@ -344,6 +342,7 @@ def register(subparsers) -> None:
                        help="simulated push, grip time [s], before the run ends (default 1.2)")
     track.add_argument("--push-direction", type=finite, nargs=3, default=(0.0, 1.0, 0.0), metavar=("X", "Y", "Z"),
                        help="simulated push direction, world frame, non-zero (default 0 1 0)")
+    add_watch_options(track)
     track.set_defaults(func=run_track)
 
     teach_parser = subparsers.add_parser(
@@ -373,4 +372,5 @@ def register(subparsers) -> None:
     replay.add_argument("file", metavar="FILE", help="teach file written by gen3jax teach")
     replay.add_argument("--speed", type=SPEED, default=1.0, metavar="S",
                         help="speed factor on the recorded pace, in (0, 4] (default 1)")
+    add_watch_options(replay)
     replay.set_defaults(func=run_replay)

@@ -51,7 +51,8 @@ def run_view(args) -> int:
 
 
 def add_watch_options(p) -> None:
-    """``--view``, ``--view-port``, ``--view-host`` of a command that runs the real arm (drag, track)."""
+    """``--view``, ``--view-port``, ``--view-host`` of a command that runs the real arm (drag, teach, track,
+    replay)."""
     p.add_argument("--view", action="store_true",
                    help="with --robot: watch the arm live in a browser page (measured arm, the model's prediction, "
                         "hand force, limits, guard, zeroing, cycle time, a stop button; needs gen3jax[view])")
@@ -113,6 +114,31 @@ def guide_watched(args, robot, model, mode: str, *, dt: float, output: str, **gu
                                                      backend=guide_kwargs.get("backend", "auto")))
         result = guide(robot, model, mode, rate_hz=1.0 / dt, output=output, controller=controller,
                        signals=page.watch.signals, **guide_kwargs)
+        page.watch.done(result.stop_reason)
+        return result
+    finally:
+        page.close()
+
+
+def interrupt_watched(args, robot, model, config, params, duration_s: float, *, meta: dict):
+    """:func:`gen3jax.sessions.track.run_interrupt` (track, replay) of ``robot``, with ``--view``'s page around it
+    (served before any motion, closed after; the run's stop is the page's); without ``--view``, as is.
+
+    Raises:
+      CommandError: the page cannot be served (:func:`open_watch_page`; the arm never started).
+    """
+    from gen3jax.sessions.track import interrupt_controller, run_interrupt
+
+    dt = float(config.controller.dt)
+    page = open_watch_page(args, dt, config.controller.output)
+    if page is None:
+        return run_interrupt(robot, model, config, params, duration_s, realtime=True, meta=meta,
+                             backend=args.backend)
+    try:
+        controller, trace = interrupt_controller(model, config, True, params=params, backend=args.backend)
+        result = run_interrupt(robot, model, config, params, duration_s, realtime=True, meta=meta,
+                               backend=args.backend, controller=(page.watch.wrap(controller), trace),
+                               signals=page.watch.signals)
         page.watch.done(result.stop_reason)
         return result
     finally:

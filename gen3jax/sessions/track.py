@@ -178,12 +178,13 @@ def attach_trace(log, trace) -> None:
 
 
 def run_interrupt(robot, model, config, params, duration_s: float, *, approach: bool = True, realtime=False,
-                  meta: dict | None = None, backend: str = "auto", controller=None):
+                  meta: dict | None = None, backend: str = "auto", controller=None, signals=None):
     """Run the interrupt machine on ``robot`` with the standard runner; returns the LoopResult (trace in the log).
 
     ``backend`` computes the machine's step (:func:`interrupt_controller`); ``controller``: the
     ``(controller, trace)`` of :func:`interrupt_controller` made beforehand (its build then overlaps
-    what came between, the simulated arm's own), else one is made here.
+    what came between, the simulated arm's own), else one is made here; ``signals``: the run's
+    :class:`gen3jax.runtime.realtime.Signals` (a page's stop), as ``run_loop`` takes it.
     """
     from gen3jax.runtime.loop import LoopConfig, run_loop
 
@@ -193,7 +194,7 @@ def run_interrupt(robot, model, config, params, duration_s: float, *, approach: 
     loop = LoopConfig(rate_hz=1.0 / config.controller.dt, duration_s=duration_s, realtime=realtime,
                       physics_per_cycle=n_phys)
     result = run_loop(robot, controller, params, loop, meta={"target": config.target, "signal": config.signal,
-                                                             **(meta or {})})
+                                                             **(meta or {})}, signals=signals)
     attach_trace(result.log, trace)
     return result
 

@@ -1,4 +1,5 @@
-"""The real arm, watched: what a page shows of a run of :func:`gen3jax.runtime.loop.run_loop` it does not own.
+"""The real arm, watched (``drag``, ``teach``, ``track``, ``replay --robot IP --view``): what a page shows of a run
+of :func:`gen3jax.runtime.loop.run_loop` it does not own.
 
 An :class:`ArmWatch` wraps the run's controller step (:meth:`ArmWatch.wrap`): after each step the loop thread
 swaps in references to the cycle's measured feedback, the controller's state and its command (plain attribute
@@ -37,7 +38,8 @@ class WatchSnapshot(NamedTuple):
     prediction_error_rad: float
     """Largest ``|q - q_pred|`` over the joints [rad]."""
     tau_ext_nm: np.ndarray
-    """The controller's external-torque estimate, its zeroing offset removed [N m], shape (7,)."""
+    """The controller's external-torque estimate, its zeroing offset removed [N m], shape (7,) (NaN: the controller
+    keeps none in reach, the interrupt machine of track and replay)."""
     guard_level: float
     """The oscillation guard's damping multiplier [1] (NaN: the law has none)."""
     guiding: bool
@@ -61,7 +63,7 @@ class _WatchProbe:
 
     def __init__(self, step):
         self.step = step
-        self.feedback = self.state = self.prev_q = self.prev_qd_cmd = self.prev_t = None
+        self.feedback = self.state = self.command = self.prev_q = self.prev_qd_cmd = self.prev_t = None
         self.n, self.step_ns, self.last_ns, self.max_gap_ns = 0, 0, 0, 0
 
     def __call__(self, gains, state, feedback):
@@ -70,10 +72,9 @@ class _WatchProbe:
         t1 = time.perf_counter_ns()
         if self.last_ns:
             self.max_gap_ns = max(self.max_gap_ns, t0 - self.last_ns)
-        old = self.state
-        if old is not None:  # the previous cycle's measurement and command, for the prediction
-            self.prev_q, self.prev_qd_cmd, self.prev_t = self.feedback.q, old.qd_cmd, self.feedback.t
-        self.last_ns, self.step_ns, self.feedback, self.state = t0, t1 - t0, feedback, out[0]
+        if self.command is not None:  # the previous cycle's measurement and command, for the prediction
+            self.prev_q, self.prev_qd_cmd, self.prev_t = self.feedback.q, self.command, self.feedback.t
+        self.last_ns, self.step_ns, self.feedback, self.state, self.command = t0, t1 - t0, feedback, out[0], out[1]
         self.n += 1
         return out
 
@@ -127,13 +128,16 @@ class ArmWatch:
             err = float(np.max(np.abs(q - q_pred)))
         else:
             q_pred, err = nan7, math.nan
-        guard = getattr(state.law_state, "guard", None)
+        # a drag controller's state (a ControllerState); the interrupt machine's (track, replay) is one flat vector
+        zero, law_state = getattr(state, "zero", None), getattr(state, "law_state", None)
+        guard = getattr(law_state, "guard", None)
         level = float(np.exp(float(guard.log_level))) if guard is not None else math.nan
         gap, probe.max_gap_ns = probe.max_gap_ns, 0
+        tau_ext = (np.asarray(state.tau_ext, dtype=float) - np.asarray(zero.offset, dtype=float) if zero is not None
+                   else nan7)
         return WatchSnapshot(
-            phase=phase, t_s=float(fb.t), q=q, q_pred=q_pred, prediction_error_rad=err,
-            tau_ext_nm=np.asarray(state.tau_ext, dtype=float) - np.asarray(state.zero.offset, dtype=float),
-            guard_level=level, guiding=float(state.zero.guiding) > 0.5,
-            sensor_fault=int(float(getattr(state.zero, "fault", 0.0))), feedback_fault=int(fb.fault),
+            phase=phase, t_s=float(fb.t), q=q, q_pred=q_pred, prediction_error_rad=err, tau_ext_nm=tau_ext,
+            guard_level=level, guiding=zero is not None and float(zero.guiding) > 0.5,
+            sensor_fault=int(float(getattr(zero, "fault", 0.0))), feedback_fault=int(fb.fault),
             step_us=probe.step_ns * 1e-3, cycle_max_us=gap * 1e-3, cycles=probe.n,
             stop_reason=self.stop_reason or self.signals.reason)

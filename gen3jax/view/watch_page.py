@@ -109,7 +109,8 @@ class WatchPage:
             self.pred_nodes.show(snap.q_pred)
             if self.arm_nodes.show(snap.q) or (gui and np.all(np.isfinite(snap.q))):
                 tool = self.drawing.tool_position(snap.q)
-                force = tool_force_N(self.drawing, snap.q, np.nan_to_num(snap.tau_ext_nm))
+                force = (tool_force_N(self.drawing, snap.q, snap.tau_ext_nm) if np.all(np.isfinite(snap.tau_ext_nm))
+                         else np.full(3, np.nan))  # the interrupt machine (track, replay) gives no estimate
                 self.last_force_N = force
                 if self.sent.moved("tool", tool, 1e-4):
                     self.tool_marker.position = tool
@@ -118,7 +119,8 @@ class WatchPage:
                     self.force_arrow.points = arrow
                 if gui:
                     text(self.t_tool, " ".join(f"{v:+.4f}" for v in tool))
-                    text(self.t_force, f"{np.linalg.norm(force):.2f}  ({' '.join(f'{v:+.1f}' for v in force)})")
+                    text(self.t_force, f"{np.linalg.norm(force):.2f}  ({' '.join(f'{v:+.1f}' for v in force)})"
+                         if np.all(np.isfinite(force)) else "n/a (this controller has no estimate)")
                     text(self.t_pred, f"{math.degrees(snap.prediction_error_rad):.3f}")
             if not gui:
                 return
