@@ -226,6 +226,36 @@ def test_capsule_mesh_is_closed_and_the_drawing_matches_mujoco():
                                err_msg="the drawn tool where the model's kinematics puts it")
 
 
+def test_the_pages_gains_file_is_an_upload_checked_in_one_line(tmp_path):
+    """The page never reads a path of the server: a gains file comes as the browser's bytes, kept under a fixed name
+    in the page's folder and read by the strict gains reader; a bad one is one line naming the uploaded file."""
+    pytest.importorskip("viser", reason="viser not installed (pip install 'gen3jax[view]')")
+    from gen3jax.control.gains import save_gains
+    from gen3jax.control.laws import get_law
+    from gen3jax.view.page import GAINS_UPLOAD_MAX_BYTES, save_gains_upload
+
+    good = get_law("cartesian").default_gains(gen3(), 1e-3)
+    save_gains(tmp_path / "mine.json", good._replace(mass=np.asarray(good.mass) * 1.5))
+    content = (tmp_path / "mine.json").read_bytes()
+    folder = tmp_path / "page"
+    path = save_gains_upload(folder, "../../etc/mine.json", content, "cartesian", 1000.0)
+    assert path == folder / "uploaded-gains.json", "a fixed name in the page's folder, never the uploaded one"
+    from gen3jax.sessions.drag import drag_gains
+
+    np.testing.assert_allclose(np.asarray(drag_gains(gen3(), "cartesian", path, 1e-3).mass),
+                               1.5 * np.asarray(good.mass), err_msg="the uploaded gains are read back")
+    admittance = get_law("admittance").default_gains(gen3(), 1e-3)
+    save_gains(tmp_path / "joint.json", admittance)
+    for content, words in ((b"", "empty"), (b"{" * 10, "mine.json"), (b"{\"a\": NaN}", "mine.json"),
+                           (b" " * (GAINS_UPLOAD_MAX_BYTES + 1), "more than"),
+                           ((tmp_path / "joint.json").read_bytes(), "not gains for --mode cartesian")):
+        with pytest.raises(TwinError, match=words) as err:
+            save_gains_upload(folder, "mine.json", content, "cartesian", 1000.0)
+        assert "\n" not in str(err.value) and "candidate" not in str(err.value), str(err.value)
+    np.testing.assert_allclose(np.asarray(drag_gains(gen3(), "cartesian", path, 1e-3).mass),
+                               1.5 * np.asarray(good.mass), err_msg="a refused upload leaves the last good one")
+
+
 def test_view_without_viser_says_how_to_install(monkeypatch, capsys):
     from gen3jax.cli import main
 

@@ -100,3 +100,55 @@ def test_view_without_a_robot_or_a_free_address_never_starts_the_arm(command, st
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and err[-1].startswith(f"gen3jax {command[0]}: --view: cannot serve on 192.0.2.1:8080"), err
     assert device.events == [], "nothing was sent to the arm"
+
+
+def test_track_view_watches_the_interrupt_machine_and_its_stop_stops_it(standin, model, monkeypatch, capsys):
+    """``track --robot IP --view``: the page around the interrupt machine (a flat state, no force estimate): its
+    snapshot follows the arm along the task, the force shows as unknown, and its stop is the loop's stop."""
+    from gen3jax.cli import main
+    from gen3jax.view import watch_page
+
+    device = standin.Gen3Device(SimArm(model, q0="home", hand="none", seed=0), feedback_period_ms=5)
+    monkeypatch.setattr(kortex, "KortexArm", functools.partial(KortexArm, clock=device.clock))
+    device.before["RefreshFeedback"] = lambda event: time.sleep(0.002)
+    serve = watch_page.serve_watch
+    pages: list = []
+    monkeypatch.setattr(watch_page, "serve_watch", lambda *a, **k: pages.append(serve(*a, **k)) or pages[-1])
+    seen: dict = {}
+
+    def watcher():
+        deadline = time.monotonic() + 180.0
+        while not pages and time.monotonic() < deadline:
+            time.sleep(0.01)
+        page = pages[0]
+        while page.watch.snapshot().cycles < 50 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        q0 = page.watch.snapshot().q
+        while time.monotonic() < deadline:  # the task moves the arm: wait for 0.05 rad on some joint
+            snap = page.watch.snapshot()
+            if np.max(np.abs(snap.q - q0)) > 0.05:
+                break
+            time.sleep(0.01)
+        seen["moved_rad"] = float(np.max(np.abs(snap.q - q0)))
+        seen["q_gap_rad"] = float(np.max(np.abs(snap.q - device.sim.true_state()[0])))
+        seen["prediction_error_rad"] = snap.prediction_error_rad
+        time.sleep(0.3)  # page frames drawn while it moves
+        seen["force_text"] = page.t_force.value
+        page.press_stop()
+
+    thread = threading.Thread(target=watcher, daemon=True)
+    thread.start()
+    code = main(["track", "--robot", device.ip, "--skip-check", "--json", "--view", "--view-port", "0"])
+    thread.join(10.0)
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)
+    assert code == 1 and report["stop_reason"] == "stopped from the page", report
+    assert f"watching the arm at {pages[0].url}" in captured.err
+    assert seen["moved_rad"] > 0.05, f"the task moved the arm {seen['moved_rad']:.3f} rad while watched"
+    # the snapshot is the last feedback, behind the arm by a few 5 ms feedback periods of a slow task motion
+    assert seen["q_gap_rad"] < 0.02, f"snapshot behind the arm by {seen['q_gap_rad']:.4f} rad"
+    # one-step prediction from the machine's own command (an ideal speed servo): as for drag, < 0.01 rad
+    assert seen["prediction_error_rad"] < 0.01, seen["prediction_error_rad"]
+    assert seen["force_text"].startswith("n/a"), f"the machine keeps no force estimate: {seen['force_text']!r}"
+    assert ("ApplyEmergencyStop",) not in device.events, "the page's stop is the loop's normal stop"
+    assert np.all(device.speeds_deg_s == 0.0), f"the arm left moving: {device.speeds_deg_s}"

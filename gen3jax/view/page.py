@@ -13,7 +13,9 @@ import contextlib
 import dataclasses
 import io
 import math
+import pathlib
 import sys
+import tempfile
 import threading
 
 import numpy as np
@@ -30,6 +32,7 @@ from gen3jax.view.twin import (
     RATES_HZ,
     TOOL_MASS_RANGE_KG,
     Twin,
+    TwinError,
     TwinSettings,
     tunable_fields,
 )
@@ -42,6 +45,8 @@ SWITCH_INTERVAL_S = 2e-4
 """Python's thread switch interval while the page runs [s] (default 5 ms): the loop thread waits at most this
 long for the interpreter when the page's threads hold it."""
 HAND_COLOR = (235, 120, 40)
+GAINS_UPLOAD_MAX_BYTES = 2**20
+"""The largest gains file the page takes [bytes] (a tuned file is a few kB)."""
 
 
 class Page:
@@ -53,6 +58,8 @@ class Page:
         self.drawing = ArmDrawing(model)
         self.q_lower, self.q_upper = np.asarray(model.q_lower, dtype=float), np.asarray(model.q_upper, dtype=float)
         self.sent = Sent()
+        self.gains_path = twin.settings.gains_path
+        self._upload_dir = tempfile.TemporaryDirectory(prefix="gen3jax-view-")
         self._gripping = False
         self._gain_sliders: dict = {}
         self._build_scene()
@@ -102,7 +109,13 @@ class Page:
             self.c_law.on_update(lambda _e: self._law_changed())
             self.c_rate = gui.add_dropdown("rate [Hz]", tuple(f"{r:g}" for r in RATES_HZ),
                                            initial_value=f"{s.rate_hz:g}")
-            self.c_gains_file = gui.add_text("gains file", s.gains_path or "")
+            # a gains file comes from the browser (an upload), never from a path of the server: the page may be
+            # served to a lab network (--host 0.0.0.0); the command line's --gains is the operator's
+            self.c_gains_file = gui.add_text("gains file", s.gains_path or "(defaults)", disabled=True)
+            self.c_gains_upload = gui.add_upload_button("upload a gains file (JSON)", mime_type="application/json")
+            self.c_gains_upload.on_upload(lambda _e: self._gains_uploaded())
+            self.b_gains_default = gui.add_button("default gains")
+            self.b_gains_default.on_click(lambda _e: self._gains_cleared())
             self.gains_folder = gui.add_folder("gains (times the default)")
             self._make_gain_sliders(s.law)
         with gui.add_folder("Arm"):
@@ -154,6 +167,22 @@ class Page:
         self._send_hand(np.asarray(self.handle.position, dtype=float) if self._gripping
                         else self.twin.snapshot().W_p_T)
 
+    def _gains_uploaded(self) -> None:
+        upload = self.c_gains_upload.value
+        try:
+            self.gains_path = str(save_gains_upload(self._upload_dir.name, upload.name, upload.content,
+                                                    self.c_law.value, float(self.c_rate.value)))
+        except TwinError as err:
+            self.t_message.value = str(err)
+            return
+        self.c_gains_file.value = upload.name
+        self.t_message.value = f"gains file {upload.name}: read; apply to run with it"
+
+    def _gains_cleared(self) -> None:
+        self.gains_path = None
+        self.c_gains_file.value = "(defaults)"
+        self.t_message.value = "default gains: apply to run with them"
+
     def _law_changed(self) -> None:
         self._make_gain_sliders(self.c_law.value)
 
@@ -162,7 +191,7 @@ class Page:
         factors = tuple((f, float(sl.value)) for f, sl in self._gain_sliders.items() if float(sl.value) != 1.0)
         new = dataclasses.replace(
             s, law=self.c_law.value, rate_hz=float(self.c_rate.value), factors=factors,
-            gains_path=self.c_gains_file.value.strip() or None, tool_mass_kg=float(self.c_tool.value),
+            gains_path=self.gains_path, tool_mass_kg=float(self.c_tool.value),
             tool_declared=bool(self.c_declared.value), sensor_noise_nm=float(self.c_noise.value),
             fault=self.c_fault.value, hand_stiffness=float(self.c_stiffness.value))
         try:
@@ -236,6 +265,38 @@ class Page:
         self.updater.close()
         with contextlib.redirect_stdout(io.StringIO()):  # viser's "Server stopped" line
             self.server.stop()
+        self._upload_dir.cleanup()
+
+
+def save_gains_upload(folder, name: str, content: bytes, law: str, rate_hz: float) -> pathlib.Path:
+    """A gains file uploaded from the browser, checked and kept in ``folder`` (the page's own temporary folder,
+    under a fixed name: the uploaded name is shown, never used as a path); returns its path.
+
+    ``content``: the file's bytes (at most :data:`GAINS_UPLOAD_MAX_BYTES`); it must hold gains of ``law`` for the
+    control rate ``rate_hz`` [Hz] (:func:`gen3jax.sessions.drag.drag_gains`, the strict JSON reader).
+
+    Raises:
+      TwinError: one line naming the uploaded file (empty, too large, not JSON, not gains of the law, other rates).
+    """
+    from gen3jax.files import write_atomic
+    from gen3jax.sessions.drag import drag_gains
+
+    shown = repr(name) if name else "(no name)"
+    if not content:
+        raise TwinError(f"gains file {shown}: empty")
+    if len(content) > GAINS_UPLOAD_MAX_BYTES:
+        raise TwinError(f"gains file {shown}: {len(content)} bytes, more than {GAINS_UPLOAD_MAX_BYTES} for gains")
+    path = pathlib.Path(folder) / "uploaded-gains.json"
+    candidate = pathlib.Path(folder) / "candidate-gains.json"
+    write_atomic(candidate, lambda f: f.write(content))
+    try:
+        drag_gains(gen3(), law, candidate, 1.0 / rate_hz)
+    except (OSError, ValueError) as err:
+        candidate.unlink(missing_ok=True)
+        line = str(err).replace(str(candidate), shown).splitlines()[0]
+        raise TwinError(f"gains file {shown}: {line}" if shown not in line else line) from None
+    candidate.replace(path)
+    return path
 
 
 def serve(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1", port: int = 8080,  # noqa: B008
