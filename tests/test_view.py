@@ -183,6 +183,52 @@ def test_twin_stop_is_the_loops_stop_and_holds():
     assert not twin._thread.is_alive(), "close() ends the loop thread"
 
 
+@pytest.mark.slow
+def test_twin_records_a_dragged_motion_replays_it_and_tracks_the_task(tmp_path, monkeypatch):
+    """The page's teach, replay and track (the library's save_recording and interrupt machine on the twin's arm):
+    a recording of a 6 cm drag is saved and replayed (the arm goes back along it), track moves the arm and ends
+    in drag again. Slow: it compiles the interrupt machine."""
+    from gen3jax.control.teach import load_teach
+    from gen3jax.view import twin as twin_module
+    from gen3jax.view.twin import Twin
+
+    monkeypatch.setattr(twin_module, "TEACH_FILE", str(tmp_path / "teach.npz"))
+    monkeypatch.setattr(twin_module, "SESSION_TAIL_S", 1.0)
+    twin = Twin(TwinSettings(seed=2)).start()
+    try:
+        _wait(lambda: twin.snapshot().guiding, 120.0, "guiding (zeroing done)")
+        before = twin._probe
+        twin.start_recording()
+        # the recording is a new run of the loop: it zeroes again first
+        _wait(lambda: twin._probe is not before and twin.snapshot().recording and twin.snapshot().guiding, 60.0,
+              "the recording run, guiding")
+        W_p_T0 = twin.snapshot().W_p_T
+        twin.set_hand(W_p_T0 + [0.0, 0.06, 0.0], True)
+        _wait(lambda: twin.snapshot().W_p_T[1] > W_p_T0[1] + 0.05, 30.0, "the drag")
+        twin.set_hand(twin.snapshot().W_p_T, False)  # let go
+        time.sleep(0.5)
+        twin.stop_recording()
+        _wait(lambda: not twin.snapshot().recording and twin.settings.replay_path is not None, 60.0, "the save")
+        assert twin.snapshot().message.startswith("recorded"), twin.snapshot().message
+        traj, _, _ = load_teach(twin.settings.replay_path, gen3())
+        end = twin.snapshot().W_p_T
+        twin.start_session("replay")
+        _wait(lambda: twin.snapshot().session.startswith("replay:"), 300.0, "the replay's first cycles")
+        # the replay approaches its first point (where the drag began, 6 cm back along -y), then replays the drag
+        _wait(lambda: twin.snapshot().W_p_T[1] < end[1] - 0.04, 60.0, "the approach back to the recording's start")
+        _wait(lambda: twin.snapshot().session == "drag" and twin.snapshot().phase == "running", 60.0,
+              "the replay's end, then drag again")
+        assert abs(twin.snapshot().W_p_T[1] - end[1]) < 0.01, "the replay ends where the recording ended (1 cm)"
+        twin.start_session("track")
+        _wait(lambda: twin.snapshot().session.startswith("track:"), 300.0, "the track's first cycles")
+        q0 = twin.snapshot().q
+        _wait(lambda: np.max(np.abs(twin.snapshot().q - q0)) > 0.1, 60.0, "the task moving the arm")
+        stats = [st for s, st in twin.results if s.session != "drag"]
+        assert all(st.n_cycles > 0 for st in stats), "the sessions ran in the loop"
+    finally:
+        twin.close()
+
+
 # --- the twin's settings and the drawing -------------------------------------------------------------------------
 @pytest.mark.parametrize("change, words", [
     ({"law": "pid"}, "law: must be one of"), ({"rate_hz": 500.0}, "rate: must be one of"),
@@ -323,6 +369,24 @@ RECORDER = """() => {
 }"""
 
 
+FRAME_COUNTER = """(() => {
+  window.frameTimes = [];
+  const tick = (t) => { window.frameTimes.push(t); requestAnimationFrame(tick); };
+  requestAnimationFrame(tick);
+})()"""
+"""Every requestAnimationFrame callback's time stamp [ms], from the page's first frame on."""
+FPS_WINDOW_S = float(os.environ.get("GEN3JAX_VIEW_FPS_S", "6"))
+"""How long the browser test moves the handle to count the page's frames [s] (>= 5; the median of 1 s windows)."""
+
+
+def _median_fps(times_ms, t0_ms: float, t1_ms: float) -> tuple[float, list]:
+    """Median frames per second over the whole 1 s windows of [t0, t1] [ms], and the per-window counts."""
+    t = np.asarray(times_ms, dtype=float)
+    starts = np.arange(t0_ms, t1_ms - 1000.0 + 1e-9, 1000.0)
+    counts = [int(np.sum((t >= a) & (t < a + 1000.0))) for a in starts]
+    return float(np.median(counts)) if counts else math.nan, counts
+
+
 def _parse(rows):
     """(wall [s], sim t [s], tool (n, 3), hand (n, 3), force [N], states, stop reasons) of the recorder's rows."""
     wall, t, tool, hand, force, states, reasons = [], [], [], [], [], [], []
@@ -366,6 +430,7 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
                                                            args=CHROMIUM_ARGS,
                                                            viewport={"width": size[0], "height": size[1]})
             page = browser.new_page()
+            page.add_init_script(FRAME_COUNTER)
             page.goto(f"http://127.0.0.1:{port}")
             page.evaluate(RECORDER)
             page.wait_for_function("() => window.rec.length && window.rec.at(-1)[4].includes('guiding')",
@@ -386,6 +451,17 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
                 page.screenshot(path=str(ROOT / "runs" / "view_test_failed.png"))
                 pytest.fail(f"the tool did not follow the drag from {W_p_T0} (pixels {x0:.0f},{y0:.0f} -> "
                             f"{x1:.0f},{y1:.0f}); the page shows {page.evaluate('window.rec.at(-1)')}")
+            # the page's frame rate, the scene moving: the handle swept +-3 cm about +10 cm for FPS_WINDOW_S
+            t0_ms, t_end = page.evaluate("performance.now()"), time.perf_counter() + FPS_WINDOW_S
+            while time.perf_counter() < t_end:
+                dy = 0.1 + 0.03 * math.sin(2 * math.pi * 0.5 * (t_end - time.perf_counter()))
+                page.mouse.move(*_pixel(grab + [0.0, dy, 0.0], size))
+                page.wait_for_timeout(40)
+            t1_ms = page.evaluate("performance.now()")
+            fps_median, fps_windows = _median_fps(page.evaluate("window.frameTimes"), t0_ms, t1_ms)
+            page.mouse.move(x1, y1)
+            page.wait_for_function(f"() => Math.abs(parseFloat(window.rec.at(-1)[2].split(' ')[1]) - "
+                                   f"{W_p_T0[1] + 0.1}) < 0.01", timeout=60_000)
             page.mouse.up()  # the hand keeps its grip at the handle (the page's "gripping" stays on)
             page.wait_for_timeout(1500)
             (ROOT / "runs").mkdir(exist_ok=True)
@@ -426,5 +502,6 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
     fps = (len(running) - 1) / (wall[running[-1]] - wall[running[0]])  # distinct page states shown per second
     ran = [line for line in out.splitlines() if "ran cartesian at 1000 Hz" in line]
     assert ran, out
-    print(f"\nview: address after {start_s:.1f} s; page {fps:.1f} updates/s; tool within 10 % {follow_s:.2f} s after "
-          f"the hand; {ran[-1]}")
+    print(f"\nview: address after {start_s:.1f} s; page {fps:.1f} updates/s shown; browser {fps_median:g} frames/s "
+          f"(median of {len(fps_windows)} 1 s windows {fps_windows}, the handle moving); tool within 10 % "
+          f"{follow_s:.2f} s after the hand; {ran[-1]}")

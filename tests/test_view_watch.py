@@ -102,6 +102,12 @@ def test_view_without_a_robot_or_a_free_address_never_starts_the_arm(command, st
     assert device.events == [], "nothing was sent to the arm"
 
 
+def _angle_gap(a, b) -> np.ndarray:
+    """|a - b| [rad] of joint angles, (7,), modulo a turn (feedback wraps continuous joints, MuJoCo does not)."""
+    return np.abs(np.remainder(np.asarray(a) - np.asarray(b) + np.pi, 2 * np.pi) - np.pi)
+
+
+@pytest.mark.slow  # it compiles the interrupt machine
 def test_track_view_watches_the_interrupt_machine_and_its_stop_stops_it(standin, model, monkeypatch, capsys):
     """``track --robot IP --view``: the page around the interrupt machine (a flat state, no force estimate): its
     snapshot follows the arm along the task, the force shows as unknown, and its stop is the loop's stop."""
@@ -126,11 +132,11 @@ def test_track_view_watches_the_interrupt_machine_and_its_stop_stops_it(standin,
         q0 = page.watch.snapshot().q
         while time.monotonic() < deadline:  # the task moves the arm: wait for 0.05 rad on some joint
             snap = page.watch.snapshot()
-            if np.max(np.abs(snap.q - q0)) > 0.05:
+            if np.max(_angle_gap(snap.q, q0)) > 0.05:
                 break
             time.sleep(0.01)
-        seen["moved_rad"] = float(np.max(np.abs(snap.q - q0)))
-        seen["q_gap_rad"] = float(np.max(np.abs(snap.q - device.sim.true_state()[0])))
+        seen["moved_rad"] = float(np.max(_angle_gap(snap.q, q0)))
+        seen["q_gap_rad"] = float(np.max(_angle_gap(snap.q, device.sim.true_state()[0])))
         seen["prediction_error_rad"] = snap.prediction_error_rad
         time.sleep(0.3)  # page frames drawn while it moves
         seen["force_text"] = page.t_force.value

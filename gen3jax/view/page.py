@@ -125,6 +125,21 @@ class Page:
             self.c_noise = gui.add_slider("sensor noise [N m]", NOISE_RANGE_NM[0], NOISE_RANGE_NM[1], 0.05,
                                           s.sensor_noise_nm)
             self.c_fault = gui.add_dropdown("sensor fault", tuple(FAULTS), initial_value=s.fault)
+        with gui.add_folder("Teach, replay, track"):
+            gui.add_markdown("**record** a motion you drag, then **replay** it; **track** a task. Replay and "
+                             "track yield to the hand (drag the handle to push), hold, and return.")
+            self.b_record = gui.add_button("record")
+            self.b_record.on_click(lambda _e: self._twin_call(self.twin.start_recording, "recording: drag the arm"))
+            self.b_record_stop = gui.add_button("stop recording")
+            self.b_record_stop.on_click(lambda _e: self._twin_call(self.twin.stop_recording, "saving the recording"))
+            self.b_replay = gui.add_button("replay the recording")
+            self.b_replay.on_click(lambda _e: self._twin_call(lambda: self.twin.start_session("replay"),
+                                                              "replay: approaching its first point"))
+            self.b_track = gui.add_button("track the task")
+            self.b_track.on_click(lambda _e: self._twin_call(lambda: self.twin.start_session("track"),
+                                                             "track: approaching the task's start"))
+            self.b_drag = gui.add_button("drag (end the task)")
+            self.b_drag.on_click(lambda _e: self._twin_call(lambda: self.twin.start_session("drag"), "dragged"))
         self.b_apply = gui.add_button("apply")
         self.b_apply.on_click(lambda _e: self._apply(reset=False))
         self.b_reset = gui.add_button("reset")
@@ -166,6 +181,13 @@ class Page:
         self.twin.settings = dataclasses.replace(self.twin.settings, hand_stiffness=float(self.c_stiffness.value))
         self._send_hand(np.asarray(self.handle.position, dtype=float) if self._gripping
                         else self.twin.snapshot().W_p_T)
+
+    def _twin_call(self, call, note: str) -> None:
+        try:
+            call()
+            self.t_message.value = note
+        except TwinError as err:
+            self.t_message.value = str(err)
 
     def _gains_uploaded(self) -> None:
         upload = self.c_gains_upload.value
@@ -250,7 +272,8 @@ class Page:
         text(self.t_force, f"{float(np.linalg.norm(force)):.2f}  ({' '.join(f'{v:+.1f}' for v in force)})")
         zeroing = "guiding" if snap.guiding else "zeroing (keep still)"
         fault = f", sensor fault {snap.sensor_fault}" if snap.sensor_fault else ""
-        text(self.t_state, f"{snap.phase}, {zeroing}{fault}, t = {snap.t_s:.1f} s")
+        doing = f"{snap.session}, recording" if snap.recording else snap.session
+        text(self.t_state, f"{snap.phase}, {doing}, {zeroing}{fault}, t = {snap.t_s:.1f} s")
         text(self.t_guard, "n/a" if not math.isfinite(snap.guard_level) else f"{snap.guard_level:.2f}x damping")
         text(self.t_cycle, f"step {snap.step_us:.0f}, longest gap {snap.cycle_max_us:.0f}; last run overruns "
                            f"{snap.overrun_pct:.2f} %")

@@ -55,6 +55,13 @@ FAULTS = {
 }
 """Sensor faults the page injects: name -> :class:`gen3jax.sim.faults.FaultConfig` fields (acting from
 :data:`FAULT_ONSET_S` after the twin starts)."""
+SESSIONS = ("drag", "track", "replay")
+"""What the twin's arm can do (:attr:`TwinSettings.session`)."""
+SESSION_TAIL_S = 10.0
+"""A track or replay session runs this long after its planned end [s] (room for pushes: each one yields, holds
+and returns), then the arm is dragged again."""
+TEACH_FILE = "runs/view/teach.npz"
+"""Where the page's recording is written (a fixed path under the git-ignored ``runs/``, never one from a page)."""
 FAULT_ONSET_S = 3.0
 """When an injected fault starts, after the (re)start of the arm [s] (zeroing is done by then)."""
 NOISE_RANGE_NM = (0.0, 2.0)
@@ -97,6 +104,12 @@ class TwinSettings:
     """Compute backend of the controller and the arm (``auto``, ``native``, ``xla``)."""
     realtime_priority: int | None = None
     """The loop thread under ``SCHED_FIFO`` at this priority (``LoopConfig.realtime_priority``); None: normal."""
+    session: str = "drag"
+    """What the arm does, one of :data:`SESSIONS`: be dragged (the law), track the default task
+    (:func:`gen3jax.sessions.track.default_task`) or replay the teach file ``replay_path``, both through the
+    interrupt machine (:mod:`gen3jax.control.interrupt`: a push of the hand makes it yield, hold and return)."""
+    replay_path: str | None = None
+    """The teach file a ``"replay"`` session plays (:func:`gen3jax.control.teach.load_teach`)."""
 
 
 def check_settings(s: TwinSettings) -> None:
@@ -114,6 +127,10 @@ def check_settings(s: TwinSettings) -> None:
             raise TwinError(f"{name}: must be in [{lo:g}, {hi:g}] {unit}, got {value!r}")
     if s.fault not in FAULTS:
         raise TwinError(f"fault: must be one of {tuple(FAULTS)}, got {s.fault!r}")
+    if s.session not in SESSIONS:
+        raise TwinError(f"session: must be one of {SESSIONS}, got {s.session!r}")
+    if s.session == "replay" and not s.replay_path:
+        raise TwinError("replay: nothing recorded yet (record a motion first)")
     tunable = tunable_fields(s.law)
     for field, factor in s.factors:
         if field not in tunable:
@@ -180,6 +197,10 @@ class Snapshot(NamedTuple):
     """Overruns of the last finished run [%] (NaN before one finished)."""
     message: str | None
     """The last error or note, one line."""
+    session: str = "drag"
+    """What the arm does (:data:`SESSIONS`), with the interrupt machine's mode in a session (``"track: yield"``)."""
+    recording: bool = False
+    """Whether the run is being recorded (teach)."""
 
 
 class _Probe:
@@ -218,6 +239,10 @@ class Twin:
         self._probe: _Probe | None = None
         self._pending: TwinSettings | None = None
         self._reset = False
+        self._recording = False  # this run is a recording (teach) ...
+        self._save_recording = False  # ... to be saved when it ends
+        self._carry_on = False  # the last stop was the twin's own (a recording's start or end): no hold
+        self._trace: list | None = None  # the interrupt machine's trace in a session
         self._resume = threading.Event()
         self._resume.set()
         self._closing = False
@@ -266,6 +291,38 @@ class Twin:
             signals.request("settings changed from the page")
         self._resume.set()
 
+    def start_recording(self) -> None:
+        """Record from now (teach): the run restarts, dragged, and is saved at :meth:`stop_recording` (or when it
+        ends, after at most :data:`SEGMENT_S`) to :data:`TEACH_FILE` (:func:`gen3jax.sessions.teach.save_recording`).
+        """
+        if self.settings.session != "drag":
+            raise TwinError("record: the arm must be dragged (stop the track or replay first: apply)")
+        self._recording, self._save_recording = True, False
+        self._restart("recording started")
+
+    def stop_recording(self) -> None:
+        """End the recording: the run stops, its log is saved, the arm goes on being dragged."""
+        if self._recording:
+            self._save_recording = True
+            self._restart("recording done")
+
+    def start_session(self, session: str, replay_path: str | None = None) -> None:
+        """Track the default task or replay a teach file (:data:`SESSIONS`) from where the arm is (an approach move
+        first), then drag again; a push of the hand interrupts it (yield, hold, return).
+
+        Raises:
+          TwinError: an unknown session, or a replay with no file.
+        """
+        self.configure(dataclasses.replace(self.settings, session=session,
+                                           replay_path=replay_path or self.settings.replay_path))
+
+    def _restart(self, reason: str) -> None:
+        self._carry_on = True
+        signals = self._signals
+        if signals is not None:
+            signals.request(reason)
+        self._resume.set()
+
     def close(self, timeout_s: float = 10.0) -> None:
         """Stop the arm (the loop's own stop), end the thread and wait for it (at most ``timeout_s``)."""
         self._closing = True
@@ -285,19 +342,28 @@ class Twin:
                             math.nan, math.nan, 0, self.stop_reason, self.overrun_pct, self.message)
         state = probe.state if probe is not None else None
         level, guiding, fault = math.nan, False, 0
-        if state is not None:
-            guiding = float(state.zero.guiding) > 0.5
-            fault = int(float(getattr(state.zero, "fault", 0.0)))
-            guard = getattr(state.law_state, "guard", None)
+        zero = getattr(state, "zero", None)  # a drag controller's state; the interrupt machine's is a flat vector
+        if zero is not None:
+            guiding = float(zero.guiding) > 0.5
+            fault = int(float(getattr(zero, "fault", 0.0)))
+            guard = getattr(getattr(state, "law_state", None), "guard", None)
             if guard is not None:
                 level = float(np.exp(float(guard.log_level)))
+        session, trace = self.settings.session, self._trace
+        if session != "drag" and trace:
+            from gen3jax.control.interrupt import MODE_NAMES
+
+            session = f"{session}: {MODE_NAMES[int(trace[-1][0])]}"
+            guiding = True
         q, _ = arm.true_state()
+        phase = "building" if self.phase == "running" and probe is not None and probe.n == 0 else self.phase
         return Snapshot(
-            running=self.phase == "running", phase=self.phase, t_s=arm.sim_time, q=q, W_p_T=arm.tool_position(),
+            running=phase == "running", phase=phase, t_s=arm.sim_time, q=q, W_p_T=arm.tool_position(),
             W_p_H=arm.hand_target(), W_F_H=arm.hand_force, guard_level=level, guiding=guiding, sensor_fault=fault,
             step_us=probe.step_ns * 1e-3 if probe else math.nan,
             cycle_max_us=probe.take_gap_us() if probe else math.nan, cycles=probe.n if probe else 0,
-            stop_reason=self.stop_reason, overrun_pct=self.overrun_pct, message=self.message)
+            stop_reason=self.stop_reason, overrun_pct=self.overrun_pct, message=self.message, session=session,
+            recording=self._recording)
 
     # --- the loop thread ---------------------------------------------------------------------------
     def _run(self) -> None:
@@ -318,39 +384,93 @@ class Twin:
                 self._resume.clear()  # wait for new settings or a resume
 
     def _one_run(self) -> None:
+        from gen3jax.runtime.backend import resolved
         from gen3jax.runtime.loop import LoopConfig, run_loop
-        from gen3jax.sessions.drag import drag_controller
 
         s = self.settings
         self.phase = "building"
         arm_model, ctrl_model = _models(s)
         dt = max(1, round(1.0 / (s.rate_hz * 1e-3))) * 1e-3
-        controller = drag_controller(ctrl_model, s.law, dt=dt, backend=s.backend)
         if self.arm is None:
             self.arm = _make_arm(arm_model, s)
             self.arm.set_hand_target(self.arm.tool_position(), False, stiffness=s.hand_stiffness)
-        gains = _gains(ctrl_model, s, dt)
-        from gen3jax.runtime.backend import resolved
+        if s.session == "drag":
+            from gen3jax.sessions.drag import drag_controller
 
+            controller, gains, duration_s, trace = drag_controller(ctrl_model, s.law, dt=dt, backend=s.backend), \
+                _gains(ctrl_model, s, dt), SEGMENT_S, None
+        else:
+            controller, gains, duration_s, trace = _session(ctrl_model, s, dt)
         probe = _Probe(resolved(controller.step), round(dt * 1e9))
         controller = controller._replace(step=probe)
-        law = get_law(s.law)
-        config = LoopConfig(rate_hz=1.0 / dt, duration_s=SEGMENT_S, realtime=True, plausibility=law.plausibility,
+        checks = {"plausibility": get_law(s.law).plausibility} if s.session == "drag" else {}  # else the loop's
+        config = LoopConfig(rate_hz=1.0 / dt, duration_s=duration_s, realtime=True,
                             max_cycle_periods=max(10.0, min(WATCHDOG_PERIODS, 0.2 / dt)),
-                            realtime_priority=s.realtime_priority)
+                            realtime_priority=s.realtime_priority, **checks)
         signals = Signals()
-        self._signals, self._probe = signals, probe
+        self._signals, self._probe, self._trace, self._carry_on = signals, probe, trace, False
         if self._closing or self._pending is not None:
             return
         self.phase, self.stop_reason, self.message = "running", None, None
-        result = run_loop(self.arm, controller, gains, config, meta={"view": True, "law": s.law}, signals=signals)
+        result = run_loop(self.arm, controller, gains, config, meta={"view": True, "law": s.law,
+                                                                     "session": s.session}, signals=signals)
         self._signals = None
         self.overrun_pct, self.stop_reason = float(result.stats.overrun_pct), result.stop_reason
         self.results.append((s, result.stats))
         self.phase = "stopped" if result.stop_reason else "running"
-        if result.stop_reason and self._pending is None and not self._closing:
+        own = self._carry_on and self._pending is None
+        if self._recording and (self._save_recording or not result.stop_reason):
+            self._save(ctrl_model, result)
+        if s.session != "drag" and self._pending is None and not result.stop_reason:
+            self._pending = dataclasses.replace(s, session="drag")  # the task is done: drag again
+        if own:
+            self.phase, self.stop_reason = "running", None
+        elif result.stop_reason and self._pending is None and not self._closing:
+            self._recording = False
             self.notify(f"stopped: {result.stop_reason}")
             self._resume.clear()  # a stop holds until resume, new settings or a reset
+
+    def _save(self, model, result) -> None:
+        """The recording's end (the loop thread): its run's log saved as a teach file, one line either way."""
+        from gen3jax.sessions.teach import save_recording
+
+        self._recording = self._save_recording = False
+        try:
+            report = save_recording(model, result.log, TEACH_FILE, {"robot": "SimArm (gen3jax view)",
+                                                                      "mode": self.settings.law})
+        except (OSError, ValueError) as err:
+            self.message = f"recording not saved: {err}".splitlines()[0]
+        else:
+            self.settings = dataclasses.replace(self.settings, replay_path=report["file"])
+            self.message = (f"recorded {report['samples']} samples ({report['recorded_s']:.1f} s): "
+                            f"{report['file']}")
+        self.notify(self.message)
+
+
+def _session(model, s: TwinSettings, dt: float):
+    """``(controller, params, duration [s], trace)`` of a track or replay session (the interrupt machine, as
+    ``gen3jax track`` and ``gen3jax replay`` run it, from where the arm is: approach first).
+
+    Raises:
+      TwinError: a teach file that cannot be read or replayed (one line).
+    """
+    from gen3jax.control import interrupt, teach, trajectory
+    from gen3jax.control.step import ControllerConfig
+    from gen3jax.sessions.track import default_task, interrupt_controller
+
+    try:
+        if s.session == "track":
+            traj = trajectory.from_waypoints(model, default_task(), trajectory.limits(model))
+        else:
+            traj, _, _ = teach.load_teach(s.replay_path, model)
+            traj, _ = teach.replay_trajectory(traj, 1.0, trajectory.limits(model))
+    except (OSError, ValueError) as err:
+        raise TwinError(f"{s.session}: {err}".splitlines()[0]) from None
+    # zero_s=0: the machine moves the arm from the first sample (as the track and replay commands run it)
+    config = interrupt.InterruptConfig(ControllerConfig(dt=dt, output="velocity", zero_s=0.0))
+    params = interrupt.interrupt_params(model, config, traj)
+    controller, trace = interrupt_controller(model, config, True, params=params, backend=s.backend)
+    return controller, params, float(traj.t[-1]) + SESSION_TAIL_S, trace
 
 
 def _arm_changes(old: TwinSettings, new: TwinSettings) -> bool:
