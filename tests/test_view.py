@@ -504,4 +504,4 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
     assert ran, out
     print(f"\nview: address after {start_s:.1f} s; page {fps:.1f} updates/s shown; browser {fps_median:g} frames/s "
           f"(median of {len(fps_windows)} 1 s windows {fps_windows}, the handle moving); tool within 10 % "
-          f"{follow_s:.2f} s after the hand; {ran[-1]}")
+          f"{follow_s:.2f} s after the hand; " + "; ".join(line.removeprefix("gen3jax view: ") for line in ran))
