@@ -65,6 +65,84 @@ def test_set_hand_target_blends_to_the_target_and_pulls_as_a_spring_damper():
     assert np.linalg.norm(arm.hand_force) > 10.0, "the hand pulls (tens of newtons at 8 cm)"
 
 
+def _hand_motion(rec):
+    """Per-period hand-point speed [m/s] (n-1,) and acceleration [m/s^2] (n-2,) of a trace, by differences."""
+    v = np.diff(rec.W_p_H, axis=0) / 1e-3
+    return np.linalg.norm(v, axis=1), np.linalg.norm(np.diff(v, axis=0), axis=1) / 1e-3
+
+
+def test_a_late_caller_cannot_step_the_live_hand():
+    """The flake's cause: the hand's move was built from the time and hand point read when the page's thread
+    called, and took effect when that thread got the interpreter back, tens of periods later in simulated time
+    (the 1 kHz loop at SCHED_FIFO ran on): the hand jumped to where the move would be by then (10 mm in one
+    period, 31 N, a "torque sensor fault"). Now the stepping thread starts each move when it takes it. A thread
+    posts a 10 cm mouse drag (1 cm events) while this one steps the arm as fast as it can, the interpreter
+    switching threads every 0.1 ms: the hand stays within its speed and acceleration bounds, whatever the
+    interleaving."""
+    from gen3jax.view.twin import HAND_ACCEL_M_S2, HAND_SPEED_M_S
+
+    arm = SimArm(hand="none", seed=5, trace=True)
+    W_p_T0 = arm.tool_position()
+    kwargs = dict(stiffness=1000.0, blend_s=0.02, max_speed_m_s=HAND_SPEED_M_S, max_accel_m_s2=HAND_ACCEL_M_S2)
+    arm.set_hand_target(W_p_T0, True, **kwargs)
+    done = threading.Event()
+
+    def mouse():
+        rng = np.random.default_rng(0)
+        for k in range(1, 11):
+            time.sleep(float(rng.uniform(0.0, 0.004)))
+            arm.set_hand_target(W_p_T0 + [0.0, 0.01 * k, 0.0], True, **kwargs)
+            sum(i * i for i in range(int(rng.integers(1000, 20000))))  # the page's own Python work
+        done.set()
+
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(1e-4)
+    try:
+        poster = threading.Thread(target=mouse)
+        poster.start()
+        while not done.is_set():
+            arm.step()
+        poster.join()
+    finally:
+        sys.setswitchinterval(switch)
+    for _ in range(1500):  # the rest of the moves (at most ~0.6 s for 10 cm at 0.5 m/s) and a hold
+        arm.step()
+    speed, accel = _hand_motion(arm.trace())
+    # a minimum-jerk move peaks at the bound exactly when the speed bound sets its length: 1e-9 is rounding
+    assert speed.max() <= HAND_SPEED_M_S * (1 + 1e-9), f"hand speed {speed.max():.3f} m/s in one period"
+    # second differences of a quintic sampled at 1 ms: within 0.2 % of its peak acceleration
+    assert accel.max() <= HAND_ACCEL_M_S2 * 1.002, f"hand acceleration {accel.max():.1f} m/s^2"
+    np.testing.assert_allclose(arm.hand_target(), W_p_T0 + [0.0, 0.1, 0.0], atol=1e-12,
+                               err_msg="the hand ends at the last target")
+
+
+def test_live_hand_moves_start_and_end_at_rest_and_a_new_stiffness_keeps_the_force():
+    arm = SimArm(hand="none", seed=4)
+    W_p_T0 = arm.tool_position()
+    arm.set_hand_target(W_p_T0 + [0.0, 0.02, 0.0], True, stiffness=1000.0, blend_s=0.1)
+    arm.step()
+    # the grip takes hold at the tool: the spring starts at zero (only the damper, the arm at rest: ~0)
+    assert np.linalg.norm(arm.hand_force) < 0.5, arm.hand_force
+    for _ in range(49):
+        arm.step()
+    arm.set_hand_target(W_p_T0 + [0.0, 0.04, 0.0], True, blend_s=0.1)  # mid-move: taken when the move ends
+    for _ in range(50):
+        arm.step()
+    np.testing.assert_allclose(arm.hand_target(), W_p_T0 + [0.0, 0.02, 0.0], atol=1e-12,
+                               err_msg="the first move ends where it was going, at its own time")
+    for _ in range(120):
+        arm.step()
+    np.testing.assert_allclose(arm.hand_target(), W_p_T0 + [0.0, 0.04, 0.0], atol=1e-12,
+                               err_msg="then the second target")
+    F0 = arm.hand_force
+    arm.set_hand_target(W_p_T0 + [0.0, 0.04, 0.0], True, stiffness=4000.0)
+    arm.step()
+    # four times the spring at a point 4x nearer the tool: the same force, up to one period of the arm's motion
+    # under a ~40 N pull (the tool moves < 0.05 mm in 1 ms here: 4000 N/m x 0.05 mm = 0.2 N)
+    assert np.linalg.norm(arm.hand_force - F0) < 0.5, (F0, arm.hand_force)
+    assert np.linalg.norm(F0) > 5.0, "the spring pulls before the change"
+
+
 def test_set_hand_target_refuses_bad_input_and_keeps_the_hand():
     arm = SimArm(hand="none")
     before = arm.hand_params
@@ -103,6 +181,52 @@ def test_twin_stop_is_the_loops_stop_and_holds():
     finally:
         twin.close()
     assert not twin._thread.is_alive(), "close() ends the loop thread"
+
+
+@pytest.mark.slow
+def test_twin_records_a_dragged_motion_replays_it_and_tracks_the_task(tmp_path, monkeypatch):
+    """The page's teach, replay and track (the library's save_recording and interrupt machine on the twin's arm):
+    a recording of a 6 cm drag is saved and replayed (the arm goes back along it), track moves the arm and ends
+    in drag again. Slow: it compiles the interrupt machine."""
+    from gen3jax.control.teach import load_teach
+    from gen3jax.view import twin as twin_module
+    from gen3jax.view.twin import Twin
+
+    monkeypatch.setattr(twin_module, "TEACH_FILE", str(tmp_path / "teach.npz"))
+    monkeypatch.setattr(twin_module, "SESSION_TAIL_S", 1.0)
+    twin = Twin(TwinSettings(seed=2)).start()
+    try:
+        _wait(lambda: twin.snapshot().guiding, 120.0, "guiding (zeroing done)")
+        before = twin._probe
+        twin.start_recording()
+        # the recording is a new run of the loop: it zeroes again first
+        _wait(lambda: twin._probe is not before and twin.snapshot().recording and twin.snapshot().guiding, 60.0,
+              "the recording run, guiding")
+        W_p_T0 = twin.snapshot().W_p_T
+        twin.set_hand(W_p_T0 + [0.0, 0.06, 0.0], True)
+        _wait(lambda: twin.snapshot().W_p_T[1] > W_p_T0[1] + 0.05, 30.0, "the drag")
+        twin.set_hand(twin.snapshot().W_p_T, False)  # let go
+        time.sleep(0.5)
+        twin.stop_recording()
+        _wait(lambda: not twin.snapshot().recording and twin.settings.replay_path is not None, 60.0, "the save")
+        assert twin.snapshot().message.startswith("recorded"), twin.snapshot().message
+        traj, _, _ = load_teach(twin.settings.replay_path, gen3())
+        end = twin.snapshot().W_p_T
+        twin.start_session("replay")
+        _wait(lambda: twin.snapshot().session.startswith("replay:"), 300.0, "the replay's first cycles")
+        # the replay approaches its first point (where the drag began, 6 cm back along -y), then replays the drag
+        _wait(lambda: twin.snapshot().W_p_T[1] < end[1] - 0.04, 60.0, "the approach back to the recording's start")
+        _wait(lambda: twin.snapshot().session == "drag" and twin.snapshot().phase == "running", 60.0,
+              "the replay's end, then drag again")
+        assert abs(twin.snapshot().W_p_T[1] - end[1]) < 0.01, "the replay ends where the recording ended (1 cm)"
+        twin.start_session("track")
+        _wait(lambda: twin.snapshot().session.startswith("track:"), 300.0, "the track's first cycles")
+        q0 = twin.snapshot().q
+        _wait(lambda: np.max(np.abs(twin.snapshot().q - q0)) > 0.1, 60.0, "the task moving the arm")
+        stats = [st for s, st in twin.results if s.session != "drag"]
+        assert all(st.n_cycles > 0 for st in stats), "the sessions ran in the loop"
+    finally:
+        twin.close()
 
 
 # --- the twin's settings and the drawing -------------------------------------------------------------------------
@@ -146,6 +270,36 @@ def test_capsule_mesh_is_closed_and_the_drawing_matches_mujoco():
     q = np.random.default_rng(0).uniform(-1.0, 1.0, 7)
     np.testing.assert_allclose(drawing.tool_position(q), np.asarray(kinematics.tool_pose(gen3(), q)[1]), atol=1e-9,
                                err_msg="the drawn tool where the model's kinematics puts it")
+
+
+def test_the_pages_gains_file_is_an_upload_checked_in_one_line(tmp_path):
+    """The page never reads a path of the server: a gains file comes as the browser's bytes, kept under a fixed name
+    in the page's folder and read by the strict gains reader; a bad one is one line naming the uploaded file."""
+    pytest.importorskip("viser", reason="viser not installed (pip install 'gen3jax[view]')")
+    from gen3jax.control.gains import save_gains
+    from gen3jax.control.laws import get_law
+    from gen3jax.view.page import GAINS_UPLOAD_MAX_BYTES, save_gains_upload
+
+    good = get_law("cartesian").default_gains(gen3(), 1e-3)
+    save_gains(tmp_path / "mine.json", good._replace(mass=np.asarray(good.mass) * 1.5))
+    content = (tmp_path / "mine.json").read_bytes()
+    folder = tmp_path / "page"
+    path = save_gains_upload(folder, "../../etc/mine.json", content, "cartesian", 1000.0)
+    assert path == folder / "uploaded-gains.json", "a fixed name in the page's folder, never the uploaded one"
+    from gen3jax.sessions.drag import drag_gains
+
+    np.testing.assert_allclose(np.asarray(drag_gains(gen3(), "cartesian", path, 1e-3).mass),
+                               1.5 * np.asarray(good.mass), err_msg="the uploaded gains are read back")
+    admittance = get_law("admittance").default_gains(gen3(), 1e-3)
+    save_gains(tmp_path / "joint.json", admittance)
+    for content, words in ((b"", "empty"), (b"{" * 10, "mine.json"), (b"{\"a\": NaN}", "mine.json"),
+                           (b" " * (GAINS_UPLOAD_MAX_BYTES + 1), "more than"),
+                           ((tmp_path / "joint.json").read_bytes(), "not gains for --mode cartesian")):
+        with pytest.raises(TwinError, match=words) as err:
+            save_gains_upload(folder, "mine.json", content, "cartesian", 1000.0)
+        assert "\n" not in str(err.value) and "candidate" not in str(err.value), str(err.value)
+    np.testing.assert_allclose(np.asarray(drag_gains(gen3(), "cartesian", path, 1e-3).mass),
+                               1.5 * np.asarray(good.mass), err_msg="a refused upload leaves the last good one")
 
 
 def test_view_without_viser_says_how_to_install(monkeypatch, capsys):
@@ -215,6 +369,24 @@ RECORDER = """() => {
 }"""
 
 
+FRAME_COUNTER = """(() => {
+  window.frameTimes = [];
+  const tick = (t) => { window.frameTimes.push(t); requestAnimationFrame(tick); };
+  requestAnimationFrame(tick);
+})()"""
+"""Every requestAnimationFrame callback's time stamp [ms], from the page's first frame on."""
+FPS_WINDOW_S = float(os.environ.get("GEN3JAX_VIEW_FPS_S", "6"))
+"""How long the browser test moves the handle to count the page's frames [s] (>= 5; the median of 1 s windows)."""
+
+
+def _median_fps(times_ms, t0_ms: float, t1_ms: float) -> tuple[float, list]:
+    """Median frames per second over the whole 1 s windows of [t0, t1] [ms], and the per-window counts."""
+    t = np.asarray(times_ms, dtype=float)
+    starts = np.arange(t0_ms, t1_ms - 1000.0 + 1e-9, 1000.0)
+    counts = [int(np.sum((t >= a) & (t < a + 1000.0))) for a in starts]
+    return float(np.median(counts)) if counts else math.nan, counts
+
+
 def _parse(rows):
     """(wall [s], sim t [s], tool (n, 3), hand (n, 3), force [N], states, stop reasons) of the recorder's rows."""
     wall, t, tool, hand, force, states, reasons = [], [], [], [], [], [], []
@@ -258,6 +430,7 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
                                                            args=CHROMIUM_ARGS,
                                                            viewport={"width": size[0], "height": size[1]})
             page = browser.new_page()
+            page.add_init_script(FRAME_COUNTER)
             page.goto(f"http://127.0.0.1:{port}")
             page.evaluate(RECORDER)
             page.wait_for_function("() => window.rec.length && window.rec.at(-1)[4].includes('guiding')",
@@ -278,6 +451,17 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
                 page.screenshot(path=str(ROOT / "runs" / "view_test_failed.png"))
                 pytest.fail(f"the tool did not follow the drag from {W_p_T0} (pixels {x0:.0f},{y0:.0f} -> "
                             f"{x1:.0f},{y1:.0f}); the page shows {page.evaluate('window.rec.at(-1)')}")
+            # the page's frame rate, the scene moving: the handle swept +-3 cm about +10 cm for FPS_WINDOW_S
+            t0_ms, t_end = page.evaluate("performance.now()"), time.perf_counter() + FPS_WINDOW_S
+            while time.perf_counter() < t_end:
+                dy = 0.1 + 0.03 * math.sin(2 * math.pi * 0.5 * (t_end - time.perf_counter()))
+                page.mouse.move(*_pixel(grab + [0.0, dy, 0.0], size))
+                page.wait_for_timeout(40)
+            t1_ms = page.evaluate("performance.now()")
+            fps_median, fps_windows = _median_fps(page.evaluate("window.frameTimes"), t0_ms, t1_ms)
+            page.mouse.move(x1, y1)
+            page.wait_for_function(f"() => Math.abs(parseFloat(window.rec.at(-1)[2].split(' ')[1]) - "
+                                   f"{W_p_T0[1] + 0.1}) < 0.01", timeout=60_000)
             page.mouse.up()  # the hand keeps its grip at the handle (the page's "gripping" stays on)
             page.wait_for_timeout(1500)
             (ROOT / "runs").mkdir(exist_ok=True)
@@ -318,5 +502,6 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
     fps = (len(running) - 1) / (wall[running[-1]] - wall[running[0]])  # distinct page states shown per second
     ran = [line for line in out.splitlines() if "ran cartesian at 1000 Hz" in line]
     assert ran, out
-    print(f"\nview: address after {start_s:.1f} s; page {fps:.1f} updates/s; tool within 10 % {follow_s:.2f} s after "
-          f"the hand; {ran[-1]}")
+    print(f"\nview: address after {start_s:.1f} s; page {fps:.1f} updates/s shown; browser {fps_median:g} frames/s "
+          f"(median of {len(fps_windows)} 1 s windows {fps_windows}, the handle moving); tool within 10 % "
+          f"{follow_s:.2f} s after the hand; " + "; ".join(line.removeprefix("gen3jax view: ") for line in ran))

@@ -13,9 +13,10 @@ import contextlib
 import dataclasses
 import io
 import math
+import pathlib
 import sys
+import tempfile
 import threading
-import time
 
 import numpy as np
 import viser
@@ -23,19 +24,19 @@ import viser
 from gen3jax.control.laws import LAWS
 from gen3jax.model import gen3
 from gen3jax.sim.hand import STIFFNESS_RANGE
-from gen3jax.view.scene import CAMERA_FOV_RAD, CAMERA_LOOK_AT_M, CAMERA_POSITION_M, LINK_COLOR, ArmDrawing
+from gen3jax.view.live import ArmNodes, JointBars, Sent, Updater, add_arm, configure_scene
+from gen3jax.view.scene import LINK_COLOR, ArmDrawing
 from gen3jax.view.twin import (
     FAULTS,
     NOISE_RANGE_NM,
     RATES_HZ,
     TOOL_MASS_RANGE_KG,
     Twin,
+    TwinError,
     TwinSettings,
     tunable_fields,
 )
 
-FPS = 40.0
-"""Page updates per second the updater aims at [1/s]."""
 HANDLE_SCALE_M = 0.18
 """Size of the handle's arrows [m] (world units: the page's test aims at them)."""
 FORCE_SCALE_M_PER_N = 0.005
@@ -44,6 +45,8 @@ SWITCH_INTERVAL_S = 2e-4
 """Python's thread switch interval while the page runs [s] (default 5 ms): the loop thread waits at most this
 long for the interpreter when the page's threads hold it."""
 HAND_COLOR = (235, 120, 40)
+GAINS_UPLOAD_MAX_BYTES = 2**20
+"""The largest gains file the page takes [bytes] (a tuned file is a few kB)."""
 
 
 class Page:
@@ -54,31 +57,24 @@ class Page:
         model = gen3()
         self.drawing = ArmDrawing(model)
         self.q_lower, self.q_upper = np.asarray(model.q_lower, dtype=float), np.asarray(model.q_upper, dtype=float)
-        self.frames_sent = 0
-        self.fps = math.nan
-        self._done = threading.Event()
+        self.sent = Sent()
+        self.gains_path = twin.settings.gains_path
+        self._upload_dir = tempfile.TemporaryDirectory(prefix="gen3jax-view-")
         self._gripping = False
         self._gain_sliders: dict = {}
         self._build_scene()
         self._build_gui()
-        self._thread = threading.Thread(target=self._update_forever, name="gen3jax-view-page", daemon=True)
+        self.updater = Updater(self.draw, "gen3jax-view-page", on_error=self._page_error)
 
     # --- the scene and the controls -------------------------------------------------------------------
     def _build_scene(self) -> None:
         scene = self.server.scene
-        scene.set_up_direction("+z")
-        camera = self.server.initial_camera
-        camera.position, camera.look_at, camera.fov = CAMERA_POSITION_M, CAMERA_LOOK_AT_M, CAMERA_FOV_RAD
-        camera.up = (0.0, 0.0, 1.0)
-        scene.add_grid("/ground", width=2.0, height=2.0, cell_size=0.1, section_size=0.5)
-        self.link_frames = []
-        for link in self.drawing.links:
-            frame = scene.add_frame(f"/arm/{link.name}", show_axes=False)
-            scene.add_mesh_simple(f"/arm/{link.name}/mesh", link.vertices, link.faces, color=LINK_COLOR,
-                                  side="double")
-            self.link_frames.append(frame)
-        self.tool_marker = scene.add_icosphere("/tool", radius=0.012, color=(40, 120, 230))
-        self.hand_marker = scene.add_icosphere("/hand", radius=0.015, color=HAND_COLOR)
+        configure_scene(self.server)
+        self.arm_nodes = ArmNodes(self.drawing, add_arm(scene, self.drawing, "/arm", LINK_COLOR))
+        self.tool_marker = scene.add_icosphere("/tool", radius=0.012, color=(40, 120, 230), subdivisions=2,
+                                               cast_shadow=False, receive_shadow=False)
+        self.hand_marker = scene.add_icosphere("/hand", radius=0.015, color=HAND_COLOR, subdivisions=2,
+                                               cast_shadow=False, receive_shadow=False)
         self.force_arrow = scene.add_line_segments("/hand_force", np.zeros((1, 2, 3)), (220, 40, 40),
                                                    thickness=0.008)
         self.handle = scene.add_transform_controls("/handle", scale=HANDLE_SCALE_M, disable_rotations=True,
@@ -100,7 +96,7 @@ class Page:
             self.t_cycle = gui.add_text("cycle [us]", "", disabled=True)
             self.t_fps = gui.add_text("page [fps]", "", disabled=True)
             self.t_stop = gui.add_text("stop reason", "", disabled=True)
-            self.joint_bars = [gui.add_progress_bar(50.0, animated=False) for _ in range(7)]
+            self.joint_bars = JointBars(gui, self.q_lower, self.q_upper)
             gui.add_markdown("joints 1-7 above: position within its limits (0-100 %; a continuous joint: angle)")
         with gui.add_folder("Hand"):
             self.c_stiffness = gui.add_slider("stiffness [N/m]", STIFFNESS_RANGE[0], STIFFNESS_RANGE[1], 50.0,
@@ -113,7 +109,13 @@ class Page:
             self.c_law.on_update(lambda _e: self._law_changed())
             self.c_rate = gui.add_dropdown("rate [Hz]", tuple(f"{r:g}" for r in RATES_HZ),
                                            initial_value=f"{s.rate_hz:g}")
-            self.c_gains_file = gui.add_text("gains file", s.gains_path or "")
+            # a gains file comes from the browser (an upload), never from a path of the server: the page may be
+            # served to a lab network (--host 0.0.0.0); the command line's --gains is the operator's
+            self.c_gains_file = gui.add_text("gains file", s.gains_path or "(defaults)", disabled=True)
+            self.c_gains_upload = gui.add_upload_button("upload a gains file (JSON)", mime_type="application/json")
+            self.c_gains_upload.on_upload(lambda _e: self._gains_uploaded())
+            self.b_gains_default = gui.add_button("default gains")
+            self.b_gains_default.on_click(lambda _e: self._gains_cleared())
             self.gains_folder = gui.add_folder("gains (times the default)")
             self._make_gain_sliders(s.law)
         with gui.add_folder("Arm"):
@@ -123,6 +125,21 @@ class Page:
             self.c_noise = gui.add_slider("sensor noise [N m]", NOISE_RANGE_NM[0], NOISE_RANGE_NM[1], 0.05,
                                           s.sensor_noise_nm)
             self.c_fault = gui.add_dropdown("sensor fault", tuple(FAULTS), initial_value=s.fault)
+        with gui.add_folder("Teach, replay, track"):
+            gui.add_markdown("**record** a motion you drag, then **replay** it; **track** a task. Replay and "
+                             "track yield to the hand (drag the handle to push), hold, and return.")
+            self.b_record = gui.add_button("record")
+            self.b_record.on_click(lambda _e: self._twin_call(self.twin.start_recording, "recording: drag the arm"))
+            self.b_record_stop = gui.add_button("stop recording")
+            self.b_record_stop.on_click(lambda _e: self._twin_call(self.twin.stop_recording, "saving the recording"))
+            self.b_replay = gui.add_button("replay the recording")
+            self.b_replay.on_click(lambda _e: self._twin_call(lambda: self.twin.start_session("replay"),
+                                                              "replay: approaching its first point"))
+            self.b_track = gui.add_button("track the task")
+            self.b_track.on_click(lambda _e: self._twin_call(lambda: self.twin.start_session("track"),
+                                                             "track: approaching the task's start"))
+            self.b_drag = gui.add_button("drag (end the task)")
+            self.b_drag.on_click(lambda _e: self._twin_call(lambda: self.twin.start_session("drag"), "dragged"))
         self.b_apply = gui.add_button("apply")
         self.b_apply.on_click(lambda _e: self._apply(reset=False))
         self.b_reset = gui.add_button("reset")
@@ -165,6 +182,29 @@ class Page:
         self._send_hand(np.asarray(self.handle.position, dtype=float) if self._gripping
                         else self.twin.snapshot().W_p_T)
 
+    def _twin_call(self, call, note: str) -> None:
+        try:
+            call()
+            self.t_message.value = note
+        except TwinError as err:
+            self.t_message.value = str(err)
+
+    def _gains_uploaded(self) -> None:
+        upload = self.c_gains_upload.value
+        try:
+            self.gains_path = str(save_gains_upload(self._upload_dir.name, upload.name, upload.content,
+                                                    self.c_law.value, float(self.c_rate.value)))
+        except TwinError as err:
+            self.t_message.value = str(err)
+            return
+        self.c_gains_file.value = upload.name
+        self.t_message.value = f"gains file {upload.name}: read; apply to run with it"
+
+    def _gains_cleared(self) -> None:
+        self.gains_path = None
+        self.c_gains_file.value = "(defaults)"
+        self.t_message.value = "default gains: apply to run with them"
+
     def _law_changed(self) -> None:
         self._make_gain_sliders(self.c_law.value)
 
@@ -173,7 +213,7 @@ class Page:
         factors = tuple((f, float(sl.value)) for f, sl in self._gain_sliders.items() if float(sl.value) != 1.0)
         new = dataclasses.replace(
             s, law=self.c_law.value, rate_hz=float(self.c_rate.value), factors=factors,
-            gains_path=self.c_gains_file.value.strip() or None, tool_mass_kg=float(self.c_tool.value),
+            gains_path=self.gains_path, tool_mass_kg=float(self.c_tool.value),
             tool_declared=bool(self.c_declared.value), sensor_noise_nm=float(self.c_noise.value),
             fault=self.c_fault.value, hand_stiffness=float(self.c_stiffness.value))
         try:
@@ -187,68 +227,99 @@ class Page:
     # --- the updater thread ----------------------------------------------------------------------------
     def start(self) -> Page:
         self.twin.start()
-        self._thread.start()
+        self.updater.start()
         return self
 
-    def _update_forever(self) -> None:
-        period = 1.0 / FPS
-        next_t = time.perf_counter()
-        window_t, window_n = next_t, 0
-        while not self._done.is_set():
-            self.draw()
-            window_n += 1
-            now = time.perf_counter()
-            if now - window_t >= 1.0:
-                self.fps, window_t, window_n = window_n / (now - window_t), now, 0
-            next_t = max(next_t + period, now)
-            self._done.wait(max(0.0, next_t - time.perf_counter()))
+    @property
+    def frames_sent(self) -> int:
+        """Page updates drawn so far."""
+        return self.updater.frames
 
-    def draw(self) -> None:
-        """One page update from the twin's snapshot."""
+    @property
+    def fps(self) -> float:
+        """Scene updates the updater kept over the last second [1/s]."""
+        return self.updater.fps
+
+    def _page_error(self, err: Exception) -> None:
+        self.t_message.value = f"page error: {type(err).__name__}: {err}".splitlines()[0]
+
+    def draw(self, gui: bool = True) -> None:
+        """One page update from the twin's snapshot: the scene where it moved, the text and bars too if ``gui``."""
         snap = self.twin.snapshot()
-        model = self.drawing
+        sent = self.sent
+        hand = snap.W_p_H if self._gripping else snap.W_p_T
+        force = np.nan_to_num(snap.W_F_H)
         with self.server.atomic():
-            if np.all(np.isfinite(snap.q)):
-                positions, quats = model.link_poses(snap.q)
-                for frame, p, wxyz in zip(self.link_frames, positions, quats, strict=True):
-                    frame.position, frame.wxyz = p, wxyz
-                for bar, q, a, b in zip(self.joint_bars, snap.q, self.q_lower, self.q_upper, strict=True):
-                    frac = (q - a) / (b - a) if np.isfinite(b - a) else (math.remainder(q, 2 * math.pi) / math.tau
-                                                                         + 0.5)
-                    bar.value = float(np.clip(100.0 * frac, 0.0, 100.0))
-                    bar.color = "red" if np.isfinite(b - a) and not 0.03 < frac < 0.97 else "blue"
-            if np.all(np.isfinite(snap.W_p_T)):
+            self.arm_nodes.show(snap.q)
+            if sent.moved("tool", snap.W_p_T, 1e-4):
                 self.tool_marker.position = snap.W_p_T
                 if not self._gripping:
                     self.handle.position = snap.W_p_T
-                hand = snap.W_p_H if self._gripping else snap.W_p_T
+            if sent.moved("hand", hand, 1e-4):
                 self.hand_marker.position = hand
-                force = np.nan_to_num(snap.W_F_H)
-                self.force_arrow.points = np.stack([snap.W_p_T, snap.W_p_T + FORCE_SCALE_M_PER_N * force])[None]
-                self.t_tool.value = " ".join(f"{v:+.4f}" for v in snap.W_p_T)
-                self.t_hand.value = " ".join(f"{v:+.4f}" for v in hand)
-            force_n = float(np.linalg.norm(np.nan_to_num(snap.W_F_H)))
-            self.t_force.value = f"{force_n:.2f}  ({' '.join(f'{v:+.1f}' for v in np.nan_to_num(snap.W_F_H))})"
-            zeroing = "guiding" if snap.guiding else "zeroing (keep still)"
-            fault = f", sensor fault {snap.sensor_fault}" if snap.sensor_fault else ""
-            self.t_state.value = f"{snap.phase}, {zeroing}{fault}, t = {snap.t_s:.1f} s"
-            self.t_guard.value = "n/a" if not math.isfinite(snap.guard_level) else f"{snap.guard_level:.2f}x damping"
-            self.t_cycle.value = (f"step {snap.step_us:.0f}, longest gap {snap.cycle_max_us:.0f}; last run overruns "
-                                  f"{snap.overrun_pct:.2f} %")
-            self.t_fps.value = f"{self.fps:.1f}"
-            self.t_stop.value = snap.stop_reason or ""
-            if snap.message:
-                self.t_message.value = snap.message
-        self.frames_sent += 1
+            arrow = np.stack([snap.W_p_T, snap.W_p_T + FORCE_SCALE_M_PER_N * force])[None]
+            if sent.moved("arrow", arrow, 1e-4):
+                self.force_arrow.points = arrow
+            if gui:
+                self._draw_gui(snap, hand, force)
+
+    def _draw_gui(self, snap, hand, force) -> None:
+        text = self.sent.text
+        self.joint_bars.show(snap.q)
+        if np.all(np.isfinite(snap.W_p_T)):
+            text(self.t_tool, " ".join(f"{v:+.4f}" for v in snap.W_p_T))
+            text(self.t_hand, " ".join(f"{v:+.4f}" for v in hand))
+        text(self.t_force, f"{float(np.linalg.norm(force)):.2f}  ({' '.join(f'{v:+.1f}' for v in force)})")
+        zeroing = "guiding" if snap.guiding else "zeroing (keep still)"
+        fault = f", sensor fault {snap.sensor_fault}" if snap.sensor_fault else ""
+        doing = f"{snap.session}, recording" if snap.recording else snap.session
+        text(self.t_state, f"{snap.phase}, {doing}, {zeroing}{fault}, t = {snap.t_s:.1f} s")
+        text(self.t_guard, "n/a" if not math.isfinite(snap.guard_level) else f"{snap.guard_level:.2f}x damping")
+        text(self.t_cycle, f"step {snap.step_us:.0f}, longest gap {snap.cycle_max_us:.0f}; last run overruns "
+                           f"{snap.overrun_pct:.2f} %")
+        text(self.t_fps, f"{self.fps:.1f}")
+        text(self.t_stop, snap.stop_reason or "")
+        if snap.message:
+            text(self.t_message, snap.message)
 
     def close(self) -> None:
         """Stop the arm (the loop's stop), then the updater and the server."""
         self.twin.close()
-        self._done.set()
-        if self._thread.is_alive():
-            self._thread.join(2.0)
+        self.updater.close()
         with contextlib.redirect_stdout(io.StringIO()):  # viser's "Server stopped" line
             self.server.stop()
+        self._upload_dir.cleanup()
+
+
+def save_gains_upload(folder, name: str, content: bytes, law: str, rate_hz: float) -> pathlib.Path:
+    """A gains file uploaded from the browser, checked and kept in ``folder`` (the page's own temporary folder,
+    under a fixed name: the uploaded name is shown, never used as a path); returns its path.
+
+    ``content``: the file's bytes (at most :data:`GAINS_UPLOAD_MAX_BYTES`); it must hold gains of ``law`` for the
+    control rate ``rate_hz`` [Hz] (:func:`gen3jax.sessions.drag.drag_gains`, the strict JSON reader).
+
+    Raises:
+      TwinError: one line naming the uploaded file (empty, too large, not JSON, not gains of the law, other rates).
+    """
+    from gen3jax.files import write_atomic
+    from gen3jax.sessions.drag import drag_gains
+
+    shown = repr(name) if name else "(no name)"
+    if not content:
+        raise TwinError(f"gains file {shown}: empty")
+    if len(content) > GAINS_UPLOAD_MAX_BYTES:
+        raise TwinError(f"gains file {shown}: {len(content)} bytes, more than {GAINS_UPLOAD_MAX_BYTES} for gains")
+    path = pathlib.Path(folder) / "uploaded-gains.json"
+    candidate = pathlib.Path(folder) / "candidate-gains.json"
+    write_atomic(candidate, lambda f: f.write(content))
+    try:
+        drag_gains(gen3(), law, candidate, 1.0 / rate_hz)
+    except (OSError, ValueError) as err:
+        candidate.unlink(missing_ok=True)
+        line = str(err).replace(str(candidate), shown).splitlines()[0]
+        raise TwinError(f"gains file {shown}: {line}" if shown not in line else line) from None
+    candidate.replace(path)
+    return path
 
 
 def serve(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1", port: int = 8080,  # noqa: B008
