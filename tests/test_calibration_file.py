@@ -44,9 +44,19 @@ def a_fit(model, seed=0):
     return DynamicsFit(**out)
 
 
-def a_calibration(model):
+STIFFNESS = {"kv": np.array([48.0, 51.0, 55.0, 50.0, 4.6, 5.3, 5.4]),
+             "ki": np.array([585.0, 607.0, 630.0, 603.0, 65.0, 62.0, 70.0]),
+             "kv_std": np.array([1.8, 0.1, 5.7, 0.1, 1.0, 0.1, 0.7]),
+             "ki_std": np.array([9.0, 0.5, 40.0, 0.4, 3.9, 0.4, 3.3]),
+             "load_nm": np.array([1.2, 25.0, 0.6, 12.3, 0.3, 3.5, 0.35])}
+"""A measured stiffness (calibrate's on the simulated unknown arm, rounded; joint 3's standard error raised past 5 %):
+joints 1, 2, 4 and 6 seen."""
+
+
+def a_calibration(model, stiffness=True):
     servo = ServoFit(lag_s=np.full(7, 0.035), delay_s=np.full(7, 0.004), gain=np.full(7, 0.99),
-                     rms_rad_s=np.full(7, 1e-3), amplitude_rad_s=np.full(7, 0.05))
+                     rms_rad_s=np.full(7, 1e-3), amplitude_rad_s=np.full(7, 0.05),
+                     **(STIFFNESS if stiffness else {}))
     return Calibration(dynamics=a_fit(model), servo=servo, report={"heldout_tau_rms_nm": {"urdf": [0.5] * 7}},
                        arm={"robot": "SimArm", "serial": None}, date="2026-12-25T03:00:00+00:00",
                        gen3jax_version="0.1.0")
@@ -65,7 +75,33 @@ def test_written_and_read_back_exactly(model, tmp_path):
             np.testing.assert_array_equal(np.asarray(b), np.asarray(a), err_msg=field)
     for field in cal.servo._fields:
         np.testing.assert_array_equal(getattr(back.servo, field), getattr(cal.servo, field), err_msg=field)
-    assert (back.report, back.arm, back.date, back.format_version) == (cal.report, cal.arm, cal.date, 1)
+    assert (back.report, back.arm, back.date, back.format_version) == (cal.report, cal.arm, cal.date, 2)
+
+
+def test_a_version_1_file_is_read_without_stiffness_and_the_twin_keeps_the_plant_gains(model, tmp_path):
+    path = tmp_path / "cal.json"
+    write_calibration(path, a_calibration(model, stiffness=False)._replace(format_version=1))
+    doc = json.loads(path.read_text())
+    assert doc["format_version"] == 1 and "ki" not in doc["servo"]
+    back = read_calibration(path)
+    assert back.format_version == 1 and back.servo.ki is None
+    twin = twin_options(back, 60.0, 900.0)
+    np.testing.assert_array_equal(twin.servo["Ki"], np.full(7, 900.0))
+    doc["servo"]["ki"] = [600.0] * 7  # a stiffness in a version 1 file: no such field there
+    path.write_text(json.dumps(doc))
+    with pytest.raises(CalibrationFileError, match="servo: unknown field ki .format_version 1 has no servo stiffness"):
+        read_calibration(path)
+
+
+def test_the_stiffness_fields_go_together(model, tmp_path):
+    path = tmp_path / "cal.json"
+    write_calibration(path, a_calibration(model))
+    doc = json.loads(path.read_text())
+    del doc["servo"]["ki_std"]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(CalibrationFileError, match="go together") as err:
+        read_calibration(path)
+    assert len(str(err.value).splitlines()) == 1, str(err.value)
 
 
 def test_calibrated_model_and_twin_options(model):
@@ -78,13 +114,23 @@ def test_calibrated_model_and_twin_options(model):
     arm_model = calibrated_model(model, cal)
     np.testing.assert_allclose(np.asarray(arm_model.mass), cal.dynamics.mass, rtol=1e-12)
     assert not np.allclose(dynamics.gravity(arm_model, pose("retract")), dynamics.gravity(model, pose("retract")))
-    twin = twin_options(cal)
-    assert twin.servo == {"tau_lag": 0.035} and twin.latency == 4
+    twin = twin_options(cal, 60.0, 900.0)
+    seen = np.array([True, True, False, True, False, True, False])  # load >= 0.5 N m, std within 5 %
+    assert twin.servo["tau_lag"] == 0.035 and twin.latency == 4
+    np.testing.assert_array_equal(twin.servo["Ki"], np.where(seen, STIFFNESS["ki"], 900.0))
+    np.testing.assert_array_equal(twin.servo["Kv"], np.where(seen, STIFFNESS["kv"], 60.0))
     np.testing.assert_array_equal(twin.damping, cal.dynamics.viscous)
     np.testing.assert_array_equal(twin.frictionloss, cal.dynamics.coulomb)
     options = sim_twin(cal, arm_model, hand="none")
     arm = SimArm(arm_model, **options)
     assert float(arm.params.servo.tau_lag) == pytest.approx(0.035) and arm.faults.latency == 4
+    from gen3jax.sim import servo as servo_model
+
+    np.testing.assert_allclose(np.asarray(arm.params.servo.Ki), np.where(seen, STIFFNESS["ki"], servo_model.KI))
+    from gen3jax.sim.mjx_rollout import plant_options
+
+    np.testing.assert_allclose(np.asarray(plant_options(cal, arm_model)["servo"].Ki),
+                               np.where(seen, STIFFNESS["ki"], servo_model.KI))
     np.testing.assert_allclose(arm.mj_model.dof_frictionloss, cal.dynamics.coulomb)
     np.testing.assert_allclose(arm.mj_model.dof_damping, cal.dynamics.viscous)
     np.testing.assert_allclose(np.asarray(arm.params.sensor.offset0), cal.dynamics.sensor_offset)
@@ -143,7 +189,7 @@ def test_every_bad_field_gets_its_line(model, tmp_path):
 
 @pytest.mark.parametrize("text, match", [
     ('{"format": "gen3jax.tool"}', "not a gen3jax.calibration file"),
-    ('{"format": "gen3jax.calibration", "format_version": 2}', "format_version 2"),
+    ('{"format": "gen3jax.calibration", "format_version": 3}', "format_version 3; this gen3jax reads 1, 2"),
     ('{"format": "gen3jax.calibration", "format_version": true}', "format_version True"),
     ('{"format": "gen3jax.calibration", "format_version": 1, "x": NaN}', "NaN"),
     ("[1, 2", "calibration file"),

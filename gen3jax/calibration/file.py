@@ -2,17 +2,18 @@
 
 One JSON object (``files.read_json``: a regular file, bounded, no NaN, no duplicate keys)::
 
-    {"format": "gen3jax.calibration", "format_version": 1, "gen3jax_version": "...", "date": "ISO 8601 UTC",
+    {"format": "gen3jax.calibration", "format_version": 2, "gen3jax_version": "...", "date": "ISO 8601 UTC",
      "arm": {"robot": "SimArm" | address, "serial": ..., "firmware": ...},
      "dynamics": {field: array, ...},       # calibration.fit.DynamicsFit, arrays as nested lists
-     "servo": {field: [7 numbers], ...},    # calibration.servo.ServoFit
+     "servo": {field: [7 numbers], ...},    # calibration.servo.ServoFit (version 2: with its stiffness)
      "report": {...}}                        # the held-out figures (calibrate's report), JSON numbers
 
 :func:`read_calibration` checks every field (shape, finiteness, physical range) and names each bad one,
-one line each. :func:`calibrated_model` puts the fitted inertials into the model (the controller's gravity
-and torque estimate); :func:`twin_options` gives what the simulated arm and the MJX plant take from it: the
-servo's lag and feedback latency, friction as MuJoCo ``damping`` / ``frictionloss``, the armature, the torque
-sensors' offsets.
+one line each. A version 1 file (before the servo's stiffness was measured) is read without it: the twin
+then keeps the plant's servo gains. :func:`calibrated_model` puts the fitted inertials into the model (the
+controller's gravity and torque estimate); :func:`twin_options` gives what the simulated arm and the MJX
+plant take from it: the servo's lag, its gains where measured and the feedback latency, friction as MuJoCo
+``damping`` / ``frictionloss``, the armature, the torque sensors' offsets.
 """
 
 from __future__ import annotations
@@ -29,7 +30,11 @@ from gen3jax.model.types import check_inertia
 from gen3jax.types import N_JOINTS, Gen3jaxError
 
 CALIBRATION_FORMAT = "gen3jax.calibration"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READS_VERSIONS = (1, 2)
+"""Format versions :func:`read_calibration` reads (1: no servo stiffness)."""
+STIFFNESS_FIELDS = ("kv", "ki", "kv_std", "ki_std", "load_nm")
+"""The servo fields of version 2, all or none (none: the stiffness was not measured)."""
 SHAPES = {"mass": (7,), "L_c": (7, 3), "L_I": (7, 3, 3), "viscous": (7,), "coulomb": (7,), "armature": (7,),
           "sensor_offset": (7,), "sensor_scale": (7,), "residual_rms": (7,)}
 """Shape of each array of the dynamics fit; a ``NAME_std`` has NAME's shape."""
@@ -37,7 +42,10 @@ NONNEGATIVE = ("viscous", "coulomb", "armature", "residual_rms")
 SCALE_RANGE = (0.5, 2.0)
 """Plausible torque-sensor scale [1]."""
 SERVO_RANGES = {"lag_s": (1e-4, 1.0), "delay_s": (0.0, 0.5), "gain": (0.5, 2.0), "rms_rad_s": (0.0, 10.0),
-                "amplitude_rad_s": (0.0, 10.0)}
+                "amplitude_rad_s": (0.0, 10.0), "kv": (-1e4, 1e4), "ki": (-1e6, 1e6), "kv_std": (0.0, 1e6),
+                "ki_std": (0.0, 1e8), "load_nm": (0.0, 1e4)}
+"""Plausible range of each servo field; a joint's gains count only where they are seen
+(:func:`gen3jax.calibration.servo.stiffness_seen`: positive, with a small standard error)."""
 
 
 class CalibrationFileError(Gen3jaxError, ValueError):
@@ -80,7 +88,8 @@ def calibration_document(cal: Calibration) -> dict:
     return {"format": CALIBRATION_FORMAT, "format_version": int(cal.format_version),
             "gen3jax_version": str(cal.gen3jax_version), "date": str(cal.date), "arm": dict(cal.arm),
             "dynamics": {k: _listed(v) for k, v in cal.dynamics._asdict().items()},
-            "servo": {k: _listed(v) for k, v in cal.servo._asdict().items()}, "report": _listed(cal.report)}
+            "servo": {k: _listed(v) for k, v in cal.servo._asdict().items() if v is not None},
+            "report": _listed(cal.report)}
 
 
 def write_calibration(path, cal: Calibration) -> None:
@@ -169,12 +178,17 @@ def _read_dynamics(doc, problems):
     return None if len(out) != len(DynamicsFit._fields) else DynamicsFit(**out)
 
 
-def _read_servo(doc, problems):
+def _read_servo(doc, problems, version):
     if not isinstance(doc, dict):
         problems.append("servo: must be an object")
         return None
     out = {}
-    for field in ServoFit._fields:
+    given = [f for f in STIFFNESS_FIELDS if f in doc]
+    if version >= 2 and given and len(given) != len(STIFFNESS_FIELDS):
+        problems.append(f"servo: {', '.join(STIFFNESS_FIELDS)} go together (the stiffness), got only "
+                        f"{', '.join(given)}")
+    fields = [f for f in ServoFit._fields if f not in STIFFNESS_FIELDS or (version >= 2 and f in given)]
+    for field in fields:
         name = f"servo.{field}"
         if field not in doc:
             problems.append(f"{name}: missing")
@@ -187,10 +201,11 @@ def _read_servo(doc, problems):
             problems.append(f"{name}: must lie in [{lo:g}, {hi:g}]")
             continue
         out[field] = a
-    extra = set(doc) - set(ServoFit._fields)
+    extra = set(doc) - set(fields)
     if extra:
-        problems.append(f"servo: unknown field {', '.join(sorted(extra))}")
-    return None if len(out) != len(ServoFit._fields) else ServoFit(**out)
+        problems.append(f"servo: unknown field {', '.join(sorted(extra))}"
+                        + (f" (format_version {version} has no servo stiffness)" if version < 2 else ""))
+    return None if len(out) != len(fields) or problems else ServoFit(**out)
 
 
 def _plain(value, depth=0) -> bool:
@@ -223,8 +238,9 @@ def calibration_from_document(doc, where: str) -> Calibration:
     if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
         raise CalibrationFileError(f"{where}: not a {CALIBRATION_FORMAT} file")
     version = doc.get("format_version")
-    if isinstance(version, bool) or version != FORMAT_VERSION:
-        raise CalibrationFileError(f"{where}: format_version {version!r}; this gen3jax reads {FORMAT_VERSION}")
+    if isinstance(version, bool) or version not in READS_VERSIONS:
+        raise CalibrationFileError(f"{where}: format_version {version!r}; this gen3jax reads "
+                                   f"{', '.join(str(v) for v in READS_VERSIONS)}")
     problems = []
     for key in ("gen3jax_version", "date"):
         if not (isinstance(doc.get(key), str) and 0 < len(doc[key]) <= 64):
@@ -246,11 +262,11 @@ def calibration_from_document(doc, where: str) -> Calibration:
     if extra:
         problems.append(f"unknown field {', '.join(sorted(extra))}")
     dynamics = _read_dynamics(doc.get("dynamics"), problems)
-    servo = _read_servo(doc.get("servo"), problems)
+    servo = _read_servo(doc.get("servo"), problems, version)
     if problems:
         raise CalibrationFileError("\n".join(f"{where}: {p}" for p in problems))
     return Calibration(dynamics=dynamics, servo=servo, report=report, arm=arm, date=doc["date"],
-                       gen3jax_version=doc["gen3jax_version"], format_version=FORMAT_VERSION)
+                       gen3jax_version=doc["gen3jax_version"], format_version=version)
 
 
 def calibrated_model(model, cal: Calibration):
@@ -264,7 +280,8 @@ class TwinOptions(NamedTuple):
     """What the simulated arm and the MJX plant take from a calibration (SI units, shapes (7,))."""
 
     servo: dict
-    """Keyword arguments of :func:`gen3jax.sim.servo.servo_params` (the fitted lag)."""
+    """Keyword arguments of :func:`gen3jax.sim.servo.servo_params`: the fitted lag ``tau_lag`` [s] and the gains
+    ``Kv`` [N m s/rad], ``Ki`` [N m/rad] (7,), measured where seen, else the plant's given to :func:`twin_options`."""
     latency: int
     """Feedback latency [1 ms periods] (:class:`gen3jax.sim.faults.FaultConfig`)."""
     armature: np.ndarray
@@ -277,9 +294,10 @@ class TwinOptions(NamedTuple):
     """Torque-sensor offsets at start [N m] (:class:`gen3jax.sim.sensors.SensorParams` ``offset0``)."""
 
 
-def twin_options(cal: Calibration) -> TwinOptions:
-    """The :class:`TwinOptions` of ``cal``."""
+def twin_options(cal: Calibration, Kv, Ki) -> TwinOptions:
+    """The :class:`TwinOptions` of ``cal`` for a plant whose servo gains are ``Kv`` [N m s/rad] and ``Ki``
+    [N m/rad] (scalars or (7,)): the joints whose stiffness the calibration measured get its gains."""
     d = cal.dynamics
-    return TwinOptions(servo=servo_kwargs(cal.servo), latency=feedback_latency(cal.servo),
+    return TwinOptions(servo=servo_kwargs(cal.servo, Kv, Ki), latency=feedback_latency(cal.servo),
                        armature=np.asarray(d.armature, float), damping=np.asarray(d.viscous, float),
                        frictionloss=np.asarray(d.coulomb, float), sensor_offset=np.asarray(d.sensor_offset, float))

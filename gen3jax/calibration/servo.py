@@ -17,12 +17,27 @@ dead time kept. The steps must be small enough that the reference's rate limit s
 (:func:`servo_steps`: amplitude :math:`A < \ddot q_{max} T`).
 
 What the speeds cannot tell apart: with the servo's feed-forward right, the PI gains (and so the
-integral stiffness under load) leave the speed response unchanged; they need a load (a torque at
-rest), which :func:`servo_kwargs` leaves at the plant's values.
+integral stiffness under load) leave the speed response unchanged; they need a load the servo does not
+feed forward. :func:`fit_stiffness` takes them from a hold under a changing external load (a push on the
+tool, then the release): the servo is taken as the PI speed loop of :mod:`gen3jax.sim.servo`,
 
-:func:`servo_kwargs` maps the fit onto :func:`gen3jax.sim.servo.servo_params` (the lag) and
-:func:`feedback_latency` the dead time onto the simulated feedback's latency, so that the SimArm and the
-MJX plant run the measured servo.
+.. math::
+
+   \tau_{sensor} - \tau_{ff} = K_v\, e + K_i\, s - B\, \ddot q + c, \qquad
+   e = \dot q_{ref} - \dot q, \qquad s = \int e\, dt = q_{ref} - q,
+
+:math:`\dot q_{ref}` the command through the fitted lag and dead time, :math:`q_{ref}` its integral,
+:math:`\tau_{ff}` what the servo feeds forward (gravity through the calibrated model; at a hold the
+reference does not accelerate), :math:`B` the drive's inertia the link-side sensor does not see,
+:math:`c` what is constant over the hold (offsets, a feed-forward error at the pose). Linear least
+squares per joint give :math:`K_v` and :math:`K_i`; their standard errors come from a jackknife over
+contiguous blocks (the residual is not white). Under a steady external torque the servo holds the joint
+:math:`\tau_{ext} / K_i` beyond its reference (:func:`servo_deflection`) and gives it back when the load
+goes (:func:`release_motion`): the spring-back at a limit.
+
+:func:`servo_kwargs` maps the fit onto :func:`gen3jax.sim.servo.servo_params` (the lag, and the gains of
+the joints whose stiffness the hold saw, :func:`stiffness_seen`) and :func:`feedback_latency` the dead time
+onto the simulated feedback's latency, so that the SimArm and the MJX plant run the measured servo.
 """
 
 from __future__ import annotations
@@ -41,6 +56,12 @@ LAG_BOUNDS_S = (1e-3, 0.5)
 """Range of the lag searched [s]."""
 COARSE = 6
 """Dead times are searched every COARSE ms, then every 1 ms around the best."""
+MIN_LOAD_NM = 0.5
+"""The least change of load torque [N m] a joint must see during the hold for its stiffness to count."""
+MAX_RELATIVE_STD = 0.05
+"""The largest standard error of a counted stiffness, relative to it [1]."""
+JACKKNIFE_BLOCKS = 8
+"""Contiguous blocks of the jackknife of :func:`fit_stiffness`."""
 TRANSPORT_S = 0.0
 """The simulated arm's own dead time besides its feedback latency [s], as :func:`fit_servo` sees it (measured on
 ``SimArm`` at 1 kHz and 100 Hz: 0-1 ms with no latency, 5 ms with 5 periods of latency)."""
@@ -63,6 +84,17 @@ class ServoFit(NamedTuple):
     """RMS of the fit's speed residual [rad/s]."""
     amplitude_rad_s: np.ndarray
     """RMS of the commanded speed the fit saw [rad/s] (the size of its steps)."""
+    kv: np.ndarray | None = None
+    """Proportional speed gain K_v [N m s/rad] (:func:`fit_stiffness`; None: not measured)."""
+    ki: np.ndarray | None = None
+    """Integral stiffness K_i [N m/rad] (None: not measured)."""
+    kv_std: np.ndarray | None = None
+    """Standard error of ``kv`` [N m s/rad]."""
+    ki_std: np.ndarray | None = None
+    """Standard error of ``ki`` [N m/rad]."""
+    load_nm: np.ndarray | None = None
+    """Span of the load torque the hold put on each joint [N m] (what the stiffness was seen with: the 5-95 %
+    percentiles of its 50 ms average)."""
 
 
 def _check_log(t, qd_cmd, qd_measured):
@@ -207,10 +239,124 @@ def servo_steps(rate_hz: float, *, amplitude_rad_s=0.06, hold_s: float = 0.3, n_
     return np.concatenate([quiet, np.repeat(holds * amp, per, axis=0), quiet])
 
 
-def servo_kwargs(fit: ServoFit) -> dict:
+def _reference(t, qd_cmd, fit: ServoFit):
+    """(qd_ref [rad/s], q_ref [rad], a_ref [rad/s^2]), each (T, 7): the commands through the fitted dead time and
+    lag (unit gain), as the samples see them, the reference's integral from 0 and its acceleration."""
+    t, u, _, h = _check_log(t, qd_cmd, np.zeros_like(np.asarray(qd_cmd, float)))
+    n = max(int(round(h / FINE_DT)), 1)
+    u_fine = _fine(u, n)
+    d = np.round(np.asarray(fit.delay_s, float) / FINE_DT).astype(int)
+    x = np.stack([np.concatenate([np.zeros(d[j]), u_fine[:u_fine.shape[0] - d[j], j]]) for j in range(N_JOINTS)],
+                 axis=1)
+    r = _lag_filter(x, np.exp(-FINE_DT / np.asarray(fit.lag_s, float)))
+    idx = np.arange(t.size) * n
+    q_ref = np.concatenate([np.zeros((1, N_JOINTS)), np.cumsum(r[1:], axis=0) * FINE_DT])
+    a_ref = np.diff(r, axis=0, prepend=r[:1]) / FINE_DT
+    return r[idx], q_ref[idx], a_ref[idx]
+
+
+def fit_stiffness(t, qd_cmd, q, qd, tau_load, fit: ServoFit, *, qdd=None, scale_std=0.0) -> ServoFit:
+    """The PI gains K_v, K_i of each joint from a hold under a changing load (module docstring).
+
+    Args:
+      t: sample times [s], shape (T,), evenly spaced (as :func:`fit_servo`), T >= 4 x JACKKNIFE_BLOCKS.
+      qd_cmd: commanded joint speeds [rad/s], (T, 7) (zero at a hold).
+      q, qd: measured joint positions [rad] (unwrapped here) and speeds [rad/s], (T, 7).
+      tau_load: the measured joint torque less what the servo feeds forward [N m], (T, 7) (at a hold: the
+        sensor's torque, offset and scale taken off, less gravity through the calibrated model).
+      fit: the :class:`ServoFit` of the speed steps (its lag and dead time shape the reference).
+      qdd: joint accelerations [rad/s^2], (T, 7) (default: :func:`gen3jax.calibration.fit.estimate_acceleration`).
+      scale_std: the relative standard error of the torques' scale [1], scalar or (7,) (the sensors' scale as the
+        dynamics fit knows it): the gains scale with it, so it adds to their standard errors in quadrature.
+
+    Returns:
+      ``fit`` with ``kv``, ``ki``, their standard errors and ``load_nm`` per joint.
+
+    Raises:
+      ServoFitError: bad shapes, non-finite or unevenly spaced data, or too few samples.
+    """
+    from gen3jax.calibration.fit import estimate_acceleration
+
+    t, u, y_qd, h = _check_log(t, qd_cmd, qd)
+    q, tau_load = np.asarray(q, float), np.asarray(tau_load, float)
+    if q.shape != u.shape or tau_load.shape != u.shape or t.size < 4 * JACKKNIFE_BLOCKS:
+        raise ServoFitError(f"fit_stiffness: need q and tau_load ({t.size}, {N_JOINTS}) and at least "
+                            f"{4 * JACKKNIFE_BLOCKS} samples; got {q.shape}, {tau_load.shape}")
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(tau_load))):
+        raise ServoFitError("fit_stiffness: positions and torques must be finite")
+    qdd = estimate_acceleration(t, y_qd) if qdd is None else np.asarray(qdd, float)
+    qd_ref, q_ref, _ = _reference(t, u, fit)
+    e, s = qd_ref - y_qd, q_ref - np.unwrap(q, axis=0)
+    w = max(1, int(round(0.05 / h)))  # the load's span: 5-95 % of a 50 ms moving average (noise, transients off)
+    smooth = np.stack([np.convolve(tau_load[:, j], np.ones(w) / w, mode="valid") for j in range(N_JOINTS)], axis=1)
+    blocks = np.array_split(np.arange(t.size), JACKKNIFE_BLOCKS)
+    coef, std = np.zeros((N_JOINTS, 2)), np.zeros((N_JOINTS, 2))
+    for j in range(N_JOINTS):
+        X = np.stack([e[:, j], s[:, j], qdd[:, j], np.ones(t.size)], axis=1)
+        X = X / np.maximum(np.abs(X).max(axis=0), 1e-12)  # columns of one size; scaled back below
+        scale = np.maximum(np.abs(np.stack([e[:, j], s[:, j]], axis=1)).max(axis=0), 1e-12)
+        full = np.linalg.lstsq(X, tau_load[:, j], rcond=None)[0][:2] / scale
+        leave = []
+        for b in blocks:
+            keep = np.ones(t.size, bool)
+            keep[b] = False
+            leave.append(np.linalg.lstsq(X[keep], tau_load[keep, j], rcond=None)[0][:2] / scale)
+        leave = np.asarray(leave)
+        k = len(blocks)
+        coef[j] = full
+        std[j] = np.sqrt((k - 1) / k * np.sum((leave - leave.mean(axis=0)) ** 2, axis=0))
+    std = np.hypot(std, np.abs(coef) * np.broadcast_to(np.asarray(scale_std, float), (N_JOINTS,))[:, None])
+    return fit._replace(kv=coef[:, 0], ki=coef[:, 1], kv_std=std[:, 0], ki_std=std[:, 1],
+                        load_nm=np.diff(np.percentile(smooth, [5.0, 95.0], axis=0), axis=0)[0])
+
+
+def stiffness_seen(fit: ServoFit) -> np.ndarray:
+    """Which joints' K_v and K_i the hold measured, (7,) bool: a load span of :data:`MIN_LOAD_NM` at least,
+    positive gains and K_i's standard error within :data:`MAX_RELATIVE_STD` of it (all False: not measured)."""
+    if fit.ki is None:
+        return np.zeros(N_JOINTS, bool)
+    ki, kv = np.asarray(fit.ki, float), np.asarray(fit.kv, float)
+    return ((np.asarray(fit.load_nm, float) >= MIN_LOAD_NM) & (ki > 0) & (kv > 0)
+            & (np.asarray(fit.ki_std, float) <= MAX_RELATIVE_STD * ki))
+
+
+def servo_kwargs(fit: ServoFit, Kv, Ki) -> dict:
     """The keyword arguments of :func:`gen3jax.sim.servo.servo_params` that run the fitted servo: its lag (the
-    median over the joints: the plant's lag is one time constant); the gains stay the caller's (module docstring)."""
-    return {"tau_lag": float(np.median(np.asarray(fit.lag_s, float)))}
+    median over the joints: the plant's lag is one time constant) and, per joint, the measured ``Kv``
+    [N m s/rad] and ``Ki`` [N m/rad] where :func:`stiffness_seen`, else the given ones (the plant's), (7,)."""
+    seen = stiffness_seen(fit)
+    Kv = np.broadcast_to(np.asarray(Kv, float), (N_JOINTS,))
+    Ki = np.broadcast_to(np.asarray(Ki, float), (N_JOINTS,))
+    out = {"tau_lag": float(np.median(np.asarray(fit.lag_s, float)))}
+    if seen.any():
+        out["Kv"] = np.where(seen, np.asarray(fit.kv, float), Kv)
+        out["Ki"] = np.where(seen, np.asarray(fit.ki, float), Ki)
+    else:
+        out["Kv"], out["Ki"] = Kv.copy(), Ki.copy()
+    return out
+
+
+def servo_deflection(tau_ext, Ki) -> np.ndarray:
+    """How far a still servo holds each joint beyond its reference under a steady external torque ``tau_ext``
+    [N m] (..., 7) along the joint axes: ``tau_ext / Ki`` [rad] (Ki [N m/rad], (7,)); what it gives back when
+    the load goes (a law that moves its reference by it at a let-go releases the arm without a spring-back)."""
+    return np.asarray(tau_ext, float) / np.asarray(Ki, float)
+
+
+def release_motion(tau_ext, Kv, Ki, inertia, t) -> np.ndarray:
+    """The joint motion ``q(t) - q(0)`` [rad] (T, 7) after a steady external torque ``tau_ext`` [N m] (7,) goes
+    at t = 0, at the times ``t`` [s] (T,), the servo holding zero speed: the deflection ``d = q - q_ref`` obeys
+    ``I d'' + Kv d' + Ki d = 0`` from ``d = tau_ext / Ki`` at rest (``I`` [kg m^2] (7,), the joint's link and
+    rotor inertia), so the joint moves back toward its reference, opposite to the torque, by ``tau_ext / Ki``
+    in all."""
+    t = np.asarray(t, float)[:, None]
+    I, kv, ki = (np.broadcast_to(np.asarray(x, float), (N_JOINTS,)) for x in (inertia, Kv, Ki))
+    d0 = servo_deflection(tau_ext, ki)
+    root = np.sqrt(kv.astype(complex) ** 2 - 4.0 * I * ki)
+    r1, r2 = (-kv + root) / (2.0 * I), (-kv - root) / (2.0 * I)
+    r2 = np.where(np.abs(r1 - r2) < 1e-9 * np.abs(r1), r1 * (1.0 + 1e-6), r2)  # critical damping: the limit
+    d = d0 * np.real((r2 * np.exp(r1 * t) - r1 * np.exp(r2 * t)) / (r2 - r1))  # d(0) = d0, d'(0) = 0
+    return d - d0
 
 
 def feedback_latency(fit: ServoFit, baseline_delay_s: float = TRANSPORT_S) -> int:

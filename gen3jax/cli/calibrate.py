@@ -63,25 +63,26 @@ def run_calibrate(args) -> int:
     setup(command_name(args))
     from gen3jax.calibration.excitation import design_excitation
     from gen3jax.calibration.file import check_calibration, write_calibration
-    from gen3jax.model import gen3
+    from gen3jax.model import gen3, pose
     from gen3jax.runtime.realtime import hold_signals
-    from gen3jax.sessions.calibrate import calibrate, plot_calibration, unknown_arm
+    from gen3jax.sessions.calibrate import LOAD_PROMPT, LOAD_S, calibrate, plot_calibration, simulated_load, unknown_arm
     from gen3jax.types import Gen3jaxError
 
     model = gen3()
     realtime = args.robot is not None
-    if realtime:
-        robot = robot_from_args(args, model)
-    elif args.sim_truth == "unknown":
-        truth, options = unknown_arm(model, seed=args.seed)
-        robot = robot_from_args(args, truth, hand="none", seed=args.seed, **options)
-    else:
-        robot = robot_from_args(args, model, hand="none", seed=args.seed)
     name = command_name(args)
     if not args.json:
         print(f"{name}: designing the excitation ({args.period:g} s)...", file=sys.stderr)
     try:
         exc = design_excitation(model, period_s=args.period, seed=args.seed)
+        if realtime:
+            robot = robot_from_args(args, model)
+            if not args.json:
+                print(f"{name}: the run ends with a {LOAD_S:g} s still hold: {LOAD_PROMPT}", file=sys.stderr)
+        else:
+            truth, options = unknown_arm(model, seed=args.seed) if args.sim_truth == "unknown" else (model, {})
+            pushes = simulated_load(model, exc, rate, pose("home"), seed=args.seed)
+            robot = robot_from_args(args, truth, hand="none", seed=args.seed, pushes=pushes, **options)
         cal, _ = calibrate(robot, model, excitation=exc, rate_hz=rate, realtime=realtime, seed=args.seed,
                            progress=None if args.json else progress_bar(f"{name}: running"),
                            arm={"robot": args.robot or f"SimArm ({args.sim_truth} arm, seed {args.seed})"})
@@ -109,6 +110,14 @@ def run_calibrate(args) -> int:
     print(f"step response, measured against predicted: largest difference {worst:.1f} % of the step; "
           "held-out steps RMS " + " ".join(f"{100 * x:.1f}" for x in r["servo_heldout_rms_relative"])
           + " %")
+    st = r["servo_stiffness"]
+    print("servo stiffness Ki [N m/rad] per joint (+- std; '-': the hold's load did not show it): "
+          + "  ".join(f"{k:.0f}+-{s:.0f}" if seen else "-"
+                      for k, s, seen in zip(st["ki"], st["ki_std"], st["seen"], strict=True)))
+    sb = r["spring_back"]
+    if sb["largest_error_rad"] is not None:
+        print(f"spring-back at the hold's {len(sb['measured_rad'])} let-go(s), measured against predicted: largest "
+              f"difference {1e3 * sb['largest_error_rad']:.2f} mrad")
     print(f"wrote {out} and {png} ({r['duration_s']:.0f} s of motion)")
     return 0
 

@@ -516,23 +516,23 @@ class SimArm(base.SimulatedRobot):
 
 def twin_options(cal, model: Model, **given) -> dict:
     """:class:`SimArm` keyword arguments that make it the twin of a calibration (a
-    :class:`gen3jax.calibration.file.Calibration`): its servo lag (on ``given``'s servo, else the default of
-    ``model``, the calibrated arm), feedback latency (on ``given``'s faults), armature, joint friction as MuJoCo
-    ``damping`` / ``frictionloss``, and the torque sensors' offsets at start (added to ``given``'s sensor's); the other
-    ``given`` arguments pass unchanged."""
+    :class:`gen3jax.calibration.file.Calibration`): its servo lag and gains where measured (on ``given``'s
+    servo, else the default of ``model``, the calibrated arm), feedback latency (on ``given``'s faults),
+    armature, joint friction as MuJoCo ``damping`` / ``frictionloss``, and the torque sensors' offsets at start
+    (added to ``given``'s sensor's); the other ``given`` arguments pass unchanged."""
     import dataclasses
 
     from gen3jax.calibration.file import twin_options as calibration_twin
 
-    twin = calibration_twin(cal)
     servo = given.pop("servo", None)
     servo = servo_model.servo_params(model) if servo is None else servo
+    twin = calibration_twin(cal, np.asarray(servo.Kv, float), np.asarray(servo.Ki, float))
     sensor = given.pop("sensor", None)
     sensor = sensor_model.SensorParams() if sensor is None else sensor
     faults = given.pop("faults", fault_model.FaultConfig())
     return {
         **given,
-        "servo": servo._replace(tau_lag=jnp.asarray(twin.servo["tau_lag"], servo.Kv.dtype)),
+        "servo": servo._replace(**{k: jnp.asarray(v, servo.Kv.dtype) for k, v in twin.servo.items()}),
         "faults": dataclasses.replace(faults, latency=faults.latency + twin.latency),
         "sensor": sensor._replace(offset0=np.asarray(sensor.offset0, float) + twin.sensor_offset),
         "armature": twin.armature,

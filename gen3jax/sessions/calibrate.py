@@ -10,7 +10,11 @@ follows one table of references at the control rate, segment after segment:
 3. ``heldout``: the same excitation played backwards in time (the same poses at opposite speeds: friction,
    Coriolis and the servo's effort change sign), which the fit never sees, then a dwell;
 4. ``servo``: speed steps on every joint (:func:`gen3jax.calibration.servo.servo_steps`), commanded as they
-   are, without position feedback; the first half of the steps is fitted, the second half held out.
+   are, without position feedback; the first half of the steps is fitted, the second half held out;
+5. ``load``: a still hold of :data:`LOAD_S` (zero speed commanded, no position feedback) during which a
+   load the servo does not feed forward comes and goes: on a real arm a person pushes the tool and lets go
+   (twice), on the simulated arm :func:`simulated_load`'s pushes; the torque sensors measure it, the
+   encoders the servo's give under it.
 
 The controller (:func:`table_controller`) commands ``qd_ref + KP (q_ref - q)`` (``KP`` 0 in the servo
 segment), clipped to :data:`SPEED_FRACTION` of the speed limits, zero on a non-finite sample; the robot clips
@@ -18,11 +22,15 @@ again and refuses motion outward at a limit. A stop of any kind (Ctrl-C, a bad s
 the arm at once and :func:`calibrate` raises :class:`CalibrationStopped`: nothing is fitted or written.
 
 The fits: :func:`gen3jax.calibration.fit.fit_dynamics` on the ``fit`` rows, :func:`fit_servo` on the first
-half of the steps. The report compares, on the held-out rows, the measured torque with the calibrated
-prediction (:func:`gen3jax.calibration.fit.predict_torque`) and with the URDF model's inverse dynamics (the
-same accelerations, :func:`gen3jax.calibration.fit.estimate_acceleration`), RMS per joint [N m]; and the
-measured speeds of the held-out steps with the fitted servo's prediction
-(:func:`gen3jax.calibration.servo.predict_speed`), RMS relative to the step size.
+half of the steps, :func:`gen3jax.calibration.servo.fit_stiffness` (the servo's gains K_v, K_i per joint,
+with their standard errors) on the ``load`` rows, the torque less gravity through the calibrated model. The
+report compares, on the held-out rows, the measured torque with the calibrated prediction
+(:func:`gen3jax.calibration.fit.predict_torque`) and with the URDF model's inverse dynamics (the same
+accelerations, :func:`gen3jax.calibration.fit.estimate_acceleration`), RMS per joint [N m]; the measured
+speeds of the held-out steps with the fitted servo's prediction
+(:func:`gen3jax.calibration.servo.predict_speed`), RMS relative to the step size; and the joints' motion at
+each let-go of the load hold with the fitted servo's spring-back
+(:func:`gen3jax.calibration.servo.release_motion`).
 """
 
 from __future__ import annotations
@@ -43,7 +51,18 @@ SPEED_FRACTION = 0.6
 """Commands are clipped to this fraction of the speed limits (the excitation runs under 0.4)."""
 SERVO_AMPLITUDE = 0.06
 """Speed steps [rad/s]: under the servo's rate limit times its lag (5 rad/s^2 x 25 ms = 0.125 rad/s)."""
-SEGMENTS = ("move", "fit", "heldout", "servo")
+LOAD_S = 7.0
+"""The still hold under a coming and going load [s]: 1 s still, two loads of 1.5 s each, 1.5 s apart."""
+LOAD_WINDOWS = ((1.0, 1.5), (4.0, 1.5))
+"""(start [s] into the hold, duration [s]) of each load (:func:`simulated_load`; what a person is asked to do)."""
+LOAD_PROMPT = ("push the tool firmly (10-30 N, any direction) and let go, twice, 1-2 s each: that measures the "
+               "servo's stiffness (without it the twin keeps the plant's servo gains)")
+"""What a person at a real arm is asked to do during the load hold."""
+SIM_LOAD_N = 25.0
+"""The simulated arm's pushes on the bracelet [N] (a firm hand's; 2-17 N m on joints 1-6)."""
+SIM_LOAD_DIRECTIONS = ((0.6, 0.3, -0.74), (-0.35, 0.75, 0.56))
+"""Their directions, world frame (normalised), one per window: different enough to load every joint but the 7th."""
+SEGMENTS = ("move", "fit", "heldout", "servo", "load")
 PROGRESS_EVERY_S = 0.5
 """Run time between calls of ``progress`` [s]."""
 
@@ -65,6 +84,8 @@ class Plan(NamedTuple):
     """Index into :data:`SEGMENTS` of each row, (N,) (-1: a dwell)."""
     servo_split: int
     """Row of the servo segment's half (the steps before are fitted, after held out)."""
+    load_start: int = -1
+    """First row of the load hold (-1: none)."""
 
 
 def _minimum_jerk(q_a, q_b, rate_hz):
@@ -117,8 +138,32 @@ def plan(model, exc, q_start, rate_hz: float, *, servo_amplitude=SERVO_AMPLITUDE
     split = rows_before + quiet + (servo_steps_n // 2) * int(round(servo_hold_s * rate_hz))
     add(q_servo, cmd, 0.0, 3)
     dwell(q_servo[-1])
+    load_start = sum(len(p[0]) for p in parts)
+    n_load = int(round(LOAD_S * rate_hz))
+    add(np.repeat(q_servo[-1][None], n_load, 0), np.zeros((n_load, N_JOINTS)), 0.0, 4)
+    dwell(q_servo[-1])
     q_ref, qd_ref, kp, seg = (np.concatenate([p[k] for p in parts]) for k in range(4))
-    return Plan(q_ref=q_ref, qd_ref=qd_ref, kp=kp, segment=seg.astype(int), servo_split=split)
+    return Plan(q_ref=q_ref, qd_ref=qd_ref, kp=kp, segment=seg.astype(int), servo_split=split,
+                load_start=load_start)
+
+
+def simulated_load(model, exc, rate_hz: float, q_start, *, force_n: float = SIM_LOAD_N, seed: int = 0):
+    """The pushes of the simulated arm's load hold in :func:`calibrate`'s run from ``q_start`` [rad] (7,) with
+    the excitation ``exc`` at ``rate_hz`` (a :class:`gen3jax.sim.scenarios.Push` for
+    :class:`gen3jax.robot.sim_arm.SimArm`): ``force_n`` [N] on the bracelet's centre of mass in each of
+    :data:`LOAD_WINDOWS` (times from the run's start [s], the arm's clock), along :data:`SIM_LOAD_DIRECTIONS`;
+    the stand-in of a person pushing the tool and letting go."""
+    from gen3jax.sim.scenarios import Push
+
+    p = plan(model, exc, q_start, rate_hz, seed=seed)
+
+    W_u = np.asarray(SIM_LOAD_DIRECTIONS, float)
+    W_u /= np.linalg.norm(W_u, axis=1, keepdims=True)
+    start = p.load_start / rate_hz
+    n = len(LOAD_WINDOWS)
+    return Push(force_n=np.full(n, float(force_n)), W_u=W_u,
+                onset_s=np.array([start + a for a, _ in LOAD_WINDOWS]),
+                duration_s=np.array([d for _, d in LOAD_WINDOWS]), link=np.full(n, N_JOINTS - 1, np.int32))
 
 
 class TableState(NamedTuple):
@@ -269,6 +314,8 @@ def calibrate(robot, model=None, *, excitation=None, rate_hz: float = 1000.0, re
     amp = np.broadcast_to(np.asarray(servo_amplitude, float), (N_JOINTS,))
     step_t, measured = step_curves(t[servo_rows], cmd[servo_rows], qd[servo_rows], amp, rate_hz)
     predicted = step_response(servo, step_t)
+    load = load_figures(model, dyn, servo, t, q, qd, tau, cmd, seg == 4, rate_hz)
+    servo = load.pop("fit")
     report = {
         "heldout_tau_rms_nm": {"calibrated": rms(err_cal).tolist(), "urdf": rms(err_urdf).tolist()},
         "heldout_samples": int(h.sum()),
@@ -276,6 +323,7 @@ def calibrate(robot, model=None, *, excitation=None, rate_hz: float = 1000.0, re
         "servo_heldout_rms_relative": (rms(qd[second] - pred) / amp).tolist(),
         "servo_step": {"t_s": step_t.tolist(), "measured": measured.tolist(), "predicted": predicted.tolist()},
         "step_response_error_relative": float(np.nanmax(np.abs(measured - predicted))),
+        **load,
         "rate_hz": float(rate_hz),
         "duration_s": float(t[-1] - t[0]),
     }
@@ -284,12 +332,72 @@ def calibrate(robot, model=None, *, excitation=None, rate_hz: float = 1000.0, re
     return cal, result
 
 
+def release_instants(tau_load, rate_hz: float, settle_s: float = 1.0, held_s: float = 0.3) -> list[int]:
+    """Rows of ``tau_load`` [N m] (T, 7) where a load went: its 50 ms average's norm, less the median, falls
+    through a fifth of its largest value (and 1 N m) after ``held_s`` [s] above, followed by ``settle_s`` [s]."""
+    w = max(1, int(round(0.05 * rate_hz)))
+    smooth = np.stack([np.convolve(tau_load[:, j], np.ones(w) / w, mode="same") for j in range(N_JOINTS)], axis=1)
+    size = np.linalg.norm(smooth - np.median(smooth, axis=0), axis=1)
+    above = size > max(0.2 * size.max(), 1.0)
+    out, run = [], 0
+    for k in range(1, len(above)):
+        run = run + 1 if above[k - 1] else 0
+        if run >= held_s * rate_hz and not above[k] and k + settle_s * rate_hz <= len(above):
+            out.append(k)
+    return out
+
+
+def load_figures(model, dyn, servo, t, q, qd, tau, cmd, rows, rate_hz: float) -> dict:
+    """The servo's stiffness from the load hold's ``rows`` (bool (T,)), and its spring-back at each let-go,
+    measured against predicted: ``{"fit": the ServoFit with its stiffness, "servo_stiffness": {...},
+    "spring_back": {...}}`` (module docstring). Arrays: the run's log (T, 7), ``tau`` the sensors' [N m]."""
+    import jax
+    import jax.numpy as jnp
+
+    from gen3jax import dynamics
+    from gen3jax.calibration.fit import model_with_fit
+    from gen3jax.calibration.servo import fit_stiffness, release_motion, stiffness_seen
+
+    cal_model = model_with_fit(model, dyn)
+    r = np.flatnonzero(rows)
+    qr = jnp.asarray(q[r], cal_model.dtype)
+    G = np.asarray(jax.jit(jax.vmap(lambda x: dynamics.gravity(cal_model, x)))(qr))
+    tau_load = (tau[r] - np.asarray(dyn.sensor_offset)) / np.asarray(dyn.sensor_scale) - G
+    scale_std = np.asarray(dyn.sensor_scale_std, float) / np.asarray(dyn.sensor_scale, float)
+    fit = fit_stiffness(t[r], cmd[r], q[r], qd[r], tau_load, servo, scale_std=scale_std)
+    seen = stiffness_seen(fit)
+    M = np.asarray(jax.jit(jax.vmap(lambda x: dynamics.mass_matrix(cal_model, x)))(qr[::50]))
+    inertia = np.median(np.diagonal(M, axis1=1, axis2=2), axis=0) + np.asarray(dyn.armature, float)
+    before, after = int(round(0.05 * rate_hz)), int(round(1.0 * rate_hz))
+    measured, predicted = [], []
+    kv, ki = np.where(seen, fit.kv, 1.0), np.where(seen, fit.ki, 1.0)
+    for k in release_instants(tau_load, rate_hz):
+        tau_before = tau_load[k - 2 * before:k - before].mean(axis=0) - np.median(tau_load, axis=0)
+        qu = np.unwrap(q[r], axis=0)
+        measured.append(qu[k + after - before:k + after].mean(axis=0) - qu[k - 2 * before:k - before].mean(axis=0))
+        # the servo opposes the load: the external torque is minus the drive's change
+        predicted.append(release_motion(-tau_before, kv, ki, inertia, [after / rate_hz])[0])
+    measured, predicted = np.asarray(measured).reshape(-1, N_JOINTS), np.asarray(predicted).reshape(-1, N_JOINTS)
+    err = np.abs(measured - predicted)[:, seen]
+    return {
+        "fit": fit,
+        "servo_stiffness": {"kv": fit.kv.tolist(), "kv_std": fit.kv_std.tolist(), "ki": fit.ki.tolist(),
+                            "ki_std": fit.ki_std.tolist(), "load_nm": fit.load_nm.tolist(),
+                            "seen": seen.tolist(), "inertia_kgm2": inertia.tolist()},
+        "spring_back": {"measured_rad": measured.tolist(), "predicted_rad": predicted.tolist(),
+                        "largest_error_rad": float(err.max()) if err.size else None},
+    }
+
+
 UNKNOWN_ARM = {"mass_spread": 0.2, "inertia_spread": 0.2, "com_shift_m": 0.01, "armature_scale": 1.3,
                "damping": (0.6, 0.6, 0.6, 0.6, 0.2, 0.2, 0.2), "offset_nm": 0.5, "tau_lag_s": 0.035,
-               "latency_ms": 3}
+               "latency_ms": 3, "Kv": (50.0, 50.0, 50.0, 50.0, 5.0, 5.0, 5.0),
+               "Ki": (600.0, 600.0, 600.0, 600.0, 60.0, 60.0, 60.0)}
 """The simulated "unknown arm" of ``gen3jax calibrate`` (:func:`unknown_arm`): link masses and inertias within
 +-20 % of the URDF's, centres of mass shifted up to 1 cm, 30 % more rotor inertia, viscous joint friction
-[N m s/rad], torque-sensor offsets up to 0.5 N m, a 35 ms servo lag and 3 ms of feedback latency. No dry friction:
+[N m s/rad], torque-sensor offsets up to 0.5 N m, a 35 ms servo lag, a softer servo (speed gain ``Kv``
+[N m s/rad], integral stiffness ``Ki`` [N m/rad], against the plant's 60 / 6 and 900 / 90) and 3 ms of feedback
+latency. No dry friction:
 MuJoCo's ``frictionloss`` is a constraint force, which the simulated sensors would see on the link side (they take
 only ``qfrc_passive`` as the drive's), unlike a real drive's."""
 
@@ -318,7 +426,7 @@ def unknown_arm(model, seed: int = 0):
         "armature": u["armature_scale"] * np.asarray(servo_model.ROTOR_INERTIA),
         "damping": np.asarray(u["damping"]),
         "sensor": SensorParams(offset0=rng.uniform(-u["offset_nm"], u["offset_nm"], N_JOINTS)),
-        "servo": servo_model.servo_params(truth, tau_lag=u["tau_lag_s"]),
+        "servo": servo_model.servo_params(truth, tau_lag=u["tau_lag_s"], Kv=u["Kv"], Ki=u["Ki"]),
         "faults": FaultConfig(latency=u["latency_ms"]),
     }
     return truth, options

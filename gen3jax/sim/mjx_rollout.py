@@ -140,7 +140,8 @@ class PlantCalibrationError(Gen3jaxError, ValueError):
 
 def plant_options(cal, model: Model) -> dict:
     """Keyword arguments of :func:`make_plant` that make it the twin of the calibration ``cal`` (module
-    docstring; ``model``: the calibrated arm): ``servo`` (the fitted lag on ``model``'s servo), ``latency``
+    docstring; ``model``: the calibrated arm): ``servo`` (the fitted lag, and the gains where measured, on
+    ``model``'s servo), ``latency``
     [periods], ``armature`` [kg m^2], ``damping`` [N m s/rad], ``frictionloss`` [N m], ``sensor_offset`` [N m],
     shapes (7,).
 
@@ -149,7 +150,7 @@ def plant_options(cal, model: Model) -> dict:
     """
     from gen3jax.calibration.file import twin_options
 
-    twin = twin_options(cal)
+    twin = twin_options(cal, servo_model.KV, servo_model.KI)
     if not 0 <= twin.latency <= MAX_TWIN_LATENCY:
         raise PlantCalibrationError(f"calibration: feedback latency {twin.latency} ms (servo.delay_s) exceeds the "
                                     f"MJX plant's {MAX_TWIN_LATENCY} ms")
