@@ -7,7 +7,15 @@ import signal
 import numpy as np
 import pytest
 
-from gen3jax.sessions.calibrate import CalibrationStopped, calibrate, plan, table_controller, unknown_arm
+from gen3jax.sessions.calibrate import (
+    LOAD_S,
+    CalibrationStopped,
+    calibrate,
+    plan,
+    simulated_load,
+    table_controller,
+    unknown_arm,
+)
 
 
 def small_excitation(model, period_s=4.0):
@@ -28,14 +36,37 @@ def test_plan_starts_where_the_arm_stands_and_ends_at_rest_within_the_limits(mod
     p = plan(model, exc, q_start, 100.0)
     np.testing.assert_allclose(p.q_ref[0], q_start, atol=1e-12, err_msg="starts where the arm stands")
     np.testing.assert_allclose(p.qd_ref[[0, -1]], 0.0, atol=1e-12, err_msg="starts and ends at rest")
-    assert set(np.unique(p.segment)) == {-1, 0, 1, 2, 3}
+    assert set(np.unique(p.segment)) == {-1, 0, 1, 2, 3, 4}
     assert np.all(np.abs(p.qd_ref) <= 0.6 * np.asarray(model.qd_max)), "under the controller's speed bound"
     move = p.qd_ref[p.segment == 0]
     assert np.abs(move).max() <= 0.35 + 1e-9, "the move to the start is slow"
     fit, held = p.q_ref[p.segment == 1], p.q_ref[p.segment == 2]
     np.testing.assert_allclose(held, fit[::-1], atol=1e-12, err_msg="the held-out motion is the fit's, backwards")
-    servo = p.segment == 3
-    assert np.all(p.kp[servo] == 0.0) and np.all(p.kp[~servo] > 0.0), "the speed steps run without feedback"
+    servo = (p.segment == 3) | (p.segment == 4)
+    assert np.all(p.kp[servo] == 0.0) and np.all(p.kp[~servo] > 0.0), "the speed steps and the hold: no feedback"
+    hold = p.segment == 4
+    assert np.flatnonzero(hold)[0] == p.load_start and hold.sum() == round(LOAD_S * 100.0)
+    assert np.all(p.qd_ref[hold] == 0.0) and np.ptp(p.q_ref[hold], axis=0).max() == 0.0, "a still hold"
+
+
+def test_the_simulated_load_falls_inside_the_hold(model):
+    from gen3jax.model import pose
+
+    exc = small_excitation(model)
+    p = plan(model, exc, pose("home"), 100.0)
+    push = simulated_load(model, exc, 100.0, pose("home"))
+    rows = np.round(np.stack([push.onset_s, push.onset_s + push.duration_s], axis=1) * 100.0).astype(int)
+    assert np.all(p.segment[rows.ravel()] == 4), "every push starts and ends inside the hold"
+    np.testing.assert_allclose(np.linalg.norm(push.W_u, axis=1), 1.0)
+    assert np.all(push.link == 6) and np.all(push.force_n > 0)
+    # every joint but the 7th feels it, at Home: J^T F at the bracelet (0.3 N m at least)
+    import jax
+
+    from gen3jax import kinematics
+
+    J = np.asarray(jax.jacfwd(lambda q: kinematics.tool_pose(model, q)[1])(pose("home")))  # (3, 7), at the tool
+    tau = np.abs(J.T @ (push.force_n[:, None] * push.W_u).T).max(axis=1)
+    assert np.all(tau[:6] > 0.3), tau
 
 
 def test_the_controller_follows_the_plan_and_commands_zero_on_a_bad_sample(model):
@@ -98,12 +129,13 @@ def test_an_unknown_arm_is_calibrated(model):
     from gen3jax.calibration.excitation import design_excitation
     from gen3jax.calibration.file import calibrated_model
     from gen3jax.calibration.fit import estimate_acceleration, predict_torque
+    from gen3jax.model import pose
     from gen3jax.robot.sim_arm import SimArm
-    from gen3jax.sessions.calibrate import rms, urdf_torque
+    from gen3jax.sessions.calibrate import UNKNOWN_ARM, rms, urdf_torque
 
     truth, options = unknown_arm(model, seed=0)
-    arm = SimArm(truth, hand="none", seed=1, **options)
     exc = design_excitation(model, period_s=12.0, seed=0)
+    arm = SimArm(truth, hand="none", seed=1, pushes=simulated_load(model, exc, 1000.0, pose("home")), **options)
     cal, result = calibrate(arm, model, excitation=exc, rate_hz=1000.0)
     rng = np.random.default_rng(5)
     qs = rng.uniform(np.maximum(model.q_lower, -2.0), np.minimum(model.q_upper, 2.0), (50, 7))
@@ -142,3 +174,19 @@ def test_an_unknown_arm_is_calibrated(model):
     # the offsets, against their true mean over the fitted rows (they wander by 0.1 N m: offset0 is long gone)
     print("offsets: fitted", cal.dynamics.sensor_offset.round(3), "true", resid[1].mean(axis=0).round(3))
     np.testing.assert_allclose(cal.dynamics.sensor_offset, resid[1].mean(axis=0), atol=0.1)
+    # the servo's stiffness under the hold's pushes: the loaded joints seen, within 5 % of the truth (the sensor
+    # scale's own error included), and the spring-back at each let-go within 5 % of the predicted
+    from gen3jax.calibration.servo import stiffness_seen
+
+    seen = stiffness_seen(cal.servo)
+    st = r["servo_stiffness"]
+    print("Ki", np.round(cal.servo.ki, 1), "+-", np.round(cal.servo.ki_std, 1), "seen", seen, "truth",
+          UNKNOWN_ARM["Ki"])
+    assert seen[[1, 3, 5]].all(), st  # the loads there: 3-25 N m
+    np.testing.assert_allclose(cal.servo.ki[seen], np.asarray(UNKNOWN_ARM["Ki"])[seen], rtol=0.05, err_msg="Ki")
+    np.testing.assert_allclose(cal.servo.kv[seen], np.asarray(UNKNOWN_ARM["Kv"])[seen], rtol=0.2, err_msg="Kv")
+    sb = r["spring_back"]
+    measured, predicted = np.array(sb["measured_rad"]), np.array(sb["predicted_rad"], dtype=float)  # None: nan
+    print("spring-back [mrad] measured", np.round(1e3 * measured, 2), "predicted", np.round(1e3 * predicted, 2))
+    assert measured.shape == (2, 7), measured.shape  # both let-goes found
+    np.testing.assert_allclose(measured[:, seen], predicted[:, seen], rtol=0.05, atol=2e-4)

@@ -350,7 +350,8 @@ def release_instants(tau_load, rate_hz: float, settle_s: float = 1.0, held_s: fl
 def load_figures(model, dyn, servo, t, q, qd, tau, cmd, rows, rate_hz: float) -> dict:
     """The servo's stiffness from the load hold's ``rows`` (bool (T,)), and its spring-back at each let-go,
     measured against predicted: ``{"fit": the ServoFit with its stiffness, "servo_stiffness": {...},
-    "spring_back": {...}}`` (module docstring). Arrays: the run's log (T, 7), ``tau`` the sensors' [N m]."""
+    "spring_back": {...}}`` (module docstring): each joint's motion over 1 s after the let-go [rad] (R, 7), the
+    prediction None where the stiffness was not seen. Arrays: the run's log (T, 7), ``tau`` the sensors' [N m]."""
     import jax
     import jax.numpy as jnp
 
@@ -379,12 +380,13 @@ def load_figures(model, dyn, servo, t, q, qd, tau, cmd, rows, rate_hz: float) ->
         predicted.append(release_motion(-tau_before, kv, ki, inertia, [after / rate_hz])[0])
     measured, predicted = np.asarray(measured).reshape(-1, N_JOINTS), np.asarray(predicted).reshape(-1, N_JOINTS)
     err = np.abs(measured - predicted)[:, seen]
+    predicted = [[float(x) if s else None for x, s in zip(row, seen, strict=True)] for row in predicted]
     return {
         "fit": fit,
         "servo_stiffness": {"kv": fit.kv.tolist(), "kv_std": fit.kv_std.tolist(), "ki": fit.ki.tolist(),
                             "ki_std": fit.ki_std.tolist(), "load_nm": fit.load_nm.tolist(),
                             "seen": seen.tolist(), "inertia_kgm2": inertia.tolist()},
-        "spring_back": {"measured_rad": measured.tolist(), "predicted_rad": predicted.tolist(),
+        "spring_back": {"measured_rad": measured.tolist(), "predicted_rad": predicted,
                         "largest_error_rad": float(err.max()) if err.size else None},
     }
 
@@ -433,8 +435,9 @@ def unknown_arm(model, seed: int = 0):
 
 
 def plot_calibration(cal, path) -> None:
-    """A PNG of the report: each joint's step response, measured against predicted, and the held-out torque
-    error per joint, calibrated against the URDF model."""
+    """A PNG of the report: each joint's step response, measured against predicted, the held-out torque error
+    per joint, calibrated against the URDF model, and the servo's integral stiffness per joint with its
+    standard error."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -443,7 +446,7 @@ def plot_calibration(cal, path) -> None:
     from gen3jax.files import write_atomic
 
     r = cal.report
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(16, 4))
     t = np.asarray(r["servo_step"]["t_s"]) * 1e3
     for j, (m, pr) in enumerate(zip(np.asarray(r["servo_step"]["measured"]).T,
                                     np.asarray(r["servo_step"]["predicted"]).T, strict=True)):
@@ -456,6 +459,15 @@ def plot_calibration(cal, path) -> None:
     ax2.bar(x + 0.2, r["heldout_tau_rms_nm"]["calibrated"], 0.4, label="calibrated")
     ax2.set(xlabel="joint", ylabel="RMS [N m]", title="held-out torque prediction error")
     ax2.legend()
+    st = r.get("servo_stiffness")
+    if st is not None:  # the stiffness with its standard error; joints the hold's load did not show, hollow
+        ki, std, seen = (np.asarray(st[k], float) for k in ("ki", "ki_std", "seen"))
+        seen = seen.astype(bool)
+        ax3.errorbar(x[seen], ki[seen], yerr=std[seen], fmt="o", capsize=3, label="measured (+- std)")
+        ax3.plot(x[~seen], np.abs(ki[~seen]), "o", mfc="none", color="grey", label="not seen (|fit|)")
+        ax3.set_yscale("log")
+        ax3.legend(fontsize=7)
+    ax3.set(xlabel="joint", ylabel="K_i [N m/rad]", title="servo integral stiffness, from the load hold")
     fig.tight_layout()
     write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=90))
     plt.close(fig)
