@@ -115,10 +115,11 @@ def test_calibrated_model_and_twin_options(model):
     np.testing.assert_allclose(np.asarray(arm_model.mass), cal.dynamics.mass, rtol=1e-12)
     assert not np.allclose(dynamics.gravity(arm_model, pose("retract")), dynamics.gravity(model, pose("retract")))
     twin = twin_options(cal, 60.0, 900.0)
-    seen = np.array([True, True, False, True, False, True, False])  # load >= 0.5 N m, std within 5 %
+    # seen (load >= 0.5 N m, std within 5 %): joints 1, 2, 4, 6; joint 3 takes the median of 1, 2, 4 (its actuator
+    # size's), joints 5 and 7 joint 6's
+    ki = np.where([True, True, False, True, False, True, False], STIFFNESS["ki"], [0, 0, 603.0, 0, 62.0, 0, 62.0])
     assert twin.servo["tau_lag"] == 0.035 and twin.latency == 4
-    np.testing.assert_array_equal(twin.servo["Ki"], np.where(seen, STIFFNESS["ki"], 900.0))
-    np.testing.assert_array_equal(twin.servo["Kv"], np.where(seen, STIFFNESS["kv"], 60.0))
+    np.testing.assert_array_equal(twin.servo["Ki"], ki)
     np.testing.assert_array_equal(twin.damping, cal.dynamics.viscous)
     np.testing.assert_array_equal(twin.frictionloss, cal.dynamics.coulomb)
     options = sim_twin(cal, arm_model, hand="none")
@@ -126,11 +127,11 @@ def test_calibrated_model_and_twin_options(model):
     assert float(arm.params.servo.tau_lag) == pytest.approx(0.035) and arm.faults.latency == 4
     from gen3jax.sim import servo as servo_model
 
-    np.testing.assert_allclose(np.asarray(arm.params.servo.Ki), np.where(seen, STIFFNESS["ki"], servo_model.KI))
+    np.testing.assert_allclose(np.asarray(arm.params.servo.Ki), ki)
     from gen3jax.sim.mjx_rollout import plant_options
 
-    np.testing.assert_allclose(np.asarray(plant_options(cal, arm_model)["servo"].Ki),
-                               np.where(seen, STIFFNESS["ki"], servo_model.KI))
+    np.testing.assert_allclose(np.asarray(plant_options(cal, arm_model)["servo"].Ki), ki)
+    assert not np.allclose(ki, servo_model.KI)
     np.testing.assert_allclose(arm.mj_model.dof_frictionloss, cal.dynamics.coulomb)
     np.testing.assert_allclose(arm.mj_model.dof_damping, cal.dynamics.viscous)
     np.testing.assert_allclose(np.asarray(arm.params.sensor.offset0), cal.dynamics.sensor_offset)

@@ -14,6 +14,7 @@ from gen3jax.calibration.servo import (
     predict_speed,
     release_motion,
     servo_deflection,
+    servo_gains,
     servo_kwargs,
     servo_steps,
     step_response,
@@ -118,7 +119,7 @@ def test_fit_stiffness_recovers_a_known_pi_servo_under_a_push():
     assert not stiffness_seen(scaled).any(), "a 10 % sensor scale leaves no stiffness within 5 %"
 
 
-def test_servo_kwargs_take_only_the_measured_gains():
+def test_servo_kwargs_take_the_measured_gains_or_their_actuators():
     plant_kv, plant_ki = np.full(7, 60.0), np.full(7, 900.0)
     none = servo_kwargs(a_speed_fit(0.03), plant_kv, plant_ki)
     assert none["tau_lag"] == pytest.approx(0.03)
@@ -126,10 +127,16 @@ def test_servo_kwargs_take_only_the_measured_gains():
     t, q, qd, tau = held_joints(pushes, duration_s=6.0)
     fit = fit_stiffness(t, np.zeros_like(q), q, qd, tau, a_speed_fit())
     kw = servo_kwargs(fit, plant_kv, plant_ki)
-    seen = stiffness_seen(fit)
+    seen = stiffness_seen(fit)  # joints 1-4 and 6: joints 5 and 7 take joint 6's (the small actuators)
     np.testing.assert_array_equal(kw["Ki"][seen], fit.ki[seen])
-    np.testing.assert_array_equal(kw["Ki"][~seen], plant_ki[~seen])
-    np.testing.assert_array_equal(kw["Kv"][~seen], plant_kv[~seen])
+    np.testing.assert_array_equal(kw["Ki"][[4, 6]], fit.ki[5])
+    np.testing.assert_array_equal(kw["Kv"][[4, 6]], fit.kv[5])
+    _, _, source = servo_gains(fit, plant_kv, plant_ki)
+    assert list(source) == ["measured"] * 4 + ["actuator", "measured", "actuator"]
+    small = fit._replace(ki_std=np.where(np.arange(7) >= 4, 1e3, fit.ki_std))  # the small ones not seen
+    kw = servo_kwargs(small, plant_kv, plant_ki)
+    np.testing.assert_array_equal(kw["Ki"][4:], plant_ki[4:])  # no small actuator measured: the plant's
+    np.testing.assert_array_equal(kw["Ki"][:4], fit.ki[:4])
 
 
 def test_release_motion_is_the_servo_giving_back_its_deflection():

@@ -36,8 +36,9 @@ contiguous blocks (the residual is not white). Under a steady external torque th
 goes (:func:`release_motion`): the spring-back at a limit.
 
 :func:`servo_kwargs` maps the fit onto :func:`gen3jax.sim.servo.servo_params` (the lag, and the gains of
-the joints whose stiffness the hold saw, :func:`stiffness_seen`) and :func:`feedback_latency` the dead time
-onto the simulated feedback's latency, so that the SimArm and the MJX plant run the measured servo.
+the joints whose stiffness the hold saw, :func:`stiffness_seen`, or of their actuator size,
+:func:`servo_gains`) and :func:`feedback_latency` the dead time onto the simulated feedback's latency, so
+that the SimArm and the MJX plant run the measured servo.
 """
 
 from __future__ import annotations
@@ -60,6 +61,8 @@ MIN_LOAD_NM = 0.5
 """The least change of load torque [N m] a joint must see during the hold for its stiffness to count."""
 MAX_RELATIVE_STD = 0.05
 """The largest standard error of a counted stiffness, relative to it [1]."""
+ACTUATORS = ((0, 1, 2, 3), (4, 5, 6))
+"""The Gen3's joints by actuator size (0-based: large, small)."""
 JACKKNIFE_BLOCKS = 8
 """Contiguous blocks of the jackknife of :func:`fit_stiffness`."""
 TRANSPORT_S = 0.0
@@ -320,20 +323,33 @@ def stiffness_seen(fit: ServoFit) -> np.ndarray:
             & (np.asarray(fit.ki_std, float) <= MAX_RELATIVE_STD * ki))
 
 
+def servo_gains(fit: ServoFit, Kv, Ki) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Kv [N m s/rad], Ki [N m/rad], source)``, each (7,), of the twin's servo: the measured gains where
+    :func:`stiffness_seen`; a joint the hold did not load takes the median of the measured ones of its actuator
+    size (:data:`ACTUATORS`: the Gen3's servos are tuned per actuator size, an assumption the report names);
+    else the given ones (the plant's). ``source`` says which: ``"measured"``, ``"actuator"`` or ``"plant"``."""
+    seen = stiffness_seen(fit)
+    kv = np.broadcast_to(np.asarray(Kv, float), (N_JOINTS,)).copy()
+    ki = np.broadcast_to(np.asarray(Ki, float), (N_JOINTS,)).copy()
+    source = np.full(N_JOINTS, "plant", dtype=object)
+    for group in ACTUATORS:
+        g = np.asarray(group)
+        measured = g[seen[g]]
+        if measured.size:
+            rest = g[~seen[g]]
+            kv[rest], ki[rest] = np.median(fit.kv[measured]), np.median(fit.ki[measured])
+            source[rest] = "actuator"
+            kv[measured], ki[measured] = fit.kv[measured], fit.ki[measured]
+            source[measured] = "measured"
+    return kv, ki, source
+
+
 def servo_kwargs(fit: ServoFit, Kv, Ki) -> dict:
     """The keyword arguments of :func:`gen3jax.sim.servo.servo_params` that run the fitted servo: its lag (the
-    median over the joints: the plant's lag is one time constant) and, per joint, the measured ``Kv``
-    [N m s/rad] and ``Ki`` [N m/rad] where :func:`stiffness_seen`, else the given ones (the plant's), (7,)."""
-    seen = stiffness_seen(fit)
-    Kv = np.broadcast_to(np.asarray(Kv, float), (N_JOINTS,))
-    Ki = np.broadcast_to(np.asarray(Ki, float), (N_JOINTS,))
-    out = {"tau_lag": float(np.median(np.asarray(fit.lag_s, float)))}
-    if seen.any():
-        out["Kv"] = np.where(seen, np.asarray(fit.kv, float), Kv)
-        out["Ki"] = np.where(seen, np.asarray(fit.ki, float), Ki)
-    else:
-        out["Kv"], out["Ki"] = Kv.copy(), Ki.copy()
-    return out
+    median over the joints: the plant's lag is one time constant) and the gains ``Kv`` [N m s/rad], ``Ki``
+    [N m/rad] of :func:`servo_gains` (7,), the given ``Kv``, ``Ki`` (the plant's) where nothing was measured."""
+    kv, ki, _ = servo_gains(fit, Kv, Ki)
+    return {"tau_lag": float(np.median(np.asarray(fit.lag_s, float))), "Kv": kv, "Ki": ki}
 
 
 def servo_deflection(tau_ext, Ki) -> np.ndarray:

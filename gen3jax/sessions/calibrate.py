@@ -11,7 +11,8 @@ follows one table of references at the control rate, segment after segment:
    Coriolis and the servo's effort change sign), which the fit never sees, then a dwell;
 4. ``servo``: speed steps on every joint (:func:`gen3jax.calibration.servo.servo_steps`), commanded as they
    are, without position feedback; the first half of the steps is fitted, the second half held out;
-5. ``load``: a still hold of :data:`LOAD_S` (zero speed commanded, no position feedback) during which a
+5. ``load``: a slow move to the hold's pose (:data:`LOAD_OFFSET` from the centre), then a still hold of
+   :data:`LOAD_S` (zero speed commanded, no position feedback) during which a
    load the servo does not feed forward comes and goes: on a real arm a person pushes the tool and lets go
    (twice), on the simulated arm :func:`simulated_load`'s pushes; the torque sensors measure it, the
    encoders the servo's give under it.
@@ -53,6 +54,11 @@ SERVO_AMPLITUDE = 0.06
 """Speed steps [rad/s]: under the servo's rate limit times its lag (5 rad/s^2 x 25 ms = 0.125 rad/s)."""
 LOAD_S = 7.0
 """The still hold under a coming and going load [s]: 1 s still, two loads of 1.5 s each, 1.5 s apart."""
+LOAD_OFFSET = (0.0, 0.3, 0.0, 0.8, 0.0, 0.8, 0.0)
+"""The load hold's pose from the excitation's centre [rad]: elbow and wrist bent, so that a push at the tool loads
+every joint but the 7th (at the straight centre joints 1, 3 and 5 line up through the bracelet)."""
+LOAD_MARGIN = 0.15
+"""The hold's pose stays this far inside the position limits [rad]."""
 LOAD_WINDOWS = ((1.0, 1.5), (4.0, 1.5))
 """(start [s] into the hold, duration [s]) of each load (:func:`simulated_load`; what a person is asked to do)."""
 LOAD_PROMPT = ("push the tool firmly (10-30 N, any direction) and let go, twice, 1-2 s each: that measures the "
@@ -60,8 +66,8 @@ LOAD_PROMPT = ("push the tool firmly (10-30 N, any direction) and let go, twice,
 """What a person at a real arm is asked to do during the load hold."""
 SIM_LOAD_N = 25.0
 """The simulated arm's pushes on the bracelet [N] (a firm hand's; 2-17 N m on joints 1-6)."""
-SIM_LOAD_DIRECTIONS = ((0.6, 0.3, -0.74), (-0.35, 0.75, 0.56))
-"""Their directions, world frame (normalised), one per window: different enough to load every joint but the 7th."""
+SIM_LOAD_CANDIDATES = 400
+"""Seeded random directions among which :func:`simulated_load` picks its pushes' pair."""
 SEGMENTS = ("move", "fit", "heldout", "servo", "load")
 PROGRESS_EVERY_S = 0.5
 """Run time between calls of ``progress`` [s]."""
@@ -138,10 +144,15 @@ def plan(model, exc, q_start, rate_hz: float, *, servo_amplitude=SERVO_AMPLITUDE
     split = rows_before + quiet + (servo_steps_n // 2) * int(round(servo_hold_s * rate_hz))
     add(q_servo, cmd, 0.0, 3)
     dwell(q_servo[-1])
+    lower, upper = (np.asarray(x, float) for x in (model.q_lower, model.q_upper))
+    q_load = np.clip(center + np.asarray(LOAD_OFFSET), lower + LOAD_MARGIN, upper - LOAD_MARGIN)
+    q, qd = _minimum_jerk(q_servo[-1], q_load, rate_hz)
+    add(q, qd, KP, 0)
+    dwell(q_load)
     load_start = sum(len(p[0]) for p in parts)
     n_load = int(round(LOAD_S * rate_hz))
-    add(np.repeat(q_servo[-1][None], n_load, 0), np.zeros((n_load, N_JOINTS)), 0.0, 4)
-    dwell(q_servo[-1])
+    add(np.repeat(q_load[None], n_load, 0), np.zeros((n_load, N_JOINTS)), 0.0, 4)
+    dwell(q_load)
     q_ref, qd_ref, kp, seg = (np.concatenate([p[k] for p in parts]) for k in range(4))
     return Plan(q_ref=q_ref, qd_ref=qd_ref, kp=kp, segment=seg.astype(int), servo_split=split,
                 load_start=load_start)
@@ -151,14 +162,24 @@ def simulated_load(model, exc, rate_hz: float, q_start, *, force_n: float = SIM_
     """The pushes of the simulated arm's load hold in :func:`calibrate`'s run from ``q_start`` [rad] (7,) with
     the excitation ``exc`` at ``rate_hz`` (a :class:`gen3jax.sim.scenarios.Push` for
     :class:`gen3jax.robot.sim_arm.SimArm`): ``force_n`` [N] on the bracelet's centre of mass in each of
-    :data:`LOAD_WINDOWS` (times from the run's start [s], the arm's clock), along :data:`SIM_LOAD_DIRECTIONS`;
-    the stand-in of a person pushing the tool and letting go."""
+    :data:`LOAD_WINDOWS` (times from the run's start [s], the arm's clock), along the pair of directions (of
+    :data:`SIM_LOAD_CANDIDATES`, seeded) whose smaller joint torque over joints 1-6 at the hold's pose is the
+    largest (the 7th turns about the bracelet's centre of mass: a force there cannot load it); the stand-in of a
+    person pushing the tool and letting go."""
+    import jax
+
+    from gen3jax import kinematics
     from gen3jax.sim.scenarios import Push
 
     p = plan(model, exc, q_start, rate_hz, seed=seed)
-
-    W_u = np.asarray(SIM_LOAD_DIRECTIONS, float)
-    W_u /= np.linalg.norm(W_u, axis=1, keepdims=True)
+    J = np.asarray(jax.jit(kinematics.com_jacobians)(model, p.q_ref[p.load_start]))[N_JOINTS - 1, :3]  # (3, 7)
+    rng = np.random.default_rng(seed)
+    cand = rng.normal(size=(SIM_LOAD_CANDIDATES, 3))
+    cand /= np.linalg.norm(cand, axis=1, keepdims=True)
+    tau = np.abs(cand @ J)[:, :N_JOINTS - 1]  # (C, 6) per unit force
+    pair = np.maximum(tau[:, None, :], tau[None, :, :]).min(axis=2)  # (C, C): the least-loaded joint of each pair
+    a, b = np.unravel_index(np.argmax(pair), pair.shape)
+    W_u = cand[[a, b]]
     start = p.load_start / rate_hz
     n = len(LOAD_WINDOWS)
     return Push(force_n=np.full(n, float(force_n)), W_u=W_u,
