@@ -186,7 +186,7 @@ def test_an_unknown_arm_is_calibrated(model):
     np.testing.assert_allclose(cal.servo.ki[seen], np.asarray(UNKNOWN_ARM["Ki"])[seen], rtol=0.05, err_msg="Ki")
     np.testing.assert_allclose(cal.servo.kv[seen], np.asarray(UNKNOWN_ARM["Kv"])[seen], rtol=0.2, err_msg="Kv")
     sb = r["spring_back"]
-    measured, predicted = np.array(sb["measured_rad"]), np.array(sb["predicted_rad"], dtype=float)  # None: nan
+    measured, predicted = np.array(sb["measured_rad"]), np.array(sb["predicted_rad"])
     print("spring-back [mrad] measured", np.round(1e3 * measured, 2), "predicted", np.round(1e3 * predicted, 2))
     assert measured.shape == (2, 7), measured.shape  # both let-goes found
     np.testing.assert_allclose(measured[:, seen], predicted[:, seen], rtol=0.05, atol=2e-4)

@@ -371,14 +371,17 @@ def release_instants(tau_load, rate_hz: float, settle_s: float = 1.0, held_s: fl
 def load_figures(model, dyn, servo, t, q, qd, tau, cmd, rows, rate_hz: float) -> dict:
     """The servo's stiffness from the load hold's ``rows`` (bool (T,)), and its spring-back at each let-go,
     measured against predicted: ``{"fit": the ServoFit with its stiffness, "servo_stiffness": {...},
-    "spring_back": {...}}`` (module docstring): each joint's motion over 1 s after the let-go [rad] (R, 7), the
-    prediction None where the stiffness was not seen. Arrays: the run's log (T, 7), ``tau`` the sensors' [N m]."""
+    "spring_back": {...}}`` (module docstring): each joint's motion over 1 s after the let-go [rad] (R, 7), and
+    the twin's prediction (its gains: :func:`gen3jax.calibration.servo.servo_gains`, ``twin_source`` the words
+    of whence, per joint, space-separated);
+    the largest error over the joints whose stiffness was seen. Arrays: the run's log (T, 7), ``tau`` [N m]."""
     import jax
     import jax.numpy as jnp
 
     from gen3jax import dynamics
     from gen3jax.calibration.fit import model_with_fit
-    from gen3jax.calibration.servo import fit_stiffness, release_motion, stiffness_seen
+    from gen3jax.calibration.servo import fit_stiffness, release_motion, servo_gains, stiffness_seen
+    from gen3jax.sim import servo as servo_model
 
     cal_model = model_with_fit(model, dyn)
     r = np.flatnonzero(rows)
@@ -392,22 +395,23 @@ def load_figures(model, dyn, servo, t, q, qd, tau, cmd, rows, rate_hz: float) ->
     inertia = np.median(np.diagonal(M, axis1=1, axis2=2), axis=0) + np.asarray(dyn.armature, float)
     before, after = int(round(0.05 * rate_hz)), int(round(1.0 * rate_hz))
     measured, predicted = [], []
-    kv, ki = np.where(seen, fit.kv, 1.0), np.where(seen, fit.ki, 1.0)
+    kv, ki, source = servo_gains(fit, servo_model.KV, servo_model.KI)  # the twin's
     for k in release_instants(tau_load, rate_hz):
-        tau_before = tau_load[k - 2 * before:k - before].mean(axis=0) - np.median(tau_load, axis=0)
+        # the load: the torque before the let-go less the settled one after (the offsets wander between holds)
+        load = tau_load[k - 2 * before:k - before].mean(axis=0) - tau_load[k + after - before:k + after].mean(axis=0)
         qu = np.unwrap(q[r], axis=0)
         measured.append(qu[k + after - before:k + after].mean(axis=0) - qu[k - 2 * before:k - before].mean(axis=0))
         # the servo opposes the load: the external torque is minus the drive's change
-        predicted.append(release_motion(-tau_before, kv, ki, inertia, [after / rate_hz])[0])
+        predicted.append(release_motion(-load, kv, ki, inertia, [after / rate_hz])[0])
     measured, predicted = np.asarray(measured).reshape(-1, N_JOINTS), np.asarray(predicted).reshape(-1, N_JOINTS)
     err = np.abs(measured - predicted)[:, seen]
-    predicted = [[float(x) if s else None for x, s in zip(row, seen, strict=True)] for row in predicted]
     return {
         "fit": fit,
         "servo_stiffness": {"kv": fit.kv.tolist(), "kv_std": fit.kv_std.tolist(), "ki": fit.ki.tolist(),
                             "ki_std": fit.ki_std.tolist(), "load_nm": fit.load_nm.tolist(),
-                            "seen": seen.tolist(), "inertia_kgm2": inertia.tolist()},
-        "spring_back": {"measured_rad": measured.tolist(), "predicted_rad": predicted,
+                            "seen": seen.tolist(), "inertia_kgm2": inertia.tolist(), "twin_kv": kv.tolist(),
+                            "twin_ki": ki.tolist(), "twin_source": " ".join(source)},
+        "spring_back": {"measured_rad": measured.tolist(), "predicted_rad": predicted.tolist(),
                         "largest_error_rad": float(err.max()) if err.size else None},
     }
 
