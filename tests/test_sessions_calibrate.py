@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from gen3jax.sessions.calibrate import (
+    LOAD_OFFSET,
     LOAD_S,
     CalibrationStopped,
     calibrate,
@@ -59,14 +60,17 @@ def test_the_simulated_load_falls_inside_the_hold(model):
     assert np.all(p.segment[rows.ravel()] == 4), "every push starts and ends inside the hold"
     np.testing.assert_allclose(np.linalg.norm(push.W_u, axis=1), 1.0)
     assert np.all(push.link == 6) and np.all(push.force_n > 0)
-    # every joint but the 7th feels it, at Home: J^T F at the bracelet (0.3 N m at least)
-    import jax
-
+    # every joint but the 7th feels one of them at the hold's pose, 2 N m at least: J^T F at the bracelet's CoM, the
+    # Jacobian by finite differences of the CoM positions (independent of the pushes' own choice)
     from gen3jax import kinematics
 
-    J = np.asarray(jax.jacfwd(lambda q: kinematics.tool_pose(model, q)[1])(pose("home")))  # (3, 7), at the tool
+    q = p.q_ref[p.load_start]
+    h = 1e-6
+    J = np.stack([(np.asarray(kinematics.com_positions(model, q + h * e))[6]
+                   - np.asarray(kinematics.com_positions(model, q - h * e))[6]) / (2 * h) for e in np.eye(7)], axis=1)
     tau = np.abs(J.T @ (push.force_n[:, None] * push.W_u).T).max(axis=1)
-    assert np.all(tau[:6] > 0.3), tau
+    assert np.all(tau[:6] > 2.0), tau
+    np.testing.assert_allclose(q, exc.q_center + np.asarray(LOAD_OFFSET), atol=1e-12, err_msg="the hold's pose")
 
 
 def test_the_controller_follows_the_plan_and_commands_zero_on_a_bad_sample(model):
