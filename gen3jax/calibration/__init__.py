@@ -30,7 +30,19 @@ from gen3jax.calibration.fit import (
 )
 from gen3jax.calibration.heldout import TorqueReport, report
 from gen3jax.calibration.inertial import log_cholesky_from_pseudo, pseudo_from_log_cholesky
-from gen3jax.calibration.servo import ServoFit, ServoFitError, fit_servo, predict_speed, servo_steps, step_response
+from gen3jax.calibration.servo import (
+    ServoFit,
+    ServoFitError,
+    fit_servo,
+    fit_stiffness,
+    predict_speed,
+    release_motion,
+    servo_deflection,
+    servo_gains,
+    servo_steps,
+    step_response,
+    stiffness_seen,
+)
 
 __all__ = [
     "Calibration",
@@ -49,6 +61,7 @@ __all__ = [
     "excitation_trajectory",
     "fit_dynamics",
     "fit_servo",
+    "fit_stiffness",
     "log_cholesky_from_pseudo",
     "model_with_fit",
     "normalized_parameters",
@@ -57,9 +70,13 @@ __all__ = [
     "predict_torque",
     "pseudo_from_log_cholesky",
     "read_calibration",
+    "release_motion",
     "report",
+    "servo_deflection",
+    "servo_gains",
     "servo_steps",
     "step_response",
+    "stiffness_seen",
     "twin_options",
     "write_calibration",
 ]

@@ -1,11 +1,14 @@
 """``gen3jax calibrate [--robot IP [--skip-check]] [--out FILE] [--json]``: measure the arm, write a calibration file.
 
-The arm runs an excitation designed for the identification, the same motion backwards (held out) and small
-speed steps per joint (:mod:`gen3jax.sessions.calibrate`, on the standard runner with its watchdog, checks and
-stop; Ctrl-C stops the arm and writes nothing); the link inertials, friction, armature and sensor offsets are
-fitted through the differentiable model, the servo's lag and dead time from the steps. It writes the
+The arm runs an excitation designed for the identification, the same motion backwards (held out), small
+speed steps per joint and a still hold at a bent pose under a load that comes and goes (a person pushes the
+tool and lets go; on the simulated arm, pushes) (:mod:`gen3jax.sessions.calibrate`, on the standard runner with
+its watchdog, checks and stop; Ctrl-C stops the arm and writes nothing); the link inertials, friction, armature
+and sensor offsets are fitted through the differentiable model, the servo's lag and dead time from the steps,
+its gains (the integral stiffness per joint, with its standard error) from the hold. It writes the
 calibration file (default ``runs/calibration.json``, what ``--calibration FILE`` reads) and a PNG beside it
-(the step response measured against predicted, the held-out torque error against the URDF model's).
+(the step response measured against predicted, the held-out torque error against the URDF model's, the
+stiffness per joint).
 
 The simulated arm is the default: by default an "unknown arm" whose hidden truth differs from the URDF
 (:data:`gen3jax.sessions.calibrate.UNKNOWN_ARM`; ``--sim-truth nominal``: the URDF's own arm). ``--robot IP``
@@ -127,8 +130,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "calibrate", help="measure the arm's dynamics and servo; write a calibration file for --calibration",
         description="Run an identification excitation and speed steps on the arm, fit the link inertials, friction, "
-                    "armature, torque-sensor offsets and the servo's lag and dead time, report them on held-out "
-                    "motion, and write a calibration file (and a PNG beside it).")
+                    "armature, torque-sensor offsets, the servo's lag and dead time and, from a still hold under a "
+                    "push, its stiffness; report them on held-out motion, and write a calibration file (and a PNG "
+                    "beside it).")
     p.add_argument("--robot", metavar="IP", type=robot_address,
                    help="the real arm's address (default: the simulated arm)")
     p.add_argument("--kortex-mode", choices=("high_level", "low_level_velocity"), default="high_level",
@@ -139,7 +143,7 @@ def register(subparsers) -> None:
                    help="calibration file to write (default runs/calibration.json; the PNG beside it)")
     p.add_argument("--period", type=PERIOD, default=12.0, metavar="S",
                    help="base period of the excitation [s], 4-60 (default 12); the motion lasts twice the excitation "
-                        "(the fitted and the held-out run) plus about 10 s of steps and moves")
+                        "(the fitted and the held-out run) plus about 25 s of steps, moves and the load hold")
     p.add_argument("--sim-truth", choices=("unknown", "nominal"), default="unknown",
                    help="simulated arm: an 'unknown arm' that differs from the URDF (default), or the URDF's own")
     add_skip_check(p)
