@@ -179,7 +179,7 @@ def test_an_unknown_arm_is_calibrated(model):
     print("offsets: fitted", cal.dynamics.sensor_offset.round(3), "true", resid[1].mean(axis=0).round(3))
     np.testing.assert_allclose(cal.dynamics.sensor_offset, resid[1].mean(axis=0), atol=0.1)
     # the servo's stiffness under the hold's pushes: the loaded joints seen, within 5 % of the truth (the sensor
-    # scale's own error included), and the spring-back at each let-go within 5 % of the predicted
+    # scale's own error included), and the spring-back at each let-go as predicted
     from gen3jax.calibration.servo import stiffness_seen
 
     seen = stiffness_seen(cal.servo)
@@ -193,4 +193,6 @@ def test_an_unknown_arm_is_calibrated(model):
     measured, predicted = np.array(sb["measured_rad"]), np.array(sb["predicted_rad"])
     print("spring-back [mrad] measured", np.round(1e3 * measured, 2), "predicted", np.round(1e3 * predicted, 2))
     assert measured.shape == (2, 7), measured.shape  # both let-goes found
-    np.testing.assert_allclose(measured[:, seen], predicted[:, seen], rtol=0.05, atol=2e-4)
+    # 5 %, or the load's own noise: 50 ms averages of 0.2 N m white noise before and after, 3 sigma, through the
+    # wrist's 60 N m/rad (1.4 mrad)
+    np.testing.assert_allclose(measured[:, seen], predicted[:, seen], rtol=0.05, atol=1.5e-3)
