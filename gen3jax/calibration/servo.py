@@ -30,8 +30,9 @@ tool, then the release): the servo is taken as the PI speed loop of :mod:`gen3ja
 :math:`\tau_{ff}` what the servo feeds forward (gravity through the calibrated model; at a hold the
 reference does not accelerate), :math:`B` the drive's inertia the link-side sensor does not see,
 :math:`c` what is constant over the hold (offsets, a feed-forward error at the pose). Linear least
-squares per joint give :math:`K_v` and :math:`K_i`; their standard errors come from a jackknife over
-contiguous blocks (the residual is not white). Under a steady external torque the servo holds the joint
+squares per joint give :math:`K_v` (all samples) and :math:`K_i` (the still ones, where the equation is
+:math:`K_i s + c`); their standard errors come from a jackknife over contiguous blocks (the residual is
+not white). Under a steady external torque the servo holds the joint
 :math:`\tau_{ext} / K_i` beyond its reference (:func:`servo_deflection`) and gives it back when the load
 goes (:func:`release_motion`): the spring-back at a limit.
 
@@ -63,6 +64,9 @@ MAX_RELATIVE_STD = 0.05
 """The largest standard error of a counted stiffness, relative to it [1]."""
 ACTUATORS = ((0, 1, 2, 3), (4, 5, 6))
 """The Gen3's joints by actuator size (0-based: large, small)."""
+STILL_FRACTION = 0.02
+"""Samples of a joint whose speed is within this fraction of its largest during the hold are still: K_i is
+fitted on them (the plateaus under and without the load)."""
 JACKKNIFE_BLOCKS = 8
 """Contiguous blocks of the jackknife of :func:`fit_stiffness`."""
 TRANSPORT_S = 0.0
@@ -296,21 +300,33 @@ def fit_stiffness(t, qd_cmd, q, qd, tau_load, fit: ServoFit, *, qdd=None, scale_
     coef, std = np.zeros((N_JOINTS, 2)), np.zeros((N_JOINTS, 2))
     for j in range(N_JOINTS):
         X = np.stack([e[:, j], s[:, j], qdd[:, j], np.ones(t.size)], axis=1)
-        X = X / np.maximum(np.abs(X).max(axis=0), 1e-12)  # columns of one size; scaled back below
-        scale = np.maximum(np.abs(np.stack([e[:, j], s[:, j]], axis=1)).max(axis=0), 1e-12)
-        full = np.linalg.lstsq(X, tau_load[:, j], rcond=None)[0][:2] / scale
-        leave = []
-        for b in blocks:
-            keep = np.ones(t.size, bool)
-            keep[b] = False
-            leave.append(np.linalg.lstsq(X[keep], tau_load[keep, j], rcond=None)[0][:2] / scale)
-        leave = np.asarray(leave)
-        k = len(blocks)
-        coef[j] = full
-        std[j] = np.sqrt((k - 1) / k * np.sum((leave - leave.mean(axis=0)) ** 2, axis=0))
+        (kv, _), (kv_sd, _) = _regress(X, tau_load[:, j], blocks, 2)
+        # K_i from the still samples alone (the load's plateaus): the transients' model (K_v, B, the samples'
+        # period against the servo's ~70 ms) then cannot bias it
+        speed = np.abs(y_qd[:, j])
+        still = speed <= max(STILL_FRACTION * speed.max(), 1e-6)
+        rows = np.flatnonzero(still) if still.mean() >= 0.25 else np.arange(t.size)
+        Xs = np.stack([s[rows, j], np.ones(rows.size)], axis=1)
+        (ki,), (ki_sd,) = _regress(Xs, tau_load[rows, j], np.array_split(np.arange(rows.size), JACKKNIFE_BLOCKS), 1)
+        coef[j], std[j] = (kv, ki), (kv_sd, ki_sd)
     std = np.hypot(std, np.abs(coef) * np.broadcast_to(np.asarray(scale_std, float), (N_JOINTS,))[:, None])
     return fit._replace(kv=coef[:, 0], ki=coef[:, 1], kv_std=std[:, 0], ki_std=std[:, 1],
                         load_nm=np.diff(np.percentile(smooth, [5.0, 95.0], axis=0), axis=0)[0])
+
+
+def _regress(X, y, blocks, n_out: int):
+    """Least squares ``y ~ X`` (columns scaled to one size) and the block jackknife's standard errors: the first
+    ``n_out`` coefficients and their standard errors, each (n_out,)."""
+    size = np.maximum(np.abs(X).max(axis=0), 1e-12)
+    Xn = X / size
+    full = np.linalg.lstsq(Xn, y, rcond=None)[0][:n_out] / size[:n_out]
+    leave = []
+    for b in blocks:
+        keep = np.ones(len(y), bool)
+        keep[b] = False
+        leave.append(np.linalg.lstsq(Xn[keep], y[keep], rcond=None)[0][:n_out] / size[:n_out])
+    leave, k = np.asarray(leave), len(blocks)
+    return full, np.sqrt((k - 1) / k * np.sum((leave - leave.mean(axis=0)) ** 2, axis=0))
 
 
 def stiffness_seen(fit: ServoFit) -> np.ndarray:
