@@ -49,9 +49,11 @@ def test_real_client_calibrate_end_to_end(wire, model, tmp_path, monkeypatch, ca
     assert np.mean(cal_rms) < np.mean(urdf_rms), (cal_rms, urdf_rms)
     # the servo at 40 Hz: a 35 ms lag and a dead time of the latency and the link, seen through 25 ms samples
     np.testing.assert_allclose(np.median(cal.servo.lag_s), 0.035, rtol=0.25)
-    # the stiffness from the load hold at 40 Hz: the loaded joints within 10 % (the sensor scale of a 4 s excitation
-    # and 25 ms samples of the transients)
+    # the stiffness from the load hold at 40 Hz, in the sensors' own units (times the fitted scale: the hold sees
+    # the torque as the sensors read it; the scale is the dynamics fit's, 7-12 % off here after a 4 s excitation
+    # through 25 ms samples, measured 2026-12-25): the loaded joints within 5 %
     seen = stiffness_seen(cal.servo)
     assert seen[[1, 3, 5]].all(), report["servo_stiffness"]
-    np.testing.assert_allclose(cal.servo.ki[seen], np.asarray(UNKNOWN_ARM["Ki"])[seen], rtol=0.1, err_msg="Ki")
+    np.testing.assert_allclose((cal.servo.ki * cal.dynamics.sensor_scale)[seen], np.asarray(UNKNOWN_ARM["Ki"])[seen],
+                               rtol=0.05, err_msg="Ki x sensor scale")
     assert device.protocol_errors == []
