@@ -1,11 +1,14 @@
 """``gen3jax calibrate [--robot IP [--skip-check]] [--out FILE] [--json]``: measure the arm, write a calibration file.
 
-The arm runs an excitation designed for the identification, the same motion backwards (held out) and small
-speed steps per joint (:mod:`gen3jax.sessions.calibrate`, on the standard runner with its watchdog, checks and
-stop; Ctrl-C stops the arm and writes nothing); the link inertials, friction, armature and sensor offsets are
-fitted through the differentiable model, the servo's lag and dead time from the steps. It writes the
+The arm runs an excitation designed for the identification, the same motion backwards (held out), small
+speed steps per joint and a still hold at a bent pose under a load that comes and goes (a person pushes the
+tool and lets go; on the simulated arm, pushes) (:mod:`gen3jax.sessions.calibrate`, on the standard runner with
+its watchdog, checks and stop; Ctrl-C stops the arm and writes nothing); the link inertials, friction, armature
+and sensor offsets are fitted through the differentiable model, the servo's lag and dead time from the steps,
+its gains (the integral stiffness per joint, with its standard error) from the hold. It writes the
 calibration file (default ``runs/calibration.json``, what ``--calibration FILE`` reads) and a PNG beside it
-(the step response measured against predicted, the held-out torque error against the URDF model's).
+(the step response measured against predicted, the held-out torque error against the URDF model's, the
+stiffness per joint).
 
 The simulated arm is the default: by default an "unknown arm" whose hidden truth differs from the URDF
 (:data:`gen3jax.sessions.calibrate.UNKNOWN_ARM`; ``--sim-truth nominal``: the URDF's own arm). ``--robot IP``
@@ -63,25 +66,26 @@ def run_calibrate(args) -> int:
     setup(command_name(args))
     from gen3jax.calibration.excitation import design_excitation
     from gen3jax.calibration.file import check_calibration, write_calibration
-    from gen3jax.model import gen3
+    from gen3jax.model import gen3, pose
     from gen3jax.runtime.realtime import hold_signals
-    from gen3jax.sessions.calibrate import calibrate, plot_calibration, unknown_arm
+    from gen3jax.sessions.calibrate import LOAD_PROMPT, LOAD_S, calibrate, plot_calibration, simulated_load, unknown_arm
     from gen3jax.types import Gen3jaxError
 
     model = gen3()
     realtime = args.robot is not None
-    if realtime:
-        robot = robot_from_args(args, model)
-    elif args.sim_truth == "unknown":
-        truth, options = unknown_arm(model, seed=args.seed)
-        robot = robot_from_args(args, truth, hand="none", seed=args.seed, **options)
-    else:
-        robot = robot_from_args(args, model, hand="none", seed=args.seed)
     name = command_name(args)
     if not args.json:
         print(f"{name}: designing the excitation ({args.period:g} s)...", file=sys.stderr)
     try:
         exc = design_excitation(model, period_s=args.period, seed=args.seed)
+        if realtime:
+            robot = robot_from_args(args, model)
+            if not args.json:
+                print(f"{name}: the run ends with a {LOAD_S:g} s still hold: {LOAD_PROMPT}", file=sys.stderr)
+        else:
+            truth, options = unknown_arm(model, seed=args.seed) if args.sim_truth == "unknown" else (model, {})
+            pushes = simulated_load(model, exc, rate, pose("home"), seed=args.seed)
+            robot = robot_from_args(args, truth, hand="none", seed=args.seed, pushes=pushes, **options)
         cal, _ = calibrate(robot, model, excitation=exc, rate_hz=rate, realtime=realtime, seed=args.seed,
                            progress=None if args.json else progress_bar(f"{name}: running"),
                            arm={"robot": args.robot or f"SimArm ({args.sim_truth} arm, seed {args.seed})"})
@@ -109,6 +113,14 @@ def run_calibrate(args) -> int:
     print(f"step response, measured against predicted: largest difference {worst:.1f} % of the step; "
           "held-out steps RMS " + " ".join(f"{100 * x:.1f}" for x in r["servo_heldout_rms_relative"])
           + " %")
+    st = r["servo_stiffness"]
+    print("servo stiffness Ki [N m/rad] per joint (+- std; '-': the hold's load did not show it): "
+          + "  ".join(f"{k:.0f}+-{s:.0f}" if seen else "-"
+                      for k, s, seen in zip(st["ki"], st["ki_std"], st["seen"], strict=True)))
+    sb = r["spring_back"]
+    if sb["largest_error_rad"] is not None:
+        print(f"spring-back at the hold's {len(sb['measured_rad'])} let-go(s), measured against predicted: largest "
+              f"difference {1e3 * sb['largest_error_rad']:.2f} mrad")
     print(f"wrote {out} and {png} ({r['duration_s']:.0f} s of motion)")
     return 0
 
@@ -118,8 +130,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "calibrate", help="measure the arm's dynamics and servo; write a calibration file for --calibration",
         description="Run an identification excitation and speed steps on the arm, fit the link inertials, friction, "
-                    "armature, torque-sensor offsets and the servo's lag and dead time, report them on held-out "
-                    "motion, and write a calibration file (and a PNG beside it).")
+                    "armature, torque-sensor offsets, the servo's lag and dead time and, from a still hold under a "
+                    "push, its stiffness; report them on held-out motion, and write a calibration file (and a PNG "
+                    "beside it).")
     p.add_argument("--robot", metavar="IP", type=robot_address,
                    help="the real arm's address (default: the simulated arm)")
     p.add_argument("--kortex-mode", choices=("high_level", "low_level_velocity"), default="high_level",
@@ -130,7 +143,7 @@ def register(subparsers) -> None:
                    help="calibration file to write (default runs/calibration.json; the PNG beside it)")
     p.add_argument("--period", type=PERIOD, default=12.0, metavar="S",
                    help="base period of the excitation [s], 4-60 (default 12); the motion lasts twice the excitation "
-                        "(the fitted and the held-out run) plus about 10 s of steps and moves")
+                        "(the fitted and the held-out run) plus about 25 s of steps, moves and the load hold")
     p.add_argument("--sim-truth", choices=("unknown", "nominal"), default="unknown",
                    help="simulated arm: an 'unknown arm' that differs from the URDF (default), or the URDF's own")
     add_skip_check(p)
