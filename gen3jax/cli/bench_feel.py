@@ -6,6 +6,10 @@ draws of ``--seed`` (each row says its parameters; ``--only r007`` reruns one dr
 ``bounds`` with the hand-set Cartesian gains; ``gains`` with ``--gains``). ``--gains FILE``: a gains file of the
 mode, used at the control rates it records (:func:`gen3jax.bench.feel.gains_plan`); a file whose rates the
 matrix and the draws do not run is refused in one line. The exit status is 0 unless ``--strict`` and a target is missed.
+
+``--against-defaults`` (with ``--gains``): the judge of issue 24's figure of merit,
+:func:`gen3jax.bench.feel_judge.judge`: the same bench with the defaults, then with the file, and the ratio table
+(``--json``: the judgement); with ``--strict`` the exit status is 1 unless the figure of merit holds.
 """
 
 from __future__ import annotations
@@ -30,7 +34,12 @@ def add_arguments(parser) -> None:
                         help=f"randomised draws (default {N_DEFAULT}: every kind once and more; 0: the matrix only)")
     parser.add_argument("--only", metavar="NAME", help="run only this matrix scenario or draw (r007, r000_pull3_b)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
-    parser.add_argument("--strict", action="store_true", help="exit 1 when a target is missed")
+    parser.add_argument("--strict", action="store_true",
+                        help="exit 1 when a target is missed (with --against-defaults: unless the figure of merit "
+                             "holds)")
+    parser.add_argument("--against-defaults", action="store_true",
+                        help="with --gains: run the bench with the hand-set defaults too and judge the file against "
+                             "them (no target lost, no figure worse by more than 5 %%, peak force or let-go better)")
     add_calibration_option(parser)
 
 
@@ -39,6 +48,10 @@ def run(args) -> int:
     import sys
 
     cal = calibration(args)  # a bad --calibration file: one line before anything runs
+    if args.against_defaults and (args.gains is None or args.only is not None):
+        from gen3jax.cli.common import CommandError
+
+        raise CommandError("--against-defaults judges a --gains FILE on the whole bench (no --only)")
     import gen3jax
     from gen3jax.bench.feel import collect
     from gen3jax.runtime.cache import enable_compilation_cache
@@ -50,6 +63,16 @@ def run(args) -> int:
         if not args.json:
             print(f"  ran {row['name']} ({row['wall_s']:.0f} s)", file=sys.stderr)
 
+    if args.against_defaults:
+        from gen3jax.bench.feel_judge import format_judgement, judge
+
+        judgement = judge(args.gains, cal, mode=args.mode, quick=args.quick, n=args.n, seed=args.seed,
+                          progress=lambda which, row: progress(dict(row, name=f"{which}: {row['name']}")))
+        if args.json:
+            print_json(judgement)
+        else:
+            print(format_judgement(judgement))
+        return 1 if (args.strict and not judgement["holds"]) else 0
     report = collect(args.mode, args.quick, args.gains, args.seed, progress, n=args.n, only=args.only,
                      calibration=cal)
     if args.json:

@@ -36,6 +36,9 @@ MAX_VAL = 4096
 """Largest validation set (CPU SimArm rollouts, one at a time)."""
 MAX_SCENARIOS = 65_536
 """Largest recovery study (results/gpu has one of 4096 on an H200)."""
+JUDGE_DRAWS = 24
+"""The judge's randomised draws by default (bench feel's default: every kind once and 7 more)."""
+MAX_JUDGE_DRAWS = 1000
 _CONFIG_ERRORS = (Gen3jaxError, ValueError, TypeError, KeyError, OSError)
 """What reading a config file raises for a bad file (a wrong field type reaches a constructor as TypeError)."""
 
@@ -84,6 +87,15 @@ def register(subparsers) -> None:
     p.add_argument("--quick", action="store_true",
                    help="a smoke run of the pipeline, not a tuning: 2 iterations, 2 training and 1 held-out scenario "
                         "(flags given win; printed, and recorded in results.json as \"quick\": true)")
+    p.add_argument("--judge", action="store_true",
+                   help="end with bench feel's judge on the nominal arm too (with --calibration it runs unless "
+                        "--no-judge): the quick matrix and --judge-n draws with the defaults and with the tuned "
+                        "file, the ratio table, and OUT/gains_recommended.json (the tuned file only if no target "
+                        "is lost, none is worse by more than 5 %%, and the peak force or the let-go is better)")
+    p.add_argument("--no-judge", action="store_true", help="skip the judge that ends a run with --calibration")
+    p.add_argument("--judge-n", type=integer(0, MAX_JUDGE_DRAWS), default=None, metavar="N",
+                   help=f"randomised draws of the judge's benches, 0-{MAX_JUDGE_DRAWS} (default "
+                        f"{JUDGE_DRAWS}; 0 with --quick)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     add_payload_options(p)
     add_calibration_option(p)
@@ -190,6 +202,8 @@ def _tune(args: argparse.Namespace) -> int:
                             ("--curves-only", args.curves_only)) if on]
     if len(only) > 1:
         raise CommandError(f"{' and '.join(only)} exclude each other")
+    if args.judge and args.no_judge:
+        raise CommandError("--judge and --no-judge exclude each other")
     out = output_folder(args.out, "--out")
     if args.curves_only and not (out / "results.json").is_file():
         raise CommandError(f"--curves-only: {out / 'results.json'} not found: run gen3jax tune --out {out} first")
@@ -222,12 +236,20 @@ def _tune(args: argparse.Namespace) -> int:
                           quick=args.quick, calibration=cal)
         except CheckpointMismatchError as err:  # refused before anything is computed or written
             raise CommandError(str(err)) from None
+        if args.judge or (cal is not None and not args.no_judge):
+            from gen3jax.bench.feel_judge import judge_run
+
+            n = args.judge_n if args.judge_n is not None else (0 if args.quick else JUDGE_DRAWS)
+            results = judge_run(out, results, cal, model=model, mode=config.problem.mode, n=n,
+                                log=log)
     if args.json:
         json.dump(results, sys.stdout, indent=1, default=float)
         print()
     else:
         print(report(results))
         print(f"gains: {out / 'gains_tuned.json'} (gen3jax drag --gains ..., gen3jax bench feel --gains ...)")
+        if "judge" in results:
+            print(f"recommended: {out / 'gains_recommended.json'} ({results['judge']['recommended']})")
     return 0
 
 
