@@ -114,7 +114,10 @@ def test_judge_runs_the_same_bench_twice_and_only_the_gains_differ(tmp_path, mon
         calls.append((mode, quick, path, seed, n, calibration))
         value = 5.0 if path is None else 4.0
         t = bench_targets({PEAK: (value, True)})
-        return {"targets": t, "wall_s": 1.0, **({"gains": {"note": "at 1000 Hz"}} if path else {})}
+        rows = [{"rate_hz": 1000.0, "peak_force_N": value, "release_motion_m": 1e-4, "stop_reason": None},
+                {"rate_hz": 40.0, "peak_force_N": 20.0, "release_motion_m": 3e-4, "stop_reason": None}]
+        return {"targets": t, "rows": rows, "wall_s": 1.0,
+                **({"gains": {"note": "at 1000 Hz", "file_at_hz": [1000.0]}} if path else {})}
 
     path = tmp_path / "g.json"
     save_gains(path, default_cartesian_gains(gen3(), 1e-3))
@@ -122,8 +125,27 @@ def test_judge_runs_the_same_bench_twice_and_only_the_gains_differ(tmp_path, mon
     j = feel_judge.judge(path, None, quick=True, n=3, seed=5)
     assert calls == [("cartesian", True, None, 5, 3, None), ("cartesian", True, path, 5, 3, None)]
     assert j["holds"] and j["rows"][PEAK]["ratio"] == pytest.approx(0.8) and j["gains_note"] == "at 1000 Hz"
+    by_name = {r["name"]: r for r in j["rows"]}
+    peak = by_name["at the file's rates: peak force while gripped, worst row [N]"]
+    assert (peak["defaults"], peak["tuned"], peak["kind"]) == (5.0, 4.0, "peak")  # the 40 Hz row's 20 N left out
     text = feel_judge.format_judgement(j)
     assert "figure of merit holds" in text and "0.8 " in text.split("\n")[2 + PEAK + 1]
+
+
+def test_rate_figures_take_the_worst_row_at_the_file_rates():
+    rows = [dict(rate_hz=1000.0, peak_force_N=12.0, release_motion_m=4e-4, ripple_N=0.5, growth=0.9, stop_reason=None,
+                 limit_violations=2),
+            dict(rate_hz=1000.0, peak_force_N=30.0, release_motion_m=1e-4, ripple_N=None, growth=float("nan"),
+                 stop_reason="implausible feedback", limit_violations=1),
+            dict(rate_hz=1000.0, peak_force_N=None, stop_reason="torque sensor fault", limit_violations=0),
+            dict(rate_hz=10.0, peak_force_N=90.0, release_motion_m=3e-3, ripple_N=6.0, growth=1.2, stop_reason="x",
+                 limit_violations=5)]
+    got = {f["name"].removeprefix("at the file's rates: ").split(",")[0]: f["value"]
+           for f in feel_judge.rate_figures(rows, [1000.0])}
+    assert got == {"peak force while gripped": 30.0, "tool motion after let-go": 4e-4, "ripple once held": 0.5,
+                   "growth over the hold": 0.9, "stops of rows a hand guides [rows]": 1.0,
+                   "limit violations [samples]": 3.0}
+    assert all(f["value"] is None for f in feel_judge.rate_figures(rows, [20.0]))
 
 
 def test_against_defaults_needs_a_gains_file(capsys):

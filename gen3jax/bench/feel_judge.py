@@ -9,6 +9,10 @@ of each target's value (every target of :func:`gen3jax.bench.feel.targets` is "a
 - **lighter or stiller**: ``r < 1`` for a peak-force figure (:data:`PEAK_FIGURES`) or a let-go figure
   (:data:`LET_GO_FIGURES`).
 
+The figures are the targets' values and, because a file runs only at the rates it was tuned at (a target's value
+is the worst row of every rate), the worst row of each figure at those rates (:func:`rate_figures`: peak force,
+let-go motion, ripple, growth, stops, limit violations), judged by the same rules.
+
 ``r`` of a figure 0 in both runs is 1, of one that is 0 only with the defaults inf (a count of rows from 0 up).
 A figure only one run measured is listed, not judged (the benches differ in nothing but the gains, so this happens
 only where a run stops before the figure). :func:`judge` runs both benches and returns :func:`compare`'s verdict;
@@ -31,16 +35,44 @@ from gen3jax.control.laws import get_law
 from gen3jax.files import json_safe, write_text_atomic
 from gen3jax.tuning.results import write_results
 
-__all__ = ["LET_GO_FIGURES", "PEAK_FIGURES", "WORSE_TOL", "compare", "format_judgement", "judge", "judge_run",
-           "recommend"]
+__all__ = ["LET_GO_FIGURES", "PEAK_FIGURES", "RATE_FIGURES", "WORSE_TOL", "compare", "format_judgement", "judge",
+           "judge_run", "rate_figures", "recommend"]
 
 WORSE_TOL = 0.05
 """How much worse than the defaults any figure may be, as a fraction of the defaults' value (issue 24: 5 %)."""
-PEAK_FIGURES = ("peak force,", "the same at ")
+PEAK_FIGURES = ("peak force,", "the same at ", "at the file's rates: peak force")
 """Name prefixes of bench feel's peak-force targets: the 1 kHz peak and, at the slower rates, peak / bound."""
-LET_GO_FIGURES = ("tool motion after let-go", "pull into a limit: tool motion after let-go")
+LET_GO_FIGURES = ("tool motion after let-go", "pull into a limit: tool motion after let-go",
+                  "at the file's rates: tool motion after let-go")
 """Name prefixes of bench feel's let-go targets: the motion after the let-go, far from and near the limits, and
 after a pull into a limit."""
+
+
+RATE_FIGURES = (("peak_force_N", "peak force while gripped, worst row [N]", max),
+                ("release_motion_m", "tool motion after let-go, worst row [m]", max),
+                ("ripple_N", "ripple once held, worst row [N]", max),
+                ("growth", "growth over the hold, worst row [1]", max),
+                ("stop_reason", "stops of rows a hand guides [rows]", None),
+                ("limit_violations", "limit violations [samples]", sum))
+"""The row figures :func:`rate_figures` takes at the file's rates: ``(row key, name, reduction)``."""
+
+
+def rate_figures(rows: list, rates) -> list:
+    """The worst row of each figure of :data:`RATE_FIGURES` over the ``rows`` of bench feel (its report's) run at
+    ``rates`` [Hz], as target-like dicts (``name``, ``value``, ``target`` None, ``passed`` None; ``value`` None
+    where no row has it). Stops count the rows a hand grips (``peak_force_N`` measured) that stopped: the fault
+    and tool rows stop on purpose."""
+    at = [r for r in rows if any(abs(r["rate_hz"] - f) <= 1e-6 * f for f in rates)]
+    out = []
+    for key, name, reduce in RATE_FIGURES:
+        if key == "stop_reason":
+            guided = [r for r in at if r.get("peak_force_N") is not None]
+            values = [sum(1 for r in guided if r.get("stop_reason"))] if guided else []
+        else:
+            values = [float(r[key]) for r in at if r.get(key) is not None and math.isfinite(float(r[key]))]
+        out.append({"name": f"at the file's rates: {name}", "value": float(reduce(values)) if reduce and values
+                    else (float(values[0]) if values else None), "target": None, "passed": None, "op": "<="})
+    return out
 
 
 def _ratio(before: float, after: float) -> float:
@@ -117,7 +149,9 @@ def judge(gains_path, calibration=None, *, mode: str = "cartesian", quick: bool 
     for which, path in (("defaults", None), ("tuned", gains_path)):
         reports[which] = collect(mode, quick, path, seed, None if progress is None else
                                  (lambda row, w=which: progress(w, row)), n=n, calibration=calibration)
-    out = compare(reports["defaults"]["targets"], reports["tuned"]["targets"])
+    rates = reports["tuned"].get("gains", {}).get("file_at_hz") or []
+    out = compare(reports["defaults"]["targets"] + rate_figures(reports["defaults"]["rows"], rates),
+                  reports["tuned"]["targets"] + rate_figures(reports["tuned"]["rows"], rates))
     cal = None if calibration is None else {"arm": dict(calibration.arm), "date": str(calibration.date)}
     out.update(gains=str(gains_path), gains_note=reports["tuned"].get("gains", {}).get("note"),
                bench={"mode": mode, "quick": bool(quick), "n": int(n), "seed": int(seed), "calibration": cal},
