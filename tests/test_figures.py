@@ -114,3 +114,41 @@ def test_soft_peak_of_the_hand_force():
     loss_terms = terms.rollout_loss_terms(MODEL, rec, jnp.zeros(3), push, 1e-3)
     assert float(loss_terms.peak) == pytest.approx((soft / 15.0) ** 2, rel=1e-12)
     assert float(figures.rollout_metrics(MODEL, rec, jnp.zeros(3), push, 1e-3).peak_force_n) == pytest.approx(30.0)
+
+
+def test_soft_ripple_once_held():
+    """The loss's ripple term against bench feel's ripple (:func:`gen3jax.runtime.metrics.force_ripple_N`, numpy's
+    least squares): a force that only creeps along a straight line has none (1e-6 N: the norm's smoothing floor); a 1.5 N, 7 Hz
+    ripple on a creep has a soft ripple between 0.75 and 1 of the bench's (a p = 8 mean of |sin|: 0.84 in closed
+    form) and nearer it at p = 64 (within 8 %); rows outside the hold (a 40 N pull before it) do not count; no hold: 0
+    with a finite gradient; in the loss terms (P / 2 N)^2 from the hold start plus HOLD_SETTLE_S."""
+    import jax
+    import jax.numpy as jnp
+
+    from gen3jax.runtime.metrics import force_ripple_N
+    from gen3jax.sim.scenarios import Push
+
+    dt, n = 1e-3, 1500
+    t = np.arange(n) * dt
+    held = t >= 0.5
+    F = np.zeros((n, 3))
+    F[:, 0] = 5.0 + 2.0 * t  # the creep of a hand that settles
+    F[~held, 1] = 40.0  # the pull before the hold
+    assert float(terms.soft_ripple_n(jnp.asarray(F), jnp.asarray(held), dt)) < 1.01e-6  # the norm's 1e-12 N^2 floor
+    F[:, 2] = 1.5 * np.sin(2 * np.pi * 7.0 * t)
+    bench = force_ripple_N(F[held])
+    soft = float(terms.soft_ripple_n(jnp.asarray(F), jnp.asarray(held), dt))
+    assert 0.75 * bench < soft < bench and 1.5 <= bench < 1.8  # the sine less its own fitted trend
+    soft64 = float(terms.soft_ripple_n(jnp.asarray(F), jnp.asarray(held), dt, p=64))
+    assert soft < soft64 < bench and soft64 == pytest.approx(bench, rel=0.08)  # mean |sin|^64 ^ (1/64): 0.965
+    none = jnp.zeros(n, bool)
+    g = jax.grad(lambda f: terms.soft_ripple_n(f, none, dt))(jnp.asarray(F))
+    assert float(terms.soft_ripple_n(jnp.asarray(F), none, dt)) == 0.0 and bool(jnp.all(jnp.isfinite(g)))
+    grip = jnp.ones(n)
+    rec = _record(n, np.zeros((n, 3)), grip)._replace(W_F=jnp.asarray(F))
+    push = Push(force_n=jnp.asarray(0.0), W_u=jnp.asarray([1.0, 0, 0]), onset_s=jnp.asarray(1.0),
+                duration_s=jnp.asarray(0.0), link=jnp.asarray(3))
+    hold_start = 0.5 + 0.5 * dt - terms.HOLD_SETTLE_S  # record k is at (k + 1) dt: rows k >= 500, as held
+    loss_terms = terms.rollout_loss_terms(MODEL, rec, jnp.zeros(3), push, dt, hold_start_s=hold_start)
+    assert float(loss_terms.ripple) == pytest.approx((soft / 2.0) ** 2, rel=1e-6)
+    assert float(terms.rollout_loss_terms(MODEL, rec, jnp.zeros(3), push, dt).ripple) == 0.0

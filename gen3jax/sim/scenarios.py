@@ -158,6 +158,16 @@ class ScenarioDist:
     """Largest constant torque-sensor offset per joint [N m] (drawn uniformly in +-(low..high), signed)."""
     servo_lag: tuple = (0.0, 0.0)
     """The servo's reference lag [s]; (0, 0): the plant's (:data:`gen3jax.sim.servo.TAU_LAG`)."""
+    p_jerk: float = 0.0
+    """Probability that a gripped scenario's move is a jerk instead: out by ``jerk_amplitude`` in a random
+    direction and straight back, ``jerk_move_s`` each way (minimum jerk), by a braced hand (``jerk_stiffness``),
+    then the hold and the release as the others (bench feel's ``jerk`` draws)."""
+    jerk_amplitude: tuple = (0.03, 0.05)
+    """Distance of a jerk out (and back) [m]."""
+    jerk_move_s: tuple = (0.1, 0.2)
+    """Duration of a jerk each way [s]."""
+    jerk_stiffness: tuple = (3000.0, 5000.0)
+    """Hand spring of a jerk [N/m] (log-uniform), within :data:`gen3jax.sim.hand.STIFFNESS_RANGE`."""
 
     def __post_init__(self):
         if not (np.isfinite(self.horizon_s) and self.horizon_s > 0):
@@ -179,7 +189,10 @@ class ScenarioDist:
         _pair("hand_hold_s", self.hand_hold_s)
         if not isinstance(self.release, bool):
             raise ValueError(f"ScenarioDist: release must be true or false, got {self.release!r}")
-        for name in ("p_free", "p_near_limit"):
+        _pair("jerk_amplitude", self.jerk_amplitude, hi=0.5)
+        _pair("jerk_move_s", self.jerk_move_s, lo=1e-3)
+        _pair("jerk_stiffness", self.jerk_stiffness, lo=hand_model.STIFFNESS_RANGE[0], hi=hand_model.STIFFNESS_RANGE[1])
+        for name in ("p_free", "p_near_limit", "p_jerk"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"ScenarioDist: {name} must be a probability, got {getattr(self, name)!r}")
         _pair("tool_mass", self.tool_mass, hi=5.0)
@@ -209,7 +222,8 @@ class ScenarioDist:
     @property
     def hand_end_s(self) -> float:
         """The latest end of the hand's motion (the release with ``release``) [s]."""
-        return self.hand_start_s + self.longest_move_s + (self.hand_hold_s[1] if self.release else 0.0)
+        move = max(self.longest_move_s, 2.0 * self.jerk_move_s[1] if self.p_jerk else 0.0)
+        return self.hand_start_s + move + (self.hand_hold_s[1] if self.release else 0.0)
 
     @classmethod
     def from_dict(cls, d: dict) -> ScenarioDist:
@@ -220,7 +234,17 @@ class ScenarioDist:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        """The JSON object (lists for the pairs); the jerk fields only with ``p_jerk`` > 0, so that the records of
+        runs made before them (a checkpoint's config) stay as they were."""
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        if not self.p_jerk:
+            for k in JERK_FIELDS:
+                d.pop(k)
+        return d
+
+
+JERK_FIELDS = ("p_jerk", "jerk_amplitude", "jerk_move_s", "jerk_stiffness")
+"""The fields of the jerks (:attr:`ScenarioDist.p_jerk`), added after runs were committed."""
 
 
 QUICK = ScenarioDist(horizon_s=0.6, hand_start_s=0.0, hand_move_s=0.2, hand_amplitude=(0.02, 0.05),
@@ -291,6 +315,19 @@ def hand_knots(p0, d, grip: bool, t_start: float, t_move: float, t_release: floa
     return np.array(times), np.array(pos), grips
 
 
+def jerk_knots(p0, d, t_start: float, t_each: float, t_release: float | None = None):
+    """Knot table of a jerk: hold, out by d and straight back (``t_each`` [s] each way), hold (and let go at
+    ``t_release`` [s], after it, if given); as :func:`hand_knots`."""
+    t_back = t_start + 2.0 * t_each
+    times = [0.0, t_start, t_start + t_each, t_back] + [t_back] * (hand_model.N_KNOTS - 4)
+    pos = [p0, p0, p0 + d, p0] + [p0] * (hand_model.N_KNOTS - 4)
+    grips = np.ones(hand_model.N_KNOTS)
+    if t_release is not None:
+        times[4:] = [max(t_release, t_back)] * (hand_model.N_KNOTS - 4)
+        grips[4:] = 0.0
+    return np.array(times), np.array(pos), grips
+
+
 def near_limit_poses(rng, q0, lo, hi, near) -> np.ndarray:
     """``q0`` (n, 7) with, where ``near`` (n,) is True, one of joints 2, 4, 6 moved 0.1-0.2 rad inside a limit."""
     q0 = q0.copy()
@@ -326,6 +363,7 @@ def sample(dist: ScenarioDist, n: int, seed: int, model: Model) -> Scenarios:
     amp = rng.uniform(*dist.hand_amplitude, size=n)
     hand_u = _unit(rng, n)
     grip = rng.uniform(size=n) >= dist.p_free
+    move = release = None
     if extra is None:
         knots = [hand_knots(W_p_T0[i], amp[i] * hand_u[i], grip[i], dist.hand_start_s, dist.hand_move_s)
                  for i in range(n)]
@@ -365,12 +403,34 @@ def sample(dist: ScenarioDist, n: int, seed: int, model: Model) -> Scenarios:
     )
     if extra is not None:
         scn = scn._replace(**extra)
+    if dist.p_jerk > 0:  # drawn last: the other draws stay those of a distribution without jerks
+        scn = scn._replace(hand=_with_jerks(dist, rng, scn.hand, W_p_T0, grip, move, release))
     return as_arrays(validate(scn), model.dtype)
+
+
+def _with_jerks(dist: ScenarioDist, rng, hand, W_p_T0, grip, move, release):
+    """``hand`` with, in a fraction ``p_jerk`` of the gripped scenarios, the move replaced by a jerk
+    (:func:`jerk_knots`) of a braced hand, the hold before the release kept."""
+    n = len(grip)
+    jerk = grip & (rng.uniform(size=n) < dist.p_jerk)
+    amp = rng.uniform(*dist.jerk_amplitude, size=n)
+    each = rng.uniform(*dist.jerk_move_s, size=n)
+    u = _unit(rng, n)
+    k = np.exp(rng.uniform(*np.log(dist.jerk_stiffness), size=n))
+    t_knots, W_p_knots, grips = (np.array(hand.t_knots), np.array(hand.W_p_knots), np.array(hand.grip_knots))
+    stiffness = np.array(hand.stiffness)
+    for i in np.flatnonzero(jerk):
+        t_move = dist.hand_move_s if move is None else move[i]
+        t_rel = None if release is None else release[i] - t_move + 2.0 * each[i]
+        t_knots[i], W_p_knots[i], grips[i] = jerk_knots(W_p_T0[i], amp[i] * u[i], dist.hand_start_s, each[i], t_rel)
+        stiffness[i] = k[i]
+    return hand._replace(t_knots=t_knots, W_p_knots=W_p_knots, grip_knots=grips, stiffness=stiffness)
 
 
 def _extended(dist: ScenarioDist) -> bool:
     """Whether ``dist`` uses a field added with the whole use (older distributions draw as they did)."""
     return bool(dist.hand_move_max_s or dist.release or dist.q0_poses or dist.p_near_limit or dist.tool_mass[1]
+                or dist.p_jerk
                 or dist.sensor_offset[1] or dist.servo_lag[1])
 
 

@@ -352,7 +352,8 @@ class TuneConfig:
                for g, kind in GROUPS.items()}
         p = self.problem
         out["problem"].update(
-            scenarios=p.scenarios.to_dict(), weights=dataclasses.asdict(p.weights), scales=p.scales._asdict(),
+            scenarios=p.scenarios.to_dict(), weights=_without_defaults(dataclasses.asdict(p.weights), NEW_WEIGHTS),
+            scales=_without_defaults(p.scales._asdict(), NEW_SCALES),
             spec={"fields": [list(f) for f in p.spec.fields], "theta_max": p.spec.theta_max,
                   **({"kind": p.spec.kind} if p.spec.kind != params.TuneSpec.kind else {}),
                   **({"caps": {f: list(v) for f, v in p.spec.caps}} if p.spec.caps else {})})
@@ -371,6 +372,16 @@ class TuneConfig:
         d = self.to_flat()
         keys = [k for k in CHECKPOINT_FIELDS if k != "optimizer" or d[k] != "adam"]
         return {**{k: d[k] for k in keys}, "pool_size": int(pool_size), "batch_size": int(batch_size)}
+
+
+NEW_WEIGHTS = {"ripple": 0.0}
+NEW_SCALES = {"ripple_n": LossScales().ripple_n}
+"""Loss weights and scales added after runs were committed: left out of :meth:`TuneConfig.to_dict` at these
+values (the terms they weight off, or their default scale), so a committed run's checkpoint still matches."""
+
+
+def _without_defaults(d: dict, new: dict) -> dict:
+    return {k: v for k, v in d.items() if not (k in new and v == new[k])}
 
 
 def _problem_fields(d: dict) -> dict:

@@ -7,13 +7,14 @@ margins :math:`\mathrm{PM}_j` of :func:`gen3jax.tuning.margin.phase_margins`,
 .. math::
 
    \ell = w_{tr}\, T_{tr} + w_{ef}\, T_{ef} + w_{osc}\, T_{osc} + w_{rec}\, T_{rec} + w_{lim}\, T_{lim}
-      + w_{rel}\, T_{rel} + w_{rest}\, T_{rest} + w_{pk}\, T_{pk}
+      + w_{rel}\, T_{rel} + w_{rest}\, T_{rest} + w_{pk}\, T_{pk} + w_{rip}\, T_{rip}
       \;+\; w_{pm}\, \frac{1}{n}\sum_j \Big(\frac{\max(0, \mathrm{PM}^* - \mathrm{PM}_j)}{\mathrm{PM}^*}\Big)^2,
 
    T_{pk} = \Big(\frac{P}{F_0}\Big)^2, \qquad
    P = F_0 \Big(\frac{1}{n_g}\sum_{k\,\in\,\mathrm{grip}} \big(\lVert F_k \rVert / F_0\big)^p\Big)^{1/p}
 
-(:math:`T_{rel}`: motion after the release, :math:`T_{rest}`: drift of an untouched arm,
+(:math:`T_{rel}`: motion after the release, :math:`T_{rest}`: drift of an untouched arm, :math:`T_{rip}`: the
+force ripple once held, :func:`gen3jax.tuning.terms.soft_ripple_n` over ``LossScales.ripple_n``, 2 N),
 :math:`T_{pk}`: the peak hand force while gripped, a soft maximum, :math:`p` =
 :data:`gen3jax.tuning.terms.PEAK_FORCE_P`, :math:`F_0` = ``LossScales.peak_n``, 15 N, the feel
 benchmark's target) and the batch loss is the mean of :math:`\ell`. Why the peak term: the release and
@@ -47,7 +48,7 @@ from gen3jax.control import cartesian
 from gen3jax.sim import mjx_rollout
 from gen3jax.sim.scenarios import Scenarios
 from gen3jax.tuning import margin as stability_margin
-from gen3jax.tuning.terms import LossScales, LossTerms, rollout_loss_terms
+from gen3jax.tuning.terms import LossScales, LossTerms, hold_start_s, rollout_loss_terms
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +67,8 @@ class Weights:
     """Drift of an untouched arm (:attr:`gen3jax.tuning.terms.LossTerms.rest`)."""
     peak: float = 1.0
     """Peak hand force while gripped (:attr:`gen3jax.tuning.terms.LossTerms.peak`)."""
+    ripple: float = 0.0
+    """Force ripple once held (:attr:`gen3jax.tuning.terms.LossTerms.ripple`; 0, the runs before it)."""
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -83,7 +86,7 @@ class LossAux(NamedTuple):
     min_margin_rad: jnp.ndarray
 
 
-TRAJECTORY_TERMS = ("tracking", "effort", "oscillation", "recovery", "limits", "release", "rest", "peak")
+TRAJECTORY_TERMS = ("tracking", "effort", "oscillation", "recovery", "limits", "release", "rest", "peak", "ripple")
 """The terms of the trajectory loss (:class:`gen3jax.tuning.terms.LossTerms`' fields), in its order."""
 
 
@@ -103,7 +106,8 @@ def scenario_terms(model, dt: float, rec, scn: Scenarios, scales: LossScales) ->
     """:func:`gen3jax.tuning.terms.rollout_loss_terms` of every scenario of a batch, shape (B,) each: records
     ``rec`` of either backend, sampled every physics period ``dt`` [s]."""
     def one(r, s):
-        return rollout_loss_terms(model, r, s.hand.W_p_knots[0], s.push, dt, scales)
+        return rollout_loss_terms(model, r, s.hand.W_p_knots[0], s.push, dt, scales,
+                                  hold_start_s=hold_start_s(s.hand.t_knots, s.hand.W_p_knots))
 
     return jax.vmap(one)(rec, scn)
 

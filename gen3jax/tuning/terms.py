@@ -9,7 +9,10 @@ follows), and the limit penalty the mean of :math:`(\max(0, |q - q_{mid}| -
 (h - m)) / m)^2` with a margin :math:`m` inside each limit; the peak hand force becomes the
 :math:`p`-norm mean :math:`P = (\frac{1}{n_g}\sum_{grip} (\lVert F_k \rVert / F_0)^p)^{1/p}\, F_0`
 (:data:`PEAK_FORCE_P`; :math:`F_0` = ``LossScales.peak_n``, its term :math:`(P / F_0)^2`), a soft
-maximum that stays differentiable.
+maximum that stays differentiable; the force ripple once held (bench feel's ``ripple_N``: the largest departure
+of the hand force from its straight-line trend over the hold) the same soft maximum of
+:math:`\lVert F_k - (a + b\, t_k) \rVert` over the gripped rows from :data:`HOLD_SETTLE_S` after the hand's
+move ended (:math:`a, b` the masked least-squares line of each axis), normalised by ``LossScales.ripple_n``.
 
 The reference :math:`r_k`, the tracking error :math:`e_k` and the rows of each phase are those of the
 figures (:mod:`gen3jax.tuning.figures`); :func:`gen3jax.tuning.loss.trajectory_loss` weights the terms.
@@ -29,6 +32,9 @@ RECOVERY_SIGMOID_WIDTH_M = 0.002
 """Width of the smooth step of the recovery-time surrogate [m] (:func:`rollout_loss_terms`)."""
 LIMIT_PENALTY_MARGIN_RAD = 0.1
 """Distance inside the position limits where the limit penalty starts [rad] (:func:`rollout_loss_terms`)."""
+HOLD_SETTLE_S = 0.2
+"""Time after the hand's move ends before its hold is judged for ripple [s] (:func:`soft_ripple_n`): the
+minimum-jerk move's tail and the admittance's catching up are the pull's, not ripple."""
 PEAK_FORCE_P = 8
 """Exponent of the soft peak of the hand force (:func:`soft_peak_force_n`): a minimum-jerk pull's
 p-norm mean is 0.85-0.9 of its maximum at p = 8 (larger p: closer to the maximum, a spikier gradient)."""
@@ -48,6 +54,8 @@ class LossTerms(NamedTuple):
     """Mean squared tool distance from the start of an untouched arm / rest_m^2."""
     peak: jnp.ndarray = 0.0
     """(soft peak of the hand force while gripped / peak_n)^2 (:func:`soft_peak_force_n`; 0 if never gripped)."""
+    ripple: jnp.ndarray = 0.0
+    """(soft ripple of the hand force once held / ripple_n)^2 (:func:`soft_ripple_n`; 0 without a hold)."""
 
 
 class LossScales(NamedTuple):
@@ -61,6 +69,8 @@ class LossScales(NamedTuple):
     rest_m: float = 0.001
     peak_n: float = 15.0
     """The feel benchmark's peak-force target (a 20 cm pull in 1 s takes at most 15 N) [N]."""
+    ripple_n: float = 2.0
+    """The feel benchmark's ripple target once held [N]."""
 
 
 def soft_peak_force_n(W_F, grip, f0: float = 15.0, p: int = PEAK_FORCE_P):
@@ -77,11 +87,46 @@ def soft_peak_force_n(W_F, grip, f0: float = 15.0, p: int = PEAK_FORCE_P):
     return jnp.where(m > 0, f0 * jnp.where(m > 0, m, 1.0) ** (1.0 / p), 0.0)  # no 0^(1/p): a finite gradient
 
 
+def hold_start_s(t_knots, W_p_knots):
+    """When the hand's path last stops [s]: the time of the last knot whose position differs from the knot
+    before it (the end of a pull, of a jerk's way back), 0 for a hand that never moves. ``t_knots`` (K,) [s],
+    ``W_p_knots`` (K, 3) [m] (:class:`gen3jax.sim.hand.HandParams`)."""
+    moved = jnp.any(W_p_knots[1:] != W_p_knots[:-1], axis=-1)
+    return jnp.max(jnp.where(moved, t_knots[1:], 0.0))
+
+
+def soft_ripple_n(W_F, held, dt: float, f0: float = 2.0, p: int = PEAK_FORCE_P):
+    r"""Soft maximum [N] of the hand force's departure from its straight-line trend over the rows ``held``
+    (bench feel's ripple, :func:`gen3jax.runtime.metrics.force_ripple_N`, made smooth): the :math:`p`-norm mean
+    of :math:`\lVert F_k - (a + b\, t_k) \rVert`, :math:`a, b` (3,) the least-squares line of each axis over
+    those rows; 0 with fewer than 3 held rows.
+
+    Args:
+      W_F: hand force on the tool, base frame [N], (n, 3); held: mask of the hold's rows (n,); dt: row period [s].
+      f0: normaliser [N] (numerics only); p: the exponent.
+    """
+    m = held.astype(W_F.dtype)
+    n = jnp.sum(m)
+    t = jnp.arange(W_F.shape[0], dtype=W_F.dtype) * dt
+    w = m / jnp.maximum(n, 1.0)
+    t_mean = jnp.sum(w * t)
+    f_mean = jnp.sum(w[:, None] * W_F, axis=0)
+    tc = (t - t_mean) * m
+    slope = jnp.sum(tc[:, None] * (W_F - f_mean), axis=0) / jnp.maximum(jnp.sum(tc * tc), 1e-12)
+    resid = (W_F - f_mean - slope * (t - t_mean)[:, None]) * m[:, None]
+    r = jnp.sqrt(jnp.sum(resid * resid, axis=-1) + 1e-12) / f0
+    mean_p = jnp.sum(m * r**p) / jnp.maximum(n, 1.0)
+    ok = (n >= 3) & (mean_p > 0)
+    return jnp.where(ok, f0 * jnp.where(ok, mean_p, 1.0) ** (1.0 / p), 0.0)
+
+
 def rollout_loss_terms(model: Model, rec, p0, push, dt: float, scales: LossScales = LossScales(),  # noqa: B008
-                       eps: float = RECOVERY_EPS_M) -> LossTerms:
+                       eps: float = RECOVERY_EPS_M, hold_start_s=None) -> LossTerms:
     """Smooth, normalised loss terms of one scenario (module docstring).
 
-    Arguments as :func:`gen3jax.tuning.figures.rollout_metrics`; ``scales``: the normalisers.
+    Arguments as :func:`gen3jax.tuning.figures.rollout_metrics`; ``scales``: the normalisers; ``hold_start_s``:
+    the end of the hand's move [s] (:func:`hold_start_s`), from which (plus :data:`HOLD_SETTLE_S`) the gripped
+    rows are its hold (None: no ripple term).
     """
     err = tracking_error(rec, p0)
     e = jnp.sqrt(jnp.sum(err * err, axis=-1) + 1e-12)
@@ -106,4 +151,7 @@ def rollout_loss_terms(model: Model, rec, p0, push, dt: float, scales: LossScale
         release=jnp.sum(jnp.where(released, d_rel2, 0.0)) / n_rel / scales.release_m**2,
         rest=jnp.sum(jnp.where(untouched, d_rest2, 0.0)) / n_rest / scales.rest_m**2,
         peak=jnp.square(soft_peak_force_n(rec.W_F, rec.grip, scales.peak_n) / scales.peak_n),
+        ripple=jnp.zeros((), e.dtype) if hold_start_s is None else jnp.square(
+            soft_ripple_n(rec.W_F, (rec.grip > 0.5) & (t >= hold_start_s + HOLD_SETTLE_S), dt, scales.ripple_n)
+            / scales.ripple_n),
     )
