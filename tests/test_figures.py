@@ -117,11 +117,12 @@ def test_soft_peak_of_the_hand_force():
 
 
 def test_soft_ripple_once_held():
-    """The loss's ripple term against bench feel's ripple (:func:`gen3jax.runtime.metrics.force_ripple_N`, numpy's
-    least squares): a force that only creeps along a straight line has none (1e-6 N: the norm's smoothing floor); a 1.5 N, 7 Hz
-    ripple on a creep has a soft ripple between 0.75 and 1 of the bench's (a p = 8 mean of |sin|: 0.84 in closed
-    form) and nearer it at p = 64 (within 8 %); rows outside the hold (a 40 N pull before it) do not count; no hold: 0
-    with a finite gradient; in the loss terms (P / 2 N)^2 from the hold start plus HOLD_SETTLE_S."""
+    """The loss's ripple term against bench feel's ripple (:func:`gen3jax.runtime.metrics.force_ripple_N`,
+    numpy's least squares): a force that only creeps along a straight line has none (1e-6 N: the norm's
+    smoothing floor); a 1.5 N, 7 Hz ripple on a creep has a soft ripple between 0.75 and 1 of the bench's (a
+    p = 8 mean of |sin|: (35/128)^(1/8) = 0.85) and nearer it at p = 64 (within 8 %); rows outside the hold (a
+    40 N pull before it) do not count; no hold: 0 with a finite gradient; in the loss terms (P / 2 N)^2 from the
+    hold start plus HOLD_SETTLE_S."""
     import jax
     import jax.numpy as jnp
 

@@ -647,3 +647,39 @@ def test_gradient_over_cmaes_env_steps():
     assert tune.gradient_over_cmaes({"curves": {"adam": adam, "cmaes": [[0, 10.0], [400, 12.0]]}}) is None
     assert tune.gradient_over_cmaes({"curves": {"adam": adam, "cmaes": [[400, 9.5]]}}) == 0.25
     assert tune.gradient_over_cmaes({"curves": {"adam": adam}}) is None
+
+
+def test_jerk_scenarios():
+    """``p_jerk``: a gripped scenario's move becomes a jerk (bench feel's jerk draws): out 3-5 cm and straight
+    back to where it gripped, 30-50 ms each way (shortened to the test's horizon), a 3000-5000 N/m hand, the hold
+    before the release kept; everything else is drawn as without jerks; the ripple's hold starts when the hand is
+    back; a config without jerks records none of their fields (its checkpoint's config is as before)."""
+    from gen3jax.tuning.terms import hold_start_s
+
+    model = gen3()
+    plain = dataclasses.replace(CART_DIST, p_free=0.25)
+    dist = dataclasses.replace(plain, p_jerk=0.5, jerk_move_s=(0.03, 0.05))  # the bench's 0.1-0.2 s: too long here
+    a, b = scenarios.sample(plain, 24, 5, model), scenarios.sample(dist, 24, 5, model)
+    for x, y in zip(jax.tree.leaves(a._replace(hand=None)), jax.tree.leaves(b._replace(hand=None)), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    t, p, g = (np.asarray(b.hand.t_knots), np.asarray(b.hand.W_p_knots), np.asarray(b.hand.grip_knots))
+    jerk = g[:, 3] > 0.5  # still gripped at knot 3: the way back
+    assert 3 <= jerk.sum() <= 21 and np.all(g[~jerk, 3:] == 0) and np.all(g[jerk, 4:] == 0)
+    out = np.linalg.norm(p[jerk, 2] - p[jerk, 0], axis=1)
+    assert out.min() >= 0.03 - 1e-12 and out.max() <= 0.05 + 1e-12
+    np.testing.assert_array_equal(p[jerk, 3], p[jerk, 0])
+    each = t[jerk, 2] - t[jerk, 1]
+    np.testing.assert_allclose(t[jerk, 3] - t[jerk, 2], each, rtol=1e-12)
+    assert each.min() >= 0.03 - 1e-12 and each.max() <= 0.05 + 1e-12
+    k = np.asarray(b.hand.stiffness)[jerk]
+    assert k.min() >= 3000.0 and k.max() <= 5000.0
+    t_a = np.asarray(a.hand.t_knots)[jerk]
+    np.testing.assert_allclose(t[jerk, 4] - t[jerk, 3], t_a[:, 3] - t_a[:, 2], atol=1e-12)  # the same hold
+    np.testing.assert_array_equal(np.asarray(a.hand.W_p_knots)[~jerk], p[~jerk])
+    i = int(np.flatnonzero(jerk)[0])
+    assert float(hold_start_s(b.hand.t_knots[i], b.hand.W_p_knots[i])) == pytest.approx(t[i, 3])
+    assert float(hold_start_s(a.hand.t_knots[i], a.hand.W_p_knots[i])) == pytest.approx(t_a[0, 2])
+    assert "p_jerk" not in plain.to_dict() and dist.to_dict()["p_jerk"] == 0.5
+    assert scenarios.ScenarioDist.from_dict(dist.to_dict()) == dist
+    with pytest.raises(ValueError, match="jerk_stiffness"):
+        dataclasses.replace(dist, jerk_stiffness=(3000.0, 9000.0))
