@@ -128,8 +128,10 @@ def test_judge_runs_the_same_bench_twice_and_only_the_gains_differ(tmp_path, mon
     by_name = {r["name"]: r for r in j["rows"]}
     peak = by_name["at the file's rates: peak force while gripped, worst row [N]"]
     assert (peak["defaults"], peak["tuned"], peak["kind"]) == (5.0, 4.0, "peak")  # the 40 Hz row's 20 N left out
+    assert j["targets_only"] == {"holds": True, "failed": []}
     text = feel_judge.format_judgement(j)
     assert "figure of merit holds" in text and "0.8 " in text.split("\n")[2 + PEAK + 1]
+    assert "(the bench's targets alone: hold)" in text
 
 
 def test_rate_figures_take_the_worst_row_at_the_file_rates():

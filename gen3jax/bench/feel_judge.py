@@ -136,7 +136,8 @@ def judge(gains_path, calibration=None, *, mode: str = "cartesian", quick: bool 
     ``gains_path``, on the same matrix (``quick``: its 8), ``n`` draws of ``seed`` and twin (``calibration``:
     a :class:`gen3jax.calibration.file.Calibration`, None: the nominal arm); :func:`compare` of their targets.
 
-    Returns :func:`compare`'s dict with ``"gains"`` (the file), ``"gains_note"`` (the rates it runs at),
+    Returns :func:`compare`'s dict with ``"targets_only"`` (``{"holds", "failed"}`` of the targets without the
+    file-rate figures, for information), ``"gains"`` (the file), ``"gains_note"`` (the rates it runs at),
     ``"bench"`` (``{"mode", "quick", "n", "seed", "calibration"}``), ``"wall_s"`` (each bench's) and the two
     target lists (``"defaults_targets"``, ``"tuned_targets"``). ``progress(which, row)``, if given, after each run.
 
@@ -152,8 +153,10 @@ def judge(gains_path, calibration=None, *, mode: str = "cartesian", quick: bool 
     rates = reports["tuned"].get("gains", {}).get("file_at_hz") or []
     out = compare(reports["defaults"]["targets"] + rate_figures(reports["defaults"]["rows"], rates),
                   reports["tuned"]["targets"] + rate_figures(reports["tuned"]["rows"], rates))
+    only = compare(reports["defaults"]["targets"], reports["tuned"]["targets"])
     cal = None if calibration is None else {"arm": dict(calibration.arm), "date": str(calibration.date)}
-    out.update(gains=str(gains_path), gains_note=reports["tuned"].get("gains", {}).get("note"),
+    out.update(targets_only={"holds": only["holds"], "failed": only["failed"]}, gains=str(gains_path),
+               gains_note=reports["tuned"].get("gains", {}).get("note"),
                bench={"mode": mode, "quick": bool(quick), "n": int(n), "seed": int(seed), "calibration": cal},
                wall_s={w: r["wall_s"] for w, r in reports.items()},
                defaults_targets=reports["defaults"]["targets"], tuned_targets=reports["tuned"]["targets"])
@@ -185,7 +188,7 @@ def _fmt(v) -> str:
     return "inf" if math.isinf(v) else f"{v:.4g}"
 
 
-def format_judgement(judgement: dict, name_width: int = 78) -> str:
+def format_judgement(judgement: dict, name_width: int = 90) -> str:
     """The ratio table (one row per target: defaults, tuned, tuned / defaults, verdict) and the verdict lines."""
     b = judgement["bench"]
     twin = "the nominal arm" if b["calibration"] is None else f"the calibrated twin of {b['calibration']['arm']}"
@@ -199,6 +202,9 @@ def format_judgement(judgement: dict, name_width: int = 78) -> str:
         out.append(f"  {r['name'][:name_width]:<{name_width}} {_fmt(r['defaults']):>10} {_fmt(r['tuned']):>10} "
                    f"{_fmt(r['ratio']):>7}  {r['verdict']}{mark}")
     out.append("  (* a peak-force or let-go figure: one of them must be better)")
+    if "targets_only" in judgement:
+        t = judgement["targets_only"]
+        out.append(f"  (the bench's targets alone: {'hold' if t['holds'] else 'fail: ' + '; '.join(t['failed'])})")
     if judgement["holds"]:
         out.append("figure of merit holds: no target lost, none worse by more than "
                    f"{100 * WORSE_TOL:g} %, better: {'; '.join(judgement['better'])}")
@@ -220,7 +226,8 @@ def judge_run(out_dir, results: dict, calibration=None, *, model, mode: str = "c
     path = recommend(judgement, out / "gains_recommended.json", model, mode)
     log(format_judgement(judgement))
     log(f"recommended: {path} ({'the tuned gains' if judgement['holds'] else 'the hand-set defaults'})")
-    results["judge"] = json_safe({k: judgement[k] for k in ("holds", "failed", "better", "rows", "bench", "wall_s")})
+    keep = ("holds", "failed", "better", "rows", "targets_only", "bench", "wall_s")
+    results["judge"] = json_safe({k: judgement[k] for k in keep})
     results["judge"]["recommended"] = "tuned" if judgement["holds"] else "defaults"
     write_results(out, results)
     return results
