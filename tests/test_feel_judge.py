@@ -168,3 +168,10 @@ def test_a_file_of_the_defaults_is_judged_the_same(tmp_path, capsys):
     measured = [r for r in j["rows"] if r["ratio"] is not None]
     assert len(measured) >= 8 and all(r["ratio"] == 1.0 for r in measured), measured
     assert not j["holds"] and j["failed"] == ["neither a peak-force nor a let-go figure is better than the defaults'"]
+
+
+def test_tune_judge_flags_exclude_each_other(tmp_path, capsys):
+    assert main(["tune", "--judge", "--no-judge", "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--judge and --no-judge exclude each other" in err[0], err
+    assert not (tmp_path / "run").exists()
