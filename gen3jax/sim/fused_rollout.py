@@ -50,13 +50,18 @@ from gen3jax.sim.plant import O_F, O_GRIP, O_P_H, O_P_T, O_TAU, Record
 from gen3jax.sim.scenarios import Scenarios
 from gen3jax.types import N_JOINTS, Gen3jaxError
 
-ENGINES = ("xla", "lanes")
+ENGINES = ("xla", "lanes", "kernel")
 FORM = "flops"
 """The dynamics formulation of the fused plant (:data:`gen3jax.dynamics.FORMS`; fewer operations per state)."""
 
 
 class FusedRolloutError(Gen3jaxError, ValueError):
-    """A fused rollout asked for what it does not do (an unknown engine, records from lanes)."""
+    """A fused rollout asked for what it does not do (an unknown engine, records from lanes or the kernel)."""
+
+
+class KernelFallback(UserWarning):
+    """Issued when the ``"kernel"`` engine cannot be built here and the ``"xla"`` form runs instead (the message
+    is the one-line reason)."""
 
 
 def euler_step(plant: Plant, q, qd, tau):
@@ -181,12 +186,170 @@ def rollout_lanes(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, progr
     return prog.join(list(jax.lax.fori_loop(0, cfg.n_steps // cfg.divisor, body, xs0)))
 
 
+def _is_float(x) -> bool:
+    return jnp.issubdtype(jnp.result_type(x), jnp.floating)
+
+
+def _kernel_period(plant: Plant, cfg: RolloutConfig, tangents: bool):
+    """The period the kernel loops: ``(gains, scn, carry, k0, noise) -> carry``, or with ``tangents``
+    ``(gains, scn, dgains, carry, dcarry, k0, noise) -> (carry, dcarry)``: ``jax.jvp`` of the same period along one
+    tangent of the gains' and the carry's float leaves (``dgains``, ``dcarry``: lists of those leaves' tangents)."""
+    def period(gains, scn, carry, k0, noise):
+        return control_period(plant, cfg, gains, scn, carry, k0, noise)[0]
+
+    if not tangents:
+        return period
+
+    def period_jvp(gains, scn, dgains, carry, dcarry, k0, noise):
+        g_leaves, g_tree = jax.tree.flatten(gains)
+        c_leaves, c_tree = jax.tree.flatten(carry)
+        gi = [i for i, x in enumerate(g_leaves) if _is_float(x)]
+        ci = [i for i, x in enumerate(c_leaves) if _is_float(x)]
+
+        def f(g_float, c_float):
+            g, c = list(g_leaves), list(c_leaves)
+            for i, v in zip(gi, g_float, strict=True):
+                g[i] = v
+            for i, v in zip(ci, c_float, strict=True):
+                c[i] = v
+            out = period(jax.tree.unflatten(g_tree, g), scn, jax.tree.unflatten(c_tree, c), k0, noise)
+            leaves = jax.tree.leaves(out)
+            return [leaves[i] for i in ci], out
+
+        _, dout, out = jax.jvp(f, ([g_leaves[i] for i in gi], [c_leaves[i] for i in ci]), (list(dgains), list(dcarry)),
+                               has_aux=True)
+        return out, dout
+
+    return period_jvp
+
+
+_KERNELS: dict = {}
+
+
+def kernel_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, tangents: bool = False):
+    """The :class:`gen3jax.native.cuda.Kernel` of the closed loop: one thread a scenario (with ``tangents``: a
+    scenario and one tangent), the control periods a loop inside (counter k0 = p * divisor, the sensor noise
+    streamed per period, the Carry fed back), final state only. Traced and built once per plant object, config,
+    argument structure and platform in a process; call outside ``jax.jit``. Raises
+    :class:`gen3jax.native.cuda.KernelUnavailable` (one line) where it cannot be built."""
+    from gen3jax.native import cuda
+    from gen3jax.native.api import trace_graph
+
+    if cfg.record:
+        raise FusedRolloutError("fused rollout: the kernel engine returns the final state only (record=False)")
+    cfg, scn = mjx_rollout.with_plant_latency(plant, cfg, scn)
+
+    def example(x):
+        return jnp.zeros(jnp.shape(x), jnp.result_type(x))
+
+    gains = jax.tree.map(example, gains)
+    scn1 = jax.tree.map(lambda x: example(x)[0], scn)
+    shapes = jax.eval_shape(lambda s: mjx_rollout.init_carry(plant, cfg, gains, s), scn1)
+    carry1 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    structure = jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x).name), (gains, scn1, carry1))
+    key = (id(plant), cfg, tangents, cuda.platform(), str(jax.tree.structure(structure)),
+           tuple(jax.tree.leaves(structure)))
+    entry = _KERNELS.get(key)
+    if entry is None:
+        noise = jnp.zeros((cfg.divisor, 2 * N_JOINTS), plant.model.dtype)
+        n_g, n_s, n_c = (len(jax.tree.leaves(x)) for x in (gains, scn1, carry1))
+        if tangents:
+            dg = [x for x in jax.tree.leaves(gains) if _is_float(x)]
+            dc = [x for x in jax.tree.leaves(carry1) if _is_float(x)]
+            args = (gains, scn1, dg, carry1, dc, jnp.int32(0), noise)
+            first, n_state = n_g + n_s + len(dg), n_c + len(dc)
+        else:
+            args = (gains, scn1, carry1, jnp.int32(0), noise)
+            first, n_state = n_g + n_s, n_c
+        traced = trace_graph(_kernel_period(plant, cfg, tangents), *args)
+        loop = cuda.Loop(feedback=tuple((j, first + j) for j in range(n_state)), counter=first + n_state,
+                         counter_step=cfg.divisor, stream=first + n_state + 1)
+        # the plant is kept with its kernel, so its id is not reused while the entry lives
+        entry = _KERNELS[key] = (plant, cuda.kernel(traced, loop))
+    return entry[1]
+
+
+def noise_stream(cfg: RolloutConfig, scn: Scenarios, dtype):
+    """The sensor normals of every physics period, as the kernel reads them: (n_periods, B, divisor * 14), period p
+    of scenario b holding those of physics indices p * divisor + j + 1 (the MJX rollout's keys)."""
+    n_periods = cfg.n_steps // cfg.divisor
+    ks = jnp.arange(n_periods * cfg.divisor, dtype=jnp.int32)
+    noise = jax.vmap(lambda s: jax.vmap(lambda k: mjx_rollout._noise(cfg, s, k + 1, dtype))(ks))(scn)
+    return jnp.swapaxes(noise.reshape(scn.n, n_periods, cfg.divisor * 2 * N_JOINTS), 0, 1)
+
+
+def _repeat(x, n: int):
+    """(B, ...) tiled to (n B, ...): row p B + b is row b."""
+    return jnp.tile(x, (n,) + (1,) * (jnp.ndim(x) - 1))
+
+
+def rollout_kernel(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, kern) -> Carry:
+    """The ``"kernel"`` form over the batch (leading axis B of ``scn``; gains shared): the final Carry."""
+    cfg, scn = mjx_rollout.with_plant_latency(plant, cfg, scn)
+    dtype = plant.model.dtype
+    n_periods = cfg.n_steps // cfg.divisor
+    carry0 = jax.vmap(lambda s: mjx_rollout.init_carry(plant, cfg, gains, s))(scn)
+    g_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (scn.n,) + jnp.shape(x)), gains)
+    leaves = jax.tree.leaves((g_b, scn, carry0)) + [jnp.zeros(scn.n, jnp.int32),
+                                                   jnp.zeros((scn.n, cfg.divisor, 2 * N_JOINTS), dtype)]
+    outs = kern(kern.pack(leaves), noise_stream(cfg, scn, dtype), n_periods=n_periods)
+    return jax.tree.unflatten(jax.tree.structure(carry0), kern.unpack(outs))
+
+
+def sensitivities_kernel(plant: Plant, cfg: RolloutConfig, gains_of, flat, unravel, scn: Scenarios, kern):
+    """Final q (B, 7) and dq/dtheta (B, 7, P) from the tangent kernel: thread p B + b runs scenario b with the
+    tangent of parameter p (its initial tangents the jvp of ``init_carry``), the noise of scenario b."""
+    cfg, scn = mjx_rollout.with_plant_latency(plant, cfg, scn)
+    dtype = plant.model.dtype
+    n_periods, batch, n_p = cfg.n_steps // cfg.divisor, scn.n, flat.size
+    eye = jnp.eye(n_p, dtype=flat.dtype)
+
+    def float_leaves(tree):
+        return [x for x in jax.tree.leaves(tree) if _is_float(x)]
+
+    def init(th):
+        return jax.vmap(lambda s: mjx_rollout.init_carry(plant, cfg, gains_of(unravel(th)), s))(scn)
+
+    gains, carry0 = gains_of(unravel(flat)), init(flat)
+    dg = jax.vmap(lambda e: jax.jvp(lambda th: float_leaves(gains_of(unravel(th))), (flat,), (e,))[1])(eye)
+    dc = jax.vmap(lambda e: jax.jvp(lambda th: float_leaves(init(th)), (flat,), (e,))[1])(eye)
+    n = n_p * batch
+    g_b = [jnp.broadcast_to(x, (n,) + jnp.shape(x)) for x in jax.tree.leaves(gains)]
+    dg_b = [jnp.repeat(x, batch, axis=0) for x in dg]  # (P, ...) -> row p B + b is parameter p
+    dc_b = [x.reshape((n,) + x.shape[2:]) for x in dc]  # (P, B, ...) -> row p B + b
+    leaves = (g_b + [_repeat(x, n_p) for x in jax.tree.leaves(scn)] + dg_b
+              + [_repeat(x, n_p) for x in jax.tree.leaves(carry0)] + dc_b
+              + [jnp.zeros(n, jnp.int32), jnp.zeros((n, cfg.divisor, 2 * N_JOINTS), dtype)])
+    out = kern.unpack(kern(kern.pack(leaves), noise_stream(cfg, scn, dtype), n_periods=n_periods))
+    c_leaves = jax.tree.leaves(carry0)
+    q = out[0][:batch]  # Carry.qpos is the first leaf
+    dq_index = len(c_leaves) + [i for i, x in enumerate(c_leaves) if _is_float(x)].index(0)
+    return q, jnp.moveaxis(out[dq_index].reshape((n_p, batch) + q.shape[1:]), 0, -1)
+
+
+def _kernel_or_none(plant, cfg, gains, scn, tangents):
+    from gen3jax.native import cuda
+
+    try:
+        return kernel_program(plant, cfg, gains, scn, tangents)
+    except cuda.KernelUnavailable as err:
+        import warnings
+
+        warnings.warn(f"{err}; the xla form runs instead", KernelFallback, stacklevel=3)
+        return None
+
+
 def simulate(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, engine: str = "xla"):
     """Jitted rollout after :func:`gen3jax.sim.mjx_rollout.check_batch`: ``"xla"``: ``(final Carry, Record)``;
     ``"lanes"``: ``(final Carry, None)``. Bad input: :class:`FusedRolloutError` (one line)."""
     if engine not in ENGINES:
         raise FusedRolloutError(f"fused rollout: engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     mjx_rollout.check_batch(cfg, scn)
+    if engine == "kernel":
+        kern = _kernel_or_none(plant, cfg, gains, scn, tangents=False)
+        if kern is not None:
+            return _kernel_jit(plant, cfg, gains, scn, kern), None
+        engine = "xla"
     if engine == "xla":
         return _xla_jit(plant, cfg, gains, scn)
     prog = lanes_program(plant, cfg, gains, scn)
@@ -206,6 +369,11 @@ def final_sensitivities(plant: Plant, cfg: RolloutConfig, gains_of, theta, scn: 
     if engine not in ENGINES:
         raise FusedRolloutError(f"fused rollout: engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     mjx_rollout.check_batch(cfg, scn)
+    if engine == "kernel":
+        kern = _kernel_or_none(plant, cfg, gains_of(theta), scn, tangents=True)
+        if kern is not None:
+            return jax.jit(lambda th: sensitivities_kernel(plant, cfg, gains_of, th, unravel, scn, kern))(flat)
+        engine = "xla"
     if engine == "lanes":
         prog = lanes_program(plant, cfg, gains_of(theta), scn)
 
@@ -220,3 +388,4 @@ def final_sensitivities(plant: Plant, cfg: RolloutConfig, gains_of, theta, scn: 
 
 _xla_jit = jax.jit(rollout_batch, static_argnums=(1,))
 _lanes_jit = jax.jit(rollout_lanes, static_argnums=(1, 4))
+_kernel_jit = jax.jit(rollout_kernel, static_argnums=(1, 4))
