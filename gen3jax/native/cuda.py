@@ -33,7 +33,6 @@ does not fit the graph (a feedback pair of two shapes, a counter that is not a s
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import hashlib
 import json
@@ -199,7 +198,8 @@ def _thread_loop(layout: emit.Layout, loop: Loop, name: str) -> list:
     lines.append(f"    {name}_period({ins}, {outs});")
     for o, i in loop.feedback:
         so, si = layout.out_slots[o], layout.in_slots[i]
-        lines.append(f"    for (int j = 0; j < {so.size}; j++) x{si.group}[{si.offset} + j] = y{so.group}[{so.offset} + j];")
+        lines.append(f"    for (int j = 0; j < {so.size}; j++) "
+                     f"x{si.group}[{si.offset} + j] = y{so.group}[{so.offset} + j];")
     if loop.log:
         lines.append("    if (log_every > 0 && (p + 1) % log_every == 0) {")
         lines.append(f"      int64_t at = (((p + 1) / log_every - 1) * n_threads + t) * {_log_size(layout, loop)};")
@@ -230,7 +230,7 @@ def _handler(layout: emit.Layout, loop: Loop, name: str) -> list:
         src = f"a{k}.untyped_data()" if k < n_in else f"r{k - n_in}->untyped_data()"
         ptrs.append(f"({const}{ctype} *){src}")
     in_size0 = _sizes(layout, "in")[0]
-    rows = "a%d.dimensions()[1]" % len(layout.in_groups) if loop.stream is not None else "1"
+    rows = f"a{len(layout.in_groups)}.dimensions()[1]" if loop.stream is not None else "1"
     call = f"t, n_threads, n_periods, rows, log_every, {', '.join(ptrs)}"
     bind = "".join(".Arg<ffi::AnyBuffer>()" for _ in range(n_in)) + "".join(
         ".Ret<ffi::AnyBuffer>()" for _ in range(n_out)) + '.Attr<int64_t>("n_periods").Attr<int64_t>("log_every")'
@@ -244,7 +244,7 @@ def _handler(layout: emit.Layout, loop: Loop, name: str) -> list:
              "int64_t log_every) {", "#else",
              f"static ffi::Error {name}_impl({', '.join(ffi_args)}, int64_t n_periods, int64_t log_every) {{",
              "#endif",
-             f"  int64_t n_threads = a0.dimensions().size() ? a0.dimensions()[0] : 0;",
+             "  int64_t n_threads = a0.dimensions().size() ? a0.dimensions()[0] : 0;",
              f"  int64_t rows = {rows};",
              f"  if (n_periods < 1) return ffi::Error::InvalidArgument(\"{name}: n_periods must be >= 1\");",
              f"  if ((int64_t)a0.element_count() != n_threads * {in_size0}) "
