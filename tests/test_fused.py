@@ -92,6 +92,24 @@ def test_unknown_engine_and_records_from_lanes_are_refused():
         fused_rollout.simulate(plant, cfg, default_gains(m), scn, engine="cuda")
     with pytest.raises(fused_rollout.FusedRolloutError, match="final state only"):
         fused_rollout.simulate(plant, cfg, default_gains(m), scn, engine="lanes")
+    with pytest.raises(fused_rollout.FusedRolloutError, match="kernel engine returns the final state only"):
+        fused_rollout.simulate(plant, cfg, default_gains(m), scn, engine="kernel")
+
+
+def test_kernel_engine_without_a_compiler_falls_back_with_one_line(monkeypatch, loop64):
+    """No compiler for the kernel (here: no C++ compiler; on a GPU: no nvcc): a KernelFallback warning of one line
+    naming the reason, and the xla form is what runs (no kernel is returned)."""
+    from gen3jax.native import cuda
+    from gen3jax.sim import fused_rollout
+
+    plant, cfg, gains, scn = loop64
+    monkeypatch.setenv("CXX", "/nonexistent/c++")
+    monkeypatch.setenv("NVCC", "/nonexistent/nvcc")
+    with pytest.warns(fused_rollout.KernelFallback) as caught:
+        assert fused_rollout._kernel_or_none(plant, cfg, gains, scn, tangents=False) is None
+    text = str(caught[0].message)
+    assert "\n" not in text and text.startswith("native.cuda: /nonexistent/") and "xla form runs instead" in text
+    assert isinstance(cuda.KernelUnavailable("x"), Exception)
 
 
 @pytest.fixture(scope="module")
@@ -183,6 +201,59 @@ def test_forward_sensitivities_match_the_xla_gradient_and_central_differences(lo
         e = jnp.zeros_like(flat).at[p].set(h)
         fd = (f(flat + e) - f(flat - e)) / (2 * h)
         assert rel(dq[..., p], fd) < 1e-5 * max(1.0, float(jnp.abs(dq).max() / jnp.abs(dq[..., p]).max())), p
+
+
+@pytest.mark.slow
+def test_kernel_rollout_matches_the_xla_form_float64(loop64, tmp_path, monkeypatch):
+    """The kernel engine (the period's scalar graph and the time loop in one kernel; here its host C++ build behind
+    a CPU FFI handler, the CUDA build's very source) gives the xla form's final state after 40 periods, scenario
+    for scenario: both evaluate the same IEEE operations (folded and shared in the graph), so to 1e-10 of the
+    largest entry (or of 1e-6 for an arm held still; measured 3e-13)."""
+    if not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    from gen3jax.sim import fused_rollout
+
+    monkeypatch.setenv("GEN3JAX_NATIVE_CACHE_DIR", str(tmp_path))
+    plant, cfg, gains, scn = loop64
+    got = fused_rollout.simulate(plant, cfg, gains, scn, engine="kernel")[0]
+    ref = fused_rollout.simulate(plant, cfg, gains, scn, engine="xla")[0]
+    assert float(jnp.abs(ref.qvel).max()) > 1e-4, "the arm moves in these scenarios"
+    for name in ("qpos", "qvel", "cmd"):
+        for b in range(scn.n):
+            a, r = np.asarray(getattr(got, name)[b]), np.asarray(getattr(ref, name)[b])
+            assert np.abs(a - r).max() <= 1e-10 * max(np.abs(r).max(), 1e-6), (name, b, np.abs(a - r).max())
+    for k, (a, r) in enumerate(zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True)):
+        a, r = np.asarray(a), np.asarray(r)
+        if np.issubdtype(r.dtype, np.floating):  # the whole carried state: servo, sensors, delay line, controller
+            assert np.abs(a - r).max() <= 1e-9 * max(np.abs(r).max(), 1.0), (k, np.abs(a - r).max())
+        else:
+            np.testing.assert_array_equal(a, r, err_msg=f"leaf {k}")
+
+
+@pytest.mark.slow
+def test_kernel_tangents_match_the_xla_forward_mode_float64(loop64, tmp_path, monkeypatch):
+    """dq/dtheta of the joint-space law's tuned parameters from the tangent kernel (thread p B + b: scenario b,
+    the tangent of parameter p, the jvp of the period in the same graph) against jacfwd through the xla form: both
+    exact derivatives of one program, so to 1e-9 of the largest entry (rounding, amplified by the loop)."""
+    if not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    from gen3jax.sim import fused_rollout, mjx_rollout
+    from gen3jax.tuning import params
+
+    monkeypatch.setenv("GEN3JAX_NATIVE_CACHE_DIR", str(tmp_path))
+    plant, cfg, gains, scn = loop64
+    cfg = mjx_rollout.RolloutConfig(n_steps=12, max_delay=cfg.max_delay, record=False)
+    spec = params.TuneSpec()
+    theta = jax.tree.map(lambda t: t + 0.1, spec.init(jnp.float64))
+
+    def gains_of(th):
+        return spec.gains(gains, th)
+
+    q, dq = fused_rollout.final_sensitivities(plant, cfg, gains_of, theta, scn, engine="kernel")
+    q_x, dq_x = fused_rollout.final_sensitivities(plant, cfg, gains_of, theta, scn, engine="xla")
+    assert dq.shape == dq_x.shape and float(jnp.abs(dq_x).max()) > 1e-8, "the gains move the arm"
+    assert rel(q, q_x) < 1e-10
+    assert rel(dq, dq_x) < 1e-9
 
 
 def test_bench_scale_refuses_an_unknown_plant(capsys):

@@ -683,3 +683,16 @@ def test_stack_and_unstack_agree_with_xla(cache):
     un = RULES["unstack"](Graph(), {"axis": 1}, [a], [jax.ShapeDtypeStruct((2,), np.float64)] * 3)
     for k in range(3):
         np.testing.assert_array_equal(un[k].const, a.const[:, k], err_msg=f"unstack rule, part {k}")
+
+
+def test_derivative_of_tanh_traces_as_xla_evaluates_it():
+    """The jvp of tanh (jax 0.11 writes ``one_minus_square``: XLA's (1 + x) (1 - x)) and of a power, traced
+    into the scalar graph and run as lanes, equals XLA's own jvp bit for bit in float32 (the same operations)."""
+    from gen3jax.native import lanes
+
+    def f(x):
+        return jax.jvp(lambda y: jnp.tanh(y) * y ** 3, (x,), (jnp.ones_like(x),))[1]
+
+    x = np.linspace(-2.5, 2.5, 11, dtype=np.float32)
+    prog = lanes.program(f, x[0])
+    np.testing.assert_array_equal(np.asarray(jax.jit(prog)(x)), np.asarray(jax.jit(jax.vmap(f))(x)))

@@ -62,6 +62,13 @@ def _square(g, params, args, out_avals):
     return [arrays.elementwise(g, "mul", out_avals[0].dtype, args[0], args[0])]
 
 
+def _one_minus_square(g, params, args, out_avals):
+    """1 - x**2 as jax 0.11 lowers it (its derivative of tanh): (1 + x) * (1 - x)."""
+    dtype, one = out_avals[0].dtype, arrays.full((), 1, out_avals[0].dtype)
+    return [arrays.elementwise(g, "mul", dtype, arrays.elementwise(g, "add", dtype, one, args[0]),
+                               arrays.elementwise(g, "sub", dtype, one, args[0]))]
+
+
 def _integer_pow(g, params, args, out_avals):
     """x ** y by repeated squaring, in the order of JAX's own lowering; 1 / x ** -y for y < 0."""
     x, y, dtype = args[0], int(params["y"]), out_avals[0].dtype
@@ -85,7 +92,8 @@ def _clamp(g, params, args, out_avals):
     return [arrays.elementwise(g, "min", dtype, arrays.elementwise(g, "max", dtype, x, lo), hi)]
 
 
-RULES.update(round=_round, convert_element_type=_convert, square=_square, integer_pow=_integer_pow, clamp=_clamp)
+RULES.update(round=_round, convert_element_type=_convert, square=_square, one_minus_square=_one_minus_square,
+             integer_pow=_integer_pow, clamp=_clamp)
 
 
 # -- shapes ------------------------------------------------------------------------------------

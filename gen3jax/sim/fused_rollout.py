@@ -36,6 +36,7 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -223,21 +224,22 @@ def _kernel_period(plant: Plant, cfg: RolloutConfig, tangents: bool):
     return period_jvp
 
 
-_KERNELS: dict = {}
+_KERNEL_TRACES: dict = {}
 
 
-def kernel_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, tangents: bool = False):
-    """The :class:`gen3jax.native.cuda.Kernel` of the closed loop: one thread a scenario (with ``tangents``: a
-    scenario and one tangent), the control periods a loop inside (counter k0 = p * divisor, the sensor noise
-    streamed per period, the Carry fed back), final state only. Traced and built once per plant object, config,
-    argument structure and platform in a process; call outside ``jax.jit``. Raises
-    :class:`gen3jax.native.cuda.KernelUnavailable` (one line) where it cannot be built."""
+def kernel_trace(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, tangents: bool = False) -> tuple:
+    """``(traced, loop)`` of the closed loop for :func:`gen3jax.native.cuda.kernel`: the period of
+    :func:`_kernel_period` as a scalar graph, the Carry (and its tangents) fed back, the counter k0 = p * divisor,
+    the sensor noise streamed per period. Traced once per plant object, config and argument structure in a
+    process; call outside ``jax.jit``."""
     from gen3jax.native import cuda
     from gen3jax.native.api import trace_graph
 
     if cfg.record:
         raise FusedRolloutError("fused rollout: the kernel engine returns the final state only (record=False)")
     cfg, scn = mjx_rollout.with_plant_latency(plant, cfg, scn)
+    # a period does not depend on the horizon, the chunks or remat: one kernel serves every horizon
+    cfg = dataclasses.replace(cfg, n_steps=cfg.divisor, chunk=None, remat=False)
 
     def example(x):
         return jnp.zeros(jnp.shape(x), jnp.result_type(x))
@@ -247,9 +249,8 @@ def kernel_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, tang
     shapes = jax.eval_shape(lambda s: mjx_rollout.init_carry(plant, cfg, gains, s), scn1)
     carry1 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     structure = jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x).name), (gains, scn1, carry1))
-    key = (id(plant), cfg, tangents, cuda.platform(), str(jax.tree.structure(structure)),
-           tuple(jax.tree.leaves(structure)))
-    entry = _KERNELS.get(key)
+    key = (id(plant), cfg, tangents, str(jax.tree.structure(structure)), tuple(jax.tree.leaves(structure)))
+    entry = _KERNEL_TRACES.get(key)
     if entry is None:
         noise = jnp.zeros((cfg.divisor, 2 * N_JOINTS), plant.model.dtype)
         n_g, n_s, n_c = (len(jax.tree.leaves(x)) for x in (gains, scn1, carry1))
@@ -264,9 +265,19 @@ def kernel_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, tang
         traced = trace_graph(_kernel_period(plant, cfg, tangents), *args)
         loop = cuda.Loop(feedback=tuple((j, first + j) for j in range(n_state)), counter=first + n_state,
                          counter_step=cfg.divisor, stream=first + n_state + 1)
-        # the plant is kept with its kernel, so its id is not reused while the entry lives
-        entry = _KERNELS[key] = (plant, cuda.kernel(traced, loop))
+        # the plant is kept with its trace, so its id is not reused while the entry lives
+        entry = _KERNEL_TRACES[key] = (plant, (traced, loop))
     return entry[1]
+
+
+def kernel_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, tangents: bool = False):
+    """The :class:`gen3jax.native.cuda.Kernel` of :func:`kernel_trace`: one thread a scenario (with ``tangents``:
+    a scenario and one tangent), the control periods a loop inside, final state only; built for the default
+    device's platform (nvcc on a GPU, host C++ on a CPU) or found in the cache. Raises
+    :class:`gen3jax.native.cuda.KernelUnavailable` (one line) where it cannot be built."""
+    from gen3jax.native import cuda
+
+    return cuda.kernel(*kernel_trace(plant, cfg, gains, scn, tangents))
 
 
 def noise_stream(cfg: RolloutConfig, scn: Scenarios, dtype):
