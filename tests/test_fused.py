@@ -222,8 +222,8 @@ def test_kernel_rollout_matches_the_xla_form_float64(loop64, tmp_path, monkeypat
         for b in range(scn.n):
             a, r = np.asarray(getattr(got, name)[b]), np.asarray(getattr(ref, name)[b])
             assert np.abs(a - r).max() <= 1e-10 * max(np.abs(r).max(), 1e-6), (name, b, np.abs(a - r).max())
-    # the plant's whole state: servo, sensors, delay line and packed output (not the controller's sensor-check
-    # statistics: the C build counts the first sample as fresh where XLA sees it repeated, measured under native.jit too)
+    # the plant's whole state: servo, sensors, delay line, packed output (not the controller's sensor-check
+    # statistics: C counts the first sample as fresh where XLA sees it repeated; native.jit's C does the same)
     for k, (a, r) in enumerate(zip(jax.tree.leaves((got.sim, got.out)), jax.tree.leaves((ref.sim, ref.out)),
                                    strict=True)):
         a, r = np.asarray(a), np.asarray(r)
