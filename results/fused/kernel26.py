@@ -112,11 +112,17 @@ emit(kind="traces", seconds=time.perf_counter() - t0, nodes={k: v[0].nodes for k
 where = "cuda" if PREBUILD else cuda.platform()
 
 
+cuda.NVCC_TIMEOUT_S = float(os.environ.get("KERNEL_NVCC_TIMEOUT_S", cuda.NVCC_TIMEOUT_S))
+
+
 def build(item):
     name, (traced, loop) = item
     kname, src = cuda.named_source(traced, loop)
     t = time.perf_counter()
-    _, info = cuda.build(src, kname, where)
+    try:
+        _, info = cuda.build(src, kname, where)
+    except cuda.KernelUnavailable as err:  # a miss that would not build in time: the rows that need it say so
+        info = {"error": str(err)}
     return name, dict(info, wall_s=round(time.perf_counter() - t, 1), kernel=kname)
 
 
@@ -126,90 +132,114 @@ with concurrent.futures.ThreadPoolExecutor(int(os.environ.get("KERNEL_JOBS", "4"
 if PREBUILD:
     sys.exit(0)
 
-# --- forward dynamics, 1M states -------------------------------------------------------------------------------
-from gen3jax.bench import throughput  # noqa: E402
+def section(fn):
+    try:
+        fn()
+    except Exception as err:  # one section's failure is a row; the others still run
+        emit(kind="error", section=fn.__name__, error=f"{type(err).__name__}: {str(err)[:400]}")
+    return fn
 
-batch = 1 << 20
-q, qd, tau = (jnp.asarray(x) for x in throughput._states(m32, batch, 0))
-kfd = cuda.kernel(*fd_trace)
-fd_kernel = jax.jit(lambda q, qd, tau: kfd.unpack(kfd(kfd.pack([q, qd, tau])))[0])
-sec, first = timed(fd_kernel, q, qd, tau)
-emit(kind="forward_dynamics_kernel", batch=batch, states_per_s=batch / sec, seconds=sec, first_call_s=first)
-ref_fd = jax.jit(jax.vmap(lambda a, b, c: dynamics.forward_dynamics(m32, a, b, c, form="flops")))
-emit(kind="forward_dynamics_kernel_vs_xla", batch=batch,
-     worst_relative=worst_rel(fd_kernel(q, qd, tau), ref_fd(q, qd, tau))[0])
-for which in ("forward", "step"):
-    row = throughput.measure_mjx(which, batch, "float32", 3)
-    emit(kind=f"mjx.{which}", batch=batch, states_per_s=row["states_per_s"], seconds=row["seconds_per_call"],
-         compile_s=row["compile_s"])
-row = throughput.measure("forward_dynamics", batch, "float32", 3, form="flops")
-emit(kind="forward_dynamics_xla", batch=batch, states_per_s=row["states_per_s"], seconds=row["seconds_per_call"])
+
+# --- forward dynamics, 1M states -------------------------------------------------------------------------------
+@section
+def forward_dynamics():
+    from gen3jax.bench import throughput
+
+    batch = 1 << 20
+    q, qd, tau = (jnp.asarray(x) for x in throughput._states(m32, batch, 0))
+    kfd = cuda.kernel(*fd_trace)
+    fd_kernel = jax.jit(lambda q, qd, tau: kfd.unpack(kfd(kfd.pack([q, qd, tau])))[0])
+    sec, first = timed(fd_kernel, q, qd, tau)
+    emit(kind="forward_dynamics_kernel", batch=batch, states_per_s=batch / sec, seconds=sec, first_call_s=first)
+    ref_fd = jax.jit(jax.vmap(lambda a, b, c: dynamics.forward_dynamics(m32, a, b, c, form="flops")))
+    emit(kind="forward_dynamics_kernel_vs_xla", batch=batch,
+         worst_relative=worst_rel(fd_kernel(q, qd, tau), ref_fd(q, qd, tau))[0])
+    for which in ("forward", "step"):
+        row = throughput.measure_mjx(which, batch, "float32", 3)
+        emit(kind=f"mjx.{which}", batch=batch, states_per_s=row["states_per_s"], seconds=row["seconds_per_call"],
+             compile_s=row["compile_s"])
+    row = throughput.measure("forward_dynamics", batch, "float32", 3, form="flops")
+    emit(kind="forward_dynamics_xla", batch=batch, states_per_s=row["states_per_s"], seconds=row["seconds_per_call"])
+
 
 # --- the closed loop, joint-space law, 500 periods ---------------------------------------------------------------
-plant, cfg, g = joint["float32"]
-mjx_fn = jax.jit(lambda p, g, s: mjx_rollout.rollout_batch(p, cfg, g, s)[0].qpos)
-for b in (256, 4096):
-    scn = scn_joint(m32, b)
-    kern = fused_rollout.kernel_program(plant, cfg, g, scn)
-    k_fn = jax.jit(lambda p, g, s: fused_rollout.rollout_kernel(p, cfg, g, s, kern).qpos)
-    sec, first = timed(k_fn, plant, g, scn)
-    emit(kind="loop_kernel", batch=b, steps=LOOP_STEPS, env_steps_s=b * LOOP_STEPS / sec, seconds=sec,
-         first_call_s=first)
-    noise_fn = jax.jit(lambda s: fused_rollout.noise_stream(mjx_rollout.with_plant_latency(
-        plant, cfg, s)[0], s, jnp.float32))
-    sec_n, _ = timed(noise_fn, scn)
-    emit(kind="loop_kernel_noise_stream_only", batch=b, seconds=sec_n)
-    sec_m, first_m = timed(mjx_fn, plant, g, scn)
-    emit(kind="loop_mjx_rollout", batch=b, steps=LOOP_STEPS, env_steps_s=b * LOOP_STEPS / sec_m, seconds=sec_m,
-         compile_s=first_m, kernel_over_mjx=sec_m / sec)
-    got, ref = k_fn(plant, g, scn), mjx_fn(plant, g, scn)
-    w, med = worst_rel(got, ref)
-    emit(kind="parity_kernel_vs_mjx_final_qpos_f32", batch=b, steps=LOOP_STEPS, worst_relative=w,
-         median_relative=med)
-    if b == 256:
-        xla_fn = jax.jit(lambda p, g, s: fused_rollout.rollout_batch(p, cfg, g, s)[0].qpos)
-        sec_x, first_x = timed(xla_fn, plant, g, scn)
-        emit(kind="loop_fused_xla", batch=b, steps=LOOP_STEPS, env_steps_s=b * LOOP_STEPS / sec_x, seconds=sec_x,
-             compile_s=first_x)
-        w, med = worst_rel(got, xla_fn(plant, g, scn))
-        emit(kind="parity_kernel_vs_fused_xla_final_qpos_f32", batch=b, worst_relative=w, median_relative=med)
+@section
+def closed_loop():
+    plant, cfg, g = joint["float32"]
+    mjx_fn = jax.jit(lambda p, g, s: mjx_rollout.rollout_batch(p, cfg, g, s)[0].qpos)
+    for b in (256, 4096):
+        scn = scn_joint(m32, b)
+        kern = fused_rollout.kernel_program(plant, cfg, g, scn)
+        k_fn = jax.jit(lambda p, g, s: fused_rollout.rollout_kernel(p, cfg, g, s, kern).qpos)
+        sec, first = timed(k_fn, plant, g, scn)
+        emit(kind="loop_kernel", batch=b, steps=LOOP_STEPS, env_steps_s=b * LOOP_STEPS / sec, seconds=sec,
+             first_call_s=first)
+        noise_fn = jax.jit(lambda s: fused_rollout.noise_stream(mjx_rollout.with_plant_latency(
+            plant, cfg, s)[0], s, jnp.float32))
+        sec_n, _ = timed(noise_fn, scn)
+        emit(kind="loop_kernel_noise_stream_only", batch=b, seconds=sec_n)
+        sec_m, first_m = timed(mjx_fn, plant, g, scn)
+        emit(kind="loop_mjx_rollout", batch=b, steps=LOOP_STEPS, env_steps_s=b * LOOP_STEPS / sec_m, seconds=sec_m,
+             compile_s=first_m, kernel_over_mjx=sec_m / sec)
+        got, ref = k_fn(plant, g, scn), mjx_fn(plant, g, scn)
+        w, med = worst_rel(got, ref)
+        emit(kind="parity_kernel_vs_mjx_final_qpos_f32", batch=b, steps=LOOP_STEPS, worst_relative=w,
+             median_relative=med)
+        if b == 256:
+            xla_fn = jax.jit(lambda p, g, s: fused_rollout.rollout_batch(p, cfg, g, s)[0].qpos)
+            sec_x, first_x = timed(xla_fn, plant, g, scn)
+            emit(kind="loop_fused_xla", batch=b, steps=LOOP_STEPS, env_steps_s=b * LOOP_STEPS / sec_x, seconds=sec_x,
+                 compile_s=first_x)
+            w, med = worst_rel(got, xla_fn(plant, g, scn))
+            emit(kind="parity_kernel_vs_fused_xla_final_qpos_f32", batch=b, worst_relative=w, median_relative=med)
+
 
 # float64: the kernel against the MJX rollout
-plant64, cfg64, g64 = joint["float64"]
-scn64 = scn_joint(m64, 64)
-kern64 = fused_rollout.kernel_program(plant64, cfg64, g64, scn64)
-got = fused_rollout.simulate(plant64, cfg64, g64, scn64, engine="kernel")[0]
-ref = mjx_rollout.simulate(plant64, cfg64, g64, scn64)[0]
-for field in ("qpos", "qvel", "cmd"):
-    w, med = worst_rel(getattr(got, field), getattr(ref, field))
-    emit(kind=f"parity_kernel_vs_mjx_final_{field}_f64", batch=64, steps=LOOP_STEPS, worst_relative=w,
-         median_relative=med)
+@section
+def float64_parity():
+    plant64, cfg64, g64 = joint["float64"]
+    scn64 = scn_joint(m64, 64)
+    got = fused_rollout.simulate(plant64, cfg64, g64, scn64, engine="kernel")[0]
+    ref = mjx_rollout.simulate(plant64, cfg64, g64, scn64)[0]
+    for field in ("qpos", "qvel", "cmd"):
+        w, med = worst_rel(getattr(got, field), getattr(ref, field))
+        emit(kind=f"parity_kernel_vs_mjx_final_{field}_f64", batch=64, steps=LOOP_STEPS, worst_relative=w,
+             median_relative=med)
+
 
 # --- one tuning iteration's rollouts with the 11 tangents: configs/tune_gpu.json size -----------------------------
-kt = fused_rollout.kernel_program(tune_plant, tune_cfg, gains_of(theta), tune_scn, tangents=True)
-sens = jax.jit(lambda th: fused_rollout.sensitivities_kernel(tune_plant, tune_cfg, gains_of, th, unravel, tune_scn,
-                                                             kt))
-sec, first = timed(sens, flat)
-n = tune_scn.n * tune_cfg.n_steps
-emit(kind="tune_iteration_kernel_q_and_dq_dtheta", batch=tune_scn.n, steps=tune_cfg.n_steps, tangents=int(flat.size),
-     seconds=sec, first_call_s=first, env_steps_s=n / sec)
-q_k, dq_k = sens(flat)
-mjx_tune = jax.jit(lambda th: mjx_rollout.rollout_batch(tune_plant, tune_cfg, gains_of(th), tune_scn)[0].qpos)
-sec_m, first_m = timed(mjx_tune, theta, repeats=1)
-emit(kind="tune_size_mjx_rollout_forward_only", batch=tune_scn.n, steps=tune_cfg.n_steps, seconds=sec_m,
-     compile_s=first_m, env_steps_s=n / sec_m)
-w, med = worst_rel(q_k, mjx_tune(theta))
-emit(kind="parity_tune_kernel_vs_mjx_final_qpos_f32", batch=tune_scn.n, steps=tune_cfg.n_steps, worst_relative=w,
-     median_relative=med, dq_max=float(jnp.abs(dq_k).max()))
+@section
+def tune_iteration():
+    kt = fused_rollout.kernel_program(tune_plant, tune_cfg, gains_of(theta), tune_scn, tangents=True)
+    sens = jax.jit(lambda th: fused_rollout.sensitivities_kernel(tune_plant, tune_cfg, gains_of, th, unravel, tune_scn,
+                                                                 kt))
+    sec, first = timed(sens, flat)
+    n = tune_scn.n * tune_cfg.n_steps
+    emit(kind="tune_iteration_kernel_q_and_dq_dtheta", batch=tune_scn.n, steps=tune_cfg.n_steps,
+         tangents=int(flat.size), seconds=sec, first_call_s=first, env_steps_s=n / sec)
+    q_k, dq_k = sens(flat)
+    mjx_tune = jax.jit(lambda th: mjx_rollout.rollout_batch(tune_plant, tune_cfg, gains_of(th), tune_scn)[0].qpos)
+    sec_m, first_m = timed(mjx_tune, theta, repeats=1)
+    emit(kind="tune_size_mjx_rollout_forward_only", batch=tune_scn.n, steps=tune_cfg.n_steps, seconds=sec_m,
+         compile_s=first_m, env_steps_s=n / sec_m)
+    w, med = worst_rel(q_k, mjx_tune(theta))
+    emit(kind="parity_tune_kernel_vs_mjx_final_qpos_f32", batch=tune_scn.n, steps=tune_cfg.n_steps, worst_relative=w,
+         median_relative=med, dq_max=float(jnp.abs(dq_k).max()))
+
 
 # tangents against the XLA fused rollout's jacfwd (float32, 16 scenarios x 200 periods: the same kernel)
-short = dataclasses.replace(tune_cfg, n_steps=200)
-scn16 = jax.tree.map(lambda x: x[:16], tune_scn)
-q_s, dq_s = jax.jit(lambda th: fused_rollout.sensitivities_kernel(tune_plant, short, gains_of, th, unravel, scn16,
-                                                                  kt))(flat)
-q_x, dq_x = fused_rollout.final_sensitivities(tune_plant, short, lambda th: gains_of(th), theta, scn16, engine="xla")
-scale = float(jnp.abs(dq_x).max())
-emit(kind="tangents_kernel_vs_fused_xla_jacfwd_f32", batch=16, steps=200,
-     worst_relative_to_max=float(jnp.abs(dq_s - dq_x).max()) / scale, dq_max=scale,
-     q_worst_relative=worst_rel(q_s, q_x)[0])
+@section
+def tangents_vs_xla():
+    kt = fused_rollout.kernel_program(tune_plant, tune_cfg, gains_of(theta), tune_scn, tangents=True)
+    short = dataclasses.replace(tune_cfg, n_steps=200)
+    scn16 = jax.tree.map(lambda x: x[:16], tune_scn)
+    q_s, dq_s = jax.jit(lambda th: fused_rollout.sensitivities_kernel(tune_plant, short, gains_of, th, unravel, scn16,
+                                                                      kt))(flat)
+    q_x, dq_x = fused_rollout.final_sensitivities(tune_plant, short, gains_of, theta, scn16, engine="xla")
+    scale = float(jnp.abs(dq_x).max())
+    emit(kind="tangents_kernel_vs_fused_xla_jacfwd_f32", batch=16, steps=200,
+         worst_relative_to_max=float(jnp.abs(dq_s - dq_x).max()) / scale, dq_max=scale,
+         q_worst_relative=worst_rel(q_s, q_x)[0])
+
+
 emit(kind="done")
