@@ -132,7 +132,22 @@ with concurrent.futures.ThreadPoolExecutor(int(os.environ.get("KERNEL_JOBS", "4"
 if PREBUILD:
     sys.exit(0)
 
+SKIP = set(os.environ.get("KERNEL_SKIP", "").split(","))
+REFS = dict(np.load(os.environ["KERNEL_REFS"])) if os.environ.get("KERNEL_REFS") else {}
+
+
+def same_scenarios(scn, tag):
+    """The reference process's scenarios (``tag``) where it wrote them, in the dtypes of ``scn``."""
+    if f"scn_{tag}_0" not in REFS:
+        return scn
+    leaves = jax.tree.leaves(scn)
+    return jax.tree.unflatten(jax.tree.structure(scn), [jnp.asarray(REFS[f"scn_{tag}_{i}"], x.dtype)
+                                                         for i, x in enumerate(leaves)])
+
+
 def section(fn):
+    if fn.__name__ in SKIP:
+        return fn
     try:
         fn()
     except Exception as err:  # one section's failure is a row; the others still run
@@ -168,7 +183,7 @@ def closed_loop():
     plant, cfg, g = joint["float32"]
     mjx_fn = jax.jit(lambda p, g, s: mjx_rollout.rollout_batch(p, cfg, g, s)[0].qpos)
     for b in (256, 4096):
-        scn = scn_joint(m32, b)
+        scn = same_scenarios(scn_joint(m32, b), b)
         kern = fused_rollout.kernel_program(plant, cfg, g, scn)
         k_fn = jax.jit(lambda p, g, s: fused_rollout.rollout_kernel(p, cfg, g, s, kern).qpos)
         sec, first = timed(k_fn, plant, g, scn)
@@ -178,10 +193,18 @@ def closed_loop():
             plant, cfg, s)[0], s, jnp.float32))
         sec_n, _ = timed(noise_fn, scn)
         emit(kind="loop_kernel_noise_stream_only", batch=b, seconds=sec_n)
+        got = k_fn(plant, g, scn)
+        if f"loop_mjx_{b}" in REFS:
+            for which in ("mjx", "xla"):
+                if f"loop_{which}_{b}" in REFS:
+                    w, med = worst_rel(got, REFS[f"loop_{which}_{b}"])
+                    emit(kind=f"parity_kernel_vs_{which}_final_qpos_f32", batch=b, steps=LOOP_STEPS,
+                         worst_relative=w, median_relative=med)
+            continue
         sec_m, first_m = timed(mjx_fn, plant, g, scn)
         emit(kind="loop_mjx_rollout", batch=b, steps=LOOP_STEPS, env_steps_s=b * LOOP_STEPS / sec_m, seconds=sec_m,
              compile_s=first_m, kernel_over_mjx=sec_m / sec)
-        got, ref = k_fn(plant, g, scn), mjx_fn(plant, g, scn)
+        ref = mjx_fn(plant, g, scn)
         w, med = worst_rel(got, ref)
         emit(kind="parity_kernel_vs_mjx_final_qpos_f32", batch=b, steps=LOOP_STEPS, worst_relative=w,
              median_relative=med)
@@ -210,36 +233,37 @@ def float64_parity():
 # --- one tuning iteration's rollouts with the 11 tangents: configs/tune_gpu.json size -----------------------------
 @section
 def tune_iteration():
-    kt = fused_rollout.kernel_program(tune_plant, tune_cfg, gains_of(theta), tune_scn, tangents=True)
-    sens = jax.jit(lambda th: fused_rollout.sensitivities_kernel(tune_plant, tune_cfg, gains_of, th, unravel, tune_scn,
-                                                                 kt))
+    scn = same_scenarios(tune_scn, "tune")
+    kt = fused_rollout.kernel_program(tune_plant, tune_cfg, gains_of(theta), scn, tangents=True)
+    sens = jax.jit(lambda th: fused_rollout.sensitivities_kernel(tune_plant, tune_cfg, gains_of, th, unravel, scn, kt))
     sec, first = timed(sens, flat)
-    n = tune_scn.n * tune_cfg.n_steps
-    emit(kind="tune_iteration_kernel_q_and_dq_dtheta", batch=tune_scn.n, steps=tune_cfg.n_steps,
+    n = scn.n * tune_cfg.n_steps
+    emit(kind="tune_iteration_kernel_q_and_dq_dtheta", batch=scn.n, steps=tune_cfg.n_steps,
          tangents=int(flat.size), seconds=sec, first_call_s=first, env_steps_s=n / sec)
     q_k, dq_k = sens(flat)
-    mjx_tune = jax.jit(lambda th: mjx_rollout.rollout_batch(tune_plant, tune_cfg, gains_of(th), tune_scn)[0].qpos)
-    sec_m, first_m = timed(mjx_tune, theta, repeats=1)
-    emit(kind="tune_size_mjx_rollout_forward_only", batch=tune_scn.n, steps=tune_cfg.n_steps, seconds=sec_m,
-         compile_s=first_m, env_steps_s=n / sec_m)
-    w, med = worst_rel(q_k, mjx_tune(theta))
-    emit(kind="parity_tune_kernel_vs_mjx_final_qpos_f32", batch=tune_scn.n, steps=tune_cfg.n_steps, worst_relative=w,
-         median_relative=med, dq_max=float(jnp.abs(dq_k).max()))
+    emit(kind="tune_kernel_dq", dq_max=float(jnp.abs(dq_k).max()), finite=bool(jnp.all(jnp.isfinite(dq_k))))
+    if "tune_mjx" in REFS:
+        w, med = worst_rel(q_k, REFS["tune_mjx"])
+        emit(kind="parity_tune_kernel_vs_mjx_final_qpos_f32", batch=scn.n, steps=tune_cfg.n_steps, worst_relative=w,
+             median_relative=med)
 
 
-# tangents against the XLA fused rollout's jacfwd (float32, 16 scenarios x 200 periods: the same kernel)
+# tangents against the XLA fused rollout's jacfwd (float32, 16 scenarios x 1000 periods: the same kernel)
 @section
 def tangents_vs_xla():
-    kt = fused_rollout.kernel_program(tune_plant, tune_cfg, gains_of(theta), tune_scn, tangents=True)
-    short = dataclasses.replace(tune_cfg, n_steps=200)
-    scn16 = jax.tree.map(lambda x: x[:16], tune_scn)
+    if "tang_dq" not in REFS:
+        return
+    scn = same_scenarios(tune_scn, "tune")
+    kt = fused_rollout.kernel_program(tune_plant, tune_cfg, gains_of(theta), scn, tangents=True)
+    short = dataclasses.replace(tune_cfg, n_steps=1000)
+    scn16 = jax.tree.map(lambda x: x[:16], scn)
     q_s, dq_s = jax.jit(lambda th: fused_rollout.sensitivities_kernel(tune_plant, short, gains_of, th, unravel, scn16,
                                                                       kt))(flat)
-    q_x, dq_x = fused_rollout.final_sensitivities(tune_plant, short, gains_of, theta, scn16, engine="xla")
-    scale = float(jnp.abs(dq_x).max())
-    emit(kind="tangents_kernel_vs_fused_xla_jacfwd_f32", batch=16, steps=200,
-         worst_relative_to_max=float(jnp.abs(dq_s - dq_x).max()) / scale, dq_max=scale,
-         q_worst_relative=worst_rel(q_s, q_x)[0])
+    dq_x = REFS["tang_dq"]
+    scale = float(np.abs(dq_x).max())
+    emit(kind="tangents_kernel_vs_fused_xla_jacfwd_f32", batch=16, steps=1000,
+         worst_relative_to_max=float(np.abs(np.asarray(dq_s) - dq_x).max()) / max(scale, 1e-30), dq_max=scale,
+         dq_kernel_max=float(jnp.abs(dq_s).max()), q_worst_relative=worst_rel(q_s, REFS["tang_q"])[0])
 
 
 emit(kind="done")
