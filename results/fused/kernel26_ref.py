@@ -22,6 +22,8 @@ from gen3jax.sim import fused_rollout, mjx_rollout, scenarios
 from gen3jax.tuning.config import TuneConfig
 
 OUT = os.environ.get("OUT", ".")
+LIGHT = bool(os.environ.get("REF_LIGHT"))
+"""Only the MJX rows (no fused xla loop, no jacfwd): for a short device call."""
 LOG = open(os.path.join(OUT, "kernel.jsonl"), "a")
 T0 = time.perf_counter()
 
@@ -60,7 +62,7 @@ for b in (256, 4096):
     refs[f"loop_mjx_{b}"] = np.asarray(mjx_fn(plant, g, scn))
     for i, leaf in enumerate(jax.tree.leaves(scn)):
         refs[f"scn_{b}_{i}"] = np.asarray(leaf)
-    if b == 256:
+    if b == 256 and not LIGHT:
         xla_fn = jax.jit(lambda p, g, s: fused_rollout.rollout_batch(p, cfg, g, s)[0].qpos)
         sec, first = timed(xla_fn, plant, g, scn)
         emit(kind="loop_fused_xla", batch=b, steps=500, env_steps_s=b * 500 / sec, seconds=sec, compile_s=first)
@@ -79,11 +81,13 @@ emit(kind="tune_size_mjx_rollout_forward_only", batch=tune_scn.n, steps=tune_cfg
 refs["tune_mjx"] = np.asarray(mjx_tune(theta))
 for i, leaf in enumerate(jax.tree.leaves(tune_scn)):
     refs[f"scn_tune_{i}"] = np.asarray(leaf)
-short = dataclasses.replace(tune_cfg, n_steps=1000)
-scn16 = jax.tree.map(lambda x: x[:16], tune_scn)
-t0 = time.perf_counter()
-q_x, dq_x = fused_rollout.final_sensitivities(tune_plant, short, lambda th: spec.gains(base, th), theta, scn16,
-                                              engine="xla")
-emit(kind="fused_xla_jacfwd_16x1000", seconds_with_compile=time.perf_counter() - t0, dq_max=float(jnp.abs(dq_x).max()))
-refs["tang_q"], refs["tang_dq"] = np.asarray(q_x), np.asarray(dq_x)
+if not LIGHT:
+    short = dataclasses.replace(tune_cfg, n_steps=1000)
+    scn16 = jax.tree.map(lambda x: x[:16], tune_scn)
+    t0 = time.perf_counter()
+    q_x, dq_x = fused_rollout.final_sensitivities(tune_plant, short, lambda th: spec.gains(base, th), theta, scn16,
+                                                  engine="xla")
+    emit(kind="fused_xla_jacfwd_16x1000", seconds_with_compile=time.perf_counter() - t0,
+         dq_max=float(jnp.abs(dq_x).max()))
+    refs["tang_q"], refs["tang_dq"] = np.asarray(q_x), np.asarray(dq_x)
 np.savez(os.path.join(OUT, "refs.npz"), **refs)
