@@ -13,7 +13,9 @@ batch, sharded along the batch (:mod:`gen3jax.sim.sharding`):
 - ``fused`` (``fused=True``): the same closed loop on gen3jax's own dynamics
   (:mod:`gen3jax.sim.fused_rollout`, contacts and constraints off as in the MJX plant): the ``xla`` form
   (vmap of a scan) and the ``lanes`` form (a control period's scalar graph as a batch of scalars in
-  a ``fori_loop``: one fused program per period), final state only;
+  a ``fori_loop``: one fused program per period), final state only; on a GPU also the ``kernel`` form (the
+  period's scalar graph and the time loop in one CUDA kernel, :mod:`gen3jax.native.cuda`; its build info, or
+  the one-line reason it could not be built);
 
 throughput = batch x steps / median wall time of a call (after a compiling call), and the ratio
 closed / bare. With several devices, strong scaling keeps each batch fixed across device
@@ -178,9 +180,28 @@ def _fused_row(plant, cfg, gains, scn, repeats: int, env: int) -> dict:
     trace_s = time.perf_counter() - t0
     lanes = jax.jit(lambda p, g, s: fused_rollout.rollout_lanes(p, cfg, g, s, prog).qpos)
     t_lanes, c_lanes, m_lanes = _time(lanes, plant, gains, scn, repeats=repeats)
-    return dict(fused_xla_env_steps_s=env / t_xla, fused_lanes_env_steps_s=env / t_lanes, compile_fused_xla_s=c_xla,
-                compile_fused_lanes_s=c_lanes, trace_lanes_s=trace_s, lanes_nodes=prog.nodes,
-                temp_fused_lanes_bytes=m_lanes)
+    row = dict(fused_xla_env_steps_s=env / t_xla, fused_lanes_env_steps_s=env / t_lanes, compile_fused_xla_s=c_xla,
+               compile_fused_lanes_s=c_lanes, trace_lanes_s=trace_s, lanes_nodes=prog.nodes,
+               temp_fused_lanes_bytes=m_lanes)
+    return {**row, **_kernel_row(plant, cfg, gains, scn, repeats, env)}
+
+
+def _kernel_row(plant, cfg, gains, scn, repeats: int, env: int) -> dict:
+    """On a GPU, the closed loop as one CUDA kernel (``fused_rollout`` engine ``"kernel"``): env-steps/s, first call,
+    build (nvcc time or cached, ptxas's registers and stack); where it cannot be built, its one-line reason. Not
+    on a CPU (its host build is a check, not a benchmark)."""
+    from gen3jax.native import cuda
+    from gen3jax.sim import fused_rollout
+
+    if cuda.platform() != "cuda":
+        return {}
+    try:
+        kern = fused_rollout.kernel_program(plant, cfg, gains, scn)
+    except cuda.KernelUnavailable as err:
+        return dict(fused_kernel_error=str(err))
+    fn = jax.jit(lambda p, g, s: fused_rollout.rollout_kernel(p, cfg, g, s, kern).qpos)
+    t, c, _ = _time(fn, plant, gains, scn, repeats=repeats)
+    return dict(fused_kernel_env_steps_s=env / t, first_call_fused_kernel_s=c, fused_kernel_build=kern.build_info)
 
 
 def _fused_loss(plant, cfg, gains, scn, w):

@@ -14,7 +14,8 @@ compiled by the system C compiler, cached on disk and called through ctypes::
 compiler is found or the build fails; ``"native"`` raises instead. A callable's ``batch(*args)`` runs
 it over a leading batch axis in a C loop (SIMD across states for the dynamics). The same scalar graph
 (:func:`trace_graph`) also runs as a JAX function over a batch, one elementwise operation a node
-(:mod:`~gen3jax.native.lanes`: any JAX device, differentiable).
+(:mod:`~gen3jax.native.lanes`: any JAX device, differentiable), and as the body of one kernel that loops over
+many periods of it (:mod:`~gen3jax.native.cuda`: CUDA through ``jax.ffi`` on a GPU, host C++ on a CPU).
 
 Modules: :mod:`~gen3jax.native.api` (build, cache, fallback), :mod:`~gen3jax.native.realtime` (the
 dynamics and the controller step), :mod:`~gen3jax.native.trace` with :mod:`~gen3jax.native.rules`,

@@ -16,7 +16,7 @@ the plant cycle :func:`gen3jax.sim.plant.sim_cycle` (servo, sensors, delay line,
 periods, :func:`gen3jax.control.step.controller_step` (through the MJX rollout's own
 ``control_period`` helpers). So it follows the plant, the servo and the laws as they change.
 
-Two forms of one rollout (``engine``):
+Three forms of one rollout (``engine``):
 
 - ``"xla"``: ``vmap`` over scenarios of a ``lax.scan`` over control periods (like the MJX rollout);
   reverse- and forward-mode differentiable, records every period;
@@ -25,13 +25,18 @@ Two forms of one rollout (``engine``):
   (:mod:`gen3jax.native.lanes`): every scalar operation one elementwise operation on a (B,)
   vector, inside a ``lax.fori_loop`` over control periods, so XLA fuses a period into a few
   kernels, one thread per scenario, state in registers; final state only. Sensor noise is drawn
-  in plain JAX per period (the same keys as the MJX rollout) and enters the graph as an input.
+  in plain JAX per period (the same keys as the MJX rollout) and enters the graph as an input;
+- ``"kernel"``: the same scalar graph and the whole time loop in one kernel (:mod:`gen3jax.native.cuda`: CUDA
+  through ``jax.ffi`` on a GPU, the same source as host C++ on a CPU), one thread per scenario (with forward
+  sensitivities: per scenario and tangent, the period's ``jax.jvp`` in the same graph), the state in the
+  thread's locals, the noise of every period drawn by XLA beforehand (:func:`noise_stream`) and read per period;
+  final state only. Where it cannot be built (no nvcc), a :class:`KernelFallback` warning and the ``"xla"`` form.
 
 Example::
 
     plant = mjx_rollout.make_plant(model)
     cfg = mjx_rollout.RolloutConfig(n_steps=1000, record=False)
-    final = simulate(plant, cfg, gains, scn, engine="lanes").qpos   # (B, 7)
+    final = simulate(plant, cfg, gains, scn, engine="kernel")[0].qpos   # (B, 7)
 """
 
 from __future__ import annotations
@@ -352,7 +357,7 @@ def _kernel_or_none(plant, cfg, gains, scn, tangents):
 
 def simulate(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, engine: str = "xla"):
     """Jitted rollout after :func:`gen3jax.sim.mjx_rollout.check_batch`: ``"xla"``: ``(final Carry, Record)``;
-    ``"lanes"``: ``(final Carry, None)``. Bad input: :class:`FusedRolloutError` (one line)."""
+    ``"lanes"`` and ``"kernel"``: ``(final Carry, None)``. Bad input: :class:`FusedRolloutError` (one line)."""
     if engine not in ENGINES:
         raise FusedRolloutError(f"fused rollout: engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     mjx_rollout.check_batch(cfg, scn)
