@@ -99,13 +99,16 @@ z7 = np.zeros(7, np.float32)
 t0 = time.perf_counter()
 fd_trace = (trace_graph(lambda q, qd, tau: dynamics.forward_dynamics(m32, q, qd, tau, form="flops"), z7, z7, z7),
             cuda.Loop())
+ONLY = set(filter(None, os.environ.get("KERNEL_TRACES", "").split(",")))  # empty: every kernel
 traces = {"forward_dynamics_f32": fd_trace}
 for name in ("float32", "float64"):
-    plant, cfg, g = joint[name]
-    traces[f"joint_loop_{name}"] = fused_rollout.kernel_trace(plant, cfg, g, scn_joint(plant.model, 2))
+    if not ONLY or f"joint_loop_{name}" in ONLY:
+        plant, cfg, g = joint[name]
+        traces[f"joint_loop_{name}"] = fused_rollout.kernel_trace(plant, cfg, g, scn_joint(plant.model, 2))
 tune_scn = scenarios.sample(prob.scenarios, prob.n_train, prob.seed, m32)
-traces["cartesian_tangents_f32"] = fused_rollout.kernel_trace(tune_plant, tune_cfg, gains_of(theta), tune_scn,
-                                                              tangents=True)
+if not ONLY or "cartesian_tangents_f32" in ONLY:
+    traces["cartesian_tangents_f32"] = fused_rollout.kernel_trace(tune_plant, tune_cfg, gains_of(theta), tune_scn,
+                                                                  tangents=True)
 emit(kind="traces", seconds=time.perf_counter() - t0, nodes={k: v[0].nodes for k, v in traces.items()})
 
 # --- build every kernel at once (nvcc processes in parallel; cached ones load) ---------------------------------

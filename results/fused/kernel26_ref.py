@@ -68,6 +68,9 @@ for b in (256, 4096):
         emit(kind="loop_fused_xla", batch=b, steps=500, env_steps_s=b * 500 / sec, seconds=sec, compile_s=first)
         refs["loop_xla_256"] = np.asarray(xla_fn(plant, g, scn))
 
+if os.environ.get("REF_LOOP_ONLY"):  # the closed-loop rows alone
+    np.savez(os.path.join(OUT, "refs.npz"), **refs)
+    raise SystemExit(0)
 prob = TuneConfig.from_file("configs/tune_gpu.json").problem
 tune_plant = mjx_rollout.make_plant(m32)
 tune_cfg = dataclasses.replace(prob.problems()[0].cfg, record=False, chunk=None, remat=False)
