@@ -93,8 +93,10 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
+from gen3jax import kinematics
 from gen3jax.control import observer as torque_observer
 from gen3jax.control import stability
+from gen3jax.control.cartesian import inertial_push
 from gen3jax.control.law import FASTEST_RATE_HZ, Bound, ControlLaw, ControllerState, Sample, Tuning, check_fields
 from gen3jax.control.shaping import (
     anchor_offset,
@@ -104,6 +106,7 @@ from gen3jax.control.shaping import (
     soft_clip,
     speed_bounds,
 )
+from gen3jax.model.build import pose
 from gen3jax.model.types import N_JOINTS, Model
 
 INERTIAS = ("scaled_m", "diagonal")
@@ -172,47 +175,105 @@ BOUNDS = {
 tuning's range (a factor of 10 either way of them, :mod:`gen3jax.tuning.params`) lie well inside."""
 
 
-DESIGN_MASS = 0.3
-"""The virtual mass [kg] of the task-space loop whose damping ratio across rates scales this law's damping
-(:func:`gen3jax.control.stability.damping_scale`)."""
+DESIGN_HAND = (1000.0, 30.0)
+"""The grip the per-rate damping is designed with: (K_h [N/m], D_h [N s/m]) at the tool, reflected to each joint
+through its reach at Home (:func:`gen3jax.control.stability.joint_phase_margins`)."""
+DESIGN_POSE = "home"
+"""The pose whose reaches (the tool's linear speed per unit joint speed) reflect :data:`DESIGN_HAND` to the joints."""
 DEADBAND_NOISE = 5.0
 """The deadband is at least this many standard deviations of one sample's torque noise after the observer and the
 filter (:func:`gen3jax.control.stability.noise_gain`): 0.7 N m at 10 Hz, where each sample carries it in full."""
+FAST_DT = 1e-3
+"""The period of the hand-set gains [s] (1 kHz)."""
+MARGIN_CAP_DEG = 45.0
+"""The margin a joint keeps at slower rates is its 1 kHz one up to this [deg] (a joint the grip barely reaches has
+a wide margin at 1 kHz that no damping could keep at 10 Hz)."""
+
+
+class JointState(NamedTuple):
+    """The joint-space law's own state (``ControllerState.law_state``)."""
+
+    inertial: Any
+    """The arm's own acceleration as the sampled momentum observer reads it [N m], shape (7,)
+    (:func:`gen3jax.control.cartesian.inertial_push`), taken out of the estimate."""
+
+
+def joint_init(model: Model, q) -> JointState:
+    """The law state at the first sample: no inertial push (``q`` [rad] (7,) gives the dtype)."""
+    return JointState(inertial=jnp.zeros(N_JOINTS, q.dtype))
+
+
+def sampled_share(dt: float) -> float:
+    """The share [1] of the arm's own rate of momentum taken out of the momentum observer's estimate at the period
+    ``dt`` [s]: :func:`gen3jax.control.stability.sampled_inertia_fraction` up to the servo's lag (1 kHz to 40 Hz),
+    0 at longer periods, where the servo settles within a period and the steady-ramp share does not hold (as the
+    Cartesian law, :func:`gen3jax.control.cartesian.rate_design`)."""
+    return stability.sampled_inertia_fraction(dt) if dt <= stability.SERVO_LAG_S + 1e-9 else 0.0
+
+
+def _hand_set():
+    """The 1 kHz gains' per-joint virtual inertia [kg m^2] and damping [N m s/rad] and deadband [N m], each (7,)."""
+    def per_joint(big, wrist):  # joints 1-4 (shoulder, elbow), joints 5-7 (wrist)
+        return np.asarray([big] * 4 + [wrist] * 3, float)
+
+    return np.asarray([0.5, 0.5, 0.3, 0.3, 0.05, 0.05, 0.05]), per_joint(10.0, 1.5), per_joint(1.0, 0.3)
+
+
+def design_reach(model: Model) -> np.ndarray:
+    """Squared reach of each joint at :data:`DESIGN_POSE` [m^2], shape (7,): |J_v column j|^2 of the tool
+    Jacobian, the tool's squared linear speed per unit speed of that joint alone."""
+    J = np.asarray(kinematics.tool_jacobian(model, jnp.asarray(pose(DESIGN_POSE), model.dtype)), float)
+    return np.sum(J[:3] ** 2, axis=0)
 
 
 @functools.lru_cache(maxsize=64)
-def _rate_terms(dt: float) -> tuple[float, float]:
-    """(damping scale [1], the floor of the deadband [N m]) at the control period ``dt`` [s]."""
-    scale = stability.damping_scale(1.0 / dt, CUTOFF_HZ, OBSERVER_GAIN, DESIGN_MASS)
-    return scale, DEADBAND_NOISE * stability.TORQUE_NOISE_NM * stability.noise_gain(CUTOFF_HZ, OBSERVER_GAIN, dt)
+def rate_design(dt: float, reach_sq: tuple) -> dict:
+    """The rate-dependent part of the defaults at a period ``dt`` [s] over 1 ms, joints' squared reaches
+    ``reach_sq`` [m^2] (7 floats, :func:`design_reach`): ``damping`` [N m s/rad] (7,), ``deadband_floor`` [N m],
+    ``margins`` [deg] (7,).
+
+    Each joint is the loop of :mod:`gen3jax.control.stability` on its own (:func:`stability.joint_phase_margins`:
+    the hand-set virtual inertia and damping, :data:`DESIGN_HAND` reflected through the joint's reach, the 5 Hz
+    filter, the 50/s observer, the servo's lag and the period's delay). The damping at ``dt`` is the least that
+    keeps the margin the 1 kHz gains keep with that grip (at most :data:`MARGIN_CAP_DEG`), joint by joint, never
+    below the hand-set one
+    (:func:`stability.joint_lightest_damping`)."""
+    inertia, damping, _ = _hand_set()
+    reach = np.asarray(reach_sq, float)
+    margins = stability.joint_phase_margins(inertia, damping, reach, 1.0 / FAST_DT, DESIGN_HAND, CUTOFF_HZ,
+                                            OBSERVER_GAIN)
+    need = stability.joint_lightest_damping(inertia, reach, np.minimum(margins, MARGIN_CAP_DEG), 1.0 / dt,
+                                            DESIGN_HAND, CUTOFF_HZ, OBSERVER_GAIN)
+    floor = DEADBAND_NOISE * stability.TORQUE_NOISE_NM * stability.noise_gain(CUTOFF_HZ, OBSERVER_GAIN, dt)
+    return dict(damping=np.maximum(damping, np.round(need, 2)), deadband_floor=floor, margins=margins)
 
 
 def default_gains(model: Model, dt: float = 1e-3) -> AdmittanceGains:
     """Joint-space gains that feel light and stay stable at a control period ``dt`` [s] (dtype of the model).
 
-    At 1 kHz: a push of about 5 N m on a shoulder/elbow joint (10 N at half a metre) or 1 N m
+    At 1 kHz (and faster): a push of about 5 N m on a shoulder/elbow joint (10 N at half a metre) or 1 N m
     on a wrist joint gives 0.4-0.5 rad/s ((|tau| - deadband) / damping), with virtual time constants
     m/D of 30-50 ms, a deadband above the torque noise and model error of the sensors, and a 5 Hz
-    torque filter. At slower rates the damping grows as the linearised loop's needs with a 1000 N/m hand
-    (:func:`gen3jax.control.stability.damping_scale`: 1.10 at 100 Hz, 1.27 at 40 Hz, 1.56 at 20 Hz, 2.13 at
-    10 Hz) and the deadband is at least :data:`DEADBAND_NOISE` standard deviations of one sample's noise.
+    torque filter. At slower rates each joint's damping is the least that keeps, with a 1000 N/m grip at the
+    tool reflected through the joint's reach at Home, the phase margin the 1 kHz gains keep (:func:`rate_design`;
+    on joints 1-4 1.07 times at 100 Hz, 1.2 at 40 Hz, 1.4 at 20 Hz, 1.8 at 10 Hz), and the deadband is at least
+    :data:`DEADBAND_NOISE` standard deviations of one sample's noise. Up to the servo's lag the law also takes the
+    arm's own acceleration, as the sampled observer reads it, out of the estimate (:func:`sampled_share`).
     """
-    scale, floor = _rate_terms(float(dt))
-
-    def per_joint(big, wrist):  # joints 1-4 (shoulder, elbow), joints 5-7 (wrist)
-        return [big] * 4 + [wrist] * 3
-
-    deadband = np.maximum(per_joint(1.0, 0.3), floor)
+    inertia, damping, deadband = _hand_set()
+    if dt > FAST_DT + 1e-12:
+        r = rate_design(float(dt), tuple(float(x) for x in design_reach(model)))
+        damping, deadband = r["damping"], np.maximum(deadband, r["deadband_floor"])
     values = dict(
         inertia_scale=[1.0] * N_JOINTS,
-        inertia=[0.5, 0.5, 0.3, 0.3, 0.05, 0.05, 0.05],
-        damping=np.asarray(per_joint(10.0, 1.5)) * scale,
+        inertia=inertia,
+        damping=damping,
         stiffness=[0.0] * N_JOINTS,
         deadband=deadband,
-        deadband_width=np.minimum(per_joint(0.5, 0.15), deadband),
+        deadband_width=np.minimum([0.5] * 4 + [0.15] * 3, deadband),
         cutoff_hz=[CUTOFF_HZ] * N_JOINTS,
         speed_fraction=[0.5] * N_JOINTS,
-        accel_max=per_joint(3.0, 6.0),
+        accel_max=[3.0] * 4 + [6.0] * 3,
         repulsion_gain=[20.0, 20.0, 3.0],
         repulsion_zone=[0.2, 0.2, 0.2],
         observer_gain=[OBSERVER_GAIN] * N_JOINTS,
@@ -257,6 +318,12 @@ def joint_command(model: Model, config, g: AdmittanceGains, state: ControllerSta
     dt = config.dt
     observer_state, tau_ext, zero, tau_zeroed = torque_observer.estimate(model, config, g.observer_gain, ZERO_SPEED,
                                                                          state, sample)
+    share = sampled_share(dt)
+    if config.observer == "momentum" and share > 0.0:  # the arm's own acceleration the sampled observer reads
+        inertial = inertial_push(share, g.observer_gain, state.law_state.inertial, terms.p, state.observer.p, dt)
+    else:
+        inertial = jnp.zeros_like(tau_zeroed)
+    tau_zeroed = tau_zeroed - inertial
     guiding = zero.guiding > 0.5
     x = smooth_deadband(tau_zeroed, g.deadband, g.deadband_width)
     tau_f = state.tau_f + low_pass_alpha(g.cutoff_hz, dt) * (x - state.tau_f)
@@ -284,7 +351,7 @@ def joint_command(model: Model, config, g: AdmittanceGains, state: ControllerSta
         command, qd_cmd = terms.bias + terms.M @ qdd - tau_f, jnp.zeros_like(v0)
     tau_f = jnp.where(guiding, tau_f, 0.0)
     new = ControllerState(tau_ext=tau_ext, tau_f=tau_f, qd_cmd=qd_cmd, q_anchor=state.q_anchor, observer=observer_state,
-                          zero=zero, law_state=None)
+                          zero=zero, law_state=JointState(inertial=inertial))
     return new, command
 
 
@@ -296,6 +363,7 @@ LAW = ControlLaw(
     validate=validate_admittance_gains,
     command=joint_command,
     bounds=BOUNDS,
+    init=joint_init,
     shapes=SHAPES,
     outputs=("velocity", "torque"),
     zero_s=ZERO_S,

@@ -173,3 +173,26 @@ def damping_scale(rate_hz: float, cutoff_hz: float, observer_gain: float, mass: 
     at = lightest_damping(rate_hz, *hand, cutoff_hz, observer_gain, mass, margin_deg, servo_lag_s)
     fast = lightest_damping(1.0 / PHYSICS_DT, *hand, cutoff_hz, observer_gain, mass, margin_deg, servo_lag_s)
     return max(1.0, at / fast)
+
+
+def joint_phase_margins(inertia, damping, reach_sq, rate_hz: float, hand=(1000.0, 30.0), cutoff_hz: float = 5.0,
+                        observer_gain: float = 50.0, servo_lag_s: float = SERVO_LAG_S):
+    r"""Phase margins [deg], shape (7,), of the same loop applied per joint of a joint-space admittance: virtual
+    inertia ``inertia`` [kg m^2] (7,) and damping ``damping`` [N m s/rad] (7,), the hand's spring-damper
+    ``hand`` ((K_h [N/m], D_h [N s/m]) at the tool) reflected to each joint through its squared reach
+    :math:`r_j^2 = |J_{v,j}|^2` [m^2] (7,) (:math:`K_h r_j^2` [N m/rad], :math:`D_h r_j^2` [N m s/rad]: the tool's
+    linear speed per unit speed of that joint alone), the torque filter [Hz] and observer [1/s]. 180 where the hand
+    does not reach the joint."""
+    return np.array([phase_margin_deg(m, d, rate_hz, hand[0] * r, hand[1] * r, cutoff_hz, observer_gain, servo_lag_s)
+                     for m, d, r in zip(np.asarray(inertia, float), np.asarray(damping, float),
+                                        np.asarray(reach_sq, float), strict=True)])
+
+
+def joint_lightest_damping(inertia, reach_sq, margins_deg, rate_hz: float, hand=(1000.0, 30.0),
+                           cutoff_hz: float = 5.0, observer_gain: float = 50.0, servo_lag_s: float = SERVO_LAG_S):
+    """The least damping per joint [N m s/rad], shape (7,), whose loop (:func:`joint_phase_margins`) keeps
+    ``margins_deg`` (7,) [deg] at ``rate_hz`` (:func:`lightest_damping` per joint, within 0.1 %; 1 where the hand
+    does not reach the joint, the bisection's floor)."""
+    return np.array([lightest_damping(rate_hz, hand[0] * r, hand[1] * r, cutoff_hz, observer_gain, m, p, servo_lag_s)
+                     for m, r, p in zip(np.asarray(inertia, float), np.asarray(reach_sq, float),
+                                        np.asarray(margins_deg, float), strict=True)])
