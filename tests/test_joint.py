@@ -401,3 +401,26 @@ def test_config_is_static_and_validated():
     with pytest.raises(TypeError, match="AdmittanceGains"):
         controller_step(None, ControllerConfig(), object(), None, None)
 
+
+
+def test_sampled_inertia_is_taken_out_up_to_the_servos_lag(model, steps, home):
+    # Up to the servo's lag (40 Hz here) the law carries the arm's own acceleration as the sampled momentum
+    # observer reads it: iota = (1 - a) c (p_1 - p_0) / dt after one sample from rest, a = exp(-K_O dt),
+    # c = 1 - x / (e^x - 1), x = dt / T_s, p = M(q) qd from gen3jax.dynamics (independent of the observer's
+    # Lagrangian pass; float64 so within 1e-9). At 20 Hz (beyond the lag) and with the direct observer it is 0.
+    q, G = home
+    qd = np.array([0.0, 0.1, 0.0, -0.05, 0.0, 0.0, 0.0])
+    for rate, observer, share in ((40.0, "momentum", True), (20.0, "momentum", False), (40.0, "direct", False)):
+        dt = 1.0 / rate
+        config = ControllerConfig(dt=dt, observer=observer, zero_s=0.0)
+        g = default_gains(model, dt)
+        state = init_state(model, config, g, Feedback(0.0, q, np.zeros(7), G))
+        np.testing.assert_array_equal(np.asarray(state.law_state.inertial), np.zeros(7))
+        state, _ = steps(config)(g, state, Feedback(dt, q, qd, G))
+        x = dt / 0.025
+        c = 1.0 - x / np.expm1(x) if share else 0.0
+        a = np.exp(-joint.OBSERVER_GAIN * dt)
+        expected = (1.0 - a) * c * (np.asarray(_mass_and_gravity(model, q)[0]) @ qd) / dt
+        np.testing.assert_allclose(np.asarray(state.law_state.inertial), expected, rtol=1e-9, atol=1e-12,
+                                   err_msg=f"{rate} Hz, {observer}")
+        assert (np.abs(expected).max() > 1e-3) == share  # a push that matters where it is taken out

@@ -13,7 +13,7 @@ from scipy import optimize, signal
 
 from gen3jax.bench import loop_margin
 from gen3jax.control import cartesian, joint, stability
-from gen3jax.model import gen3
+from gen3jax.model import gen3, pose
 
 MODEL = gen3()
 RATES = (10.0, 20.0, 40.0, 100.0, 1000.0)
@@ -126,23 +126,50 @@ def test_cartesian_defaults_keep_their_margin_at_every_rate(rate):
         assert edge == pytest.approx(factor * cartesian.EDGE_PER_NOISE[0] * noise, rel=1e-6)
 
 
-def test_joint_defaults_scale_with_the_rate():
-    # 1 kHz: the hand-set gains, unchanged; slower: damping times the loop's need (>= 1, growing as the rate
-    # falls) and a deadband of at least 5 sigma of one sample's noise.
+def _reach_by_differences(q, h=1e-6):
+    """Squared reach per joint [m^2] (7,): the tool position's central differences, not the Jacobian."""
+    from gen3jax import kinematics
+
+    out = []
+    for j in range(7):
+        dq = np.eye(7)[j] * h
+        plus, minus = (np.asarray(kinematics.tool_pose(MODEL, q + s * dq)[1]) for s in (1.0, -1.0))
+        out.append(float(np.sum(((plus - minus) / (2 * h)) ** 2)))
+    return np.array(out)
+
+
+def test_joint_defaults_keep_each_joints_margin_at_every_rate():
+    # 1 kHz: the hand-set gains, unchanged. Slower: each joint's damping is the least whose loop, with the 1000 N/m
+    # grip reflected through the joint's reach at Home, keeps the margin the 1 kHz gains keep (capped at 45 deg);
+    # checked against the closed-form margin (brentq; within the grid's 0.2 deg and the rounding to 0.01), and the
+    # damping 3 % lighter falls short where the bound, not the hand-set floor, sets it.
     fast = joint.default_gains(MODEL, 1e-3)
     np.testing.assert_array_equal(np.asarray(fast.damping), [10.0] * 4 + [1.5] * 3)
     np.testing.assert_array_equal(np.asarray(fast.deadband), [1.0] * 4 + [0.3] * 3)
-    scales = []
+    reach = _reach_by_differences(pose("home"))
+    np.testing.assert_allclose(joint.design_reach(MODEL), reach, rtol=1e-5, atol=1e-9)
+    inertia, (k_h, d_h) = np.asarray(fast.inertia), joint.DESIGN_HAND
+    args = (joint.CUTOFF_HZ, joint.OBSERVER_GAIN, stability.SERVO_LAG_S)
+    reached = reach > 1e-3  # joint 7's axis points at the tool: no grip reaches it
+    assert list(reached) == [True] * 6 + [False]
+    target = [min(_closed_form_margin(inertia[j], 1.5 if j > 3 else 10.0, 1000.0, k_h * reach[j], d_h * reach[j],
+                                      *args), joint.MARGIN_CAP_DEG) for j in range(6)]
+    previous = np.asarray(fast.damping)
     for rate in (100.0, 40.0, 20.0, 10.0):
-        dt = 1.0 / rate
-        g = joint.default_gains(MODEL, dt)
+        g = joint.default_gains(MODEL, 1.0 / rate)
         joint.validate_admittance_gains(g)
-        scales.append(float(g.damping[0]) / 10.0)
-        np.testing.assert_allclose(np.asarray(g.damping) / np.asarray(fast.damping), scales[-1], rtol=1e-6)
+        d = np.asarray(g.damping)
+        assert np.all(d >= previous) and d[6] == 1.5, (rate, d)  # heavier as the rate falls, never below 1 kHz
+        for j in range(6):
+            m, kr, dr = inertia[j], k_h * reach[j], d_h * reach[j]
+            assert _closed_form_margin(m, d[j], rate, kr, dr, *args) >= target[j] - 0.3, (rate, j)
+            if d[j] > 1.03 * np.asarray(fast.damping)[j]:
+                assert _closed_form_margin(m, d[j] / 1.03, rate, kr, dr, *args) < target[j], (rate, j)
+        previous = d
         floor = joint.DEADBAND_NOISE * stability.TORQUE_NOISE_NM * stability.noise_gain(joint.CUTOFF_HZ,
-                                                                                          joint.OBSERVER_GAIN, dt)
+                                                                                          joint.OBSERVER_GAIN, 1 / rate)
         assert np.all(np.asarray(g.deadband) >= floor - 1e-6)
-    assert 1.0 < scales[0] < scales[1] < scales[2] < scales[3] < 3.0
+    assert 1.5 < previous[0] / 10.0 < 2.5  # 10 Hz: measured 1.75 on joint 1
 
 
 @pytest.mark.parametrize("x", [0.04, 0.4, 1.0, 2.0, 4.0])

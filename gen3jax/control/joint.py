@@ -185,6 +185,10 @@ DEADBAND_NOISE = 5.0
 filter (:func:`gen3jax.control.stability.noise_gain`): 0.7 N m at 10 Hz, where each sample carries it in full."""
 FAST_DT = 1e-3
 """The period of the hand-set gains [s] (1 kHz)."""
+DESIGN_MASS = 0.3
+"""At periods longer than the servo's lag (20 Hz and slower) the damping grows as that of the task-space loop of
+this virtual mass [kg] with a 1000 N/m grip, 45 degrees (:func:`gen3jax.control.stability.damping_scale`), on every
+joint alike (:func:`rate_design`)."""
 MARGIN_CAP_DEG = 45.0
 """The margin a joint keeps at slower rates is its 1 kHz one up to this [deg] (a joint the grip barely reaches has
 a wide margin at 1 kHz that no damping could keep at 10 Hz)."""
@@ -236,16 +240,24 @@ def rate_design(dt: float, reach_sq: tuple) -> dict:
     the hand-set virtual inertia and damping, :data:`DESIGN_HAND` reflected through the joint's reach, the 5 Hz
     filter, the 50/s observer, the servo's lag and the period's delay). The damping at ``dt`` is the least that
     keeps the margin the 1 kHz gains keep with that grip (at most :data:`MARGIN_CAP_DEG`), joint by joint, never
-    below the hand-set one
-    (:func:`stability.joint_lightest_damping`)."""
+    below the hand-set one (:func:`stability.joint_lightest_damping`), at periods up to the servo's lag (100 and
+    40 Hz), where the sampled inertia is taken out of the estimate (:func:`sampled_share`). At longer periods the
+    sampled inertia is left in, which the linear loop does not hold, and the damping is the hand-set one times
+    :func:`stability.damping_scale` of :data:`DESIGN_MASS` (1.56 at 20 Hz, 2.13 at 10 Hz): the per-joint design
+    there (1.4 and 1.8 times on joints 1-4) rang with a stiff grip (``bench feel --quick --mode admittance``,
+    2026-12-25: a 10 Hz reversal with a 1046 N/m grip grew 1.63, target 1.5; 1.46 with these), and so did adding
+    the left-in share of the arm's reflected inertia at Home to the virtual inertia (1.80)."""
     inertia, damping, _ = _hand_set()
     reach = np.asarray(reach_sq, float)
     margins = stability.joint_phase_margins(inertia, damping, reach, 1.0 / FAST_DT, DESIGN_HAND, CUTOFF_HZ,
                                             OBSERVER_GAIN)
-    need = stability.joint_lightest_damping(inertia, reach, np.minimum(margins, MARGIN_CAP_DEG), 1.0 / dt,
-                                            DESIGN_HAND, CUTOFF_HZ, OBSERVER_GAIN)
+    if dt > stability.SERVO_LAG_S + 1e-9:  # beyond the servo's lag: the per-joint loop rang (the docstring)
+        need = damping * stability.damping_scale(1.0 / dt, CUTOFF_HZ, OBSERVER_GAIN, DESIGN_MASS)
+    else:
+        need = np.round(stability.joint_lightest_damping(inertia, reach, np.minimum(margins, MARGIN_CAP_DEG),
+                                                         1.0 / dt, DESIGN_HAND, CUTOFF_HZ, OBSERVER_GAIN), 2)
     floor = DEADBAND_NOISE * stability.TORQUE_NOISE_NM * stability.noise_gain(CUTOFF_HZ, OBSERVER_GAIN, dt)
-    return dict(damping=np.maximum(damping, np.round(need, 2)), deadband_floor=floor, margins=margins)
+    return dict(damping=np.maximum(damping, need), deadband_floor=floor, margins=margins)
 
 
 def default_gains(model: Model, dt: float = 1e-3) -> AdmittanceGains:
@@ -256,7 +268,8 @@ def default_gains(model: Model, dt: float = 1e-3) -> AdmittanceGains:
     m/D of 30-50 ms, a deadband above the torque noise and model error of the sensors, and a 5 Hz
     torque filter. At slower rates each joint's damping is the least that keeps, with a 1000 N/m grip at the
     tool reflected through the joint's reach at Home, the phase margin the 1 kHz gains keep (:func:`rate_design`;
-    on joints 1-4 1.07 times at 100 Hz, 1.2 at 40 Hz, 1.4 at 20 Hz, 1.8 at 10 Hz), and the deadband is at least
+    on joints 1-4 1.07 times at 100 Hz, 1.2 at 40 Hz; 1.56 and 2.13 times on every joint at 20 and 10 Hz, where
+    the loop's need of a 0.3 kg task-space axis sets it), and the deadband is at least
     :data:`DEADBAND_NOISE` standard deviations of one sample's noise. Up to the servo's lag the law also takes the
     arm's own acceleration, as the sampled observer reads it, out of the estimate (:func:`sampled_share`).
     """
