@@ -138,9 +138,9 @@ def _reach_by_differences(q, h=1e-6):
     return np.array(out)
 
 
-def test_joint_defaults_keep_each_joints_margin_at_every_rate():
-    # 1 kHz: the hand-set gains, unchanged. Slower: each joint's damping is the least whose loop, with the 1000 N/m
-    # grip reflected through the joint's reach at Home, keeps the margin the 1 kHz gains keep (capped at 45 deg);
+def test_joint_defaults_keep_each_joints_margin_up_to_the_servos_lag():
+    # 1 kHz: the hand-set gains, unchanged. 100 and 40 Hz: each joint's damping is the least whose loop, with the
+    # 1000 N/m grip reflected through the joint's reach at Home, keeps the margin the 1 kHz gains keep (cap 45 deg);
     # checked against the closed-form margin (brentq; within the grid's 0.2 deg and the rounding to 0.01), and the
     # damping 3 % lighter falls short where the bound, not the hand-set floor, sets it.
     fast = joint.default_gains(MODEL, 1e-3)
@@ -159,17 +159,24 @@ def test_joint_defaults_keep_each_joints_margin_at_every_rate():
         g = joint.default_gains(MODEL, 1.0 / rate)
         joint.validate_admittance_gains(g)
         d = np.asarray(g.damping)
-        assert np.all(d >= previous) and d[6] == 1.5, (rate, d)  # heavier as the rate falls, never below 1 kHz
+        assert np.all(d >= previous), (rate, d)  # heavier as the rate falls, never below 1 kHz
+        floor = joint.DEADBAND_NOISE * stability.TORQUE_NOISE_NM * stability.noise_gain(joint.CUTOFF_HZ,
+                                                                                          joint.OBSERVER_GAIN, 1 / rate)
+        assert np.all(np.asarray(g.deadband) >= floor - 1e-6)
+        previous = d
+        if rate < 40.0:  # beyond the servo's lag: the task-space loop's scale on every joint (measured: see joint)
+            scale = stability.damping_scale(rate, joint.CUTOFF_HZ, joint.OBSERVER_GAIN, joint.DESIGN_MASS)
+            np.testing.assert_allclose(d, np.asarray(fast.damping) * scale, rtol=1e-6)
+            assert joint.sampled_share(1.0 / rate) == 0.0
+            continue
+        assert d[6] == 1.5 and joint.sampled_share(1.0 / rate) > 0.1  # no grip reaches joint 7
         for j in range(6):
             m, kr, dr = inertia[j], k_h * reach[j], d_h * reach[j]
             assert _closed_form_margin(m, d[j], rate, kr, dr, *args) >= target[j] - 0.3, (rate, j)
             if d[j] > 1.03 * np.asarray(fast.damping)[j]:
                 assert _closed_form_margin(m, d[j] / 1.03, rate, kr, dr, *args) < target[j], (rate, j)
-        previous = d
-        floor = joint.DEADBAND_NOISE * stability.TORQUE_NOISE_NM * stability.noise_gain(joint.CUTOFF_HZ,
-                                                                                          joint.OBSERVER_GAIN, 1 / rate)
-        assert np.all(np.asarray(g.deadband) >= floor - 1e-6)
-    assert 1.5 < previous[0] / 10.0 < 2.5  # 10 Hz: measured 1.75 on joint 1
+        if rate == 40.0:  # the per-joint design is lighter than the task-space scale it replaces there (1.27)
+            assert np.all(d[:6] < 1.25 * np.asarray(fast.damping)[:6]), d
 
 
 @pytest.mark.parametrize("x", [0.04, 0.4, 1.0, 2.0, 4.0])
