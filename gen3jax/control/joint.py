@@ -207,12 +207,19 @@ def joint_init(model: Model, q) -> JointState:
     return JointState(inertial=jnp.zeros(N_JOINTS, q.dtype))
 
 
+SHARE_MIN_DT = 5e-3
+"""The sampled inertia is taken out at periods over this [s] (100 and 40 Hz): at 1 kHz its share is 0.02 and taking it
+out moved nothing of ``bench feel --quick --mode admittance`` but a 5000 N/m jerk's let-go (43.9 to 46.3 mm,
+2026-12-25)."""
+
+
 def sampled_share(dt: float) -> float:
     """The share [1] of the arm's own rate of momentum taken out of the momentum observer's estimate at the period
-    ``dt`` [s]: :func:`gen3jax.control.stability.sampled_inertia_fraction` up to the servo's lag (1 kHz to 40 Hz),
-    0 at longer periods, where the servo settles within a period and the steady-ramp share does not hold (as the
-    Cartesian law, :func:`gen3jax.control.cartesian.rate_design`)."""
-    return stability.sampled_inertia_fraction(dt) if dt <= stability.SERVO_LAG_S + 1e-9 else 0.0
+    ``dt`` [s]: :func:`gen3jax.control.stability.sampled_inertia_fraction` over :data:`SHARE_MIN_DT` up to the
+    servo's lag (100 and 40 Hz: 0.19 and 0.42), else 0: at longer periods the servo settles within a period and the
+    steady-ramp share does not hold (as the Cartesian law, :func:`gen3jax.control.cartesian.rate_design`)."""
+    inside = SHARE_MIN_DT < dt <= stability.SERVO_LAG_S + 1e-9
+    return stability.sampled_inertia_fraction(dt) if inside else 0.0
 
 
 def _hand_set():
@@ -270,7 +277,7 @@ def default_gains(model: Model, dt: float = 1e-3) -> AdmittanceGains:
     tool reflected through the joint's reach at Home, the phase margin the 1 kHz gains keep (:func:`rate_design`;
     on joints 1-4 1.07 times at 100 Hz, 1.2 at 40 Hz; 1.56 and 2.13 times on every joint at 20 and 10 Hz, where
     the loop's need of a 0.3 kg task-space axis sets it), and the deadband is at least
-    :data:`DEADBAND_NOISE` standard deviations of one sample's noise. Up to the servo's lag the law also takes the
+    :data:`DEADBAND_NOISE` standard deviations of one sample's noise. At 100 and 40 Hz the law also takes the
     arm's own acceleration, as the sampled observer reads it, out of the estimate (:func:`sampled_share`).
     """
     inertia, damping, deadband = _hand_set()
