@@ -39,6 +39,11 @@ estimate's mean over a steady window at rest is removed from it (:func:`gen3jax.
 and the bias tracker follows it after; until then the command is zero. Users that run the law from the first
 sample (the interrupt machine, the MJX rollouts and tuning, the Pinocchio mirror) pass ``zero_s=0``.
 
+Sampled inertia (law state :class:`JointState`, from ``LAW.init``): at 100 and 40 Hz, with the momentum observer,
+the share of the arm's own rate of momentum that the observer sampled once a period behind the lagged servo reads as
+a push (:func:`sampled_share`) is taken out of the estimate before the deadband
+(:func:`gen3jax.control.cartesian.inertial_push`, as the Cartesian law).
+
 Integration: semi-implicit (damping and spring taken at the end of the step,
 :math:`q_{k+1} \approx q_k + \Delta t\, v^*`). For one joint
 :math:`v^* = \frac{m}{m + \Delta t d + \Delta t^2 k} v_0 + \dots`, a contraction for every
