@@ -455,6 +455,12 @@ def test_edge_scale_is_heavy_at_the_dead_zone_edge_and_light_beyond():
     far = jnp.asarray([10.0, 0.0, 0.0, 0.0, 0.0, 4.0])
     np.testing.assert_allclose(np.asarray(cartesian.edge_scale(far, w_f, w_m, k)), [1.0] * 6, atol=1e-6)
     np.testing.assert_allclose(np.asarray(cartesian.edge_scale(jnp.zeros(6), w_f, w_m, 1.0)), [1.0] * 6)  # off
+    # an untouched arm's wrench is exactly 0 inside the zone: the gradient there is finite (tuning's rollouts
+    # differentiate through it), 0 by symmetry, and beyond it that of the closed form -(k - 1)/w e^(-|f|/w) f/|f|
+    grad = jax.grad(lambda F: jnp.sum(cartesian.edge_scale(F, w_f, w_m, k)))
+    np.testing.assert_array_equal(np.asarray(grad(jnp.zeros(6))), np.zeros(6))
+    g_F = np.asarray(grad(F))
+    np.testing.assert_allclose(g_F[:3], 3 * -(k - 1.0) / w_f * np.exp(-1.0) * np.asarray(F[:3]) / 0.5, rtol=1e-6)
 
 
 def test_tuning_can_move_intent_at_40_hz_where_it_is_0():

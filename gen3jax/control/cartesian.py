@@ -549,13 +549,21 @@ def _wrench(g: CartesianGains, cs: CartesianState, J, tau, dt, was_guiding, nois
     return F, lam2, wrench_f, guard, fresh, F_db, s_f, s_m
 
 
+def _norm(x):
+    """``|x|`` with a finite gradient (0) at x = 0, where ``sqrt``'s slope is infinite; the same value everywhere."""
+    sq = jnp.sum(x ** 2)
+    positive = sq > 0.0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
 def edge_scale(F_db, width_f, width_m, k):
     r"""The damping's multiple at the dead zone's edge, shape (6,): :math:`1 + (k - 1)\, e^{-\lVert f \rVert / w_f}`
     on the three forces and the same with the moment and :math:`w_m` on the three moments; ``F_db`` the dead-zoned
     wrench [N; N m] (6,), ``width_f`` [N], ``width_m`` [N m] the zone's smooth edges as scaled, ``k`` >= 1 [1].
-    A damping that depends on the force only is still a damping: the virtual mass's energy can only fall by it."""
-    f = jnp.sqrt(jnp.sum(F_db[:3] ** 2))
-    m = jnp.sqrt(jnp.sum(F_db[3:] ** 2))
+    A damping that depends on the force only is still a damping: the virtual mass's energy can only fall by it.
+    The norms are taken so that their gradient at a zero wrench (an untouched arm, inside the zone) is 0, not NaN."""
+    f = _norm(F_db[:3])
+    m = _norm(F_db[3:])
     s_f = 1.0 + (k - 1.0) * jnp.exp(-f / width_f)
     s_m = 1.0 + (k - 1.0) * jnp.exp(-m / width_m)
     return jnp.concatenate([jnp.broadcast_to(s_f, (3,)), jnp.broadcast_to(s_m, (3,))])
