@@ -32,6 +32,15 @@ at :math:`L_{max}` the damping is far beyond what the stiffest hand destabilises
 :math:`K_h / (D L \omega)` falls below 1 before the lags add up to 180 degrees), so the band power
 stops growing, and it only relaxes once the power has fallen to a quarter of its threshold.
 
+**Gradient of the switch.** The switch is hard in value (the law on the arm), but the hard ``where`` gives the
+thresholds :math:`r_0, \rho` no gradient. :func:`guard_step` adds the logistic switch's weights,
+:math:`\sigma((r - r_{on}) / w)` and :math:`\sigma((r - r_{on}/2) / (w/2))` with :math:`w = 0.1\, r_{on}`
+(:data:`SWITCH_WIDTH_FRACTION`), on the branches' (gradient-stopped) values, minus themselves under
+``stop_gradient`` (:func:`straight_through`): the value is bit for bit the hard switch's, its derivative with
+respect to the thresholds and the signal is the smooth switch's (it falls as :math:`e^{-|r - r_{on}|/w}` away
+from a switch), with respect to the branches' values (:math:`\gamma`, :math:`L_{max}`, :math:`T_r`) the
+hard one's.
+
 **Passivity of the variation.** :math:`M(t) \dot v + D(t) v = F` with the storage
 :math:`S = \tfrac12 M v^2` gives :math:`F v = \dot S + (D - \tfrac12 \dot M) v^2`: it stays passive
 while :math:`\dot M \le 2 D`. The mass grows as :math:`\dot M = \tfrac12 \gamma M` at most, so the
@@ -73,10 +82,17 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 RELAX_FRACTION = 0.5
 """The guard relaxes only below this fraction of its threshold (hysteresis)."""
+
+SWITCH_WIDTH_FRACTION = 0.1
+"""Width of the smooth switch that gives the guard's thresholds a gradient, as a fraction of each threshold [1]."""
+
+SWITCH_WIDTH_FLOOR_N = 1e-3
+"""Least width of that switch [N] (a zero threshold keeps a finite slope)."""
 
 
 class GuardState(NamedTuple):
@@ -96,6 +112,23 @@ class GuardState(NamedTuple):
 
 def _alpha(f_hz, dt):
     return 1.0 - jnp.exp(-2.0 * jnp.pi * f_hz * dt)
+
+
+def smooth_step(x, width):
+    """Logistic step 1 / (1 + exp(-x / width)) in [0, 1], written with tanh (every backend has it); shapes broadcast."""
+    return 0.5 + 0.5 * jnp.tanh(0.5 * x / width)
+
+
+def switch_weight(signal, threshold):
+    """Weight in [0, 1] of the smooth switch at ``threshold``: :func:`smooth_step` of ``signal - threshold`` over the
+    width ``max(SWITCH_WIDTH_FRACTION * threshold, SWITCH_WIDTH_FLOOR_N)`` (same units as both); shapes broadcast."""
+    return smooth_step(signal - threshold, jnp.maximum(SWITCH_WIDTH_FRACTION * threshold, SWITCH_WIDTH_FLOOR_N))
+
+
+def straight_through(hard, soft):
+    """``hard`` in value (bit for bit, for finite ``soft``: it adds ``soft - stop_gradient(soft)``, exactly 0), the
+    gradient of ``hard`` plus that of ``soft``; shapes broadcast."""
+    return hard + (soft - jax.lax.stop_gradient(soft))
 
 
 def guard_init(signal) -> GuardState:
@@ -133,7 +166,12 @@ def guard_step(state: GuardState, signal, dt, band_hz, power_hz, threshold, rati
     r_on = threshold + ratio * jnp.sqrt(jnp.sum(slow2 * slow2) + 1e-12)
     up = jnp.minimum(state.log_level + rate * dt, jnp.log(level_max))
     relax = state.log_level * jnp.exp(-dt / relax_s)
-    log_level = jnp.where(rms > r_on, up, jnp.where(rms > RELAX_FRACTION * r_on, state.log_level, relax))
+    hard = jnp.where(rms > r_on, up, jnp.where(rms > RELAX_FRACTION * r_on, state.log_level, relax))
+    # the switch's gradient: a logistic one's weights on the branches' values (their own gradient is the hard one's)
+    on, hold = switch_weight(rms, r_on), switch_weight(rms, RELAX_FRACTION * r_on)
+    sg = jax.lax.stop_gradient
+    soft = on * sg(up) + (1.0 - on) * (hold * sg(state.log_level) + (1.0 - hold) * sg(relax))
+    log_level = straight_through(hard, soft)
     return GuardState(fast=fast, slow1=slow1, slow2=slow2, power=power, log_level=log_level)
 
 
