@@ -74,6 +74,15 @@ def test_guard_value_is_bit_identical_to_the_hard_switch(dtype):
     assert rises > 10 and falls > 10 and holds > 10 and level.max() > 0.1, (rises, holds, falls, level.max())
 
 
+def test_a_nan_signal_gives_the_hard_switchs_level():
+    """A NaN force (which the sensor checks stop on) leaves the level the hard switch's: relaxing, finite."""
+    state = guard.GuardState(*(jnp.ones(6),) * 3, jnp.asarray(4.0), jnp.asarray(1.0))
+    for bad in (np.nan, np.inf):
+        signal = jnp.asarray([1.0, bad, 0.0, 0.0, 0.0, 0.0])
+        new, old = step(state, signal, jnp.asarray(1.5)).log_level, reference_step(state, signal, 1.5)[4]
+        assert np.isfinite(float(old)) and float(new) == float(old), (bad, float(new), float(old))
+
+
 def _state_and_margin(seed, power=4.0):
     """A guard state with a raised level, a signal, and the (rms, |slow2|) that its next step gives."""
     rng = np.random.default_rng(seed)

@@ -126,8 +126,9 @@ def switch_weight(signal, threshold):
 
 
 def straight_through(hard, soft):
-    """``hard`` in value (bit for bit, for finite ``soft``: it adds ``soft - stop_gradient(soft)``, exactly 0), the
-    gradient of ``hard`` plus that of ``soft``; shapes broadcast."""
+    """``hard`` in value, bit for bit (it adds ``soft - stop_gradient(soft)``, exactly 0; a non-finite ``soft``, from
+    a NaN signal, is taken as 0), the gradient of ``hard`` plus that of ``soft``; shapes broadcast."""
+    soft = jnp.where(jnp.isfinite(soft), soft, 0.0)
     return hard + (soft - jax.lax.stop_gradient(soft))
 
 
