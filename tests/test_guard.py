@@ -83,6 +83,16 @@ def test_a_nan_signal_gives_the_hard_switchs_level():
         assert np.isfinite(float(old)) and float(new) == float(old), (bad, float(new), float(old))
 
 
+def test_gradient_is_finite_at_zero_band_power():
+    """A still hand (the guard at its first sample, a constant force: band power exactly 0) gives a finite gradient
+    for the threshold and the signal (the square root's slope at 0 would make it NaN)."""
+    signal = jnp.asarray(np.random.default_rng(4).normal(size=6))
+    state = guard.guard_init(signal)
+    g_thr, g_sig = jax.grad(lambda r, x: step(state, x, r).log_level, argnums=(0, 1))(jnp.asarray(1.5), signal)
+    assert float(step(state, signal, 1.5).power) == 0.0
+    assert np.isfinite(float(g_thr)) and np.all(np.isfinite(np.asarray(g_sig))), (g_thr, g_sig)
+
+
 def _state_and_margin(seed, power=4.0):
     """A guard state with a raised level, a signal, and the (rms, |slow2|) that its next step gives."""
     rng = np.random.default_rng(seed)

@@ -94,6 +94,9 @@ SWITCH_WIDTH_FRACTION = 0.1
 SWITCH_WIDTH_FLOOR_N = 1e-3
 """Least width of that switch [N] (a zero threshold keeps a finite slope)."""
 
+POWER_FLOOR_N2 = 1e-12
+"""Band power [N^2] below which the smooth switch takes no gradient from the signal (sqrt's slope is infinite at 0)."""
+
 
 class GuardState(NamedTuple):
     """State of the oscillation guard (shapes (6,) or ())."""
@@ -169,7 +172,8 @@ def guard_step(state: GuardState, signal, dt, band_hz, power_hz, threshold, rati
     relax = state.log_level * jnp.exp(-dt / relax_s)
     hard = jnp.where(rms > r_on, up, jnp.where(rms > RELAX_FRACTION * r_on, state.log_level, relax))
     # the switch's gradient: a logistic one's weights on the branches' values (their own gradient is the hard one's)
-    on, hold = switch_weight(rms, r_on), switch_weight(rms, RELAX_FRACTION * r_on)
+    rms_soft = jnp.sqrt(jnp.maximum(power, POWER_FLOOR_N2))  # no infinite slope at zero power (a still hand)
+    on, hold = switch_weight(rms_soft, r_on), switch_weight(rms_soft, RELAX_FRACTION * r_on)
     sg = jax.lax.stop_gradient
     soft = on * sg(up) + (1.0 - on) * (hold * sg(state.log_level) + (1.0 - hold) * sg(relax))
     log_level = straight_through(hard, soft)
