@@ -379,8 +379,9 @@ def test_cartesian_gradient_matches_central_differences(cart_setup):
     periods of the closed loop with a release, an unknown tool, sensor offsets and the servo lag: the full
     gradient is finite and matches central differences along a random direction.
 
-    float64, h = 1e-4 in log-gain space. The guard's and the hold's switches carry no gradient, so the loss
-    is piecewise smooth (the gradient is the branch's); no switch falls within +-h here: measured agreement
+    float64, h = 1e-4 in log-gain space. The hold's switch carries no gradient and the guard's only a smooth
+    surrogate's (straight-through: the value is the hard switch's), so the loss is piecewise smooth (the gradient
+    is the branch's, plus the surrogate's share near a switch); no switch falls within +-h here: measured agreement
     5e-9 relative (3e-7 at h = 1e-3, 3e-8 at 1e-5). rtol 1e-4, as for the joint-space law: far above
     rounding, far below a missing path through the state (tens of percent).
     """
