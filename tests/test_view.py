@@ -213,14 +213,16 @@ def test_twin_records_a_dragged_motion_replays_it_and_tracks_the_task(tmp_path, 
         traj, _, _ = load_teach(twin.settings.replay_path, gen3())
         end = twin.snapshot().W_p_T
         twin.start_session("replay")
-        _wait(lambda: twin.snapshot().session.startswith("replay:"), 300.0, "the replay's first cycles")
+        # the first session of the interrupt machine compiles it under XLA: minutes on a loaded 2-core machine
+        # (over 300 s in a fresh-clone CI beside two benchmarks); a liveness bound, not a timing
+        _wait(lambda: twin.snapshot().session.startswith("replay:"), 1200.0, "the replay's first cycles")
         # the replay approaches its first point (where the drag began, 6 cm back along -y), then replays the drag
         _wait(lambda: twin.snapshot().W_p_T[1] < end[1] - 0.04, 60.0, "the approach back to the recording's start")
         _wait(lambda: twin.snapshot().session == "drag" and twin.snapshot().phase == "running", 60.0,
               "the replay's end, then drag again")
         assert abs(twin.snapshot().W_p_T[1] - end[1]) < 0.01, "the replay ends where the recording ended (1 cm)"
         twin.start_session("track")
-        _wait(lambda: twin.snapshot().session.startswith("track:"), 300.0, "the track's first cycles")
+        _wait(lambda: twin.snapshot().session.startswith("track:"), 1200.0, "the track's first cycles")
         q0 = twin.snapshot().q
         _wait(lambda: np.max(np.abs(twin.snapshot().q - q0)) > 0.1, 60.0, "the task moving the arm")
         stats = [st for s, st in twin.results if s.session != "drag"]
