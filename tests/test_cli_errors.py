@@ -12,6 +12,8 @@ too late fails loudly and cheaply. The last tests check that the compile cache i
 import hashlib
 import json
 import pathlib
+import subprocess
+import sys
 import types
 
 import jax
@@ -771,3 +773,11 @@ def test_a_replay_too_slow_to_finish_is_refused_before_it_is_planned(inputs, tmp
     run_and_check(["replay", inputs["teach_good"], "--speed", "1e-9"], 2,
                   "speed 1e-09: the replay would take", tmp_path, pathlib.Path(inputs["gains_good"]).parent,
                   monkeypatch, capsys)
+
+
+def test_python_m_gen3jax_cli_is_the_command():
+    """``python -m gen3jax.cli`` (no script on the path) parses as ``gen3jax`` does: a bad command, one line, 2."""
+    done = subprocess.run([sys.executable, "-m", "gen3jax.cli", "fly"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("gen3jax: ") and "'fly'" in lines[0], done.stderr

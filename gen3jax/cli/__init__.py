@@ -113,6 +113,3 @@ def _main(argv) -> int:
         return _interrupted_while_starting(argv, startup.received)
     return run_command(args)
 
-
-if __name__ == "__main__":
-    sys.exit(main())
