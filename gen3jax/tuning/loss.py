@@ -10,18 +10,22 @@ margins :math:`\mathrm{PM}_j` of :func:`gen3jax.tuning.margin.phase_margins`,
       + w_{rel}\, T_{rel} + w_{rest}\, T_{rest} + w_{pk}\, T_{pk} + w_{rip}\, T_{rip}
       \;+\; w_{pm}\, \frac{1}{n}\sum_j \Big(\frac{\max(0, \mathrm{PM}^* - \mathrm{PM}_j)}{\mathrm{PM}^*}\Big)^2,
 
-   T_{pk} = \Big(\frac{P}{F_0}\Big)^2, \qquad
+   T_{pk} = \pi\,\Big(\frac{P}{F_0}\Big)^2, \qquad
    P = F_0 \Big(\frac{1}{n_g}\sum_{k\,\in\,\mathrm{grip}} \big(\lVert F_k \rVert / F_0\big)^p\Big)^{1/p}
 
 (:math:`T_{rel}`: motion after the release, :math:`T_{rest}`: drift of an untouched arm, :math:`T_{rip}`: the
 force ripple once held, :func:`gen3jax.tuning.terms.soft_ripple_n` over ``LossScales.ripple_n``, 2 N),
 :math:`T_{pk}`: the peak hand force while gripped, a soft maximum, :math:`p` =
 :data:`gen3jax.tuning.terms.PEAK_FORCE_P`, :math:`F_0` = ``LossScales.peak_n``, 15 N, the feel
-benchmark's target) and the batch loss is the mean of :math:`\ell`. Why the peak term: the release and
+benchmark's target; :math:`\pi` = 1 in a pull, 0 in a jerk, a still hold or an untouched arm,
+:func:`gen3jax.tuning.terms.is_pull`, which weights :math:`T_{ef}` too) and the batch loss is the mean of
+:math:`\ell`. Why the peak term: the release and
 rest terms (normalised by 2 mm and 1 mm) are bought most cheaply with virtual damping, which the mean
 squared effort :math:`T_{ef}` (10 N, weight 0.5) barely charges; :math:`T_{pk}` charges the heaviness
 a person feels at the pull's fastest instant (a 4x damping turns a 10 N peak into ~40 N: about +5
-at :math:`w_{pk}` = 1). It is 0 for a scenario nobody grips. It ranks the virtual damping only where the
+at :math:`w_{pk}` = 1). It is 0 for a scenario nobody grips and for one that is no pull: a braced hand's jerk out and
+back is judged by bench feel on its growth and ripple, and its spring's force (tens of N) would buy
+damping that every pull then feels. It ranks the virtual damping only where the
 peak is :math:`D v`, in pulls as slow as the feel benchmark's; in short fast ones the hand's spring and
 the guard set it (measured: results/tuning/README.md). The terms but the margin, the *trajectory
 loss*, are what validation compares (the margin is a property of the gains: of each joint's loop in mode
@@ -48,7 +52,7 @@ from gen3jax.control import cartesian
 from gen3jax.sim import mjx_rollout
 from gen3jax.sim.scenarios import Scenarios
 from gen3jax.tuning import margin as stability_margin
-from gen3jax.tuning.terms import LossScales, LossTerms, hold_start_s, rollout_loss_terms
+from gen3jax.tuning.terms import LossScales, LossTerms, hold_start_s, is_pull, rollout_loss_terms
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,10 +108,12 @@ def trajectory_loss(terms: LossTerms, w: Weights):
 
 def scenario_terms(model, dt: float, rec, scn: Scenarios, scales: LossScales) -> LossTerms:
     """:func:`gen3jax.tuning.terms.rollout_loss_terms` of every scenario of a batch, shape (B,) each: records
-    ``rec`` of either backend, sampled every physics period ``dt`` [s]."""
+    ``rec`` of either backend, sampled every physics period ``dt`` [s]; the peak and effort terms in the pulls
+    only (:func:`gen3jax.tuning.terms.is_pull`)."""
     def one(r, s):
         return rollout_loss_terms(model, r, s.hand.W_p_knots[0], s.push, dt, scales,
-                                  hold_start_s=hold_start_s(s.hand.t_knots, s.hand.W_p_knots))
+                                  hold_start_s=hold_start_s(s.hand.t_knots, s.hand.W_p_knots),
+                                  pull=is_pull(s.hand.W_p_knots, s.hand.grip_knots))
 
     return jax.vmap(one)(rec, scn)
 

@@ -14,6 +14,15 @@ of the hand force from its straight-line trend over the hold) the same soft maxi
 :math:`\lVert F_k - (a + b\, t_k) \rVert` over the gripped rows from :data:`HOLD_SETTLE_S` after the hand's
 move ended (:math:`a, b` the masked least-squares line of each axis), normalised by ``LossScales.ripple_n``.
 
+Terms per scenario kind, as bench feel judges them: the peak term :math:`T_{pk}` and the effort term
+:math:`T_{ef}` (the mean squared hand force while gripped) count only in a *pull*, a scenario whose hand takes the
+tool somewhere (:func:`is_pull`: its path ends at least :data:`PULL_MIN_M` from where it started), i.e.
+:math:`T_{pk} = \pi\,(P/F_0)^2`, :math:`T_{ef} = \pi\,\overline{\lVert F\rVert^2}/F_{ef}^2` with
+:math:`\pi \in \{0, 1\}`. A hand that goes out and comes back (a jerk of a braced hand, a reversal) or holds
+still is judged by the bench on its growth, ripple and let-go, not on its force: that force is the braced
+spring's (83 N for a 4600 N/m hand 3-5 cm out), and in the peak or effort term it would buy damping that the
+pulls then feel. Ripple, release, rest, tracking, oscillation, recovery and the limits count in every kind.
+
 The reference :math:`r_k`, the tracking error :math:`e_k` and the rows of each phase are those of the
 figures (:mod:`gen3jax.tuning.figures`); :func:`gen3jax.tuning.loss.trajectory_loss` weights the terms.
 """
@@ -35,6 +44,9 @@ LIMIT_PENALTY_MARGIN_RAD = 0.1
 HOLD_SETTLE_S = 0.2
 """Time after the hand's move ends before its hold is judged for ripple [s] (:func:`soft_ripple_n`): the
 minimum-jerk move's tail and the admittance's catching up are the pull's, not ripple."""
+PULL_MIN_M = 0.01
+"""Least distance between the start and the end of a hand's path for its scenario to be a pull [m]
+(:func:`is_pull`): the tuning configs' pulls are 2-30 cm, a jerk's path ends where it started (0)."""
 PEAK_FORCE_P = 8
 """Exponent of the soft peak of the hand force (:func:`soft_peak_force_n`): a minimum-jerk pull's
 p-norm mean is 0.85-0.9 of its maximum at p = 8 (larger p: closer to the maximum, a spikier gradient)."""
@@ -45,6 +57,7 @@ class LossTerms(NamedTuple):
 
     tracking: jnp.ndarray
     effort: jnp.ndarray
+    """Mean squared hand force while gripped / effort_n^2, in a pull only (module docstring)."""
     oscillation: jnp.ndarray
     recovery: jnp.ndarray
     limits: jnp.ndarray
@@ -53,7 +66,8 @@ class LossTerms(NamedTuple):
     rest: jnp.ndarray = 0.0
     """Mean squared tool distance from the start of an untouched arm / rest_m^2."""
     peak: jnp.ndarray = 0.0
-    """(soft peak of the hand force while gripped / peak_n)^2 (:func:`soft_peak_force_n`; 0 if never gripped)."""
+    """(soft peak of the hand force while gripped / peak_n)^2 (:func:`soft_peak_force_n`) in a pull (:func:`is_pull`),
+    0 in another kind of scenario and where nobody grips."""
     ripple: jnp.ndarray = 0.0
     """(soft ripple of the hand force once held / ripple_n)^2 (:func:`soft_ripple_n`; 0 without a hold)."""
 
@@ -95,6 +109,18 @@ def hold_start_s(t_knots, W_p_knots):
     return jnp.max(jnp.where(moved, t_knots[1:], 0.0))
 
 
+def is_pull(W_p_knots, grip_knots, min_m: float = PULL_MIN_M):
+    """1.0 where a hand grips and its path ends at least ``min_m`` [m] from its start (a pull: bench feel's
+    peak-force rows), else 0.0 (a jerk out and back, a still hold, nobody), dtype of ``W_p_knots``.
+
+    Args:
+      W_p_knots: the hand's knot positions, world frame [m], (K, 3); grip_knots: its grip flags (K,)
+        (:class:`gen3jax.sim.hand.HandParams`); min_m: the least net displacement [m].
+    """
+    moved = jnp.sum(jnp.square(W_p_knots[-1] - W_p_knots[0])) >= min_m * min_m
+    return (moved & jnp.any(grip_knots > 0.5)).astype(W_p_knots.dtype)
+
+
 def soft_ripple_n(W_F, held, dt: float, f0: float = 2.0, p: int = PEAK_FORCE_P):
     r"""Soft maximum [N] of the hand force's departure from its straight-line trend over the rows ``held``
     (bench feel's ripple, :func:`gen3jax.runtime.metrics.force_ripple_N`, made smooth): the :math:`p`-norm mean
@@ -121,12 +147,13 @@ def soft_ripple_n(W_F, held, dt: float, f0: float = 2.0, p: int = PEAK_FORCE_P):
 
 
 def rollout_loss_terms(model: Model, rec, p0, push, dt: float, scales: LossScales = LossScales(),  # noqa: B008
-                       eps: float = RECOVERY_EPS_M, hold_start_s=None) -> LossTerms:
+                       eps: float = RECOVERY_EPS_M, hold_start_s=None, pull=None) -> LossTerms:
     """Smooth, normalised loss terms of one scenario (module docstring).
 
     Arguments as :func:`gen3jax.tuning.figures.rollout_metrics`; ``scales``: the normalisers; ``hold_start_s``:
     the end of the hand's move [s] (:func:`hold_start_s`), from which (plus :data:`HOLD_SETTLE_S`) the gripped
-    rows are its hold (None: no ripple term).
+    rows are its hold (None: no ripple term); ``pull``: 1 for a pull, 0 for another kind (:func:`is_pull`; the
+    peak and effort terms count only in a pull), None: every gripped scenario counts as one.
     """
     err = tracking_error(rec, p0)
     e = jnp.sqrt(jnp.sum(err * err, axis=-1) + 1e-12)
@@ -142,15 +169,16 @@ def rollout_loss_terms(model: Model, rec, p0, push, dt: float, scales: LossScale
     n_rel, n_rest = jnp.maximum(jnp.sum(released), 1), jnp.maximum(jnp.sum(untouched), 1)
     d_rel2 = jnp.sum(jnp.square(rec.W_p_T - p_rel), axis=-1)
     d_rest2 = jnp.sum(jnp.square(rec.W_p_T - p0), axis=-1)
+    kind = jnp.ones((), e.dtype) if pull is None else jnp.asarray(pull, e.dtype)  # 0: no force terms
     return LossTerms(
         tracking=e2 / scales.tracking_m**2,
-        effort=f2 / scales.effort_n**2,
+        effort=kind * f2 / scales.effort_n**2,
         oscillation=v2 / scales.oscillation_m_s**2,
         recovery=jnp.sum(after * outside) * dt / scales.recovery_s,
         limits=jnp.mean(jnp.sum(over * over, axis=-1)),
         release=jnp.sum(jnp.where(released, d_rel2, 0.0)) / n_rel / scales.release_m**2,
         rest=jnp.sum(jnp.where(untouched, d_rest2, 0.0)) / n_rest / scales.rest_m**2,
-        peak=jnp.square(soft_peak_force_n(rec.W_F, rec.grip, scales.peak_n) / scales.peak_n),
+        peak=kind * jnp.square(soft_peak_force_n(rec.W_F, rec.grip, scales.peak_n) / scales.peak_n),
         ripple=jnp.zeros((), e.dtype) if hold_start_s is None else jnp.square(
             soft_ripple_n(rec.W_F, (rec.grip > 0.5) & (t >= hold_start_s + HOLD_SETTLE_S), dt, scales.ripple_n)
             / scales.ripple_n),
