@@ -30,6 +30,18 @@ def test_bad_flags_are_one_line(capsys, argv, says):
     assert says in one_line_error(capsys, argv)
 
 
+@pytest.mark.parametrize("command", ["calibrate", "identify"])
+@pytest.mark.parametrize("flags, says", [
+    (["--rate", "5000"], "--rate: must be a number in"),
+    (["--kortex-mode", "low_level_torque"], "invalid choice: 'low_level_torque'"),
+    (["--robot", "not an address"], "--robot"),
+])
+def test_the_measuring_commands_share_their_real_arm_flags(capsys, command, flags, says):
+    """calibrate and identify declare --robot, --kortex-mode and --rate in one place (cli.common): a bad value
+    is the same one line on both, before anything runs."""
+    assert says in one_line_error(capsys, [command, *flags])
+
+
 @pytest.mark.parametrize("command", [["demo"], ["drag"], ["track"], ["teach", "--out", "runs/t.npz"],
                                      ["check", "--robot", "192.168.1.10"], ["identify"], ["tune", "--quick"],
                                      ["recover"], ["bench", "feel", "--quick"]])

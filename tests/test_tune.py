@@ -684,3 +684,45 @@ def test_jerk_scenarios():
     assert scenarios.ScenarioDist.from_dict(dist.to_dict()) == dist
     with pytest.raises(ValueError, match="jerk_stiffness"):
         dataclasses.replace(dist, jerk_stiffness=(3000.0, 9000.0))
+
+
+def test_peak_and_effort_terms_count_in_pulls_only():
+    """The loss judges what bench feel judges: the peak-force (and effort) term of a pull, not the braced spring
+    of a jerk out and back, nor a still hold. ``is_pull`` from the knot tables of ``scenarios.hand_knots`` and
+    ``jerk_knots``; then the batch's terms (``loss.scenario_terms``, the wiring the tune uses) of a hand-made
+    record that grips 1 s of an 83 N force (the r022 jerk's spring) in every scenario: the pulls' peak term is
+    (83 / 15)^2 (a constant force: its p-norm mean is the force itself, up to the 1e-12 inside the norm), the
+    effort term 83^2 / 10^2, the jerks' and the untouched ones' both exactly 0; the ripple term is the same in
+    every gripped kind (a constant force has none, so both are ~0)."""
+    from gen3jax.sim.plant import Record
+    from gen3jax.tuning.terms import PULL_MIN_M, is_pull
+
+    p0 = np.array([0.4, 0.0, 0.3])
+    pull = scenarios.hand_knots(p0, np.array([0.0, 0.15, 0.0]), True, 0.6, 1.0, 2.3)
+    short = scenarios.hand_knots(p0, np.array([0.0, 0.0, 0.5 * PULL_MIN_M]), True, 0.6, 1.0, 2.3)
+    jerk = scenarios.jerk_knots(p0, np.array([0.04, 0.0, 0.0]), 0.6, 0.15, 1.6)
+    free = scenarios.hand_knots(p0, np.array([0.0, 0.15, 0.0]), False, 0.6, 1.0)
+    kinds = [float(is_pull(jnp.asarray(k[1]), jnp.asarray(k[2]))) for k in (pull, short, jerk, free)]
+    assert kinds == [1.0, 0.0, 0.0, 0.0], kinds
+
+    model = gen3()
+    dist = dataclasses.replace(CART_DIST, p_free=0.2, p_jerk=0.5, jerk_move_s=(0.03, 0.05))
+    scn = scenarios.sample(dist, 12, 3, model)
+    kind = np.asarray(jax.vmap(is_pull)(scn.hand.W_p_knots, scn.hand.grip_knots))
+    gripped = np.asarray(scn.hand.grip_knots)[:, 1] > 0.5
+    assert kind.sum() >= 2 and (gripped & (kind == 0)).sum() >= 2 and (~gripped).sum() >= 1, (kind, gripped)
+    n, b = 550, scn.n
+    rows = np.arange(n)
+    grip = np.where((rows >= 60) & (rows < 400), 1.0, 0.0)[None].repeat(b, 0)
+    W_F = np.zeros((b, n, 3))
+    W_F[:, :, 0] = 83.0 * grip
+    z = jnp.zeros((b, n, 7))
+    W_p_T = jnp.asarray(np.asarray(scn.hand.W_p_knots)[:, :1].repeat(n, 1))  # the tool still at its start
+    rec = Record(q=jnp.asarray(np.asarray(scn.q0)[:, None].repeat(n, 1)), qd=z, W_p_T=W_p_T, W_p_H=W_p_T,
+                 W_F=jnp.asarray(W_F), grip=jnp.asarray(grip), cmd=z)
+    t = tuning_loss.scenario_terms(model, 1e-3, rec, scn, tuning_loss.LossScales())
+    peak, effort, ripple = (np.asarray(x) for x in (t.peak, t.effort, t.ripple))
+    np.testing.assert_allclose(peak[kind == 1], (83.0 / 15.0) ** 2, rtol=1e-6)
+    np.testing.assert_allclose(effort[kind == 1], 83.0**2 / 10.0**2, rtol=1e-6)
+    assert np.all(peak[kind == 0] == 0.0) and np.all(effort[kind == 0] == 0.0), (peak, effort, kind)
+    assert np.all(ripple < 1e-6), ripple

@@ -22,9 +22,9 @@ from __future__ import annotations
 import sys
 
 from gen3jax.cli.common import (
-    RATE,
     SEED,
     CommandError,
+    add_real_arm_options,
     add_skip_check,
     command_name,
     control_rate,
@@ -32,7 +32,6 @@ from gen3jax.cli.common import (
     print_json,
     real,
     require_bringup_check,
-    robot_address,
     robot_from_args,
     setup,
 )
@@ -133,12 +132,7 @@ def register(subparsers) -> None:
                     "armature, torque-sensor offsets, the servo's lag and dead time and, from a still hold under a "
                     "push, its stiffness; report them on held-out motion, and write a calibration file (and a PNG "
                     "beside it).")
-    p.add_argument("--robot", metavar="IP", type=robot_address,
-                   help="the real arm's address (default: the simulated arm)")
-    p.add_argument("--kortex-mode", choices=("high_level", "low_level_velocity"), default="high_level",
-                   help="real arm: Kortex control path (default high_level)")
-    p.add_argument("--rate", type=RATE, metavar="HZ",
-                   help="control rate [Hz] (default: 1000 on the simulated arm, the path's default on the real one)")
+    add_real_arm_options(p, SIM_RATE_HZ)
     p.add_argument("--out", default="runs/calibration.json", metavar="FILE.json",
                    help="calibration file to write (default runs/calibration.json; the PNG beside it)")
     p.add_argument("--period", type=PERIOD, default=12.0, metavar="S",

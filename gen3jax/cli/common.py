@@ -358,6 +358,18 @@ SKIP_CHECK_HELP = ("real arm: start without a passed `gen3jax check` (risky: an 
                    "undeclared tool makes the arm push against the hand or sag)")
 
 
+def add_real_arm_options(parser, sim_rate_hz: float) -> None:
+    """``--robot IP``, ``--kortex-mode`` (high_level, low_level_velocity) and ``--rate HZ`` of the measuring
+    commands (calibrate, identify); ``sim_rate_hz``: the command's rate on the simulated arm [Hz], for the help."""
+    parser.add_argument("--robot", metavar="IP", type=robot_address,
+                        help="the real arm's address (default: the simulated arm)")
+    parser.add_argument("--kortex-mode", choices=("high_level", "low_level_velocity"), default="high_level",
+                        help="real arm: Kortex control path (default high_level)")
+    parser.add_argument("--rate", type=RATE, metavar="HZ",
+                        help=f"control rate [Hz] (default: {sim_rate_hz:g} on the simulated arm, the path's default "
+                             "on the real one)")
+
+
 def add_skip_check(parser) -> None:
     """The ``--skip-check`` flag of the commands that can drive a real arm."""
     parser.add_argument("--skip-check", action="store_true", help=SKIP_CHECK_HELP)

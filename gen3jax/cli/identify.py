@@ -16,10 +16,10 @@ from __future__ import annotations
 import sys
 
 from gen3jax.cli.common import (
-    RATE,
     SEED,
     CommandError,
     add_calibration_option,
+    add_real_arm_options,
     add_skip_check,
     command_name,
     control_rate,
@@ -28,7 +28,6 @@ from gen3jax.cli.common import (
     print_json,
     real,
     require_bringup_check,
-    robot_address,
     robot_from_args,
     setup,
 )
@@ -93,12 +92,7 @@ def register(subparsers) -> None:
         "identify", help="fit the tool's mass and centre of mass at a few still poses; write a tool file",
         description="Move the arm slowly through a few poses, stand still at each, fit the tool's mass, centre "
                     "of mass and the torque sensors' offsets by least squares, and write a tool file for --tool.")
-    p.add_argument("--robot", metavar="IP", type=robot_address,
-                   help="the real arm's address (default: the simulated arm)")
-    p.add_argument("--kortex-mode", choices=("high_level", "low_level_velocity"), default="high_level",
-                   help="real arm: Kortex control path (default high_level)")
-    p.add_argument("--rate", type=RATE, metavar="HZ",
-                   help="control rate [Hz] (default: 100 on the simulated arm, the path's default on the real one)")
+    add_real_arm_options(p, SIM_RATE_HZ)
     p.add_argument("--out", default="runs/tool.json", metavar="FILE.json",
                    help="tool file to write (default runs/tool.json)")
     p.add_argument("--sim-payload-kg", type=MASS, default=0.0, metavar="KG",

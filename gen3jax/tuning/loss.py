@@ -35,9 +35,10 @@ loss*, are what validation compares (the margin is a property of the gains: of e
 Smoothness: the loss is differentiable almost everywhere; it has kinks and steps where the
 controller switches (dead zones with a smooth edge, the guard's thresholds, the Cartesian hold that
 engages inside the dead zone, the servo's torque clip, the hand's grip and release, the margin's
-crossover index). Gradients are those of the branch taken (``jnp.where``); the guard's and the
-hold's switches carry none across the switch, so the optimiser sees their effect only through the
-branch it is on (the derivative-free baselines see it fully).
+crossover index). Gradients are those of the branch taken (``jnp.where``); the hold's switch
+carries none across the switch, so the optimiser sees its effect only through the branch it is on
+(the derivative-free baselines see it fully); the guard's threshold is hard in value and carries a
+logistic gradient across it (straight-through, :mod:`gen3jax.control.guard`).
 """
 
 from __future__ import annotations
