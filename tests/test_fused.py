@@ -294,3 +294,118 @@ def test_fused_plant_follows_a_calibrated_twin_float64():
         a, r, n = (np.asarray(getattr(x, name)) for x in (got, ref, nominal))
         assert np.abs(a - r).max() <= 1e-9 * np.abs(r).max(), name
         assert np.abs(n - r).max() > 1e3 * np.abs(a - r).max() + 1e-9, f"{name}: the calibration changes nothing"
+
+
+def test_the_fused_plant_advances_the_arm_as_mjx_step_does():
+    """The plant choice of ``--plant`` (``make_plant(physics=)``, :func:`mjx_rollout.advance`): one period of the
+    fused plant (gen3jax's Lagrangian, a Cholesky solve) against ``mjx.step`` (MuJoCo's CRB and RNE) from 4 random
+    states with torques, float64: q', qd', qdd to 1e-9 of their largest entry (different algorithms for the same
+    equations: rounding amplified by cond(M); measured ~1e-13). A float32 model with float64 on (this suite's
+    setting) returns float32 from both (``mjx.step`` promotes to float64 there; the rollout's carry must not)."""
+    if not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    from gen3jax.model import gen3
+    from gen3jax.sim import mjx_rollout
+
+    rng = np.random.default_rng(3)
+    m = gen3()
+    mjx_p, fused_p = mjx_rollout.make_plant(m), mjx_rollout.make_plant(m, physics="fused")
+    assert (mjx_p.physics, fused_p.physics) == ("mjx", "fused")
+    step = jax.jit(jax.vmap(mjx_rollout.advance, in_axes=(None, 0, 0, 0)))
+    q = rng.uniform(-1.5, 1.5, (4, 7))
+    qd, tau = rng.uniform(-1, 1, (4, 7)), rng.uniform(-5, 5, (4, 7))
+    ref, got = step(mjx_p, q, qd, tau), step(fused_p, q, qd, tau)
+    for name, a, r in zip(("q", "qd", "qdd"), got[:3], ref[:3], strict=True):
+        assert rel(a, r) < 1e-9, (name, rel(a, r))
+    assert float(jnp.abs(ref[2]).max()) > 1.0, "the torques accelerate the arm"
+    m32 = gen3(dtype=jnp.float32)
+    for physics in mjx_rollout.PHYSICS:
+        out = step(mjx_rollout.make_plant(m32, physics=physics), q.astype(np.float32), qd.astype(np.float32),
+                   tau.astype(np.float32))
+        assert [x.dtype for x in out] == [jnp.float32] * 4, (physics, [x.dtype for x in out])
+
+
+def test_a_bad_plant_gets_one_line(capsys):
+    """An unknown plant (library and both commands), the fused plant with constraints, and ``recover --plant fused
+    --rollouts cpu`` (the SimArm has its own MuJoCo step) are refused in one line before anything is computed."""
+    from gen3jax.cli import main
+    from gen3jax.model import gen3
+    from gen3jax.sim import mjx_rollout
+    from gen3jax.tuning import recovery
+
+    m = gen3()
+    for kwargs, match in (({"physics": "warp"}, "plant: must be one of mjx, fused, got 'warp'"),
+                          ({"physics": "fused", "limits": True}, "fused plant has no constraint solver")):
+        with pytest.raises(mjx_rollout.PlantChoiceError, match=match) as err:
+            mjx_rollout.make_plant(m, **kwargs)
+        assert "\n" not in str(err.value)
+    with pytest.raises(mjx_rollout.PlantChoiceError, match="got 'warp'"):
+        mjx_rollout.plant_line("warp")
+    assert mjx_rollout.plant_line("fused").startswith("plant: fused (")
+    with pytest.raises(mjx_rollout.PlantChoiceError, match="cpu backend runs the SimArm's own MuJoCo step"):
+        recovery.rollout_records(m, recovery.RECOVERY_DIST, None, None, None, backend="cpu", physics="fused")
+    for argv in (["tune", "--plant", "warp"], ["recover", "--plant", "warp"]):
+        assert main(argv) == 2
+        assert "invalid choice: 'warp'" in capsys.readouterr().err
+    status = main(["recover", "--plant", "fused", "--rollouts", "cpu"])
+    err = capsys.readouterr().err.strip()
+    assert status != 0 and "--plant fused: --rollouts cpu runs the SimArm's own MuJoCo step" in err
+    assert len(err.splitlines()) == 1, err
+
+
+def test_tune_and_recover_pass_the_plant_through(monkeypatch, capsys, tmp_path):
+    """``--plant fused`` reaches the library call of each command (``tuning.run.run(plant=)``,
+    ``recovery.run_study(physics=)``), and recover says which plant runs in one line; the default is mjx."""
+    from gen3jax.cli import main
+    from gen3jax.sim import mjx_rollout
+    from gen3jax.tuning import recovery
+    from gen3jax.tuning import run as tuning_run
+    from gen3jax.types import Gen3jaxError
+
+    class Seen(Gen3jaxError):
+        pass
+
+    def fake_study(*args, **kwargs):
+        raise Seen(f"physics={kwargs['physics']}")
+
+    def fake_run(*args, **kwargs):
+        raise Seen(f"plant={kwargs['plant']}")
+
+    monkeypatch.setattr(recovery, "run_study", fake_study)
+    monkeypatch.setattr(tuning_run, "run", fake_run)
+    for argv, said in ((["recover", "--n", "2", "--plant", "fused"], "physics=fused"),
+                       (["recover", "--n", "2"], "physics=mjx"),
+                       (["tune", "--quick", "--no-judge", "--out", str(tmp_path / "t"), "--plant", "fused"],
+                        "plant=fused")):
+        assert main(argv) != 0
+        err = capsys.readouterr().err
+        assert said in err, (argv, err)
+        if argv[0] == "recover":
+            assert mjx_rollout.plant_line(said.split("=")[1]) in err
+
+
+@pytest.mark.slow
+def test_recovery_rollouts_on_the_fused_plant_match_mjx_float64():
+    """``recover --plant fused``'s rollouts (:func:`gen3jax.tuning.recovery.rollout_records`, records of every
+    period) against ``--plant mjx`` on 2 scenarios of the QUICK distribution (0.6 s, hand held still, a push):
+    q, qd and the command of every period to 1e-8 of their largest entry (the per-period rounding difference of
+    the two algorithms, ~1e-13, carried through 600 closed-loop periods; measured below)."""
+    if not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    import dataclasses
+
+    from gen3jax.model import gen3
+    from gen3jax.sim import scenarios
+    from gen3jax.tuning import recovery
+
+    m = gen3()
+    dist = dataclasses.replace(scenarios.QUICK, hand_amplitude=(0.0, 0.0))
+    scn = scenarios.sample(dist, 2, 5, m)
+    gains, config_for = recovery.controller_for(m, "admittance", None)
+    ref = recovery.rollout_records(m, dist, scn, gains, config_for, physics="mjx")
+    got = recovery.rollout_records(m, dist, scn, gains, config_for, physics="fused")
+    assert np.abs(ref.qd).max() > 1e-3, "the arm moves"
+    for name in ("q", "qd", "cmd"):
+        a, r = np.asarray(getattr(got, name)), np.asarray(getattr(ref, name))
+        assert a.shape == r.shape == (2, 600, 7)
+        assert rel(a, r) < 1e-8, (name, rel(a, r))

@@ -22,7 +22,8 @@ closed / bare. With several devices, strong scaling keeps each batch fixed acros
 counts and weak scaling multiplies it by the device count. ``tune_batch`` times one tuning
 iteration (value and gradient of the loss over a ``steps`` horizon, truncated BPTT with chunks of
 100 periods and remat, plus the optax update); with ``fused``, also on the fused plant (``xla`` form,
-reverse mode with remat per control period, full BPTT: the same loss terms on its records).
+reverse mode with remat per control period, full BPTT: the same loss terms on its records) and, on a GPU, the
+kernel's forward tangents of the final state (``tuning_iteration_kernel``: one thread a scenario and a parameter).
 :func:`collect` runs it all. Example (GPU)::
 
     gen3jax bench scale --batch 1024 8192 65536 --steps 200 --dtype float32 --json
@@ -33,6 +34,7 @@ from __future__ import annotations
 import time
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
@@ -164,9 +166,11 @@ def collect(batches=(16, 64), steps: int = 200, dtype: str = "float32", divisor:
         if "mjx" in plants and (tune_batch or tune_batch is None) else None
     tune_fused = _tune_iteration(tune_batch or min(batches), steps, divisor, repeats, model, plant, dist, 1,
                                  plant_kind="fused") if fused and (tune_batch or tune_batch is None) else None
+    tune_kernel = _tune_kernel(tune_batch or min(batches), steps, divisor, repeats, model, plant, dist) \
+        if fused and (tune_batch or tune_batch is None) else None
     return dict(device=str(jax.devices()[0].device_kind), platform=jax.default_backend(),
                 visible_devices=jax.device_count(), dtype=dtype, divisor=divisor, rows=rows, tuning_iteration=tune,
-                tuning_iteration_fused=tune_fused)
+                tuning_iteration_fused=tune_fused, tuning_iteration_kernel=tune_kernel)
 
 
 def _fused_row(plant, cfg, gains, scn, repeats: int, env: int) -> dict:
@@ -256,6 +260,38 @@ def _tune_iteration(batch: int, steps: int, divisor: int, repeats: int, model, p
     seconds, compile_s, temp = _time(iteration, theta, state, scn, repeats=repeats)
     return dict(plant=plant_kind, batch=scn.n, steps=steps, devices=n_dev, seconds=seconds, compile_s=compile_s,
                 env_steps_s=scn.n * steps / seconds, temp_bytes=temp, peak_device_bytes=_peak_bytes())
+
+
+def _tune_kernel(batch: int, steps: int, divisor: int, repeats: int, model, plant, dist) -> dict | None:
+    """On a GPU, the tuning iteration's rollouts through the tangent kernel (``fused_rollout`` engine ``"kernel"``,
+    one thread a scenario and a tuned parameter): final q and dq/dtheta over ``steps`` periods, timed like
+    :func:`_tune_iteration` (forward tangents of the final state: not the loss and its gradient, which need the
+    records); where it cannot be built, its one-line reason. None on a CPU."""
+    from gen3jax.control.joint import default_gains
+    from gen3jax.native import cuda
+    from gen3jax.sim import fused_rollout, mjx_rollout, scenarios
+    from gen3jax.tuning import params
+
+    if cuda.platform() != "cuda":
+        return None
+    cfg = mjx_rollout.RolloutConfig(n_steps=steps, divisor=divisor, max_delay=int(dist.delay[1]), record=False)
+    spec, base = params.TuneSpec(), default_gains(model)
+    scn = scenarios.sample(dist, batch, 1, model)._replace(divisor=jnp.full(batch, divisor, jnp.int32))
+    theta = spec.init(model.dtype)
+    flat, unravel = jax.flatten_util.ravel_pytree(theta)
+
+    def gains_of(th):
+        return spec.gains(base, th)
+
+    try:
+        kern = fused_rollout.kernel_program(plant, cfg, gains_of(theta), scn, tangents=True)
+    except cuda.KernelUnavailable as err:
+        return dict(plant="fused kernel", error=str(err))
+    fn = jax.jit(lambda th: fused_rollout.sensitivities_kernel(plant, cfg, gains_of, th, unravel, scn, kern))
+    seconds, compile_s, _ = _time(fn, flat, repeats=repeats)
+    return dict(plant="fused kernel", what="final q and dq/dtheta (forward tangents)", batch=scn.n, steps=steps,
+                tangents=int(flat.size), seconds=seconds, compile_s=compile_s, env_steps_s=scn.n * steps / seconds,
+                build=kern.build_info)
 
 
 def fused_parity(batch: int = 64, steps: int = 2500, dtype: str = "float32", seed: int = 0) -> dict:

@@ -7,7 +7,9 @@ loop sees (NumPy in, NumPy out), use ``gen3jax bench dynamics``.
 Beside them, on the same device and batch (``fused=True``): ``mjx.forward`` and ``mjx.step`` of the MJX plant
 (:func:`gen3jax.sim.mjx_rollout.make_plant`: no contacts, no constraints; qpos, qvel random, qfrc_applied the
 same torques) and each function as a batch of scalars (:mod:`gen3jax.native.lanes`: its native scalar graph,
-every operation one elementwise XLA operation on a (B,) vector; backend ``lanes``).
+every operation one elementwise XLA operation on a (B,) vector; backend ``lanes``) and, on a GPU, as one CUDA kernel
+(:mod:`gen3jax.native.cuda`: the same scalar graph as straight-line code, one thread a state; backend ``kernel``;
+on a CPU the row says why it is skipped, as does a GPU without nvcc).
 
 Beside the XLA rows, on the CPU: the native backend (:mod:`gen3jax.native`, the C loop over a batch
 on one core, NumPy in and out, the packing of the inputs included) and, for forward_dynamics,
@@ -135,6 +137,43 @@ def measure_mjx(which: str, batch: int, dtype: str, repeats: int, seed: int = 0)
             "temp_bytes": _temp(compiled), "flops_per_state": _flops(compiled, batch)}
 
 
+def measure_kernel(fn_name: str, batch: int, dtype: str, repeats: int, seed: int = 0, form: str = "flops") -> dict:
+    """Median states/s of the function's scalar graph as one CUDA kernel (:func:`gen3jax.native.cuda.kernel`, one
+    thread a state), on-device data, trace and build apart; its worst relative difference from :func:`measure`'s
+    XLA function on the same states (``worst_relative_vs_xla``: max over states of the max entry error over the
+    state's largest |entry|). On a CPU, or where nvcc cannot build it, the row's ``skipped`` says why (one line)."""
+    from gen3jax.native import cuda
+    from gen3jax.native.api import trace_graph
+
+    label = {"function": fn_name, "form": form, "batch": batch, "dtype": dtype, "backend": "kernel"}
+    if cuda.platform() != "cuda":
+        return {**label, "skipped": "no GPU (the CUDA kernel row runs on a GPU only)"}
+    m = model.gen3(dtype=jnp.dtype(dtype))
+    f = FUNCTIONS[fn_name]
+    n_args = NATIVE_ARGS[fn_name]
+    zero = np.zeros(7, np.dtype(dtype))
+    t0 = time.perf_counter()
+    traced = trace_graph(lambda *a: f(m, *(a + (zero,) * (3 - n_args)), form), *(zero,) * n_args)
+    trace_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    try:
+        kern = cuda.kernel(traced, cuda.Loop())
+    except cuda.KernelUnavailable as err:
+        return {**label, "skipped": str(err)}
+    build_s = time.perf_counter() - t0
+    args = tuple(jnp.asarray(x) for x in _states(m, batch, seed)[:n_args])
+    run = jax.jit(lambda *a: kern.unpack(kern(kern.pack(list(a))))[0])
+    compiled = run.lower(*args).compile()
+    sec = _timed(compiled, args, repeats)
+    ref = jax.jit(jax.vmap(lambda *a: f(m, *(a + (jnp.zeros(7, dtype),) * (3 - n_args)), form)))(*args)
+    got = np.asarray(compiled(*args), np.float64).reshape(batch, -1)
+    ref = np.asarray(ref, np.float64).reshape(batch, -1)
+    worst = np.abs(got - ref).max(axis=1) / np.maximum(np.abs(ref).max(axis=1), 1e-30)
+    return {**label, "states_per_s": batch / sec, "seconds_per_call": sec, "compile_s": build_s, "trace_s": trace_s,
+            "nodes": traced.nodes, "build": kern.build_info, "worst_relative_vs_xla": float(worst.max()),
+            "temp_bytes": None, "flops_per_state": None}
+
+
 def _temp(compiled):
     try:
         return int(compiled.memory_analysis().temp_size_in_bytes)
@@ -152,7 +191,8 @@ def _flops(compiled, batch: int):
 
 
 def fused_rows(functions, dtypes, batches, repeats: int) -> list:
-    """``mjx.forward`` and ``mjx.step`` rows (when forward_dynamics is asked for) and the lanes rows."""
+    """``mjx.forward`` and ``mjx.step`` rows (when forward_dynamics is asked for), the lanes rows and the CUDA
+    kernel rows (:func:`measure_kernel`: skipped, with the reason, where there is no GPU or nvcc)."""
     rows = []
     for dtype in dtypes:
         for batch in batches:
@@ -162,6 +202,13 @@ def fused_rows(functions, dtypes, batches, repeats: int) -> list:
             for fn_name in functions:
                 rows.append(_guarded(measure_lanes, fn_name, batch, dtype, repeats,
                                      label=dict(function=fn_name, form="flops", batch=batch, dtype=dtype)))
+                rows.append(_guarded(measure_kernel, fn_name, batch, dtype, repeats,
+                                     label=dict(function=fn_name, form="flops", batch=batch, dtype=dtype)))
+    for r in rows:  # the kernel against mjx.forward at the same batch and dtype
+        ref = [x for x in rows if x["function"] == "mjx.forward" and x["batch"] == r["batch"]
+               and x["dtype"] == r["dtype"] and "states_per_s" in x]
+        if r.get("backend") == "kernel" and r["function"] == "forward_dynamics" and "states_per_s" in r and ref:
+            r["over_mjx_forward"] = r["states_per_s"] / ref[0]["states_per_s"]
     return rows
 
 

@@ -43,13 +43,25 @@ def run(args) -> int:
               f"{r['bare_env_steps_s']:>11.4g} {r['bare_state_env_steps_s']:>12.4g} {r['ratio_closed_bare']:>11.3f} "
               f"{r['compile_closed_s']:>9.1f} {_mb(r['temp_closed_bytes']):>8}")
     for r in rows:
+        if "fused_kernel_env_steps_s" in r:
+            print(f"fused kernel, batch {r['batch']}: {r['fused_kernel_env_steps_s']:.4g} env-steps/s "
+                  f"({r['fused_kernel_env_steps_s'] / r['closed_env_steps_s']:.2f}x closed MJX)")
+        elif "fused_kernel_error" in r:
+            print(f"fused kernel, batch {r['batch']}: not built ({r['fused_kernel_error']})")
         if "fused_lanes_env_steps_s" in r:
             ratio = r["fused_lanes_env_steps_s"] / r["closed_env_steps_s"]
             print(f"fused, batch {r['batch']}: xla {r['fused_xla_env_steps_s']:.4g} env-steps/s, lanes "
                   f"{r['fused_lanes_env_steps_s']:.4g} ({ratio:.2f}x closed MJX; "
                   f"{r['lanes_nodes']} scalar ops a period, compile {r['compile_fused_lanes_s']:.1f} s)")
-    for tune in (doc["tuning_iteration"], doc.get("tuning_iteration_fused")):
+    for tune in (doc["tuning_iteration"], doc.get("tuning_iteration_fused"), doc.get("tuning_iteration_kernel")):
         if not tune:
+            continue
+        if "error" in tune:
+            print(f"tuning iteration ({tune['plant']}): not built ({tune['error']})")
+            continue
+        if "tangents" in tune:
+            print(f"tuning iteration ({tune['plant']}, {tune['what']}): batch {tune['batch']} x {tune['tangents']} "
+                  f"tangents, {tune['steps']} steps: {tune['seconds']:.3g} s, first call {tune['compile_s']:.1f} s")
             continue
         print(f"tuning iteration ({tune['plant']}): batch {tune['batch']}, {tune['steps']} steps on "
               f"{tune['devices']} device(s): "

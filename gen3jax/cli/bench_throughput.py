@@ -19,7 +19,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--repeats", type=int, default=10, help="timed calls per point (median)")
     parser.add_argument("--no-native", action="store_true", help="skip the native backend and Pinocchio rows")
     parser.add_argument("--no-fused", action="store_true",
-                        help="skip the mjx.forward / mjx.step rows and the fused (lanes) rows")
+                        help="skip the mjx.forward / mjx.step rows and the fused (lanes, CUDA kernel) rows")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -37,12 +37,17 @@ def run(args) -> int:
     print(f"{'function':<18} {'form':<5} {'dtype':<8} {'batch':>9} {'states/s':>12} {'ms/call':>9} {'compile s':>10} "
           f"{'temp kB/state':>13} {'flops/state':>11}  backend")
     for r in rows:
-        if "error" in r:
-            print(f"{r['function']:<18} {r['form']:<5} {r['dtype']:<8} {r['batch']:>9d} {r['error']}")
+        if "error" in r or "skipped" in r:
+            what = r["error"] if "error" in r else f"{r.get('backend', '')} skipped: {r['skipped']}"
+            print(f"{r['function']:<18} {r['form']:<5} {r['dtype']:<8} {r['batch']:>9d} {what}")
             continue
         per_state = "-" if r["temp_bytes"] is None else f"{r['temp_bytes'] / r['batch'] / 1e3:.1f}"
         flops = "-" if r["flops_per_state"] is None else f"{r['flops_per_state']:.3g}"
         ratio = f", {r['over_pinocchio']:.2f}x Pinocchio" if "over_pinocchio" in r else ""
+        if "worst_relative_vs_xla" in r:
+            ratio += f", worst {r['worst_relative_vs_xla']:.1e} relative vs XLA"
+        if "over_mjx_forward" in r:
+            ratio += f", {r['over_mjx_forward']:.2f}x mjx.forward"
         print(
             f"{r['function']:<18} {r['form']:<5} {r['dtype']:<8} {r['batch']:>9d} {r['states_per_s']:>12.3e} "
             f"{r['seconds_per_call'] * 1e3:>9.3f} {r['compile_s']:>10.2f} {per_state:>13} {flops:>11}  "

@@ -97,6 +97,9 @@ def register(subparsers) -> None:
                    help=f"randomised draws of the judge's benches, 0-{MAX_JUDGE_DRAWS} (default "
                         f"{JUDGE_DRAWS}; 0 with --quick)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--plant", choices=("mjx", "fused"), default="mjx",
+                   help="the training rollouts' plant: mjx (mjx.step, default) or fused (gen3jax's own dynamics, "
+                        "contact-free); the validation stays on MJX")
     add_payload_options(p)
     add_calibration_option(p)
     p.set_defaults(func=_tune)
@@ -122,6 +125,9 @@ def register(subparsers) -> None:
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.add_argument("--plots", type=pathlib.Path, default=None, metavar="FOLDER",
                    help="write PNG plots to this folder")
+    r.add_argument("--plant", choices=("mjx", "fused"), default="mjx",
+                   help="the batched rollouts' plant: mjx (mjx.step, default) or fused (gen3jax's own dynamics, "
+                        "contact-free); --rollouts mjx only")
     add_payload_options(r)
     add_calibration_option(r)
     r.set_defaults(func=_recover)
@@ -233,7 +239,7 @@ def _tune(args: argparse.Namespace) -> int:
 
         try:
             results = run(config, out, resume=args.resume, progress=not args.json, log=log, model=model,
-                          quick=args.quick, calibration=cal)
+                          quick=args.quick, calibration=cal, plant=args.plant)
         except CheckpointMismatchError as err:  # refused before anything is computed or written
             raise CommandError(str(err)) from None
         if args.judge or (cal is not None and not args.no_judge):
@@ -254,6 +260,8 @@ def _tune(args: argparse.Namespace) -> int:
 
 
 def _recover(args: argparse.Namespace) -> int:
+    if args.plant != "mjx" and args.rollouts == "cpu":
+        raise CommandError(f"--plant {args.plant}: --rollouts cpu runs the SimArm's own MuJoCo step")
     if args.plots is not None:
         output_folder(args.plots, "--plots")
     payload(args)  # a bad --tool / --payload-kg before anything is computed
@@ -282,8 +290,13 @@ def _recover(args: argparse.Namespace) -> int:
         mode = kind
     eps = {} if args.eps is None else {"eps": args.eps}
     model = payload_model(args)
+    if args.rollouts == "mjx":
+        from gen3jax.sim.mjx_rollout import plant_line
+
+        print(plant_line(args.plant), file=sys.stderr)
     result = recovery.run_study(model, n=args.n, seed=args.seed, dist=dist, mode=mode, gains=gains,
-                                backend=args.rollouts, calibration=_plant_calibration(args, model), **eps)
+                                backend=args.rollouts, calibration=_plant_calibration(args, model),
+                                physics=args.plant, **eps)
     if args.plots is not None:
         for path in recovery.plots(result, args.plots):
             print(f"wrote {path}", file=sys.stderr if args.json else sys.stdout)

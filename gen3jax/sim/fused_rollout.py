@@ -9,7 +9,8 @@ integrator (the damping implicit). Here the same period is
     \ddot q = (M(q) + \mathrm{diag}(a + h d))^{-1} (\tau - C(q, \dot q)\dot q - G(q) - d \dot q), \quad
     \dot q' = \dot q + h \ddot q, \quad q' = q + h \dot q'
 
-(:func:`gen3jax.dynamics.mass_matrix_and_bias`, a Cholesky solve; semi-implicit Euler as MuJoCo's),
+(:func:`gen3jax.sim.mjx_rollout.euler_step`: :func:`gen3jax.dynamics.mass_matrix_and_bias`, a Cholesky solve;
+semi-implicit Euler as MuJoCo's; the MJX rollout runs the same step on a plant of ``physics="fused"``),
 followed by exactly what :func:`gen3jax.sim.mjx_rollout.physics_step` does (a calibrated plant's feedback latency
 on every scenario's delay, :func:`gen3jax.sim.mjx_rollout.with_plant_latency`, as the MJX rollout): the push,
 the plant cycle :func:`gen3jax.sim.plant.sim_cycle` (servo, sensors, delay line, hand) and, every ``divisor``
@@ -47,9 +48,7 @@ import functools
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 
-from gen3jax import dynamics
 from gen3jax.sim import mjx_rollout
 from gen3jax.sim.mjx_rollout import Carry, Plant, RolloutConfig
 from gen3jax.sim.plant import O_F, O_GRIP, O_P_H, O_P_T, O_TAU, Record
@@ -57,8 +56,6 @@ from gen3jax.sim.scenarios import Scenarios
 from gen3jax.types import N_JOINTS, Gen3jaxError
 
 ENGINES = ("xla", "lanes", "kernel")
-FORM = "flops"
-"""The dynamics formulation of the fused plant (:data:`gen3jax.dynamics.FORMS`; fewer operations per state)."""
 
 
 class FusedRolloutError(Gen3jaxError, ValueError):
@@ -68,17 +65,6 @@ class FusedRolloutError(Gen3jaxError, ValueError):
 class KernelFallback(UserWarning):
     """Issued when the ``"kernel"`` engine cannot be built here and the ``"xla"`` form runs instead (the message
     is the one-line reason)."""
-
-
-def euler_step(plant: Plant, q, qd, tau):
-    """One semi-implicit Euler period of the contact-free arm: ``(q', qd', qdd)``, each (7,) [rad, rad/s,
-    rad/s^2], from joint positions ``q``, speeds ``qd`` and applied torque ``tau`` [N m] (module docstring)."""
-    M, b = dynamics.mass_matrix_and_bias(plant.model, q, qd, form=FORM)
-    damping = jnp.asarray(plant.mjx_model.dof_damping, M.dtype)  # a calibrated twin's viscous friction, else 0
-    M = M + jnp.diag(plant.armature + plant.dt * damping)  # MuJoCo's Euler: the damping implicit
-    qdd = jsl.cho_solve(jsl.cho_factor(M, lower=True), jnp.asarray(tau, M.dtype) - b - damping * qd)
-    qd1 = qd + plant.dt * qdd
-    return q + plant.dt * qd1, qd1, qdd
 
 
 def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry, k, noise=None):
@@ -91,7 +77,7 @@ def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry,
     tau = carry.out[O_TAU] + mjx_rollout.push_torque(model, scn.push, t, carry.qpos)
     if scn.load is not None:
         tau = tau + mjx_rollout.push_torque(model, scn.load, t, carry.qpos)
-    q, qd, qdd = euler_step(plant, carry.qpos, carry.qvel, tau)
+    q, qd, qdd = mjx_rollout.euler_step(plant, carry.qpos, carry.qvel, tau)
     noise = mjx_rollout._noise(cfg, scn, k + 1, dtype) if noise is None else noise
     sim, out = mjx_rollout._cycle(plant, cfg, mjx_rollout.sim_params(plant, scn), carry.sim, t + plant.dt, 0.0, q,
                                   qd, qdd, jnp.zeros(N_JOINTS, dtype), carry.cmd, carry.torque_mode, noise)
@@ -138,35 +124,59 @@ def rollout_batch(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, gains
 _PROGRAMS: dict = {}
 
 
+def plant_key(plant: Plant) -> str:
+    """A key of the plant's value (its tree structure, static fields and every leaf's dtype, shape and bytes): the
+    traces below fold the plant's numbers in as constants, so they are cached by value, never by object id."""
+    import hashlib
+
+    import numpy as np
+
+    leaves, tree = jax.tree.flatten(plant)
+    h = hashlib.sha256(str(tree).encode())
+    for x in leaves:
+        a = np.asarray(x)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _structure_key(tree) -> tuple:
+    structure = jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x).name), tree)
+    return str(jax.tree.structure(structure)), tuple(jax.tree.leaves(structure))
+
+
+def _one_record(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios) -> tuple:
+    """``(gains, scenario, Carry)`` of zeros in the shapes and dtypes of one record (no batch axis): what a
+    period is traced on, so one trace serves every value the caller runs."""
+    def zeros(x):
+        return jnp.zeros(jnp.shape(x), jnp.result_type(x))
+
+    gains = jax.tree.map(zeros, gains)
+    scn1 = jax.tree.map(lambda x: zeros(x)[0], scn)
+    shapes = jax.eval_shape(lambda s: mjx_rollout.init_carry(plant, cfg, gains, s), scn1)
+    return gains, scn1, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+
 def lanes_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios):
     """The :class:`gen3jax.native.lanes.Program` of one control period of one scenario: inputs (gains, scenario,
-    Carry, k0, noise (divisor, 14)), output the Carry. Traced once per plant object, config and argument
-    structure (shapes and dtypes) in a process; call it outside ``jax.jit`` (the plant's numbers become the
-    graph's constants), as :func:`simulate` and :func:`final_sensitivities` do."""
+    Carry, k0, noise (divisor, 14)), output the Carry. Traced once per plant value (:func:`plant_key`), config
+    and argument structure (shapes and dtypes) in a process; call it outside ``jax.jit`` (the plant's numbers
+    become the graph's constants), as :func:`simulate` and :func:`final_sensitivities` do."""
     from gen3jax.native import lanes
 
     if cfg.record:
         raise FusedRolloutError("fused rollout: the lanes engine returns the final state only (record=False)")
     cfg, scn = mjx_rollout.with_plant_latency(plant, cfg, scn)
-
-    def example(x):  # zeros of one record's shape: the program is traced once, whatever traces the caller runs
-        return jnp.zeros(jnp.shape(x), jnp.result_type(x))
-
-    gains = jax.tree.map(example, gains)
-    scn1 = jax.tree.map(lambda x: example(x)[0], scn)
-    shapes = jax.eval_shape(lambda s: mjx_rollout.init_carry(plant, cfg, gains, s), scn1)
-    carry1 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-    structure = jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x).name), (gains, scn1, carry1))
-    key = (id(plant), cfg, str(jax.tree.structure(structure)), tuple(jax.tree.leaves(structure)))
+    gains, scn1, carry1 = _one_record(plant, cfg, gains, scn)
+    key = (plant_key(plant), cfg, _structure_key((gains, scn1, carry1)))
     entry = _PROGRAMS.get(key)
     if entry is None:
         def period(gains, scn, carry, k0, noise):
             return control_period(plant, cfg, gains, scn, carry, k0, noise)[0]
 
         noise = jnp.zeros((cfg.divisor, 2 * N_JOINTS), plant.model.dtype)
-        # the plant is kept with its program, so its id is not reused while the entry lives
-        entry = _PROGRAMS[key] = (plant, lanes.program(period, gains, scn1, carry1, jnp.int32(0), noise))
-    return entry[1]
+        entry = _PROGRAMS[key] = lanes.program(period, gains, scn1, carry1, jnp.int32(0), noise)
+    return entry
 
 
 def rollout_lanes(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, program=None) -> Carry:
@@ -235,7 +245,7 @@ _KERNEL_TRACES: dict = {}
 def kernel_trace(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, tangents: bool = False) -> tuple:
     """``(traced, loop)`` of the closed loop for :func:`gen3jax.native.cuda.kernel`: the period of
     :func:`_kernel_period` as a scalar graph, the Carry (and its tangents) fed back, the counter k0 = p * divisor,
-    the sensor noise streamed per period. Traced once per plant object, config and argument structure in a
+    the sensor noise streamed per period. Traced once per plant value, config and argument structure in a
     process; call outside ``jax.jit``."""
     from gen3jax.native import cuda
     from gen3jax.native.api import trace_graph
@@ -246,15 +256,8 @@ def kernel_trace(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, tangen
     # a period does not depend on the horizon, the chunks or remat: one kernel serves every horizon
     cfg = dataclasses.replace(cfg, n_steps=cfg.divisor, chunk=None, remat=False)
 
-    def example(x):
-        return jnp.zeros(jnp.shape(x), jnp.result_type(x))
-
-    gains = jax.tree.map(example, gains)
-    scn1 = jax.tree.map(lambda x: example(x)[0], scn)
-    shapes = jax.eval_shape(lambda s: mjx_rollout.init_carry(plant, cfg, gains, s), scn1)
-    carry1 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-    structure = jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x).name), (gains, scn1, carry1))
-    key = (id(plant), cfg, tangents, str(jax.tree.structure(structure)), tuple(jax.tree.leaves(structure)))
+    gains, scn1, carry1 = _one_record(plant, cfg, gains, scn)
+    key = (plant_key(plant), cfg, tangents, _structure_key((gains, scn1, carry1)))
     entry = _KERNEL_TRACES.get(key)
     if entry is None:
         noise = jnp.zeros((cfg.divisor, 2 * N_JOINTS), plant.model.dtype)
@@ -270,9 +273,8 @@ def kernel_trace(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, tangen
         traced = trace_graph(_kernel_period(plant, cfg, tangents), *args)
         loop = cuda.Loop(feedback=tuple((j, first + j) for j in range(n_state)), counter=first + n_state,
                          counter_step=cfg.divisor, stream=first + n_state + 1)
-        # the plant is kept with its trace, so its id is not reused while the entry lives
-        entry = _KERNEL_TRACES[key] = (plant, (traced, loop))
-    return entry[1]
+        entry = _KERNEL_TRACES[key] = (traced, loop)
+    return entry
 
 
 def kernel_program(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, tangents: bool = False):

@@ -64,13 +64,14 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 import mujoco
 import numpy as np
 
 with contextlib.redirect_stdout(io.StringIO()):  # mjx prints "Failed to import warp" (not used here): dropped
     from mujoco import mjx
 
-from gen3jax import kinematics, types
+from gen3jax import dynamics, kinematics, types
 from gen3jax.control.law import ControllerState
 from gen3jax.control.observer import ZeroingParams
 from gen3jax.control.step import ControllerConfig, controller_step, init_state
@@ -106,7 +107,7 @@ from gen3jax.types import N_JOINTS, Gen3jaxError
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["model", "mjx_model", "data0", "servo", "armature", "sensor_offset"],
-    meta_fields=["dt", "latency"],
+    meta_fields=["dt", "latency", "physics"],
 )
 @dataclasses.dataclass(frozen=True)
 class Plant:
@@ -127,6 +128,15 @@ class Plant:
     """Physics period [s]."""
     latency: int = 0
     """Feedback latency [physics periods] added to every scenario's delay (a calibration's); static."""
+    physics: str = "mjx"
+    """What advances the arm each period (static, :data:`PHYSICS`): ``"mjx"``, ``mjx.step``; ``"fused"``,
+    :func:`euler_step` on gen3jax's own dynamics (the contact-free arm, no constraint solver)."""
+
+
+PHYSICS = ("mjx", "fused")
+"""The plants a rollout can run on (:attr:`Plant.physics`; ``--plant`` of tune, recover and bench scale)."""
+FUSED_FORM = "flops"
+"""The dynamics formulation of the fused plant (:data:`gen3jax.dynamics.FORMS`; fewer operations per state)."""
 
 
 MAX_TWIN_LATENCY = 20
@@ -136,6 +146,20 @@ cycle by cycle (:func:`init_carry`), so compile time grows with it; the SimArm's
 
 class PlantCalibrationError(Gen3jaxError, ValueError):
     """A calibration the MJX plant cannot take (one line)."""
+
+
+class PlantChoiceError(Gen3jaxError, ValueError):
+    """A plant that does not exist or cannot take the options asked (fused with constraints): one line."""
+
+
+def plant_line(physics: str) -> str:
+    """The one line a command prints to say which plant its rollouts run on (``physics``: :data:`PHYSICS`)."""
+    if physics == "mjx":
+        return "plant: mjx (mjx.step, the reference)"
+    if physics == "fused":
+        return ("plant: fused (gen3jax's dynamics in the XLA rollout: records and reverse-mode gradients; the "
+                "CUDA kernel engine gives final states only, so it runs in bench scale's rows)")
+    raise PlantChoiceError(f"plant: must be one of {', '.join(PHYSICS)}, got {physics!r}")
 
 
 def plant_options(cal, model: Model) -> dict:
@@ -166,7 +190,7 @@ def plant_options(cal, model: Model) -> dict:
 
 def make_plant(model: Model, *, armature=ARMATURE, servo: servo_model.ServoParams | None = None,
                integrator: str | None = None, limits: bool = False, damping=0.0, frictionloss=0.0, latency: int = 0,
-               sensor_offset=0.0, calibration=None) -> Plant:
+               sensor_offset=0.0, calibration=None, physics: str = "mjx") -> Plant:
     """The MJX plant of ``model`` (module docstring), in the model's dtype.
 
     ``limits=False`` (default): differentiable, no constraints, Euler. ``limits=True``: the evaluation
@@ -174,11 +198,17 @@ def make_plant(model: Model, *, armature=ARMATURE, servo: servo_model.ServoParam
     through the constraint solver fails or gives NaN). ``damping`` [N m s/rad], ``frictionloss`` [N m] (only
     with ``limits=True``), ``latency`` [periods] and ``sensor_offset`` [N m]: :class:`Plant`.
     ``calibration``: the twin of a :class:`gen3jax.calibration.file.Calibration` (:func:`plant_options`; it
-    replaces those arguments and ``servo``).
+    replaces those arguments and ``servo``). ``physics``: :attr:`Plant.physics` (``"fused"`` only without
+    ``limits``: it has no constraint solver).
 
     Raises:
       PlantCalibrationError: a calibration the plant cannot take (:func:`plant_options`).
+      PlantChoiceError: an unknown ``physics``, or ``"fused"`` with ``limits=True``.
     """
+    if physics not in PHYSICS:
+        raise PlantChoiceError(f"plant: must be one of {', '.join(PHYSICS)}, got {physics!r}")
+    if physics == "fused" and limits:
+        raise PlantChoiceError("plant: the fused plant has no constraint solver (limits=True needs mjx)")
     if calibration is not None:
         opts = plant_options(calibration, model)
         servo, latency, armature, damping = opts["servo"], opts["latency"], opts["armature"], opts["damping"]
@@ -204,6 +234,7 @@ def make_plant(model: Model, *, armature=ARMATURE, servo: servo_model.ServoParam
         armature=jnp.asarray(mj.dof_armature, dtype),
         sensor_offset=jnp.broadcast_to(jnp.asarray(sensor_offset, dtype), (N_JOINTS,)),
         latency=int(latency),
+        physics=physics,
     )
 
 
@@ -376,18 +407,43 @@ def init_carry(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios) -> Carry
     return Carry(qpos=q0, qvel=zero, sim=state, out=out, ctrl=ctrl, cmd=zero, torque_mode=speed)
 
 
+def euler_step(plant: Plant, q, qd, tau):
+    r"""One semi-implicit Euler period of the contact-free arm on gen3jax's dynamics: ``(q', qd', qdd)``, each (7,)
+    [rad, rad/s, rad/s^2], from joint positions ``q``, speeds ``qd`` and applied torque ``tau`` [N m]:
+    :math:`\ddot q = (M + \mathrm{diag}(a + h d))^{-1}(\tau - C\dot q - G - d\dot q)`, then
+    :math:`\dot q' = \dot q + h\ddot q`, :math:`q' = q + h\dot q'` (rotor inertia ``a``, viscous damping ``d``
+    implicit: MuJoCo's Euler on the MJX plant; a Cholesky solve)."""
+    M, b = dynamics.mass_matrix_and_bias(plant.model, q, qd, form=FUSED_FORM)
+    damping = jnp.asarray(plant.mjx_model.dof_damping, M.dtype)  # a calibrated twin's viscous friction, else 0
+    M = M + jnp.diag(plant.armature + plant.dt * damping)  # MuJoCo's Euler: the damping implicit
+    qdd = jsl.cho_solve(jsl.cho_factor(M, lower=True), jnp.asarray(tau, M.dtype) - b - damping * qd)
+    qd1 = qd + plant.dt * qdd
+    return q + plant.dt * qd1, qd1, qdd
+
+
+def advance(plant: Plant, q, qd, tau):
+    """One period of the plant's physics (:attr:`Plant.physics`): ``(q', qd', qdd, passive torque)``, each (7,),
+    in the model's dtype (``mjx.step`` under float64 on returns float64 from a float32 model: cast back)."""
+    dtype = plant.model.dtype
+    if plant.physics == "fused":
+        q1, qd1, qdd = euler_step(plant, q, qd, tau)
+        return q1, qd1, qdd, jnp.zeros(N_JOINTS, dtype)
+    d = mjx.step(plant.mjx_model, plant.data0.replace(qpos=q, qvel=qd, qfrc_applied=tau))
+    return tuple(jnp.asarray(x, dtype) for x in (d.qpos, d.qvel, d.qacc, d.qfrc_passive))
+
+
 def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry, k):
     """One physics period from time k dt (k: int, the period index): ``(carry, record)``."""
     t = k * plant.dt
     tau = carry.out[O_TAU] + push_torque(plant.model, scn.push, t, carry.qpos)
     if scn.load is not None:  # an unknown tool's weight
         tau = tau + push_torque(plant.model, scn.load, t, carry.qpos)
-    d = mjx.step(plant.mjx_model, plant.data0.replace(qpos=carry.qpos, qvel=carry.qvel, qfrc_applied=tau))
+    q, qd, qacc, passive = advance(plant, carry.qpos, carry.qvel, tau)
     dtype = plant.model.dtype
-    sim, out = _cycle(plant, cfg, sim_params(plant, scn), carry.sim, t + plant.dt, 0.0, d.qpos, d.qvel, d.qacc,
-                      d.qfrc_passive, carry.cmd, carry.torque_mode, _noise(cfg, scn, k + 1, dtype))
-    carry = carry._replace(qpos=d.qpos, qvel=d.qvel, sim=sim, out=out)
-    rec = Record(q=d.qpos, qd=d.qvel, W_p_T=out[O_P_T], W_p_H=out[O_P_H], W_F=out[O_F], grip=out[O_GRIP],
+    sim, out = _cycle(plant, cfg, sim_params(plant, scn), carry.sim, t + plant.dt, 0.0, q, qd, qacc,
+                      passive, carry.cmd, carry.torque_mode, _noise(cfg, scn, k + 1, dtype))
+    carry = carry._replace(qpos=q, qvel=qd, sim=sim, out=out)
+    rec = Record(q=q, qd=qd, W_p_T=out[O_P_T], W_p_H=out[O_P_H], W_F=out[O_F], grip=out[O_GRIP],
                  cmd=carry.cmd) if cfg.record else None
     return carry, rec
 

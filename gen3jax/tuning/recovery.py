@@ -73,14 +73,16 @@ def controller_for(model: Model, mode: str, gains=None, inertia: str = "diagonal
 
 def rollout_records(model: Model, dist: sim_scenarios.ScenarioDist, scn: sim_scenarios.Scenarios, gains,
                     config_for, *, backend: str = "mjx", noise: bool = True, plant: mjx_rollout.Plant | None = None,
-                    calibration=None):
+                    calibration=None, physics: str = "mjx"):
     """Records of every scenario (numpy, leading axes scenario and time), grouped by rate divisor.
 
     ``backend="mjx"``: one sharded, batched rollout per divisor over every visible device;
     ``"cpu"``: the SimArm, scenario by scenario (:func:`gen3jax.tuning.evaluate.cpu_rollout`).
     ``calibration``: both run that calibration's twin (``model``: the calibrated arm); ``plant``, when given, is
-    used as it is.
+    used as it is; else ``physics`` picks it (:data:`gen3jax.sim.mjx_rollout.PHYSICS`; mjx backend only).
     """
+    if backend == "cpu" and physics != "mjx":
+        raise mjx_rollout.PlantChoiceError(f"plant {physics!r}: the cpu backend runs the SimArm's own MuJoCo step")
     n_steps = round(dist.horizon_s / DT)
     out = [None] * scn.n
     for divisor, idx in sim_scenarios.by_divisor(scn).items():
@@ -92,7 +94,7 @@ def rollout_records(model: Model, dist: sim_scenarios.ScenarioDist, scn: sim_sce
             recs = [evaluate.cpu_rollout(model, cfg, gains, part, i, step=step, calibration=calibration)
                     for i in range(part.n)]
         elif backend == "mjx":
-            plant = mjx_rollout.make_plant(model, calibration=calibration) if plant is None else plant
+            plant = mjx_rollout.make_plant(model, calibration=calibration, physics=physics) if plant is None else plant
             mesh = sharding.batch_mesh()
             padded, n = sharding.pad(part, mesh.size)
             _, rec = mjx_rollout.simulate(sharding.replicate(plant, mesh), cfg, sharding.replicate(gains, mesh),
@@ -116,15 +118,15 @@ def score_rollouts(model: Model, scn: sim_scenarios.Scenarios, rec, eps: float =
 
 def run_study(model: Model, *, n: int = 64, seed: int = 0, dist: sim_scenarios.ScenarioDist = RECOVERY_DIST,
               mode: str = DEFAULT_LAW, gains=None, backend: str = "mjx", eps: float = figures.RECOVERY_EPS_M,
-              noise: bool = True, calibration=None) -> StudyResult:
+              noise: bool = True, calibration=None, physics: str = "mjx") -> StudyResult:
     """Draw, simulate and score a study (module docstring); ``calibration``: on that calibration's twin
-    (:func:`rollout_records`; ``model``: the calibrated arm)."""
+    (:func:`rollout_records`; ``model``: the calibrated arm); ``physics``: the rollouts' plant (mjx, fused)."""
     if not (math.isfinite(eps) and eps > 0):
         raise ValueError(f"eps: must be a positive distance [m], got {eps!r}")
     scn = sim_scenarios.sample(dist, n, seed, model)
     gains, config_for = controller_for(model, mode, gains)
     rec = rollout_records(model, dist, scn, gains, config_for, backend=backend, noise=noise,
-                          calibration=calibration)
+                          calibration=calibration, physics=physics)
     m = score_rollouts(model, scn, rec, eps)
     m["push_force_n"] = np.asarray(scn.push.force_n, float)
     m["push_link"] = np.asarray(scn.push.link)

@@ -91,7 +91,7 @@ class _Stage:
 
 
 def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = True, log=print, model=None,
-        quick: bool = False, calibration=None) -> dict:
+        quick: bool = False, calibration=None, plant: str = "mjx") -> dict:
     """A tuning run (module docstring); returns the results dict also written to ``results.json``.
 
     ``model``: the arm (default ``gen3()``), a declared tool included: the plant and the controller both
@@ -99,7 +99,8 @@ def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = T
     smoke run (``gen3jax tune --quick``), recorded as ``"quick": true`` in ``results.json``. ``calibration``: a
     :class:`gen3jax.calibration.file.Calibration`; the training and evaluation plants and the CPU check are its
     twin (``mjx_rollout.make_plant(model, calibration=...)``; ``model``: the calibrated arm), its arm and date
-    recorded in ``results.json``.
+    recorded in ``results.json``. ``plant``: the training plant's physics (:data:`gen3jax.sim.mjx_rollout.PHYSICS`;
+    the validation stays on the MJX evaluation plant), said in one line of ``log`` and in ``results.json``.
 
     Raises:
       gen3jax.tuning.checkpoint.CheckpointMismatchError: ``resume`` with a checkpoint in ``out_dir``
@@ -127,7 +128,9 @@ def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = T
     pools = _pools(config, model, config.problem.seed, config.problem.n_train, mesh.size)
     pools_s = tuple(sharding.shard(p, mesh) for p in pools)
     one = len(problems) == 1
-    plant = mjx_rollout.make_plant(model, calibration=calibration)  # a calibration: its twin
+    physics = plant
+    plant = mjx_rollout.make_plant(model, calibration=calibration, physics=physics)  # a calibration: its twin
+    log(mjx_rollout.plant_line(physics))
     stage = _Stage(config, model, out, writer, base, sharding.replicate(plant, mesh),
                    sharding.replicate(base, mesh), problems[0] if one else problems, pools_s[0] if one else pools_s,
                    [1.0 / (int(d) * DT) for d in config.problem.scenarios.divisors], progress, log, calibration)
@@ -136,7 +139,7 @@ def run(config: TuneConfig, out_dir, *, resume: bool = False, progress: bool = T
         f"{list(config.problem.scenarios.divisors)}), {mesh.size} device(s), {config.optimizer.iterations} iterations")
     t0 = time.perf_counter()
     hist = _gradient(stage, checkpoint if writer else None, resume, checkpoint_config, batch)
-    results = dict(config=config.to_dict(), **({"quick": True} if quick else {}), devices=mesh.size,
+    results = dict(config=config.to_dict(), **({"quick": True} if quick else {}), devices=mesh.size, plant=physics,
                    device=str(jax.devices()[0].device_kind),
                    adam=dict(_history(hist, time.perf_counter() - t0), optimizer=config.optimizer.method))
     if calibration is not None:  # the twin it was tuned on
