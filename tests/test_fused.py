@@ -409,3 +409,26 @@ def test_recovery_rollouts_on_the_fused_plant_match_mjx_float64():
         a, r = np.asarray(getattr(got, name)), np.asarray(getattr(ref, name))
         assert a.shape == r.shape == (2, 600, 7)
         assert rel(a, r) < 1e-8, (name, rel(a, r))
+
+
+def test_the_kernel_row_of_bench_throughput_says_why_it_is_skipped_on_a_cpu(capsys, monkeypatch):
+    """On a CPU the CUDA kernel row of ``bench throughput`` is one row that says why it did not run (no GPU),
+    and the table prints it as one line; nothing is traced or built for it."""
+    from gen3jax.bench import throughput
+    from gen3jax.cli.bench_throughput import run as print_rows
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("the CPU's answer")
+    row = throughput.measure_kernel("forward_dynamics", 4, "float32", 1)
+    assert row == {"function": "forward_dynamics", "form": "flops", "batch": 4, "dtype": "float32",
+                   "backend": "kernel", "skipped": "no GPU (the CUDA kernel row runs on a GPU only)"}
+
+    class Args:
+        functions, form, dtype, batch, repeats = ["forward_dynamics"], ["flops"], ["float32"], [4], 1
+        no_native, no_fused, json = True, False, False
+
+    monkeypatch.setattr(throughput, "collect", lambda *a, **k: {"device": "cpu:cpu", "jax": "-", "rows": [row]})
+    assert print_rows(Args()) == 0
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert last.startswith("forward_dynamics") and last.endswith(
+        " 4 kernel skipped: no GPU (the CUDA kernel row runs on a GPU only)"), last

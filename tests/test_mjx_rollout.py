@@ -209,3 +209,25 @@ def test_whole_use_scenarios_match_run_loop(setup):
     plain = scn._replace(load=None, servo_lag=None, sensor_offset=None)
     _, rec0 = mjx_rollout.simulate(plant, CFG, gains, plain)
     assert np.abs(np.asarray(rec0.q) - np.asarray(rec.q)).max() > 1e-4
+
+
+@pytest.mark.slow
+def test_a_float32_rollout_runs_with_float64_on(setup):
+    """A float32 plant's closed loop with ``jax_enable_x64`` on (this suite's setting): ``mjx.step`` returns float64
+    there from a float32 model, and the rollout casts it back, so the scan's carry keeps float32 (it failed with
+    "scan body ... carry.qpos float32[7] ... float64[7]" before). Its records match the float64 rollout of the same
+    scenarios to 1e-4 of their largest entry over 20 periods (float32 rounding, ~1e-7, carried by the closed loop;
+    measured below)."""
+    if not jax.config.jax_enable_x64:
+        pytest.skip("float64 is off")
+    model, plant, gains = setup
+    m32 = gen3(dtype=jnp.float32)
+    scn = scenarios.sample(SMALL, 2, 0, model)
+    cfg = mjx_rollout.RolloutConfig(n_steps=20, max_delay=3)
+    _, ref = mjx_rollout.simulate(plant, cfg, gains, scn)
+    scn32 = jax.tree.map(lambda x: x.astype(jnp.float32) if x.dtype == jnp.float64 else x, scn)
+    carry, rec = mjx_rollout.simulate(mjx_rollout.make_plant(m32), cfg, default_gains(m32), scn32)
+    assert carry.qpos.dtype == rec.q.dtype == rec.cmd.dtype == jnp.float32
+    for name in ("q", "qd", "cmd"):
+        a, r = np.asarray(getattr(rec, name), np.float64), np.asarray(getattr(ref, name))
+        assert np.abs(a - r).max() <= 1e-4 * np.abs(r).max(), (name, np.abs(a - r).max() / np.abs(r).max())

@@ -137,13 +137,24 @@ def measure_mjx(which: str, batch: int, dtype: str, repeats: int, seed: int = 0)
             "temp_bytes": _temp(compiled), "flops_per_state": _flops(compiled, batch)}
 
 
+def kernel_trace(fn_name: str, dtype: str, form: str = "flops"):
+    """The :class:`gen3jax.native.api.Traced` scalar graph of one state of ``fn_name`` (its arguments (7,) each)
+    that :func:`measure_kernel` builds (a script can build the same kernel ahead, with nvcc and no GPU)."""
+    from gen3jax.native.api import trace_graph
+
+    m = model.gen3(dtype=jnp.dtype(dtype))
+    f = FUNCTIONS[fn_name]
+    n_args = NATIVE_ARGS[fn_name]
+    zero = np.zeros(7, np.dtype(dtype))
+    return trace_graph(lambda *a: f(m, *(a + (zero,) * (3 - n_args)), form), *(zero,) * n_args)
+
+
 def measure_kernel(fn_name: str, batch: int, dtype: str, repeats: int, seed: int = 0, form: str = "flops") -> dict:
     """Median states/s of the function's scalar graph as one CUDA kernel (:func:`gen3jax.native.cuda.kernel`, one
     thread a state), on-device data, trace and build apart; its worst relative difference from :func:`measure`'s
     XLA function on the same states (``worst_relative_vs_xla``: max over states of the max entry error over the
     state's largest |entry|). On a CPU, or where nvcc cannot build it, the row's ``skipped`` says why (one line)."""
     from gen3jax.native import cuda
-    from gen3jax.native.api import trace_graph
 
     label = {"function": fn_name, "form": form, "batch": batch, "dtype": dtype, "backend": "kernel"}
     if cuda.platform() != "cuda":
@@ -151,9 +162,8 @@ def measure_kernel(fn_name: str, batch: int, dtype: str, repeats: int, seed: int
     m = model.gen3(dtype=jnp.dtype(dtype))
     f = FUNCTIONS[fn_name]
     n_args = NATIVE_ARGS[fn_name]
-    zero = np.zeros(7, np.dtype(dtype))
     t0 = time.perf_counter()
-    traced = trace_graph(lambda *a: f(m, *(a + (zero,) * (3 - n_args)), form), *(zero,) * n_args)
+    traced = kernel_trace(fn_name, dtype, form)
     trace_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     try:

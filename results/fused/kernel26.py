@@ -5,8 +5,9 @@ From the repository root, with the cp312 wheels installed::
     PYTHONPATH=$PWD python results/fused/kernel26.py              # on the GPU: rows to $OUT/kernel.jsonl
     PYTHONPATH=$PWD python results/fused/kernel26.py --prebuild   # no GPU: trace, nvcc into the cache only
 
-Kernels (float32 unless said): forward dynamics (``flops`` form, one thread a state); the joint-space law's closed
-loop of ``bench scale``/``lanes26.py`` (default ScenarioDist, 500 periods, batch 256 and 4096) in float32 and
+Kernels (float32 unless said; the forward-dynamics kernel and every MJX reference are ``kernel26_ref.py``'s, in a
+process with float64 off, whose final states this one compares with through ``KERNEL_REFS``): the joint-space law's
+closed loop of ``bench scale``/``lanes26.py`` (default ScenarioDist, 500 periods, batch 256 and 4096) in float32 and
 float64; the Cartesian law's closed loop of ``configs/tune_gpu.json`` (256 scenarios x 2500 periods) with its 11
 forward tangents (one thread a scenario and a tangent). Each timing is the median of 3 calls after a first
 (compile) call; MJX rows at the tuning size once. ``--prebuild`` traces the same periods and builds the CUDA
@@ -28,11 +29,9 @@ import jax.flatten_util  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gen3jax import dynamics  # noqa: E402
 from gen3jax.control.joint import default_gains  # noqa: E402
 from gen3jax.model import gen3  # noqa: E402
 from gen3jax.native import cuda  # noqa: E402
-from gen3jax.native.api import trace_graph  # noqa: E402
 from gen3jax.sim import fused_rollout, mjx_rollout, scenarios  # noqa: E402
 from gen3jax.tuning.config import TuneConfig  # noqa: E402
 
@@ -95,12 +94,9 @@ def scn_joint(m, batch, seed=0):
     return scenarios.sample(dist, batch, seed, m)._replace(divisor=jnp.ones(batch, jnp.int32))
 
 
-z7 = np.zeros(7, np.float32)
 t0 = time.perf_counter()
-fd_trace = (trace_graph(lambda q, qd, tau: dynamics.forward_dynamics(m32, q, qd, tau, form="flops"), z7, z7, z7),
-            cuda.Loop())
 ONLY = set(filter(None, os.environ.get("KERNEL_TRACES", "").split(",")))  # empty: every kernel
-traces = {"forward_dynamics_f32": fd_trace}
+traces = {}
 for name in ("float32", "float64"):
     if not ONLY or f"joint_loop_{name}" in ONLY:
         plant, cfg, g = joint[name]
@@ -156,28 +152,6 @@ def section(fn):
     except Exception as err:  # one section's failure is a row; the others still run
         emit(kind="error", section=fn.__name__, error=f"{type(err).__name__}: {str(err)[:400]}")
     return fn
-
-
-# --- forward dynamics, 1M states -------------------------------------------------------------------------------
-@section
-def forward_dynamics():
-    from gen3jax.bench import throughput
-
-    batch = 1 << 20
-    q, qd, tau = (jnp.asarray(x) for x in throughput._states(m32, batch, 0))
-    kfd = cuda.kernel(*fd_trace)
-    fd_kernel = jax.jit(lambda q, qd, tau: kfd.unpack(kfd(kfd.pack([q, qd, tau])))[0])
-    sec, first = timed(fd_kernel, q, qd, tau)
-    emit(kind="forward_dynamics_kernel", batch=batch, states_per_s=batch / sec, seconds=sec, first_call_s=first)
-    ref_fd = jax.jit(jax.vmap(lambda a, b, c: dynamics.forward_dynamics(m32, a, b, c, form="flops")))
-    emit(kind="forward_dynamics_kernel_vs_xla", batch=batch,
-         worst_relative=worst_rel(fd_kernel(q, qd, tau), ref_fd(q, qd, tau))[0])
-    for which in ("forward", "step"):
-        row = throughput.measure_mjx(which, batch, "float32", 3)
-        emit(kind=f"mjx.{which}", batch=batch, states_per_s=row["states_per_s"], seconds=row["seconds_per_call"],
-             compile_s=row["compile_s"])
-    row = throughput.measure("forward_dynamics", batch, "float32", 3, form="flops")
-    emit(kind="forward_dynamics_xla", batch=batch, states_per_s=row["states_per_s"], seconds=row["seconds_per_call"])
 
 
 # --- the closed loop, joint-space law, 500 periods ---------------------------------------------------------------
