@@ -48,7 +48,6 @@ import numpy as np
 from gen3jax.native import compiler, emit
 from gen3jax.native.api import Traced
 from gen3jax.native.errors import BuildError, CompileTimeout, NativeError
-from gen3jax.native.values import Node
 
 BLOCK = 128
 """Threads a block on the GPU."""
@@ -116,16 +115,7 @@ def source(traced: Traced, loop: Loop, name: str) -> str:
     layout = emit.Layout.of(traced.in_avals, traced.out_avals)
     _check(traced, loop, layout)
     nodes = traced.graph.nodes
-    offsets = [(s.group, s.offset) for s in layout.in_slots]
-
-    def ref(v, dtype):
-        if type(v) is Node:
-            if v.op == "in":
-                leaf, index = v.param
-                g, off = offsets[leaf]
-                return f"x{g}[{off + index}]"
-            return f"v{v.id}"
-        return emit.literal(v, dtype)
+    ref = emit.node_ref(layout)
 
     ins, outs = _ptr_params(layout, "const ")
     lines = [

@@ -215,14 +215,9 @@ def live_nodes(outputs) -> list:
     return order
 
 
-def source(graph, outputs, layout: Layout, name: str, live=None) -> str:
-    """The whole C file: prelude, then ``void name(const void *const *in, void *const *out)``.
-
-    ``outputs``: the flat output values (constants or plain nodes), in the order of ``layout.out_slots``;
-    ``live``: :func:`live_nodes` of them, if already computed.
-    """
-    nodes = graph.nodes
-    live = live_nodes(outputs) if live is None else live
+def node_ref(layout: Layout):
+    """``ref(value, dtype) -> str``: how the generated code names a value: an input node as its packed slot
+    (``x{group}[offset]``), any other node as ``v{id}``, a constant as its :func:`literal` in ``dtype``."""
     offsets = [(s.group, s.offset) for s in layout.in_slots]
 
     def ref(v, dtype):
@@ -233,6 +228,19 @@ def source(graph, outputs, layout: Layout, name: str, live=None) -> str:
                 return f"x{g}[{off + index}]"
             return f"v{v.id}"
         return literal(v, dtype)
+
+    return ref
+
+
+def source(graph, outputs, layout: Layout, name: str, live=None) -> str:
+    """The whole C file: prelude, then ``void name(const void *const *in, void *const *out)``.
+
+    ``outputs``: the flat output values (constants or plain nodes), in the order of ``layout.out_slots``;
+    ``live``: :func:`live_nodes` of them, if already computed.
+    """
+    nodes = graph.nodes
+    live = live_nodes(outputs) if live is None else live
+    ref = node_ref(layout)
 
     lines = [PRELUDE, f"void {name}(const void *const *in, void *const *out) {{"]
     for g, dt in enumerate(layout.in_groups):
