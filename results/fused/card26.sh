@@ -1,6 +1,7 @@
 #!/bin/bash
-# Issue 26's figures on one card, in one device call (part 1: everything but the Cartesian tangent kernel; part 2:
-# the tuning iteration, MJX and fused plants, then the tangent kernel). Run from the copy's root on the device:
+# Issue 26's figures on one card, in one device call (part 1: forward dynamics, the closed loops, parity, then the
+# tuning iteration on the MJX and fused plants in the time left; part 2: the tuning iteration, then the Cartesian
+# tangent kernel with its MJX reference). Run from the copy's root on the device:
 #   bash results/fused/card26.sh 1      (rows to $OUT/kernel.jsonl as they come; $OUT/refs.npz)
 # Needs the cp312 wheels in $WHL (default ../../.whl) and the prebuilt kernels in $PWD/.kcache.
 set -u
@@ -16,9 +17,12 @@ if [ "$part" = 1 ]; then
   KERNEL_REFS=$OUT/refs.npz KERNEL_TRACES=joint_loop_float32,joint_loop_float64 \
     KERNEL_SKIP=tune_iteration,tangents_vs_xla timeout 200 python results/fused/kernel26.py 2>&1 | tail -n 40 \
     > $OUT/kernel_loop.log
+  left=$((570 - SECONDS))
+  [ $left -gt 30 ] && timeout $left python results/fused/kernel26_ref.py tune 2>&1 | tail -n 40 > $OUT/ref_tune.log
 else
   timeout 330 python results/fused/kernel26_ref.py tune 2>&1 | tail -n 40 > $OUT/ref_tune.log
-  KERNEL_REFS=${REFS:-refs.npz} KERNEL_TRACES=cartesian_tangents_f32 KERNEL_SKIP=closed_loop,float64_parity,tangents_vs_xla \
+  timeout 120 python results/fused/kernel26_ref.py tuneref 2>&1 | tail -n 20 > $OUT/ref_tuneref.log
+  KERNEL_REFS=$OUT/refs.npz KERNEL_TRACES=cartesian_tangents_f32 KERNEL_SKIP=closed_loop,float64_parity,tangents_vs_xla \
     timeout 200 python results/fused/kernel26.py 2>&1 | tail -n 40 > $OUT/kernel_tune.log
 fi
 exit 0

@@ -8,8 +8,9 @@
 ``loop``: forward dynamics, 1 048 576 states, float32: ``mjx.forward``, ``mjx.step``, gen3jax's XLA ``flops`` form and
 the CUDA kernel of ``gen3jax bench throughput`` (:func:`gen3jax.bench.throughput.measure_kernel`, with its worst
 difference from XLA); the joint-space law's closed loop (default ScenarioDist, 500 periods) at batch 256 and 4096:
-the MJX rollout and (256) the fused xla form; the Cartesian law's MJX rollout at the ``configs/tune_gpu.json`` size
-(forward only); final states and scenarios to $OUT/refs.npz for ``kernel26.py`` (``KERNEL_REFS``). ``fmad``: the
+the MJX rollout and (256) the fused xla form; final states and scenarios to $OUT/refs.npz for ``kernel26.py``
+(``KERNEL_REFS``); ``tuneref`` (or ``loop`` with ``TUNE_REF=1``): the Cartesian law's MJX rollout at the
+``configs/tune_gpu.json`` size (forward only), the tangent kernel's reference. ``fmad``: the
 same kernel built with nvcc ``--fmad=false`` (no a*b+c contraction into FMAs), its worst difference from XLA and its
 rate (run in its own process: the flags are part of the build, not of the kernel's name). ``tune``: one iteration
 of ``configs/tune_gpu.json`` (value and gradient of the loss, :func:`gen3jax.tuning.optimize.value_and_grad`, the
@@ -119,7 +120,7 @@ problem = prob.problems()[0]
 spec, base = prob.spec, prob.base_gains(m32)
 theta = spec.init(jnp.float32)
 tune_scn = scenarios.sample(prob.scenarios, prob.n_train, prob.seed, m32)
-if PART == "loop":
+if PART == "tuneref" or (PART == "loop" and os.environ.get("TUNE_REF")):  # the tangent kernel's reference
     tune_cfg = dataclasses.replace(problem.cfg, record=False, chunk=None, remat=False)
     tune_plant = mjx_rollout.make_plant(m32)
     mjx_tune = jax.jit(lambda th: mjx_rollout.rollout_batch(tune_plant, tune_cfg, spec.gains(base, th), tune_scn)[0]
