@@ -300,8 +300,8 @@ def test_the_fused_plant_advances_the_arm_as_mjx_step_does():
     """The plant choice of ``--plant`` (``make_plant(physics=)``, :func:`mjx_rollout.advance`): one period of the
     fused plant (gen3jax's Lagrangian, a Cholesky solve) against ``mjx.step`` (MuJoCo's CRB and RNE) from 4 random
     states with torques, float64: q', qd', qdd to 1e-9 of their largest entry (different algorithms for the same
-    equations: rounding amplified by cond(M); measured ~1e-13). A float32 model with float64 on (this suite's
-    setting) returns float32 from both (``mjx.step`` promotes to float64 there; the rollout's carry must not)."""
+    equations: rounding amplified by cond(M); measured 7.5e-16 on qdd, 2026-12-25). A float32 model with float64
+    on (this suite's setting) returns float32 from both (``mjx.step`` promotes to float64 there; the carry must not)."""
     if not jax.config.jax_enable_x64:
         pytest.skip("float64 is off")
     from gen3jax.model import gen3
@@ -316,6 +316,7 @@ def test_the_fused_plant_advances_the_arm_as_mjx_step_does():
     qd, tau = rng.uniform(-1, 1, (4, 7)), rng.uniform(-5, 5, (4, 7))
     ref, got = step(mjx_p, q, qd, tau), step(fused_p, q, qd, tau)
     for name, a, r in zip(("q", "qd", "qdd"), got[:3], ref[:3], strict=True):
+        print(f"fused vs mjx.step, one period, {name}: {rel(a, r):.2e} relative")
         assert rel(a, r) < 1e-9, (name, rel(a, r))
     assert float(jnp.abs(ref[2]).max()) > 1.0, "the torques accelerate the arm"
     m32 = gen3(dtype=jnp.float32)
@@ -389,7 +390,7 @@ def test_recovery_rollouts_on_the_fused_plant_match_mjx_float64():
     """``recover --plant fused``'s rollouts (:func:`gen3jax.tuning.recovery.rollout_records`, records of every
     period) against ``--plant mjx`` on 2 scenarios of the QUICK distribution (0.6 s, hand held still, a push):
     q, qd and the command of every period to 1e-8 of their largest entry (the per-period rounding difference of
-    the two algorithms, ~1e-13, carried through 600 closed-loop periods; measured below)."""
+    the two algorithms, ~1e-13 (test above), carried through 600 closed-loop periods)."""
     if not jax.config.jax_enable_x64:
         pytest.skip("float64 is off")
     import dataclasses
@@ -408,6 +409,7 @@ def test_recovery_rollouts_on_the_fused_plant_match_mjx_float64():
     for name in ("q", "qd", "cmd"):
         a, r = np.asarray(getattr(got, name)), np.asarray(getattr(ref, name))
         assert a.shape == r.shape == (2, 600, 7)
+        print(f"fused vs mjx records, {name}: {rel(a, r):.2e} relative")
         assert rel(a, r) < 1e-8, (name, rel(a, r))
 
 

@@ -216,8 +216,9 @@ def test_a_float32_rollout_runs_with_float64_on(setup):
     """A float32 plant's closed loop with ``jax_enable_x64`` on (this suite's setting): ``mjx.step`` returns float64
     there from a float32 model, and the rollout casts it back, so the scan's carry keeps float32 (it failed with
     "scan body ... carry.qpos float32[7] ... float64[7]" before). Its records match the float64 rollout of the same
-    scenarios to 1e-4 of their largest entry over 20 periods (float32 rounding, ~1e-7, carried by the closed loop;
-    measured below)."""
+    scenarios over 20 periods to 1e-4 of their largest entry plus 1e-5 (rad, rad/s, rad/s): float32 rounding (~1e-7
+    relative) carried by the closed loop; an arm nearly at rest has speeds of ~1e-2 rad/s with rounding of ~1e-6
+    (measured: qd 1.5e-6 rad/s off at a largest |qd| of 0.013)."""
     if not jax.config.jax_enable_x64:
         pytest.skip("float64 is off")
     model, plant, gains = setup
@@ -230,4 +231,6 @@ def test_a_float32_rollout_runs_with_float64_on(setup):
     assert carry.qpos.dtype == rec.q.dtype == rec.cmd.dtype == jnp.float32
     for name in ("q", "qd", "cmd"):
         a, r = np.asarray(getattr(rec, name), np.float64), np.asarray(getattr(ref, name))
-        assert np.abs(a - r).max() <= 1e-4 * np.abs(r).max(), (name, np.abs(a - r).max() / np.abs(r).max())
+        err = np.abs(a - r).max()
+        print(f"float32 under float64 vs float64, {name}: {err:.2e} (largest |entry| {np.abs(r).max():.3g})")
+        assert err <= 1e-4 * np.abs(r).max() + 1e-5, (name, err, np.abs(r).max())
