@@ -19,6 +19,11 @@ if [ "$part" = 1 ]; then
     > $OUT/kernel_loop.log
   left=$((570 - SECONDS))
   [ $left -gt 30 ] && timeout $left python results/fused/kernel26_ref.py tune 2>&1 | tail -n 40 > $OUT/ref_tune.log
+elif [ "$part" = 3 ]; then  # the tuning iteration alone, the two plants' compiles side by side (16 cores)
+  for ph in fused mjx; do
+    TUNE_PHYSICS=$ph timeout 430 python results/fused/kernel26_ref.py tune > $OUT/ref_tune_$ph.log 2>&1 &
+  done
+  wait
 else
   timeout 330 python results/fused/kernel26_ref.py tune 2>&1 | tail -n 40 > $OUT/ref_tune.log
   timeout 120 python results/fused/kernel26_ref.py tuneref 2>&1 | tail -n 20 > $OUT/ref_tuneref.log

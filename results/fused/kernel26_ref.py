@@ -134,7 +134,7 @@ if PART == "tuneref" or (PART == "loop" and os.environ.get("TUNE_REF")):  # the 
     np.savez(os.path.join(OUT, "refs.npz"), **refs)
 
 if PART == "tune":
-    for physics in ("mjx", "fused"):
+    for physics in os.environ.get("TUNE_PHYSICS", "mjx,fused").split(","):
         plant = mjx_rollout.make_plant(m32, physics=physics)
 
         def iteration(th, plant=plant):
