@@ -33,6 +33,12 @@ Euler and implicitfast are the same update (the SimArm uses implicitfast, with l
 ``make_plant(model, limits=True)`` is the evaluation plant: limits as constraints, implicitfast, as
 on the SimArm, for forward rollouts (validation) only.
 
+The fused plant (``make_plant(model, physics="fused")``, ``--plant fused`` of tune, recover and bench scale): the
+same rollout with ``mjx.step`` replaced by :func:`euler_step` on gen3jax's own dynamics (the contact-free arm, no
+constraint solver: ``limits=False`` only); :mod:`gen3jax.sim.fused_rollout` runs the same period as one scalar graph
+(lanes, the CUDA kernel). ``mjx.step`` returns float64 from a float32 model while ``jax_enable_x64`` is on: every
+period casts back to the model's dtype (:func:`advance`), so a float32 rollout runs in a float64 process.
+
 The calibrated twin (``make_plant(model, calibration=cal)``, a :class:`gen3jax.calibration.file.Calibration`;
 ``model``: the calibrated arm): :func:`plant_options` puts the fitted servo lag, feedback latency (added to
 every scenario's delay), armature, viscous damping and torque-sensor offsets (added to the scenarios') into
