@@ -21,8 +21,8 @@ throughput = batch x steps / median wall time of a call (after a compiling call)
 closed / bare. With several devices, strong scaling keeps each batch fixed across device
 counts and weak scaling multiplies it by the device count. ``tune_batch`` times one tuning
 iteration (value and gradient of the loss over a ``steps`` horizon, truncated BPTT with chunks of
-100 periods and remat, plus the optax update); with ``fused``, also on the fused plant (``xla`` form,
-reverse mode with remat per control period, full BPTT: the same loss terms on its records) and, on a GPU, the
+100 periods and remat, plus the optax update); with ``fused``, also on the fused plant (the same rollout and loss
+with ``Plant.physics="fused"``: what ``gen3jax tune --plant fused`` trains on) and, on a GPU, the
 kernel's forward tangents of the final state (``tuning_iteration_kernel``: one thread a scenario and a parameter).
 :func:`collect` runs it all. Example (GPU)::
 
@@ -31,6 +31,7 @@ kernel's forward tangents of the final state (``tuning_iteration_kernel``: one t
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import jax
@@ -208,20 +209,6 @@ def _kernel_row(plant, cfg, gains, scn, repeats: int, env: int) -> dict:
     return dict(fused_kernel_env_steps_s=env / t, first_call_fused_kernel_s=c, fused_kernel_build=kern.build_info)
 
 
-def _fused_loss(plant, cfg, gains, scn, w):
-    """The loss of :func:`gen3jax.tuning.loss.batch_loss` (its terms and margin penalty) on the fused plant."""
-    from gen3jax.sim import fused_rollout
-    from gen3jax.tuning import loss as tuning_loss
-    from gen3jax.tuning import margin as stability_margin
-    from gen3jax.tuning import terms as tuning_terms
-
-    _, rec = fused_rollout.rollout_batch(plant, cfg, gains, scn)
-    traj = tuning_loss.trajectory_loss(tuning_loss.scenario_terms(plant.model, plant.dt, rec, scn,
-                                                                  tuning_terms.LossScales()), w)
-    pen = jax.vmap(stability_margin.margin_penalty)(tuning_loss.margins(plant, cfg, gains, scn))
-    return jnp.mean(traj + w.margin * pen), None
-
-
 def _tune_iteration(batch: int, steps: int, divisor: int, repeats: int, model, plant, dist, n_dev: int,
                     plant_kind: str = "mjx") -> dict:
     """One tuning iteration at ``batch`` (value and gradient of the loss over ``steps`` periods, the optax
@@ -245,9 +232,9 @@ def _tune_iteration(batch: int, steps: int, divisor: int, repeats: int, model, p
     scn = sharding.shard(scn, mesh)
     theta = sharding.replicate(spec.init(model.dtype), mesh)
 
+    plant = dataclasses.replace(plant, physics=plant_kind)  # the one rollout: mjx.step or the fused step
+
     def loss(th):
-        if plant_kind == "fused":
-            return _fused_loss(plant, cfg, spec.gains(base, th), scn, tuning_loss.Weights())
         return tuning_loss.batch_loss(plant, cfg, spec.gains(base, th), scn, tuning_loss.Weights(), carry_grad=0.0)
 
     @jax.jit
