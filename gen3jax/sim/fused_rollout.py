@@ -19,8 +19,8 @@ periods, :func:`gen3jax.control.step.controller_step` (through the MJX rollout's
 
 Three forms of one rollout (``engine``):
 
-- ``"xla"``: ``vmap`` over scenarios of a ``lax.scan`` over control periods (like the MJX rollout);
-  reverse- and forward-mode differentiable, records every period;
+- ``"xla"``: the MJX rollout itself on the plant with ``physics="fused"`` (:func:`fused`): ``vmap`` over scenarios
+  of a ``lax.scan`` over control periods; reverse- and forward-mode differentiable, records every period;
 - ``"lanes"``: one control period of one scenario traced by :mod:`gen3jax.native` into its scalar
   graph (constants folded, common subexpressions shared) and run as a batch of scalars
   (:mod:`gen3jax.native.lanes`): every scalar operation one elementwise operation on a (B,)
@@ -43,7 +43,6 @@ Example::
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.flatten_util
@@ -101,24 +100,21 @@ def control_period(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carr
     return carry, (jax.tree.map(lambda *r: jnp.stack(r), *recs) if cfg.record else None)
 
 
+def fused(plant: Plant) -> Plant:
+    """The plant with ``physics="fused"``: what the MJX rollout runs with :func:`gen3jax.sim.mjx_rollout.euler_step`
+    for ``mjx.step`` (the ``"xla"`` form)."""
+    return plant if plant.physics == "fused" else dataclasses.replace(plant, physics="fused")
+
+
 def rollout(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios):
     """One scenario (no batch axis) in the ``"xla"`` form: ``(final Carry, Record with leading axis n_steps or
-    None)``, as :func:`gen3jax.sim.mjx_rollout.rollout` (no truncated BPTT: ``cfg.chunk`` is ignored)."""
-    cfg, scn = mjx_rollout.with_plant_latency(plant, cfg, scn)
-    n_periods = cfg.n_steps // cfg.divisor
-    body = functools.partial(control_period, plant, cfg, gains, scn)
-    if cfg.remat:
-        body = jax.checkpoint(body)
-    ks = jnp.arange(n_periods, dtype=jnp.int32) * cfg.divisor
-    carry, rec = jax.lax.scan(body, mjx_rollout.init_carry(plant, cfg, gains, scn), ks)
-    if rec is not None:
-        rec = jax.tree.map(lambda r: r.reshape((cfg.n_steps,) + r.shape[2:]), rec)
-    return carry, rec
+    None)``: :func:`gen3jax.sim.mjx_rollout.rollout` on :func:`fused` ``(plant)`` (full BPTT)."""
+    return mjx_rollout.rollout(fused(plant), cfg, gains, scn)
 
 
 def rollout_batch(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, gains_batched: bool = False):
     """:func:`rollout` vmapped over the scenarios' leading axis (and the gains' if ``gains_batched``)."""
-    return jax.vmap(rollout, in_axes=(None, None, 0 if gains_batched else None, 0))(plant, cfg, gains, scn)
+    return mjx_rollout.rollout_batch(fused(plant), cfg, gains, scn, gains_batched)
 
 
 _PROGRAMS: dict = {}
