@@ -390,7 +390,7 @@ def test_recovery_rollouts_on_the_fused_plant_match_mjx_float64():
     """``recover --plant fused``'s rollouts (:func:`gen3jax.tuning.recovery.rollout_records`, records of every
     period) against ``--plant mjx`` on 2 scenarios of the QUICK distribution (0.6 s, hand held still, a push):
     q, qd and the command of every period to 1e-8 of their largest entry (the per-period rounding difference of
-    the two algorithms, ~1e-13 (test above), carried through 600 closed-loop periods)."""
+    the two algorithms (test above) carried through 600 closed-loop periods; measured 7.4e-15 on qd, 2026-12-25)."""
     if not jax.config.jax_enable_x64:
         pytest.skip("float64 is off")
     import dataclasses
