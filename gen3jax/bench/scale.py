@@ -21,8 +21,9 @@ throughput = batch x steps / median wall time of a call (after a compiling call)
 closed / bare. With several devices, strong scaling keeps each batch fixed across device
 counts and weak scaling multiplies it by the device count. ``tune_batch`` times one tuning
 iteration (value and gradient of the loss over a ``steps`` horizon, truncated BPTT with chunks of
-100 periods and remat, plus the optax update); with ``fused``, also on the fused plant (``xla`` form,
-reverse mode with remat per control period, full BPTT: the same loss terms on its records).
+100 periods and remat, plus the optax update); with ``fused``, also on the fused plant (the same rollout and loss
+with ``Plant.physics="fused"``: what ``gen3jax tune --plant fused`` trains on) and, on a GPU, the
+kernel's forward tangents of the final state (``tuning_iteration_kernel``: one thread a scenario and a parameter).
 :func:`collect` runs it all. Example (GPU)::
 
     gen3jax bench scale --batch 1024 8192 65536 --steps 200 --dtype float32 --json
@@ -30,9 +31,11 @@ reverse mode with remat per control period, full BPTT: the same loss terms on it
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
@@ -164,9 +167,11 @@ def collect(batches=(16, 64), steps: int = 200, dtype: str = "float32", divisor:
         if "mjx" in plants and (tune_batch or tune_batch is None) else None
     tune_fused = _tune_iteration(tune_batch or min(batches), steps, divisor, repeats, model, plant, dist, 1,
                                  plant_kind="fused") if fused and (tune_batch or tune_batch is None) else None
+    tune_kernel = _tune_kernel(tune_batch or min(batches), steps, divisor, repeats, model, plant, dist) \
+        if fused and (tune_batch or tune_batch is None) else None
     return dict(device=str(jax.devices()[0].device_kind), platform=jax.default_backend(),
                 visible_devices=jax.device_count(), dtype=dtype, divisor=divisor, rows=rows, tuning_iteration=tune,
-                tuning_iteration_fused=tune_fused)
+                tuning_iteration_fused=tune_fused, tuning_iteration_kernel=tune_kernel)
 
 
 def _fused_row(plant, cfg, gains, scn, repeats: int, env: int) -> dict:
@@ -204,20 +209,6 @@ def _kernel_row(plant, cfg, gains, scn, repeats: int, env: int) -> dict:
     return dict(fused_kernel_env_steps_s=env / t, first_call_fused_kernel_s=c, fused_kernel_build=kern.build_info)
 
 
-def _fused_loss(plant, cfg, gains, scn, w):
-    """The loss of :func:`gen3jax.tuning.loss.batch_loss` (its terms and margin penalty) on the fused plant."""
-    from gen3jax.sim import fused_rollout
-    from gen3jax.tuning import loss as tuning_loss
-    from gen3jax.tuning import margin as stability_margin
-    from gen3jax.tuning import terms as tuning_terms
-
-    _, rec = fused_rollout.rollout_batch(plant, cfg, gains, scn)
-    traj = tuning_loss.trajectory_loss(tuning_loss.scenario_terms(plant.model, plant.dt, rec, scn,
-                                                                  tuning_terms.LossScales()), w)
-    pen = jax.vmap(stability_margin.margin_penalty)(tuning_loss.margins(plant, cfg, gains, scn))
-    return jnp.mean(traj + w.margin * pen), None
-
-
 def _tune_iteration(batch: int, steps: int, divisor: int, repeats: int, model, plant, dist, n_dev: int,
                     plant_kind: str = "mjx") -> dict:
     """One tuning iteration at ``batch`` (value and gradient of the loss over ``steps`` periods, the optax
@@ -241,9 +232,9 @@ def _tune_iteration(batch: int, steps: int, divisor: int, repeats: int, model, p
     scn = sharding.shard(scn, mesh)
     theta = sharding.replicate(spec.init(model.dtype), mesh)
 
+    plant = dataclasses.replace(plant, physics=plant_kind)  # the one rollout: mjx.step or the fused step
+
     def loss(th):
-        if plant_kind == "fused":
-            return _fused_loss(plant, cfg, spec.gains(base, th), scn, tuning_loss.Weights())
         return tuning_loss.batch_loss(plant, cfg, spec.gains(base, th), scn, tuning_loss.Weights(), carry_grad=0.0)
 
     @jax.jit
@@ -256,6 +247,38 @@ def _tune_iteration(batch: int, steps: int, divisor: int, repeats: int, model, p
     seconds, compile_s, temp = _time(iteration, theta, state, scn, repeats=repeats)
     return dict(plant=plant_kind, batch=scn.n, steps=steps, devices=n_dev, seconds=seconds, compile_s=compile_s,
                 env_steps_s=scn.n * steps / seconds, temp_bytes=temp, peak_device_bytes=_peak_bytes())
+
+
+def _tune_kernel(batch: int, steps: int, divisor: int, repeats: int, model, plant, dist) -> dict | None:
+    """On a GPU, the tuning iteration's rollouts through the tangent kernel (``fused_rollout`` engine ``"kernel"``,
+    one thread a scenario and a tuned parameter): final q and dq/dtheta over ``steps`` periods, timed like
+    :func:`_tune_iteration` (forward tangents of the final state: not the loss and its gradient, which need the
+    records); where it cannot be built, its one-line reason. None on a CPU."""
+    from gen3jax.control.joint import default_gains
+    from gen3jax.native import cuda
+    from gen3jax.sim import fused_rollout, mjx_rollout, scenarios
+    from gen3jax.tuning import params
+
+    if cuda.platform() != "cuda":
+        return None
+    cfg = mjx_rollout.RolloutConfig(n_steps=steps, divisor=divisor, max_delay=int(dist.delay[1]), record=False)
+    spec, base = params.TuneSpec(), default_gains(model)
+    scn = scenarios.sample(dist, batch, 1, model)._replace(divisor=jnp.full(batch, divisor, jnp.int32))
+    theta = spec.init(model.dtype)
+    flat, unravel = jax.flatten_util.ravel_pytree(theta)
+
+    def gains_of(th):
+        return spec.gains(base, th)
+
+    try:
+        kern = fused_rollout.kernel_program(plant, cfg, gains_of(theta), scn, tangents=True)
+    except cuda.KernelUnavailable as err:
+        return dict(plant="fused kernel", error=str(err))
+    fn = jax.jit(lambda th: fused_rollout.sensitivities_kernel(plant, cfg, gains_of, th, unravel, scn, kern))
+    seconds, compile_s, _ = _time(fn, flat, repeats=repeats)
+    return dict(plant="fused kernel", what="final q and dq/dtheta (forward tangents)", batch=scn.n, steps=steps,
+                tangents=int(flat.size), seconds=seconds, compile_s=compile_s, env_steps_s=scn.n * steps / seconds,
+                build=kern.build_info)
 
 
 def fused_parity(batch: int = 64, steps: int = 2500, dtype: str = "float32", seed: int = 0) -> dict:
