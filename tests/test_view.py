@@ -31,6 +31,7 @@ import pytest
 from gen3jax import kinematics
 from gen3jax.model import gen3
 from gen3jax.robot.sim_arm import HandTargetError, SimArm
+from gen3jax.view.live import PIXEL_RATIO, page_url
 from gen3jax.view.scene import ArmDrawing, capsule_mesh
 from gen3jax.view.twin import TwinError, TwinSettings, check_settings, tunable_fields
 
@@ -313,6 +314,24 @@ def test_view_without_viser_says_how_to_install(monkeypatch, capsys):
     assert err == ['gen3jax view: the browser view needs viser: pip install "gen3jax[view]"'], err
 
 
+def test_the_pages_address_asks_for_its_pixel_ratio_and_a_bad_one_is_one_line(monkeypatch, capsys):
+    from gen3jax.cli import main
+
+    assert page_url("127.0.0.1", 8080) == f"http://127.0.0.1:8080/?fixedDpr={PIXEL_RATIO:g}"
+    assert page_url("0.0.0.0", 9000, 1.25) == "http://0.0.0.0:9000/?fixedDpr=1.25"
+    for bad in (0.1, 5.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match=r"pixel ratio: need a number in \[0.25, 4\]"):
+            page_url("127.0.0.1", 8080, bad)
+    pytest.importorskip("viser", reason="viser not installed (pip install 'gen3jax[view]')")
+    import gen3jax.view.page
+
+    monkeypatch.setattr(gen3jax.view.page, "run_page", lambda *a, **k: pytest.fail("the page started"))
+    for bad in ("0.1", "nan"):
+        assert main(["view", "--port", "8999", "--pixel-ratio", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"gen3jax view: --pixel-ratio: pixel ratio: need a number in [0.25, 4], got {float(bad)!r}"], err
+
+
 def test_replay_frames_of_a_run_log(tmp_path):
     pytest.importorskip("viser", reason="viser not installed (pip install 'gen3jax[view]')")
     from gen3jax.runtime.log import RunLog, save_log
@@ -344,8 +363,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _pixel(W_p, size):
-    """Screen pixel (x, y) of a world point [m] seen by the page's initial camera in a viewport ``size``."""
+def _pixel(W_p, rect):
+    """Page pixel (x, y) of a world point [m] seen by the page's initial camera in the 3D view at ``rect`` (left,
+    top, width, height) [CSS px] (:data:`VIEW_RECT`: the control panel is docked beside the view)."""
     from gen3jax.view.scene import CAMERA_FOV_RAD, CAMERA_LOOK_AT_M, CAMERA_POSITION_M
 
     C, L = np.asarray(CAMERA_POSITION_M), np.asarray(CAMERA_LOOK_AT_M)
@@ -355,8 +375,14 @@ def _pixel(W_p, size):
     u = np.cross(r, f)
     d = np.asarray(W_p) - C
     z, t = d @ f, math.tan(CAMERA_FOV_RAD / 2)
-    w, h = size
-    return ((d @ r) / (z * t * w / h) + 1) / 2 * w, (1 - (d @ u) / (z * t)) / 2 * h
+    left, top, w, h = rect
+    return left + ((d @ r) / (z * t * w / h) + 1) / 2 * w, top + (1 - (d @ u) / (z * t)) / 2 * h
+
+
+VIEW_RECT = """() => { const c = [...document.querySelectorAll('canvas')].sort((a, b) =>
+  b.clientWidth * b.clientHeight - a.clientWidth * a.clientHeight)[0];
+  const r = c.getBoundingClientRect(); return [r.left, r.top, r.width, r.height]; }"""
+"""The 3D view's canvas (the page's largest) on the page: left, top, width, height [CSS px]."""
 
 
 RECORDER = """() => {
@@ -372,11 +398,18 @@ RECORDER = """() => {
 
 
 FRAME_COUNTER = """(() => {
-  window.frameTimes = [];
+  window.frameTimes = []; window.drawTimes = [];
   const tick = (t) => { window.frameTimes.push(t); requestAnimationFrame(tick); };
   requestAnimationFrame(tick);
+  for (const C of [WebGLRenderingContext, WebGL2RenderingContext]) {
+    const clear = C.prototype.clear;
+    C.prototype.clear = function (mask) {
+      if (this.canvas.width > 64) window.drawTimes.push(performance.now());
+      return clear.call(this, mask); };
+  }
 })()"""
-"""Every requestAnimationFrame callback's time stamp [ms], from the page's first frame on."""
+"""Every requestAnimationFrame callback's time stamp [ms] (``frameTimes``: the browser's frames, drawn or not),
+and every clear of the 3D view (``drawTimes``: three.js clears once a frame it draws; viser draws on demand)."""
 FPS_WINDOW_S = float(os.environ.get("GEN3JAX_VIEW_FPS_S", "6"))
 """How long the browser test moves the handle to count the page's frames [s] (>= 5; the median of 1 s windows)."""
 
@@ -425,7 +458,7 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
     try:
         first = lines.get(timeout=120)
         start_s = time.perf_counter() - t_start
-        assert first.strip() == f"gen3jax view: http://127.0.0.1:{port} (Ctrl-C to stop)", first
+        assert first.strip() == f"gen3jax view: {page_url('127.0.0.1', port)} (Ctrl-C to stop)", first
         size = (900, 600)
         with playwright.sync_playwright() as p, tempfile.TemporaryDirectory() as profile:
             browser = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True,
@@ -439,8 +472,10 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
                                    timeout=120_000)
             _, _, tool0, _, force0, _, _ = _parse(page.evaluate("window.rec"))
             W_p_T0 = tool0[-1]
+            rect = page.evaluate(VIEW_RECT)
+            assert rect[2] < size[0] - 100 and rect[3] == size[1], f"the panel is docked beside the view: {rect}"
             grab = W_p_T0 + [0.0, 0.6 * HANDLE_SCALE_M, 0.0]  # on the y arrow, past the plane handles
-            (x0, y0), (x1, y1) = _pixel(grab, size), _pixel(grab + [0.0, 0.1, 0.0], size)
+            (x0, y0), (x1, y1) = _pixel(grab, rect), _pixel(grab + [0.0, 0.1, 0.0], rect)
             page.mouse.move(x0, y0)
             page.mouse.down()
             for k in range(1, 11):
@@ -457,10 +492,11 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
             t0_ms, t_end = page.evaluate("performance.now()"), time.perf_counter() + FPS_WINDOW_S
             while time.perf_counter() < t_end:
                 dy = 0.1 + 0.03 * math.sin(2 * math.pi * 0.5 * (t_end - time.perf_counter()))
-                page.mouse.move(*_pixel(grab + [0.0, dy, 0.0], size))
+                page.mouse.move(*_pixel(grab + [0.0, dy, 0.0], rect))
                 page.wait_for_timeout(40)
             t1_ms = page.evaluate("performance.now()")
             fps_median, fps_windows = _median_fps(page.evaluate("window.frameTimes"), t0_ms, t1_ms)
+            draws_median, draws_windows = _median_fps(page.evaluate("window.drawTimes"), t0_ms, t1_ms)
             page.mouse.move(x1, y1)
             page.wait_for_function(f"() => Math.abs(parseFloat(window.rec.at(-1)[2].split(' ')[1]) - "
                                    f"{W_p_T0[1] + 0.1}) < 0.01", timeout=60_000)
@@ -505,5 +541,6 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
     ran = [line for line in out.splitlines() if "ran cartesian at 1000 Hz" in line]
     assert ran, out
     print(f"\nview: address after {start_s:.1f} s; page {fps:.1f} updates/s shown; browser {fps_median:g} frames/s "
-          f"(median of {len(fps_windows)} 1 s windows {fps_windows}, the handle moving); tool within 10 % "
+          f"(median of {len(fps_windows)} 1 s windows {fps_windows}, the handle moving), of which "
+          f"{draws_median:g} drew the 3D view ({draws_windows}); tool within 10 % "
           f"{follow_s:.2f} s after the hand; " + "; ".join(line.removeprefix("gen3jax view: ") for line in ran))

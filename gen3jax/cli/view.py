@@ -27,19 +27,25 @@ def run_view(args) -> int:
         import viser  # noqa: F401 (only whether it is installed)
     except ImportError:
         raise CommandError('the browser view needs viser: pip install "gen3jax[view]"', EXIT_FAILURE) from None
+    from gen3jax.view.live import page_url
     from gen3jax.view.page import run_page
     from gen3jax.view.replay import ReplayError
     from gen3jax.view.twin import TwinError, TwinSettings
 
     name = command_name(args)
     setup(name)
+    pixel_ratio = {} if args.pixel_ratio is None else {"pixel_ratio": args.pixel_ratio}  # else the page's default
+    try:
+        page_url(args.host, args.port, **pixel_ratio)  # a bad ratio: one line, before anything starts
+    except ValueError as err:
+        raise CommandError(f"--pixel-ratio: {err}") from None
     try:
         settings = TwinSettings(law=args.mode, rate_hz=float(args.rate), gains_path=args.gains, seed=args.seed,
                                 backend=args.backend, realtime_priority=args.realtime_priority or None)
         report = run_page(settings, host=args.host, port=args.port,
                           ready=lambda url: print(f"{name}: {url} (Ctrl-C to stop)", flush=True),
                           notify=lambda line: print(f"{name}: {line}", file=sys.stderr, flush=True),
-                          replay=args.log)
+                          replay=args.log, **pixel_ratio)
     except (TwinError, ReplayError) as err:
         raise CommandError(str(err)) from None
     except OSError as err:
@@ -166,5 +172,9 @@ def register(subparsers) -> None:
                    help="the simulated arm's loop thread under SCHED_FIFO at priority N in [1, 98], 0: off (default "
                         f"{DEFAULT_PRIORITY}: the page and a busy machine then leave the 1 kHz loop on time; where "
                         "not permitted it runs normally, with one note)")
+    p.add_argument("--pixel-ratio", type=float, default=None, metavar="R",
+                   help="pixels the browser draws per CSS pixel of the 3D view, in [0.25, 4], put in the printed "
+                        "address (default 0.5, gen3jax.view.live.PIXEL_RATIO: a quarter of the pixels, for a browser "
+                        "without a GPU; 1: full resolution; 2: a high-density screen's)")
     add_backend_option(p)
     p.set_defaults(func=run_view)

@@ -8,7 +8,12 @@ for the loop that shares the interpreter with the page's threads:
   (non-physical) materials: the few triangles of the capsules are cheap, the pixels are what costs;
 - what is sent: the scene at :data:`FPS` in one batched message (``server.atomic()``), and only when the arm moved
   (:data:`MOVED_RAD`): a still arm sends nothing and the browser, drawing on demand, draws nothing; the text and
-  the bars at :data:`GUI_FPS`, each only when its text or value changed.
+  the bars at :data:`GUI_FPS`, each only when its text or value changed;
+- what the browser draws: the pixels. A frame's cost in a software rasterizer grows with the 3D view's pixels
+  (measured in headless Chromium, SwiftShader, 2 cores, 2026-12-25: 204 ms of CPU a drawn frame with the panel
+  floating over a 900x600 view, 100 ms with the panel docked beside it (576x600), 41 ms docked at half the pixel
+  ratio), so the control panel is docked at the right (:func:`configure_scene`: the view is only the part left of
+  it, and nothing is blended over it) and the page's address asks for :data:`PIXEL_RATIO` (:func:`page_url`).
 
 viser is imported here only through the pages (this module needs a server handle, never imports viser itself).
 """
@@ -35,10 +40,29 @@ BAR_STEP_PCT = 0.5
 """A joint bar is sent again once its value changed this much [%]."""
 NEAR_LIMIT = 0.03
 """A joint bar turns red within this fraction of its range from a limit [1]."""
+PIXEL_RATIO = 0.5
+"""Drawn pixels per CSS pixel of the 3D view [1] (viser's ``fixedDpr``; 1: full resolution on a plain screen, 2 on
+a high-density one): 0.5 draws a quarter of the pixels, for a browser without a GPU (module docstring)."""
+PIXEL_RATIO_RANGE = (0.25, 4.0)
+"""The pixel ratios a page takes [1]."""
+
+
+def page_url(host: str, port: int, pixel_ratio: float = PIXEL_RATIO) -> str:
+    """The address of a page served on ``host:port``, asking the browser to draw at ``pixel_ratio`` [1]
+    (:data:`PIXEL_RATIO_RANGE`; viser's ``fixedDpr``, which also turns its adaptive resolution off).
+
+    Raises:
+      ValueError: ``pixel_ratio`` outside :data:`PIXEL_RATIO_RANGE` or not finite.
+    """
+    lo, hi = PIXEL_RATIO_RANGE
+    if not (math.isfinite(pixel_ratio) and lo <= pixel_ratio <= hi):
+        raise ValueError(f"pixel ratio: need a number in [{lo:g}, {hi:g}], got {pixel_ratio!r}")
+    return f"http://{host}:{port}/?fixedDpr={pixel_ratio:g}"
 
 
 def configure_scene(server) -> None:
-    """The camera, the lights (no shadows, no environment map) and the ground of a live page."""
+    """The camera, the lights (no shadows, no environment map), the ground and the control panel (docked at the
+    right, beside the 3D view) of a page."""
     scene = server.scene
     scene.set_up_direction("+z")
     camera = server.initial_camera
@@ -47,6 +71,7 @@ def configure_scene(server) -> None:
     scene.configure_default_lights(enabled=True, cast_shadow=False)
     scene.configure_environment_map(None, environment_intensity=0.0)
     scene.add_grid("/ground", width=2.0, height=2.0, cell_size=0.1, section_size=0.5, shadow_opacity=0.0)
+    server.gui.main_panel.dock_right()
 
 
 def add_arm(scene, drawing: ArmDrawing, prefix: str, color, opacity: float | None = None) -> list:
@@ -137,6 +162,28 @@ class Sent:
             return False
         self.sent[key] = x.copy()
         return True
+
+
+class LivePage:
+    """What the two live pages share: an :class:`Updater` (``self.updater``) and a text field for the page's own
+    errors (``self.error_field``); both set by the page before it starts."""
+
+    updater: Updater
+    error_field: object
+
+    @property
+    def frames_sent(self) -> int:
+        """Page updates drawn so far."""
+        return self.updater.frames
+
+    @property
+    def fps(self) -> float:
+        """Scene updates the updater kept over the last second [1/s]."""
+        return self.updater.fps
+
+    def page_error(self, err: Exception) -> None:
+        """Show what a page update raised, in one line (the updater thread goes on; the arm is never touched)."""
+        self.error_field.value = f"page error: {type(err).__name__}: {err}".splitlines()[0]
 
 
 class Updater:

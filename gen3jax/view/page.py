@@ -24,7 +24,17 @@ import viser
 from gen3jax.control.laws import LAWS
 from gen3jax.model import gen3
 from gen3jax.sim.hand import STIFFNESS_RANGE
-from gen3jax.view.live import ArmNodes, JointBars, Sent, Updater, add_arm, configure_scene
+from gen3jax.view.live import (
+    PIXEL_RATIO,
+    ArmNodes,
+    JointBars,
+    LivePage,
+    Sent,
+    Updater,
+    add_arm,
+    configure_scene,
+    page_url,
+)
 from gen3jax.view.scene import LINK_COLOR, ArmDrawing
 from gen3jax.view.twin import (
     FAULTS,
@@ -49,7 +59,7 @@ GAINS_UPLOAD_MAX_BYTES = 2**20
 """The largest gains file the page takes [bytes] (a tuned file is a few kB)."""
 
 
-class Page:
+class Page(LivePage):
     """The running page: its server, twin and updater thread. ``close()`` stops the arm, then the server."""
 
     def __init__(self, server: viser.ViserServer, twin: Twin, url: str):
@@ -64,7 +74,8 @@ class Page:
         self._gain_sliders: dict = {}
         self._build_scene()
         self._build_gui()
-        self.updater = Updater(self.draw, "gen3jax-view-page", on_error=self._page_error)
+        self.error_field = self.t_message
+        self.updater = Updater(self.draw, "gen3jax-view-page", on_error=self.page_error)
 
     # --- the scene and the controls -------------------------------------------------------------------
     def _build_scene(self) -> None:
@@ -230,19 +241,6 @@ class Page:
         self.updater.start()
         return self
 
-    @property
-    def frames_sent(self) -> int:
-        """Page updates drawn so far."""
-        return self.updater.frames
-
-    @property
-    def fps(self) -> float:
-        """Scene updates the updater kept over the last second [1/s]."""
-        return self.updater.fps
-
-    def _page_error(self, err: Exception) -> None:
-        self.t_message.value = f"page error: {type(err).__name__}: {err}".splitlines()[0]
-
     def draw(self, gui: bool = True) -> None:
         """One page update from the twin's snapshot: the scene where it moved, the text and bars too if ``gui``."""
         snap = self.twin.snapshot()
@@ -323,30 +321,34 @@ def save_gains_upload(folder, name: str, content: bytes, law: str, rate_hz: floa
 
 
 def serve(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1", port: int = 8080,  # noqa: B008
-          notify=None) -> Page:
-    """Start the page on ``host:port`` and the twin behind it; returns the running :class:`Page` (its ``url``).
+          notify=None, pixel_ratio: float = PIXEL_RATIO) -> Page:
+    """Start the page on ``host:port`` and the twin behind it; returns the running :class:`Page` (its ``url``,
+    which asks the browser to draw at ``pixel_ratio``: :func:`gen3jax.view.live.page_url`).
 
     Raises:
-      TwinError: a setting out of range; OSError: the port cannot be bound.
+      TwinError: a setting out of range; ValueError: ``pixel_ratio`` out of range; OSError: the port cannot be bound.
     """
+    page_url(host, port, pixel_ratio)  # a bad ratio fails before anything starts
     with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner: the command prints one line
         server = viser.ViserServer(host=host, port=port, verbose=False)
     twin = Twin(settings, notify=notify)
-    return Page(server, twin, f"http://{host}:{server.get_port()}").start()
+    return Page(server, twin, page_url(host, server.get_port(), pixel_ratio)).start()
 
 
 def run_page(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1", port: int = 8080,  # noqa: B008
-             ready=None, notify=None, replay=None) -> dict:
+             ready=None, notify=None, replay=None, pixel_ratio: float = PIXEL_RATIO) -> dict:
     """Serve the page until a stop signal (Ctrl-C, SIGTERM, ...: the loop stops the arm, then the page closes).
 
     ``replay``: a run log (``.npz``) to play instead of the live twin (:mod:`gen3jax.view.replay`; no arm runs).
+    ``pixel_ratio``: the drawn pixels per CSS pixel the page's address asks for (:func:`gen3jax.view.live.page_url`).
 
     ``ready(url)`` is called once the page is served (the command prints its one line there); ``notify(line)``
     gets the twin's stops and errors. Returns what ran: ``{"url", "runs": [{"law", "rate_hz", "cycles",
     "overrun_pct", "p99_us"}...], "page_fps", "signal"}``.
 
     Raises:
-      TwinError: a setting out of range; OSError: the port cannot be bound.
+      TwinError: a setting out of range; ValueError: ``pixel_ratio`` out of range; OSError: the port cannot be
+        bound.
     """
     from gen3jax.runtime.realtime import install_stop_handlers, restore_handlers
 
@@ -366,9 +368,9 @@ def run_page(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1"
         if replay is not None:
             from gen3jax.view.replay import serve_replay
 
-            page = serve_replay(replay, host=host, port=port)
+            page = serve_replay(replay, host=host, port=port, pixel_ratio=pixel_ratio)
         else:
-            page = serve(settings, host=host, port=port, notify=notify)
+            page = serve(settings, host=host, port=port, notify=notify, pixel_ratio=pixel_ratio)
         try:
             if ready is not None:
                 ready(page.url)

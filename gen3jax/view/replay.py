@@ -20,7 +20,7 @@ import viser
 from gen3jax.model import gen3
 from gen3jax.runtime.log import fresh_rows, load_log
 from gen3jax.types import N_JOINTS, Gen3jaxError
-from gen3jax.view.live import add_arm, configure_scene
+from gen3jax.view.live import PIXEL_RATIO, add_arm, configure_scene, page_url
 from gen3jax.view.scene import LINK_COLOR, ArmDrawing
 
 MAX_PLOT_POINTS = 2000
@@ -144,13 +144,16 @@ class ReplayPage:
             self.server.stop()
 
 
-def serve_replay(path, *, host: str = "127.0.0.1", port: int = 8080) -> ReplayPage:
-    """The replay page of the run log at ``path`` on ``host:port``, started.
+def serve_replay(path, *, host: str = "127.0.0.1", port: int = 8080, pixel_ratio: float = PIXEL_RATIO) -> ReplayPage:
+    """The replay page of the run log at ``path`` on ``host:port``, started (its address asks for ``pixel_ratio``:
+    :func:`gen3jax.view.live.page_url`).
 
     Raises:
-      ReplayError: a log it cannot play (before the server starts); OSError: the port cannot be bound.
+      ReplayError: a log it cannot play (before the server starts); ValueError: ``pixel_ratio`` out of range;
+        OSError: the port cannot be bound.
     """
+    page_url(host, port, pixel_ratio)  # a bad ratio fails before the server starts
     frames = replay_frames(path)
     with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner: the command prints one line
         server = viser.ViserServer(host=host, port=port, verbose=False)
-    return ReplayPage(server, frames, f"http://{host}:{server.get_port()}").start()
+    return ReplayPage(server, frames, page_url(host, server.get_port(), pixel_ratio)).start()

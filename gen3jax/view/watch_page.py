@@ -20,7 +20,7 @@ import numpy as np
 import viser
 
 from gen3jax.model import gen3
-from gen3jax.view.live import ArmNodes, JointBars, Sent, Updater, add_arm, configure_scene
+from gen3jax.view.live import ArmNodes, JointBars, LivePage, Sent, Updater, add_arm, configure_scene, page_url
 from gen3jax.view.page import FORCE_SCALE_M_PER_N
 from gen3jax.view.scene import LINK_COLOR, ArmDrawing
 from gen3jax.view.watch import ArmWatch
@@ -41,7 +41,7 @@ def tool_force_N(drawing: ArmDrawing, q, tau_ext_nm) -> np.ndarray:
     return force
 
 
-class WatchPage:
+class WatchPage(LivePage):
     """The running page of an :class:`ArmWatch`; ``close()`` ends the updater and the server (never the arm)."""
 
     def __init__(self, server: viser.ViserServer, watch: ArmWatch, url: str):
@@ -52,7 +52,8 @@ class WatchPage:
         self.last_force_N = np.full(3, np.nan)
         self.sent = Sent()
         self._build()
-        self.updater = Updater(self.draw, "gen3jax-watch-page", on_error=self._page_error)
+        self.error_field = self.t_state
+        self.updater = Updater(self.draw, "gen3jax-watch-page", on_error=self.page_error)
 
     def _build(self) -> None:
         scene, gui = self.server.scene, self.server.gui
@@ -87,19 +88,6 @@ class WatchPage:
     def start(self) -> WatchPage:
         self.updater.start()
         return self
-
-    @property
-    def frames_sent(self) -> int:
-        """Page updates drawn so far."""
-        return self.updater.frames
-
-    @property
-    def fps(self) -> float:
-        """Scene updates the updater kept over the last second [1/s]."""
-        return self.updater.fps
-
-    def _page_error(self, err: Exception) -> None:
-        self.t_state.value = f"page error: {type(err).__name__}: {err}".splitlines()[0]
 
     def draw(self, gui: bool = True) -> None:
         """One page update from the watch's snapshot: the scene where it moved, the text and bars too if ``gui``."""
@@ -159,7 +147,7 @@ def serve_watch(watch: ArmWatch, *, host: str = "127.0.0.1", port: int = 8080) -
     with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner: the command prints one line
         server = viser.ViserServer(host=host, port=port, verbose=False)
     try:
-        return WatchPage(server, watch, f"http://{host}:{server.get_port()}").start()
+        return WatchPage(server, watch, page_url(host, server.get_port())).start()
     except Exception:
         with contextlib.redirect_stdout(io.StringIO()):
             server.stop()
