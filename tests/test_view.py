@@ -466,7 +466,7 @@ def test_browser_drag_moves_the_twin_and_the_stop_button_stops_it():
                                                            viewport={"width": size[0], "height": size[1]})
             page = browser.new_page()
             page.add_init_script(FRAME_COUNTER)
-            page.goto(f"http://127.0.0.1:{port}")
+            page.goto(first.split()[2])  # the address the command printed (its pixel ratio)
             page.evaluate(RECORDER)
             page.wait_for_function("() => window.rec.length && window.rec.at(-1)[4].includes('guiding')",
                                    timeout=120_000)
