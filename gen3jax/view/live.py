@@ -10,10 +10,11 @@ for the loop that shares the interpreter with the page's threads:
   (:data:`MOVED_RAD`): a still arm sends nothing and the browser, drawing on demand, draws nothing; the text and
   the bars at :data:`GUI_FPS`, each only when its text or value changed;
 - what the browser draws: the pixels. A frame's cost in a software rasterizer grows with the 3D view's pixels
-  (measured in headless Chromium, SwiftShader, 2 cores, 2026-12-25: 204 ms of CPU a drawn frame with the panel
-  floating over a 900x600 view, 100 ms with the panel docked beside it (576x600), 41 ms docked at half the pixel
-  ratio), so the control panel is docked at the right (:func:`configure_scene`: the view is only the part left of
-  it, and nothing is blended over it) and the page's address asks for :data:`PIXEL_RATIO` (:func:`page_url`).
+  (measured with a scratch script in headless Chromium, SwiftShader, on the 2-core machine at load 10-11,
+  2026-12-25: 204 ms of CPU a drawn frame with the panel floating over a 900x600 view, 100 ms with the panel docked
+  beside it (576x600), 41 ms docked at half the pixel ratio; single runs, noisy), so the control panel is docked
+  at the right (:func:`configure_scene`: the view is only the part left of it, and nothing is blended over it)
+  and the page's address asks for :data:`PIXEL_RATIO` (:func:`page_url`).
 
 viser is imported here only through the pages (this module needs a server handle, never imports viser itself).
 """
