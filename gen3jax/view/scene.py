@@ -17,9 +17,9 @@ from gen3jax.model.mjcf import to_mjmodel
 from gen3jax.model.types import Model
 from gen3jax.types import N_JOINTS
 
-CAMERA_POSITION_M = (1.45, -0.35, 0.75)
+CAMERA_POSITION_M = (1.85, -0.47, 0.93)
 """Where the page's camera starts, world frame [m] (in front of the arm at home, its y axis across the view)."""
-CAMERA_LOOK_AT_M = (0.35, 0.0, 0.35)
+CAMERA_LOOK_AT_M = (0.35, 0.0, 0.4)
 """Where the camera looks, world frame [m]."""
 CAMERA_FOV_RAD = 50.0 * math.pi / 180.0
 """The camera's vertical field of view [rad]."""
