@@ -298,10 +298,12 @@ def test_fused_plant_follows_a_calibrated_twin_float64():
 
 def test_the_fused_plant_advances_the_arm_as_mjx_step_does():
     """The plant choice of ``--plant`` (``make_plant(physics=)``, :func:`mjx_rollout.advance`): one period of the
-    fused plant (gen3jax's Lagrangian, a Cholesky solve) against ``mjx.step`` (MuJoCo's CRB and RNE) from 4 random
+    fused plant (gen3jax's Lagrangian, Cholesky solves) against ``mjx.step`` (MuJoCo's CRB and RNE) from 4 random
     states with torques, float64: q', qd', qdd to 1e-9 of their largest entry (different algorithms for the same
-    equations: rounding amplified by cond(M); measured 7.5e-16 on qdd, 2026-12-25). A float32 model with float64
-    on (this suite's setting) returns float32 from both (``mjx.step`` promotes to float64 there; the carry must not)."""
+    equations: rounding amplified by cond(M); measured 7.5e-16 on qdd, 2026-12-25); the same with viscous damping
+    (a calibrated twin's), the passive torque the sensor reads included (before the fix: qdd 4.3e-2 off, passive
+    0). A float32 model with float64 on (this suite's setting) returns float32 from both (``mjx.step`` promotes to
+    float64 there; the carry must not)."""
     if not jax.config.jax_enable_x64:
         pytest.skip("float64 is off")
     from gen3jax.model import gen3
@@ -319,6 +321,12 @@ def test_the_fused_plant_advances_the_arm_as_mjx_step_does():
         print(f"fused vs mjx.step, one period, {name}: {rel(a, r):.2e} relative")
         assert rel(a, r) < 1e-9, (name, rel(a, r))
     assert float(jnp.abs(ref[2]).max()) > 1.0, "the torques accelerate the arm"
+    # a calibrated twin's viscous friction: implicit in both updates, and in the passive torque the sensor reads
+    damping = rng.uniform(0.2, 2.0, 7)
+    ref, got = (step(mjx_rollout.make_plant(m, physics=p, damping=damping), q, qd, tau) for p in mjx_rollout.PHYSICS)
+    for name, a, r in zip(("q", "qd", "qdd", "passive"), got, ref, strict=True):
+        print(f"fused vs mjx.step, one period with damping, {name}: {rel(a, r):.2e} relative")
+        assert rel(a, r) < 1e-9, (name, rel(a, r))
     m32 = gen3(dtype=jnp.float32)
     for physics in mjx_rollout.PHYSICS:
         out = step(mjx_rollout.make_plant(m32, physics=physics), q.astype(np.float32), qd.astype(np.float32),

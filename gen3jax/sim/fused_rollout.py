@@ -9,7 +9,7 @@ integrator (the damping implicit). Here the same period is
     \ddot q = (M(q) + \mathrm{diag}(a + h d))^{-1} (\tau - C(q, \dot q)\dot q - G(q) - d \dot q), \quad
     \dot q' = \dot q + h \ddot q, \quad q' = q + h \dot q'
 
-(:func:`gen3jax.sim.mjx_rollout.euler_step`: :func:`gen3jax.dynamics.mass_matrix_and_bias`, a Cholesky solve;
+(:func:`gen3jax.sim.mjx_rollout.euler_step`: :func:`gen3jax.dynamics.mass_matrix_and_bias`, its Cholesky solves;
 semi-implicit Euler as MuJoCo's; the MJX rollout runs the same step on a plant of ``physics="fused"``),
 followed by exactly what :func:`gen3jax.sim.mjx_rollout.physics_step` does (a calibrated plant's feedback latency
 on every scenario's delay, :func:`gen3jax.sim.mjx_rollout.with_plant_latency`, as the MJX rollout): the push,
@@ -76,10 +76,10 @@ def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry,
     tau = carry.out[O_TAU] + mjx_rollout.push_torque(model, scn.push, t, carry.qpos)
     if scn.load is not None:
         tau = tau + mjx_rollout.push_torque(model, scn.load, t, carry.qpos)
-    q, qd, qdd = mjx_rollout.euler_step(plant, carry.qpos, carry.qvel, tau)
+    q, qd, qacc, passive = mjx_rollout.euler_step(plant, carry.qpos, carry.qvel, tau)
     noise = mjx_rollout._noise(cfg, scn, k + 1, dtype) if noise is None else noise
     sim, out = mjx_rollout._cycle(plant, cfg, mjx_rollout.sim_params(plant, scn), carry.sim, t + plant.dt, 0.0, q,
-                                  qd, qdd, jnp.zeros(N_JOINTS, dtype), carry.cmd, carry.torque_mode, noise)
+                                  qd, qacc, passive, carry.cmd, carry.torque_mode, noise)
     carry = carry._replace(qpos=q, qvel=qd, sim=sim, out=out)
     rec = Record(q=q, qd=qd, W_p_T=out[O_P_T], W_p_H=out[O_P_H], W_F=out[O_F], grip=out[O_GRIP],
                  cmd=carry.cmd) if cfg.record else None

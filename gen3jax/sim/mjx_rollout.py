@@ -414,26 +414,30 @@ def init_carry(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios) -> Carry
 
 
 def euler_step(plant: Plant, q, qd, tau):
-    r"""One semi-implicit Euler period of the contact-free arm on gen3jax's dynamics: ``(q', qd', qdd)``, each (7,)
-    [rad, rad/s, rad/s^2], from joint positions ``q``, speeds ``qd`` and applied torque ``tau`` [N m]:
-    :math:`\ddot q = (M + \mathrm{diag}(a + h d))^{-1}(\tau - C\dot q - G - d\dot q)`, then
-    :math:`\dot q' = \dot q + h\ddot q`, :math:`q' = q + h\dot q'` (rotor inertia ``a``, viscous damping ``d``
-    implicit: MuJoCo's Euler on the MJX plant; a Cholesky solve)."""
+    r"""One semi-implicit Euler period of the contact-free arm on gen3jax's dynamics, as ``mjx.step`` does it:
+    ``(q', qd', qacc, passive)``, each (7,) [rad, rad/s, rad/s^2, N m], from joint positions ``q``, speeds ``qd``
+    and applied torque ``tau`` [N m]. With rotor inertia ``a``, viscous damping ``d`` and period ``h``:
+    :math:`f = \tau - C\dot q - G - d\dot q`, the update
+    :math:`\dot q' = \dot q + h\,(M + \mathrm{diag}(a + h d))^{-1} f` (the damping implicit, MuJoCo's Euler),
+    :math:`q' = q + h\dot q'`; reported as ``mjx.step`` reports them: ``qacc`` =
+    :math:`(M + \mathrm{diag}(a))^{-1} f` (explicit) and ``passive`` = :math:`-d\dot q`, which the torque
+    sensor reads (:func:`gen3jax.sim.sensors.transmitted_torque`). Two Cholesky solves."""
     M, b = dynamics.mass_matrix_and_bias(plant.model, q, qd, form=FUSED_FORM)
     damping = jnp.asarray(plant.mjx_model.dof_damping, M.dtype)  # a calibrated twin's viscous friction, else 0
-    M = M + jnp.diag(plant.armature + plant.dt * damping)  # MuJoCo's Euler: the damping implicit
-    qdd = jsl.cho_solve(jsl.cho_factor(M, lower=True), jnp.asarray(tau, M.dtype) - b - damping * qd)
-    qd1 = qd + plant.dt * qdd
-    return q + plant.dt * qd1, qd1, qdd
+    M_a = M + jnp.diag(plant.armature)
+    passive = -damping * qd
+    f = jnp.asarray(tau, M.dtype) - b + passive
+    qacc = jsl.cho_solve(jsl.cho_factor(M_a, lower=True), f)
+    qd1 = qd + plant.dt * jsl.cho_solve(jsl.cho_factor(M_a + jnp.diag(plant.dt * damping), lower=True), f)
+    return q + plant.dt * qd1, qd1, qacc, passive
 
 
 def advance(plant: Plant, q, qd, tau):
-    """One period of the plant's physics (:attr:`Plant.physics`): ``(q', qd', qdd, passive torque)``, each (7,),
+    """One period of the plant's physics (:attr:`Plant.physics`): ``(q', qd', qacc, passive torque)``, each (7,),
     in the model's dtype (``mjx.step`` under float64 on returns float64 from a float32 model: cast back)."""
     dtype = plant.model.dtype
     if plant.physics == "fused":
-        q1, qd1, qdd = euler_step(plant, q, qd, tau)
-        return q1, qd1, qdd, jnp.zeros(N_JOINTS, dtype)
+        return euler_step(plant, q, qd, tau)
     d = mjx.step(plant.mjx_model, plant.data0.replace(qpos=q, qvel=qd, qfrc_applied=tau))
     return tuple(jnp.asarray(x, dtype) for x in (d.qpos, d.qvel, d.qacc, d.qfrc_passive))
 
