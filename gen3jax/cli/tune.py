@@ -290,13 +290,13 @@ def _recover(args: argparse.Namespace) -> int:
         mode = kind
     eps = {} if args.eps is None else {"eps": args.eps}
     model = payload_model(args)
+    cal = _plant_calibration(args, model)  # a calibration the plant cannot take: one line, before any other
     if args.rollouts == "mjx":
         from gen3jax.sim.mjx_rollout import plant_line
 
         print(plant_line(args.plant), file=sys.stderr)
     result = recovery.run_study(model, n=args.n, seed=args.seed, dist=dist, mode=mode, gains=gains,
-                                backend=args.rollouts, calibration=_plant_calibration(args, model),
-                                physics=args.plant, **eps)
+                                backend=args.rollouts, calibration=cal, physics=args.plant, **eps)
     if args.plots is not None:
         for path in recovery.plots(result, args.plots):
             print(f"wrote {path}", file=sys.stderr if args.json else sys.stdout)
