@@ -155,10 +155,15 @@ def test_set_hand_target_refuses_bad_input_and_keeps_the_hand():
         assert arm.hand_params is before, f"a refused target ({words}) leaves the hand as it was"
 
 
-def _wait(condition, timeout_s: float, what: str) -> None:
+def _wait(condition, timeout_s: float, what: str, twin=None) -> None:
+    """Poll ``condition`` until it holds; fails at ``timeout_s``, or at once when ``twin``'s loop thread has stopped
+    on its own (an error or a stop that holds: it would wait for the page), with the twin's own words."""
     end = time.perf_counter() + timeout_s
     while not condition():
-        assert time.perf_counter() < end, f"no {what} within {timeout_s:g} s"
+        said = "" if twin is None else (f" (twin: phase {twin.phase}, stop {twin.stop_reason!r}, "
+                                        f"message {twin.message!r}, loop thread alive {twin._thread.is_alive()})")
+        assert time.perf_counter() < end, f"no {what} within {timeout_s:g} s{said}"
+        assert twin is None or not (twin.phase == "error" or not twin._resume.is_set()), f"no {what}{said}"
         time.sleep(0.02)
 
 
@@ -184,6 +189,50 @@ def test_twin_stop_is_the_loops_stop_and_holds():
     assert not twin._thread.is_alive(), "close() ends the loop thread"
 
 
+def test_requests_while_a_run_starts_up_are_taken_as_after_a_run(monkeypatch):
+    """A request that comes while a run starts up (the loop's warm-up, before the arm opens: ``RunInterrupted``)
+    is taken as one after a run: new settings start the next run, a stop from the page holds until resume. (New
+    settings in that window once left the twin in "error", waiting for a resume nobody gave: replay, track or an
+    apply clicked just after a recording froze the page.) Each warm-up here waits for the test's word."""
+    import dataclasses
+
+    from gen3jax.runtime import loop as loop_module
+    from gen3jax.view.twin import Twin
+
+    starting, gate, warm_up = threading.Event(), threading.Semaphore(0), loop_module.warm_up
+
+    def gated_warm_up(*args, **kwargs):
+        starting.set()
+        assert gate.acquire(timeout=120.0), "the test let the warm-up go on"
+        return warm_up(*args, **kwargs)
+
+    monkeypatch.setattr(loop_module, "warm_up", gated_warm_up)
+    twin = Twin(TwinSettings(seed=3)).start()
+    try:
+        _wait(starting.is_set, 120.0, "the first run's start-up")
+        starting.clear()
+        twin.configure(dataclasses.replace(twin.settings, hand_stiffness=800.0))
+        gate.release()  # the warm-up ends after the request: the run is interrupted before the arm opened
+        _wait(starting.is_set, 60.0, "the next run's start-up, with the new settings", twin)
+        assert twin.settings.hand_stiffness == 800.0 and twin.phase != "error", (twin.phase, twin.message)
+        starting.clear()
+        twin.stop()
+        gate.release()
+        _wait(lambda: twin.phase == "stopped", 60.0, "the stop")
+        assert twin.stop_reason == "stopped from the page", twin.stop_reason
+        time.sleep(0.3)
+        assert not starting.is_set(), "a stop holds: no run starts until resume"
+        twin.resume()
+        _wait(starting.is_set, 60.0, "the run after resume")
+        gate.release()
+        _wait(lambda: twin.snapshot().guiding, 120.0, "guiding after resume", twin)
+    finally:
+        for _ in range(3):
+            gate.release()
+        twin.close()
+    assert not twin._thread.is_alive(), "close() ends the loop thread"
+
+
 @pytest.mark.slow
 def test_twin_records_a_dragged_motion_replays_it_and_tracks_the_task(tmp_path, monkeypatch):
     """The page's teach, replay and track (the library's save_recording and interrupt machine on the twin's arm):
@@ -197,33 +246,34 @@ def test_twin_records_a_dragged_motion_replays_it_and_tracks_the_task(tmp_path, 
     monkeypatch.setattr(twin_module, "SESSION_TAIL_S", 1.0)
     twin = Twin(TwinSettings(seed=2)).start()
     try:
-        _wait(lambda: twin.snapshot().guiding, 120.0, "guiding (zeroing done)")
+        _wait(lambda: twin.snapshot().guiding, 120.0, "guiding (zeroing done)", twin)
         before = twin._probe
         twin.start_recording()
         # the recording is a new run of the loop: it zeroes again first
         _wait(lambda: twin._probe is not before and twin.snapshot().recording and twin.snapshot().guiding, 60.0,
-              "the recording run, guiding")
+              "the recording run, guiding", twin)
         W_p_T0 = twin.snapshot().W_p_T
         twin.set_hand(W_p_T0 + [0.0, 0.06, 0.0], True)
-        _wait(lambda: twin.snapshot().W_p_T[1] > W_p_T0[1] + 0.05, 30.0, "the drag")
+        _wait(lambda: twin.snapshot().W_p_T[1] > W_p_T0[1] + 0.05, 30.0, "the drag", twin)
         twin.set_hand(twin.snapshot().W_p_T, False)  # let go
         time.sleep(0.5)
         twin.stop_recording()
-        _wait(lambda: not twin.snapshot().recording and twin.settings.replay_path is not None, 60.0, "the save")
+        _wait(lambda: not twin.snapshot().recording and twin.settings.replay_path is not None, 60.0, "the save", twin)
         assert twin.snapshot().message.startswith("recorded"), twin.snapshot().message
         traj, _, _ = load_teach(twin.settings.replay_path, gen3())
         end = twin.snapshot().W_p_T
         twin.start_session("replay")
         # the first session of the interrupt machine compiles it under XLA: minutes on a loaded 2-core machine
         # (over 300 s in a fresh-clone CI beside two benchmarks); a liveness bound, not a timing
-        _wait(lambda: twin.snapshot().session.startswith("replay:"), 1200.0, "the replay's first cycles")
+        _wait(lambda: twin.snapshot().session.startswith("replay:"), 1200.0, "the replay's first cycles", twin)
         # the replay approaches its first point (where the drag began, 6 cm back along -y), then replays the drag
-        _wait(lambda: twin.snapshot().W_p_T[1] < end[1] - 0.04, 60.0, "the approach back to the recording's start")
+        _wait(lambda: twin.snapshot().W_p_T[1] < end[1] - 0.04, 60.0, "the approach back to the recording's start",
+              twin)
         _wait(lambda: twin.snapshot().session == "drag" and twin.snapshot().phase == "running", 60.0,
-              "the replay's end, then drag again")
+              "the replay's end, then drag again", twin)
         assert abs(twin.snapshot().W_p_T[1] - end[1]) < 0.01, "the replay ends where the recording ended (1 cm)"
         twin.start_session("track")
-        _wait(lambda: twin.snapshot().session.startswith("track:"), 1200.0, "the track's first cycles")
+        _wait(lambda: twin.snapshot().session.startswith("track:"), 1200.0, "the track's first cycles", twin)
         q0 = twin.snapshot().q
         _wait(lambda: np.max(np.abs(twin.snapshot().q - q0)) > 0.1, 60.0, "the task moving the arm")
         stats = [st for s, st in twin.results if s.session != "drag"]

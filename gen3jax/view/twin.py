@@ -367,6 +367,8 @@ class Twin:
 
     # --- the loop thread ---------------------------------------------------------------------------
     def _run(self) -> None:
+        from gen3jax.runtime.loop import RunInterrupted
+
         while not self._closing:
             if not self._resume.wait(0.1):
                 continue
@@ -378,6 +380,8 @@ class Twin:
                     self.arm = None
             try:
                 self._one_run()
+            except RunInterrupted:  # a request came while the run started up: nothing moved
+                self._interrupted()
             except Exception as err:  # noqa: BLE001 (one line on the page; the arm was stopped by the loop)
                 self.phase, self.message = "error", f"{type(err).__name__}: {err}".splitlines()[0]
                 self.notify(self.message)
@@ -429,6 +433,24 @@ class Twin:
             self._recording = False
             self.notify(f"stopped: {result.stop_reason}")
             self._resume.clear()  # a stop holds until resume, new settings or a reset
+
+    def _interrupted(self) -> None:
+        """A request before the run opened the arm (its start-up: the controller's build and warm-up). New settings,
+        a recording's start or end and a close are taken by the next turn of :meth:`_run`, as after a run; a stop
+        from the page holds as a run's stop does."""
+        signals, self._signals = self._signals, None
+        reason = signals.reason if signals is not None else None
+        if self._save_recording:  # the recording's run never started: nothing to save
+            self._recording = self._save_recording = False
+            self.message = "recording: nothing recorded (its run had not started)"
+            self.notify(self.message)
+        if self._carry_on or self._pending is not None or self._closing:
+            self.phase = "running" if self.arm is not None else "building"
+            return
+        self.phase, self.stop_reason = "stopped", reason
+        self._recording = False
+        self.notify(f"stopped: {reason}")
+        self._resume.clear()
 
     def _save(self, model, result) -> None:
         """The recording's end (the loop thread): its run's log saved as a teach file, one line either way."""
