@@ -843,6 +843,33 @@ def test_a_realtime_policy_not_permitted_is_one_note(monkeypatch, caplog):
     assert {v for tid, v in spy.policy.items() if tid != spy.main} == {(os.SCHED_OTHER, 0)}  # the watchdog's undone
 
 
+def test_helper_threads_run_below_the_loop_and_are_restored(monkeypatch, caplog):
+    """HelperPolicy (a page's threads beside the loop): each named thread under SCHED_FIFO at its priority, reset
+    on fork (a thread it starts is normal), all put back on exit; one refused: one note, none changed."""
+    from gen3jax.runtime.realtime import HelperPolicy
+
+    spy = PolicySpy(monkeypatch)
+    with HelperPolicy([101, 102], 9) as policy:
+        assert spy.policy == {101: (os.SCHED_FIFO, 9), 102: (os.SCHED_FIFO, 9)}
+        assert policy.applied == "SCHED_FIFO 9 (2 threads)" and policy.note is None
+    assert spy.policy == {101: (os.SCHED_OTHER, 0), 102: (os.SCHED_OTHER, 0)}
+
+    refused = PolicySpy(monkeypatch)
+    real_set = refused.set_policy
+
+    def refuse_102(tid, policy, param):
+        if tid == 102 and policy & os.SCHED_FIFO:
+            raise PermissionError(1, "Operation not permitted")
+        real_set(tid, policy, param)
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse_102)
+    with HelperPolicy([101, 102], 9) as policy:
+        assert policy.applied is None and "\n" not in policy.note
+        assert "SCHED_FIFO 9 for 2 helper threads not permitted here (Operation not permitted)" in policy.note
+        assert refused.policy == {101: (os.SCHED_OTHER, 0)}  # the first one put back at once
+    assert [r.getMessage() for r in caplog.records if "helper threads" in r.getMessage()] == [policy.note]
+
+
 def test_a_realtime_policy_for_real_where_permitted():
     """The real system calls (skipped where SCHED_FIFO is not permitted): the loop thread's policy in its
     cycles, the normal one after."""

@@ -233,6 +233,28 @@ def test_requests_while_a_run_starts_up_are_taken_as_after_a_run(monkeypatch):
     assert not twin._thread.is_alive(), "close() ends the loop thread"
 
 
+def test_the_pages_threads_run_one_priority_below_a_realtime_loop(monkeypatch):
+    """With a real-time loop (SCHED_FIFO, the twin's realtime_priority), the page's updater and the server's event
+    loop thread run one priority below it while the page serves (they hold the interpreter the loop waits for),
+    and are put back when it closes. The kernel calls are a spy's (no real-time policy in the suite)."""
+    pytest.importorskip("viser", reason="viser not installed (pip install 'gen3jax[view]')")
+    from gen3jax.view.page import serve
+
+    policy = {}
+    monkeypatch.setattr(os, "sched_getscheduler", lambda tid: policy.get(tid, (os.SCHED_OTHER, 0))[0])
+    monkeypatch.setattr(os, "sched_getparam", lambda tid: os.sched_param(policy.get(tid, (os.SCHED_OTHER, 0))[1]))
+    monkeypatch.setattr(os, "sched_setscheduler", lambda tid, p, param: policy.__setitem__(
+        tid or threading.get_native_id(), (p & ~getattr(os, "SCHED_RESET_ON_FORK", 0), param.sched_priority)))
+    page = serve(TwinSettings(seed=4, realtime_priority=10), port=_free_port())
+    try:
+        helpers = [t.native_id for t in (*page.server_threads, page.updater.thread)]
+        assert len(helpers) >= 2 and page.thread_policy.applied == f"SCHED_FIFO 9 ({len(helpers)} threads)"
+        assert all(policy[tid] == (os.SCHED_FIFO, 9) for tid in helpers), policy
+    finally:
+        page.close()
+    assert all(policy[tid] == (os.SCHED_OTHER, 0) for tid in helpers), "put back at close"
+
+
 @pytest.mark.slow
 def test_twin_records_a_dragged_motion_replays_it_and_tracks_the_task(tmp_path, monkeypatch):
     """The page's teach, replay and track (the library's save_recording and interrupt machine on the twin's arm):

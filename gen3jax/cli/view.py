@@ -169,7 +169,8 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=integer(0, 2**31 - 1), default=0, help="sensor-noise seed (default 0)")
     p.add_argument("--realtime-priority", type=integer(0, MAX_REALTIME_PRIORITY), default=DEFAULT_PRIORITY,
                    metavar="N",
-                   help="the simulated arm's loop thread under SCHED_FIFO at priority N in [1, 98], 0: off (default "
+                   help="the simulated arm's loop thread under SCHED_FIFO at priority N in [1, 98], the page's "
+                        "threads at N-1, 0: off (default "
                         f"{DEFAULT_PRIORITY}: the page and a busy machine then leave the 1 kHz loop on time; where "
                         "not permitted it runs normally, with one note)")
     p.add_argument("--pixel-ratio", type=float, default=None, metavar="R",

@@ -4,7 +4,10 @@ A call flattens its arguments (their structure must be the example's), writes ev
 its slot of a preallocated input buffer (one per dtype: the one copy the ABI needs, with NumPy's
 casting; Python scalars, NumPy and JAX arrays alike), calls the C function once through ctypes and
 returns read-only NumPy arrays (scalars for shape ()), views of one fresh read-only copy of each output
-buffer.
+buffer. A single call keeps the interpreter (the GIL) while the C runs: it is straight-line code of
+microseconds, and releasing the GIL around it would hand the interpreter to another thread (a page's, a
+watchdog's) that a 1 kHz loop must then wait for, up to the switch interval or longer if that thread lost its
+CPU; the batched calls, long, release it.
 A top-level argument passed again as the same object is not written again when all its leaves are
 immutable (JAX arrays, scalars, read-only arrays): a controller's gains cost nothing to pass again.
 A part of the last result passed back (the state of ``(state, command)``) is copied buffer to buffer
@@ -56,9 +59,8 @@ class NativeFunction:
     def __init__(self, path, symbol: str, layout: Layout, in_tree, out_tree, info: dict):
         self.path, self.layout, self.in_tree, self.out_tree, self.info = path, layout, in_tree, out_tree, dict(info)
         self._lib = compiler.load_library(path)  # the bytes checked against the entry's digest, then loaded
-        fn = getattr(self._lib, symbol)
-        fn.restype, fn.argtypes = None, [ctypes.c_void_p, ctypes.c_void_p]
-        self._fn = fn
+        # a prototype of the Python calling convention: the call keeps the GIL (module docstring)
+        self._fn = ctypes.PYFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)((symbol, self._lib))
         batch = getattr(self._lib, symbol + "_batch")
         batch.restype, batch.argtypes = None, [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
         self._batch = batch

@@ -2,7 +2,8 @@
 
 - :func:`wait_until`: sleep until ``spin_ns`` before a deadline, then spin on ``time.perf_counter_ns``.
 - :class:`ThreadPolicy`: the loop thread under ``SCHED_FIFO`` for the cycles (the watchdog one priority
-  above it), restored after; where not permitted, one note and the normal policy.
+  above it), restored after; where not permitted, one note and the normal policy. :class:`HelperPolicy`: the
+  threads beside a paced loop that share its interpreter (a page's) one priority below it.
 - :class:`Signals`: every catchable signal that would end the process (:data:`STOP_SIGNALS`: SIGINT, SIGTERM,
   SIGHUP, SIGQUIT, SIGUSR1, SIGUSR2, SIGALRM, ...; those left at their default action, or SIGINT's
   KeyboardInterrupt) for one run, installed from the main thread: the first asks for a stop, a second raises
@@ -212,6 +213,39 @@ class Watchdog(threading.Thread):
         self.done.set()
         if self.is_alive():
             self.join(WATCHDOG_JOIN_S)
+
+
+class HelperPolicy:
+    """Other threads (their native ids ``tids``) under ``SCHED_FIFO`` at ``priority``, restored on exit; not
+    permitted, the reason is ``note`` (logged once) and nothing changes. Threads they start later get the normal
+    policy (reset-on-fork).
+
+    For the threads that share the interpreter with a paced loop (a page's): holding the GIL, a thread of the
+    normal policy can lose its CPU to any other program (a browser drawing in software), and the loop then waits
+    for the interpreter until it gets it back; one priority below the loop's, it keeps its CPU for the
+    microseconds it holds the GIL, and the loop still runs first.
+    """
+
+    def __init__(self, tids, priority: int):
+        self.tids, self.priority = tuple(tids), priority
+        self.applied: str | None = None
+        self.note: str | None = None
+        self._policy = ThreadPolicy(None)
+
+    def __enter__(self) -> HelperPolicy:
+        try:
+            for tid in self.tids:
+                self._policy._set(tid, self.priority)
+            self.applied = f"SCHED_FIFO {self.priority} ({len(self.tids)} threads)"
+        except (OSError, AttributeError) as err:
+            self.__exit__()
+            self.note = (f"SCHED_FIFO {self.priority} for {len(self.tids)} helper threads not permitted here "
+                         f"({getattr(err, 'strerror', None) or err}); they keep the normal policy")
+            log.warning("%s", self.note)
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        return self._policy.__exit__()
 
 
 class ThreadPolicy:

@@ -197,10 +197,11 @@ class Updater:
         self.fps, self.frames = math.nan, 0
         self.gui_every = max(1, round(FPS / GUI_FPS))
         self._done = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self.thread = threading.Thread(target=self._run, name=name, daemon=True)
+        """The updater's thread (started by :meth:`start`)."""
 
     def start(self) -> Updater:
-        self._thread.start()
+        self.thread.start()
         return self
 
     def _run(self) -> None:
@@ -225,5 +226,5 @@ class Updater:
     def close(self, timeout_s: float = 2.0) -> None:
         """End the thread (after the frame it is drawing) and wait for it."""
         self._done.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout_s)
+        if self.thread.is_alive():
+            self.thread.join(timeout_s)

@@ -23,6 +23,7 @@ import viser
 
 from gen3jax.control.laws import LAWS
 from gen3jax.model import gen3
+from gen3jax.runtime.realtime import HelperPolicy
 from gen3jax.sim.hand import STIFFNESS_RANGE
 from gen3jax.view.live import (
     PIXEL_RATIO,
@@ -62,8 +63,10 @@ GAINS_UPLOAD_MAX_BYTES = 2**20
 class Page(LivePage):
     """The running page: its server, twin and updater thread. ``close()`` stops the arm, then the server."""
 
-    def __init__(self, server: viser.ViserServer, twin: Twin, url: str):
+    def __init__(self, server: viser.ViserServer, twin: Twin, url: str, server_threads=()):
         self.server, self.twin, self.url = server, twin, url
+        self.server_threads = list(server_threads)
+        self.thread_policy: HelperPolicy | None = None
         model = gen3()
         self.drawing = ArmDrawing(model)
         self.q_lower, self.q_upper = np.asarray(model.q_lower, dtype=float), np.asarray(model.q_upper, dtype=float)
@@ -237,8 +240,18 @@ class Page(LivePage):
 
     # --- the updater thread ----------------------------------------------------------------------------
     def start(self) -> Page:
+        """The twin's loop thread, then the updater; with a real-time loop (``realtime_priority``) the updater and
+        the server's threads run one priority below it (:class:`gen3jax.runtime.realtime.HelperPolicy`: they hold
+        the interpreter the loop needs, and must not lose their CPU to the browser meanwhile)."""
         self.twin.start()
         self.updater.start()
+        priority = self.twin.settings.realtime_priority
+        if priority is not None:
+            threads = [*self.server_threads, self.updater.thread]
+            self.thread_policy = HelperPolicy([t.native_id for t in threads if t.native_id is not None],
+                                              max(1, priority - 1)).__enter__()
+            if self.thread_policy.note:
+                self.twin.notify(self.thread_policy.note)
         return self
 
     def draw(self, gui: bool = True) -> None:
@@ -282,6 +295,8 @@ class Page(LivePage):
 
     def close(self) -> None:
         """Stop the arm (the loop's stop), then the updater and the server."""
+        if self.thread_policy is not None:
+            self.thread_policy.__exit__()
         self.twin.close()
         self.updater.close()
         with contextlib.redirect_stdout(io.StringIO()):  # viser's "Server stopped" line
@@ -329,10 +344,12 @@ def serve(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1", p
       TwinError: a setting out of range; ValueError: ``pixel_ratio`` out of range; OSError: the port cannot be bound.
     """
     page_url(host, port, pixel_ratio)  # a bad ratio fails before anything starts
+    before = set(threading.enumerate())
     with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner: the command prints one line
         server = viser.ViserServer(host=host, port=port, verbose=False)
+    server_threads = [t for t in threading.enumerate() if t not in before]  # its event loop's
     twin = Twin(settings, notify=notify)
-    return Page(server, twin, page_url(host, server.get_port(), pixel_ratio)).start()
+    return Page(server, twin, page_url(host, server.get_port(), pixel_ratio), server_threads).start()
 
 
 def run_page(settings: TwinSettings = TwinSettings(), *, host: str = "127.0.0.1", port: int = 8080,  # noqa: B008
