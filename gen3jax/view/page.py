@@ -294,7 +294,8 @@ class Page(LivePage):
             text(self.t_message, snap.message)
 
     def close(self) -> None:
-        """Stop the arm (the loop's stop), then the updater and the server."""
+        """The page's threads back to their policy, then stop the arm (the loop's stop), the updater and the
+        server."""
         if self.thread_policy is not None:
             self.thread_policy.__exit__()
         self.twin.close()
