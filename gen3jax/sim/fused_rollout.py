@@ -11,8 +11,8 @@ integrator (the damping implicit). Here the same period is
 
 (:func:`gen3jax.sim.mjx_rollout.euler_step`: :func:`gen3jax.dynamics.mass_matrix_and_bias`, its Cholesky solves;
 semi-implicit Euler as MuJoCo's; the MJX rollout runs the same step on a plant of ``physics="fused"``),
-followed by exactly what :func:`gen3jax.sim.mjx_rollout.physics_step` does (a calibrated plant's feedback latency
-on every scenario's delay, :func:`gen3jax.sim.mjx_rollout.with_plant_latency`, as the MJX rollout): the push,
+in :func:`gen3jax.sim.mjx_rollout.physics_step` itself on that plant, with all it does (a calibrated plant's
+feedback latency on every scenario's delay, :func:`gen3jax.sim.mjx_rollout.with_plant_latency`): the push,
 the plant cycle :func:`gen3jax.sim.plant.sim_cycle` (servo, sensors, delay line, hand) and, every ``divisor``
 periods, :func:`gen3jax.control.step.controller_step` (through the MJX rollout's own
 ``control_period`` helpers). So it follows the plant, the servo and the laws as they change.
@@ -50,7 +50,6 @@ import jax.numpy as jnp
 
 from gen3jax.sim import mjx_rollout
 from gen3jax.sim.mjx_rollout import Carry, Plant, RolloutConfig
-from gen3jax.sim.plant import O_F, O_GRIP, O_P_H, O_P_T, O_TAU, Record
 from gen3jax.sim.scenarios import Scenarios
 from gen3jax.types import N_JOINTS, Gen3jaxError
 
@@ -66,26 +65,6 @@ class KernelFallback(UserWarning):
     is the one-line reason)."""
 
 
-def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry, k, noise=None):
-    """:func:`gen3jax.sim.mjx_rollout.physics_step` with :func:`euler_step` for ``mjx.step``: ``(carry, record)``.
-
-    ``noise``: the sensor normals of period k + 1, shape (14,); None: drawn here (the MJX rollout's keys).
-    """
-    model, dtype = plant.model, plant.model.dtype
-    t = k * plant.dt
-    tau = carry.out[O_TAU] + mjx_rollout.push_torque(model, scn.push, t, carry.qpos)
-    if scn.load is not None:
-        tau = tau + mjx_rollout.push_torque(model, scn.load, t, carry.qpos)
-    q, qd, qacc, passive = mjx_rollout.euler_step(plant, carry.qpos, carry.qvel, tau)
-    noise = mjx_rollout._noise(cfg, scn, k + 1, dtype) if noise is None else noise
-    sim, out = mjx_rollout._cycle(plant, cfg, mjx_rollout.sim_params(plant, scn), carry.sim, t + plant.dt, 0.0, q,
-                                  qd, qacc, passive, carry.cmd, carry.torque_mode, noise)
-    carry = carry._replace(qpos=q, qvel=qd, sim=sim, out=out)
-    rec = Record(q=q, qd=qd, W_p_T=out[O_P_T], W_p_H=out[O_P_H], W_F=out[O_F], grip=out[O_GRIP],
-                 cmd=carry.cmd) if cfg.record else None
-    return carry, rec
-
-
 def control_period(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carry: Carry, k0, noise=None):
     """The controller on the delivered sample, then ``divisor`` physics periods from index ``k0``:
     ``(carry, records with leading axis divisor or None)``. ``noise``: (divisor, 14) or None (drawn here)."""
@@ -93,9 +72,9 @@ def control_period(plant: Plant, cfg: RolloutConfig, gains, scn: Scenarios, carr
                                             mjx_rollout.delivered(plant.model, carry.out))
     held, torque_mode = mjx_rollout.held_command(cfg, plant.model, cmd, carry.qpos)
     carry = carry._replace(ctrl=ctrl, cmd=held, torque_mode=torque_mode)
-    recs = []
+    recs, plant = [], fused(plant)
     for j in range(cfg.divisor):  # unrolled: one straight-line period for the lanes form
-        carry, rec = physics_step(plant, cfg, scn, carry, k0 + j, None if noise is None else noise[j])
+        carry, rec = mjx_rollout.physics_step(plant, cfg, scn, carry, k0 + j, None if noise is None else noise[j])
         recs.append(rec)
     return carry, (jax.tree.map(lambda *r: jnp.stack(r), *recs) if cfg.record else None)
 

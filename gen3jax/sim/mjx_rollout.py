@@ -442,16 +442,18 @@ def advance(plant: Plant, q, qd, tau):
     return tuple(jnp.asarray(x, dtype) for x in (d.qpos, d.qvel, d.qacc, d.qfrc_passive))
 
 
-def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry, k):
-    """One physics period from time k dt (k: int, the period index): ``(carry, record)``."""
+def physics_step(plant: Plant, cfg: RolloutConfig, scn: Scenarios, carry: Carry, k, noise=None):
+    """One physics period from time k dt (k: int, the period index): ``(carry, record)``. ``noise``: the sensor
+    normals of period k + 1, shape (14,); None: drawn here from the scenario's key (the lanes and kernel forms of
+    :mod:`gen3jax.sim.fused_rollout` pass them in)."""
     t = k * plant.dt
     tau = carry.out[O_TAU] + push_torque(plant.model, scn.push, t, carry.qpos)
     if scn.load is not None:  # an unknown tool's weight
         tau = tau + push_torque(plant.model, scn.load, t, carry.qpos)
     q, qd, qacc, passive = advance(plant, carry.qpos, carry.qvel, tau)
-    dtype = plant.model.dtype
+    noise = _noise(cfg, scn, k + 1, plant.model.dtype) if noise is None else noise
     sim, out = _cycle(plant, cfg, sim_params(plant, scn), carry.sim, t + plant.dt, 0.0, q, qd, qacc,
-                      passive, carry.cmd, carry.torque_mode, _noise(cfg, scn, k + 1, dtype))
+                      passive, carry.cmd, carry.torque_mode, noise)
     carry = carry._replace(qpos=q, qvel=qd, sim=sim, out=out)
     rec = Record(q=q, qd=qd, W_p_T=out[O_P_T], W_p_H=out[O_P_H], W_F=out[O_F], grip=out[O_GRIP],
                  cmd=carry.cmd) if cfg.record else None
